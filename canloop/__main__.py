@@ -1,0 +1,3 @@
+from canloop.cli import main
+
+raise SystemExit(main())

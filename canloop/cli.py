@@ -1,0 +1,62 @@
+"""The ``canloop`` command line.
+
+Each subcommand lives in its own module exposing ``HELP`` (one line), ``add_arguments(parser)`` and
+``run(args) -> int``. Modules import only the standard library at top level, so ``canloop --help`` is instant; the
+numerical stack is imported inside ``run``. A user's mistake (:class:`canloop.errors.InputError`, or a bad flag)
+is one line on stderr and exit code 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from canloop import __version__
+from canloop.errors import InputError
+
+# name -> module; the order is the order of ``canloop --help``.
+COMMANDS = {
+    "sim": "canloop.commands.sim",
+    "table": "canloop.commands.table",
+    "sequences": "canloop.commands.sequences",
+}
+
+
+class _OneLineParser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line (what and where) and exit code 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        sys.stderr.write(f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+        raise SystemExit(2)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _OneLineParser(prog="canloop", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"canloop {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_OneLineParser)
+    sub.required = True
+    for name, module_name in COMMANDS.items():
+        module = importlib.import_module(module_name)
+        p = sub.add_parser(name, help=module.HELP, description=module.HELP)
+        module.add_arguments(p)
+        p.set_defaults(_run=module.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args._run(args) or 0)
+    except InputError as err:
+        sys.stderr.write(f"canloop {args.command}: error: {err}\n")
+        return 2
+    except BrokenPipeError:  # `canloop dump | head`
+        return 0
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
