@@ -1,0 +1,26 @@
+"""What the nodes say to each other, independent of how it is carried (CAN frame or virtual-bus event).
+
+These are the decoded contents of the DBC messages in busconf/canloop.dbc (``Measurement`` and ``Control``);
+encoding to bytes (with the sequence counter and end-to-end protection) is the codec's job
+(:mod:`canloop.busconf.codec`), not the nodes'.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True, slots=True)
+class Measurement:
+    """Sensor -> controller: sample k, taken at the sampling instant t_k = t0 + k h."""
+
+    k: int
+    y: float
+
+
+@dataclass(frozen=True, slots=True)
+class Control:
+    """Controller -> actuator: u(k), to be applied at t_k + tau_k."""
+
+    k: int
+    u: float

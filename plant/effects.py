@@ -1,0 +1,61 @@
+"""Effects of the real world that the nominal model of eq. 1 does not contain.
+
+The simulation applies them on the plant side of the loop (the "true" plant), the diagnosis tool
+(:mod:`canloop.analysis.diagnose`) must find them in measured data, and the fault campaign injects some of them.
+All default to "absent", so ``PlantEffects()`` is the nominal plant.
+
+Signal path, in order::
+
+    u(k) from the controller --[packet loss: actuator holds the last u]--> saturation --> deadzone --> x gain
+         --> (+ load disturbance step) --> plant --> y --> (+ sensor bias) --> (+ noise) --> quantisation --> sensor
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class PlantEffects:
+    gain_ratio: float = 1.0  # true plant gain / nominal gain
+    saturation_limit: float | None = None  # |u| clipped to this at the actuator
+    deadzone_width: float | None = None  # |u| < width gives 0, beyond it u - sign(u) width
+    quantization_step: float | None = None  # measurement rounded to a multiple of this
+    sensor_bias: float = 0.0
+    noise_std: float = 0.0  # white measurement noise, standard deviation
+    load_step_time_s: float | None = None  # a step entering at the plant input
+    load_step_magnitude: float = 0.0
+    packet_loss_rate: float = 0.0  # probability that a control update never reaches the actuator
+    seed: int = 0  # for noise and packet loss
+
+    def actuate(self, u: float) -> float:
+        """The plant input produced by the actuator command u (saturation, deadzone, gain)."""
+        if self.saturation_limit is not None:
+            u = min(max(u, -self.saturation_limit), self.saturation_limit)
+        if self.deadzone_width is not None:
+            w = self.deadzone_width
+            u = 0.0 if abs(u) <= w else u - math.copysign(w, u)
+        return u * self.gain_ratio
+
+    def load(self, t: float) -> float:
+        """Load disturbance at the plant input at time t."""
+        if self.load_step_time_s is not None and t >= self.load_step_time_s:
+            return self.load_step_magnitude
+        return 0.0
+
+    def measure(self, y: float, noise: float) -> float:
+        """The sensor reading of the true output y, given this sample's standard-normal noise draw."""
+        y = y + self.sensor_bias + self.noise_std * noise
+        if self.quantization_step:
+            y = self.quantization_step * round(y / self.quantization_step)
+        return y
+
+    def rng(self) -> np.random.Generator:
+        return np.random.default_rng(np.random.SeedSequence([self.seed, 0xE77EC7]))
+
+    @property
+    def nominal(self) -> bool:
+        return self == PlantEffects(seed=self.seed)
