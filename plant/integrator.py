@@ -18,7 +18,14 @@ from .model import ContinuousPlant, zoh
 class PlantIntegrator:
     """State x at time t with a held input u; ``advance_to`` integrates exactly, ``set_input`` changes u."""
 
-    def __init__(self, plant: ContinuousPlant, x0: np.ndarray | None = None, t0: float = 0.0, u0: float = 0.0):
+    def __init__(
+        self,
+        plant: ContinuousPlant,
+        x0: np.ndarray | None = None,
+        t0: float = 0.0,
+        u0: float = 0.0,
+        record: bool = False,
+    ):
         A, B, C = plant.state_space
         self.plant = plant
         self._A, self._B, self._C = A, B, C
@@ -37,6 +44,11 @@ class PlantIntegrator:
             self._z = [complex(v) for v in Vinv @ x0]
         else:
             self._x = x0.copy()
+        # With record=True, every input change is kept as (t, x(t), u) so that the continuous output can be
+        # evaluated afterwards at any instants (``outputs``), e.g. for the continuous-time ISE.
+        self.segments: list[tuple[float, np.ndarray, float]] | None = [] if record else None
+        if record:
+            self.segments.append((self.t, self.x, self.u))
 
     @property
     def x(self) -> np.ndarray:
@@ -70,6 +82,32 @@ class PlantIntegrator:
 
     def set_input(self, u: float) -> None:
         self.u = float(u)
+        if self.segments is not None:
+            self.segments.append((self.t, self.x, self.u))
+
+    def outputs(self, times: np.ndarray) -> np.ndarray:
+        """y at the given instants (sorted, within the recorded history), exactly, from the recorded segments."""
+        if self.segments is None:
+            raise RuntimeError("PlantIntegrator(record=True) is needed for outputs()")
+        times = np.asarray(times, float)
+        starts = np.array([s[0] for s in self.segments])
+        idx = np.searchsorted(starts, times, side="right") - 1
+        if np.any(idx < 0) or (times.size and times[-1] > self.t + 1e-9):
+            raise ValueError("outputs() asked outside the integrated interval")
+        dt = times - starts[idx]
+        X0 = np.array([s[1] for s in self.segments])[idx]
+        U = np.array([s[2] for s in self.segments])[idx]
+        if self._modal:
+            lam = np.asarray(self._lam)
+            Z0 = X0 @ self._Vinv.T
+            E = np.exp(np.outer(dt, lam))
+            Z = E * Z0 + (E - 1.0) / lam * np.asarray(self._beta) * U[:, None]
+            return np.real(Z @ np.asarray(self._cV))
+        out = np.empty(times.size)
+        for i, (d, x0, u) in enumerate(zip(dt, X0, U)):
+            Phi, Gamma = zoh(self._A, self._B, d)
+            out[i] = self._C @ (Phi @ x0 + Gamma * u)
+        return out
 
     def apply_at(self, t: float, u: float) -> None:
         """Integrate to t, then hold u from t on (the actuator's zero-order hold)."""

@@ -1,0 +1,188 @@
+"""Sampling-to-actuation delay sequences (section 4, Table 1, figures 2-4).
+
+A spec names a sequence; ``parse_delay(spec).values(n, seed, h)`` gives tau_0 .. tau_{n-1} in seconds, seeded and
+reproducible to the bit (numpy PCG64 seeded from (seed, name)). The injected tau_k is the *total* sampling-to-
+actuation delay the actuator waits for, measured from the sampling instant t_k; when computation and bus access
+take longer than tau_k, the frame is applied on arrival (an overrun), so the actual delay is
+max(tau_k, natural delay). ``ref`` injects nothing: the actual delay is then the computation delays and the MAC
+access only, the paper's reference row.
+
+Shapes (figures 2-4) and statistics (Table 1, defined in :mod:`canloop.paper`):
+
+- ``rd75``, ``rd100``: uniform on [0, 0.75 h] and [0, h] (figure 2); mean and std follow from the interval
+  (0.375 h = 124 ms, 0.217 h = 0.071 s; 0.5 h = 165 ms, 0.289 h = 0.095 s), matching Table 1.
+- ``norm``: normal centred on h/2 (figure 4) with Table 1's std, truncated to [0, h) by redrawing.
+- ``gam``: gamma distribution truncated to [0, h) (by redrawing), shape and scale solved so that the truncated
+  moments are Table 1's mean and std (59 ms, 0.06 s: shape about 0.9, mostly in [0, h/2] as the paper says).
+- ``invgam``: h minus a (truncated) gamma variable whose moments give Table 1's 251 ms and 0.04 s ("inverted inside the
+  interval [0, h]", concentrated in the upper part), truncated to [0, h).
+- ``const:SECONDS``: the same delay every sample; may be h or more (integer plus fractional part).
+- ``file:PATH`` or ``file:PATH#COLUMN``: a measured trace, one value per line, or a CSV column (by header name);
+  seconds. A trace shorter than the run is repeated from its start (said in ``describe``).
+
+The paper's distribution parameters are not published beyond Table 1, so the moments of Table 1 are the spec.
+Statistics are scaled with h (the paper's values are at h = 330 ms).
+"""
+
+from __future__ import annotations
+
+import csv
+import functools
+import math
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from canloop import paper
+from canloop.errors import InputError
+
+SPEC_HELP = "ref, rd75, rd100, norm, gam, invgam, const:SECONDS or file:PATH[#COLUMN]"
+
+
+def _rng(name: str, seed: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence([int(seed), zlib.crc32(name.encode())]))
+
+
+def _truncated(draw, n: int, low: float, high: float) -> np.ndarray:
+    """Draw n values in [low, high) by redrawing the ones outside (a truncated distribution)."""
+    out = np.asarray(draw(n), float)
+    bad = (out < low) | (out >= high)
+    for _ in range(1000):
+        if not bad.any():
+            return out
+        out[bad] = draw(int(bad.sum()))
+        bad = (out < low) | (out >= high)
+    raise RuntimeError("truncated draw did not converge")  # pragma: no cover - probability ~0
+
+
+@functools.lru_cache(maxsize=64)
+def _truncated_gamma_parameters(mean_s: float, std_s: float, upper_s: float) -> tuple[float, float]:
+    """Gamma (shape, scale) whose truncation to [0, upper) has the given mean and std.
+
+    Starts from the method of moments and corrects for the truncation (which matters for ``gam``: its long tail
+    passes h), so the drawn sequence's statistics are Table 1's rather than 3 % low.
+    """
+    from scipy import optimize, stats
+
+    def moments(log_params):
+        shape, scale = np.exp(log_params)
+        dist = stats.gamma(shape, scale=scale)
+        mass = dist.cdf(upper_s)
+        m1 = stats.gamma(shape + 1, scale=scale).cdf(upper_s) * shape * scale / mass
+        m2 = stats.gamma(shape + 2, scale=scale).cdf(upper_s) * shape * (shape + 1) * scale**2 / mass
+        return np.array([m1 / mean_s - 1.0, math.sqrt(max(m2 - m1 * m1, 0.0)) / std_s - 1.0])
+
+    start = np.log([(mean_s / std_s) ** 2, std_s**2 / mean_s])
+    sol = optimize.root(moments, start, tol=1e-12)
+    shape, scale = np.exp(sol.x) if sol.success else np.exp(start)
+    return float(shape), float(scale)
+
+
+@dataclass(frozen=True)
+class DelaySequence:
+    name: str
+    spec: str
+    kind: str  # "ref" | "random" | "const" | "file"
+    const_s: float = 0.0
+    trace: tuple[float, ...] = ()
+
+    def values(self, n: int, seed: int = 0, h: float = paper.H_S) -> np.ndarray:
+        """tau_0 .. tau_{n-1} in seconds."""
+        if self.kind == "ref":
+            return np.zeros(n)
+        if self.kind == "const":
+            return np.full(n, self.const_s)
+        if self.kind == "file":
+            reps = math.ceil(n / len(self.trace))
+            return np.tile(np.asarray(self.trace), reps)[:n]
+        rng = _rng(self.name, seed)
+        scale = h / paper.H_S
+        if self.name == "rd75":
+            return rng.uniform(0.0, 0.75 * h, n)
+        if self.name == "rd100":
+            return rng.uniform(0.0, h, n)
+        pub = paper.PUBLISHED[self.name]
+        mean_s, std_s = pub.mean_ms / 1000.0 * scale, pub.std_s * scale
+        if self.name == "norm":
+            return _truncated(lambda m: rng.normal(mean_s, std_s, m), n, 0.0, h)
+        if self.name == "gam":
+            shape, theta = _truncated_gamma_parameters(mean_s, std_s, h)
+            return _truncated(lambda m: rng.gamma(shape, theta, m), n, 0.0, h)
+        if self.name == "invgam":
+            shape, theta = _truncated_gamma_parameters(h - mean_s, std_s, h)
+            return _truncated(lambda m: h - rng.gamma(shape, theta, m), n, 0.0, h)
+        raise AssertionError(self.name)  # pragma: no cover
+
+    def describe(self, n: int) -> str:
+        if self.kind == "file" and len(self.trace) < n:
+            return f"{self.spec} ({len(self.trace)} values, repeated to {n})"
+        return self.spec
+
+
+def _read_trace(path_spec: str, spec: str) -> tuple[float, ...]:
+    path_s, _, column = path_spec.partition("#")
+    path = Path(path_s)
+    try:
+        text = path.read_text()
+    except OSError as err:
+        raise InputError(f"delay {spec!r}: cannot read {path_s}: {err.strerror}") from None
+    lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
+    if not lines:
+        raise InputError(f"delay {spec!r}: {path_s} holds no values")
+    rows = list(csv.reader(lines))
+    first = [c.strip() for c in rows[0]]
+    try:
+        [float(c) for c in first]
+        header = None
+    except ValueError:
+        header = first
+        rows = rows[1:]
+    if header is None:
+        if column:
+            raise InputError(f"delay {spec!r}: {path_s} has no header, so no column {column!r}")
+        col = 0
+        if rows and len(rows[0]) != 1:
+            raise InputError(f"delay {spec!r}: {path_s} has {len(rows[0])} columns and no header; use one value per line")
+    else:
+        if not column:
+            if len(header) != 1:
+                raise InputError(f"delay {spec!r}: {path_s} has columns {header}; name one as file:{path_s}#COLUMN")
+            column = header[0]
+        if column not in header:
+            raise InputError(f"delay {spec!r}: {path_s} has no column {column!r} (columns: {', '.join(header)})")
+        col = header.index(column)
+    values = []
+    for i, row in enumerate(rows):
+        line_no = i + (2 if header else 1)
+        try:
+            v = float(row[col])
+        except (ValueError, IndexError):
+            raise InputError(f"delay {spec!r}: {path_s} line {line_no}: {','.join(row)!r} is not a number") from None
+        if not math.isfinite(v) or v < 0:
+            raise InputError(f"delay {spec!r}: {path_s} line {line_no}: {v} is not a finite delay >= 0 s")
+        values.append(v)
+    if not values:
+        raise InputError(f"delay {spec!r}: {path_s} holds no values")
+    return tuple(values)
+
+
+def parse_delay(spec: str) -> DelaySequence:
+    """Parse a delay spec; a bad spec raises InputError naming it and listing what is accepted."""
+    s = spec.strip()
+    if s == "ref":
+        return DelaySequence("ref", s, "ref")
+    if s in ("rd75", "rd100", "norm", "gam", "invgam"):
+        return DelaySequence(s, s, "random")
+    if s.startswith("const:"):
+        try:
+            v = float(s[6:])
+        except ValueError:
+            v = float("nan")
+        if not math.isfinite(v) or v < 0:
+            raise InputError(f"delay {spec!r}: const:SECONDS needs a finite number >= 0, e.g. const:0.165")
+        return DelaySequence("const", s, "const", const_s=v)
+    if s.startswith("file:") and len(s) > 5:
+        return DelaySequence("file", s, "file", trace=_read_trace(s[5:], spec))
+    raise InputError(f"delay {spec!r}: unknown; use {SPEC_HELP}")

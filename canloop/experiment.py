@@ -1,0 +1,151 @@
+"""The experiment of sections 4-5: reference, duration, ISE window, and the improvement metric.
+
+Readings of what the paper leaves unstated (each one a field here, so ``canloop table --sensitivity`` can vary it):
+
+- Reference: "a step signal with edges at t = 15 s and t = 25 s", amplitude not given. Default: a square wave
+  between +1 and -1 (r = +1 from t = 0, -1 on [15, 25), +1 after): with the sampled ISE it gives 6.18 for the
+  reference row against the paper's 6.24 (1 % low). The alternative ``step`` (0 -> 1 at 15 s -> 0 at 25 s) gives
+  about 1.5, a quarter of it: its two edges have half the height.
+- ISE: h * sum of (r(k) - y(k))^2 over the samples in [13 s, 38 s] (``sampled``, default: it reproduces the
+  reference row, 6.18 against 6.24) or the integral of the continuous error (``continuous``: 5.90, 5.4 % low,
+  outside the 5 % the reading must meet). Both are always computed and reported.
+- Improvement: (ISE_1 - ISE_2) / (ISE_1 - ISE_ref), the paper's last column, in percent.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from canloop import paper
+from canloop.errors import InputError
+from canloop.nodes.controller import ControllerSettings
+from canloop.nodes.design import DesignSpec
+from canloop.nodes.identification import RLSSettings
+from canloop.plant.effects import PlantEffects
+from canloop.plant.model import ContinuousPlant, paper_plant
+
+
+@dataclass(frozen=True)
+class Reference:
+    kind: str = "square"  # "square": +a, -a on [edge0, edge1), +a; "step": 0, a on [edge0, edge1), 0
+    amplitude: float = 1.0
+    edges_s: tuple[float, float] = paper.REFERENCE_EDGES_S
+
+    def __call__(self, t: float) -> float:
+        inside = self.edges_s[0] <= t < self.edges_s[1]
+        if self.kind == "square":
+            return -self.amplitude if inside else self.amplitude
+        return self.amplitude if inside else 0.0
+
+    def values(self, t: np.ndarray) -> np.ndarray:
+        inside = (t >= self.edges_s[0]) & (t < self.edges_s[1])
+        if self.kind == "square":
+            return np.where(inside, -self.amplitude, self.amplitude)
+        return np.where(inside, self.amplitude, 0.0)
+
+
+@dataclass(frozen=True)
+class NodeTiming:
+    """Computation times of the nodes in the virtual-time runtime (what TrueTime's kernel blocks model)."""
+
+    sensor_s: float = 0.0002
+    controller_s: float = 0.001
+    actuator_s: float = 0.0002
+
+
+@dataclass(frozen=True)
+class InterferingTraffic:
+    """Another node's periodic frames on the same bus (its own identifier, so its own priority)."""
+
+    can_id: int
+    period_s: float
+    offset_s: float = 0.0
+    dlc: int = 8
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    model: int = 2
+    delay: str = "rd100"
+    seed: int = 0
+    duration_s: float = paper.DURATION_S
+    h: float = paper.H_S
+    plant: ContinuousPlant = field(default_factory=paper_plant)
+    effects: PlantEffects = field(default_factory=PlantEffects)
+    reference: Reference = field(default_factory=Reference)
+    ise_definition: str = "sampled"  # or "continuous"
+    ise_window_s: tuple[float, float] = paper.ISE_WINDOW_S
+    rls: RLSSettings = field(default_factory=RLSSettings)
+    extra_pole: float = 0.0
+    u_limit: float | None = None
+    timing: NodeTiming = field(default_factory=NodeTiming)
+    bitrate_bps: int = 500_000
+    interference: tuple[InterferingTraffic, ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.model not in (1, 2):
+            raise InputError(f"model {self.model!r}: must be 1 or 2")
+        if not (math.isfinite(self.duration_s) and self.duration_s > 0):
+            raise InputError(f"duration {self.duration_s!r} s: must be a number > 0")
+        if not (math.isfinite(self.h) and self.h > 0):
+            raise InputError(f"sampling period {self.h!r} s: must be a number > 0")
+        if self.ise_definition not in ("continuous", "sampled"):
+            raise InputError(f"ISE definition {self.ise_definition!r}: use continuous or sampled")
+        if self.bitrate_bps <= 0:
+            raise InputError(f"bit rate {self.bitrate_bps!r}: must be > 0 bit/s")
+
+    @property
+    def n_samples(self) -> int:
+        """Samples k = 0 .. n-1 with t_k = k h inside [0, duration]."""
+        return int(math.floor(self.duration_s / self.h + 1e-9)) + 1
+
+    def controller_settings(self) -> ControllerSettings:
+        rls = self.rls
+        if rls.theta0 is None:  # start from this experiment's nominal plant (eq. 10 at tau = 0)
+            from canloop.nodes.identification import n_b
+            from canloop.plant.model import discrete_parameters
+
+            theta0 = discrete_parameters(self.plant, self.h, 0.0, n_b(self.model))
+            rls = replace(rls, theta0=tuple(float(v) for v in theta0))
+        return ControllerSettings(
+            model=self.model,
+            rls=rls,
+            design=DesignSpec(h=self.h, extra_pole=self.extra_pole),
+            u_limit=self.u_limit,
+        )
+
+    def with_(self, **changes) -> "ExperimentConfig":
+        return replace(self, **changes)
+
+
+def ise_sampled(t: np.ndarray, e: np.ndarray, h: float, window: tuple[float, float]) -> float:
+    """h * sum of e(k)^2 over the sampling instants inside the window."""
+    inside = (t >= window[0] - 1e-9) & (t <= window[1] + 1e-9)
+    return float(h * np.sum(e[inside] ** 2))
+
+
+def ise_continuous(output_at, reference: Reference, window: tuple[float, float], step_s: float = 0.005) -> float:
+    """integral of (r(t) - y(t))^2 over the window, y(t) the exact continuous output (``output_at(times)``).
+
+    Composite Simpson on each interval where r is constant (the reference edges are interval ends, so the
+    integrand is smooth inside each: y is continuously differentiable, only its second derivative jumps at
+    actuation instants).
+    """
+    cuts = [window[0]] + [e for e in reference.edges_s if window[0] < e < window[1]] + [window[1]]
+    total = 0.0
+    for a, b in zip(cuts[:-1], cuts[1:]):
+        n = max(2, int(math.ceil((b - a) / step_s / 2)) * 2)
+        t = np.linspace(a, b, n + 1)
+        r = reference((a + b) / 2)
+        e2 = (r - output_at(t)) ** 2
+        total += (b - a) / (3 * n) * (e2[0] + e2[-1] + 4 * e2[1:-1:2].sum() + 2 * e2[2:-1:2].sum())
+    return float(total)
+
+
+def improvement_pct(ise1: float, ise2: float, ise_ref: float) -> float:
+    """(ISE_1 - ISE_2) / (ISE_1 - ISE_ref) in percent: the last column of the paper's second Table 1."""
+    den = ise1 - ise_ref
+    return float("nan") if den == 0 else 100.0 * (ise1 - ise2) / den

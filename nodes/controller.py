@@ -1,0 +1,139 @@
+"""The controller node: identification (eqs. 20-21) then pole placement (eqs. 22-23), at every measurement.
+
+``AdaptiveController.on_measurement(m)`` takes the measurement of sample k and returns the control value u(k)
+to send, or ``None`` when the measurement must not be used (a duplicate or out-of-order sample). Order within a
+sample, as in an indirect self-tuning regulator: update theta with y(k) and phi(k), redesign R, S, T from the new
+theta, compute u(k) = [T r(k) - S y(k) - (R - 1) u(k)] (R monic).
+
+Numerical guards (each counted in ``events``):
+
+- the design is refused when A and B nearly share a factor (singular Sylvester matrix) or B(1) is nearly zero;
+  the last good R, S, T are kept (``design_refused``);
+- covariance wind-up: bounded-trace forgetting in the identifier (``canloop.nodes.identification``);
+- a control signal beyond ``u_limit`` is clipped, and the clipped value is what enters the controller's own past
+  (R's u(k-i)) and the regressor, so neither the integrator in R nor the identifier winds up (``saturated``).
+
+Sequence supervision (by the sample index k): a k not above the last one is rejected (``duplicate`` or
+``out_of_order``); a gap of missing samples is counted (``missing``), the actuator is assumed to have held the last
+u through it, and the identifier is not updated until its regressor holds only samples that happened.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from canloop import paper
+
+from .design import DesignRefused, DesignSpec, RST, pole_placement
+from .identification import N_A, RLSSettings, RecursiveLeastSquares, n_b
+from .messages import Control, Measurement
+
+
+@dataclass
+class ControllerSettings:
+    model: int = 2
+    rls: RLSSettings = field(default_factory=RLSSettings)
+    design: DesignSpec = field(default_factory=DesignSpec)
+    u_limit: float | None = None  # |u| <= u_limit when set
+    t0: float = 0.0  # the sampling instant of sample 0 (t_k = t0 + k h)
+
+
+class AdaptiveController:
+    def __init__(self, settings: ControllerSettings, reference: Callable[[float], float]):
+        self.settings = settings
+        self.model = settings.model
+        self.h = settings.design.h
+        self.reference = reference
+        self.rls = RecursiveLeastSquares(settings.model, settings.rls)
+        nb = n_b(settings.model)
+        self._nb = nb
+        depth = max(N_A, nb) + 3
+        self._y = [0.0] * depth  # y(k-1), y(k-2), ...
+        self._u = [0.0] * depth  # u(k-1), u(k-2), ...
+        self._r = [0.0] * depth  # r(k-1), ...
+        self._valid = depth  # past samples known to have happened (plant at rest before k = 0)
+        self.last_k: int | None = None
+        self.rst: RST | None = None
+        self.events: Counter[str] = Counter()
+        self.last_error = float("nan")
+        try:
+            self.rst = pole_placement(self.rls.theta, settings.design)
+        except DesignRefused:
+            self.rst = None
+
+    @property
+    def theta(self) -> np.ndarray:
+        return self.rls.theta
+
+    def on_measurement(self, m: Measurement) -> Control | None:
+        k, y = m.k, float(m.y)
+        if self.last_k is not None:
+            if k == self.last_k:
+                self.events["duplicate"] += 1
+                return None
+            if k < self.last_k:
+                self.events["out_of_order"] += 1
+                return None
+            gap = k - self.last_k - 1
+            if gap > 0:
+                self.events["missing"] += gap
+                for _ in range(gap):  # no measurement, no u: the actuator held the last value
+                    self._push(self._y[0], self._u[0], self._r[0])
+                self._valid = 0
+        if not math.isfinite(y):
+            self.events["non_finite_measurement"] += 1
+            return None
+        self.last_k = k
+
+        # Identification: phi(k) = [y(k-1), y(k-2), u(k-1), ...] (eq. 20/21), only over samples that happened.
+        if self._valid >= max(N_A, self._nb):
+            phi = self.rls.regressor(self._y, self._u)
+            self.last_error = self.rls.update(phi, y)
+        else:
+            self.last_error = float("nan")
+
+        # Design: solve the Diophantine equation for the new estimate (eqs. 22-23).
+        try:
+            self.rst = pole_placement(self.rls.theta, self.settings.design)
+        except DesignRefused:
+            self.events["design_refused"] += 1
+
+        r = float(self.reference(self.settings.t0 + k * self.h))
+        u = self._control_law(y, r)
+        limit = self.settings.u_limit
+        if limit is not None and abs(u) > limit:
+            u = math.copysign(limit, u)
+            self.events["saturated"] += 1
+        self.last_r = r
+        self._push(y, u, r)
+        self._valid += 1
+        return Control(k, u)
+
+    def _control_law(self, y: float, r: float) -> float:
+        """R u(k) = T r(k) - S y(k): eq. 22 (model 1) or eq. 23 (model 2) with R monic."""
+        rst = self.rst
+        if rst is None:
+            return self._u[0]
+        u = 0.0
+        T, S, R = rst.T, rst.S, rst.R
+        u += T[0] * r - S[0] * y
+        for i in range(1, len(T)):
+            u += T[i] * self._r[i - 1]
+        for i in range(1, len(S)):
+            u -= S[i] * self._y[i - 1]
+        for i in range(1, len(R)):
+            u -= R[i] * self._u[i - 1]
+        return u
+
+    def _push(self, y: float, u: float, r: float) -> None:
+        self._y.insert(0, y)
+        self._y.pop()
+        self._u.insert(0, u)
+        self._u.pop()
+        self._r.insert(0, r)
+        self._r.pop()

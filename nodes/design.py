@@ -1,0 +1,122 @@
+"""Pole placement with integral action by the Diophantine equation (section 3.2, eqs. 22-23).
+
+Polynomials are coefficient arrays in q^-1, constant term first: ``[p_0, p_1, ...]`` = p_0 + p_1 q^-1 + ...
+
+With A = 1 - a_1 q^-1 - a_2 q^-2 and B = b_1 q^-1 + ... + b_nb q^-nb (the identified model), the controller
+R u = T r - S y solves
+
+    A R + B S = Am Ao (1 - p_x q^-1)^(nb - 2)                                    (the Diophantine equation)
+    R = (1 - q^-1) R'   (integral action),   T = Am(1) / B(1) * Ao (1 - p_x q^-1)^(nb - 2)
+
+deg R' = nb - 1, deg S = 2. For model 1 (nb = 2) this is eq. 22: R = (1 - q^-1)(1 + r_11 q^-1), so
+u(k) = -(r_11 - 1) u(k-1) + r_11 u(k-2) - s_0 y(k) - s_1 y(k-1) - s_2 y(k-2) + P_s/(b_11 + b_12) Ao r(k).
+For model 2 (nb = 3) eq. 23: R = (1 - q^-1)(1 + r_22 q^-1 + r_32 q^-2). Its Diophantine has degree 5 while
+Am Ao has degree 4; the paper does not say where the fifth closed-loop pole goes. We put it at p_x = 0 (the
+origin) by default, and treat it as part of the observer (it appears in T too, so the reference response is
+B Am(1) / (B(1) Am) for both models); `canloop table --sensitivity` shows the alternative p_x = e^{-w_o h}.
+
+Am is the discretisation (poles e^{s h}) of s^2 + 2 z_m w_m s + w_m^2 with w_m = 1.8 rad/s, z_m = 0.7; Ao the same
+with w_o = 3.6 rad/s, z_o = 0.7 (section 3.2).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from canloop import paper
+
+
+def discrete_second_order(w_rad_s: float, zeta: float, h: float) -> np.ndarray:
+    """[1, c_1, c_2]: the monic polynomial in q^-1 whose roots are e^{s h}, s^2 + 2 zeta w s + w^2 = 0."""
+    if zeta < 1.0:
+        sigma, wd = zeta * w_rad_s, w_rad_s * math.sqrt(1.0 - zeta * zeta)
+        return np.array([1.0, -2.0 * math.exp(-sigma * h) * math.cos(wd * h), math.exp(-2.0 * sigma * h)])
+    r = np.roots([1.0, 2.0 * zeta * w_rad_s, w_rad_s**2])
+    return np.real(np.poly(np.exp(r * h)))
+
+
+@dataclass(frozen=True)
+class DesignSpec:
+    h: float = paper.H_S
+    wm: float = paper.WM_RAD_S
+    zm: float = paper.ZM
+    wo: float = paper.WO_RAD_S
+    zo: float = paper.ZO
+    extra_pole: float = 0.0  # p_x: where model 2's fifth closed-loop pole goes
+    max_condition: float = 1e9  # Sylvester matrix condition number beyond which A and B share a factor
+
+    @property
+    def Am(self) -> np.ndarray:
+        return discrete_second_order(self.wm, self.zm, self.h)
+
+    @property
+    def Ao(self) -> np.ndarray:
+        return discrete_second_order(self.wo, self.zo, self.h)
+
+    def observer(self, nb: int) -> np.ndarray:
+        Ao = self.Ao
+        for _ in range(nb - 2):
+            Ao = np.convolve(Ao, [1.0, -self.extra_pole])
+        return Ao
+
+
+@dataclass(frozen=True)
+class RST:
+    R: np.ndarray  # monic, contains (1 - q^-1)
+    S: np.ndarray
+    T: np.ndarray
+    condition: float
+
+
+class DesignRefused(ValueError):
+    """The model admits no well-posed design (A and B nearly share a factor, or B(1) is nearly zero)."""
+
+
+def diophantine(A: np.ndarray, B: np.ndarray, Ac: np.ndarray, max_condition: float = 1e12) -> tuple[np.ndarray, np.ndarray, float]:
+    """Solve A (1 - q^-1) R' + B S = Ac for monic R' (deg nb - 1) and S (deg na), B[0] = 0.
+
+    Returns (R = (1 - q^-1) R', S, cond) where cond is the Sylvester matrix's condition number; raises
+    DesignRefused when it exceeds max_condition (a near-common factor of A (1 - q^-1) and B).
+    """
+    Ai = np.convolve(A, [1.0, -1.0])  # A (1 - q^-1)
+    nb = len(B) - 1
+    na = len(A) - 1
+    n_r, n_s = nb - 1, na + 1  # unknowns r'_1..r'_{nb-1}, s_0..s_na
+    n = n_r + n_s
+    deg = na + nb  # degree of the closed-loop polynomial
+    Ac = np.concatenate([Ac, np.zeros(max(0, deg + 1 - len(Ac)))])[: deg + 1]
+    M = np.zeros((n, n))
+    rhs = np.empty(n)
+    for j in range(1, deg + 1):  # coefficient of q^-j
+        row = j - 1
+        for i in range(1, n_r + 1):
+            if 0 <= j - i < len(Ai):
+                M[row, i - 1] = Ai[j - i]
+        for i in range(n_s):
+            if 0 <= j - i < len(B):
+                M[row, n_r + i] = B[j - i]
+        rhs[row] = Ac[j] - (Ai[j] if j < len(Ai) else 0.0)
+    cond = float(np.linalg.cond(M))
+    if not math.isfinite(cond) or cond > max_condition:
+        raise DesignRefused(f"Sylvester matrix condition {cond:.3g}: A and B (nearly) share a factor")
+    x = np.linalg.solve(M, rhs)
+    Rp = np.concatenate([[1.0], x[:n_r]])
+    return np.convolve(Rp, [1.0, -1.0]), x[n_r:], cond
+
+
+def pole_placement(theta: np.ndarray, spec: DesignSpec, n_a: int = 2) -> RST:
+    """The RST controller of eq. 22 (model 1) or eq. 23 (model 2) for the estimate theta (eq. 20/21 order)."""
+    a, b = theta[:n_a], theta[n_a:]
+    A = np.concatenate([[1.0], -a])
+    B = np.concatenate([[0.0], b])
+    b_sum = float(b.sum())
+    if not np.all(np.isfinite(theta)) or abs(b_sum) < 1e-6 * max(1.0, float(np.abs(b).sum())) or abs(b_sum) < 1e-9:
+        raise DesignRefused(f"B(1) = {b_sum:.3g} is (nearly) zero: no static gain to design for")
+    Ao = spec.observer(len(b))
+    Am = spec.Am
+    R, S, cond = diophantine(A, B, np.convolve(Am, Ao), spec.max_condition)
+    T = Am.sum() / b_sum * Ao
+    return RST(R, S, T, cond)
