@@ -20,6 +20,7 @@ COMMANDS = {
     "sim": "canloop.commands.sim",
     "table": "canloop.commands.table",
     "sequences": "canloop.commands.sequences",
+    "replay": "canloop.analysis.replay",
 }
 
 
