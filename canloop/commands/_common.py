@@ -1,0 +1,62 @@
+"""Argument types and output helpers shared by the commands (stdlib only at import time)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+
+
+def positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(v) or v <= 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be a finite number > 0")
+    return v
+
+
+def nonnegative_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be >= 0")
+    return v
+
+
+def positive_int(text: str) -> int:
+    v = nonnegative_int(text)
+    if v == 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be >= 1")
+    return v
+
+
+def model_number(text: str) -> int:
+    if text not in ("1", "2"):
+        raise argparse.ArgumentTypeError(f"{text!r}: the model is 1 (eq. 20) or 2 (eq. 21)")
+    return int(text)
+
+
+def print_json(doc) -> None:
+    json.dump(doc, sys.stdout, indent=2, allow_nan=True, default=float)
+    sys.stdout.write("\n")
+
+
+def plots_dir(path: str | None):
+    """Create the --plots directory (a clear error when it cannot be), or None."""
+    if path is None:
+        return None
+    from pathlib import Path
+
+    from canloop.errors import InputError
+
+    p = Path(path)
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise InputError(f"--plots {path}: cannot create the directory: {err.strerror}") from None
+    return p

@@ -1,0 +1,46 @@
+"""canloop sim: one experiment in virtual time."""
+
+from __future__ import annotations
+
+from ._common import model_number, nonnegative_int, plots_dir, positive_float, print_json
+
+HELP = "run one experiment (section 4) in the deterministic virtual-time simulation"
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--model", type=model_number, default=2, help="1: eq. 20 regressor, 2: eq. 21 (default 2)")
+    p.add_argument("--delay", default="rd100", help="ref, rd75, rd100, norm, gam, invgam, const:S, file:PATH[#COL]")
+    p.add_argument("--seed", type=nonnegative_int, default=0)
+    p.add_argument("--duration", type=positive_float, default=40.0, help="seconds (default 40)")
+    p.add_argument("--ise", choices=("sampled", "continuous"), default="sampled", help="ISE definition")
+    p.add_argument("--json", action="store_true", help="print one JSON document")
+    p.add_argument("--plots", metavar="DIR", help="write PNG figures of this run into DIR")
+
+
+def run(args) -> int:
+    from canloop.delays import parse_delay
+    from canloop.experiment import ExperimentConfig
+    from canloop.sim import simulate
+
+    parse_delay(args.delay)  # a bad spec fails here, before anything is written
+    out = plots_dir(args.plots)
+    cfg = ExperimentConfig(model=args.model, delay=args.delay, seed=args.seed, duration_s=args.duration, ise_definition=args.ise)
+    trace = simulate(cfg)
+    doc = trace.summary()
+    if out is not None:
+        from canloop.figures import plot_run
+
+        doc["plots"] = [str(p) for p in plot_run(trace, out)]
+    if args.json:
+        print_json(doc)
+        return 0
+    theta = ", ".join(f"{v:.4f}" for v in doc["theta"])
+    print(f"model {cfg.model}, delay {cfg.delay}, seed {cfg.seed}, {doc['samples']} samples of h = {cfg.h} s")
+    print(f"ISE ({cfg.ise_definition}, {cfg.ise_window_s[0]:g}-{cfg.ise_window_s[1]:g} s): {doc['ise']:.4f}")
+    print(f"actual sampling-to-actuation delay: mean {doc['delay_mean_ms']:.1f} ms, std {doc['delay_std_s']:.3f} s")
+    print(f"final theta (eq. {20 if cfg.model == 1 else 21} order): [{theta}]")
+    if doc["events"]:
+        print("events: " + ", ".join(f"{k} {v}" for k, v in sorted(doc["events"].items())))
+    for p in doc.get("plots", []):
+        print(f"wrote {p}")
+    return 0

@@ -1,0 +1,91 @@
+"""canloop table: the paper's tables over many seeds, beside the published values; --sensitivity."""
+
+from __future__ import annotations
+
+from ._common import plots_dir, positive_int, print_json
+
+HELP = "reproduce the paper's tables (delay statistics; ISE and improvement) over N seeds, with 95 % intervals"
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--seeds", type=positive_int, default=30, help="seeds per delay sequence (default 30)")
+    p.add_argument("--ise", choices=("sampled", "continuous"), default="sampled", help="ISE definition")
+    p.add_argument("--sensitivity", action="store_true", help="also vary the paper's unstated choices one at a time")
+    p.add_argument("--sensitivity-seeds", type=positive_int, default=10, help="seeds per run in --sensitivity")
+    p.add_argument("--workers", type=positive_int, help="processes (default: all cores)")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--plots", metavar="DIR", help="write figures like the paper's 2-7 as PNG into DIR")
+
+
+def _fmt_ci(lo_hi) -> str:
+    return f"[{lo_hi[0]:.2f}, {lo_hi[1]:.2f}]"
+
+
+def run(args) -> int:
+    from canloop.experiment import ExperimentConfig
+    from canloop.tables import paper_table, sensitivity_table
+
+    out = plots_dir(args.plots)
+    base = ExperimentConfig(ise_definition=args.ise)
+    doc = paper_table(args.seeds, base, workers=args.workers)
+    if args.sensitivity:
+        doc["sensitivity"] = sensitivity_table(args.sensitivity_seeds, base, workers=args.workers)
+    if out is not None:
+        from canloop.figures import plot_paper_figures
+
+        doc["plots"] = [str(p) for p in plot_paper_figures(out, base)]
+    if args.json:
+        print_json(doc)
+        return 0
+    print(render_tables(doc))
+    for p in doc.get("plots", []):
+        print(f"wrote {p}")
+    return 0
+
+
+def render_tables(doc: dict) -> str:
+    lines = []
+    lines.append(f"Delay statistics (actual sampling-to-actuation delay; paper's first Table 1), {doc['seeds']} seeds")
+    lines.append(f"{'delay':8} {'mean ms':>8} {'paper':>6}   {'std s':>6} {'paper':>6}")
+    for r in doc["rows"]:
+        p = r["paper"]
+        pm = f"{p['mean_ms']:6.0f}" if p["mean_ms"] is not None else "     -"
+        ps = f"{p['std_s']:6.2f}" if p["std_s"] is not None else "     -"
+        lines.append(f"{r['delay']:8} {r['mean_ms']:8.1f} {pm}   {r['std_s']:6.3f} {ps}")
+    lines.append("")
+    lines.append(f"ISE, h = 330 ms ({doc['ise_definition']} error, 13-38 s; paper's second Table 1), mean [95 % CI]")
+    lines.append(
+        f"{'delay':8} {'ISE mod. 1':>22} {'paper':>6} {'ISE mod. 2':>22} {'paper':>6} {'imp. %':>24} {'paper':>6}"
+    )
+    for r in doc["rows"]:
+        p = r["paper"]
+        lines.append(
+            f"{r['delay']:8} {r['ise_model1']:7.3f} {_fmt_ci(r['ise_model1_ci95']):>14} {p['ise_model1']:6.2f} "
+            f"{r['ise_model2']:7.3f} {_fmt_ci(r['ise_model2_ci95']):>14} {p['ise_model2']:6.2f} "
+            f"{r['improvement_pct']:7.1f} {_fmt_ci(r['improvement_pct_ci95']):>16} {p['improvement_pct']:6.1f}"
+        )
+    lines.append("")
+    lines.append("Identification (window 13-38 s): one-step prediction error RMS; bias of a1, a2 and B(1) vs eq. 10")
+    lines.append(f"{'delay':8} {'PE mod. 1':>10} {'PE mod. 2':>10} {'a bias mod. 1':>18} {'a bias mod. 2':>18} {'B(1) bias 1':>12} {'B(1) bias 2':>12}")
+    for r in doc["rows"]:
+        i1, i2 = r["identification"]["model1"], r["identification"]["model2"]
+        lines.append(
+            f"{r['delay']:8} {i1['prediction_error_rms']['mean']:10.4f} {i2['prediction_error_rms']['mean']:10.4f} "
+            f"{i1['a_bias'][0]:+8.4f} {i1['a_bias'][1]:+8.4f} {i2['a_bias'][0]:+8.4f} {i2['a_bias'][1]:+8.4f} "
+            f"{i1['b_sum_bias']:+12.4f} {i2['b_sum_bias']:+12.4f}"
+        )
+    sens = doc.get("sensitivity")
+    if sens:
+        lines.append("")
+        lines.append(f"Sensitivity to the paper's unstated choices ({sens['seeds']} seeds; improvement % of model 2)")
+        head = f"{'variant':46} {'ref 1':>6} {'ref 2':>6}"
+        for d in sens["delays"]:
+            head += f" {d + ' 1':>9} {d + ' 2':>9} {'imp %':>7}"
+        lines.append(head)
+        for v in sens["variants"]:
+            line = f"{v['variant'][:46]:46} {v['ise_ref_model1']:6.2f} {v['ise_ref_model2']:6.2f}"
+            for d in sens["delays"]:
+                e = v["delays"][d]
+                line += f" {e['ise_model1']:9.3f} {e['ise_model2']:9.3f} {e['improvement_pct']:7.1f}"
+            lines.append(line)
+    return "\n".join(lines)

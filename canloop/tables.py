@@ -1,0 +1,199 @@
+"""The paper's two tables (both labelled "Table 1"), over many seeds, with 95 % intervals; and the sensitivity
+of the result to the paper's unstated choices.
+
+Runs are independent, so they are spread over the machine's cores (``workers``); every run is seeded, so the
+result does not depend on how the work was split.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import stats
+
+from canloop import paper
+from canloop.experiment import ExperimentConfig, NodeTiming, Reference, improvement_pct
+from canloop.nodes.identification import RLSSettings
+from canloop.plant.model import discrete_parameters
+
+
+@dataclass(frozen=True)
+class RunResult:
+    ise: float
+    tau_mean_s: float
+    tau_std_s: float
+    theta: tuple[float, ...]
+    pe_rms: float  # one-step prediction error in the ISE window
+    b_sum: float
+
+
+def run_one(cfg: ExperimentConfig) -> RunResult:
+    from canloop.sim import simulate
+
+    tr = simulate(cfg)
+    tau = tr.tau_actual
+    lo, hi = cfg.ise_window_s
+    w = (tr.t >= lo) & (tr.t <= hi)
+    pe = tr.prediction_error[w]
+    theta = tr.theta[-1]
+    return RunResult(
+        ise=tr.ise,
+        tau_mean_s=float(np.nanmean(tau)),
+        tau_std_s=float(np.nanstd(tau)),
+        theta=tuple(float(v) for v in theta),
+        pe_rms=float(np.sqrt(np.nanmean(pe**2))),
+        b_sum=float(np.sum(theta[2:])),
+    )
+
+
+def run_many(configs: list[ExperimentConfig], workers: int | None = None) -> list[RunResult]:
+    workers = workers or os.cpu_count() or 1
+    if workers == 1 or len(configs) < 8:
+        return [run_one(c) for c in configs]
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        return list(pool.map(run_one, configs, chunksize=max(1, len(configs) // (4 * workers))))
+
+
+def mean_ci(values: list[float]) -> tuple[float, float, float]:
+    """Mean and its 95 % Student-t interval."""
+    v = np.asarray(values, float)
+    m = float(v.mean())
+    if v.size < 2:
+        return m, m, m
+    half = float(stats.t.ppf(0.975, v.size - 1) * v.std(ddof=1) / math.sqrt(v.size))
+    return m, m - half, m + half
+
+
+def improvement_ci(ise1: list[float], ise2: list[float], ise_ref: float, n_boot: int = 2000) -> tuple[float, float, float]:
+    """Improvement of the seed means, with a paired bootstrap 95 % interval over seeds (fixed resampling seed)."""
+    a, b = np.asarray(ise1), np.asarray(ise2)
+    point = improvement_pct(float(a.mean()), float(b.mean()), ise_ref)
+    if a.size < 2:
+        return point, point, point
+    rng = np.random.default_rng(12345)
+    idx = rng.integers(0, a.size, (n_boot, a.size))
+    boot = [improvement_pct(float(a[i].mean()), float(b[i].mean()), ise_ref) for i in idx]
+    lo, hi = np.nanpercentile(boot, [2.5, 97.5])
+    return point, float(lo), float(hi)
+
+
+def _interval(m_lo_hi: tuple[float, float, float]) -> dict:
+    m, lo, hi = m_lo_hi
+    return {"mean": m, "ci95": [lo, hi]}
+
+
+def paper_table(seeds: int = 30, base: ExperimentConfig | None = None, delays=paper.DELAY_NAMES, workers=None) -> dict:
+    """Both tables: per delay, the actual delay statistics, ISE of model 1 and 2, improvement, identification."""
+    base = base or ExperimentConfig()
+    configs, keys = [], []
+    for d in delays:
+        for model in (1, 2):
+            for s in range(1 if d == "ref" else seeds):
+                configs.append(base.with_(model=model, delay=d, seed=s))
+                keys.append((d, model))
+    results = run_many(configs, workers)
+    by: dict[tuple[str, int], list[RunResult]] = {}
+    for key, res in zip(keys, results):
+        by.setdefault(key, []).append(res)
+    ise_ref = float(np.mean([r.ise for r in by[("ref", 1)]])) if ("ref", 1) in by else float("nan")
+    exact_a = discrete_parameters(base.plant, base.h, 0.0, 2)[:2]
+    exact_bsum = float(discrete_parameters(base.plant, base.h, 0.0, 2)[2:].sum())
+    rows = []
+    for d in delays:
+        r1, r2 = by[(d, 1)], by[(d, 2)]
+        tau_means = [r.tau_mean_s for r in r1 + r2]
+        tau_stds = [r.tau_std_s for r in r1 + r2]
+        imp = improvement_ci([r.ise for r in r1], [r.ise for r in r2], ise_ref) if d != "ref" else (0.0, 0.0, 0.0)
+        pub = paper.PUBLISHED[d]
+        ident = {}
+        for model, rs in ((1, r1), (2, r2)):
+            th = np.array([r.theta for r in rs])
+            ident[f"model{model}"] = {
+                "prediction_error_rms": _interval(mean_ci([r.pe_rms for r in rs])),
+                "a_bias": [float(v) for v in th[:, :2].mean(axis=0) - exact_a],
+                "b_sum_bias": float(np.mean([r.b_sum for r in rs]) - exact_bsum),
+                "theta_mean": [float(v) for v in th.mean(axis=0)],
+            }
+        rows.append(
+            {
+                "delay": d,
+                "runs_per_model": len(r1),
+                "mean_ms": 1000.0 * float(np.mean(tau_means)),
+                "std_s": float(np.mean(tau_stds)),
+                "mean_ms_ci95": [1000.0 * v for v in mean_ci(tau_means)[1:]],
+                "std_s_ci95": list(mean_ci(tau_stds)[1:]),
+                "ise_model1": float(np.mean([r.ise for r in r1])),
+                "ise_model2": float(np.mean([r.ise for r in r2])),
+                "ise_model1_ci95": list(mean_ci([r.ise for r in r1])[1:]),
+                "ise_model2_ci95": list(mean_ci([r.ise for r in r2])[1:]),
+                "improvement_pct": imp[0],
+                "improvement_pct_ci95": [imp[1], imp[2]],
+                "identification": ident,
+                "paper": {
+                    "mean_ms": pub.mean_ms,
+                    "std_s": pub.std_s,
+                    "ise_model1": pub.ise_model1,
+                    "ise_model2": pub.ise_model2,
+                    "improvement_pct": pub.improvement_pct,
+                },
+            }
+        )
+    return {
+        "seeds": seeds,
+        "ise_definition": base.ise_definition,
+        "reference": {"kind": base.reference.kind, "amplitude": base.reference.amplitude},
+        "rows": rows,
+    }
+
+
+def sensitivity_variants(base: ExperimentConfig) -> list[tuple[str, ExperimentConfig]]:
+    """The paper's unstated choices, one changed at a time from the defaults."""
+    h = base.h
+    generic = (1.0, -0.25, 0.1, 0.1, 0.1)
+    return [
+        ("defaults", base),
+        ("ISE of the continuous error", base.with_(ise_definition="continuous")),
+        ("reference 0 -> 1 -> 0 (step)", base.with_(reference=Reference("step"))),
+        ("RLS P(0) = 1 I", base.with_(rls=RLSSettings(p0=1.0))),
+        ("RLS P(0) = 1000 I", base.with_(rls=RLSSettings(p0=1000.0))),
+        ("RLS theta(0) generic (1, -0.25, 0.1, ...)", base.with_(rls=RLSSettings(theta0=generic))),
+        (f"model 2 fifth pole at e^(-w_o h) = {math.exp(-paper.WO_RAD_S * h):.3f}", base.with_(extra_pole=math.exp(-paper.WO_RAD_S * h))),
+        ("controller computation 10 ms", base.with_(timing=NodeTiming(controller_s=0.010))),
+        ("controller computation 50 ms", base.with_(timing=NodeTiming(controller_s=0.050))),
+        ("bus 125 kbit/s", base.with_(bitrate_bps=125_000)),
+        ("bus 1 Mbit/s", base.with_(bitrate_bps=1_000_000)),
+    ]
+
+
+def sensitivity_table(seeds: int = 10, base: ExperimentConfig | None = None, delays=("rd100", "invgam"), workers=None) -> dict:
+    base = base or ExperimentConfig()
+    variants = sensitivity_variants(base)
+    configs, keys = [], []
+    for vi, (_, cfg) in enumerate(variants):
+        for d in ("ref",) + tuple(delays):
+            for model in (1, 2):
+                for s in range(1 if d == "ref" else seeds):
+                    configs.append(cfg.with_(model=model, delay=d, seed=s))
+                    keys.append((vi, d, model))
+    results = run_many(configs, workers)
+    by: dict = {}
+    for key, res in zip(keys, results):
+        by.setdefault(key, []).append(res.ise)
+    out = []
+    for vi, (name, _) in enumerate(variants):
+        ref1 = float(np.mean(by[(vi, "ref", 1)]))
+        row = {"variant": name, "ise_ref_model1": ref1, "ise_ref_model2": float(np.mean(by[(vi, "ref", 2)])), "delays": {}}
+        for d in delays:
+            i1, i2 = by[(vi, d, 1)], by[(vi, d, 2)]
+            row["delays"][d] = {
+                "ise_model1": float(np.mean(i1)),
+                "ise_model2": float(np.mean(i2)),
+                "improvement_pct": improvement_pct(float(np.mean(i1)), float(np.mean(i2)), ref1),
+                "model2_better": bool(np.mean(i2) < np.mean(i1)),
+            }
+        out.append(row)
+    return {"seeds": seeds, "delays": list(delays), "variants": out}
