@@ -65,9 +65,10 @@ class PlantIntegrator:
     def advance_to(self, t: float) -> None:
         """Integrate exactly from self.t to t with the held input."""
         dt = t - self.t
-        if dt < 0:
-            raise ValueError(f"cannot integrate backwards: {self.t} -> {t}")
-        if dt == 0:
+        if dt <= 0:
+            # Instants computed two ways (k h + tau against (k + 1) h) may differ by rounding: treat as equal.
+            if dt < -1e-9 * max(1.0, abs(t)):
+                raise ValueError(f"cannot integrate backwards: {self.t} -> {t}")
             return
         u = self.u
         if self._modal:

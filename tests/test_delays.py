@@ -1,0 +1,88 @@
+"""Delay sequences: Table 1's statistics, the shapes of figures 2-4, determinism, and the spec errors."""
+
+import numpy as np
+import pytest
+
+from canloop import paper
+from canloop.delays import parse_delay
+from canloop.errors import InputError
+
+H = paper.H_S
+
+
+@pytest.mark.parametrize("name", ["rd75", "rd100", "norm", "gam", "invgam"])
+def test_statistics_match_table_1(name):
+    v = parse_delay(name).values(200_000, seed=11)
+    pub = paper.PUBLISHED[name]
+    # Table 1 prints the mean to the ms and the std to 0.01 s; rd75/rd100 are pinned by their intervals
+    # (0.375 h = 123.75 ms, 0.5 h = 165 ms) where the paper prints 125 and 166 (one 122-sample run: its mean
+    # alone scatters by 0.07 / sqrt(122) = 6 ms).
+    assert v.mean() * 1000 == pytest.approx(pub.mean_ms, abs=2.0)
+    assert v.std() == pytest.approx(pub.std_s, abs=0.0055)
+    assert v.min() >= 0.0 and v.max() < H + 1e-12
+
+
+def test_shapes_of_figures_2_to_4():
+    n = 100_000
+    rd75 = parse_delay("rd75").values(n, 1)
+    assert rd75.max() <= 0.75 * H
+    hist, _ = np.histogram(parse_delay("rd100").values(n, 1), bins=10, range=(0, H))
+    assert hist.min() > 0.9 * n / 10  # flat
+    gam = parse_delay("gam").values(n, 1)
+    assert np.mean(gam < H / 2) > 0.9  # "mainly concentrated inside [0, h/2]"
+    invgam = parse_delay("invgam").values(n, 1)
+    assert np.mean(invgam > H / 2) > 0.9  # "concentrated in the upper part"
+    norm = parse_delay("norm").values(n, 1)
+    assert np.median(norm) == pytest.approx(H / 2, abs=0.002)  # centred in h/2
+
+
+def test_seeded_and_reproducible_to_the_bit():
+    a = parse_delay("invgam").values(500, seed=3)
+    b = parse_delay("invgam").values(500, seed=3)
+    c = parse_delay("invgam").values(500, seed=4)
+    assert a.tobytes() == b.tobytes()
+    assert not np.array_equal(a, c)
+    # a different sequence with the same seed is not the same stream
+    assert not np.array_equal(parse_delay("rd100").values(10, 3), parse_delay("rd75").values(10, 3) / 0.75)
+
+
+def test_ref_and_const():
+    assert np.all(parse_delay("ref").values(5) == 0)
+    np.testing.assert_array_equal(parse_delay("const:0.5").values(3), [0.5, 0.5, 0.5])
+
+
+def test_file_trace_plain_and_csv(tmp_path):
+    plain = tmp_path / "tau.txt"
+    plain.write_text("0.1\n0.2\n\n0.3\n")
+    np.testing.assert_allclose(parse_delay(f"file:{plain}").values(5), [0.1, 0.2, 0.3, 0.1, 0.2])
+    table = tmp_path / "tau.csv"
+    table.write_text("t,tau_s\n0,0.05\n0.33,0.07\n")
+    np.testing.assert_allclose(parse_delay(f"file:{table}#tau_s").values(2), [0.05, 0.07])
+
+
+@pytest.mark.parametrize(
+    "spec,fragment",
+    [
+        ("rd50", "unknown"),
+        ("const:abc", "const:SECONDS"),
+        ("const:-1", "const:SECONDS"),
+        ("file:/nonexistent/tau.txt", "cannot read"),
+    ],
+)
+def test_bad_specs_name_themselves(spec, fragment):
+    with pytest.raises(InputError) as err:
+        parse_delay(spec)
+    assert spec in str(err.value) and fragment in str(err.value)
+
+
+def test_bad_file_contents(tmp_path):
+    f = tmp_path / "bad.txt"
+    f.write_text("0.1\nfast\n")
+    with pytest.raises(InputError, match="line 2"):
+        parse_delay(f"file:{f}")
+    g = tmp_path / "multi.csv"
+    g.write_text("a,b\n1,2\n")
+    with pytest.raises(InputError, match="#COLUMN"):
+        parse_delay(f"file:{g}")
+    with pytest.raises(InputError, match="no column 'c'"):
+        parse_delay(f"file:{g}#c")

@@ -1,0 +1,119 @@
+"""The virtual-time loop: timing semantics, determinism, the reference row, the guards in a closed loop."""
+
+import json
+
+import numpy as np
+import pytest
+
+from canloop import paper
+from canloop.cli import main
+from canloop.experiment import ExperimentConfig, NodeTiming
+from canloop.plant.effects import PlantEffects
+from canloop.sim import simulate
+
+
+def test_same_seed_same_result_to_the_bit():
+    a = simulate(ExperimentConfig(model=2, delay="rd100", seed=5))
+    b = simulate(ExperimentConfig(model=2, delay="rd100", seed=5))
+    assert a.ise == b.ise
+    assert a.u.tobytes() == b.u.tobytes() and a.theta.tobytes() == b.theta.tobytes()
+    c = simulate(ExperimentConfig(model=2, delay="rd100", seed=6))
+    assert c.ise != a.ise
+
+
+def test_actuation_at_sampling_instant_plus_injected_delay():
+    tr = simulate(ExperimentConfig(model=1, delay="rd100", seed=2))
+    late = tr.t_ctrl_rx + ExperimentConfig().timing.actuator_s > tr.t + tr.tau_injected
+    on_time = ~late
+    assert on_time.sum() > 100
+    np.testing.assert_allclose(tr.t_act[on_time], (tr.t + tr.tau_injected)[on_time], atol=1e-12)
+    # overruns are applied on arrival (plus the actuator's own computation)
+    np.testing.assert_allclose(tr.t_act[late], tr.t_ctrl_rx[late] + 0.0002, atol=1e-12)
+    assert tr.events.get("actuator.overrun", 0) == late.sum()
+
+
+def test_reference_row_within_5_percent_of_the_paper():
+    for model in (1, 2):
+        tr = simulate(ExperimentConfig(model=model, delay="ref"))
+        assert tr.ise == pytest.approx(paper.PUBLISHED["ref"].ise_model1, rel=0.05)
+
+
+def test_ref_delay_is_computation_plus_mac_access():
+    timing = NodeTiming(sensor_s=0.001, controller_s=0.004, actuator_s=0.0005)
+    tr = simulate(ExperimentConfig(model=1, delay="ref", timing=timing, bitrate_bps=125_000))
+    # two frames on an idle bus plus the three computation times; every sample alike
+    frames = tr.tau_actual - (0.001 + 0.004 + 0.0005)
+    assert np.ptp(frames) < 1e-12
+    assert 2 * 100 / 125_000 < frames[0] < 2 * 160 / 125_000  # 8-byte classic frames: 100-160 bits each
+
+
+def test_delays_beyond_a_period_keep_the_loop_in_order():
+    tr = simulate(ExperimentConfig(model=2, delay="const:0.5"))
+    assert np.all(np.diff(tr.t_act[np.isfinite(tr.t_act)]) > 0)
+    np.testing.assert_allclose(tr.tau_actual[np.isfinite(tr.tau_actual)], 0.5, atol=1e-9)
+    assert np.isfinite(tr.ise)
+
+
+def test_saturation_keeps_u_bounded_and_loop_finite():
+    tr = simulate(ExperimentConfig(model=2, delay="rd100", u_limit=1.5))
+    assert np.nanmax(np.abs(tr.u)) <= 1.5
+    assert tr.events["controller.saturated"] > 0
+    assert np.all(np.isfinite(tr.theta[np.isfinite(tr.theta[:, 0])]))
+
+
+def test_long_run_without_excitation_stays_finite():
+    from canloop.experiment import Reference
+
+    cfg = ExperimentConfig(model=2, delay="ref", duration_s=2000.0, reference=Reference("step", amplitude=0.0))
+    tr = simulate(cfg)
+    assert np.all(np.isfinite(tr.u)) and np.all(np.isfinite(tr.theta))
+    assert np.nanmax(np.abs(tr.y)) < 1e-9  # nothing excites the loop, nothing moves
+
+
+def test_packet_loss_holds_the_last_value():
+    tr = simulate(ExperimentConfig(model=1, delay="ref", effects=PlantEffects(packet_loss_rate=0.2, seed=1)))
+    lost = tr.events["bus.lost_control"]
+    assert lost > 10
+    assert np.isnan(tr.t_act).sum() == lost
+
+
+def test_cli_sim_json(capsys):
+    assert main(["sim", "--model", "1", "--delay", "invgam", "--seed", "3", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert len(doc["theta"]) == 4
+    direct = simulate(ExperimentConfig(model=1, delay="invgam", seed=3))
+    assert doc["ise"] == direct.ise
+    assert doc["delay_mean_ms"] == pytest.approx(float(np.mean(direct.tau_actual)) * 1000)
+    assert 0.03 < doc["delay_std_s"] < 0.05
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["sim", "--model", "3"],
+        ["sim", "--delay", "nope"],
+        ["sim", "--seed", "-1"],
+        ["sim", "--duration", "abc"],
+        ["table", "--seeds", "0"],
+    ],
+)
+def test_cli_bad_input_is_one_line_exit_2(argv, capsys):
+    with pytest.raises(SystemExit) as exc:
+        code = main(argv)
+        raise SystemExit(code)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err
+
+
+def test_cli_table_json_small(capsys):
+    assert main(["table", "--seeds", "2", "--workers", "1", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["seeds"] == 2
+    assert [r["delay"] for r in doc["rows"]] == list(paper.DELAY_NAMES)
+    row = {r["delay"]: r for r in doc["rows"]}
+    assert row["rd100"]["paper"]["ise_model1"] == 8.53
+    assert row["ref"]["improvement_pct"] == 0.0
+    for key in ("mean_ms", "std_s", "ise_model1", "ise_model2", "improvement_pct", "ise_model1_ci95"):
+        assert key in row["invgam"]
+    assert row["invgam"]["mean_ms"] == pytest.approx(251, abs=15)
