@@ -257,7 +257,7 @@ def test_writer_killed_with_sigkill_leaves_its_complete_chunks_readable(tmp_path
     # a contiguous prefix, most of what was written: at most ~one 0.05 s chunk (plus the kill latency) lost
     assert recovered == list(range(len(recovered)))
     assert len(recovered) >= 200
-    assert len(recovered) <= last + 400  # cannot have more than the child wrote by the time it died
+    assert len(recovered) <= last + 5  # no more than the child had written when it died
     assert all(s["y"] == s["k"] * 0.5 and s["u"] == -s["k"] * 1.0 for s in rec.samples)
     assert rec.metadata["seed"] == 3
 

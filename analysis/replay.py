@@ -1,0 +1,449 @@
+"""``canloop replay FILE.mcap``: what a recording says about the experiment it recorded.
+
+From a recording written by :class:`canloop.recording.Recorder` (complete, or cut short by a killed recorder):
+
+- ``ise``: the paper's performance index (section 5: ISE between t = 13 s and 38 s), recomputed from the recorded
+  r(k), y(k) by the experiment's sampled definition (:func:`canloop.experiment.ise_sampled`), with ``h`` and
+  ``ise_window_s`` from the recording's ``config`` metadata (named as in
+  :class:`canloop.experiment.ExperimentConfig`; the paper's values when absent, and ``h_source`` /
+  ``ise_window_source`` say which), next to ``ise_recorded``, the running ISE the nodes recorded last.
+- injected against actual sampling-to-actuation delay (tau_k of the sequence against t_act,k - t_k), as
+  ``delay_injected_ms`` and ``delay_actual_ms`` {mean, std} (std: population, ddof = 0);
+- timing fidelity: ``actuation_error_ms`` = |t_act,k - (t_k + tau_k)| and ``sampling_jitter_ms`` =
+  |t_k - k h - offset| (offset: the median of t_k - k h, so a constant start-up offset is not counted as
+  jitter), each {median, p99, max} (p99 by linear interpolation between order statistics, numpy's default);
+- frame counts: ``frames`` {total, lost, rejected, by_message}; ``lost`` counts the loop's missing frames:
+  samples measured but never given a u (a lost measurement frame) and samples given a u but never actuated (a
+  lost control frame), up to the last actuated sample (a run cut short is not a loss); ``rejected`` counts the
+  nodes' ``rejected`` events; ``by_message`` names frames by the DBC of :mod:`canloop.busconf`; beyond the
+  required keys, ``invalid`` {reason: n} counts recorded frames the codec refuses (E2E, freshness) as an
+  observer of the bus would, and ``sequence_gaps`` {message: n} the indices missing from the recording;
+- ``faults`` {watchdog_trips, late_frames, rejected_frames, restarts} from the node events;
+- ``recovered``: what the reader got out of the file (:func:`canloop.recording.read_recording`).
+
+``--candump OUT.log`` writes the frames as ``candump -L`` lines (readable by python-can's ``can.LogReader``,
+``canplayer`` and ``python -m cantools decode busconf/canloop.dbc``), atomically. ``--to-bus BUS`` sends them
+onto a bus at their recorded timing, as ``canplayer`` does. ``--plots DIR`` writes PNGs of y, r, u against time
+and of injected against actual delay.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import re
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any, Callable
+
+from canloop.errors import InputError
+
+HELP = "what a recording says: ISE, injected vs actual delay, timing fidelity, frames; candump export, bus replay"
+
+_IFACE_NAME = re.compile(r"^[A-Za-z][A-Za-z0-9_.\-]{0,14}$")  # a Linux interface name canplayer accepts
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("file", metavar="FILE.mcap", help="recording made by scripts/up.sh or canloop sim --record")
+    parser.add_argument("--json", action="store_true", help="print one JSON document on stdout")
+    parser.add_argument("--plots", metavar="DIR", help="write PNG figures into DIR (created if missing)")
+    parser.add_argument("--candump", metavar="OUT.log", help="export the frames as a candump -L log")
+    parser.add_argument(
+        "--candump-channel",
+        metavar="IFACE",
+        help="interface name written in the candump log (default: the recorded channel when it is a valid "
+        "interface name, else vcan0)",
+    )
+    parser.add_argument("--to-bus", metavar="BUS", help="replay the frames onto BUS at their recorded timing")
+    parser.add_argument(
+        "--speed", type=float, default=1.0, metavar="S", help="with --to-bus: replay S times faster (default 1)"
+    )
+
+
+# --- metrics -------------------------------------------------------------------------------------------------
+
+
+def recomputed_ise(t_s: list[float], r: list[float], y: list[float], window_s: tuple[float, float],
+                   h_s: float) -> float:
+    """The ISE of the recorded samples by the experiment's own definition (:func:`canloop.experiment.ise_sampled`:
+    h * sum of (r(k) - y(k))^2 over the sampling instants in the window), so replay and simulation agree by
+    construction. A recording holds only sampled y: when the experiment was scored with the continuous ISE,
+    ``ise_recorded`` carries the nodes' own running value next to this one.
+    """
+    import numpy as np
+
+    from canloop.experiment import ise_sampled
+
+    error = np.asarray(r, dtype=float) - np.asarray(y, dtype=float)
+    return ise_sampled(np.asarray(t_s, dtype=float), error, h_s, window_s)
+
+
+def _order_stats(values: list[float]) -> dict[str, float | None]:
+    import numpy as np
+
+    if not values:
+        return {"median": None, "p99": None, "max": None}
+    array = np.asarray(values, dtype=float)
+    return {"median": float(np.median(array)), "p99": float(np.percentile(array, 99)), "max": float(array.max())}
+
+
+def _mean_std(values: list[float]) -> dict[str, float | None]:
+    import numpy as np
+
+    if not values:
+        return {"mean": None, "std": None}
+    array = np.asarray(values, dtype=float)
+    return {"mean": float(array.mean()), "std": float(array.std())}
+
+
+def _config_value(metadata: dict[str, Any], key: str, default: Any) -> tuple[Any, str]:
+    config = metadata.get("config")
+    if isinstance(config, dict) and config.get(key) is not None:
+        return config[key], "recording"
+    return default, "paper"
+
+
+def _frame_accounting(frames: list[dict[str, Any]]) -> dict[str, Any]:
+    """Frames by DBC message name, and what an observer of the recorded bus finds wrong with them: frames the
+    codec refuses (E2E CRC, unknown id, ... and, through a :class:`SequenceGuard` per message in log order,
+    duplicates and stale replays) counted by reason, and the gaps in each message's sequence index (frames the
+    recording never saw: lost on the bus, or by the recorder itself)."""
+    import base64
+
+    import can
+
+    from canloop.busconf.codec import FrameRejected, SequenceGuard, default_codec
+
+    codec = default_codec()
+    names = {}
+    for name in codec.messages:
+        spec = codec.spec(name)
+        names[(spec.frame_id, spec.is_extended)] = name
+    guard = SequenceGuard()
+    by_message: dict[str, int] = {}
+    invalid: dict[str, int] = {}
+    for frame in frames:
+        ident, extended = frame["id"], frame["is_extended"]
+        name = names.get((ident, extended)) or (f"0x{ident:08X}" if extended else f"0x{ident:03X}")
+        by_message[name] = by_message.get(name, 0) + 1
+        msg = can.Message(arbitration_id=ident, is_extended_id=extended, dlc=frame["dlc"],
+                          data=base64.b64decode(frame["data"]), is_remote_frame=frame.get("is_rtr", False),
+                          is_error_frame=frame.get("is_error", False))
+        try:
+            decoded = codec.decode(msg)
+            if decoded.seq is not None:
+                guard.check(decoded, modulus=codec.spec(decoded.name).seq_modulus or 1 << 16)
+        except FrameRejected as rejected:
+            invalid[rejected.reason] = invalid.get(rejected.reason, 0) + 1
+    return {
+        "by_message": dict(sorted(by_message.items())),
+        "invalid": dict(sorted(invalid.items())),
+        "sequence_gaps": {name: int(count) for name, count in sorted(guard.lost.items())},
+    }
+
+
+def summarize(recording: Any) -> dict[str, Any]:
+    """The replay report of a :class:`canloop.recording.Recording` (the ``--json`` document)."""
+    from canloop import paper
+
+    metadata = recording.metadata
+    h_s, h_source = _config_value(metadata, "h", None)
+    if h_source != "recording":
+        h_s, h_source = _config_value(metadata, "h_s", paper.H_S)
+    window, window_source = _config_value(metadata, "ise_window_s", paper.ISE_WINDOW_S)
+    h_s = float(h_s)
+    window = (float(window[0]), float(window[1]))
+    samples = recording.samples
+
+    scored = [s for s in samples if s["t_sample_s"] is not None and s["r"] is not None and s["y"] is not None]
+    ise = (recomputed_ise([s["t_sample_s"] for s in scored], [s["r"] for s in scored], [s["y"] for s in scored],
+                          window, h_s) if scored else None)
+    running = [s["ise"] for s in samples if s["ise"] is not None]
+
+    actuation_error_ms = [abs(s["actuation_error_s"]) * 1e3 for s in samples if s["actuation_error_s"] is not None]
+    timed = [s for s in samples if s["t_sample_s"] is not None]
+    jitter_ms: list[float] = []
+    if timed:
+        import numpy as np
+
+        deviation = np.array([s["t_sample_s"] - s["k"] * h_s for s in timed])
+        jitter_ms = list(np.abs(deviation - np.median(deviation)) * 1e3)
+    tau_ms = [s["tau_injected_s"] * 1e3 for s in samples if s["tau_injected_s"] is not None]
+    actual_ms = [s["actuation_delay_s"] * 1e3 for s in samples if s["actuation_delay_s"] is not None]
+
+    actuated = [s["k"] for s in samples if s["t_actuation_s"] is not None]
+    last_actuated = max(actuated) if actuated else None
+    lost_measurements = lost_controls = 0
+    if last_actuated is not None:
+        for s in samples:
+            if s["k"] > last_actuated:
+                continue
+            if s["y"] is not None and s["u"] is None and s["t_actuation_s"] is None:
+                lost_measurements += 1
+            elif s["u"] is not None and s["t_actuation_s"] is None:
+                lost_controls += 1
+
+    accounting = _frame_accounting(recording.frames)
+
+    counts: dict[str, int] = {}
+    events_by_node: dict[str, dict[str, int]] = {}
+    overrun_ks: set[int] = {s["k"] for s in samples if s["overrun"]}
+    overruns_without_k = 0
+    for event in recording.events:
+        kind = event["kind"]
+        counts[kind] = counts.get(kind, 0) + 1
+        per_node = events_by_node.setdefault(event["node"], {})
+        per_node[kind] = per_node.get(kind, 0) + 1
+        if kind == "overrun":
+            if event.get("k") is None:
+                overruns_without_k += 1
+            else:
+                overrun_ks.add(int(event["k"]))
+
+    return {
+        "file": str(recording.path),
+        "ise": ise,
+        "ise_recorded": running[-1] if running else None,
+        "ise_window_s": list(window),
+        "ise_window_source": window_source,
+        "h_s": h_s,
+        "h_source": h_source,
+        "samples": len(samples),
+        "frames": {
+            "total": len(recording.frames),
+            "lost": lost_measurements + lost_controls,
+            "lost_measurement": lost_measurements,
+            "lost_control": lost_controls,
+            "rejected": counts.get("rejected", 0),
+            **accounting,
+        },
+        "actuation_error_ms": _order_stats(actuation_error_ms),
+        "sampling_jitter_ms": _order_stats(jitter_ms),
+        "delay_injected_ms": _mean_std(tau_ms),
+        "delay_actual_ms": _mean_std(actual_ms),
+        "overruns": len(overrun_ks) + overruns_without_k,
+        "faults": {
+            "watchdog_trips": counts.get("watchdog_trip", 0),
+            "late_frames": counts.get("late_frame", 0),
+            "rejected_frames": counts.get("rejected", 0),
+            "restarts": counts.get("restart", 0),
+        },
+        "events": events_by_node,
+        "metadata": {key: metadata[key] for key in ("run", "seed", "config", "bus", "nodes") if key in metadata},
+        "recovered": recording.recovered,
+    }
+
+
+# --- outputs -------------------------------------------------------------------------------------------------
+
+
+def _atomic_target(path: Path) -> Path:
+    """Check that ``path`` can be written (its folder exists, it is not a folder) before any work is done."""
+    if path.is_dir():
+        raise InputError(f"{path}: is a directory; give a file name for the output")
+    if not path.parent.is_dir():
+        raise InputError(f"{path}: folder {path.parent} does not exist")
+    return path
+
+
+def _write_atomically(path: Path, write: Callable[[Any], None], mode: str = "w") -> None:
+    """Write to a temporary file beside ``path`` and rename it into place: a failure leaves nothing behind."""
+    handle, tmp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(handle, mode) as stream:
+            write(stream)
+        os.replace(tmp_name, path)
+    except BaseException:
+        try:
+            os.unlink(tmp_name)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+def candump_lines(frames: list[dict[str, Any]], channel: str | None = None) -> list[str]:
+    """``candump -L`` lines, ``(SECONDS.MICROS) IFACE ID#DATA``, one per recorded frame. Timestamps are the
+    recorded instants (log time), truncated to microseconds as candump prints them."""
+    import base64
+
+    lines = []
+    for frame in frames:
+        iface = channel
+        if iface is None:
+            recorded = frame.get("channel") or ""
+            iface = recorded if _IFACE_NAME.match(recorded) else "vcan0"
+        sec, nsec = divmod(int(frame["log_time_ns"]), 1_000_000_000)
+        data = base64.b64decode(frame["data"]).hex().upper()
+        if frame.get("is_error"):
+            text = f"20000080#{data}"
+        else:
+            ident = f"{frame['id']:08X}" if frame["is_extended"] else f"{frame['id']:03X}"
+            if frame.get("is_rtr"):
+                text = f"{ident}#R{frame['dlc'] or ''}"
+            else:
+                text = f"{ident}#{data}"
+        lines.append(f"({sec}.{nsec // 1000:06d}) {iface} {text}\n")
+    return lines
+
+
+def export_candump(recording: Any, path: Path, channel: str | None = None) -> dict[str, Any]:
+    lines = candump_lines(recording.frames, channel)
+    _write_atomically(path, lambda stream: stream.writelines(lines))
+    return {"path": str(path), "frames": len(lines)}
+
+
+def _open_bus(spec: str) -> Any:
+    """The bus for ``--to-bus``, resolved and opened the one way canloop opens buses
+    (:func:`canloop.busconf.config.load_bus_config` and :func:`canloop.busio.open_bus`: udp_multicast only with
+    hop limit 0, so a replay stays on this host). ``spec`` is a ``--bus`` SPEC (``virtual:NAME``,
+    ``socketcan:vcan0``, ``udp_multicast``, ``auto``)."""
+    from canloop.busconf.config import load_bus_config
+    from canloop.busio import open_bus
+
+    try:
+        return open_bus(load_bus_config(spec))
+    except InputError as err:
+        message = str(err)
+        raise InputError(message.replace("--bus ", "--to-bus ", 1) if message.startswith("--bus ")
+                         else f"--to-bus {spec!r}: {message}") from None
+
+
+def replay_to_bus(recording: Any, bus: Any, speed: float = 1.0) -> dict[str, Any]:
+    """Send the recorded frames onto ``bus`` at their recorded spacing divided by ``speed`` (python-can's
+    MessageSync, as ``can.player`` and canplayer do). Returns what was sent and how long it took."""
+    import time
+
+    import can
+
+    messages = recording.can_messages()
+    for message in messages:
+        message.timestamp = message.timestamp / speed
+        message.channel = None
+        message.is_rx = False
+    start = time.perf_counter()
+    sent = 0
+    for message in can.MessageSync(messages, timestamps=True, skip=3600.0):
+        bus.send(message)
+        sent += 1
+    return {"frames_sent": sent, "wall_s": time.perf_counter() - start, "speed": speed}
+
+
+def write_plots(recording: Any, directory: Path) -> list[str]:
+    """y, r, u against time and injected against actual delay, as PNGs in ``directory``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    directory.mkdir(parents=True, exist_ok=True)
+    samples = [s for s in recording.samples if s["t_sample_s"] is not None]
+    t = [s["t_sample_s"] for s in samples]
+
+    def series(name: str) -> list[float]:
+        return [math.nan if s[name] is None else s[name] for s in samples]
+
+    written = []
+    fig, (ax_y, ax_u) = plt.subplots(2, 1, sharex=True, figsize=(8, 5))
+    ax_y.step(t, series("r"), where="post", label="r", color="k", linewidth=1)
+    ax_y.plot(t, series("y"), ".-", label="y", markersize=3)
+    ax_y.set_ylabel("output")
+    ax_y.legend(loc="best")
+    ax_u.step(t, series("u"), where="post", label="u", color="C1")
+    ax_u.set_ylabel("control u")
+    ax_u.set_xlabel("experiment time (s)")
+    fig.suptitle(recording.path.name)
+    written.append(_save_figure(fig, directory / "replay_signals.png"))
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    k = [s["k"] for s in samples]
+    ax.plot(k, [v * 1e3 for v in series("tau_injected_s")], "o", markersize=3, label="injected tau_k")
+    ax.plot(k, [v * 1e3 for v in series("actuation_delay_s")], "x", markersize=3, label="actual t_act - t_k")
+    ax.set_xlabel("sample k")
+    ax.set_ylabel("sampling-to-actuation delay (ms)")
+    ax.legend(loc="best")
+    written.append(_save_figure(fig, directory / "replay_delays.png"))
+    plt.close(fig)
+    return written
+
+
+def _save_figure(fig: Any, path: Path) -> str:
+    _write_atomically(path, lambda stream: fig.savefig(stream, format="png", dpi=110), mode="wb")
+    return str(path)
+
+
+# --- command -------------------------------------------------------------------------------------------------
+
+
+def _format_stats(stats: dict[str, float | None], keys: tuple[str, ...]) -> str:
+    return ", ".join(f"{key} {'-' if stats[key] is None else f'{stats[key]:.3f}'}" for key in keys)
+
+
+def _human(report: dict[str, Any]) -> str:
+    rec = report["recovered"]
+    status = "complete" if rec["complete"] else f"TRUNCATED at byte {rec['truncated_at_bytes']} of {rec['bytes']}"
+    ise = "-" if report["ise"] is None else f"{report['ise']:.4f}"
+    ise_rec = "-" if report["ise_recorded"] is None else f"{report['ise_recorded']:.4f}"
+    frames = report["frames"]
+    faults = report["faults"]
+    lines = [
+        f"recording   {report['file']}: {status}; {rec['messages']} messages in {rec['chunks']} chunks recovered",
+        f"samples     {report['samples']} (h = {report['h_s']} s, from the {report['h_source']})",
+        f"ISE         {ise} over t = {report['ise_window_s'][0]:g}..{report['ise_window_s'][1]:g} s "
+        f"(window from the {report['ise_window_source']}); running ISE recorded by the nodes: {ise_rec}",
+        f"delay (ms)  injected {_format_stats(report['delay_injected_ms'], ('mean', 'std'))}; "
+        f"actual {_format_stats(report['delay_actual_ms'], ('mean', 'std'))}",
+        f"actuation error (ms)  {_format_stats(report['actuation_error_ms'], ('median', 'p99', 'max'))}",
+        f"sampling jitter (ms)  {_format_stats(report['sampling_jitter_ms'], ('median', 'p99', 'max'))}",
+        f"frames      {frames['total']} recorded, {frames['lost']} lost ({frames['lost_measurement']} measurement, "
+        f"{frames['lost_control']} control), {frames['rejected']} rejected; "
+        + ", ".join(f"{name} {count}" for name, count in frames["by_message"].items()),
+        f"            refused by the codec as an observer: {frames['invalid'] or 'none'}; "
+        f"sequence gaps: {frames['sequence_gaps'] or 'none'}",
+        f"faults      overruns {report['overruns']}, watchdog trips {faults['watchdog_trips']}, late frames "
+        f"{faults['late_frames']}, restarts {faults['restarts']}",
+    ]
+    for key in ("candump", "plots", "to_bus"):
+        if key in report:
+            lines.append(f"{key:<11} {json.dumps(report[key])}")
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    from canloop.recording import read_recording
+
+    if not args.speed > 0 or not math.isfinite(args.speed):
+        raise InputError(f"--speed {args.speed}: must be a positive number")
+    candump_path = _atomic_target(Path(args.candump)) if args.candump else None
+    if args.plots and Path(args.plots).exists() and not Path(args.plots).is_dir():
+        raise InputError(f"--plots {args.plots}: exists and is not a directory")
+    if args.candump_channel is not None and not _IFACE_NAME.match(args.candump_channel):
+        raise InputError(f"--candump-channel {args.candump_channel!r}: not an interface name (letters, digits, "
+                         "'_.-', at most 15 characters, starting with a letter)")
+
+    recording = read_recording(args.file)
+    has_data = recording.frames or recording.samples or recording.events
+    if not has_data and "timebase" not in recording.metadata:  # every canloop Recorder writes timebase first
+        raise InputError(f"{args.file}: an MCAP file, but not a canloop recording (no /can/frames, /loop/sample "
+                         "or canloop metadata in it)")
+    report = summarize(recording)
+    if candump_path is not None:
+        report["candump"] = export_candump(recording, candump_path, args.candump_channel)
+    if args.plots:
+        report["plots"] = write_plots(recording, Path(args.plots))
+    if args.to_bus:
+        bus = _open_bus(args.to_bus)
+        try:
+            report["to_bus"] = {"bus": args.to_bus, **replay_to_bus(recording, bus, args.speed)}
+        finally:
+            bus.shutdown()
+
+    if args.json:
+        json.dump(report, sys.stdout, indent=2, default=float)
+        sys.stdout.write("\n")
+    else:
+        print(_human(report))
+    return 0
