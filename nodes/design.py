@@ -21,8 +21,10 @@ with w_o = 3.6 rad/s, z_o = 0.7 (section 3.2).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -48,19 +50,26 @@ class DesignSpec:
     extra_pole: float = 0.0  # p_x: where model 2's fifth closed-loop pole goes
     max_condition: float = 1e9  # Sylvester matrix condition number beyond which A and B share a factor
 
-    @property
+    @cached_property
     def Am(self) -> np.ndarray:
         return discrete_second_order(self.wm, self.zm, self.h)
 
-    @property
+    @cached_property
     def Ao(self) -> np.ndarray:
         return discrete_second_order(self.wo, self.zo, self.h)
 
+    @functools.lru_cache(maxsize=4)
     def observer(self, nb: int) -> np.ndarray:
+        """Ao, times (1 - p_x q^-1) for each closed-loop pole beyond deg Am + deg Ao (one for model 2)."""
         Ao = self.Ao
         for _ in range(nb - 2):
             Ao = np.convolve(Ao, [1.0, -self.extra_pole])
         return Ao
+
+    @functools.lru_cache(maxsize=4)
+    def closed_loop(self, nb: int) -> np.ndarray:
+        """Am Ao (1 - p_x q^-1)^(nb - 2): the right-hand side of the Diophantine equation."""
+        return np.convolve(self.Am, self.observer(nb))
 
 
 @dataclass(frozen=True)
@@ -81,28 +90,28 @@ def diophantine(A: np.ndarray, B: np.ndarray, Ac: np.ndarray, max_condition: flo
     Returns (R = (1 - q^-1) R', S, cond) where cond is the Sylvester matrix's condition number; raises
     DesignRefused when it exceeds max_condition (a near-common factor of A (1 - q^-1) and B).
     """
-    Ai = np.convolve(A, [1.0, -1.0])  # A (1 - q^-1)
-    nb = len(B) - 1
-    na = len(A) - 1
+    a = [float(v) for v in A]
+    b = [float(v) for v in B]
+    ai = [x - y for x, y in zip(a + [0.0], [0.0] + a)]  # A (1 - q^-1)
+    nb, na = len(b) - 1, len(a) - 1
     n_r, n_s = nb - 1, na + 1  # unknowns r'_1..r'_{nb-1}, s_0..s_na
-    n = n_r + n_s
-    deg = na + nb  # degree of the closed-loop polynomial
-    Ac = np.concatenate([Ac, np.zeros(max(0, deg + 1 - len(Ac)))])[: deg + 1]
-    M = np.zeros((n, n))
-    rhs = np.empty(n)
-    for j in range(1, deg + 1):  # coefficient of q^-j
-        row = j - 1
-        for i in range(1, n_r + 1):
-            if 0 <= j - i < len(Ai):
-                M[row, i - 1] = Ai[j - i]
-        for i in range(n_s):
-            if 0 <= j - i < len(B):
-                M[row, n_r + i] = B[j - i]
-        rhs[row] = Ac[j] - (Ai[j] if j < len(Ai) else 0.0)
-    cond = float(np.linalg.cond(M))
+    n = n_r + n_s  # = na + nb, the degree of the closed-loop polynomial
+    ac = [float(v) for v in Ac[: n + 1]] + [0.0] * max(0, n + 1 - len(Ac))
+    # Row j - 1 holds the coefficient of q^-j. Column i of the R' block is A(1 - q^-1) shifted by i (i >= 1),
+    # column i of the S block is B shifted by i (i >= 0): the Sylvester matrix. (Plain lists: at this size,
+    # building it element by element in numpy costs more than the solve.)
+    M = [
+        [ai[j - i] if 0 <= j - i < len(ai) else 0.0 for i in range(1, n_r + 1)]
+        + [b[j - i] if 0 <= j - i < len(b) else 0.0 for i in range(n_s)]
+        for j in range(1, n + 1)
+    ]
+    rhs = [ac[j] - (ai[j] if j < len(ai) else 0.0) for j in range(1, n + 1)]
+    M = np.array(M)
+    sv = np.linalg.svd(M, compute_uv=False)
+    cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else math.inf
     if not math.isfinite(cond) or cond > max_condition:
         raise DesignRefused(f"Sylvester matrix condition {cond:.3g}: A and B (nearly) share a factor")
-    x = np.linalg.solve(M, rhs)
+    x = np.linalg.solve(M, np.array(rhs))
     Rp = np.concatenate([[1.0], x[:n_r]])
     return np.convolve(Rp, [1.0, -1.0]), x[n_r:], cond
 
@@ -115,8 +124,6 @@ def pole_placement(theta: np.ndarray, spec: DesignSpec, n_a: int = 2) -> RST:
     b_sum = float(b.sum())
     if not np.all(np.isfinite(theta)) or abs(b_sum) < 1e-6 * max(1.0, float(np.abs(b).sum())) or abs(b_sum) < 1e-9:
         raise DesignRefused(f"B(1) = {b_sum:.3g} is (nearly) zero: no static gain to design for")
-    Ao = spec.observer(len(b))
-    Am = spec.Am
-    R, S, cond = diophantine(A, B, np.convolve(Am, Ao), spec.max_condition)
-    T = Am.sum() / b_sum * Ao
+    R, S, cond = diophantine(A, B, spec.closed_loop(len(b)), spec.max_condition)
+    T = spec.Am.sum() / b_sum * spec.observer(len(b))
     return RST(R, S, T, cond)

@@ -8,6 +8,7 @@ the transfer functions of eqs. 10 and 18 second order.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -128,6 +129,11 @@ def discrete_parameters(plant: ContinuousPlant, h: float, tau: float, n_b: int) 
     zero-padded. Computed via the characteristic polynomial and C adj(qI - Phi) Gamma_i, independently of the
     identifier that is expected to converge to it.
     """
+    return _discrete_parameters(plant, float(h), float(tau), int(n_b)).copy()
+
+
+@functools.lru_cache(maxsize=256)
+def _discrete_parameters(plant: ContinuousPlant, h: float, tau: float, n_b: int) -> np.ndarray:
     Phi, gammas, _ = fractional_delay_matrices(plant, h, tau)
     _, _, C = plant.state_space
     n = Phi.shape[0]
