@@ -21,6 +21,8 @@ COMMANDS = {
     "table": "canloop.commands.table",
     "sequences": "canloop.commands.sequences",
     "replay": "canloop.analysis.replay",
+    "bus": "canloop.commands.bus",
+    "dump": "canloop.commands.dump",
 }
 
 

@@ -1,0 +1,14 @@
+"""canloop's bus layer: the DBC (frame layouts, E2E), the bus configuration (bus.toml) and the frame codec.
+
+* :mod:`canloop.busconf.codec` -- :class:`FrameCodec` (DBC-driven encode/decode with AUTOSAR E2E profile 2),
+  :class:`SequenceGuard`, :class:`Receiver`, :func:`quantiser`.
+* :mod:`canloop.busconf.config` -- :func:`load_bus_config`, the one loader of the bus configuration.
+
+Files: ``canloop.dbc`` (single source of truth for frames), ``bus.toml`` (interface, channel, options, bit rate).
+"""
+
+from pathlib import Path
+
+BUSCONF_DIR = Path(__file__).parent
+DBC_PATH = BUSCONF_DIR / "canloop.dbc"
+BUS_TOML_PATH = BUSCONF_DIR / "bus.toml"

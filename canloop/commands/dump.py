@@ -1,0 +1,82 @@
+"""``canloop dump``: print the control network's frames live, exactly like ``candump -L``.
+
+Each line is ``(seconds.micros) CHANNEL ID#DATA`` and is flushed at once, so
+``canloop dump | python -m cantools decode busconf/canloop.dbc`` decodes the loop live on any bus (SocketCAN,
+udp_multicast, ...). ``--decode`` appends canloop's own verdict: the DBC-decoded signals with the E2E and
+freshness check (``ok``, or ``rejected: REASON``). A short note goes to stderr when the bus is open.
+"""
+
+from __future__ import annotations
+
+import sys
+
+HELP = "print frames from the bus like `candump -L` (pipe into `python -m cantools decode busconf/canloop.dbc`)"
+
+
+def add_arguments(parser) -> None:
+    from canloop.busconf.config import add_bus_arguments
+
+    add_bus_arguments(parser)
+    parser.add_argument("--count", type=int, default=None, metavar="N", help="stop after N frames")
+    parser.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
+    parser.add_argument("--decode", action="store_true", help="append the decoded signals and canloop's verdict")
+    parser.add_argument("--channel-name", default=None, metavar="NAME",
+                        help="channel column of the lines (default: the interface name; udpmc0 on udp_multicast)")
+
+
+def _verdict(codec, guard, msg) -> str:
+    from canloop.busconf.codec import FrameRejected
+
+    try:
+        decoded = codec.decode(msg)
+        if decoded.seq is not None:
+            guard.check(decoded)
+    except FrameRejected as err:
+        return f" :: rejected: {err}"
+    values = " ".join(f"{k}={v:.9g}" if isinstance(v, float) else f"{k}={v}" for k, v in decoded.signals.items())
+    return f" :: {decoded.name} {values} ok"
+
+
+def run(args) -> int:
+    import time
+
+    from canloop.busconf.config import config_from_args
+    from canloop.busio import format_candump_line, log_channel_name, open_bus
+    from canloop.errors import InputError
+
+    if args.count is not None and args.count < 1:
+        raise InputError(f"--count {args.count}: must be a positive number of frames")
+    if args.duration is not None and not args.duration > 0:
+        raise InputError(f"--duration {args.duration}: must be positive seconds")
+    config = config_from_args(args)
+    channel = args.channel_name or log_channel_name(config)
+    if not channel or any(ch.isspace() for ch in channel):
+        raise InputError(f"--channel-name {channel!r}: must be one word without spaces")
+    codec = guard = None
+    if args.decode:
+        from canloop.busconf.codec import FrameCodec, SequenceGuard
+
+        codec, guard = FrameCodec(), SequenceGuard()
+    bus = open_bus(config)
+    out = sys.stdout
+    sys.stderr.write(f"canloop dump: listening on {config.interface}:{config.channel} (Ctrl-C to stop)\n")
+    sys.stderr.flush()
+    deadline = None if args.duration is None else time.monotonic() + args.duration
+    seen = 0
+    try:
+        while args.count is None or seen < args.count:
+            timeout = 0.5 if deadline is None else max(0.0, min(0.5, deadline - time.monotonic()))
+            if deadline is not None and timeout <= 0:
+                break
+            msg = bus.recv(timeout)
+            if msg is None:
+                continue
+            line = format_candump_line(msg, channel)
+            if codec is not None:
+                line += _verdict(codec, guard, msg)
+            out.write(line + "\n")
+            out.flush()
+            seen += 1
+    finally:
+        bus.shutdown()
+    return 0
