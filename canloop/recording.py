@@ -240,6 +240,17 @@ def _float_or_none(value: Any, name: str) -> float | None:
     return number if math.isfinite(number) else None
 
 
+def _jsonable(value: Any) -> Any:
+    """Metadata values JSON does not know: dataclasses (a config) as dicts, numpy values as lists/numbers."""
+    import dataclasses
+
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return dataclasses.asdict(value)
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    raise TypeError(f"{type(value).__name__} {value!r} cannot be stored as JSON")
+
+
 def package_versions() -> dict[str, str]:
     """Versions of the packages a recording depends on (``"absent"`` when one is not installed)."""
     import platform
@@ -326,8 +337,8 @@ class Recorder:
 
     def _add_metadata(self, name: str, data: dict[str, Any]) -> None:
         try:
-            encoded = {str(key): json.dumps(value, sort_keys=True) for key, value in data.items()}
-        except TypeError as err:
+            encoded = {str(key): json.dumps(value, sort_keys=True, default=_jsonable) for key, value in data.items()}
+        except (TypeError, ValueError) as err:
             raise ValueError(f"metadata record {name!r} is not JSON-serialisable: {err}") from None
         self._writer.add_metadata(name, encoded)
 
@@ -688,3 +699,28 @@ def read_recording(path: str | os.PathLike[str]) -> Recording:
         "bytes": len(data),
     }
     return recording
+
+
+def record_trace(trace: Any, path: str | os.PathLike[str], metadata: dict[str, Any] | None = None) -> Path:
+    """Write a virtual-time run (:class:`canloop.sim.Trace`) as a recording: its config, seed and per-sample
+    signals (``/loop/sample``, ``/loop/actuation``), with experiment time as log time (``t0_ns`` = 0). The
+    virtual-time runtime has no raw frames, so ``/can/frames`` stays empty; NaN entries (a sample that produced
+    nothing) are stored as null."""
+    import dataclasses
+
+    config = trace.config
+    meta = {"config": dataclasses.asdict(config), "seed": config.seed, "runtime": "virtual-time",
+            "ise_simulated": float(trace.ise), **(metadata or {})}
+    with Recorder(path, meta) as rec:
+        for k in range(len(trace.t)):
+            def number(array: Any) -> float | None:
+                value = float(array[k])
+                return value if math.isfinite(value) else None
+
+            t_k = float(trace.t[k])
+            rec.record_sample({
+                "k": k, "t_sample_s": t_k, "r": number(trace.r), "y": number(trace.y), "u": number(trace.u),
+                "theta": [float(v) for v in trace.theta[k]], "tau_injected_s": number(trace.tau_injected),
+                "t_actuation_s": number(trace.t_act),
+            })
+    return Path(path)

@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import can
+import numpy as np
 import pytest
 
 from canloop import cli
@@ -281,3 +282,29 @@ def test_human_output_names_the_figures(synthetic, capsys):
     assert code == 0
     assert "ISE         0.0450 over t = 1..3 s" in out
     assert "15 recorded, 2 lost (1 measurement, 1 control), 2 rejected" in out
+
+
+def test_replay_of_a_simulated_run_agrees_with_the_simulation(tmp_path, capsys):
+    """The virtual-time simulation scores its own run; replay, from the recording alone, must agree."""
+    from canloop.experiment import ExperimentConfig
+    from canloop.recording import record_trace
+    from canloop.sim import simulate
+
+    trace = simulate(ExperimentConfig(model=2, delay="rd100", seed=3))
+    path = record_trace(trace, tmp_path / "sim.mcap")
+    code, out, err = _run(["replay", str(path), "--json"], capsys)
+    assert code == 0, err
+    report = json.loads(out)
+    assert report["samples"] == trace.t.size
+    # the recording has the measured y (single precision, as the frame carries it); the simulation scored the
+    # plant's true output: equal to the frame's rounding, and exactly h * sum (r - y)^2 over [13, 38] of what
+    # was measured
+    inside = (trace.t >= 13.0 - 1e-9) & (trace.t <= 38.0 + 1e-9)
+    measured_ise = 0.33 * float(np.sum((trace.r[inside] - trace.y[inside]) ** 2))
+    assert report["ise"] == pytest.approx(measured_ise, rel=1e-12)
+    assert report["ise"] == pytest.approx(trace.ise_sampled, rel=1e-6)
+    assert report["h_source"] == "recording" and report["ise_window_s"] == [13.0, 38.0]
+    tau_actual_ms = (trace.t_act - trace.t) * 1000
+    assert report["delay_actual_ms"]["mean"] == pytest.approx(float(np.nanmean(tau_actual_ms)), rel=1e-9)
+    assert report["delay_injected_ms"]["std"] == pytest.approx(float(np.std(trace.tau_injected)) * 1000, rel=1e-9)
+    assert report["sampling_jitter_ms"]["max"] == pytest.approx(0.0, abs=1e-6)  # virtual time: t_k = k h exactly
