@@ -402,7 +402,7 @@ def _human(report: dict[str, Any]) -> str:
         f"{frames['lost_control']} control), {frames['rejected']} rejected; "
         + ", ".join(f"{name} {count}" for name, count in frames["by_message"].items()),
         f"            refused by the codec as an observer: {frames['invalid'] or 'none'}; "
-        f"sequence gaps: {frames['sequence_gaps'] or 'none'}",
+        f"sequence gaps: {({n: c for n, c in frames['sequence_gaps'].items() if c}) or 'none'}",
         f"faults      overruns {report['overruns']}, watchdog trips {faults['watchdog_trips']}, late frames "
         f"{faults['late_frames']}, restarts {faults['restarts']}",
     ]
