@@ -35,7 +35,11 @@ class _OneLineParser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _OneLineParser(prog="canloop", description=__doc__.splitlines()[0])
+    parser = _OneLineParser(
+        prog="canloop",
+        description="Distributed adaptive control over CAN: the seed paper's loop in virtual time and as real "
+        "processes, with recording, replay and diagnosis.",
+    )
     parser.add_argument("--version", action="version", version=f"canloop {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_OneLineParser)
     sub.required = True

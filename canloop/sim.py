@@ -80,7 +80,8 @@ class Trace:
         }
 
 
-def simulate(cfg: ExperimentConfig) -> Trace:
+def simulate(cfg: ExperimentConfig, integrator=PlantIntegrator) -> Trace:
+    """One experiment. ``integrator`` builds the plant (``integrator(plant, record=True)``); the default is exact."""
     h, n = cfg.h, cfg.n_samples
     taus = parse_delay(cfg.delay).values(n, cfg.seed, h)
     fx = cfg.effects
@@ -88,7 +89,7 @@ def simulate(cfg: ExperimentConfig) -> Trace:
     noise = rng.standard_normal(n) if fx.noise_std else np.zeros(n)
     lost = rng.random(n) < fx.packet_loss_rate if fx.packet_loss_rate else np.zeros(n, bool)
 
-    plant = PlantIntegrator(cfg.plant, record=True)
+    plant = integrator(cfg.plant, record=True)
     sensor = Sensor(h, quantise=canbus_model.quantise_float32)
     controller = AdaptiveController(cfg.controller_settings(), cfg.reference)
     actuator = Actuator(taus, h, computation_s=cfg.timing.actuator_s)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from ._common import plots_dir, positive_int, print_json
 
-HELP = "reproduce the paper's tables (delay statistics; ISE and improvement) over N seeds, with 95 % intervals"
+HELP = "reproduce the paper's tables (delay statistics; ISE and improvement) over N seeds, with 95-percent intervals"
 
 
 def add_arguments(p) -> None:
