@@ -20,6 +20,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from canloop import paper
+from canloop.canbus import PeriodicSource
 from canloop.errors import InputError
 from canloop.nodes.controller import ControllerSettings
 from canloop.nodes.design import DesignSpec
@@ -57,16 +58,6 @@ class NodeTiming:
 
 
 @dataclass(frozen=True)
-class InterferingTraffic:
-    """Another node's periodic frames on the same bus (its own identifier, so its own priority)."""
-
-    can_id: int
-    period_s: float
-    offset_s: float = 0.0
-    dlc: int = 8
-
-
-@dataclass(frozen=True)
 class ExperimentConfig:
     model: int = 2
     delay: str = "rd100"
@@ -83,7 +74,7 @@ class ExperimentConfig:
     u_limit: float | None = None
     timing: NodeTiming = field(default_factory=NodeTiming)
     bitrate_bps: int = 500_000
-    interference: tuple[InterferingTraffic, ...] = ()
+    interference: tuple[PeriodicSource, ...] = ()  # other nodes' traffic on the same bus
 
     def __post_init__(self) -> None:
         if self.model not in (1, 2):

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import heapq
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -29,7 +29,8 @@ from canloop.nodes.messages import Control, Measurement
 from canloop.nodes.sensor import Sensor
 from canloop.plant.integrator import PlantIntegrator
 
-from . import canbus_model
+from canloop.busconf.codec import default_codec
+from canloop.canbus import CanBusModel
 
 _SAMPLE, _LOAD, _ACTUATE, _DELIVER_CTRL, _DELIVER_MEAS = range(5)
 
@@ -89,11 +90,20 @@ def simulate(cfg: ExperimentConfig, integrator=PlantIntegrator) -> Trace:
     noise = rng.standard_normal(n) if fx.noise_std else np.zeros(n)
     lost = rng.random(n) < fx.packet_loss_rate if fx.packet_loss_rate else np.zeros(n, bool)
 
+    codec = default_codec()  # frame layouts and quantisation from busconf/canloop.dbc
+    meas_spec, ctrl_spec = codec.spec("Measurement"), codec.spec("Control")
+    quantise_u = codec.quantiser("Control", "u")
+
     plant = integrator(cfg.plant, record=True)
-    sensor = Sensor(h, quantise=canbus_model.quantise_float32)
+    sensor = Sensor(h, quantise=codec.quantiser("Measurement", "y"))
     controller = AdaptiveController(cfg.controller_settings(), cfg.reference)
     actuator = Actuator(taus, h, computation_s=cfg.timing.actuator_s)
-    bus = canbus_model.Bus(cfg.bitrate_bps, cfg.interference)
+    # A babbling source (period 0) that never stops would hold the bus past the end of the run: stop it there.
+    sources = [
+        src if src.period_s > 0 or src.stop_s <= cfg.duration_s else replace(src, stop_s=cfg.duration_s)
+        for src in cfg.interference
+    ]
+    bus = CanBusModel(cfg.bitrate_bps, sources=sources, seed=cfg.seed)
     timing = cfg.timing
 
     nan = np.full(n, np.nan)
@@ -103,6 +113,7 @@ def simulate(cfg: ExperimentConfig, integrator=PlantIntegrator) -> Trace:
 
     queue: list = []
     seq = 0
+    unencodable = 0
 
     def at(t: float, kind: int, payload) -> None:
         nonlocal seq
@@ -119,10 +130,14 @@ def simulate(cfg: ExperimentConfig, integrator=PlantIntegrator) -> Trace:
             k = payload
             plant.advance_to(t)
             y_t[k] = plant.output()
-            m = sensor.measure(k, fx.measure(y_t[k], noise[k]))
-            y_m[k] = m.y
-            t_rx = bus.transmit(t + timing.sensor_s, canbus_model.MEASUREMENT_ID)
-            at(t_rx, _DELIVER_MEAS, m)
+            try:
+                m = sensor.measure(k, fx.measure(y_t[k], noise[k]))
+            except ValueError:  # a reading the frame cannot carry (not finite, out of range): nothing is sent
+                unencodable += 1
+            else:
+                y_m[k] = m.y
+                tx = bus.transmit(t + timing.sensor_s, meas_spec.frame_id, meas_spec.dlc)
+                at(tx.end_s, _DELIVER_MEAS, m)
             if k + 1 < n:
                 at(sensor.instant(k + 1), _SAMPLE, k + 1)
         elif kind == _DELIVER_MEAS:
@@ -134,10 +149,14 @@ def simulate(cfg: ExperimentConfig, integrator=PlantIntegrator) -> Trace:
             if c is None:
                 continue
             u_k[m.k] = c.u
-            c = Control(c.k, canbus_model.quantise_float32(c.u))
-            t_rx = bus.transmit(t + timing.controller_s, canbus_model.CONTROL_ID)
+            try:
+                c = Control(c.k, quantise_u(c.u))
+            except ValueError:
+                unencodable += 1
+                continue
+            tx = bus.transmit(t + timing.controller_s, ctrl_spec.frame_id, ctrl_spec.dlc)
             if not lost[c.k]:
-                at(t_rx, _DELIVER_CTRL, c)
+                at(tx.end_s, _DELIVER_CTRL, c)
         elif kind == _DELIVER_CTRL:
             t_crx[payload.k] = t
             a = actuator.on_control(t, payload)
@@ -161,6 +180,10 @@ def simulate(cfg: ExperimentConfig, integrator=PlantIntegrator) -> Trace:
     events.update({f"actuator.{k}": v for k, v in actuator.events.items()})
     if fx.packet_loss_rate:
         events["bus.lost_control"] = int(lost.sum())
+    if unencodable:
+        events["bus.unencodable"] = unencodable
+    for source, count in bus.frames_by_source.items():
+        events[f"bus.interference.{source}"] = count
     return Trace(
         config=cfg,
         t=t_s,

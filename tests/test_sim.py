@@ -117,3 +117,22 @@ def test_cli_table_json_small(capsys):
     for key in ("mean_ms", "std_s", "ise_model1", "ise_model2", "improvement_pct", "ise_model1_ci95"):
         assert key in row["invgam"]
     assert row["invgam"]["mean_ms"] == pytest.approx(251, abs=15)
+
+
+def test_higher_priority_interference_delays_the_loop_and_a_babbler_starves_it():
+    from canloop.canbus import PeriodicSource
+
+    quiet = simulate(ExperimentConfig(model=1, delay="ref", bitrate_bps=125_000))
+    # a 0x001 frame every 1.1 ms: each loop frame may wait for one (at 125 kbit/s one frame is ~1.08 ms)
+    busy = simulate(
+        ExperimentConfig(model=1, delay="ref", bitrate_bps=125_000, interference=(PeriodicSource(0x001, 0.0011),))
+    )
+    assert np.nanmean(busy.tau_actual) > np.nanmean(quiet.tau_actual) + 0.0005
+    assert busy.events["bus.interference.0x1"] > 30_000
+    # a babbling node from 20 s to 30 s: no loop frame gets the bus, the plant input is held
+    babble = simulate(
+        ExperimentConfig(model=1, delay="ref", interference=(PeriodicSource(0x001, 0.0, offset_s=20.0, stop_s=30.0),))
+    )
+    starved = (babble.t > 20.01) & (babble.t < 29.9)
+    assert np.all(babble.t_act[starved] >= 30.0 - 1e-9) or np.all(np.isnan(babble.t_act[starved]))
+    assert np.isfinite(babble.ise)
