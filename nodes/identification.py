@@ -53,6 +53,8 @@ class RLSSettings:
             return th.copy()
         if th.size == N_A + 2 and nb == 3:  # a model-1 estimate given to model 2: b_3 = 0
             return np.concatenate([th, [0.0]])
+        if th.size == N_A + 3 and nb == 2:  # a model-2 estimate given to model 1: b_3 dropped
+            return th[: N_A + 2].copy()
         raise ValueError(f"theta0 has {th.size} values; model {model} needs {N_A + nb}")
 
 

@@ -136,3 +136,18 @@ def test_higher_priority_interference_delays_the_loop_and_a_babbler_starves_it()
     starved = (babble.t > 20.01) & (babble.t < 29.9)
     assert np.all(babble.t_act[starved] >= 30.0 - 1e-9) or np.all(np.isnan(babble.t_act[starved]))
     assert np.isfinite(babble.ise)
+
+
+def test_cli_table_sensitivity_runs_every_variant(capsys):
+    from canloop.tables import sensitivity_variants
+
+    assert main(["table", "--seeds", "1", "--sensitivity", "--sensitivity-seeds", "1", "--workers", "1", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    variants = doc["sensitivity"]["variants"]
+    assert len(variants) == len(sensitivity_variants(ExperimentConfig()))
+    by = {v["variant"]: v for v in variants}
+    assert by["defaults"]["ise_ref_model1"] == pytest.approx(doc["rows"][0]["ise_model1"])
+    # the continuous-error ISE is a different number from the sampled one
+    assert by["ISE of the continuous error"]["ise_ref_model1"] != by["defaults"]["ise_ref_model1"]
+    for v in variants:
+        assert set(v["delays"]) == {"rd100", "invgam"}
