@@ -10,7 +10,7 @@ the control network hold everywhere:
   sends (``Message.channel``, which python-can's msgpack transport carries) with a per-bus token and drops frames
   carrying its own token, so a bus behaves like SocketCAN (no own frames unless asked). Received frames get the
   bus's channel as ``channel``, as SocketCAN does.
-* The receive socket buffer is enlarged (default 1 MiB, capped by net.core.rmem_max) so that a briefly busy
+* The receive socket buffer is enlarged (default 4 MiB, capped by net.core.rmem_max) so that a briefly busy
   reader does not lose frames (python-can's default buffer holds about 256).
 * Receive timestamps on udp_multicast are the receiver's kernel wall clock (SO_TIMESTAMPNS), like SocketCAN.
 * ``socketcan``: opened on the configured interface; a missing interface is an InputError naming it and
@@ -29,7 +29,7 @@ from typing import Any
 from canloop.busconf.config import SYS_CLASS_NET, BusConfig, load_bus_config
 from canloop.errors import InputError
 
-DEFAULT_RECEIVE_BUFFER_BYTES = 1 << 20
+DEFAULT_RECEIVE_BUFFER_BYTES = 4 << 20  # capped by net.core.rmem_max
 
 _OPENED: weakref.WeakSet = weakref.WeakSet()
 _UDP_BUS_CLASS: list[type] = []  # filled on first use, so importing this module does not import python-can

@@ -1,0 +1,293 @@
+"""The DBC and the frame codec: layouts, AUTOSAR E2E profile 2, rejections, freshness, quantisation."""
+
+from __future__ import annotations
+
+import math
+import struct
+import subprocess
+import sys
+
+import can
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from canloop.busconf.codec import (
+    DBC_PATH,
+    FrameCodec,
+    FrameRejected,
+    Heartbeat,
+    Receiver,
+    SequenceGuard,
+    quantiser,
+)
+from canloop.errors import InputError
+from canloop.nodes.messages import Control, Measurement
+
+
+def crc8_autosar(data: bytes) -> int:
+    """Independent CRC-8/AUTOSAR (poly 0x2F, init 0xFF, xorout 0xFF, no reflection), bit by bit."""
+    crc = 0xFF
+    for byte in data:
+        crc ^= byte
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x2F) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+    return crc ^ 0xFF
+
+
+def test_crc8_reference_check_value():
+    assert crc8_autosar(b"123456789") == 0xDF  # the CRC catalogue's check value for CRC-8/AUTOSAR
+
+
+@pytest.fixture()
+def codec():
+    return FrameCodec()
+
+
+def test_dbc_messages_transmitters_and_priorities(codec):
+    m, c = codec.spec("Measurement"), codec.spec("Control")
+    assert (m.sender, c.sender) == ("Sensor", "Controller")
+    assert codec.spec("ActuatorHeartbeat").sender == "Actuator"
+    for name in codec.messages:
+        spec = codec.spec(name)
+        assert spec.dlc == 8 and not spec.is_extended
+    # lower id wins arbitration: interference above the loop, control above measurement, heartbeats last
+    assert codec.spec("Interference").frame_id < c.frame_id < m.frame_id
+    assert all(codec.spec(f"{n}Heartbeat").frame_id > m.frame_id for n in ("Sensor", "Controller", "Actuator"))
+    assert m.signals == ("k", "y") and c.signals == ("k", "u")
+    assert m.seq_signal == "k" and m.seq_modulus == 65536
+    assert len(set(m.e2e_data_ids) | set(c.e2e_data_ids)) == 32  # no data ID shared between the two
+
+
+def test_measurement_bytes_by_hand(codec):
+    """k = 5 -> bytes 2..3 = 05 00; y = 1.5 = 0x3FC00000 -> bytes 4..7 = 00 00 C0 3F; counter 0 in byte 1;
+    byte 0 = CRC-8/AUTOSAR(bytes 1..7 + data ID[0])."""
+    msg = codec.encode_payload(Measurement(k=5, y=1.5))
+    data = bytes(msg.data)
+    assert msg.arbitration_id == 0x110 and not msg.is_extended_id and msg.dlc == 8
+    assert data[1:] == bytes.fromhex("00 0500 0000C03F")
+    data_id = codec.spec("Measurement").e2e_data_ids[0]
+    assert data[0] == crc8_autosar(data[1:] + bytes([data_id]))
+
+
+def test_counter_advances_per_message_and_changes_data_id(codec):
+    frames = [codec.encode_payload(Measurement(k=k, y=0.0)) for k in range(18)]
+    counters = [f.data[1] & 0x0F for f in frames]
+    assert counters == [k % 16 for k in range(18)]
+    ctrl = codec.encode_payload(Control(k=0, u=0.0))
+    assert ctrl.data[1] & 0x0F == 0  # Control has its own counter
+    ids = codec.spec("Measurement").e2e_data_ids
+    for f in frames:
+        d = bytes(f.data)
+        assert d[0] == crc8_autosar(d[1:] + bytes([ids[d[1] & 0x0F]]))
+
+
+def test_round_trip_dataclasses(codec):
+    rx = Receiver(codec)
+    for k, value in [(0, 0.1), (1, -2.5), (2, 1e-3)]:
+        got = rx.receive(codec.encode_payload(Measurement(k=k, y=value)))
+        assert got == Measurement(k=k, y=struct.unpack("<f", struct.pack("<f", value))[0])
+        got = rx.receive(codec.encode_payload(Control(k=k, u=value)))
+        assert got == Control(k=k, u=struct.unpack("<f", struct.pack("<f", value))[0])
+    hb = rx.receive(codec.encode_payload(Heartbeat("Sensor", "Operational", 7, rejected=70000)))
+    assert hb == Heartbeat("Sensor", "Operational", 7, rejected=65535)  # saturated
+
+
+def _with_crc(codec, name, payload: bytearray) -> can.Message:
+    """Forge a frame with a *valid* CRC over arbitrary bytes (to reach the checks behind the CRC)."""
+    ids = codec.spec(name).e2e_data_ids
+    payload[0] = crc8_autosar(bytes(payload[1:]) + bytes([ids[payload[1] & 0x0F]]))
+    return can.Message(arbitration_id=codec.spec(name).frame_id, is_extended_id=False, data=bytes(payload))
+
+
+def _reason(codec, msg):
+    with pytest.raises(FrameRejected) as err:
+        codec.decode(msg)
+    return err.value.reason
+
+
+def test_rejections(codec):
+    good = codec.encode_payload(Measurement(k=3, y=0.5))
+    data = bytes(good.data)
+    assert _reason(codec, can.Message(arbitration_id=0x123, is_extended_id=False, data=data)) == "unknown_id"
+    assert _reason(codec, can.Message(arbitration_id=0x110, is_extended_id=True, data=data)) == "unknown_id"
+    assert _reason(codec, can.Message(arbitration_id=0x110, is_extended_id=False, data=data[:7])) == "bad_dlc"
+    assert _reason(codec, can.Message(arbitration_id=0x110, is_extended_id=False, is_remote_frame=True,
+                                      dlc=8)) == "malformed"
+    assert _reason(codec, can.Message(arbitration_id=0x110, is_extended_id=False, is_fd=True,
+                                      data=data)) == "malformed"
+    # the measurement's payload under the control identifier: other data IDs -> CRC fails
+    assert _reason(codec, can.Message(arbitration_id=0x100, is_extended_id=False, data=data)) == "crc_mismatch"
+    # every single-bit corruption is caught
+    for bit in range(64):
+        bad = bytearray(data)
+        bad[bit // 8] ^= 1 << (bit % 8)
+        assert _reason(codec, can.Message(arbitration_id=0x110, is_extended_id=False, data=bytes(bad))) \
+            == "crc_mismatch", bit
+    # behind a valid CRC: reserved bits, NaN, a state outside the value table
+    reserved = bytearray(data)
+    reserved[1] |= 0x80
+    assert _reason(codec, _with_crc(codec, "Measurement", reserved)) == "malformed"
+    nan = bytearray(data)
+    nan[4:8] = struct.pack("<f", math.nan)
+    assert _reason(codec, _with_crc(codec, "Measurement", nan)) == "malformed"
+    inf = bytearray(data)
+    inf[4:8] = struct.pack("<f", math.inf)
+    assert _reason(codec, _with_crc(codec, "Measurement", inf)) == "malformed"
+    hb = bytearray(codec.encode("SensorHeartbeat", {"state": "Operational", "count": 1, "rejected": 0}).data)
+    hb[2] = 3  # not BootUp(0)/Stopped(4)/Operational(5)/PreOperational(127)
+    assert _reason(codec, _with_crc(codec, "SensorHeartbeat", hb)) == "malformed"
+    assert codec.decode(good).signals == {"k": 3, "y": 0.5}
+
+
+def test_encode_refuses_what_a_receiver_would_reject(codec):
+    with pytest.raises(ValueError):
+        codec.encode("Measurement", {"k": 1, "y": math.nan})
+    with pytest.raises(ValueError):
+        codec.encode("Measurement", {"k": 1, "y": 1e39})  # beyond float32
+    with pytest.raises(ValueError):
+        codec.encode("Measurement", {"k": 1, "y": 0.0, "crc": 0})
+    with pytest.raises(ValueError):
+        codec.encode("Measurement", {"k": 1})
+    with pytest.raises(ValueError):
+        codec.encode("NoSuchMessage", {})
+    assert codec.decode(codec.encode("Measurement", {"k": 70000, "y": 0.0})).seq == 70000 % 65536
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.integers(0, 0x7FF), st.binary(min_size=0, max_size=8), st.booleans(), st.booleans())
+def test_fuzz_decode_only_decodes_or_rejects(can_id, data, extended, flip_to_known):
+    codec = _SHARED
+    if flip_to_known:
+        can_id = [0x100, 0x110, 0x701, 0x001][can_id % 4]
+        extended = False
+    msg = can.Message(arbitration_id=can_id, is_extended_id=extended, data=data)
+    try:
+        decoded = codec.decode(msg)
+    except FrameRejected as err:
+        assert err.reason in ("unknown_id", "bad_dlc", "crc_mismatch", "malformed")
+        return
+    # accepted: either the unprotected interference message, or a 1-in-256 CRC hit with a clean layout
+    assert decoded.name in codec.messages and len(data) == 8
+
+
+_SHARED = FrameCodec()
+
+
+# ------------------------------------------------------------------------------------------------- freshness
+def _frames(codec, ks, name="Control"):
+    return [codec.encode(name, {"k": k, "u": 0.25}) for k in ks]
+
+
+def _check_all(guard, codec, frames):
+    out = []
+    for f in frames:
+        try:
+            out.append(guard.check(codec.decode(f)))
+        except FrameRejected as err:
+            out.append(err.reason)
+    return out
+
+
+def test_guard_duplicate_stale_and_gaps():
+    codec = FrameCodec()
+    live = _frames(codec, [10, 11, 12, 15, 16])
+    guard = SequenceGuard()
+    assert _check_all(guard, codec, live) == [10, 11, 12, 15, 16]
+    assert guard.lost["Control"] == 2  # 13 and 14 never came
+    # replays of recorded frames: all older than the live stream
+    assert _check_all(guard, codec, live) == ["stale", "stale", "stale", "stale", "duplicate"]
+    assert guard.last("Control") == 16
+
+
+def test_guard_repeated_counter():
+    codec = FrameCodec()
+    guard = SequenceGuard()
+    a = codec.encode("Control", {"k": 1, "u": 0.0}, counter=4)
+    b = codec.encode("Control", {"k": 2, "u": 0.0}, counter=4)  # new k, counter did not move
+    assert _check_all(guard, codec, [a, b]) == [1, "repeated_counter"]
+
+
+def test_guard_window_and_resync():
+    codec = FrameCodec()
+    guard = SequenceGuard(max_gap=15, resync_frames=2)
+    first = _frames(codec, [100])
+    assert _check_all(guard, codec, first) == [100]
+    assert _check_all(guard, codec, _frames(codec, [115])) == [115]  # a gap of 15 is inside the window
+    assert _check_all(guard, codec, _frames(codec, [200, 300])) == ["out_of_window", "out_of_window"]
+    assert _check_all(guard, codec, _frames(codec, [301])) == [301]  # 300, 301: an unbroken run of 2 -> resync
+    assert _check_all(guard, codec, _frames(codec, [302])) == [302]
+
+
+def test_guard_unwraps_sixteen_bits():
+    codec = FrameCodec()
+    guard = SequenceGuard()
+    assert _check_all(guard, codec, _frames(codec, [65534, 65535, 65536, 65537])) == [65534, 65535, 65536, 65537]
+    assert _check_all(guard, codec, _frames(codec, [65535])) == ["stale"]
+
+
+def test_guard_prime_rejects_replay_after_receiver_restart():
+    codec = FrameCodec()
+    recorded = _frames(codec, [40, 41])
+    guard = SequenceGuard()
+    guard.prime("Control", 45)  # restarted actuator: its clock says sample 45 is current
+    assert _check_all(guard, codec, recorded) == ["stale", "stale"]
+    assert _check_all(guard, codec, _frames(codec, [46])) == [46]
+
+
+def test_receiver_counts_and_ignores_others():
+    codec = FrameCodec()
+    rx = Receiver(codec, messages=("Control",))
+    assert rx.receive(codec.encode_payload(Measurement(k=1, y=0.0))) is None  # for the controller, not us
+    c = codec.encode_payload(Control(k=1, u=2.0))
+    assert rx.receive(c) == Control(1, 2.0)
+    for msg in (c, can.Message(arbitration_id=0x100, is_extended_id=False, data=bytes(8))):
+        with pytest.raises(FrameRejected):
+            rx.receive(msg)
+    assert rx.rejected == {"duplicate": 1, "crc_mismatch": 1} and rx.rejected_total == 2
+    assert rx.accepted == {"Control": 1}
+
+
+# ------------------------------------------------------------------------------------------------- quantiser
+@settings(max_examples=300, deadline=None)
+@given(st.floats(-3e38, 3e38, allow_nan=False))
+def test_quantiser_equals_real_frame(value):
+    q = quantiser("Measurement", "y")
+    frame = _SHARED.encode("Measurement", {"k": 0, "y": value})
+    assert q(value) == _SHARED.decode(frame).signals["y"]
+
+
+def test_quantiser_known_values():
+    q = quantiser("Control", "u")
+    assert q(0.1) == 0.10000000149011612  # nearest float32 to 0.1
+    assert q(1.0) == 1.0
+    with pytest.raises(ValueError):
+        q(math.inf)
+    assert quantiser("Measurement", "k")(65537) == 1
+    assert quantiser("SensorHeartbeat", "rejected")(12.4) == 12
+    with pytest.raises(ValueError):
+        quantiser("SensorHeartbeat", "rejected")(70000)
+
+
+# ------------------------------------------------------------------------------------------------- cantools CLI
+def test_cantools_decode_reads_candump_lines():
+    codec = FrameCodec()
+    msg = codec.encode_payload(Measurement(k=5, y=1.5))
+    line = f"(1700000000.123456) vcan0 {msg.arbitration_id:03X}#{bytes(msg.data).hex().upper()}\n"
+    out = subprocess.run([sys.executable, "-m", "cantools", "decode", str(DBC_PATH)], input=line,
+                         capture_output=True, text=True, timeout=60, check=True).stdout
+    assert "Measurement(" in out and "k: 5" in out and "y: 1.5" in out
+
+
+def test_bad_dbc_is_one_input_error(tmp_path):
+    bad = tmp_path / "bad.dbc"
+    bad.write_text(DBC_PATH.read_text().replace(
+        '"0x20 0x21 0x22 0x23 0x24 0x25 0x26 0x27 0x28 0x29 0x2A 0x2B 0x2C 0x2D 0x2E 0x2F"', '"0x20 0x21"'))
+    with pytest.raises(InputError, match=r"bad\.dbc: message Control: attribute E2EDataIDs"):
+        FrameCodec(bad)
+    garbage = tmp_path / "garbage.dbc"
+    garbage.write_text("BO_ this is not a dbc\n")
+    with pytest.raises(InputError, match="garbage.dbc"):
+        FrameCodec(garbage)
+    with pytest.raises(InputError, match="not found"):
+        FrameCodec(tmp_path / "missing.dbc")
