@@ -41,6 +41,22 @@ class Reference:
             return -self.amplitude if inside else self.amplitude
         return self.amplitude if inside else 0.0
 
+    @classmethod
+    def parse(cls, spec: str) -> "Reference":
+        """``square``, ``square:A``, ``step`` or ``step:A`` (A the amplitude, default 1)."""
+        kind, _, amp = spec.partition(":")
+        try:
+            amplitude = float(amp) if amp else 1.0
+        except ValueError:
+            amplitude = float("nan")
+        if kind not in ("square", "step") or not math.isfinite(amplitude):
+            raise InputError(f"reference {spec!r}: use square[:AMPLITUDE] or step[:AMPLITUDE], e.g. step:2")
+        return cls(kind, amplitude)
+
+    @property
+    def spec(self) -> str:
+        return f"{self.kind}:{self.amplitude:g}"
+
     def values(self, t: np.ndarray) -> np.ndarray:
         inside = (t >= self.edges_s[0]) & (t < self.edges_s[1])
         if self.kind == "square":

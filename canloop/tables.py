@@ -158,6 +158,7 @@ def sensitivity_variants(base: ExperimentConfig) -> list[tuple[str, ExperimentCo
         ("defaults", base),
         ("ISE of the continuous error", base.with_(ise_definition="continuous")),
         ("reference 0 -> 1 -> 0 (step)", base.with_(reference=Reference("step"))),
+        ("reference 0 -> 2 -> 0 (step, same edge height)", base.with_(reference=Reference("step", amplitude=2.0))),
         ("RLS P(0) = 1 I", base.with_(rls=RLSSettings(p0=1.0))),
         ("RLS P(0) = 1000 I", base.with_(rls=RLSSettings(p0=1000.0))),
         ("RLS theta(0) generic (1, -0.25, 0.1, ...)", base.with_(rls=RLSSettings(theta0=generic))),

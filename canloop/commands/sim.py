@@ -13,18 +13,30 @@ def add_arguments(p) -> None:
     p.add_argument("--seed", type=nonnegative_int, default=0)
     p.add_argument("--duration", type=positive_float, default=40.0, help="seconds (default 40)")
     p.add_argument("--ise", choices=("sampled", "continuous"), default="sampled", help="ISE definition")
+    p.add_argument(
+        "--reference",
+        default="square",
+        help="square[:A] (default: +A, -A on [15 s, 25 s), +A) or step[:A] (0, A on [15 s, 25 s), 0)",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON document")
     p.add_argument("--plots", metavar="DIR", help="write PNG figures of this run into DIR")
 
 
 def run(args) -> int:
     from canloop.delays import parse_delay
-    from canloop.experiment import ExperimentConfig
+    from canloop.experiment import ExperimentConfig, Reference
     from canloop.sim import simulate
 
     parse_delay(args.delay)  # a bad spec fails here, before anything is written
     out = plots_dir(args.plots)
-    cfg = ExperimentConfig(model=args.model, delay=args.delay, seed=args.seed, duration_s=args.duration, ise_definition=args.ise)
+    cfg = ExperimentConfig(
+        model=args.model,
+        delay=args.delay,
+        seed=args.seed,
+        duration_s=args.duration,
+        ise_definition=args.ise,
+        reference=Reference.parse(args.reference),
+    )
     trace = simulate(cfg)
     doc = trace.summary()
     if out is not None:

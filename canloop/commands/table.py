@@ -10,6 +10,11 @@ HELP = "reproduce the paper's tables (delay statistics; ISE and improvement) ove
 def add_arguments(p) -> None:
     p.add_argument("--seeds", type=positive_int, default=30, help="seeds per delay sequence (default 30)")
     p.add_argument("--ise", choices=("sampled", "continuous"), default="sampled", help="ISE definition")
+    p.add_argument(
+        "--reference",
+        default="square",
+        help="square[:A] (default: +A, -A on [15 s, 25 s), +A) or step[:A] (0, A on [15 s, 25 s), 0)",
+    )
     p.add_argument("--sensitivity", action="store_true", help="also vary the paper's unstated choices one at a time")
     p.add_argument("--sensitivity-seeds", type=positive_int, default=10, help="seeds per run in --sensitivity")
     p.add_argument("--workers", type=positive_int, help="processes (default: all cores)")
@@ -22,11 +27,11 @@ def _fmt_ci(lo_hi) -> str:
 
 
 def run(args) -> int:
-    from canloop.experiment import ExperimentConfig
+    from canloop.experiment import ExperimentConfig, Reference
     from canloop.tables import paper_table, sensitivity_table
 
     out = plots_dir(args.plots)
-    base = ExperimentConfig(ise_definition=args.ise)
+    base = ExperimentConfig(ise_definition=args.ise, reference=Reference.parse(args.reference))
     doc = paper_table(args.seeds, base, workers=args.workers)
     if args.sensitivity:
         doc["sensitivity"] = sensitivity_table(args.sensitivity_seeds, base, workers=args.workers)
