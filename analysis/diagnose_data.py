@@ -1,0 +1,195 @@
+"""Measured data for ``canloop diagnose``: a CSV from a rig or an MCAP recording made by canloop, checked.
+
+A :class:`MeasuredRecord` holds, per sample k, the sampling instant t_k, the measured output y(k), the control
+value u(k) the controller computed at t_k, optionally the reference r(k) and the actual actuation instant
+t_act(k) (NaN where u(k) was never applied). Everything a user can get wrong raises
+:class:`canloop.errors.InputError` with one line naming the file, the line or sample, and what is accepted.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from canloop.errors import InputError
+
+REQUIRED = ("t", "y", "u")
+OPTIONAL = ("r", "t_act")
+MIN_SAMPLES = 40  # fewer than this and no cause (2 initial states + up to 3 parameters + folds) can be told apart
+MCAP_MAGIC = b"\x89MCAP"
+
+
+@dataclass
+class MeasuredRecord:
+    source: str
+    t: np.ndarray
+    y: np.ndarray
+    u: np.ndarray
+    r: np.ndarray | None
+    t_act: np.ndarray | None  # NaN: u(k) never applied
+    h: float  # sampling period inferred from t (median spacing)
+    kind: str  # "csv" | "mcap"
+
+    @property
+    def n(self) -> int:
+        return int(self.t.size)
+
+    @property
+    def closed_loop_hint(self) -> bool:
+        """A reference column with values: the record was (probably) taken in closed loop."""
+        return self.r is not None and bool(np.any(np.isfinite(self.r)))
+
+
+def _number(text: str, where: str, column: str, allow_empty: bool) -> float:
+    s = text.strip()
+    if s == "":
+        if allow_empty:
+            return math.nan
+        raise InputError(f"{where}, column {column!r}: empty cell (a number is required)")
+    try:
+        v = float(s)
+    except ValueError:
+        raise InputError(f"{where}, column {column!r}: {s!r} is not a number") from None
+    if not math.isfinite(v):
+        raise InputError(f"{where}, column {column!r}: {s!r} is not a finite number (NaN/inf are not accepted)")
+    return v
+
+
+def read_csv(path: Path) -> MeasuredRecord:
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such file (expected a CSV with columns t, y, u[, r, t_act] or an MCAP)") from None
+    except IsADirectoryError:
+        raise InputError(f"{path}: is a directory, not a CSV or MCAP file") from None
+    except UnicodeDecodeError:
+        raise InputError(f"{path}: not a text CSV (and not an MCAP recording: no MCAP magic bytes)") from None
+    except OSError as err:
+        raise InputError(f"{path}: cannot be read ({err.strerror})") from None
+    rows = list(csv.reader(text.splitlines()))
+    rows_nonempty = [(i + 1, row) for i, row in enumerate(rows) if any(c.strip() for c in row)]
+    if not rows_nonempty:
+        raise InputError(f"{path}: empty file (expected a header line with columns t, y, u[, r, t_act])")
+    header_line, header = rows_nonempty[0]
+    names = [c.strip().lower() for c in header]
+    for name in REQUIRED:
+        if name not in names:
+            raise InputError(
+                f"{path} line {header_line}: no column {name!r} in the header {header!r}; "
+                "required columns: t, y, u (optional: r, t_act), any order"
+            )
+    seen = set()
+    for name in names:
+        if name in REQUIRED + OPTIONAL and name in seen:
+            raise InputError(f"{path} line {header_line}: column {name!r} appears twice in the header")
+        seen.add(name)
+    index = {name: names.index(name) for name in REQUIRED + OPTIONAL if name in names}
+    cols: dict[str, list[float]] = {name: [] for name in index}
+    for line, row in rows_nonempty[1:]:
+        where = f"{path} line {line}"
+        if len(row) < len(names):
+            raise InputError(f"{where}: {len(row)} fields, the header has {len(names)}")
+        for name, i in index.items():
+            cols[name].append(_number(row[i], where, name, allow_empty=name in OPTIONAL))
+    arr = {name: np.asarray(v, float) for name, v in cols.items()}
+    r = arr.get("r")
+    t_act = arr.get("t_act")
+    if t_act is not None and not np.any(np.isfinite(t_act)):
+        t_act = None  # an empty column: not measured
+    return _checked(str(path), "csv", arr["t"], arr["y"], arr["u"], r, t_act, lambda k: f"line {rows_nonempty[1 + k][0]}")
+
+
+def read_mcap(path: Path) -> MeasuredRecord:
+    from canloop.recording import read_recording
+
+    rec = read_recording(path)
+    if not rec.recovered.get("complete", True):
+        raise InputError(
+            f"{path}: truncated MCAP (no footer; the first incomplete record is at byte "
+            f"{rec.recovered.get('truncated_at_bytes')}); diagnose needs a complete recording "
+            "(the readable part can be exported with the recording reader)"
+        )
+    samples = [s for s in rec.samples if s.get("y") is not None and s.get("u") is not None]
+    if not samples:
+        raise InputError(f"{path}: no /loop/sample records with both y and u (is this a canloop recording?)")
+
+    def col(name: str) -> np.ndarray:
+        return np.asarray([math.nan if s.get(name) is None else float(s[name]) for s in samples], float)
+
+    t = col("t_sample_s")
+    if not np.all(np.isfinite(t)):
+        k = next(s["k"] for s in samples if s.get("t_sample_s") is None)
+        raise InputError(f"{path}: sample k={k} has no t_sample_s")
+    r = col("r")
+    t_act = col("t_actuation_s")
+    if not np.any(np.isfinite(t_act)):
+        t_act = None
+    ks = [s["k"] for s in samples]
+    return _checked(str(path), "mcap", t, col("y"), col("u"), r, t_act, lambda i: f"sample k={ks[i]}")
+
+
+def _checked(source, kind, t, y, u, r, t_act, where) -> MeasuredRecord:
+    n = t.size
+    if n < MIN_SAMPLES:
+        raise InputError(f"{source}: {n} samples; diagnose needs at least {MIN_SAMPLES} to tell causes apart")
+    for name, v in (("y", y), ("u", u), ("t", t)):
+        bad = np.flatnonzero(~np.isfinite(v))
+        if bad.size:
+            raise InputError(f"{source} {where(int(bad[0]))}: {name} is missing or not a finite number")
+    dt = np.diff(t)
+    bad = np.flatnonzero(dt <= 0)
+    if bad.size:
+        k = int(bad[0]) + 1
+        what = "duplicated" if dt[k - 1] == 0 else "not increasing"
+        raise InputError(f"{source} {where(k)}: t = {t[k]!r} is {what} (previous t = {t[k - 1]!r}); t must be "
+                         "strictly increasing")
+    h = float(np.median(dt))
+    irregular = np.flatnonzero(np.abs(dt - h) > 0.25 * h)
+    if irregular.size:
+        k = int(irregular[0]) + 1
+        raise InputError(f"{source} {where(k)}: sampling gap {dt[k - 1]:.6g} s against the median period "
+                         f"{h:.6g} s; diagnose needs uniform sampling (jitter under 25 % of the period)")
+    if t_act is not None:
+        early = np.flatnonzero(np.isfinite(t_act) & (t_act < t - 1e-9))
+        if early.size:
+            k = int(early[0])
+            raise InputError(f"{source} {where(k)}: t_act = {t_act[k]!r} is before its sampling instant t = {t[k]!r}")
+    return MeasuredRecord(source, t, y, u, r, t_act, h, kind)
+
+
+def read_measured(path: str | os.PathLike[str]) -> MeasuredRecord:
+    """CSV or MCAP (by the MCAP magic bytes, else as CSV)."""
+    p = Path(path)
+    try:
+        with p.open("rb") as f:
+            head = f.read(len(MCAP_MAGIC))
+    except FileNotFoundError:
+        raise InputError(f"{p}: no such file (expected a CSV with columns t, y, u[, r, t_act] or an MCAP)") from None
+    except IsADirectoryError:
+        raise InputError(f"{p}: is a directory, not a CSV or MCAP file") from None
+    except OSError as err:
+        raise InputError(f"{p}: cannot be read ({err.strerror})") from None
+    if head == MCAP_MAGIC:
+        return read_mcap(p)
+    if p.suffix.lower() == ".mcap":
+        raise InputError(f"{p}: not an MCAP file (it does not start with the MCAP magic bytes)")
+    return read_csv(p)
+
+
+def write_csv(path: str | os.PathLike[str], t, y, u, r=None, t_act=None) -> None:
+    """The CSV layout ``read_csv`` accepts (full float precision; NaN t_act written as an empty cell)."""
+    cols = {"t": t, "y": y, "u": u}
+    if r is not None:
+        cols["r"] = r
+    if t_act is not None:
+        cols["t_act"] = t_act
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(list(cols))
+        for k in range(len(t)):
+            w.writerow(["" if not math.isfinite(float(c[k])) else repr(float(c[k])) for c in cols.values()])

@@ -1,0 +1,276 @@
+"""Output-error simulation of the nominal plant and its extensions, the machinery of ``canloop diagnose``.
+
+The nominal simulation drives the nominal plant (eq. 1, or ``--plant``) with the recorded control values, each
+u(k) held from its sampling instant t_k (what model 1, eqs. 7-11, assumes). Every extension changes one thing on
+the way from u to y (the order of :mod:`canloop.plant.effects`) and is simulated exactly:
+
+- on the sample grid, a held input delayed by tau = d h + tau' is the ARX model of eqs. 14-19 with the integer
+  part d shifting Gamma_2, Gamma_3 (:func:`canloop.plant.discrete_parameters`), run with ``scipy.signal.lfilter``;
+- an input change at an arbitrary instant (measured t_act, a load step between samples) uses the continuous step
+  response, in closed form from the modes of A.
+
+The unknown initial state x(t_0) enters every model linearly (the free response C Phi^k x_0) and is fitted with
+the other linear parameters, so that a record that does not start at rest is not mistaken for a cause.
+
+Closed loop: with white measurement noise v, the output error of the true model is v(k), and the simulated output
+at t_k depends on u(0..k-1) only, which depend on v(0..k-1): residual and regressors are uncorrelated, so the
+output-error fit stays consistent with the controller in the loop (it would not be with process noise).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import signal
+
+from canloop.plant import ContinuousPlant, discrete_parameters, zoh
+
+
+class NominalPlant:
+    """The nominal plant sampled with period h on n samples: ARX forms, free response, step/impulse responses."""
+
+    def __init__(self, plant: ContinuousPlant, h: float, n: int):
+        self.plant, self.h, self.n = plant, float(h), int(n)
+        A, B, C = plant.state_space
+        self.A, self.B, self.C = A, B, C
+        self.order = A.shape[0]
+        Phi, _ = zoh(A, B, h)
+        self.Phi = Phi
+        # A(q^-1) of eq. 19: y(k) = a_1 y(k-1) + ... (same for every delay: the delay only moves the zeros)
+        self.a = -np.real(np.poly(Phi))[1:]
+        free = np.empty((n, self.order))
+        M = np.eye(self.order)
+        for k in range(n):
+            free[k] = C @ M
+            M = Phi @ M
+        self.free = free  # column m: output from x_0 = e_m with zero input
+        self._b_cache: dict[float, np.ndarray] = {}
+        lam, V = np.linalg.eig(A)
+        self._modal = bool(np.linalg.cond(V) < 1e8)
+        if self._modal:
+            self._lam = lam
+            self._coef = (C @ V) * (np.linalg.solve(V, B))
+
+    # -- on the grid ---------------------------------------------------------------------------------------------
+    def b(self, tau: float) -> np.ndarray:
+        """Numerator b_1, b_2, ... of the plant with input delay tau (eqs. 14-19, tau may exceed h)."""
+        key = round(float(tau), 10)
+        b = self._b_cache.get(key)
+        if b is None:
+            d = int(math.floor(tau / self.h + 1e-12))
+            theta = discrete_parameters(self.plant, self.h, tau, self.order + d + 1)
+            b = theta[self.order:]
+            if len(self._b_cache) > 4096:
+                self._b_cache.clear()
+            self._b_cache[key] = b
+        return b
+
+    def simulate(self, w: np.ndarray, tau: float = 0.0) -> np.ndarray:
+        """Output at t_0..t_{n-1} from rest, plant input w(k) held from t_k + tau (w = 0 before t_0 + tau)."""
+        b = self.b(tau)
+        return signal.lfilter(np.concatenate([[0.0], b]), np.concatenate([[1.0], -self.a]), w)
+
+    def pulse_response(self, length: int) -> np.ndarray:
+        """Output at t_0.. for a unit input held on [t_0, t_1) only."""
+        w = np.zeros(length)
+        w[0] = 1.0
+        return self.simulate(w)
+
+    # -- off the grid --------------------------------------------------------------------------------------------
+    def step(self, t: np.ndarray) -> np.ndarray:
+        """Continuous unit-step response S(t) (0 for t <= 0)."""
+        t = np.asarray(t, float)
+        out = np.zeros_like(t)
+        pos = t > 0
+        if not np.any(pos):
+            return out
+        tp = t[pos]
+        if self._modal:
+            acc = np.zeros(tp.shape, complex)
+            for lam, c in zip(self._lam, self._coef):
+                if abs(lam) < 1e-12:
+                    acc += c * tp
+                else:
+                    acc += c * np.expm1(lam * tp) / lam
+            out[pos] = acc.real
+        else:
+            for i, ti in zip(np.flatnonzero(pos), tp):
+                out[i] = self.C @ zoh(self.A, self.B, float(ti))[1]
+        return out
+
+    def impulse(self, t: np.ndarray) -> np.ndarray:
+        """Continuous impulse response g(t) = C e^{A t} B (0 for t < 0)."""
+        t = np.asarray(t, float)
+        out = np.zeros_like(t)
+        pos = t >= 0
+        if self._modal:
+            acc = np.zeros(t[pos].shape, complex)
+            for lam, c in zip(self._lam, self._coef):
+                acc += c * np.exp(lam * t[pos])
+            out[pos] = acc.real
+        else:
+            eps = 1e-4
+            out = (self.step(t + eps) - self.step(t - eps)) / (2 * eps)
+        return out
+
+    def simulate_events(self, t_out: np.ndarray, t_ev: np.ndarray, w_ev: np.ndarray) -> np.ndarray:
+        """Output at t_out from rest, the input switching to w_ev[j] at t_ev[j] (any instants, any order).
+
+        Superposition of step responses: y(t) = sum_j (w_j - w_{j-1}) S(t - t_j), events sorted by time.
+        """
+        order = np.argsort(t_ev, kind="stable")
+        te, we = np.asarray(t_ev, float)[order], np.asarray(w_ev, float)[order]
+        dw = np.diff(np.concatenate([[0.0], we]))
+        y = np.zeros(len(t_out))
+        # blocks keep the (outputs x events) matrix small for long records
+        for i0 in range(0, len(t_out), 256):
+            to = t_out[i0:i0 + 256]
+            sel = te < to[-1]
+            if np.any(sel):
+                y[i0:i0 + 256] = self.step(to[:, None] - te[None, sel]) @ dw[sel]
+        return y
+
+
+# -- least squares with the initial state ------------------------------------------------------------------------
+
+@dataclass
+class LinearFit:
+    coef: np.ndarray
+    yhat: np.ndarray  # over all samples
+    rss: float  # over the fitted samples
+    cov_unscaled: np.ndarray  # (X^T X)^-1 on the fitted samples
+    dof: int
+
+
+def fit_linear(y: np.ndarray, base: np.ndarray, cols: list[np.ndarray], mask: np.ndarray | None = None) -> LinearFit:
+    """y ~ base + sum c_i cols_i by least squares on the masked samples; prediction on all samples."""
+    X = np.column_stack(cols) if cols else np.zeros((len(y), 0))
+    m = slice(None) if mask is None else mask
+    target = (y - base)[m]
+    Xm = X[m]
+    if Xm.shape[1]:
+        # scale columns for conditioning
+        scale = np.sqrt(np.sum(Xm**2, axis=0))
+        scale[scale == 0] = 1.0
+        coef_s, *_ = np.linalg.lstsq(Xm / scale, target, rcond=None)
+        coef = coef_s / scale
+        try:
+            cov = np.linalg.pinv((Xm / scale).T @ (Xm / scale)) / np.outer(scale, scale)
+        except np.linalg.LinAlgError:  # pragma: no cover
+            cov = np.full((X.shape[1], X.shape[1]), np.nan)
+    else:
+        coef = np.zeros(0)
+        cov = np.zeros((0, 0))
+    yhat = base + X @ coef
+    rss = float(np.sum((y - yhat)[m] ** 2))
+    return LinearFit(coef, yhat, rss, cov, int(np.size(target) - X.shape[1]))
+
+
+def scalar_search(fun, grid: np.ndarray, refine: int = 12) -> tuple[float, float, dict[float, float]]:
+    """Minimise a 1-D function of a parameter: grid, then golden-section search around the best grid point.
+
+    Returns (argmin, min, all evaluations) so that a profile-likelihood interval can be read off.
+    """
+    evals: dict[float, float] = {}
+
+    def f(x: float) -> float:
+        x = float(x)
+        if x not in evals:
+            evals[x] = float(fun(x))
+        return evals[x]
+
+    grid = np.unique(np.asarray(grid, float))
+    vals = np.array([f(x) for x in grid])
+    i = int(np.argmin(vals))
+    lo = grid[max(i - 1, 0)]
+    hi = grid[min(i + 1, len(grid) - 1)]
+    g = (math.sqrt(5) - 1) / 2
+    a, b = lo, hi
+    if b > a:
+        c, d = b - g * (b - a), a + g * (b - a)
+        fc, fd = f(c), f(d)
+        for _ in range(refine):
+            if fc < fd:
+                b, d, fd = d, c, fc
+                c = b - g * (b - a)
+                fc = f(c)
+            else:
+                a, c, fc = c, d, fd
+                d = a + g * (b - a)
+                fd = f(d)
+    best = min(evals, key=evals.get)
+    return best, evals[best], evals
+
+
+def profile_interval(fun, best: float, fmin: float, threshold: float, lower: float, upper: float,
+                     start_step: float) -> tuple[float, float]:
+    """The interval around ``best`` where fun <= fmin + threshold (bisection on both sides)."""
+    out = []
+    for direction, bound in ((-1.0, lower), (1.0, upper)):
+        step = start_step
+        inside = best
+        outside = None
+        for _ in range(40):
+            x = best + direction * step
+            if (direction < 0 and x <= bound) or (direction > 0 and x >= bound):
+                x = bound
+                if fun(x) <= fmin + threshold:
+                    inside = x
+                    outside = None
+                    break
+                outside = x
+                break
+            if fun(x) <= fmin + threshold:
+                inside = x
+                step *= 2
+            else:
+                outside = x
+                break
+        if outside is not None:
+            for _ in range(20):
+                mid = 0.5 * (inside + outside)
+                if fun(mid) <= fmin + threshold:
+                    inside = mid
+                else:
+                    outside = mid
+        out.append(inside)
+    return out[0], out[1]
+
+
+def nrmse_fit_pct(y: np.ndarray, yhat: np.ndarray) -> float:
+    """100 (1 - ||y - yhat|| / ||y - mean(y)||): MATLAB's ``compare`` fit."""
+    den = float(np.linalg.norm(y - np.mean(y)))
+    if den == 0:
+        return float("nan")
+    return 100.0 * (1.0 - float(np.linalg.norm(y - yhat)) / den)
+
+
+def one_step_prediction(a: np.ndarray, y: np.ndarray, ysim: np.ndarray) -> np.ndarray:
+    """The ARX one-step predictor of eqs. 20-21 around a model's simulated output:
+
+    yhat(k|k-1) = ysim(k) + sum_i a_i (y(k-i) - ysim(k-i)), which is exactly a_1 y(k-1) + ... + B w(k-1) when
+    ysim follows y(k) = a_1 y(k-1) + ... + B w, and extends to the nonlinear and time-varying extensions.
+    """
+    e = y - ysim
+    pred = ysim.copy()
+    for i, ai in enumerate(a, start=1):
+        pred[i:] += ai * e[:-i]
+    return pred
+
+
+@dataclass
+class CauseFit:
+    """One explanation fitted to the data."""
+
+    cause: str
+    estimate: dict[str, float]
+    uncertainty: dict[str, float]
+    yhat: np.ndarray  # extended-model simulation over the whole record
+    loglik: float  # maximised (profile) log likelihood
+    n_params: int  # beyond the nominal model (initial state counted in both)
+    model: str  # the extended model, in words
+    notes: list[str] = field(default_factory=list)
+    structural: bool = False  # established by the data's structure (lattice), not by likelihood
+    extra: dict = field(default_factory=dict)
