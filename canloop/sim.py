@@ -11,12 +11,22 @@ Each sample reads top to bottom in time order (the same order the real processes
 
 The plant's own effects (saturation, gain, load, sensor bias, packet loss ...: :mod:`canloop.plant.effects`) are
 applied on the true-plant side. Same seed, same result, to the bit.
+
+Faults (issue 5, all off by default; :class:`canloop.experiment.BusFaults`): with any bus fault or intruder
+configured, every loop frame is really encoded (DBC layout, AUTOSAR E2E profile 2, sequence counter) and each
+receiver runs the real :class:`canloop.busconf.codec.Receiver` (decode, E2E check, freshness), so a lost,
+duplicated, reordered or corrupted frame, and an intruder's, meets the checks the node processes use. The
+actuator's watchdog (``cfg.watchdog``) is checked at its deadlines (:meth:`Actuator.watchdog_deadline`). A
+babbling node is a :class:`canloop.canbus.PeriodicSource` with period 0 in ``cfg.interference``: arbitration
+gives it the bus whenever its identifier is lower, so lower-priority loop frames wait until it stops.
 """
 
 from __future__ import annotations
 
+import functools
 import heapq
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -32,7 +42,7 @@ from canloop.plant.integrator import PlantIntegrator
 from canloop.busconf.codec import default_codec
 from canloop.canbus import CanBusModel
 
-_SAMPLE, _LOAD, _ACTUATE, _DELIVER_CTRL, _DELIVER_MEAS = range(5)
+_SAMPLE, _LOAD, _ACTUATE, _DELIVER_CTRL, _DELIVER_MEAS, _WATCHDOG, _INTRUDE = range(7)
 
 
 @dataclass
@@ -51,10 +61,21 @@ class Trace:
     t_ctrl_rx: np.ndarray  # control frame received by the actuator
     theta: np.ndarray  # estimate after sample k, eq. 20/21 order
     prediction_error: np.ndarray
-    ise: float
     ise_sampled: float
-    ise_continuous: float
     events: dict[str, int] = field(default_factory=dict)
+    output_at: Callable[[np.ndarray], np.ndarray] | None = field(default=None, repr=False)  # exact y(t)
+
+    @functools.cached_property
+    def ise_continuous(self) -> float:
+        """The integral of the continuous error (computed on first use: it evaluates y(t) on a fine grid)."""
+        return ise_continuous(self.output_at, self.config.reference, self.config.ise_window_s)
+
+    @property
+    def ise(self) -> float:
+        """The ISE under the configured definition (``config.ise_definition``)."""
+        return self.ise_continuous if self.config.ise_definition == "continuous" else self.ise_sampled
+    watchdog_log: list[tuple[float, str]] = field(default_factory=list)  # (instant, "trip" | "recover")
+    applied_k: list[int] = field(default_factory=list)  # sample index of every value written, in write order
 
     @property
     def tau_actual(self) -> np.ndarray:
@@ -97,7 +118,7 @@ def simulate(cfg: ExperimentConfig, integrator=PlantIntegrator) -> Trace:
     plant = integrator(cfg.plant, record=True)
     sensor = Sensor(h, quantise=codec.quantiser("Measurement", "y"))
     controller = AdaptiveController(cfg.controller_settings(), cfg.reference)
-    actuator = Actuator(taus, h, computation_s=cfg.timing.actuator_s)
+    actuator = Actuator(taus, h, computation_s=cfg.timing.actuator_s, watchdog=cfg.watchdog)
     # A babbling source (period 0) that never stops would hold the bus past the end of the run: stop it there.
     sources = [
         src if src.period_s > 0 or src.stop_s <= cfg.duration_s else replace(src, stop_s=cfg.duration_s)
@@ -121,6 +142,15 @@ def simulate(cfg: ExperimentConfig, integrator=PlantIntegrator) -> Trace:
         seq += 1
 
     at(0.0, _SAMPLE, 0)
+    link = _FramedLink(codec, cfg.bus_faults, h) if cfg.bus_faults.active else None
+    watchdog_armed = cfg.watchdog is not None
+    if watchdog_armed:
+        at(actuator.watchdog_deadline(), _WATCHDOG, None)
+    if link is not None and cfg.bus_faults.intruder is not None:
+        for t_intrude in link.intruder_instants(cfg.duration_s):
+            at(t_intrude, _INTRUDE, None)
+    applied_k: list[int] = []
+    watchdog_log: list[tuple[float, str]] = []
     if fx.load_step_time_s is not None and fx.load_step_time_s <= cfg.duration_s:
         at(fx.load_step_time_s, _LOAD, None)
 
@@ -137,11 +167,20 @@ def simulate(cfg: ExperimentConfig, integrator=PlantIntegrator) -> Trace:
             else:
                 y_m[k] = m.y
                 tx = bus.transmit(t + timing.sensor_s, meas_spec.frame_id, meas_spec.dlc)
-                at(tx.end_s, _DELIVER_MEAS, m)
+                if link is None:
+                    at(tx.end_s, _DELIVER_MEAS, m)
+                else:
+                    for t_rx, frame in link.send("Measurement", m, tx, bus):
+                        at(t_rx, _DELIVER_MEAS, frame)
             if k + 1 < n:
                 at(sensor.instant(k + 1), _SAMPLE, k + 1)
         elif kind == _DELIVER_MEAS:
-            m: Measurement = payload
+            if link is not None:
+                m = link.receive(link.controller_rx, payload, n)
+                if m is None:
+                    continue
+            else:
+                m: Measurement = payload
             t_mrx[m.k] = t
             c = controller.on_measurement(m)
             theta[m.k] = controller.theta
@@ -156,26 +195,54 @@ def simulate(cfg: ExperimentConfig, integrator=PlantIntegrator) -> Trace:
                 continue
             tx = bus.transmit(t + timing.controller_s, ctrl_spec.frame_id, ctrl_spec.dlc)
             if not lost[c.k]:
-                at(tx.end_s, _DELIVER_CTRL, c)
+                if link is None:
+                    at(tx.end_s, _DELIVER_CTRL, c)
+                else:
+                    for t_rx, frame in link.send("Control", c, tx, bus):
+                        at(t_rx, _DELIVER_CTRL, frame)
         elif kind == _DELIVER_CTRL:
+            if link is not None:
+                payload = link.receive(link.actuator_rx, payload, n)
+                if payload is None:
+                    continue
             t_crx[payload.k] = t
+            was_tripped = actuator.tripped
             a = actuator.on_control(t, payload)
             if a is not None:
                 at(a.t_apply, _ACTUATE, a)
+                if was_tripped and not actuator.tripped:
+                    watchdog_log.append((t, "recover"))
+                    at(actuator.watchdog_deadline(), _WATCHDOG, None)
         elif kind == _ACTUATE:
             a: Actuation = payload
             u = actuator.apply(a)
             if u is not None:
                 plant.apply_at(t, fx.actuate(u) + fx.load(t))
                 t_act[a.k] = t
+                applied_k.append(a.k)
         elif kind == _LOAD:
             plant.apply_at(t, fx.actuate(actuator.u) + fx.load(t))
+        elif kind == _WATCHDOG:
+            deadline = actuator.watchdog_deadline()
+            if deadline is None:
+                continue  # tripped already: the next valid frame re-arms it
+            if deadline > t:
+                at(deadline, _WATCHDOG, None)  # a frame came in time: check again at the new deadline
+                continue
+            if t > cfg.duration_s:
+                continue  # the run is over: the loop's last frame is not an outage
+            safe = actuator.on_watchdog(t)
+            watchdog_log.append((t, "trip"))
+            if safe is not None:
+                plant.apply_at(t, fx.actuate(safe) + fx.load(t))
+        elif kind == _INTRUDE:
+            for t_rx, frame in link.intrude(t, bus):
+                at(t_rx, _DELIVER_CTRL, frame)
 
     end = max(plant.t, cfg.duration_s)
     plant.advance_to(end)
     r = cfg.reference.values(t_s)
     ise_s = ise_sampled(t_s, r - y_t, h, cfg.ise_window_s)
-    ise_c = ise_continuous(plant.outputs, cfg.reference, cfg.ise_window_s)
     events = {f"controller.{k}": v for k, v in controller.events.items()}
     events.update({f"actuator.{k}": v for k, v in actuator.events.items()})
     if fx.packet_loss_rate:
@@ -184,6 +251,8 @@ def simulate(cfg: ExperimentConfig, integrator=PlantIntegrator) -> Trace:
         events["bus.unencodable"] = unencodable
     for source, count in bus.frames_by_source.items():
         events[f"bus.interference.{source}"] = count
+    if link is not None:
+        events.update(link.events())
     return Trace(
         config=cfg,
         t=t_s,
@@ -197,8 +266,156 @@ def simulate(cfg: ExperimentConfig, integrator=PlantIntegrator) -> Trace:
         t_ctrl_rx=t_crx,
         theta=theta,
         prediction_error=pe,
-        ise=ise_c if cfg.ise_definition == "continuous" else ise_s,
         ise_sampled=ise_s,
-        ise_continuous=ise_c,
         events=events,
+        output_at=plant.outputs,
+        watchdog_log=watchdog_log,
+        applied_k=applied_k,
     )
+
+
+class _FramedLink:
+    """The loop's frames as bytes, with the faults of :class:`canloop.experiment.BusFaults` (see its docstring).
+
+    ``send`` encodes a node's frame (the sender's own alive counter), decides its faults and returns what the
+    receiver gets, as (arrival instant, (can.Message, origin)); ``receive`` runs the receiver's
+    :class:`~canloop.busconf.codec.Receiver` and counts by origin what was accepted and what rejected, so the
+    campaign can tell that no corrupted or foreign frame was ever applied. Origins: ``loop``, ``duplicate``,
+    ``reordered``, ``corrupted``, and ``intruder.random`` / ``intruder.forged`` / ``intruder.replay``.
+    """
+
+    def __init__(self, codec, faults, h: float) -> None:
+        from collections import Counter
+
+        from canloop.busconf.codec import Receiver
+
+        self.codec = codec
+        self.faults = faults
+        self.h = h
+        self.rng = np.random.default_rng(np.random.SeedSequence([int(faults.seed), 0xFA017]))
+        self.intruder_rng = np.random.default_rng(np.random.SeedSequence([int(faults.seed), 0x1A7]))
+        self.counters = {"Measurement": 0, "Control": 0}
+        self.controller_rx = Receiver(codec, ("Measurement",))
+        self.actuator_rx = Receiver(codec, ("Control",))
+        self.sent_control: list = []  # valid Control frames as sent (what an intruder can record and replay)
+        self.injected: Counter[str] = Counter()
+        self.accepted: Counter[str] = Counter()
+        self.rejected: Counter[str] = Counter()  # "origin/reason"
+        self.out_of_range = 0
+
+    def _encode(self, name: str, obj):
+        counter = self.counters[name]
+        self.counters[name] = (counter + 1) % 16
+        fields = {"k": obj.k, "y": obj.y} if name == "Measurement" else {"k": obj.k, "u": obj.u}
+        return self.codec.encode(name, fields, counter=counter)
+
+    def send(self, name: str, obj, tx, bus) -> list:
+        msg = self._encode(name, obj)
+        if name == "Control":
+            self.sent_control.append(msg)
+        f = self.faults
+        draw = self.rng.random(4)  # always four draws per frame: the fault stream does not shift with the rates
+        where = int(self.rng.integers(0, 8))
+        flip = int(self.rng.integers(1, 256))
+        if name not in f.messages or not f.inside(tx.ready_s):
+            return [(tx.end_s, (msg, "loop"))]
+        if draw[0] < f.loss:
+            self.injected[f"loss.{name}"] += 1
+            return []
+        origin, t_rx = "loop", tx.end_s
+        if draw[3] < f.corrupt:
+            data = bytearray(msg.data)
+            data[where] ^= flip
+            msg = _with_data(msg, bytes(data))
+            origin = "corrupted"
+            self.injected[f"corrupt.{name}"] += 1
+        if draw[2] < f.reorder:
+            t_rx += f.reorder_delay_periods * self.h
+            origin = "reordered" if origin == "loop" else origin
+            self.injected[f"reorder.{name}"] += 1
+        out = [(t_rx, (msg, origin))]
+        if draw[1] < f.duplicate:
+            again = bus.transmit(tx.end_s, msg.arbitration_id, msg.dlc)
+            out.append((again.end_s + (t_rx - tx.end_s), (msg, "duplicate" if origin == "loop" else origin)))
+            self.injected[f"duplicate.{name}"] += 1
+        return out
+
+    def intruder_instants(self, duration_s: float) -> list[float]:
+        f = self.faults
+        start, stop = max(0.0, f.window_s[0]), min(duration_s, f.window_s[1])
+        times, i = [], 0
+        while start + i * f.intruder_period_s <= stop:
+            times.append(start + i * f.intruder_period_s)
+            i += 1
+        return times
+
+    def intrude(self, t: float, bus) -> list:
+        """One intruder frame with Control's identifier (kinds in :class:`canloop.experiment.BusFaults`)."""
+        import can
+
+        from cantools.autosar.end_to_end import compute_profile2_crc
+
+        kind = self.faults.intruder
+        spec = self.codec.spec("Control")
+        rng = self.intruder_rng
+        if kind == "random":
+            data = bytes(int(v) for v in rng.integers(0, 256, spec.dlc))
+            msg = can.Message(arbitration_id=spec.frame_id, is_extended_id=spec.is_extended, dlc=spec.dlc, data=data)
+        elif kind == "forged":
+            # What an intruder holding the DBC but not the data IDs sends: the next sample on the wire, the next
+            # counter, its own u, and a CRC-8/AUTOSAR computed with data ID 0 (the real ones are 0x20..0x2F).
+            last = self.sent_control[-1] if self.sent_control else None
+            k = (self.codec.decode(last).seq + 1) if last is not None else 0
+            counter = ((last.data[1] & 0x0F) + 1) % 16 if last is not None else 0
+            valid = self.codec.encode("Control", {"k": k, "u": self.faults.intruder_u}, counter=counter)
+            data = bytearray(valid.data)
+            data[0] = compute_profile2_crc(bytes(data), 0x00)
+            msg = _with_data(valid, bytes(data))
+        else:  # replay
+            lag = self.faults.replay_lag
+            if len(self.sent_control) < lag:
+                return []
+            msg = self.sent_control[-lag]
+        self.injected[f"intruder.{kind}"] += 1
+        tx = bus.transmit(t, spec.frame_id, spec.dlc)
+        return [(tx.end_s, (msg, f"intruder.{kind}"))]
+
+    def receive(self, receiver, frame, n: int):
+        """The receiver's verdict on one delivered frame: the node message, or None (rejected / not for it)."""
+        from canloop.busconf.codec import FrameRejected
+
+        msg, origin = frame
+        try:
+            obj = receiver.receive(msg)
+        except FrameRejected as err:
+            self.rejected[f"{origin}/{err.reason}"] += 1
+            return None
+        if obj is None:
+            return None
+        self.accepted[origin] += 1
+        if not 0 <= obj.k < n:  # only a frame that is not the loop's can carry such a k
+            self.out_of_range += 1
+            return None
+        return obj
+
+    def events(self) -> dict[str, int]:
+        out: dict[str, int] = {}
+        for key, count in self.injected.items():
+            out[f"bus.injected.{key}"] = count
+        for origin, count in self.accepted.items():
+            out[f"bus.accepted.{origin}"] = count
+        for key, count in self.rejected.items():
+            out[f"bus.rejected.{key}"] = count
+        for node, rx in (("controller", self.controller_rx), ("actuator", self.actuator_rx)):
+            for reason, count in rx.rejected.items():
+                out[f"{node}.rejected.{reason}"] = count
+        if self.out_of_range:
+            out["bus.accepted_out_of_range"] = self.out_of_range
+        return out
+
+
+def _with_data(msg, data: bytes):
+    import can
+
+    return can.Message(timestamp=msg.timestamp, arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
+                       dlc=msg.dlc, data=data)

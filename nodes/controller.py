@@ -15,7 +15,13 @@ Numerical guards (each counted in ``events``):
 
 Sequence supervision (by the sample index k): a k not above the last one is rejected (``duplicate`` or
 ``out_of_order``); a gap of missing samples is counted (``missing``), the actuator is assumed to have held the last
-u through it, and the identifier is not updated until its regressor holds only samples that happened.
+u through it, and the identifier is not updated until its regressor holds only samples that happened. The
+control law still needs y(k-1), y(k-2) of the missed samples: they are filled with the identified model's
+one-step predictions under the held u (eq. 19/20/21 with the current theta), an observer's estimate of what the
+plant did. (Filling them with the last measured y instead makes the first u after a gap of a few samples during
+a transient jump by an order of magnitude: the S polynomial then differentiates a step that never happened.)
+The controller cannot see a lost *control* frame (no frame reports back what the actuator applied), so after
+one it believes u(k) was applied while the plant held u(k-1).
 """
 
 from __future__ import annotations
@@ -83,7 +89,7 @@ class AdaptiveController:
             if gap > 0:
                 self.events["missing"] += gap
                 for _ in range(gap):  # no measurement, no u: the actuator held the last value
-                    self._push(self._y[0], self._u[0], self._r[0])
+                    self._push(self._predicted_output(), self._u[0], self._r[0])
                 self._valid = 0
         if not math.isfinite(y):
             self.events["non_finite_measurement"] += 1
@@ -99,7 +105,7 @@ class AdaptiveController:
 
         # Design: solve the Diophantine equation for the new estimate (eqs. 22-23).
         try:
-            self.rst = pole_placement(self.rls.theta, self.settings.design)
+            self.rst = pole_placement(self.rls.theta_list(), self.settings.design)
         except DesignRefused:
             self.events["design_refused"] += 1
 
@@ -129,6 +135,11 @@ class AdaptiveController:
         for i in range(1, len(R)):
             u -= R[i] * self._u[i - 1]
         return u
+
+    def _predicted_output(self) -> float:
+        """phi^T theta over the history held now: the model's estimate of a sample that was not measured."""
+        y_hat = self.rls.predict(self.rls.regressor(self._y, self._u))
+        return y_hat if math.isfinite(y_hat) else self._y[0]
 
     def _push(self, y: float, u: float, r: float) -> None:
         self._y.insert(0, y)

@@ -55,6 +55,11 @@ class DesignSpec:
         return discrete_second_order(self.wm, self.zm, self.h)
 
     @cached_property
+    def Am_sum(self) -> float:
+        """Am(1), the closed-loop polynomial's static gain (P_s of eqs. 22-23)."""
+        return float(self.Am.sum())
+
+    @cached_property
     def Ao(self) -> np.ndarray:
         return discrete_second_order(self.wo, self.zo, self.h)
 
@@ -74,9 +79,11 @@ class DesignSpec:
 
 @dataclass(frozen=True)
 class RST:
-    R: np.ndarray  # monic, contains (1 - q^-1)
-    S: np.ndarray
-    T: np.ndarray
+    """R u(k) = T r(k) - S y(k); coefficient tuples in q^-1, constant term first."""
+
+    R: tuple[float, ...]  # monic, contains (1 - q^-1)
+    S: tuple[float, ...]
+    T: tuple[float, ...]
     condition: float
 
 
@@ -84,10 +91,10 @@ class DesignRefused(ValueError):
     """The model admits no well-posed design (A and B nearly share a factor, or B(1) is nearly zero)."""
 
 
-def diophantine(A: np.ndarray, B: np.ndarray, Ac: np.ndarray, max_condition: float = 1e12) -> tuple[np.ndarray, np.ndarray, float]:
+def diophantine(A, B, Ac, max_condition: float = 1e12) -> tuple[tuple[float, ...], tuple[float, ...], float]:
     """Solve A (1 - q^-1) R' + B S = Ac for monic R' (deg nb - 1) and S (deg na), B[0] = 0.
 
-    Returns (R = (1 - q^-1) R', S, cond) where cond is the Sylvester matrix's condition number; raises
+    Returns (R = (1 - q^-1) R', S, cond) where cond is the Sylvester matrix's 2-norm condition number; raises
     DesignRefused when it exceeds max_condition (a near-common factor of A (1 - q^-1) and B).
     """
     a = [float(v) for v in A]
@@ -98,32 +105,33 @@ def diophantine(A: np.ndarray, B: np.ndarray, Ac: np.ndarray, max_condition: flo
     n = n_r + n_s  # = na + nb, the degree of the closed-loop polynomial
     ac = [float(v) for v in Ac[: n + 1]] + [0.0] * max(0, n + 1 - len(Ac))
     # Row j - 1 holds the coefficient of q^-j. Column i of the R' block is A(1 - q^-1) shifted by i (i >= 1),
-    # column i of the S block is B shifted by i (i >= 0): the Sylvester matrix. (Plain lists: at this size,
-    # building it element by element in numpy costs more than the solve.)
+    # column i of the S block is B shifted by i (i >= 0): the Sylvester matrix. (Plain lists: at this size the
+    # per-call overhead of numpy dominates everything but the SVD and the solve.)
     M = [
         [ai[j - i] if 0 <= j - i < len(ai) else 0.0 for i in range(1, n_r + 1)]
         + [b[j - i] if 0 <= j - i < len(b) else 0.0 for i in range(n_s)]
         for j in range(1, n + 1)
     ]
     rhs = [ac[j] - (ai[j] if j < len(ai) else 0.0) for j in range(1, n + 1)]
-    M = np.array(M)
-    sv = np.linalg.svd(M, compute_uv=False)
+    Mn = np.array(M)
+    sv = np.linalg.svd(Mn, compute_uv=False)
     cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else math.inf
     if not math.isfinite(cond) or cond > max_condition:
         raise DesignRefused(f"Sylvester matrix condition {cond:.3g}: A and B (nearly) share a factor")
-    x = np.linalg.solve(M, np.array(rhs))
-    Rp = np.concatenate([[1.0], x[:n_r]])
-    return np.convolve(Rp, [1.0, -1.0]), x[n_r:], cond
+    x = np.linalg.solve(Mn, rhs).tolist()
+    Rp = [1.0] + x[:n_r]
+    R = tuple(p - q for p, q in zip(Rp + [0.0], [0.0] + Rp))  # (1 - q^-1) R'
+    return R, tuple(x[n_r:]), cond
 
 
-def pole_placement(theta: np.ndarray, spec: DesignSpec, n_a: int = 2) -> RST:
+def pole_placement(theta, spec: DesignSpec, n_a: int = 2) -> RST:
     """The RST controller of eq. 22 (model 1) or eq. 23 (model 2) for the estimate theta (eq. 20/21 order)."""
-    a, b = theta[:n_a], theta[n_a:]
-    A = np.concatenate([[1.0], -a])
-    B = np.concatenate([[0.0], b])
-    b_sum = float(b.sum())
-    if not np.all(np.isfinite(theta)) or abs(b_sum) < 1e-6 * max(1.0, float(np.abs(b).sum())) or abs(b_sum) < 1e-9:
+    th = [float(v) for v in theta]
+    b = th[n_a:]
+    b_sum = math.fsum(b)
+    if not all(map(math.isfinite, th)) or abs(b_sum) < 1e-6 * max(1.0, sum(map(abs, b))) or abs(b_sum) < 1e-9:
         raise DesignRefused(f"B(1) = {b_sum:.3g} is (nearly) zero: no static gain to design for")
-    R, S, cond = diophantine(A, B, spec.closed_loop(len(b)), spec.max_condition)
-    T = spec.Am.sum() / b_sum * spec.observer(len(b))
-    return RST(R, S, T, cond)
+    A = [1.0] + [-v for v in th[:n_a]]
+    R, S, cond = diophantine(A, [0.0] + b, spec.closed_loop(len(b)), spec.max_condition)
+    gain = spec.Am_sum / b_sum
+    return RST(R, S, tuple(gain * v for v in spec.observer(len(b))), cond)

@@ -17,6 +17,7 @@ bounded through long constant stretches. Non-finite data are refused without tou
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -73,32 +74,60 @@ class RecursiveLeastSquares:
 
     @property
     def n_params(self) -> int:
-        return self.theta.size
+        return len(self._theta)
 
-    def regressor(self, y_past: list[float], u_past: list[float]) -> np.ndarray:
+    def regressor(self, y_past: list[float], u_past: list[float]) -> list[float]:
         """phi(k) of eq. 20/21 from y_past = [y(k-1), y(k-2)] and u_past = [u(k-1), u(k-2), ...]."""
         nb = self.n_params - N_A
-        return np.array(y_past[:N_A] + u_past[:nb], float)
+        return list(y_past[:N_A]) + list(u_past[:nb])
 
-    def predict(self, phi: np.ndarray) -> float:
-        return float(phi @ self.theta)
+    def predict(self, phi) -> float:
+        return math.fsum(float(p) * t for p, t in zip(phi, self._theta))
 
-    def update(self, phi: np.ndarray, y: float) -> float:
-        """One RLS step; returns the a-priori prediction error y(k) - phi^T theta(k-1)."""
-        if not (np.all(np.isfinite(phi)) and np.isfinite(y)):
+    def update(self, phi, y: float) -> float:
+        """One RLS step; returns the a-priori prediction error y(k) - phi^T theta(k-1).
+
+        K = P phi / (lambda + phi^T P phi), theta += K e, P = (P - K phi^T P) / lambda. Written on plain floats:
+        for 4 or 5 parameters, numpy's per-call overhead costs more than the arithmetic.
+        """
+        phi = [float(v) for v in phi]
+        y = float(y)
+        if not (all(map(math.isfinite, phi)) and math.isfinite(y)):
             return float("nan")
         lam = self.settings.forgetting
-        P = self.P
-        Pphi = P @ phi
-        denom = lam + phi @ Pphi
-        err = y - phi @ self.theta
-        K = Pphi / denom
-        self.theta = self.theta + K * err
-        P = P - np.outer(K, Pphi)
-        if np.trace(P) / lam <= self.settings.trace_max:
-            P = P / lam
+        P = self._P
+        n = len(phi)
+        Pphi = [sum(P[i][j] * phi[j] for j in range(n)) for i in range(n)]
+        denom = lam + sum(phi[i] * Pphi[i] for i in range(n))
+        theta = self._theta
+        err = y - sum(phi[i] * theta[i] for i in range(n))
+        K = [v / denom for v in Pphi]
+        self._theta = [theta[i] + K[i] * err for i in range(n)]
+        P = [[P[i][j] - K[i] * Pphi[j] for j in range(n)] for i in range(n)]
+        if sum(P[i][i] for i in range(n)) / lam <= self.settings.trace_max:
+            inv = 1.0 / lam
+            P = [[v * inv for v in row] for row in P]
         else:
             self.windup_clamps += 1
-        self.P = 0.5 * (P + P.T)
+        self._P = [[0.5 * (P[i][j] + P[j][i]) for j in range(n)] for i in range(n)]
         self.updates += 1
-        return float(err)
+        return err
+
+    @property
+    def theta(self) -> np.ndarray:
+        return np.array(self._theta)
+
+    @theta.setter
+    def theta(self, value) -> None:
+        self._theta = [float(v) for v in value]
+
+    @property
+    def P(self) -> np.ndarray:
+        return np.array(self._P)
+
+    @P.setter
+    def P(self, value) -> None:
+        self._P = [[float(v) for v in row] for row in np.asarray(value)]
+
+    def theta_list(self) -> list[float]:
+        return list(self._theta)

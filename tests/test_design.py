@@ -36,10 +36,10 @@ def test_diophantine_identity_and_integral_action(model, tau):
     lhs = _poly_add(np.convolve(A, rst.R), np.convolve(B, rst.S))
     rhs = np.convolve(spec.Am, spec.observer(nb))
     np.testing.assert_allclose(lhs, np.pad(rhs, (0, len(lhs) - len(rhs))), atol=1e-10)
-    assert rst.R.sum() == pytest.approx(0.0, abs=1e-12)  # R(1) = 0: the (1 - q^-1) factor
+    assert sum(rst.R) == pytest.approx(0.0, abs=1e-12)  # R(1) = 0: the (1 - q^-1) factor
     assert len(rst.R) == nb + 1 and len(rst.S) == 3
     # unit static gain of the reference response B T / (A R + B S)
-    assert B.sum() * rst.T.sum() / rhs.sum() == pytest.approx(1.0, rel=1e-12)
+    assert B.sum() * sum(rst.T) / rhs.sum() == pytest.approx(1.0, rel=1e-12)
 
 
 def test_model1_control_law_has_the_form_of_eq_22():
