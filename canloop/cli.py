@@ -23,6 +23,10 @@ COMMANDS = {
     "replay": "canloop.analysis.replay",
     "bus": "canloop.commands.bus",
     "dump": "canloop.commands.dump",
+    "run": "canloop.commands.run",
+    "node": "canloop.commands.node",
+    "compare": "canloop.analysis.compare",
+    "diagnose": "canloop.analysis.diagnose",
 }
 
 

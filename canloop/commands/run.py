@@ -1,0 +1,166 @@
+"""canloop run: the distributed loop as five OS processes over CAN, recorded to MCAP (what scripts/up.sh runs)."""
+
+from __future__ import annotations
+
+from ._common import model_number, nonnegative_int, positive_float, print_json
+
+HELP = ("run the loop as real processes (plant, sensor, controller, actuator, recorder) over CAN, recorded to MCAP; "
+        "prints the ISE and the recording's path")
+
+
+def add_arguments(p) -> None:
+    from canloop.busconf.config import add_bus_arguments
+
+    p.add_argument("--model", type=model_number, default=2, help="1: eq. 20 regressor, 2: eq. 21 (default 2)")
+    p.add_argument("--delay", default="rd100", help="ref, rd75, rd100, norm, gam, invgam, const:S, file:PATH[#COL] "
+                   "(default rd100)")
+    p.add_argument("--seed", type=nonnegative_int, default=0, help="seed of the delay sequence (default 0)")
+    p.add_argument("--duration", type=positive_float, default=40.0, help="experiment seconds (default 40)")
+    p.add_argument("--speed", type=positive_float, default=1.0,
+                   help="run S times faster than real time: sampling period h/S of wall time (default 1)")
+    add_bus_arguments(p)
+    p.add_argument("--record", metavar="FILE.mcap", help="recording path (default: <run dir>/canloop.mcap)")
+    p.add_argument("--run-dir", metavar="DIR",
+                   help="run directory (default: $CANLOOP_RUNS_DIR or ./runs, then <stamp>-m<model>-<delay>-s<seed>)")
+    p.add_argument("--rt", choices=("auto", "off"), default="auto",
+                   help="auto: SCHED_FIFO for sensor, actuator, plant, controller when permitted (default); off")
+    p.add_argument("--affinity", default="auto", metavar="POLICY",
+                   help="CPU pinning: auto (default: plant, sensor, controller, actuator on the last CPU, the recorder on "
+                        "the others), none, or a CPU list such as 1 or 0-1 for every node")
+    p.add_argument("--spin-us", type=positive_float, default=None, metavar="US",
+                   help="busy-wait tail before each deadline, microseconds (default 200)")
+    p.add_argument("--json", action="store_true", help="print one JSON document on stdout")
+
+
+def _check_record_path(path):
+    from canloop.errors import InputError
+
+    if path.suffix.lower() != ".mcap":
+        raise InputError(f"--record {path}: the recording is an MCAP file; give a name ending in .mcap")
+    if path.is_dir():
+        raise InputError(f"--record {path}: is a directory; give a file name such as {path / 'run.mcap'}")
+    if not path.parent.is_dir():
+        raise InputError(f"--record {path}: folder {path.parent} does not exist")
+    if not __import__("os").access(path.parent, __import__("os").W_OK):
+        raise InputError(f"--record {path}: folder {path.parent} is not writable")
+
+
+def run(args) -> int:
+    from pathlib import Path
+
+    from canloop.busconf.config import config_from_args
+    from canloop.delays import parse_delay
+    from canloop.errors import InputError
+    from canloop.experiment import ExperimentConfig
+    from canloop.launcher import Launcher, default_run_dir, runs_root
+    from canloop.nodes.process import LoopSetup
+    from canloop.realtime import parse_cpu_list
+
+    parse_delay(args.delay)  # a bad spec fails here, before anything is started
+    cfg = ExperimentConfig(model=args.model, delay=args.delay, seed=args.seed, duration_s=args.duration)
+    setup = LoopSetup(cfg, args.speed)
+    if args.affinity not in ("none", "auto"):
+        try:
+            parse_cpu_list(args.affinity)
+        except ValueError as err:
+            raise InputError(f"--affinity {args.affinity!r}: {err}; accepted: none, auto or a CPU list") from None
+    bus = config_from_args(args)
+    if bus.interface == "virtual":
+        raise InputError(f"--bus {bus.spec()}: the virtual bus lives inside one process; the node processes need "
+                         "udp_multicast or socketcan (the in-process loop is canloop.nodes.runtime.inprocess)")
+    run_dir = Path(args.run_dir) if args.run_dir else default_run_dir(runs_root(), setup)
+    if run_dir.exists() and (run_dir / "config.json").exists():
+        raise InputError(f"--run-dir {run_dir}: holds a previous run already; give a new directory")
+    record = Path(args.record) if args.record else run_dir / "canloop.mcap"
+    if args.record:
+        _check_record_path(record)
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise InputError(f"run directory {run_dir}: cannot be created ({err.strerror})") from None
+    record = record.resolve()
+
+    launcher = Launcher(setup, bus, run_dir.resolve(), record, rt=args.rt, affinity=args.affinity,
+                        spin_ns=None if args.spin_us is None else int(args.spin_us * 1000),
+                        bus_config_path=args.bus_config)
+    if not args.json:
+        launcher.log(f"run {run_dir}: model {cfg.model}, delay {cfg.delay}, seed {cfg.seed}, {cfg.duration_s:g} s "
+                     f"at speed {args.speed:g} ({cfg.duration_s / args.speed:.1f} s of wall time) on "
+                     f"{bus.interface}:{bus.channel}")
+    result = launcher.run()
+    for line in result.failures:
+        launcher.log(line)
+    doc = report(result, setup, bus)
+    from canloop.nodes.runtime.rundir import write_json
+
+    write_json(result.run_dir / "result.json", doc)
+    if args.json:
+        print_json(doc)
+    else:
+        print(human(doc))
+    return result.exit_code
+
+
+def report(result, setup, bus) -> dict:
+    """The run's summary: outcome, nodes (exit status, CPU), and what the recording says (canloop replay's
+    figures) next to the virtual-time simulation of the same model, delay and seed."""
+    from canloop.sim import simulate
+
+    doc = {
+        "outcome": result.outcome,
+        "failures": result.failures,
+        "run_dir": str(result.run_dir),
+        "recording": str(result.record),
+        "config": setup.config_json(),
+        "bus": bus.to_json(),
+        "wall_s": result.wall_s,
+        "nodes": result.nodes,
+        "ise": None,
+        "ise_simulated": float(simulate(setup.cfg).ise),
+        "replay": None,
+    }
+    if result.record.exists() and result.record.stat().st_size:
+        from canloop.analysis.replay import summarize
+        from canloop.errors import InputError
+        from canloop.recording import read_recording
+
+        try:
+            summary = summarize(read_recording(result.record))
+        except InputError as err:
+            doc["failures"].append(f"recording unreadable: {err}")
+        else:
+            doc["replay"] = summary
+            doc["ise"] = summary["ise"]
+    else:
+        doc["failures"].append(f"no recording at {result.record}")
+    return doc
+
+
+def _stats(d, speed: float, unit: str = "ms") -> str:
+    if not d or d.get("median") is None:
+        return "-"
+    return (f"median {d['median'] / speed:.3f}, p99 {d['p99'] / speed:.3f}, max {d['max'] / speed:.3f} {unit}"
+            " of wall time")
+
+
+def human(doc: dict) -> str:
+    cfg = doc["config"]
+    speed = cfg["speed"]
+    lines = []
+    ise = "-" if doc["ise"] is None else f"{doc['ise']:.4f}"
+    lines.append(f"outcome     {doc['outcome']} ({doc['wall_s']:.1f} s of wall time)")
+    lines.append(f"ISE         {ise} (model {cfg['model']}, {cfg['delay']}, seed {cfg['seed']}; "
+                 f"the simulation of the same run: {doc['ise_simulated']:.4f})")
+    rep = doc["replay"]
+    if rep:
+        fr = rep["frames"]
+        lines.append(f"samples     {rep['samples']}; frames {fr['total']} recorded, {fr['lost']} lost, "
+                     f"{fr['rejected']} rejected; overruns {rep['overruns']}")
+        lines.append(f"sampling    jitter {_stats(rep['sampling_jitter_ms'], speed)}")
+        lines.append(f"actuation   error {_stats(rep['actuation_error_ms'], speed)}")
+    cpu = ", ".join(f"{name} {info['cpu_s']:.2f}" for name, info in doc["nodes"].items() if info["cpu_s"] is not None)
+    lines.append(f"cpu (s)     {cpu}")
+    for failure in doc["failures"]:
+        lines.append(f"failure     {failure}")
+    lines.append(f"recording   {doc['recording']}")
+    return "\n".join(lines)

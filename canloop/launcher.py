@@ -1,0 +1,361 @@
+"""Launch, supervise and stop one run of the five node processes (what ``canloop run`` and ``scripts/up.sh`` do).
+
+1. Write the run directory's ``config.json`` (:mod:`canloop.nodes.runtime.rundir`) and start plant, recorder,
+   sensor, controller and actuator as separate OS processes (``python -m canloop node NAME``), all in one new
+   process group (so Ctrl-C on the terminal reaches only the launcher, which then stops them in order), each with
+   its output in ``<run dir>/<node>.log``, each tied to the launcher by PR_SET_PDEATHSIG (no orphans, even if
+   the launcher itself is killed).
+2. Wait until every node is ready, choose t0 on CLOCK_MONOTONIC a little in the future and write ``start.json``.
+3. Supervise: poll the children (``os.wait4``, with their CPU time) every min(20 ms, h / 4S): a node that exits
+   before its work is done, or with a non-zero code, or by a signal, is reported by name and how (exit code or
+   signal), and what :meth:`Launcher.on_node_exit` decides is done (default: stop the rest cleanly; issue 5
+   overrides it to restart the node, see :meth:`Launcher.restart`).
+4. Stop in order: loop nodes (SIGTERM, then SIGKILL after a grace period), then the plant, then the recorder last
+   (so it records everyone's ``stop``), then SIGKILL to whatever is left of the process group.
+5. Read the recording back and summarise it (:func:`canloop.analysis.replay.summarize`) next to the simulation of
+   the same model, delay and seed.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from canloop.nodes.runtime.rundir import LOOP_NODES, NODES, RunDir, write_json
+
+#: Wall seconds between "everyone is ready" and t0: long enough for the start file to reach every node.
+START_LEAD_S = 0.3
+READY_TIMEOUT_S = 120.0
+TERM_GRACE_S = 3.0
+
+
+def describe_status(status: int) -> str:
+    """``exited with code 3`` / ``killed by signal 9 (SIGKILL)`` from a wait status."""
+    if os.WIFSIGNALED(status):
+        num = os.WTERMSIG(status)
+        try:
+            name = signal.Signals(num).name
+        except ValueError:
+            name = f"signal {num}"
+        return f"killed by signal {num} ({name})"
+    if os.WIFEXITED(status):
+        return f"exited with code {os.WEXITSTATUS(status)}"
+    return f"wait status {status}"
+
+
+def _last_lines(path: Path, n: int = 3) -> list[str]:
+    try:
+        lines = path.read_text(errors="replace").strip().splitlines()
+    except OSError:
+        return []
+    return lines[-n:]
+
+
+@dataclass
+class NodeProcess:
+    name: str
+    popen: subprocess.Popen
+    started_mono: float
+    status: int | None = None
+    exited_mono: float | None = None
+    cpu_s: float | None = None
+    max_rss_kb: int | None = None
+    restarts: int = 0
+
+    @property
+    def pid(self) -> int:
+        return self.popen.pid
+
+    @property
+    def running(self) -> bool:
+        return self.status is None
+
+    @property
+    def clean(self) -> bool:
+        return self.status is not None and os.WIFEXITED(self.status) and os.WEXITSTATUS(self.status) == 0
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "pid": self.pid,
+            "status": None if self.status is None else describe_status(self.status),
+            "exit_code": (os.WEXITSTATUS(self.status) if self.status is not None and os.WIFEXITED(self.status)
+                          else None),
+            "signal": (os.WTERMSIG(self.status) if self.status is not None and os.WIFSIGNALED(self.status)
+                       else None),
+            "cpu_s": self.cpu_s,
+            "max_rss_kb": self.max_rss_kb,
+            "wall_s": None if self.exited_mono is None else self.exited_mono - self.started_mono,
+            "restarts": self.restarts,
+        }
+
+
+@dataclass
+class LaunchResult:
+    run_dir: Path
+    record: Path
+    outcome: str  # "completed" | "node_failed" | "interrupted" | "timeout" | "startup_failed"
+    nodes: dict[str, dict[str, Any]]
+    failures: list[str] = field(default_factory=list)
+    wall_s: float = 0.0
+    exit_code: int = 0
+
+
+class Launcher:
+    def __init__(
+        self,
+        setup: Any,  # canloop.nodes.process.LoopSetup
+        bus: Any,  # canloop.busconf.config.BusConfig
+        run_dir: Path,
+        record: Path,
+        *,
+        rt: str = "auto",
+        affinity: str = "auto",
+        spin_ns: int | None = None,
+        bus_config_path: str | None = None,
+        log: Callable[[str], None] | None = None,
+    ):
+        from canloop import realtime
+
+        self.setup = setup
+        self.bus = bus
+        self.rd = RunDir(run_dir)
+        self.record = Path(record)
+        self.rt = rt
+        self.affinity = affinity
+        self.spin_ns = realtime.DEFAULT_SPIN_NS if spin_ns is None else int(spin_ns)
+        self.bus_config_path = bus_config_path
+        self.log = log or (lambda text: print(f"canloop: {text}", file=sys.stderr, flush=True))
+        self.nodes: dict[str, NodeProcess] = {}
+        self.pgid: int | None = None
+        self.t0_ns: int | None = None
+        self.failures: list[str] = []
+        self._interrupt: int | None = None
+        self.poll_s = min(0.02, setup.h / setup.speed / 4)
+
+    # -- hooks (issue 5: watchdog/--restart) -------------------------------------------------------------
+
+    def on_node_exit(self, node: NodeProcess) -> str:
+        """What to do when ``node`` ended before its work was done (or badly): ``"stop"`` (the rest, cleanly)
+        or ``"restart"`` (:meth:`restart` it and carry on). Default: stop."""
+        return "stop"
+
+    def restart(self, name: str) -> NodeProcess:
+        """Start node ``name`` again in the same run (it resumes from the clock: see canloop.nodes.process)."""
+        old = self.nodes[name]
+        self.rd.ready_path(name).unlink(missing_ok=True)
+        new = self._spawn(name)
+        new.restarts = old.restarts + 1
+        return new
+
+    # -- process plumbing ------------------------------------------------------------------------------------
+
+    def _spawn(self, name: str) -> NodeProcess:
+        log = open(self.rd.log_path(name), "ab")
+        argv = [sys.executable, "-m", "canloop", "node", name, "--run-dir", str(self.rd.path)]
+        kwargs: dict[str, Any] = {"stdin": subprocess.DEVNULL, "stdout": log, "stderr": subprocess.STDOUT,
+                                  "close_fds": True}
+        if sys.version_info >= (3, 11):
+            kwargs["process_group"] = 0 if self.pgid is None else self.pgid
+        else:  # pragma: no cover - Python 3.10
+            pgid = self.pgid
+            kwargs["preexec_fn"] = (lambda: os.setpgid(0, 0)) if pgid is None else (lambda: os.setpgid(0, pgid))
+        try:
+            popen = subprocess.Popen(argv, **kwargs)
+        finally:
+            log.close()
+        if self.pgid is None:
+            self.pgid = popen.pid
+        node = NodeProcess(name, popen, time.monotonic())
+        self.nodes[name] = node
+        return node
+
+    def _reap(self, node: NodeProcess, block: bool = False) -> bool:
+        if node.status is not None:
+            return True
+        try:
+            pid, status, usage = os.wait4(node.pid, 0 if block else os.WNOHANG)
+        except ChildProcessError:
+            node.status = 0
+            return True
+        if pid == 0:
+            return False
+        node.status = status
+        node.exited_mono = time.monotonic()
+        node.cpu_s = usage.ru_utime + usage.ru_stime
+        node.max_rss_kb = usage.ru_maxrss
+        node.popen.returncode = os.waitstatus_to_exitcode(status)  # so Popen does not wait for it again
+        return True
+
+    def _reap_all(self) -> list[NodeProcess]:
+        return [n for n in self.nodes.values() if n.status is None and self._reap(n)]
+
+    def _signal(self, node: NodeProcess, sig: int) -> None:
+        if node.status is None:
+            try:
+                os.kill(node.pid, sig)
+            except ProcessLookupError:
+                pass
+
+    def _stop(self, names: tuple[str, ...], grace_s: float = TERM_GRACE_S) -> None:
+        group = [self.nodes[n] for n in names if n in self.nodes and self.nodes[n].running]
+        for node in group:
+            self._signal(node, signal.SIGTERM)
+        deadline = time.monotonic() + grace_s
+        while time.monotonic() < deadline and any(n.running for n in group):
+            self._reap_all()
+            time.sleep(0.01)
+        for node in group:
+            if node.running:
+                self.failures.append(f"{node.name} did not stop within {grace_s:g} s of SIGTERM: SIGKILL")
+                self._signal(node, signal.SIGKILL)
+                self._reap(node, block=True)
+
+    def stop_all(self) -> None:
+        """Loop nodes, then the plant, then the recorder (it records everyone's stop), then the group."""
+        self._stop(LOOP_NODES)
+        self._stop(("plant",))
+        self._stop(("recorder",), grace_s=max(TERM_GRACE_S, 10.0))
+        if self.pgid is not None:
+            try:
+                os.killpg(self.pgid, signal.SIGKILL)  # anything a node may have left behind
+            except (ProcessLookupError, PermissionError):
+                pass
+        for node in self.nodes.values():
+            if node.running:
+                self._reap(node, block=True)
+
+    def _on_signal(self, signum: int, _frame: Any) -> None:
+        self._interrupt = signum
+
+    # -- the run ---------------------------------------------------------------------------------------------
+
+    def write_config(self) -> None:
+        self.rd.path.mkdir(parents=True, exist_ok=True)
+        write_json(self.rd.config_path, {
+            "experiment": self.setup.config_json(),
+            "speed": self.setup.speed,
+            "bus": self.bus.to_json(),
+            "bus_spec": self.bus.spec(),
+            "bus_config": self.bus_config_path,
+            "record": str(self.record),
+            "rt": self.rt,
+            "affinity": self.affinity,
+            "spin_ns": self.spin_ns,
+            "launcher_pid": os.getpid(),
+        })
+
+    def _describe_failure(self, node: NodeProcess) -> str:
+        when = ""
+        if self.t0_ns is not None:
+            t = (time.monotonic_ns() - self.t0_ns) * self.setup.speed / 1e9
+            if t >= 0:
+                when = f" at t = {t:.2f} s (sample {int(t // self.setup.h)})"
+        text = f"node {node.name} (pid {node.pid}) {describe_status(node.status)}{when}"
+        tail = [line for line in _last_lines(self.rd.log_path(node.name)) if line.strip()]
+        if tail and not os.WIFSIGNALED(node.status):
+            text += f"; its log {self.rd.log_path(node.name)} ends: {tail[-1].strip()}"
+        return text
+
+    def run(self) -> LaunchResult:
+        previous = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGINT, signal.SIGTERM,
+                                                                         signal.SIGHUP)}
+        start_mono = time.monotonic()
+        outcome = "completed"
+        try:
+            self.write_config()
+            for name in NODES:
+                self._spawn(name)
+            self.rd.pid_path.write_text(f"{os.getpid()} {self.pgid}\n")
+            outcome = self._wait_ready()
+            if outcome == "ready":
+                outcome = self._supervise()
+        finally:
+            self.stop_all()
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+            self.rd.pid_path.unlink(missing_ok=True)
+        for node in self.nodes.values():
+            if node.name in LOOP_NODES and not node.clean and outcome == "completed":
+                outcome = "node_failed"
+                self.failures.append(self._describe_failure(node))
+        exit_code = {"completed": 0, "interrupted": 130 if self._interrupt == signal.SIGINT else 143}.get(outcome, 1)
+        result = LaunchResult(self.rd.path, self.record, outcome, {n: p.to_json() for n, p in self.nodes.items()},
+                              self.failures, time.monotonic() - start_mono, exit_code)
+        return result
+
+    def _wait_ready(self) -> str:
+        deadline = time.monotonic() + READY_TIMEOUT_S
+        while True:
+            if self._interrupt:
+                self.failures.append(f"interrupted by {signal.Signals(self._interrupt).name} during start-up")
+                return "interrupted"
+            for node in self._reap_all():
+                self.failures.append(self._describe_failure(node) + " during start-up")
+                return "startup_failed"
+            ready = self.rd.ready()
+            if all(name in ready for name in NODES):
+                break
+            if time.monotonic() > deadline:
+                missing = [n for n in NODES if n not in ready]
+                self.failures.append(f"not ready after {READY_TIMEOUT_S:g} s: {', '.join(missing)}")
+                return "startup_failed"
+            time.sleep(0.01)
+        mono = time.monotonic_ns()
+        wall = time.time_ns()
+        self.t0_ns = mono + int(START_LEAD_S * 1e9)
+        write_json(self.rd.start_path, {
+            "t0_ns": self.t0_ns,
+            "t0_wall_ns": wall + (self.t0_ns - mono),
+            "pids": {name: node.pid for name, node in self.nodes.items()},
+            "pgid": self.pgid,
+        })
+        return "ready"
+
+    def _supervise(self) -> str:
+        setup = self.setup
+        end_wall = self.t0_ns / 1e9 + setup.end_s / setup.speed + 5.0 + 2.0 * setup.h / setup.speed
+        while True:
+            if self._interrupt:
+                self.failures.append(f"interrupted by {signal.Signals(self._interrupt).name}")
+                return "interrupted"
+            for node in self._reap_all():
+                if node.name in LOOP_NODES and node.clean:
+                    continue
+                self.failures.append(self._describe_failure(node))
+                if self.on_node_exit(node) == "restart":
+                    self.restart(node.name)
+                    continue
+                return "node_failed"
+            if all(not self.nodes[n].running for n in LOOP_NODES):
+                return "completed"
+            if time.monotonic_ns() / 1e9 > end_wall:
+                late = [n for n in LOOP_NODES if self.nodes[n].running]
+                self.failures.append(f"{', '.join(late)} still running {5.0:g} s after the experiment's end")
+                return "timeout"
+            time.sleep(self.poll_s)
+
+
+def default_run_dir(root: Path, setup: Any) -> Path:
+    """``<root>/<YYYYmmdd-HHMMSS>-m<model>-<delay>-s<seed>`` (``-2``, ``-3`` ... when it exists)."""
+    import re
+
+    cfg = setup.cfg
+    delay = re.sub(r"[^A-Za-z0-9.]+", "_", cfg.delay)[:40]
+    base = f"{time.strftime('%Y%m%d-%H%M%S')}-m{cfg.model}-{delay}-s{cfg.seed}"
+    path = root / base
+    i = 2
+    while path.exists():
+        path = root / f"{base}-{i}"
+        i += 1
+    return path
+
+
+def runs_root() -> Path:
+    """Where runs go: $CANLOOP_RUNS_DIR (scripts/up.sh sets it to the checkout's runs/), else ./runs."""
+    return Path(os.environ.get("CANLOOP_RUNS_DIR") or "runs")

@@ -1,0 +1,428 @@
+"""The wall-clock runtime: drivers that run the sensor, controller and actuator objects on the real clock.
+
+The node logic (:mod:`canloop.nodes.sensor`, :mod:`~canloop.nodes.controller`, :mod:`~canloop.nodes.actuator`) is
+the same objects :func:`canloop.sim.simulate` drives in virtual time, built the same way from the same
+:class:`~canloop.experiment.ExperimentConfig` (:class:`LoopSetup`), called in the same order for each sample:
+
+1. sensor, at t_k = k h on the absolute schedule (:meth:`canloop.realtime.Clock.sleep_until`): read y(t_k) from
+   the plant's analogue input, ``Sensor.measure``, send the Measurement frame;
+2. controller, on each Measurement frame: ``AdaptiveController.on_measurement``, send the Control frame;
+3. actuator, on each Control frame: ``Actuator.on_control`` (due at t_k + tau_k, tau_k of the injected sequence
+   ``parse_delay(delay).values(n, seed, h)``, or at once when the frame comes after that instant: an overrun);
+   at the due instant (absolute sleep with a busy-wait tail) ``Actuator.apply`` and write u to the plant.
+
+A driver only needs a python-can bus (``send``/``recv``), a plant port (``read(k, t) -> (y, y_true)``,
+``write(k, t, u)``), a record sink (``sample(dict)``, ``event(kind, t_s, detail)``), a
+:class:`~canloop.realtime.Clock` and a stop flag. The node processes give it a udp_multicast or SocketCAN bus and
+loopback sockets (:mod:`canloop.nodes.runtime.node_main`); the in-process runtime gives it python-can's virtual
+bus, a shared in-memory plant and threads (:mod:`canloop.nodes.runtime.inprocess`).
+
+Frames are encoded and checked by :mod:`canloop.busconf.codec` (DBC layout, AUTOSAR E2E profile 2, sequence
+guard); a rejected frame is an event with its reason, never applied. Timing is in experiment seconds
+throughout (``--speed S``: the clock runs S times faster).
+
+Hooks for supervision (issue 5): every driver exposes ``on_frame`` / ``on_idle`` points through small
+methods (``handle_frame``, ``idle``) and keeps all state in attributes, so a watchdog can be added to the actuator
+by overriding ``idle``, and a restarted node resumes: the sensor starts at the first sample whose instant is
+still ahead, the controller and actuator accept the next sample they are given (the sequence guard is primed
+from the clock: :meth:`ControllerDriver.prime`).
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+import time
+from collections import Counter
+from dataclasses import dataclass
+from typing import Any, Callable, Protocol
+
+import numpy as np
+
+from canloop.experiment import ExperimentConfig
+from canloop.nodes.actuator import Actuation, Actuator
+from canloop.nodes.controller import AdaptiveController
+from canloop.nodes.messages import Control, Measurement
+from canloop.nodes.sensor import Sensor
+
+#: wall seconds a receiving loop waits at most before it looks at its stop flag and the clock again
+POLL_WALL_S = 0.05
+
+
+class PlantPort(Protocol):
+    def read(self, k: int, t: float) -> tuple[float, float]: ...
+
+    def write(self, k: int, t: float, u: float) -> None: ...
+
+
+class RecordSink(Protocol):
+    def sample(self, sample: dict[str, Any]) -> None: ...
+
+    def event(self, kind: str, t_s: float, detail: dict[str, Any] | None = None) -> None: ...
+
+
+class NullSink:
+    def sample(self, sample: dict[str, Any]) -> None:
+        pass
+
+    def event(self, kind: str, t_s: float, detail: dict[str, Any] | None = None) -> None:
+        pass
+
+
+@dataclass
+class LoopSetup:
+    """What every node of a run derives from the configuration, identically in every runtime."""
+
+    cfg: ExperimentConfig
+    speed: float = 1.0
+
+    def __post_init__(self) -> None:
+        from canloop.delays import parse_delay
+
+        if not (math.isfinite(self.speed) and self.speed > 0):
+            raise ValueError(f"speed must be a finite number > 0, got {self.speed!r}")
+        self.taus = parse_delay(self.cfg.delay).values(self.cfg.n_samples, self.cfg.seed, self.cfg.h)
+
+    @property
+    def n(self) -> int:
+        return self.cfg.n_samples
+
+    @property
+    def h(self) -> float:
+        return self.cfg.h
+
+    @property
+    def end_s(self) -> float:
+        """Experiment time by which every node is done: the last actuation (t_(n-1) + tau_(n-1), which may be
+        more than a period) plus two periods for the frames still in flight."""
+        return (self.n - 1) * self.h + max(self.h, float(np.max(self.taus))) + 2 * self.h
+
+    def sensor(self) -> Sensor:
+        from canloop.busconf.codec import quantiser
+
+        return Sensor(self.h, quantise=quantiser("Measurement", "y"))
+
+    def controller(self) -> AdaptiveController:
+        return AdaptiveController(self.cfg.controller_settings(), self.cfg.reference)
+
+    def actuator(self) -> Actuator:
+        # computation_s = 0: the actuator's real computation time is in the measured actuation instant
+        return Actuator(self.taus, self.h, computation_s=0.0)
+
+    def config_json(self) -> dict[str, Any]:
+        """The run's configuration as the recording's ``config`` metadata (what ``canloop compare`` rebuilds)."""
+        cfg = self.cfg
+        return {
+            "model": cfg.model,
+            "delay": cfg.delay,
+            "seed": cfg.seed,
+            "duration_s": cfg.duration_s,
+            "h": cfg.h,
+            "n_samples": self.n,
+            "speed": self.speed,
+            "ise_definition": cfg.ise_definition,
+            "ise_window_s": list(cfg.ise_window_s),
+            "reference": {"kind": cfg.reference.kind, "amplitude": cfg.reference.amplitude,
+                          "edges_s": list(cfg.reference.edges_s)},
+            "extra_pole": cfg.extra_pole,
+            "u_limit": cfg.u_limit,
+            "bitrate_bps": cfg.bitrate_bps,
+        }
+
+
+def config_from_json(data: dict[str, Any]) -> ExperimentConfig:
+    """The :class:`ExperimentConfig` a ``config`` record describes (the inverse of :meth:`LoopSetup.config_json`)."""
+    from canloop.experiment import Reference
+
+    ref = data.get("reference") or {}
+    kwargs: dict[str, Any] = {
+        "model": int(data.get("model", 2)),
+        "delay": str(data.get("delay", "rd100")),
+        "seed": int(data.get("seed", 0)),
+    }
+    for key, cast in (("duration_s", float), ("h", float), ("extra_pole", float), ("bitrate_bps", int)):
+        if data.get(key) is not None:
+            kwargs[key] = cast(data[key])
+    if data.get("ise_definition"):
+        kwargs["ise_definition"] = str(data["ise_definition"])
+    if data.get("ise_window_s"):
+        kwargs["ise_window_s"] = tuple(float(v) for v in data["ise_window_s"])
+    if data.get("u_limit") is not None:
+        kwargs["u_limit"] = float(data["u_limit"])
+    if ref:
+        kwargs["reference"] = Reference(kind=ref.get("kind", "square"), amplitude=float(ref.get("amplitude", 1.0)),
+                                        edges_s=tuple(float(v) for v in ref.get("edges_s", (15.0, 25.0))))
+    return ExperimentConfig(**kwargs)
+
+
+class EventMirror:
+    """Turns a node object's ``events`` Counter into recorded events (one per increment, with sample k)."""
+
+    def __init__(self, counter: Counter, sink: RecordSink, rename: dict[str, str] | None = None,
+                 skip: tuple[str, ...] = ()):
+        self.counter = counter
+        self.sink = sink
+        self.rename = rename or {}
+        self.skip = skip
+        self.seen: Counter = Counter(counter)
+
+    def sync(self, t_s: float, k: int | None) -> None:
+        for kind, count in self.counter.items():
+            new = count - self.seen[kind]
+            if new > 0 and kind not in self.skip:
+                detail: dict[str, Any] = {"count": new}
+                if k is not None:
+                    detail["k"] = k
+                self.sink.event(self.rename.get(kind, kind), t_s, detail)
+            self.seen[kind] = count
+
+
+def _frame_id(msg: Any) -> str:
+    return f"0x{msg.arbitration_id:03X}"
+
+
+class _Driver:
+    name = "node"
+
+    def __init__(self, setup: LoopSetup, clock, bus, sink: RecordSink, should_stop: Callable[[], bool]):
+        self.setup = setup
+        self.clock = clock
+        self.bus = bus
+        self.sink = sink
+        self.should_stop = should_stop
+        self.frames_sent = 0
+        self.frames_received = 0
+        self.rejected: Counter[str] = Counter()
+        self.work_ns: list[int] = []  # per sample: wall ns from the triggering instant to the output sent
+
+    def reject(self, err: Any, msg: Any, t: float) -> None:
+        self.rejected[err.reason] += 1
+        self.sink.event("rejected", t, {"reason": err.reason, "id": _frame_id(msg), "why": str(err)})
+
+    def summary(self) -> dict[str, Any]:
+        work = sorted(self.work_ns)
+        stats = None
+        if work:
+            stats = {"median": work[len(work) // 2] / 1e3, "p99": work[min(len(work) - 1, int(0.99 * len(work)))] / 1e3,
+                     "max": work[-1] / 1e3, "n": len(work)}
+        return {"frames_sent": self.frames_sent, "frames_received": self.frames_received,
+                "rejected": dict(self.rejected), "work_us": stats}
+
+
+class SensorDriver(_Driver):
+    """Samples every h on the absolute schedule t_k = t0 + k h (no drift) and sends Measurement(k, y)."""
+
+    name = "sensor"
+
+    def __init__(self, setup: LoopSetup, clock, bus, plant: PlantPort, sink: RecordSink,
+                 should_stop: Callable[[], bool], codec=None):
+        super().__init__(setup, clock, bus, sink, should_stop)
+        from canloop.busconf.codec import FrameCodec
+
+        self.plant = plant
+        self.sensor = setup.sensor()
+        self.codec = codec or FrameCodec()
+        self.samples = 0
+        self.next_k = 0
+
+    def first_sample(self) -> int:
+        """The first sample whose instant is still ahead: 0 at start, the next one after a restart."""
+        now = self.clock.now()
+        return max(0, math.ceil((now + 1e-6) / self.setup.h)) if now > 0 else 0
+
+    def run(self) -> None:
+        k = self.next_k = self.first_sample()
+        n = self.setup.n
+        while k < n and not self.should_stop():
+            t_k = self.clock.sleep_until(self.sensor.instant(k))
+            if self.should_stop():
+                break
+            woke = time.perf_counter_ns()
+            y, _y_true = self.plant.read(k, t_k)
+            m = self.sensor.measure(k, y)
+            self.bus.send(self.codec.encode_payload(m))
+            self.work_ns.append(time.perf_counter_ns() - woke)
+            self.frames_sent += 1
+            self.samples += 1
+            self.sink.sample({"k": k, "t_sample_s": t_k, "y": m.y, "node": self.name})
+            k = self.next_k = k + 1
+
+    def summary(self) -> dict[str, Any]:
+        return {**super().summary(), "samples": self.samples}
+
+
+class ControllerDriver(_Driver):
+    """On each valid Measurement frame: identify, redesign, compute u(k) (eqs. 20-23), send Control(k, u)."""
+
+    name = "controller"
+    RENAME = {"missing": "sequence_gap"}
+
+    def __init__(self, setup: LoopSetup, clock, bus, sink: RecordSink, should_stop: Callable[[], bool], codec=None):
+        super().__init__(setup, clock, bus, sink, should_stop)
+        from canloop.busconf.codec import FrameCodec, Receiver
+
+        self.controller = setup.controller()
+        self.codec = codec or FrameCodec()
+        self.receiver = Receiver(self.codec, messages=("Measurement",))
+        self.mirror = EventMirror(self.controller.events, sink, self.RENAME)
+        cfg = setup.cfg
+        self._window = cfg.ise_window_s
+        self.ise = 0.0
+        self.last_k: int | None = None
+
+    def prime(self, k: int) -> None:
+        """After a restart: frames of samples before k are stale."""
+        self.receiver.guard.prime("Measurement", k)
+
+    def handle_frame(self, msg: Any) -> None:
+        from canloop.busconf.codec import FrameRejected
+
+        t_rx = self.clock.now()
+        rx_ns = time.perf_counter_ns()
+        self.frames_received += 1
+        try:
+            m = self.receiver.receive(msg)
+        except FrameRejected as err:
+            self.reject(err, msg, t_rx)
+            return
+        if not isinstance(m, Measurement):
+            return
+        c = self.controller.on_measurement(m)
+        if c is not None:
+            self.bus.send(self.codec.encode_payload(Control(c.k, c.u)))
+            self.work_ns.append(time.perf_counter_ns() - rx_ns)
+            self.frames_sent += 1
+        self.mirror.sync(t_rx, m.k)
+        if c is None:
+            return
+        self.last_k = c.k
+        h = self.setup.h
+        t_k = c.k * h
+        r = float(self.controller.reference(t_k))
+        if self._window[0] - 1e-9 <= t_k <= self._window[1] + 1e-9:
+            self.ise += h * (r - m.y) ** 2
+        self.sink.sample({
+            "k": c.k, "t_sample_s": t_k, "r": r, "u": c.u,
+            "theta": [float(v) for v in self.controller.theta], "ise": self.ise, "node": self.name,
+        })
+
+    def idle(self) -> None:
+        """Called when no frame came for a poll interval (issue 5's supervision hooks in here)."""
+
+    def run(self) -> None:
+        n, end_s = self.setup.n, self.setup.end_s
+        while not self.should_stop():
+            if self.last_k is not None and self.last_k >= n - 1:
+                break
+            if self.clock.now() > end_s:
+                break
+            msg = self.bus.recv(POLL_WALL_S)
+            if msg is None:
+                self.idle()
+                continue
+            self.handle_frame(msg)
+
+    def summary(self) -> dict[str, Any]:
+        return {**super().summary(), "last_k": self.last_k, "ise": self.ise,
+                "events": dict(self.controller.events), "guard_lost": dict(self.receiver.guard.lost)}
+
+
+class ActuatorDriver(_Driver):
+    """Applies u(k) at t_k + tau_k (absolute sleep, busy-wait tail), or at once when its frame comes late."""
+
+    name = "actuator"
+    RENAME = {"late": "late_frame"}
+
+    def __init__(self, setup: LoopSetup, clock, bus, plant: PlantPort, sink: RecordSink,
+                 should_stop: Callable[[], bool], codec=None):
+        super().__init__(setup, clock, bus, sink, should_stop)
+        from canloop.busconf.codec import FrameCodec, Receiver
+
+        self.plant = plant
+        self.actuator = setup.actuator()
+        self.codec = codec or FrameCodec()
+        self.receiver = Receiver(self.codec, messages=("Control",))
+        # overruns are recorded with their own detail (how late), the rest mirrored from the Actuator's counter
+        self.mirror = EventMirror(self.actuator.events, sink, self.RENAME, skip=("overrun",))
+        self.pending: list[tuple[float, int, Actuation]] = []
+        self.recorded: set[int] = set()
+        self.actuated = 0
+
+    def handle_frame(self, msg: Any) -> None:
+        from canloop.busconf.codec import FrameRejected
+
+        t_rx = self.clock.now()
+        self.frames_received += 1
+        try:
+            c = self.receiver.receive(msg)
+        except FrameRejected as err:
+            self.reject(err, msg, t_rx)
+            return
+        if not isinstance(c, Control):
+            return
+        a = self.actuator.on_control(t_rx, c)
+        self.mirror.sync(t_rx, c.k)
+        if a is None:
+            return
+        if a.overrun:
+            self.sink.event("overrun", t_rx, {"k": a.k, "late_by_s": t_rx - a.t_due, "t_due_s": a.t_due})
+        heapq.heappush(self.pending, (a.t_apply, a.k, a))
+
+    def actuate_due(self) -> None:
+        """Apply the next pending actuation at its instant (the caller made sure it is within the spin tail)."""
+        _, _, a = heapq.heappop(self.pending)
+        t = self.clock.sleep_until(a.t_apply)
+        woke = time.perf_counter_ns()
+        u = self.actuator.apply(a)
+        t_act = None
+        if u is not None:
+            self.plant.write(a.k, t, u)
+            self.work_ns.append(time.perf_counter_ns() - woke)
+            t_act = t
+            self.actuated += 1
+        self.mirror.sync(t, a.k)
+        self.recorded.add(a.k)
+        self.sink.sample({
+            "k": a.k, "t_sample_s": a.k * self.setup.h, "tau_injected_s": self.actuator.tau(a.k),
+            "t_actuation_s": t_act, "overrun": a.overrun, "node": self.name,
+        })
+
+    def idle(self) -> None:
+        """Called when no frame came for a poll interval and nothing is due (issue 5's watchdog hooks in here)."""
+
+    def done(self) -> bool:
+        last = self.actuator.last_scheduled_k
+        return not self.pending and last is not None and last >= self.setup.n - 1
+
+    def run(self) -> None:
+        end_s = self.setup.end_s
+        spin_s = self.clock.spin_ns / 1e9
+        while not self.should_stop():
+            if self.done() or (not self.pending and self.clock.now() > end_s):
+                break
+            if self.pending:
+                wait = self.clock.wall_seconds_until(self.pending[0][0]) - spin_s
+                if wait <= 0:
+                    self.actuate_due()
+                    continue
+                msg = self.bus.recv(min(wait, POLL_WALL_S))
+            else:
+                msg = self.bus.recv(POLL_WALL_S)
+                if msg is None:
+                    self.idle()
+            if msg is not None:
+                self.handle_frame(msg)
+        self.finish()
+
+    def finish(self) -> None:
+        """Record the samples that were never actuated (up to the last sample the clock reached), so that the
+        recording holds the injected delay and the actuation outcome of every sample."""
+        reached = min(self.setup.n - 1, int(math.floor(self.clock.now() / self.setup.h)))
+        for k in range(reached + 1):
+            if k not in self.recorded:
+                self.sink.sample({"k": k, "t_sample_s": k * self.setup.h, "tau_injected_s": self.actuator.tau(k),
+                                  "t_actuation_s": None, "node": self.name})
+                self.recorded.add(k)
+
+    def summary(self) -> dict[str, Any]:
+        return {**super().summary(), "actuated": self.actuated, "events": dict(self.actuator.events)}

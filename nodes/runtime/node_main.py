@@ -1,0 +1,187 @@
+"""One node process (``canloop node NAME --run-dir DIR``): wire a driver to the bus, the side channels and the clock.
+
+Start-up, in order: name the process and tie it to the launcher (so ``ps`` shows it and it never outlives the
+launcher), read the run's ``config.json``, open the bus (:func:`canloop.busio.open_bus`: hop limit 0 on
+udp_multicast) and the loopback channels, build and warm up the node objects, then
+:func:`canloop.realtime.prepare_process` (SCHED_FIFO, affinity, ``gc.freeze``), say ``ready``, wait for the
+launcher's start instant t0, and run. SIGTERM (or SIGINT) ends the run cleanly: the node stops its loop, records
+a ``stop`` event with its counters and exits 0. Any error is a traceback in ``<run dir>/<node>.log`` and exit
+code 1, which the launcher reports by name.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from typing import Any
+
+from canloop import realtime
+from canloop.nodes.runtime.rundir import NODES, RunDir
+
+
+def _wall_offset_ns() -> int:
+    """CLOCK_REALTIME - CLOCK_MONOTONIC, now (to map kernel receive timestamps to the monotonic base)."""
+    a = time.monotonic_ns()
+    w = time.time_ns()
+    b = time.monotonic_ns()
+    return w - (a + b) // 2
+
+
+def run_node(name: str, run_dir: str) -> int:
+    if name not in NODES:
+        raise ValueError(f"unknown node {name!r} (nodes: {', '.join(NODES)})")
+    stop = realtime.StopFlag().install()
+    realtime.set_process_name(realtime.PROCESS_TITLES.get(name, f"canloop-{name}"))
+    realtime.set_parent_death_signal()
+    rd = RunDir(run_dir)
+    conf = rd.config()
+    launcher_pid = conf.get("launcher_pid")
+    if launcher_pid and os.getppid() != launcher_pid:
+        print(f"{name}: launcher {launcher_pid} is gone before start-up; exiting", file=sys.stderr)
+        return 1
+
+    from canloop.nodes.process import LoopSetup, config_from_json
+    from canloop.nodes.runtime import loopback
+
+    setup = LoopSetup(config_from_json(conf["experiment"]), float(conf["speed"]))
+    spin_ns = int(conf.get("spin_ns", realtime.DEFAULT_SPIN_NS))
+    connect_s = float(conf.get("connect_timeout_s", 60.0))
+
+    def bus_open():
+        from canloop.busconf.config import load_bus_config
+        from canloop.busio import open_bus
+
+        b = conf["bus"]
+        return open_bus(load_bus_config(conf["bus_spec"], b.get("bitrate"), config_path=conf.get("bus_config")))
+
+    resources: list[Any] = []
+    try:
+        if name == "plant":
+            from canloop.plant.process import PlantState
+
+            server = loopback.MessageServer(loopback.address(run_dir, "plant"))
+            resources.append(server)
+            state = PlantState(setup.cfg.plant, setup.cfg.effects, setup.n)
+            state.read(0, 0.0)  # warm-up on a throwaway copy of the state
+            state = PlantState(setup.cfg.plant, setup.cfg.effects, setup.n)
+            sink = loopback.RecordClient(loopback.address(run_dir, "recorder"), name, connect_s, stop)
+            driver = None
+        elif name == "recorder":
+            return _run_recorder(rd, conf, setup, stop, spin_ns, bus_open)
+        else:
+            bus = bus_open()
+            resources.append(bus)
+            sink = loopback.RecordClient(loopback.address(run_dir, "recorder"), name, connect_s, stop)
+            plant = None
+            if name in ("sensor", "actuator"):
+                plant = loopback.PlantClient(loopback.address(run_dir, "plant"), connect_s, stop)
+                resources.append(plant)
+            driver = _build_driver(name, setup, bus, plant, sink, stop, spin_ns)
+
+        report = realtime.prepare_process(name, conf.get("rt", "auto"), conf.get("affinity", "none"))
+        rd.mark_ready(name, {"pid": os.getpid(), "realtime": report.to_json()})
+        start = rd.wait_start(stop)
+        if not start:
+            return 0
+        clock = realtime.Clock(start["t0_ns"], setup.speed, spin_ns, should_stop=stop)
+        if driver is not None:
+            driver.clock = clock
+        sink.event("start", clock.now(), {"pid": os.getpid(), "realtime": report.to_json()})
+        if name == "plant":
+            from canloop.plant.process import serve
+
+            serve(state, server, stop, on_event=lambda kind, t, detail: sink.event(kind, clock.now() if t is None
+                                                                                      else t, detail))
+            summary = state.summary()
+        else:
+            driver.run()
+            summary = driver.summary()
+        summary["records_dropped"] = sink.dropped
+        summary["records_sent"] = sink.sent
+        summary["stopped_by"] = "signal" if stop else "done"
+        sink.event("stop", clock.now(), summary)
+        sink.close()
+        return 0
+    finally:
+        for res in reversed(resources):
+            try:
+                res.close() if hasattr(res, "close") else res.shutdown()
+            except Exception:
+                pass
+
+
+def _build_driver(name, setup, bus, plant, sink, stop, spin_ns):
+    from canloop.busconf.codec import FrameCodec
+    from canloop.nodes.messages import Control, Measurement
+    from canloop.nodes.process import ActuatorDriver, ControllerDriver, SensorDriver
+
+    clock = realtime.Clock(time.monotonic_ns(), setup.speed, spin_ns, should_stop=stop)  # replaced at start
+    codec = FrameCodec()
+    # warm-up (imports, first-call caches) on throwaway objects, so the run's objects start pristine
+    FrameCodec().encode_payload(Measurement(0, 0.5))
+    FrameCodec().encode_payload(Control(0, 0.5))
+    if name == "sensor":
+        return SensorDriver(setup, clock, bus, plant, sink, stop, codec)
+    if name == "controller":
+        warm = setup.controller()
+        for k in range(3):
+            warm.on_measurement(Measurement(k, 0.1 * k))
+        return ControllerDriver(setup, clock, bus, sink, stop, codec)
+    return ActuatorDriver(setup, clock, bus, plant, sink, stop, codec)
+
+
+def _run_recorder(rd: RunDir, conf: dict, setup, stop, spin_ns: int, bus_open) -> int:
+    from canloop.nodes.runtime import loopback
+    from canloop.nodes.runtime.recorder import BusListener, RecordAssembler
+    from canloop.recording import Recorder
+
+    bus = bus_open()
+    server = loopback.MessageServer(loopback.address(rd.path, "recorder"))
+    try:
+        report = realtime.prepare_process("recorder", conf.get("rt", "auto"), conf.get("affinity", "none"))
+        rd.mark_ready("recorder", {"pid": os.getpid(), "realtime": report.to_json()})
+        start = rd.wait_start(stop)
+        if not start:
+            return 0
+        clock = realtime.Clock(start["t0_ns"], setup.speed, spin_ns, should_stop=stop)
+        t0_wall_ns = int(start["t0_wall_ns"])
+        ready = rd.ready()
+        metadata = {
+            "config": setup.config_json(),
+            "seed": setup.cfg.seed,
+            "model": setup.cfg.model,
+            "delay": setup.cfg.delay,
+            "speed": setup.speed,
+            "runtime": "processes",
+            "run_dir": str(rd.path),
+            "bus": conf["bus"],
+            "nodes": {node: {"pid": pid, "comm": realtime.PROCESS_TITLES.get(node)}
+                      for node, pid in start.get("pids", {}).items()},
+            "realtime": {node: info.get("realtime") for node, info in ready.items()},
+            "clock": {"base": "CLOCK_MONOTONIC", "t0_monotonic_ns": int(start["t0_ns"]), "t0_wall_ns": t0_wall_ns,
+                      "speed": setup.speed, "experiment_time_s": "(monotonic_ns - t0_monotonic_ns) * speed / 1e9",
+                      "log_time_ns": "t0_wall_ns + experiment_time_s * 1e9"},
+        }
+        recorder = Recorder(conf["record"], metadata, t0_ns=t0_wall_ns, default_channel=conf["bus"].get("channel"))
+        assembler = RecordAssembler(recorder, t0_wall_ns, setup.speed)
+        assembler.event("recorder", "start", clock.now(), {"pid": os.getpid(), "realtime": report.to_json()})
+        listener = BusListener(bus, assembler, clock, t0_wall_ns).start()
+        while not stop:
+            for _conn, data in server.poll(0.05):
+                assembler.handle(data)
+        # the launcher stops the recorder last: drain what the nodes sent before they exited
+        deadline = time.monotonic() + 1.0
+        while time.monotonic() < deadline:
+            batch = server.poll(0.02)
+            if not batch and not server.conns:
+                break
+            for _conn, data in batch:
+                assembler.handle(data)
+        listener.stop()
+        assembler.event("recorder", "stop", clock.now(), {**assembler.counts, "bus_errors": listener.errors})
+        assembler.close()
+        return 0
+    finally:
+        server.close()
+        bus.shutdown()

@@ -1,0 +1,180 @@
+"""The recorder: every frame it hears on the CAN bus and every record the nodes send, into one MCAP file.
+
+Frames come from the bus itself (the recorder is the DBC's passive ``Monitor`` node), stamped with their receive
+time: python-can's timestamp (the kernel's receive time on SocketCAN and udp_multicast, a wall clock) mapped to
+experiment time. Signals and events come over the loopback record channel (:mod:`.loopback`), already in
+experiment time. Written with :class:`canloop.recording.Recorder` (small zstd chunks, so a recorder killed with
+SIGKILL leaves a file whose complete chunks are readable).
+
+Sampling instants: only the sensor knows the actual sampling instant of sample k (the frames carry k, not a
+time); :class:`RecordAssembler` holds the controller's and actuator's parts of sample k until the sensor's part
+has arrived and writes them with the sensor's ``t_sample_s``, so that all of a sample's records carry the same,
+measured, t_k (and ``actuation_delay_s = t_act - t_k`` is the delay the plant really saw).
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from collections import defaultdict
+from typing import Any
+
+
+class MemoryBackend:
+    """A stand-in for :class:`canloop.recording.Recorder` that keeps what it is given (in-process runs)."""
+
+    def __init__(self) -> None:
+        self.samples: dict[int, dict[str, Any]] = {}
+        self.events: list[dict[str, Any]] = []
+        self.frames: list[tuple[Any, str, int]] = []
+
+    def record_sample(self, sample: dict[str, Any]) -> None:
+        merged = self.samples.setdefault(int(sample["k"]), {})
+        for key, value in sample.items():
+            if value is not None and key != "node":
+                merged[key] = value
+
+    def record_event(self, node: str, kind: str, detail: dict[str, Any] | None = None, t_ns: int | None = None):
+        self.events.append({"node": node, "kind": kind, "detail": dict(detail or {}), "t_ns": t_ns})
+
+    def record_frame(self, msg: Any, node: str, t_ns: int, direction: str = "rx") -> None:
+        self.frames.append((msg, node, t_ns))
+
+    def close(self) -> None:
+        pass
+
+
+class RecordAssembler:
+    """Routes node records to a Recorder (or :class:`MemoryBackend`) in experiment time; thread-safe."""
+
+    def __init__(self, backend: Any, t0_ns: int, speed: float = 1.0):
+        self.backend = backend
+        self.t0_ns = int(t0_ns)  # the recording's clock reading of experiment time 0
+        self.speed = float(speed)
+        self._lock = threading.Lock()
+        self._t_sample: dict[int, float] = {}
+        self._waiting: dict[int, list[dict[str, Any]]] = defaultdict(list)
+        self.counts = {"samples": 0, "events": 0, "frames": 0, "bad_records": 0}
+
+    def t_ns(self, t_s: float) -> int:
+        return self.t0_ns + round(t_s * 1e9)
+
+    def sample(self, part: dict[str, Any]) -> None:
+        with self._lock:
+            k = int(part["k"])
+            if part.get("node") == "sensor":
+                self._t_sample[k] = float(part["t_sample_s"])
+                self._write_sample(part)
+                for waiting in self._waiting.pop(k, ()):
+                    self._write_sample({**waiting, "t_sample_s": self._t_sample[k]})
+            elif k in self._t_sample:
+                self._write_sample({**part, "t_sample_s": self._t_sample[k]})
+            else:
+                self._waiting[k].append(part)
+
+    def _write_sample(self, part: dict[str, Any]) -> None:
+        self.backend.record_sample(part)
+        self.counts["samples"] += 1
+
+    def event(self, node: str, kind: str, t_s: float | None, detail: dict[str, Any] | None = None) -> None:
+        with self._lock:
+            self.backend.record_event(node, kind, detail or {}, None if t_s is None else self.t_ns(t_s))
+            self.counts["events"] += 1
+
+    def frame(self, msg: Any, t_s: float, node: str = "recorder") -> None:
+        self.backend.record_frame(msg, node, self.t_ns(t_s))
+        self.counts["frames"] += 1
+
+    def handle(self, data: bytes) -> None:
+        """One message of the record channel (JSON, see :mod:`.loopback`)."""
+        try:
+            obj = json.loads(data)
+            if obj["type"] == "sample":
+                self.sample(obj["sample"])
+            elif obj["type"] == "event":
+                self.event(obj["node"], obj["kind"], obj.get("t_s"), obj.get("detail"))
+            else:
+                raise ValueError(obj["type"])
+        except (ValueError, KeyError, TypeError):
+            self.counts["bad_records"] += 1
+
+    def flush_waiting(self) -> None:
+        """Write the parts whose sensor part never came (the sensor died), with their nominal t_k."""
+        with self._lock:
+            for k in sorted(self._waiting):
+                for part in self._waiting[k]:
+                    self._write_sample(part)
+            self._waiting.clear()
+
+    def close(self) -> None:
+        self.flush_waiting()
+        self.backend.close()
+
+
+class AssemblerSink:
+    """A node's :class:`~canloop.nodes.process.RecordSink` writing straight into an assembler (in-process runs)."""
+
+    def __init__(self, assembler: RecordAssembler, node: str):
+        self.assembler = assembler
+        self.node = node
+        self.dropped = 0
+
+    def sample(self, sample: dict[str, Any]) -> None:
+        self.assembler.sample(sample)
+
+    def event(self, kind: str, t_s: float, detail: dict[str, Any] | None = None) -> None:
+        self.assembler.event(self.node, kind, t_s, detail)
+
+
+def frame_time(msg: Any, clock: Any, t0_wall_ns: int) -> float:
+    """Experiment time of a received frame: its bus timestamp (kernel wall clock) when it is plausible (within
+    a second of now), else the receive instant on the monotonic clock."""
+    now = clock.now()
+    if msg.timestamp:
+        t = (msg.timestamp * 1e9 - t0_wall_ns) * clock.speed / 1e9
+        if abs(t - now) < 1.0 * clock.speed:
+            return t
+    return now
+
+
+class BusListener:
+    """A thread that records every frame heard on ``bus`` until :meth:`stop`."""
+
+    def __init__(self, bus: Any, assembler: RecordAssembler, clock: Any, t0_wall_ns: int, poll_s: float = 0.05):
+        self.bus = bus
+        self.assembler = assembler
+        self.clock = clock
+        self.t0_wall_ns = t0_wall_ns
+        self.poll_s = poll_s
+        self._stop = threading.Event()
+        self.errors = 0
+        self.thread = threading.Thread(target=self._run, name="recorder-bus", daemon=True)
+
+    def start(self) -> "BusListener":
+        self.thread.start()
+        return self
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                msg = self.bus.recv(self.poll_s)
+            except Exception:  # a malformed datagram on the fallback bus must not stop the recording
+                self.errors += 1
+                continue
+            if msg is not None:
+                self.assembler.frame(msg, frame_time(msg, self.clock, self.t0_wall_ns))
+
+    def stop(self, drain_s: float = 0.2) -> None:
+        """Record what is still queued on the bus (up to ``drain_s``), then stop."""
+        deadline = time.monotonic() + drain_s
+        self._stop.set()
+        self.thread.join()
+        while time.monotonic() < deadline:
+            try:
+                msg = self.bus.recv(0)
+            except Exception:
+                break
+            if msg is None:
+                break
+            self.assembler.frame(msg, frame_time(msg, self.clock, self.t0_wall_ns))

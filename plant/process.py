@@ -1,0 +1,141 @@
+"""The plant process: the plant of eq. 1 integrated exactly between input changes, in soft real time.
+
+The plant answers two kinds of requests over its loopback I/O channel (:mod:`canloop.nodes.runtime.loopback`),
+each stamped by the requesting node with the experiment time it happened at (the shared CLOCK_MONOTONIC base,
+:mod:`canloop.realtime`):
+
+- the sensor's read at its actual sampling instant t_k: the answer is y(t_k), exactly;
+- the actuator's write of u at its actual actuation instant t_act: u holds from t_act on (zero-order hold).
+
+So the plant's own scheduling latency never enters the physics: what it computes is the output of eq. 1 at the
+instants the nodes acted, as if the plant were continuous hardware. :class:`PlantState` keeps the main
+integrator (:class:`~canloop.plant.integrator.PlantIntegrator`) at the last input change and answers reads from
+a probe copy advanced to the read instant, so reads never move the trajectory and a write always integrates
+exactly from the previous one.
+
+Ordering. Requests from the two nodes come over two connections; when a write for an instant before an
+already-answered read arrives (the actuator's message overtaken by the sensor's, both within a few tens of
+microseconds), the trajectory from then on is still exact, but the read already answered did not see that input
+change: it is counted (``read_before_input``, with the lag). A read for an instant before the last write is
+answered from the state before that write when it lies in between (exact), otherwise clamped and counted
+(``read_reordered``).
+
+The true-plant effects of :mod:`canloop.plant.effects` (gain, saturation, deadzone, sensor bias, noise,
+quantisation, a load step) are applied here exactly as :func:`canloop.sim.simulate` applies them; packet loss is
+a bus fault, not a plant effect, and is not emulated here.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections import Counter
+
+import numpy as np
+
+from canloop.plant.effects import PlantEffects
+from canloop.plant.integrator import PlantIntegrator
+from canloop.plant.model import ContinuousPlant
+
+
+class PlantState:
+    """The plant side of the loop for the wall-clock runtimes (the plant process and the in-process runtime)."""
+
+    def __init__(self, plant: ContinuousPlant, effects: PlantEffects | None = None, n_samples: int = 0):
+        self.effects = effects or PlantEffects()
+        fx = self.effects
+        rng = fx.rng()
+        # the same draws, in the same order, as canloop.sim.simulate: noise first, then packet loss
+        self._noise = rng.standard_normal(n_samples) if fx.noise_std else np.zeros(n_samples)
+        self.main = PlantIntegrator(plant)
+        self._before = copy.deepcopy(self.main)  # the state before the last input change
+        self._probe = copy.deepcopy(self.main)
+        self._load_applied = fx.load_step_time_s is None
+        self.u_command = 0.0  # the actuator's last command (before effects)
+        self.last_read_t = float("-inf")
+        self.reads = 0
+        self.writes = 0
+        self.events: Counter[str] = Counter()
+        self.max_read_before_input_s = 0.0
+
+    def _apply_load_until(self, t: float) -> None:
+        fx = self.effects
+        if not self._load_applied and t >= fx.load_step_time_s:
+            self._change_input(fx.load_step_time_s, fx.actuate(self.u_command) + fx.load(fx.load_step_time_s))
+            self._load_applied = True
+
+    def _change_input(self, t: float, plant_input: float) -> None:
+        self._before = copy.deepcopy(self.main)
+        self.main.apply_at(t, plant_input)
+        self._probe = copy.deepcopy(self.main)
+
+    def read(self, k: int, t: float) -> tuple[float, float]:
+        """(y as the sensor reads it, true y) at experiment time t (the sampling instant of sample k)."""
+        self.reads += 1
+        self._apply_load_until(t)
+        if t >= self._probe.t:
+            probe = self._probe
+        elif t >= self.main.t:
+            probe = self._probe = copy.deepcopy(self.main)
+        elif t >= self._before.t:
+            probe = copy.deepcopy(self._before)
+        else:
+            self.events["read_reordered"] += 1
+            t, probe = self.main.t, copy.deepcopy(self.main)
+        probe.advance_to(t)
+        self.last_read_t = max(self.last_read_t, t)
+        y_true = probe.output()
+        noise = float(self._noise[k]) if 0 <= k < self._noise.size else 0.0
+        return self.effects.measure(y_true, noise), y_true
+
+    def write(self, k: int, t: float, u: float) -> None:
+        """The actuator writes u at experiment time t: held from t on."""
+        self.writes += 1
+        self._apply_load_until(t)
+        if t < self.main.t:  # cannot happen with one actuator (its writes are in time order); never go backwards
+            self.events["write_reordered"] += 1
+            t = self.main.t
+        if t < self.last_read_t:
+            self.events["read_before_input"] += 1
+            self.max_read_before_input_s = max(self.max_read_before_input_s, self.last_read_t - t)
+        self.u_command = float(u)
+        fx = self.effects
+        self._change_input(t, fx.actuate(u) + fx.load(t))
+
+    def summary(self) -> dict:
+        return {
+            "reads": self.reads,
+            "writes": self.writes,
+            "events": dict(self.events),
+            "max_read_before_input_s": self.max_read_before_input_s,
+            "t_s": self.main.t,
+        }
+
+
+def serve(state: PlantState, server, should_stop, on_event=None, poll_s: float = 0.05) -> None:
+    """The plant process's loop: answer reads and take writes from :class:`MessageServer` ``server`` until
+    ``should_stop()``. Messages that arrived together are handled in the order of their instants."""
+    from canloop.nodes.runtime.loopback import decode_plant_request, encode_plant_reply
+
+    while not should_stop():
+        batch = []
+        for conn, data in server.poll(poll_s):
+            try:
+                op, k, t, u = decode_plant_request(data)
+            except ValueError as err:
+                if on_event is not None:
+                    on_event("rejected", None, {"reason": "bad_plant_request", "detail": str(err)})
+                continue
+            batch.append((t, op == "R", k, u, conn))
+        batch.sort(key=lambda item: (item[0], item[1]))  # at equal instants the write goes first
+        for t, is_read, k, u, conn in batch:
+            if is_read:
+                y, y_true = state.read(k, t)
+                try:
+                    conn.sendall(encode_plant_reply(y, y_true))
+                except OSError:
+                    pass  # the sensor went away; the launcher reports it
+            else:
+                before = state.events["read_before_input"]
+                state.write(k, t, u)
+                if on_event is not None and state.events["read_before_input"] > before:
+                    on_event("read_before_input", t, {"k": k, "lag_s": state.last_read_t - t})
