@@ -41,6 +41,16 @@ def model_number(text: str) -> int:
     return int(text)
 
 
+def add_reading_arguments(p: argparse.ArgumentParser) -> None:
+    """The paper's unstated experiment readings a user may change (see canloop.experiment)."""
+    p.add_argument("--ise", choices=("sampled", "continuous"), default="sampled", help="ISE definition")
+    p.add_argument(
+        "--reference",
+        default="square",
+        help="square[:A] (default: +A, -A on [15 s, 25 s), +A) or step[:A] (0, A on [15 s, 25 s), 0)",
+    )
+
+
 def print_json(doc) -> None:
     json.dump(doc, sys.stdout, indent=2, allow_nan=True, default=float)
     sys.stdout.write("\n")

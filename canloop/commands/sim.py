@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from ._common import model_number, nonnegative_int, plots_dir, positive_float, print_json
+from ._common import add_reading_arguments, model_number, nonnegative_int, plots_dir, positive_float, print_json
 
 HELP = "run one experiment (section 4) in the deterministic virtual-time simulation"
 
@@ -12,12 +12,7 @@ def add_arguments(p) -> None:
     p.add_argument("--delay", default="rd100", help="ref, rd75, rd100, norm, gam, invgam, const:S, file:PATH[#COL]")
     p.add_argument("--seed", type=nonnegative_int, default=0)
     p.add_argument("--duration", type=positive_float, default=40.0, help="seconds (default 40)")
-    p.add_argument("--ise", choices=("sampled", "continuous"), default="sampled", help="ISE definition")
-    p.add_argument(
-        "--reference",
-        default="square",
-        help="square[:A] (default: +A, -A on [15 s, 25 s), +A) or step[:A] (0, A on [15 s, 25 s), 0)",
-    )
+    add_reading_arguments(p)
     p.add_argument("--json", action="store_true", help="print one JSON document")
     p.add_argument("--plots", metavar="DIR", help="write PNG figures of this run into DIR")
 

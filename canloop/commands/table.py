@@ -2,19 +2,14 @@
 
 from __future__ import annotations
 
-from ._common import plots_dir, positive_int, print_json
+from ._common import add_reading_arguments, plots_dir, positive_int, print_json
 
 HELP = "reproduce the paper's tables (delay statistics; ISE and improvement) over N seeds, with 95-percent intervals"
 
 
 def add_arguments(p) -> None:
     p.add_argument("--seeds", type=positive_int, default=30, help="seeds per delay sequence (default 30)")
-    p.add_argument("--ise", choices=("sampled", "continuous"), default="sampled", help="ISE definition")
-    p.add_argument(
-        "--reference",
-        default="square",
-        help="square[:A] (default: +A, -A on [15 s, 25 s), +A) or step[:A] (0, A on [15 s, 25 s), 0)",
-    )
+    add_reading_arguments(p)
     p.add_argument("--sensitivity", action="store_true", help="also vary the paper's unstated choices one at a time")
     p.add_argument("--sensitivity-seeds", type=positive_int, default=10, help="seeds per run in --sensitivity")
     p.add_argument("--workers", type=positive_int, help="processes (default: all cores)")
