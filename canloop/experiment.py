@@ -22,6 +22,7 @@ import numpy as np
 from canloop import paper
 from canloop.canbus import PeriodicSource
 from canloop.errors import InputError
+from canloop.nodes.actuator import WatchdogSettings
 from canloop.nodes.controller import ControllerSettings
 from canloop.nodes.design import DesignSpec
 from canloop.nodes.identification import RLSSettings
@@ -73,6 +74,78 @@ class NodeTiming:
     actuator_s: float = 0.0002
 
 
+LOOP_MESSAGES = ("Measurement", "Control")
+INTRUDER_KINDS = ("random", "forged", "replay")
+
+
+@dataclass(frozen=True)
+class BusFaults:
+    """Faults of the control network injected by the virtual-time runtime (issue 5; all off by default).
+
+    When any is set, every loop frame is encoded by the DBC codec (AUTOSAR E2E profile 2, sequence counter) and
+    received through :class:`canloop.busconf.codec.Receiver`, exactly as the node processes do, so a corrupted,
+    duplicated, stale or foreign frame is rejected by the real checks, not by a flag. Per frame of a message in
+    ``messages`` sent inside ``window_s``, independently (seeded by ``seed``):
+
+    - ``loss``: the frame is sent (it occupies the bus) but never received;
+    - ``duplicate``: it is received twice (the second copy one frame time later, like a retransmission);
+    - ``reorder``: it is held back ``reorder_delay_periods`` h, so it arrives after newer frames;
+    - ``corrupt``: one data byte is XORed with a non-zero random byte after the link layer (CAN's CRC-15 did
+      not catch it). CRC-8 detects every error burst of 8 bits or fewer, so each such frame is rejected.
+
+    Intruder (a node that is not in the loop, sending with Control's identifier every ``intruder_period_s``
+    inside ``window_s``): ``random`` (8 random bytes), ``forged`` (the DBC layout, the next k and a plausible
+    counter, u = ``intruder_u``, but the E2E CRC computed without the message's data IDs: the protection an
+    intruder without them cannot produce), ``replay`` (a valid Control frame recorded ``replay_lag`` frames
+    earlier, sent unchanged).
+
+    ``encode_frames`` runs the framed path without faults (it gives the same result, to the bit, as the
+    default path that applies the frames' quantisation without encoding them).
+    """
+
+    loss: float = 0.0
+    duplicate: float = 0.0
+    reorder: float = 0.0
+    corrupt: float = 0.0
+    messages: tuple[str, ...] = LOOP_MESSAGES
+    window_s: tuple[float, float] = (0.0, math.inf)
+    reorder_delay_periods: float = 1.5
+    intruder: str | None = None
+    intruder_period_s: float = 0.0
+    intruder_u: float = 10.0
+    replay_lag: int = 5
+    encode_frames: bool = False
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("loss", "duplicate", "reorder", "corrupt"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and 0.0 <= value <= 1.0):
+                raise InputError(f"bus fault {name} = {value!r}: must be a probability in [0, 1]")
+        for name in self.messages:
+            if name not in LOOP_MESSAGES:
+                raise InputError(f"bus fault message {name!r}: must be one of {', '.join(LOOP_MESSAGES)}")
+        if self.intruder is not None and self.intruder not in INTRUDER_KINDS:
+            raise InputError(f"intruder {self.intruder!r}: must be one of {', '.join(INTRUDER_KINDS)}")
+        if self.intruder is not None and not self.intruder_period_s > 0:
+            raise InputError(f"intruder period {self.intruder_period_s!r} s: must be > 0")
+        if not (self.window_s[0] <= self.window_s[1]):
+            raise InputError(f"bus fault window {self.window_s!r}: start must not be after end")
+        if not self.reorder_delay_periods > 0:
+            raise InputError(f"reorder delay {self.reorder_delay_periods!r} periods: must be > 0")
+        if self.replay_lag < 1:
+            raise InputError(f"replay lag {self.replay_lag!r}: must be >= 1 frame")
+
+    @property
+    def active(self) -> bool:
+        """True when the framed path runs (a fault, an intruder or ``encode_frames``)."""
+        return bool(self.encode_frames or self.intruder or self.loss or self.duplicate or self.reorder
+                    or self.corrupt)
+
+    def inside(self, t: float) -> bool:
+        return self.window_s[0] <= t <= self.window_s[1]
+
+
 @dataclass(frozen=True)
 class ExperimentConfig:
     model: int = 2
@@ -91,6 +164,8 @@ class ExperimentConfig:
     timing: NodeTiming = field(default_factory=NodeTiming)
     bitrate_bps: int = 500_000
     interference: tuple[PeriodicSource, ...] = ()  # other nodes' traffic on the same bus
+    bus_faults: BusFaults = field(default_factory=BusFaults)  # issue 5: loss, duplicates, ..., intruders
+    watchdog: WatchdogSettings | None = None  # the actuator's watchdog (off: the paper's loop has none)
 
     def __post_init__(self) -> None:
         if self.model not in (1, 2):

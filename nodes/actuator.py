@@ -12,15 +12,50 @@ Rules, shared by both runtimes:
 - late frames (a delay of a period or more: u(k) due after t_(k+1)) are applied in sample order; when the
   actuation of a newer sample has already been written, the older one is superseded (``superseded``), so the
   plant never sees u(k) after u(k+1).
+- sequence supervision: a frame whose k jumps past the next expected sample counts the samples in between as
+  ``missing`` (their control frames never arrived; the plant held the last value through them).
+
+Watchdog (optional, :class:`WatchdogSettings`; CANopen's heartbeat consumer and SYNC supervision are the model):
+``periods`` consecutive valid control frames (frames ``on_control`` accepted) missed means the controller or the
+bus is gone. Frames come about h apart, so the deadline is (last valid arrival, or t0 before the first) +
+(periods + margin) h, ``margin`` (default half a period) absorbing arrival jitter the way a CANopen heartbeat
+consumer time is set above the producer's period. At ``watchdog_deadline()`` the runtime calls
+``on_watchdog(t)``: the actuator trips (``tripped`` is set, ``watchdog_trip`` counted once per outage) and
+takes the configured safe action: ``hold`` keeps the last written value (nothing new is written), ``safe``
+writes ``safe_value`` (returned to the runtime to apply at once). While tripped, actuations of frames accepted
+before the trip are dropped (``watchdog_dropped``): after a trip the plant sees only the safe action until a new
+frame comes. The next valid frame recovers (``watchdog_recover``, ``tripped`` cleared) and is applied by the
+rules above. A frame that arrives exactly at the deadline is in time.
 """
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 from .messages import Control
+
+
+@dataclass(frozen=True, slots=True)
+class WatchdogSettings:
+    """The actuator's supervision of the control stream (rules in the module docstring)."""
+
+    periods: int = 3  # trip after this many consecutive control frames missed
+    action: str = "hold"  # "hold": keep the last value; "safe": write safe_value
+    safe_value: float = 0.0
+    margin: float = 0.5  # periods of arrival jitter tolerated beyond ``periods``
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.periods, int) and self.periods >= 1):
+            raise ValueError(f"watchdog periods {self.periods!r}: must be an integer >= 1")
+        if self.action not in ("hold", "safe"):
+            raise ValueError(f"watchdog action {self.action!r}: must be hold or safe")
+        if not (math.isfinite(self.margin) and 0.0 <= self.margin < 1.0):
+            raise ValueError(f"watchdog margin {self.margin!r}: must be in [0, 1) periods")
+        if not math.isfinite(self.safe_value):
+            raise ValueError(f"watchdog safe value {self.safe_value!r}: must be finite")
 
 
 @dataclass(frozen=True, slots=True)
@@ -33,7 +68,8 @@ class Actuation:
 
 
 class Actuator:
-    def __init__(self, delays_s: Sequence[float], h: float, t0: float = 0.0, computation_s: float = 0.0):
+    def __init__(self, delays_s: Sequence[float], h: float, t0: float = 0.0, computation_s: float = 0.0,
+                 watchdog: WatchdogSettings | None = None):
         self.delays_s = delays_s
         self.h = h
         self.t0 = t0
@@ -42,6 +78,9 @@ class Actuator:
         self.last_applied_k: int | None = None
         self.u = 0.0
         self.events: Counter[str] = Counter()
+        self.watchdog = watchdog
+        self.tripped = False
+        self.last_valid_arrival = t0  # the watchdog is armed from t0: the first frame must come in time too
 
     def tau(self, k: int) -> float:
         """Injected delay of sample k (the sequence is repeated if the run outlasts it)."""
@@ -51,7 +90,13 @@ class Actuator:
         if self.last_scheduled_k is not None and c.k <= self.last_scheduled_k:
             self.events["duplicate" if c.k == self.last_scheduled_k else "out_of_order"] += 1
             return None
+        if self.last_scheduled_k is not None and c.k > self.last_scheduled_k + 1:
+            self.events["missing"] += c.k - self.last_scheduled_k - 1
         self.last_scheduled_k = c.k
+        self.last_valid_arrival = max(self.last_valid_arrival, t_arrival)
+        if self.tripped:
+            self.tripped = False
+            self.events["watchdog_recover"] += 1
         t_k = self.t0 + c.k * self.h
         t_due = t_k + self.tau(c.k)
         t_ready = t_arrival + self.computation_s
@@ -64,9 +109,30 @@ class Actuator:
 
     def apply(self, a: Actuation) -> float | None:
         """The value to write to the plant at a.t_apply, or None when a newer sample was already written."""
+        if self.tripped:
+            self.events["watchdog_dropped"] += 1
+            return None
         if self.last_applied_k is not None and a.k <= self.last_applied_k:
             self.events["superseded"] += 1
             return None
         self.last_applied_k = a.k
         self.u = a.u
         return a.u
+
+    def watchdog_deadline(self) -> float | None:
+        """When the watchdog trips unless a valid frame arrives first; None when off or already tripped."""
+        if self.watchdog is None or self.tripped:
+            return None
+        return self.last_valid_arrival + (self.watchdog.periods + self.watchdog.margin) * self.h
+
+    def on_watchdog(self, t: float) -> float | None:
+        """Check the watchdog at t; on a trip, the safe value to write at once (``safe``), else None."""
+        deadline = self.watchdog_deadline()
+        if deadline is None or t < deadline:
+            return None
+        self.tripped = True
+        self.events["watchdog_trip"] += 1
+        if self.watchdog.action == "safe":
+            self.u = self.watchdog.safe_value
+            return self.u
+        return None
