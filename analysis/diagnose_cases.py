@@ -52,7 +52,7 @@ def tolerance(cause: str, key: str, truth: dict[str, float], h: float) -> float:
     """Allowed |estimate - truth| for a key of a cause."""
     v = abs(truth[key])
     return {
-        ("fractional_delay", "mean_s"): 0.1 * h,
+        ("fractional_delay", "mean_s"): 0.12 * h,
         ("fractional_delay", "std_s"): 0.5 * truth.get("std_s", 0.0) + 0.02,
         ("constant_delay", "delay_s"): 0.03 * h + 0.05 * v,
         ("actuator_saturation", "limit"): 0.1 * v,

@@ -292,10 +292,10 @@ def fit_fractional_delay(ctx: Context, mask=None) -> CauseFit:
             cache[D] = _re_at(ctx, mask, D)
         return -cache[D][0][0]
 
-    grid = np.clip(D0 + np.linspace(-0.25, 0.25, 11) * h, 0.0, h * (1 - 1e-9))
-    D, nll, _ = scalar_search(negll, grid, refine=8)
+    grid = np.clip(D0 + np.linspace(-0.2, 0.2, 7) * h, 0.0, h * (1 - 1e-9))
+    D, nll, _ = scalar_search(negll, grid, refine=6)
     (ll, sigma, sigma_v, profile), lf = cache[D]
-    lo, hi = profile_interval(negll, D, nll, 0.5, 0.0, h * (1 - 1e-9), h / 50)
+    lo, hi = profile_interval(negll, D, nll, 0.5, 0.0, h * (1 - 1e-9), h / 40, bisections=5)
     # 1-sigma interval of the std from the profile likelihood (drop of 0.5)
     inside = profile[profile[:, 1] >= ll - 0.5, 0]
     sig_unc = float((inside.max() - inside.min()) / 2) if inside.size else h / 4
@@ -441,10 +441,14 @@ def lattice(y: np.ndarray) -> tuple[float, float] | None:
     dmin = float(np.min(d))
     for div in (1, 2, 3, 4, 5):
         q = dmin / div
-        idx = np.round((vals - vals[0]) / q)
-        if np.max(np.abs(vals - vals[0] - idx * q)) < 1e-4 * q:
-            # refine the step by least squares on the integer indices
-            q = float(np.sum(idx * (vals - vals[0])) / max(np.sum(idx * idx), 1))
+        x = vals - vals[0]
+        for _ in range(3):  # refine the step by least squares on the integer indices
+            idx = np.round(x / q)
+            q = float(np.sum(idx * x) / max(np.sum(idx * idx), 1))
+        idx = np.round(x / q)
+        # within 0.1 % of a step (float32 transport of the values is ~1e-7 relative): by chance this has
+        # probability about 0.002^(values - 2)
+        if np.max(np.abs(x - idx * q)) < 1e-3 * q:
             offset = float(np.mean(vals - idx * q))
             offset = offset - q * round(offset / q)
             return q, offset

@@ -56,11 +56,12 @@ class NominalPlant:
     # -- on the grid ---------------------------------------------------------------------------------------------
     def b(self, tau: float) -> np.ndarray:
         """Numerator b_1, b_2, ... of the plant with input delay tau (eqs. 14-19, tau may exceed h)."""
-        key = round(float(tau), 10)
+        # delays are resolved to 10 us (far below what any record identifies): repeated searches hit the cache
+        key = round(float(tau) * 1e5) / 1e5
         b = self._b_cache.get(key)
         if b is None:
-            d = int(math.floor(tau / self.h + 1e-12))
-            theta = discrete_parameters(self.plant, self.h, tau, self.order + d + 1)
+            d = int(math.floor(key / self.h + 1e-12))
+            theta = discrete_parameters(self.plant, self.h, key, self.order + d + 1)
             b = theta[self.order:]
             if len(self._b_cache) > 4096:
                 self._b_cache.clear()
@@ -205,7 +206,7 @@ def scalar_search(fun, grid: np.ndarray, refine: int = 12) -> tuple[float, float
 
 
 def profile_interval(fun, best: float, fmin: float, threshold: float, lower: float, upper: float,
-                     start_step: float) -> tuple[float, float]:
+                     start_step: float, bisections: int = 20) -> tuple[float, float]:
     """The interval around ``best`` where fun <= fmin + threshold (bisection on both sides)."""
     out = []
     for direction, bound in ((-1.0, lower), (1.0, upper)):
@@ -229,7 +230,7 @@ def profile_interval(fun, best: float, fmin: float, threshold: float, lower: flo
                 outside = x
                 break
         if outside is not None:
-            for _ in range(20):
+            for _ in range(bisections):
                 mid = 0.5 * (inside + outside)
                 if fun(mid) <= fmin + threshold:
                     inside = mid

@@ -1,0 +1,220 @@
+"""canloop diagnose: hidden effects found blind, `none` stays `none`, bad input is one line and exit 2.
+
+Known answers here come from the data generator (which knows the truth and never hands it to diagnose: the CSV
+holds t, y, u, r only) and from independent computations (exact event-by-event integration, scipy's step).
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from scipy import signal
+
+from canloop.analysis.diagnose_cases import draw_case, tolerance
+from canloop.analysis.ident import NominalPlant
+from canloop.cli import main
+from canloop.plant import PlantIntegrator, paper_plant
+
+H = 0.33
+
+
+def run_cli(capsys, *argv) -> tuple[int, str, str]:
+    code = main(["diagnose", *map(str, argv)])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def diagnose_json(capsys, path, *extra) -> dict:
+    code, out, err = run_cli(capsys, path, "--json", "--no-control-gain", *extra)
+    assert code == 0, err
+    return json.loads(out)
+
+
+# one seeded random draw (size, noise 0.005-0.02) per cause, closed and open loop alternating
+CASES = [
+    ("none", "closed", 11),
+    ("none", "open", 12),
+    ("fractional_delay", "closed", 13),
+    ("constant_delay", "open", 14),
+    ("actuator_saturation", "closed", 15),
+    ("deadzone", "open", 16),
+    ("quantization", "closed", 17),
+    ("gain_mismatch", "open", 18),
+    ("packet_loss", "closed", 19),
+    ("load_disturbance", "open", 20),
+    ("sensor_bias", "closed", 21),
+    ("fractional_delay", "open", 22),
+]
+
+
+@pytest.mark.parametrize("cause,loop,seed", CASES)
+def test_hidden_effect_found_blind(tmp_path, capsys, cause, loop, seed):
+    case = draw_case(seed, cause, loop)
+    path = tmp_path / "measured.csv"
+    case.write_csv(path)
+    header = path.read_text().splitlines()[0]
+    assert "t_act" not in header  # blind: no actuation instants, no truth in the file
+    rep = diagnose_json(capsys, path)
+    assert rep["cause"] == cause, (rep["cause"], case.truth, rep["ranking"][:3])
+    assert rep["input"]["t_act_used"] is False
+    for key, true in case.truth.items():
+        tol = tolerance(cause, key, case.truth, H)
+        assert abs(rep["estimate"][key] - true) <= tol, (key, rep["estimate"][key], true, tol)
+    assert "fit_pct" in rep["nominal"] and "fit_pct" in rep["extended"]
+    if cause not in ("none", "quantization"):
+        # the extension predicts held-out data better than the nominal model (rounding a prediction does not
+        # make it closer to a noisy quantized measurement: quantization has no prediction gain to speak of)
+        assert rep["gain"]["prediction"]["extended"]["rms"] < rep["gain"]["prediction"]["nominal"]["rms"]
+        assert rep["ranking"][0]["cause"] == cause
+
+
+def test_t_act_is_used_and_gives_the_measured_delay_statistics(tmp_path, capsys):
+    case = draw_case(31, "fractional_delay", "closed")
+    path = tmp_path / "with_tact.csv"
+    case.write_csv(path, with_t_act=True)
+    rep = diagnose_json(capsys, path)
+    tau = case.t_act - case.t
+    assert rep["input"]["t_act_used"] is True
+    assert rep["cause"] == "fractional_delay"
+    assert rep["estimate"]["mean_s"] == pytest.approx(np.mean(tau), abs=1e-9)
+    assert rep["estimate"]["std_s"] == pytest.approx(np.std(tau, ddof=1), abs=1e-9)
+    assert rep["extended"]["uses_t_act"] is True
+
+
+def test_packet_loss_rate_from_t_act(tmp_path, capsys):
+    case = draw_case(32, "packet_loss", "open")
+    path = tmp_path / "loss.csv"
+    case.write_csv(path, with_t_act=True)
+    rep = diagnose_json(capsys, path)
+    assert rep["cause"] == "packet_loss"
+    assert rep["estimate"]["rate"] == pytest.approx(np.mean(~np.isfinite(case.t_act)), abs=1e-12)
+
+
+def test_human_output_and_plots(tmp_path, capsys):
+    case = draw_case(33, "constant_delay", "closed")
+    path = tmp_path / "d.csv"
+    case.write_csv(path)
+    code, out, err = run_cli(capsys, path, "--plots", tmp_path / "plots")
+    assert code == 0, err
+    assert "Cause: constant_delay" in out
+    assert "Ranking" in out and "Gain on held-out data" in out
+    assert "control (ISE" in out  # the delay causes get the closed-loop comparison
+    assert (tmp_path / "plots" / "diagnose_outputs.png").stat().st_size > 1000
+    assert (tmp_path / "plots" / "diagnose_residuals.png").stat().st_size > 1000
+
+
+def test_columns_in_any_order_and_plant_override(tmp_path, capsys):
+    case = draw_case(34, "gain_mismatch", "open")
+    path = tmp_path / "shuffled.csv"
+    lines = ["u,y,t"] + [f"{float(u)!r},{float(y)!r},{float(t)!r}" for t, y, u in zip(case.t, case.y, case.u)]
+    path.write_text("\n".join(lines) + "\n")
+    rep = diagnose_json(capsys, path)
+    assert rep["cause"] == "gain_mismatch"
+    g = rep["estimate"]["gain_ratio"]
+    assert g == pytest.approx(case.truth["gain_ratio"], rel=0.05)
+    # the same data against a nominal plant with the true gain: nothing left to explain
+    rep2 = diagnose_json(capsys, path, "--plant", f"{1.5 * case.truth['gain_ratio']!r}/1,0.5,1.5")
+    assert rep2["cause"] == "none"
+
+
+# --- the machinery against independent computations -----------------------------------------------------------
+
+@pytest.mark.parametrize("tau", [0.0, 0.1, 0.33, 0.5, 0.8])
+def test_grid_simulation_matches_exact_event_integration(tau):
+    n = 60
+    rng = np.random.default_rng(1)
+    u = rng.normal(size=n)
+    model = NominalPlant(paper_plant(), H, n)
+    # independent: the plant integrator, input switched at t_k + tau (events in time order)
+    plant = PlantIntegrator(paper_plant())
+    events = sorted([(k * H, 1, k) for k in range(n)] + [(k * H + tau, 0 if tau == 0 else 2, k) for k in range(n)])
+    y = np.empty(n)
+    for t, kind, k in events:
+        if kind == 1:
+            plant.advance_to(t)
+            y[k] = plant.output()
+        else:
+            plant.apply_at(t, u[k])
+    assert np.max(np.abs(model.simulate(u, tau) - y)) < 1e-10
+
+
+def test_step_response_matches_scipy():
+    model = NominalPlant(paper_plant(), H, 10)
+    t = np.linspace(0, 20, 201)
+    _, ref = signal.step(signal.lti([1.5], [1, 0.5, 1.5]), T=t)
+    assert np.max(np.abs(model.step(t) - ref)) < 1e-6
+
+
+# --- bad input --------------------------------------------------------------------------------------------------
+
+def _good_rows(n=60):
+    return [f"{k * H!r},{float(np.sin(k / 5))!r},{float(np.cos(k / 7))!r}" for k in range(n)]
+
+
+@pytest.mark.parametrize(
+    "text,needle",
+    [
+        ("t,u\n" + "\n".join(f"{k * H},{k}" for k in range(60)), "no column 'y'"),
+        ("t,y,u\n" + "\n".join(_good_rows()[:10]) + "\n3.3,abc,1\n" + "\n".join(_good_rows()[11:]), "'abc' is not a number"),
+        ("t,y,u\n" + "\n".join(_good_rows()[:10]) + "\n3.3,nan,1\n" + "\n".join(_good_rows()[11:]), "not a finite number"),
+        ("t,y,u\n" + "\n".join(_good_rows()[:10] + [_good_rows()[9]] + _good_rows()[11:]), "duplicated"),
+        ("t,y,u\n" + "\n".join(_good_rows()[:10] + [_good_rows()[5]] + _good_rows()[11:]), "not increasing"),
+        ("t,y,u\n" + "\n".join(_good_rows(12)), "at least 40"),
+        ("", "empty file"),
+    ],
+)
+def test_bad_csv_is_one_line_exit_2(tmp_path, capsys, text, needle):
+    path = tmp_path / "bad.csv"
+    path.write_text(text)
+    code, out, err = run_cli(capsys, path)
+    assert code == 2
+    assert needle in err
+    assert len(err.strip().splitlines()) == 1
+    assert "Traceback" not in err
+
+
+def test_bad_csv_names_the_line(tmp_path, capsys):
+    rows = _good_rows()
+    rows[20] = "6.6,1.0,oops"
+    path = tmp_path / "bad.csv"
+    path.write_text("t,y,u\n" + "\n".join(rows))
+    code, _, err = run_cli(capsys, path)
+    assert code == 2 and "line 22" in err and "'u'" in err
+
+
+def _write_mcap(path, case):
+    from canloop.recording import Recorder
+
+    with Recorder(path, {"run": {"seed": 1}}) as rec:
+        for k in range(case.t.size):
+            rec.record_sample({"k": k, "t_sample_s": float(case.t[k]), "y": float(case.y[k]),
+                               "u": float(case.u[k]), "r": float(case.r[k]) if case.r is not None else None})
+            rec.record_sample({"k": k, "t_sample_s": float(case.t[k]),
+                               "t_actuation_s": float(case.t_act[k]) if np.isfinite(case.t_act[k]) else None})
+
+
+def test_mcap_recording_with_injected_delay(tmp_path, capsys):
+    case = draw_case(35, "fractional_delay", "closed")
+    path = tmp_path / "run.mcap"
+    _write_mcap(path, case)
+    rep = diagnose_json(capsys, path)
+    assert rep["input"]["kind"] == "mcap" and rep["input"]["t_act_used"]
+    assert rep["cause"] == "fractional_delay"
+    assert rep["estimate"]["mean_s"] == pytest.approx(case.truth["mean_s"], abs=1e-6)
+    # and without t_act the mean comes from y and u alone
+    rep2 = diagnose_json(capsys, path, "--ignore-t-act")
+    assert rep2["cause"] == "fractional_delay"
+    assert abs(rep2["estimate"]["mean_s"] - case.truth["mean_s"]) < tolerance("fractional_delay", "mean_s", case.truth, H)
+
+
+def test_truncated_mcap_is_one_line_exit_2(tmp_path, capsys):
+    case = draw_case(36, "none", "open")
+    path = tmp_path / "run.mcap"
+    _write_mcap(path, case)
+    data = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    code, _, err = run_cli(capsys, cut)
+    assert code == 2 and "truncated" in err and len(err.strip().splitlines()) == 1
