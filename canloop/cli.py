@@ -27,6 +27,7 @@ COMMANDS = {
     "node": "canloop.commands.node",
     "compare": "canloop.analysis.compare",
     "diagnose": "canloop.analysis.diagnose",
+    "faults": "canloop.commands.faults",
 }
 
 

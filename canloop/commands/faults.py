@@ -1,0 +1,66 @@
+"""``canloop faults``: run the fault campaign and print what was injected, detected and survived.
+
+The scenarios, their columns and the exact meaning of "survived" are defined in :mod:`canloop.faults`. The
+virtual-time scenarios run by default (about a second in all); ``--processes`` adds the real-process ones
+(node SIGKILL with and without ``--restart``, an intruder process against the running loop), which take
+seconds each.
+"""
+
+from __future__ import annotations
+
+from ._common import model_number, nonnegative_int, print_json
+
+HELP = "fault campaign: frame loss, duplicates, reordering, corruption, babbling node, intruders, watchdog"
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--model", type=model_number, default=2, help="1: eq. 20 regressor, 2: eq. 21 (default 2)")
+    p.add_argument("--delay", default="rd100", help="delay sequence of every scenario (default rd100)")
+    p.add_argument("--seed", type=nonnegative_int, default=0)
+    p.add_argument("--only", metavar="NAME", action="append",
+                   help="run only this scenario (repeatable; see --list)")
+    p.add_argument("--list", action="store_true", help="list the scenarios and exit")
+    p.add_argument("--processes", action="store_true",
+                   help="also run the real-process scenarios (node SIGKILL, --restart, intruder process; slow)")
+    p.add_argument("--speed", type=float, default=None, metavar="S",
+                   help="with --processes: run the processes S times faster than real time (default 10)")
+    p.add_argument("--json", action="store_true", help="print one JSON document")
+
+
+def run(args) -> int:
+    import math
+
+    from canloop.delays import parse_delay
+    from canloop.errors import InputError
+    from canloop.experiment import ExperimentConfig
+    from canloop.faults import SCENARIOS, render_table, run_campaign
+
+    known = [s.name for s in SCENARIOS]
+    process_known: list[str] = []
+    if args.processes or args.list:
+        try:
+            from canloop.faults_processes import PROCESS_SCENARIOS
+        except ImportError:
+            PROCESS_SCENARIOS = ()
+        process_known = [s.name for s in PROCESS_SCENARIOS]
+    if args.list:
+        for s in SCENARIOS:
+            print(f"{s.name:24} {s.description}")
+        for s in (PROCESS_SCENARIOS if process_known else ()):
+            print(f"{s.name:24} {s.description} (--processes)")
+        return 0
+    if args.only:
+        for name in args.only:
+            if name not in known + process_known:
+                raise InputError(f"--only {name!r}: no such scenario (known: {', '.join(known + process_known)})")
+    if args.speed is not None and not (math.isfinite(args.speed) and args.speed > 0):
+        raise InputError(f"--speed {args.speed!r}: must be a finite number > 0")
+    parse_delay(args.delay)
+    base = ExperimentConfig(model=args.model, delay=args.delay, seed=args.seed)
+    options = {} if args.speed is None else {"speed": args.speed}
+    doc = run_campaign(base, names=args.only, processes=args.processes, process_options=options)
+    if args.json:
+        print_json(doc)
+    else:
+        print(render_table(doc))
+    return 0 if doc["all_survived"] else 1
