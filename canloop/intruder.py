@@ -1,0 +1,285 @@
+"""An intruder: a process that is not one of the loop's nodes, sending frames with the Control message's identifier.
+
+``python -m canloop.intruder --mode MODE [--bus SPEC] [--rate HZ] [--count N] [--duration S] [--json]``
+
+Modes (issue 5):
+
+``random``
+    8 random bytes with Control's identifier (0x100 in busconf/canloop.dbc);
+``forged``
+    well-formed Control frames: the DBC layout, the next sample index and the next alive counter after the last
+    Control frame it heard on the bus (a sniffing intruder), its own u (``--u``, default 10), but the E2E CRC
+    computed with data ID 0 instead of the message's data IDs (E2EDataIDs 0x20..0x2F): well-formed, without
+    valid protection. CRC-8/AUTOSAR detects every error burst of up to 8 bits, and a different data ID is one
+    such burst, so every forged frame fails the check;
+``replay``
+    valid Control frames recorded earlier, sent unchanged: from ``--from FILE`` (an MCAP recording made by
+    canloop, or a ``candump -L`` log) or, without it, heard on the bus during ``--listen S`` seconds first;
+``flood``
+    a babbling node: frames of the DBC's Interference message (identifier 0x001, above every loop frame) as fast
+    as the bus takes them.
+
+The bus is opened only through :func:`canloop.busio.open_bus`, so on udp_multicast the hop limit is 0 (checked on
+the socket) and nothing leaves the host. The summary (``--json``: one JSON document) says what was sent, by mode,
+and the socket's multicast hop limit when there is one.
+
+The nodes must reject every frame of the first three modes (``crc_mismatch``, ``malformed``, ``stale`` or
+``duplicate``) and apply none; ``flood`` costs them frames (counted as gaps and watchdog trips), never a wrong
+value. What E2E cannot stop is stated in :mod:`canloop.faults`: an intruder that has the DBC's data IDs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any, Iterator
+
+HELP = "an intruder on the control network: random, forged or replayed Control frames, or a flood (tests only)"
+
+MODES = ("random", "forged", "replay", "flood")
+FORGED_DATA_ID = 0x00  # what an intruder without the DBC's E2EDataIDs puts in the CRC
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from canloop.busconf.config import add_bus_arguments
+
+    add_bus_arguments(parser)
+    parser.add_argument("--mode", choices=MODES, required=True, help="what to send (see python -m canloop.intruder)")
+    parser.add_argument("--rate", type=float, default=20.0, metavar="HZ",
+                        help="frames per second (default 20; 0 = as fast as possible, what flood always does)")
+    parser.add_argument("--count", type=int, default=None, metavar="N", help="stop after N frames")
+    parser.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
+    parser.add_argument("--listen", type=float, default=1.0, metavar="S",
+                        help="replay/forged: seconds to listen for valid Control frames first (default 1)")
+    parser.add_argument("--from", dest="source", metavar="FILE",
+                        help="replay: take the frames from FILE (.mcap recording or candump -L .log)")
+    parser.add_argument("--u", type=float, default=10.0, help="forged: the control value it tries to apply")
+    parser.add_argument("--seed", type=int, default=0, help="random: seed of the payloads")
+    parser.add_argument("--json", action="store_true", help="print the summary as one JSON document")
+
+
+def forged_frame(codec: Any, k: int, counter: int, u: float) -> Any:
+    """A Control frame in the DBC's layout for sample k with alive counter ``counter`` and value u, whose CRC is
+    computed with :data:`FORGED_DATA_ID` instead of the message's data ID (so the E2E check must fail)."""
+    import can
+    from cantools.autosar.end_to_end import compute_profile2_crc
+
+    valid = codec.encode("Control", {"k": k, "u": u}, counter=counter % 16)
+    data = bytearray(valid.data)
+    data[0] = compute_profile2_crc(bytes(data), FORGED_DATA_ID)
+    return can.Message(arbitration_id=valid.arbitration_id, is_extended_id=valid.is_extended_id, dlc=valid.dlc,
+                       data=bytes(data))
+
+
+def random_frame(codec: Any, rng: Any) -> Any:
+    import can
+
+    spec = codec.spec("Control")
+    data = bytes(rng.getrandbits(8) for _ in range(spec.dlc))
+    return can.Message(arbitration_id=spec.frame_id, is_extended_id=spec.is_extended, dlc=spec.dlc, data=data)
+
+
+def flood_frame(codec: Any, i: int) -> Any:
+    return codec.encode("Interference", {"seq": i % (1 << 32), "fill": 0xFFFFFFFF})
+
+
+def valid_control_frames(messages: Any, codec: Any) -> list[Any]:
+    """The frames among ``messages`` that pass Control's DBC and E2E checks (what a replay can use)."""
+    import can
+
+    from canloop.busconf.codec import FrameRejected
+
+    out = []
+    for msg in messages:
+        try:
+            decoded = codec.decode(msg)
+        except FrameRejected:
+            continue
+        if decoded.name == "Control":
+            out.append(can.Message(arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
+                                   dlc=msg.dlc, data=bytes(msg.data)))
+    return out
+
+
+def frames_from_file(path: str, codec: Any) -> list[Any]:
+    """Valid Control frames recorded in an MCAP recording (canloop's) or a candump -L log; InputError if none."""
+    from pathlib import Path
+
+    from canloop.errors import InputError
+
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"--from {path}: no such file (expected an .mcap recording or a candump -L .log)")
+    if p.read_bytes()[:8].startswith(b"\x89MCAP"):
+        from canloop.recording import read_recording
+
+        messages = read_recording(p).can_messages()
+    else:
+        import can
+
+        try:
+            messages = list(can.io.CanutilsLogReader(str(p)))
+        except Exception as err:  # python-can raises several types for a bad log line
+            raise InputError(f"--from {path}: not a candump -L log ({str(err).splitlines()[0] if str(err) else type(err).__name__})") from None
+    frames = valid_control_frames(messages, codec)
+    if not frames:
+        raise InputError(f"--from {path}: holds no valid Control frame to replay")
+    return frames
+
+
+def listen_for_control(bus: Any, codec: Any, seconds: float) -> list[Any]:
+    """Valid Control frames heard on ``bus`` within ``seconds`` (a sniffing intruder)."""
+    import time
+
+    deadline = time.monotonic() + seconds
+    heard = []
+    while True:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            break
+        msg = bus.recv(min(0.1, left))
+        if msg is not None:
+            heard.extend(valid_control_frames([msg], codec))
+    return heard
+
+
+def frames(mode: str, codec: Any, *, seed: int = 0, recorded: list[Any] | None = None, u: float = 10.0,
+           last_heard: Any = None) -> Iterator[Any]:
+    """The endless stream of frames one intruder mode sends (replay: ``recorded`` in a loop)."""
+    import random
+
+    rng = random.Random(seed)
+    if mode == "random":
+        while True:
+            yield random_frame(codec, rng)
+    elif mode == "forged":
+        k, counter = 0, 0
+        if last_heard is not None:
+            decoded = codec.decode(last_heard)
+            k, counter = decoded.seq + 1, (decoded.counter + 1) % 16
+        while True:
+            yield forged_frame(codec, k, counter, u)
+            k, counter = k + 1, (counter + 1) % 16
+    elif mode == "replay":
+        if not recorded:
+            raise ValueError("replay needs recorded frames")
+        i = 0
+        while True:
+            yield recorded[i % len(recorded)]
+            i += 1
+    elif mode == "flood":
+        i = 0
+        while True:
+            yield flood_frame(codec, i)
+            i += 1
+    else:
+        raise ValueError(f"mode {mode!r}: one of {', '.join(MODES)}")
+
+
+def send(bus: Any, stream: Iterator[Any], *, rate_hz: float = 20.0, count: int | None = None,
+         duration_s: float | None = None, should_stop=None) -> dict[str, int]:
+    """Send from ``stream`` at ``rate_hz`` (0: as fast as possible) until count/duration/should_stop."""
+    import time
+
+    import can
+
+    sent = errors = 0
+    start = time.monotonic()
+    period = 1.0 / rate_hz if rate_hz > 0 else 0.0
+    while count is None or sent + errors < count:
+        now = time.monotonic()
+        if duration_s is not None and now - start >= duration_s:
+            break
+        if should_stop is not None and should_stop():
+            break
+        msg = next(stream)
+        try:
+            bus.send(msg)
+            sent += 1
+        except can.CanError:  # a full socket buffer under flood: count it and go on
+            errors += 1
+        if period:
+            next_at = start + (sent + errors) * period
+            pause = next_at - time.monotonic()
+            if pause > 0:
+                time.sleep(pause)
+    return {"sent": sent, "send_errors": errors, "elapsed_s": round(time.monotonic() - start, 6)}
+
+
+def run(args: argparse.Namespace) -> int:
+    import json
+    import math
+
+    from canloop.busconf.codec import FrameCodec
+    from canloop.busconf.config import config_from_args
+    from canloop.busio import multicast_hops, open_bus
+    from canloop.errors import InputError
+
+    if not (math.isfinite(args.rate) and args.rate >= 0):
+        raise InputError(f"--rate {args.rate!r}: must be a number of frames per second >= 0")
+    if args.count is not None and args.count < 1:
+        raise InputError(f"--count {args.count}: must be >= 1")
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        raise InputError(f"--duration {args.duration!r}: must be a number of seconds > 0")
+    if args.count is None and args.duration is None:
+        raise InputError("give --count N or --duration S: an intruder that never stops is not a test")
+    if not (math.isfinite(args.listen) and args.listen >= 0):
+        raise InputError(f"--listen {args.listen!r}: must be a number of seconds >= 0")
+    if args.source is not None and args.mode != "replay":
+        raise InputError(f"--from is for --mode replay, not {args.mode}")
+    codec = FrameCodec()
+    recorded = frames_from_file(args.source, codec) if args.source else None
+    config = config_from_args(args)
+    try:
+        from canloop.realtime import set_process_name
+
+        set_process_name("canloop-intrude")
+    except Exception:  # naming the process is a convenience for ps, never a reason to fail
+        pass
+    bus = open_bus(config)
+    summary: dict[str, Any] = {"mode": args.mode, "bus": config.spec(), "message": "Control"
+                               if args.mode != "flood" else "Interference"}
+    try:
+        if config.interface == "udp_multicast":
+            summary["multicast_hops"] = multicast_hops(bus)
+        last_heard = None
+        if args.mode in ("replay", "forged") and recorded is None and args.listen > 0:
+            heard = listen_for_control(bus, codec, args.listen)
+            summary["heard_control_frames"] = len(heard)
+            if args.mode == "replay":
+                recorded = heard
+            elif heard:
+                last_heard = heard[-1]
+        if args.mode == "replay" and not recorded:
+            raise InputError("replay: no valid Control frame heard on the bus and no --from FILE: nothing to replay")
+        stream = frames(args.mode, codec, seed=args.seed, recorded=recorded, u=args.u, last_heard=last_heard)
+        rate = 0.0 if args.mode == "flood" else args.rate
+        summary.update(send(bus, stream, rate_hz=rate, count=args.count, duration_s=args.duration))
+    finally:
+        bus.shutdown()
+    if args.json:
+        json.dump(summary, sys.stdout)
+        sys.stdout.write("\n")
+    else:
+        print(" ".join(f"{k}={v}" for k, v in summary.items()))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    from canloop.cli import _OneLineParser
+    from canloop.errors import InputError
+
+    parser = _OneLineParser(prog="python -m canloop.intruder", description=HELP)
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        return run(args)
+    except InputError as err:
+        sys.stderr.write(f"canloop intruder: error: {err}\n")
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
