@@ -143,6 +143,8 @@ def compare_recording(recording: Any, tolerances: dict[str, float] | None = None
               if s.get("t_sample_s") is not None and s.get("r") is not None and s.get("y") is not None]
     ise_emu = (recomputed_ise([v[0] for v in scored], [v[1] for v in scored], [v[2] for v in scored],
                               cfg.ise_window_s, cfg.h) if scored else None)
+    # the simulation's ISE by the same definition and from the same signal (the measured y the frames carried)
+    ise_sim = recomputed_ise(list(trace.t), list(trace.r), list(trace.y), cfg.ise_window_s, cfg.h)
     natural = diff["delay"][~overrun_emu & ~overrun_sim & np.isfinite(diff["delay"])]
     emu_only = int(np.sum(overrun_emu & ~overrun_sim))
     sim_only = int(np.sum(overrun_sim & ~overrun_emu))
@@ -160,9 +162,11 @@ def compare_recording(recording: Any, tolerances: dict[str, float] | None = None
         "samples_not_actuated": not_actuated,
         "ise": {
             "emulation": ise_emu,
-            "simulation": float(trace.ise_sampled),
-            "difference": None if ise_emu is None else ise_emu - float(trace.ise_sampled),
-            "definition": "sampled (h * sum (r - y)^2 over the window, as canloop replay)",
+            "simulation": ise_sim,
+            "difference": None if ise_emu is None else ise_emu - ise_sim,
+            "simulation_own": float(trace.ise),
+            "definition": "sampled, from the measured y on both sides (h * sum (r - y)^2 over the window, as "
+                          "canloop replay); simulation_own: the simulation's ISE by its configured definition",
         },
         "summary": summary,
         "timing": {

@@ -263,6 +263,9 @@ class Launcher:
         return text
 
     def run(self) -> LaunchResult:
+        from canloop import realtime
+
+        realtime.set_process_name(realtime.PROCESS_TITLES["launcher"])
         previous = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGINT, signal.SIGTERM,
                                                                          signal.SIGHUP)}
         start_mono = time.monotonic()

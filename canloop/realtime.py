@@ -226,6 +226,9 @@ def prepare_process(name: str, rt: str = "auto", affinity: str = "none") -> Real
     Every refusal is a note in the report, never an exception: the run goes on in SCHED_OTHER and says so.
     """
     report = RealtimeReport(pid=os.getpid(), name=name)
+    global _initial_affinity
+    if _initial_affinity is None:
+        _initial_affinity = sorted(os.sched_getaffinity(0))
     title = PROCESS_TITLES.get(name, f"canloop-{name}")
     if set_process_name(title):
         report.comm = process_comm()
@@ -270,6 +273,24 @@ def prepare_process(name: str, rt: str = "auto", affinity: str = "none") -> Real
     gc.freeze()
     report.gc_frozen = gc.get_freeze_count()
     return report
+
+
+_initial_affinity: list[int] | None = None
+
+
+def relax() -> None:
+    """Back to SCHED_OTHER on every CPU: a node that has finished its part of the loop calls this before it
+    tears down, so that its exit (interpreter finalisation, tens of milliseconds) never delays a node that is
+    still working on the same CPU."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (OSError, AttributeError):
+        pass
+    try:
+        if _initial_affinity:
+            os.sched_setaffinity(0, _initial_affinity)
+    except OSError:
+        pass
 
 
 class StopFlag:

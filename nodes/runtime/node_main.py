@@ -93,9 +93,11 @@ def run_node(name: str, run_dir: str) -> int:
 
             serve(state, server, stop, on_event=lambda kind, t, detail: sink.event(kind, clock.now() if t is None
                                                                                       else t, detail))
+            realtime.relax()
             summary = state.summary()
         else:
             driver.run()
+            realtime.relax()
             summary = driver.summary()
         summary["records_dropped"] = sink.dropped
         summary["records_sent"] = sink.sent

@@ -1,0 +1,114 @@
+"""canloop compare: a recording against the simulation of the same experiment, sample by sample.
+
+Known answers: a recording written from the simulation itself differs from it by exactly zero everywhere; a
+copy with one output, one actuation instant and one estimate moved by known amounts shows those amounts at those
+samples, and nothing else.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from canloop.analysis.compare import compare_recording
+from canloop.errors import InputError
+from canloop.experiment import ExperimentConfig
+from canloop.nodes.process import LoopSetup
+from canloop.recording import Recorder, read_recording
+from canloop.sim import simulate
+
+CFG = ExperimentConfig(model=2, delay="rd75", seed=7)
+
+
+def write_trace(path, trace, setup, *, dy=None, dt_act=None, dtheta=None, config=True):
+    """Record a simulation trace the way the node processes record a run (same fields, same channels)."""
+    dy, dt_act, dtheta = dy or {}, dt_act or {}, dtheta or {}
+    meta = {"config": setup.config_json(), "seed": setup.cfg.seed} if config else {"seed": 1}
+    with Recorder(path, meta, t0_ns=1_700_000_000_000_000_000) as rec:
+        for k in range(trace.t.size):
+            t_k = float(trace.t[k])
+            theta = [float(v) for v in trace.theta[k]]
+            if k in dtheta:
+                theta[0] += dtheta[k]
+            rec.record_sample({"k": k, "t_sample_s": t_k, "y": float(trace.y[k]) + dy.get(k, 0.0), "node": "sensor"})
+            rec.record_sample({"k": k, "t_sample_s": t_k, "r": float(trace.r[k]), "u": float(trace.u[k]),
+                               "theta": theta, "node": "controller"})
+            rec.record_sample({"k": k, "t_sample_s": t_k, "tau_injected_s": float(trace.tau_injected[k]),
+                               "t_actuation_s": float(trace.t_act[k]) + dt_act.get(k, 0.0),
+                               "overrun": bool(trace.t_act[k] - t_k > trace.tau_injected[k] + 1e-12),
+                               "node": "actuator"})
+    return path
+
+
+@pytest.fixture(scope="module")
+def trace():
+    return simulate(CFG)
+
+
+def test_the_simulation_against_itself_differs_nowhere(tmp_path, trace):
+    doc = compare_recording(read_recording(write_trace(tmp_path / "sim.mcap", trace, LoopSetup(CFG, 3.0))))
+    assert doc["samples"] == doc["samples_recorded"] == CFG.n_samples
+    assert doc["speed"] == 3.0
+    for name in ("y", "u", "delay", "theta", "tau_injected"):
+        s = doc["summary"][name]
+        assert s["compared"] == CFG.n_samples, name
+        assert s["max_abs"] == 0.0, name
+        assert s["first_divergence_k"] is None, name
+    assert doc["ise"]["emulation"] == pytest.approx(doc["ise"]["simulation"], rel=1e-12)
+    assert doc["timing"]["overruns_emulation"] == doc["timing"]["overruns_simulation"]
+    assert doc["timing"]["overruns_emulation_only"] == 0
+
+
+def test_known_perturbations_are_found_where_and_as_large_as_they_are(tmp_path, trace):
+    path = write_trace(tmp_path / "moved.mcap", trace, LoopSetup(CFG), dy={50: 0.1, 51: -0.002},
+                       dt_act={60: 0.002}, dtheta={70: 0.05})
+    doc = compare_recording(read_recording(path))
+    y = doc["summary"]["y"]
+    assert y["max_abs"] == pytest.approx(0.1, abs=1e-9) and y["k_max"] == 50
+    assert y["first_divergence_k"] == 50 and y["samples_over_tolerance"] == 2
+    delay = doc["summary"]["delay"]
+    assert delay["max_abs"] == pytest.approx(0.002, abs=1e-9) and delay["k_max"] == 60
+    assert delay["samples_over_tolerance"] == 1
+    theta = doc["summary"]["theta"]
+    assert theta["max_abs"] == pytest.approx(0.05, abs=1e-12) and theta["k_max"] == 70
+    assert doc["summary"]["u"]["max_abs"] == 0.0
+    row = doc["per_sample"][50]
+    assert row["dy"] == pytest.approx(0.1, abs=1e-9)
+    assert row["y_simulation"] == pytest.approx(float(trace.y[50]))
+    # the ISE moves by what the perturbed outputs add: h * ((e - 0.1)^2 - e^2 + (e + 0.002)^2 - e^2)
+    e50, e51 = trace.r[50] - trace.y[50], trace.r[51] - trace.y[51]
+    expected = CFG.h * ((e50 - 0.1) ** 2 - e50 ** 2 + (e51 + 0.002) ** 2 - e51 ** 2)
+    assert doc["ise"]["difference"] == pytest.approx(expected, abs=1e-9)
+
+
+def test_a_recording_of_another_sequence_is_flagged_by_tau(tmp_path):
+    other = simulate(CFG.with_(seed=8))  # the same delay, another seed: another sequence
+    doc = compare_recording(read_recording(write_trace(tmp_path / "other.mcap", other, LoopSetup(CFG))))
+    assert doc["summary"]["tau_injected"]["samples_over_tolerance"] > 0.9 * CFG.n_samples
+
+
+def test_a_recording_without_config_is_refused_by_name(tmp_path, trace):
+    path = write_trace(tmp_path / "bare.mcap", trace, LoopSetup(CFG), config=False)
+    with pytest.raises(InputError, match="bare.mcap.*config"):
+        compare_recording(read_recording(path))
+
+
+def test_command_line_json_and_text(tmp_path, trace):
+    path = write_trace(tmp_path / "cli.mcap", trace, LoopSetup(CFG), dy={20: 0.01})
+    out = subprocess.run([sys.executable, "-m", "canloop", "compare", str(path), "--json"], capture_output=True,
+                         text=True, check=True).stdout
+    doc = json.loads(out)
+    assert doc["summary"]["y"]["first_divergence_k"] == 20
+    assert len(doc["per_sample"]) == CFG.n_samples
+    text = subprocess.run([sys.executable, "-m", "canloop", "compare", str(path), "--top", "3"],
+                          capture_output=True, text=True, check=True).stdout
+    assert "ISE" in text and "the 3 samples where y differs most" in text
+    rows = [line for line in text.splitlines() if line.strip().startswith("20 ")]
+    assert rows and "+1.00e-02" in rows[0]
+    bad = subprocess.run([sys.executable, "-m", "canloop", "compare", str(tmp_path / "missing.mcap")],
+                         capture_output=True, text=True)
+    assert bad.returncode == 2 and "missing.mcap" in bad.stderr and "Traceback" not in bad.stderr

@@ -1,0 +1,213 @@
+"""The whole wall-clock loop in one process on python-can's virtual bus (canloop.nodes.runtime.inprocess): the same
+node objects as the simulation, driven by the real clock, recorded to MCAP and read back.
+
+Also the pieces that loop is made of and that a wrong implementation would get visibly wrong: the plant process's
+exact integration under reordered requests, the recorder's merging of a sample's parts onto the sensor's
+measured sampling instant, and the experiment clock's arithmetic.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import numpy as np
+import pytest
+
+from canloop import realtime
+from canloop.experiment import ExperimentConfig, ise_sampled
+from canloop.plant.integrator import PlantIntegrator
+from canloop.plant.model import paper_plant
+from canloop.plant.process import PlantState
+
+
+@pytest.fixture(scope="module")
+def inprocess_run(tmp_path_factory):
+    from canloop.nodes.runtime.inprocess import run_inprocess
+    from canloop.recording import read_recording
+    from canloop.sim import simulate
+
+    cfg = ExperimentConfig(model=2, delay="rd100", seed=3)
+    path = tmp_path_factory.mktemp("inprocess") / "loop.mcap"
+    run = run_inprocess(cfg, speed=10.0, record=path)
+    return cfg, run, read_recording(path), simulate(cfg)
+
+
+def test_every_sample_is_measured_controlled_and_actuated(inprocess_run):
+    cfg, run, rec, _ = inprocess_run
+    assert run.errors == {}
+    n = cfg.n_samples
+    assert n == 122  # 40 s / 0.33 s, k = 0 .. 121
+    assert [s["k"] for s in rec.samples] == list(range(n))
+    for s in rec.samples:
+        assert s["y"] is not None and s["u"] is not None and s["theta"] is not None, s["k"]
+        assert s["t_actuation_s"] is not None, f"sample {s['k']} never actuated"
+    # one Measurement and one Control frame per sample, heard by the recorder on the bus itself
+    assert len(rec.frames) == 2 * n
+    assert sorted({f["id"] for f in rec.frames}) == [0x100, 0x110]
+    assert run.plant["reads"] == n and run.plant["writes"] == n
+
+
+def test_injected_sequence_is_the_simulations_and_never_applied_early(inprocess_run):
+    cfg, _, rec, trace = inprocess_run
+    tau = np.array([s["tau_injected_s"] for s in rec.samples])
+    assert np.array_equal(tau, trace.tau_injected)  # same sequence from the same seed, to the bit
+    for s in rec.samples:
+        due = s["k"] * cfg.h + s["tau_injected_s"]
+        # the actuator sleeps to an absolute deadline: never before t_k + tau_k (the deadline is rounded to
+        # the nanosecond of wall time: 10 ns of experiment time at speed 10)
+        assert s["t_actuation_s"] >= due - 1e-8, s["k"]
+        if not s["overrun"]:
+            # and the sampling instant it is measured from is the sensor's, never before k h either
+            assert s["t_sample_s"] >= s["k"] * cfg.h - 1e-8
+
+
+def test_sampling_instants_follow_the_absolute_schedule(inprocess_run):
+    cfg, _, rec, _ = inprocess_run
+    t = np.array([s["t_sample_s"] for s in rec.samples])
+    late = t - np.arange(t.size) * cfg.h
+    assert np.all(late >= -1e-8)
+    # no drift: the lateness of the last samples is not the sum of the earlier ones (an accumulated schedule
+    # t_(k+1) = t_k + h would add every wake-up latency; 121 of them would exceed a period at speed 10)
+    assert late[-10:].max() < cfg.h / 2
+
+
+def test_ise_and_control_signal_match_the_simulation(inprocess_run):
+    cfg, run, rec, trace = inprocess_run
+    r = np.array([s["r"] for s in rec.samples])
+    y = np.array([s["y"] for s in rec.samples])
+    u = np.array([s["u"] for s in rec.samples])
+    ise = ise_sampled(np.arange(r.size) * cfg.h, r - y, cfg.h, cfg.ise_window_s)
+    assert ise == pytest.approx(trace.ise, rel=0.05)
+    assert rec.samples[-1]["ise"] == pytest.approx(ise, rel=1e-9)  # the controller's running ISE, same window
+    # the same objects in the same order: u agrees sample by sample except where the timing differed
+    close = np.abs(u - trace.u) < 0.02
+    assert close.mean() > 0.9
+    # u(0): the plant is at rest at t_0 whatever the timing, so the first control value is the same to rounding
+    assert u[0] == pytest.approx(trace.u[0], abs=1e-12)
+
+
+def test_compare_reports_the_inprocess_run_against_the_simulation(inprocess_run):
+    from canloop.analysis.compare import compare_recording
+
+    _, _, rec, trace = inprocess_run
+    doc = compare_recording(rec)
+    assert doc["samples"] == doc["samples_recorded"] == 122
+    assert doc["summary"]["tau_injected"]["max_abs"] == 0.0
+    assert doc["ise"]["simulation"] == pytest.approx(trace.ise_sampled, rel=1e-6)  # measured vs true y only
+    assert doc["ise"]["simulation_own"] == trace.ise
+    assert doc["summary"]["u"]["max_abs"] == pytest.approx(
+        max(abs(s["u"] - trace.u[s["k"]]) for s in rec.samples))
+
+
+# --- the plant process's logic ------------------------------------------------------------------------------
+
+
+def _direct(events, t_end):
+    """Reference: a PlantIntegrator driven in time order by (t, u) input changes, read at t_end."""
+    p = PlantIntegrator(paper_plant())
+    for t, u in sorted(events):
+        p.apply_at(t, u)
+    p.advance_to(t_end)
+    return p.output()
+
+
+def test_plant_state_reads_do_not_move_the_trajectory():
+    state = PlantState(paper_plant())
+    state.write(0, 0.1, 1.0)
+    for t in (0.2, 0.25, 0.3):
+        y, y_true = state.read(0, t)
+        assert y == y_true == pytest.approx(_direct([(0.1, 1.0)], t), abs=1e-13)
+    state.write(1, 0.4, -0.5)
+    assert state.read(1, 0.9)[1] == pytest.approx(_direct([(0.1, 1.0), (0.4, -0.5)], 0.9), abs=1e-13)
+    assert dict(state.events) == {}
+
+
+def test_plant_state_write_overtaken_by_a_read_keeps_the_trajectory_exact():
+    state = PlantState(paper_plant())
+    state.write(0, 0.1, 1.0)
+    y_early = state.read(1, 0.5)[1]  # served before the write at 0.45 arrived
+    assert y_early == pytest.approx(_direct([(0.1, 1.0)], 0.5), abs=1e-13)
+    state.write(1, 0.45, 2.0)  # arrives late: applied at its own instant, not at the read's
+    assert state.events["read_before_input"] == 1
+    assert state.max_read_before_input_s == pytest.approx(0.05)
+    exact = _direct([(0.1, 1.0), (0.45, 2.0)], 1.0)
+    assert state.read(2, 1.0)[1] == pytest.approx(exact, abs=1e-13)
+    # had the write been clamped to the read instant, the output would differ measurably
+    assert abs(_direct([(0.1, 1.0), (0.5, 2.0)], 1.0) - exact) > 1e-3
+
+
+def test_plant_state_read_before_the_last_write_uses_the_state_before_it():
+    state = PlantState(paper_plant())
+    state.write(0, 0.1, 1.0)
+    state.write(1, 0.6, -1.0)
+    y = state.read(1, 0.5)[1]  # the sensor's request for 0.5 arrived after the actuator's for 0.6
+    assert y == pytest.approx(_direct([(0.1, 1.0)], 0.5), abs=1e-13)
+    assert dict(state.events) == {}
+
+
+def test_plant_state_applies_the_true_plant_effects_like_the_simulation():
+    from canloop.plant.effects import PlantEffects
+
+    fx = PlantEffects(gain_ratio=0.5, saturation_limit=1.0, sensor_bias=0.1, noise_std=0.01, seed=4)
+    state = PlantState(paper_plant(), fx, n_samples=5)
+    noise = fx.rng().standard_normal(5)  # the simulation's draws, in its order
+    state.write(0, 0.0, 3.0)  # saturated to 1, halved
+    y, y_true = state.read(2, 0.66)
+    assert y_true == pytest.approx(_direct([(0.0, 0.5)], 0.66), abs=1e-13)
+    assert y == pytest.approx(y_true + 0.1 + 0.01 * noise[2], abs=1e-13)
+
+
+# --- the recorder's assembly of a sample --------------------------------------------------------------------
+
+
+def test_assembler_writes_every_part_with_the_sensors_sampling_instant():
+    from canloop.nodes.runtime.recorder import MemoryBackend, RecordAssembler
+
+    backend = MemoryBackend()
+    asm = RecordAssembler(backend, t0_ns=10**18)
+    # the controller's part arrives before the sensor's (two connections, either order)
+    asm.sample({"k": 4, "t_sample_s": 1.32, "u": 0.5, "node": "controller"})
+    assert 4 not in backend.samples  # held until the measured instant is known
+    asm.sample({"k": 4, "t_sample_s": 1.3200412, "y": 0.25, "node": "sensor"})
+    asm.sample({"k": 4, "t_sample_s": 1.32, "t_actuation_s": 1.40, "tau_injected_s": 0.08, "node": "actuator"})
+    assert backend.samples[4] == {"k": 4, "t_sample_s": 1.3200412, "u": 0.5, "y": 0.25, "t_actuation_s": 1.40,
+                                  "tau_injected_s": 0.08}
+    # a sample whose sensor part never comes is still written, at close, with its nominal instant
+    asm.sample({"k": 5, "t_sample_s": 1.65, "u": 0.1, "node": "controller"})
+    asm.close()
+    assert backend.samples[5]["t_sample_s"] == 1.65
+
+
+# --- the clock ----------------------------------------------------------------------------------------------
+
+
+def test_clock_speed_scales_experiment_time():
+    clock = realtime.Clock(t0_ns=5_000_000_000, speed=4.0)
+    assert clock.experiment_time(5_000_000_000 + 250_000_000) == pytest.approx(1.0)  # 0.25 s wall = 1 s
+    assert clock.monotonic_ns(0.33) == 5_000_000_000 + 82_500_000  # h / 4 of wall time
+    assert clock.experiment_time(clock.monotonic_ns(12.345)) == pytest.approx(12.345, abs=1e-9)
+
+
+def test_sleep_until_never_returns_before_its_deadline():
+    import time
+
+    start = time.monotonic_ns()
+    for i in range(1, 6):
+        deadline = start + i * 2_000_000
+        assert realtime.sleep_until_ns(deadline) >= deadline
+    past = time.monotonic_ns() - 1_000_000
+    before = time.monotonic_ns()
+    assert realtime.sleep_until_ns(past) - before < 1_000_000  # a passed deadline returns at once
+
+
+def test_cpu_list_and_affinity_policy():
+    assert realtime.parse_cpu_list("0,2-3") == [0, 2, 3]
+    with pytest.raises(ValueError):
+        realtime.parse_cpu_list("a-b")
+    assert realtime.affinity_for("sensor", "none") is None
+    cpus = sorted(__import__("os").sched_getaffinity(0))
+    if len(cpus) >= 2:
+        loop = {tuple(realtime.affinity_for(n, "auto")) for n in ("plant", "sensor", "controller", "actuator")}
+        assert loop == {(cpus[-1],)}  # the whole chain on one CPU
+        assert cpus[-1] not in realtime.affinity_for("recorder", "auto")

@@ -1,0 +1,186 @@
+"""The five processes (plant, recorder, sensor, controller, actuator) over udp_multicast (hop limit 0), started the
+way a user starts them (scripts/up.sh, canloop run), at a high speed factor.
+
+Each test gets its own UDP port, so runs of other test files on the same host never hear each other's frames.
+Orphans are looked for in /proc: any process whose command line names the test's run directory.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from canloop.realtime import PROCESS_TITLES
+from canloop.recording import read_recording
+
+pytestmark = pytest.mark.processes
+
+ROOT = Path(__file__).resolve().parents[1]
+NODES = ("plant", "recorder", "sensor", "controller", "actuator")
+
+
+def _bus() -> str:
+    return f"udp_multicast,port={random.randint(44000, 60000)}"
+
+
+def node_processes(run_dir: Path) -> dict[int, tuple[str, str]]:
+    """pid -> (comm, command line) of every live process whose command line names ``run_dir``."""
+    found = {}
+    needle = str(run_dir)
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/cmdline", "rb") as fh:
+                cmdline = fh.read().replace(b"\0", b" ").decode(errors="replace").strip()
+            with open(f"/proc/{entry}/stat") as fh:
+                state = fh.read().rsplit(")", 1)[1].split()[0]
+            with open(f"/proc/{entry}/comm") as fh:
+                comm = fh.read().strip()
+        except OSError:
+            continue
+        if needle in cmdline and state != "Z":
+            found[int(entry)] = (comm, cmdline)
+    return found
+
+
+def wait_for(predicate, timeout_s: float, poll_s: float = 0.02):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(poll_s)
+    return predicate()
+
+
+def start(argv: list[str], run_dir: Path) -> subprocess.Popen:
+    env = {**os.environ, "CANLOOP_RUNS_DIR": str(run_dir.parent)}
+    return subprocess.Popen(argv, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def canloop_run(run_dir: Path, *flags: str) -> subprocess.Popen:
+    return start([sys.executable, "-m", "canloop", "run", "--run-dir", str(run_dir), "--bus", _bus(), *flags],
+                 run_dir)
+
+
+def assert_no_orphans(run_dir: Path) -> None:
+    left = wait_for(lambda: not node_processes(run_dir), 5.0)
+    assert left, f"processes left behind: {node_processes(run_dir)}"
+
+
+def test_up_sh_runs_five_named_processes_and_records_every_sample(tmp_path):
+    run_dir = tmp_path / "runs" / "up"
+    record = tmp_path / "loop.mcap"
+    proc = start([str(ROOT / "scripts" / "up.sh"), "--speed", "20", "--duration", "40", "--seed", "1",
+                  "--bus", _bus(), "--run-dir", str(run_dir), "--record", str(record)], run_dir)
+    seen: dict[str, tuple[int, str]] = {}
+
+    def all_seen():
+        for pid, (comm, cmdline) in node_processes(run_dir).items():
+            for name in NODES:
+                if f"canloop node {name} " in cmdline and comm == PROCESS_TITLES[name]:
+                    seen[name] = (pid, comm)
+        return len(seen) == len(NODES) or proc.poll() is not None
+
+    wait_for(all_seen, 120.0)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err
+    assert sorted(seen) == sorted(NODES), f"seen in /proc: {seen}"  # ps shows each node by its name
+    assert len({pid for pid, _ in seen.values()}) == 5  # five separate OS processes
+    assert "ISE" in out and str(record) in out
+    assert_no_orphans(run_dir)
+
+    rec = read_recording(record)
+    assert rec.recovered["complete"]
+    assert [s["k"] for s in rec.samples] == list(range(122))
+    assert all(s["t_actuation_s"] is not None and s["u"] is not None for s in rec.samples)
+    by_id = {0x110: 0, 0x100: 0}
+    for frame in rec.frames:
+        by_id[frame["id"]] += 1
+    assert by_id == {0x110: 122, 0x100: 122}
+    assert rec.metadata["config"]["seed"] == 1 and rec.metadata["config"]["speed"] == 20
+    assert {name: info["pid"] for name, info in rec.metadata["nodes"].items()} == {
+        name: pid for name, (pid, _) in seen.items()}
+    assert rec.metadata["bus"]["interface"] == "udp_multicast" and rec.metadata["bus"]["options"]["hop_limit"] == 0
+    stops = {e["node"] for e in rec.events if e["kind"] == "stop"}
+    assert stops == set(NODES)  # every node stopped cleanly and said so
+    # the ISE printed is the recording's (canloop replay recomputes the same number)
+    ise_line = next(line for line in out.splitlines() if line.startswith("ISE"))
+    from canloop.analysis.replay import summarize
+
+    assert f"{summarize(rec)['ise']:.4f}" in ise_line
+
+
+def test_a_killed_node_is_reported_by_name_and_the_rest_stop(tmp_path):
+    run_dir = tmp_path / "runs" / "kill"
+    proc = canloop_run(run_dir, "--speed", "10", "--duration", "40")
+    start_file = run_dir / "start.json"
+    assert wait_for(start_file.exists, 120.0), proc.communicate(timeout=10)
+    import json
+
+    pids = json.loads(start_file.read_text())["pids"]
+    time.sleep(1.0)  # t0 is 0.3 s after start.json: the loop runs by now (about 2 s of experiment time)
+    os.kill(pids["controller"], signal.SIGKILL)
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 1
+    assert f"node controller (pid {pids['controller']}) killed by signal 9 (SIGKILL)" in err
+    assert_no_orphans(run_dir)
+    rec = read_recording(run_dir / "canloop.mcap")  # what was recorded stays readable
+    assert rec.recovered["complete"]  # the recorder was stopped cleanly after the failure
+    measured = [s for s in rec.samples if s["y"] is not None]
+    controlled = [s for s in rec.samples if s["u"] is not None]
+    assert 3 <= len(controlled) < 122
+    assert len(measured) >= len(controlled)
+    stops = {e["node"] for e in rec.events if e["kind"] == "stop"}
+    assert "controller" not in stops and {"sensor", "actuator", "plant", "recorder"} <= stops
+
+
+def test_ctrl_c_on_up_sh_stops_everything_and_closes_the_recording(tmp_path):
+    run_dir = tmp_path / "runs" / "int"
+    proc = start([str(ROOT / "scripts" / "up.sh"), "--speed", "10", "--bus", _bus(), "--run-dir", str(run_dir)],
+                 run_dir)
+    assert wait_for((run_dir / "start.json").exists, 120.0)
+    time.sleep(0.8)
+    proc.send_signal(signal.SIGINT)  # what Ctrl-C does: up.sh exec'd the launcher, so this pid is it
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130, err
+    assert "interrupted by SIGINT" in err
+    assert_no_orphans(run_dir)
+    rec = read_recording(run_dir / "canloop.mcap")
+    assert rec.recovered["complete"] and 0 < len(rec.samples) < 122
+    assert not (run_dir / "canloop.pid").exists()
+
+
+def test_down_sh_stops_a_running_set(tmp_path):
+    run_dir = tmp_path / "runs" / "down"
+    proc = canloop_run(run_dir, "--speed", "5")
+    assert wait_for((run_dir / "start.json").exists, 120.0)
+    assert (run_dir / "canloop.pid").read_text().split()[0] == str(proc.pid)
+    down = subprocess.run([str(ROOT / "scripts" / "down.sh")], cwd=ROOT, capture_output=True, text=True,
+                          env={**os.environ, "CANLOOP_RUNS_DIR": str(run_dir.parent)}, timeout=60)
+    assert down.returncode == 0 and f"stopping run {run_dir}" in down.stdout
+    proc.communicate(timeout=30)
+    assert proc.returncode == 143  # the launcher stopped on SIGTERM, after stopping its nodes
+    assert_no_orphans(run_dir)
+    assert read_recording(run_dir / "canloop.mcap").recovered["complete"]
+
+
+def test_nodes_never_outlive_a_killed_launcher(tmp_path):
+    run_dir = tmp_path / "runs" / "orphan"
+    proc = canloop_run(run_dir, "--speed", "5")
+    assert wait_for((run_dir / "start.json").exists, 120.0)
+    assert len([pid for pid in node_processes(run_dir) if pid != proc.pid]) == 5
+    time.sleep(0.8)  # into the run (t0 is 0.3 s after start.json)
+    proc.kill()  # SIGKILL: the launcher cannot clean up; PR_SET_PDEATHSIG stops the nodes
+    proc.communicate(timeout=10)
+    assert_no_orphans(run_dir)
+    rec = read_recording(run_dir / "canloop.mcap")  # the recorder closed its file on the way down
+    assert rec.samples
