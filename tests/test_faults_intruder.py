@@ -1,0 +1,183 @@
+"""The intruder against the actuator's receive path: in-process on python-can's virtual bus, and as a separate OS
+process over udp_multicast (hop limit 0). Every intruder frame must be rejected and none applied; every frame of
+the legitimate controller must still be accepted."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import can
+import pytest
+
+from canloop.busconf.codec import FrameCodec, FrameRejected, Receiver
+from canloop.busconf.config import load_bus_config
+from canloop.busio import format_candump_line, open_bus
+from canloop.intruder import forged_frame, frames, main as intruder_main
+from canloop.nodes.actuator import Actuator
+from canloop.nodes.messages import Control
+
+ROOT = Path(__file__).resolve().parents[1]
+PORT = 42000 + (os.getpid() * 7) % 8000  # our own port: other tests' and runs' traffic never reaches us
+
+
+class ActuatorSide:
+    """The actuator's receive path as the node process has it: Receiver (E2E + freshness), then Actuator."""
+
+    def __init__(self):
+        self.receiver = Receiver(messages=("Control",))
+        self.actuator = Actuator([0.05] * 10_000, 0.33)
+        self.applied: list[float] = []
+
+    def take(self, msg) -> None:
+        try:
+            c = self.receiver.receive(msg)
+        except FrameRejected:
+            return
+        if c is None:
+            return
+        a = self.actuator.on_control(0.33 * c.k + 0.002, c)
+        if a is not None and (u := self.actuator.apply(a)) is not None:
+            self.applied.append(u)
+
+
+def _legit_u(k: int) -> float:
+    return float(0.125 * (k % 7) - 0.25)  # exactly representable in float32, never 10
+
+
+def test_forged_frames_fail_only_the_crc():
+    """A forged frame is the valid one except byte 0, and its CRC differs for every counter value."""
+    codec = FrameCodec()
+    for counter in range(16):
+        valid = codec.encode("Control", {"k": 100 + counter, "u": 10.0}, counter=counter)
+        forged = forged_frame(codec, 100 + counter, counter, 10.0)
+        assert bytes(forged.data)[1:] == bytes(valid.data)[1:] and forged.data[0] != valid.data[0]
+        with pytest.raises(FrameRejected) as err:
+            codec.decode(forged)
+        assert err.value.reason == "crc_mismatch"
+
+
+@pytest.mark.parametrize("mode", ["random", "forged", "replay"])
+def test_virtual_bus_intruder_in_process(mode):
+    """Controller, intruder and actuator on one virtual channel: the intruder's frames interleaved with the loop's."""
+    channel = f"intruder-{mode}-{os.getpid()}"
+    cfg = load_bus_config(f"virtual:{channel}", environ={})
+    controller_bus, intruder_bus, actuator_bus = open_bus(cfg), open_bus(cfg), open_bus(cfg)
+    try:
+        codec = FrameCodec()
+        side = ActuatorSide()
+        sent_legit = [codec.encode_payload(Control(k, _legit_u(k))) for k in range(60)]
+        heard: list = []  # what the intruder has recorded so far: only frames already on the bus
+        stream = frames(mode, FrameCodec(), seed=3, recorded=heard, last_heard=sent_legit[0])
+        for k, msg in enumerate(sent_legit):
+            controller_bus.send(msg)
+            heard.append(msg)
+            for _ in range(3):  # three intruder frames after each legitimate one
+                intruder_bus.send(next(stream))
+            while (got := actuator_bus.recv(0.0)) is not None:
+                side.take(got)
+        assert side.receiver.accepted["Control"] == 60
+        assert side.receiver.rejected_total == 180
+        assert side.applied == [_legit_u(k) for k in range(60)]
+        if mode == "forged":
+            assert dict(side.receiver.rejected) == {"crc_mismatch": 180}
+        if mode == "replay":
+            assert set(side.receiver.rejected) <= {"stale", "duplicate"}
+    finally:
+        for bus in (controller_bus, intruder_bus, actuator_bus):
+            bus.shutdown()
+
+
+def test_intruder_command_replays_a_candump_log_on_a_virtual_bus(tmp_path, capsys):
+    channel = f"intruder-cli-{os.getpid()}"
+    codec = FrameCodec()
+    legit = [codec.encode_payload(Control(k, _legit_u(k))) for k in range(12)]
+    log = tmp_path / "loop.log"
+    log.write_text("".join(format_candump_line(m, "vcan0") + "\n" for m in legit))
+    cfg = load_bus_config(f"virtual:{channel}", environ={})
+    actuator_bus = open_bus(cfg)
+    try:
+        side = ActuatorSide()
+        for msg in legit:
+            side.take(msg)  # the actuator has seen the live stream up to k = 11
+        code = intruder_main(["--mode", "replay", "--from", str(log), "--bus", f"virtual:{channel}",
+                              "--count", "24", "--rate", "0", "--json"])
+        summary = json.loads(capsys.readouterr().out)
+        assert code == 0 and summary["sent"] == 24 and summary["mode"] == "replay"
+        while (got := actuator_bus.recv(0.0)) is not None:
+            side.take(got)
+        # 24 replays of the 12 logged frames: k = 11 is a duplicate (twice), the rest stale
+        assert dict(side.receiver.rejected) == {"stale": 22, "duplicate": 2}
+        assert len(side.applied) == 12
+    finally:
+        actuator_bus.shutdown()
+
+
+def test_intruder_command_bad_input(tmp_path, capsys):
+    assert intruder_main(["--mode", "replay", "--from", str(tmp_path / "none.log"), "--bus", "virtual:x",
+                          "--count", "1"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "none.log" in err
+    (tmp_path / "junk.log").write_text("this is not a candump line\n")
+    assert intruder_main(["--mode", "replay", "--from", str(tmp_path / "junk.log"), "--bus", "virtual:x",
+                          "--count", "1"]) == 2
+    assert "junk.log" in capsys.readouterr().err
+    assert intruder_main(["--mode", "random", "--bus", "virtual:x", "--count", "0"]) == 2
+    assert "--count" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_:
+        intruder_main(["--mode", "nuke", "--count", "1"])
+    assert exit_.value.code == 2
+
+
+@pytest.mark.processes
+@pytest.mark.parametrize("mode, reasons", [("forged", {"crc_mismatch"}), ("replay", {"stale", "duplicate"})])
+def test_intruder_process_over_udp_multicast(mode, reasons):
+    """The intruder as its own OS process on udp_multicast (hop limit 0, read back from its socket): it listens to
+    the loop first, then attacks while the controller keeps sending; the actuator side rejects all it sends."""
+    spec = f"udp_multicast,port={PORT + (mode == 'replay')}"
+    cfg = load_bus_config(spec, environ={})
+    controller_bus, actuator_bus = open_bus(cfg), open_bus(cfg)
+    codec = FrameCodec()
+    side = ActuatorSide()
+    count = 40
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "canloop.intruder", "--mode", mode, "--bus", spec, "--listen", "1.5",
+         "--count", str(count), "--rate", "100", "--json"],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        k = 0
+        next_send = time.monotonic()
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            if time.monotonic() >= next_send:
+                controller_bus.send(codec.encode_payload(Control(k, _legit_u(k))))
+                k += 1
+                next_send += 0.02
+            got = actuator_bus.recv(0.005)
+            if got is not None:
+                side.take(got)
+            if proc.poll() is not None:
+                break
+        out, err = proc.communicate(timeout=10)
+        end = time.monotonic() + 0.3
+        while time.monotonic() < end:  # the last frames still in the socket
+            got = actuator_bus.recv(0.02)
+            if got is not None:
+                side.take(got)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        controller_bus.shutdown()
+        actuator_bus.shutdown()
+    assert proc.returncode == 0, err
+    summary = json.loads(out)
+    assert summary["multicast_hops"] == 0 and summary["sent"] == count
+    assert summary["heard_control_frames"] > 10
+    assert set(side.receiver.rejected) <= reasons
+    assert side.receiver.rejected_total == count
+    assert side.receiver.accepted["Control"] == k
+    assert side.applied == [_legit_u(i) for i in range(k)]
