@@ -21,11 +21,13 @@ Frames are encoded and checked by :mod:`canloop.busconf.codec` (DBC layout, AUTO
 guard); a rejected frame is an event with its reason, never applied. Timing is in experiment seconds
 throughout (``--speed S``: the clock runs S times faster).
 
-Hooks for supervision (issue 5): every driver exposes ``on_frame`` / ``on_idle`` points through small
-methods (``handle_frame``, ``idle``) and keeps all state in attributes, so a watchdog can be added to the actuator
-by overriding ``idle``, and a restarted node resumes: the sensor starts at the first sample whose instant is
-still ahead, the controller and actuator accept the next sample they are given (the sequence guard is primed
-from the clock: :meth:`ControllerDriver.prime`).
+The actuator's watchdog (``cfg.watchdog``, :class:`~canloop.nodes.actuator.WatchdogSettings`) is checked at its
+deadline like any other timed action, with the simulation's rule (no trip after the experiment's end).
+
+Hooks for supervision (issue 5): every driver has small methods (``handle_frame``, ``idle``, and the
+actuator's ``next_deadline``) and keeps all state in attributes, and a restarted node resumes: the sensor starts
+at the first sample whose instant is still ahead, the controller and actuator accept the next sample they are
+given (the controller's sequence guard can be primed from the clock: :meth:`ControllerDriver.prime`).
 """
 
 from __future__ import annotations
@@ -107,7 +109,7 @@ class LoopSetup:
 
     def actuator(self) -> Actuator:
         # computation_s = 0: the actuator's real computation time is in the measured actuation instant
-        return Actuator(self.taus, self.h, computation_s=0.0)
+        return Actuator(self.taus, self.h, computation_s=0.0, watchdog=getattr(self.cfg, "watchdog", None))
 
     def config_json(self) -> dict[str, Any]:
         """The run's configuration as the recording's ``config`` metadata (what ``canloop compare`` rebuilds)."""
@@ -127,7 +129,15 @@ class LoopSetup:
             "extra_pole": cfg.extra_pole,
             "u_limit": cfg.u_limit,
             "bitrate_bps": cfg.bitrate_bps,
+            "watchdog": _watchdog_json(getattr(cfg, "watchdog", None)),
         }
+
+
+def _watchdog_json(watchdog: Any) -> dict[str, Any] | None:
+    if watchdog is None:
+        return None
+    return {"periods": watchdog.periods, "action": watchdog.action, "safe_value": watchdog.safe_value,
+            "margin": watchdog.margin}
 
 
 def config_from_json(data: dict[str, Any]) -> ExperimentConfig:
@@ -149,6 +159,12 @@ def config_from_json(data: dict[str, Any]) -> ExperimentConfig:
         kwargs["ise_window_s"] = tuple(float(v) for v in data["ise_window_s"])
     if data.get("u_limit") is not None:
         kwargs["u_limit"] = float(data["u_limit"])
+    if data.get("watchdog"):
+        from canloop.nodes.actuator import WatchdogSettings
+
+        w = data["watchdog"]
+        kwargs["watchdog"] = WatchdogSettings(periods=int(w["periods"]), action=str(w["action"]),
+                                              safe_value=float(w["safe_value"]), margin=float(w["margin"]))
     if ref:
         kwargs["reference"] = Reference(kind=ref.get("kind", "square"), amplitude=float(ref.get("amplitude", 1.0)),
                                         edges_s=tuple(float(v) for v in ref.get("edges_s", (15.0, 25.0))))
@@ -331,7 +347,7 @@ class ActuatorDriver(_Driver):
     """Applies u(k) at t_k + tau_k (absolute sleep, busy-wait tail), or at once when its frame comes late."""
 
     name = "actuator"
-    RENAME = {"late": "late_frame"}
+    RENAME = {"late": "late_frame", "missing": "sequence_gap"}
 
     def __init__(self, setup: LoopSetup, clock, bus, plant: PlantPort, sink: RecordSink,
                  should_stop: Callable[[], bool], codec=None):
@@ -361,7 +377,7 @@ class ActuatorDriver(_Driver):
         if not isinstance(c, Control):
             return
         a = self.actuator.on_control(t_rx, c)
-        self.mirror.sync(t_rx, c.k)
+        self.mirror.sync(t_rx, c.k)  # includes watchdog_recover when this frame ended an outage
         if a is None:
             return
         if a.overrun:
@@ -388,7 +404,28 @@ class ActuatorDriver(_Driver):
         })
 
     def idle(self) -> None:
-        """Called when no frame came for a poll interval and nothing is due (issue 5's watchdog hooks in here)."""
+        """Called when no frame came for a poll interval and nothing is due (a hook for further supervision)."""
+
+    def next_deadline(self) -> tuple[float, str] | None:
+        """The next instant the actuator must act at: a pending actuation or the watchdog's deadline."""
+        candidates = []
+        if self.pending:
+            candidates.append((self.pending[0][0], "actuate"))
+        deadline = self.actuator.watchdog_deadline()
+        if deadline is not None and deadline <= self.setup.cfg.duration_s:  # after the run: not an outage
+            candidates.append((deadline, "watchdog"))
+        return min(candidates) if candidates else None
+
+    def check_watchdog(self) -> None:
+        """At the watchdog's deadline (the same rule as the simulation): trip, and write the safe value if any."""
+        t = self.clock.sleep_until(self.actuator.watchdog_deadline())
+        safe = self.actuator.on_watchdog(t)
+        if self.actuator.tripped:
+            self.sink.event("watchdog_trip", t, {"action": self.actuator.watchdog.action, "safe_value": safe,
+                                                 "last_k": self.actuator.last_scheduled_k})
+            self.mirror.seen["watchdog_trip"] = self.actuator.events["watchdog_trip"]
+        if safe is not None:
+            self.plant.write(-1, t, safe)
 
     def done(self) -> bool:
         last = self.actuator.last_scheduled_k
@@ -400,10 +437,14 @@ class ActuatorDriver(_Driver):
         while not self.should_stop():
             if self.done() or (not self.pending and self.clock.now() > end_s):
                 break
-            if self.pending:
-                wait = self.clock.wall_seconds_until(self.pending[0][0]) - spin_s
+            due = self.next_deadline()
+            if due is not None:
+                wait = self.clock.wall_seconds_until(due[0]) - spin_s
                 if wait <= 0:
-                    self.actuate_due()
+                    if due[1] == "actuate":
+                        self.actuate_due()
+                    else:
+                        self.check_watchdog()
                     continue
                 msg = self.bus.recv(min(wait, POLL_WALL_S))
             else:

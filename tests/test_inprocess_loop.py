@@ -211,3 +211,85 @@ def test_cpu_list_and_affinity_policy():
         loop = {tuple(realtime.affinity_for(n, "auto")) for n in ("plant", "sensor", "controller", "actuator")}
         assert loop == {(cpus[-1],)}  # the whole chain on one CPU
         assert cpus[-1] not in realtime.affinity_for("recorder", "auto")
+
+
+# --- the actuator driver's watchdog (issue 5's rule, shared with the simulation) ----------------------------
+
+
+class ScheduledBus:
+    """A bus that delivers given frames at given experiment times (and nothing else)."""
+
+    def __init__(self, clock, schedule):
+        self.clock = clock
+        self.schedule = sorted(schedule, key=lambda item: item[0])
+
+    def recv(self, timeout):
+        import time
+
+        if self.schedule and self.clock.now() >= self.schedule[0][0]:
+            return self.schedule.pop(0)[1]
+        wait = timeout
+        if self.schedule:
+            wait = min(timeout, max(0.0, self.clock.wall_seconds_until(self.schedule[0][0])))
+        time.sleep(wait)
+        if self.schedule and self.clock.now() >= self.schedule[0][0]:
+            return self.schedule.pop(0)[1]
+        return None
+
+    def send(self, msg):
+        raise AssertionError("the actuator sends nothing")
+
+
+class RecordingPlant:
+    def __init__(self):
+        self.writes = []
+
+    def read(self, k, t):
+        raise AssertionError("the actuator does not read")
+
+    def write(self, k, t, u):
+        self.writes.append((k, t, u))
+
+
+class ListSink:
+    def __init__(self):
+        self.samples, self.events = [], []
+
+    def sample(self, sample):
+        self.samples.append(sample)
+
+    def event(self, kind, t_s, detail=None):
+        self.events.append((kind, t_s, detail or {}))
+
+
+def test_actuator_driver_trips_its_watchdog_and_recovers():
+    import time
+
+    from canloop.busconf.codec import FrameCodec
+    from canloop.nodes.actuator import WatchdogSettings
+    from canloop.nodes.messages import Control
+    from canloop.nodes.process import ActuatorDriver, LoopSetup
+
+    cfg = ExperimentConfig(delay="const:0.1", duration_s=4.0,
+                           watchdog=WatchdogSettings(periods=2, action="safe", safe_value=-0.25))
+    setup = LoopSetup(cfg, speed=20.0)
+    clock = realtime.Clock(time.monotonic_ns() + 50_000_000, 20.0)
+    codec = FrameCodec()
+    h = cfg.h
+    # control frames for k = 0..3 (2 ms after each sampling instant), then an outage, then k = 9..12 again
+    schedule = [(k * h + 0.002, codec.encode_payload(Control(k, 0.1 * (k + 1)))) for k in (0, 1, 2, 3, 9, 10, 11, 12)]
+    plant, sink = RecordingPlant(), ListSink()
+    driver = ActuatorDriver(setup, clock, ScheduledBus(clock, schedule), plant, sink, lambda: False, codec)
+    driver.run()
+    trips = [e for e in sink.events if e[0] == "watchdog_trip"]
+    assert len(trips) == 1
+    # deadline = last valid arrival (k = 3 at 3h + 2 ms) + (2 + 0.5) h
+    assert trips[0][1] == pytest.approx(3 * h + 0.002 + 2.5 * h, abs=0.02)
+    safe_writes = [w for w in plant.writes if w[2] == -0.25]
+    assert len(safe_writes) == 1 and safe_writes[0][1] == pytest.approx(trips[0][1], abs=1e-6)
+    assert any(e[0] == "watchdog_recover" for e in sink.events)
+    applied = [w[0] for w in plant.writes if w[0] >= 0]
+    assert applied == [0, 1, 2, 3, 9, 10, 11, 12]  # after recovery the stream is applied again
+    for k, t, _u in plant.writes:
+        if k >= 0:
+            assert t >= k * h + 0.1 - 1e-8  # at t_k + tau_k (const 0.1 s), never before

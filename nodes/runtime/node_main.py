@@ -88,6 +88,7 @@ def run_node(name: str, run_dir: str) -> int:
         if driver is not None:
             driver.clock = clock
         sink.event("start", clock.now(), {"pid": os.getpid(), "realtime": report.to_json()})
+        cpu_start = time.process_time()
         if name == "plant":
             from canloop.plant.process import serve
 
@@ -99,6 +100,7 @@ def run_node(name: str, run_dir: str) -> int:
             driver.run()
             realtime.relax()
             summary = driver.summary()
+        summary["cpu_loop_s"] = time.process_time() - cpu_start  # CPU of the run itself, without start-up
         summary["records_dropped"] = sink.dropped
         summary["records_sent"] = sink.sent
         summary["stopped_by"] = "signal" if stop else "done"
@@ -168,6 +170,7 @@ def _run_recorder(rd: RunDir, conf: dict, setup, stop, spin_ns: int, bus_open) -
         recorder = Recorder(conf["record"], metadata, t0_ns=t0_wall_ns, default_channel=conf["bus"].get("channel"))
         assembler = RecordAssembler(recorder, t0_wall_ns, setup.speed)
         assembler.event("recorder", "start", clock.now(), {"pid": os.getpid(), "realtime": report.to_json()})
+        cpu_start = time.process_time()
         listener = BusListener(bus, assembler, clock, t0_wall_ns).start()
         while not stop:
             for _conn, data in server.poll(0.05):
@@ -181,7 +184,8 @@ def _run_recorder(rd: RunDir, conf: dict, setup, stop, spin_ns: int, bus_open) -
             for _conn, data in batch:
                 assembler.handle(data)
         listener.stop()
-        assembler.event("recorder", "stop", clock.now(), {**assembler.counts, "bus_errors": listener.errors})
+        assembler.event("recorder", "stop", clock.now(), {**assembler.counts, "bus_errors": listener.errors,
+                                                         "cpu_loop_s": time.process_time() - cpu_start})
         assembler.close()
         return 0
     finally:
