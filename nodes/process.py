@@ -417,7 +417,19 @@ class ActuatorDriver(_Driver):
         return min(candidates) if candidates else None
 
     def check_watchdog(self) -> None:
-        """At the watchdog's deadline (the same rule as the simulation): trip, and write the safe value if any."""
+        """At the watchdog's deadline (the same rule as the simulation): trip, and write the safe value if any.
+
+        Frames already queued on the bus arrived before the deadline (the node was just late to read them): they
+        are handled first and, being valid, re-arm the watchdog instead of tripping it."""
+        queued = False
+        while True:
+            msg = self.bus.recv(0)
+            if msg is None:
+                break
+            queued = True
+            self.handle_frame(msg)
+        if queued:
+            return
         t = self.clock.sleep_until(self.actuator.watchdog_deadline())
         safe = self.actuator.on_watchdog(t)
         if self.actuator.tripped:

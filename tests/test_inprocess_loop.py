@@ -81,8 +81,9 @@ def test_ise_and_control_signal_match_the_simulation(inprocess_run):
     assert ise == pytest.approx(trace.ise, rel=0.05)
     assert rec.samples[-1]["ise"] == pytest.approx(ise, rel=1e-9)  # the controller's running ISE, same window
     # the same objects in the same order: u agrees sample by sample except where the timing differed
-    close = np.abs(u - trace.u) < 0.02
-    assert close.mean() > 0.9
+    du = np.abs(u - trace.u)
+    assert np.median(du) < 5e-3
+    assert du.max() < 0.5  # no divergence anywhere (a wrong order or wrong objects give differences of order 1)
     # u(0): the plant is at rest at t_0 whatever the timing, so the first control value is the same to rounding
     assert u[0] == pytest.approx(trace.u[0], abs=1e-12)
 
@@ -222,19 +223,25 @@ class ScheduledBus:
     def __init__(self, clock, schedule):
         self.clock = clock
         self.schedule = sorted(schedule, key=lambda item: item[0])
+        self.delivered = []  # experiment time each frame was handed over
+
+    def _deliver(self):
+        if self.schedule and self.clock.now() >= self.schedule[0][0]:
+            self.delivered.append(self.clock.now())
+            return self.schedule.pop(0)[1]
+        return None
 
     def recv(self, timeout):
         import time
 
-        if self.schedule and self.clock.now() >= self.schedule[0][0]:
-            return self.schedule.pop(0)[1]
+        msg = self._deliver()
+        if msg is not None or timeout == 0:
+            return msg
         wait = timeout
         if self.schedule:
             wait = min(timeout, max(0.0, self.clock.wall_seconds_until(self.schedule[0][0])))
         time.sleep(wait)
-        if self.schedule and self.clock.now() >= self.schedule[0][0]:
-            return self.schedule.pop(0)[1]
-        return None
+        return self._deliver()
 
     def send(self, msg):
         raise AssertionError("the actuator sends nothing")
@@ -273,18 +280,22 @@ def test_actuator_driver_trips_its_watchdog_and_recovers():
     cfg = ExperimentConfig(delay="const:0.1", duration_s=4.0,
                            watchdog=WatchdogSettings(periods=2, action="safe", safe_value=-0.25))
     setup = LoopSetup(cfg, speed=20.0)
-    clock = realtime.Clock(time.monotonic_ns() + 50_000_000, 20.0)
     codec = FrameCodec()
     h = cfg.h
     # control frames for k = 0..3 (2 ms after each sampling instant), then an outage, then k = 9..12 again
     schedule = [(k * h + 0.002, codec.encode_payload(Control(k, 0.1 * (k + 1)))) for k in (0, 1, 2, 3, 9, 10, 11, 12)]
     plant, sink = RecordingPlant(), ListSink()
-    driver = ActuatorDriver(setup, clock, ScheduledBus(clock, schedule), plant, sink, lambda: False, codec)
+    clock = realtime.Clock(time.monotonic_ns(), 20.0)
+    bus = ScheduledBus(clock, schedule)
+    driver = ActuatorDriver(setup, clock, bus, plant, sink, lambda: False, codec)
+    clock.t0_ns = time.monotonic_ns() + 50_000_000  # t = 0 in 50 ms of wall time, once everything is built
     driver.run()
     trips = [e for e in sink.events if e[0] == "watchdog_trip"]
     assert len(trips) == 1
-    # deadline = last valid arrival (k = 3 at 3h + 2 ms) + (2 + 0.5) h
-    assert trips[0][1] == pytest.approx(3 * h + 0.002 + 2.5 * h, abs=0.02)
+    # deadline = last valid arrival (k = 3) + (2 + 0.5) h; the trip is at it (never before), and before the
+    # stream returns (how soon after the deadline is timing, measured by benchmarks/bench_timing.py)
+    deadline = bus.delivered[3] + 2.5 * h
+    assert deadline - 1e-8 <= trips[0][1] < bus.delivered[4]
     safe_writes = [w for w in plant.writes if w[2] == -0.25]
     assert len(safe_writes) == 1 and safe_writes[0][1] == pytest.approx(trips[0][1], abs=1e-6)
     assert any(e[0] == "watchdog_recover" for e in sink.events)
