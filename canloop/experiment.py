@@ -166,6 +166,10 @@ class ExperimentConfig:
     interference: tuple[PeriodicSource, ...] = ()  # other nodes' traffic on the same bus
     bus_faults: BusFaults = field(default_factory=BusFaults)  # issue 5: loss, duplicates, ..., intruders
     watchdog: WatchdogSettings | None = None  # the actuator's watchdog (off: the paper's loop has none)
+    # the controller node dies at t_down and a new one starts at t_up, for each (t_down, t_up); the new one
+    # resumes from the last estimate ("estimate") or re-initialises ("initial"): AdaptiveController.resume
+    controller_restarts: tuple[tuple[float, float], ...] = ()
+    restart_from: str = "estimate"
 
     def __post_init__(self) -> None:
         if self.model not in (1, 2):
@@ -176,6 +180,11 @@ class ExperimentConfig:
             raise InputError(f"sampling period {self.h!r} s: must be a number > 0")
         if self.ise_definition not in ("continuous", "sampled"):
             raise InputError(f"ISE definition {self.ise_definition!r}: use continuous or sampled")
+        for down, up in self.controller_restarts:
+            if not (0 <= down <= up):
+                raise InputError(f"controller restart ({down!r}, {up!r}) s: need 0 <= t_down <= t_up")
+        if self.restart_from not in ("estimate", "initial"):
+            raise InputError(f"restart_from {self.restart_from!r}: use estimate or initial")
         if self.bitrate_bps <= 0:
             raise InputError(f"bit rate {self.bitrate_bps!r}: must be > 0 bit/s")
 

@@ -129,6 +129,12 @@ SCENARIOS: tuple[Scenario, ...] = (
              _faults(loss=1.0, messages=("Control",), window_s=FAULT_WINDOW_S), outages=1),
     Scenario("controller-silent-safe", "as controller-silent-2s, watchdog writes the safe value u = 0", "outages",
              _safe_silence, outages=1),
+    Scenario("controller-restart", "the controller node dies at 16 s, a new one starts at 17 s and resumes from "
+             "the last estimate", "outages", lambda cfg: replace(cfg, controller_restarts=((16.0, 17.0),),
+                                                                 restart_from="estimate"), outages=1),
+    Scenario("controller-reinit", "as controller-restart, the new node re-initialises (initial estimate)",
+             "outages", lambda cfg: replace(cfg, controller_restarts=((16.0, 17.0),), restart_from="initial"),
+             outages=1),
     Scenario("babbling-node-2s", "a node floods id 0x001 for 2 s (16-18 s): arbitration starves the loop",
              "outages", _babbler, outages=1),
     Scenario("intruder-random", "an intruder sends 8 random bytes with Control's id every 50 ms", "frames",
@@ -301,7 +307,8 @@ def run_scenario(scenario: Scenario, base: ExperimentConfig, nominal: dict[tuple
 
     base = replace(base, watchdog=base.watchdog or WATCHDOG)
     cfg = scenario.configure(base)
-    clean = base if scenario.nominal_is_base else replace(cfg, bus_faults=BusFaults(), interference=base.interference)
+    clean = base if scenario.nominal_is_base else replace(cfg, bus_faults=BusFaults(), interference=base.interference,
+                                                          controller_restarts=())
     key = (repr(clean),)
     cache = nominal if nominal is not None else {}
     if key not in cache:

@@ -26,6 +26,7 @@ from __future__ import annotations
 import functools
 import heapq
 import math
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
@@ -42,7 +43,7 @@ from canloop.plant.integrator import PlantIntegrator
 from canloop.busconf.codec import default_codec
 from canloop.canbus import CanBusModel
 
-_SAMPLE, _LOAD, _ACTUATE, _DELIVER_CTRL, _DELIVER_MEAS, _WATCHDOG, _INTRUDE = range(7)
+_SAMPLE, _LOAD, _ACTUATE, _DELIVER_CTRL, _DELIVER_MEAS, _WATCHDOG, _INTRUDE, _RESTART = range(8)
 
 
 @dataclass
@@ -151,6 +152,11 @@ def simulate(cfg: ExperimentConfig, integrator=PlantIntegrator) -> Trace:
             at(t_intrude, _INTRUDE, None)
     applied_k: list[int] = []
     watchdog_log: list[tuple[float, str]] = []
+    controller_down = False
+    retired_events: list = []  # events of controller objects that died
+    for t_down, t_up in cfg.controller_restarts:
+        at(t_down, _RESTART, "down")
+        at(t_up, _RESTART, "up")
     if fx.load_step_time_s is not None and fx.load_step_time_s <= cfg.duration_s:
         at(fx.load_step_time_s, _LOAD, None)
 
@@ -175,6 +181,9 @@ def simulate(cfg: ExperimentConfig, integrator=PlantIntegrator) -> Trace:
             if k + 1 < n:
                 at(sensor.instant(k + 1), _SAMPLE, k + 1)
         elif kind == _DELIVER_MEAS:
+            if controller_down:
+                retired_events.append({"lost_while_down": 1})
+                continue
             if link is not None:
                 m = link.receive(link.controller_rx, payload, n)
                 if m is None:
@@ -235,6 +244,21 @@ def simulate(cfg: ExperimentConfig, integrator=PlantIntegrator) -> Trace:
             watchdog_log.append((t, "trip"))
             if safe is not None:
                 plant.apply_at(t, fx.actuate(safe) + fx.load(t))
+        elif kind == _RESTART:
+            if payload == "down":
+                controller_down = True
+                continue
+            controller_down = False
+            old = controller
+            retired_events.append(dict(old.events))
+            controller = AdaptiveController(cfg.controller_settings(), cfg.reference)
+            controller.resume(old.theta if cfg.restart_from == "estimate" else None)
+            if link is not None:  # a new node: frames of samples sampled before it started are stale
+                from canloop.busconf.codec import Receiver
+
+                link.retired_rx.append(link.controller_rx)
+                link.controller_rx = Receiver(codec, ("Measurement",))
+                link.controller_rx.guard.prime("Measurement", math.ceil(t / h - 1e-9) - 1)
         elif kind == _INTRUDE:
             for t_rx, frame in link.intrude(t, bus):
                 at(t_rx, _DELIVER_CTRL, frame)
@@ -243,7 +267,10 @@ def simulate(cfg: ExperimentConfig, integrator=PlantIntegrator) -> Trace:
     plant.advance_to(end)
     r = cfg.reference.values(t_s)
     ise_s = ise_sampled(t_s, r - y_t, h, cfg.ise_window_s)
-    events = {f"controller.{k}": v for k, v in controller.events.items()}
+    controller_events = Counter(controller.events)
+    for retired in retired_events:
+        controller_events.update(retired)
+    events = {f"controller.{k}": v for k, v in controller_events.items()}
     events.update({f"actuator.{k}": v for k, v in actuator.events.items()})
     if fx.packet_loss_rate:
         events["bus.lost_control"] = int(lost.sum())
@@ -296,6 +323,7 @@ class _FramedLink:
         self.intruder_rng = np.random.default_rng(np.random.SeedSequence([int(faults.seed), 0x1A7]))
         self.counters = {"Measurement": 0, "Control": 0}
         self.controller_rx = Receiver(codec, ("Measurement",))
+        self.retired_rx: list = []  # receivers of controller nodes that were restarted
         self.actuator_rx = Receiver(codec, ("Control",))
         self.sent_control: list = []  # valid Control frames as sent (what an intruder can record and replay)
         self.injected: Counter[str] = Counter()
@@ -406,9 +434,10 @@ class _FramedLink:
             out[f"bus.accepted.{origin}"] = count
         for key, count in self.rejected.items():
             out[f"bus.rejected.{key}"] = count
-        for node, rx in (("controller", self.controller_rx), ("actuator", self.actuator_rx)):
+        for node, rx in [("controller", r) for r in self.retired_rx + [self.controller_rx]] + [
+                ("actuator", self.actuator_rx)]:
             for reason, count in rx.rejected.items():
-                out[f"{node}.rejected.{reason}"] = count
+                out[f"{node}.rejected.{reason}"] = out.get(f"{node}.rejected.{reason}", 0) + count
         if self.out_of_range:
             out["bus.accepted_out_of_range"] = self.out_of_range
         return out

@@ -22,6 +22,13 @@ plant did. (Filling them with the last measured y instead makes the first u afte
 a transient jump by an order of magnitude: the S polynomial then differentiates a step that never happened.)
 The controller cannot see a lost *control* frame (no frame reports back what the actuator applied), so after
 one it believes u(k) was applied while the plant held u(k-1).
+
+Restart (:meth:`AdaptiveController.resume`, for a controller node started again mid-run): a new object would
+assume the plant at rest before its first sample and feed the identifier a regressor of zeros that never
+happened. ``resume(theta)`` instead marks the past unknown: the identifier waits for a regressor of measured
+samples, and on the first measurement the control law's past is the steady state of the current output
+(y(k-i) = y(k), u(k-i) = y(k) A(1)/B(1), r(k-i) = r(k)), so the first u does not jump. ``theta`` is the estimate
+to resume from (the last recorded one), or None to re-initialise from the initial estimate.
 """
 
 from __future__ import annotations
@@ -67,6 +74,7 @@ class AdaptiveController:
         self.rst: RST | None = None
         self.events: Counter[str] = Counter()
         self.last_error = float("nan")
+        self._resuming = False
         try:
             self.rst = pole_placement(self.rls.theta, settings.design)
         except DesignRefused:
@@ -76,8 +84,31 @@ class AdaptiveController:
     def theta(self) -> np.ndarray:
         return self.rls.theta
 
+    def resume(self, theta=None) -> None:
+        """Start mid-run (a restarted node): see the module docstring. ``theta``: the estimate to resume from."""
+        if theta is not None:
+            self.rls.theta = [float(v) for v in theta]
+            try:
+                self.rst = pole_placement(self.rls.theta_list(), self.settings.design)
+            except DesignRefused:
+                self.events["design_refused"] += 1
+        self._valid = 0
+        self._resuming = True
+        self.events["resumed"] += 1
+
+    def _steady_history(self, y: float, r: float) -> None:
+        """Fill the past with the steady state of output y: u = y A(1) / B(1) under the current estimate."""
+        theta = self.rls.theta_list()
+        a_sum, b_sum = 1.0 - theta[0] - theta[1], sum(theta[N_A:])
+        u_ss = y * a_sum / b_sum if abs(b_sum) > 1e-9 and math.isfinite(b_sum) else 0.0
+        depth = len(self._y)
+        self._y, self._u, self._r = [y] * depth, [u_ss] * depth, [r] * depth
+
     def on_measurement(self, m: Measurement) -> Control | None:
         k, y = m.k, float(m.y)
+        if self._resuming and math.isfinite(y):
+            self._resuming = False
+            self._steady_history(y, float(self.reference(self.settings.t0 + k * self.h)))
         if self.last_k is not None:
             if k == self.last_k:
                 self.events["duplicate"] += 1

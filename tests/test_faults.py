@@ -208,6 +208,43 @@ def test_watchdog_known_answer_in_closed_loop_hold_and_safe():
         assert inside == ([] if action == "hold" else [(pytest.approx(rx48 + 3.5 * H), 0.0)])
 
 
+# --- restarts ------------------------------------------------------------------------------------------------
+
+
+def test_resumed_controller_feeds_the_identifier_only_measured_samples():
+    """A controller started mid-run must not take its zero-initialised past for samples (model 2: the first
+    update needs three measured samples before it)."""
+    from canloop.nodes.controller import AdaptiveController
+    from canloop.nodes.messages import Measurement
+
+    cfg = ExperimentConfig(model=2)
+    naive = AdaptiveController(cfg.controller_settings(), cfg.reference)
+    resumed = AdaptiveController(cfg.controller_settings(), cfg.reference)
+    resumed.resume(theta=[1.6, -0.8, 0.07, 0.07, 0.0])
+    assert resumed.theta.tolist() == [1.6, -0.8, 0.07, 0.07, 0.0]
+    for k in range(100, 104):
+        naive.on_measurement(Measurement(k, 0.7))
+        resumed.on_measurement(Measurement(k, 0.7))
+    assert naive.rls.updates == 4  # fed regressors of zeros that never happened
+    assert resumed.rls.updates == 1  # only at k = 103, over y(100..102), u(100..102)
+
+
+def test_controller_restart_in_closed_loop():
+    """Down at 16 s, up at 17 s: measurements of samples 49-51 are lost, the watchdog trips at the last valid
+    frame + 3.5 h and recovers with sample 52's control frame; the identifier restarts at sample 55."""
+    base = ExperimentConfig(model=2, delay="rd100", seed=0, watchdog=WD)
+    for mode in ("estimate", "initial"):
+        tr = simulate(replace(base, controller_restarts=((16.0, 17.0),), restart_from=mode))
+        assert tr.events["controller.lost_while_down"] == 3 and np.all(np.isnan(tr.u[49:52]))
+        assert [e for _, e in tr.watchdog_log] == ["trip", "recover"]
+        assert tr.watchdog_log[0][0] == pytest.approx(tr.t_ctrl_rx[48] + 3.5 * H)
+        assert tr.watchdog_log[1][0] == tr.t_ctrl_rx[52]
+        updated = np.isfinite(tr.prediction_error)
+        assert not updated[49:55].any() and updated[55:].all()
+        if mode == "estimate":  # the estimate carried over: theta right after the restart is the one before it
+            assert tr.theta[52].tolist() == tr.theta[48].tolist()
+
+
 # --- the campaign ------------------------------------------------------------------------------------------------
 
 
