@@ -184,3 +184,21 @@ def test_nodes_never_outlive_a_killed_launcher(tmp_path):
     assert_no_orphans(run_dir)
     rec = read_recording(run_dir / "canloop.mcap")  # the recorder closed its file on the way down
     assert rec.samples
+
+
+@pytest.mark.parametrize("flags, expected", [
+    (["--delay", "bogus"], "delay 'bogus': unknown"),
+    (["--speed", "0"], "--speed"),
+    (["--record", "x.txt"], "MCAP file"),
+    (["--bus", "virtual"], "virtual bus lives inside one process"),
+    (["--bus", "udp_multicast,hop_limit=1"], "hop_limit 0"),
+    (["--affinity", "x-y"], "--affinity"),
+])
+def test_bad_input_is_one_line_and_starts_nothing(tmp_path, flags, expected):
+    run_dir = tmp_path / "runs" / "bad"
+    proc = subprocess.run([sys.executable, "-m", "canloop", "run", "--run-dir", str(run_dir), *flags], cwd=tmp_path,
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert expected in proc.stderr and "Traceback" not in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+    assert not (run_dir / "config.json").exists()  # nothing was started

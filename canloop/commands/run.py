@@ -115,6 +115,7 @@ def report(result, setup, bus) -> dict:
         "bus": bus.to_json(),
         "wall_s": result.wall_s,
         "nodes": result.nodes,
+        "realtime": _realtime(result.run_dir),
         "ise": None,
         "ise_simulated": float(simulate(setup.cfg).ise),
         "replay": None,
@@ -136,10 +137,17 @@ def report(result, setup, bus) -> dict:
     return doc
 
 
+def _realtime(run_dir) -> dict:
+    """Each node's real-time report (scheduler, priority, affinity, gc.freeze, notes) from its ready file."""
+    from canloop.nodes.runtime.rundir import RunDir
+
+    return {name: info.get("realtime") for name, info in RunDir(run_dir).ready().items()}
+
+
 def _stats(d, speed: float, unit: str = "ms") -> str:
     if not d or d.get("median") is None:
         return "-"
-    return (f"median {d['median'] / speed:.3f}, p99 {d['p99'] / speed:.3f}, max {d['max'] / speed:.3f} {unit}"
+    return (f"median {d['median'] / speed:.4f}, p99 {d['p99'] / speed:.4f}, max {d['max'] / speed:.4f} {unit}"
             " of wall time")
 
 
@@ -157,10 +165,25 @@ def human(doc: dict) -> str:
         lines.append(f"samples     {rep['samples']}; frames {fr['total']} recorded, {fr['lost']} lost, "
                      f"{fr['rejected']} rejected; overruns {rep['overruns']}")
         lines.append(f"sampling    jitter {_stats(rep['sampling_jitter_ms'], speed)}")
-        lines.append(f"actuation   error {_stats(rep['actuation_error_ms'], speed)}")
+        lines.append(f"actuation   error {_stats(rep['actuation_error_ms'], speed)} (overruns included)")
+    rt = doc.get("realtime") or {}
+    if rt:
+        sched = ", ".join(f"{name} {info['scheduler']}" + (f" {info['priority']}" if info.get("priority") else "")
+                          + f" cpu{','.join(map(str, info.get('affinity') or []))}"
+                          for name, info in rt.items() if info)
+        lines.append(f"scheduling  {sched}")
+        notes = sorted({note for info in rt.values() if info for note in info.get("notes", [])
+                        if "by design" not in note})
+        for note in notes:
+            lines.append(f"note        {note}")
     cpu = ", ".join(f"{name} {info['cpu_s']:.2f}" for name, info in doc["nodes"].items() if info["cpu_s"] is not None)
     lines.append(f"cpu (s)     {cpu}")
     for failure in doc["failures"]:
         lines.append(f"failure     {failure}")
-    lines.append(f"recording   {doc['recording']}")
+    recovered = (rep or {}).get("recovered") or {}
+    note = ""
+    if rep and not recovered.get("complete", True):
+        note = (f" (truncated: the recorder did not close it; {recovered.get('messages')} messages in "
+                f"{recovered.get('chunks')} complete chunks recovered)")
+    lines.append(f"recording   {doc['recording']}{note}")
     return "\n".join(lines)
