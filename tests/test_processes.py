@@ -110,6 +110,9 @@ def test_up_sh_runs_five_named_processes_and_records_every_sample(tmp_path):
     assert {name: info["pid"] for name, info in rec.metadata["nodes"].items()} == {
         name: pid for name, (pid, _) in seen.items()}
     assert rec.metadata["bus"]["interface"] == "udp_multicast" and rec.metadata["bus"]["options"]["hop_limit"] == 0
+    # read back from every opened bus socket (not the configuration): no frame can leave the host
+    assert rec.metadata["bus_sockets"] == {name: {"multicast_hops": 0}
+                                           for name in ("recorder", "sensor", "controller", "actuator")}
     stops = {e["node"] for e in rec.events if e["kind"] == "stop"}
     assert stops == set(NODES)  # every node stopped cleanly and said so
     # the ISE printed is the recording's (canloop replay recomputes the same number)

@@ -87,6 +87,9 @@ def run(args) -> int:
         launcher.log(f"run {run_dir}: model {cfg.model}, delay {cfg.delay}, seed {cfg.seed}, {cfg.duration_s:g} s "
                      f"at speed {args.speed:g} ({cfg.duration_s / args.speed:.1f} s of wall time) on "
                      f"{bus.interface}:{bus.channel}")
+    for other in _live_runs_on(bus, runs_root()):
+        launcher.log(f"warning: run {other} is up on the same bus ({bus.spec()}); the two loops will hear each "
+                     "other's frames (their E2E and sequence checks reject most, not all): use --bus ...,port=N")
     result = launcher.run()
     for line in result.failures:
         launcher.log(line)
@@ -135,6 +138,24 @@ def report(result, setup, bus) -> dict:
     else:
         doc["failures"].append(f"no recording at {result.record}")
     return doc
+
+
+def _live_runs_on(bus, root) -> list:
+    """Run directories under ``root`` whose launcher is alive and that use the same bus."""
+    import json
+    import os
+
+    found = []
+    for pid_file in sorted(root.glob("*/canloop.pid")) if root.is_dir() else []:
+        try:
+            pid = int(pid_file.read_text().split()[0])
+            os.kill(pid, 0)
+            other = json.loads((pid_file.parent / "config.json").read_text())
+        except (OSError, ValueError, IndexError):
+            continue
+        if other.get("bus_spec") == bus.spec():
+            found.append(pid_file.parent)
+    return found
 
 
 def _realtime(run_dir) -> dict:

@@ -28,6 +28,16 @@ def _wall_offset_ns() -> int:
     return w - (a + b) // 2
 
 
+def _bus_facts(bus: Any) -> dict[str, Any]:
+    """What the opened bus's socket says (read back, not configured): the multicast hop limit on udp_multicast."""
+    try:
+        from canloop.busio import multicast_hops
+
+        return {"multicast_hops": multicast_hops(bus)}
+    except Exception:  # not a socket-based multicast bus
+        return {}
+
+
 def run_node(name: str, run_dir: str) -> int:
     if name not in NODES:
         raise ValueError(f"unknown node {name!r} (nodes: {', '.join(NODES)})")
@@ -80,7 +90,8 @@ def run_node(name: str, run_dir: str) -> int:
             driver = _build_driver(name, setup, bus, plant, sink, stop, spin_ns)
 
         report = realtime.prepare_process(name, conf.get("rt", "auto"), conf.get("affinity", "none"))
-        rd.mark_ready(name, {"pid": os.getpid(), "realtime": report.to_json()})
+        bus_facts = _bus_facts(driver.bus) if driver is not None else {}
+        rd.mark_ready(name, {"pid": os.getpid(), "realtime": report.to_json(), "bus": bus_facts})
         start = rd.wait_start(stop)
         if not start:
             return 0
@@ -144,7 +155,7 @@ def _run_recorder(rd: RunDir, conf: dict, setup, stop, spin_ns: int, bus_open) -
     server = loopback.MessageServer(loopback.address(rd.path, "recorder"))
     try:
         report = realtime.prepare_process("recorder", conf.get("rt", "auto"), conf.get("affinity", "none"))
-        rd.mark_ready("recorder", {"pid": os.getpid(), "realtime": report.to_json()})
+        rd.mark_ready("recorder", {"pid": os.getpid(), "realtime": report.to_json(), "bus": _bus_facts(bus)})
         start = rd.wait_start(stop)
         if not start:
             return 0
@@ -163,6 +174,7 @@ def _run_recorder(rd: RunDir, conf: dict, setup, stop, spin_ns: int, bus_open) -
             "nodes": {node: {"pid": pid, "comm": realtime.PROCESS_TITLES.get(node)}
                       for node, pid in start.get("pids", {}).items()},
             "realtime": {node: info.get("realtime") for node, info in ready.items()},
+            "bus_sockets": {node: info.get("bus") for node, info in ready.items() if info.get("bus")},
             "clock": {"base": "CLOCK_MONOTONIC", "t0_monotonic_ns": int(start["t0_ns"]), "t0_wall_ns": t0_wall_ns,
                       "speed": setup.speed, "experiment_time_s": "(monotonic_ns - t0_monotonic_ns) * speed / 1e9",
                       "log_time_ns": "t0_wall_ns + experiment_time_s * 1e9"},
