@@ -8,8 +8,6 @@ measured sampling instant, and the experiment clock's arithmetic.
 
 from __future__ import annotations
 
-import copy
-import math
 
 import numpy as np
 import pytest
