@@ -341,8 +341,6 @@ def run_campaign(base: ExperimentConfig | None = None, names: list[str] | None =
     nominal: dict[tuple, float] = {}
     results = [run_scenario(s, base, nominal).to_json() for s in selected]
     if processes:
-        from canloop.faults_processes import run_process_scenarios
-
         results += run_process_scenarios(base, names=names, **(process_options or {}))
     return {
         "base": {"model": base.model, "delay": base.delay, "seed": base.seed, "duration_s": base.duration_s},
@@ -352,6 +350,294 @@ def run_campaign(base: ExperimentConfig | None = None, names: list[str] | None =
         "scenarios": results,
         "all_survived": all(r["survived"] for r in results),
     }
+
+
+# --- real-process scenarios (--processes) -------------------------------------------------------------------
+#
+# The loop as five OS processes (canloop.launcher.Launcher, what `canloop run` and scripts/up.sh start) on
+# udp_multicast (hop limit 0) on a port of its own, at ``speed`` times real time. The fault-free reference is the
+# virtual-time simulation of the same model, delay and seed (the emulation's own ISE sits close to it: see
+# `canloop compare`). ``survived`` for these:
+#
+# - process-kill-stop: the launcher names the killed node and how ("killed by signal 9 (SIGKILL)") within one
+#   sampling period of wall time, stops the rest cleanly (no process of the run left), and the recording is
+#   readable up to the fault (records_lost: sample indices missing below the last recorded one). The loop is
+#   stopped on purpose, so ``ise`` is null;
+# - process-kill-restart: the launcher restarts the node and the run completes; the actuator's watchdog covers
+#   the outage (survived: kept sampling, ISE bounded, nothing unsafe applied, as for the virtual-time ones);
+# - process-intruder: an intruder process (python -m canloop.intruder) sends forged and then replayed Control
+#   frames at the running loop: every one is rejected by the actuator (by reason) and the run completes;
+# - process-flood: an intruder floods the bus (babbling node at the maximum rate) for a moment: the loop loses
+#   frames, notices (gaps, watchdog), and completes.
+
+PROCESS_SPEED = 10.0
+
+
+@dataclass(frozen=True)
+class ProcessScenario:
+    name: str
+    description: str
+    unit: str
+
+
+PROCESS_SCENARIOS: tuple[ProcessScenario, ...] = (
+    ProcessScenario("process-kill-stop", "SIGKILL the controller process at 40 % of the run; the launcher stops "
+                    "the rest", "outages"),
+    ProcessScenario("process-kill-restart", "SIGKILL the controller process at 70 % of the run; the launcher "
+                    "restarts it (--restart)", "outages"),
+    ProcessScenario("process-intruder", "an intruder process sends forged, then replayed Control frames at the "
+                    "running loop", "frames"),
+    ProcessScenario("process-flood", "an intruder process floods the bus with id 0x001 at the maximum rate for "
+                    "0.3 s of wall time", "outages"),
+)
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket(socket.AF_INET6, socket.SOCK_DGRAM) as sock:
+        sock.bind(("::1", 0))
+        return sock.getsockname()[1]
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    try:  # a zombie is dead for our purpose
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().split(")")[-1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def _wait_start(run_dir: Path, timeout_s: float = 120.0) -> dict[str, Any] | None:
+    import json
+    import time
+
+    path = run_dir / "start.json"
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if path.exists():
+            try:
+                return json.loads(path.read_text())
+            except ValueError:
+                pass
+        time.sleep(0.01)
+    return None
+
+
+def _sleep_until_experiment(start: dict[str, Any], t_s: float, speed: float) -> None:
+    import time
+
+    target_ns = start["t0_ns"] + int(t_s / speed * 1e9)
+    while True:
+        left = (target_ns - time.monotonic_ns()) / 1e9
+        if left <= 0:
+            return
+        time.sleep(min(left, 0.05))
+
+
+def _process_run(base: ExperimentConfig, speed: float, directory: Path, restart: bool = False,
+                 during: Callable[[dict[str, Any], str], Any] | None = None) -> dict[str, Any]:
+    """One run of the five processes with ``during(start_json, bus_spec)`` running in a thread once t0 is set."""
+    import threading
+    import time
+
+    from canloop.busconf.config import load_bus_config
+    from canloop.launcher import Launcher
+    from canloop.nodes.process import LoopSetup
+
+    bus = load_bus_config(f"udp_multicast,port={_free_port()}", environ={})
+    setup = LoopSetup(base, speed)
+    detections: list[tuple[str, float, str]] = []
+    lines: list[str] = []
+
+    class CampaignLauncher(Launcher):
+        def on_node_exit(self, node):  # noqa: D401 - the launcher's hook
+            detections.append((node.name, time.monotonic(), node.to_json()["status"] or ""))
+            return "restart" if restart and node.restarts == 0 else "stop"
+
+    run_dir = directory / "run"
+    launcher = CampaignLauncher(setup, bus, run_dir, run_dir / "canloop.mcap", rt="off", affinity="none",
+                                log=lines.append)
+    box: dict[str, Any] = {}
+
+    def side() -> None:
+        start = _wait_start(run_dir)
+        if start is not None and during is not None:
+            box["during"] = during(start, bus.spec())
+        box["start"] = start
+
+    thread = threading.Thread(target=side, daemon=True)
+    thread.start()
+    result = launcher.run()
+    thread.join(timeout=120)
+    summary = None
+    recording_error = None
+    if result.record.exists():
+        from canloop.analysis.replay import summarize
+        from canloop.errors import InputError
+        from canloop.recording import read_recording
+
+        try:
+            rec = read_recording(result.record)
+            summary = summarize(rec)
+            summary["_events"] = rec.events
+            summary["_samples"] = rec.samples
+        except InputError as err:
+            recording_error = str(err)
+    start = box.get("start") or {}
+    return {"result": result, "summary": summary, "recording_error": recording_error, "start": start,
+            "during": box.get("during"), "detections": detections, "log": lines, "bus": bus.spec(),
+            "left_running": [pid for pid in (start.get("pids") or {}).values() if _alive(pid)]}
+
+
+def _kill_at(node: str, t_s: float, speed: float):
+    import signal
+    import time
+
+    def during(start: dict[str, Any], bus_spec: str) -> dict[str, Any]:
+        _sleep_until_experiment(start, t_s, speed)
+        pid = start["pids"][node]
+        killed = time.monotonic()
+        os.kill(pid, signal.SIGKILL)
+        return {"killed_mono": killed, "pid": pid, "t_s": t_s}
+
+    return during
+
+
+def _intruders(speed: float, plan: list[tuple[float, list[str]]]):
+    import json
+    import subprocess
+    import sys
+
+    def during(start: dict[str, Any], bus_spec: str) -> list[dict[str, Any]]:
+        out = []
+        for t_s, args in plan:
+            _sleep_until_experiment(start, t_s, speed)
+            proc = subprocess.run([sys.executable, "-m", "canloop.intruder", "--bus", bus_spec, "--json", *args],
+                                  capture_output=True, text=True, timeout=120)
+            entry = {"args": args, "returncode": proc.returncode, "stderr": proc.stderr.strip()[-300:]}
+            if proc.returncode == 0:
+                entry.update(json.loads(proc.stdout))
+            out.append(entry)
+        return out
+
+    return during
+
+
+def _records_lost_in(samples: list[dict[str, Any]], up_to_k: int | None = None) -> int:
+    ks = sorted(int(s["k"]) for s in samples if s.get("t_sample_s") is not None)
+    if not ks:
+        return 0
+    last = ks[-1] if up_to_k is None else min(ks[-1], up_to_k)
+    return (last + 1) - len([k for k in ks if k <= last])
+
+
+def _node_events(summary: dict[str, Any], node: str, kind: str) -> list[dict[str, Any]]:
+    return [e for e in summary["_events"] if e.get("node") == node and e.get("kind") == kind]
+
+
+def run_process_scenarios(base: ExperimentConfig, names: list[str] | None = None,
+                          speed: float = PROCESS_SPEED) -> list[dict[str, Any]]:
+    """The real-process scenarios (see the comment above :data:`PROCESS_SCENARIOS`), as JSON rows."""
+    from canloop.sim import simulate
+
+    base = replace(base, watchdog=base.watchdog or WATCHDOG)
+    ise_nominal = float(simulate(base).ise)
+    h_wall = base.h / speed
+    rows = []
+    for scenario in PROCESS_SCENARIOS:
+        if names is not None and scenario.name not in names:
+            continue
+        with tempfile.TemporaryDirectory(prefix="canloop-faults-") as tmp:
+            rows.append(_run_process_scenario(scenario, base, speed, Path(tmp), ise_nominal, h_wall))
+    return rows
+
+
+def _run_process_scenario(scenario: ProcessScenario, base: ExperimentConfig, speed: float, tmp: Path,
+                          ise_nominal: float, h_wall: float) -> dict[str, Any]:
+    duration = base.duration_s
+    checks: dict[str, bool] = {}
+    details: dict[str, Any] = {"speed": speed}
+    injected, detected, ise, lost = 0, 0, None, 0
+    if scenario.name.startswith("process-kill"):
+        restart = scenario.name.endswith("restart")
+        t_kill = duration * (0.7 if restart else 0.4)
+        run = _process_run(base, speed, tmp, restart=restart, during=_kill_at("controller", t_kill, speed))
+        result, summary = run["result"], run["summary"]
+        kill = run["during"] or {}
+        injected = 1 if kill else 0
+        named = [d for d in run["detections"] if d[0] == "controller" and "SIGKILL" in d[2]]
+        latency = (named[0][1] - kill["killed_mono"]) if named and kill else None
+        detected = int(latency is not None and latency <= h_wall)
+        details.update({"t_kill_s": t_kill, "detection_latency_wall_s": latency, "period_wall_s": h_wall,
+                        "failures": result.failures, "outcome": result.outcome,
+                        "restarts": result.nodes.get("controller", {}).get("restarts"),
+                        "left_running": run["left_running"], "recording_error": run["recording_error"]})
+        checks["recording_readable"] = summary is not None
+        checks["nothing_left_running"] = not run["left_running"]
+        if summary is not None:
+            samples = summary["_samples"]
+            if restart:
+                lost = _records_lost_in(samples)
+                ise = summary["ise"]
+                details["watchdog_trips"] = summary["faults"]["watchdog_trips"]
+                checks["completed"] = result.outcome == "completed"
+                checks["ise_bounded"] = ise is not None and ise <= ISE_BOUND_FACTOR * ise_nominal
+                checks["watchdog_covered_outage"] = summary["faults"]["watchdog_trips"] >= 1
+            else:
+                k_kill = int(t_kill / base.h)
+                lost = _records_lost_in(samples, up_to_k=k_kill - 1)
+                recorded = [s["k"] for s in samples if s.get("u") is not None]
+                details["last_sample_with_u"] = max(recorded) if recorded else None
+                checks["stopped_cleanly"] = result.outcome == "node_failed" and bool(named)
+                checks["recorded_up_to_fault"] = bool(recorded) and max(recorded) >= k_kill - 2
+        checks["detected_within_a_period"] = bool(detected)
+    else:
+        if scenario.name == "process-intruder":
+            plan = [(0.3 * duration, ["--mode", "forged", "--listen", "0.3", "--count", "40", "--rate", "200"]),
+                    (0.6 * duration, ["--mode", "replay", "--listen", "0.5", "--count", "40", "--rate", "200"])]
+        else:
+            plan = [(0.5 * duration, ["--mode", "flood", "--duration", "0.3"])]
+        run = _process_run(base, speed, tmp, during=_intruders(speed, plan))
+        result, summary = run["result"], run["summary"]
+        sent = run["during"] or []
+        details.update({"intruders": [{k: v for k, v in e.items() if k != "stderr" or e["returncode"]}
+                                      for e in sent], "outcome": result.outcome, "failures": result.failures})
+        checks["completed"] = result.outcome == "completed"
+        checks["recording_readable"] = summary is not None
+        if summary is not None:
+            ise = summary["ise"]
+            lost = _records_lost_in(summary["_samples"])
+            checks["ise_bounded"] = ise is not None and ise <= ISE_BOUND_FACTOR * ise_nominal
+            rejected = _node_events(summary, "actuator", "rejected")
+            by_reason: dict[str, int] = {}
+            for e in rejected:
+                reason = (e.get("detail") or {}).get("reason", "?")
+                by_reason[reason] = by_reason.get(reason, 0) + 1
+            details["actuator_rejected"] = by_reason
+            details["frames"] = {k: summary["frames"][k] for k in ("total", "lost", "rejected")}
+            if scenario.name == "process-intruder":
+                injected = sum(e.get("sent", 0) for e in sent)
+                detected = sum(by_reason.get(r, 0) for r in ("crc_mismatch", "stale", "duplicate", "malformed"))
+                checks["every_intruder_frame_rejected"] = injected > 0 and detected == injected
+                checks["intruders_ran"] = all(e["returncode"] == 0 for e in sent) and len(sent) == len(plan)
+            else:
+                injected = 1 if sent and sent[0].get("sent") else 0
+                details["flood_frames"] = sent[0].get("sent") if sent else 0
+                gaps = sum(n for n in summary["frames"].get("sequence_gaps", {}).values())
+                details["sequence_gaps"] = gaps
+                detected = int(gaps > 0 or summary["faults"]["watchdog_trips"] > 0
+                               or summary["frames"]["lost"] > 0)
+    survived = all(checks.values())
+    return {"name": scenario.name, "description": scenario.description, "runtime": "processes",
+            "unit": scenario.unit, "injected": injected, "detected": detected, "survived": survived,
+            "ise": ise, "ise_nominal": ise_nominal, "records_lost": lost, "checks": checks, "details": details}
 
 
 def render_table(doc: dict[str, Any]) -> str:

@@ -38,15 +38,13 @@ def run(args) -> int:
     known = [s.name for s in SCENARIOS]
     process_known: list[str] = []
     if args.processes or args.list:
-        try:
-            from canloop.faults_processes import PROCESS_SCENARIOS
-        except ImportError:
-            PROCESS_SCENARIOS = ()
+        from canloop.faults import PROCESS_SCENARIOS
+
         process_known = [s.name for s in PROCESS_SCENARIOS]
     if args.list:
         for s in SCENARIOS:
             print(f"{s.name:24} {s.description}")
-        for s in (PROCESS_SCENARIOS if process_known else ()):
+        for s in (PROCESS_SCENARIOS if process_known else ()):  # noqa: F821 - imported above with --list
             print(f"{s.name:24} {s.description} (--processes)")
         return 0
     if args.only:

@@ -1,0 +1,37 @@
+"""The real-process fault scenarios (canloop faults --processes): five OS processes on udp_multicast (hop limit 0)
+at 10x real time; a node SIGKILLed with and without restart, an intruder process against the running loop."""
+
+from __future__ import annotations
+
+import pytest
+
+from canloop.experiment import ExperimentConfig
+from canloop.faults import run_process_scenarios
+
+pytestmark = pytest.mark.processes
+
+
+def test_sigkill_is_named_within_a_period_and_the_rest_stops_cleanly():
+    (row,) = run_process_scenarios(ExperimentConfig(duration_s=20.0), names=["process-kill-stop"])
+    d = row["details"]
+    assert row["injected"] == 1 and row["detected"] == 1, d
+    assert d["outcome"] == "node_failed" and d["left_running"] == []
+    assert any("controller" in f and "SIGKILL" in f for f in d["failures"])
+    assert d["detection_latency_wall_s"] <= d["period_wall_s"]
+    assert d["last_sample_with_u"] >= int(d["t_kill_s"] / 0.33) - 2  # recorded up to the fault
+    assert row["records_lost"] == 0 and row["survived"], row["checks"]
+
+
+def test_restart_and_intruder_process_against_the_running_loop():
+    rows = {r["name"]: r for r in run_process_scenarios(ExperimentConfig(),
+                                                         names=["process-kill-restart", "process-intruder"])}
+    restart = rows["process-kill-restart"]
+    assert restart["details"]["restarts"] == 1 and restart["details"]["outcome"] == "completed"
+    assert restart["details"]["watchdog_trips"] >= 1  # the outage was covered by the actuator's watchdog
+    assert restart["survived"], restart["checks"]
+    intruder = rows["process-intruder"]
+    sent = [e["sent"] for e in intruder["details"]["intruders"]]
+    assert sent == [40, 40] and all(e["multicast_hops"] == 0 for e in intruder["details"]["intruders"])
+    assert intruder["details"]["actuator_rejected"].get("crc_mismatch") == 40  # the forged ones
+    assert intruder["detected"] == intruder["injected"] == 80
+    assert intruder["survived"] and intruder["records_lost"] == 0, intruder["checks"]
