@@ -1,0 +1,69 @@
+"""Figures of the fault campaign (issue 5), printed from one run (nothing here is asserted by tests).
+
+    .venv/bin/python benchmarks/bench_faults.py [--processes] [--repeat N]
+
+- wall time of each virtual-time scenario (median of N), and of the whole `canloop faults` campaign;
+- the framed path's cost: one 40 s experiment with every frame encoded and checked (E2E, freshness) against the
+  default path that only applies the frames' quantisation (the two give the same result to the bit);
+- with --processes: each real-process scenario's wall time, the launcher's detection latency of a SIGKILLed
+  node against the sampling period (wall), and the ISE of the process runs against the simulation.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from dataclasses import replace
+
+
+def _median_ms(fn, repeat: int) -> float:
+    times = []
+    for _ in range(repeat):
+        start = time.perf_counter()
+        fn()
+        times.append((time.perf_counter() - start) * 1e3)
+    return statistics.median(times)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--processes", action="store_true", help="also run the real-process scenarios")
+    parser.add_argument("--repeat", type=int, default=3)
+    args = parser.parse_args()
+
+    from canloop.experiment import BusFaults, ExperimentConfig
+    from canloop.faults import SCENARIOS, WATCHDOG, run_campaign, run_process_scenarios, run_scenario
+    from canloop.sim import simulate
+
+    base = ExperimentConfig()
+    simulate(base)  # warm the caches (DBC, exact parameters)
+    plain = _median_ms(lambda: simulate(base), args.repeat)
+    framed = _median_ms(lambda: simulate(replace(base, bus_faults=BusFaults(encode_frames=True))), args.repeat)
+    print(f"one 40 s experiment: default path {plain:.1f} ms, framed path (E2E + freshness per frame) "
+          f"{framed:.1f} ms ({framed / plain:.1f}x)")
+    print(f"{'scenario':24} {'wall ms':>8} {'of which records':>16}")
+    nominal: dict = {}
+    for s in SCENARIOS:
+        total = _median_ms(lambda: run_scenario(s, base, nominal), args.repeat)
+        no_rec = _median_ms(lambda: run_scenario(s, base, nominal, check_records=False), args.repeat)
+        print(f"{s.name:24} {total:8.1f} {total - no_rec:16.1f}")
+    start = time.perf_counter()
+    doc = run_campaign(replace(base, watchdog=WATCHDOG))
+    print(f"whole virtual-time campaign: {time.perf_counter() - start:.2f} s, all survived: {doc['all_survived']}")
+    if args.processes:
+        start = time.perf_counter()
+        rows = run_process_scenarios(base)
+        print(f"real-process scenarios: {time.perf_counter() - start:.1f} s in all")
+        for r in rows:
+            d = r["details"]
+            lat = d.get("detection_latency_wall_s")
+            extra = f", detected {lat * 1e3:.1f} ms after the kill (period {d['period_wall_s'] * 1e3:.0f} ms wall)" \
+                if lat is not None else ""
+            ise = "-" if r["ise"] is None else f"{r['ise']:.3f}"
+            print(f"{r['name']:24} survived {r['survived']}, ISE {ise} (simulated {r['ise_nominal']:.3f}), "
+                  f"injected {r['injected']}, detected {r['detected']}, records lost {r['records_lost']}{extra}")
+
+
+if __name__ == "__main__":
+    main()
