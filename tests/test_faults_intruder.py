@@ -181,3 +181,37 @@ def test_intruder_process_over_udp_multicast(mode, reasons):
     assert side.receiver.rejected_total == count
     assert side.receiver.accepted["Control"] == k
     assert side.applied == [_legit_u(i) for i in range(k)]
+
+
+def _non_loopback_ipv6() -> str | None:
+    """A global-scope IPv6 address of this host on an interface other than lo (from /proc/net/if_inet6)."""
+    try:
+        lines = Path("/proc/net/if_inet6").read_text().splitlines()
+    except OSError:
+        return None
+    for line in lines:
+        hexaddr, _idx, _plen, scope, _flags, name = line.split()
+        if name != "lo" and scope == "00":
+            return ":".join(hexaddr[i:i + 4] for i in range(0, 32, 4))
+    return None
+
+
+@pytest.mark.xfail(strict=True, reason="canloop/busio.py: python-can's udp_multicast binds the wildcard address "
+                   "('', port), so a unicast datagram to the host's LAN address is taken as a CAN frame")
+def test_a_datagram_to_the_hosts_lan_address_is_not_a_frame():
+    """An intruder on the LAN must not reach the fallback bus: hop limit 0 keeps our frames in, and the receive
+    side must keep theirs out. (The datagram below is sent to this host's own address: it never leaves it.)"""
+    import socket
+
+    from can.interfaces.udp_multicast.utils import pack_message
+
+    address = _non_loopback_ipv6()
+    if address is None:
+        pytest.skip("this host has no global IPv6 address outside lo")
+    bus = open_bus(load_bus_config(f"udp_multicast,port={PORT + 5}", environ={}))
+    try:
+        with socket.socket(socket.AF_INET6, socket.SOCK_DGRAM) as sock:
+            sock.sendto(pack_message(FrameCodec().encode_payload(Control(1, 0.5))), (address, PORT + 5))
+        assert bus.recv(0.5) is None
+    finally:
+        bus.shutdown()
