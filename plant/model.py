@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
-from scipy import linalg, signal
+from scipy import linalg
 
 from canloop import paper
 from canloop.errors import InputError
@@ -51,6 +51,8 @@ class ContinuousPlant:
             C = np.zeros(n)
             C[0] = 1.0
             return A, B, C
+        from scipy import signal  # imported here: it costs every node process 0.5 s at start-up
+
         A, B, C, _ = signal.tf2ss(num, den)
         return A, B[:, 0], C[0]
 
@@ -142,6 +144,8 @@ def _discrete_parameters(plant: ContinuousPlant, h: float, tau: float, n_b: int)
     b = np.zeros(n + len(gammas))  # coefficients of q^-1, q^-2, ...
     for i, Gamma in enumerate(gammas):
         # C (qI - Phi)^-1 Gamma = N(q) / det(qI - Phi), N of degree n-1: numerator via ss2tf.
+        from scipy import signal
+
         num, _ = signal.ss2tf(Phi, Gamma.reshape(-1, 1), C.reshape(1, -1), np.zeros((1, 1)))
         num = np.real(num[0])[-n:]  # q^{n-1} .. q^0
         # divided by q^n: q^{n-1-j} -> q^{-(1+j)}; the u(k-i) term adds i more delays.

@@ -51,19 +51,21 @@ class InprocessRun:
 
 
 def run_inprocess(cfg: Any, speed: float = 10.0, record: str | Path | None = None, *,
-                  spin_ns: int = realtime.DEFAULT_SPIN_NS, start_lead_s: float = 0.2,
+                  spin_ns: int = realtime.DEFAULT_SPIN_NS, start_lead_s: float = 1.0,
                   timeout_s: float | None = None) -> InprocessRun:
     """Run one experiment (an :class:`~canloop.experiment.ExperimentConfig`) in threads at ``speed``."""
     import can
 
+    from canloop.busconf.config import load_bus_config
+    from canloop.busio import open_bus
     from canloop.nodes.process import ActuatorDriver, ControllerDriver, LoopSetup, SensorDriver
     from canloop.nodes.runtime.recorder import AssemblerSink, BusListener, MemoryBackend, RecordAssembler
     from canloop.plant.process import PlantState
 
     setup = LoopSetup(cfg, speed)
     channel = f"canloop-inprocess-{uuid.uuid4().hex[:8]}"
-    buses = {name: can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
-             for name in ("sensor", "controller", "actuator", "recorder")}
+    bus_config = load_bus_config(f"virtual:{channel}", environ={})
+    buses = {name: open_bus(bus_config) for name in ("sensor", "controller", "actuator", "recorder")}
     plant = LockedPlant(PlantState(cfg.plant, cfg.effects, setup.n))
     stop_event = threading.Event()
     should_stop = stop_event.is_set
