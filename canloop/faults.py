@@ -384,7 +384,7 @@ PROCESS_SCENARIOS: tuple[ProcessScenario, ...] = (
     ProcessScenario("process-kill-stop", "SIGKILL the controller process at 40 % of the run; the launcher stops "
                     "the rest", "outages"),
     ProcessScenario("process-kill-restart", "SIGKILL the controller process at 70 % of the run; the launcher "
-                    "restarts it (--restart)", "outages"),
+                    "restarts it (what up.sh --restart is to do)", "outages"),
     ProcessScenario("process-intruder", "an intruder process sends forged, then replayed Control frames at the "
                     "running loop", "frames"),
     ProcessScenario("process-flood", "an intruder process floods the bus with id 0x001 at the maximum rate for "

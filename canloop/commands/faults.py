@@ -33,24 +33,21 @@ def run(args) -> int:
     from canloop.delays import parse_delay
     from canloop.errors import InputError
     from canloop.experiment import ExperimentConfig
-    from canloop.faults import SCENARIOS, render_table, run_campaign
+    from canloop.faults import PROCESS_SCENARIOS, SCENARIOS, render_table, run_campaign
 
     known = [s.name for s in SCENARIOS]
-    process_known: list[str] = []
-    if args.processes or args.list:
-        from canloop.faults import PROCESS_SCENARIOS
-
-        process_known = [s.name for s in PROCESS_SCENARIOS]
+    process_known = [s.name for s in PROCESS_SCENARIOS]
     if args.list:
         for s in SCENARIOS:
             print(f"{s.name:24} {s.description}")
-        for s in (PROCESS_SCENARIOS if process_known else ()):  # noqa: F821 - imported above with --list
+        for s in PROCESS_SCENARIOS:
             print(f"{s.name:24} {s.description} (--processes)")
         return 0
-    if args.only:
-        for name in args.only:
-            if name not in known + process_known:
-                raise InputError(f"--only {name!r}: no such scenario (known: {', '.join(known + process_known)})")
+    for name in args.only or ():
+        if name in process_known and not args.processes:
+            raise InputError(f"--only {name!r}: a real-process scenario; add --processes")
+        if name not in known + process_known:
+            raise InputError(f"--only {name!r}: no such scenario (known: {', '.join(known + process_known)})")
     if args.speed is not None and not (math.isfinite(args.speed) and args.speed > 0):
         raise InputError(f"--speed {args.speed!r}: must be a finite number > 0")
     parse_delay(args.delay)
