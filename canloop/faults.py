@@ -290,7 +290,11 @@ def survival_checks(scenario: Scenario, trace: Any, ise_nominal: float) -> dict[
         u_ok = bool(np.nanmax(np.abs(trace.u)) <= cfg.u_limit) if np.isfinite(trace.u).any() else True
     amplitude = max(abs(cfg.reference.amplitude), 1.0)
     y_ok = bool(np.nanmax(np.abs(trace.y_true)) <= Y_BOUND_FACTOR * amplitude)
-    checks["nothing_unsafe_applied"] = bad_accepted == 0 and order_ok and u_ok and y_ok
+    # "nothing unsafe applied", by part
+    checks["no_bad_frame_accepted"] = bad_accepted == 0
+    checks["applied_in_sample_order"] = order_ok
+    checks["u_within_limit"] = u_ok
+    checks["y_bounded"] = y_ok
     if scenario.unit == "outages":
         trips = [t for t, what in trace.watchdog_log if what == "trip"]
         recovers = [t for t, what in trace.watchdog_log if what == "recover"]

@@ -302,6 +302,6 @@ def test_a_scenario_that_breaks_a_rule_is_reported_not_survived():
     scenario = next(s for s in SCENARIOS if s.name == "intruder-forged")
     tr = simulate(scenario.configure(ExperimentConfig(watchdog=WD)))
     tr.events["bus.accepted.intruder.forged"] = 1
-    assert survival_checks(scenario, tr, tr.ise)["nothing_unsafe_applied"] is False
+    assert survival_checks(scenario, tr, tr.ise)["no_bad_frame_accepted"] is False
     tr.events.pop("bus.accepted.intruder.forged")
     assert survival_checks(scenario, tr, tr.ise / 3)["ise_bounded"] is False
