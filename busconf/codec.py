@@ -429,7 +429,10 @@ class FrameCodec:
             def quantise_float(value: float) -> float:
                 if not math.isfinite(value) or (lo is not None and value < lo) or (hi is not None and value > hi):
                     raise ValueError(f"{where} = {value!r} cannot be carried (finite, within [{lo}, {hi}])")
-                return unpack(pack(value))[0]
+                try:
+                    return unpack(pack(value))[0]
+                except OverflowError:  # within the DBC range but rounds beyond the largest single-precision float
+                    raise ValueError(f"{where} = {value!r} overflows single precision") from None
 
             return quantise_float
 

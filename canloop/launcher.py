@@ -140,9 +140,17 @@ class Launcher:
 
     # -- hooks (issue 5: watchdog/--restart) -------------------------------------------------------------
 
+    #: restarts allowed per loop node (``canloop run --restart N``); 0: a node that dies stops the run
+    max_restarts: int = 0
+
     def on_node_exit(self, node: NodeProcess) -> str:
         """What to do when ``node`` ended before its work was done (or badly): ``"stop"`` (the rest, cleanly)
-        or ``"restart"`` (:meth:`restart` it and carry on). Default: stop."""
+        or ``"restart"`` (:meth:`restart` it and carry on). A sensor, controller or actuator is restarted while it
+        has restarts left (:attr:`max_restarts`); the plant (the physical process: its state cannot be restarted)
+        and the recorder (it would start a new file) never are."""
+        if node.name in LOOP_NODES and node.restarts < self.max_restarts:
+            self.log(f"restarting {node.name} (restart {node.restarts + 1} of at most {self.max_restarts})")
+            return "restart"
         return "stop"
 
     def restart(self, name: str) -> NodeProcess:

@@ -285,6 +285,9 @@ class ControllerDriver(_Driver):
         self._window = cfg.ise_window_s
         self.ise = 0.0
         self.last_k: int | None = None
+        # called with (k, theta) after every control frame; the process runtime saves the estimate there so that a
+        # restarted controller resumes from it (canloop.nodes.runtime.node_main)
+        self.checkpoint: Callable[[int, list[float]], None] | None = None
 
     def prime(self, k: int) -> None:
         """After a restart: frames of samples before k are stale."""
@@ -317,10 +320,11 @@ class ControllerDriver(_Driver):
         r = float(self.controller.reference(t_k))
         if self._window[0] - 1e-9 <= t_k <= self._window[1] + 1e-9:
             self.ise += h * (r - m.y) ** 2
-        self.sink.sample({
-            "k": c.k, "t_sample_s": t_k, "r": r, "u": c.u,
-            "theta": [float(v) for v in self.controller.theta], "ise": self.ise, "node": self.name,
-        })
+        theta = [float(v) for v in self.controller.theta]
+        self.sink.sample({"k": c.k, "t_sample_s": t_k, "r": r, "u": c.u, "theta": theta, "ise": self.ise,
+                          "node": self.name})
+        if self.checkpoint is not None:  # after the frame is sent: off the sample's critical path
+            self.checkpoint(c.k, theta)
 
     def idle(self) -> None:
         """Called when no frame came for a poll interval (issue 5's supervision hooks in here)."""

@@ -146,6 +146,41 @@ def test_a_killed_node_is_reported_by_name_and_the_rest_stop(tmp_path):
     assert "controller" not in stops and {"sensor", "actuator", "plant", "recorder"} <= stops
 
 
+def test_restart_brings_a_killed_controller_back_from_its_last_estimate(tmp_path):
+    """scripts/up.sh --restart: the killed controller is named, restarted, resumes from its saved estimate, and the
+    loop carries on to the end; the actuator's watchdog (on with --restart) covers the outage."""
+    import json
+
+    run_dir = tmp_path / "runs" / "restart"
+    proc = start([str(ROOT / "scripts" / "up.sh"), "--speed", "10", "--duration", "30", "--restart",
+                  "--bus", _bus(), "--run-dir", str(run_dir), "--json"], run_dir)
+    start_file = run_dir / "start.json"
+    assert wait_for(start_file.exists, 120.0), proc.communicate(timeout=10)
+    pids = json.loads(start_file.read_text())["pids"]
+    time.sleep(1.3)  # about 10 s of experiment time into the run
+    os.kill(pids["controller"], signal.SIGKILL)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
+    assert "node controller" in err and "killed by signal 9 (SIGKILL)" in err
+    assert "restarting controller (restart 1 of at most 3)" in err
+    doc = json.loads(out)
+    assert doc["outcome"] == "completed"
+    assert_no_orphans(run_dir)
+    rec = read_recording(run_dir / "canloop.mcap")
+    restarts = [e for e in rec.events if e["kind"] == "restart"]
+    assert [e["node"] for e in restarts] == ["controller"]
+    assert restarts[0]["detail"]["resumed_from"] == "last saved estimate"
+    k_restart = restarts[0]["detail"]["k_next"]
+    assert 5 < k_restart < 85
+    # after the restart the loop is controlled again, to the last sample
+    controlled_after = [s["k"] for s in rec.samples if s["u"] is not None and s["k"] >= k_restart]
+    assert controlled_after and controlled_after[-1] == 90  # 30 s / 0.33 s: k = 0 .. 90
+    assert any(e["kind"] == "watchdog_trip" for e in rec.events)
+    from canloop.analysis.replay import summarize
+
+    assert summarize(rec)["faults"]["restarts"] == 1
+
+
 def test_ctrl_c_on_up_sh_stops_everything_and_closes_the_recording(tmp_path):
     run_dir = tmp_path / "runs" / "int"
     proc = start([str(ROOT / "scripts" / "up.sh"), "--speed", "10", "--bus", _bus(), "--run-dir", str(run_dir)],

@@ -29,7 +29,31 @@ def add_arguments(p) -> None:
                         "the others), none, or a CPU list such as 1 or 0-1 for every node")
     p.add_argument("--spin-us", type=positive_float, default=None, metavar="US",
                    help="busy-wait tail before each deadline, microseconds (default 200)")
+    p.add_argument("--restart", type=nonnegative_int, nargs="?", const=3, default=0, metavar="N",
+                   help="restart a sensor, controller or actuator that dies, up to N times each (N default 3); "
+                        "the controller resumes from its last estimate. Without it a dead node stops the run")
+    p.add_argument("--watchdog", metavar="PERIODS[:ACTION]",
+                   help="actuator watchdog: no valid control frame for PERIODS sample periods -> ACTION, hold "
+                        "(default) or safe=VALUE, e.g. 3 or 3:safe=0; on by default (3:hold) with --restart")
     p.add_argument("--json", action="store_true", help="print one JSON document on stdout")
+
+
+def parse_watchdog(text: str):
+    """``PERIODS[:hold|:safe=VALUE]`` -> WatchdogSettings (InputError naming the flag when malformed)."""
+    from canloop.errors import InputError
+    from canloop.nodes.actuator import WatchdogSettings
+
+    periods_s, _, action_s = text.partition(":")
+    try:
+        periods = int(periods_s)
+        if action_s in ("", "hold"):
+            return WatchdogSettings(periods=periods)
+        kind, _, value = action_s.partition("=")
+        if kind != "safe" or not value:
+            raise ValueError(f"action {action_s!r}")
+        return WatchdogSettings(periods=periods, action="safe", safe_value=float(value))
+    except ValueError as err:
+        raise InputError(f"--watchdog {text!r}: {err}; accepted: PERIODS[:hold|:safe=VALUE], e.g. 3:safe=0") from None
 
 
 def _check_record_path(path):
@@ -57,7 +81,9 @@ def run(args) -> int:
     from canloop.realtime import parse_cpu_list
 
     parse_delay(args.delay)  # a bad spec fails here, before anything is started
-    cfg = ExperimentConfig(model=args.model, delay=args.delay, seed=args.seed, duration_s=args.duration)
+    watchdog = parse_watchdog(args.watchdog) if args.watchdog else (parse_watchdog("3") if args.restart else None)
+    cfg = ExperimentConfig(model=args.model, delay=args.delay, seed=args.seed, duration_s=args.duration,
+                           watchdog=watchdog)
     setup = LoopSetup(cfg, args.speed)
     if args.affinity not in ("none", "auto"):
         try:
@@ -83,6 +109,7 @@ def run(args) -> int:
     launcher = Launcher(setup, bus, run_dir.resolve(), record, rt=args.rt, affinity=args.affinity,
                         spin_ns=None if args.spin_us is None else int(args.spin_us * 1000),
                         bus_config_path=args.bus_config)
+    launcher.max_restarts = args.restart
     if not args.json:
         launcher.log(f"run {run_dir}: model {cfg.model}, delay {cfg.delay}, seed {cfg.seed}, {cfg.duration_s:g} s "
                      f"at speed {args.speed:g} ({cfg.duration_s / args.speed:.1f} s of wall time) on "

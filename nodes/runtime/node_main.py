@@ -99,6 +99,10 @@ def run_node(name: str, run_dir: str) -> int:
         if driver is not None:
             driver.clock = clock
         sink.event("start", clock.now(), {"pid": os.getpid(), "realtime": report.to_json()})
+        if name == "controller":
+            driver.checkpoint = lambda k, theta: _save_estimate(rd, k, theta)
+        if driver is not None and clock.now() > 0.0:
+            _resume_after_restart(name, driver, rd, clock, sink)
         cpu_start = time.process_time()
         if name == "plant":
             from canloop.plant.process import serve
@@ -124,6 +128,61 @@ def run_node(name: str, run_dir: str) -> int:
                 res.close() if hasattr(res, "close") else res.shutdown()
             except Exception:
                 pass
+
+
+ESTIMATE_FILE = "controller-estimate.json"
+
+
+def _save_estimate(rd: RunDir, k: int, theta: list[float]) -> None:
+    """The controller's estimate after sample k, replaced atomically (a reader never sees half a file)."""
+    import json
+
+    path = rd.path / ESTIMATE_FILE
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps({"k": k, "theta": theta}))
+    os.replace(tmp, path)
+
+
+def _load_estimate(rd: RunDir, n_params: int) -> tuple[int, list[float]] | None:
+    import json
+    import math
+
+    try:
+        doc = json.loads((rd.path / ESTIMATE_FILE).read_text())
+        theta = [float(v) for v in doc["theta"]]
+        k = int(doc["k"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    if len(theta) != n_params or not all(math.isfinite(v) for v in theta):
+        return None
+    return k, theta
+
+
+def _resume_after_restart(name: str, driver: Any, rd: RunDir, clock: Any, sink: Any) -> None:
+    """A loop node that starts after t0 is a restart (``canloop run --restart``).
+
+    The sensor picks up the next sampling instant by itself (``SensorDriver.first_sample``). The controller resumes
+    from its last saved estimate (the one it used for its last control frame; re-initialised from the nominal
+    model when there is none) with its past marked unknown, so the identifier waits for measured samples
+    (``AdaptiveController.resume``). Controller and actuator treat frames of samples before the restart as stale.
+    The restart is recorded as an event.
+    """
+    import math
+
+    k_next = max(0, math.ceil(clock.now() / driver.setup.h - 1e-9))
+    detail: dict[str, Any] = {"k_next": k_next}
+    if name == "controller":
+        saved = _load_estimate(rd, len(driver.controller.theta))
+        if saved is None:
+            driver.controller.resume(None)
+            detail["resumed_from"] = "initial estimate (no saved estimate)"
+        else:
+            driver.controller.resume(saved[1])
+            detail.update(resumed_from="last saved estimate", estimate_k=saved[0])
+        driver.prime((k_next - 1) % 65536)  # the frame carries k modulo 2^16
+    elif name == "actuator":
+        driver.receiver.guard.prime("Control", (k_next - 1) % 65536)
+    sink.event("restart", clock.now(), detail)
 
 
 def _build_driver(name, setup, bus, plant, sink, stop, spin_ns):
