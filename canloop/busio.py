@@ -20,10 +20,13 @@ the control network hold everywhere:
 
 from __future__ import annotations
 
+import ipaddress
 import os
 import socket
+import time
 import uuid
 import weakref
+from pathlib import Path
 from typing import Any
 
 from canloop.busconf.config import SYS_CLASS_NET, BusConfig, load_bus_config
@@ -53,6 +56,8 @@ def _udp_bus_class() -> type:
             self._own_tag = f"canloop/{os.getpid()}/{uuid.uuid4().hex[:12]}"
             self._channel_name = channel
             self.own_frames_dropped = 0
+            self.foreign_datagrams_dropped = 0
+            _confine_receive_side(self)
 
         def send(self, msg, timeout=None):  # type: ignore[override]
             tagged = copy.copy(msg)
@@ -74,6 +79,101 @@ def _udp_bus_class() -> type:
     return HostLocalUdpMulticastBus
 
 
+def _local_addresses() -> frozenset[str]:
+    """This host's own IP addresses (IPv6 from /proc/net/if_inet6, IPv4 by SIOCGIFADDR on every interface)."""
+    import fcntl
+    import struct
+
+    found = {"::1", "127.0.0.1"}
+    try:
+        for line in Path("/proc/net/if_inet6").read_text().splitlines():
+            hexaddr = line.split()[0]
+            found.add(str(ipaddress.IPv6Address(bytes.fromhex(hexaddr))))
+    except (OSError, ValueError, IndexError):
+        pass
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        for _index, name in socket.if_nameindex():
+            try:
+                req = struct.pack("256s", name.encode()[:15])
+                found.add(socket.inet_ntoa(fcntl.ioctl(probe.fileno(), 0x8915, req)[20:24]))  # SIOCGIFADDR
+            except OSError:
+                continue
+    return frozenset(found)
+
+
+def is_local_sender(address: str, local: frozenset[str]) -> bool:
+    """Whether a datagram's source address is one of this host's (zone suffixes such as %eth0 ignored)."""
+    host = address.split("%", 1)[0]
+    try:
+        ip = ipaddress.ip_address(host)
+    except ValueError:
+        return False
+    if ip.is_loopback:
+        return True
+    if isinstance(ip, ipaddress.IPv6Address) and ip.ipv4_mapped is not None:
+        ip = ip.ipv4_mapped
+    return str(ip) in local
+
+
+def _confine_receive_side(bus: Any) -> None:
+    """Keep the LAN out of the fallback bus (hop limit 0 keeps our frames in; this keeps theirs out).
+
+    python-can binds its udp_multicast socket to the wildcard address, which takes any unicast datagram sent to
+    this host's addresses on the port as a CAN frame. We replace the socket by one with the same options bound to
+    the multicast group itself (only datagrams sent to the group are delivered, no listener on a host address),
+    and drop any datagram whose sender is not this host (a multicast from another machine on the same group),
+    counted in ``foreign_datagrams_dropped``.
+    """
+    import struct
+
+    mc = bus._multicast
+    family = socket.AF_INET if mc.ip_version == 4 else socket.AF_INET6
+    sock = socket.socket(family, socket.SOCK_DGRAM)
+    try:
+        if mc.ip_version == 4:
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, struct.pack("@I", 0))
+        else:
+            sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_MULTICAST_HOPS, struct.pack("@I", 0))
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        if hasattr(socket, "SO_REUSEPORT"):
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+        if mc.timestamp_nanosecond:
+            sock.setsockopt(socket.SOL_SOCKET, 35, 1)  # SO_TIMESTAMPNS, as python-can sets it
+        sock.bind((mc.group, mc.port))
+        group = socket.inet_pton(family, mc.group)
+        if mc.ip_version == 4:
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, group + struct.pack("@I", socket.INADDR_ANY))
+        else:
+            sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_JOIN_GROUP, group + struct.pack("@I", 0))
+    except OSError:
+        sock.close()
+        raise
+    old, mc._socket = mc._socket, sock
+    old.close()
+
+    state = {"local": _local_addresses(), "refreshed": time.monotonic()}
+    recv = mc.recv
+    bus_ref = weakref.ref(bus)  # no reference cycle bus -> socket wrapper -> bus
+
+    def recv_from_this_host(timeout=None):
+        result = recv(timeout)
+        if not result:
+            return result
+        sender = result[1][0] if isinstance(result[1], tuple) else str(result[1])
+        if is_local_sender(sender, state["local"]):
+            return result
+        if time.monotonic() - state["refreshed"] > 1.0:  # the host's addresses may have changed (DHCP, SLAAC)
+            state["local"], state["refreshed"] = _local_addresses(), time.monotonic()
+            if is_local_sender(sender, state["local"]):
+                return result
+        owner = bus_ref()
+        if owner is not None:
+            owner.foreign_datagrams_dropped += 1
+        return None  # BusABC.recv keeps waiting for the rest of its timeout
+
+    mc.recv = recv_from_this_host
+
+
 def _socket_of(bus: Any) -> socket.socket:
     """A socket object on a duplicate of the bus's file descriptor (same kernel socket, same options)."""
     return socket.socket(fileno=os.dup(bus.fileno()))
@@ -89,7 +189,7 @@ def multicast_hops(bus: Any) -> int:
 
 def opened_buses() -> list[Any]:
     """The buses :func:`open_bus` opened in this process that are still alive (for confinement checks)."""
-    return list(_OPENED)
+    return [bus for bus in list(_OPENED) if not getattr(bus, "_is_shutdown", False)]
 
 
 def open_bus(

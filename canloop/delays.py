@@ -128,6 +128,11 @@ def _read_trace(path_spec: str, spec: str) -> tuple[float, ...]:
         text = path.read_text()
     except OSError as err:
         raise InputError(f"delay {spec!r}: cannot read {path_s}: {err.strerror}") from None
+    except UnicodeDecodeError as err:
+        raise InputError(
+            f"delay {spec!r}: {path_s} is not a text file (byte {err.start} is not UTF-8); "
+            "expected one delay in seconds per line, or a CSV"
+        ) from None
     lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
     if not lines:
         raise InputError(f"delay {spec!r}: {path_s} holds no values")

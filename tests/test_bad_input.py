@@ -62,17 +62,6 @@ def _one_line_error(capsys, code: int, *needles: str) -> str:
     return err
 
 
-KNOWN_BUGS = {
-    # found by these tests, in files this suite's author does not own; reported to their owner
-    "binary_delay_file": "canloop/delays.py _read_trace: a non-UTF-8 delay file raises UnicodeDecodeError",
-    "sim_plots_before_reference": "canloop/commands/sim.py: --plots DIR is created before --reference is parsed",
-}
-
-
-def _known_bug(name):
-    return pytest.mark.xfail(reason=KNOWN_BUGS[name], strict=True)
-
-
 # (argv, text the one line must contain); {d} is the folder of bad files
 CASES = [
     # sim
@@ -87,7 +76,7 @@ CASES = [
     (["sim", "--delay", "file:{d}/two_columns.csv"], ["two_columns.csv", "#COLUMN"]),
     (["sim", "--delay", "file:{d}/two_columns.csv#c"], ["two_columns.csv", "'c'"]),
     (["sim", "--delay", "file:{d}/empty.csv"], ["empty.csv", "no values"]),
-    pytest.param(["sim", "--delay", "file:{d}/binary.csv"], ["binary.csv"], marks=_known_bug("binary_delay_file")),
+    pytest.param(["sim", "--delay", "file:{d}/binary.csv"], ["binary.csv"]),
     (["sim", "--duration", "0"], ["--duration"]),
     (["sim", "--duration", "nan"], ["--duration"]),
     (["sim", "--duration", "ten"], ["--duration", "ten"]),
@@ -194,8 +183,8 @@ def test_bad_environment_is_one_line_exit_2(variable, value, needle, capsys, mon
 
 HALF_WRITTEN = [
     pytest.param(["sim", "--delay", "nope", "--plots", "{t}/plots"], "nope", id="sim-delay"),
-    pytest.param(["sim", "--reference", "triangle", "--plots", "{t}/plots"], "triangle", id="sim-reference",
-                 marks=_known_bug("sim_plots_before_reference")),
+    pytest.param(["sim", "--reference", "triangle", "--plots", "{t}/plots"], "triangle", id="sim-reference"),
+    pytest.param(["table", "--reference", "triangle", "--plots", "{t}/plots"], "triangle", id="table-reference"),
     pytest.param(["replay", "{d}/garbage.mcap", "--candump", "{t}/out.log", "--plots", "{t}/plots"], "garbage.mcap",
                  id="replay-garbage"),
     pytest.param(["run", "--delay", "nope", "--run-dir", "{t}/run"], "nope", id="run-delay"),

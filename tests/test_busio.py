@@ -17,7 +17,7 @@ import pytest
 
 from canloop.busconf.codec import DBC_PATH, FrameCodec
 from canloop.busconf.config import BusConfig, load_bus_config
-from canloop.busio import format_candump_line, open_bus, opened_buses
+from canloop.busio import _socket_of, format_candump_line, open_bus, opened_buses
 from canloop.errors import InputError
 from canloop.nodes.messages import Control, Measurement
 
@@ -255,3 +255,23 @@ def test_dump_decode_marks_rejections(capsys):
     assert lines[1].endswith(":: rejected: duplicate: Control 4 again")
     assert ":: rejected: crc_mismatch" in lines[2]
     assert lines[0].startswith(f"(") and f" {channel} 100#" in lines[0]
+
+
+def test_udp_bus_listens_on_its_group_only_and_drops_foreign_senders():
+    """No listening socket on a host address: the socket is bound to the multicast group; a datagram from an
+    address that is not this host's is dropped and counted."""
+    from canloop.busio import _local_addresses, is_local_sender
+
+    bus = open_bus(_udp())
+    try:
+        with _socket_of(bus) as sock:
+            bound = sock.getsockname()[0]
+        assert bound == _udp().channel  # the group, not '::' or a host address
+    finally:
+        bus.shutdown()
+    local = _local_addresses()
+    assert "::1" in local and "127.0.0.1" in local
+    assert is_local_sender("::1", local) and is_local_sender("127.0.0.5", local)
+    assert not is_local_sender("2001:db8::7", local)  # documentation prefix: never this host
+    assert not is_local_sender("192.0.2.1", local)
+    assert not is_local_sender("not-an-address", local)

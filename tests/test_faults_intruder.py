@@ -196,8 +196,6 @@ def _non_loopback_ipv6() -> str | None:
     return None
 
 
-@pytest.mark.xfail(strict=True, reason="canloop/busio.py: python-can's udp_multicast binds the wildcard address "
-                   "('', port), so a unicast datagram to the host's LAN address is taken as a CAN frame")
 def test_a_datagram_to_the_hosts_lan_address_is_not_a_frame():
     """An intruder on the LAN must not reach the fallback bus: hop limit 0 keeps our frames in, and the receive
     side must keep theirs out. (The datagram below is sent to this host's own address: it never leaves it.)"""

@@ -23,7 +23,6 @@ def run(args) -> int:
     from canloop.sim import simulate
 
     parse_delay(args.delay)  # a bad spec fails here, before anything is written
-    out = plots_dir(args.plots)
     cfg = ExperimentConfig(
         model=args.model,
         delay=args.delay,
@@ -32,6 +31,7 @@ def run(args) -> int:
         ise_definition=args.ise,
         reference=Reference.parse(args.reference),
     )
+    out = plots_dir(args.plots)  # after every input is checked: a mistake leaves no empty folder behind
     trace = simulate(cfg)
     doc = trace.summary()
     if out is not None:

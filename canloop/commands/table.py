@@ -25,8 +25,8 @@ def run(args) -> int:
     from canloop.experiment import ExperimentConfig, Reference
     from canloop.tables import paper_table, sensitivity_table
 
-    out = plots_dir(args.plots)
     base = ExperimentConfig(ise_definition=args.ise, reference=Reference.parse(args.reference))
+    out = plots_dir(args.plots)  # after the inputs are checked: a mistake leaves no empty folder behind
     doc = paper_table(args.seeds, base, workers=args.workers)
     if args.sensitivity:
         doc["sensitivity"] = sensitivity_table(args.sensitivity_seeds, base, workers=args.workers)
