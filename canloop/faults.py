@@ -391,7 +391,7 @@ PROCESS_SCENARIOS: tuple[ProcessScenario, ...] = (
                     "restarts it (what up.sh --restart is to do)", "outages"),
     ProcessScenario("process-intruder", "an intruder process sends forged, then replayed Control frames at the "
                     "running loop", "frames"),
-    ProcessScenario("process-flood", "an intruder process floods the bus with id 0x001 at the maximum rate for "
+    ProcessScenario("process-flood", "an intruder process floods the bus with id 0x001 at the CAN bus's maximum frame rate for "
                     "0.3 s of wall time", "outages"),
 )
 

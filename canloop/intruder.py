@@ -17,7 +17,9 @@ Modes (issue 5):
     canloop, or a ``candump -L`` log) or, without it, heard on the bus during ``--listen S`` seconds first;
 ``flood``
     a babbling node: frames of the DBC's Interference message (identifier 0x001, above every loop frame) as fast
-    as the bus takes them.
+    as a CAN bus at the configured bit rate takes them (one 8-byte frame per frame time without stuffing:
+    about 4500 frames/s at 500 kbit/s), in wall time. ``--rate 0`` sends as fast as the host can instead, which
+    on udp_multicast is several times what any classic CAN bus carries (35 000 frames/s measured here).
 
 The bus is opened only through :func:`canloop.busio.open_bus`, so on udp_multicast the hop limit is 0 (checked on
 the socket) and nothing leaves the host. The summary (``--json``: one JSON document) says what was sent, by mode,
@@ -45,8 +47,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     add_bus_arguments(parser)
     parser.add_argument("--mode", choices=MODES, required=True, help="what to send (see python -m canloop.intruder)")
-    parser.add_argument("--rate", type=float, default=20.0, metavar="HZ",
-                        help="frames per second (default 20; 0 = as fast as possible, what flood always does)")
+    parser.add_argument("--rate", type=float, default=None, metavar="HZ",
+                        help="frames per second (default 20; flood: the CAN bus's maximum at the configured bit "
+                             "rate); 0 = as fast as the host can")
     parser.add_argument("--count", type=int, default=None, metavar="N", help="stop after N frames")
     parser.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
     parser.add_argument("--listen", type=float, default=1.0, metavar="S",
@@ -206,6 +209,13 @@ def send(bus: Any, stream: Iterator[Any], *, rate_hz: float = 20.0, count: int |
     return {"sent": sent, "send_errors": errors, "elapsed_s": round(time.monotonic() - start, 6)}
 
 
+def _bus_frame_rate(config: Any) -> float:
+    """The most 8-byte frames per second a classic CAN bus at the configured bit rate carries (no stuffing)."""
+    from canloop.canbus import frame_bits
+
+    return config.bitrate / frame_bits(8, False, "nominal", include_ifs=True)
+
+
 def run(args: argparse.Namespace) -> int:
     import json
     import math
@@ -215,6 +225,8 @@ def run(args: argparse.Namespace) -> int:
     from canloop.busio import multicast_hops, open_bus
     from canloop.errors import InputError
 
+    if args.rate is None:
+        args.rate = _bus_frame_rate(config_from_args(args)) if args.mode == "flood" else 20.0
     if not (math.isfinite(args.rate) and args.rate >= 0):
         raise InputError(f"--rate {args.rate!r}: must be a number of frames per second >= 0")
     if args.count is not None and args.count < 1:
@@ -253,8 +265,8 @@ def run(args: argparse.Namespace) -> int:
         if args.mode == "replay" and not recorded:
             raise InputError("replay: no valid Control frame heard on the bus and no --from FILE: nothing to replay")
         stream = frames(args.mode, codec, seed=args.seed, recorded=recorded, u=args.u, last_heard=last_heard)
-        rate = 0.0 if args.mode == "flood" else args.rate
-        summary.update(send(bus, stream, rate_hz=rate, count=args.count, duration_s=args.duration))
+        summary["rate_hz"] = args.rate
+        summary.update(send(bus, stream, rate_hz=args.rate, count=args.count, duration_s=args.duration))
     finally:
         bus.shutdown()
     if args.json:
