@@ -240,3 +240,30 @@ def test_bad_input_is_one_line_and_starts_nothing(tmp_path, flags, expected):
     assert expected in proc.stderr and "Traceback" not in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1
     assert not (run_dir / "config.json").exists()  # nothing was started
+
+
+@pytest.mark.parametrize("delay", ["invgam", "rd100"])
+def test_diagnose_finds_the_injected_delay_in_a_process_recording(tmp_path, delay):
+    """A recording from the node processes with a delay sequence injected comes back fractional_delay with the
+    sequence's mean, from the recorded actuation instants; blind (y and u only, --ignore-t-act) it still names
+    fractional_delay. (The blind mean of a 40 s rd100 record is not within the tolerance: about 0.06 s against
+    0.16 s for this seed; see the README's diagnosis section.)"""
+    import json
+
+    from canloop.delays import parse_delay
+
+    run_dir = tmp_path / "runs" / f"diag-{delay}"
+    proc = canloop_run(run_dir, "--speed", "20", "--delay", delay, "--seed", "2")
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err
+    injected = parse_delay(delay).values(122, seed=2)
+    tolerance_s = 0.12 * 0.33  # the diagnosis's stated tolerance for the mean (analysis/diagnose_cases.py)
+    for extra in ([], ["--ignore-t-act"]):
+        done = subprocess.run([sys.executable, "-m", "canloop", "diagnose", str(run_dir / "canloop.mcap"), "--json",
+                               "--no-control-gain", *extra], capture_output=True, text=True, timeout=120)
+        assert done.returncode == 0, done.stderr
+        rep = json.loads(done.stdout)
+        assert rep["cause"] == "fractional_delay", (extra, rep["ranking"][:3])
+        if not extra:
+            assert rep["extended"]["uses_t_act"]
+            assert abs(rep["estimate"]["mean_s"] - injected.mean()) < tolerance_s, rep["estimate"]
