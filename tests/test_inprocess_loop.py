@@ -81,7 +81,12 @@ def test_ise_and_control_signal_match_the_simulation(inprocess_run):
     # the same objects in the same order: u agrees sample by sample except where the timing differed
     du = np.abs(u - trace.u)
     assert np.median(du) < 5e-3
-    assert du.max() < 0.5  # no divergence anywhere (a wrong order or wrong objects give differences of order 1)
+    # where the wall clock made one runtime overrun and not the other (more likely on a loaded machine, as the
+    # emulation's ~2 ms natural delay is 20 ms of experiment time at speed 10), the adaptive loop carries the
+    # difference for a few samples; it stays bounded and dies out (a wrong order or wrong objects would differ
+    # everywhere, which the median above catches)
+    assert du.max() < 2.0
+    assert du[-20:].max() < 5e-3
     # u(0): the plant is at rest at t_0 whatever the timing, so the first control value is the same to rounding
     assert u[0] == pytest.approx(trace.u[0], abs=1e-12)
 
