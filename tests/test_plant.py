@@ -96,3 +96,18 @@ def test_defective_plant_falls_back_to_expm():
 def test_bad_plant_specs(spec):
     with pytest.raises(InputError):
         ContinuousPlant.parse(spec)
+
+
+def test_eq_10_against_python_control_zoh():
+    """Model 1's exact parameters (eq. 10, tau = 0) equal python-control's zero-order-hold discretisation of eq. 1,
+    an independent implementation."""
+    import control
+
+    G = control.tf([1.5], [1.0, 0.5, 1.5])
+    Gd = control.sample_system(G, H, method="zoh")
+    num = np.squeeze(Gd.num[0][0])
+    den = np.squeeze(Gd.den[0][0])
+    num, den = num / den[0], den / den[0]  # den = z^2 + c1 z + c2, num = n1 z + n2
+    theta = discrete_parameters(paper_plant(), H, 0.0, 2)
+    np.testing.assert_allclose(theta[:2], -den[1:], rtol=1e-10)
+    np.testing.assert_allclose(theta[2:], num[-2:], rtol=1e-10)
