@@ -151,3 +151,12 @@ def test_cli_table_sensitivity_runs_every_variant(capsys):
     assert by["ISE of the continuous error"]["ise_ref_model1"] != by["defaults"]["ise_ref_model1"]
     for v in variants:
         assert set(v["delays"]) == {"rd100", "invgam"}
+
+
+def test_cli_u_limit_clips_the_control_signal(capsys):
+    assert main(["sim", "--delay", "rd100", "--u-limit", "0.8", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["events"]["controller.saturated"] > 0
+    tr = simulate(ExperimentConfig(delay="rd100", u_limit=0.8))
+    assert np.nanmax(np.abs(tr.u)) == pytest.approx(0.8)
+    assert doc["ise"] == tr.ise

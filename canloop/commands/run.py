@@ -29,6 +29,8 @@ def add_arguments(p) -> None:
                         "the others), none, or a CPU list such as 1 or 0-1 for every node")
     p.add_argument("--spin-us", type=positive_float, default=None, metavar="US",
                    help="busy-wait tail before each deadline, microseconds (default 200)")
+    p.add_argument("--u-limit", type=positive_float, metavar="U",
+                   help="clip |u| to U in the controller, with anti-windup (default: no limit, as in the paper)")
     p.add_argument("--restart", type=nonnegative_int, nargs="?", const=3, default=0, metavar="N",
                    help="restart a sensor, controller or actuator that dies, up to N times each (N default 3); "
                         "the controller resumes from its last estimate. Without it a dead node stops the run")
@@ -83,7 +85,7 @@ def run(args) -> int:
     parse_delay(args.delay)  # a bad spec fails here, before anything is started
     watchdog = parse_watchdog(args.watchdog) if args.watchdog else (parse_watchdog("3") if args.restart else None)
     cfg = ExperimentConfig(model=args.model, delay=args.delay, seed=args.seed, duration_s=args.duration,
-                           watchdog=watchdog)
+                           watchdog=watchdog, u_limit=args.u_limit)
     setup = LoopSetup(cfg, args.speed)
     if args.affinity not in ("none", "auto"):
         try:

@@ -13,6 +13,8 @@ def add_arguments(p) -> None:
     p.add_argument("--seed", type=nonnegative_int, default=0)
     p.add_argument("--duration", type=positive_float, default=40.0, help="seconds (default 40)")
     add_reading_arguments(p)
+    p.add_argument("--u-limit", type=positive_float, metavar="U",
+                   help="clip |u| to U in the controller, with anti-windup (default: no limit, as in the paper)")
     p.add_argument("--json", action="store_true", help="print one JSON document")
     p.add_argument("--plots", metavar="DIR", help="write PNG figures of this run into DIR")
 
@@ -30,6 +32,7 @@ def run(args) -> int:
         duration_s=args.duration,
         ise_definition=args.ise,
         reference=Reference.parse(args.reference),
+        u_limit=args.u_limit,
     )
     out = plots_dir(args.plots)  # after every input is checked: a mistake leaves no empty folder behind
     trace = simulate(cfg)
