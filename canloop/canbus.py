@@ -322,6 +322,15 @@ class CanBusModel:
     def transmit(self, ready_s: float, can_id: int, dlc: int = 8, tag: Any = None, *, extended: bool = False,
                  data: bytes | None = None) -> Transmission:
         """Submit one frame and return its transmission at once (see the class docstring for when this is valid)."""
+        if not (self._sources or self._pending or self._future or self._delivered):
+            # nothing else can compete (no interference, no frame queued): the frame starts when the bus is free,
+            # exactly what the arbitration below decides, without its heap traffic (the loop's common case)
+            start = max(ready_s, self._idle_s)
+            end = start + self.duration_s(dlc, extended, can_id, data)
+            self._idle_s = end + self._ifs_s
+            self.busy_s += end - start
+            self._seq += 1
+            return Transmission(can_id, dlc, ready_s, start, end, tag, None)
         mine = self.submit(ready_s, can_id, dlc, tag, extended=extended, data=data)
         while True:
             tx, seq = self._decide(math.inf)  # type: ignore[misc]  # a submitted frame always gets the bus

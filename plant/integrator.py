@@ -46,9 +46,10 @@ class PlantIntegrator:
             self._x = x0.copy()
         # With record=True, every input change is kept as (t, x(t), u) so that the continuous output can be
         # evaluated afterwards at any instants (``outputs``), e.g. for the continuous-time ISE.
-        self.segments: list[tuple[float, np.ndarray, float]] | None = [] if record else None
+        # (modal coordinates z when the integrator is modal, else x: no conversion on the hot path)
+        self.segments: list[tuple[float, object, float]] | None = [] if record else None
         if record:
-            self.segments.append((self.t, self.x, self.u))
+            self.segments.append((self.t, self._state(), self.u))
 
     @property
     def x(self) -> np.ndarray:
@@ -84,7 +85,10 @@ class PlantIntegrator:
     def set_input(self, u: float) -> None:
         self.u = float(u)
         if self.segments is not None:
-            self.segments.append((self.t, self.x, self.u))
+            self.segments.append((self.t, self._state(), self.u))
+
+    def _state(self):
+        return tuple(self._z) if self._modal else self._x.copy()
 
     def outputs(self, times: np.ndarray) -> np.ndarray:
         """y at the given instants (sorted, within the recorded history), exactly, from the recorded segments."""
@@ -96,11 +100,11 @@ class PlantIntegrator:
         if np.any(idx < 0) or (times.size and times[-1] > self.t + 1e-9):
             raise ValueError("outputs() asked outside the integrated interval")
         dt = times - starts[idx]
-        X0 = np.array([s[1] for s in self.segments])[idx]
+        X0 = np.array([s[1] for s in self.segments])[idx]  # z (modal) or x at each segment's start
         U = np.array([s[2] for s in self.segments])[idx]
         if self._modal:
             lam = np.asarray(self._lam)
-            Z0 = X0 @ self._Vinv.T
+            Z0 = X0
             E = np.exp(np.outer(dt, lam))
             Z = E * Z0 + (E - 1.0) / lam * np.asarray(self._beta) * U[:, None]
             return np.real(Z @ np.asarray(self._cV))
