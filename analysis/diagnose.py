@@ -97,7 +97,17 @@ def _clean(value):
 
 
 def diagnose(record, plant, h_override=None, control_gain: bool = True):
-    """The whole diagnosis of a :class:`~.diagnose_data.MeasuredRecord`; returns (report dict, arrays)."""
+    """The whole diagnosis of a :class:`~.diagnose_data.MeasuredRecord`; returns (report dict, arrays).
+
+    Runs with one BLAS thread (:func:`.ident.single_threaded_blas`): its matrices are small, and BLAS threads
+    competing for busy cores made it several times slower."""
+    from .ident import single_threaded_blas
+
+    with single_threaded_blas():
+        return _diagnose(record, plant, h_override, control_gain)
+
+
+def _diagnose(record, plant, h_override, control_gain):
     import math
     import time
 
