@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from operator import mul
 
 import numpy as np
 
@@ -96,20 +97,18 @@ class RecursiveLeastSquares:
             return float("nan")
         lam = self.settings.forgetting
         P = self._P
-        n = len(phi)
-        Pphi = [sum(P[i][j] * phi[j] for j in range(n)) for i in range(n)]
-        denom = lam + sum(phi[i] * Pphi[i] for i in range(n))
+        Pphi = [sum(map(mul, row, phi)) for row in P]
+        denom = lam + sum(map(mul, phi, Pphi))
         theta = self._theta
-        err = y - sum(phi[i] * theta[i] for i in range(n))
+        err = y - sum(map(mul, phi, theta))
         K = [v / denom for v in Pphi]
-        self._theta = [theta[i] + K[i] * err for i in range(n)]
-        P = [[P[i][j] - K[i] * Pphi[j] for j in range(n)] for i in range(n)]
-        if sum(P[i][i] for i in range(n)) / lam <= self.settings.trace_max:
-            inv = 1.0 / lam
-            P = [[v * inv for v in row] for row in P]
-        else:
+        self._theta = [t + g * err for t, g in zip(theta, K)]
+        P = [[p - g * q for p, q in zip(row, Pphi)] for row, g in zip(P, K)]
+        scale = 0.5 / lam  # the symmetrisation's 1/2 and the forgetting in one multiplication
+        if sum(row[i] for i, row in enumerate(P)) / lam > self.settings.trace_max:
+            scale = 0.5  # bounded-trace forgetting: no 1/lambda while the trace is at its bound
             self.windup_clamps += 1
-        self._P = [[0.5 * (P[i][j] + P[j][i]) for j in range(n)] for i in range(n)]
+        self._P = [[scale * (a + b) for a, b in zip(row, col)] for row, col in zip(P, zip(*P))]
         self.updates += 1
         return err
 
