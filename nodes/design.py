@@ -91,6 +91,22 @@ class DesignRefused(ValueError):
     """The model admits no well-posed design (A and B nearly share a factor, or B(1) is nearly zero)."""
 
 
+@functools.lru_cache(maxsize=16)
+def _sylvester_pattern(len_ai: int, len_b: int, n_r: int, n_s: int) -> np.ndarray:
+    """Indices into [A(1 - q^-1) coefficients, B coefficients, 0] that form the Sylvester matrix."""
+    n = n_r + n_s
+    zero = len_ai + len_b
+    idx = np.full((n, n), zero, dtype=np.intp)
+    for j in range(1, n + 1):
+        for i in range(1, n_r + 1):
+            if 0 <= j - i < len_ai:
+                idx[j - 1, i - 1] = j - i
+        for i in range(n_s):
+            if 0 <= j - i < len_b:
+                idx[j - 1, n_r + i] = len_ai + j - i
+    return idx
+
+
 def diophantine(A, B, Ac, max_condition: float = 1e12) -> tuple[tuple[float, ...], tuple[float, ...], float]:
     """Solve A (1 - q^-1) R' + B S = Ac for monic R' (deg nb - 1) and S (deg na), B[0] = 0.
 
@@ -105,15 +121,10 @@ def diophantine(A, B, Ac, max_condition: float = 1e12) -> tuple[tuple[float, ...
     n = n_r + n_s  # = na + nb, the degree of the closed-loop polynomial
     ac = [float(v) for v in Ac[: n + 1]] + [0.0] * max(0, n + 1 - len(Ac))
     # Row j - 1 holds the coefficient of q^-j. Column i of the R' block is A(1 - q^-1) shifted by i (i >= 1),
-    # column i of the S block is B shifted by i (i >= 0): the Sylvester matrix. (Plain lists: at this size the
-    # per-call overhead of numpy dominates everything but the SVD and the solve.)
-    M = [
-        [ai[j - i] if 0 <= j - i < len(ai) else 0.0 for i in range(1, n_r + 1)]
-        + [b[j - i] if 0 <= j - i < len(b) else 0.0 for i in range(n_s)]
-        for j in range(1, n + 1)
-    ]
+    # column i of the S block is B shifted by i (i >= 0): the Sylvester matrix, gathered from the coefficients
+    # through an index pattern that depends only on the degrees.
+    Mn = np.array(ai + b + [0.0])[_sylvester_pattern(len(ai), len(b), n_r, n_s)]
     rhs = [ac[j] - (ai[j] if j < len(ai) else 0.0) for j in range(1, n + 1)]
-    Mn = np.array(M)
     sv = np.linalg.svd(Mn, compute_uv=False)
     cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else math.inf
     if not math.isfinite(cond) or cond > max_condition:
