@@ -160,3 +160,29 @@ def test_cli_u_limit_clips_the_control_signal(capsys):
     tr = simulate(ExperimentConfig(delay="rd100", u_limit=0.8))
     assert np.nanmax(np.abs(tr.u)) == pytest.approx(0.8)
     assert doc["ise"] == tr.ise
+
+
+def test_cli_sequences_json_matches_table_1(capsys):
+    assert main(["sequences", "--samples", "50000", "--seed", "4", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    rows = {r["delay"]: r for r in doc["rows"]}
+    assert set(rows) == {"rd75", "rd100", "norm", "gam", "invgam"}
+    for name, row in rows.items():
+        assert row["mean_ms"] == pytest.approx(paper.PUBLISHED[name].mean_ms, abs=3.0)
+        assert row["std_s"] == pytest.approx(paper.PUBLISHED[name].std_s, abs=0.006)
+        assert 0.0 <= row["min_ms"] and row["max_ms"] < paper.H_S * 1000
+
+
+def test_cli_plots_are_written(tmp_path, capsys):
+    from PIL import Image
+
+    assert main(["sim", "--delay", "invgam", "--plots", str(tmp_path / "sim"), "--json"]) == 0
+    sim_doc = json.loads(capsys.readouterr().out)
+    assert len(sim_doc["plots"]) == 1
+    assert main(["table", "--seeds", "1", "--workers", "1", "--plots", str(tmp_path / "table"), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    names = sorted(p.split("/")[-1] for p in doc["plots"])
+    assert names == ["delay_sequences.png", "fig5_ref.png", "fig6_rd100.png", "fig7_invgam.png"]
+    for path in doc["plots"] + sim_doc["plots"]:
+        with Image.open(path) as img:  # a real PNG with content
+            assert img.format == "PNG" and img.size[0] > 500 and img.size[1] > 300
