@@ -36,11 +36,11 @@ prior cost 2 sigma^2 log((1-p)/p)), alternated with re-estimating p and sigma. A
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from .ident import CauseFit, NominalPlant, fit_linear, profile_interval, scalar_search
+from .ident import CauseFit, NominalPlant, Projector, fit_linear, profile_interval, scalar_search
 
 CAUSES = (
     "fractional_delay",
@@ -69,6 +69,14 @@ class Context:
     u: np.ndarray
     t_act: np.ndarray | None
     base0: np.ndarray  # nominal simulation from rest
+    _projectors: dict = field(default_factory=dict, repr=False)
+
+    def projector(self, mask) -> Projector:
+        """rss after fitting the initial state on the masked samples, for many trial bases (cached per mask)."""
+        key = None if mask is None else np.asarray(mask).tobytes()
+        if key not in self._projectors:
+            self._projectors[key] = Projector(self.y, self.free, mask)
+        return self._projectors[key]
 
     @property
     def n(self) -> int:
@@ -113,11 +121,16 @@ def fit_load(ctx: Context, mask=None) -> CauseFit:
     h = ctx.plant.h
     t = ctx.t
 
+    proj = ctx.projector(mask)
+
     def rss(T: float) -> float:
-        return fit_linear(ctx.y, ctx.base0, [ctx.plant.step(t - T)] + ctx.free, mask).rss
+        return float(proj.rss_extra_column(ctx.base0, ctx.plant.step(t - T))[0])
+
+    def rss_many(Ts: np.ndarray) -> np.ndarray:
+        return proj.rss_extra_column(ctx.base0, ctx.plant.step(t[:, None] - Ts[None, :]))
 
     grid = np.arange(t[0], t[-1] - 3 * h, h / 2)
-    T, rmin, _ = scalar_search(rss, grid)
+    T, rmin, _ = scalar_search(rss, grid, fun_many=rss_many)
     lf = fit_linear(ctx.y, ctx.base0, [ctx.plant.step(t - T)] + ctx.free, mask)
     s2 = ctx.sigma2(lf.rss, mask)
     lo, hi = profile_interval(rss, T, rmin, s2, t[0], t[-1], h / 8)
@@ -129,10 +142,15 @@ def fit_load(ctx: Context, mask=None) -> CauseFit:
 
 
 def _fit_input_map(ctx: Context, mask, cause: str, key: str, transform, grid, describe) -> CauseFit:
-    def rss(p: float) -> float:
-        return fit_linear(ctx.y, ctx.plant.simulate(transform(ctx.u, p)), ctx.free, mask).rss
+    proj = ctx.projector(mask)
 
-    p, rmin, _ = scalar_search(rss, grid)
+    def rss(p: float) -> float:
+        return proj.rss(ctx.plant.simulate(transform(ctx.u, p)))
+
+    def rss_many(ps: np.ndarray) -> np.ndarray:
+        return proj.rss_many(ctx.plant.simulate_many(np.column_stack([transform(ctx.u, p) for p in ps])))
+
+    p, rmin, _ = scalar_search(rss, grid, fun_many=rss_many)
     lf = fit_linear(ctx.y, ctx.plant.simulate(transform(ctx.u, p)), ctx.free, mask)
     s2 = ctx.sigma2(lf.rss, mask)
     span = float(grid[-1] - grid[0])
@@ -171,11 +189,16 @@ def fit_deadzone(ctx: Context, mask=None) -> CauseFit:
 def _delay_search(ctx: Context, mask, upper: float):
     h = ctx.plant.h
 
+    proj = ctx.projector(mask)
+
     def rss(D: float) -> float:
-        return fit_linear(ctx.y, ctx.plant.simulate(ctx.u, D), ctx.free, mask).rss
+        return proj.rss(ctx.plant.simulate(ctx.u, D))
+
+    def rss_many(Ds: np.ndarray) -> np.ndarray:
+        return proj.rss_many(ctx.plant.simulate_delays(ctx.u, Ds))
 
     grid = np.arange(0.0, upper + 1e-12, h / 12)
-    D, rmin, _ = scalar_search(rss, grid)
+    D, rmin, _ = scalar_search(rss, grid, fun_many=rss_many)
     return D, rmin, rss
 
 
@@ -223,35 +246,67 @@ def _fit_measured_timing(ctx: Context, mask, cause: str) -> CauseFit:
 
 
 def _delay_jacobian(ctx: Context, tau_bar: float) -> np.ndarray:
+    """J_ij = -(u_j - u_{j-1}) g(t_i - t_j - tau_bar) for t_i - t_j > tau_bar. On the grid t_i - t_j = (i - j) h,
+    so J is a lower-triangular Toeplitz matrix times diag(du): g is evaluated on n lags, not n^2."""
+    n, h = ctx.n, ctx.plant.h
     du = np.diff(np.concatenate([[0.0], ctx.u]))
-    lag = ctx.t[:, None] - ctx.t[None, :] - tau_bar
-    return -ctx.plant.impulse(lag) * (lag > 0) * du[None, :]
+    lag = np.arange(n) * h - tau_bar
+    g = ctx.plant.impulse(lag) * (lag > 0)
+    diff = np.subtract.outer(np.arange(n), np.arange(n))
+    return -np.where(diff >= 0, g[np.maximum(diff, 0)], 0.0) * du[None, :]
+
+
+def _spectrum(Jw: np.ndarray, ew: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Eigenvalues s of Jw Jw^T (>= 0) and the squared coordinates (Q^T e)^2 of e in its eigenvectors.
+
+    Only the columns of Jw that are not zero (the samples where the input changed) count: with r of them, the
+    thin SVD of the n x r block gives the r eigenvalues that can be non-zero, and the other n - r eigenvalues are
+    0 with the rest of e's energy, lumped into one entry (every function of the spectrum used here weighs those
+    entries alike). Open-loop staircases change the input at a few samples in ten; closed-loop inputs change at
+    every sample, and the n x n eigen-decomposition is used."""
+    nz = np.flatnonzero(np.any(Jw != 0.0, axis=0))
+    rows = Jw.shape[0]
+    if nz.size < 0.6 * rows:
+        if nz.size == 0:
+            return np.zeros(1), np.array([float(ew @ ew)])
+        U, sv, _ = np.linalg.svd(Jw[:, nz], full_matrices=False)
+        c = U.T @ ew
+        rest = ew - U @ c
+        return np.concatenate([sv**2, [0.0]]), np.concatenate([c**2, [float(rest @ rest)]])
+    s, Q = np.linalg.eigh(Jw @ Jw.T)
+    return np.maximum(s, 0.0), (Q.T @ ew) ** 2
 
 
 def random_effects_loglik(e: np.ndarray, J: np.ndarray, window: int = 400):
     """max over (sigma_v, sigma) of log N(e; 0, sigma_v^2 I + sigma^2 J J^T); returns (loglik, sigma, sigma_v,
     profile) where profile is an array of (sigma, log likelihood maximised over sigma_v) rows. Long records are cut into
-    windows (the coupling across a window edge is one plant settling time, ignored)."""
+    windows (the coupling across a window edge is one plant settling time, ignored).
+
+    With J J^T = Q diag(s) Q^T and lambda = sigma^2 / sigma_v^2, the likelihood is a function of lambda alone once
+    sigma_v^2 is profiled out: sigma_v^2 = sum (Q^T e)^2 / (1 + lambda s) / m."""
     n = e.size
     parts = []
     for i0 in range(0, n, window):
         i1 = min(n, i0 + window)
         if i1 - i0 < 10:
             continue
-        Jw = J[i0:i1, :]
-        s, Q = np.linalg.eigh(Jw @ Jw.T)
-        parts.append((np.maximum(s, 0.0), (Q.T @ e[i0:i1]) ** 2))
+        parts.append(_spectrum(J[i0:i1, :], e[i0:i1]))
     s_all = np.concatenate([p[0] for p in parts])
     e2 = np.concatenate([p[1] for p in parts])
-    m = e2.size
+    m = sum(min(n, i0 + window) - i0 for i0 in range(0, n, window) if min(n, i0 + window) - i0 >= 10)
+    s_mean = float(np.sum(s_all)) / m
+
+    def ll_lambdas(lams: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        d = 1.0 + lams[:, None] * s_all[None, :]
+        sv2 = np.sum(e2 / d, axis=1) / m
+        return -0.5 * (m * np.log(2 * math.pi * sv2) + np.sum(np.log(d), axis=1) + m), sv2
 
     def ll_lambda(lam: float) -> tuple[float, float]:
-        d = 1.0 + lam * s_all
-        sv2 = float(np.sum(e2 / d) / m)
-        return -0.5 * (m * math.log(2 * math.pi * sv2) + float(np.sum(np.log(d))) + m), sv2
+        ll, sv2 = ll_lambdas(np.array([lam]))
+        return float(ll[0]), float(sv2[0])
 
-    lams = np.concatenate([[0.0], np.logspace(-3, 5, 60)]) / max(float(np.mean(s_all)), 1e-300)
-    lls = [ll_lambda(l)[0] for l in lams]
+    lams = np.concatenate([[0.0], np.logspace(-3, 5, 60)]) / max(s_mean, 1e-300)
+    lls = ll_lambdas(lams)[0]
     i = int(np.argmax(lls))
     best_lam = lams[i]
     if 0 < i < len(lams) - 1:
@@ -261,11 +316,9 @@ def random_effects_loglik(e: np.ndarray, J: np.ndarray, window: int = 400):
     ll, sv2 = ll_lambda(best_lam)
 
     # the profile over sigma: on a fine lambda grid, sigma(lambda) = sqrt(lambda sv2(lambda)) with its log likelihood
-    curve = []
-    for lam in np.concatenate([[0.0], np.logspace(-4, 6, 300)]) / max(float(np.mean(s_all)), 1e-300):
-        ll_l, sv2_l = ll_lambda(lam)
-        curve.append((math.sqrt(lam * sv2_l), ll_l))
-    profile = np.array(curve)
+    fine = np.concatenate([[0.0], np.logspace(-4, 6, 300)]) / max(s_mean, 1e-300)
+    ll_f, sv2_f = ll_lambdas(fine)
+    profile = np.column_stack([np.sqrt(fine * sv2_f), ll_f])
     return ll, math.sqrt(best_lam * sv2), math.sqrt(sv2), profile
 
 

@@ -114,17 +114,53 @@ class NominalPlant:
         b = self._b_cache.get(key)
         if b is None:
             d = int(math.floor(key / self.h + 1e-12))
-            theta = discrete_parameters(self.plant, self.h, key, self.order + d + 1)
-            b = theta[self.order:]
+            if self._modal:
+                b = self._b_modal(key, d)
+            else:
+                theta = discrete_parameters(self.plant, self.h, key, self.order + d + 1)
+                b = theta[self.order:]
             if len(self._b_cache) > 4096:
                 self._b_cache.clear()
             self._b_cache[key] = b
         return b
 
+    def _b_modal(self, tau: float, d: int) -> np.ndarray:
+        """The numerator of eqs. 14-19 without a matrix exponential: B(q^-1) = A(q^-1) P(q^-1), P the sampled
+        response to a unit input held on [tau, h + tau), p_k = S(k h - tau) - S(k h - h - tau) (S the step
+        response, in closed form from the modes). B has exactly order + d + 1 terms (Gamma_2 gives q^-(d+1) ..
+        q^-(d+n), Gamma_3 one more), so the product truncated there is exact; same numbers as
+        :func:`canloop.plant.discrete_parameters` to rounding."""
+        n_b = self.order + d + 1
+        kh = np.arange(n_b + 1) * self.h
+        p = self.step(kh - tau) - self.step(kh - self.h - tau)
+        alpha = np.concatenate([[1.0], -self.a])
+        return np.convolve(alpha, p)[1:n_b + 1]
+
     def simulate(self, w: np.ndarray, tau: float = 0.0) -> np.ndarray:
         """Output at t_0..t_{n-1} from rest, plant input w(k) held from t_k + tau (w = 0 before t_0 + tau)."""
         b = self.b(tau)
         return signal.lfilter(np.concatenate([[0.0], b]), np.concatenate([[1.0], -self.a]), w)
+
+    def simulate_many(self, W: np.ndarray) -> np.ndarray:
+        """:meth:`simulate` (tau = 0) of each column of W (n x G) in one call."""
+        b = self.b(0.0)
+        return signal.lfilter(np.concatenate([[0.0], b]), np.concatenate([[1.0], -self.a]), W, axis=0)
+
+    def simulate_delays(self, w: np.ndarray, taus: np.ndarray) -> np.ndarray:
+        """:meth:`simulate` of one input for many delays, n x len(taus): the denominator A(q^-1) does not depend on
+        the delay, so with z = w / A(q^-1) the output is sum_k b_k(tau) z(t - k): one filter, one product."""
+        taus = np.asarray(taus, float)
+        bs = [self.b(float(tau)) for tau in taus]
+        nb = max(len(b) for b in bs)
+        B = np.zeros((nb, len(bs)))
+        for j, b in enumerate(bs):
+            B[:len(b), j] = b
+        z = signal.lfilter([1.0], np.concatenate([[1.0], -self.a]), w)
+        n = len(w)
+        Z = np.zeros((n, nb))
+        for k in range(nb):  # column k: z delayed by k + 1 samples (b_1 multiplies w(k - 1))
+            Z[k + 1:, k] = z[:n - k - 1]
+        return Z @ B
 
     def pulse_response(self, length: int) -> np.ndarray:
         """Output at t_0.. for a unit input held on [t_0, t_1) only."""
@@ -199,7 +235,10 @@ class LinearFit:
 
 
 def fit_linear(y: np.ndarray, base: np.ndarray, cols: list[np.ndarray], mask: np.ndarray | None = None) -> LinearFit:
-    """y ~ base + sum c_i cols_i by least squares on the masked samples; prediction on all samples."""
+    """y ~ base + sum c_i cols_i by least squares on the masked samples; prediction on all samples.
+
+    One SVD of the (column-scaled) regressors gives both the minimum-norm solution (numpy's ``lstsq`` cut-off,
+    eps max(m, k) times the largest singular value) and the unscaled covariance (``pinv``'s cut-off, 1e-15)."""
     X = np.column_stack(cols) if cols else np.zeros((len(y), 0))
     m = slice(None) if mask is None else mask
     target = (y - base)[m]
@@ -208,12 +247,19 @@ def fit_linear(y: np.ndarray, base: np.ndarray, cols: list[np.ndarray], mask: np
         # scale columns for conditioning
         scale = np.sqrt(np.sum(Xm**2, axis=0))
         scale[scale == 0] = 1.0
-        coef_s, *_ = np.linalg.lstsq(Xm / scale, target, rcond=None)
-        coef = coef_s / scale
+        Xs = Xm / scale
         try:
-            cov = np.linalg.pinv((Xm / scale).T @ (Xm / scale)) / np.outer(scale, scale)
+            U, sv, Vt = np.linalg.svd(Xs, full_matrices=False)
         except np.linalg.LinAlgError:  # pragma: no cover
-            cov = np.full((X.shape[1], X.shape[1]), np.nan)
+            k = X.shape[1]
+            return LinearFit(np.full(k, np.nan), np.full(len(y), np.nan), math.nan, np.full((k, k), np.nan), 0)
+        smax = float(sv[0]) if sv.size else 0.0
+        keep_ls = sv > np.finfo(float).eps * max(Xs.shape) * smax
+        inv_ls = np.divide(1.0, sv, out=np.zeros_like(sv), where=keep_ls)
+        coef = (Vt.T @ (inv_ls * (U.T @ target))) / scale
+        keep_pi = sv > 1e-15 * smax
+        inv_pi = np.divide(1.0, sv, out=np.zeros_like(sv), where=keep_pi)
+        cov = ((Vt.T * inv_pi**2) @ Vt) / np.outer(scale, scale)
     else:
         coef = np.zeros(0)
         cov = np.zeros((0, 0))
@@ -222,9 +268,55 @@ def fit_linear(y: np.ndarray, base: np.ndarray, cols: list[np.ndarray], mask: np
     return LinearFit(coef, yhat, rss, cov, int(np.size(target) - X.shape[1]))
 
 
-def scalar_search(fun, grid: np.ndarray, refine: int = 12) -> tuple[float, float, dict[float, float]]:
+class Projector:
+    """The residual sum of squares of ``fit_linear(y, base, cols, mask)`` for many bases (and optionally one more
+    column each), without refitting: the masked, scaled columns' left singular vectors U (same cut-off as
+    ``lstsq``) are computed once; the residual of r is r - U U^T r. For the grid searches, where only the base
+    (a simulation with a trial parameter) or one extra column (a trial load-step time) changes."""
+
+    def __init__(self, y: np.ndarray, cols: list[np.ndarray], mask: np.ndarray | None = None):
+        self.y = y
+        self.mask = slice(None) if mask is None else mask
+        X = np.column_stack(cols) if cols else np.zeros((len(y), 0))
+        Xm = X[self.mask]
+        if Xm.shape[1]:
+            scale = np.sqrt(np.sum(Xm**2, axis=0))
+            scale[scale == 0] = 1.0
+            U, sv, _ = np.linalg.svd(Xm / scale, full_matrices=False)
+            self.U = U[:, sv > np.finfo(float).eps * max(Xm.shape) * (float(sv[0]) if sv.size else 0.0)]
+        else:
+            self.U = np.zeros((Xm.shape[0], 0))
+
+    def _residual(self, R: np.ndarray) -> np.ndarray:
+        return R - self.U @ (self.U.T @ R)
+
+    def rss(self, base: np.ndarray) -> float:
+        r = self._residual((self.y - base)[self.mask])
+        return float(r @ r)
+
+    def rss_many(self, bases: np.ndarray) -> np.ndarray:
+        """rss for each column of ``bases`` (n x G)."""
+        R = self._residual((self.y[:, None] - bases)[self.mask])
+        return np.sum(R * R, axis=0)
+
+    def rss_extra_column(self, base: np.ndarray, extra: np.ndarray) -> np.ndarray:
+        """rss with each column of ``extra`` (n x G, or n) fitted too, besides ``cols``."""
+        r = self._residual((self.y - base)[self.mask])
+        E = extra[self.mask]
+        E = self._residual(E if E.ndim == 2 else E[:, None])
+        cc = np.sum(E * E, axis=0)
+        rc = E.T @ r
+        raw = np.sum(np.asarray(extra)[self.mask].reshape(len(r), -1) ** 2, axis=0)
+        # a column inside span(cols) (to rounding) or zero on the masked samples adds nothing, as in lstsq
+        ok = cc > (np.finfo(float).eps * max(len(r), 1)) ** 2 * raw
+        gain = np.divide(rc * rc, cc, out=np.zeros_like(cc), where=ok & (raw > 0))
+        return float(r @ r) - gain
+
+
+def scalar_search(fun, grid: np.ndarray, refine: int = 12, fun_many=None) -> tuple[float, float, dict[float, float]]:
     """Minimise a 1-D function of a parameter: grid, then golden-section search around the best grid point.
 
+    ``fun_many``, when given, evaluates the same function on the whole grid at once (array in, array out).
     Returns (argmin, min, all evaluations) so that a profile-likelihood interval can be read off.
     """
     evals: dict[float, float] = {}
@@ -236,7 +328,11 @@ def scalar_search(fun, grid: np.ndarray, refine: int = 12) -> tuple[float, float
         return evals[x]
 
     grid = np.unique(np.asarray(grid, float))
-    vals = np.array([f(x) for x in grid])
+    if fun_many is not None:
+        vals = np.asarray(fun_many(grid), float)
+        evals.update(zip(grid.tolist(), vals.tolist()))
+    else:
+        vals = np.array([f(x) for x in grid])
     i = int(np.argmin(vals))
     lo = grid[max(i - 1, 0)]
     hi = grid[min(i + 1, len(grid) - 1)]

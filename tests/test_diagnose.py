@@ -13,9 +13,9 @@ import pytest
 from scipy import signal
 
 from canloop.analysis.diagnose_cases import draw_case, tolerance
-from canloop.analysis.ident import NominalPlant
+from canloop.analysis.ident import NominalPlant, Projector, fit_linear
 from canloop.cli import main
-from canloop.plant import PlantIntegrator, paper_plant
+from canloop.plant import ContinuousPlant, PlantIntegrator, discrete_parameters, paper_plant
 
 H = 0.33
 
@@ -138,6 +138,61 @@ def test_grid_simulation_matches_exact_event_integration(tau):
         else:
             plant.apply_at(t, u[k])
     assert np.max(np.abs(model.simulate(u, tau) - y)) < 1e-10
+
+
+@pytest.mark.parametrize("plant", [paper_plant(), ContinuousPlant((2.0,), (1.0, 3.0, 2.0)),
+                                   ContinuousPlant((1.0, 0.5), (1.0, 1.0, 2.0, 1.0)), ContinuousPlant((1.0,), (1.0, 0.0))])
+def test_closed_form_numerator_matches_the_matrix_exponential(plant):
+    # the step-response numerator against eqs. 14-19 computed with expm (plant.discrete_parameters)
+    model = NominalPlant(plant, H, 10)
+    for tau in (0.0, 0.05, H - 1e-5, H, 0.5, 1.7):
+        d = int(np.floor(tau / H + 1e-12))
+        ref = discrete_parameters(plant, H, tau, model.order + d + 1)[model.order:]
+        assert np.max(np.abs(model.b(tau) - ref)) < 1e-12 * np.max(np.abs(ref)) + 1e-15, tau
+
+
+def test_batched_searches_match_one_fit_at_a_time():
+    # the grid searches' shortcuts against refitting each trial with fit_linear (numpy lstsq on its own)
+    n = 80
+    rng = np.random.default_rng(3)
+    u = np.repeat(rng.uniform(-2, 2, 10), 8)
+    model = NominalPlant(paper_plant(), H, n)
+    t = np.arange(n) * H
+    y = model.simulate(u, 0.2) + model.free @ [0.3, -0.1] + 0.01 * rng.standard_normal(n)
+    free = [model.free[:, 0], model.free[:, 1]]
+    mask = (np.arange(n) // 16) != 2
+    for m in (None, mask):
+        proj = Projector(y, free, m)
+        taus = np.array([0.0, 0.1, H, 0.7, 1.9])
+        ref = [fit_linear(y, model.simulate(u, tau), free, m).rss for tau in taus]
+        assert np.allclose(proj.rss_many(model.simulate_delays(u, taus)), ref, rtol=1e-9, atol=1e-12)
+        W = np.column_stack([np.clip(u, -c, c) for c in (0.5, 1.0, 3.0)])
+        ref = [fit_linear(y, model.simulate(w), free, m).rss for w in W.T]
+        assert np.allclose(proj.rss_many(model.simulate_many(W)), ref, rtol=1e-9, atol=1e-12)
+        Ts = np.array([2.0, 10.0, 25.0])
+        base = model.simulate(u)
+        ref = [fit_linear(y, base, [model.step(t - T)] + free, m).rss for T in Ts]
+        got = proj.rss_extra_column(base, model.step(t[:, None] - Ts[None, :]))
+        assert np.allclose(got, ref, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("changes", [8, 80])
+def test_delay_likelihood_spectrum_matches_full_eigendecomposition(changes):
+    # few input changes: thin SVD of the non-zero columns; against eigh of J J^T and a dense log-density
+    from canloop.analysis.diagnose_causes import _spectrum
+
+    rng = np.random.default_rng(4)
+    n = 80
+    J = np.tril(rng.standard_normal((n, n)), -1)
+    J[:, rng.permutation(n)[changes:]] = 0.0
+    e = rng.standard_normal(n)
+    s, e2 = _spectrum(J, e)
+    lam = 0.7
+    d = 1.0 + lam * s
+    quad_logdet = (np.sum(e2 / d), np.sum(np.log(d)))
+    M = np.eye(n) + lam * J @ J.T
+    assert np.isclose(quad_logdet[0], e @ np.linalg.solve(M, e), rtol=1e-10)
+    assert np.isclose(quad_logdet[1], np.linalg.slogdet(M)[1], rtol=1e-10)
 
 
 def test_step_response_matches_scipy():
