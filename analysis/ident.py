@@ -29,7 +29,6 @@ from scipy import signal
 from canloop.plant import ContinuousPlant, discrete_parameters, zoh
 
 
-
 # -- BLAS threads ------------------------------------------------------------------------------------------------
 
 _BLAS_SETTERS = ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads", "openblas_set_num_threads64_",
@@ -238,7 +237,8 @@ def fit_linear(y: np.ndarray, base: np.ndarray, cols: list[np.ndarray], mask: np
     """y ~ base + sum c_i cols_i by least squares on the masked samples; prediction on all samples.
 
     One SVD of the (column-scaled) regressors gives both the minimum-norm solution (numpy's ``lstsq`` cut-off,
-    eps max(m, k) times the largest singular value) and the unscaled covariance (``pinv``'s cut-off, 1e-15)."""
+    eps max(m, k) times the largest singular value) and the unscaled covariance pinv(X^T X) (pinv's cut-off:
+    eigenvalues of X^T X below 1e-15 times the largest dropped)."""
     X = np.column_stack(cols) if cols else np.zeros((len(y), 0))
     m = slice(None) if mask is None else mask
     target = (y - base)[m]
@@ -257,7 +257,7 @@ def fit_linear(y: np.ndarray, base: np.ndarray, cols: list[np.ndarray], mask: np
         keep_ls = sv > np.finfo(float).eps * max(Xs.shape) * smax
         inv_ls = np.divide(1.0, sv, out=np.zeros_like(sv), where=keep_ls)
         coef = (Vt.T @ (inv_ls * (U.T @ target))) / scale
-        keep_pi = sv > 1e-15 * smax
+        keep_pi = sv**2 > 1e-15 * smax**2
         inv_pi = np.divide(1.0, sv, out=np.zeros_like(sv), where=keep_pi)
         cov = ((Vt.T * inv_pi**2) @ Vt) / np.outer(scale, scale)
     else:
@@ -302,15 +302,15 @@ class Projector:
     def rss_extra_column(self, base: np.ndarray, extra: np.ndarray) -> np.ndarray:
         """rss with each column of ``extra`` (n x G, or n) fitted too, besides ``cols``."""
         r = self._residual((self.y - base)[self.mask])
-        E = extra[self.mask]
-        E = self._residual(E if E.ndim == 2 else E[:, None])
+        E = np.asarray(extra)[self.mask]
+        E = E if E.ndim == 2 else E[:, None]
+        raw = np.sum(E * E, axis=0)
+        E = self._residual(E)
         cc = np.sum(E * E, axis=0)
+        # a column zero on the masked samples, or inside span(cols) to rounding, adds nothing (as in lstsq)
+        ok = (raw > 0) & (cc > (np.finfo(float).eps * len(r)) ** 2 * raw)
         rc = E.T @ r
-        raw = np.sum(np.asarray(extra)[self.mask].reshape(len(r), -1) ** 2, axis=0)
-        # a column inside span(cols) (to rounding) or zero on the masked samples adds nothing, as in lstsq
-        ok = cc > (np.finfo(float).eps * max(len(r), 1)) ** 2 * raw
-        gain = np.divide(rc * rc, cc, out=np.zeros_like(cc), where=ok & (raw > 0))
-        return float(r @ r) - gain
+        return float(r @ r) - np.divide(rc * rc, cc, out=np.zeros_like(cc), where=ok)
 
 
 def scalar_search(fun, grid: np.ndarray, refine: int = 12, fun_many=None) -> tuple[float, float, dict[float, float]]:

@@ -4,9 +4,11 @@ Each case: one cause drawn at random (or none), a random size from ``diagnose_ca
 loop at random, measurement noise std in [0.005, 0.02], 60 s at h = 0.33 s, no t_act (blind). Prints the
 confusion matrix (true cause x named cause), the estimate errors against ``diagnose_cases.tolerance``, the
 false-alarm rate (a cause named on data without one) and the wall time per diagnosis (control-gain loop
-simulations excluded; they are reported separately on one delay case).
+simulations excluded; they are reported separately on one delay case). Then, with the worker pool closed, the
+quiet single-process time: ``--quiet`` of the same cases diagnosed one after the other in this process, and one
+fractional-delay case with the control gain (the default of ``canloop diagnose``).
 
-    .venv/bin/python benchmarks/bench_diagnose.py [--cases 200] [--seed 0] [--jobs 2]
+    .venv/bin/python benchmarks/bench_diagnose.py [--cases 200] [--seed 0] [--jobs 2] [--quiet 20]
 """
 
 from __future__ import annotations
@@ -18,15 +20,19 @@ from concurrent.futures import ProcessPoolExecutor
 import numpy as np
 
 
+def _record(case, name: str):
+    from canloop.analysis.diagnose_data import MeasuredRecord
+
+    return MeasuredRecord(name, case.t, case.y, case.u, case.r, None, float(np.median(np.diff(case.t))), "csv")
+
+
 def one(seed: int) -> dict:
     from canloop.analysis.diagnose import diagnose
     from canloop.analysis.diagnose_cases import draw_case, tolerance
-    from canloop.analysis.diagnose_data import MeasuredRecord
     from canloop.plant import paper_plant
 
     case = draw_case(seed)
-    rec = MeasuredRecord(f"case{seed}", case.t, case.y, case.u, case.r, None,
-                         float(np.median(np.diff(case.t))), "csv")
+    rec = _record(case, f"case{seed}")
     t0 = time.perf_counter()
     rep, _ = diagnose(rec, paper_plant(), control_gain=False)
     elapsed = time.perf_counter() - t0
@@ -46,6 +52,7 @@ def main() -> None:
     ap.add_argument("--cases", type=int, default=200)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--quiet", type=int, default=20, help="cases timed again one at a time in this process")
     args = ap.parse_args()
     seeds = [args.seed * 100_000 + 1000 + i for i in range(args.cases)]
     t0 = time.perf_counter()
@@ -90,12 +97,37 @@ def main() -> None:
     print(f"\ntime per diagnosis (60 s record, {args.jobs} worker processes on a shared machine): median "
           f"{np.median(el):.2f} s, 90th percentile {np.quantile(el, 0.9):.2f} s, max {np.max(el):.2f} s; "
           f"total wall {wall:.1f} s")
+    if args.quiet:
+        quiet_times(seeds[:args.quiet])
     wrong = [r for r in results if r["true"] != r["named"]]
     if wrong:
         print("\nmisdiagnosed cases (seed: loop, hidden -> named, truth):")
         for r in wrong[:30]:
             truth = {k: round(v, 4) for k, v in r["truth"].items()}
             print(f"  {r['seed']}: {r['loop']}, {r['true']} -> {r['named']} {truth}")
+
+
+def quiet_times(seeds: list[int]) -> None:
+    """Single-process figures: the pool is closed, one diagnosis at a time (others may still share the host)."""
+    from canloop.analysis.diagnose import diagnose
+    from canloop.analysis.diagnose_cases import draw_case
+    from canloop.plant import paper_plant
+
+    records = [_record(draw_case(s), f"case{s}") for s in seeds]
+    diagnose(records[0], paper_plant(), control_gain=False)  # first call pays for lazy imports
+    el = []
+    for rec in records:
+        t0 = time.perf_counter()
+        diagnose(rec, paper_plant(), control_gain=False)
+        el.append(time.perf_counter() - t0)
+    el = np.array(el)
+    print(f"single process, one at a time ({len(el)} of the cases): median {np.median(el):.3f} s, "
+          f"90th percentile {np.quantile(el, 0.9):.3f} s, max {np.max(el):.3f} s")
+    case = draw_case(13, "fractional_delay", "closed")
+    t0 = time.perf_counter()
+    rep, _ = diagnose(_record(case, "fd13"), paper_plant(), control_gain=True)
+    print(f"with the control gain (10 loop simulations), closed-loop fractional delay: "
+          f"{time.perf_counter() - t0:.3f} s (named {rep['cause']})")
 
 
 if __name__ == "__main__":

@@ -176,6 +176,25 @@ def test_batched_searches_match_one_fit_at_a_time():
         assert np.allclose(got, ref, rtol=1e-9, atol=1e-12)
 
 
+def test_linear_fit_matches_lstsq_and_pinv():
+    rng = np.random.default_rng(5)
+    n = 50
+    cols = [rng.standard_normal(n), 100.0 * rng.standard_normal(n), np.ones(n)]
+    y = rng.standard_normal(n)
+    base = 0.1 * rng.standard_normal(n)
+    mask = np.arange(n) % 5 != 0
+    for with_collinear in (False, True):
+        cs = cols + ([2.0 * cols[0] - cols[2]] if with_collinear else [])
+        X = np.column_stack(cs)[mask]
+        coef, *_ = np.linalg.lstsq(X, (y - base)[mask], rcond=None)
+        fit = fit_linear(y, base, cs, mask)
+        assert np.allclose(X @ fit.coef, X @ coef, atol=1e-10)  # same projection
+        assert np.isclose(fit.rss, np.sum(((y - base)[mask] - X @ coef) ** 2), rtol=1e-10)
+        if not with_collinear:
+            assert np.allclose(fit.coef, coef, rtol=1e-9)
+            assert np.allclose(fit.cov_unscaled, np.linalg.inv(X.T @ X), rtol=1e-8)
+
+
 @pytest.mark.parametrize("changes", [8, 80])
 def test_delay_likelihood_spectrum_matches_full_eigendecomposition(changes):
     # few input changes: thin SVD of the non-zero columns; against eigh of J J^T and a dense log-density
