@@ -186,3 +186,16 @@ def test_cli_plots_are_written(tmp_path, capsys):
     for path in doc["plots"] + sim_doc["plots"]:
         with Image.open(path) as img:  # a real PNG with content
             assert img.format == "PNG" and img.size[0] > 500 and img.size[1] > 300
+
+
+def test_cli_sim_record_is_a_recording_replay_reads(tmp_path, capsys):
+    from canloop.analysis.replay import summarize
+    from canloop.recording import read_recording
+
+    path = tmp_path / "sim.mcap"
+    assert main(["sim", "--delay", "gam", "--seed", "5", "--record", str(path), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    rec = read_recording(path)
+    assert rec.recovered["complete"] and len(rec.samples) == doc["samples"]
+    assert summarize(rec)["ise"] == pytest.approx(doc["ise"], rel=1e-6)  # y as float32 in the recording
+    assert not list(tmp_path.glob("*.part"))

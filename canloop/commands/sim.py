@@ -15,6 +15,8 @@ def add_arguments(p) -> None:
     add_reading_arguments(p)
     p.add_argument("--u-limit", type=positive_float, metavar="U",
                    help="clip |u| to U in the controller, with anti-windup (default: no limit, as in the paper)")
+    p.add_argument("--record", metavar="FILE.mcap",
+                   help="also write the run as an MCAP recording (readable by canloop replay, compare, diagnose)")
     p.add_argument("--json", action="store_true", help="print one JSON document")
     p.add_argument("--plots", metavar="DIR", help="write PNG figures of this run into DIR")
 
@@ -34,9 +36,17 @@ def run(args) -> int:
         reference=Reference.parse(args.reference),
         u_limit=args.u_limit,
     )
+    record = _record_path(args.record)
     out = plots_dir(args.plots)  # after every input is checked: a mistake leaves no empty folder behind
     trace = simulate(cfg)
     doc = trace.summary()
+    if record is not None:
+        from canloop.recording import record_trace
+
+        tmp = record.with_name(record.name + ".part")  # a failure leaves no half-written recording
+        record_trace(trace, tmp)
+        tmp.replace(record)
+        doc["recording"] = str(record)
     if out is not None:
         from canloop.figures import plot_run
 
@@ -53,4 +63,21 @@ def run(args) -> int:
         print("events: " + ", ".join(f"{k} {v}" for k, v in sorted(doc["events"].items())))
     for p in doc.get("plots", []):
         print(f"wrote {p}")
+    if record is not None:
+        print(f"recording: {record}")
     return 0
+
+
+def _record_path(path: str | None):
+    if path is None:
+        return None
+    from pathlib import Path
+
+    from canloop.errors import InputError
+
+    p = Path(path)
+    if p.suffix.lower() != ".mcap":
+        raise InputError(f"--record {path}: the recording is an MCAP file; give a name ending in .mcap")
+    if not p.parent.is_dir():
+        raise InputError(f"--record {path}: folder {p.parent} does not exist")
+    return p
