@@ -20,18 +20,9 @@ import numpy as np
 from canloop.plant import PlantIntegrator, paper_plant
 from canloop.plant.effects import PlantEffects
 
-CAUSES_ALL = (
-    "none",
-    "fractional_delay",
-    "constant_delay",
-    "actuator_saturation",
-    "deadzone",
-    "quantization",
-    "gain_mismatch",
-    "packet_loss",
-    "load_disturbance",
-    "sensor_bias",
-)
+from .diagnose_causes import CAUSES
+
+CAUSES_ALL = ("none", *CAUSES)  # what a hidden-effect case can be: one of the diagnosis's causes, or none
 
 # size ranges (both loops unless split); signs drawn at random where it says +-
 RANGES = {
