@@ -233,7 +233,7 @@ def _diagnose(record, plant, h_override, control_gain):
         "delay_distribution": mixing,
         "selection": {"criterion": "BIC (Gaussian output-error likelihood)", "margin": BIC_MARGIN,
                       "delta_bic": "BIC(nominal) - BIC(extension); > margin names the extension"},
-        "notes": notes + ([f"t_act present: delays and lost updates read from it"] if t_act is not None else
+        "notes": notes + (["t_act present: delays and lost updates read from it"] if t_act is not None else
                           ["no t_act: delays and lost updates inferred from y and u"]),
         "elapsed_s": time.perf_counter() - started,
     }

@@ -152,7 +152,7 @@ def paper_table(seeds: int = 30, base: ExperimentConfig | None = None, delays=pa
 
 def sensitivity_variants(base: ExperimentConfig) -> list[tuple[str, ExperimentConfig]]:
     """The paper's unstated choices, one changed at a time from the defaults."""
-    h = base.h
+    observer_pole = math.exp(-paper.WO_RAD_S * base.h)  # the observer's real pole, if the fifth went there
     generic = (1.0, -0.25, 0.1, 0.1, 0.1)
     return [
         ("defaults", base),
@@ -162,7 +162,7 @@ def sensitivity_variants(base: ExperimentConfig) -> list[tuple[str, ExperimentCo
         ("RLS P(0) = 1 I", base.with_(rls=RLSSettings(p0=1.0))),
         ("RLS P(0) = 1000 I", base.with_(rls=RLSSettings(p0=1000.0))),
         ("RLS theta(0) generic (1, -0.25, 0.1, ...)", base.with_(rls=RLSSettings(theta0=generic))),
-        (f"model 2 fifth pole at e^(-w_o h) = {math.exp(-paper.WO_RAD_S * h):.3f}", base.with_(extra_pole=math.exp(-paper.WO_RAD_S * h))),
+        (f"model 2 fifth pole at e^(-w_o h) = {observer_pole:.3f}", base.with_(extra_pole=observer_pole)),
         ("controller computation 10 ms", base.with_(timing=NodeTiming(controller_s=0.010))),
         ("controller computation 50 ms", base.with_(timing=NodeTiming(controller_s=0.050))),
         ("bus 125 kbit/s", base.with_(bitrate_bps=125_000)),

@@ -40,7 +40,6 @@ from typing import Callable
 
 import numpy as np
 
-from canloop import paper
 
 from .design import DesignRefused, DesignSpec, RST, pole_placement
 from .identification import N_A, RLSSettings, RecursiveLeastSquares, n_b

@@ -3,7 +3,6 @@ candump -L line format against python-can's own writer/reader, and `canloop dump
 
 from __future__ import annotations
 
-import io
 import os
 import re
 import socket
@@ -254,7 +253,7 @@ def test_dump_decode_marks_rejections(capsys):
     assert lines[0].endswith(":: Control k=4 u=0.5 ok")
     assert lines[1].endswith(":: rejected: duplicate: Control 4 again")
     assert ":: rejected: crc_mismatch" in lines[2]
-    assert lines[0].startswith(f"(") and f" {channel} 100#" in lines[0]
+    assert lines[0].startswith("(") and f" {channel} 100#" in lines[0]
 
 
 def test_udp_bus_listens_on_its_group_only_and_drops_foreign_senders():

@@ -11,7 +11,6 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from canloop.busconf.codec import default_codec
 from canloop.canbus import PeriodicSource, frame_time_s
 from canloop.cli import main
 from canloop.experiment import BusFaults, ExperimentConfig

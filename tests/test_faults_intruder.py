@@ -11,7 +11,6 @@ import sys
 import time
 from pathlib import Path
 
-import can
 import pytest
 
 from canloop.busconf.codec import FrameCodec, FrameRejected, Receiver

@@ -15,7 +15,6 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    import numpy as np
 
     from canloop import paper
     from canloop.delays import parse_delay

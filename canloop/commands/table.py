@@ -66,7 +66,10 @@ def render_tables(doc: dict) -> str:
         )
     lines.append("")
     lines.append("Identification (window 13-38 s): one-step prediction error RMS; bias of a1, a2 and B(1) vs eq. 10")
-    lines.append(f"{'delay':8} {'PE mod. 1':>10} {'PE mod. 2':>10} {'a bias mod. 1':>18} {'a bias mod. 2':>18} {'B(1) bias 1':>12} {'B(1) bias 2':>12}")
+    lines.append(
+        f"{'delay':8} {'PE mod. 1':>10} {'PE mod. 2':>10} {'a bias mod. 1':>18} {'a bias mod. 2':>18} "
+        f"{'B(1) bias 1':>12} {'B(1) bias 2':>12}"
+    )
     for r in doc["rows"]:
         i1, i2 = r["identification"]["model1"], r["identification"]["model2"]
         lines.append(

@@ -54,7 +54,6 @@ def run_inprocess(cfg: Any, speed: float = 10.0, record: str | Path | None = Non
                   spin_ns: int = realtime.DEFAULT_SPIN_NS, start_lead_s: float = 1.0,
                   timeout_s: float | None = None) -> InprocessRun:
     """Run one experiment (an :class:`~canloop.experiment.ExperimentConfig`) in threads at ``speed``."""
-    import can
 
     from canloop.busconf.config import load_bus_config
     from canloop.busio import open_bus
