@@ -1,10 +1,12 @@
 """Figures of the fault campaign (issue 5), printed from one run (nothing here is asserted by tests).
 
-    .venv/bin/python benchmarks/bench_faults.py [--processes] [--repeat N]
+    .venv/bin/python benchmarks/bench_faults.py [--processes] [--repeat N] [--seeds N]
 
 - wall time of each virtual-time scenario (median of N), and of the whole `canloop faults` campaign;
 - the framed path's cost: one 40 s experiment with every frame encoded and checked (E2E, freshness) against the
   default path that only applies the frames' quantisation (the two give the same result to the bit);
+- with --seeds N: the virtual-time campaign over seeds 0..N-1 for models 1 and 2, the scenario runs that were not
+  survived, by scenario and by failed check (the campaign's default is one seed, 0);
 - with --processes: each real-process scenario's wall time, the launcher's detection latency of a SIGKILLed
   node against the sampling period (wall), and the ISE of the process runs against the simulation.
 """
@@ -30,6 +32,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--processes", action="store_true", help="also run the real-process scenarios")
     parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--seeds", type=int, default=0, help="sweep the campaign over seeds 0..N-1, models 1 and 2")
     args = parser.parse_args()
 
     from canloop.experiment import BusFaults, ExperimentConfig
@@ -51,6 +54,22 @@ def main() -> None:
     start = time.perf_counter()
     doc = run_campaign(replace(base, watchdog=WATCHDOG))
     print(f"whole virtual-time campaign: {time.perf_counter() - start:.2f} s, all survived: {doc['all_survived']}")
+    if args.seeds:
+        from collections import Counter
+
+        for model in (1, 2):
+            failed: Counter[str] = Counter()
+            checks: Counter[str] = Counter()
+            runs = 0
+            for seed in range(args.seeds):
+                doc = run_campaign(replace(base, model=model, seed=seed))
+                for row in doc["scenarios"]:
+                    runs += 1
+                    if not row["survived"]:
+                        failed[row["name"]] += 1
+                        checks.update(name for name, ok in row["checks"].items() if not ok)
+            print(f"model {model}, seeds 0-{args.seeds - 1}: {sum(failed.values())} of {runs} scenario runs not "
+                  f"survived; by scenario {dict(failed)}; failed checks {dict(checks)}")
     if args.processes:
         start = time.perf_counter()
         rows = run_process_scenarios(base)
