@@ -199,3 +199,23 @@ def test_cli_sim_record_is_a_recording_replay_reads(tmp_path, capsys):
     assert rec.recovered["complete"] and len(rec.samples) == doc["samples"]
     assert summarize(rec)["ise"] == pytest.approx(doc["ise"], rel=1e-6)  # y as float32 in the recording
     assert not list(tmp_path.glob("*.part"))
+
+
+@pytest.mark.parametrize("tau", [0.1, 0.165, 0.25])
+def test_model2_at_a_constant_delay_realises_the_designed_reference_response(tau):
+    """With the delay constant, model 2 is exact (eqs. 14-19), so the loop's output is the designed reference
+    response B Am(1) / (B(1) Am) r (section 3.2), computed here independently with scipy's lfilter from the final
+    estimate; its ISE is the design's. (Why model 2's ISE is not lower: the design keeps B's delay.)"""
+    from scipy import signal
+
+    from canloop.nodes.design import DesignSpec
+
+    tr = simulate(ExperimentConfig(model=2, delay=f"const:{tau}"))
+    theta = tr.theta[-1]
+    B = np.r_[0.0, theta[2:]]
+    Am = DesignSpec().Am
+    num = B * Am.sum() / B.sum()
+    designed, _ = signal.lfilter(num, Am, tr.r, zi=signal.lfilter_zi(num, Am) * tr.r[0])
+    window = (tr.t >= 13.0) & (tr.t <= 38.0)
+    assert np.abs(tr.y[window] - designed[window]).max() < 1e-3
+    assert tr.ise == pytest.approx(0.33 * np.sum((tr.r[window] - designed[window]) ** 2), rel=1e-3)
