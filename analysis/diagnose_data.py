@@ -60,17 +60,22 @@ def _number(text: str, where: str, column: str, allow_empty: bool) -> float:
     return v
 
 
+def _unreadable(path: Path, err: OSError) -> InputError:
+    """The one-line error for an input file that cannot be opened."""
+    if isinstance(err, FileNotFoundError):
+        return InputError(f"{path}: no such file (expected a CSV with columns t, y, u[, r, t_act] or an MCAP)")
+    if isinstance(err, IsADirectoryError):
+        return InputError(f"{path}: is a directory, not a CSV or MCAP file")
+    return InputError(f"{path}: cannot be read ({err.strerror})")
+
+
 def read_csv(path: Path) -> MeasuredRecord:
     try:
         text = path.read_text(encoding="utf-8-sig")
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such file (expected a CSV with columns t, y, u[, r, t_act] or an MCAP)") from None
-    except IsADirectoryError:
-        raise InputError(f"{path}: is a directory, not a CSV or MCAP file") from None
     except UnicodeDecodeError:
         raise InputError(f"{path}: not a text CSV (and not an MCAP recording: no MCAP magic bytes)") from None
     except OSError as err:
-        raise InputError(f"{path}: cannot be read ({err.strerror})") from None
+        raise _unreadable(path, err) from None
     rows = list(csv.reader(text.splitlines()))
     rows_nonempty = [(i + 1, row) for i, row in enumerate(rows) if any(c.strip() for c in row)]
     if not rows_nonempty:
@@ -168,12 +173,8 @@ def read_measured(path: str | os.PathLike[str]) -> MeasuredRecord:
     try:
         with p.open("rb") as f:
             head = f.read(len(MCAP_MAGIC))
-    except FileNotFoundError:
-        raise InputError(f"{p}: no such file (expected a CSV with columns t, y, u[, r, t_act] or an MCAP)") from None
-    except IsADirectoryError:
-        raise InputError(f"{p}: is a directory, not a CSV or MCAP file") from None
     except OSError as err:
-        raise InputError(f"{p}: cannot be read ({err.strerror})") from None
+        raise _unreadable(p, err) from None
     if head == MCAP_MAGIC:
         return read_mcap(p)
     if p.suffix.lower() == ".mcap":

@@ -70,3 +70,19 @@ def plots_dir(path: str | None):
     except OSError as err:
         raise InputError(f"--plots {path}: cannot create the directory: {err.strerror}") from None
     return p
+
+
+def check_record_path(path) -> None:
+    """A --record FILE.mcap a run may write: an .mcap name, not a directory, in a writable folder."""
+    import os
+
+    from canloop.errors import InputError
+
+    if path.suffix.lower() != ".mcap":
+        raise InputError(f"--record {path}: the recording is an MCAP file; give a name ending in .mcap")
+    if path.is_dir():
+        raise InputError(f"--record {path}: is a directory; give a file name such as {path / 'run.mcap'}")
+    if not path.parent.is_dir():
+        raise InputError(f"--record {path}: folder {path.parent} does not exist")
+    if not os.access(path.parent, os.W_OK):
+        raise InputError(f"--record {path}: folder {path.parent} is not writable")

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from ._common import model_number, nonnegative_int, positive_float, print_json
+from ._common import check_record_path, model_number, nonnegative_int, positive_float, print_json
 
 HELP = ("run the loop as real processes (plant, sensor, controller, actuator, recorder) over CAN, recorded to MCAP; "
         "prints the ISE and the recording's path")
@@ -58,19 +58,6 @@ def parse_watchdog(text: str):
         raise InputError(f"--watchdog {text!r}: {err}; accepted: PERIODS[:hold|:safe=VALUE], e.g. 3:safe=0") from None
 
 
-def _check_record_path(path):
-    from canloop.errors import InputError
-
-    if path.suffix.lower() != ".mcap":
-        raise InputError(f"--record {path}: the recording is an MCAP file; give a name ending in .mcap")
-    if path.is_dir():
-        raise InputError(f"--record {path}: is a directory; give a file name such as {path / 'run.mcap'}")
-    if not path.parent.is_dir():
-        raise InputError(f"--record {path}: folder {path.parent} does not exist")
-    if not __import__("os").access(path.parent, __import__("os").W_OK):
-        raise InputError(f"--record {path}: folder {path.parent} is not writable")
-
-
 def run(args) -> int:
     from pathlib import Path
 
@@ -101,7 +88,7 @@ def run(args) -> int:
         raise InputError(f"--run-dir {run_dir}: holds a previous run already; give a new directory")
     record = Path(args.record) if args.record else run_dir / "canloop.mcap"
     if args.record:
-        _check_record_path(record)
+        check_record_path(record)
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
     except OSError as err:

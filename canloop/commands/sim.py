@@ -2,7 +2,15 @@
 
 from __future__ import annotations
 
-from ._common import add_reading_arguments, model_number, nonnegative_int, plots_dir, positive_float, print_json
+from ._common import (
+    add_reading_arguments,
+    check_record_path,
+    model_number,
+    nonnegative_int,
+    plots_dir,
+    positive_float,
+    print_json,
+)
 
 HELP = "run one experiment (section 4) in the deterministic virtual-time simulation"
 
@@ -22,6 +30,8 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
+    from pathlib import Path
+
     from canloop.delays import parse_delay
     from canloop.experiment import ExperimentConfig, Reference
     from canloop.sim import simulate
@@ -36,7 +46,9 @@ def run(args) -> int:
         reference=Reference.parse(args.reference),
         u_limit=args.u_limit,
     )
-    record = _record_path(args.record)
+    record = None if args.record is None else Path(args.record)
+    if record is not None:
+        check_record_path(record)
     out = plots_dir(args.plots)  # after every input is checked: a mistake leaves no empty folder behind
     trace = simulate(cfg)
     doc = trace.summary()
@@ -67,17 +79,3 @@ def run(args) -> int:
         print(f"recording: {record}")
     return 0
 
-
-def _record_path(path: str | None):
-    if path is None:
-        return None
-    from pathlib import Path
-
-    from canloop.errors import InputError
-
-    p = Path(path)
-    if p.suffix.lower() != ".mcap":
-        raise InputError(f"--record {path}: the recording is an MCAP file; give a name ending in .mcap")
-    if not p.parent.is_dir():
-        raise InputError(f"--record {path}: folder {p.parent} does not exist")
-    return p
