@@ -106,6 +106,30 @@ def _config_value(metadata: dict[str, Any], key: str, default: Any) -> tuple[Any
     return default, "paper"
 
 
+def _checked_timing(h_s: Any, window: Any, recording: Any) -> tuple[float, tuple[float, float]]:
+    """h and the ISE window from a recording's metadata, as numbers, or one InputError naming the key."""
+    import math
+
+    from canloop.errors import InputError
+
+    where = f"{recording.path}: metadata config"
+    try:
+        h = float(h_s)
+    except (TypeError, ValueError):
+        raise InputError(f"{where} h = {h_s!r} is not a number of seconds") from None
+    if not (math.isfinite(h) and h > 0):
+        raise InputError(f"{where} h = {h_s!r} must be a finite number of seconds > 0")
+    try:
+        start, end = (float(window[0]), float(window[1]))
+        if len(window) != 2:
+            raise ValueError
+    except (TypeError, ValueError, IndexError, KeyError):
+        raise InputError(f"{where} ise_window_s = {window!r} is not [start, end] in seconds") from None
+    if not (math.isfinite(start) and math.isfinite(end) and start <= end):
+        raise InputError(f"{where} ise_window_s = {window!r} must be finite with start <= end")
+    return h, (start, end)
+
+
 def _frame_accounting(frames: list[dict[str, Any]]) -> dict[str, Any]:
     """Frames by DBC message name, and what an observer of the recorded bus finds wrong with them: frames the
     codec refuses (E2E CRC, unknown id, ... and, through a :class:`SequenceGuard` per message in log order,
@@ -154,8 +178,7 @@ def summarize(recording: Any) -> dict[str, Any]:
     if h_source != "recording":
         h_s, h_source = _config_value(metadata, "h_s", paper.H_S)
     window, window_source = _config_value(metadata, "ise_window_s", paper.ISE_WINDOW_S)
-    h_s = float(h_s)
-    window = (float(window[0]), float(window[1]))
+    h_s, window = _checked_timing(h_s, window, recording)
     samples = recording.samples
 
     scored = [s for s in samples if s["t_sample_s"] is not None and s["r"] is not None and s["y"] is not None]

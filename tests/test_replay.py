@@ -307,3 +307,17 @@ def test_replay_of_a_simulated_run_agrees_with_the_simulation(tmp_path, capsys):
     assert report["delay_actual_ms"]["mean"] == pytest.approx(float(np.nanmean(tau_actual_ms)), rel=1e-9)
     assert report["delay_injected_ms"]["std"] == pytest.approx(float(np.std(trace.tau_injected)) * 1000, rel=1e-9)
     assert report["sampling_jitter_ms"]["max"] == pytest.approx(0.0, abs=1e-6)  # virtual time: t_k = k h exactly
+
+
+@pytest.mark.parametrize("key, value", [("ise_window_s", "[13.0, 38.0"), ("ise_window_s", [13.0]),
+                                        ("ise_window_s", [38.0, 13.0]), ("h", "fast"), ("h", -0.33)])
+def test_recording_whose_config_metadata_is_damaged_is_refused_in_one_line(tmp_path, capsys, key, value):
+    """A damaged config entry (found by the MCAP fuzz test: one flipped bit turned the ISE window's JSON into a
+    string) is a bad input, named by key, not a traceback."""
+    path = tmp_path / "damaged.mcap"
+    config = {"model": 2, "delay": "rd100", "h": H, "ise_window_s": [1.0, 3.0], key: value}
+    with Recorder(path, {"seed": 0, "config": config}, t0_ns=T0_NS) as rec:
+        rec.record_sample({"k": 0, "t_sample_s": 0.0, "r": 1.0, "y": 0.0, "u": 0.0, "node": "controller"})
+    code, out, err = _run(["replay", str(path), "--json"], capsys)
+    assert code == 2 and out == ""
+    assert len(err.strip().splitlines()) == 1 and key in err and "damaged.mcap" in err
