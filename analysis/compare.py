@@ -1,7 +1,7 @@
 """``canloop compare FILE.mcap``: the emulation (a recorded run of the real processes) against the simulation.
 
 The recording's ``config`` metadata names the model, the delay sequence, the seed and the experiment's settings;
-:func:`canloop.sim.simulate` runs the same experiment in virtual time (the speed factor does not enter it: the
+:func:`canloop.sim.loop.simulate` runs the same experiment in virtual time (the speed factor does not enter it: the
 simulation has no wall clock) and the two are compared sample by sample:
 
 - ``y``: the measured output at sample k (what the sensor sent);
@@ -54,12 +54,12 @@ def _finite_or_none(value: float) -> float | None:
 
 
 def compare_recording(recording: Any, tolerances: dict[str, float] | None = None) -> dict[str, Any]:
-    """The comparison document for a :class:`canloop.recording.Recording` (the ``--json`` output)."""
+    """The comparison document for a :class:`canloop.recording.mcapfile.Recording` (the ``--json`` output)."""
     import numpy as np
 
     from canloop.errors import InputError
-    from canloop.nodes.process import config_from_json
-    from canloop.sim import simulate
+    from canloop.realtime.drivers import config_from_json
+    from canloop.sim.loop import simulate
 
     tol = {**TOLERANCES, **(tolerances or {})}
     config = recording.metadata.get("config")
@@ -237,9 +237,11 @@ def human(doc: dict[str, Any], top: int = 10, show_all: bool = False) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from canloop.commands._common import print_json
+    import json
+    import sys
+
     from canloop.errors import InputError
-    from canloop.recording import read_recording
+    from canloop.recording.mcapfile import read_recording
 
     if args.top < 1:
         raise InputError(f"--top {args.top}: must be >= 1")
@@ -251,7 +253,8 @@ def run(args: argparse.Namespace) -> int:
         tolerances[name] = value
     doc = compare_recording(read_recording(args.file), tolerances)
     if args.json:
-        print_json(doc)
+        json.dump(doc, sys.stdout, indent=2, allow_nan=True, default=float)
+        sys.stdout.write("\n")
     else:
         print(human(doc, args.top, args.all))
     return 0

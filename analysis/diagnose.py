@@ -20,7 +20,7 @@ eqs. 12-19) and measured the gain (ISE, Table 1). Here, for any record:
 3. The gain, on held-out data: 5-fold blocked cross-validation (contiguous fifths; parameters and initial state
    fitted on four, the fifth predicted), the simulation fit and the one-step prediction error (the ARX predictor
    of eqs. 20-21 around each model) of the nominal against the extended model. For the delay causes also the
-   control gain as the paper measured it: the loop simulated (:func:`canloop.sim.simulate`) with the controller
+   control gain as the paper measured it: the loop simulated (:func:`canloop.sim.loop.simulate`) with the controller
    built on model 1 and on model 2, on the nominal plant with the diagnosed delay, ISE of each (mean of 5 seeds).
 
 When t_act is present it is used: the delays and lost updates are then measured, not inferred, and the delay /
@@ -252,10 +252,10 @@ def control_gain_ise(plant, h, cause, fit, t_act, t_grid, seeds: int = 5) -> dic
     import numpy as np
 
     try:
-        from canloop.experiment import ExperimentConfig
-        from canloop.sim import simulate
+        from canloop.sim.experiment import ExperimentConfig
+        from canloop.sim.loop import simulate
     except ImportError as err:  # pragma: no cover - the core sim is part of canloop
-        return {"available": False, "reason": f"canloop.sim not importable ({err})"}
+        return {"available": False, "reason": f"canloop.sim.loop not importable ({err})"}
     tmp = None
     if cause == "constant_delay":
         spec = f"const:{fit.estimate['delay_s']!r}"

@@ -1,7 +1,7 @@
 """Measured data with one hidden effect, for the tests and the benchmark of ``canloop diagnose``.
 
 The generator knows the truth; diagnose never sees it (it only reads the CSV written from ``Case.record``).
-Closed loop: the virtual-time runtime :func:`canloop.sim.simulate` (the adaptive controller of eqs. 20-23 in the
+Closed loop: the virtual-time runtime :func:`canloop.sim.loop.simulate` (the adaptive controller of eqs. 20-23 in the
 loop, the CAN bus model, the effects on the true-plant side). Open loop: a random staircase input through the
 exact plant integrator with the same :class:`~canloop.plant.effects.PlantEffects` signal path and the same delay
 sequences; the actuation instants t_act are recorded in both.
@@ -80,7 +80,7 @@ class Case:
 
 def open_loop(effects: PlantEffects, delay: str, seed: int, duration_s: float = 60.0, h: float = 0.33):
     """A random staircase u (levels in [-2, 2], held 1-4 s) through the plant with the effects."""
-    from canloop.delays import parse_delay
+    from canloop.sim.delays import parse_delay
 
     n = int(math.floor(duration_s / h + 1e-9)) + 1
     rng = np.random.default_rng([seed, 0x0BE11])
@@ -126,8 +126,8 @@ def open_loop(effects: PlantEffects, delay: str, seed: int, duration_s: float = 
 
 
 def closed_loop(effects: PlantEffects, delay: str, seed: int, duration_s: float = 60.0):
-    from canloop.experiment import ExperimentConfig
-    from canloop.sim import simulate
+    from canloop.sim.experiment import ExperimentConfig
+    from canloop.sim.loop import simulate
 
     tr = simulate(ExperimentConfig(model=1, delay=delay, seed=seed, duration_s=duration_s, effects=effects))
     ok = np.isfinite(tr.u)

@@ -110,7 +110,7 @@ def read_csv(path: Path) -> MeasuredRecord:
 
 
 def read_mcap(path: Path) -> MeasuredRecord:
-    from canloop.recording import read_recording
+    from canloop.recording.mcapfile import read_recording
 
     rec = read_recording(path)
     if not rec.recovered.get("complete", True):

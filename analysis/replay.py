@@ -1,11 +1,11 @@
 """``canloop replay FILE.mcap``: what a recording says about the experiment it recorded.
 
-From a recording written by :class:`canloop.recording.Recorder` (complete, or cut short by a killed recorder):
+From a recording written by :class:`canloop.recording.mcapfile.Recorder` (complete, or cut short by a killed recorder):
 
 - ``ise``: the paper's performance index (section 5: ISE between t = 13 s and 38 s), recomputed from the recorded
-  r(k), y(k) by the experiment's sampled definition (:func:`canloop.experiment.ise_sampled`), with ``h`` and
+  r(k), y(k) by the experiment's sampled definition (:func:`canloop.sim.experiment.ise_sampled`), with ``h`` and
   ``ise_window_s`` from the recording's ``config`` metadata (named as in
-  :class:`canloop.experiment.ExperimentConfig`; the paper's values when absent, and ``h_source`` /
+  :class:`canloop.sim.experiment.ExperimentConfig`; the paper's values when absent, and ``h_source`` /
   ``ise_window_source`` say which), next to ``ise_recorded``, the running ISE the nodes recorded last.
 - injected against actual sampling-to-actuation delay (tau_k of the sequence against t_act,k - t_k), as
   ``delay_injected_ms`` and ``delay_actual_ms`` {mean, std} (std: population, ddof = 0);
@@ -19,7 +19,7 @@ From a recording written by :class:`canloop.recording.Recorder` (complete, or cu
   required keys, ``invalid`` {reason: n} counts recorded frames the codec refuses (E2E, freshness) as an
   observer of the bus would, and ``sequence_gaps`` {message: n} the indices missing from the recording;
 - ``faults`` {watchdog_trips, late_frames, rejected_frames, restarts} from the node events;
-- ``recovered``: what the reader got out of the file (:func:`canloop.recording.read_recording`).
+- ``recovered``: what the reader got out of the file (:func:`canloop.recording.mcapfile.read_recording`).
 
 ``--candump OUT.log`` writes the frames as ``candump -L`` lines (readable by python-can's ``can.LogReader``,
 ``canplayer`` and ``python -m cantools decode busconf/canloop.dbc``), atomically. ``--to-bus BUS`` sends them
@@ -68,14 +68,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def recomputed_ise(t_s: list[float], r: list[float], y: list[float], window_s: tuple[float, float],
                    h_s: float) -> float:
-    """The ISE of the recorded samples by the experiment's own definition (:func:`canloop.experiment.ise_sampled`:
+    """The ISE of the recorded samples by the experiment's own definition (:func:`canloop.sim.experiment.ise_sampled`:
     h * sum of (r(k) - y(k))^2 over the sampling instants in the window), so replay and simulation agree by
     construction. A recording holds only sampled y: when the experiment was scored with the continuous ISE,
     ``ise_recorded`` carries the nodes' own running value next to this one.
     """
     import numpy as np
 
-    from canloop.experiment import ise_sampled
+    from canloop.sim.experiment import ise_sampled
 
     error = np.asarray(r, dtype=float) - np.asarray(y, dtype=float)
     return ise_sampled(np.asarray(t_s, dtype=float), error, h_s, window_s)
@@ -170,7 +170,7 @@ def _frame_accounting(frames: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def summarize(recording: Any) -> dict[str, Any]:
-    """The replay report of a :class:`canloop.recording.Recording` (the ``--json`` document)."""
+    """The replay report of a :class:`canloop.recording.mcapfile.Recording` (the ``--json`` document)."""
     from canloop import paper
 
     metadata = recording.metadata
@@ -320,11 +320,11 @@ def export_candump(recording: Any, path: Path, channel: str | None = None) -> di
 
 def _open_bus(spec: str) -> Any:
     """The bus for ``--to-bus``, resolved and opened the one way canloop opens buses
-    (:func:`canloop.busconf.config.load_bus_config` and :func:`canloop.busio.open_bus`: udp_multicast only with
+    (:func:`canloop.busconf.config.load_bus_config` and :func:`canloop.busconf.busio.open_bus`: udp_multicast only with
     hop limit 0, so a replay stays on this host). ``spec`` is a ``--bus`` SPEC (``virtual:NAME``,
     ``socketcan:vcan0``, ``udp_multicast``, ``auto``)."""
     from canloop.busconf.config import load_bus_config
-    from canloop.busio import open_bus
+    from canloop.busconf.busio import open_bus
 
     try:
         return open_bus(load_bus_config(spec))
@@ -436,7 +436,7 @@ def _human(report: dict[str, Any]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from canloop.recording import read_recording
+    from canloop.recording.mcapfile import read_recording
 
     if not args.speed > 0 or not math.isfinite(args.speed):
         raise InputError(f"--speed {args.speed}: must be a positive number")

@@ -13,8 +13,8 @@ import statistics
 import time
 
 from canloop.busconf.codec import FrameCodec, Receiver, quantiser
-from canloop.canbus import CanBusModel, PeriodicSource
-from canloop.nodes.messages import Control, Measurement
+from canloop.busconf.canbus import CanBusModel, PeriodicSource
+from canloop.busconf.messages import Control, Measurement
 
 
 def per_call_us(fn, n: int, repeats: int = 5) -> float:
@@ -89,7 +89,7 @@ def main() -> None:
         import can  # noqa: F401
 
         from canloop.busconf.config import load_bus_config
-        from canloop.busio import open_bus, receive_buffer_bytes
+        from canloop.busconf.busio import open_bus, receive_buffer_bytes
 
         port = 47000 + os.getpid() % 1000
         cfg = load_bus_config(f"udp_multicast,port={port}", environ={})

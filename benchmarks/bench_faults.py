@@ -35,9 +35,9 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=0, help="sweep the campaign over seeds 0..N-1, models 1 and 2")
     args = parser.parse_args()
 
-    from canloop.experiment import BusFaults, ExperimentConfig
-    from canloop.faults import SCENARIOS, WATCHDOG, run_campaign, run_process_scenarios, run_scenario
-    from canloop.sim import simulate
+    from canloop.sim.experiment import BusFaults, ExperimentConfig
+    from canloop.faults.campaign import SCENARIOS, WATCHDOG, run_campaign, run_process_scenarios, run_scenario
+    from canloop.sim.loop import simulate
 
     base = ExperimentConfig()
     simulate(base)  # warm the caches (DBC, exact parameters)

@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 from scipy import integrate
 
-from canloop.experiment import ExperimentConfig
-from canloop.sim import simulate
+from canloop.sim.experiment import ExperimentConfig
+from canloop.sim.loop import simulate
 
 
 class OdePlant:

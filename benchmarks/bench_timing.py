@@ -47,7 +47,7 @@ def stats(values) -> dict:
 
 def one_run(speed: float, args, workdir: Path) -> dict:
     from canloop.analysis.compare import compare_recording
-    from canloop.recording import read_recording
+    from canloop.recording.mcapfile import read_recording
 
     run_dir = workdir / f"speed{speed:g}"
     port = random.randint(44000, 60000)

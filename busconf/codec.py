@@ -42,7 +42,7 @@ Freshness (:class:`SequenceGuard`, the receiver side; reasons ``duplicate``, ``s
     sensor derives k from the absolute sampling schedule, the controller echoes the measurement's k), never
     restart it at 0. The 16-bit index is unwrapped: the guard returns the full k.
 
-Mapping to the nodes' dataclasses (canloop.nodes.messages)
+Mapping to the nodes' dataclasses (canloop.busconf.messages)
     ``encode_payload(Measurement(k, y))`` / ``encode_payload(Control(k, u))`` / ``encode_payload(Heartbeat(...))``
     pick the message by the object's type (the DBC message of the same name; heartbeats by ``node``), and
     ``to_payload(decoded, seq=k_full)`` builds the dataclass back. :class:`Receiver` chains decode, guard and
@@ -391,7 +391,7 @@ class FrameCodec:
         Measurement -> ``Measurement(k, y)``, Control -> ``Control(k, u)``, heartbeats -> :class:`Heartbeat`;
         any other message is returned as the :class:`Decoded` itself.
         """
-        from canloop.nodes.messages import Control, Measurement
+        from canloop.busconf.messages import Control, Measurement
 
         s = decoded.signals
         k = decoded.seq if seq is None else seq

@@ -67,7 +67,7 @@ ENV_VARS = ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG")
 
 @dataclasses.dataclass(frozen=True)
 class BusConfig:
-    """A resolved bus: what :func:`canloop.busio.open_bus` opens. ``source`` says where each value came from."""
+    """A resolved bus: what :func:`canloop.busconf.busio.open_bus` opens. ``source`` says where each value came from."""
 
     interface: str
     channel: str

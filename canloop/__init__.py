@@ -1,16 +1,27 @@
-"""canloop: distributed adaptive control over CAN, after the seed paper
-"Fractional Dead-time Modeling for Variable Sampling to Actuation Delay Compensation in Distributed Real-Time
-Control Systems".
+"""canloop: distributed adaptive control over CAN, after the seed paper "Fractional Dead-time Modeling for Variable
+Sampling to Actuation Delay Compensation in Distributed Real-Time Control Systems".
 
-Import namespace (one distribution, one namespace; the design card's folders are mapped into it):
+One import namespace, one room (folder) per concern; imports point down only (tests/test_layering.py):
 
-- ``canloop.plant``    (folder ``plant/``): the plant of eq. 1, its discretisation (eqs. 7-19), exact integration.
-- ``canloop.nodes``    (folder ``nodes/``): sensor, controller (RLS + pole placement) and actuator logic, written
-  once, free of sockets and sleeps; plus the real-process runtime that drives them from the wall clock.
-- ``canloop.busconf``  (folder ``busconf/``): the DBC, the bus configuration and the frame codec.
-- ``canloop.analysis`` (folder ``analysis/``): replay, compare and diagnose.
-- ``canloop``          (folder ``canloop/``): the paper's constants, delay sequences, the CAN timing model, the
-  virtual-time runtime, experiments and the command line.
+====  =====================  ==========================================================================
+rank  package (folder)       what it holds
+====  =====================  ==========================================================================
+0     ``canloop``            this root: the version, the paper's constants and published numbers
+                             (:mod:`canloop.paper`), the error types (:mod:`canloop.errors`)
+1     ``canloop.plant``      the plant's maths: eq. 1, discretisation (eqs. 7-19), exact integration, effects
+1     ``canloop.busconf``    the bus: DBC, bus configuration, messages, codec, CAN timing, opening buses
+1     ``canloop.recording``  the recording format (MCAP): writer, reader, schemas
+2     ``canloop.nodes``      the node logic: sensor, identification, design, controller, actuator
+3     ``canloop.sim``        the virtual-time runtime: experiment configuration, delay sequences, event loop,
+                             tables
+4     ``canloop.realtime``   the real-process runtime: clock, drivers, plant process, recorder, launcher
+5     ``canloop.analysis``   replay, compare, diagnose, figures
+6     ``canloop.faults``     the fault campaign and the intruder
+7     ``canloop.cli``        the command line, a thin shell over the rest
+====  =====================  ==========================================================================
+
+This root imports nothing of canloop (``canloop.__main__``, the ``python -m canloop`` entry point, is the one
+module in it that reaches up, to :mod:`canloop.cli`).
 """
 
 __version__ = "0.1.0"

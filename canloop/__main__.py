@@ -1,3 +1,3 @@
-from canloop.cli import main
+from canloop.cli.app import main
 
 raise SystemExit(main())

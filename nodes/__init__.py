@@ -1,6 +1,9 @@
-"""The three nodes' logic (sensor, controller, actuator), written once and driven by two runtimes.
+"""The three nodes' logic (sensor, controller = identification eqs. 20-21 + design eqs. 22-23, actuator),
+written once and driven by two runtimes.
 
 Each node is a plain object: methods take a time and an input and return what to send or when to act. No
-sockets, no sleeps, no globals. The virtual-time runtime (:mod:`canloop.sim`) and the real-process runtime
-(:mod:`canloop.nodes.process`) drive the same objects, so their runs compare sample by sample.
+sockets, no sleeps, no globals. May import: the root, :mod:`canloop.plant` (the nominal model's parameters) and
+:mod:`canloop.busconf.messages` (what the nodes say). Imported by: the virtual-time runtime (:mod:`canloop.sim`)
+and the real-process runtime (:mod:`canloop.realtime`), which drive the same objects, so their runs compare
+sample by sample.
 """

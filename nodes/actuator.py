@@ -35,7 +35,7 @@ from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from .messages import Control
+from canloop.busconf.messages import Control
 
 
 @dataclass(frozen=True, slots=True)

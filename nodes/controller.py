@@ -43,7 +43,7 @@ import numpy as np
 
 from .design import DesignRefused, DesignSpec, RST, pole_placement
 from .identification import N_A, RLSSettings, RecursiveLeastSquares, n_b
-from .messages import Control, Measurement
+from canloop.busconf.messages import Control, Measurement
 
 
 @dataclass

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from .messages import Measurement
+from canloop.busconf.messages import Measurement
 
 
 class Sensor:

@@ -1,6 +1,8 @@
-"""The plant of eq. 1: continuous model, exact discretisation with a fractional input delay, exact integration.
+"""The plant's maths: eq. 1, its exact ZOH discretisation with a fractional input delay (eqs. 7-19), exact
+integration for inputs changing at arbitrary instants, and the real world's deviations (:mod:`.effects`).
 
-The maths lives here; the process that runs the plant in soft real time lives in :mod:`canloop.plant.process`.
+May import: the root (:mod:`canloop.paper`, :mod:`canloop.errors`). Imported by: nodes, sim, realtime, analysis.
+The process that runs the plant in soft real time is :mod:`canloop.realtime.plant_process`.
 """
 
 from .model import (

@@ -1,7 +1,7 @@
 """Bad input everywhere a user can reach, through the real commands: one line on stderr saying what and where,
 exit code 2, no traceback, nothing half-written (no plot folder, no candump log, no run directory left behind).
 
-Each case runs ``canloop.cli.main`` in-process (the same code path as the console script); a few run the
+Each case runs ``canloop.cli.app.main`` in-process (the same code path as the console script); a few run the
 installed ``canloop`` command in a subprocess to prove the same from outside."""
 
 from __future__ import annotations
@@ -13,15 +13,15 @@ from pathlib import Path
 
 import pytest
 
-from canloop.cli import COMMANDS, main
+from canloop.cli.app import COMMANDS, main
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _good_recording(path: Path) -> Path:
-    from canloop.experiment import ExperimentConfig
-    from canloop.recording import record_trace
-    from canloop.sim import simulate
+    from canloop.sim.experiment import ExperimentConfig
+    from canloop.recording.mcapfile import record_trace
+    from canloop.sim.loop import simulate
 
     return record_trace(simulate(ExperimentConfig(model=1, delay="rd75", seed=1)), path)
 

@@ -16,9 +16,9 @@ import pytest
 
 from canloop.busconf.codec import DBC_PATH, FrameCodec
 from canloop.busconf.config import BusConfig, load_bus_config
-from canloop.busio import _socket_of, format_candump_line, open_bus, opened_buses
+from canloop.busconf.busio import _socket_of, format_candump_line, open_bus, opened_buses
 from canloop.errors import InputError
-from canloop.nodes.messages import Control, Measurement
+from canloop.busconf.messages import Control, Measurement
 
 ROOT = Path(__file__).resolve().parents[1]
 # a port of our own, so that other agents' or the nodes' traffic on 43113 never reaches these tests
@@ -95,8 +95,8 @@ def test_udp_frames_from_another_process():
     bus = open_bus(_udp())
     try:
         code = (
-            "from canloop.busconf.config import load_bus_config; from canloop.busio import open_bus;"
-            "from canloop.busconf.codec import FrameCodec; from canloop.nodes.messages import Measurement;"
+            "from canloop.busconf.config import load_bus_config; from canloop.busconf.busio import open_bus;"
+            "from canloop.busconf.codec import FrameCodec; from canloop.busconf.messages import Measurement;"
             f"b = open_bus(load_bus_config('udp_multicast,port={PORT}', environ={{}})); c = FrameCodec();"
             "[b.send(c.encode_payload(Measurement(k=k, y=k / 4))) for k in range(3)]; b.shutdown()"
         )
@@ -124,9 +124,11 @@ def test_no_other_module_opens_a_bus():
     """open_bus is the only place: no can.Bus(...) / interface class constructor anywhere else in the project."""
     pattern = re.compile(r"can\.(interface\.)?Bus\(|UdpMulticastBus\(|SocketcanBus\(|VirtualBus\(")
     offenders = []
-    for folder in ("canloop", "nodes", "plant", "busconf", "analysis", "scripts", "benchmarks"):
+    folders = ("canloop", "plant", "busconf", "recording", "nodes", "sim", "realtime", "analysis", "faults", "cli",
+               "scripts", "benchmarks")
+    for folder in folders:
         for path in (ROOT / folder).rglob("*.py"):
-            if path.name == "busio.py" and path.parent.name == "canloop":
+            if path.name == "busio.py" and path.parent.name == "busconf":
                 continue
             if pattern.search(path.read_text(errors="replace")):
                 offenders.append(str(path.relative_to(ROOT)))
@@ -223,7 +225,7 @@ def test_canloop_dump_pipes_into_cantools_decode():
 
 
 def test_dump_decode_marks_rejections(capsys):
-    from canloop.commands import dump
+    from canloop.cli.commands import dump
 
     channel = f"dumptest{os.getpid()}"
     cfg = load_bus_config(f"virtual:{channel}", environ={})
@@ -259,7 +261,7 @@ def test_dump_decode_marks_rejections(capsys):
 def test_udp_bus_listens_on_its_group_only_and_drops_foreign_senders():
     """No listening socket on a host address: the socket is bound to the multicast group; a datagram from an
     address that is not this host's is dropped and counted."""
-    from canloop.busio import _local_addresses, is_local_sender
+    from canloop.busconf.busio import _local_addresses, is_local_sender
 
     bus = open_bus(_udp())
     try:

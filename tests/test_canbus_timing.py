@@ -1,4 +1,4 @@
-"""CAN frame times and arbitration (canloop.canbus), against numbers worked out by hand and a brute-force model."""
+"""CAN frame times and arbitration (canloop.busconf.canbus), against numbers worked out by hand and a brute-force model."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from canloop.canbus import (
+from canloop.busconf.canbus import (
     CanBusModel,
     PeriodicSource,
     count_stuff_bits,

@@ -5,7 +5,7 @@ import sys
 
 import pytest
 
-from canloop.cli import COMMANDS, main
+from canloop.cli.app import COMMANDS, main
 
 
 @pytest.mark.parametrize("command", [None, *COMMANDS])

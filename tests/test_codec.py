@@ -22,7 +22,7 @@ from canloop.busconf.codec import (
     quantiser,
 )
 from canloop.errors import InputError
-from canloop.nodes.messages import Control, Measurement
+from canloop.busconf.messages import Control, Measurement
 
 
 def crc8_autosar(data: bytes) -> int:

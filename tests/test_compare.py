@@ -15,10 +15,10 @@ import pytest
 
 from canloop.analysis.compare import compare_recording
 from canloop.errors import InputError
-from canloop.experiment import ExperimentConfig
-from canloop.nodes.process import LoopSetup
-from canloop.recording import Recorder, read_recording
-from canloop.sim import simulate
+from canloop.sim.experiment import ExperimentConfig
+from canloop.realtime.drivers import LoopSetup
+from canloop.recording.mcapfile import Recorder, read_recording
+from canloop.sim.loop import simulate
 
 CFG = ExperimentConfig(model=2, delay="rd75", seed=7)
 

@@ -14,7 +14,7 @@ from scipy import signal
 
 from canloop.analysis.diagnose_cases import draw_case, tolerance
 from canloop.analysis.ident import NominalPlant, Projector, fit_linear
-from canloop.cli import main
+from canloop.cli.app import main
 from canloop.plant import ContinuousPlant, PlantIntegrator, discrete_parameters, paper_plant
 
 H = 0.33
@@ -259,7 +259,7 @@ def test_bad_csv_names_the_line(tmp_path, capsys):
 
 
 def _write_mcap(path, case):
-    from canloop.recording import Recorder
+    from canloop.recording.mcapfile import Recorder
 
     with Recorder(path, {"run": {"seed": 1}}) as rec:
         for k in range(case.t.size):

@@ -11,13 +11,13 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from canloop.canbus import PeriodicSource, frame_time_s
-from canloop.cli import main
-from canloop.experiment import BusFaults, ExperimentConfig
+from canloop.busconf.canbus import PeriodicSource, frame_time_s
+from canloop.cli.app import main
+from canloop.sim.experiment import BusFaults, ExperimentConfig
 from canloop.nodes.actuator import Actuator, WatchdogSettings
-from canloop.nodes.messages import Control
+from canloop.busconf.messages import Control
 from canloop.plant.integrator import PlantIntegrator
-from canloop.sim import simulate
+from canloop.sim.loop import simulate
 
 H = 0.33
 WD = WatchdogSettings(periods=3)
@@ -214,7 +214,7 @@ def test_resumed_controller_feeds_the_identifier_only_measured_samples():
     """A controller started mid-run must not take its zero-initialised past for samples (model 2: the first
     update needs three measured samples before it)."""
     from canloop.nodes.controller import AdaptiveController
-    from canloop.nodes.messages import Measurement
+    from canloop.busconf.messages import Measurement
 
     cfg = ExperimentConfig(model=2)
     naive = AdaptiveController(cfg.controller_settings(), cfg.reference)
@@ -248,8 +248,8 @@ def test_controller_restart_in_closed_loop():
 
 
 def test_records_lost_counts_samples_the_recording_lacks(monkeypatch):
-    import canloop.recording as recording
-    from canloop.faults import records_lost
+    import canloop.recording.mcapfile as recording
+    from canloop.faults.campaign import records_lost
 
     tr = simulate(ExperimentConfig(delay="rd75", seed=1))
     assert records_lost(tr) == 0
@@ -296,7 +296,7 @@ def test_canloop_faults_table_and_bad_scenario(capsys):
 
 def test_a_scenario_that_breaks_a_rule_is_reported_not_survived():
     """The survival checks can fail: an actuator that applied an intruder's frame would be caught."""
-    from canloop.faults import SCENARIOS, survival_checks
+    from canloop.faults.campaign import SCENARIOS, survival_checks
 
     scenario = next(s for s in SCENARIOS if s.name == "intruder-forged")
     tr = simulate(scenario.configure(ExperimentConfig(watchdog=WD)))

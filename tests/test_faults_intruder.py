@@ -15,10 +15,10 @@ import pytest
 
 from canloop.busconf.codec import FrameCodec, FrameRejected, Receiver
 from canloop.busconf.config import load_bus_config
-from canloop.busio import format_candump_line, open_bus
-from canloop.intruder import forged_frame, frames, main as intruder_main
+from canloop.busconf.busio import format_candump_line, open_bus
+from canloop.faults.intruder import forged_frame, frames, main as intruder_main
 from canloop.nodes.actuator import Actuator
-from canloop.nodes.messages import Control
+from canloop.busconf.messages import Control
 
 ROOT = Path(__file__).resolve().parents[1]
 PORT = 42000 + (os.getpid() * 7) % 8000  # our own port: other tests' and runs' traffic never reaches us
@@ -144,7 +144,7 @@ def test_intruder_process_over_udp_multicast(mode, reasons):
     side = ActuatorSide()
     count = 40
     proc = subprocess.Popen(
-        [sys.executable, "-m", "canloop.intruder", "--mode", mode, "--bus", spec, "--listen", "1.5",
+        [sys.executable, "-m", "canloop.faults.intruder", "--mode", mode, "--bus", spec, "--listen", "1.5",
          "--count", str(count), "--rate", "100", "--json"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:

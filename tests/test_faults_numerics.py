@@ -10,11 +10,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from canloop.experiment import BusFaults, ExperimentConfig, Reference
+from canloop.sim.experiment import BusFaults, ExperimentConfig, Reference
 from canloop.nodes.actuator import WatchdogSettings
 from canloop.nodes.design import DesignRefused, DesignSpec, pole_placement
 from canloop.nodes.identification import RecursiveLeastSquares, RLSSettings
-from canloop.sim import simulate
+from canloop.sim.loop import simulate
 
 
 def test_covariance_windup_known_answer_without_excitation():

@@ -7,8 +7,8 @@ import math
 
 import pytest
 
-from canloop.experiment import ExperimentConfig
-from canloop.faults import run_process_scenarios
+from canloop.sim.experiment import ExperimentConfig
+from canloop.faults.campaign import run_process_scenarios
 
 pytestmark = pytest.mark.processes
 

@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 
 from canloop.busconf.codec import FrameRejected, Receiver, default_codec
 from canloop.errors import InputError
-from canloop.nodes.messages import Control, Measurement
+from canloop.busconf.messages import Control, Measurement
 
 FAST = settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 FILES = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -127,7 +127,7 @@ def _write(text: str | bytes, suffix: str) -> Path:
 @given(st.one_of(csv_text, st.lists(st.floats(0, 2), min_size=1, max_size=20).map(
     lambda v: "\n".join(map(repr, v)))))
 def test_delay_file_reader(text):
-    from canloop.delays import parse_delay
+    from canloop.sim.delays import parse_delay
 
     path = _write(text, ".csv")
     try:
@@ -180,9 +180,9 @@ def test_diagnose_csv_reader(text):
 
 @pytest.fixture(scope="module")
 def recording_bytes(tmp_path_factory) -> bytes:
-    from canloop.experiment import ExperimentConfig
-    from canloop.recording import record_trace
-    from canloop.sim import simulate
+    from canloop.sim.experiment import ExperimentConfig
+    from canloop.recording.mcapfile import record_trace
+    from canloop.sim.loop import simulate
 
     path = tmp_path_factory.mktemp("fuzz") / "good.mcap"
     record_trace(simulate(ExperimentConfig(model=1, delay="rd75", seed=2, duration_s=10.0)), path)
@@ -215,8 +215,8 @@ def _mutate(data: bytes, ops) -> bytes:
                                                                  HealthCheck.function_scoped_fixture])
 @given(data=st.data())
 def test_mcap_reader_and_replay_never_crash(recording_bytes, data, capsys):
-    from canloop.cli import main
-    from canloop.recording import read_recording
+    from canloop.cli.app import main
+    from canloop.recording.mcapfile import read_recording
 
     ops = data.draw(mutations(len(recording_bytes)))
     path = _write(_mutate(recording_bytes, ops), ".mcap")
@@ -238,7 +238,7 @@ def test_mcap_reader_and_replay_never_crash(recording_bytes, data, capsys):
 
 def test_mcap_mutations_do_reach_the_error_path(recording_bytes, tmp_path):
     """The fuzzer's mutations are not all harmless: a zeroed header is refused, a cut file is partly recovered."""
-    from canloop.recording import read_recording
+    from canloop.recording.mcapfile import read_recording
 
     zeroed = tmp_path / "z.mcap"
     zeroed.write_bytes(_mutate(recording_bytes, [("zero", 0, 1)]))

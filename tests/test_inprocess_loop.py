@@ -1,4 +1,4 @@
-"""The whole wall-clock loop in one process on python-can's virtual bus (canloop.nodes.runtime.inprocess): the same
+"""The whole wall-clock loop in one process on python-can's virtual bus (canloop.realtime.inprocess): the same
 node objects as the simulation, driven by the real clock, recorded to MCAP and read back.
 
 Also the pieces that loop is made of and that a wrong implementation would get visibly wrong: the plant process's
@@ -12,18 +12,18 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from canloop import realtime
-from canloop.experiment import ExperimentConfig, ise_sampled
+from canloop.realtime import clock as wallclock
+from canloop.sim.experiment import ExperimentConfig, ise_sampled
 from canloop.plant.integrator import PlantIntegrator
 from canloop.plant.model import paper_plant
-from canloop.plant.process import PlantState
+from canloop.realtime.plant_process import PlantState
 
 
 @pytest.fixture(scope="module")
 def inprocess_run(tmp_path_factory):
-    from canloop.nodes.runtime.inprocess import run_inprocess
-    from canloop.recording import read_recording
-    from canloop.sim import simulate
+    from canloop.realtime.inprocess import run_inprocess
+    from canloop.recording.mcapfile import read_recording
+    from canloop.sim.loop import simulate
 
     cfg = ExperimentConfig(model=2, delay="rd100", seed=3)
     path = tmp_path_factory.mktemp("inprocess") / "loop.mcap"
@@ -166,7 +166,7 @@ def test_plant_state_applies_the_true_plant_effects_like_the_simulation():
 
 
 def test_assembler_writes_every_part_with_the_sensors_sampling_instant():
-    from canloop.nodes.runtime.recorder import MemoryBackend, RecordAssembler
+    from canloop.realtime.recorder import MemoryBackend, RecordAssembler
 
     backend = MemoryBackend()
     asm = RecordAssembler(backend, t0_ns=10**18)
@@ -187,7 +187,7 @@ def test_assembler_writes_every_part_with_the_sensors_sampling_instant():
 
 
 def test_clock_speed_scales_experiment_time():
-    clock = realtime.Clock(t0_ns=5_000_000_000, speed=4.0)
+    clock = wallclock.Clock(t0_ns=5_000_000_000, speed=4.0)
     assert clock.experiment_time(5_000_000_000 + 250_000_000) == pytest.approx(1.0)  # 0.25 s wall = 1 s
     assert clock.monotonic_ns(0.33) == 5_000_000_000 + 82_500_000  # h / 4 of wall time
     assert clock.experiment_time(clock.monotonic_ns(12.345)) == pytest.approx(12.345, abs=1e-9)
@@ -199,22 +199,22 @@ def test_sleep_until_never_returns_before_its_deadline():
     start = time.monotonic_ns()
     for i in range(1, 6):
         deadline = start + i * 2_000_000
-        assert realtime.sleep_until_ns(deadline) >= deadline
+        assert wallclock.sleep_until_ns(deadline) >= deadline
     past = time.monotonic_ns() - 1_000_000
     before = time.monotonic_ns()
-    assert realtime.sleep_until_ns(past) - before < 1_000_000  # a passed deadline returns at once
+    assert wallclock.sleep_until_ns(past) - before < 1_000_000  # a passed deadline returns at once
 
 
 def test_cpu_list_and_affinity_policy():
-    assert realtime.parse_cpu_list("0,2-3") == [0, 2, 3]
+    assert wallclock.parse_cpu_list("0,2-3") == [0, 2, 3]
     with pytest.raises(ValueError):
-        realtime.parse_cpu_list("a-b")
-    assert realtime.affinity_for("sensor", "none") is None
+        wallclock.parse_cpu_list("a-b")
+    assert wallclock.affinity_for("sensor", "none") is None
     cpus = sorted(__import__("os").sched_getaffinity(0))
     if len(cpus) >= 2:
-        loop = {tuple(realtime.affinity_for(n, "auto")) for n in ("plant", "sensor", "controller", "actuator")}
+        loop = {tuple(wallclock.affinity_for(n, "auto")) for n in ("plant", "sensor", "controller", "actuator")}
         assert loop == {(cpus[-1],)}  # the whole chain on one CPU
-        assert cpus[-1] not in realtime.affinity_for("recorder", "auto")
+        assert cpus[-1] not in wallclock.affinity_for("recorder", "auto")
 
 
 # --- the actuator driver's watchdog (issue 5's rule, shared with the simulation) ----------------------------
@@ -277,8 +277,8 @@ def test_actuator_driver_trips_its_watchdog_and_recovers():
 
     from canloop.busconf.codec import FrameCodec
     from canloop.nodes.actuator import WatchdogSettings
-    from canloop.nodes.messages import Control
-    from canloop.nodes.process import ActuatorDriver, LoopSetup
+    from canloop.busconf.messages import Control
+    from canloop.realtime.drivers import ActuatorDriver, LoopSetup
 
     cfg = ExperimentConfig(delay="const:0.1", duration_s=4.0,
                            watchdog=WatchdogSettings(periods=2, action="safe", safe_value=-0.25))
@@ -288,7 +288,7 @@ def test_actuator_driver_trips_its_watchdog_and_recovers():
     # control frames for k = 0..3 (2 ms after each sampling instant), then an outage, then k = 9..12 again
     schedule = [(k * h + 0.002, codec.encode_payload(Control(k, 0.1 * (k + 1)))) for k in (0, 1, 2, 3, 9, 10, 11, 12)]
     plant, sink = RecordingPlant(), ListSink()
-    clock = realtime.Clock(time.monotonic_ns(), 20.0)
+    clock = wallclock.Clock(time.monotonic_ns(), 20.0)
     bus = ScheduledBus(clock, schedule)
     driver = ActuatorDriver(setup, clock, bus, plant, sink, lambda: False, codec)
     clock.t0_ns = time.monotonic_ns() + 50_000_000  # t = 0 in 50 ms of wall time, once everything is built

@@ -17,8 +17,8 @@ from pathlib import Path
 
 import pytest
 
-from canloop.realtime import PROCESS_TITLES
-from canloop.recording import read_recording
+from canloop.realtime.clock import PROCESS_TITLES
+from canloop.recording.mcapfile import read_recording
 
 pytestmark = pytest.mark.processes
 
@@ -250,7 +250,7 @@ def test_diagnose_finds_the_injected_delay_in_a_process_recording(tmp_path, dela
     0.16 s for this seed; see the README's diagnosis section.)"""
     import json
 
-    from canloop.delays import parse_delay
+    from canloop.sim.delays import parse_delay
 
     run_dir = tmp_path / "runs" / f"diag-{delay}"
     proc = canloop_run(run_dir, "--speed", "20", "--delay", delay, "--seed", "2")

@@ -1,4 +1,4 @@
-"""canloop.recording: a recording reads back exactly; a killed or truncated one reads back up to its last
+"""canloop.recording.mcapfile: a recording reads back exactly; a killed or truncated one reads back up to its last
 complete chunk and says so; a file that is not a recording is refused with the file's name."""
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import can
 import pytest
 
 from canloop.errors import InputError
-from canloop.recording import (
+from canloop.recording.mcapfile import (
     ACTUATION_TOPIC,
     FRAMES_TOPIC,
     SAMPLE_TOPIC,
@@ -223,7 +223,7 @@ def test_corrupted_chunk_stops_the_reader_there(tmp_path):
 _KILLED_WRITER = textwrap.dedent(
     """
     import sys, time
-    from canloop.recording import Recorder
+    from canloop.recording.mcapfile import Recorder
     rec = Recorder(sys.argv[1], {"seed": 3}, chunk_span_s=0.05)
     k = 0
     while True:

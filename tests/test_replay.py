@@ -14,9 +14,9 @@ import can
 import numpy as np
 import pytest
 
-from canloop import cli
+from canloop.cli import app as cli
 from canloop.busconf.codec import DBC_PATH, FrameCodec
-from canloop.recording import Recorder
+from canloop.recording.mcapfile import Recorder
 
 T0_NS = 1_700_000_000_000_000_000
 H = 0.5
@@ -142,7 +142,7 @@ def test_replay_of_a_truncated_recording_says_what_it_recovered(synthetic, tmp_p
 
 
 def test_candump_export_reads_back_with_python_can_and_cantools(synthetic, tmp_path, capsys):
-    from canloop.recording import read_recording
+    from canloop.recording.mcapfile import read_recording
 
     out_log = tmp_path / "out.log"
     code, _, err = _run(["replay", str(synthetic), "--candump", str(out_log)], capsys)
@@ -171,7 +171,7 @@ def test_candump_export_reads_back_with_python_can_and_cantools(synthetic, tmp_p
 
 def test_a_write_that_fails_half_way_leaves_nothing_behind(synthetic, tmp_path, monkeypatch, capsys):
     from canloop.analysis import replay
-    from canloop.recording import read_recording
+    from canloop.recording.mcapfile import read_recording
 
     target = tmp_path / "half.log"
     lines = replay.candump_lines(read_recording(synthetic).frames)
@@ -285,9 +285,9 @@ def test_human_output_names_the_figures(synthetic, capsys):
 
 def test_replay_of_a_simulated_run_agrees_with_the_simulation(tmp_path, capsys):
     """The virtual-time simulation scores its own run; replay, from the recording alone, must agree."""
-    from canloop.experiment import ExperimentConfig
-    from canloop.recording import record_trace
-    from canloop.sim import simulate
+    from canloop.sim.experiment import ExperimentConfig
+    from canloop.recording.mcapfile import record_trace
+    from canloop.sim.loop import simulate
 
     trace = simulate(ExperimentConfig(model=2, delay="rd100", seed=3))
     path = record_trace(trace, tmp_path / "sim.mcap")

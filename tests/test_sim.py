@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from canloop import paper
-from canloop.cli import main
-from canloop.experiment import ExperimentConfig, NodeTiming
+from canloop.cli.app import main
+from canloop.sim.experiment import ExperimentConfig, NodeTiming
 from canloop.plant.effects import PlantEffects
-from canloop.sim import simulate
+from canloop.sim.loop import simulate
 
 
 def test_same_seed_same_result_to_the_bit():
@@ -62,7 +62,7 @@ def test_saturation_keeps_u_bounded_and_loop_finite():
 
 
 def test_long_run_without_excitation_stays_finite():
-    from canloop.experiment import Reference
+    from canloop.sim.experiment import Reference
 
     cfg = ExperimentConfig(model=2, delay="ref", duration_s=2000.0, reference=Reference("step", amplitude=0.0))
     tr = simulate(cfg)
@@ -120,7 +120,7 @@ def test_cli_table_json_small(capsys):
 
 
 def test_higher_priority_interference_delays_the_loop_and_a_babbler_starves_it():
-    from canloop.canbus import PeriodicSource
+    from canloop.busconf.canbus import PeriodicSource
 
     quiet = simulate(ExperimentConfig(model=1, delay="ref", bitrate_bps=125_000))
     # a 0x001 frame every 1.1 ms: each loop frame may wait for one (at 125 kbit/s one frame is ~1.08 ms)
@@ -139,7 +139,7 @@ def test_higher_priority_interference_delays_the_loop_and_a_babbler_starves_it()
 
 
 def test_cli_table_sensitivity_runs_every_variant(capsys):
-    from canloop.tables import sensitivity_variants
+    from canloop.sim.tables import sensitivity_variants
 
     assert main(["table", "--seeds", "1", "--sensitivity", "--sensitivity-seeds", "1", "--workers", "1", "--json"]) == 0
     doc = json.loads(capsys.readouterr().out)
@@ -190,7 +190,7 @@ def test_cli_plots_are_written(tmp_path, capsys):
 
 def test_cli_sim_record_is_a_recording_replay_reads(tmp_path, capsys):
     from canloop.analysis.replay import summarize
-    from canloop.recording import read_recording
+    from canloop.recording.mcapfile import read_recording
 
     path = tmp_path / "sim.mcap"
     assert main(["sim", "--delay", "gam", "--seed", "5", "--record", str(path), "--json"]) == 0

@@ -1,9 +1,9 @@
 """One node process (``canloop node NAME --run-dir DIR``): wire a driver to the bus, the side channels and the clock.
 
 Start-up, in order: name the process and tie it to the launcher (so ``ps`` shows it and it never outlives the
-launcher), read the run's ``config.json``, open the bus (:func:`canloop.busio.open_bus`: hop limit 0 on
+launcher), read the run's ``config.json``, open the bus (:func:`canloop.busconf.busio.open_bus`: hop limit 0 on
 udp_multicast) and the loopback channels, build and warm up the node objects, then
-:func:`canloop.realtime.prepare_process` (SCHED_FIFO, affinity, ``gc.freeze``), say ``ready``, wait for the
+:func:`canloop.realtime.clock.prepare_process` (SCHED_FIFO, affinity, ``gc.freeze``), say ``ready``, wait for the
 launcher's start instant t0, and run. SIGTERM (or SIGINT) ends the run cleanly: the node stops its loop, records
 a ``stop`` event with its counters and exits 0. Any error is a traceback in ``<run dir>/<node>.log`` and exit
 code 1, which the launcher reports by name.
@@ -16,8 +16,8 @@ import sys
 import time
 from typing import Any
 
-from canloop import realtime
-from canloop.nodes.runtime.rundir import NODES, RunDir
+from canloop.realtime import clock as wallclock
+from canloop.realtime.rundir import NODES, RunDir
 
 
 def _wall_offset_ns() -> int:
@@ -31,7 +31,7 @@ def _wall_offset_ns() -> int:
 def _bus_facts(bus: Any) -> dict[str, Any]:
     """What the opened bus's socket says (read back, not configured): the multicast hop limit on udp_multicast."""
     try:
-        from canloop.busio import multicast_hops
+        from canloop.busconf.busio import multicast_hops
 
         return {"multicast_hops": multicast_hops(bus)}
     except Exception:  # not a socket-based multicast bus
@@ -41,9 +41,9 @@ def _bus_facts(bus: Any) -> dict[str, Any]:
 def run_node(name: str, run_dir: str) -> int:
     if name not in NODES:
         raise ValueError(f"unknown node {name!r} (nodes: {', '.join(NODES)})")
-    stop = realtime.StopFlag().install()
-    realtime.set_process_name(realtime.PROCESS_TITLES.get(name, f"canloop-{name}"))
-    realtime.set_parent_death_signal()
+    stop = wallclock.StopFlag().install()
+    wallclock.set_process_name(wallclock.PROCESS_TITLES.get(name, f"canloop-{name}"))
+    wallclock.set_parent_death_signal()
     rd = RunDir(run_dir)
     conf = rd.config()
     launcher_pid = conf.get("launcher_pid")
@@ -51,16 +51,16 @@ def run_node(name: str, run_dir: str) -> int:
         print(f"{name}: launcher {launcher_pid} is gone before start-up; exiting", file=sys.stderr)
         return 1
 
-    from canloop.nodes.process import LoopSetup, config_from_json
-    from canloop.nodes.runtime import loopback
+    from canloop.realtime.drivers import LoopSetup, config_from_json
+    from canloop.realtime import loopback
 
     setup = LoopSetup(config_from_json(conf["experiment"]), float(conf["speed"]))
-    spin_ns = int(conf.get("spin_ns", realtime.DEFAULT_SPIN_NS))
+    spin_ns = int(conf.get("spin_ns", wallclock.DEFAULT_SPIN_NS))
     connect_s = float(conf.get("connect_timeout_s", 60.0))
 
     def bus_open():
         from canloop.busconf.config import load_bus_config
-        from canloop.busio import open_bus
+        from canloop.busconf.busio import open_bus
 
         b = conf["bus"]
         return open_bus(load_bus_config(conf["bus_spec"], b.get("bitrate"), config_path=conf.get("bus_config")))
@@ -68,7 +68,7 @@ def run_node(name: str, run_dir: str) -> int:
     resources: list[Any] = []
     try:
         if name == "plant":
-            from canloop.plant.process import PlantState
+            from canloop.realtime.plant_process import PlantState
 
             server = loopback.MessageServer(loopback.address(run_dir, "plant"))
             resources.append(server)
@@ -89,13 +89,13 @@ def run_node(name: str, run_dir: str) -> int:
                 resources.append(plant)
             driver = _build_driver(name, setup, bus, plant, sink, stop, spin_ns)
 
-        report = realtime.prepare_process(name, conf.get("rt", "auto"), conf.get("affinity", "none"))
+        report = wallclock.prepare_process(name, conf.get("rt", "auto"), conf.get("affinity", "none"))
         bus_facts = _bus_facts(driver.bus) if driver is not None else {}
         rd.mark_ready(name, {"pid": os.getpid(), "realtime": report.to_json(), "bus": bus_facts})
         start = rd.wait_start(stop)
         if not start:
             return 0
-        clock = realtime.Clock(start["t0_ns"], setup.speed, spin_ns, should_stop=stop)
+        clock = wallclock.Clock(start["t0_ns"], setup.speed, spin_ns, should_stop=stop)
         if driver is not None:
             driver.clock = clock
         sink.event("start", clock.now(), {"pid": os.getpid(), "realtime": report.to_json()})
@@ -105,15 +105,15 @@ def run_node(name: str, run_dir: str) -> int:
             _resume_after_restart(name, driver, rd, clock, sink)
         cpu_start = time.process_time()
         if name == "plant":
-            from canloop.plant.process import serve
+            from canloop.realtime.plant_process import serve
 
             serve(state, server, stop, on_event=lambda kind, t, detail: sink.event(kind, clock.now() if t is None
                                                                                       else t, detail))
-            realtime.relax()
+            wallclock.relax()
             summary = state.summary()
         else:
             driver.run()
-            realtime.relax()
+            wallclock.relax()
             summary = driver.summary()
         summary["cpu_loop_s"] = time.process_time() - cpu_start  # CPU of the run itself, without start-up
         summary["records_dropped"] = sink.dropped
@@ -187,10 +187,10 @@ def _resume_after_restart(name: str, driver: Any, rd: RunDir, clock: Any, sink: 
 
 def _build_driver(name, setup, bus, plant, sink, stop, spin_ns):
     from canloop.busconf.codec import FrameCodec
-    from canloop.nodes.messages import Control, Measurement
-    from canloop.nodes.process import ActuatorDriver, ControllerDriver, SensorDriver
+    from canloop.busconf.messages import Control, Measurement
+    from canloop.realtime.drivers import ActuatorDriver, ControllerDriver, SensorDriver
 
-    clock = realtime.Clock(time.monotonic_ns(), setup.speed, spin_ns, should_stop=stop)  # replaced at start
+    clock = wallclock.Clock(time.monotonic_ns(), setup.speed, spin_ns, should_stop=stop)  # replaced at start
     codec = FrameCodec()
     # warm-up (imports, first-call caches) on throwaway objects, so the run's objects start pristine
     FrameCodec().encode_payload(Measurement(0, 0.5))
@@ -206,19 +206,19 @@ def _build_driver(name, setup, bus, plant, sink, stop, spin_ns):
 
 
 def _run_recorder(rd: RunDir, conf: dict, setup, stop, spin_ns: int, bus_open) -> int:
-    from canloop.nodes.runtime import loopback
-    from canloop.nodes.runtime.recorder import BusListener, RecordAssembler
-    from canloop.recording import Recorder
+    from canloop.realtime import loopback
+    from canloop.realtime.recorder import BusListener, RecordAssembler
+    from canloop.recording.mcapfile import Recorder
 
     bus = bus_open()
     server = loopback.MessageServer(loopback.address(rd.path, "recorder"))
     try:
-        report = realtime.prepare_process("recorder", conf.get("rt", "auto"), conf.get("affinity", "none"))
+        report = wallclock.prepare_process("recorder", conf.get("rt", "auto"), conf.get("affinity", "none"))
         rd.mark_ready("recorder", {"pid": os.getpid(), "realtime": report.to_json(), "bus": _bus_facts(bus)})
         start = rd.wait_start(stop)
         if not start:
             return 0
-        clock = realtime.Clock(start["t0_ns"], setup.speed, spin_ns, should_stop=stop)
+        clock = wallclock.Clock(start["t0_ns"], setup.speed, spin_ns, should_stop=stop)
         t0_wall_ns = int(start["t0_wall_ns"])
         ready = rd.ready()
         metadata = {
@@ -230,7 +230,7 @@ def _run_recorder(rd: RunDir, conf: dict, setup, stop, spin_ns: int, bus_open) -
             "runtime": "processes",
             "run_dir": str(rd.path),
             "bus": conf["bus"],
-            "nodes": {node: {"pid": pid, "comm": realtime.PROCESS_TITLES.get(node)}
+            "nodes": {node: {"pid": pid, "comm": wallclock.PROCESS_TITLES.get(node)}
                       for node, pid in start.get("pids", {}).items()},
             "realtime": {node: info.get("realtime") for node, info in ready.items()},
             "bus_sockets": {node: info.get("bus") for node, info in ready.items() if info.get("bus")},

@@ -3,7 +3,7 @@
 Frames come from the bus itself (the recorder is the DBC's passive ``Monitor`` node), stamped with their receive
 time: python-can's timestamp (the kernel's receive time on SocketCAN and udp_multicast, a wall clock) mapped to
 experiment time. Signals and events come over the loopback record channel (:mod:`.loopback`), already in
-experiment time. Written with :class:`canloop.recording.Recorder` (small zstd chunks, so a recorder killed with
+experiment time. Written with :class:`canloop.recording.mcapfile.Recorder` (small zstd chunks, so a recorder killed with
 SIGKILL leaves a file whose complete chunks are readable).
 
 Sampling instants: only the sensor knows the actual sampling instant of sample k (the frames carry k, not a
@@ -22,7 +22,7 @@ from typing import Any
 
 
 class MemoryBackend:
-    """A stand-in for :class:`canloop.recording.Recorder` that keeps what it is given (in-process runs)."""
+    """A stand-in for :class:`canloop.recording.mcapfile.Recorder` that keeps what it is given (in-process runs)."""
 
     def __init__(self) -> None:
         self.samples: dict[int, dict[str, Any]] = {}
@@ -113,7 +113,7 @@ class RecordAssembler:
 
 
 class AssemblerSink:
-    """A node's :class:`~canloop.nodes.process.RecordSink` writing straight into an assembler (in-process runs)."""
+    """A node's :class:`~canloop.realtime.drivers.RecordSink` writing straight into an assembler (in-process runs)."""
 
     def __init__(self, assembler: RecordAssembler, node: str):
         self.assembler = assembler

@@ -22,8 +22,8 @@ def _fmt_ci(lo_hi) -> str:
 
 
 def run(args) -> int:
-    from canloop.experiment import ExperimentConfig, Reference
-    from canloop.tables import paper_table, sensitivity_table
+    from canloop.sim.experiment import ExperimentConfig, Reference
+    from canloop.sim.tables import paper_table, sensitivity_table
 
     base = ExperimentConfig(ise_definition=args.ise, reference=Reference.parse(args.reference))
     out = plots_dir(args.plots)  # after the inputs are checked: a mistake leaves no empty folder behind
@@ -31,7 +31,7 @@ def run(args) -> int:
     if args.sensitivity:
         doc["sensitivity"] = sensitivity_table(args.sensitivity_seeds, base, workers=args.workers)
     if out is not None:
-        from canloop.figures import plot_paper_figures
+        from canloop.analysis.figures import plot_paper_figures
 
         doc["plots"] = [str(p) for p in plot_paper_figures(out, base)]
     if args.json:

@@ -12,12 +12,12 @@ Each sample reads top to bottom in time order (the same order the real processes
 The plant's own effects (saturation, gain, load, sensor bias, packet loss ...: :mod:`canloop.plant.effects`) are
 applied on the true-plant side. Same seed, same result, to the bit.
 
-Faults (issue 5, all off by default; :class:`canloop.experiment.BusFaults`): with any bus fault or intruder
+Faults (issue 5, all off by default; :class:`canloop.sim.experiment.BusFaults`): with any bus fault or intruder
 configured, every loop frame is really encoded (DBC layout, AUTOSAR E2E profile 2, sequence counter) and each
 receiver runs the real :class:`canloop.busconf.codec.Receiver` (decode, E2E check, freshness), so a lost,
 duplicated, reordered or corrupted frame, and an intruder's, meets the checks the node processes use. The
 actuator's watchdog (``cfg.watchdog``) is checked at its deadlines (:meth:`Actuator.watchdog_deadline`). A
-babbling node is a :class:`canloop.canbus.PeriodicSource` with period 0 in ``cfg.interference``: arbitration
+babbling node is a :class:`canloop.busconf.canbus.PeriodicSource` with period 0 in ``cfg.interference``: arbitration
 gives it the bus whenever its identifier is lower, so lower-priority loop frames wait until it stops.
 """
 
@@ -32,16 +32,16 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from canloop.delays import parse_delay
-from canloop.experiment import ExperimentConfig, ise_continuous, ise_sampled
+from canloop.sim.delays import parse_delay
+from canloop.sim.experiment import ExperimentConfig, ise_continuous, ise_sampled
 from canloop.nodes.actuator import Actuation, Actuator
 from canloop.nodes.controller import AdaptiveController
-from canloop.nodes.messages import Control, Measurement
+from canloop.busconf.messages import Control, Measurement
 from canloop.nodes.sensor import Sensor
 from canloop.plant.integrator import PlantIntegrator
 
 from canloop.busconf.codec import default_codec
-from canloop.canbus import CanBusModel
+from canloop.busconf.canbus import CanBusModel
 
 _SAMPLE, _LOAD, _ACTUATE, _DELIVER_CTRL, _DELIVER_MEAS, _WATCHDOG, _INTRUDE, _RESTART = range(8)
 
@@ -302,7 +302,7 @@ def simulate(cfg: ExperimentConfig, integrator=PlantIntegrator) -> Trace:
 
 
 class _FramedLink:
-    """The loop's frames as bytes, with the faults of :class:`canloop.experiment.BusFaults` (see its docstring).
+    """The loop's frames as bytes, with the faults of :class:`canloop.sim.experiment.BusFaults` (see its docstring).
 
     ``send`` encodes a node's frame (the sender's own alive counter), decides its faults and returns what the
     receiver gets, as (arrival instant, (can.Message, origin)); ``receive`` runs the receiver's
@@ -378,7 +378,7 @@ class _FramedLink:
         return times
 
     def intrude(self, t: float, bus) -> list:
-        """One intruder frame with Control's identifier (kinds in :class:`canloop.experiment.BusFaults`)."""
+        """One intruder frame with Control's identifier (kinds in :class:`canloop.sim.experiment.BusFaults`)."""
         import can
 
         from cantools.autosar.end_to_end import compute_profile2_crc

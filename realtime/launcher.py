@@ -1,6 +1,6 @@
 """Launch, supervise and stop one run of the five node processes (what ``canloop run`` and ``scripts/up.sh`` do).
 
-1. Write the run directory's ``config.json`` (:mod:`canloop.nodes.runtime.rundir`) and start plant, recorder,
+1. Write the run directory's ``config.json`` (:mod:`canloop.realtime.rundir`) and start plant, recorder,
    sensor, controller and actuator as separate OS processes (``python -m canloop node NAME``), all in one new
    process group (so Ctrl-C on the terminal reaches only the launcher, which then stops them in order), each with
    its output in ``<run dir>/<node>.log``, each tied to the launcher by PR_SET_PDEATHSIG (no orphans, even if
@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from canloop.nodes.runtime.rundir import LOOP_NODES, NODES, RunDir, write_json
+from canloop.realtime.rundir import LOOP_NODES, NODES, RunDir, write_json
 
 #: Wall seconds between "everyone is ready" and t0: long enough for the start file to reach every node.
 START_LEAD_S = 0.3
@@ -109,7 +109,7 @@ class LaunchResult:
 class Launcher:
     def __init__(
         self,
-        setup: Any,  # canloop.nodes.process.LoopSetup
+        setup: Any,  # canloop.realtime.drivers.LoopSetup
         bus: Any,  # canloop.busconf.config.BusConfig
         run_dir: Path,
         record: Path,
@@ -120,7 +120,7 @@ class Launcher:
         bus_config_path: str | None = None,
         log: Callable[[str], None] | None = None,
     ):
-        from canloop import realtime
+        from canloop.realtime import clock as wallclock
 
         self.setup = setup
         self.bus = bus
@@ -128,7 +128,7 @@ class Launcher:
         self.record = Path(record)
         self.rt = rt
         self.affinity = affinity
-        self.spin_ns = realtime.DEFAULT_SPIN_NS if spin_ns is None else int(spin_ns)
+        self.spin_ns = wallclock.DEFAULT_SPIN_NS if spin_ns is None else int(spin_ns)
         self.bus_config_path = bus_config_path
         self.log = log or (lambda text: print(f"canloop: {text}", file=sys.stderr, flush=True))
         self.nodes: dict[str, NodeProcess] = {}
@@ -154,7 +154,7 @@ class Launcher:
         return "stop"
 
     def restart(self, name: str) -> NodeProcess:
-        """Start node ``name`` again in the same run (it resumes from the clock: see canloop.nodes.process)."""
+        """Start node ``name`` again in the same run (it resumes from the clock: see canloop.realtime.drivers)."""
         old = self.nodes[name]
         self.rd.ready_path(name).unlink(missing_ok=True)
         new = self._spawn(name)
@@ -271,9 +271,9 @@ class Launcher:
         return text
 
     def run(self) -> LaunchResult:
-        from canloop import realtime
+        from canloop.realtime import clock as wallclock
 
-        realtime.set_process_name(realtime.PROCESS_TITLES["launcher"])
+        wallclock.set_process_name(wallclock.PROCESS_TITLES["launcher"])
         previous = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGINT, signal.SIGTERM,
                                                                          signal.SIGHUP)}
         start_mono = time.monotonic()

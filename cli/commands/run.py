@@ -62,12 +62,12 @@ def run(args) -> int:
     from pathlib import Path
 
     from canloop.busconf.config import config_from_args
-    from canloop.delays import parse_delay
+    from canloop.sim.delays import parse_delay
     from canloop.errors import InputError
-    from canloop.experiment import ExperimentConfig
-    from canloop.launcher import Launcher, default_run_dir, runs_root
-    from canloop.nodes.process import LoopSetup
-    from canloop.realtime import parse_cpu_list
+    from canloop.sim.experiment import ExperimentConfig
+    from canloop.realtime.launcher import Launcher, default_run_dir, runs_root
+    from canloop.realtime.drivers import LoopSetup
+    from canloop.realtime.clock import parse_cpu_list
 
     parse_delay(args.delay)  # a bad spec fails here, before anything is started
     watchdog = parse_watchdog(args.watchdog) if args.watchdog else (parse_watchdog("3") if args.restart else None)
@@ -82,7 +82,7 @@ def run(args) -> int:
     bus = config_from_args(args)
     if bus.interface == "virtual":
         raise InputError(f"--bus {bus.spec()}: the virtual bus lives inside one process; the node processes need "
-                         "udp_multicast or socketcan (the in-process loop is canloop.nodes.runtime.inprocess)")
+                         "udp_multicast or socketcan (the in-process loop is canloop.realtime.inprocess)")
     run_dir = Path(args.run_dir) if args.run_dir else default_run_dir(runs_root(), setup)
     if run_dir.exists() and (run_dir / "config.json").exists():
         raise InputError(f"--run-dir {run_dir}: holds a previous run already; give a new directory")
@@ -110,7 +110,7 @@ def run(args) -> int:
     for line in result.failures:
         launcher.log(line)
     doc = report(result, setup, bus)
-    from canloop.nodes.runtime.rundir import write_json
+    from canloop.realtime.rundir import write_json
 
     write_json(result.run_dir / "result.json", doc)
     if args.json:
@@ -123,7 +123,7 @@ def run(args) -> int:
 def report(result, setup, bus) -> dict:
     """The run's summary: outcome, nodes (exit status, CPU), and what the recording says (canloop replay's
     figures) next to the virtual-time simulation of the same model, delay and seed."""
-    from canloop.sim import simulate
+    from canloop.sim.loop import simulate
 
     doc = {
         "outcome": result.outcome,
@@ -142,7 +142,7 @@ def report(result, setup, bus) -> dict:
     if result.record.exists() and result.record.stat().st_size:
         from canloop.analysis.replay import summarize
         from canloop.errors import InputError
-        from canloop.recording import read_recording
+        from canloop.recording.mcapfile import read_recording
 
         try:
             summary = summarize(read_recording(result.record))
@@ -176,7 +176,7 @@ def _live_runs_on(bus, root) -> list:
 
 def _realtime(run_dir) -> dict:
     """Each node's real-time report (scheduler, priority, affinity, gc.freeze, notes) from its ready file."""
-    from canloop.nodes.runtime.rundir import RunDir
+    from canloop.realtime.rundir import RunDir
 
     return {name: info.get("realtime") for name, info in RunDir(run_dir).ready().items()}
 

@@ -24,7 +24,7 @@ def run(args) -> int:
     doc = config.to_json()
     doc["spec"] = config.spec()
     if args.probe:
-        from canloop.busio import multicast_hops, open_bus, receive_buffer_bytes
+        from canloop.busconf.busio import multicast_hops, open_bus, receive_buffer_bytes
 
         bus = open_bus(config)
         try:

@@ -13,40 +13,32 @@ import importlib
 import sys
 
 from canloop import __version__
-from canloop.errors import InputError
+from canloop.errors import InputError, OneLineArgumentParser
 
 # name -> module; the order is the order of ``canloop --help``.
 COMMANDS = {
-    "sim": "canloop.commands.sim",
-    "table": "canloop.commands.table",
-    "sequences": "canloop.commands.sequences",
+    "sim": "canloop.cli.commands.sim",
+    "table": "canloop.cli.commands.table",
+    "sequences": "canloop.cli.commands.sequences",
     "replay": "canloop.analysis.replay",
-    "bus": "canloop.commands.bus",
-    "dump": "canloop.commands.dump",
-    "run": "canloop.commands.run",
-    "node": "canloop.commands.node",
+    "bus": "canloop.cli.commands.bus",
+    "dump": "canloop.cli.commands.dump",
+    "run": "canloop.cli.commands.run",
+    "node": "canloop.cli.commands.node",
     "compare": "canloop.analysis.compare",
     "diagnose": "canloop.analysis.diagnose",
-    "faults": "canloop.commands.faults",
+    "faults": "canloop.cli.commands.faults",
 }
 
 
-class _OneLineParser(argparse.ArgumentParser):
-    """argparse, but a usage error is one line (what and where) and exit code 2."""
-
-    def error(self, message: str) -> None:  # type: ignore[override]
-        sys.stderr.write(f"{self.prog}: error: {message} (see {self.prog} --help)\n")
-        raise SystemExit(2)
-
-
 def build_parser() -> argparse.ArgumentParser:
-    parser = _OneLineParser(
+    parser = OneLineArgumentParser(
         prog="canloop",
         description="Distributed adaptive control over CAN: the seed paper's loop in virtual time and as real "
         "processes, with recording, replay and diagnosis.",
     )
     parser.add_argument("--version", action="version", version=f"canloop {__version__}")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_OneLineParser)
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineArgumentParser)
     sub.required = True
     for name, module_name in COMMANDS.items():
         module = importlib.import_module(module_name)

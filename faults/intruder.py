@@ -1,6 +1,6 @@
 """An intruder: a process that is not one of the loop's nodes, sending frames with the Control message's identifier.
 
-``python -m canloop.intruder --mode MODE [--bus SPEC] [--rate HZ] [--count N] [--duration S] [--json]``
+``python -m canloop.faults.intruder --mode MODE [--bus SPEC] [--rate HZ] [--count N] [--duration S] [--json]``
 
 Modes (issue 5):
 
@@ -21,13 +21,13 @@ Modes (issue 5):
     about 4500 frames/s at 500 kbit/s), in wall time. ``--rate 0`` sends as fast as the host can instead, which
     on udp_multicast is several times what any classic CAN bus carries (35 000 frames/s measured here).
 
-The bus is opened only through :func:`canloop.busio.open_bus`, so on udp_multicast the hop limit is 0 (checked on
+The bus is opened only through :func:`canloop.busconf.busio.open_bus`, so on udp_multicast the hop limit is 0 (checked on
 the socket) and nothing leaves the host. The summary (``--json``: one JSON document) says what was sent, by mode,
 and the socket's multicast hop limit when there is one.
 
 The nodes must reject every frame of the first three modes (``crc_mismatch``, ``malformed``, ``stale`` or
 ``duplicate``) and apply none; ``flood`` costs them frames (counted as gaps and watchdog trips), never a wrong
-value. What E2E cannot stop is stated in :mod:`canloop.faults`: an intruder that has the DBC's data IDs.
+value. What E2E cannot stop is stated in :mod:`canloop.faults.campaign`: an intruder that has the DBC's data IDs.
 """
 
 from __future__ import annotations
@@ -46,7 +46,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from canloop.busconf.config import add_bus_arguments
 
     add_bus_arguments(parser)
-    parser.add_argument("--mode", choices=MODES, required=True, help="what to send (see python -m canloop.intruder)")
+    parser.add_argument("--mode", choices=MODES, required=True, help="what to send (see python -m canloop.faults.intruder)")
     parser.add_argument("--rate", type=float, default=None, metavar="HZ",
                         help="frames per second (default 20; flood: the CAN bus's maximum at the configured bit "
                              "rate); 0 = as fast as the host can")
@@ -114,7 +114,7 @@ def frames_from_file(path: str, codec: Any) -> list[Any]:
     if not p.is_file():
         raise InputError(f"--from {path}: no such file (expected an .mcap recording or a candump -L .log)")
     if p.read_bytes()[:8].startswith(b"\x89MCAP"):
-        from canloop.recording import read_recording
+        from canloop.recording.mcapfile import read_recording
 
         messages = read_recording(p).can_messages()
     else:
@@ -211,7 +211,7 @@ def send(bus: Any, stream: Iterator[Any], *, rate_hz: float = 20.0, count: int |
 
 def _bus_frame_rate(config: Any) -> float:
     """The most 8-byte frames per second a classic CAN bus at the configured bit rate carries (no stuffing)."""
-    from canloop.canbus import frame_bits
+    from canloop.busconf.canbus import frame_bits
 
     return config.bitrate / frame_bits(8, False, "nominal", include_ifs=True)
 
@@ -222,7 +222,7 @@ def run(args: argparse.Namespace) -> int:
 
     from canloop.busconf.codec import FrameCodec
     from canloop.busconf.config import config_from_args
-    from canloop.busio import multicast_hops, open_bus
+    from canloop.busconf.busio import multicast_hops, open_bus
     from canloop.errors import InputError
 
     if args.rate is None:
@@ -243,7 +243,7 @@ def run(args: argparse.Namespace) -> int:
     recorded = frames_from_file(args.source, codec) if args.source else None
     config = config_from_args(args)
     try:
-        from canloop.realtime import set_process_name
+        from canloop.realtime.clock import set_process_name
 
         set_process_name("canloop-intrude")
     except Exception:  # naming the process is a convenience for ps, never a reason to fail
@@ -278,10 +278,10 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from canloop.cli import _OneLineParser
+    from canloop.errors import OneLineArgumentParser
     from canloop.errors import InputError
 
-    parser = _OneLineParser(prog="python -m canloop.intruder", description=HELP)
+    parser = OneLineArgumentParser(prog="python -m canloop.faults.intruder", description=HELP)
     add_arguments(parser)
     args = parser.parse_args(argv)
     try:

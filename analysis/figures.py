@@ -11,7 +11,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from canloop import paper  # noqa: E402
-from canloop.delays import parse_delay  # noqa: E402
+from canloop.sim.delays import parse_delay  # noqa: E402
 
 
 def _save(fig, path: Path) -> Path:
@@ -59,7 +59,7 @@ def plot_sequences(out: Path, seed: int = 0, n: int = 122) -> list[Path]:
 
 def plot_paper_figures(out: Path, base) -> list[Path]:
     """Figures 2-4 (sequences) and 5-7 (control signals of model 1 beside model 2 for ref, rd100, invgam)."""
-    from canloop.sim import simulate
+    from canloop.sim.loop import simulate
 
     paths = plot_sequences(out, base.seed)
     for fig_no, delay in ((5, "ref"), (6, "rd100"), (7, "invgam")):

@@ -42,7 +42,7 @@ def model_number(text: str) -> int:
 
 
 def add_reading_arguments(p: argparse.ArgumentParser) -> None:
-    """The paper's unstated experiment readings a user may change (see canloop.experiment)."""
+    """The paper's unstated experiment readings a user may change (see canloop.sim.experiment)."""
     p.add_argument("--ise", choices=("sampled", "continuous"), default="sampled", help="ISE definition")
     p.add_argument(
         "--reference",

@@ -1,8 +1,8 @@
 """The plant process: the plant of eq. 1 integrated exactly between input changes, in soft real time.
 
-The plant answers two kinds of requests over its loopback I/O channel (:mod:`canloop.nodes.runtime.loopback`),
+The plant answers two kinds of requests over its loopback I/O channel (:mod:`canloop.realtime.loopback`),
 each stamped by the requesting node with the experiment time it happened at (the shared CLOCK_MONOTONIC base,
-:mod:`canloop.realtime`):
+:mod:`canloop.realtime.clock`):
 
 - the sensor's read at its actual sampling instant t_k: the answer is y(t_k), exactly;
 - the actuator's write of u at its actual actuation instant t_act: u holds from t_act on (zero-order hold).
@@ -21,7 +21,7 @@ answered from the state before that write when it lies in between (exact), other
 (``read_reordered``).
 
 The true-plant effects of :mod:`canloop.plant.effects` (gain, saturation, deadzone, sensor bias, noise,
-quantisation, a load step) are applied here exactly as :func:`canloop.sim.simulate` applies them; packet loss is
+quantisation, a load step) are applied here exactly as :func:`canloop.sim.loop.simulate` applies them; packet loss is
 a bus fault, not a plant effect, and is not emulated here.
 """
 
@@ -44,7 +44,7 @@ class PlantState:
         self.effects = effects or PlantEffects()
         fx = self.effects
         rng = fx.rng()
-        # the same draws, in the same order, as canloop.sim.simulate: noise first, then packet loss
+        # the same draws, in the same order, as canloop.sim.loop.simulate: noise first, then packet loss
         self._noise = rng.standard_normal(n_samples) if fx.noise_std else np.zeros(n_samples)
         self.main = PlantIntegrator(plant)
         self._before = copy.deepcopy(self.main)  # the state before the last input change
@@ -114,7 +114,7 @@ class PlantState:
 def serve(state: PlantState, server, should_stop, on_event=None, poll_s: float = 0.05) -> None:
     """The plant process's loop: answer reads and take writes from :class:`MessageServer` ``server`` until
     ``should_stop()``. Messages that arrived together are handled in the order of their instants."""
-    from canloop.nodes.runtime.loopback import decode_plant_request, encode_plant_reply
+    from canloop.realtime.loopback import decode_plant_request, encode_plant_reply
 
     while not should_stop():
         batch = []

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from canloop import paper
-from canloop.canbus import PeriodicSource
+from canloop.busconf.canbus import PeriodicSource
 from canloop.errors import InputError
 from canloop.nodes.actuator import WatchdogSettings
 from canloop.nodes.controller import ControllerSettings

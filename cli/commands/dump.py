@@ -41,7 +41,7 @@ def run(args) -> int:
     import time
 
     from canloop.busconf.config import config_from_args
-    from canloop.busio import format_candump_line, log_channel_name, open_bus
+    from canloop.busconf.busio import format_candump_line, log_channel_name, open_bus
     from canloop.errors import InputError
 
     if args.count is not None and args.count < 1:

@@ -1,4 +1,4 @@
-"""canloop node NAME --run-dir DIR: one process of a run (started by ``canloop run``; see canloop.launcher)."""
+"""canloop node NAME --run-dir DIR: one process of a run (started by ``canloop run``; see canloop.realtime.launcher)."""
 
 from __future__ import annotations
 
@@ -21,6 +21,6 @@ def run(args) -> int:
     if not (Path(args.run_dir) / "config.json").is_file():
         raise InputError(f"--run-dir {args.run_dir}: no config.json there (start runs with canloop run or "
                          "scripts/up.sh; this command is one of the processes they start)")
-    from canloop.nodes.runtime.node_main import run_node
+    from canloop.realtime.node_main import run_node
 
     return run_node(args.name, args.run_dir)

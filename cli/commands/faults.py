@@ -1,6 +1,6 @@
 """``canloop faults``: run the fault campaign and print what was injected, detected and survived.
 
-The scenarios, their columns and the exact meaning of "survived" are defined in :mod:`canloop.faults`. The
+The scenarios, their columns and the exact meaning of "survived" are defined in :mod:`canloop.faults.campaign`. The
 virtual-time scenarios run by default (about a second in all); ``--processes`` adds the real-process ones
 (node SIGKILL with and without ``--restart``, an intruder process against the running loop), which take
 seconds each.
@@ -30,10 +30,10 @@ def add_arguments(p) -> None:
 def run(args) -> int:
     import math
 
-    from canloop.delays import parse_delay
+    from canloop.sim.delays import parse_delay
     from canloop.errors import InputError
-    from canloop.experiment import ExperimentConfig
-    from canloop.faults import PROCESS_SCENARIOS, SCENARIOS, render_table, run_campaign
+    from canloop.sim.experiment import ExperimentConfig
+    from canloop.faults.campaign import PROCESS_SCENARIOS, SCENARIOS, render_table, run_campaign
 
     known = [s.name for s in SCENARIOS]
     process_known = [s.name for s in PROCESS_SCENARIOS]

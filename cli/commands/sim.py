@@ -32,9 +32,9 @@ def add_arguments(p) -> None:
 def run(args) -> int:
     from pathlib import Path
 
-    from canloop.delays import parse_delay
-    from canloop.experiment import ExperimentConfig, Reference
-    from canloop.sim import simulate
+    from canloop.sim.delays import parse_delay
+    from canloop.sim.experiment import ExperimentConfig, Reference
+    from canloop.sim.loop import simulate
 
     parse_delay(args.delay)  # a bad spec fails here, before anything is written
     cfg = ExperimentConfig(
@@ -53,14 +53,14 @@ def run(args) -> int:
     trace = simulate(cfg)
     doc = trace.summary()
     if record is not None:
-        from canloop.recording import record_trace
+        from canloop.recording.mcapfile import record_trace
 
         tmp = record.with_name(record.name + ".part")  # a failure leaves no half-written recording
         record_trace(trace, tmp)
         tmp.replace(record)
         doc["recording"] = str(record)
     if out is not None:
-        from canloop.figures import plot_run
+        from canloop.analysis.figures import plot_run
 
         doc["plots"] = [str(p) for p in plot_run(trace, out)]
     if args.json:

@@ -16,7 +16,7 @@ import numpy as np
 from scipy import stats
 
 from canloop import paper
-from canloop.experiment import ExperimentConfig, NodeTiming, Reference, improvement_pct
+from canloop.sim.experiment import ExperimentConfig, NodeTiming, Reference, improvement_pct
 from canloop.nodes.identification import RLSSettings
 from canloop.plant.model import discrete_parameters
 
@@ -32,7 +32,7 @@ class RunResult:
 
 
 def run_one(cfg: ExperimentConfig) -> RunResult:
-    from canloop.sim import simulate
+    from canloop.sim.loop import simulate
 
     tr = simulate(cfg)
     tau = tr.tau_actual

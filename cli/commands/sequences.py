@@ -17,7 +17,7 @@ def add_arguments(p) -> None:
 def run(args) -> int:
 
     from canloop import paper
-    from canloop.delays import parse_delay
+    from canloop.sim.delays import parse_delay
 
     out = plots_dir(args.plots)
     rows = []
@@ -36,7 +36,7 @@ def run(args) -> int:
         )
     doc = {"h_s": paper.H_S, "samples": args.samples, "seed": args.seed, "rows": rows}
     if out is not None:
-        from canloop.figures import plot_sequences
+        from canloop.analysis.figures import plot_sequences
 
         doc["plots"] = [str(p) for p in plot_sequences(out, args.seed)]
     if args.json:

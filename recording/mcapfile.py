@@ -702,7 +702,7 @@ def read_recording(path: str | os.PathLike[str]) -> Recording:
 
 
 def record_trace(trace: Any, path: str | os.PathLike[str], metadata: dict[str, Any] | None = None) -> Path:
-    """Write a virtual-time run (:class:`canloop.sim.Trace`) as a recording: its config, seed and per-sample
+    """Write a virtual-time run (:class:`canloop.sim.loop.Trace`) as a recording: its config, seed and per-sample
     signals (``/loop/sample``, ``/loop/actuation``), with experiment time as log time (``t0_ns`` = 0). The
     virtual-time runtime has no raw frames, so ``/can/frames`` stays empty; NaN entries (a sample that produced
     nothing) are stored as null."""

@@ -2,8 +2,8 @@
 
 Every scenario is one run of the loop with one fault, scored against the same run without it (same model, delay
 sequence and seed: ``ise_nominal``). The virtual-time scenarios (:data:`SCENARIOS`, milliseconds each) use the
-fault hooks of :func:`canloop.sim.simulate` (:class:`canloop.experiment.BusFaults`, a babbling
-:class:`canloop.canbus.PeriodicSource`, the actuator's :class:`canloop.nodes.actuator.WatchdogSettings`); the
+fault hooks of :func:`canloop.sim.loop.simulate` (:class:`canloop.sim.experiment.BusFaults`, a babbling
+:class:`canloop.busconf.canbus.PeriodicSource`, the actuator's :class:`canloop.nodes.actuator.WatchdogSettings`); the
 process scenarios (:func:`process_scenarios`, seconds each: node SIGKILL, ``--restart``, an intruder process)
 need the real-process runtime.
 
@@ -33,10 +33,10 @@ Columns
     4. every outage detected (for ``outages`` scenarios: at least one watchdog trip per outage, each within
        (periods + margin) periods of the last valid frame, and a recovery afterwards);
 ``ise``, ``ise_nominal``
-    the run's ISE and the fault-free run's (the experiment's definition, :mod:`canloop.experiment`);
+    the run's ISE and the fault-free run's (the experiment's definition, :mod:`canloop.sim.experiment`);
 ``records_lost``
     samples of the run missing from its recording: the run is written to MCAP and read back
-    (:func:`canloop.recording.record_trace`, :func:`canloop.recording.read_recording`); a sample whose
+    (:func:`canloop.recording.mcapfile.record_trace`, :func:`canloop.recording.mcapfile.read_recording`); a sample whose
     recorded y, u or actuation instant differs from the run's counts as lost too.
 
 Limits, stated: AUTOSAR E2E protection is a safety mechanism, not a security one. The data IDs are in the DBC,
@@ -58,8 +58,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-from canloop.canbus import PeriodicSource
-from canloop.experiment import BusFaults, ExperimentConfig
+from canloop.busconf.canbus import PeriodicSource
+from canloop.sim.experiment import BusFaults, ExperimentConfig
 from canloop.nodes.actuator import WatchdogSettings
 
 ISE_BOUND_FACTOR = 2.0
@@ -105,7 +105,7 @@ def _safe_silence(cfg: ExperimentConfig) -> ExperimentConfig:
 
 
 def _no_excitation(cfg: ExperimentConfig) -> ExperimentConfig:
-    from canloop.experiment import Reference
+    from canloop.sim.experiment import Reference
 
     return replace(cfg, duration_s=NO_EXCITATION_S, reference=Reference("step", amplitude=0.0))
 
@@ -250,7 +250,7 @@ def _lost_after_last(trace: Any) -> int:
 
 def records_lost(trace: Any, directory: str | os.PathLike[str] | None = None) -> int:
     """Samples of the run missing (or different) in its recording: write it to MCAP, read it back, compare."""
-    from canloop.recording import read_recording, record_trace
+    from canloop.recording.mcapfile import read_recording, record_trace
 
     with tempfile.TemporaryDirectory(dir=directory) as tmp:
         path = Path(tmp) / "run.mcap"
@@ -307,7 +307,7 @@ def survival_checks(scenario: Scenario, trace: Any, ise_nominal: float) -> dict[
 def run_scenario(scenario: Scenario, base: ExperimentConfig, nominal: dict[tuple, float] | None = None,
                  check_records: bool = True) -> ScenarioResult:
     """One scenario against its fault-free run (cached in ``nominal`` by configuration)."""
-    from canloop.sim import simulate
+    from canloop.sim.loop import simulate
 
     base = replace(base, watchdog=base.watchdog or WATCHDOG)
     cfg = scenario.configure(base)
@@ -358,7 +358,7 @@ def run_campaign(base: ExperimentConfig | None = None, names: list[str] | None =
 
 # --- real-process scenarios (--processes) -------------------------------------------------------------------
 #
-# The loop as five OS processes (canloop.launcher.Launcher, what `canloop run` and scripts/up.sh start) on
+# The loop as five OS processes (canloop.realtime.launcher.Launcher, what `canloop run` and scripts/up.sh start) on
 # udp_multicast (hop limit 0) on a port of its own, at ``speed`` times real time. The fault-free reference is the
 # virtual-time simulation of the same model, delay and seed (the emulation's own ISE sits close to it: see
 # `canloop compare`). ``survived`` for these:
@@ -369,7 +369,7 @@ def run_campaign(base: ExperimentConfig | None = None, names: list[str] | None =
 #   stopped on purpose, so ``ise`` is null;
 # - process-kill-restart: the launcher restarts the node and the run completes; the actuator's watchdog covers
 #   the outage (survived: kept sampling, ISE bounded, nothing unsafe applied, as for the virtual-time ones);
-# - process-intruder: an intruder process (python -m canloop.intruder) sends forged and then replayed Control
+# - process-intruder: an intruder process (python -m canloop.faults.intruder) sends forged and then replayed Control
 #   frames at the running loop: every one is rejected by the actuator (by reason) and the run completes;
 # - process-flood: an intruder floods the bus (babbling node at the maximum rate) for a moment: the loop loses
 #   frames, notices (gaps, watchdog), and completes.
@@ -452,8 +452,8 @@ def _process_run(base: ExperimentConfig, speed: float, directory: Path, restart:
     import time
 
     from canloop.busconf.config import load_bus_config
-    from canloop.launcher import Launcher
-    from canloop.nodes.process import LoopSetup
+    from canloop.realtime.launcher import Launcher
+    from canloop.realtime.drivers import LoopSetup
 
     bus = load_bus_config(f"udp_multicast,port={_free_port()}", environ={})
     setup = LoopSetup(base, speed)
@@ -485,7 +485,7 @@ def _process_run(base: ExperimentConfig, speed: float, directory: Path, restart:
     if result.record.exists():
         from canloop.analysis.replay import summarize
         from canloop.errors import InputError
-        from canloop.recording import read_recording
+        from canloop.recording.mcapfile import read_recording
 
         try:
             rec = read_recording(result.record)
@@ -523,7 +523,7 @@ def _intruders(speed: float, plan: list[tuple[float, list[str]]]):
         out = []
         for t_s, args in plan:
             _sleep_until_experiment(start, t_s, speed)
-            proc = subprocess.run([sys.executable, "-m", "canloop.intruder", "--bus", bus_spec, "--json", *args],
+            proc = subprocess.run([sys.executable, "-m", "canloop.faults.intruder", "--bus", bus_spec, "--json", *args],
                                   capture_output=True, text=True, timeout=120)
             entry = {"args": args, "returncode": proc.returncode, "stderr": proc.stderr.strip()[-300:]}
             if proc.returncode == 0:
@@ -549,7 +549,7 @@ def _node_events(summary: dict[str, Any], node: str, kind: str) -> list[dict[str
 def run_process_scenarios(base: ExperimentConfig, names: list[str] | None = None,
                           speed: float = PROCESS_SPEED) -> list[dict[str, Any]]:
     """The real-process scenarios (see the comment above :data:`PROCESS_SCENARIOS`), as JSON rows."""
-    from canloop.sim import simulate
+    from canloop.sim.loop import simulate
 
     base = replace(base, watchdog=base.watchdog or WATCHDOG)
     ise_nominal = float(simulate(base).ise)

@@ -1,10 +1,10 @@
 """The wall-clock runtime: drivers that run the sensor, controller and actuator objects on the real clock.
 
 The node logic (:mod:`canloop.nodes.sensor`, :mod:`~canloop.nodes.controller`, :mod:`~canloop.nodes.actuator`) is
-the same objects :func:`canloop.sim.simulate` drives in virtual time, built the same way from the same
-:class:`~canloop.experiment.ExperimentConfig` (:class:`LoopSetup`), called in the same order for each sample:
+the same objects :func:`canloop.sim.loop.simulate` drives in virtual time, built the same way from the same
+:class:`~canloop.sim.experiment.ExperimentConfig` (:class:`LoopSetup`), called in the same order for each sample:
 
-1. sensor, at t_k = k h on the absolute schedule (:meth:`canloop.realtime.Clock.sleep_until`): read y(t_k) from
+1. sensor, at t_k = k h on the absolute schedule (:meth:`canloop.realtime.clock.Clock.sleep_until`): read y(t_k) from
    the plant's analogue input, ``Sensor.measure``, send the Measurement frame;
 2. controller, on each Measurement frame: ``AdaptiveController.on_measurement``, send the Control frame;
 3. actuator, on each Control frame: ``Actuator.on_control`` (due at t_k + tau_k, tau_k of the injected sequence
@@ -13,9 +13,9 @@ the same objects :func:`canloop.sim.simulate` drives in virtual time, built the 
 
 A driver only needs a python-can bus (``send``/``recv``), a plant port (``read(k, t) -> (y, y_true)``,
 ``write(k, t, u)``), a record sink (``sample(dict)``, ``event(kind, t_s, detail)``), a
-:class:`~canloop.realtime.Clock` and a stop flag. The node processes give it a udp_multicast or SocketCAN bus and
-loopback sockets (:mod:`canloop.nodes.runtime.node_main`); the in-process runtime gives it python-can's virtual
-bus, a shared in-memory plant and threads (:mod:`canloop.nodes.runtime.inprocess`).
+:class:`~canloop.realtime.clock.Clock` and a stop flag. The node processes give it a udp_multicast or SocketCAN bus and
+loopback sockets (:mod:`canloop.realtime.node_main`); the in-process runtime gives it python-can's virtual
+bus, a shared in-memory plant and threads (:mod:`canloop.realtime.inprocess`).
 
 Frames are encoded and checked by :mod:`canloop.busconf.codec` (DBC layout, AUTOSAR E2E profile 2, sequence
 guard); a rejected frame is an event with its reason, never applied. Timing is in experiment seconds
@@ -41,10 +41,10 @@ from typing import Any, Callable, Protocol
 
 import numpy as np
 
-from canloop.experiment import ExperimentConfig
+from canloop.sim.experiment import ExperimentConfig
 from canloop.nodes.actuator import Actuation, Actuator
 from canloop.nodes.controller import AdaptiveController
-from canloop.nodes.messages import Control, Measurement
+from canloop.busconf.messages import Control, Measurement
 from canloop.nodes.sensor import Sensor
 
 #: wall seconds a receiving loop waits at most before it looks at its stop flag and the clock again
@@ -79,7 +79,7 @@ class LoopSetup:
     speed: float = 1.0
 
     def __post_init__(self) -> None:
-        from canloop.delays import parse_delay
+        from canloop.sim.delays import parse_delay
 
         if not (math.isfinite(self.speed) and self.speed > 0):
             raise ValueError(f"speed must be a finite number > 0, got {self.speed!r}")
@@ -142,7 +142,7 @@ def _watchdog_json(watchdog: Any) -> dict[str, Any] | None:
 
 def config_from_json(data: dict[str, Any]) -> ExperimentConfig:
     """The :class:`ExperimentConfig` a ``config`` record describes (the inverse of :meth:`LoopSetup.config_json`)."""
-    from canloop.experiment import Reference
+    from canloop.sim.experiment import Reference
 
     ref = data.get("reference") or {}
     kwargs: dict[str, Any] = {
@@ -286,7 +286,7 @@ class ControllerDriver(_Driver):
         self.ise = 0.0
         self.last_k: int | None = None
         # called with (k, theta) after every control frame; the process runtime saves the estimate there so that a
-        # restarted controller resumes from it (canloop.nodes.runtime.node_main)
+        # restarted controller resumes from it (canloop.realtime.node_main)
         self.checkpoint: Callable[[int, list[float]], None] | None = None
 
     def prime(self, k: int) -> None:

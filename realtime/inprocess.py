@@ -1,9 +1,9 @@
 """The whole wall-clock loop in one process: the same drivers on python-can's ``virtual`` bus, one thread each.
 
-The sensor, controller and actuator drivers of :mod:`canloop.nodes.process` run in three threads on their own
-``virtual`` buses of one private channel, the plant is a :class:`~canloop.plant.process.PlantState` behind a
+The sensor, controller and actuator drivers of :mod:`canloop.realtime.drivers` run in three threads on their own
+``virtual`` buses of one private channel, the plant is a :class:`~canloop.realtime.plant_process.PlantState` behind a
 lock (the same class the plant process serves), and the records go through the same
-:class:`~canloop.nodes.runtime.recorder.RecordAssembler` into an MCAP file (:class:`canloop.recording.Recorder`)
+:class:`~canloop.realtime.recorder.RecordAssembler` into an MCAP file (:class:`canloop.recording.mcapfile.Recorder`)
 or into memory. Only the transport differs from the five-process run, so this is what the tests use to check
 the loop's behaviour without starting processes. The GIL serialises the threads, so timing is coarser than
 with processes: use a moderate speed factor.
@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from canloop import realtime
+from canloop.realtime import clock as wallclock
 
 
 class LockedPlant:
@@ -51,15 +51,15 @@ class InprocessRun:
 
 
 def run_inprocess(cfg: Any, speed: float = 10.0, record: str | Path | None = None, *,
-                  spin_ns: int = realtime.DEFAULT_SPIN_NS, start_lead_s: float = 1.0,
+                  spin_ns: int = wallclock.DEFAULT_SPIN_NS, start_lead_s: float = 1.0,
                   timeout_s: float | None = None) -> InprocessRun:
-    """Run one experiment (an :class:`~canloop.experiment.ExperimentConfig`) in threads at ``speed``."""
+    """Run one experiment (an :class:`~canloop.sim.experiment.ExperimentConfig`) in threads at ``speed``."""
 
     from canloop.busconf.config import load_bus_config
-    from canloop.busio import open_bus
-    from canloop.nodes.process import ActuatorDriver, ControllerDriver, LoopSetup, SensorDriver
-    from canloop.nodes.runtime.recorder import AssemblerSink, BusListener, MemoryBackend, RecordAssembler
-    from canloop.plant.process import PlantState
+    from canloop.busconf.busio import open_bus
+    from canloop.realtime.drivers import ActuatorDriver, ControllerDriver, LoopSetup, SensorDriver
+    from canloop.realtime.recorder import AssemblerSink, BusListener, MemoryBackend, RecordAssembler
+    from canloop.realtime.plant_process import PlantState
 
     setup = LoopSetup(cfg, speed)
     channel = f"canloop-inprocess-{uuid.uuid4().hex[:8]}"
@@ -71,9 +71,9 @@ def run_inprocess(cfg: Any, speed: float = 10.0, record: str | Path | None = Non
 
     t0_ns = time.monotonic_ns() + int(start_lead_s * 1e9)
     t0_wall_ns = time.time_ns() + (t0_ns - time.monotonic_ns())
-    clock = realtime.Clock(t0_ns, speed, spin_ns, should_stop=should_stop)
+    clock = wallclock.Clock(t0_ns, speed, spin_ns, should_stop=should_stop)
     if record is not None:
-        from canloop.recording import Recorder
+        from canloop.recording.mcapfile import Recorder
 
         backend: Any = Recorder(record, {"config": setup.config_json(), "seed": cfg.seed, "model": cfg.model,
                                          "delay": cfg.delay, "speed": speed, "runtime": "inprocess",
