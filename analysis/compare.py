@@ -19,6 +19,9 @@ an overrun in one and not the other), and the actuation error (the emulation app
 after t_k + tau_k, times the speed factor in experiment time). An adaptive loop then carries a small
 difference forward through theta. ``first_divergence`` is the first sample where a quantity differs by more
 than its tolerance, and ``largest`` lists the samples where the outputs differ the most.
+
+Exit status, like ``diff`` and ``cmp``: 0 when every quantity is within its tolerance at every sample, 1 when
+any is beyond it, 2 for bad input.
 """
 
 from __future__ import annotations
@@ -58,7 +61,7 @@ def compare_recording(recording: Any, tolerances: dict[str, float] | None = None
     import numpy as np
 
     from canloop.errors import InputError
-    from canloop.realtime.drivers import config_from_json
+    from canloop.sim.experiment import ExperimentConfig, legacy_note
     from canloop.sim.loop import simulate
 
     tol = {**TOLERANCES, **(tolerances or {})}
@@ -66,7 +69,7 @@ def compare_recording(recording: Any, tolerances: dict[str, float] | None = None
     if not isinstance(config, dict) or "model" not in config or "delay" not in config:
         raise InputError(f"{recording.path}: the recording has no 'config' metadata with model and delay "
                          "(made by canloop run / scripts/up.sh?), so there is nothing to simulate")
-    cfg = config_from_json(config)
+    cfg = ExperimentConfig.from_json(config, f"{recording.path}: metadata config")
     trace = simulate(cfg)
     n = trace.t.size
     by_k = {int(s["k"]): s for s in recording.samples}
@@ -155,7 +158,9 @@ def compare_recording(recording: Any, tolerances: dict[str, float] | None = None
     return {
         "file": str(recording.path),
         "config": config,
-        "speed": config.get("speed"),
+        "config_note": legacy_note(config),
+        "speed": recording.metadata.get("speed", config.get("speed")),
+        "within_tolerance": all(summary[name]["samples_over_tolerance"] == 0 for name in QUANTITIES),
         "samples": n,
         "samples_recorded": n - len(missing),
         "samples_missing": missing,
@@ -195,6 +200,9 @@ def human(doc: dict[str, Any], top: int = 10, show_all: bool = False) -> str:
         f"recording   {doc['file']}: model {cfg['model']}, {cfg['delay']}, seed {cfg['seed']}, speed "
         f"{_fmt(doc['speed'], 'g')}; {doc['samples_recorded']} of {doc['samples']} samples recorded"
         + (f", {len(doc['samples_not_actuated'])} never actuated" if doc["samples_not_actuated"] else ""),
+        *([f"config      {doc['config_note']}"] if doc.get("config_note") else []),
+        f"verdict     {'within' if doc['within_tolerance'] else 'BEYOND'} tolerance (exit "
+        f"{0 if doc['within_tolerance'] else 1})",
         f"ISE         emulation {_fmt(doc['ise']['emulation'], '.4f')}, simulation "
         f"{_fmt(doc['ise']['simulation'], '.4f')} (difference {_fmt(doc['ise']['difference'], '+.4f')})",
     ]
@@ -257,4 +265,4 @@ def run(args: argparse.Namespace) -> int:
         sys.stdout.write("\n")
     else:
         print(human(doc, args.top, args.all))
-    return 0
+    return 0 if doc["within_tolerance"] else 1

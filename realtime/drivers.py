@@ -111,65 +111,6 @@ class LoopSetup:
         # computation_s = 0: the actuator's real computation time is in the measured actuation instant
         return Actuator(self.taus, self.h, computation_s=0.0, watchdog=getattr(self.cfg, "watchdog", None))
 
-    def config_json(self) -> dict[str, Any]:
-        """The run's configuration as the recording's ``config`` metadata (what ``canloop compare`` rebuilds)."""
-        cfg = self.cfg
-        return {
-            "model": cfg.model,
-            "delay": cfg.delay,
-            "seed": cfg.seed,
-            "duration_s": cfg.duration_s,
-            "h": cfg.h,
-            "n_samples": self.n,
-            "speed": self.speed,
-            "ise_definition": cfg.ise_definition,
-            "ise_window_s": list(cfg.ise_window_s),
-            "reference": {"kind": cfg.reference.kind, "amplitude": cfg.reference.amplitude,
-                          "edges_s": list(cfg.reference.edges_s)},
-            "extra_pole": cfg.extra_pole,
-            "u_limit": cfg.u_limit,
-            "bitrate_bps": cfg.bitrate_bps,
-            "watchdog": _watchdog_json(getattr(cfg, "watchdog", None)),
-        }
-
-
-def _watchdog_json(watchdog: Any) -> dict[str, Any] | None:
-    if watchdog is None:
-        return None
-    return {"periods": watchdog.periods, "action": watchdog.action, "safe_value": watchdog.safe_value,
-            "margin": watchdog.margin}
-
-
-def config_from_json(data: dict[str, Any]) -> ExperimentConfig:
-    """The :class:`ExperimentConfig` a ``config`` record describes (the inverse of :meth:`LoopSetup.config_json`)."""
-    from canloop.sim.experiment import Reference
-
-    ref = data.get("reference") or {}
-    kwargs: dict[str, Any] = {
-        "model": int(data.get("model", 2)),
-        "delay": str(data.get("delay", "rd100")),
-        "seed": int(data.get("seed", 0)),
-    }
-    for key, cast in (("duration_s", float), ("h", float), ("extra_pole", float), ("bitrate_bps", int)):
-        if data.get(key) is not None:
-            kwargs[key] = cast(data[key])
-    if data.get("ise_definition"):
-        kwargs["ise_definition"] = str(data["ise_definition"])
-    if data.get("ise_window_s"):
-        kwargs["ise_window_s"] = tuple(float(v) for v in data["ise_window_s"])
-    if data.get("u_limit") is not None:
-        kwargs["u_limit"] = float(data["u_limit"])
-    if data.get("watchdog"):
-        from canloop.nodes.actuator import WatchdogSettings
-
-        w = data["watchdog"]
-        kwargs["watchdog"] = WatchdogSettings(periods=int(w["periods"]), action=str(w["action"]),
-                                              safe_value=float(w["safe_value"]), margin=float(w["margin"]))
-    if ref:
-        kwargs["reference"] = Reference(kind=ref.get("kind", "square"), amplitude=float(ref.get("amplitude", 1.0)),
-                                        edges_s=tuple(float(v) for v in ref.get("edges_s", (15.0, 25.0))))
-    return ExperimentConfig(**kwargs)
-
 
 class EventMirror:
     """Turns a node object's ``events`` Counter into recorded events (one per increment, with sample k)."""

@@ -75,7 +75,7 @@ def run_inprocess(cfg: Any, speed: float = 10.0, record: str | Path | None = Non
     if record is not None:
         from canloop.recording.mcapfile import Recorder
 
-        backend: Any = Recorder(record, {"config": setup.config_json(), "seed": cfg.seed, "model": cfg.model,
+        backend: Any = Recorder(record, {"config": setup.cfg.to_json(), "seed": cfg.seed, "model": cfg.model,
                                          "delay": cfg.delay, "speed": speed, "runtime": "inprocess",
                                          "bus": {"interface": "virtual", "channel": channel, "options": {}}},
                                 t0_ns=t0_wall_ns, default_channel=channel)

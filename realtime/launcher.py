@@ -246,7 +246,7 @@ class Launcher:
     def write_config(self) -> None:
         self.rd.path.mkdir(parents=True, exist_ok=True)
         write_json(self.rd.config_path, {
-            "experiment": self.setup.config_json(),
+            "experiment": self.setup.cfg.to_json(),
             "speed": self.setup.speed,
             "bus": self.bus.to_json(),
             "bus_spec": self.bus.spec(),

@@ -51,10 +51,11 @@ def run_node(name: str, run_dir: str) -> int:
         print(f"{name}: launcher {launcher_pid} is gone before start-up; exiting", file=sys.stderr)
         return 1
 
-    from canloop.realtime.drivers import LoopSetup, config_from_json
+    from canloop.realtime.drivers import LoopSetup
+    from canloop.sim.experiment import ExperimentConfig
     from canloop.realtime import loopback
 
-    setup = LoopSetup(config_from_json(conf["experiment"]), float(conf["speed"]))
+    setup = LoopSetup(ExperimentConfig.from_json(conf["experiment"], f"{rd.config_path}: experiment"), float(conf["speed"]))
     spin_ns = int(conf.get("spin_ns", wallclock.DEFAULT_SPIN_NS))
     connect_s = float(conf.get("connect_timeout_s", 60.0))
 
@@ -100,7 +101,8 @@ def run_node(name: str, run_dir: str) -> int:
             driver.clock = clock
         sink.event("start", clock.now(), {"pid": os.getpid(), "realtime": report.to_json()})
         if name == "controller":
-            driver.checkpoint = lambda k, theta: _save_estimate(rd, k, theta)
+            experiment = setup.cfg.digest()
+            driver.checkpoint = lambda k, theta: _save_estimate(rd, k, theta, experiment)
         if driver is not None and clock.now() > 0.0:
             _resume_after_restart(name, driver, rd, clock, sink)
         cpu_start = time.process_time()
@@ -133,17 +135,19 @@ def run_node(name: str, run_dir: str) -> int:
 ESTIMATE_FILE = "controller-estimate.json"
 
 
-def _save_estimate(rd: RunDir, k: int, theta: list[float]) -> None:
-    """The controller's estimate after sample k, replaced atomically (a reader never sees half a file)."""
+def _save_estimate(rd: RunDir, k: int, theta: list[float], experiment: str) -> None:
+    """The controller's estimate after sample k, replaced atomically (a reader never sees half a file), with the
+    digest of the experiment's configuration (:meth:`ExperimentConfig.digest`) it belongs to."""
     import json
 
     path = rd.path / ESTIMATE_FILE
     tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps({"k": k, "theta": theta}))
+    tmp.write_text(json.dumps({"k": k, "theta": theta, "experiment": experiment}))
     os.replace(tmp, path)
 
 
-def _load_estimate(rd: RunDir, n_params: int) -> tuple[int, list[float]] | None:
+def _load_estimate(rd: RunDir, n_params: int, experiment: str) -> tuple[int, list[float]] | None:
+    """The saved estimate, or None when there is none, it is damaged, or it is another experiment's."""
     import json
     import math
 
@@ -151,6 +155,8 @@ def _load_estimate(rd: RunDir, n_params: int) -> tuple[int, list[float]] | None:
         doc = json.loads((rd.path / ESTIMATE_FILE).read_text())
         theta = [float(v) for v in doc["theta"]]
         k = int(doc["k"])
+        if doc["experiment"] != experiment:
+            return None
     except (OSError, ValueError, KeyError, TypeError):
         return None
     if len(theta) != n_params or not all(math.isfinite(v) for v in theta):
@@ -172,7 +178,7 @@ def _resume_after_restart(name: str, driver: Any, rd: RunDir, clock: Any, sink: 
     k_next = max(0, math.ceil(clock.now() / driver.setup.h - 1e-9))
     detail: dict[str, Any] = {"k_next": k_next}
     if name == "controller":
-        saved = _load_estimate(rd, len(driver.controller.theta))
+        saved = _load_estimate(rd, len(driver.controller.theta), driver.setup.cfg.digest())
         if saved is None:
             driver.controller.resume(None)
             detail["resumed_from"] = "initial estimate (no saved estimate)"
@@ -222,7 +228,7 @@ def _run_recorder(rd: RunDir, conf: dict, setup, stop, spin_ns: int, bus_open) -
         t0_wall_ns = int(start["t0_wall_ns"])
         ready = rd.ready()
         metadata = {
-            "config": setup.config_json(),
+            "config": setup.cfg.to_json(),
             "seed": setup.cfg.seed,
             "model": setup.cfg.model,
             "delay": setup.cfg.delay,

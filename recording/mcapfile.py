@@ -706,10 +706,8 @@ def record_trace(trace: Any, path: str | os.PathLike[str], metadata: dict[str, A
     signals (``/loop/sample``, ``/loop/actuation``), with experiment time as log time (``t0_ns`` = 0). The
     virtual-time runtime has no raw frames, so ``/can/frames`` stays empty; NaN entries (a sample that produced
     nothing) are stored as null."""
-    import dataclasses
-
     config = trace.config
-    meta = {"config": dataclasses.asdict(config), "seed": config.seed, "runtime": "virtual-time",
+    meta = {"config": config.to_json(), "seed": config.seed, "runtime": "virtual-time",
             "ise_simulated": float(trace.ise), **(metadata or {})}
     with Recorder(path, meta) as rec:
         for k in range(len(trace.t)):

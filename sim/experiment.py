@@ -19,7 +19,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from canloop import paper
+from canloop import paper, settings_json
 from canloop.busconf.canbus import PeriodicSource
 from canloop.errors import InputError
 from canloop.nodes.actuator import WatchdogSettings
@@ -210,6 +210,47 @@ class ExperimentConfig:
 
     def with_(self, **changes) -> "ExperimentConfig":
         return replace(self, **changes)
+
+    # -- the one serialisation (canloop.settings_json) ------------------------------------------------------
+    def to_json(self) -> dict:
+        """Every field, nested settings included, as strict JSON, with ``version`` (:data:`CONFIG_VERSION`).
+        What a run directory, a recording's metadata and a sweep row's hash hold; :meth:`from_json` reads it
+        back equal."""
+        return {"version": CONFIG_VERSION, **settings_json.dump(self)}
+
+    @classmethod
+    def from_json(cls, data: object, where: str = "config") -> "ExperimentConfig":
+        """The configuration :meth:`to_json` wrote; also a document without ``version`` (recordings made before
+        it existed: the fields they have, the others at their defaults; :func:`legacy_note` says so). A bad
+        value is one :class:`InputError` naming its key (``config.bus_faults.loss``)."""
+        if not isinstance(data, dict):
+            raise InputError(f"{where}: {data!r} is not an object of configuration fields")
+        data = dict(data)
+        version = data.pop("version", None)
+        if version is None:
+            for key in _LEGACY_KEYS:  # written beside the configuration by canloop before version 1
+                data.pop(key, None)
+        elif version != CONFIG_VERSION:
+            raise InputError(f"{where}.version {version!r}: this canloop reads configuration version "
+                             f"{CONFIG_VERSION} (and unversioned ones); upgrade canloop to read this file")
+        return settings_json.load(cls, data, where)
+
+    def digest(self, salt: str = "") -> str:
+        """SHA-256 of the canonical JSON of :meth:`to_json` (and ``salt``): the identity of one experiment."""
+        return settings_json.digest(self.to_json(), salt)
+
+
+CONFIG_VERSION = 1
+_LEGACY_KEYS = ("n_samples", "speed")
+
+
+def legacy_note(data: object) -> str | None:
+    """What reading a configuration without ``version`` means, or None for a versioned one."""
+    if not isinstance(data, dict) or "version" in data:
+        return None
+    known = sorted(k for k in data if k not in _LEGACY_KEYS)
+    return (f"configuration written before version {CONFIG_VERSION}: read its {len(known)} fields "
+            f"({', '.join(known)}); any other field takes its default")
 
 
 def ise_sampled(t: np.ndarray, e: np.ndarray, h: float, window: tuple[float, float]) -> float:

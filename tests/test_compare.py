@@ -26,7 +26,8 @@ CFG = ExperimentConfig(model=2, delay="rd75", seed=7)
 def write_trace(path, trace, setup, *, dy=None, dt_act=None, dtheta=None, config=True):
     """Record a simulation trace the way the node processes record a run (same fields, same channels)."""
     dy, dt_act, dtheta = dy or {}, dt_act or {}, dtheta or {}
-    meta = {"config": setup.config_json(), "seed": setup.cfg.seed} if config else {"seed": 1}
+    meta = ({"config": setup.cfg.to_json(), "seed": setup.cfg.seed, "speed": setup.speed} if config
+            else {"seed": 1})
     with Recorder(path, meta, t0_ns=1_700_000_000_000_000_000) as rec:
         for k in range(trace.t.size):
             t_k = float(trace.t[k])
@@ -98,16 +99,58 @@ def test_a_recording_without_config_is_refused_by_name(tmp_path, trace):
 
 def test_command_line_json_and_text(tmp_path, trace):
     path = write_trace(tmp_path / "cli.mcap", trace, LoopSetup(CFG), dy={20: 0.01})
-    out = subprocess.run([sys.executable, "-m", "canloop", "compare", str(path), "--json"], capture_output=True,
-                         text=True, check=True).stdout
-    doc = json.loads(out)
+    done = subprocess.run([sys.executable, "-m", "canloop", "compare", str(path), "--json"], capture_output=True,
+                          text=True)
+    assert done.returncode == 1  # like diff and cmp: a difference beyond tolerance is exit 1
+    doc = json.loads(done.stdout)
+    assert doc["within_tolerance"] is False
     assert doc["summary"]["y"]["first_divergence_k"] == 20
     assert len(doc["per_sample"]) == CFG.n_samples
     text = subprocess.run([sys.executable, "-m", "canloop", "compare", str(path), "--top", "3"],
-                          capture_output=True, text=True, check=True).stdout
-    assert "ISE" in text and "the 3 samples where y differs most" in text
+                          capture_output=True, text=True).stdout
+    assert "BEYOND tolerance (exit 1)" in text and "ISE" in text and "the 3 samples where y differs most" in text
     rows = [line for line in text.splitlines() if line.strip().startswith("20 ")]
     assert rows and "+1.00e-02" in rows[0]
     bad = subprocess.run([sys.executable, "-m", "canloop", "compare", str(tmp_path / "missing.mcap")],
                          capture_output=True, text=True)
     assert bad.returncode == 2 and "missing.mcap" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_command_line_exits_0_when_everything_is_within_tolerance(tmp_path, trace):
+    path = write_trace(tmp_path / "same.mcap", trace, LoopSetup(CFG))
+    done = subprocess.run([sys.executable, "-m", "canloop", "compare", str(path)], capture_output=True, text=True)
+    assert done.returncode == 0 and "within tolerance (exit 0)" in done.stdout
+
+
+def test_a_non_default_configuration_is_recorded_whole_and_re_simulated_as_itself(tmp_path):
+    """The bug of issue 15: the recording kept 14 hand-picked keys, so compare re-simulated the default plant and
+    bus (max |dy| 91 for this experiment). Now the whole configuration travels, and the recording of a
+    simulation is that simulation, to the bit."""
+    from canloop.plant.effects import PlantEffects
+    from canloop.recording.mcapfile import record_trace
+    from canloop.sim.experiment import BusFaults
+
+    cfg = ExperimentConfig(seed=3, effects=PlantEffects(gain_ratio=1.5), bus_faults=BusFaults(loss=0.1, seed=3))
+    trace = simulate(cfg)
+    assert simulate(ExperimentConfig(seed=3)).ise != pytest.approx(trace.ise, rel=1e-3)  # the fields matter
+    doc = compare_recording(read_recording(record_trace(trace, tmp_path / "nondefault.mcap")))
+    assert doc["config_note"] is None and doc["within_tolerance"]
+    for name in ("y", "u", "tau_injected"):
+        assert doc["summary"][name]["max_abs"] == 0.0, name
+    assert doc["ise"]["emulation"] == doc["ise"]["simulation"] == pytest.approx(trace.ise, rel=1e-6)
+
+
+def test_an_old_recording_without_a_version_is_read_as_before_and_says_so(tmp_path, trace):
+    """What canloop wrote before the configuration had a version: 14 keys beside n_samples and speed."""
+    legacy = {"model": 2, "delay": "rd75", "seed": 7, "duration_s": 40.0, "h": 0.33, "n_samples": 122, "speed": 1.0,
+              "ise_definition": "sampled", "ise_window_s": [13.0, 38.0],
+              "reference": {"kind": "square", "amplitude": 1.0, "edges_s": [15.0, 25.0]}, "extra_pole": 0.0,
+              "u_limit": None, "bitrate_bps": 500000, "watchdog": None}
+    path = tmp_path / "legacy.mcap"
+    with Recorder(path, {"config": legacy, "seed": 7}, t0_ns=0) as rec:
+        for k in range(trace.t.size):
+            rec.record_sample({"k": k, "t_sample_s": float(trace.t[k]), "y": float(trace.y[k]),
+                               "r": float(trace.r[k]), "u": float(trace.u[k]), "node": "controller"})
+    doc = compare_recording(read_recording(path))
+    assert doc["summary"]["y"]["max_abs"] == 0.0  # the same experiment as CFG
+    assert "before version 1" in doc["config_note"] and "12 fields" in doc["config_note"]

@@ -106,7 +106,7 @@ def test_up_sh_runs_five_named_processes_and_records_every_sample(tmp_path):
     for frame in rec.frames:
         by_id[frame["id"]] += 1
     assert by_id == {0x110: 122, 0x100: 122}
-    assert rec.metadata["config"]["seed"] == 1 and rec.metadata["config"]["speed"] == 20
+    assert rec.metadata["config"]["seed"] == 1 and rec.metadata["speed"] == 20
     assert {name: info["pid"] for name, info in rec.metadata["nodes"].items()} == {
         name: pid for name, (pid, _) in seen.items()}
     assert rec.metadata["bus"]["interface"] == "udp_multicast" and rec.metadata["bus"]["options"]["hop_limit"] == 0

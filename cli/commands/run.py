@@ -130,7 +130,8 @@ def report(result, setup, bus) -> dict:
         "failures": result.failures,
         "run_dir": str(result.run_dir),
         "recording": str(result.record),
-        "config": setup.config_json(),
+        "config": setup.cfg.to_json(),
+        "speed": setup.speed,
         "bus": bus.to_json(),
         "wall_s": result.wall_s,
         "nodes": result.nodes,
@@ -190,7 +191,7 @@ def _stats(d, speed: float, unit: str = "ms") -> str:
 
 def human(doc: dict) -> str:
     cfg = doc["config"]
-    speed = cfg["speed"]
+    speed = doc["speed"]
     lines = []
     ise = "-" if doc["ise"] is None else f"{doc['ise']:.4f}"
     lines.append(f"outcome     {doc['outcome']} ({doc['wall_s']:.1f} s of wall time)")
