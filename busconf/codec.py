@@ -65,6 +65,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
+from canloop.busconf.messages import Control, Heartbeat, Measurement
 from canloop.errors import InputError
 
 DBC_PATH = Path(__file__).with_name("canloop.dbc")
@@ -110,16 +111,6 @@ class Decoded:
     seq: int | None
     can_id: int
     timestamp: float
-
-
-@dataclasses.dataclass(frozen=True, slots=True)
-class Heartbeat:
-    """CANopen-like heartbeat of one node: its state (a name from the DBC value table), count, frames rejected."""
-
-    node: str
-    state: str
-    count: int
-    rejected: int = 0
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -329,7 +320,7 @@ class FrameCodec:
             is_rx=False,
         )
 
-    def encode_payload(self, obj: Any, *, timestamp: float = 0.0):
+    def encode_payload(self, obj: Any, *, timestamp: float = 0.0, counter: int | None = None):
         """Encode a node dataclass: ``Measurement(k, y)``, ``Control(k, u)`` or :class:`Heartbeat`.
 
         The message is the DBC message named like the object's class (``f"{node}Heartbeat"`` for heartbeats);
@@ -341,7 +332,7 @@ class FrameCodec:
             fields["rejected"] = min(int(fields["rejected"]), 0xFFFF)  # saturating counter
         else:
             name = type(obj).__name__
-        return self.encode(name, fields, timestamp=timestamp)
+        return self.encode(name, fields, timestamp=timestamp, counter=counter)
 
     # -- decoding -----------------------------------------------------------------------------------------------
     def decode(self, msg: Any) -> Decoded:
@@ -391,8 +382,6 @@ class FrameCodec:
         Measurement -> ``Measurement(k, y)``, Control -> ``Control(k, u)``, heartbeats -> :class:`Heartbeat`;
         any other message is returned as the :class:`Decoded` itself.
         """
-        from canloop.busconf.messages import Control, Measurement
-
         s = decoded.signals
         k = decoded.seq if seq is None else seq
         if decoded.name == "Measurement":

@@ -1,8 +1,9 @@
 """What the nodes say to each other, independent of how it is carried (CAN frame or virtual-bus event).
 
-These are the decoded contents of the DBC messages in busconf/canloop.dbc (``Measurement`` and ``Control``);
-encoding to bytes (with the sequence counter and end-to-end protection) is the codec's job
-(:mod:`canloop.busconf.codec`), not the nodes'.
+These are the decoded contents of the DBC messages in busconf/canloop.dbc (``Measurement``, ``Control`` and the
+heartbeats); encoding to bytes (with the sequence counter and end-to-end protection) is the codec's job
+(:mod:`canloop.busconf.codec`), not the nodes'. They live in the bus room so that the codec needs no node code;
+the nodes (:mod:`canloop.nodes`) import them from here.
 """
 
 from __future__ import annotations
@@ -24,3 +25,13 @@ class Control:
 
     k: int
     u: float
+
+
+@dataclass(frozen=True, slots=True)
+class Heartbeat:
+    """CANopen-like heartbeat of one node: its state (a name from the DBC value table), count, frames rejected."""
+
+    node: str
+    state: str
+    count: int
+    rejected: int = 0

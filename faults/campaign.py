@@ -74,12 +74,18 @@ NO_EXCITATION_S = 400.0
 _VALID_ORIGINS = ("loop", "reordered")  # a held-back frame that nothing overtook is still the newest valid one
 
 
+Score = tuple[int, "int | None", dict[str, Any]]
+
+
 @dataclass(frozen=True)
 class Scenario:
     name: str
     description: str
     unit: str  # "frames", "outages" or "samples"
     configure: Callable[[ExperimentConfig], ExperimentConfig]
+    # how its run is scored: (scenario, trace) -> (injected, detected or None, details); the rule belongs to
+    # the scenario (python-can's registry pattern), not to a test of its name
+    score: Callable[..., Any]
     outages: int = 0  # outages the scenario puts in (for unit "outages")
     # the fault-free run is the base configuration itself (the scenario's change *is* the fault, e.g. a u
     # limit); otherwise it is the scenario's configuration without its bus faults and added interference
@@ -114,39 +120,98 @@ def _saturation(cfg: ExperimentConfig) -> ExperimentConfig:
     return replace(cfg, u_limit=1.5)
 
 
+def score_loss(scenario: Scenario, trace: Any) -> Score:
+    """Lost frames against the gaps the receivers counted (a lost measurement is one gap at the controller and,
+    since no control follows, one at the actuator; counted once)."""
+    ev = trace.events
+    ctrl_missing = ev.get("controller.missing", 0)
+    # a loss after the last frame a receiver got leaves no gap to see (the watchdog would, had the run gone on)
+    return (_sum(ev, "bus.injected.loss."), ctrl_missing + max(0, ev.get("actuator.missing", 0) - ctrl_missing),
+            {"lost_measurement": ev.get("bus.injected.loss.Measurement", 0),
+             "lost_control": ev.get("bus.injected.loss.Control", 0),
+             "lost_after_last_frame": _lost_after_last(trace)})
+
+
+def score_duplicates(scenario: Scenario, trace: Any) -> Score:
+    ev = trace.events
+    return _sum(ev, "bus.injected.duplicate."), _sum(ev, "bus.rejected.duplicate/"), {}
+
+
+def score_reorder(scenario: Scenario, trace: Any) -> Score:
+    """Held-back frames rejected as stale, plus those that nothing newer overtook (applied in order: fine)."""
+    ev = trace.events
+    in_order = ev.get("bus.accepted.reordered", 0)
+    return (_sum(ev, "bus.injected.reorder."), _sum(ev, "bus.rejected.reordered/") + in_order,
+            {"held_back_but_not_overtaken": in_order})
+
+
+def score_corrupt(scenario: Scenario, trace: Any) -> Score:
+    ev = trace.events
+    return _sum(ev, "bus.injected.corrupt."), _sum(ev, "bus.rejected.corrupted/"), {}
+
+
+def score_intruder(scenario: Scenario, trace: Any) -> Score:
+    ev = trace.events
+    return (_sum(ev, "bus.injected.intruder."), _sum(ev, "bus.rejected.intruder."),
+            {"rejected_by_reason": {k.split("/", 1)[1]: v for k, v in ev.items()
+                                    if k.startswith("bus.rejected.intruder.")}})
+
+
+def score_outage(scenario: Scenario, trace: Any) -> Score:
+    """The outages the scenario puts in, against the watchdog's trips."""
+    ev = trace.events
+    return (scenario.outages, ev.get("actuator.watchdog_trip", 0),
+            {"frames_lost": _sum(ev, "bus.injected.loss."), "babbler_frames": ev.get("bus.interference.babbler", 0),
+             "late_frames": ev.get("actuator.late", 0),
+             "watchdog": [{"t_s": round(t, 6), "event": what} for t, what in trace.watchdog_log]})
+
+
+def score_saturation(scenario: Scenario, trace: Any) -> Score:
+    """Samples whose u reached the limit, against the controller's count of saturated samples."""
+    injected = int(np.sum(np.abs(trace.u[np.isfinite(trace.u)]) >= trace.config.u_limit))
+    return injected, trace.events.get("controller.saturated", 0), {}
+
+
+def score_stress(scenario: Scenario, trace: Any) -> Score:
+    """A stress run without a fault to detect: the samples it ran, and where the estimate ended."""
+    return int(trace.t.size), None, {"theta_final": [float(v) for v in trace.theta[-1]]}
+
+
 #: The virtual-time scenarios, in table order.
 SCENARIOS: tuple[Scenario, ...] = (
-    Scenario("loss-10pct", "each loop frame lost with probability 0.1", "frames", _faults(loss=0.1)),
+    Scenario("loss-10pct", "each loop frame lost with probability 0.1", "frames", _faults(loss=0.1),
+             score_loss),
     Scenario("duplicates-20pct", "each loop frame received twice with probability 0.2", "frames",
-             _faults(duplicate=0.2)),
+             _faults(duplicate=0.2), score_duplicates),
     Scenario("reorder-10pct", "each loop frame held back 1.5 h with probability 0.1 (arrives after newer ones)",
-             "frames", _faults(reorder=0.1)),
+             "frames", _faults(reorder=0.1), score_reorder),
     Scenario("corrupt-10pct", "one byte of each loop frame corrupted with probability 0.1", "frames",
-             _faults(corrupt=0.1)),
+             _faults(corrupt=0.1), score_corrupt),
     Scenario("burst-loss-2s", "every loop frame lost for 2 s (16-18 s)", "outages",
-             _faults(loss=1.0, window_s=FAULT_WINDOW_S), outages=1),
+             _faults(loss=1.0, window_s=FAULT_WINDOW_S), score_outage, outages=1),
     Scenario("controller-silent-2s", "no control frame for 2 s (16-18 s); watchdog holds the last u", "outages",
-             _faults(loss=1.0, messages=("Control",), window_s=FAULT_WINDOW_S), outages=1),
+             _faults(loss=1.0, messages=("Control",), window_s=FAULT_WINDOW_S), score_outage, outages=1),
     Scenario("controller-silent-safe", "as controller-silent-2s, watchdog writes the safe value u = 0", "outages",
-             _safe_silence, outages=1),
+             _safe_silence, score_outage, outages=1),
     Scenario("controller-restart", "the controller node dies at 16 s, a new one starts at 17 s and resumes from "
              "the last estimate", "outages", lambda cfg: replace(cfg, controller_restarts=((16.0, 17.0),),
-                                                                 restart_from="estimate"), outages=1),
+                                                                 restart_from="estimate"), score_outage,
+             outages=1),
     Scenario("controller-reinit", "as controller-restart, the new node re-initialises (initial estimate)",
              "outages", lambda cfg: replace(cfg, controller_restarts=((16.0, 17.0),), restart_from="initial"),
-             outages=1),
+             score_outage, outages=1),
     Scenario("babbling-node-2s", "a node floods id 0x001 for 2 s (16-18 s): arbitration starves the loop",
-             "outages", _babbler, outages=1),
+             "outages", _babbler, score_outage, outages=1),
     Scenario("intruder-random", "an intruder sends 8 random bytes with Control's id every 50 ms", "frames",
-             _faults(intruder="random", intruder_period_s=0.05)),
+             _faults(intruder="random", intruder_period_s=0.05), score_intruder),
     Scenario("intruder-forged", "well-formed Control frames (next k, next counter, u = 10) without valid E2E CRC",
-             "frames", _faults(intruder="forged", intruder_period_s=0.05)),
+             "frames", _faults(intruder="forged", intruder_period_s=0.05), score_intruder),
     Scenario("intruder-replay", "replays of valid Control frames recorded 5 frames earlier, every 50 ms", "frames",
-             _faults(intruder="replay", intruder_period_s=0.05)),
+             _faults(intruder="replay", intruder_period_s=0.05), score_intruder),
     Scenario("saturation", "|u| limited to 1.5 (anti-windup in the controller)", "samples", _saturation,
-             nominal_is_base=True),
+             score_saturation, nominal_is_base=True),
     Scenario("no-excitation-400s", "400 s with r = 0: no excitation for the identifier (its own nominal)",
-             "samples", _no_excitation),
+             "samples", _no_excitation, score_stress),
 )
 
 
@@ -191,49 +256,10 @@ def _sum(events: dict[str, int], prefix: str) -> int:
 
 
 def count_injected_detected(scenario: Scenario, trace: Any) -> tuple[int, int | None, dict[str, Any]]:
-    """(injected, detected, details) of one run, by the rules in the module docstring."""
-    ev = trace.events
-    details: dict[str, Any] = {}
-    name = scenario.name
-    if name.startswith("loss"):
-        injected = _sum(ev, "bus.injected.loss.")
-        ctrl_missing = ev.get("controller.missing", 0)
-        detected = ctrl_missing + max(0, ev.get("actuator.missing", 0) - ctrl_missing)
-        details["lost_measurement"] = ev.get("bus.injected.loss.Measurement", 0)
-        details["lost_control"] = ev.get("bus.injected.loss.Control", 0)
-        # a loss after the last frame a receiver got leaves no gap to see (the watchdog would, had the run gone on)
-        details["lost_after_last_frame"] = _lost_after_last(trace)
-    elif name.startswith("duplicates"):
-        injected = _sum(ev, "bus.injected.duplicate.")
-        detected = _sum(ev, "bus.rejected.duplicate/")
-    elif name.startswith("reorder"):
-        injected = _sum(ev, "bus.injected.reorder.")
-        detected = _sum(ev, "bus.rejected.reordered/")
-        details["held_back_but_not_overtaken"] = ev.get("bus.accepted.reordered", 0)
-        detected += details["held_back_but_not_overtaken"]  # applied in order: nothing newer had come
-    elif name.startswith("corrupt"):
-        injected = _sum(ev, "bus.injected.corrupt.")
-        detected = _sum(ev, "bus.rejected.corrupted/")
-    elif name.startswith("intruder"):
-        injected = _sum(ev, "bus.injected.intruder.")
-        detected = _sum(ev, "bus.rejected.intruder.")
-        details["rejected_by_reason"] = {k.split("/", 1)[1]: v for k, v in ev.items()
-                                         if k.startswith("bus.rejected.intruder.")}
-    elif scenario.unit == "outages":
-        injected = scenario.outages
-        detected = ev.get("actuator.watchdog_trip", 0)
-        details["frames_lost"] = _sum(ev, "bus.injected.loss.")
-        details["babbler_frames"] = ev.get("bus.interference.babbler", 0)
-        details["late_frames"] = ev.get("actuator.late", 0)
-        details["watchdog"] = [{"t_s": round(t, 6), "event": what} for t, what in trace.watchdog_log]
-    elif name == "saturation":
-        injected = int(np.sum(np.abs(trace.u[np.isfinite(trace.u)]) >= trace.config.u_limit))
-        detected = ev.get("controller.saturated", 0)
-    else:  # stress run without a fault to detect
-        injected = int(trace.t.size)
-        detected = None
-        details["theta_final"] = [float(v) for v in trace.theta[-1]]
-    details["events"] = dict(sorted(ev.items()))
+    """(injected, detected, details) of one run: the scenario's own rule (:attr:`Scenario.score`, module
+    docstring), and the run's events."""
+    injected, detected, details = scenario.score(scenario, trace)
+    details["events"] = dict(sorted(trace.events.items()))
     return int(injected), (None if detected is None else int(detected)), details
 
 
@@ -453,7 +479,7 @@ def _process_run(base: ExperimentConfig, speed: float, directory: Path, restart:
 
     from canloop.busconf.config import load_bus_config
     from canloop.realtime.launcher import Launcher
-    from canloop.realtime.drivers import LoopSetup
+    from canloop.sim.setup import LoopSetup
 
     bus = load_bus_config(f"udp_multicast,port={_free_port()}", environ={})
     setup = LoopSetup(base, speed)

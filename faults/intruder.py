@@ -39,7 +39,6 @@ from typing import Any, Iterator
 HELP = "an intruder on the control network: random, forged or replayed Control frames, or a flood (tests only)"
 
 MODES = ("random", "forged", "replay", "flood")
-FORGED_DATA_ID = 0x00  # what an intruder without the DBC's E2EDataIDs puts in the CRC
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -62,28 +61,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def forged_frame(codec: Any, k: int, counter: int, u: float) -> Any:
-    """A Control frame in the DBC's layout for sample k with alive counter ``counter`` and value u, whose CRC is
-    computed with :data:`FORGED_DATA_ID` instead of the message's data ID (so the E2E check must fail)."""
-    import can
-    from cantools.autosar.end_to_end import compute_profile2_crc
+    """A Control frame for sample k, alive counter ``counter`` and value u with the wrong E2E data ID
+    (:func:`canloop.busconf.forgery.forged_control`)."""
+    from canloop.busconf.forgery import forged_control
 
-    valid = codec.encode("Control", {"k": k, "u": u}, counter=counter % 16)
-    data = bytearray(valid.data)
-    data[0] = compute_profile2_crc(bytes(data), FORGED_DATA_ID)
-    return can.Message(arbitration_id=valid.arbitration_id, is_extended_id=valid.is_extended_id, dlc=valid.dlc,
-                       data=bytes(data))
-
-
-def random_frame(codec: Any, rng: Any) -> Any:
-    import can
-
-    spec = codec.spec("Control")
-    data = bytes(rng.getrandbits(8) for _ in range(spec.dlc))
-    return can.Message(arbitration_id=spec.frame_id, is_extended_id=spec.is_extended, dlc=spec.dlc, data=data)
-
-
-def flood_frame(codec: Any, i: int) -> Any:
-    return codec.encode("Interference", {"seq": i % (1 << 32), "fill": 0xFFFFFFFF})
+    return forged_control(codec, k, counter, u)
 
 
 def valid_control_frames(messages: Any, codec: Any) -> list[Any]:
@@ -151,15 +133,15 @@ def frames(mode: str, codec: Any, *, seed: int = 0, recorded: list[Any] | None =
     """The endless stream of frames one intruder mode sends (replay: ``recorded`` in a loop)."""
     import random
 
+    from canloop.busconf.forgery import after, flood_frame, random_control
+
     rng = random.Random(seed)
     if mode == "random":
+        dlc = codec.spec("Control").dlc
         while True:
-            yield random_frame(codec, rng)
+            yield random_control(codec, bytes(rng.getrandbits(8) for _ in range(dlc)))
     elif mode == "forged":
-        k, counter = 0, 0
-        if last_heard is not None:
-            decoded = codec.decode(last_heard)
-            k, counter = decoded.seq + 1, (decoded.counter + 1) % 16
+        k, counter = after(codec, last_heard)
         while True:
             yield forged_frame(codec, k, counter, u)
             k, counter = k + 1, (counter + 1) % 16

@@ -2,7 +2,7 @@
 
 The node logic (:mod:`canloop.nodes.sensor`, :mod:`~canloop.nodes.controller`, :mod:`~canloop.nodes.actuator`) is
 the same objects :func:`canloop.sim.loop.simulate` drives in virtual time, built the same way from the same
-:class:`~canloop.sim.experiment.ExperimentConfig` (:class:`LoopSetup`), called in the same order for each sample:
+:class:`~canloop.sim.experiment.ExperimentConfig` (:class:`canloop.sim.setup.LoopSetup`), called in the same order for each sample:
 
 1. sensor, at t_k = k h on the absolute schedule (:meth:`canloop.realtime.clock.Clock.sleep_until`): read y(t_k) from
    the plant's analogue input, ``Sensor.measure``, send the Measurement frame;
@@ -36,16 +36,12 @@ import heapq
 import math
 import time
 from collections import Counter
-from dataclasses import dataclass
 from typing import Any, Callable, Protocol
 
-import numpy as np
 
-from canloop.sim.experiment import ExperimentConfig
-from canloop.nodes.actuator import Actuation, Actuator
-from canloop.nodes.controller import AdaptiveController
+from canloop.sim.setup import LoopSetup
+from canloop.nodes.actuator import Actuation
 from canloop.busconf.messages import Control, Measurement
-from canloop.nodes.sensor import Sensor
 
 #: wall seconds a receiving loop waits at most before it looks at its stop flag and the clock again
 POLL_WALL_S = 0.05
@@ -69,47 +65,6 @@ class NullSink:
 
     def event(self, kind: str, t_s: float, detail: dict[str, Any] | None = None) -> None:
         pass
-
-
-@dataclass
-class LoopSetup:
-    """What every node of a run derives from the configuration, identically in every runtime."""
-
-    cfg: ExperimentConfig
-    speed: float = 1.0
-
-    def __post_init__(self) -> None:
-        from canloop.sim.delays import parse_delay
-
-        if not (math.isfinite(self.speed) and self.speed > 0):
-            raise ValueError(f"speed must be a finite number > 0, got {self.speed!r}")
-        self.taus = parse_delay(self.cfg.delay).values(self.cfg.n_samples, self.cfg.seed, self.cfg.h)
-
-    @property
-    def n(self) -> int:
-        return self.cfg.n_samples
-
-    @property
-    def h(self) -> float:
-        return self.cfg.h
-
-    @property
-    def end_s(self) -> float:
-        """Experiment time by which every node is done: the last actuation (t_(n-1) + tau_(n-1), which may be
-        more than a period) plus two periods for the frames still in flight."""
-        return (self.n - 1) * self.h + max(self.h, float(np.max(self.taus))) + 2 * self.h
-
-    def sensor(self) -> Sensor:
-        from canloop.busconf.codec import quantiser
-
-        return Sensor(self.h, quantise=quantiser("Measurement", "y"))
-
-    def controller(self) -> AdaptiveController:
-        return AdaptiveController(self.cfg.controller_settings(), self.cfg.reference)
-
-    def actuator(self) -> Actuator:
-        # computation_s = 0: the actuator's real computation time is in the measured actuation instant
-        return Actuator(self.taus, self.h, computation_s=0.0, watchdog=getattr(self.cfg, "watchdog", None))
 
 
 class EventMirror:
@@ -357,7 +312,7 @@ class ActuatorDriver(_Driver):
         if self.pending:
             candidates.append((self.pending[0][0], "actuate"))
         deadline = self.actuator.watchdog_deadline()
-        if deadline is not None and deadline <= self.setup.cfg.duration_s:  # after the run: not an outage
+        if deadline is not None and self.setup.counts_as_outage(deadline):
             candidates.append((deadline, "watchdog"))
         return min(candidates) if candidates else None
 

@@ -57,7 +57,8 @@ def run_inprocess(cfg: Any, speed: float = 10.0, record: str | Path | None = Non
 
     from canloop.busconf.config import load_bus_config
     from canloop.busconf.busio import open_bus
-    from canloop.realtime.drivers import ActuatorDriver, ControllerDriver, LoopSetup, SensorDriver
+    from canloop.realtime.drivers import ActuatorDriver, ControllerDriver, SensorDriver
+    from canloop.sim.setup import LoopSetup
     from canloop.realtime.recorder import AssemblerSink, BusListener, MemoryBackend, RecordAssembler
     from canloop.realtime.plant_process import PlantState
 

@@ -51,7 +51,7 @@ def run_node(name: str, run_dir: str) -> int:
         print(f"{name}: launcher {launcher_pid} is gone before start-up; exiting", file=sys.stderr)
         return 1
 
-    from canloop.realtime.drivers import LoopSetup
+    from canloop.sim.setup import LoopSetup
     from canloop.sim.experiment import ExperimentConfig
     from canloop.realtime import loopback
 

@@ -29,22 +29,18 @@ import math
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
+from enum import IntEnum
 
 import numpy as np
 
-from canloop.sim.delays import parse_delay
 from canloop.sim.experiment import ExperimentConfig, ise_continuous, ise_sampled
-from canloop.nodes.actuator import Actuation, Actuator
-from canloop.nodes.controller import AdaptiveController
+from canloop.sim.setup import LoopSetup
+from canloop.nodes.actuator import Actuation
 from canloop.busconf.messages import Control, Measurement
-from canloop.nodes.sensor import Sensor
 from canloop.plant.integrator import PlantIntegrator
 
 from canloop.busconf.codec import default_codec
 from canloop.busconf.canbus import CanBusModel
-
-_SAMPLE, _LOAD, _ACTUATE, _DELIVER_CTRL, _DELIVER_MEAS, _WATCHDOG, _INTRUDE, _RESTART = range(8)
-
 
 @dataclass
 class Trace:
@@ -103,202 +99,272 @@ class Trace:
         }
 
 
+class EventKind(IntEnum):
+    """What can happen at an instant of virtual time. At equal instants events run in this order (the value is
+    the tie-break; then the order they were scheduled in): a sample is taken before anything else happening at
+    its instant, a load step changes the plant input before an actuation written at the same instant, an
+    actuation is written before frames arriving then are handled, the controller's frame before the sensor's,
+    and the watchdog looks last, after every frame that arrived in time."""
+
+    SAMPLE = 0
+    LOAD = 1
+    ACTUATE = 2
+    DELIVER_CTRL = 3
+    DELIVER_MEAS = 4
+    WATCHDOG = 5
+    INTRUDE = 6
+    RESTART = 7
+
+
 def simulate(cfg: ExperimentConfig, integrator=PlantIntegrator) -> Trace:
     """One experiment. ``integrator`` builds the plant (``integrator(plant, record=True)``); the default is exact."""
-    h, n = cfg.h, cfg.n_samples
-    taus = parse_delay(cfg.delay).values(n, cfg.seed, h)
-    fx = cfg.effects
-    rng = fx.rng()
-    noise = rng.standard_normal(n) if fx.noise_std else np.zeros(n)
-    lost = rng.random(n) < fx.packet_loss_rate if fx.packet_loss_rate else np.zeros(n, bool)
+    return _Run(cfg, integrator).run()
 
-    codec = default_codec()  # frame layouts and quantisation from busconf/canloop.dbc
-    meas_spec, ctrl_spec = codec.spec("Measurement"), codec.spec("Control")
-    quantise_u = codec.quantiser("Control", "u")
 
-    plant = integrator(cfg.plant, record=True)
-    sensor = Sensor(h, quantise=codec.quantiser("Measurement", "y"))
-    controller = AdaptiveController(cfg.controller_settings(), cfg.reference)
-    actuator = Actuator(taus, h, computation_s=cfg.timing.actuator_s, watchdog=cfg.watchdog)
-    # A babbling source (period 0) that never stops would hold the bus past the end of the run: stop it there.
-    sources = [
-        src if src.period_s > 0 or src.stop_s <= cfg.duration_s else replace(src, stop_s=cfg.duration_s)
-        for src in cfg.interference
-    ]
-    bus = CanBusModel(cfg.bitrate_bps, sources=sources, seed=cfg.seed)
-    timing = cfg.timing
+class _Run:
+    """One experiment's state, and one handler per :class:`EventKind` (``_on_sample``, ``_on_deliver_meas``, ...).
 
-    nan = np.full(n, np.nan)
-    t_s, y_m, y_t, u_k = np.arange(n) * h, nan.copy(), nan.copy(), nan.copy()
-    t_act, t_mrx, t_crx, pe = nan.copy(), nan.copy(), nan.copy(), nan.copy()
-    theta = np.full((n, controller.theta.size), np.nan)
+    :meth:`run` owns the event heap and calls the handler of each event in time order; a handler does what its
+    node does at that instant and schedules what follows (:meth:`at`). One sample, in the order of the module
+    docstring: ``_on_sample`` (plant to t_k, sensor, Measurement frame on the bus) -> ``_on_deliver_meas``
+    (controller: identify, design, Control frame on the bus) -> ``_on_deliver_ctrl`` (actuator: due at
+    t_k + tau_k) -> ``_on_actuate`` (u(k) written to the plant)."""
 
-    queue: list = []
-    seq = 0
-    unencodable = 0
+    def __init__(self, cfg: ExperimentConfig, integrator) -> None:
+        self.cfg = cfg
+        h, n = cfg.h, cfg.n_samples
+        self.n = n
+        self.fx = fx = cfg.effects
+        rng = fx.rng()
+        self.noise = rng.standard_normal(n) if fx.noise_std else np.zeros(n)
+        self.lost = rng.random(n) < fx.packet_loss_rate if fx.packet_loss_rate else np.zeros(n, bool)
 
-    def at(t: float, kind: int, payload) -> None:
-        nonlocal seq
-        heapq.heappush(queue, (t, kind, seq, payload))
-        seq += 1
+        codec = default_codec()  # frame layouts and quantisation from busconf/canloop.dbc
+        self.meas_spec, self.ctrl_spec = codec.spec("Measurement"), codec.spec("Control")
+        self.quantise_u = codec.quantiser("Control", "u")
 
-    at(0.0, _SAMPLE, 0)
-    link = _FramedLink(codec, cfg.bus_faults, h) if cfg.bus_faults.active else None
-    watchdog_armed = cfg.watchdog is not None
-    if watchdog_armed:
-        at(actuator.watchdog_deadline(), _WATCHDOG, None)
-    if link is not None and cfg.bus_faults.intruder is not None:
-        for t_intrude in link.intruder_instants(cfg.duration_s):
-            at(t_intrude, _INTRUDE, None)
-    applied_k: list[int] = []
-    watchdog_log: list[tuple[float, str]] = []
-    controller_down = False
-    retired_events: list = []  # events of controller objects that died
-    for t_down, t_up in cfg.controller_restarts:
-        at(t_down, _RESTART, "down")
-        at(t_up, _RESTART, "up")
-    if fx.load_step_time_s is not None and fx.load_step_time_s <= cfg.duration_s:
-        at(fx.load_step_time_s, _LOAD, None)
+        self.plant = integrator(cfg.plant, record=True)
+        self.setup = setup = LoopSetup(cfg)  # the nodes, built as the processes build them
+        self.sensor, self.controller = setup.sensor(), setup.controller()
+        self.actuator = setup.actuator(computation_s=cfg.timing.actuator_s)
+        # A babbling source (period 0) that never stops would hold the bus past the end of the run: stop it there.
+        sources = [
+            src if src.period_s > 0 or src.stop_s <= cfg.duration_s else replace(src, stop_s=cfg.duration_s)
+            for src in cfg.interference
+        ]
+        self.bus = CanBusModel(cfg.bitrate_bps, sources=sources, seed=cfg.seed)
+        self.timing = cfg.timing
+        self.link = _FramedLink(codec, cfg.bus_faults, h) if cfg.bus_faults.active else _PlainLink()
 
-    while queue:
-        t, kind, _, payload = heapq.heappop(queue)
-        if kind == _SAMPLE:
-            k = payload
-            plant.advance_to(t)
-            y_t[k] = plant.output()
-            try:
-                m = sensor.measure(k, fx.measure(y_t[k], noise[k]))
-            except ValueError:  # a reading the frame cannot carry (not finite, out of range): nothing is sent
-                unencodable += 1
-            else:
-                y_m[k] = m.y
-                tx = bus.transmit(t + timing.sensor_s, meas_spec.frame_id, meas_spec.dlc)
-                if link is None:
-                    at(tx.end_s, _DELIVER_MEAS, m)
-                else:
-                    for t_rx, frame in link.send("Measurement", m, tx, bus):
-                        at(t_rx, _DELIVER_MEAS, frame)
-            if k + 1 < n:
-                at(sensor.instant(k + 1), _SAMPLE, k + 1)
-        elif kind == _DELIVER_MEAS:
-            if controller_down:
-                retired_events.append({"lost_while_down": 1})
-                continue
-            if link is not None:
-                m = link.receive(link.controller_rx, payload, n)
-                if m is None:
-                    continue
-            else:
-                m: Measurement = payload
-            t_mrx[m.k] = t
-            c = controller.on_measurement(m)
-            theta[m.k] = controller.theta
-            pe[m.k] = controller.last_error
-            if c is None:
-                continue
-            u_k[m.k] = c.u
-            try:
-                c = Control(c.k, quantise_u(c.u))
-            except ValueError:
-                unencodable += 1
-                continue
-            tx = bus.transmit(t + timing.controller_s, ctrl_spec.frame_id, ctrl_spec.dlc)
-            if not lost[c.k]:
-                if link is None:
-                    at(tx.end_s, _DELIVER_CTRL, c)
-                else:
-                    for t_rx, frame in link.send("Control", c, tx, bus):
-                        at(t_rx, _DELIVER_CTRL, frame)
-        elif kind == _DELIVER_CTRL:
-            if link is not None:
-                payload = link.receive(link.actuator_rx, payload, n)
-                if payload is None:
-                    continue
-            t_crx[payload.k] = t
-            was_tripped = actuator.tripped
-            a = actuator.on_control(t, payload)
-            if a is not None:
-                at(a.t_apply, _ACTUATE, a)
-                if was_tripped and not actuator.tripped:
-                    watchdog_log.append((t, "recover"))
-                    at(actuator.watchdog_deadline(), _WATCHDOG, None)
-        elif kind == _ACTUATE:
-            a: Actuation = payload
-            u = actuator.apply(a)
-            if u is not None:
-                plant.apply_at(t, fx.actuate(u) + fx.load(t))
-                t_act[a.k] = t
-                applied_k.append(a.k)
-        elif kind == _LOAD:
-            plant.apply_at(t, fx.actuate(actuator.u) + fx.load(t))
-        elif kind == _WATCHDOG:
-            deadline = actuator.watchdog_deadline()
-            if deadline is None:
-                continue  # tripped already: the next valid frame re-arms it
-            if deadline > t:
-                at(deadline, _WATCHDOG, None)  # a frame came in time: check again at the new deadline
-                continue
-            if t > cfg.duration_s:
-                continue  # the run is over: the loop's last frame is not an outage
-            safe = actuator.on_watchdog(t)
-            watchdog_log.append((t, "trip"))
-            if safe is not None:
-                plant.apply_at(t, fx.actuate(safe) + fx.load(t))
-        elif kind == _RESTART:
-            if payload == "down":
-                controller_down = True
-                continue
-            controller_down = False
-            old = controller
-            retired_events.append(dict(old.events))
-            controller = AdaptiveController(cfg.controller_settings(), cfg.reference)
-            controller.resume(old.theta if cfg.restart_from == "estimate" else None)
-            if link is not None:  # a new node: frames of samples sampled before it started are stale
-                from canloop.busconf.codec import Receiver
+        nan = np.full(n, np.nan)
+        self.t_s = np.arange(n) * h
+        self.y_m, self.y_t, self.u_k = nan.copy(), nan.copy(), nan.copy()
+        self.t_act, self.t_mrx, self.t_crx, self.pe = nan.copy(), nan.copy(), nan.copy(), nan.copy()
+        self.theta = np.full((n, self.controller.theta.size), np.nan)
+        self.applied_k: list[int] = []
+        self.watchdog_log: list[tuple[float, str]] = []
+        self.unencodable = 0
+        self.controller_down = False
+        self.retired_events: list = []  # events of controller objects that died
 
-                link.retired_rx.append(link.controller_rx)
-                link.controller_rx = Receiver(codec, ("Measurement",))
-                link.controller_rx.guard.prime("Measurement", math.ceil(t / h - 1e-9) - 1)
-        elif kind == _INTRUDE:
-            for t_rx, frame in link.intrude(t, bus):
-                at(t_rx, _DELIVER_CTRL, frame)
+        self.queue: list = []
+        self.seq = 0
+        self.handlers = {
+            EventKind.SAMPLE: self._on_sample,
+            EventKind.LOAD: self._on_load,
+            EventKind.ACTUATE: self._on_actuate,
+            EventKind.DELIVER_CTRL: self._on_deliver_ctrl,
+            EventKind.DELIVER_MEAS: self._on_deliver_meas,
+            EventKind.WATCHDOG: self._on_watchdog,
+            EventKind.INTRUDE: self._on_intrude,
+            EventKind.RESTART: self._on_restart,
+        }
 
-    end = max(plant.t, cfg.duration_s)
-    plant.advance_to(end)
-    r = cfg.reference.values(t_s)
-    ise_s = ise_sampled(t_s, r - y_t, h, cfg.ise_window_s)
-    controller_events = Counter(controller.events)
-    for retired in retired_events:
-        controller_events.update(retired)
-    events = {f"controller.{k}": v for k, v in controller_events.items()}
-    events.update({f"actuator.{k}": v for k, v in actuator.events.items()})
-    if fx.packet_loss_rate:
-        events["bus.lost_control"] = int(lost.sum())
-    if unencodable:
-        events["bus.unencodable"] = unencodable
-    for source, count in bus.frames_by_source.items():
-        events[f"bus.interference.{source}"] = count
-    if link is not None:
-        events.update(link.events())
-    return Trace(
-        config=cfg,
-        t=t_s,
-        r=r,
-        y=y_m,
-        y_true=y_t,
-        u=u_k,
-        tau_injected=taus,
-        t_act=t_act,
-        t_meas_rx=t_mrx,
-        t_ctrl_rx=t_crx,
-        theta=theta,
-        prediction_error=pe,
-        ise_sampled=ise_s,
-        events=events,
-        output_at=plant.outputs,
-        watchdog_log=watchdog_log,
-        applied_k=applied_k,
-    )
+    def at(self, t: float, kind: EventKind, payload=None) -> None:
+        heapq.heappush(self.queue, (t, kind, self.seq, payload))
+        self.seq += 1
+
+    def run(self) -> Trace:
+        cfg = self.cfg
+        self.at(0.0, EventKind.SAMPLE, 0)
+        if cfg.watchdog is not None:
+            self.at(self.actuator.watchdog_deadline(), EventKind.WATCHDOG)
+        for t_intrude in self.link.intruder_instants(cfg.duration_s):
+            self.at(t_intrude, EventKind.INTRUDE)
+        for t_down, t_up in cfg.controller_restarts:
+            self.at(t_down, EventKind.RESTART, "down")
+            self.at(t_up, EventKind.RESTART, "up")
+        if self.fx.load_step_time_s is not None and self.fx.load_step_time_s <= cfg.duration_s:
+            self.at(self.fx.load_step_time_s, EventKind.LOAD)
+
+        queue, handlers = self.queue, self.handlers
+        while queue:
+            t, kind, _, payload = heapq.heappop(queue)
+            handlers[kind](t, payload)
+        return self._trace()
+
+    # -- one handler per event kind, in the order of a sample ---------------------------------------------------
+    def _on_sample(self, t: float, k: int) -> None:
+        """t_k: the plant is integrated to t_k; the sensor reads y and sends its Measurement frame."""
+        self.plant.advance_to(t)
+        self.y_t[k] = self.plant.output()
+        try:
+            m = self.sensor.measure(k, self.fx.measure(self.y_t[k], self.noise[k]))
+        except ValueError:  # a reading the frame cannot carry (not finite, out of range): nothing is sent
+            self.unencodable += 1
+        else:
+            self.y_m[k] = m.y
+            tx = self.bus.transmit(t + self.timing.sensor_s, self.meas_spec.frame_id, self.meas_spec.dlc)
+            for t_rx, frame in self.link.send("Measurement", m, tx, self.bus):
+                self.at(t_rx, EventKind.DELIVER_MEAS, frame)
+        if k + 1 < self.n:
+            self.at(self.sensor.instant(k + 1), EventKind.SAMPLE, k + 1)
+
+    def _on_deliver_meas(self, t: float, frame) -> None:
+        """The controller receives a Measurement: identification, design, and its Control frame on the bus."""
+        if self.controller_down:
+            self.retired_events.append({"lost_while_down": 1})
+            return
+        m: Measurement | None = self.link.to_controller(frame, self.n)
+        if m is None:
+            return
+        self.t_mrx[m.k] = t
+        c = self.controller.on_measurement(m)
+        self.theta[m.k] = self.controller.theta
+        self.pe[m.k] = self.controller.last_error
+        if c is None:
+            return
+        self.u_k[m.k] = c.u
+        try:
+            c = Control(c.k, self.quantise_u(c.u))
+        except ValueError:
+            self.unencodable += 1
+            return
+        tx = self.bus.transmit(t + self.timing.controller_s, self.ctrl_spec.frame_id, self.ctrl_spec.dlc)
+        if not self.lost[c.k]:
+            for t_rx, frame in self.link.send("Control", c, tx, self.bus):
+                self.at(t_rx, EventKind.DELIVER_CTRL, frame)
+
+    def _on_deliver_ctrl(self, t: float, frame) -> None:
+        """The actuator receives a Control frame: u(k) is due at t_k + tau_k (or at once: an overrun)."""
+        c: Control | None = self.link.to_actuator(frame, self.n)
+        if c is None:
+            return
+        self.t_crx[c.k] = t
+        was_tripped = self.actuator.tripped
+        a = self.actuator.on_control(t, c)
+        if a is not None:
+            self.at(a.t_apply, EventKind.ACTUATE, a)
+            if was_tripped and not self.actuator.tripped:
+                self.watchdog_log.append((t, "recover"))
+                self.at(self.actuator.watchdog_deadline(), EventKind.WATCHDOG)
+
+    def _on_actuate(self, t: float, a: Actuation) -> None:
+        """u(k) is written to the plant (unless a newer value superseded it)."""
+        u = self.actuator.apply(a)
+        if u is not None:
+            self.plant.apply_at(t, self.fx.actuate(u) + self.fx.load(t))
+            self.t_act[a.k] = t
+            self.applied_k.append(a.k)
+
+    def _on_load(self, t: float, _payload) -> None:
+        self.plant.apply_at(t, self.fx.actuate(self.actuator.u) + self.fx.load(t))
+
+    def _on_watchdog(self, t: float, _payload) -> None:
+        deadline = self.actuator.watchdog_deadline()
+        if deadline is None:
+            return  # tripped already: the next valid frame re-arms it
+        if deadline > t:
+            self.at(deadline, EventKind.WATCHDOG)  # a frame came in time: check again at the new deadline
+            return
+        if not self.setup.counts_as_outage(t):
+            return  # the run is over: the loop's last frame is not an outage
+        safe = self.actuator.on_watchdog(t)
+        self.watchdog_log.append((t, "trip"))
+        if safe is not None:
+            self.plant.apply_at(t, self.fx.actuate(safe) + self.fx.load(t))
+
+    def _on_restart(self, t: float, what: str) -> None:
+        """The controller node dies ("down") or a new one starts ("up"), resuming as configured."""
+        if what == "down":
+            self.controller_down = True
+            return
+        self.controller_down = False
+        old = self.controller
+        self.retired_events.append(dict(old.events))
+        self.controller = self.setup.controller()
+        self.controller.resume(old.theta if self.cfg.restart_from == "estimate" else None)
+        self.link.controller_restarted(t)
+
+    def _on_intrude(self, t: float, _payload) -> None:
+        for t_rx, frame in self.link.intrude(t, self.bus):
+            self.at(t_rx, EventKind.DELIVER_CTRL, frame)
+
+    # -- the result -------------------------------------------------------------------------------------------
+    def _trace(self) -> Trace:
+        cfg, plant, fx = self.cfg, self.plant, self.fx
+        end = max(plant.t, cfg.duration_s)
+        plant.advance_to(end)
+        r = cfg.reference.values(self.t_s)
+        ise_s = ise_sampled(self.t_s, r - self.y_t, cfg.h, cfg.ise_window_s)
+        controller_events = Counter(self.controller.events)
+        for retired in self.retired_events:
+            controller_events.update(retired)
+        events = {f"controller.{k}": v for k, v in controller_events.items()}
+        events.update({f"actuator.{k}": v for k, v in self.actuator.events.items()})
+        if fx.packet_loss_rate:
+            events["bus.lost_control"] = int(self.lost.sum())
+        if self.unencodable:
+            events["bus.unencodable"] = self.unencodable
+        for source, count in self.bus.frames_by_source.items():
+            events[f"bus.interference.{source}"] = count
+        events.update(self.link.events())
+        return Trace(
+            config=cfg,
+            t=self.t_s,
+            r=r,
+            y=self.y_m,
+            y_true=self.y_t,
+            u=self.u_k,
+            tau_injected=self.setup.taus,
+            t_act=self.t_act,
+            t_meas_rx=self.t_mrx,
+            t_ctrl_rx=self.t_crx,
+            theta=self.theta,
+            prediction_error=self.pe,
+            ise_sampled=ise_s,
+            events=events,
+            output_at=plant.outputs,
+            watchdog_log=self.watchdog_log,
+            applied_k=self.applied_k,
+        )
+
+
+class _PlainLink:
+    """The loop's frames without bytes (no fault configured): each node message arrives as sent, at the end of
+    its frame on the bus. The frames' quantisation is applied by the nodes (the sensor) and :class:`_Run` (u), so
+    the result is the same, to the bit, as the framed path without faults."""
+
+    def send(self, name: str, obj, tx, bus) -> list:
+        return [(tx.end_s, obj)]
+
+    def to_controller(self, obj, n: int):
+        return obj
+
+    def to_actuator(self, obj, n: int):
+        return obj
+
+    def intruder_instants(self, duration_s: float) -> list[float]:
+        return []
+
+    def intrude(self, t: float, bus) -> list:
+        return []
+
+    def controller_restarted(self, t: float) -> None:
+        pass
+
+    def events(self) -> dict[str, int]:
+        return {}
 
 
 class _FramedLink:
@@ -334,8 +400,7 @@ class _FramedLink:
     def _encode(self, name: str, obj):
         counter = self.counters[name]
         self.counters[name] = (counter + 1) % 16
-        fields = {"k": obj.k, "y": obj.y} if name == "Measurement" else {"k": obj.k, "u": obj.u}
-        return self.codec.encode(name, fields, counter=counter)
+        return self.codec.encode_payload(obj, counter=counter)
 
     def send(self, name: str, obj, tx, bus) -> list:
         msg = self._encode(name, obj)
@@ -368,8 +433,25 @@ class _FramedLink:
             self.injected[f"duplicate.{name}"] += 1
         return out
 
+    def to_controller(self, frame, n: int):
+        return self.receive(self.controller_rx, frame, n)
+
+    def to_actuator(self, frame, n: int):
+        return self.receive(self.actuator_rx, frame, n)
+
+    def controller_restarted(self, t: float) -> None:
+        """A new controller node: frames of samples sampled before it started are stale to it."""
+
+        from canloop.busconf.codec import Receiver
+
+        self.retired_rx.append(self.controller_rx)
+        self.controller_rx = Receiver(self.codec, ("Measurement",))
+        self.controller_rx.guard.prime("Measurement", math.ceil(t / self.h - 1e-9) - 1)
+
     def intruder_instants(self, duration_s: float) -> list[float]:
         f = self.faults
+        if f.intruder is None:
+            return []
         start, stop = max(0.0, f.window_s[0]), min(duration_s, f.window_s[1])
         times, i = [], 0
         while start + i * f.intruder_period_s <= stop:
@@ -379,26 +461,17 @@ class _FramedLink:
 
     def intrude(self, t: float, bus) -> list:
         """One intruder frame with Control's identifier (kinds in :class:`canloop.sim.experiment.BusFaults`)."""
-        import can
-
-        from cantools.autosar.end_to_end import compute_profile2_crc
+        from canloop.busconf.forgery import next_forgery, random_control
 
         kind = self.faults.intruder
         spec = self.codec.spec("Control")
         rng = self.intruder_rng
         if kind == "random":
-            data = bytes(int(v) for v in rng.integers(0, 256, spec.dlc))
-            msg = can.Message(arbitration_id=spec.frame_id, is_extended_id=spec.is_extended, dlc=spec.dlc, data=data)
+            msg = random_control(self.codec, bytes(int(v) for v in rng.integers(0, 256, spec.dlc)))
         elif kind == "forged":
-            # What an intruder holding the DBC but not the data IDs sends: the next sample on the wire, the next
-            # counter, its own u, and a CRC-8/AUTOSAR computed with data ID 0 (the real ones are 0x20..0x2F).
-            last = self.sent_control[-1] if self.sent_control else None
-            k = (self.codec.decode(last).seq + 1) if last is not None else 0
-            counter = ((last.data[1] & 0x0F) + 1) % 16 if last is not None else 0
-            valid = self.codec.encode("Control", {"k": k, "u": self.faults.intruder_u}, counter=counter)
-            data = bytearray(valid.data)
-            data[0] = compute_profile2_crc(bytes(data), 0x00)
-            msg = _with_data(valid, bytes(data))
+            # what an intruder holding the DBC but not the data IDs sends after the last valid frame on the wire
+            msg = next_forgery(self.codec, self.sent_control[-1] if self.sent_control else None,
+                               self.faults.intruder_u)
         else:  # replay
             lag = self.faults.replay_lag
             if len(self.sent_control) < lag:

@@ -16,7 +16,7 @@ import pytest
 from canloop.analysis.compare import compare_recording
 from canloop.errors import InputError
 from canloop.sim.experiment import ExperimentConfig
-from canloop.realtime.drivers import LoopSetup
+from canloop.sim.setup import LoopSetup
 from canloop.recording.mcapfile import Recorder, read_recording
 from canloop.sim.loop import simulate
 

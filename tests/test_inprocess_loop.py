@@ -278,7 +278,8 @@ def test_actuator_driver_trips_its_watchdog_and_recovers():
     from canloop.busconf.codec import FrameCodec
     from canloop.nodes.actuator import WatchdogSettings
     from canloop.busconf.messages import Control
-    from canloop.realtime.drivers import ActuatorDriver, LoopSetup
+    from canloop.realtime.drivers import ActuatorDriver
+    from canloop.sim.setup import LoopSetup
 
     cfg = ExperimentConfig(delay="const:0.1", duration_s=4.0,
                            watchdog=WatchdogSettings(periods=2, action="safe", safe_value=-0.25))

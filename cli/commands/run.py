@@ -66,7 +66,7 @@ def run(args) -> int:
     from canloop.errors import InputError
     from canloop.sim.experiment import ExperimentConfig
     from canloop.realtime.launcher import Launcher, default_run_dir, runs_root
-    from canloop.realtime.drivers import LoopSetup
+    from canloop.sim.setup import LoopSetup
     from canloop.realtime.clock import parse_cpu_list
 
     parse_delay(args.delay)  # a bad spec fails here, before anything is started
