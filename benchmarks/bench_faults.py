@@ -36,7 +36,8 @@ def main() -> None:
     args = parser.parse_args()
 
     from canloop.sim.experiment import BusFaults, ExperimentConfig
-    from canloop.faults.campaign import SCENARIOS, WATCHDOG, run_campaign, run_process_scenarios, run_scenario
+    from canloop.faults.campaign import SCENARIOS, WATCHDOG, run_campaign, run_scenario
+    from canloop.faults.processes import run_process_scenarios
     from canloop.sim.loop import simulate
 
     base = ExperimentConfig()

@@ -33,7 +33,8 @@ def run(args) -> int:
     from canloop.sim.delays import parse_delay
     from canloop.errors import InputError
     from canloop.sim.experiment import ExperimentConfig
-    from canloop.faults.campaign import PROCESS_SCENARIOS, SCENARIOS, render_table, run_campaign
+    from canloop.faults.campaign import SCENARIOS, render_table, run_campaign
+    from canloop.faults.processes import PROCESS_SCENARIOS
 
     known = [s.name for s in SCENARIOS]
     process_known = [s.name for s in PROCESS_SCENARIOS]
