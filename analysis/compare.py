@@ -148,6 +148,11 @@ def compare_recording(recording: Any, tolerances: dict[str, float] | None = None
                               cfg.ise_window_s, cfg.h) if scored else None)
     # the simulation's ISE by the same definition and from the same signal (the measured y the frames carried)
     ise_sim = recomputed_ise(list(trace.t), list(trace.r), list(trace.y), cfg.ise_window_s, cfg.h)
+    from canloop.sim.experiment import ise_coverage
+
+    ise_emu_coverage = ise_coverage([int(s["k"]) for s in recording.samples
+                                     if s.get("t_sample_s") is not None and s.get("y") is not None], cfg.h,
+                                    cfg.ise_window_s)
     natural = diff["delay"][~overrun_emu & ~overrun_sim & np.isfinite(diff["delay"])]
     emu_only = int(np.sum(overrun_emu & ~overrun_sim))
     sim_only = int(np.sum(overrun_sim & ~overrun_emu))
@@ -167,6 +172,9 @@ def compare_recording(recording: Any, tolerances: dict[str, float] | None = None
         "samples_not_actuated": not_actuated,
         "ise": {
             "emulation": ise_emu,
+            "emulation_complete": ise_emu_coverage["complete"],
+            "emulation_coverage": ise_emu_coverage,
+            "window_s": list(cfg.ise_window_s),
             "simulation": ise_sim,
             "difference": None if ise_emu is None else ise_emu - ise_sim,
             "simulation_own": float(trace.ise),
@@ -195,6 +203,8 @@ def _fmt(value: Any, spec: str = ".5f") -> str:
 
 
 def human(doc: dict[str, Any], top: int = 10, show_all: bool = False) -> str:
+    from canloop.sim.experiment import ise_partial_note
+
     cfg = doc["config"]
     lines = [
         f"recording   {doc['file']}: model {cfg['model']}, {cfg['delay']}, seed {cfg['seed']}, speed "
@@ -203,7 +213,8 @@ def human(doc: dict[str, Any], top: int = 10, show_all: bool = False) -> str:
         *([f"config      {doc['config_note']}"] if doc.get("config_note") else []),
         f"verdict     {'within' if doc['within_tolerance'] else 'BEYOND'} tolerance (exit "
         f"{0 if doc['within_tolerance'] else 1})",
-        f"ISE         emulation {_fmt(doc['ise']['emulation'], '.4f')}, simulation "
+        f"ISE         emulation {_fmt(doc['ise']['emulation'], '.4f')}"
+        f"{ise_partial_note(doc['ise']['emulation_coverage'], tuple(doc['ise']['window_s']))}, simulation "
         f"{_fmt(doc['ise']['simulation'], '.4f')} (difference {_fmt(doc['ise']['difference'], '+.4f')})",
     ]
     t = doc["timing"]

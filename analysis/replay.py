@@ -185,6 +185,11 @@ def summarize(recording: Any) -> dict[str, Any]:
     ise = (recomputed_ise([s["t_sample_s"] for s in scored], [s["r"] for s in scored], [s["y"] for s in scored],
                           window, h_s) if scored else None)
     running = [s["ise"] for s in samples if s["ise"] is not None]
+    from canloop.sim.experiment import ise_coverage
+
+    coverage = ise_coverage([s["k"] for s in scored], h_s, window)
+    if coverage["covered_s"] is None:
+        ise = None  # nothing of the window: no ISE at all
 
     actuation_error_ms = [abs(s["actuation_error_s"]) * 1e3 for s in samples if s["actuation_error_s"] is not None]
     timed = [s for s in samples if s["t_sample_s"] is not None]
@@ -229,6 +234,8 @@ def summarize(recording: Any) -> dict[str, Any]:
     return {
         "file": str(recording.path),
         "ise": ise,
+        "ise_complete": coverage["complete"],
+        "ise_coverage": coverage,
         "ise_recorded": running[-1] if running else None,
         "ise_window_s": list(window),
         "ise_window_source": window_source,
@@ -410,13 +417,16 @@ def _human(report: dict[str, Any]) -> str:
     status = "complete" if rec["complete"] else f"TRUNCATED at byte {rec['truncated_at_bytes']} of {rec['bytes']}"
     ise = "-" if report["ise"] is None else f"{report['ise']:.4f}"
     ise_rec = "-" if report["ise_recorded"] is None else f"{report['ise_recorded']:.4f}"
+    from canloop.sim.experiment import ise_partial_note
+
+    partial = ise_partial_note(report["ise_coverage"], tuple(report["ise_window_s"]))
     frames = report["frames"]
     faults = report["faults"]
     lines = [
         f"recording   {report['file']}: {status}; {rec['messages']} messages in {rec['chunks']} chunks recovered",
         f"samples     {report['samples']} (h = {report['h_s']} s, from the {report['h_source']})",
         f"ISE         {ise} over t = {report['ise_window_s'][0]:g}..{report['ise_window_s'][1]:g} s "
-        f"(window from the {report['ise_window_source']}); running ISE recorded by the nodes: {ise_rec}",
+        f"(window from the {report['ise_window_source']}){partial}; running ISE recorded by the nodes: {ise_rec}",
         f"delay (ms)  injected {_format_stats(report['delay_injected_ms'], ('mean', 'std'))}; "
         f"actual {_format_stats(report['delay_actual_ms'], ('mean', 'std'))}",
         f"actuation error (ms)  {_format_stats(report['actuation_error_ms'], ('median', 'p99', 'max'))}",

@@ -48,6 +48,11 @@ SYS_CLASS_NET = Path("/sys/class/net")
 UDP_DEFAULT_GROUP_IPV6 = "ff15:7079:7468:6f6e:6465:6d6f:6d63:6173"
 UDP_DEFAULT_PORT = 43113
 
+#: per-run udp_multicast buses (:meth:`BusConfig.per_run`): ff15::6361:6e6c:XXXX:XXXX ("canl"), ports 43114-59497
+RUN_GROUP_PREFIX = "ff15::6361:6e6c"
+RUN_PORT_BASE = 43114
+RUN_PORT_SPAN = 16384
+
 DEFAULT_BITRATE_BPS = 500_000
 CLASSIC_CAN_MAX_BPS = 1_000_000
 CLASSIC_CAN_MIN_BPS = 5_000
@@ -83,6 +88,24 @@ class BusConfig:
             "bitrate": self.bitrate,
             "source": dict(self.source),
         }
+
+    def per_run(self, token: str) -> "BusConfig":
+        """The bus one run of the node processes uses: on udp_multicast whose group and port nobody chose (they
+        are python-can's defaults, from the packaged bus.toml or built in), a group and port of the run's own,
+        derived from ``token`` (the run's id), so that two runs on one host never hear each other; anything a
+        user chose (a flag, the environment, their own --bus-config) is kept as it is. Other interfaces are
+        returned unchanged (a shared SocketCAN channel is the launcher's check)."""
+        if self.interface != "udp_multicast" or not all(
+                _is_default_source(self.source.get(key, "")) for key in ("channel", "options.port")):
+            return self
+        import hashlib
+
+        digest = hashlib.sha256(token.encode()).digest()
+        group = f"{RUN_GROUP_PREFIX}:{digest[0] << 8 | digest[1]:x}:{digest[2] << 8 | digest[3]:x}"
+        port = RUN_PORT_BASE + int.from_bytes(digest[4:6], "big") % RUN_PORT_SPAN
+        why = "per run: derived from the run's id, so concurrent runs never share a bus (choose with --bus)"
+        source = {**self.source, "channel": why, "options.port": why}
+        return BusConfig(self.interface, group, {**self.options, "port": port}, self.bitrate, source)
 
     def spec(self) -> str:
         """This configuration as a ``--bus`` SPEC (interface, channel, options; the bit rate is ``--bitrate``)."""
@@ -334,6 +357,11 @@ def load_bus_config(
         if len(channel) > 15 or "/" in channel or " " in channel:
             raise InputError(f"{source['channel']} = {channel!r}: not a network interface name (e.g. vcan0, can0)")
     return BusConfig(interface, channel.strip(), options, bitrate_bps, source)
+
+
+def _is_default_source(where: str) -> bool:
+    """True for a value nobody chose: built in, or from the bus.toml packaged with canloop."""
+    return where.startswith("default") or where.startswith(str(BUS_TOML_PATH))
 
 
 def _check_udp_multicast(channel: str, options: dict[str, Any], source: dict[str, str]) -> None:

@@ -370,3 +370,21 @@ def default_run_dir(root: Path, setup: Any) -> Path:
 def runs_root() -> Path:
     """Where runs go: $CANLOOP_RUNS_DIR (scripts/up.sh sets it to the checkout's runs/), else ./runs."""
     return Path(os.environ.get("CANLOOP_RUNS_DIR") or "runs")
+
+
+def live_runs(root: Path | None = None) -> list[tuple[Path, str]]:
+    """(run directory, bus SPEC) of every run under ``root`` (default :func:`runs_root`) whose launcher is alive:
+    what ``canloop bus`` lists and what a new run checks against."""
+    import json
+
+    root = runs_root() if root is None else root
+    found = []
+    for pid_file in sorted(root.glob("*/canloop.pid")) if root.is_dir() else []:
+        try:
+            pid = int(pid_file.read_text().split()[0])
+            os.kill(pid, 0)
+            other = json.loads((pid_file.parent / "config.json").read_text())
+        except (OSError, ValueError, IndexError):
+            continue
+        found.append((pid_file.parent, str(other.get("bus_spec", "?"))))
+    return found

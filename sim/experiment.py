@@ -253,6 +253,44 @@ def legacy_note(data: object) -> str | None:
             f"({', '.join(known)}); any other field takes its default")
 
 
+#: A loop whose output leaves DIVERGED_FACTOR times the reference's amplitude (or any finite number) has lost
+#: control: its ISE is not a performance figure. The fault campaign calls 5 times the amplitude unsafe; the
+#: largest |y| over the 30-seed table under both reference readings is 4.5 times the amplitude (model 1, rd100,
+#: seed 11, step 0 -> 2 -> 0: the near-divergent transient the README names), so 100 is far beyond anything a
+#: loop in control does, and a run that reaches it is reported as diverged.
+DIVERGED_FACTOR = 100.0
+
+
+def diverged(y: np.ndarray, reference: "Reference") -> bool:
+    """True when the output left the sane bound (:data:`DIVERGED_FACTOR`) or stopped being a finite number."""
+    measured = y[~np.isnan(y)]
+    bound = DIVERGED_FACTOR * max(abs(reference.amplitude), 1.0)
+    return bool(measured.size and (not np.all(np.isfinite(measured)) or np.max(np.abs(measured)) > bound))
+
+
+def ise_coverage(ks, h: float, window: tuple[float, float]) -> dict:
+    """Whether the samples ``ks`` (sample indices, t_k = k h) hold every sample of the ISE window: an ISE over
+    part of its window (a run stopped early, a truncated recording) is not the paper's figure and must say so.
+    ``{"complete", "samples", "samples_expected", "covered_s": [first, last] or None}``."""
+    first = math.ceil(window[0] / h - 1e-9)
+    last = math.floor(window[1] / h + 1e-9)
+    expected = set(range(first, last + 1))
+    have = sorted(expected.intersection(int(k) for k in ks))
+    return {"complete": len(have) == len(expected), "samples": len(have), "samples_expected": len(expected),
+            "covered_s": [have[0] * h, have[-1] * h] if have else None}
+
+
+def ise_partial_note(coverage: dict, window: tuple[float, float]) -> str:
+    """The words a partial ISE is printed with (empty when the window is covered)."""
+    if coverage["complete"]:
+        return ""
+    if coverage["covered_s"] is None:
+        return f" (NONE of the window {window[0]:g}-{window[1]:g} s was recorded: no ISE)"
+    a, b = coverage["covered_s"]
+    return (f" (PARTIAL: {coverage['samples']} of the window's {coverage['samples_expected']} samples, "
+            f"{a:.2f}-{b:.2f} s of {window[0]:g}-{window[1]:g} s)")
+
+
 def ise_sampled(t: np.ndarray, e: np.ndarray, h: float, window: tuple[float, float]) -> float:
     """h * sum of e(k)^2 over the sampling instants inside the window."""
     inside = (t >= window[0] - 1e-9) & (t <= window[1] + 1e-9)

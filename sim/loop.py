@@ -33,7 +33,7 @@ from enum import IntEnum
 
 import numpy as np
 
-from canloop.sim.experiment import ExperimentConfig, ise_continuous, ise_sampled
+from canloop.sim.experiment import ExperimentConfig, diverged, ise_continuous, ise_coverage, ise_sampled
 from canloop.sim.setup import LoopSetup
 from canloop.nodes.actuator import Actuation
 from canloop.busconf.messages import Control, Measurement
@@ -65,7 +65,11 @@ class Trace:
     @functools.cached_property
     def ise_continuous(self) -> float:
         """The integral of the continuous error (computed on first use: it evaluates y(t) on a fine grid)."""
-        return ise_continuous(self.output_at, self.config.reference, self.config.ise_window_s)
+        start, end = self.config.ise_window_s
+        end = min(end, self.config.duration_s)  # a run shorter than the window: the part it covers (ise_coverage)
+        if end <= start:
+            return 0.0
+        return ise_continuous(self.output_at, self.config.reference, (start, end))
 
     @property
     def ise(self) -> float:
@@ -81,7 +85,14 @@ class Trace:
     def summary(self) -> dict:
         tau = self.tau_actual
         ok = np.isfinite(tau)
+        lost = diverged(self.y_true, self.config.reference)
+        y_seen = self.y_true[np.isfinite(self.y_true)]
+        coverage = ise_coverage(np.flatnonzero(np.isfinite(self.y)), self.config.h, self.config.ise_window_s)
         return {
+            "ise_complete": coverage["complete"],
+            "ise_coverage": coverage,
+            "diverged": lost,
+            "y_max_abs": float(np.max(np.abs(y_seen))) if y_seen.size else None,
             "model": self.config.model,
             "delay": self.config.delay,
             "seed": self.config.seed,

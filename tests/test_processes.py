@@ -267,3 +267,44 @@ def test_diagnose_finds_the_injected_delay_in_a_process_recording(tmp_path, dela
         if not extra:
             assert rep["extended"]["uses_t_act"]
             assert abs(rep["estimate"]["mean_s"] - injected.mean()) < tolerance_s, rep["estimate"]
+
+
+@pytest.mark.skipif(Path("/sys/class/net/vcan0").exists(), reason="the default bus here is SocketCAN vcan0")
+def test_two_runs_started_at_once_on_the_default_bus_never_hear_each_other(tmp_path):
+    """Issue 9: two `canloop run` with no bus flag, side by side. Each gets a udp_multicast group and port of its
+    own, so each recording holds its own loop's frames and nothing else: one Measurement and one Control frame
+    per sample (the issue's measurement before: about 480 frames each instead of 244)."""
+    env = {**os.environ, "CANLOOP_RUNS_DIR": str(tmp_path)}
+    for key in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_CONFIG"):
+        env.pop(key, None)
+    procs = []
+    for name in ("first", "second"):
+        procs.append(subprocess.Popen(
+            [sys.executable, "-m", "canloop", "run", "--run-dir", str(tmp_path / name), "--speed", "10",
+             "--duration", "12", "--json"], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+            text=True))
+    import json
+
+    docs = []
+    for proc in procs:
+        out, err = proc.communicate(timeout=300)
+        assert proc.returncode == 0, err
+        docs.append(json.loads(out))
+        assert docs[-1]["bus"]["source"]["channel"].startswith("per run")
+    specs = [doc["bus"]["options"]["port"] for doc in docs], [doc["bus"]["channel"] for doc in docs]
+    assert len(set(specs[0])) == 2 and len(set(specs[1])) == 2  # two buses
+    for name in ("first", "second"):
+        rec = read_recording(tmp_path / name / "canloop.mcap")
+        by_id: dict[int, list[int]] = {}
+        from canloop.busconf.codec import default_codec
+
+        codec = default_codec()
+        for msg in rec.can_messages():
+            decoded = codec.decode(msg)
+            by_id.setdefault(decoded.name, []).append(decoded.seq)
+        n = len(rec.samples)
+        assert n >= 30
+        for message in ("Measurement", "Control"):
+            ks = by_id.get(message, [])
+            assert len(ks) == len(set(ks)) <= n, (name, message, len(ks), n)  # no frame twice: no other loop
+            assert len(ks) >= n - 2, (name, message, len(ks), n)

@@ -20,9 +20,15 @@ def add_arguments(parser) -> None:
 def run(args) -> int:
     from canloop.busconf.config import config_from_args
 
+    from canloop.realtime.launcher import live_runs
+
     config = config_from_args(args)
     doc = config.to_json()
     doc["spec"] = config.spec()
+    if config.per_run("probe") is not config:
+        doc["per_run"] = ("canloop run / scripts/up.sh give each run a udp_multicast group and port of its own "
+                          "(printed when it starts); the processes of one run use that bus")
+    doc["live_runs"] = [{"run_dir": str(path), "bus": spec} for path, spec in live_runs()]
     if args.probe:
         from canloop.busconf.busio import multicast_hops, open_bus, receive_buffer_bytes
 
@@ -50,5 +56,9 @@ def run(args) -> int:
     lines.append(f"spec       {doc['spec']}")
     for key, value in doc.get("probe", {}).items():
         lines.append(f"probe      {key}={value}")
+    if "per_run" in doc:
+        lines.append(f"runs       {doc['per_run']}")
+    for live in doc["live_runs"]:
+        lines.append(f"live run   {live['run_dir']}: --bus '{live['bus']}'")
     print("\n".join(lines))
     return 0

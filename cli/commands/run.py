@@ -59,13 +59,15 @@ def parse_watchdog(text: str):
 
 
 def run(args) -> int:
+    import os
+    import time
     from pathlib import Path
 
     from canloop.busconf.config import config_from_args
     from canloop.sim.delays import parse_delay
     from canloop.errors import InputError
     from canloop.sim.experiment import ExperimentConfig
-    from canloop.realtime.launcher import Launcher, default_run_dir, runs_root
+    from canloop.realtime.launcher import Launcher, default_run_dir, live_runs, runs_root
     from canloop.sim.setup import LoopSetup
     from canloop.realtime.clock import parse_cpu_list
 
@@ -94,6 +96,7 @@ def run(args) -> int:
     except OSError as err:
         raise InputError(f"run directory {run_dir}: cannot be created ({err.strerror})") from None
     record = record.resolve()
+    bus = bus.per_run(f"{run_dir.resolve()}:{os.getpid()}:{time.time_ns()}")
 
     launcher = Launcher(setup, bus, run_dir.resolve(), record, rt=args.rt, affinity=args.affinity,
                         spin_ns=None if args.spin_us is None else int(args.spin_us * 1000),
@@ -103,7 +106,8 @@ def run(args) -> int:
         launcher.log(f"run {run_dir}: model {cfg.model}, delay {cfg.delay}, seed {cfg.seed}, {cfg.duration_s:g} s "
                      f"at speed {args.speed:g} ({cfg.duration_s / args.speed:.1f} s of wall time) on "
                      f"{bus.interface}:{bus.channel}")
-    for other in _live_runs_on(bus, runs_root()):
+        launcher.log(f"bus {bus.spec()} ({bus.source['channel']}); watch it: canloop dump --bus '{bus.spec()}'")
+    for other in [d for d, spec in live_runs(runs_root()) if spec == bus.spec()]:
         launcher.log(f"warning: run {other} is up on the same bus ({bus.spec()}); the two loops will hear each "
                      "other's frames (their E2E and sequence checks reject most, not all): use --bus ...,port=N")
     result = launcher.run()
@@ -123,6 +127,7 @@ def run(args) -> int:
 def report(result, setup, bus) -> dict:
     """The run's summary: outcome, nodes (exit status, CPU), and what the recording says (canloop replay's
     figures) next to the virtual-time simulation of the same model, delay and seed."""
+    from canloop.sim.experiment import ise_coverage
     from canloop.sim.loop import simulate
 
     doc = {
@@ -137,7 +142,10 @@ def report(result, setup, bus) -> dict:
         "nodes": result.nodes,
         "realtime": _realtime(result.run_dir),
         "ise": None,
+        "ise_complete": False,
+        "ise_coverage": None,
         "ise_simulated": float(simulate(setup.cfg).ise),
+        "ise_simulated_coverage": ise_coverage(range(setup.n), setup.h, setup.cfg.ise_window_s),
         "replay": None,
     }
     if result.record.exists() and result.record.stat().st_size:
@@ -152,27 +160,11 @@ def report(result, setup, bus) -> dict:
         else:
             doc["replay"] = summary
             doc["ise"] = summary["ise"]
+            doc["ise_complete"] = summary["ise_complete"]
+            doc["ise_coverage"] = summary["ise_coverage"]
     else:
         doc["failures"].append(f"no recording at {result.record}")
     return doc
-
-
-def _live_runs_on(bus, root) -> list:
-    """Run directories under ``root`` whose launcher is alive and that use the same bus."""
-    import json
-    import os
-
-    found = []
-    for pid_file in sorted(root.glob("*/canloop.pid")) if root.is_dir() else []:
-        try:
-            pid = int(pid_file.read_text().split()[0])
-            os.kill(pid, 0)
-            other = json.loads((pid_file.parent / "config.json").read_text())
-        except (OSError, ValueError, IndexError):
-            continue
-        if other.get("bus_spec") == bus.spec():
-            found.append(pid_file.parent)
-    return found
 
 
 def _realtime(run_dir) -> dict:
@@ -195,8 +187,15 @@ def human(doc: dict) -> str:
     lines = []
     ise = "-" if doc["ise"] is None else f"{doc['ise']:.4f}"
     lines.append(f"outcome     {doc['outcome']} ({doc['wall_s']:.1f} s of wall time)")
-    lines.append(f"ISE         {ise} (model {cfg['model']}, {cfg['delay']}, seed {cfg['seed']}; "
-                 f"the simulation of the same run: {doc['ise_simulated']:.4f})")
+    from canloop.sim.experiment import ise_partial_note
+
+    partial = ""
+    if doc["ise_coverage"] is not None:
+        partial = ise_partial_note(doc["ise_coverage"], tuple(cfg["ise_window_s"]))
+    sim_cov = doc["ise_simulated_coverage"]
+    sim_ise = f"{doc['ise_simulated']:.4f}" if sim_cov["covered_s"] is not None else "-"
+    lines.append(f"ISE         {ise}{partial} (model {cfg['model']}, {cfg['delay']}, seed {cfg['seed']}; "
+                 f"the simulation of the same run: {sim_ise}{ise_partial_note(sim_cov, tuple(cfg['ise_window_s']))})")
     rep = doc["replay"]
     if rep:
         fr = rep["frames"]

@@ -33,7 +33,7 @@ def run(args) -> int:
     from pathlib import Path
 
     from canloop.sim.delays import parse_delay
-    from canloop.sim.experiment import ExperimentConfig, Reference
+    from canloop.sim.experiment import DIVERGED_FACTOR, ExperimentConfig, Reference, ise_partial_note
     from canloop.sim.loop import simulate
 
     parse_delay(args.delay)  # a bad spec fails here, before anything is written
@@ -68,7 +68,13 @@ def run(args) -> int:
         return 0
     theta = ", ".join(f"{v:.4f}" for v in doc["theta"])
     print(f"model {cfg.model}, delay {cfg.delay}, seed {cfg.seed}, {doc['samples']} samples of h = {cfg.h} s")
-    print(f"ISE ({cfg.ise_definition}, {cfg.ise_window_s[0]:g}-{cfg.ise_window_s[1]:g} s): {doc['ise']:.4f}")
+    window = f"{cfg.ise_window_s[0]:g}-{cfg.ise_window_s[1]:g} s"
+    if doc["diverged"]:
+        print(f"ISE ({cfg.ise_definition}, {window}): none, the loop DIVERGED (max |y| {doc['y_max_abs']:.3g}, "
+              f"beyond {DIVERGED_FACTOR:g} x the reference's amplitude)")
+    else:
+        ise = "-" if doc["ise_coverage"]["covered_s"] is None else f"{doc['ise']:.4f}"
+        print(f"ISE ({cfg.ise_definition}, {window}): {ise}{ise_partial_note(doc['ise_coverage'], cfg.ise_window_s)}")
     print(f"actual sampling-to-actuation delay: mean {doc['delay_mean_ms']:.1f} ms, std {doc['delay_std_s']:.3f} s")
     print(f"final theta (eq. {20 if cfg.model == 1 else 21} order): [{theta}]")
     if doc["events"]:
