@@ -28,6 +28,7 @@ COMMANDS = {
     "compare": "canloop.analysis.compare",
     "diagnose": "canloop.analysis.diagnose",
     "faults": "canloop.cli.commands.faults",
+    "cost": "canloop.cli.commands.cost",
 }
 
 

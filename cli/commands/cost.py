@@ -1,0 +1,97 @@
+"""canloop cost: the expected ISE and stationary variance of a frozen loop under a random delay, computed
+exactly (canloop.sim.cost), not sampled."""
+
+from __future__ import annotations
+
+from ._common import print_json
+
+HELP = ("the expected cost of a fixed controller under a delay distribution, computed analytically "
+        "(jump-linear system, like Jitterbug)")
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--delay", required=True, help="the delay's distribution: rd100, invgam, const:S, file:PATH, ... "
+                   "(drawn from the spec's own generator onto a grid of [0, h))")
+    p.add_argument("--controller", required=True, metavar="FROM",
+                   help="a recording (.mcap: the controller its final estimate designs) or a JSON file "
+                        '{"R": [...], "S": [...], "T": [...]} (powers of q^-1, R[0] = 1; u = T r - S y - (R - 1) u)')
+    p.add_argument("--process-noise", type=float, default=0.0, metavar="Q",
+                   help="intensity of continuous white noise at the plant input, for the stationary variance "
+                        "(default 0)")
+    p.add_argument("--measurement-noise", type=float, default=0.0, metavar="V",
+                   help="variance of white measurement noise, for the stationary variance (default 0)")
+    p.add_argument("--json", action="store_true", help="print one JSON document")
+
+
+def _controller(source: str):
+    """(RST, ExperimentConfig) from a recording or a controller file."""
+    import json
+    from pathlib import Path
+
+    from canloop.errors import InputError
+    from canloop.sim.cost import rst_from_json
+    from canloop.sim.experiment import ExperimentConfig
+
+    path = Path(source)
+    if not path.is_file():
+        raise InputError(f"--controller {source}: no such file (a .mcap recording or a JSON controller file)")
+    head = path.read_bytes()[:8]
+    if head.startswith(b"\x89MCAP"):
+        from canloop.nodes.design import DesignRefused, DesignSpec, pole_placement
+        from canloop.recording.mcapfile import read_recording
+
+        rec = read_recording(path)
+        config = rec.metadata.get("config")
+        cfg = ExperimentConfig.from_json(config, f"{path}: metadata config") if isinstance(config, dict) \
+            else ExperimentConfig()
+        thetas = [s["theta"] for s in rec.samples if s.get("theta")]
+        if not thetas:
+            raise InputError(f"--controller {source}: the recording holds no estimate (theta) to design from")
+        try:
+            rst = pole_placement(thetas[-1], DesignSpec(h=cfg.h, extra_pole=cfg.extra_pole))
+        except DesignRefused as err:
+            raise InputError(f"--controller {source}: its final estimate admits no design ({err})") from None
+        return rst, cfg, f"the final estimate of {path} (sample {len(thetas) - 1})"
+    try:
+        doc = json.loads(path.read_text())
+    except (UnicodeDecodeError, ValueError) as err:
+        raise InputError(f"--controller {source}: neither an MCAP recording nor JSON ({err})") from None
+    return rst_from_json(doc, f"--controller {source}"), ExperimentConfig(), str(path)
+
+
+def run(args) -> int:
+    import math
+
+    from canloop.errors import InputError
+    from canloop.sim.cost import analytic_cost, delay_distribution
+
+    for flag, value in (("--process-noise", args.process_noise), ("--measurement-noise", args.measurement_noise)):
+        if not (math.isfinite(value) and value >= 0):
+            raise InputError(f"{flag} {value!r}: must be a finite number >= 0")
+    rst, cfg, origin = _controller(args.controller)
+    delays = delay_distribution(args.delay, cfg.h)
+    doc = analytic_cost(rst, delays, cfg, args.process_noise, args.measurement_noise)
+    doc["controller_from"] = origin
+    doc["delay"]["spec"] = args.delay
+    if args.json:
+        print_json(doc)
+        return 0
+    d = doc["delay"]
+    print(f"controller  {origin}")
+    print(f"            R {_poly(doc['R'])}; S {_poly(doc['S'])}; T {_poly(doc['T'])}")
+    print(f"delay       {args.delay}: mean {d['mean_s'] * 1e3:.1f} ms, std {d['std_s']:.3f} s, on {d['points']} grid "
+          f"points of [0, {cfg.h:g} s)")
+    stable = "yes" if doc["mean_square_stable"] else "NO"
+    print(f"stable      mean-square: {stable} (spectral radius of E[A (x) A] {doc['spectral_radius']:.4f})")
+    if doc["mean_square_stable"]:
+        print(f"E[ISE]      {doc['expected_ise']:.4f} (sampled, {cfg.ise_window_s[0]:g}-{cfg.ise_window_s[1]:g} s, "
+              f"reference {doc['reference']}, from rest)")
+        print(f"variance    stationary output variance {doc['stationary_output_variance']:.4g} (process noise "
+              f"{args.process_noise:g}, measurement noise {args.measurement_noise:g})")
+    else:
+        print("E[ISE]      none: the second moment grows without bound")
+    return 0
+
+
+def _poly(coefficients) -> str:
+    return "[" + ", ".join(f"{v:.4g}" for v in coefficients) + "]"
