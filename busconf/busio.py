@@ -11,7 +11,7 @@ the control network hold everywhere:
   carrying its own token, so a bus behaves like SocketCAN (no own frames unless asked). Received frames get the
   bus's channel as ``channel``, as SocketCAN does.
 * The receive socket buffer is enlarged (default 4 MiB, capped by net.core.rmem_max) so that a briefly busy
-  reader does not lose frames (python-can's default buffer holds about 256).
+  reader does not lose frames (python-can's default buffer holds about 166; 4 MiB about 6500).
 * Receive timestamps on udp_multicast are the receiver's kernel wall clock (SO_TIMESTAMPNS), like SocketCAN.
 * ``socketcan``: opened on the configured interface; a missing interface is an InputError naming it and
   pointing to scripts/vcan.sh.
