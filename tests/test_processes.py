@@ -171,6 +171,21 @@ def test_restart_brings_a_killed_controller_back_from_its_last_estimate(tmp_path
     assert [e["node"] for e in restarts] == ["controller"]
     assert restarts[0]["detail"]["resumed_from"] == "last saved estimate"
     k_restart = restarts[0]["detail"]["k_next"]
+    # the estimate is continuous across the restart: the new controller's first recorded theta is, to the bit, the
+    # one the killed controller recorded with its last control frame (the identifier waits for measured samples
+    # before it updates), and that is not the nominal model a re-initialised controller would start from
+    import numpy as np
+
+    from canloop.realtime.drivers import LoopSetup
+    from canloop.sim.experiment import ExperimentConfig
+
+    by_k = {s["k"]: s for s in rec.samples}
+    saved = by_k[restarts[0]["detail"]["estimate_k"]]["theta"]
+    after = [by_k[k]["theta"] for k in sorted(by_k) if k >= k_restart and by_k[k]["theta"] is not None]
+    assert saved is not None and after, (k_restart, restarts[0]["detail"])
+    assert after[0] == saved
+    nominal = LoopSetup(ExperimentConfig(duration_s=30.0)).controller().theta
+    assert np.abs(np.asarray(saved) - nominal).max() > 1e-2
     assert 5 < k_restart < 85
     # after the restart the loop is controlled again, to the last sample
     controlled_after = [s["k"] for s in rec.samples if s["u"] is not None and s["k"] >= k_restart]
