@@ -92,7 +92,7 @@ def test_packet_loss_rate_from_t_act(tmp_path, capsys):
     assert rep["estimate"]["rate"] == pytest.approx(np.mean(~np.isfinite(case.t_act)), abs=1e-12)
 
 
-def test_human_output_and_plots(tmp_path, capsys):
+def test_human_output_and_plots(tmp_path, capsys, saved_figures):
     case = draw_case(33, "constant_delay", "closed")
     path = tmp_path / "d.csv"
     case.write_csv(path)
@@ -101,8 +101,39 @@ def test_human_output_and_plots(tmp_path, capsys):
     assert "Cause: constant_delay" in out
     assert "Ranking" in out and "Gain on held-out data" in out
     assert "control (ISE" in out  # the delay causes get the closed-loop comparison
-    assert (tmp_path / "plots" / "diagnose_outputs.png").stat().st_size > 1000
-    assert (tmp_path / "plots" / "diagnose_residuals.png").stat().st_size > 1000
+    for name in ("diagnose_outputs.png", "diagnose_residuals.png"):
+        saved_figures.assert_drawn(tmp_path / "plots" / name)
+
+
+def test_plots_show_the_data_and_the_residual_diagnostics(tmp_path, capsys, saved_figures):
+    """The figures' lines are the measured data, the fits and the residual statistics the JSON report gives."""
+    case = draw_case(33, "constant_delay", "closed")
+    path = tmp_path / "d.csv"
+    case.write_csv(path)
+    rep = diagnose_json(capsys, path, "--plots", tmp_path / "plots")
+    outputs, inputs = saved_figures["diagnose_outputs.png"].axes
+    t, y = saved_figures.line(outputs, "measured y")
+    np.testing.assert_allclose(t, case.t, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(y, case.y)
+    np.testing.assert_array_equal(saved_figures.line(inputs, index=0)[1], case.u)
+    labels = [ln.get_label() for ln in outputs.get_lines()]
+    assert labels == ["measured y", f"nominal (fit {rep['nominal']['fit_pct']:.1f} %)",
+                      f"extended: constant_delay (fit {rep['extended']['fit_pct']:.1f} %)"]
+    nominal = saved_figures.line(outputs, labels[1])[1]
+    extended = saved_figures.line(outputs, labels[2])[1]
+    # the extension fits the measured y better than the nominal model, as its fit % says
+    assert np.sum((y - extended) ** 2) < np.sum((y - nominal) ** 2)
+    assert (outputs.get_ylabel(), inputs.get_ylabel(), inputs.get_xlabel()) == ("y", "u (recorded)", "t (s)")
+    residual_ax, _, acf_ax, ccf_ax = saved_figures["diagnose_residuals.png"].axes
+    np.testing.assert_allclose(saved_figures.line(residual_ax, index=0)[1], y - nominal, rtol=0, atol=1e-12)
+    ev = rep["nominal"]["residual"]
+    for ax, key in ((acf_ax, "autocorrelation"), (ccf_ax, "cross_correlation_u")):
+        (stem,) = ax.containers
+        np.testing.assert_allclose(stem.markerline.get_xdata(), ev[key]["lags"])
+        np.testing.assert_allclose(stem.markerline.get_ydata(), ev[key]["rho"])
+        bounds = sorted(ln.get_ydata()[0] for ln in ax.get_lines() if ln is not stem.markerline
+                        and ln is not stem.baseline)
+        assert bounds == pytest.approx([-ev[key]["bound_99"], ev[key]["bound_99"]])
 
 
 def test_columns_in_any_order_and_plant_override(tmp_path, capsys):

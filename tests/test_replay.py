@@ -265,15 +265,32 @@ def test_output_folder_missing_is_refused_before_any_work(synthetic, tmp_path, c
     assert code == 2 and "does not exist" in err and not target.parent.exists()
 
 
-def test_plots_are_written_as_png(synthetic, tmp_path, capsys):
+def test_plots_show_the_recorded_signals_and_delays(synthetic, tmp_path, capsys, saved_figures):
     plots = tmp_path / "figs"
     code, out, err = _run(["replay", str(synthetic), "--plots", str(plots), "--json"], capsys)
     assert code == 0, err
     written = sorted(Path(p).name for p in json.loads(out)["plots"])
     assert written == ["replay_delays.png", "replay_signals.png"]
     for name in written:
-        assert (plots / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        saved_figures.assert_drawn(plots / name)
     assert sorted(p.name for p in plots.iterdir()) == written  # no temporary files left
+    # the figures' data are the synthetic recording's, worked out by hand (NaN where a sample has no value)
+    nan = float("nan")
+    ax_y, ax_u = saved_figures["replay_signals.png"].axes
+    t = [t_sample(k) for k in range(8)]
+    for ax, label, expected in ((ax_y, "r", [1.0 if k != 5 else nan for k in range(8)]), (ax_y, "y", Y),
+                                (ax_u, "u", [2.0 - Y[k] if k != 5 else nan for k in range(8)])):
+        x, y = saved_figures.line(ax, label)
+        np.testing.assert_allclose(x, t, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(y, expected, rtol=0, atol=1e-6)  # y travels as float32
+    assert (ax_y.get_ylabel(), ax_u.get_ylabel(), ax_u.get_xlabel()) == ("output", "control u", "experiment time (s)")
+    (ax_d,) = saved_figures["replay_delays.png"].axes
+    k_axis, injected = saved_figures.line(ax_d, "injected tau_k")
+    np.testing.assert_array_equal(k_axis, range(8))
+    np.testing.assert_allclose(injected, [TAU[k] * 1e3 if k in TAU else nan for k in range(8)], atol=1e-9)
+    actual = saved_figures.line(ax_d, "actual t_act - t_k")[1]
+    np.testing.assert_allclose(actual, [(TAU[k] + ERR[k]) * 1e3 if k in TAU else nan for k in range(8)], atol=1e-6)
+    assert (ax_d.get_xlabel(), ax_d.get_ylabel()) == ("sample k", "sampling-to-actuation delay (ms)")
 
 
 def test_human_output_names_the_figures(synthetic, capsys):

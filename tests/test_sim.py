@@ -44,7 +44,10 @@ def test_ref_delay_is_computation_plus_mac_access():
     # two frames on an idle bus plus the three computation times; every sample alike
     frames = tr.tau_actual - (0.001 + 0.004 + 0.0005)
     assert np.ptp(frames) < 1e-12
-    assert 2 * 100 / 125_000 < frames[0] < 2 * 160 / 125_000  # 8-byte classic frames: 100-160 bits each
+    # an 8-byte classic frame, 11-bit id, counted by hand: SOF 1, id 11, RTR 1, IDE 1, r0 1, DLC 4, data 64, CRC 15
+    # = 98 bits that are stuffed, at worst floor((98 - 1) / 4) = 24 stuff bits; then CRC delimiter 1, ACK 2, EOF 7:
+    # 132 bits until the receiver has it (the 3-bit interframe space follows, off this path)
+    assert frames[0] == pytest.approx(2 * 132 / 125_000, abs=1e-12)
 
 
 def test_delays_beyond_a_period_keep_the_loop_in_order():
@@ -112,11 +115,25 @@ def test_cli_table_json_small(capsys):
     assert doc["seeds"] == 2
     assert [r["delay"] for r in doc["rows"]] == list(paper.DELAY_NAMES)
     row = {r["delay"]: r for r in doc["rows"]}
-    assert row["rd100"]["paper"]["ise_model1"] == 8.53
-    assert row["ref"]["improvement_pct"] == 0.0
-    for key in ("mean_ms", "std_s", "ise_model1", "ise_model2", "improvement_pct", "ise_model1_ci95"):
-        assert key in row["invgam"]
-    assert row["invgam"]["mean_ms"] == pytest.approx(251, abs=15)
+    # the published columns against the seed paper's two tables, transcribed here by hand (not from paper.py):
+    # delay: (mean ms, std s, ISE model 1, ISE model 2, improvement %)
+    table_1 = {"ref": (None, None, 6.24, 6.24, 0.0), "rd75": (125, 0.07, 7.93, 7.66, 16.2),
+               "rd100": (166, 0.09, 8.53, 8.11, 18.5), "norm": (165, 0.04, 7.75, 7.52, 15.3),
+               "gam": (59, 0.06, 6.63, 6.57, 16.7), "invgam": (251, 0.04, 8.33, 7.95, 18.4)}
+    for delay, published in table_1.items():
+        p = row[delay]["paper"]
+        assert (p["mean_ms"], p["std_s"], p["ise_model1"], p["ise_model2"], p["improvement_pct"]) == published
+    # the measured columns against the runs made here directly, seeds 0 and 1, and the improvement by hand
+    runs = {(m, s): simulate(ExperimentConfig(model=m, delay="invgam", seed=s)) for m in (1, 2) for s in (0, 1)}
+    ise1 = np.mean([runs[(1, s)].ise for s in (0, 1)])
+    ise2 = np.mean([runs[(2, s)].ise for s in (0, 1)])
+    assert row["invgam"]["ise_model1"] == pytest.approx(ise1, rel=1e-12)
+    assert row["invgam"]["ise_model2"] == pytest.approx(ise2, rel=1e-12)
+    ref1 = simulate(ExperimentConfig(model=1, delay="ref")).ise
+    assert row["ref"]["ise_model1"] == pytest.approx(ref1, rel=1e-12)
+    assert row["invgam"]["improvement_pct"] == pytest.approx(100 * (ise1 - ise2) / (ise1 - ref1), rel=1e-9)
+    tau_means = [np.nanmean(tr.tau_actual) for tr in runs.values()]
+    assert row["invgam"]["mean_ms"] == pytest.approx(1000 * np.mean(tau_means), rel=1e-9)
 
 
 def test_higher_priority_interference_delays_the_loop_and_a_babbler_starves_it():
@@ -133,8 +150,13 @@ def test_higher_priority_interference_delays_the_loop_and_a_babbler_starves_it()
     babble = simulate(
         ExperimentConfig(model=1, delay="ref", interference=(PeriodicSource(0x001, 0.0, offset_s=20.0, stop_s=30.0),))
     )
-    starved = (babble.t > 20.01) & (babble.t < 29.9)
-    assert np.all(babble.t_act[starved] >= 30.0 - 1e-9) or np.all(np.isnan(babble.t_act[starved]))
+    before, starved = babble.t < 20.0, (babble.t > 20.01) & (babble.t < 29.9)
+    assert np.all(babble.t_act[before] - babble.t[before] < 0.003)  # actuated, a few frame times after sampling
+    # sampled while the babbler holds the bus: no frame gets through until it stops; they are queued, not lost,
+    # and delivered in order right after 30 s
+    assert starved.sum() == 30
+    assert np.all(np.isfinite(babble.t_act[starved])) and np.all(babble.t_act[starved] >= 30.0)
+    assert np.all(np.diff(babble.t_act[starved]) > 0)
     assert np.isfinite(babble.ise)
 
 
@@ -173,19 +195,55 @@ def test_cli_sequences_json_matches_table_1(capsys):
         assert 0.0 <= row["min_ms"] and row["max_ms"] < paper.H_S * 1000
 
 
-def test_cli_plots_are_written(tmp_path, capsys):
-    from PIL import Image
+def test_cli_sim_plot_shows_the_run(tmp_path, capsys, saved_figures):
+    """The figure's lines are the run's data (read from the figure object canloop saved), and the PNG has them."""
+    assert main(["sim", "--delay", "invgam", "--seed", "2", "--plots", str(tmp_path / "sim"), "--json"]) == 0
+    (path,) = json.loads(capsys.readouterr().out)["plots"]
+    tr = simulate(ExperimentConfig(delay="invgam", seed=2))
+    fig = saved_figures[path.split("/")[-1]]
+    out, ctrl, delay = fig.axes
+    assert (out.get_ylabel(), ctrl.get_ylabel(), delay.get_ylabel(), delay.get_xlabel()) == (
+        "output", "control", "delay (ms)", "t (s)")
+    for ax, label, values in ((out, "r", tr.r), (out, "y (sampled)", tr.y), (ctrl, "u(k)", tr.u),
+                              (delay, "injected", tr.tau_injected * 1000), (delay, "actual", tr.tau_actual * 1000)):
+        x, y = saved_figures.line(ax, label)
+        np.testing.assert_array_equal(x, tr.t)
+        np.testing.assert_array_equal(y, values)
+    assert fig._suptitle.get_text() == f"model 2, delay invgam, seed 2: ISE {tr.ise:.3f}"
+    saved_figures.assert_drawn(path)
 
-    assert main(["sim", "--delay", "invgam", "--plots", str(tmp_path / "sim"), "--json"]) == 0
-    sim_doc = json.loads(capsys.readouterr().out)
-    assert len(sim_doc["plots"]) == 1
+
+def test_cli_table_plots_are_the_papers_figures_of_the_runs(tmp_path, capsys, saved_figures):
+    from canloop.sim.delays import parse_delay
+
     assert main(["table", "--seeds", "1", "--workers", "1", "--plots", str(tmp_path / "table"), "--json"]) == 0
     doc = json.loads(capsys.readouterr().out)
     names = sorted(p.split("/")[-1] for p in doc["plots"])
     assert names == ["delay_sequences.png", "fig5_ref.png", "fig6_rd100.png", "fig7_invgam.png"]
-    for path in doc["plots"] + sim_doc["plots"]:
-        with Image.open(path) as img:  # a real PNG with content
-            assert img.format == "PNG" and img.size[0] > 500 and img.size[1] > 300
+    for path in doc["plots"]:
+        saved_figures.assert_drawn(path)
+    # figures 5-7: u (top) and r, y (bottom) from t = 10 s, model 1 left and model 2 right, the ISE in the titles
+    for name, delay in (("fig5_ref.png", "ref"), ("fig6_rd100.png", "rd100"), ("fig7_invgam.png", "invgam")):
+        axes = np.array(saved_figures[name].axes).reshape(2, 2)
+        for col, model in enumerate((1, 2)):
+            tr = simulate(ExperimentConfig(model=model, delay=delay))
+            shown = tr.t >= 10.0
+            assert axes[0][col].get_title() == f"model {model}: ISE {tr.ise:.3f}"
+            x, u = saved_figures.line(axes[0][col], index=0)
+            np.testing.assert_array_equal(x, tr.t[shown])
+            np.testing.assert_array_equal(u, tr.u[shown])
+            np.testing.assert_array_equal(saved_figures.line(axes[1][col], "r")[1], tr.r[shown])
+            np.testing.assert_array_equal(saved_figures.line(axes[1][col], "y")[1], tr.y[shown])
+        assert (axes[0][0].get_ylabel(), axes[1][0].get_ylabel(), axes[1][1].get_xlabel()) == ("u", "output", "t (s)")
+    # figures 2-4: each sequence's delays of one run, and a density histogram (area 1) of 100 000 of them
+    seq_axes = np.array(saved_figures["delay_sequences.png"].axes).reshape(-1, 2)
+    for (run_ax, hist_ax), name in zip(seq_axes, paper.DELAY_NAMES[1:], strict=True):
+        assert run_ax.get_ylabel() == f"{name} (ms)"
+        np.testing.assert_array_equal(saved_figures.line(run_ax, index=0)[1], parse_delay(name).values(122, 0) * 1000)
+        area = sum(p.get_height() * p.get_width() for p in hist_ax.patches)
+        assert len(hist_ax.patches) == 66 and area == pytest.approx(1.0, rel=1e-9)
+        many = parse_delay(name).values(100_000, 0)
+        assert hist_ax.get_title() == f"mean {many.mean() * 1000:.0f} ms, std {many.std():.3f} s"
 
 
 def test_cli_sim_record_is_a_recording_replay_reads(tmp_path, capsys):
@@ -217,5 +275,5 @@ def test_model2_at_a_constant_delay_realises_the_designed_reference_response(tau
     num = B * Am.sum() / B.sum()
     designed, _ = signal.lfilter(num, Am, tr.r, zi=signal.lfilter_zi(num, Am) * tr.r[0])
     window = (tr.t >= 13.0) & (tr.t <= 38.0)
-    assert np.abs(tr.y[window] - designed[window]).max() < 1e-3
+    assert np.abs(tr.y[window] - designed[window]).max() < 2.5e-4  # the README's bound (tests/test_readme_findings.py)
     assert tr.ise == pytest.approx(0.33 * np.sum((tr.r[window] - designed[window]) ** 2), rel=1e-3)

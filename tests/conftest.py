@@ -1,0 +1,62 @@
+"""Shared test helpers: reading back the figures canloop draws."""
+
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+
+class SavedFigures:
+    """Every matplotlib figure saved while the fixture is active, by file name, plus a check of the PNG written."""
+
+    def __init__(self) -> None:
+        self.by_name: dict[str, object] = {}
+
+    def __getitem__(self, name: str):
+        return self.by_name[name]
+
+    @staticmethod
+    def line(ax, label: str | None = None, index: int | None = None):
+        """A line of an axes by its legend label (or by position): its x and y data as float arrays."""
+        lines = ax.get_lines()
+        found = lines[index] if label is None else next(ln for ln in lines if ln.get_label() == label)
+        return np.asarray(found.get_xdata(), float), np.asarray(found.get_ydata(), float)
+
+    @staticmethod
+    def assert_drawn(path: str | Path, min_ink: float = 0.02) -> None:
+        """The PNG read back is an image with something drawn on it: a share ``min_ink`` of its pixels is not the
+        background colour, and it has more than a handful of colours (axes, text and data, not one flat fill)."""
+        from matplotlib import image
+
+        pixels = image.imread(str(path))
+        assert pixels.ndim == 3 and pixels.shape[0] > 300 and pixels.shape[1] > 500, pixels.shape
+        rgb = (np.asarray(pixels[..., :3]) * 255).round().astype(np.uint32).reshape(-1, 3)
+        colours, counts = np.unique((rgb[:, 0] << 16) | (rgb[:, 1] << 8) | rgb[:, 2], return_counts=True)
+        background = counts.max() / counts.sum()
+        assert 1.0 - background >= min_ink, f"{path}: {100 * (1 - background):.2f} % of the pixels drawn"
+        assert len(colours) > 20, f"{path}: only {len(colours)} colours"
+
+
+@pytest.fixture()
+def saved_figures(monkeypatch) -> SavedFigures:
+    """Wraps ``Figure.savefig`` so a test can read the figure objects canloop saved (after ``plt.close`` too)."""
+    from matplotlib.figure import Figure
+
+    saved = SavedFigures()
+    original = Figure.savefig
+
+    def savefig(self, fname, *args, **kwargs):
+        name = fname if isinstance(fname, (str, Path)) else getattr(fname, "name", None)
+        if isinstance(name, int):  # a stream opened from a descriptor (os.fdopen): the file it is
+            name = os.readlink(f"/proc/self/fd/{name}")
+        name = Path(str(name)).name if name else f"figure{len(saved.by_name)}"
+        # a file written atomically is drawn into ".NAME.XXXXXX.tmp" first: keep NAME
+        saved.by_name[re.sub(r"^\.(.+)\.[^.]+\.tmp$", r"\1", name)] = self
+        return original(self, fname, *args, **kwargs)
+
+    monkeypatch.setattr(Figure, "savefig", savefig)
+    return saved
