@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 import struct
 import subprocess
 import sys
@@ -154,21 +155,75 @@ def test_encode_refuses_what_a_receiver_would_reject(codec):
     assert codec.decode(codec.encode("Measurement", {"k": 70000, "y": 0.0})).seq == 70000 % 65536
 
 
-@settings(max_examples=300, deadline=None)
-@given(st.integers(0, 0x7FF), st.binary(min_size=0, max_size=8), st.booleans(), st.booleans())
-def test_fuzz_decode_only_decodes_or_rejects(can_id, data, extended, flip_to_known):
+# The DBC's messages by identifier and their E2E data IDs, read from the DBC text here (not through the codec), and
+# each message's layout as busconf/canloop.dbc declares it: the oracle the fuzzed decoder is held to.
+_DBC_IDS = {0x001: "Interference", 0x100: "Control", 0x110: "Measurement", 0x701: "SensorHeartbeat",
+            0x702: "ControllerHeartbeat", 0x703: "ActuatorHeartbeat", 0x704: "MonitorHeartbeat"}
+_DATA_IDS = {int(frame_id): [int(v, 16) for v in ids.split()] for frame_id, ids in
+             re.findall(r'BA_ "E2EDataIDs" BO_ (\d+) "([^"]+)";', DBC_PATH.read_text())}
+_HEARTBEAT_STATES = (0, 4, 5, 127)  # BootUp, Stopped, Operational, PreOperational
+
+
+def expected_decode(can_id: int, extended: bool, data: bytes):
+    """What decoding this frame must give, worked out from the DBC layout by hand: a rejection reason, or the
+    signals (raw values; the floats as IEEE single precision)."""
+    name = None if extended else _DBC_IDS.get(can_id)
+    if name is None:
+        return "unknown_id"
+    if len(data) != 8:
+        return "bad_dlc"
+    if name == "Interference":  # unprotected: seq bytes 0-3, fill bytes 4-7
+        return {"seq": int.from_bytes(data[0:4], "little"), "fill": int.from_bytes(data[4:8], "little")}
+    if data[0] != crc8_autosar(data[1:] + bytes([_DATA_IDS[can_id][data[1] & 0x0F]])):
+        return "crc_mismatch"
+    if data[1] & 0xF0:  # bits 12-15 are reserved
+        return "malformed"
+    if name in ("Control", "Measurement"):  # k bytes 2-3, u/y float32 bytes 4-7
+        value = struct.unpack("<f", data[4:8])[0]
+        if not math.isfinite(value):
+            return "malformed"
+        return {"k": int.from_bytes(data[2:4], "little"), "u" if name == "Control" else "y": value}
+    # heartbeats: state byte 2 (value table), count bytes 3-4, rejected bytes 5-6, byte 7 reserved
+    if data[7] or data[2] not in _HEARTBEAT_STATES:
+        return "malformed"
+    return {"state": data[2], "count": int.from_bytes(data[3:5], "little"),
+            "rejected": int.from_bytes(data[5:7], "little")}
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.integers(0, 0x7FF), st.binary(min_size=0, max_size=8), st.booleans(), st.booleans(), st.booleans())
+def test_fuzz_decode_agrees_with_the_dbc_worked_out_by_hand(can_id, data, extended, flip_to_known, valid_crc):
+    """Every frame decodes exactly as the DBC says or is rejected for the reason the DBC gives; with a valid CRC
+    forged over random bytes (``valid_crc``) the checks behind the CRC are reached too."""
     codec = _SHARED
     if flip_to_known:
-        can_id = [0x100, 0x110, 0x701, 0x001][can_id % 4]
+        can_id = sorted(_DBC_IDS)[can_id % len(_DBC_IDS)]
         extended = False
+    if valid_crc and can_id in _DATA_IDS and len(data) == 8:
+        fixed = bytearray(data)
+        fixed[0] = crc8_autosar(bytes(fixed[1:]) + bytes([_DATA_IDS[can_id][fixed[1] & 0x0F]]))
+        data = bytes(fixed)
+    expected = expected_decode(can_id, extended, data)
     msg = can.Message(arbitration_id=can_id, is_extended_id=extended, data=data)
     try:
         decoded = codec.decode(msg)
     except FrameRejected as err:
-        assert err.reason in ("unknown_id", "bad_dlc", "crc_mismatch", "malformed")
+        assert err.reason == expected, (hex(can_id), data.hex(), err)
         return
-    # accepted: either the unprotected interference message, or a 1-in-256 CRC hit with a clean layout
-    assert decoded.name in codec.messages and len(data) == 8
+    assert decoded.name == _DBC_IDS[can_id] and decoded.signals == expected, (hex(can_id), data.hex())
+
+
+def test_the_fuzz_oracle_reaches_every_outcome():
+    """The hand-worked oracle is not vacuous: each outcome occurs for frames built to reach it."""
+    good = bytes(FrameCodec().encode_payload(Measurement(k=7, y=0.5)).data)
+    assert expected_decode(0x110, False, good) == {"k": 7, "y": 0.5}
+    assert expected_decode(0x110, True, good) == "unknown_id"
+    assert expected_decode(0x110, False, good[:7]) == "bad_dlc"
+    assert expected_decode(0x100, False, good) == "crc_mismatch"
+    reserved = bytearray(good)
+    reserved[1] |= 0x10
+    reserved[0] = crc8_autosar(bytes(reserved[1:]) + bytes([_DATA_IDS[0x110][reserved[1] & 0x0F]]))
+    assert expected_decode(0x110, False, bytes(reserved)) == "malformed"
 
 
 _SHARED = FrameCodec()

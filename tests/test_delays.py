@@ -42,8 +42,24 @@ def test_seeded_and_reproducible_to_the_bit():
     c = parse_delay("invgam").values(500, seed=4)
     assert a.tobytes() == b.tobytes()
     assert not np.array_equal(a, c)
-    # a different sequence with the same seed is not the same stream
-    assert not np.array_equal(parse_delay("rd100").values(10, 3), parse_delay("rd75").values(10, 3) / 0.75)
+
+
+
+def test_every_sequence_draws_from_its_own_stream():
+    """Two sequences with the same seed must not share one random stream. A shared stream would make rd75 exactly
+    0.75 rd100 (both are a scaled uniform) and invgam h minus a gam-like draw: samples of two sequences would be
+    strongly correlated. Independent streams: sample correlation within 5 sigma of 0 (1/sqrt(n) each)."""
+    n = 20_000
+    names = ["rd75", "rd100", "norm", "gam", "invgam"]
+    draws = {name: parse_delay(name).values(n, seed=3) for name in names}
+    assert not np.allclose(draws["rd75"] / 0.75, draws["rd100"])
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            rho = np.corrcoef(draws[a], draws[b])[0, 1]
+            assert abs(rho) < 5 / np.sqrt(n), (a, b, rho)
+    # and one sequence's seeds are independent streams too
+    rho = np.corrcoef(parse_delay("rd100").values(n, 3), parse_delay("rd100").values(n, 4))[0, 1]
+    assert abs(rho) < 5 / np.sqrt(n)
 
 
 def test_ref_and_const():

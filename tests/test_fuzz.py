@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import math
 import os
-import struct
 import tempfile
 from pathlib import Path
 
@@ -43,28 +42,136 @@ def can_messages(draw):
                        check=False)
 
 
+float32 = st.floats(width=32, allow_nan=False, allow_infinity=False)
+
+
+class VirtualClock:
+    """Experiment time set by the test: the real actuator driver without a wall clock (sleep_until returns at once)."""
+
+    spin_ns = 0
+
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def now(self) -> float:
+        return self.t
+
+    def sleep_until(self, t: float) -> float:
+        self.t = max(self.t, t)
+        return self.t
+
+    def wall_seconds_until(self, t: float) -> float:
+        return t - self.t
+
+
+class PlantInput:
+    def __init__(self) -> None:
+        self.writes: list[tuple[int, float]] = []
+
+    def read(self, k, t):
+        raise AssertionError("the actuator does not read the plant")
+
+    def write(self, k, t, u):
+        self.writes.append((k, u))
+
+
+def actuator_node():
+    """The actuator as its process runs it (canloop.realtime.drivers.ActuatorDriver: Receiver, then Actuator, then
+    the plant's input), on a clock the test moves."""
+    from canloop.realtime.drivers import ActuatorDriver, NullSink
+
+    clock, plant = VirtualClock(), PlantInput()
+    node = ActuatorDriver(_SETUP, clock, bus=None, plant=plant, sink=NullSink(), should_stop=lambda: True, codec=codec)
+    return node, clock, plant
+
+
+def _setup():
+    from canloop.realtime.drivers import LoopSetup
+    from canloop.sim.experiment import ExperimentConfig
+
+    return LoopSetup(ExperimentConfig(delay="const:0.01"))
+
+
+_SETUP = _setup()
+
+
 @FAST
 @given(st.lists(can_messages(), min_size=1, max_size=20))
-def test_decoder_and_receiver_accept_or_reject_never_crash(messages):
+def test_decoder_and_receiver_reject_count_and_apply_nothing_bad(messages):
+    """Whatever arrives: a frame the decoder rejects is rejected by the receive path for the same reason and
+    counted once; the actuator node writes to the plant exactly the u of the Control frames its receiver accepted,
+    in their order, and nothing else."""
     receiver = Receiver(messages=("Control", "Measurement"))
+    raised = 0
     for msg in messages:
         try:
             decoded = codec.decode(msg)
         except FrameRejected as err:
+            decode_reason = err.reason
             assert err.reason in ("unknown_id", "bad_dlc", "crc_mismatch", "malformed")
         else:
+            decode_reason = None
             spec = SPECS[decoded.name]
             assert msg.arbitration_id == spec.frame_id and len(msg.data) == spec.dlc
             for value in decoded.signals.values():
                 assert math.isfinite(value)
+        before = receiver.rejected_total
         try:
             receiver.receive(msg)
-        except FrameRejected:
-            pass
-    assert receiver.rejected_total + sum(receiver.accepted.values()) <= len(messages)
+        except FrameRejected as err:
+            raised += 1
+            assert decode_reason is None or err.reason == decode_reason
+            assert receiver.rejected_total == before + 1 and receiver.rejected[err.reason] >= 1
+        else:
+            assert decode_reason is None  # what the decoder rejects never gets through the receive path
+    assert receiver.rejected_total == raised
+
+    node, clock, plant = actuator_node()
+    accepted = []
+    for i, msg in enumerate(messages):
+        clock.t = max(clock.t, 0.001 * i)
+        before = node.receiver.accepted["Control"]
+        node.handle_frame(msg)
+        if node.receiver.accepted["Control"] > before:
+            accepted.append((node.actuator.last_scheduled_k, codec.decode(msg).signals["u"]))
+        while node.pending:  # actuate what is due (the driver's run loop does this at each due instant)
+            node.actuate_due()
+    assert node.receiver.rejected_total == sum(node.rejected.values())
+    assert set(plant.writes) <= set(accepted)  # only values of accepted Control frames reach the plant
+    assert [k for k, _ in plant.writes] == sorted({k for k, _ in plant.writes})  # in strict sample order
 
 
-float32 = st.floats(width=32, allow_nan=False, allow_infinity=False)
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.integers(0, 65535), float32, st.integers(0, 15), st.data())
+def test_a_valid_control_frame_among_fuzz_is_the_only_value_applied(k, u, counter, data):
+    """A valid Control frame hidden in fuzzed traffic: the actuator node writes its u, once, and nothing else."""
+    junk = data.draw(st.lists(can_messages(), max_size=10))
+    junk = [m for m in junk if not _decodes_as_control(m)]
+    good = codec.encode("Control", {"k": k, "u": u}, counter=counter)
+    node, clock, plant = actuator_node()
+    position = data.draw(st.integers(0, len(junk)))
+    for msg in junk[:position] + [good] + junk[position:]:
+        node.handle_frame(msg)
+        while node.pending:
+            node.actuate_due()
+    assert plant.writes == [(k, u)]
+    assert node.receiver.rejected_total == sum(
+        1 for m in junk if _rejected(m)), "every junk frame the decoder refuses is counted"
+
+
+def _decodes_as_control(msg) -> bool:
+    try:
+        return codec.decode(msg).name == "Control"
+    except FrameRejected:
+        return False
+
+
+def _rejected(msg) -> bool:
+    try:
+        codec.decode(msg)
+    except FrameRejected:
+        return True
+    return False
 
 
 @FAST
@@ -161,7 +268,7 @@ def measured_csv(draw):
 @FILES
 @given(st.one_of(measured_csv(), csv_text))
 def test_diagnose_csv_reader(text):
-    diagnose_data = pytest.importorskip("canloop.analysis.diagnose_data")
+    from canloop.analysis import diagnose_data
     path = _write(text, ".csv")
     try:
         record = diagnose_data.read_measured(path)
@@ -187,6 +294,22 @@ def recording_bytes(tmp_path_factory) -> bytes:
     path = tmp_path_factory.mktemp("fuzz") / "good.mcap"
     record_trace(simulate(ExperimentConfig(model=1, delay="rd75", seed=2, duration_s=10.0)), path)
     return path.read_bytes()
+
+
+_ORIGINAL: dict = {}
+
+
+def _original_samples(data: bytes) -> dict:
+    """The undamaged recording's samples by k (read once)."""
+    from canloop.recording.mcapfile import read_recording
+
+    if not _ORIGINAL:
+        path = _write(data, ".mcap")
+        try:
+            _ORIGINAL.update({s["k"]: s for s in read_recording(path).samples})
+        finally:
+            path.unlink()
+    return _ORIGINAL
 
 
 @st.composite
@@ -226,7 +349,12 @@ def test_mcap_reader_and_replay_never_crash(recording_bytes, data, capsys):
         except InputError as err:
             assert str(path) in str(err)
         else:
-            assert all(isinstance(s["k"], int) for s in rec.samples)
+            # what a damaged file yields is the recording's own data, never a value it did not hold
+            # (chunks are CRC-checked; reading stops at the first bad record)
+            original = _original_samples(recording_bytes)
+            for sample in rec.samples:
+                assert isinstance(sample["k"], int) and sample["k"] in original
+                assert {key: v for key, v in sample.items() if v is not None}.items() <= original[sample["k"]].items()
         code = main(["replay", str(path), "--json"])
         captured = capsys.readouterr()
         assert code in (0, 2), captured.err
@@ -248,4 +376,9 @@ def test_mcap_mutations_do_reach_the_error_path(recording_bytes, tmp_path):
     cut.write_bytes(_mutate(recording_bytes, [("cut", len(recording_bytes) // 2, 1)]))
     rec = read_recording(cut)
     assert rec.recovered["complete"] is False
-    assert struct.unpack("<B", recording_bytes[8:9])[0] == 0x01  # a Header record follows the magic
+    # what was recovered is the first part of the recording, value for value
+    full = _original_samples(recording_bytes)
+    assert 0 < len(rec.samples) < len(full)
+    assert [s["k"] for s in rec.samples] == sorted(full)[:len(rec.samples)]
+    for sample in rec.samples:
+        assert {key: v for key, v in sample.items() if v is not None}.items() <= full[sample["k"]].items()
