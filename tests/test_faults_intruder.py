@@ -1,6 +1,8 @@
 """The intruder against the actuator's receive path: in-process on python-can's virtual bus, and as a separate OS
 process over udp_multicast (hop limit 0). Every intruder frame must be rejected and none applied; every frame of
-the legitimate controller must still be accepted."""
+the legitimate controller must still be accepted. The actuator is the real node driver (ActuatorDriver), not a
+copy of its receive path; bus faults (loss, duplicates, reordering, corruption) are injected on python-can's bus
+between the controller and it, the same checks tests/test_faults.py makes on the virtual-time bus model."""
 
 from __future__ import annotations
 
@@ -11,37 +13,24 @@ import sys
 import time
 from pathlib import Path
 
+import can
 import pytest
 
 from canloop.busconf.codec import FrameCodec, FrameRejected, Receiver
 from canloop.busconf.config import load_bus_config
 from canloop.busconf.busio import format_candump_line, open_bus
 from canloop.faults.intruder import forged_frame, frames, main as intruder_main
-from canloop.nodes.actuator import Actuator
 from canloop.busconf.messages import Control
+from harness import ActuatorNode
 
 ROOT = Path(__file__).resolve().parents[1]
 PORT = 42000 + (os.getpid() * 7) % 8000  # our own port: other tests' and runs' traffic never reaches us
 
 
-class ActuatorSide:
-    """The actuator's receive path as the node process has it: Receiver (E2E + freshness), then Actuator."""
-
-    def __init__(self):
-        self.receiver = Receiver(messages=("Control",))
-        self.actuator = Actuator([0.05] * 10_000, 0.33)
-        self.applied: list[float] = []
-
-    def take(self, msg) -> None:
-        try:
-            c = self.receiver.receive(msg)
-        except FrameRejected:
-            return
-        if c is None:
-            return
-        a = self.actuator.on_control(0.33 * c.k + 0.002, c)
-        if a is not None and (u := self.actuator.apply(a)) is not None:
-            self.applied.append(u)
+def ActuatorSide() -> ActuatorNode:
+    """The actuator's receive path as the node process has it: the real ActuatorDriver (Receiver with E2E and
+    freshness checks, then the Actuator, then the plant's input; tests/harness.py), one frame at a time."""
+    return ActuatorNode()
 
 
 def _legit_u(k: int) -> float:
@@ -89,6 +78,45 @@ def test_virtual_bus_intruder_in_process(mode):
     finally:
         for bus in (controller_bus, intruder_bus, actuator_bus):
             bus.shutdown()
+
+
+def test_bus_faults_on_python_can_meet_the_real_actuator_node():
+    """Loss, duplicates, reordering and corruption of Control frames on python-can's virtual bus, at frames chosen
+    here, received by the real actuator node: what it applies, rejects and counts is worked out by hand."""
+    channel = f"busfaults-{os.getpid()}"
+    cfg = load_bus_config(f"virtual:{channel}", environ={})
+    controller_bus, actuator_bus = open_bus(cfg), open_bus(cfg)
+    codec = FrameCodec()
+    frames = [codec.encode_payload(Control(k, _legit_u(k))) for k in range(40)]
+    lost, duplicated, corrupted, swapped = {5, 17, 18}, {3, 22}, {9, 30}, {12, 26}  # swapped: k + 1 sent before k
+    on_the_wire = []
+    for k, msg in enumerate(frames):
+        if k in lost or k - 1 in swapped:
+            continue
+        if k in swapped:
+            on_the_wire += [frames[k + 1], msg]
+        elif k in corrupted:
+            bad = bytearray(msg.data)
+            bad[5] ^= 0x40  # one bit of u: the E2E CRC must catch it
+            on_the_wire.append(can.Message(arbitration_id=msg.arbitration_id, is_extended_id=False, data=bytes(bad)))
+        else:
+            on_the_wire += [msg, msg] if k in duplicated else [msg]
+    node = ActuatorSide()
+    try:
+        for msg in on_the_wire:
+            controller_bus.send(msg)
+            while (got := actuator_bus.recv(0.0)) is not None:
+                node.take(got)
+    finally:
+        controller_bus.shutdown()
+        actuator_bus.shutdown()
+    # applied: every sample whose frame came intact and in order, once, in sample order; never a damaged value
+    arrived = [k for k in range(40) if k not in lost | corrupted | swapped]
+    assert node.plant.writes == [(k, _legit_u(k)) for k in arrived]
+    # rejected and counted: the second copies, the corrupted frames, the overtaken (older) frames
+    assert dict(node.receiver.rejected) == {"duplicate": 2, "crc_mismatch": 2, "stale": 2}
+    # sequence supervision: the samples whose frame never arrived usable (3 lost, 2 corrupted, 2 overtaken)
+    assert node.events["missing"] == 7 and node.receiver.guard.lost["Control"] == 7
 
 
 def test_intruder_command_replays_a_candump_log_on_a_virtual_bus(tmp_path, capsys):

@@ -18,6 +18,7 @@ from hypothesis import strategies as st
 from canloop.busconf.codec import FrameRejected, Receiver, default_codec
 from canloop.errors import InputError
 from canloop.busconf.messages import Control, Measurement
+from harness import ActuatorNode
 
 FAST = settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 FILES = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -45,54 +46,10 @@ def can_messages(draw):
 float32 = st.floats(width=32, allow_nan=False, allow_infinity=False)
 
 
-class VirtualClock:
-    """Experiment time set by the test: the real actuator driver without a wall clock (sleep_until returns at once)."""
-
-    spin_ns = 0
-
-    def __init__(self) -> None:
-        self.t = 0.0
-
-    def now(self) -> float:
-        return self.t
-
-    def sleep_until(self, t: float) -> float:
-        self.t = max(self.t, t)
-        return self.t
-
-    def wall_seconds_until(self, t: float) -> float:
-        return t - self.t
-
-
-class PlantInput:
-    def __init__(self) -> None:
-        self.writes: list[tuple[int, float]] = []
-
-    def read(self, k, t):
-        raise AssertionError("the actuator does not read the plant")
-
-    def write(self, k, t, u):
-        self.writes.append((k, u))
-
-
 def actuator_node():
-    """The actuator as its process runs it (canloop.realtime.drivers.ActuatorDriver: Receiver, then Actuator, then
-    the plant's input), on a clock the test moves."""
-    from canloop.realtime.drivers import ActuatorDriver, NullSink
-
-    clock, plant = VirtualClock(), PlantInput()
-    node = ActuatorDriver(_SETUP, clock, bus=None, plant=plant, sink=NullSink(), should_stop=lambda: True, codec=codec)
-    return node, clock, plant
-
-
-def _setup():
-    from canloop.realtime.drivers import LoopSetup
-    from canloop.sim.experiment import ExperimentConfig
-
-    return LoopSetup(ExperimentConfig(delay="const:0.01"))
-
-
-_SETUP = _setup()
+    """The real actuator node (tests/harness.py), sharing this module's codec."""
+    node = ActuatorNode(codec=codec)
+    return node.driver, node.clock, node.plant
 
 
 @FAST
