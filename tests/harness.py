@@ -75,3 +75,36 @@ class ActuatorNode:
 
 def finite(values) -> bool:
     return all(math.isfinite(v) for v in values)
+
+
+def plant_output_at(t_read, t_write, u_write, num=(1.5,), den=(1.0, 0.5, 1.5), rtol=1e-10, atol=1e-12):
+    """y(t_read) of the plant G(s) = num/den (eq. 1 by default) at rest at t = 0, whose input is 0 until the first
+    write and u_write[i] from t_write[i] on: integrated by scipy's DOP853 between input changes (independently of
+    canloop's exact-discretisation integrator). NaN writes (never actuated) are skipped."""
+    import numpy as np
+    from scipy import integrate, signal
+
+    a, b, c, d = signal.tf2ss(num, den)
+    assert np.allclose(d, 0.0), "a strictly proper plant"
+    writes = sorted((float(t), float(u)) for t, u in zip(t_write, u_write) if math.isfinite(t) and math.isfinite(u))
+    reads = np.asarray(t_read, float)
+    order = np.argsort(reads)
+    out = np.empty(reads.size)
+    x = np.zeros(a.shape[0])
+    t_now, u_now, i = 0.0, 0.0, 0
+
+    def advance(to: float) -> None:
+        nonlocal x, t_now
+        if to > t_now:
+            sol = integrate.solve_ivp(lambda _t, s: a @ s + (b[:, 0] * u_now), (t_now, to), x, method="DOP853",
+                                      rtol=rtol, atol=atol)
+            x, t_now = sol.y[:, -1], to
+
+    for j in order:
+        while i < len(writes) and writes[i][0] <= reads[j]:
+            advance(writes[i][0])
+            u_now = writes[i][1]
+            i += 1
+        advance(reads[j])
+        out[j] = float((c @ x)[0])
+    return out

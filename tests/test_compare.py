@@ -11,6 +11,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from canloop.analysis.compare import compare_recording
@@ -19,6 +20,7 @@ from canloop.sim.experiment import ExperimentConfig
 from canloop.sim.setup import LoopSetup
 from canloop.recording.mcapfile import Recorder, read_recording
 from canloop.sim.loop import simulate
+from harness import plant_output_at
 
 CFG = ExperimentConfig(model=2, delay="rd75", seed=7)
 
@@ -61,6 +63,67 @@ def test_the_simulation_against_itself_differs_nowhere(tmp_path, trace):
     assert doc["ise"]["emulation"] == pytest.approx(doc["ise"]["simulation"], rel=1e-12)
     assert doc["timing"]["overruns_emulation"] == doc["timing"]["overruns_simulation"]
     assert doc["timing"]["overruns_emulation_only"] == 0
+    assert_simulation_side_is_the_plant(doc)
+
+
+def assert_simulation_side_is_the_plant(doc):
+    """Expectations from outside the code under test for what compare puts on the simulation side: its y is what
+    scipy's DOP853 integration of G(s) gives for its u (as the Control frame carries it, float32) written at its
+    actuation instants, sampled at t_k; the emulation's ISE is h * sum (r - y)^2 over the window, by hand."""
+    rows = doc["per_sample"]
+    t = np.array([r["t_s"] for r in rows])
+    u = np.array([np.nan if r["u_simulation"] is None else r["u_simulation"] for r in rows], np.float32)
+    t_act = t + np.array([np.nan if r["delay_simulation_s"] is None else r["delay_simulation_s"] for r in rows])
+    y_sim = np.array([r["y_simulation"] for r in rows])
+    assert np.abs(plant_output_at(t, t_act, u) - y_sim).max() < 1e-6  # the recorded y is float32
+    window = (t >= CFG.ise_window_s[0] - 1e-9) & (t <= CFG.ise_window_s[1] + 1e-9)
+    r = np.array([CFG.reference(tk) for tk in t])
+    y_emu = np.array([r_["y_emulation"] for r_ in rows])
+    assert doc["ise"]["emulation"] == pytest.approx(CFG.h * np.sum((r[window] - y_emu[window]) ** 2), rel=1e-9)
+
+
+def test_a_recording_made_through_the_real_record_channel_differs_nowhere(tmp_path, trace):
+    """The same check through the real recorder: each node's parts sent by its RecordClient over the AF_UNIX record
+    channel, assembled by the recorder's RecordAssembler (the controller's and actuator's parts arriving before
+    the sensor's, which carries the measured t_k) and written by its Recorder, as the recorder process does."""
+    from canloop.realtime.loopback import MessageServer, RecordClient
+    from canloop.realtime.recorder import RecordAssembler
+
+    path = tmp_path / "channel.mcap"
+    server = MessageServer(str(tmp_path / "record.sock"))
+    clients = {node: RecordClient(server.addr, node, timeout_s=5.0) for node in ("sensor", "controller", "actuator")}
+    recorder = Recorder(path, {"config": CFG.to_json(), "seed": CFG.seed, "speed": 1.0, "runtime": "processes"},
+                        t0_ns=1_700_000_000_000_000_000)
+    assembler = RecordAssembler(recorder, 1_700_000_000_000_000_000, 1.0)
+    try:
+        for k in range(trace.t.size):
+            t_k = float(trace.t[k])
+            clients["controller"].sample({"k": k, "t_sample_s": t_k, "r": float(trace.r[k]), "u": float(trace.u[k]),
+                                          "theta": [float(v) for v in trace.theta[k]], "node": "controller"})
+            clients["actuator"].sample({"k": k, "t_sample_s": t_k, "tau_injected_s": float(trace.tau_injected[k]),
+                                        "t_actuation_s": float(trace.t_act[k]), "node": "actuator",
+                                        "overrun": bool(trace.t_act[k] - t_k > trace.tau_injected[k] + 1e-12)})
+            clients["sensor"].sample({"k": k, "t_sample_s": t_k, "y": float(trace.y[k]), "node": "sensor"})
+            for _conn, data in server.poll(0.0):
+                assembler.handle(data)
+        for client in clients.values():
+            client.close()
+        while server.conns or assembler.counts["samples"] < 3 * trace.t.size:
+            messages = server.poll(0.5)
+            if not messages and not server.conns:
+                break
+            for _conn, data in messages:
+                assembler.handle(data)
+    finally:
+        assembler.close()
+        server.close()
+    assert assembler.counts["bad_records"] == 0 and all(c.dropped == 0 for c in clients.values())
+    doc = compare_recording(read_recording(path))
+    assert doc["samples"] == doc["samples_recorded"] == CFG.n_samples
+    for name in ("y", "u", "delay", "theta", "tau_injected"):
+        assert doc["summary"][name]["max_abs"] == 0.0, name
+    assert doc["within_tolerance"]
+    assert_simulation_side_is_the_plant(doc)
 
 
 def test_known_perturbations_are_found_where_and_as_large_as_they_are(tmp_path, trace):

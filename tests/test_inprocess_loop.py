@@ -17,6 +17,7 @@ from canloop.sim.experiment import ExperimentConfig, ise_sampled
 from canloop.plant.integrator import PlantIntegrator
 from canloop.plant.model import paper_plant
 from canloop.realtime.plant_process import PlantState
+from harness import plant_output_at
 
 
 @pytest.fixture(scope="module")
@@ -94,14 +95,40 @@ def test_ise_and_control_signal_match_the_simulation(inprocess_run):
 def test_compare_reports_the_inprocess_run_against_the_simulation(inprocess_run):
     from canloop.analysis.compare import compare_recording
 
-    _, _, rec, trace = inprocess_run
+    cfg, _, rec, trace = inprocess_run
     doc = compare_recording(rec)
     assert doc["samples"] == doc["samples_recorded"] == 122
     assert doc["summary"]["tau_injected"]["max_abs"] == 0.0
-    assert doc["ise"]["simulation"] == pytest.approx(trace.ise_sampled, rel=1e-6)  # measured vs true y only
-    assert doc["ise"]["simulation_own"] == trace.ise
+    rows = doc["per_sample"]
+    # each side against an expectation from outside the code under test: the ISE of each is h sum (r - y)^2 over
+    # the window, by hand from the y compare shows; the simulation's y is scipy's integration of G(s) under its u
+    t = np.array([r_["t_s"] for r_ in rows])
+    window = (t >= cfg.ise_window_s[0] - 1e-9) & (t <= cfg.ise_window_s[1] + 1e-9)
+    r = np.array([cfg.reference(tk) for tk in t])
+    for side in ("emulation", "simulation"):
+        y = np.array([r_[f"y_{side}"] for r_ in rows], float)
+        if side == "emulation" and not np.all(np.isfinite(y)):
+            continue  # a sample the run lost (the wall clock's business: test_every_sample_is_measured_...)
+        assert doc["ise"][side] == pytest.approx(cfg.h * np.sum((r[window] - y[window]) ** 2), rel=1e-9), side
+    u_sim = np.array([r_["u_simulation"] for r_ in rows], np.float32)
+    t_act_sim = t + np.array([r_["delay_simulation_s"] for r_ in rows])
+    assert np.abs(plant_output_at(t, t_act_sim, u_sim) - [r_["y_simulation"] for r_ in rows]).max() < 1e-6
     assert doc["summary"]["u"]["max_abs"] == pytest.approx(
-        max(abs(s["u"] - trace.u[s["k"]]) for s in rec.samples))
+        max(abs(s["u"] - r_["u_simulation"]) for s, r_ in zip(rec.samples, rows) if s["u"] is not None))
+
+
+def test_recorded_output_is_what_the_plant_does_with_the_recorded_inputs(inprocess_run):
+    """Outside the code under test: scipy integrates G(s) with each recorded u (float32, as the Control frame
+    carries it) from its recorded actuation instant, and reads it at each recorded sampling instant; the recorded y
+    (float32, as the Measurement frame carries it) is that. Whatever the wall clock did, the plant process
+    integrated exactly the inputs the actuator wrote when it wrote them."""
+    _, _, rec, _ = inprocess_run
+    measured = [s for s in rec.samples if s["y"] is not None and s["t_sample_s"] is not None]
+    written = [s for s in rec.samples if s["u"] is not None and s["t_actuation_s"] is not None]
+    assert len(measured) > 20 and len(written) > 20  # how many the run got is the wall clock's business
+    y = plant_output_at([s["t_sample_s"] for s in measured], [s["t_actuation_s"] for s in written],
+                        np.array([s["u"] for s in written], np.float32))
+    assert np.abs(y - [s["y"] for s in measured]).max() < 1e-6
 
 
 # --- the plant process's logic ------------------------------------------------------------------------------
