@@ -1,7 +1,9 @@
 """canloop diagnose: hidden effects found blind, `none` stays `none`, bad input is one line and exit 2.
 
 Known answers here come from the data generator (which knows the truth and never hands it to diagnose: the CSV
-holds t, y, u, r only) and from independent computations (exact event-by-event integration, scipy's step).
+holds t, y, u, r only), from records made outside canloop (scipy's integration of the plant, with the effect,
+its size and the tolerance set in the test) and from independent computations (exact event-by-event integration,
+scipy's step).
 """
 
 from __future__ import annotations
@@ -68,6 +70,40 @@ def test_hidden_effect_found_blind(tmp_path, capsys, cause, loop, seed):
         # make it closer to a noisy quantized measurement: quantization has no prediction gain to speak of)
         assert rep["gain"]["prediction"]["extended"]["rms"] < rep["gain"]["prediction"]["nominal"]["rms"]
         assert rep["ranking"][0]["cause"] == cause
+
+
+def _scipy_open_loop_record(path, gain=1.0, delay_s=0.0, bias=0.0, seed=5):
+    """A 60 s open-loop record made outside canloop: seeded random steps of u held 4-10 samples, the plant
+    1.5 gain / (s^2 + 0.5 s + 1.5) integrated by scipy (tests/harness.py) with u(k) applied from t_k + delay_s,
+    read at t_k, plus bias and white noise of std 0.005."""
+    from harness import plant_output_at
+
+    n, rng = 182, np.random.default_rng(seed)
+    u = np.empty(n)
+    k = 0
+    while k < n:
+        span = int(rng.integers(4, 11))
+        u[k:k + span] = rng.uniform(-1.0, 1.0)
+        k += span
+    t = np.arange(n) * H
+    y = plant_output_at(t, t + delay_s, u, num=(1.5 * gain,)) + bias + 0.005 * rng.standard_normal(n)
+    path.write_text("t,y,u\n" + "".join(f"{float(a)!r},{float(b)!r},{float(c)!r}\n" for a, b, c in zip(t, y, u)))
+    return path
+
+
+@pytest.mark.parametrize("cause, effect, key, truth, tol", [
+    ("none", {}, None, None, None),
+    ("gain_mismatch", {"gain": 1.25}, "gain_ratio", 1.25, 0.0125),  # 1 %
+    ("constant_delay", {"delay_s": 0.1}, "delay_s", 0.1, 0.005),  # 5 ms, 1.5 % of h
+    ("constant_delay", {"delay_s": 0.25}, "delay_s", 0.25, 0.005),
+    ("sensor_bias", {"bias": 0.1}, "bias", 0.1, 0.005),  # the noise's std
+])
+def test_an_effect_made_outside_canloop_is_found_blind(tmp_path, capsys, cause, effect, key, truth, tol):
+    """The truth and the pass bound set here, not by the project's case generator (diagnose_cases)."""
+    rep = diagnose_json(capsys, _scipy_open_loop_record(tmp_path / "scipy.csv", **effect))
+    assert rep["cause"] == cause, rep["ranking"][:3]
+    if key is not None:
+        assert abs(rep["estimate"][key] - truth) <= tol, rep["estimate"]
 
 
 def test_t_act_is_used_and_gives_the_measured_delay_statistics(tmp_path, capsys):

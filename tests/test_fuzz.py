@@ -1,7 +1,9 @@
 """Fuzzing (hypothesis, bounded so the suite stays fast) of what reads bytes a user or a bus hands canloop:
 the frame decoder and receive path, the CSV readers (delay traces, diagnose's measured data) and the MCAP
 reader behind ``canloop replay``. The rule everywhere: a result, or the one documented error type
-(:class:`FrameRejected` for frames, :class:`InputError` for files), never anything else."""
+(:class:`FrameRejected` for frames, :class:`InputError` for files), never anything else; and what matters behind
+it: a rejected frame is counted once and never reaches the plant (the real actuator node writes only the values of
+Control frames it accepted, in sample order), and a damaged recording yields only values the recording held."""
 
 from __future__ import annotations
 
