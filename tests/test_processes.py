@@ -171,6 +171,10 @@ def test_restart_brings_a_killed_controller_back_from_its_last_estimate(tmp_path
     assert [e["node"] for e in restarts] == ["controller"]
     assert restarts[0]["detail"]["resumed_from"] == "last saved estimate"
     k_restart = restarts[0]["detail"]["k_next"]
+    assert 5 < k_restart < 85
+    # after the restart the loop is controlled again, to the last sample
+    controlled_after = [s["k"] for s in rec.samples if s["u"] is not None and s["k"] >= k_restart]
+    assert controlled_after and controlled_after[-1] == 90  # 30 s / 0.33 s: k = 0 .. 90
     # the estimate is continuous across the restart: the new controller's first recorded theta is, to the bit, the
     # one the killed controller recorded with its last control frame (the identifier waits for measured samples
     # before it updates), and that is not the nominal model a re-initialised controller would start from
@@ -186,10 +190,6 @@ def test_restart_brings_a_killed_controller_back_from_its_last_estimate(tmp_path
     assert after[0] == saved
     nominal = LoopSetup(ExperimentConfig(duration_s=30.0)).controller().theta
     assert np.abs(np.asarray(saved) - nominal).max() > 1e-2
-    assert 5 < k_restart < 85
-    # after the restart the loop is controlled again, to the last sample
-    controlled_after = [s["k"] for s in rec.samples if s["u"] is not None and s["k"] >= k_restart]
-    assert controlled_after and controlled_after[-1] == 90  # 30 s / 0.33 s: k = 0 .. 90
     assert any(e["kind"] == "watchdog_trip" for e in rec.events)
     from canloop.analysis.replay import summarize
 
