@@ -107,8 +107,12 @@ def test_compare_reports_the_inprocess_run_against_the_simulation(inprocess_run)
     r = np.array([cfg.reference(tk) for tk in t])
     for side in ("emulation", "simulation"):
         y = np.array([r_[f"y_{side}"] for r_ in rows], float)
-        if side == "emulation" and not np.all(np.isfinite(y)):
-            continue  # a sample the run lost (the wall clock's business: test_every_sample_is_measured_...)
+        if side == "emulation":
+            if not np.all(np.isfinite(y)):
+                continue  # a sample the run lost (the wall clock's business: test_every_sample_is_measured_...)
+            # the window holds the samples whose measured sampling instant is in it
+            t_k = np.array([r_["t_sample_emulation_s"] for r_ in rows], float)
+            window = (t_k >= cfg.ise_window_s[0] - 1e-9) & (t_k <= cfg.ise_window_s[1] + 1e-9)
         assert doc["ise"][side] == pytest.approx(cfg.h * np.sum((r[window] - y[window]) ** 2), rel=1e-9), side
     u_sim = np.array([r_["u_simulation"] for r_ in rows], np.float32)
     t_act_sim = t + np.array([r_["delay_simulation_s"] for r_ in rows])
@@ -121,14 +125,17 @@ def test_recorded_output_is_what_the_plant_does_with_the_recorded_inputs(inproce
     """Outside the code under test: scipy integrates G(s) with each recorded u (float32, as the Control frame
     carries it) from its recorded actuation instant, and reads it at each recorded sampling instant; the recorded y
     (float32, as the Measurement frame carries it) is that. Whatever the wall clock did, the plant process
-    integrated exactly the inputs the actuator wrote when it wrote them."""
-    _, _, rec, _ = inprocess_run
+    integrated exactly the inputs the actuator wrote when it wrote them. (A read answered before a write for an
+    earlier instant arrived did not see that write; the plant counts each one, and only those may differ.)"""
+    _, run, rec, _ = inprocess_run
     measured = [s for s in rec.samples if s["y"] is not None and s["t_sample_s"] is not None]
     written = [s for s in rec.samples if s["u"] is not None and s["t_actuation_s"] is not None]
     assert len(measured) > 20 and len(written) > 20  # how many the run got is the wall clock's business
     y = plant_output_at([s["t_sample_s"] for s in measured], [s["t_actuation_s"] for s in written],
                         np.array([s["u"] for s in written], np.float32))
-    assert np.abs(y - [s["y"] for s in measured]).max() < 1e-6
+    off = np.abs(y - [s["y"] for s in measured]) > 1e-6  # the recorded y is float32
+    events = run.plant["events"]
+    assert off.sum() <= events.get("read_before_input", 0) + events.get("read_reordered", 0), (off.sum(), events)
 
 
 # --- the plant process's logic ------------------------------------------------------------------------------

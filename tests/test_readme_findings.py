@@ -369,7 +369,7 @@ def test_process_flood_at_the_bus_rate_costs_no_frame():
     bus's rate and cost the loop no frame, no sample and no record. The ISE and "survived" are not: on a loaded
     machine the flood delays the nodes without costing a frame and the loop can diverge (README, "What the table
     does not show"); that is the controller's robustness, not what this test is about."""
-    from canloop.faults.campaign import run_process_scenarios
+    from canloop.faults.processes import run_process_scenarios
 
     row = readme_table("| scenario | unit")["process-flood"]
     assert row[:3] == ["outages", "1", "0"] and row[3] == "yes" and row[6] == "0"
