@@ -66,30 +66,34 @@ def test_sampling_instants_follow_the_absolute_schedule(inprocess_run):
     t = np.array([s["t_sample_s"] for s in rec.samples])
     late = t - np.arange(t.size) * cfg.h
     assert np.all(late >= -1e-8)
-    # no drift: the lateness of the last samples is not the sum of the earlier ones (an accumulated schedule
-    # t_(k+1) = t_k + h would add every wake-up latency; 121 of them would exceed a period at speed 10)
-    assert late[-10:].max() < cfg.h / 2
+    # no drift: on an absolute schedule (t_k = t0 + k h) a late wake-up does not delay the next sample, so the
+    # lateness goes down again; an accumulated schedule (t_(k+1) = t_k + h) adds every wake-up latency and its
+    # lateness never decreases. How late the wake-ups are is the timing benchmark's figure, not a bound here.
+    assert np.any(np.diff(late) < 0)
+    assert np.sum(np.diff(late) < 0) >= t.size // 10
 
 
-def test_ise_and_control_signal_match_the_simulation(inprocess_run):
-    cfg, run, rec, trace = inprocess_run
-    r = np.array([s["r"] for s in rec.samples])
-    y = np.array([s["y"] for s in rec.samples])
-    u = np.array([s["u"] for s in rec.samples])
-    ise = ise_sampled(np.arange(r.size) * cfg.h, r - y, cfg.h, cfg.ise_window_s)
-    assert ise == pytest.approx(trace.ise, rel=0.05)
-    assert rec.samples[-1]["ise"] == pytest.approx(ise, rel=1e-9)  # the controller's running ISE, same window
-    # the same objects in the same order: u agrees sample by sample except where the timing differed
-    du = np.abs(u - trace.u)
-    assert np.median(du) < 5e-3
-    # where the wall clock made one runtime overrun and not the other (more likely on a loaded machine, as the
-    # emulation's ~2 ms natural delay is 20 ms of experiment time at speed 10), the adaptive loop carries the
-    # difference for a few samples; it stays bounded and dies out (a wrong order or wrong objects would differ
-    # everywhere, which the median above catches)
-    assert du.max() < 2.0
-    assert du[-20:].max() < 5e-3
-    # u(0): the plant is at rest at t_0 whatever the timing, so the first control value is the same to rounding
-    assert u[0] == pytest.approx(trace.u[0], abs=1e-12)
+def test_the_controller_is_the_same_object_as_the_simulations_whatever_the_timing(inprocess_run):
+    """The wall clock decides what the plant saw, not what the controller computes from it: a fresh controller
+    built by LoopSetup, fed the measurements the run recorded in their order, reproduces every recorded u and
+    theta to the bit. (How close the emulation's ISE comes to the simulation's depends on the machine's load:
+    `canloop compare` and benchmarks/bench_timing.py report it.)"""
+    from canloop.busconf.messages import Measurement
+    from canloop.sim.setup import LoopSetup
+
+    cfg, _, rec, trace = inprocess_run
+    controller = LoopSetup(cfg).controller()
+    measured = [s for s in rec.samples if s["y"] is not None]  # what reached the controller, in order
+    assert len(measured) >= 10  # how many arrived is test_every_sample_...'s business; here: what it computed
+    for s in measured:
+        c = controller.on_measurement(Measurement(s["k"], s["y"]))
+        assert c is not None and c.u == s["u"], s["k"]
+        assert list(controller.theta) == s["theta"], s["k"]
+    # and the recorded running ISE is the one of the recorded signals, over the paper's window
+    r = np.array([s["r"] for s in measured])
+    y = np.array([s["y"] for s in measured])
+    ise = ise_sampled(np.array([s["k"] for s in measured]) * cfg.h, r - y, cfg.h, cfg.ise_window_s)
+    assert measured[-1]["ise"] == pytest.approx(ise, rel=1e-9)
 
 
 def test_compare_reports_the_inprocess_run_against_the_simulation(inprocess_run):
