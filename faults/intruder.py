@@ -57,6 +57,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="replay: take the frames from FILE (.mcap recording or candump -L .log)")
     parser.add_argument("--u", type=float, default=10.0, help="forged: the control value it tries to apply")
     parser.add_argument("--seed", type=int, default=0, help="random: seed of the payloads")
+    parser.add_argument("--at-monotonic-ns", type=int, default=None, metavar="NS",
+                        help="start (listening, then sending) at this CLOCK_MONOTONIC instant, after the bus is open: "
+                             "a scheduled intruder whose start-up time does not decide when it acts")
     parser.add_argument("--json", action="store_true", help="print the summary as one JSON document")
 
 
@@ -236,6 +239,12 @@ def run(args: argparse.Namespace) -> int:
     try:
         if config.interface == "udp_multicast":
             summary["multicast_hops"] = multicast_hops(bus)
+        if args.at_monotonic_ns is not None:
+            import time
+
+            summary["late_start_s"] = max(0.0, (time.monotonic_ns() - args.at_monotonic_ns) / 1e9)
+            while (left := (args.at_monotonic_ns - time.monotonic_ns()) / 1e9) > 0:
+                time.sleep(min(left, 0.05))
         last_heard = None
         if args.mode in ("replay", "forged") and recorded is None and args.listen > 0:
             heard = listen_for_control(bus, codec, args.listen)

@@ -166,14 +166,21 @@ def _intruders(speed: float, plan: list[tuple[float, list[str]]]):
     import sys
 
     def during(start: dict[str, Any], bus_spec: str) -> list[dict[str, Any]]:
-        out = []
+        # every intruder is started at once and told the instant to act at, so its Python start-up (seconds on
+        # a loaded machine, several periods at speed 10) does not decide when it acts
+        procs = []
         for t_s, args in plan:
-            _sleep_until_experiment(start, t_s, speed)
-            proc = subprocess.run([sys.executable, "-m", "canloop.faults.intruder", "--bus", bus_spec, "--json", *args],
-                                  capture_output=True, text=True, timeout=120)
-            entry = {"args": args, "returncode": proc.returncode, "stderr": proc.stderr.strip()[-300:]}
+            at_ns = start["t0_ns"] + int(t_s / speed * 1e9)
+            procs.append((args, subprocess.Popen(
+                [sys.executable, "-m", "canloop.faults.intruder", "--bus", bus_spec, "--json",
+                 "--at-monotonic-ns", str(at_ns), *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                text=True)))
+        out = []
+        for args, proc in procs:
+            stdout, stderr = proc.communicate(timeout=120)
+            entry = {"args": args, "returncode": proc.returncode, "stderr": stderr.strip()[-300:]}
             if proc.returncode == 0:
-                entry.update(json.loads(proc.stdout))
+                entry.update(json.loads(stdout))
             out.append(entry)
         return out
 

@@ -152,14 +152,17 @@ def test_restart_brings_a_killed_controller_back_from_its_last_estimate(tmp_path
     import json
 
     run_dir = tmp_path / "runs" / "restart"
-    proc = start([str(ROOT / "scripts" / "up.sh"), "--speed", "10", "--duration", "30", "--restart",
+    # speed 4, 40 s: 10 s of wall time, so a restart that takes seconds on a loaded machine still lands in the run
+    proc = start([str(ROOT / "scripts" / "up.sh"), "--speed", "4", "--duration", "40", "--restart",
                   "--bus", _bus(), "--run-dir", str(run_dir), "--json"], run_dir)
     start_file = run_dir / "start.json"
     assert wait_for(start_file.exists, 120.0), proc.communicate(timeout=10)
-    pids = json.loads(start_file.read_text())["pids"]
-    time.sleep(1.3)  # about 10 s of experiment time into the run
-    os.kill(pids["controller"], signal.SIGKILL)
-    out, err = proc.communicate(timeout=60)
+    started = json.loads(start_file.read_text())
+    t_kill_s = 8.0  # experiment seconds: killed on the experiment's clock, not after a guessed sleep
+    while time.monotonic_ns() < started["t0_ns"] + int(t_kill_s / 4 * 1e9):
+        time.sleep(0.01)
+    os.kill(started["pids"]["controller"], signal.SIGKILL)
+    out, err = proc.communicate(timeout=120)
     assert proc.returncode == 0, err
     assert "node controller" in err and "killed by signal 9 (SIGKILL)" in err
     assert "restarting controller (restart 1 of at most 3)" in err
@@ -171,24 +174,24 @@ def test_restart_brings_a_killed_controller_back_from_its_last_estimate(tmp_path
     assert [e["node"] for e in restarts] == ["controller"]
     assert restarts[0]["detail"]["resumed_from"] == "last saved estimate"
     k_restart = restarts[0]["detail"]["k_next"]
-    assert 5 < k_restart < 85
+    assert int(t_kill_s / 0.33) <= k_restart <= 121  # after the kill, inside the run (how soon: the wall clock's)
     # after the restart the loop is controlled again, to the last sample
     controlled_after = [s["k"] for s in rec.samples if s["u"] is not None and s["k"] >= k_restart]
-    assert controlled_after and controlled_after[-1] == 90  # 30 s / 0.33 s: k = 0 .. 90
+    assert controlled_after and controlled_after[-1] == 121  # 40 s / 0.33 s: k = 0 .. 121
     # the estimate is continuous across the restart: the new controller's first recorded theta is, to the bit, the
     # one the killed controller recorded with its last control frame (the identifier waits for measured samples
     # before it updates), and that is not the nominal model a re-initialised controller would start from
     import numpy as np
 
-    from canloop.realtime.drivers import LoopSetup
     from canloop.sim.experiment import ExperimentConfig
+    from canloop.sim.setup import LoopSetup
 
     by_k = {s["k"]: s for s in rec.samples}
     saved = by_k[restarts[0]["detail"]["estimate_k"]]["theta"]
     after = [by_k[k]["theta"] for k in sorted(by_k) if k >= k_restart and by_k[k]["theta"] is not None]
     assert saved is not None and after, (k_restart, restarts[0]["detail"])
     assert after[0] == saved
-    nominal = LoopSetup(ExperimentConfig(duration_s=30.0)).controller().theta
+    nominal = LoopSetup(ExperimentConfig()).controller().theta
     assert np.abs(np.asarray(saved) - nominal).max() > 1e-2
     assert any(e["kind"] == "watchdog_trip" for e in rec.events)
     from canloop.analysis.replay import summarize
