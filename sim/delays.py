@@ -19,6 +19,9 @@ Shapes (figures 2-4) and statistics (Table 1, defined in :mod:`canloop.paper`):
 - ``const:SECONDS``: the same delay every sample; may be h or more (integer plus fractional part).
 - ``file:PATH`` or ``file:PATH#COLUMN``: a measured trace, one value per line, or a CSV column (by header name);
   seconds. A trace shorter than the run is repeated from its start (said in ``describe``).
+- ``FAMILY:MEAN,STD`` (``uniform``, ``normal``, ``gamma``, ``invgamma``; seconds): a family of
+  :mod:`canloop.sim.distributions` truncated to [0, h) with exactly that mean and std (the sweeps' delay axis);
+  a mean outside [0, h) or a std the family cannot reach with that mean is an :class:`InputError`.
 
 The paper's distribution parameters are not published beyond Table 1, so the moments of Table 1 are the spec.
 Statistics are scaled with h (the paper's values are at h = 330 ms).
@@ -27,9 +30,7 @@ Statistics are scaled with h (the paper's values are at h = 330 ms).
 from __future__ import annotations
 
 import csv
-import functools
 import math
-import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -37,12 +38,14 @@ import numpy as np
 
 from canloop import paper
 from canloop.errors import InputError
+from canloop.sim.distributions import FAMILIES, check_statistics, family_spec, seeded_rng, solve_truncated_gamma
 
-SPEC_HELP = "ref, rd75, rd100, norm, gam, invgam, const:SECONDS or file:PATH[#COLUMN]"
+SPEC_HELP = ("ref, rd75, rd100, norm, gam, invgam, const:SECONDS, file:PATH[#COLUMN] or FAMILY:MEAN,STD "
+             f"(seconds; FAMILY one of {', '.join(FAMILIES)})")
 
 
 def _rng(name: str, seed: int) -> np.random.Generator:
-    return np.random.default_rng(np.random.SeedSequence([int(seed), zlib.crc32(name.encode())]))
+    return seeded_rng(name, seed)
 
 
 def _truncated(draw, n: int, low: float, high: float) -> np.ndarray:
@@ -57,36 +60,21 @@ def _truncated(draw, n: int, low: float, high: float) -> np.ndarray:
     raise RuntimeError("truncated draw did not converge")  # pragma: no cover - probability ~0
 
 
-@functools.lru_cache(maxsize=64)
 def _truncated_gamma_parameters(mean_s: float, std_s: float, upper_s: float) -> tuple[float, float]:
-    """Gamma (shape, scale) whose truncation to [0, upper) has the given mean and std.
-
-    Starts from the method of moments and corrects for the truncation (which matters for ``gam``: its long tail
-    passes h), so the drawn sequence's statistics are Table 1's rather than 3 % low.
-    """
-    from scipy import optimize, stats
-
-    def moments(log_params):
-        shape, scale = np.exp(log_params)
-        dist = stats.gamma(shape, scale=scale)
-        mass = dist.cdf(upper_s)
-        m1 = stats.gamma(shape + 1, scale=scale).cdf(upper_s) * shape * scale / mass
-        m2 = stats.gamma(shape + 2, scale=scale).cdf(upper_s) * shape * (shape + 1) * scale**2 / mass
-        return np.array([m1 / mean_s - 1.0, math.sqrt(max(m2 - m1 * m1, 0.0)) / std_s - 1.0])
-
-    start = np.log([(mean_s / std_s) ** 2, std_s**2 / mean_s])
-    sol = optimize.root(moments, start, tol=1e-12)
-    shape, scale = np.exp(sol.x) if sol.success else np.exp(start)
-    return float(shape), float(scale)
+    """Gamma (shape, scale) whose truncation to [0, upper) has the given mean and std (Table 1's, for ``gam``
+    and ``invgam``): :func:`canloop.sim.distributions.solve_truncated_gamma`, the sweep families' solver."""
+    return solve_truncated_gamma(float(mean_s), float(std_s), float(upper_s))[0]
 
 
 @dataclass(frozen=True)
 class DelaySequence:
     name: str
     spec: str
-    kind: str  # "ref" | "random" | "const" | "file"
+    kind: str  # "ref" | "random" | "const" | "file" | "family"
     const_s: float = 0.0
     trace: tuple[float, ...] = ()
+    mean_s: float = 0.0  # a family's statistics (kind "family")
+    std_s: float = 0.0
 
     def values(self, n: int, seed: int = 0, h: float = paper.H_S) -> np.ndarray:
         """tau_0 .. tau_{n-1} in seconds."""
@@ -98,6 +86,8 @@ class DelaySequence:
             reps = math.ceil(n / len(self.trace))
             return np.tile(np.asarray(self.trace), reps)[:n]
         rng = _rng(self.name, seed)
+        if self.kind == "family":
+            return FAMILIES[self.name].draw(rng.random(n), self.mean_s, self.std_s, h)
         scale = h / paper.H_S
         if self.name == "rd75":
             return rng.uniform(0.0, 0.75 * h, n)
@@ -114,6 +104,31 @@ class DelaySequence:
             shape, theta = _truncated_gamma_parameters(h - mean_s, std_s, h)
             return _truncated(lambda m: h - rng.gamma(shape, theta, m), n, 0.0, h)
         raise AssertionError(self.name)  # pragma: no cover
+
+    def check(self, h: float) -> None:
+        """Raise :class:`InputError` when the sequence cannot be drawn at sampling period h (a family's mean
+        outside [0, h) or a std it cannot reach there)."""
+        if self.kind == "family":
+            check_statistics(self.name, self.mean_s, self.std_s, h)
+            if self.std_s > 0.0:
+                FAMILIES[self.name].parameters(self.mean_s, self.std_s, h)
+
+    def nominal_statistics(self, h: float = paper.H_S) -> tuple[float, float]:
+        """The (mean, std) in seconds the sequence is defined by (not a drawn run's): a family's, Table 1's for
+        norm/gam/invgam (scaled with h), the interval's for rd75/rd100, a trace's own; ref is (0, 0)."""
+        if self.kind == "family":
+            return self.mean_s, self.std_s
+        if self.kind == "const":
+            return self.const_s, 0.0
+        if self.kind == "file":
+            return float(np.mean(self.trace)), float(np.std(self.trace))
+        if self.kind == "ref":
+            return 0.0, 0.0
+        if self.name in ("rd75", "rd100"):
+            width = (0.75 if self.name == "rd75" else 1.0) * h
+            return width / 2, width / math.sqrt(12.0)
+        pub = paper.PUBLISHED[self.name]
+        return pub.mean_ms / 1000.0 * h / paper.H_S, pub.std_s * h / paper.H_S
 
     def describe(self, n: int) -> str:
         if self.kind == "file" and len(self.trace) < n:
@@ -173,9 +188,27 @@ def _read_trace(path_spec: str, spec: str) -> tuple[float, ...]:
     return tuple(values)
 
 
-def parse_delay(spec: str) -> DelaySequence:
-    """Parse a delay spec; a bad spec raises InputError naming it and listing what is accepted."""
+def parse_delay(spec: str, h: float | None = paper.H_S) -> DelaySequence:
+    """Parse a delay spec; a bad spec raises InputError naming it and listing what is accepted. A family's
+    statistics are checked at sampling period ``h`` (None: not checked)."""
     s = spec.strip()
+    family, sep, stats_text = s.partition(":")
+    if sep and family in FAMILIES:
+        parts = stats_text.split(",")
+        try:
+            mean_s, std_s = (float(v) for v in parts) if len(parts) == 2 else (math.nan, math.nan)
+        except ValueError:
+            mean_s = std_s = math.nan
+        if not (math.isfinite(mean_s) and math.isfinite(std_s)):
+            raise InputError(f"delay {spec!r}: {family}:MEAN,STD needs two numbers in seconds, e.g. "
+                             f"{family_spec(family, 0.165, 0.04)}")
+        seq = DelaySequence(family, s, "family", mean_s=mean_s, std_s=std_s)
+        if h is not None:
+            try:
+                seq.check(h)
+            except InputError as err:
+                raise InputError(f"delay {spec!r}: {err}") from None
+        return seq
     if s == "ref":
         return DelaySequence("ref", s, "ref")
     if s in ("rd75", "rd100", "norm", "gam", "invgam"):

@@ -1,0 +1,230 @@
+"""Delay families by their statistics: a distribution truncated to [0, h) whose mean and std are given.
+
+The paper gives its delay sequences only as Table 1's mean and std and the shape of figures 2-4
+(:mod:`canloop.sim.delays`). A sweep asks the same question for any (mean, std): each family here is solved for
+the parameters whose *truncated* distribution on [0, h) has exactly that mean and std (as ``gam`` and ``invgam``
+are solved for Table 1), or says that the family cannot reach it.
+
+=========  ==============================================  =========================================
+family     distribution, truncated to [0, h)               reachable (mean m, std s), m in [0, h)
+=========  ==============================================  =========================================
+uniform    uniform on [m - sqrt(3) s, m + sqrt(3) s]        s <= min(m, h - m) / sqrt(3)
+normal     normal N(mu, sigma^2) truncated to [0, h)        s below the truncated exponentials' curve
+                                                            (the limit sigma -> inf), about m at small m
+gamma      gamma(shape, scale) truncated to [0, h)          s below the power law x^(shape-1) on [0, h)
+invgamma   h - X, X the gamma family with mean h - m        the gamma region mirrored about h/2
+=========  ==============================================  =========================================
+
+std = 0 is every family's limit: the constant delay m. Draws are by inverse transform of one stream of uniform
+numbers per (family, seed), so two cells of a map with the same seed see the same uniforms mapped through
+different quantile functions (common random numbers: the difference between neighbouring cells is the
+distribution's, not the draw's). Reproducible to the bit: numpy PCG64 seeded from (seed, family name).
+
+Spec strings (:func:`canloop.sim.delays.parse_delay`): ``FAMILY:MEAN,STD`` in seconds, e.g. ``normal:0.165,0.04``.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import zlib
+from dataclasses import dataclass
+
+import numpy as np
+
+from canloop.errors import InputError
+
+SQRT3 = math.sqrt(3.0)
+_RELATIVE_TOL = 1e-7  # the solved distribution's moments must be this close to the asked ones
+
+
+def seeded_rng(name: str, seed: int) -> np.random.Generator:
+    """The stream of sequence ``name`` for ``seed`` (the one seeding rule of every delay sequence)."""
+    return np.random.default_rng(np.random.SeedSequence([int(seed), zlib.crc32(name.encode())]))
+
+
+class Unreachable(InputError):
+    """The family cannot have this (mean, std) on [0, h)."""
+
+
+# -- gamma truncated to [0, upper) ---------------------------------------------------------------------------
+
+def truncated_gamma_moments(shape: float, scale: float, upper_s: float) -> tuple[float, float]:
+    """Mean and std of gamma(shape, scale) truncated to [0, upper): E[X^j | X < u] through P(shape + j, u/scale)."""
+    from scipy import special
+
+    x = upper_s / scale
+    mass = special.gammainc(shape, x)
+    m1 = special.gammainc(shape + 1, x) * shape * scale / mass
+    m2 = special.gammainc(shape + 2, x) * shape * (shape + 1) * scale**2 / mass
+    return float(m1), math.sqrt(max(float(m2 - m1 * m1), 0.0))
+
+
+@functools.lru_cache(maxsize=4096)
+def solve_truncated_gamma(mean_s: float, std_s: float, upper_s: float) -> tuple[tuple[float, float], bool]:
+    """Gamma (shape, scale) whose truncation to [0, upper) has the given mean and std, and whether it does.
+
+    Starts from the method of moments and corrects for the truncation (which matters for ``gam``: its long tail
+    passes h, so the untruncated moments would give statistics 3 % low). Returns the start and False when the
+    root finder does not reach the moments (the family cannot have them).
+    """
+    from scipy import optimize, stats
+
+    def residual(log_params):
+        shape, scale = np.exp(log_params)
+        dist = stats.gamma(shape, scale=scale)
+        mass = dist.cdf(upper_s)
+        m1 = stats.gamma(shape + 1, scale=scale).cdf(upper_s) * shape * scale / mass
+        m2 = stats.gamma(shape + 2, scale=scale).cdf(upper_s) * shape * (shape + 1) * scale**2 / mass
+        return np.array([m1 / mean_s - 1.0, math.sqrt(max(m2 - m1 * m1, 0.0)) / std_s - 1.0])
+
+    start = np.log([(mean_s / std_s) ** 2, std_s**2 / mean_s])
+    with np.errstate(all="ignore"):
+        sol = optimize.root(residual, start, tol=1e-12)
+        ok = bool(sol.success) and bool(np.all(np.isfinite(sol.x)))
+        if ok:
+            ok = bool(np.max(np.abs(residual(sol.x))) < _RELATIVE_TOL)
+    shape, scale = np.exp(sol.x) if ok else np.exp(start)
+    return (float(shape), float(scale)), ok
+
+
+# -- normal truncated to [0, upper) --------------------------------------------------------------------------
+
+def truncated_normal_moments(mu: float, sigma: float, upper_s: float) -> tuple[float, float]:
+    from scipy import stats
+
+    m, v = stats.truncnorm.stats(-mu / sigma, (upper_s - mu) / sigma, loc=mu, scale=sigma, moments="mv")
+    return float(m), math.sqrt(max(float(v), 0.0))
+
+
+@functools.lru_cache(maxsize=4096)
+def solve_truncated_normal(mean_s: float, std_s: float, upper_s: float) -> tuple[tuple[float, float], bool]:
+    """(mu, sigma) of the normal whose truncation to [0, upper) has the given mean and std, and whether it does."""
+    from scipy import optimize
+
+    def residual(p):
+        mu, sigma = p[0] * upper_s, math.exp(p[1]) * upper_s
+        m, s = truncated_normal_moments(mu, sigma, upper_s)
+        return np.array([(m - mean_s) / upper_s, s / std_s - 1.0])
+
+    best = None
+    # the untruncated guess first; then far-off centres (the truncated exponentials' side of the region)
+    for mu0, sigma0 in ((mean_s, std_s), (mean_s, 2 * std_s), (-upper_s, upper_s), (2 * upper_s, upper_s)):
+        with np.errstate(all="ignore"):
+            try:
+                sol = optimize.root(residual, [mu0 / upper_s, math.log(sigma0 / upper_s)], tol=1e-13)
+            except (ValueError, FloatingPointError):  # pragma: no cover - scipy's own domain errors
+                continue
+            if not np.all(np.isfinite(sol.x)):
+                continue
+            err = float(np.max(np.abs(residual(sol.x))))
+        if best is None or err < best[1]:
+            best = (sol.x, err)
+        if err < _RELATIVE_TOL * 1e-2:
+            break
+    if best is None or best[1] >= _RELATIVE_TOL:
+        return (mean_s, std_s), False
+    return (float(best[0][0] * upper_s), float(math.exp(best[0][1]) * upper_s)), True
+
+
+# -- the families --------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class DelayFamily:
+    """A family: ``solve(mean, std, h)`` gives its parameters (or raises :class:`Unreachable`), ``quantile``
+    maps uniform numbers in [0, 1) to delays in [0, h)."""
+
+    name: str
+    describe: str
+    reach: str  # what it can reach, for the error message
+
+    def parameters(self, mean_s: float, std_s: float, h: float) -> tuple[float, float]:
+        check_statistics(self.name, mean_s, std_s, h)
+        params, ok = self._solve(mean_s, std_s, h)
+        if not ok:
+            raise Unreachable(f"{self.name} with mean {mean_s:g} s cannot have std {std_s:g} s on [0, h = {h:g} s) "
+                              f"({self.reach})")
+        return params
+
+    def draw(self, u: np.ndarray, mean_s: float, std_s: float, h: float) -> np.ndarray:
+        """Delays from uniforms u in [0, 1): the truncated distribution's quantiles (std 0: the constant mean)."""
+        if std_s == 0.0:
+            return np.full(u.shape, float(mean_s))
+        values = self._quantile(u, self.parameters(mean_s, std_s, h), h)
+        return np.clip(values, 0.0, math.nextafter(h, 0.0))
+
+    # each family overrides these two
+    def _solve(self, mean_s, std_s, h):  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def _quantile(self, u, params, h):  # pragma: no cover - abstract
+        raise NotImplementedError
+
+
+class _Uniform(DelayFamily):
+    def _solve(self, mean_s, std_s, h):
+        lo, hi = mean_s - SQRT3 * std_s, mean_s + SQRT3 * std_s
+        tol = 1e-12 * h
+        return (max(lo, 0.0), min(hi, h)), lo >= -tol and hi <= h + tol
+
+    def _quantile(self, u, params, h):
+        lo, hi = params
+        return lo + (hi - lo) * u
+
+
+class _Normal(DelayFamily):
+    def _solve(self, mean_s, std_s, h):
+        return solve_truncated_normal(float(mean_s), float(std_s), float(h))
+
+    def _quantile(self, u, params, h):
+        from scipy import stats
+
+        mu, sigma = params
+        return stats.truncnorm.ppf(u, -mu / sigma, (h - mu) / sigma, loc=mu, scale=sigma)
+
+
+class _Gamma(DelayFamily):
+    def _solve(self, mean_s, std_s, h):
+        return solve_truncated_gamma(float(mean_s), float(std_s), float(h))
+
+    def _quantile(self, u, params, h):
+        from scipy import special
+
+        shape, scale = params
+        return scale * special.gammaincinv(shape, u * special.gammainc(shape, h / scale))
+
+
+class _InvertedGamma(DelayFamily):
+    def _solve(self, mean_s, std_s, h):
+        if mean_s == 0.0:
+            return (0.0, 0.0), False
+        return solve_truncated_gamma(float(h - mean_s), float(std_s), float(h))
+
+    def _quantile(self, u, params, h):
+        return h - _Gamma._quantile(self, u, params, h)
+
+
+FAMILIES: dict[str, DelayFamily] = {
+    f.name: f
+    for f in (
+        _Uniform("uniform", "uniform on [m - sqrt(3) s, m + sqrt(3) s]", "needs std <= min(mean, h - mean) / sqrt(3)"),
+        _Normal("normal", "normal truncated to [0, h)", "at small means the std can reach about the mean"),
+        _Gamma("gamma", "gamma truncated to [0, h)", "the std is bounded by the power law's x^(k-1) on [0, h)"),
+        _InvertedGamma("invgamma", "h minus a truncated gamma variable", "the gamma region mirrored about h/2"),
+    )
+}
+
+
+def check_statistics(family: str, mean_s: float, std_s: float, h: float) -> None:
+    """A mean in [0, h) and a std >= 0 (what every family needs before solving)."""
+    if not (math.isfinite(mean_s) and 0.0 <= mean_s < h):
+        raise InputError(f"{family} mean {mean_s!r} s: must be in [0, h) = [0, {h:g}) s")
+    if not (math.isfinite(std_s) and std_s >= 0.0):
+        raise InputError(f"{family} std {std_s!r} s: must be a number >= 0")
+    if std_s > 0.0 and mean_s == 0.0:
+        raise Unreachable(f"{family} with mean 0 s cannot have std {std_s:g} s (every delay would be 0)")
+
+
+def family_spec(family: str, mean_s: float, std_s: float) -> str:
+    """The delay spec of a family's cell; its numbers read back to the same floats (``repr``)."""
+    return f"{family}:{float(mean_s)!r},{float(std_s)!r}"
