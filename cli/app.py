@@ -19,6 +19,7 @@ from canloop.errors import InputError, OneLineArgumentParser
 COMMANDS = {
     "sim": "canloop.cli.commands.sim",
     "table": "canloop.cli.commands.table",
+    "sweep": "canloop.cli.commands.sweep",
     "sequences": "canloop.cli.commands.sequences",
     "replay": "canloop.analysis.replay",
     "bus": "canloop.cli.commands.bus",

@@ -206,8 +206,8 @@ def parse_delay(spec: str, h: float | None = paper.H_S) -> DelaySequence:
         if h is not None:
             try:
                 seq.check(h)
-            except InputError as err:
-                raise InputError(f"delay {spec!r}: {err}") from None
+            except InputError as err:  # Unreachable stays Unreachable (a sweep may skip the cell)
+                raise type(err)(f"delay {spec!r}: {err}") from None
         return seq
     if s == "ref":
         return DelaySequence("ref", s, "ref")

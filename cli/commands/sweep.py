@@ -1,0 +1,157 @@
+"""canloop sweep: many experiments from a TOML file (or flags), as a Parquet table; resumable; on Dask."""
+
+from __future__ import annotations
+
+import sys
+
+from ._common import plots_dir, positive_int, print_json
+
+HELP = ("run a sweep of experiments (axes over the configuration, delay families x seeds) into a Parquet file; "
+        "resumable, on a local or remote Dask cluster")
+
+
+def add_arguments(p) -> None:
+    p.add_argument("spec", nargs="?", metavar="SPEC.toml", help="the sweep file (see sweeps/smoke.toml)")
+    p.add_argument("--out", required=True, metavar="FILE.parquet",
+                   help="results, one row per experiment; an existing file is resumed (only missing rows run)")
+    p.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                   help="run on this Dask cluster (default: a local cluster on this machine's cores)")
+    p.add_argument("--workers", type=positive_int, help="local cluster's worker processes (default: all cores; "
+                   "1: in this process)")
+    p.add_argument("--axis", action="append", default=[], metavar="FIELD=V1,V2",
+                   help="an axis over an ExperimentConfig field (over the file's), e.g. model=1,2 or rls.p0=[1.0,100.0]")
+    p.add_argument("--delays", metavar="SPEC,SPEC", help="the delay specs (over the file's), e.g. rd100,normal:0.1,0.02")
+    p.add_argument("--seeds", type=positive_int, help="seeds 0..N-1 (over the file's)")
+    p.add_argument("--summary", action="store_true", help="print the improvement and ISE per cell as a table")
+    p.add_argument("--plots", metavar="DIR", help="write the improvement heatmaps and ISE-against-mean figures")
+    p.add_argument("--json", action="store_true", help="print one JSON document")
+
+
+def _overrides(args) -> dict:
+    """The command line's tables, as a sweep file would hold them."""
+    from canloop.errors import InputError
+
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # pragma: no cover - Python 3.10
+        import tomli as tomllib
+    out: dict = {}
+    for text in args.axis:
+        name, sep, values = text.partition("=")
+        name = name.strip()
+        if not sep or not name or not values.strip():
+            raise InputError(f"--axis {text!r}: give FIELD=V1,V2 (e.g. model=1,2)")
+        values = values.strip()
+        if not values.startswith("["):
+            items = []
+            for item in values.split(","):
+                item = item.strip()
+                try:
+                    tomllib.loads(f"v = {item}")
+                    items.append(item)
+                except tomllib.TOMLDecodeError:
+                    items.append('"' + item.replace("\\", "\\\\").replace('"', '\\"') + '"')
+            values = "[" + ", ".join(items) + "]"
+        try:
+            parsed = tomllib.loads(f"v = {values}")["v"]
+        except tomllib.TOMLDecodeError as err:
+            raise InputError(f"--axis {text!r}: not a list of values ({err})") from None
+        out.setdefault("axes", {})[name] = parsed
+    if args.delays is not None:
+        specs = _split_delays(args.delays)
+        out.setdefault("delays", {})["specs"] = specs
+    if args.seeds is not None:
+        out.setdefault("sweep", {})["seeds"] = args.seeds
+    return out
+
+
+def _split_delays(text: str) -> list[str]:
+    """rd100,normal:0.1,0.02 -> ["rd100", "normal:0.1,0.02"]: a comma before a number continues a family spec."""
+    specs: list[str] = []
+    for item in text.split(","):
+        item = item.strip()
+        if specs and item and (item[0].isdigit() or item[0] in ".-") and ":" in specs[-1] \
+                and specs[-1].count(",") == 0 and not specs[-1].startswith(("const:", "file:")):
+            specs[-1] += "," + item
+        elif item:
+            specs.append(item)
+    return specs
+
+
+def run(args) -> int:
+    from canloop.errors import InputError
+    from canloop.sim.engine import open_engine
+    from canloop.sim.sweep import execute, load_spec, spec_from_document
+    from canloop.sim.sweepfile import SweepFile
+
+    overrides = _overrides(args)
+    if args.spec is not None:
+        spec = load_spec(args.spec, overrides)
+    elif overrides.get("axes") or overrides.get("delays"):
+        spec = spec_from_document(overrides, "command line")
+    else:
+        raise InputError("give a sweep file (SPEC.toml) or --axis/--delays on the command line")
+    sweep_file = SweepFile(args.out)
+    sweep_file.check()
+    if args.plots is not None:
+        from pathlib import Path
+
+        existing = Path(args.plots)
+        if existing.exists() and not existing.is_dir():
+            raise InputError(f"--plots {args.plots}: is a file, not a directory")
+    experiments = spec.experiments()
+    done_ids = sweep_file.done_ids()
+    missing = sum(1 for e in experiments if e.row_id not in done_ids)
+    engine = open_engine(args.scheduler, args.workers, missing)  # a bad scheduler fails here: nothing written
+    progress = _progress(missing)
+    try:
+        with engine:
+            table, done = execute(spec, sweep_file, engine, progress.update if progress else None, experiments)
+    except KeyboardInterrupt:
+        if progress:
+            progress.close()
+        sys.stderr.write(f"canloop sweep: interrupted; the finished rows are kept in {sweep_file.journal}; "
+                         "run the same command again to compute only the rest\n")
+        return 130
+    if progress:
+        progress.close()
+    doc = {
+        "spec": spec.source, "out": str(sweep_file.path), "rows": done.rows, "computed": done.computed,
+        "reused": done.reused, "wall_s": done.wall_s, "engine": done.engine,
+        "experiments_per_s": done.computed / done.wall_s if done.wall_s > 0 and done.computed else None,
+        "skipped_unreachable_cells": list(spec.skipped),
+    }
+    summary = None
+    if args.summary or args.plots or args.json:
+        from canloop.analysis.sweep_summary import summarise
+
+        summary = summarise(table, spec.axis_columns)
+    if args.plots is not None:
+        from canloop.analysis.sweep_plots import plot_sweep
+
+        doc["plots"] = [str(p) for p in plot_sweep(summary, plots_dir(args.plots))]
+    if args.json:
+        doc["summary"] = summary
+        print_json(doc)
+        return 0
+    rate = f", {doc['experiments_per_s']:.0f} experiments/s" if doc["experiments_per_s"] else ""
+    print(f"sweep {spec.source}: {done.rows} rows ({done.computed} computed, {done.reused} already in the file) "
+          f"in {done.wall_s:.1f} s on {done.engine}{rate} -> {sweep_file.path}")
+    if spec.skipped:
+        print(f"{len(spec.skipped)} grid cells left out as unreachable by their family (e.g. {spec.skipped[0]})")
+    if args.summary:
+        from canloop.analysis.sweep_summary import render_summary
+
+        print(render_summary(summary))
+    for p in doc.get("plots", []):
+        print(f"wrote {p}")
+    return 0
+
+
+def _progress(total: int):
+    """A progress bar on a terminal (experiments, rate, time left) once the sweep has run 2 s; none otherwise."""
+    if total == 0 or not sys.stderr.isatty():
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit="exp", delay=2.0, file=sys.stderr, smoothing=0.1, dynamic_ncols=True)

@@ -1,0 +1,193 @@
+"""Where experiments run: in this process, on a local Dask cluster, or on an existing one (``tcp://HOST:PORT``).
+
+:func:`open_engine` returns an engine whose :meth:`Engine.run` takes experiments and yields (index, row)
+pairs as batches finish, in no particular order; the caller puts them in order (a sweep writes them by row id,
+:func:`run_configs` returns them in the order asked). Every backend computes a row with the same function,
+:func:`canloop.sim.sweep.run_batch`, so where a row was computed does not change a bit of it.
+
+Dask (``dask.distributed``) brings the scheduling: batches of experiments are tasks; a worker that dies takes
+its running tasks with it, and the scheduler gives them to another worker (the rows are deterministic, so a
+recomputed batch is the same batch). The local cluster has one single-threaded worker process per core (the
+simulation is pure Python: threads would share one interpreter lock).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Iterator, Sequence
+
+from canloop import __version__
+from canloop.errors import InputError
+from canloop.sim.experiment import ExperimentConfig
+
+CONNECT_TIMEOUT_S = 5.0
+WORKER_WAIT_S = 30.0
+
+
+def batch_size(n: int, workers: int) -> int:
+    """Experiments per task: about 8 tasks per worker (balance, and little lost when a worker dies), at most
+    200 (a batch takes about a second), at least 1."""
+    return max(1, min(200, math.ceil(n / (8 * max(1, workers)))))
+
+
+def _worker_version() -> str:
+    import canloop
+
+    return canloop.__version__
+
+
+class Engine:
+    """Runs batches; ``workers`` says how many run at once."""
+
+    name = "inline"
+    workers = 1
+
+    def run(self, configs: Sequence[ExperimentConfig]) -> Iterator[tuple[int, dict]]:
+        from canloop.sim.sweep import run_batch
+
+        for i, cfg in enumerate(configs):
+            yield i, run_batch([cfg])[0]
+
+    def close(self) -> None:
+        pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class DaskEngine(Engine):
+    def __init__(self, client, cluster=None, name: str = "dask") -> None:
+        self.client = client
+        self.cluster = cluster
+        self.name = name
+
+    @property
+    def workers(self) -> int:
+        info = self.client.scheduler_info(n_workers=-1) if _accepts_n_workers(self.client) else \
+            self.client.scheduler_info()
+        return max(1, sum(w.get("nthreads", 1) for w in info.get("workers", {}).values()))
+
+    def run(self, configs: Sequence[ExperimentConfig]) -> Iterator[tuple[int, dict]]:
+        from distributed import as_completed
+
+        from canloop.sim.sweep import run_batch
+
+        if not configs:
+            return
+        size = batch_size(len(configs), self.workers)
+        starts = list(range(0, len(configs), size))
+        tag = os.urandom(6).hex()
+        start_of = {}
+        pending = as_completed(with_results=True)
+        for start in starts:
+            future = self.client.submit(run_batch, list(configs[start:start + size]), pure=False,
+                                        key=f"canloop-batch-{tag}-{start}")
+            start_of[future.key] = start
+            pending.add(future)
+        for future, rows in pending:
+            start = start_of.pop(future.key)
+            future.release()
+            for j, row in enumerate(rows):
+                yield start + j, row
+
+    def close(self) -> None:
+        try:
+            self.client.close()
+        finally:
+            if self.cluster is not None:
+                self.cluster.close()
+
+
+def _accepts_n_workers(client) -> bool:
+    import inspect
+
+    return "n_workers" in inspect.signature(client.scheduler_info).parameters
+
+
+def open_engine(scheduler: str | None = None, workers: int | None = None, n_experiments: int | None = None) -> Engine:
+    """The engine for ``scheduler`` (None: a local cluster of ``workers`` processes, default all cores; "inline":
+    this process). A local sweep of fewer than 8 experiments, or one worker, runs in this process."""
+    if scheduler == "inline":
+        return Engine()
+    if scheduler is None:
+        workers = workers or os.cpu_count() or 1
+        if workers == 1 or (n_experiments is not None and n_experiments < 8):
+            return Engine()
+        return _local_cluster(workers)
+    return _connect(scheduler)
+
+
+def _quiet_dask() -> None:
+    import logging
+
+    import dask
+
+    dask.config.set({"logging.distributed": "error"})
+    for name in ("distributed", "distributed.core", "distributed.worker", "distributed.scheduler",
+                 "distributed.nanny", "distributed.comm"):
+        logging.getLogger(name).setLevel(logging.ERROR)
+
+
+def _local_cluster(workers: int) -> DaskEngine:
+    import logging
+    import warnings
+
+    _quiet_dask()
+    from distributed import Client, LocalCluster
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                               dashboard_address=None, worker_dashboard_address=None,
+                               silence_logs=logging.ERROR, scheduler_port=0)
+        client = Client(cluster)
+    return DaskEngine(client, cluster, name=f"local Dask cluster ({workers} workers)")
+
+
+def _connect(address: str) -> DaskEngine:
+    if not address.startswith(("tcp://", "tls://", "inproc://", "ucx://")):
+        raise InputError(f"--scheduler {address!r}: give the scheduler's address as tcp://HOST:PORT")
+    _quiet_dask()
+    import warnings
+
+    from distributed import Client
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            client = Client(address, timeout=CONNECT_TIMEOUT_S)
+    except (OSError, TimeoutError) as err:
+        reason = str(err).splitlines()[0] if str(err) else type(err).__name__
+        raise InputError(f"--scheduler {address}: cannot reach a Dask scheduler there within "
+                         f"{CONNECT_TIMEOUT_S:g} s ({reason[:160]})") from None
+    except ValueError as err:
+        raise InputError(f"--scheduler {address}: {err}") from None
+    try:
+        client.wait_for_workers(1, timeout=WORKER_WAIT_S)
+    except (TimeoutError, OSError):
+        client.close()
+        raise InputError(f"--scheduler {address}: the scheduler has no worker after {WORKER_WAIT_S:g} s") from None
+    versions = client.run(_worker_version)
+    wrong = {w: v for w, v in versions.items() if v != __version__}
+    if wrong:
+        client.close()
+        worker, version = next(iter(wrong.items()))
+        raise InputError(f"--scheduler {address}: worker {worker} runs canloop {version}, this is {__version__}: "
+                         "install the same canloop on every worker")
+    return DaskEngine(client, name=f"Dask cluster at {address}")
+
+
+def run_configs(configs: Sequence[ExperimentConfig], workers: int | None = None, scheduler: str | None = None,
+                progress=None) -> list[dict]:
+    """The rows of ``configs``, in their order (what :mod:`canloop.sim.tables` uses)."""
+    out: list[dict | None] = [None] * len(configs)
+    with open_engine(scheduler, workers, len(configs)) as engine:
+        for i, row in engine.run(configs):
+            out[i] = row
+            if progress is not None:
+                progress(1)
+    return out  # type: ignore[return-value]
