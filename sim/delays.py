@@ -128,7 +128,8 @@ class DelaySequence:
             width = (0.75 if self.name == "rd75" else 1.0) * h
             return width / 2, width / math.sqrt(12.0)
         pub = paper.PUBLISHED[self.name]
-        return pub.mean_ms / 1000.0 * h / paper.H_S, pub.std_s * h / paper.H_S
+        scale = h / paper.H_S  # as values() scales them
+        return pub.mean_ms / 1000.0 * scale, pub.std_s * scale
 
     def describe(self, n: int) -> str:
         if self.kind == "file" and len(self.trace) < n:

@@ -1,15 +1,14 @@
 """The paper's two tables (both labelled "Table 1"), over many seeds, with 95 % intervals; and the sensitivity
 of the result to the paper's unstated choices.
 
-Runs are independent, so they are spread over the machine's cores (``workers``); every run is seeded, so the
-result does not depend on how the work was split.
+Runs are independent, so they go through the sweeps' engine (:mod:`canloop.sim.engine`: a local Dask cluster on
+the machine's cores, ``workers`` of them, or an existing cluster, ``scheduler``); every run is seeded, so the
+result does not depend on how the work was split or where it ran.
 """
 
 from __future__ import annotations
 
 import math
-import os
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,31 +30,24 @@ class RunResult:
     b_sum: float
 
 
+def _run_result(row: dict) -> RunResult:
+    theta = row["theta"]
+    return RunResult(ise=row["ise"], tau_mean_s=row["tau_mean_s"], tau_std_s=row["tau_std_s"], theta=tuple(theta),
+                     pe_rms=row["pe_rms"], b_sum=float(np.sum(theta[2:])))
+
+
 def run_one(cfg: ExperimentConfig) -> RunResult:
-    from canloop.sim.loop import simulate
+    """One experiment, as a sweep computes its row (:func:`canloop.sim.sweep.run_experiment`)."""
+    from canloop.sim.sweep import run_experiment
 
-    tr = simulate(cfg)
-    tau = tr.tau_actual
-    lo, hi = cfg.ise_window_s
-    w = (tr.t >= lo) & (tr.t <= hi)
-    pe = tr.prediction_error[w]
-    theta = tr.theta[-1]
-    return RunResult(
-        ise=tr.ise,
-        tau_mean_s=float(np.nanmean(tau)),
-        tau_std_s=float(np.nanstd(tau)),
-        theta=tuple(float(v) for v in theta),
-        pe_rms=float(np.sqrt(np.nanmean(pe**2))),
-        b_sum=float(np.sum(theta[2:])),
-    )
+    return _run_result(run_experiment(cfg))
 
 
-def run_many(configs: list[ExperimentConfig], workers: int | None = None) -> list[RunResult]:
-    workers = workers or os.cpu_count() or 1
-    if workers == 1 or len(configs) < 8:
-        return [run_one(c) for c in configs]
-    with ProcessPoolExecutor(max_workers=workers) as pool:
-        return list(pool.map(run_one, configs, chunksize=max(1, len(configs) // (4 * workers))))
+def run_many(configs: list[ExperimentConfig], workers: int | None = None, scheduler: str | None = None) -> list[RunResult]:
+    """The experiments on the sweeps' engine (a local Dask cluster of ``workers`` processes, or ``scheduler``)."""
+    from canloop.sim.engine import run_configs
+
+    return [_run_result(row) for row in run_configs(configs, workers=workers, scheduler=scheduler)]
 
 
 def mean_ci(values: list[float]) -> tuple[float, float, float]:
@@ -86,7 +78,8 @@ def _interval(m_lo_hi: tuple[float, float, float]) -> dict:
     return {"mean": m, "ci95": [lo, hi]}
 
 
-def paper_table(seeds: int = 30, base: ExperimentConfig | None = None, delays=paper.DELAY_NAMES, workers=None) -> dict:
+def paper_table(seeds: int = 30, base: ExperimentConfig | None = None, delays=paper.DELAY_NAMES, workers=None,
+                scheduler: str | None = None) -> dict:
     """Both tables: per delay, the actual delay statistics, ISE of model 1 and 2, improvement, identification."""
     base = base or ExperimentConfig()
     configs, keys = [], []
@@ -95,7 +88,7 @@ def paper_table(seeds: int = 30, base: ExperimentConfig | None = None, delays=pa
             for s in range(1 if d == "ref" else seeds):
                 configs.append(base.with_(model=model, delay=d, seed=s))
                 keys.append((d, model))
-    results = run_many(configs, workers)
+    results = run_many(configs, workers, scheduler)
     by: dict[tuple[str, int], list[RunResult]] = {}
     for key, res in zip(keys, results):
         by.setdefault(key, []).append(res)
@@ -170,7 +163,8 @@ def sensitivity_variants(base: ExperimentConfig) -> list[tuple[str, ExperimentCo
     ]
 
 
-def sensitivity_table(seeds: int = 10, base: ExperimentConfig | None = None, delays=("rd100", "invgam"), workers=None) -> dict:
+def sensitivity_table(seeds: int = 10, base: ExperimentConfig | None = None, delays=("rd100", "invgam"), workers=None,
+                      scheduler: str | None = None) -> dict:
     base = base or ExperimentConfig()
     variants = sensitivity_variants(base)
     configs, keys = [], []
@@ -180,7 +174,7 @@ def sensitivity_table(seeds: int = 10, base: ExperimentConfig | None = None, del
                 for s in range(1 if d == "ref" else seeds):
                     configs.append(cfg.with_(model=model, delay=d, seed=s))
                     keys.append((vi, d, model))
-    results = run_many(configs, workers)
+    results = run_many(configs, workers, scheduler)
     by: dict = {}
     for key, res in zip(keys, results):
         by.setdefault(key, []).append(res.ise)

@@ -12,7 +12,9 @@ def add_arguments(p) -> None:
     add_reading_arguments(p)
     p.add_argument("--sensitivity", action="store_true", help="also vary the paper's unstated choices one at a time")
     p.add_argument("--sensitivity-seeds", type=positive_int, default=10, help="seeds per run in --sensitivity")
-    p.add_argument("--workers", type=positive_int, help="processes (default: all cores)")
+    p.add_argument("--workers", type=positive_int, help="local Dask cluster's processes (default: all cores; 1: this "
+                   "process)")
+    p.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="run on this Dask cluster (as canloop sweep does)")
     p.add_argument("--json", action="store_true")
     p.add_argument("--plots", metavar="DIR", help="write figures like the paper's 2-7 as PNG into DIR")
 
@@ -27,9 +29,10 @@ def run(args) -> int:
 
     base = ExperimentConfig(ise_definition=args.ise, reference=Reference.parse(args.reference))
     out = plots_dir(args.plots)  # after the inputs are checked: a mistake leaves no empty folder behind
-    doc = paper_table(args.seeds, base, workers=args.workers)
+    doc = paper_table(args.seeds, base, workers=args.workers, scheduler=args.scheduler)
     if args.sensitivity:
-        doc["sensitivity"] = sensitivity_table(args.sensitivity_seeds, base, workers=args.workers)
+        doc["sensitivity"] = sensitivity_table(args.sensitivity_seeds, base, workers=args.workers,
+                                               scheduler=args.scheduler)
     if out is not None:
         from canloop.analysis.figures import plot_paper_figures
 

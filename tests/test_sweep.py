@@ -1,0 +1,280 @@
+"""canloop sweep: the delay families' statistics, the sweep file's errors, row identity, resuming an interrupted
+sweep without a duplicate or a hole, and the same numbers to the bit in every run (the Dask cluster test is in
+tests/test_sweep_dask.py)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from scipy import integrate, stats
+
+from canloop import __version__
+from canloop.cli.app import main
+from canloop.errors import InputError
+from canloop.sim.delays import parse_delay
+from canloop.sim.distributions import FAMILIES, Unreachable
+from canloop.sim.engine import Engine
+from canloop.sim.experiment import ExperimentConfig, Reference
+from canloop.sim.sweep import execute, spec_from_document
+from canloop.sim.sweepfile import SweepFile, read_config
+
+H = 0.33
+
+
+# -- the delay families ------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("family,mean_s,std_s", [
+    ("uniform", 0.165, 0.06), ("uniform", 0.05, 0.02),
+    ("normal", 0.165, 0.04), ("normal", 0.04, 0.035), ("normal", 0.3, 0.02),
+    ("gamma", 0.059, 0.06), ("gamma", 0.2, 0.05),
+    ("invgamma", 0.251, 0.04), ("invgamma", 0.1, 0.05),
+])
+def test_family_draws_have_the_asked_statistics(family, mean_s, std_s):
+    v = parse_delay(f"{family}:{mean_s},{std_s}").values(200_000, seed=7)
+    assert v.min() >= 0.0 and v.max() < H
+    # 200 000 draws: the sample mean scatters by std / 450 (< 0.2 ms), the std by a little more
+    assert v.mean() == pytest.approx(mean_s, abs=5e-4)
+    assert v.std() == pytest.approx(std_s, abs=6e-4)
+
+
+def test_truncated_normal_parameters_against_numerical_integrals():
+    mu, sigma = FAMILIES["normal"].parameters(0.04, 0.035, H)
+    density = stats.norm(mu, sigma).pdf
+    mass = integrate.quad(density, 0, H)[0]
+    m1 = integrate.quad(lambda x: x * density(x), 0, H)[0] / mass
+    m2 = integrate.quad(lambda x: x * x * density(x), 0, H)[0] / mass
+    assert m1 == pytest.approx(0.04, rel=1e-6)
+    assert math.sqrt(m2 - m1 * m1) == pytest.approx(0.035, rel=1e-6)
+    assert mu < 0.04  # the mass piled against 0 needs a centre below the mean
+
+
+@pytest.mark.parametrize("spec,why", [
+    # uniform: the interval m +- sqrt(3) s must fit in [0, h): 0.05 - sqrt(3) 0.04 < 0
+    ("uniform:0.05,0.04", "cannot have std"),
+    # gamma: k = m / (h - m) = 9 at m = 0.297; the power law's std sqrt(k/(k+2)) h/(k+1) = 0.0299 < 0.04 (by hand)
+    ("gamma:0.297,0.04", "cannot have std"),
+    ("normal:0.0,0.01", "every delay would be 0"),
+    ("normal:0.33,0.01", "must be in [0, h)"),
+    ("gamma:-0.01,0.01", "must be in [0, h)"),
+])
+def test_unreachable_statistics_are_refused(spec, why):
+    with pytest.raises(InputError, match=__import__("re").escape(why)):
+        parse_delay(spec)
+
+
+def test_std_zero_is_the_constant_mean_and_cells_share_their_uniforms():
+    np.testing.assert_array_equal(parse_delay("gamma:0.1,0.0").values(4, 3), [0.1] * 4)
+    a = parse_delay("uniform:0.1,0.02").values(50, 5)
+    b = parse_delay("uniform:0.2,0.02").values(50, 5)
+    np.testing.assert_allclose(b - a, 0.1, atol=1e-12)  # common random numbers: the same uniforms shifted
+
+
+# -- the sweep file ----------------------------------------------------------------------------------------
+
+SMALL = {
+    "sweep": {"seeds": 3},
+    "base": {"duration_s": 20.0},
+    "axes": {"model": [1, 2]},
+    "delays": {"specs": ["rd100"], "grid": [{"family": "normal", "mean_s": [0.1], "std_s": [0.0, 0.03]}]},
+}
+
+
+def _write(tmp_path, text: str):
+    path = tmp_path / "s.toml"
+    path.write_text(text)
+    return path
+
+
+BAD = [
+    ('[axes]\nmodle = [1, 2]\n', "axes.modle: 'modle' is not a field of ExperimentConfig"),
+    ('[axes]\n"rls.pzero" = [1.0]\n', "axes.rls.pzero: 'pzero' is not a field of rls"),
+    ('[axes]\nmodel = []\n', "axes.model: empty axis"),
+    ('[axes]\nmodel = [1, 3]\n', "axes.model[1] = 3: model 3: must be 1 or 2"),
+    ('[sweep]\nseed = 3\n', "sweep.seed: unknown key"),
+    ('[delays]\nspecs = []\n', "delays.specs: empty axis"),
+    ('[[delays.grid]]\nfamily = "normal"\nmean_s = [0.1, 0.4]\nstd_s = [0.01]\n',
+     "delays.grid[0].mean_s[1] = 0.4: a mean must be in [0, h) = [0, 0.33) s"),
+    ('[[delays.grid]]\nfamily = "uniform"\nmean_s = [0.05]\nstd_s = [0.04]\n',
+     "delays.grid[0]: mean_s[0] = 0.05, std_s[0] = 0.04: uniform with mean 0.05 s cannot have std 0.04 s"),
+    ('[[delays.grid]]\nfamily = "weibull"\nmean_s = [0.1]\nstd_s = [0.01]\n', "delays.grid[0].family = 'weibull'"),
+    ('[delays]\nspecs = ["rd101"]\n', "delays.specs[0]: delay 'rd101': unknown"),
+    ('[base]\nrls = {p0 = "big"}\n', "base.rls.p0: 'big' is not a number"),
+    ('[axes]\nmodel = [1, 2\n', "not valid TOML"),
+]
+
+
+@pytest.mark.parametrize("text,message", BAD)
+def test_bad_sweep_file_is_one_line_exit_2_and_writes_nothing(tmp_path, capsys, text, message):
+    spec = _write(tmp_path, text if "delays" in text else text + '[delays]\nspecs = ["rd100"]\n')
+    out = tmp_path / "out.parquet"
+    assert main(["sweep", str(spec), "--out", str(out), "--workers", "1"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and str(spec) in err and message in err, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.toml"]  # no file, no journal
+
+
+def test_unreachable_scheduler_is_one_line_exit_2(tmp_path, capsys):
+    import socket
+
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    spec = _write(tmp_path, '[delays]\nspecs = ["rd100"]\n')
+    out = tmp_path / "out.parquet"
+    assert main(["sweep", str(spec), "--out", str(out), "--scheduler", f"tcp://127.0.0.1:{port}"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"tcp://127.0.0.1:{port}: cannot reach a Dask scheduler" in err
+    assert not out.exists() and not (tmp_path / "out.parquet.parts").exists()
+
+
+def test_out_that_is_not_a_sweep_file_is_refused(tmp_path, capsys):
+    import pyarrow as pa
+
+    other = tmp_path / "other.parquet"
+    pq.write_table(pa.table({"x": [1, 2]}), other)
+    spec = _write(tmp_path, '[delays]\nspecs = ["rd100"]\n')
+    assert main(["sweep", str(spec), "--out", str(other), "--workers", "1"]) == 2
+    assert "not a canloop sweep file" in capsys.readouterr().err
+    assert pq.read_table(other).column_names == ["x"]  # left as it was
+
+
+def test_axes_shorthands_and_nested_fields():
+    spec = spec_from_document({
+        "axes": {"reference": ["square", "step:2"], "rls": {"p0": [10.0, 1000.0]}, "u_limit": [2.0]},
+        "delays": {"specs": ["gam"]}, "sweep": {"seeds": [4], "ref": False}})
+    rows = spec.experiments()
+    assert len(rows) == 4
+    assert rows[3].config.reference == Reference("step", 2.0) and rows[3].config.rls.p0 == 1000.0
+    assert rows[1].config.reference == Reference() and rows[1].config.rls.p0 == 1000.0  # the last axis turns fastest
+    assert rows[0].labels == {"model": 2, "reference": "square:1", "rls.p0": 10.0, "u_limit": 2.0, "delay": "gam",
+                              "delay_family": "gam", "delay_mean_s": 0.059, "delay_std_s": 0.06, "seed": 4}
+
+
+def test_row_id_is_the_configuration_digest_salted_with_the_version():
+    rows = spec_from_document(SMALL).experiments()
+    # ref (one seed) + rd100 and two normal cells x 3 seeds, for each model
+    assert len(rows) == 2 * (1 + 3 * 3) and len({r.row_id for r in rows}) == len(rows)
+    for r in rows:
+        assert r.row_id == r.config.digest(f"canloop {__version__}")
+    assert rows[0].config == ExperimentConfig(model=1, delay="ref", seed=0, duration_s=20.0)
+
+
+def test_trace_file_content_is_part_of_the_row_identity(tmp_path):
+    trace = tmp_path / "tau.txt"
+    trace.write_text("0.1\n0.2\n")
+    doc = {"delays": {"specs": [f"file:{trace}"]}, "sweep": {"ref": False}}
+    first = spec_from_document(doc).experiments()[0].row_id
+    trace.write_text("0.1\n0.25\n")
+    assert spec_from_document(doc).experiments()[0].row_id != first
+
+
+# -- running, resuming, determinism ------------------------------------------------------------------------
+
+class InterruptAfter(Engine):
+    """The in-process engine, interrupted (as by Ctrl-C) after n rows."""
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+
+    def run(self, configs):
+        for count, item in enumerate(super().run(configs)):
+            if count == self.n:
+                raise KeyboardInterrupt
+            yield item
+
+
+def _values(table):
+    return table.drop(["wall_s"]).to_pylist()
+
+
+def test_interrupted_sweep_resumes_without_duplicate_or_hole_and_matches_to_the_bit(tmp_path, monkeypatch):
+    import canloop.sim.sweep as sweep
+
+    monkeypatch.setattr(sweep, "FLUSH_S", 0.0)  # journal every row (the interruption may come at any one)
+    spec = spec_from_document(SMALL, "small")
+    ids = [e.row_id for e in spec.experiments()]
+
+    whole, run = execute(spec, SweepFile(tmp_path / "whole.parquet"), Engine())
+    assert run.computed == len(ids) and whole.column("row_id").to_pylist() == ids
+
+    part = SweepFile(tmp_path / "part.parquet")
+    with pytest.raises(KeyboardInterrupt):
+        execute(spec, part, InterruptAfter(7))
+    assert not part.path.exists() and len(list(part.journal.glob("part-*.parquet"))) == 7
+    assert len(part.done_ids()) == 7
+
+    table, run = execute(spec, part, Engine())
+    assert (run.reused, run.computed) == (7, len(ids) - 7)
+    assert table.column("row_id").to_pylist() == ids  # every row once, in the sweep's order
+    assert not part.journal.exists()
+    assert _values(table) == _values(whole)  # the same numbers, to the bit (floats compared exactly)
+
+    again, run = execute(spec, part, Engine())
+    assert run.computed == 0 and _values(again) == _values(whole)
+
+
+def test_rows_hold_their_whole_configuration(tmp_path):
+    spec = spec_from_document(SMALL)
+    table, _ = execute(spec, SweepFile(tmp_path / "s.parquet"), Engine())
+    rows = table.to_pylist()
+    for exp, row in zip(spec.experiments(), rows):
+        cfg = read_config(row)
+        assert cfg == exp.config and cfg.digest(f"canloop {__version__}") == row["row_id"]
+    r = rows[1]  # model 1, rd100, seed 0: what canloop sim computes for it
+    from canloop.sim.loop import simulate
+
+    tr = simulate(ExperimentConfig(model=1, delay="rd100", seed=0, duration_s=20.0))
+    assert r["ise"] == tr.ise and r["tau_mean_s"] == float(np.nanmean(tr.tau_actual))
+    assert r["diverged"] is False and json.loads(r["events"]).get("actuator.overrun", 0) == r["overruns"]
+
+
+def test_cli_sweep_summary_json_and_plots(tmp_path, capsys):
+    spec = _write(tmp_path, """
+[sweep]
+seeds = 3
+[base]
+duration_s = 20.0
+[axes]
+model = [1, 2]
+[[delays.grid]]
+family = "uniform"
+mean_s = [0.05, 0.15]
+std_s = [0.0, 0.04]
+unreachable = "skip"
+""")
+    out = tmp_path / "s.parquet"
+    assert main(["sweep", str(spec), "--out", str(out), "--workers", "1", "--json",
+                 "--plots", str(tmp_path / "plots")]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["rows"] == 2 * (1 + 3 * 3) and doc["computed"] == doc["rows"]
+    assert doc["skipped_unreachable_cells"] == ["uniform:0.05,0.04"]  # 0.05 - sqrt(3) 0.04 < 0
+    cells = {c["delay"]: c for c in doc["summary"]["cells"]}
+    table = pq.read_table(out).to_pylist()
+    ise = {(r["model"], r["delay"], r["seed"]): r["ise"] for r in table}
+    c = cells["uniform:0.15,0.04"]
+    i1 = [ise[(1, "uniform:0.15,0.04", s)] for s in range(3)]
+    i2 = [ise[(2, "uniform:0.15,0.04", s)] for s in range(3)]
+    ref = ise[(1, "ref", 0)]
+    expected = 100 * (np.mean(i1) - np.mean(i2)) / (np.mean(i1) - ref)
+    assert c["pairs"]["1-2"]["improvement_pct"] == pytest.approx(expected, rel=1e-12)
+    assert c["models"]["1"]["ise_median"] == pytest.approx(np.median(i1))
+    pngs = sorted(p.name for p in (tmp_path / "plots").iterdir())
+    assert "improvement_1_vs_2.png" in pngs and any(p.startswith("ise_vs_mean") for p in pngs)
+    assert all((tmp_path / "plots" / p).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in pngs)
+
+    assert main(["sweep", str(spec), "--out", str(out), "--workers", "1", "--summary"]) == 0
+    text = capsys.readouterr().out
+    assert "0 computed" in text and "imp. 1-2" in text and "uniform 0.15, 0.04" in text
+
+
+def test_cli_sweep_from_flags(tmp_path, capsys):
+    out = tmp_path / "f.parquet"
+    assert main(["sweep", "--axis", "model=1,2", "--delays", "rd100,normal:0.1,0.02", "--seeds", "1",
+                 "--out", str(out), "--workers", "1", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["rows"] == 2 * 3
+    assert sorted(set(pq.read_table(out).column("delay").to_pylist())) == ["normal:0.1,0.02", "rd100", "ref"]
