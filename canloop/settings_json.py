@@ -28,10 +28,22 @@ from canloop.errors import InputError
 _NON_FINITE = {"inf": math.inf, "-inf": -math.inf, "nan": math.nan}
 
 
+_FIELD_NAMES: dict[type, tuple[str, ...]] = {}  # a dataclass's init fields, looked up once per class
+_PLAIN = (int, str, bool, type(None))
+
+
 def dump(obj: Any) -> Any:
     """The JSON-ready value of a settings object (dataclass, tuple, number, string, bool or None)."""
-    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return {f.name: dump(getattr(obj, f.name)) for f in dataclasses.fields(obj) if f.init}
+    tp = type(obj)
+    if tp is float:
+        return obj if math.isfinite(obj) else ("nan" if math.isnan(obj) else ("inf" if obj > 0 else "-inf"))
+    if tp in _PLAIN:
+        return obj
+    names = _FIELD_NAMES.get(tp)
+    if names is None and dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        names = _FIELD_NAMES[tp] = tuple(f.name for f in dataclasses.fields(obj) if f.init)
+    if names is not None:
+        return {name: dump(getattr(obj, name)) for name in names}
     if isinstance(obj, (tuple, list)):
         return [dump(v) for v in obj]
     if isinstance(obj, dict):
@@ -52,7 +64,12 @@ def canonical(obj: Any) -> str:
 
 def digest(obj: Any, salt: str = "") -> str:
     """SHA-256 (hex) of :func:`canonical` (and ``salt``, e.g. canloop's version): a row's identity."""
-    return hashlib.sha256((salt + "\n" + canonical(obj)).encode()).hexdigest()
+    return digest_of_canonical(canonical(obj), salt)
+
+
+def digest_of_canonical(text: str, salt: str = "") -> str:
+    """:func:`digest` of the object whose :func:`canonical` text is ``text`` (when the text is kept anyway)."""
+    return hashlib.sha256((salt + "\n" + text).encode()).hexdigest()
 
 
 def load(cls: type, data: Any, where: str = "config") -> Any:

@@ -63,18 +63,29 @@ class DesignSpec:
     def Ao(self) -> np.ndarray:
         return discrete_second_order(self.wo, self.zo, self.h)
 
-    @functools.lru_cache(maxsize=4)
+    @cached_property
+    def _by_nb(self) -> dict:
+        """nb -> (observer, closed loop, observer as floats, closed loop as floats), filled on first use: a dict
+        in the instance, cheaper per sample than an lru_cache that hashes the whole spec at every call."""
+        return {}
+
+    def _polynomials(self, nb: int) -> tuple:
+        got = self._by_nb.get(nb)
+        if got is None:
+            Ao = self.Ao
+            for _ in range(nb - 2):
+                Ao = np.convolve(Ao, [1.0, -self.extra_pole])
+            Ac = np.convolve(self.Am, Ao)
+            got = self._by_nb[nb] = (Ao, Ac, [float(v) for v in Ao], [float(v) for v in Ac])
+        return got
+
     def observer(self, nb: int) -> np.ndarray:
         """Ao, times (1 - p_x q^-1) for each closed-loop pole beyond deg Am + deg Ao (one for model 2)."""
-        Ao = self.Ao
-        for _ in range(nb - 2):
-            Ao = np.convolve(Ao, [1.0, -self.extra_pole])
-        return Ao
+        return self._polynomials(nb)[0]
 
-    @functools.lru_cache(maxsize=4)
     def closed_loop(self, nb: int) -> np.ndarray:
         """Am Ao (1 - p_x q^-1)^(nb - 2): the right-hand side of the Diophantine equation."""
-        return np.convolve(self.Am, self.observer(nb))
+        return self._polynomials(nb)[1]
 
 
 @dataclass(frozen=True)
@@ -107,6 +118,23 @@ def _sylvester_pattern(len_ai: int, len_b: int, n_r: int, n_s: int) -> np.ndarra
     return idx
 
 
+def _linalg_kernels():
+    """numpy's own LAPACK kernels for the singular values and the solve, without np.linalg's per-call wrapper
+    (type checks, errstate) that costs more than the 5x5 arithmetic: the same functions np.linalg.svd
+    (compute_uv=False) and np.linalg.solve call, with the same signature, so the same bits. The public functions
+    where numpy does not have them."""
+    try:
+        from numpy.linalg import _umath_linalg
+
+        svd, solve1 = _umath_linalg.svd, _umath_linalg.solve1
+    except (ImportError, AttributeError):  # pragma: no cover - another numpy's layout
+        return (lambda M: np.linalg.svd(M, compute_uv=False)), np.linalg.solve
+    return (lambda M: svd(M, signature="d->d")), (lambda M, b: solve1(M, b, signature="dd->d"))
+
+
+_singular_values, _solve = _linalg_kernels()
+
+
 def diophantine(A, B, Ac, max_condition: float = 1e12) -> tuple[tuple[float, ...], tuple[float, ...], float]:
     """Solve A (1 - q^-1) R' + B S = Ac for monic R' (deg nb - 1) and S (deg na), B[0] = 0.
 
@@ -125,11 +153,11 @@ def diophantine(A, B, Ac, max_condition: float = 1e12) -> tuple[tuple[float, ...
     # through an index pattern that depends only on the degrees.
     Mn = np.array(ai + b + [0.0])[_sylvester_pattern(len(ai), len(b), n_r, n_s)]
     rhs = [ac[j] - (ai[j] if j < len(ai) else 0.0) for j in range(1, n + 1)]
-    sv = np.linalg.svd(Mn, compute_uv=False)
+    sv = _singular_values(Mn)
     cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else math.inf
     if not math.isfinite(cond) or cond > max_condition:
         raise DesignRefused(f"Sylvester matrix condition {cond:.3g}: A and B (nearly) share a factor")
-    x = np.linalg.solve(Mn, rhs).tolist()
+    x = _solve(Mn, np.array(rhs)).tolist()
     Rp = [1.0] + x[:n_r]
     R = tuple(p - q for p, q in zip(Rp + [0.0], [0.0] + Rp))  # (1 - q^-1) R'
     return R, tuple(x[n_r:]), cond
@@ -143,6 +171,7 @@ def pole_placement(theta, spec: DesignSpec, n_a: int = 2) -> RST:
     if not all(map(math.isfinite, th)) or abs(b_sum) < 1e-6 * max(1.0, sum(map(abs, b))) or abs(b_sum) < 1e-9:
         raise DesignRefused(f"B(1) = {b_sum:.3g} is (nearly) zero: no static gain to design for")
     A = [1.0] + [-v for v in th[:n_a]]
-    R, S, cond = diophantine(A, [0.0] + b, spec.closed_loop(len(b)), spec.max_condition)
+    _, _, observer, closed_loop = spec._polynomials(len(b))
+    R, S, cond = diophantine(A, [0.0] + b, closed_loop, spec.max_condition)
     gain = spec.Am_sum / b_sum
-    return RST(R, S, tuple(gain * v for v in spec.observer(len(b))), cond)
+    return RST(R, S, tuple(gain * v for v in observer), cond)

@@ -76,6 +76,7 @@ class Experiment:
     row_id: str
     config: ExperimentConfig
     labels: dict
+    config_json: str  # settings_json.canonical(config.to_json()): the row's ``config`` column, hashed for row_id
 
 
 @dataclass(frozen=True)
@@ -115,7 +116,9 @@ class SweepSpec:
                 mean_s, std_s = seq.nominal_statistics(cfg.h)
                 for seed in seeds:
                     row_cfg = replace(cfg, delay=spec, seed=seed)
-                    row_id = row_cfg.digest(ROW_SALT + trace_salt[spec])
+                    config_json = settings_json.canonical(row_cfg.to_json())
+                    # = row_cfg.digest(salt), from the text the row keeps anyway
+                    row_id = settings_json.digest_of_canonical(config_json, ROW_SALT + trace_salt[spec])
                     if row_id in seen:
                         continue
                     seen.add(row_id)
@@ -129,7 +132,7 @@ class SweepSpec:
                         "delay_std_s": std_s,
                         "seed": seed,
                     }
-                    out.append(Experiment(row_id, row_cfg, row_labels))
+                    out.append(Experiment(row_id, row_cfg, row_labels, config_json))
         return out
 
 
@@ -548,7 +551,7 @@ def execute(spec: SweepSpec, sweep_file, engine, progress: Callable[[int], None]
     try:
         for i, result in engine.run([e.config for e in missing]):
             e = missing[i]
-            buffer.append(record(e.row_id, e.labels, e.config, result))
+            buffer.append(record(e.row_id, e.labels, e.config_json, result))
             if progress is not None:
                 progress(1)
             if len(buffer) >= FLUSH_ROWS or time.monotonic() - last_flush >= FLUSH_S:

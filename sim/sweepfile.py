@@ -22,7 +22,7 @@ import time
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
-from canloop import __version__, settings_json
+from canloop import __version__
 from canloop.errors import InputError
 from canloop.sim.experiment import ExperimentConfig
 
@@ -30,10 +30,9 @@ FORMAT_VERSION = 1
 META_KEY = b"canloop.sweep"
 
 
-def record(row_id: str, labels: dict, config: ExperimentConfig, result: dict) -> dict:
-    """One row of the table."""
-    return {"row_id": row_id, **labels, **result, "config": settings_json.canonical(config.to_json()),
-            "canloop_version": __version__}
+def record(row_id: str, labels: dict, config_json: str, result: dict) -> dict:
+    """One row of the table (``config_json``: ``settings_json.canonical(config.to_json())``)."""
+    return {"row_id": row_id, **labels, **result, "config": config_json, "canloop_version": __version__}
 
 
 def read_config(row: dict) -> ExperimentConfig:

@@ -1,0 +1,104 @@
+"""Sweep speed: experiments per second on this machine, beside today's `canloop table` from the same run.
+
+Prints, from one run (each figure with the machine's load average, as the cores are shared):
+
+1. `canloop table --seeds 30 --json` (360 experiments, the command line and its local Dask cluster included);
+2. `canloop sweep sweeps/bench.toml` (10 000 experiments of 40 s) into a fresh file, start-up included, and the
+   same command again on the finished file (what a resumed sweep costs when nothing is missing);
+3. one process, one core: the median time of one experiment (`run_experiment`), and with --profile where it
+   goes (cProfile, by function, over 200 experiments of the bench sweep).
+
+Usage: .venv/bin/python benchmarks/bench_sweep.py [--profile] [--skip-sweep] [--spec sweeps/bench.toml]
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import json
+import os
+import pstats
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+EXE = ROOT / ".venv" / "bin" / "canloop"
+
+
+def load() -> str:
+    return "load %.1f %.1f %.1f" % os.getloadavg()
+
+
+def timed_command(args: list[str]) -> tuple[float, str]:
+    t0 = time.perf_counter()
+    proc = subprocess.run([str(EXE if EXE.exists() else "canloop"), *args], capture_output=True, text=True)
+    if proc.returncode != 0:
+        sys.exit(f"{' '.join(args)} failed: {proc.stderr.strip()}")
+    return time.perf_counter() - t0, proc.stdout
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--profile", action="store_true", help="also print where one process's time goes")
+    ap.add_argument("--skip-sweep", action="store_true", help="only the table and the one-process figures")
+    ap.add_argument("--spec", default=str(ROOT / "sweeps" / "bench.toml"))
+    args = ap.parse_args()
+    print(f"{os.cpu_count()} cores; {load()} at start")
+
+    t_table, _ = timed_command(["table", "--seeds", "30", "--json"])
+    print(f"canloop table --seeds 30: 360 experiments in {t_table:.2f} s = {360 / t_table:.0f} experiments/s "
+          f"(command line and cluster start-up included; {load()})")
+
+    if not args.skip_sweep:
+        with tempfile.TemporaryDirectory() as tmp:
+            out = Path(tmp) / "bench.parquet"
+            t_sweep, text = timed_command(["sweep", args.spec, "--out", str(out), "--json"])
+            doc = json.loads(text)
+            n = doc["computed"]
+            print(f"canloop sweep {Path(args.spec).name}: {n} experiments in {t_sweep:.2f} s = {n / t_sweep:.0f} "
+                  f"experiments/s with start-up ({doc['wall_s']:.2f} s and {doc['experiments_per_s']:.0f}/s inside "
+                  f"the engine; {doc['engine']}; {load()})")
+            t_again, text = timed_command(["sweep", args.spec, "--out", str(out), "--json"])
+            print(f"the same sweep again (all {json.loads(text)['reused']} rows in the file): {t_again:.2f} s")
+
+    from canloop.sim.sweep import load_spec, run_experiment
+
+    experiments = load_spec(args.spec).experiments()
+    sample = experiments[:: max(1, len(experiments) // 200)][:200]
+    run_experiment(sample[0].config)
+    times = []
+    for e in sample:
+        t0 = time.perf_counter()
+        run_experiment(e.config)
+        times.append(time.perf_counter() - t0)
+    per = statistics.median(times)
+    print(f"one process: median {per * 1000:.2f} ms per experiment over {len(sample)} of the sweep's "
+          f"({1 / per:.0f}/s per core; {load()})")
+    t0 = time.perf_counter()
+    for e in experiments[:2000]:
+        e.config.digest("x")
+    print(f"row identity (ExperimentConfig.digest): {(time.perf_counter() - t0) / min(2000, len(experiments)) * 1e6:.0f} "
+          "µs per row")
+    if args.profile:
+        prof = cProfile.Profile()
+        prof.enable()
+        for e in sample:
+            run_experiment(e.config)
+        prof.disable()
+        stats = pstats.Stats(prof)
+        total = stats.total_tt
+        print(f"profile of {len(sample)} experiments ({total:.2f} s under cProfile): own time by function")
+        rows = sorted(stats.stats.items(), key=lambda kv: -kv[1][2])[:18]
+        for (file, line, name), (_, calls, tottime, cumtime, _) in rows:
+            where = f"{Path(file).parent.name}/{Path(file).name}:{name}" if line else name
+            print(f"  {100 * tottime / total:5.1f} %  {calls / len(sample):7.0f} calls/exp  {where}")
+    print(f"{load()} at the end")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
