@@ -132,12 +132,27 @@ def _quiet_dask() -> None:
         logging.getLogger(name).setLevel(logging.ERROR)
 
 
+# imported once by the fork server, so each worker process starts with the simulation loaded
+FORKSERVER_PRELOAD = ("distributed", "numpy", "scipy", "canloop.sim.sweep", "canloop.sim.loop", "canloop.sim.delays")
+
+
 def _local_cluster(workers: int) -> DaskEngine:
+    """One single-threaded worker process per core, started by a fork server that has imported canloop once
+    (Dask's default, spawn, imports everything again in every worker: about 1 s more to start and 2 s more to
+    close on this machine)."""
     import logging
+    import multiprocessing
     import warnings
 
+    import dask
+
     _quiet_dask()
+    dask.config.set({"distributed.worker.multiprocessing-method": "forkserver"})
     from distributed import Client, LocalCluster
+    from distributed.utils import get_mp_context
+
+    get_mp_context()  # Dask sets its own preload list on first use; ours replaces it
+    multiprocessing.get_context("forkserver").set_forkserver_preload(list(FORKSERVER_PRELOAD))
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
