@@ -13,6 +13,7 @@ A sweep file::
     model = [1, 2]
     reference = ["square", "step:2"]    # shorthand strings where a field has one (AXIS_SHORTHANDS)
     "rls.p0" = [10.0, 100.0]
+    "rls.theta0" = ["none", [1.0, -0.25, 0.1, 0.1, 0.1]]   # "none": None (TOML has no null)
 
     [delays]                        # the delay axis: named sequences and families by statistics
     specs = ["rd100", "invgam", "const:0.1", "file:trace.csv"]
@@ -215,10 +216,21 @@ def _set_json(doc: dict, path: str, value) -> dict:
     return doc
 
 
+def _allows_none(path: str) -> bool:
+    cls, tp = ExperimentConfig, None
+    for name in path.split("."):
+        tp = _field_type(cls, name)
+        cls = _dataclass_of(tp)
+    return type(None) in typing.get_args(tp)
+
+
 def _typed_value(base_doc: dict, path: str, raw, where: str):
-    """The typed value of an axis entry, read through the one serialisation (so it is checked like a file's)."""
+    """The typed value of an axis entry, read through the one serialisation (so it is checked like a file's).
+    TOML has no null: the string "none" is None for a field that may be None (``u_limit``, ``rls.theta0``)."""
     shorthand = AXIS_SHORTHANDS.get(path)
-    if shorthand is not None and isinstance(raw, str):
+    if raw == "none" and _allows_none(path):
+        raw = None
+    elif shorthand is not None and isinstance(raw, str):
         raw = shorthand(raw)
     try:
         cfg = ExperimentConfig.from_json(_set_json(base_doc, path, raw), where="config")

@@ -278,3 +278,11 @@ def test_cli_sweep_from_flags(tmp_path, capsys):
     doc = json.loads(capsys.readouterr().out)
     assert doc["rows"] == 2 * 3
     assert sorted(set(pq.read_table(out).column("delay").to_pylist())) == ["normal:0.1,0.02", "rd100", "ref"]
+
+
+def test_none_reads_as_none_for_optional_fields_only(tmp_path, capsys):
+    spec = spec_from_document({"axes": {"u_limit": ["none", 2.0]}, "delays": {"specs": ["rd100"]},
+                               "sweep": {"ref": False}})
+    assert [e.config.u_limit for e in spec.experiments()] == [None, 2.0]
+    with pytest.raises(InputError, match=r"axes.extra_pole\[0\] = 'none': 'none' is not a number"):
+        spec_from_document({"axes": {"extra_pole": ["none"]}, "delays": {"specs": ["rd100"]}})
