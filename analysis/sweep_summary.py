@@ -28,8 +28,16 @@ def context_columns(table, axes: tuple[str, ...]) -> list[str]:
     return ["reference"] + [a for a in axes if a not in ("model", "reference") and a in table.column_names]
 
 
+UNDAMAGED = 1e-3  # |ISE_a - ISE_ref| below this fraction of ISE_ref: the delay did no damage to compensate
+
+
 def paired_improvement(a: np.ndarray, b: np.ndarray, ise_ref: float, n_boot: int = N_BOOT) -> tuple[float, float, float]:
-    """Improvement of the seed means with its paired bootstrap 95 % interval (a, b: ISE by seed, paired)."""
+    """Improvement of the seed means with its paired bootstrap 95 % interval (a, b: ISE by seed, paired).
+    NaN when model a's mean ISE is within :data:`UNDAMAGED` of ISE_ref: the ratio then divides by (almost)
+    nothing (a delay of about 0 s does no damage; the paper's ratio is not defined there)."""
+    if abs(a.mean() - ise_ref) < UNDAMAGED * abs(ise_ref):
+        return math.nan, math.nan, math.nan
+
     def imp(ma, mb):
         with np.errstate(divide="ignore", invalid="ignore"):
             return 100.0 * (ma - mb) / (ma - ise_ref)
@@ -98,9 +106,9 @@ def summarise(table, axes: tuple[str, ...] = ()) -> dict:
             med_a, med_b = float(np.median(ia)), float(np.median(ib))
             cell["pairs"][f"{a}-{b}"] = {
                 "ise_ref": ise_ref, "improvement_pct": point, "improvement_ci95": [lo, hi],
-                "interval_includes_zero": bool(not (lo > 0 or hi < 0)),
+                "interval_includes_zero": bool(not (lo > 0 or hi < 0)) if math.isfinite(point) else None,
                 "improvement_of_medians_pct": 100.0 * (med_a - med_b) / (med_a - ise_ref)
-                if med_a != ise_ref else math.nan,
+                if abs(med_a - ise_ref) >= UNDAMAGED * abs(ise_ref) else math.nan,
                 "seeds": len(seeds),
             }
         cells.append(cell)
@@ -150,7 +158,7 @@ def render_summary(doc: dict) -> str:
                     line += f" | {'-':>28} {'-':>7}"
                     continue
                 ci = f"[{_f(p['improvement_ci95'][0], '.1f')}, {_f(p['improvement_ci95'][1], '.1f')}]"
-                mark = " " if not p["interval_includes_zero"] else "~"
+                mark = "~" if p["interval_includes_zero"] else " "
                 line += f" | {_f(p['improvement_pct'], '8.1f')}{mark}{ci:>19} {_f(p['improvement_of_medians_pct'], '7.1f')}"
             lines.append(line)
         lines.append("")

@@ -2,7 +2,8 @@
 
 Prints, from one run (each figure with the machine's load average, as the cores are shared):
 
-1. `canloop table --seeds 30 --json` (360 experiments, the command line and its local Dask cluster included);
+1. `canloop table --seeds 30 --json` (302 experiments, the command line and its local Dask cluster included), and
+   the same experiments on the ProcessPoolExecutor `canloop table` used before;
 2. `canloop sweep sweeps/bench.toml` (10 000 experiments of 40 s) into a fresh file, start-up included, and the
    same command again on the finished file (what a resumed sweep costs when nothing is missing);
 3. one process, one core: the median time of one experiment (`run_experiment`), and with --profile where it
@@ -41,6 +42,28 @@ def timed_command(args: list[str]) -> tuple[float, str]:
     return time.perf_counter() - t0, proc.stdout
 
 
+def table_configs() -> list:
+    from canloop import paper
+    from canloop.sim.experiment import ExperimentConfig
+
+    return [ExperimentConfig(model=m, delay=d, seed=s) for d in paper.DELAY_NAMES for m in (1, 2)
+            for s in range(1 if d == "ref" else 30)]
+
+
+def previous_table_engine() -> float:
+    """The 30-seed table's experiments on the pool `canloop table` used before (chunks of n / 4 workers)."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    from canloop.sim.sweep import run_experiment
+
+    configs = table_configs()
+    workers = os.cpu_count() or 1
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        list(pool.map(run_experiment, configs, chunksize=max(1, len(configs) // (4 * workers))))
+    return time.perf_counter() - t0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--profile", action="store_true", help="also print where one process's time goes")
@@ -49,9 +72,15 @@ def main() -> int:
     args = ap.parse_args()
     print(f"{os.cpu_count()} cores; {load()} at start")
 
+    n_table = len(table_configs())
     t_table, _ = timed_command(["table", "--seeds", "30", "--json"])
-    print(f"canloop table --seeds 30: 360 experiments in {t_table:.2f} s = {360 / t_table:.0f} experiments/s "
+    print(f"canloop table --seeds 30: {n_table} experiments (the ref row has one seed) in {t_table:.2f} s = "
+          f"{n_table / t_table:.0f} experiments/s "
           f"(command line and cluster start-up included; {load()})")
+    t_pool = previous_table_engine()
+    print(f"the same {n_table} on the previous engine (a ProcessPoolExecutor over all cores, as canloop table ran "
+          f"before the sweeps' engine; in this process, no command line): {t_pool:.2f} s = {n_table / t_pool:.0f} "
+          f"experiments/s ({load()})")
 
     if not args.skip_sweep:
         with tempfile.TemporaryDirectory() as tmp:
