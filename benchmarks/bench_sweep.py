@@ -91,6 +91,14 @@ def main() -> int:
             print(f"canloop sweep {Path(args.spec).name}: {n} experiments in {t_sweep:.2f} s = {n / t_sweep:.0f} "
                   f"experiments/s with start-up ({doc['wall_s']:.2f} s and {doc['experiments_per_s']:.0f}/s inside "
                   f"the engine; {doc['engine']}; {load()})")
+            import pyarrow.parquet as pq
+
+            cols = pq.read_table(out, columns=["wall_s", "cpu_s"])
+            cpu = cols.column("cpu_s").to_pylist()
+            wall = cols.column("wall_s").to_pylist()
+            mean_cpu = sum(cpu) / len(cpu)
+            print(f"  in the workers: {1000 * mean_cpu:.2f} ms CPU per experiment (wall {1000 * statistics.median(wall):.2f} "
+                  f"ms median); on {os.cpu_count()} idle cores that is {os.cpu_count() / mean_cpu:.0f} experiments/s")
             t_again, text = timed_command(["sweep", args.spec, "--out", str(out), "--json"])
             print(f"the same sweep again (all {json.loads(text)['reused']} rows in the file): {t_again:.2f} s")
 
@@ -105,8 +113,13 @@ def main() -> int:
         run_experiment(e.config)
         times.append(time.perf_counter() - t0)
     per = statistics.median(times)
-    print(f"one process: median {per * 1000:.2f} ms per experiment over {len(sample)} of the sweep's "
-          f"({1 / per:.0f}/s per core; {load()})")
+    cpu0 = time.process_time()
+    for e in sample:
+        run_experiment(e.config)
+    cpu_per = (time.process_time() - cpu0) / len(sample)
+    print(f"one process: median {per * 1000:.2f} ms wall, {cpu_per * 1000:.2f} ms CPU per experiment over "
+          f"{len(sample)} of the sweep's ({1 / per:.0f}/s per core at this load, {1 / cpu_per:.0f}/s per idle core; "
+          f"{load()})")
     t0 = time.perf_counter()
     for e in experiments[:2000]:
         e.config.digest("x")

@@ -482,17 +482,19 @@ def _check_combinations(spec: SweepSpec) -> None:
 
 RESULT_COLUMNS = (
     "ise", "ise_sampled", "tau_mean_s", "tau_std_s", "tau_injected_mean_s", "tau_injected_std_s", "overruns",
-    "y_absmax", "u_absmax", "u_absmax_before_window", "diverged", "pe_rms", "theta", "events", "wall_s",
+    "y_absmax", "u_absmax", "u_absmax_before_window", "diverged", "pe_rms", "theta", "events", "wall_s", "cpu_s",
 )
+MEASURED_COLUMNS = ("wall_s", "cpu_s")  # measurements of the run, not results: the only columns a rerun changes
 DIVERGENCE_FACTOR = 5.0  # |y| beyond this many times the reference's amplitude: the loop diverged (the fault
 # campaign's bound on a surviving loop)
 
 
 def run_experiment(cfg: ExperimentConfig) -> dict:
-    """One experiment's results: the values of :data:`RESULT_COLUMNS` (``wall_s``: its wall time)."""
+    """One experiment's results: the values of :data:`RESULT_COLUMNS` (``wall_s``: its wall time, ``cpu_s``: the
+    CPU time of the thread that ran it, which a loaded machine inflates much less than the wall time)."""
     from canloop.sim.loop import simulate
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.thread_time()
     tr = simulate(cfg)
     ise = tr.ise
     tau = tr.tau_actual
@@ -522,6 +524,7 @@ def run_experiment(cfg: ExperimentConfig) -> dict:
         "events": json.dumps(dict(sorted(tr.events.items())), separators=(",", ":")),
     }
     result["wall_s"] = time.perf_counter() - t0
+    result["cpu_s"] = time.thread_time() - c0
     return result
 
 

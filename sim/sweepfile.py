@@ -11,7 +11,7 @@ Columns: ``row_id`` (:meth:`ExperimentConfig.digest` salted with canloop's versi
 delay_std_s, seed), the results of :func:`canloop.sim.sweep.run_experiment`, ``config`` (the whole
 configuration, canonical JSON of :meth:`ExperimentConfig.to_json`; :func:`read_config` reads it back) and
 ``canloop_version``. The file's metadata key ``canloop.sweep`` holds ``{"format": 1, "canloop": VERSION}``.
-Every value but ``wall_s`` (a measurement) is the same to the bit when the same sweep is run again.
+Every value but ``wall_s`` and ``cpu_s`` (measurements) is the same to the bit when the same sweep is run again.
 """
 
 from __future__ import annotations

@@ -19,7 +19,7 @@ from canloop.sim.delays import parse_delay
 from canloop.sim.distributions import FAMILIES, Unreachable
 from canloop.sim.engine import Engine
 from canloop.sim.experiment import ExperimentConfig, Reference
-from canloop.sim.sweep import execute, spec_from_document
+from canloop.sim.sweep import MEASURED_COLUMNS, execute, spec_from_document
 from canloop.sim.sweepfile import SweepFile, read_config
 
 H = 0.33
@@ -188,7 +188,7 @@ class InterruptAfter(Engine):
 
 
 def _values(table):
-    return table.drop(["wall_s"]).to_pylist()
+    return table.drop(list(MEASURED_COLUMNS)).to_pylist()
 
 
 def test_interrupted_sweep_resumes_without_duplicate_or_hole_and_matches_to_the_bit(tmp_path, monkeypatch):

@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 from canloop.sim.engine import Engine, open_engine
-from canloop.sim.sweep import execute, spec_from_document
+from canloop.sim.sweep import MEASURED_COLUMNS, execute, spec_from_document
 from canloop.sim.sweepfile import SweepFile
 
 pytestmark = pytest.mark.dask
@@ -67,7 +67,7 @@ def cluster(tmp_path_factory):
 
 
 def _values(table):
-    return table.drop(["wall_s"]).to_pylist()
+    return table.drop(list(MEASURED_COLUMNS)).to_pylist()
 
 
 def test_cli_sweep_on_the_cluster(cluster, tmp_path):
