@@ -40,7 +40,7 @@ def _worker_version() -> str:
 class Engine:
     """Runs batches; ``workers`` says how many run at once."""
 
-    name = "inline"
+    name = "this process"
     workers = 1
 
     def run(self, configs: Sequence[ExperimentConfig]) -> Iterator[tuple[int, dict]]:

@@ -249,7 +249,9 @@ unreachable = "skip"
     out = tmp_path / "s.parquet"
     assert main(["sweep", str(spec), "--out", str(out), "--workers", "1", "--json",
                  "--plots", str(tmp_path / "plots")]) == 0
-    doc = json.loads(capsys.readouterr().out)
+    captured = capsys.readouterr()
+    assert captured.err == ""  # no progress bar when the output is not a terminal
+    doc = json.loads(captured.out)
     assert doc["rows"] == 2 * (1 + 3 * 3) and doc["computed"] == doc["rows"]
     assert doc["skipped_unreachable_cells"] == ["uniform:0.05,0.04"]  # 0.05 - sqrt(3) 0.04 < 0
     cells = {c["delay"]: c for c in doc["summary"]["cells"]}
