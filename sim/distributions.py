@@ -91,10 +91,27 @@ def solve_truncated_gamma(mean_s: float, std_s: float, upper_s: float) -> tuple[
 # -- normal truncated to [0, upper) --------------------------------------------------------------------------
 
 def truncated_normal_moments(mu: float, sigma: float, upper_s: float) -> tuple[float, float]:
-    from scipy import stats
+    """Mean and std of N(mu, sigma^2) truncated to [0, upper), in closed form.
 
-    m, v = stats.truncnorm.stats(-mu / sigma, (upper_s - mu) / sigma, loc=mu, scale=sigma, moments="mv")
-    return float(m), math.sqrt(max(float(v), 0.0))
+    With alpha = -mu / sigma, beta = (upper - mu) / sigma and Z = Phi(beta) - Phi(alpha):
+    mean = mu + sigma (phi(alpha) - phi(beta)) / Z,
+    var = sigma^2 [1 + (alpha phi(alpha) - beta phi(beta)) / Z - ((phi(alpha) - phi(beta)) / Z)^2].
+    Z and the ratios are taken in log space on the side of the tail the interval is in, so an interval far in a
+    tail (the truncated exponentials' limit) keeps its digits (scipy's truncnorm.stats gives the same numbers
+    about 100 times slower, which the root finder would pay at every step).
+    """
+    from scipy import special
+
+    alpha, beta = -mu / sigma, (upper_s - mu) / sigma
+    if alpha > 0.0:  # the interval is in the upper tail: survival functions, mirrored
+        log_z = special.log_ndtr(-alpha) + math.log1p(-math.exp(special.log_ndtr(-beta) - special.log_ndtr(-alpha)))
+    else:
+        log_z = special.log_ndtr(beta) + math.log1p(-math.exp(special.log_ndtr(alpha) - special.log_ndtr(beta)))
+    log_phi = lambda x: -0.5 * x * x - 0.5 * math.log(2.0 * math.pi)  # noqa: E731
+    ra, rb = math.exp(log_phi(alpha) - log_z), math.exp(log_phi(beta) - log_z)
+    mean = mu + sigma * (ra - rb)
+    var = sigma * sigma * (1.0 + alpha * ra - beta * rb - (ra - rb) ** 2)
+    return float(mean), math.sqrt(max(float(var), 0.0))
 
 
 @functools.lru_cache(maxsize=4096)
@@ -103,8 +120,11 @@ def solve_truncated_normal(mean_s: float, std_s: float, upper_s: float) -> tuple
     from scipy import optimize
 
     def residual(p):
-        mu, sigma = p[0] * upper_s, math.exp(p[1]) * upper_s
-        m, s = truncated_normal_moments(mu, sigma, upper_s)
+        mu, sigma = p[0] * upper_s, math.exp(min(p[1], 50.0)) * upper_s
+        try:
+            m, s = truncated_normal_moments(mu, sigma, upper_s)
+        except (OverflowError, ValueError, ZeroDivisionError):  # a step far outside: no mass left in [0, h)
+            return np.array([1e3, 1e3])
         return np.array([(m - mean_s) / upper_s, s / std_s - 1.0])
 
     best = None

@@ -16,6 +16,7 @@ Every value but ``wall_s`` and ``cpu_s`` (measurements) is the same to the bit w
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import time
@@ -113,6 +114,28 @@ class SweepFile:
             raise InputError(f"--out {p}: folder {parent} is not writable")
         if p.exists():
             read_table(p, f"--out {p}")
+
+    @contextlib.contextmanager
+    def lock(self):
+        """Hold ``OUT.parquet.lock`` while the sweep runs: a second sweep into the same file is refused (two
+        writers would each rewrite the file from their own view of the journal)."""
+        import fcntl
+
+        lock_path = self.path.with_name(self.path.name + ".lock")
+        fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(fd)
+            raise InputError(f"--out {self.path}: another canloop sweep is writing it (it holds {lock_path}); "
+                             "wait for it to finish or choose another --out") from None
+        try:
+            yield
+        finally:
+            try:
+                lock_path.unlink(missing_ok=True)
+            finally:
+                os.close(fd)
 
     def _part_paths(self) -> list[Path]:
         if not self.journal.is_dir():

@@ -288,3 +288,56 @@ def test_none_reads_as_none_for_optional_fields_only(tmp_path, capsys):
     assert [e.config.u_limit for e in spec.experiments()] == [None, 2.0]
     with pytest.raises(InputError, match=r"axes.extra_pole\[0\] = 'none': 'none' is not a number"):
         spec_from_document({"axes": {"extra_pole": ["none"]}, "delays": {"specs": ["rd100"]}})
+
+
+def test_a_second_sweep_into_the_same_file_is_refused_while_the_first_runs(tmp_path, capsys):
+    out = tmp_path / "s.parquet"
+    spec = _write(tmp_path, '[delays]\nspecs = ["rd100"]\n')
+    with SweepFile(out).lock():
+        assert main(["sweep", str(spec), "--out", str(out), "--workers", "1"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "another canloop sweep is writing it" in err
+    assert not out.exists()
+    assert main(["sweep", str(spec), "--out", str(out), "--workers", "1"]) == 0  # the lock is gone with its holder
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.parquet", "s.toml"]
+
+
+def test_ctrl_c_keeps_the_finished_rows_and_the_same_command_finishes(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    spec = _write(tmp_path, '[sweep]\nseeds = 40\n[base]\nduration_s = 20.0\n[axes]\nmodel = [1, 2]\n'
+                            '[delays]\nspecs = ["rd100", "invgam"]\n')
+    out = tmp_path / "s.parquet"
+    cmd = [sys.executable, "-m", "canloop", "sweep", str(spec), "--out", str(out), "--workers", "1", "--json"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    parts = tmp_path / "s.parquet.parts"
+    deadline = time.monotonic() + 60
+    while not list(parts.glob("part-*.parquet")):
+        assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and err.count("\n") == 1 and "interrupted" in err, err
+    assert not out.exists() and not (tmp_path / "s.parquet.lock").exists()
+    kept = SweepFile(out).done_ids()
+    assert 0 < len(kept) < 2 * (1 + 2 * 40)
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    doc = json.loads(done.stdout)
+    assert (doc["reused"], doc["computed"]) == (len(kept), doc["rows"] - len(kept))
+    ids = pq.read_table(out).column("row_id").to_pylist()
+    assert ids == [e.row_id for e in spec_from_document(
+        {"sweep": {"seeds": 40}, "base": {"duration_s": 20.0}, "axes": {"model": [1, 2]},
+         "delays": {"specs": ["rd100", "invgam"]}}).experiments()]
+
+
+@pytest.mark.parametrize("name,rows", [("smoke", 292), ("bench", 10_004), ("map", 18_484), ("readings", 1_464)])
+def test_shipped_sweep_files_read_and_expand(name, rows):
+    from pathlib import Path
+
+    from canloop.sim.sweep import load_spec
+
+    spec = load_spec(Path(__file__).resolve().parents[1] / "sweeps" / f"{name}.toml")
+    assert len(spec.experiments()) == rows

@@ -100,21 +100,22 @@ def run(args) -> int:
         if existing.exists() and not existing.is_dir():
             raise InputError(f"--plots {args.plots}: is a file, not a directory")
     experiments = spec.experiments()
-    done_ids = sweep_file.done_ids()
-    missing = sum(1 for e in experiments if e.row_id not in done_ids)
-    engine = open_engine(args.scheduler, args.workers, missing)  # a bad scheduler fails here: nothing written
-    progress = _progress(missing)
-    try:
-        with engine:
-            table, done = execute(spec, sweep_file, engine, progress.update if progress else None, experiments)
-    except KeyboardInterrupt:
+    with sweep_file.lock():
+        done_ids = sweep_file.done_ids()
+        missing = sum(1 for e in experiments if e.row_id not in done_ids)
+        engine = open_engine(args.scheduler, args.workers, missing)  # a bad scheduler fails here: nothing written
+        progress = _progress(missing)
+        try:
+            with engine:
+                table, done = execute(spec, sweep_file, engine, progress.update if progress else None, experiments)
+        except KeyboardInterrupt:
+            if progress:
+                progress.close()
+            sys.stderr.write(f"canloop sweep: interrupted; the finished rows are kept in {sweep_file.journal}; "
+                             "run the same command again to compute only the rest\n")
+            return 130
         if progress:
             progress.close()
-        sys.stderr.write(f"canloop sweep: interrupted; the finished rows are kept in {sweep_file.journal}; "
-                         "run the same command again to compute only the rest\n")
-        return 130
-    if progress:
-        progress.close()
     doc = {
         "spec": spec.source, "out": str(sweep_file.path), "rows": done.rows, "computed": done.computed,
         "reused": done.reused, "wall_s": done.wall_s, "engine": done.engine,
