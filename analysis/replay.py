@@ -19,6 +19,10 @@ From a recording written by :class:`canloop.recording.mcapfile.Recorder` (comple
   required keys, ``invalid`` {reason: n} counts recorded frames the codec refuses (E2E, freshness) as an
   observer of the bus would, and ``sequence_gaps`` {message: n} the indices missing from the recording;
 - ``faults`` {watchdog_trips, late_frames, rejected_frames, restarts} from the node events;
+- ``heartbeats``: every node's heartbeats as the bus carried them (:func:`heartbeat_report`): how many, the
+  largest gap, first and last state, and each silence longer than the consumer's timeout
+  (:mod:`canloop.nodes.heartbeat`: 3 periods) as ``lost`` {node, last_s, last_state, until_s} (``until_s``
+  null: silent to the end of the recording), read from the frames alone, as a listener on the bus would have;
 - ``recovered``: what the reader got out of the file (:func:`canloop.recording.mcapfile.read_recording`).
 
 ``--candump OUT.log`` writes the frames as ``candump -L`` lines (readable by python-can's ``can.LogReader``,
@@ -54,8 +58,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--candump-channel",
         metavar="IFACE",
-        help="interface name written in the candump log (default: the recorded channel when it is a valid "
-        "interface name, else vcan0)",
+        help="interface name written in the candump log (default: the name canloop dump gives the recorded bus: "
+        "udpmc0 on udp_multicast, the interface on SocketCAN; else the recorded channel, or vcan0)",
     )
     parser.add_argument("--to-bus", metavar="BUS", help="replay the frames onto BUS at their recorded timing")
     parser.add_argument(
@@ -169,6 +173,74 @@ def _frame_accounting(frames: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
+def heartbeat_report(recording: Any) -> dict[str, Any]:
+    """What the recorded heartbeat frames say (see the module docstring): a
+    :class:`~canloop.nodes.heartbeat.HeartbeatConsumer` run over the frames in log order, in experiment time.
+
+    Supervised are the nodes heard at least once (a recording of the in-process loop has no Monitor); the DBC's
+    heartbeat nodes never heard are listed in ``never_heard`` when any heartbeat is recorded at all."""
+    import base64
+
+    import can
+
+    from canloop.busconf.codec import FrameRejected, Heartbeat, default_codec
+    from canloop.nodes.heartbeat import HeartbeatConsumer
+
+    codec = default_codec()
+    names = [name for name in codec.messages if name.endswith("Heartbeat")]
+    by_id = {codec.spec(name).frame_id: name for name in names}
+    t0_ns = recording.t0_ns
+    beats: list[tuple[float, Heartbeat]] = []
+    for frame in recording.frames:
+        if frame["id"] not in by_id or frame["is_extended"]:
+            continue
+        msg = can.Message(arbitration_id=frame["id"], is_extended_id=False, dlc=frame["dlc"],
+                          data=base64.b64decode(frame["data"]))
+        try:
+            heartbeat = codec.to_payload(codec.decode(msg))
+        except FrameRejected:
+            continue  # counted as invalid by the frame accounting
+        beats.append(((frame["log_time_ns"] - t0_ns) / 1e9, heartbeat))
+    period = codec.spec(names[0]).cycle_time_s if names else None
+    report: dict[str, Any] = {"period_s": period, "timeout_s": None, "nodes": {}, "lost": [], "never_heard": []}
+    if not beats or not period:
+        return report
+    heard = sorted({hb.node for _, hb in beats}, key=[name[: -len("Heartbeat")] for name in names].index)
+    consumer = HeartbeatConsumer(tuple(heard), period, start_s=0.0)
+    report["timeout_s"] = consumer.timeout_s
+    report["never_heard"] = [name[: -len("Heartbeat")] for name in names if name[: -len("Heartbeat")] not in heard]
+    per_node: dict[str, dict[str, Any]] = {node: {"count": 0, "first_state": None, "last_state": None,
+                                                 "last_s": None, "max_gap_s": None} for node in heard}
+    open_losses: dict[str, dict[str, Any]] = {}
+
+    def note(changes: list[Any]) -> None:
+        for change in changes:
+            if change.kind == "lost":
+                loss = {"node": change.node, "last_s": change.last_s, "last_state": change.last_state, "until_s": None}
+                open_losses[change.node] = loss
+                report["lost"].append(loss)
+            elif change.node in open_losses:
+                open_losses.pop(change.node)["until_s"] = change.t_s
+
+    for t_s, hb in beats:
+        note(consumer.check(t_s))
+        info = per_node[hb.node]
+        if info["last_s"] is not None:
+            gap = t_s - info["last_s"]
+            info["max_gap_s"] = gap if info["max_gap_s"] is None else max(info["max_gap_s"], gap)
+        info["count"] += 1
+        info["first_state"] = info["first_state"] or hb.state
+        info["last_state"] = hb.state
+        info["last_s"] = t_s
+        change = consumer.heard(hb, t_s)
+        note([change] if change is not None else [])
+    ends = [(frame["log_time_ns"] - t0_ns) / 1e9 for frame in recording.frames[-1:]]
+    ends += [(event["log_time_ns"] - t0_ns) / 1e9 for event in recording.events[-1:]]
+    note(consumer.check(max(ends)))
+    report["nodes"] = per_node
+    return report
+
+
 def summarize(recording: Any) -> dict[str, Any]:
     """The replay report of a :class:`canloop.recording.mcapfile.Recording` (the ``--json`` document)."""
     from canloop import paper
@@ -261,6 +333,7 @@ def summarize(recording: Any) -> dict[str, Any]:
             "rejected_frames": counts.get("rejected", 0),
             "restarts": counts.get("restart", 0),
         },
+        "heartbeats": heartbeat_report(recording),
         "events": events_by_node,
         "metadata": {key: metadata[key] for key in ("run", "seed", "config", "bus", "nodes") if key in metadata},
         "recovered": recording.recovered,
@@ -319,10 +392,26 @@ def candump_lines(frames: list[dict[str, Any]], channel: str | None = None) -> l
     return lines
 
 
+def recorded_channel_name(recording: Any) -> str | None:
+    """The channel name ``canloop dump`` printed for the bus this recording was made on (``udpmc0`` on
+    udp_multicast, the interface on SocketCAN: :func:`canloop.busconf.busio.log_channel_name`), or None when
+    the recording does not say which bus it was."""
+    from canloop.busconf.busio import channel_name_of
+
+    bus = recording.metadata.get("bus")
+    if not isinstance(bus, dict) or not isinstance(bus.get("interface"), str):
+        return None
+    name = channel_name_of(bus["interface"], bus.get("channel"))
+    return name if _IFACE_NAME.match(name) else None
+
+
 def export_candump(recording: Any, path: Path, channel: str | None = None) -> dict[str, Any]:
+    """The frames as a ``candump -L`` log, channel named as ``canloop dump`` names it (unless ``channel``)."""
+    channel = channel or recorded_channel_name(recording)
     lines = candump_lines(recording.frames, channel)
     _write_atomically(path, lambda stream: stream.writelines(lines))
-    return {"path": str(path), "frames": len(lines)}
+    shown = channel or (lines[0].split()[1] if lines else "vcan0")
+    return {"path": str(path), "frames": len(lines), "channel": shown}
 
 
 def _open_bus(spec: str) -> Any:
@@ -412,6 +501,35 @@ def _format_stats(stats: dict[str, float | None], keys: tuple[str, ...]) -> str:
     return ", ".join(f"{key} {'-' if stats[key] is None else f'{stats[key]:.3f}'}" for key in keys)
 
 
+def _counts(counts: dict[str, int]) -> str:
+    """``{'duplicate': 117, 'stale': 120}`` as ``117 duplicate, 120 stale`` (``none`` when empty)."""
+    return ", ".join(f"{count} {name}" for name, count in counts.items()) or "none"
+
+
+def _heartbeat_line(hb: dict[str, Any]) -> str:
+    if not hb["nodes"]:
+        return "none recorded"
+    counts = ", ".join(f"{node} {info['count']}" for node, info in hb["nodes"].items())
+    gaps = [info["max_gap_s"] for info in hb["nodes"].values() if info["max_gap_s"] is not None]
+    text = f"{counts} (one per {hb['period_s']:g} s of experiment time"
+    text += f", largest gap {max(gaps):.2f} s)" if gaps else ")"
+    lost = []
+    for loss in hb["lost"]:
+        since = "the start" if loss["last_s"] is None else f"t = {loss['last_s']:.2f} s ({loss['last_state']})"
+        until = "the end of the recording" if loss["until_s"] is None else f"t = {loss['until_s']:.2f} s"
+        lost.append(f"{loss['node']} silent from {since} to {until}")
+    if lost:
+        text += "; lost: " + "; ".join(lost)
+    not_stopped = [node for node, info in hb["nodes"].items() if info["last_state"] != "Stopped"]
+    if not lost and not not_stopped:
+        text += "; every node's last was Stopped"
+    elif not_stopped and not lost:
+        text += f"; last state not Stopped: {', '.join(not_stopped)}"
+    if hb["never_heard"]:
+        text += f"; never heard: {', '.join(hb['never_heard'])}"
+    return text
+
+
 def _human(report: dict[str, Any]) -> str:
     rec = report["recovered"]
     status = "complete" if rec["complete"] else f"TRUNCATED at byte {rec['truncated_at_bytes']} of {rec['bytes']}"
@@ -434,14 +552,22 @@ def _human(report: dict[str, Any]) -> str:
         f"frames      {frames['total']} recorded, {frames['lost']} lost ({frames['lost_measurement']} measurement, "
         f"{frames['lost_control']} control), {frames['rejected']} rejected; "
         + ", ".join(f"{name} {count}" for name, count in frames["by_message"].items()),
-        f"            refused by the codec as an observer: {frames['invalid'] or 'none'}; "
-        f"sequence gaps: {({n: c for n, c in frames['sequence_gaps'].items() if c}) or 'none'}",
+        f"            refused by the codec as an observer: {_counts(frames['invalid'])}; sequence gaps: "
+        f"{_counts({name: count for name, count in frames['sequence_gaps'].items() if count})}",
         f"faults      overruns {report['overruns']}, watchdog trips {faults['watchdog_trips']}, late frames "
         f"{faults['late_frames']}, restarts {faults['restarts']}",
+        f"heartbeats  {_heartbeat_line(report['heartbeats'])}",
     ]
-    for key in ("candump", "plots", "to_bus"):
-        if key in report:
-            lines.append(f"{key:<11} {json.dumps(report[key])}")
+    if "candump" in report:
+        c = report["candump"]
+        lines.append(f"candump     {c['frames']} frames written to {c['path']} (channel {c['channel']})")
+    if "plots" in report:
+        folder = os.path.dirname(report["plots"][0]) if report["plots"] else "-"
+        lines.append(f"plots       {', '.join(os.path.basename(p) for p in report['plots'])} in {folder}")
+    if "to_bus" in report:
+        b = report["to_bus"]
+        lines.append(f"to bus      {b['frames_sent']} frames sent to {b['bus']} in {b['wall_s']:.1f} s of wall time "
+                     f"(speed {b['speed']:g})")
     return "\n".join(lines)
 
 

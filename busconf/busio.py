@@ -259,11 +259,17 @@ def receive_buffer_bytes(bus: Any) -> int:
 
 def log_channel_name(config: BusConfig) -> str:
     """The channel column of candump-style lines: the interface name on SocketCAN, ``udpmc0`` on udp_multicast
-    (an IPv6 group is no interface name for canplayer), the channel name on virtual buses."""
-    if config.interface == "udp_multicast":
+    (an IPv6 group is no interface name for canplayer), the channel name on virtual buses. ``canloop dump`` and
+    ``canloop replay --candump`` both name the channel this way (the replay from the recording's bus metadata)."""
+    return channel_name_of(config.interface, config.channel)
+
+
+def channel_name_of(interface: str, channel: Any) -> str:
+    """:func:`log_channel_name` from an interface and channel (e.g. a recording's ``bus`` metadata)."""
+    if interface == "udp_multicast":
         return "udpmc0"
-    name = "".join(ch if ch.isalnum() or ch in "_-." else "_" for ch in str(config.channel))
-    return name or config.interface
+    name = "".join(ch if ch.isalnum() or ch in "_-." else "_" for ch in str(channel or ""))
+    return name or str(interface)
 
 
 CAN_ERR_FLAG = 0x20000000

@@ -1,7 +1,7 @@
 """What the nodes say to each other, independent of how it is carried (CAN frame or virtual-bus event).
 
 These are the decoded contents of the DBC messages in busconf/canloop.dbc (``Measurement``, ``Control`` and the
-heartbeats); encoding to bytes (with the sequence counter and end-to-end protection) is the codec's job
+four ``<Node>Heartbeat`` messages); encoding to bytes (with the sequence counter and end-to-end protection) is the codec's job
 (:mod:`canloop.busconf.codec`), not the nodes'. They live in the bus room so that the codec needs no node code;
 the nodes (:mod:`canloop.nodes`) import them from here.
 """
@@ -29,7 +29,12 @@ class Control:
 
 @dataclass(frozen=True, slots=True)
 class Heartbeat:
-    """CANopen-like heartbeat of one node: its state (a name from the DBC value table), count, frames rejected."""
+    """CANopen-like heartbeat of one node (DBC ``<node>Heartbeat``, 0x700 + node id).
+
+    ``node`` is the DBC node name (Sensor, Controller, Actuator, Monitor), ``state`` a name of the DBC value table
+    (BootUp, Operational, Stopped, PreOperational), ``count`` the heartbeat's index j on the node's schedule
+    (:mod:`canloop.nodes.heartbeat`), ``rejected`` the frames the node has rejected so far.
+    """
 
     node: str
     state: str

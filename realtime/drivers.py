@@ -24,6 +24,13 @@ throughout (``--speed S``: the clock runs S times faster).
 The actuator's watchdog (``cfg.watchdog``, :class:`~canloop.nodes.actuator.WatchdogSettings`) is checked at its
 deadline like any other timed action, with the simulation's rule (no trip after the experiment's end).
 
+Heartbeats (:mod:`canloop.nodes.heartbeat`): every driver sends its node's heartbeat every period of experiment
+time (the DBC's ``GenMsgCycleTime``, 1 s) when its sample work is done: the sensor right after its Measurement
+frame, the controller after its Control frame (or when no frame came for a poll interval), the actuator when no
+actuation or watchdog deadline is within :data:`HEARTBEAT_QUIET_WALL_S`; ``BootUp`` first, ``Stopped`` last when
+the driver ends cleanly. A heartbeat therefore never sits between a sampling instant and its control frame or its
+actuation.
+
 Hooks for supervision (issue 5): every driver has small methods (``handle_frame``, ``idle``, and the
 actuator's ``next_deadline``) and keeps all state in attributes, and a restarted node resumes: the sensor starts
 at the first sample whose instant is still ahead, the controller and actuator accept the next sample they are
@@ -41,10 +48,23 @@ from typing import Any, Callable, Protocol
 
 from canloop.sim.setup import LoopSetup
 from canloop.nodes.actuator import Actuation
+from canloop.nodes.heartbeat import HeartbeatProducer
 from canloop.busconf.messages import Control, Measurement
 
 #: wall seconds a receiving loop waits at most before it looks at its stop flag and the clock again
 POLL_WALL_S = 0.05
+#: the actuator sends a due heartbeat only when its next deadline is at least this far away (wall seconds)
+HEARTBEAT_QUIET_WALL_S = 0.002
+
+
+def heartbeat_period_s(node: str = "Sensor") -> float:
+    """The heartbeat period of a DBC node (``GenMsgCycleTime`` of its heartbeat message), experiment seconds."""
+    from canloop.busconf.codec import default_codec
+
+    period = default_codec().spec(f"{node}Heartbeat").cycle_time_s
+    if not period:
+        raise ValueError(f"the DBC gives {node}Heartbeat no GenMsgCycleTime")
+    return period
 
 
 class PlantPort(Protocol):
@@ -95,6 +115,7 @@ def _frame_id(msg: Any) -> str:
 
 class _Driver:
     name = "node"
+    dbc_node = "Node"  # the node's name in the DBC (its heartbeat message is f"{dbc_node}Heartbeat")
 
     def __init__(self, setup: LoopSetup, clock, bus, sink: RecordSink, should_stop: Callable[[], bool]):
         self.setup = setup
@@ -106,6 +127,31 @@ class _Driver:
         self.frames_received = 0
         self.rejected: Counter[str] = Counter()
         self.work_ns: list[int] = []  # per sample: wall ns from the triggering instant to the output sent
+        self.resumed = False  # set by the process runtime when this node is a restart (its heartbeat index moves on)
+        self.heartbeat: HeartbeatProducer | None = None
+        self.heartbeats_sent = 0
+
+    def _rejected_total(self) -> int:
+        receiver = getattr(self, "receiver", None)
+        return receiver.rejected_total if receiver is not None else sum(self.rejected.values())
+
+    def send_heartbeat(self, final: bool = False) -> None:
+        """Send the heartbeat that is due now (BootUp first), or with ``final`` the Stopped one."""
+        if self.heartbeat is None:
+            self.heartbeat = HeartbeatProducer(self.dbc_node, heartbeat_period_s(self.dbc_node), resumed=self.resumed)
+        now = self.clock.now()
+        if now < 0.0 and not final:
+            return  # the run starts at t = 0: a node waiting for it is not yet up
+        hb = self.heartbeat.stopped(now, self._rejected_total()) if final else \
+            self.heartbeat.due(now, self._rejected_total())
+        if hb is None:
+            return
+        try:
+            self.bus.send(self.codec.encode_payload(hb))
+        except Exception as err:  # a full socket buffer must not stop the loop; the silence is what supervision sees
+            self.sink.event("heartbeat_send_failed", now, {"why": f"{type(err).__name__}: {err}"})
+            return
+        self.heartbeats_sent += 1
 
     def reject(self, err: Any, msg: Any, t: float) -> None:
         self.rejected[err.reason] += 1
@@ -118,13 +164,14 @@ class _Driver:
             stats = {"median": work[len(work) // 2] / 1e3, "p99": work[min(len(work) - 1, int(0.99 * len(work)))] / 1e3,
                      "max": work[-1] / 1e3, "n": len(work)}
         return {"frames_sent": self.frames_sent, "frames_received": self.frames_received,
-                "rejected": dict(self.rejected), "work_us": stats}
+                "heartbeats_sent": self.heartbeats_sent, "rejected": dict(self.rejected), "work_us": stats}
 
 
 class SensorDriver(_Driver):
     """Samples every h on the absolute schedule t_k = t0 + k h (no drift) and sends Measurement(k, y)."""
 
     name = "sensor"
+    dbc_node = "Sensor"
 
     def __init__(self, setup: LoopSetup, clock, bus, plant: PlantPort, sink: RecordSink,
                  should_stop: Callable[[], bool], codec=None):
@@ -157,7 +204,9 @@ class SensorDriver(_Driver):
             self.frames_sent += 1
             self.samples += 1
             self.sink.sample({"k": k, "t_sample_s": t_k, "y": m.y, "node": self.name})
+            self.send_heartbeat()  # after the sample's frame: off its critical path
             k = self.next_k = k + 1
+        self.send_heartbeat(final=True)
 
     def summary(self) -> dict[str, Any]:
         return {**super().summary(), "samples": self.samples}
@@ -167,6 +216,7 @@ class ControllerDriver(_Driver):
     """On each valid Measurement frame: identify, redesign, compute u(k) (eqs. 20-23), send Control(k, u)."""
 
     name = "controller"
+    dbc_node = "Controller"
     RENAME = {"missing": "sequence_gap"}
 
     def __init__(self, setup: LoopSetup, clock, bus, sink: RecordSink, should_stop: Callable[[], bool], codec=None):
@@ -235,8 +285,10 @@ class ControllerDriver(_Driver):
             msg = self.bus.recv(POLL_WALL_S)
             if msg is None:
                 self.idle()
-                continue
-            self.handle_frame(msg)
+            else:
+                self.handle_frame(msg)
+            self.send_heartbeat()  # after the control frame (or a quiet poll interval)
+        self.send_heartbeat(final=True)
 
     def summary(self) -> dict[str, Any]:
         return {**super().summary(), "last_k": self.last_k, "ise": self.ise,
@@ -247,6 +299,7 @@ class ActuatorDriver(_Driver):
     """Applies u(k) at t_k + tau_k (absolute sleep, busy-wait tail), or at once when its frame comes late."""
 
     name = "actuator"
+    dbc_node = "Actuator"
     RENAME = {"late": "late_frame", "missing": "sequence_gap"}
 
     def __init__(self, setup: LoopSetup, clock, bus, plant: PlantPort, sink: RecordSink,
@@ -365,7 +418,18 @@ class ActuatorDriver(_Driver):
                     self.idle()
             if msg is not None:
                 self.handle_frame(msg)
+            self._heartbeat_when_quiet(spin_s)
+        self.send_heartbeat(final=True)
         self.finish()
+
+    def _heartbeat_when_quiet(self, spin_s: float) -> None:
+        """Send a due heartbeat unless an actuation or the watchdog's deadline is imminent."""
+        if self.heartbeat is not None and self.clock.now() < (self.heartbeat.next_due_s() or 0.0):
+            return
+        due = self.next_deadline()
+        if due is not None and self.clock.wall_seconds_until(due[0]) - spin_s < HEARTBEAT_QUIET_WALL_S:
+            return
+        self.send_heartbeat()
 
     def finish(self) -> None:
         """Record the samples that were never actuated (up to the last sample the clock reached), so that the

@@ -70,6 +70,16 @@ def run_inprocess(cfg: Any, speed: float = 10.0, record: str | Path | None = Non
     stop_event = threading.Event()
     should_stop = stop_event.is_set
 
+    # the node objects are built (and their first-call imports done) before t0 is chosen, so that a slow start-up
+    # on a loaded machine cannot eat into the lead and make the loop start late
+    placeholder = wallclock.Clock(time.monotonic_ns(), speed, spin_ns, should_stop=should_stop)
+    assembler = RecordAssembler(MemoryBackend(), 0, speed)  # replaced below, once t0 is known
+    sinks = {name: AssemblerSink(assembler, name) for name in ("sensor", "controller", "actuator")}
+    drivers = {
+        "sensor": SensorDriver(setup, placeholder, buses["sensor"], plant, sinks["sensor"], should_stop),
+        "controller": ControllerDriver(setup, placeholder, buses["controller"], sinks["controller"], should_stop),
+        "actuator": ActuatorDriver(setup, placeholder, buses["actuator"], plant, sinks["actuator"], should_stop),
+    }
     t0_ns = time.monotonic_ns() + int(start_lead_s * 1e9)
     t0_wall_ns = time.time_ns() + (t0_ns - time.monotonic_ns())
     clock = wallclock.Clock(t0_ns, speed, spin_ns, should_stop=should_stop)
@@ -83,13 +93,10 @@ def run_inprocess(cfg: Any, speed: float = 10.0, record: str | Path | None = Non
     else:
         backend = MemoryBackend()
     assembler = RecordAssembler(backend, t0_wall_ns, speed)
-    drivers = {
-        "sensor": SensorDriver(setup, clock, buses["sensor"], plant, AssemblerSink(assembler, "sensor"), should_stop),
-        "controller": ControllerDriver(setup, clock, buses["controller"], AssemblerSink(assembler, "controller"),
-                                       should_stop),
-        "actuator": ActuatorDriver(setup, clock, buses["actuator"], plant, AssemblerSink(assembler, "actuator"),
-                                   should_stop),
-    }
+    for driver in drivers.values():
+        driver.clock = clock
+    for sink in sinks.values():
+        sink.assembler = assembler
     errors: dict[str, str] = {}
 
     def body(name: str) -> None:

@@ -9,7 +9,11 @@
 3. Supervise: poll the children (``os.wait4``, with their CPU time) every min(20 ms, h / 4S): a node that exits
    before its work is done, or with a non-zero code, or by a signal, is reported by name and how (exit code or
    signal), and what :meth:`Launcher.on_node_exit` decides is done (default: stop the rest cleanly; issue 5
-   overrides it to restart the node, see :meth:`Launcher.restart`).
+   overrides it to restart the node, see :meth:`Launcher.restart`). And from the bus itself
+   (:class:`~canloop.realtime.heartbeat_watch.HeartbeatWatch`): a loop node whose heartbeat stops while its process
+   is still there (hung, stopped, cut off from the bus) is named with the instant of its last heartbeat, killed
+   (SIGKILL) and then handled like a node that died; a silent recorder is reported, not killed (it holds the
+   recording).
 4. Stop in order: loop nodes (SIGTERM, then SIGKILL after a grace period), then the plant, then the recorder last
    (so it records everyone's ``stop``), then SIGKILL to whatever is left of the process group.
 5. Read the recording back and summarise it (:func:`canloop.analysis.replay.summarize`) next to the simulation of
@@ -134,9 +138,12 @@ class Launcher:
         self.nodes: dict[str, NodeProcess] = {}
         self.pgid: int | None = None
         self.t0_ns: int | None = None
+        self.t0_wall_ns: int | None = None
         self.failures: list[str] = []
         self._interrupt: int | None = None
         self.poll_s = min(0.02, setup.h / setup.speed / 4)
+        self.watch: Any = None  # the HeartbeatWatch, from t0 on
+        self.heartbeat_losses: list[str] = []
 
     # -- hooks (issue 5: watchdog/--restart) -------------------------------------------------------------
 
@@ -157,6 +164,8 @@ class Launcher:
         """Start node ``name`` again in the same run (it resumes from the clock: see canloop.realtime.drivers)."""
         old = self.nodes[name]
         self.rd.ready_path(name).unlink(missing_ok=True)
+        if self.watch is not None:
+            self.watch.expect_boot(name)
         new = self._spawn(name)
         new.restarts = old.restarts + 1
         return new
@@ -278,15 +287,23 @@ class Launcher:
                                                                          signal.SIGHUP)}
         start_mono = time.monotonic()
         outcome = "completed"
+        watch_bus = None
         try:
             self.write_config()
             for name in NODES:
                 self._spawn(name)
             self.rd.pid_path.write_text(f"{os.getpid()} {self.pgid}\n")
+            watch_bus = self._open_watch_bus()
             outcome = self._wait_ready()
             if outcome == "ready":
+                if watch_bus is not None:
+                    self._start_watch(watch_bus)
                 outcome = self._supervise()
         finally:
+            if self.watch is not None:
+                self.watch.stop()
+            if watch_bus is not None:
+                watch_bus.shutdown()
             self.stop_all()
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
@@ -320,13 +337,51 @@ class Launcher:
         mono = time.monotonic_ns()
         wall = time.time_ns()
         self.t0_ns = mono + int(START_LEAD_S * 1e9)
+        self.t0_wall_ns = wall + (self.t0_ns - mono)
         write_json(self.rd.start_path, {
             "t0_ns": self.t0_ns,
-            "t0_wall_ns": wall + (self.t0_ns - mono),
+            "t0_wall_ns": self.t0_wall_ns,
             "pids": {name: node.pid for name, node in self.nodes.items()},
             "pgid": self.pgid,
         })
         return "ready"
+
+    def _open_watch_bus(self) -> Any:
+        """The launcher's own bus connection for the heartbeat supervision (None, and said, when it cannot)."""
+        from canloop.busconf.busio import open_bus
+
+        try:
+            return open_bus(self.bus)
+        except Exception as err:  # the nodes will say what is wrong with the bus; the run can go on without this
+            self.log(f"warning: heartbeat supervision off, the bus cannot be opened here ({err})")
+            return None
+
+    def _start_watch(self, bus: Any) -> None:
+        from canloop.realtime.heartbeat_watch import HeartbeatWatch
+
+        t0_ns, speed = self.t0_ns, self.setup.speed
+        self.watch = HeartbeatWatch(bus, lambda: (time.monotonic_ns() - t0_ns) * speed / 1e9, self.t0_wall_ns,
+                                    speed).start()
+
+    def _on_heartbeat_changes(self) -> None:
+        """A loop node whose heartbeat stopped while its process runs is killed (then handled as dead)."""
+        from canloop.realtime.heartbeat_watch import PROCESS_OF
+
+        for change in self.watch.changes():
+            name = PROCESS_OF[change.node]
+            node = self.nodes.get(name)
+            if node is None or not node.running:
+                continue  # it exited: the exit is what was reported
+            text = f"node {name} (pid {node.pid}): {change.describe(self.watch.timeout_s)}"
+            if change.kind != "lost":
+                self.log(text)
+                continue
+            self.heartbeat_losses.append(text)
+            if name in LOOP_NODES:
+                self.failures.append(f"{text}; its process is still there: SIGKILL")
+                self._signal(node, signal.SIGKILL)
+            else:
+                self.log(f"warning: {text}")
 
     def _supervise(self) -> str:
         setup = self.setup
@@ -335,6 +390,8 @@ class Launcher:
             if self._interrupt:
                 self.failures.append(f"interrupted by {signal.Signals(self._interrupt).name}")
                 return "interrupted"
+            if self.watch is not None:
+                self._on_heartbeat_changes()
             for node in self._reap_all():
                 if node.name in LOOP_NODES and node.clean:
                     continue

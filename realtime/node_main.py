@@ -177,6 +177,7 @@ def _resume_after_restart(name: str, driver: Any, rd: RunDir, clock: Any, sink: 
 
     k_next = max(0, math.ceil(clock.now() / driver.setup.h - 1e-9))
     detail: dict[str, Any] = {"k_next": k_next}
+    driver.resumed = True  # its heartbeat index continues after the last one the dead instance may have sent
     if name == "controller":
         saved = _load_estimate(rd, len(driver.controller.theta), driver.setup.cfg.digest())
         if saved is None:
@@ -213,7 +214,7 @@ def _build_driver(name, setup, bus, plant, sink, stop, spin_ns):
 
 def _run_recorder(rd: RunDir, conf: dict, setup, stop, spin_ns: int, bus_open) -> int:
     from canloop.realtime import loopback
-    from canloop.realtime.recorder import BusListener, RecordAssembler
+    from canloop.realtime.recorder import BusListener, MonitorHeartbeat, RecordAssembler
     from canloop.recording.mcapfile import Recorder
 
     bus = bus_open()
@@ -249,9 +250,11 @@ def _run_recorder(rd: RunDir, conf: dict, setup, stop, spin_ns: int, bus_open) -
         assembler.event("recorder", "start", clock.now(), {"pid": os.getpid(), "realtime": report.to_json()})
         cpu_start = time.process_time()
         listener = BusListener(bus, assembler, clock, t0_wall_ns).start()
+        heartbeat = MonitorHeartbeat(bus, assembler, clock)
         while not stop:
             for _conn, data in server.poll(0.05):
                 assembler.handle(data)
+            heartbeat.send()
         # the launcher stops the recorder last: drain what the nodes sent before they exited
         deadline = time.monotonic() + 1.0
         while time.monotonic() < deadline:
@@ -260,6 +263,7 @@ def _run_recorder(rd: RunDir, conf: dict, setup, stop, spin_ns: int, bus_open) -
                 break
             for _conn, data in batch:
                 assembler.handle(data)
+        heartbeat.send(final=True)
         listener.stop()
         assembler.event("recorder", "stop", clock.now(), {**assembler.counts, "bus_errors": listener.errors,
                                                          "cpu_loop_s": time.process_time() - cpu_start})

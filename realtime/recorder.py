@@ -82,8 +82,8 @@ class RecordAssembler:
             self.backend.record_event(node, kind, detail or {}, None if t_s is None else self.t_ns(t_s))
             self.counts["events"] += 1
 
-    def frame(self, msg: Any, t_s: float, node: str = "recorder") -> None:
-        self.backend.record_frame(msg, node, self.t_ns(t_s))
+    def frame(self, msg: Any, t_s: float, node: str = "recorder", direction: str = "rx") -> None:
+        self.backend.record_frame(msg, node, self.t_ns(t_s), direction)
         self.counts["frames"] += 1
 
     def handle(self, data: bytes) -> None:
@@ -125,6 +125,38 @@ class AssemblerSink:
 
     def event(self, kind: str, t_s: float, detail: dict[str, Any] | None = None) -> None:
         self.assembler.event(self.node, kind, t_s, detail)
+
+
+class MonitorHeartbeat:
+    """The recorder's own heartbeat (the DBC's Monitor node, 0x704), sent from its main loop on the bus it
+    records and recorded as a ``tx`` frame (the bus does not hand a sender its own frames back)."""
+
+    def __init__(self, bus: Any, assembler: RecordAssembler, clock: Any) -> None:
+        from canloop.busconf.codec import FrameCodec
+        from canloop.nodes.heartbeat import HeartbeatProducer
+        from canloop.realtime.drivers import heartbeat_period_s
+
+        self.bus = bus
+        self.assembler = assembler
+        self.clock = clock
+        self.codec = FrameCodec()
+        self.producer = HeartbeatProducer("Monitor", heartbeat_period_s("Monitor"))
+        self.errors = 0
+
+    def send(self, final: bool = False) -> None:
+        now = self.clock.now()
+        if now < 0.0 and not final:
+            return  # the run starts at t = 0
+        hb = self.producer.stopped(now) if final else self.producer.due(now)
+        if hb is None:
+            return
+        msg = self.codec.encode_payload(hb, timestamp=time.time())
+        try:
+            self.bus.send(msg)
+        except Exception:  # a full socket buffer: the silence is what supervision sees
+            self.errors += 1
+            return
+        self.assembler.frame(msg, now, node="recorder", direction="tx")
 
 
 def frame_time(msg: Any, clock: Any, t0_wall_ns: int) -> float:

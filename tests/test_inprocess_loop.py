@@ -8,6 +8,7 @@ measured sampling instant, and the experiment clock's arithmetic.
 
 from __future__ import annotations
 
+from collections import Counter
 
 import numpy as np
 import pytest
@@ -42,9 +43,39 @@ def test_every_sample_is_measured_controlled_and_actuated(inprocess_run):
         assert s["y"] is not None and s["u"] is not None and s["theta"] is not None, s["k"]
         assert s["t_actuation_s"] is not None, f"sample {s['k']} never actuated"
     # one Measurement and one Control frame per sample, heard by the recorder on the bus itself
-    assert len(rec.frames) == 2 * n
-    assert sorted({f["id"] for f in rec.frames}) == [0x100, 0x110]
+    by_id = Counter(f["id"] for f in rec.frames)
+    assert by_id[0x110] == n and by_id[0x100] == n
+    # and each node's heartbeats (no recorder process here, so no Monitor): one per second of experiment time
+    assert set(by_id) == {0x100, 0x110, 0x701, 0x702, 0x703}
+    for node_id in (0x701, 0x702, 0x703):
+        beats = heartbeats(rec, node_id)
+        indices = [j for j, _, _ in beats]
+        # strictly increasing (a slot the GIL made a node miss is skipped, never sent twice or out of order)
+        assert indices[0] == 0 and all(b > a for a, b in zip(indices, indices[1:])), hex(node_id)
+        assert beats[0][1] == "BootUp" and beats[-1][1] == "Stopped"
+        assert {state for _, state, _ in beats[1:-1]} == {"Operational"}
+        assert indices[-1] >= 40 and len(beats) >= 30  # slots 0 .. 39 s at least, then Stopped
+        # each sent at or after its slot (j s of experiment time) and before the next one
+        for j, state, t in beats[:-1]:
+            assert j <= t < j + 1, (hex(node_id), j, t)
     assert run.plant["reads"] == n and run.plant["writes"] == n
+
+
+def heartbeats(rec, frame_id):
+    """(index j, state, experiment time) of one node's recorded heartbeats, decoded by cantools directly."""
+    import base64
+
+    import cantools
+
+    from canloop.busconf.codec import DBC_PATH
+
+    db = cantools.database.load_file(str(DBC_PATH))
+    out = []
+    for f in rec.frames:
+        if f["id"] == frame_id:
+            signals = db.decode_message(frame_id, base64.b64decode(f["data"]))
+            out.append((signals["count"], str(signals["state"]), f["t_s"]))
+    return out
 
 
 def test_injected_sequence_is_the_simulations_and_never_applied_early(inprocess_run):

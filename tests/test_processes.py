@@ -102,10 +102,18 @@ def test_up_sh_runs_five_named_processes_and_records_every_sample(tmp_path):
     assert rec.recovered["complete"]
     assert [s["k"] for s in rec.samples] == list(range(122))
     assert all(s["t_actuation_s"] is not None and s["u"] is not None for s in rec.samples)
-    by_id = {0x110: 0, 0x100: 0}
+    by_id: dict[int, int] = {}
     for frame in rec.frames:
-        by_id[frame["id"]] += 1
-    assert by_id == {0x110: 122, 0x100: 122}
+        by_id[frame["id"]] = by_id.get(frame["id"], 0) + 1
+    assert by_id[0x110] == 122 and by_id[0x100] == 122  # one Measurement and one Control per sample
+    assert set(by_id) == {0x100, 0x110, 0x701, 0x702, 0x703, 0x704}  # and the four nodes' heartbeats
+    assert all(by_id[i] >= 41 for i in (0x701, 0x702, 0x703, 0x704))  # 1 per s of a 40 s run, BootUp..Stopped
+    from canloop.analysis.replay import summarize
+
+    beats = summarize(rec)["heartbeats"]
+    assert beats["lost"] == [] and beats["never_heard"] == []
+    assert {node: (info["first_state"], info["last_state"]) for node, info in beats["nodes"].items()} == {
+        node: ("BootUp", "Stopped") for node in ("Sensor", "Controller", "Actuator", "Monitor")}
     assert rec.metadata["config"]["seed"] == 1 and rec.metadata["speed"] == 20
     assert {name: info["pid"] for name, info in rec.metadata["nodes"].items()} == {
         name: pid for name, (pid, _) in seen.items()}
@@ -117,8 +125,6 @@ def test_up_sh_runs_five_named_processes_and_records_every_sample(tmp_path):
     assert stops == set(NODES)  # every node stopped cleanly and said so
     # the ISE printed is the recording's (canloop replay recomputes the same number)
     ise_line = next(line for line in out.splitlines() if line.startswith("ISE"))
-    from canloop.analysis.replay import summarize
-
     assert f"{summarize(rec)['ise']:.4f}" in ise_line
 
 
@@ -144,6 +150,37 @@ def test_a_killed_node_is_reported_by_name_and_the_rest_stop(tmp_path):
     assert len(measured) >= len(controlled)
     stops = {e["node"] for e in rec.events if e["kind"] == "stop"}
     assert "controller" not in stops and {"sensor", "actuator", "plant", "recorder"} <= stops
+
+
+def test_a_hung_node_is_noticed_from_the_bus_killed_and_found_again_by_replay(tmp_path):
+    """SIGSTOP leaves the process alive (os.wait4 sees nothing): only its silence on the bus gives it away."""
+    import json
+
+    run_dir = tmp_path / "runs" / "hung"
+    proc = canloop_run(run_dir, "--speed", "10", "--duration", "20")
+    start_file = run_dir / "start.json"
+    assert wait_for(start_file.exists, 120.0), proc.communicate(timeout=10)
+    pids = json.loads(start_file.read_text())["pids"]
+    time.sleep(1.0)  # about 7 s of experiment time
+    os.kill(pids["sensor"], signal.SIGSTOP)
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 1, err
+    assert f"node sensor (pid {pids['sensor']}): heartbeat lost: none for" in err
+    assert "its process is still there: SIGKILL" in err
+    assert_no_orphans(run_dir)
+    rec = read_recording(run_dir / "canloop.mcap")
+    from canloop.analysis.replay import summarize
+
+    report = summarize(rec)
+    (loss,) = report["heartbeats"]["lost"]
+    assert loss["node"] == "Sensor" and loss["until_s"] is None and loss["last_state"] == "Operational"
+    last_measured = max(s["t_sample_s"] for s in rec.samples if s["y"] is not None)
+    assert last_measured - 1.0 <= loss["last_s"] <= last_measured + 0.5  # its last heartbeat: with its last sample
+    assert {node: info["last_state"] for node, info in report["heartbeats"]["nodes"].items()} == {
+        "Sensor": "Operational", "Controller": "Stopped", "Actuator": "Stopped", "Monitor": "Stopped"}
+    replay_out = subprocess.run([sys.executable, "-m", "canloop", "replay", str(run_dir / "canloop.mcap")],
+                                capture_output=True, text=True, timeout=60).stdout
+    assert f"lost: Sensor silent from t = {loss['last_s']:.2f} s (Operational) to the end of the recording" in replay_out
 
 
 def test_restart_brings_a_killed_controller_back_from_its_last_estimate(tmp_path):
@@ -193,7 +230,13 @@ def test_restart_brings_a_killed_controller_back_from_its_last_estimate(tmp_path
     assert any(e["kind"] == "watchdog_trip" for e in rec.events)
     from canloop.analysis.replay import summarize
 
-    assert summarize(rec)["faults"]["restarts"] == 1
+    report = summarize(rec)
+    assert report["faults"]["restarts"] == 1
+    # the bus shows the outage too: the controller's heartbeat stops at the kill and comes back with the restart
+    (loss,) = report["heartbeats"]["lost"]
+    assert loss["node"] == "Controller" and loss["until_s"] is not None
+    assert loss["last_s"] <= restarts[0]["t_s"] <= loss["until_s"] + 0.5
+    assert report["heartbeats"]["nodes"]["Controller"]["last_state"] == "Stopped"
 
 
 def test_ctrl_c_on_up_sh_stops_everything_and_closes_the_recording(tmp_path):
