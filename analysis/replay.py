@@ -63,8 +63,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--to-bus", metavar="BUS", help="replay the frames onto BUS at their recorded timing")
     parser.add_argument(
-        "--speed", type=float, default=1.0, metavar="S", help="with --to-bus: replay S times faster (default 1)"
+        "--speed", type=float, default=1.0, metavar="S",
+        help="with --to-bus or --live: replay S times faster (default 1)"
     )
+    parser.add_argument("--live", type=_port, nargs="?", const=8765, default=None, metavar="PORT",
+                        help="serve the recording over Foxglove's WebSocket protocol on PORT (default 8765; 0: any "
+                             "free port) once a client subscribes, at its recorded timing, then until Ctrl-C")
+    parser.add_argument("--live-host", default=None, metavar="ADDR",
+                        help="address the live view binds (default 127.0.0.1, this machine only)")
+
+
+def _port(text: str) -> int:
+    """A TCP port 0..65535 for ``--live`` (0: any free port)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a port number") from None
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"{text!r}: a port is 0..65535 (0: any free port)")
+    return value
 
 
 # --- metrics -------------------------------------------------------------------------------------------------
@@ -506,7 +523,7 @@ def _counts(counts: dict[str, int]) -> str:
     return ", ".join(f"{count} {name}" for name, count in counts.items()) or "none"
 
 
-def _heartbeat_line(hb: dict[str, Any]) -> str:
+def heartbeat_line(hb: dict[str, Any]) -> str:
     if not hb["nodes"]:
         return "none recorded"
     counts = ", ".join(f"{node} {info['count']}" for node, info in hb["nodes"].items())
@@ -556,7 +573,7 @@ def _human(report: dict[str, Any]) -> str:
         f"{_counts({name: count for name, count in frames['sequence_gaps'].items() if count})}",
         f"faults      overruns {report['overruns']}, watchdog trips {faults['watchdog_trips']}, late frames "
         f"{faults['late_frames']}, restarts {faults['restarts']}",
-        f"heartbeats  {_heartbeat_line(report['heartbeats'])}",
+        f"heartbeats  {heartbeat_line(report['heartbeats'])}",
     ]
     if "candump" in report:
         c = report["candump"]
@@ -576,6 +593,8 @@ def run(args: argparse.Namespace) -> int:
 
     if not args.speed > 0 or not math.isfinite(args.speed):
         raise InputError(f"--speed {args.speed}: must be a positive number")
+    if args.live is not None and args.to_bus:
+        raise InputError("--live and --to-bus: choose one way to replay the recording")
     candump_path = _atomic_target(Path(args.candump)) if args.candump else None
     if args.plots and Path(args.plots).exists() and not Path(args.plots).is_dir():
         raise InputError(f"--plots {args.plots}: exists and is not a directory")
@@ -589,6 +608,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"{args.file}: an MCAP file, but not a canloop recording (no /can/frames, /loop/sample "
                          "or canloop metadata in it)")
     report = summarize(recording)
+    live = _open_live(args) if (args.live is not None or args.live_host is not None) else None  # fails first
     if candump_path is not None:
         report["candump"] = export_candump(recording, candump_path, args.candump_channel)
     if args.plots:
@@ -605,4 +625,49 @@ def run(args: argparse.Namespace) -> int:
         sys.stdout.write("\n")
     else:
         print(_human(report))
+    sys.stdout.flush()
+    if live is not None:
+        return _serve_live(live, recording.path, args.speed)
     return 0
+
+
+def _open_live(args: argparse.Namespace) -> Any:
+    from canloop.recording.live import DEFAULT_HOST, DEFAULT_PORT, LiveServer
+
+    host = args.live_host or DEFAULT_HOST
+    return LiveServer(host, DEFAULT_PORT if args.live is None else args.live)
+
+
+def _serve_live(server: Any, path: Path, speed: float) -> int:
+    """Wait for a Foxglove client, send it the recording at its recorded timing, then serve until Ctrl-C."""
+    import signal
+    import time
+
+    from canloop.recording.live import advertise_recording, is_loopback, publish_recording
+
+    stop = {"now": False}
+
+    def on_signal(_signum: int, _frame: Any) -> None:
+        stop["now"] = True
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    say = lambda text: print(f"canloop replay: {text}", file=sys.stderr, flush=True)  # noqa: E731
+    try:
+        where = "this machine only" if is_loopback(server.host) else \
+            f"ANY machine that reaches {server.host} (bound on purpose with --live-host)"
+        say(f"live view: {server.url} (reachable from {where}); waiting for a Foxglove client to subscribe "
+            "(in Foxglove: Open connection, Foxglove WebSocket, that URL; Ctrl-C to stop)")
+        messages = advertise_recording(server, path)
+        while not stop["now"] and not server.wait_for_subscriber(0.2):
+            pass
+        if stop["now"]:
+            return 0
+        sent = publish_recording(server, messages, speed, should_stop=lambda: stop["now"])
+        say(f"sent {sent} messages of {path} at {speed:g}x their recorded timing; serving until Ctrl-C")
+        while not stop["now"]:
+            time.sleep(0.2)
+        return 0
+    finally:
+        server.close()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)

@@ -108,6 +108,8 @@ class LaunchResult:
     failures: list[str] = field(default_factory=list)
     wall_s: float = 0.0
     exit_code: int = 0
+    live_url: str | None = None
+    heartbeat_losses: list[str] = field(default_factory=list)
 
 
 class Launcher:
@@ -123,6 +125,7 @@ class Launcher:
         spin_ns: int | None = None,
         bus_config_path: str | None = None,
         log: Callable[[str], None] | None = None,
+        live: dict[str, Any] | None = None,
     ):
         from canloop.realtime import clock as wallclock
 
@@ -134,6 +137,8 @@ class Launcher:
         self.affinity = affinity
         self.spin_ns = wallclock.DEFAULT_SPIN_NS if spin_ns is None else int(spin_ns)
         self.bus_config_path = bus_config_path
+        self.live = live  # {"host", "port"}: the recorder serves the run over Foxglove's WebSocket protocol
+        self.live_url: str | None = None
         self.log = log or (lambda text: print(f"canloop: {text}", file=sys.stderr, flush=True))
         self.nodes: dict[str, NodeProcess] = {}
         self.pgid: int | None = None
@@ -265,6 +270,7 @@ class Launcher:
             "affinity": self.affinity,
             "spin_ns": self.spin_ns,
             "launcher_pid": os.getpid(),
+            "live": self.live,
         })
 
     def _describe_failure(self, node: NodeProcess) -> str:
@@ -296,6 +302,7 @@ class Launcher:
             watch_bus = self._open_watch_bus()
             outcome = self._wait_ready()
             if outcome == "ready":
+                self._say_live()
                 if watch_bus is not None:
                     self._start_watch(watch_bus)
                 outcome = self._supervise()
@@ -314,7 +321,8 @@ class Launcher:
                 self.failures.append(self._describe_failure(node))
         exit_code = {"completed": 0, "interrupted": 130 if self._interrupt == signal.SIGINT else 143}.get(outcome, 1)
         result = LaunchResult(self.rd.path, self.record, outcome, {n: p.to_json() for n, p in self.nodes.items()},
-                              self.failures, time.monotonic() - start_mono, exit_code)
+                              self.failures, time.monotonic() - start_mono, exit_code, self.live_url,
+                              list(self.heartbeat_losses))
         return result
 
     def _wait_ready(self) -> str:
@@ -345,6 +353,18 @@ class Launcher:
             "pgid": self.pgid,
         })
         return "ready"
+
+    def _say_live(self) -> None:
+        live = (self.rd.ready().get("recorder") or {}).get("live")
+        if not live:
+            return
+        from canloop.recording.live import is_loopback
+
+        self.live_url = live["url"]
+        where = "this machine only" if is_loopback(live["host"]) else \
+            f"ANY machine that reaches {live['host']} (bound on purpose with --live-host)"
+        self.log(f"live view: {live['url']} (reachable from {where}); in Foxglove: Open connection, Foxglove "
+                 "WebSocket, that URL; panels: docs/foxglove-layout.json")
 
     def _open_watch_bus(self) -> Any:
         """The launcher's own bus connection for the heartbeat supervision (None, and said, when it cannot)."""

@@ -219,9 +219,22 @@ def _run_recorder(rd: RunDir, conf: dict, setup, stop, spin_ns: int, bus_open) -
 
     bus = bus_open()
     server = loopback.MessageServer(loopback.address(rd.path, "recorder"))
+    live = None
     try:
+        ready: dict[str, Any] = {"pid": os.getpid(), "bus": _bus_facts(bus)}
+        if conf.get("live"):
+            from canloop.errors import InputError
+            from canloop.recording.live import LiveServer
+
+            try:
+                live = LiveServer(conf["live"]["host"], int(conf["live"]["port"]))
+            except InputError as err:  # one line in the log, which the launcher quotes
+                print(f"recorder: {err}", file=sys.stderr, flush=True)
+                return 1
+            ready["live"] = {"host": live.host, "port": live.port, "url": live.url}
+            live.advertise_recording_channels(NODES)  # all of them before any client connects: see its docstring
         report = wallclock.prepare_process("recorder", conf.get("rt", "auto"), conf.get("affinity", "none"))
-        rd.mark_ready("recorder", {"pid": os.getpid(), "realtime": report.to_json(), "bus": _bus_facts(bus)})
+        rd.mark_ready("recorder", {**ready, "realtime": report.to_json()})
         start = rd.wait_start(stop)
         if not start:
             return 0
@@ -245,7 +258,10 @@ def _run_recorder(rd: RunDir, conf: dict, setup, stop, spin_ns: int, bus_open) -
                       "speed": setup.speed, "experiment_time_s": "(monotonic_ns - t0_monotonic_ns) * speed / 1e9",
                       "log_time_ns": "t0_wall_ns + experiment_time_s * 1e9"},
         }
-        recorder = Recorder(conf["record"], metadata, t0_ns=t0_wall_ns, default_channel=conf["bus"].get("channel"))
+        if live is not None:
+            metadata["live"] = {"url": live.url}
+        recorder = Recorder(conf["record"], metadata, t0_ns=t0_wall_ns, default_channel=conf["bus"].get("channel"),
+                            live=live)
         assembler = RecordAssembler(recorder, t0_wall_ns, setup.speed)
         assembler.event("recorder", "start", clock.now(), {"pid": os.getpid(), "realtime": report.to_json()})
         cpu_start = time.process_time()
@@ -270,5 +286,7 @@ def _run_recorder(rd: RunDir, conf: dict, setup, stop, spin_ns: int, bus_open) -
         assembler.close()
         return 0
     finally:
+        if live is not None:
+            live.close()
         server.close()
         bus.shutdown()

@@ -291,6 +291,7 @@ class Recorder:
         compression: str = "zstd",
         chunk_span_s: float = 1.0,
         chunk_bytes: int = 256 * 1024,
+        live: Any = None,
     ) -> None:
         from mcap.writer import CompressionType, Writer
 
@@ -306,6 +307,7 @@ class Recorder:
         if default_channel is None and isinstance(bus, dict) and bus.get("channel") is not None:
             default_channel = str(bus["channel"])
         self.default_channel = default_channel or ""
+        self.live = live  # a canloop.recording.live.LiveServer: every message also goes out live
         self._lock = threading.Lock()
         self._file = open(self.path, "wb")
         self._writer = Writer(self._file, chunk_size=chunk_bytes, compression=compressions[compression])
@@ -353,6 +355,8 @@ class Recorder:
                 self._schema_ids[schema_name] = schema_id
             channel_id = self._writer.register_channel(topic=topic, message_encoding="json", schema_id=schema_id)
             self._channel_ids[topic] = channel_id
+            if self.live is not None:
+                self.live.advertise(topic, schema_name)
         return channel_id
 
     def _log_time(self, t_s: float) -> int:
@@ -367,6 +371,8 @@ class Recorder:
         channel_id = self._channel(topic, schema_name)
         data = json.dumps(payload, separators=(",", ":"), allow_nan=False).encode()
         self._writer.add_message(channel_id, log_time=log_time_ns, data=data, publish_time=log_time_ns, sequence=seq)
+        if self.live is not None:
+            self.live.publish(topic, schema_name, log_time_ns, data)
         self._last_log_time_ns = max(self._last_log_time_ns, log_time_ns)
         if self._chunk_first_ns is None:
             self._chunk_first_ns = log_time_ns
@@ -699,6 +705,31 @@ def read_recording(path: str | os.PathLike[str]) -> Recording:
         "bytes": len(data),
     }
     return recording
+
+
+def raw_messages(path: str | os.PathLike[str]) -> list[tuple[str, str, bytes, int, bytes]]:
+    """Every message of an MCAP file as ``(topic, schema name, schema bytes, log_time_ns, data)``, in log-time
+    order, complete or truncated (the same recovery as :func:`read_recording`; the same InputErrors)."""
+    from mcap.records import Channel, Message, Schema
+
+    path = Path(path)
+    read_recording(path)  # the checks and their one-line errors (missing, empty, not MCAP, undeclared channel)
+    records, _ = _scan(path.read_bytes(), path)
+    schemas: dict[int, Any] = {}
+    channels: dict[int, Any] = {}
+    out = []
+    for _offset, record in records:
+        if isinstance(record, Schema):
+            schemas[record.id] = record
+        elif isinstance(record, Channel):
+            channels[record.id] = record
+        elif isinstance(record, Message):
+            channel = channels[record.channel_id]
+            schema = schemas.get(channel.schema_id)
+            out.append((channel.topic, schema.name if schema else "", bytes(schema.data) if schema else b"",
+                        int(record.log_time), bytes(record.data)))
+    out.sort(key=lambda item: item[3])
+    return out
 
 
 def record_trace(trace: Any, path: str | os.PathLike[str], metadata: dict[str, Any] | None = None) -> Path:

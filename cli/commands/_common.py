@@ -86,3 +86,36 @@ def check_record_path(path) -> None:
         raise InputError(f"--record {path}: folder {path.parent} does not exist")
     if not os.access(path.parent, os.W_OK):
         raise InputError(f"--record {path}: folder {path.parent} is not writable")
+
+
+def port_number(text: str) -> int:
+    """A TCP port 0..65535 (0: any free port)."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a port number") from None
+    if not 0 <= v <= 65535:
+        raise argparse.ArgumentTypeError(f"{text!r}: a port is 0..65535 (0: any free port)")
+    return v
+
+
+def check_live_port(host: str, port: int) -> None:
+    """The live view's address can be bound now (InputError naming it, and why, when not); port 0 always can."""
+    import socket
+
+    from canloop.errors import InputError
+
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    except socket.gaierror as err:
+        raise InputError(f"--live-host {host!r}: not an address of this machine ({err.strerror})") from None
+    if port == 0:
+        return
+    family, kind, proto, _, address = infos[0]
+    with socket.socket(family, kind, proto) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            probe.bind(address)
+        except OSError as err:
+            raise InputError(f"--live {port}: cannot serve on {host}:{port} ({err.strerror}); choose another "
+                             "port, or 0 for any free one") from None

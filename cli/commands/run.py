@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from ._common import check_record_path, model_number, nonnegative_int, positive_float, print_json
+from ._common import (check_live_port, check_record_path, model_number, nonnegative_int, port_number, positive_float,
+                      print_json)
 
 HELP = ("run the loop as real processes (plant, sensor, controller, actuator, recorder) over CAN, recorded to MCAP; "
         "prints the ISE and the recording's path")
@@ -37,6 +38,12 @@ def add_arguments(p) -> None:
     p.add_argument("--watchdog", metavar="PERIODS[:ACTION]",
                    help="actuator watchdog: no valid control frame for PERIODS sample periods -> ACTION, hold "
                         "(default) or safe=VALUE, e.g. 3 or 3:safe=0; on by default (3:hold) with --restart")
+    p.add_argument("--live", type=port_number, nargs="?", const=8765, default=None, metavar="PORT",
+                   help="serve the running loop over Foxglove's WebSocket protocol on PORT (default 8765; 0: any "
+                        "free port): the recording's channels, live; ws://127.0.0.1:PORT in Foxglove")
+    p.add_argument("--live-host", default=None, metavar="ADDR",
+                   help="address the live view binds (default 127.0.0.1, this machine only); another address "
+                        "makes it reachable from other machines, and the run says so")
     p.add_argument("--json", action="store_true", help="print one JSON document on stdout")
 
 
@@ -98,9 +105,15 @@ def run(args) -> int:
     record = record.resolve()
     bus = bus.per_run(f"{run_dir.resolve()}:{os.getpid()}:{time.time_ns()}")
 
+    live = None
+    if args.live is not None or args.live_host is not None:
+        from canloop.recording.live import DEFAULT_HOST, DEFAULT_PORT
+
+        live = {"host": args.live_host or DEFAULT_HOST, "port": DEFAULT_PORT if args.live is None else args.live}
+        check_live_port(live["host"], live["port"])
     launcher = Launcher(setup, bus, run_dir.resolve(), record, rt=args.rt, affinity=args.affinity,
                         spin_ns=None if args.spin_us is None else int(args.spin_us * 1000),
-                        bus_config_path=args.bus_config)
+                        bus_config_path=args.bus_config, live=live)
     launcher.max_restarts = args.restart
     if not args.json:
         launcher.log(f"run {run_dir}: model {cfg.model}, delay {cfg.delay}, seed {cfg.seed}, {cfg.duration_s:g} s "
@@ -141,6 +154,7 @@ def report(result, setup, bus) -> dict:
         "wall_s": result.wall_s,
         "nodes": result.nodes,
         "realtime": _realtime(result.run_dir),
+        "live": getattr(result, "live_url", None),
         "ise": None,
         "ise_complete": False,
         "ise_coverage": None,
@@ -215,6 +229,13 @@ def human(doc: dict) -> str:
             lines.append(f"note        {note}")
     cpu = ", ".join(f"{name} {info['cpu_s']:.2f}" for name, info in doc["nodes"].items() if info["cpu_s"] is not None)
     lines.append(f"cpu (s)     {cpu}")
+    hb = (rep or {}).get("heartbeats")
+    if hb:
+        from canloop.analysis.replay import heartbeat_line
+
+        lines.append(f"heartbeats  {heartbeat_line(hb)}")
+    if doc.get("live"):
+        lines.append(f"live view   was served on {doc['live']}")
     for failure in doc["failures"]:
         lines.append(f"failure     {failure}")
     recovered = (rep or {}).get("recovered") or {}
