@@ -245,7 +245,7 @@ def test_dump_decode_marks_rejections(capsys):
     thread = threading.Thread(target=send_later)
     thread.start()
     args = argparse.Namespace(bus=f"virtual:{channel}", bitrate=None, bus_config=None, count=3, duration=10.0,
-                              decode=True, channel_name=None)
+                              decode=True, channel_name=None, json=False)
     try:
         assert dump.run(args) == 0
     finally:
@@ -256,6 +256,50 @@ def test_dump_decode_marks_rejections(capsys):
     assert lines[1].endswith(":: rejected: duplicate: Control 4 again")
     assert ":: rejected: crc_mismatch" in lines[2]
     assert lines[0].startswith("(") and f" {channel} 100#" in lines[0]
+
+
+def test_dump_json_is_one_object_per_frame_decoded_through_the_dbc(capsys):
+    import argparse
+    import json
+    import threading
+
+    from canloop.busconf.codec import Heartbeat
+    from canloop.cli.commands import dump
+
+    channel = f"dumpjson{os.getpid()}"
+    tx = open_bus(load_bus_config(f"virtual:{channel}", environ={}))
+    codec = FrameCodec()
+    measurement = codec.encode_payload(Measurement(k=4, y=0.5))
+    heartbeat = codec.encode_payload(Heartbeat("Actuator", "Operational", 7, rejected=2))
+    foreign = can.Message(arbitration_id=0x7FF, is_extended_id=False, data=b"\x01\x02")
+    frames = [measurement, heartbeat, measurement, foreign]
+
+    def send_later():
+        time.sleep(0.3)
+        for f in frames:
+            tx.send(f)
+
+    thread = threading.Thread(target=send_later)
+    thread.start()
+    args = argparse.Namespace(bus=f"virtual:{channel}", bitrate=None, bus_config=None, count=4, duration=10.0,
+                              decode=False, channel_name=None, json=True)
+    try:
+        assert dump.run(args) == 0
+    finally:
+        thread.join()
+        tx.shutdown()
+    docs = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert len(docs) == 4
+    m, hb, again, unknown = docs
+    assert (m["id"], m["id_hex"], m["extended"], m["dlc"], m["channel"]) == (0x110, "0x110", False, 8, channel)
+    assert m["data"] == bytes(measurement.data).hex().upper()
+    assert (m["message"], m["signals"], m["verdict"]) == ("Measurement", {"k": 4, "y": 0.5}, "ok")
+    assert m["counter"] == measurement.data[1] & 0x0F  # the E2E alive counter, byte 1's low nibble
+    assert (hb["message"], hb["signals"]) == ("ActuatorHeartbeat", {"state": "Operational", "count": 7, "rejected": 2})
+    assert (again["verdict"], again["reason"]) == ("rejected", "duplicate")  # the freshness check, as --decode
+    assert again["signals"] == {"k": 4, "y": 0.5}  # still decoded: an observer sees what it was
+    assert (unknown["message"], unknown["signals"], unknown["reason"]) == (None, None, "unknown_id")
+    assert unknown["id_hex"] == "0x7FF" and unknown["dlc"] == 2
 
 
 def test_udp_bus_listens_on_its_group_only_and_drops_foreign_senders():
