@@ -55,9 +55,14 @@ def main() -> None:
     ap.add_argument("--quiet", type=int, default=20, help="cases timed again one at a time in this process")
     args = ap.parse_args()
     seeds = [args.seed * 100_000 + 1000 + i for i in range(args.cases)]
+    from canloop.progress import TerminalProgress
+
     t0 = time.perf_counter()
-    with ProcessPoolExecutor(args.jobs) as pool:
-        results = list(pool.map(one, seeds, chunksize=4))
+    with ProcessPoolExecutor(args.jobs) as pool, TerminalProgress() as progress:  # stderr, terminals only
+        results = []
+        for result in pool.map(one, seeds, chunksize=4):
+            results.append(result)
+            progress("diagnosis cases", len(results), len(seeds))
     wall = time.perf_counter() - t0
 
     names = list(CAUSES_ALL)

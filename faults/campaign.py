@@ -59,6 +59,7 @@ from typing import Any, Callable
 import numpy as np
 
 from canloop.busconf.canbus import PeriodicSource
+from canloop.progress import ProgressFn, no_progress
 from canloop.sim.experiment import BusFaults, ExperimentConfig
 from canloop.nodes.actuator import WatchdogSettings
 
@@ -364,16 +365,22 @@ def run_scenario(scenario: Scenario, base: ExperimentConfig, nominal: dict[tuple
 
 
 def run_campaign(base: ExperimentConfig | None = None, names: list[str] | None = None,
-                 processes: bool = False, process_options: dict[str, Any] | None = None) -> dict[str, Any]:
-    """The whole campaign: ``{"scenarios": [...], "base": {...}, "bounds": {...}}`` (the ``--json`` document)."""
+                 processes: bool = False, process_options: dict[str, Any] | None = None,
+                 progress: ProgressFn = no_progress) -> dict[str, Any]:
+    """The whole campaign: ``{"scenarios": [...], "base": {...}, "bounds": {...}}`` (the ``--json`` document);
+    ``progress(label, done, total)`` after each scenario (:mod:`canloop.progress`)."""
     base = base or ExperimentConfig()
     selected = [s for s in SCENARIOS if names is None or s.name in names]
     nominal: dict[tuple, float] = {}
-    results = [run_scenario(s, base, nominal).to_json() for s in selected]
+    results = []
+    for scenario in selected:
+        progress("fault scenarios", len(results), len(selected))
+        results.append(run_scenario(scenario, base, nominal).to_json())
+    progress("fault scenarios", len(results), len(selected))
     if processes:
         from canloop.faults.processes import run_process_scenarios
 
-        results += run_process_scenarios(base, names=names, **(process_options or {}))
+        results += run_process_scenarios(base, names=names, progress=progress, **(process_options or {}))
     return {
         "base": {"model": base.model, "delay": base.delay, "seed": base.seed, "duration_s": base.duration_s},
         "bounds": {"ise_factor": ISE_BOUND_FACTOR, "y_factor": Y_BOUND_FACTOR,

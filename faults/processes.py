@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from canloop.faults.campaign import ISE_BOUND_FACTOR, WATCHDOG
+from canloop.progress import ProgressFn, no_progress
 from canloop.sim.experiment import ExperimentConfig
 
 
@@ -193,19 +194,21 @@ def _node_events(summary: dict[str, Any], node: str, kind: str) -> list[dict[str
 
 
 def run_process_scenarios(base: ExperimentConfig, names: list[str] | None = None,
-                          speed: float = PROCESS_SPEED) -> list[dict[str, Any]]:
-    """The real-process scenarios (module docstring; :data:`PROCESS_SCENARIOS`), as JSON rows."""
+                          speed: float = PROCESS_SPEED, progress: ProgressFn = no_progress) -> list[dict[str, Any]]:
+    """The real-process scenarios (module docstring; :data:`PROCESS_SCENARIOS`), as JSON rows;
+    ``progress(label, done, total)`` after each (:mod:`canloop.progress`)."""
     from canloop.sim.loop import simulate
 
     base = replace(base, watchdog=base.watchdog or WATCHDOG)
     ise_nominal = float(simulate(base).ise)
     h_wall = base.h / speed
     rows = []
-    for scenario in PROCESS_SCENARIOS:
-        if names is not None and scenario.name not in names:
-            continue
+    selected = [s for s in PROCESS_SCENARIOS if names is None or s.name in names]
+    for scenario in selected:
+        progress("process scenarios", len(rows), len(selected))
         with tempfile.TemporaryDirectory(prefix="canloop-faults-") as tmp:
             rows.append(_run_process_scenario(scenario, base, speed, Path(tmp), ise_nominal, h_wall))
+    progress("process scenarios", len(rows), len(selected))
     return rows
 
 

@@ -16,6 +16,7 @@ import numpy as np
 from scipy import stats
 
 from canloop import paper
+from canloop.progress import ProgressFn, no_progress
 from canloop.sim.experiment import ExperimentConfig, NodeTiming, Reference, improvement_pct
 from canloop.nodes.identification import RLSSettings
 from canloop.plant.model import discrete_parameters
@@ -50,12 +51,24 @@ def run_one(cfg: ExperimentConfig) -> RunResult:
     )
 
 
-def run_many(configs: list[ExperimentConfig], workers: int | None = None) -> list[RunResult]:
+def run_many(configs: list[ExperimentConfig], workers: int | None = None, progress: ProgressFn = no_progress,
+             label: str = "experiments") -> list[RunResult]:
+    """Every experiment of ``configs`` (on ``workers`` processes), in order; ``progress(label, done, total)`` after
+    each (:mod:`canloop.progress`)."""
     workers = workers or os.cpu_count() or 1
-    if workers == 1 or len(configs) < 8:
-        return [run_one(c) for c in configs]
+    total = len(configs)
+    results: list[RunResult] = []
+    progress(label, 0, total)
+    if workers == 1 or total < 8:
+        for cfg in configs:
+            results.append(run_one(cfg))
+            progress(label, len(results), total)
+        return results
     with ProcessPoolExecutor(max_workers=workers) as pool:
-        return list(pool.map(run_one, configs, chunksize=max(1, len(configs) // (4 * workers))))
+        for result in pool.map(run_one, configs, chunksize=max(1, total // (16 * workers))):
+            results.append(result)
+            progress(label, len(results), total)
+    return results
 
 
 def mean_ci(values: list[float]) -> tuple[float, float, float]:
@@ -86,7 +99,8 @@ def _interval(m_lo_hi: tuple[float, float, float]) -> dict:
     return {"mean": m, "ci95": [lo, hi]}
 
 
-def paper_table(seeds: int = 30, base: ExperimentConfig | None = None, delays=paper.DELAY_NAMES, workers=None) -> dict:
+def paper_table(seeds: int = 30, base: ExperimentConfig | None = None, delays=paper.DELAY_NAMES, workers=None,
+                progress: ProgressFn = no_progress) -> dict:
     """Both tables: per delay, the actual delay statistics, ISE of model 1 and 2, improvement, identification."""
     base = base or ExperimentConfig()
     configs, keys = [], []
@@ -95,7 +109,7 @@ def paper_table(seeds: int = 30, base: ExperimentConfig | None = None, delays=pa
             for s in range(1 if d == "ref" else seeds):
                 configs.append(base.with_(model=model, delay=d, seed=s))
                 keys.append((d, model))
-    results = run_many(configs, workers)
+    results = run_many(configs, workers, progress, "paper's tables")
     by: dict[tuple[str, int], list[RunResult]] = {}
     for key, res in zip(keys, results):
         by.setdefault(key, []).append(res)
@@ -170,7 +184,8 @@ def sensitivity_variants(base: ExperimentConfig) -> list[tuple[str, ExperimentCo
     ]
 
 
-def sensitivity_table(seeds: int = 10, base: ExperimentConfig | None = None, delays=("rd100", "invgam"), workers=None) -> dict:
+def sensitivity_table(seeds: int = 10, base: ExperimentConfig | None = None, delays=("rd100", "invgam"), workers=None,
+                      progress: ProgressFn = no_progress) -> dict:
     base = base or ExperimentConfig()
     variants = sensitivity_variants(base)
     configs, keys = [], []
@@ -180,7 +195,7 @@ def sensitivity_table(seeds: int = 10, base: ExperimentConfig | None = None, del
                 for s in range(1 if d == "ref" else seeds):
                     configs.append(cfg.with_(model=model, delay=d, seed=s))
                     keys.append((vi, d, model))
-    results = run_many(configs, workers)
+    results = run_many(configs, workers, progress, "sensitivity")
     by: dict = {}
     for key, res in zip(keys, results):
         by.setdefault(key, []).append(res.ise)

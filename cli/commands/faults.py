@@ -54,7 +54,11 @@ def run(args) -> int:
     parse_delay(args.delay)
     base = ExperimentConfig(model=args.model, delay=args.delay, seed=args.seed)
     options = {} if args.speed is None else {"speed": args.speed}
-    doc = run_campaign(base, names=args.only, processes=args.processes, process_options=options)
+    from canloop.progress import TerminalProgress
+
+    with TerminalProgress() as progress:  # on stderr, and only when it is a terminal
+        doc = run_campaign(base, names=args.only, processes=args.processes, process_options=options,
+                           progress=progress)
     if args.json:
         print_json(doc)
     else:

@@ -22,14 +22,17 @@ def _fmt_ci(lo_hi) -> str:
 
 
 def run(args) -> int:
+    from canloop.progress import TerminalProgress
     from canloop.sim.experiment import ExperimentConfig, Reference
     from canloop.sim.tables import paper_table, sensitivity_table
 
     base = ExperimentConfig(ise_definition=args.ise, reference=Reference.parse(args.reference))
     out = plots_dir(args.plots)  # after the inputs are checked: a mistake leaves no empty folder behind
-    doc = paper_table(args.seeds, base, workers=args.workers)
-    if args.sensitivity:
-        doc["sensitivity"] = sensitivity_table(args.sensitivity_seeds, base, workers=args.workers)
+    with TerminalProgress() as progress:  # on stderr, and only when it is a terminal
+        doc = paper_table(args.seeds, base, workers=args.workers, progress=progress)
+        if args.sensitivity:
+            doc["sensitivity"] = sensitivity_table(args.sensitivity_seeds, base, workers=args.workers,
+                                                   progress=progress)
     if out is not None:
         from canloop.analysis.figures import plot_paper_figures
 

@@ -1,0 +1,61 @@
+"""Progress lines (canloop.progress): drawn on a terminal, nothing at all otherwise; wired into the long commands."""
+
+from __future__ import annotations
+
+import io
+import os
+import pty
+import subprocess
+import sys
+from pathlib import Path
+
+from canloop.progress import TerminalProgress
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+class FakeTerminal(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+def test_a_terminal_gets_one_line_redrawn_and_erased_a_pipe_gets_nothing():
+    tty = FakeTerminal()
+    with TerminalProgress(tty, min_interval_s=0.0) as progress:
+        for done in range(5):
+            progress("cases", done, 4 if done < 5 else 4)
+    text = tty.getvalue()
+    assert text.count("\r\x1b[K") == 6  # five draws and the final erase
+    assert "cases: 2/4 (50 %)" in text and "about" in text and "\n" not in text
+    assert text.endswith("\r\x1b[K")  # what the command prints next starts on a clean line
+    pipe = io.StringIO()
+    with TerminalProgress(pipe, min_interval_s=0.0) as progress:
+        progress("cases", 1, 4)
+    assert pipe.getvalue() == ""
+
+
+def test_faults_shows_progress_on_a_terminal_only(tmp_path):
+    argv = [sys.executable, "-m", "canloop", "faults", "--only", "loss-10pct", "--only", "duplicates-20pct",
+            "--only", "saturation"]
+    piped = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert piped.returncode == 0 and piped.stderr == ""
+    # the same on a pseudo-terminal: the progress lines are on stderr, the tables on stdout as before
+    master, slave = pty.openpty()
+    proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=slave, text=True)
+    os.close(slave)
+    out, _ = proc.communicate(timeout=300)
+    chunks = []
+    while True:
+        try:
+            data = os.read(master, 65536)
+        except OSError:
+            break
+        if not data:
+            break
+        chunks.append(data)
+    os.close(master)
+    err = b"".join(chunks).decode()
+    assert proc.returncode == 0
+    assert "fault scenarios: 0/3 (0 %)" in err and "fault scenarios: 3/3 (100 %)" in err
+    assert err.endswith("\r\x1b[K")
+    assert out == piped.stdout and "loss-10pct" in out
