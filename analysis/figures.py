@@ -15,26 +15,33 @@ from canloop.sim.delays import parse_delay  # noqa: E402
 
 
 def _save(fig, path: Path) -> Path:
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    if fig.get_layout_engine() is None:
+        fig.tight_layout()
+    fig.savefig(path, dpi=110, bbox_inches="tight")  # nothing clipped: labels and outside legends included
     plt.close(fig)
     return path
 
 
+def legend_outside(ax, **kwargs) -> None:
+    """The legend to the right of the axes, never over the data (the figure's constrained layout makes room)."""
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0, frameon=False, fontsize=9, **kwargs)
+
+
 def plot_run(trace, out: Path) -> list[Path]:
     cfg = trace.config
-    fig, ax = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
+    fig, ax = plt.subplots(3, 1, figsize=(9, 8), sharex=True, layout="constrained")
     ax[0].step(trace.t, trace.r, where="post", label="r", color="k", lw=1)
     ax[0].plot(trace.t, trace.y, ".-", label="y (sampled)", ms=3)
     ax[0].set_ylabel("output")
-    ax[0].legend(loc="upper right")
+    legend_outside(ax[0])
     ax[1].step(trace.t, trace.u, where="post", label="u(k)")
-    ax[1].set_ylabel("control")
+    ax[1].set_ylabel("control u")
+    legend_outside(ax[1])
     ax[2].plot(trace.t, trace.tau_injected * 1000, ".", label="injected", ms=3)
     ax[2].plot(trace.t, trace.tau_actual * 1000, "x", label="actual", ms=3)
     ax[2].set_ylabel("delay (ms)")
     ax[2].set_xlabel("t (s)")
-    ax[2].legend(loc="upper right")
+    legend_outside(ax[2])
     fig.suptitle(f"model {cfg.model}, delay {cfg.delay}, seed {cfg.seed}: ISE {trace.ise:.3f}")
     return [_save(fig, out / f"sim_model{cfg.model}_{cfg.delay.replace(':', '_').replace('/', '_')}_seed{cfg.seed}.png")]
 
@@ -42,15 +49,21 @@ def plot_run(trace, out: Path) -> list[Path]:
 def plot_sequences(out: Path, seed: int = 0, n: int = 122) -> list[Path]:
     """Figures 2-4: the delay of each sample for one 40 s run; and histograms of 100 000 values."""
     names = paper.DELAY_NAMES[1:]
-    fig, axes = plt.subplots(len(names), 2, figsize=(10, 2.2 * len(names)))
+    fig, axes = plt.subplots(len(names), 2, figsize=(10, 2.2 * len(names)), layout="constrained")
+    bin_ms = 5.0
     for row, name in zip(axes, names):
         seq = parse_delay(name)
         v = seq.values(n, seed)
         row[0].plot(np.arange(n) * paper.H_S, v * 1000, ".", ms=4)
         row[0].set_ylim(0, paper.H_S * 1000)
-        row[0].set_ylabel(f"{name} (ms)")
+        row[0].set_ylabel(f"{name} delay (ms)")
         many = seq.values(100_000, seed)
-        row[1].hist(many * 1000, bins=66, range=(0, paper.H_S * 1000), density=True)
+        # bins end exactly at the sequence's bounds (rd75 stops at 0.75 h = 247.5 ms): no half-filled last bin
+        lo_ms, hi_ms = (1000.0 * b for b in seq.support(paper.H_S))
+        edges = np.linspace(lo_ms, hi_ms, max(1, round((hi_ms - lo_ms) / bin_ms)) + 1)
+        row[1].hist(many * 1000, bins=edges, density=True)
+        row[1].set_xlim(0, paper.H_S * 1000)
+        row[1].set_ylabel("density (1/ms)")
         row[1].set_title(f"mean {many.mean() * 1000:.0f} ms, std {many.std():.3f} s", fontsize=9)
     axes[-1][0].set_xlabel("t (s)")
     axes[-1][1].set_xlabel("delay (ms)")
@@ -64,7 +77,7 @@ def plot_paper_figures(out: Path, base) -> list[Path]:
     paths = plot_sequences(out, base.seed)
     for fig_no, delay in ((5, "ref"), (6, "rd100"), (7, "invgam")):
         runs = [simulate(base.with_(model=m, delay=delay)) for m in (1, 2)]
-        fig, ax = plt.subplots(2, 2, figsize=(11, 6), sharex=True, sharey="row")
+        fig, ax = plt.subplots(2, 2, figsize=(11, 6), sharex=True, sharey="row", layout="constrained")
         for col, tr in enumerate(runs):
             shown = tr.t >= 10.0  # the paper leaves out the identifier's start-up
             ax[0][col].step(tr.t[shown], tr.u[shown], where="post")
@@ -74,7 +87,7 @@ def plot_paper_figures(out: Path, base) -> list[Path]:
             ax[1][col].set_xlabel("t (s)")
         ax[0][0].set_ylabel("u")
         ax[1][0].set_ylabel("output")
-        ax[1][0].legend(loc="lower left")
+        legend_outside(ax[1][1])
         fig.suptitle(f"Fig. {fig_no}: control signals for the {delay} test (model 1 left, model 2 right)")
         paths.append(_save(fig, out / f"fig{fig_no}_{delay}.png"))
     return paths

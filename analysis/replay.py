@@ -482,32 +482,36 @@ def write_plots(recording: Any, directory: Path) -> list[str]:
         return [math.nan if s[name] is None else s[name] for s in samples]
 
     written = []
-    fig, (ax_y, ax_u) = plt.subplots(2, 1, sharex=True, figsize=(8, 5))
+    from canloop.analysis.figures import legend_outside
+
+    fig, (ax_y, ax_u) = plt.subplots(2, 1, sharex=True, figsize=(8, 5), layout="constrained")
     ax_y.step(t, series("r"), where="post", label="r", color="k", linewidth=1)
     ax_y.plot(t, series("y"), ".-", label="y", markersize=3)
     ax_y.set_ylabel("output")
-    ax_y.legend(loc="best")
+    legend_outside(ax_y)
     ax_u.step(t, series("u"), where="post", label="u", color="C1")
     ax_u.set_ylabel("control u")
     ax_u.set_xlabel("experiment time (s)")
+    legend_outside(ax_u)
     fig.suptitle(recording.path.name)
     written.append(_save_figure(fig, directory / "replay_signals.png"))
     plt.close(fig)
 
-    fig, ax = plt.subplots(figsize=(8, 3.5))
+    fig, ax = plt.subplots(figsize=(8, 3.5), layout="constrained")
     k = [s["k"] for s in samples]
     ax.plot(k, [v * 1e3 for v in series("tau_injected_s")], "o", markersize=3, label="injected tau_k")
     ax.plot(k, [v * 1e3 for v in series("actuation_delay_s")], "x", markersize=3, label="actual t_act - t_k")
     ax.set_xlabel("sample k")
-    ax.set_ylabel("sampling-to-actuation delay (ms)")
-    ax.legend(loc="best")
+    ax.set_ylabel("sampling-to-actuation\ndelay (ms)")
+    legend_outside(ax)
     written.append(_save_figure(fig, directory / "replay_delays.png"))
     plt.close(fig)
     return written
 
 
 def _save_figure(fig: Any, path: Path) -> str:
-    _write_atomically(path, lambda stream: fig.savefig(stream, format="png", dpi=110), mode="wb")
+    _write_atomically(path, lambda stream: fig.savefig(stream, format="png", dpi=110, bbox_inches="tight"),
+                      mode="wb")
     return str(path)
 
 

@@ -115,6 +115,18 @@ class DelaySequence:
             return _truncated(lambda m: h - rng.gamma(shape, theta, m), n, 0.0, h)
         raise AssertionError(self.name)  # pragma: no cover
 
+    def support(self, h: float = paper.H_S) -> tuple[float, float]:
+        """The interval the sequence's values lie in, seconds (for histograms whose bins must end at its bounds):
+        [0, 0.75 h] for rd75, [0, h] for the other random ones (truncated to [0, h)), the value for const and ref,
+        the trace's range for a file."""
+        if self.kind == "ref":
+            return 0.0, 0.0
+        if self.kind == "const":
+            return self.const_s, self.const_s
+        if self.kind == "file":
+            return float(min(self.trace)), float(max(self.trace))
+        return 0.0, (0.75 * h if self.name == "rd75" else h)
+
     def describe(self, n: int) -> str:
         if self.kind == "file" and len(self.trace) < n:
             return f"{self.spec} ({len(self.trace)} values, repeated to {n})"

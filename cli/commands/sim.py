@@ -66,7 +66,8 @@ def run(args) -> int:
     if args.json:
         print_json(doc)
         return 0
-    theta = ", ".join(f"{v:.4f}" for v in doc["theta"])
+    names = ("a1", "a2", "b1", "b2", "b3")  # eq. 20 / eq. 21 order
+    theta = ", ".join(f"{name} {v:.4f}" for name, v in zip(names, doc["theta"]))
     print(f"model {cfg.model}, delay {cfg.delay}, seed {cfg.seed}, {doc['samples']} samples of h = {cfg.h} s")
     window = f"{cfg.ise_window_s[0]:g}-{cfg.ise_window_s[1]:g} s"
     if doc["diverged"]:
@@ -76,7 +77,7 @@ def run(args) -> int:
         ise = "-" if doc["ise_coverage"]["covered_s"] is None else f"{doc['ise']:.4f}"
         print(f"ISE ({cfg.ise_definition}, {window}): {ise}{ise_partial_note(doc['ise_coverage'], cfg.ise_window_s)}")
     print(f"actual sampling-to-actuation delay: mean {doc['delay_mean_ms']:.1f} ms, std {doc['delay_std_s']:.3f} s")
-    print(f"final theta (eq. {20 if cfg.model == 1 else 21} order): [{theta}]")
+    print(f"final theta (eq. {20 if cfg.model == 1 else 21}): {theta}")
     if doc["events"]:
         print("events: " + ", ".join(f"{k} {v}" for k, v in sorted(doc["events"].items())))
     for p in doc.get("plots", []):
