@@ -1,5 +1,10 @@
 # Sourced by the scripts: make sure .venv exists and holds canloop (with the test extra when asked).
 # Re-installs when pyproject.toml is newer than the last install, so a pull that adds a dependency works.
+#   source scripts/_venv.sh [EXTRA]    (EXTRA: an optional dependency group of pyproject.toml, e.g. test)
+if [ "${BASH_SOURCE[0]}" = "$0" ]; then  # run, not sourced: there is nothing to do but say what it is
+    sed -n '1,3p' "$0" | sed 's/^# \{0,1\}//'
+    case "${1:-}" in -h|--help) exit 0 ;; *) exit 2 ;; esac
+fi
 _canloop_root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 _canloop_venv="$_canloop_root/.venv"
 _canloop_extra="${1:-}"
@@ -11,6 +16,10 @@ fi
 if [ ! -f "$_canloop_stamp" ] || [ "$_canloop_root/pyproject.toml" -nt "$_canloop_stamp" ]; then
     echo "canloop: installing canloop${_canloop_extra:+[$_canloop_extra]} into .venv" >&2
     "$_canloop_venv/bin/python" -m pip install --quiet --upgrade pip >&2 || true
+    # setuptools says "Editable installation ... be careful with folders ... with the same name as your package"
+    # for every editable install of a layout like ours; here canloop/ *is* the root package, so the notice has
+    # nothing to warn about, and only that message is filtered (any other warning still shows)
+    PYTHONWARNINGS="ignore:Editable installation:UserWarning" \
     "$_canloop_venv/bin/python" -m pip install --quiet -e "$_canloop_root${_canloop_extra:+[$_canloop_extra]}" >&2 \
         || { echo "canloop: pip install failed" >&2; exit 1; }
     touch "$_canloop_stamp"

@@ -7,6 +7,16 @@
 # SIGTERM and stops its nodes in order (the recording is closed and complete); if it is gone or does not stop
 # within 15 s, the nodes' process group gets SIGTERM, then SIGKILL.
 set -uo pipefail
+case "${1:-}" in
+    -h|--help)
+        sed -n '2,8p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
+        exit 0
+        ;;
+    -*)
+        echo "down.sh: unknown option '$1' (usage: scripts/down.sh [RUN_DIR ...]; --help)" >&2
+        exit 2
+        ;;
+esac
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 runs="${CANLOOP_RUNS_DIR:-$root/runs}"
 if [ "$#" -gt 0 ]; then

@@ -3,8 +3,9 @@
 # over CAN, then print the ISE and the recording's path.
 #
 #   scripts/up.sh [--model 1|2] [--delay SPEC] [--seed N] [--duration S] [--speed S] [--bus BUS]
-#                 [--record FILE.mcap] [any other `canloop run` flag, see `canloop run --help`]
+#                 [--record FILE.mcap] [--live [PORT]] [any other `canloop run` flag, see `canloop run --help`]
 #
+# --live [PORT] serves the running loop to Foxglove (ws://127.0.0.1:PORT, default 8765; docs/foxglove-layout.json).
 # Defaults: model 2, rd100, seed 0, 40 s, speed 1, the bus `canloop bus` resolves (SocketCAN vcan0 when it
 # exists, else udp_multicast confined to this host), a recording under runs/ (ignored by git).
 # Bootstraps .venv on a fresh clone. Ctrl-C (or scripts/down.sh from another terminal) stops every process
@@ -14,7 +15,7 @@ set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 case "${1:-}" in
     -h|--help)
-        sed -n '2,12p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
+        sed -n '2,13p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
         echo
         echo "All flags (canloop run --help):"
         source "$root/scripts/_venv.sh" ""

@@ -6,6 +6,17 @@
 # Needs root (or CAP_NET_ADMIN) and a kernel with the vcan module; says which is missing when it cannot.
 set -euo pipefail
 
+case "${1:-}" in
+    -h|--help)
+        sed -n '2,6p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
+        exit 0
+        ;;
+    -*)
+        if [[ "$1" != "--down" ]]; then
+            echo "vcan.sh: unknown option '$1' (accepted: --down, --help)" >&2; exit 2
+        fi
+        ;;
+esac
 down=0
 if [[ "${1:-}" == "--down" ]]; then down=1; shift; fi
 iface="${1:-vcan0}"
