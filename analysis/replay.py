@@ -39,7 +39,6 @@ import math
 import os
 import re
 import sys
-import tempfile
 from pathlib import Path
 from typing import Any, Callable
 
@@ -370,18 +369,11 @@ def _atomic_target(path: Path) -> Path:
 
 
 def _write_atomically(path: Path, write: Callable[[Any], None], mode: str = "w") -> None:
-    """Write to a temporary file beside ``path`` and rename it into place: a failure leaves nothing behind."""
-    handle, tmp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(handle, mode) as stream:
-            write(stream)
-        os.replace(tmp_name, path)
-    except BaseException:
-        try:
-            os.unlink(tmp_name)
-        except FileNotFoundError:
-            pass
-        raise
+    """Write to a temporary file beside ``path`` and rename it into place: a failure leaves nothing behind; the
+    file gets the ordinary mode, 0666 minus the umask (:func:`canloop.files.write_atomically`)."""
+    from canloop.files import write_atomically
+
+    write_atomically(path, write, mode)
 
 
 def candump_lines(frames: list[dict[str, Any]], channel: str | None = None) -> list[str]:

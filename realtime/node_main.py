@@ -141,7 +141,7 @@ def _save_estimate(rd: RunDir, k: int, theta: list[float], experiment: str) -> N
     import json
 
     path = rd.path / ESTIMATE_FILE
-    tmp = path.with_suffix(".tmp")
+    tmp = path.with_suffix(".tmp")  # a fixed name: one writer, and its mode is open()'s, 0666 minus the umask
     tmp.write_text(json.dumps({"k": k, "theta": theta, "experiment": experiment}))
     os.replace(tmp, path)
 

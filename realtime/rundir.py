@@ -14,14 +14,15 @@
         canloop.pid        the launcher's pid and the nodes' process group, while the run is up (scripts/down.sh)
         result.json        the launcher's summary when the run is over
 
-Every JSON file is written atomically (temporary file, then rename), so a reader sees it whole or not at all.
+Every JSON file is written atomically (temporary file, then rename), so a reader sees it whole or not at all. Every
+file of the run directory (JSON files, logs, the recording) has mode 0666 minus the umask: 0644 under the usual
+umask 022 (:mod:`canloop.files`).
 """
 
 from __future__ import annotations
 
 import json
 import os
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -31,18 +32,10 @@ LOOP_NODES = ("sensor", "controller", "actuator")
 
 
 def write_json(path: Path, data: Any) -> None:
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(data, fh, indent=1, sort_keys=True)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    """``data`` as JSON at ``path``, atomically, mode 0666 minus the umask (:mod:`canloop.files`)."""
+    from canloop.files import write_atomically
+
+    write_atomically(path, lambda fh: json.dump(data, fh, indent=1, sort_keys=True))
 
 
 def read_json(path: Path) -> Any:

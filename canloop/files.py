@@ -1,0 +1,51 @@
+"""Writing a file a person reads: atomically (a temporary file beside it, renamed into place, so a reader sees it
+whole or not at all, and a failure leaves nothing behind) and with the permissions any file gets here.
+
+Every file canloop writes (the run directory's JSON files and logs, the MCAP recording, exported candump logs,
+figures) has mode 0666 minus the process's umask: 0644 under the usual umask 022, as a shell redirection or
+``open()`` would create it. ``tempfile.mkstemp`` creates its file 0600 whatever the umask; :func:`write_atomically`
+gives the temporary file the ordinary mode before renaming it. Standard library only.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+from typing import IO, Any, Callable
+
+
+def umask() -> int:
+    """The process's umask, read without changing it (Linux: /proc/self/status; elsewhere set and restored)."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def file_mode() -> int:
+    """The mode a new file gets: 0666 minus the umask."""
+    return 0o666 & ~umask()
+
+
+def write_atomically(path: str | os.PathLike[str], write: Callable[[IO[Any]], None], mode: str = "w") -> None:
+    """Call ``write(stream)`` on a temporary file beside ``path``, give it :func:`file_mode`, rename it to ``path``."""
+    path = Path(path)
+    handle, tmp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        os.fchmod(handle, file_mode())
+        with os.fdopen(handle, mode) as stream:
+            write(stream)
+        os.replace(tmp_name, path)
+    except BaseException:
+        try:
+            os.unlink(tmp_name)
+        except FileNotFoundError:
+            pass
+        raise
