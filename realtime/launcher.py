@@ -10,10 +10,10 @@
    before its work is done, or with a non-zero code, or by a signal, is reported by name and how (exit code or
    signal), and what :meth:`Launcher.on_node_exit` decides is done (default: stop the rest cleanly; issue 5
    overrides it to restart the node, see :meth:`Launcher.restart`). And from the bus itself
-   (:class:`~canloop.realtime.heartbeat_watch.HeartbeatWatch`): a loop node whose heartbeat stops while its process
-   is still there (hung, stopped, cut off from the bus) is named with the instant of its last heartbeat, killed
-   (SIGKILL) and then handled like a node that died; a silent recorder is reported, not killed (it holds the
-   recording).
+   (:class:`~canloop.realtime.heartbeat_watch.HeartbeatWatch`): a node whose heartbeat stops is named with the
+   instant of its last heartbeat (after 3 heartbeat periods of experiment time); a loop node still silent
+   :data:`HUNG_WALL_S` later while its process is there (hung, stopped, cut off from the bus) is killed (SIGKILL)
+   and then handled like a node that died; a silent recorder is only reported (it holds the recording).
 4. Stop in order: loop nodes (SIGTERM, then SIGKILL after a grace period), then the plant, then the recorder last
    (so it records everyone's ``stop``), then SIGKILL to whatever is left of the process group.
 5. Read the recording back and summarise it (:func:`canloop.analysis.replay.summarize`) next to the simulation of
@@ -37,6 +37,8 @@ from canloop.realtime.rundir import LOOP_NODES, NODES, RunDir, write_json
 START_LEAD_S = 0.3
 READY_TIMEOUT_S = 120.0
 TERM_GRACE_S = 3.0
+#: wall seconds of heartbeat silence after which a loop node whose process is still there counts as hung (killed)
+HUNG_WALL_S = 2.0
 
 
 def describe_status(status: int) -> str:
@@ -149,6 +151,7 @@ class Launcher:
         self.poll_s = min(0.02, setup.h / setup.speed / 4)
         self.watch: Any = None  # the HeartbeatWatch, from t0 on
         self.heartbeat_losses: list[str] = []
+        self._silent: dict[str, tuple[Any, float]] = {}  # node -> (its loss, when noticed, monotonic s)
 
     # -- hooks (issue 5: watchdog/--restart) -------------------------------------------------------------
 
@@ -384,7 +387,10 @@ class Launcher:
                                     speed).start()
 
     def _on_heartbeat_changes(self) -> None:
-        """A loop node whose heartbeat stopped while its process runs is killed (then handled as dead)."""
+        """A node whose heartbeat stops is reported at once (the consumer's timeout, 3 periods of experiment time);
+        a loop node still silent after :data:`HUNG_WALL_S` of wall time (and at least that timeout) while its process
+        is there is hung: it is killed, and then handled like a node that died. The grace keeps a process that a
+        loaded host merely delayed from being killed for it."""
         from canloop.realtime.heartbeat_watch import PROCESS_OF
 
         for change in self.watch.changes():
@@ -393,15 +399,24 @@ class Launcher:
             if node is None or not node.running:
                 continue  # it exited: the exit is what was reported
             text = f"node {name} (pid {node.pid}): {change.describe(self.watch.timeout_s)}"
-            if change.kind != "lost":
-                self.log(text)
-                continue
-            self.heartbeat_losses.append(text)
-            if name in LOOP_NODES:
-                self.failures.append(f"{text}; its process is still there: SIGKILL")
-                self._signal(node, signal.SIGKILL)
+            self.log(text)
+            if change.kind == "lost":
+                self.heartbeat_losses.append(text)
+                self._silent[name] = (change, time.monotonic())
             else:
-                self.log(f"warning: {text}")
+                self._silent.pop(name, None)
+        for name, (change, noticed) in list(self._silent.items()):
+            node = self.nodes[name]
+            if not node.running:
+                self._silent.pop(name)
+                continue
+            silent_wall = time.monotonic() - noticed + self.watch.timeout_s / self.setup.speed
+            if name in LOOP_NODES and silent_wall >= HUNG_WALL_S:
+                self._silent.pop(name)
+                self.failures.append(f"node {name} (pid {node.pid}): {change.describe(self.watch.timeout_s)}, "
+                                     f"still silent after {silent_wall:.1f} s of wall time while its process is "
+                                     "there: hung, SIGKILL")
+                self._signal(node, signal.SIGKILL)
 
     def _supervise(self) -> str:
         setup = self.setup

@@ -166,7 +166,7 @@ def test_a_hung_node_is_noticed_from_the_bus_killed_and_found_again_by_replay(tm
     out, err = proc.communicate(timeout=30)
     assert proc.returncode == 1, err
     assert f"node sensor (pid {pids['sensor']}): heartbeat lost: none for" in err
-    assert "its process is still there: SIGKILL" in err
+    assert "while its process is there: hung, SIGKILL" in err
     assert_no_orphans(run_dir)
     rec = read_recording(run_dir / "canloop.mcap")
     from canloop.analysis.replay import summarize
