@@ -26,8 +26,9 @@ From a recording written by :class:`canloop.recording.mcapfile.Recorder` (comple
 - ``recovered``: what the reader got out of the file (:func:`canloop.recording.mcapfile.read_recording`).
 
 ``--candump OUT.log`` writes the frames as ``candump -L`` lines (readable by python-can's ``can.LogReader``,
-``canplayer`` and ``python -m cantools decode busconf/canloop.dbc``), atomically. ``--to-bus BUS`` sends them
-onto a bus at their recorded timing, as ``canplayer`` does. ``--plots DIR`` writes PNGs of y, r, u against time
+``canplayer`` and ``python -m cantools decode busconf/canloop.dbc``), atomically, the channel named as
+``canloop dump`` names it. ``--to-bus BUS`` sends them onto a bus at their recorded timing, as ``canplayer`` does.
+``--live [PORT]`` serves the recording over Foxglove's WebSocket protocol (:mod:`canloop.recording.live`). ``--plots DIR`` writes PNGs of y, r, u against time
 and of injected against actual delay.
 """
 

@@ -77,7 +77,10 @@ def one_run(speed: float, args, workdir: Path) -> dict:
         "speed": speed,
         "samples": len(samples),
         "n": n,
-        "frames_recorded": replay["frames"]["total"],
+        # the loop's frames (one Measurement and one Control per sample); the heartbeats are counted apart
+        "frames_recorded": sum(replay["frames"]["by_message"].get(m, 0) for m in ("Measurement", "Control")),
+        "heartbeats_recorded": sum(c for m, c in replay["frames"]["by_message"].items() if m.endswith("Heartbeat")),
+        "heartbeats_lost": len(replay["heartbeats"]["lost"]),
         "frames_lost": replay["frames"]["lost"],
         "rejected": replay["frames"]["rejected"],
         "sampling_jitter_ms": stats(jitter_ms),
@@ -153,6 +156,7 @@ def main() -> None:
         dropped = sum(v or 0 for v in r["records_dropped"].values())
         print(f"  speed {r['speed']:g}: {cpu}")
         print(f"           with start-up: {total}; work median / p99: {work}; records dropped: {dropped}")
+        print(f"           heartbeats recorded: {r['heartbeats_recorded']} (silences: {r['heartbeats_lost']})")
     print()
     print("ISE, emulated against simulated (same model, delay, seed; sampled ISE over 13-38 s from the measured y)")
     for r in results:

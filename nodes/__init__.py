@@ -1,5 +1,5 @@
 """The three nodes' logic (sensor, controller = identification eqs. 20-21 + design eqs. 22-23, actuator),
-written once and driven by two runtimes.
+written once and driven by two runtimes; and the heartbeat every node sends and its supervision (:mod:`.heartbeat`).
 
 Each node is a plain object: methods take a time and an input and return what to send or when to act. No
 sockets, no sleeps, no globals. May import: the root, :mod:`canloop.plant` (the nominal model's parameters) and

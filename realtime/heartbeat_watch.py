@@ -3,18 +3,27 @@ one went silent (:class:`~canloop.nodes.heartbeat.HeartbeatConsumer` holds the r
 
 A heartbeat's instant is its receive timestamp (the kernel's wall clock on SocketCAN and udp_multicast) mapped to
 experiment time, and the silence is judged only once the socket is drained, so a launcher that is itself late to
-read the bus (a loaded host) never takes its own lateness for a node's silence. Frames are checked as every
+read the bus (a loaded host) never takes its own lateness for a node's silence; the thread therefore runs at a
+lower priority than the nodes (:data:`WATCH_NICE`): under a flood it reads every frame too, and on a host where the
+nodes have no real-time priority (``--rt off``) it would otherwise take CPU from them (measured with the campaign's
+process-flood on this 2-core machine at load 10, ``--rt off``: 2 of 4 runs survived with the thread at normal
+priority, 4 of 4 at nice 10, as 4 of 4 did before the supervision existed). Frames are checked as every
 receiver checks them (:class:`canloop.busconf.codec.Receiver`: DBC, E2E, freshness): a forged or replayed
 heartbeat does not keep a dead node alive.
 """
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from typing import Any, Callable
 
 from canloop.nodes.heartbeat import HeartbeatChange, HeartbeatConsumer
+
+#: nice value of the supervision thread: it reads every frame on the bus, so it yields to the loop's processes
+#: (its lateness cannot raise a false alarm: silences are judged on receive timestamps, after draining the socket)
+WATCH_NICE = 10
 
 #: the DBC node of each supervised process, and back
 DBC_NODE_OF = {"sensor": "Sensor", "controller": "Controller", "actuator": "Actuator", "recorder": "Monitor"}
@@ -96,6 +105,10 @@ class HeartbeatWatch:
                 self._changes.append(change)
 
     def _run(self) -> None:
+        try:  # below the nodes: a launcher busy reading a flood must not take the CPU from the loop (Linux: per thread)
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), WATCH_NICE)
+        except (AttributeError, OSError):
+            pass
         while not self._stop.is_set():
             try:
                 msg = self.bus.recv(self.poll_s)

@@ -112,6 +112,7 @@ class LaunchResult:
     exit_code: int = 0
     live_url: str | None = None
     heartbeat_losses: list[str] = field(default_factory=list)
+    startup_s: float | None = None  # wall seconds from the launch to t0 (processes started, imported, ready)
 
 
 class Launcher:
@@ -151,7 +152,9 @@ class Launcher:
         self.poll_s = min(0.02, setup.h / setup.speed / 4)
         self.watch: Any = None  # the HeartbeatWatch, from t0 on
         self.heartbeat_losses: list[str] = []
-        self._silent: dict[str, tuple[Any, float]] = {}  # node -> (its loss, when noticed, monotonic s)
+        self._silent: dict[str, tuple[Any, float]] = {}
+        self.startup_s: float | None = None
+        self._launched_mono: float | None = None  # node -> (its loss, when noticed, monotonic s)
 
     # -- hooks (issue 5: watchdog/--restart) -------------------------------------------------------------
 
@@ -294,7 +297,7 @@ class Launcher:
         wallclock.set_process_name(wallclock.PROCESS_TITLES["launcher"])
         previous = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGINT, signal.SIGTERM,
                                                                          signal.SIGHUP)}
-        start_mono = time.monotonic()
+        start_mono = self._launched_mono = time.monotonic()
         outcome = "completed"
         watch_bus = None
         try:
@@ -325,7 +328,7 @@ class Launcher:
         exit_code = {"completed": 0, "interrupted": 130 if self._interrupt == signal.SIGINT else 143}.get(outcome, 1)
         result = LaunchResult(self.rd.path, self.record, outcome, {n: p.to_json() for n, p in self.nodes.items()},
                               self.failures, time.monotonic() - start_mono, exit_code, self.live_url,
-                              list(self.heartbeat_losses))
+                              list(self.heartbeat_losses), self.startup_s)
         return result
 
     def _wait_ready(self) -> str:
@@ -349,6 +352,8 @@ class Launcher:
         wall = time.time_ns()
         self.t0_ns = mono + int(START_LEAD_S * 1e9)
         self.t0_wall_ns = wall + (self.t0_ns - mono)
+        if self._launched_mono is not None:
+            self.startup_s = self.t0_ns / 1e9 - self._launched_mono
         write_json(self.rd.start_path, {
             "t0_ns": self.t0_ns,
             "t0_wall_ns": self.t0_wall_ns,

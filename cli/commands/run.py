@@ -152,6 +152,7 @@ def report(result, setup, bus) -> dict:
         "speed": setup.speed,
         "bus": bus.to_json(),
         "wall_s": result.wall_s,
+        "startup_s": getattr(result, "startup_s", None),
         "nodes": result.nodes,
         "realtime": _realtime(result.run_dir),
         "live": getattr(result, "live_url", None),
@@ -200,7 +201,8 @@ def human(doc: dict) -> str:
     speed = doc["speed"]
     lines = []
     ise = "-" if doc["ise"] is None else f"{doc['ise']:.4f}"
-    lines.append(f"outcome     {doc['outcome']} ({doc['wall_s']:.1f} s of wall time)")
+    startup = "" if doc.get("startup_s") is None else f", of which {doc['startup_s']:.1f} s start-up until t = 0"
+    lines.append(f"outcome     {doc['outcome']} ({doc['wall_s']:.1f} s of wall time{startup})")
     from canloop.sim.experiment import ise_partial_note
 
     partial = ""
