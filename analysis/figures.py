@@ -35,7 +35,7 @@ def plot_run(trace, out: Path) -> list[Path]:
     ax[0].set_ylabel("output")
     legend_outside(ax[0])
     ax[1].step(trace.t, trace.u, where="post", label="u(k)")
-    ax[1].set_ylabel("control u")
+    ax[1].set_ylabel("control")
     legend_outside(ax[1])
     ax[2].plot(trace.t, trace.tau_injected * 1000, ".", label="injected", ms=3)
     ax[2].plot(trace.t, trace.tau_actual * 1000, "x", label="actual", ms=3)
@@ -50,17 +50,18 @@ def plot_sequences(out: Path, seed: int = 0, n: int = 122) -> list[Path]:
     """Figures 2-4: the delay of each sample for one 40 s run; and histograms of 100 000 values."""
     names = paper.DELAY_NAMES[1:]
     fig, axes = plt.subplots(len(names), 2, figsize=(10, 2.2 * len(names)), layout="constrained")
-    bin_ms = 5.0
+    n_bins = 66  # 5 ms bins over [0, h)
     for row, name in zip(axes, names):
         seq = parse_delay(name)
         v = seq.values(n, seed)
         row[0].plot(np.arange(n) * paper.H_S, v * 1000, ".", ms=4)
         row[0].set_ylim(0, paper.H_S * 1000)
-        row[0].set_ylabel(f"{name} delay (ms)")
+        row[0].set_ylabel(f"{name} (ms)")
         many = seq.values(100_000, seed)
-        # bins end exactly at the sequence's bounds (rd75 stops at 0.75 h = 247.5 ms): no half-filled last bin
+        # the bins span the sequence's own bounds (rd75 stops at 0.75 h = 247.5 ms), so the last one is full, not
+        # a bin half beyond the bound drawn half as high
         lo_ms, hi_ms = (1000.0 * b for b in seq.support(paper.H_S))
-        edges = np.linspace(lo_ms, hi_ms, max(1, round((hi_ms - lo_ms) / bin_ms)) + 1)
+        edges = np.linspace(lo_ms, hi_ms, n_bins + 1)
         row[1].hist(many * 1000, bins=edges, density=True)
         row[1].set_xlim(0, paper.H_S * 1000)
         row[1].set_ylabel("density (1/ms)")

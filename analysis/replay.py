@@ -495,7 +495,7 @@ def write_plots(recording: Any, directory: Path) -> list[str]:
     ax.plot(k, [v * 1e3 for v in series("tau_injected_s")], "o", markersize=3, label="injected tau_k")
     ax.plot(k, [v * 1e3 for v in series("actuation_delay_s")], "x", markersize=3, label="actual t_act - t_k")
     ax.set_xlabel("sample k")
-    ax.set_ylabel("sampling-to-actuation\ndelay (ms)")
+    ax.set_ylabel("sampling-to-actuation delay (ms)")
     legend_outside(ax)
     written.append(_save_figure(fig, directory / "replay_delays.png"))
     plt.close(fig)
