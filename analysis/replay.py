@@ -17,10 +17,11 @@ From a recording written by :class:`canloop.recording.mcapfile.Recorder` (comple
   lost control frame), up to the last actuated sample (a run cut short is not a loss); ``rejected`` counts the
   nodes' ``rejected`` events; ``by_message`` names frames by the DBC of :mod:`canloop.busconf`; beyond the
   required keys, ``invalid`` {reason: n} counts recorded frames the codec refuses (E2E, freshness) as an
-  observer of the bus would, and ``sequence_gaps`` {message: n} the indices missing from the recording;
+  observer of the bus would, and ``sequence_gaps`` {message: n} the indices of the loop's messages missing from
+  the recording;
 - ``faults`` {watchdog_trips, late_frames, rejected_frames, restarts} from the node events;
 - ``heartbeats``: every node's heartbeats as the bus carried them (:func:`heartbeat_report`): how many, the
-  largest gap, first and last state, and each silence longer than the consumer's timeout
+  largest gap, first and last state, the slots skipped (index jumps outside a restart), and each silence longer than the consumer's timeout
   (:mod:`canloop.nodes.heartbeat`: 3 periods) as ``lost`` {node, last_s, last_state, until_s} (``until_s``
   null: silent to the end of the recording), read from the frames alone, as a listener on the bus would have;
 - ``recovered``: what the reader got out of the file (:func:`canloop.recording.mcapfile.read_recording`).
@@ -186,7 +187,10 @@ def _frame_accounting(frames: list[dict[str, Any]]) -> dict[str, Any]:
     return {
         "by_message": dict(sorted(by_message.items())),
         "invalid": dict(sorted(invalid.items())),
-        "sequence_gaps": {name: int(count) for name, count in sorted(guard.lost.items())},
+        # the loop's messages only: a heartbeat's index jumps by design when its node skipped a slot (counted by
+        # heartbeat_report as ``skipped``), which is not a frame lost
+        "sequence_gaps": {name: int(count) for name, count in sorted(guard.lost.items())
+                          if not name.endswith("Heartbeat")},
     }
 
 
@@ -227,7 +231,8 @@ def heartbeat_report(recording: Any) -> dict[str, Any]:
     report["timeout_s"] = consumer.timeout_s
     report["never_heard"] = [name[: -len("Heartbeat")] for name in names if name[: -len("Heartbeat")] not in heard]
     per_node: dict[str, dict[str, Any]] = {node: {"count": 0, "first_state": None, "last_state": None,
-                                                 "last_s": None, "max_gap_s": None} for node in heard}
+                                                 "last_s": None, "max_gap_s": None, "skipped": 0} for node in heard}
+    last_index: dict[str, int] = {}
     open_losses: dict[str, dict[str, Any]] = {}
 
     def note(changes: list[Any]) -> None:
@@ -245,6 +250,9 @@ def heartbeat_report(recording: Any) -> dict[str, Any]:
         if info["last_s"] is not None:
             gap = t_s - info["last_s"]
             info["max_gap_s"] = gap if info["max_gap_s"] is None else max(info["max_gap_s"], gap)
+        if hb.node in last_index and hb.count > last_index[hb.node] + 1 and hb.state != "BootUp":
+            info["skipped"] += hb.count - last_index[hb.node] - 1  # slots the node was too busy to serve
+        last_index[hb.node] = hb.count
         info["count"] += 1
         info["first_state"] = info["first_state"] or hb.state
         info["last_state"] = hb.state
