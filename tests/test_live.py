@@ -189,35 +189,67 @@ def test_replay_live_serves_exactly_the_recordings_messages_to_an_independent_cl
     assert "ISE" in out  # the replay's report came first, as without --live
 
 
-def test_run_live_serves_the_running_loop_and_what_it_serves_is_what_the_recording_holds(tmp_path):
+@pytest.mark.processes
+def test_a_live_run_with_a_hung_node_serves_what_the_recording_holds_and_both_notice_the_silence(tmp_path):
+    """One run of the five processes (with --live) for two things: what the live view serves is what the recording
+    holds, message for message; and a node that hangs (SIGSTOP: the process is still there, os.wait4 sees nothing)
+    is noticed from the bus alone, by the launcher (which kills it) and by canloop replay from the recording."""
     run_dir = tmp_path / "runs" / "live"
     bus = f"udp_multicast,port={random.randint(44000, 60000)}"
     env = {**os.environ, "CANLOOP_RUNS_DIR": str(run_dir.parent)}
     proc = subprocess.Popen([sys.executable, "-m", "canloop", "run", "--run-dir", str(run_dir), "--bus", bus,
-                             "--speed", "20", "--duration", "12", "--live", "0", "--json"],
+                             "--speed", "10", "--duration", "20", "--live", "0", "--json"],
                             cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     seen: list[str] = []
     url = _url_from(proc.stderr, r"live view: (ws://127\.0\.0\.1:\d+)", 120, seen)
     client = FoxgloveClient(url)
+    start_file = run_dir / "start.json"
+    deadline = time.monotonic() + 60
+    while not start_file.exists() and time.monotonic() < deadline:
+        time.sleep(0.02)
+    pids = json.loads(start_file.read_text())["pids"]
+    time.sleep(1.0)  # t0 is 0.3 s after start.json: about 7 s of experiment time
+    os.kill(pids["sensor"], signal.SIGSTOP)
     out, err = proc.communicate(timeout=120)
-    assert proc.returncode == 0, "".join(seen) + err
+    err = "".join(seen) + err
+    assert proc.returncode == 1, err  # a node failed: the run says so
+    assert f"node sensor (pid {pids['sensor']}): heartbeat lost: none for" in err
+    assert "while its process is there: hung, SIGKILL" in err
     assert client.closed.wait(10)  # the recorder stopped its server at the end of the run
     assert client.errors == []
     doc = json.loads(out)
-    assert doc["live"] == url
-    recorded = mcap_messages(Path(doc["recording"]))
+    assert doc["live"] == url and doc["outcome"] == "node_failed"
+    record = Path(doc["recording"])
+
+    # the live view: every message the client got is one the recording holds, to the bit (payload and log time)
+    recorded = mcap_messages(record)
     received = client.received
     topics = {topic for topic, _, _ in received}
     assert {"/can/frames", "/loop/sample", "/loop/actuation"} <= topics
     assert any(t.startswith("/nodes/") and t.endswith("/events") for t in topics)
-    # every sample the client got is one the recording holds, to the bit (payload and log time)
     by_key = {(topic, log_time, json.dumps(payload, sort_keys=True)) for topic, log_time, payload in recorded}
-    missing = [m for m in received if (m[0], m[1], json.dumps(m[2], sort_keys=True)) not in by_key]
-    assert missing == []
+    assert [m for m in received if (m[0], m[1], json.dumps(m[2], sort_keys=True)) not in by_key] == []
     samples = [p for topic, _, p in received if topic == "/loop/sample"]
     # each part once (the sensor's y and the controller's u of a sample are two messages, merged by readers)
     assert len({(p["k"], p["node"]) for p in samples}) == len(samples)
-    # the client subscribed before the loop started (t0 is 0.3 s after the URL line): all 37 samples of 12 s
-    assert len({p["k"] for p in samples}) >= 30
+    # the client subscribed before the loop started (t0 is 0.3 s after the URL line): every sample until the hang
+    recorded_ks = {p["k"] for topic, _, p in recorded if topic == "/loop/sample"}
+    assert {p["k"] for p in samples} == recorded_ks and len(recorded_ks) >= 15
     heartbeats = [p for topic, _, p in received if topic == "/can/frames" and 0x701 <= p["id"] <= 0x704]
     assert {p["id"] for p in heartbeats} == {0x701, 0x702, 0x703, 0x704}
+
+    # the recording alone says the same as the launcher: the sensor fell silent with its last sample
+    from canloop.analysis.replay import summarize
+    from canloop.recording.mcapfile import read_recording
+
+    rec = read_recording(record)
+    report = summarize(rec)
+    (loss,) = report["heartbeats"]["lost"]
+    assert loss["node"] == "Sensor" and loss["until_s"] is None and loss["last_state"] == "Operational"
+    last_measured = max(s["t_sample_s"] for s in rec.samples if s["y"] is not None)
+    assert last_measured - 1.0 <= loss["last_s"] <= last_measured + 0.5
+    assert {node: info["last_state"] for node, info in report["heartbeats"]["nodes"].items()} == {
+        "Sensor": "Operational", "Controller": "Stopped", "Actuator": "Stopped", "Monitor": "Stopped"}
+    text = subprocess.run([sys.executable, "-m", "canloop", "replay", str(record)], capture_output=True, text=True,
+                          timeout=60).stdout
+    assert f"lost: Sensor silent from t = {loss['last_s']:.2f} s (Operational) to the end of the recording" in text

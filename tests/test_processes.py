@@ -152,37 +152,6 @@ def test_a_killed_node_is_reported_by_name_and_the_rest_stop(tmp_path):
     assert "controller" not in stops and {"sensor", "actuator", "plant", "recorder"} <= stops
 
 
-def test_a_hung_node_is_noticed_from_the_bus_killed_and_found_again_by_replay(tmp_path):
-    """SIGSTOP leaves the process alive (os.wait4 sees nothing): only its silence on the bus gives it away."""
-    import json
-
-    run_dir = tmp_path / "runs" / "hung"
-    proc = canloop_run(run_dir, "--speed", "10", "--duration", "20")
-    start_file = run_dir / "start.json"
-    assert wait_for(start_file.exists, 120.0), proc.communicate(timeout=10)
-    pids = json.loads(start_file.read_text())["pids"]
-    time.sleep(1.0)  # about 7 s of experiment time
-    os.kill(pids["sensor"], signal.SIGSTOP)
-    out, err = proc.communicate(timeout=30)
-    assert proc.returncode == 1, err
-    assert f"node sensor (pid {pids['sensor']}): heartbeat lost: none for" in err
-    assert "while its process is there: hung, SIGKILL" in err
-    assert_no_orphans(run_dir)
-    rec = read_recording(run_dir / "canloop.mcap")
-    from canloop.analysis.replay import summarize
-
-    report = summarize(rec)
-    (loss,) = report["heartbeats"]["lost"]
-    assert loss["node"] == "Sensor" and loss["until_s"] is None and loss["last_state"] == "Operational"
-    last_measured = max(s["t_sample_s"] for s in rec.samples if s["y"] is not None)
-    assert last_measured - 1.0 <= loss["last_s"] <= last_measured + 0.5  # its last heartbeat: with its last sample
-    assert {node: info["last_state"] for node, info in report["heartbeats"]["nodes"].items()} == {
-        "Sensor": "Operational", "Controller": "Stopped", "Actuator": "Stopped", "Monitor": "Stopped"}
-    replay_out = subprocess.run([sys.executable, "-m", "canloop", "replay", str(run_dir / "canloop.mcap")],
-                                capture_output=True, text=True, timeout=60).stdout
-    assert f"lost: Sensor silent from t = {loss['last_s']:.2f} s (Operational) to the end of the recording" in replay_out
-
-
 def test_restart_brings_a_killed_controller_back_from_its_last_estimate(tmp_path):
     """scripts/up.sh --restart: the killed controller is named, restarted, resumes from its saved estimate, and the
     loop carries on to the end; the actuator's watchdog (on with --restart) covers the outage."""

@@ -37,9 +37,8 @@ def test_a_terminal_gets_one_line_redrawn_and_erased_a_pipe_gets_nothing():
 def test_faults_shows_progress_on_a_terminal_only(tmp_path):
     argv = [sys.executable, "-m", "canloop", "faults", "--only", "loss-10pct", "--only", "duplicates-20pct",
             "--only", "saturation"]
-    piped = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=300)
-    assert piped.returncode == 0 and piped.stderr == ""
-    # the same on a pseudo-terminal: the progress lines are on stderr, the tables on stdout as before
+    # on a pseudo-terminal: the progress lines are on stderr, the results on stdout as without one (the piped case,
+    # nothing at all on stderr, is the TerminalProgress test above)
     master, slave = pty.openpty()
     proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=slave, text=True)
     os.close(slave)
@@ -58,4 +57,4 @@ def test_faults_shows_progress_on_a_terminal_only(tmp_path):
     assert proc.returncode == 0
     assert "fault scenarios: 0/3 (0 %)" in err and "fault scenarios: 3/3 (100 %)" in err
     assert err.endswith("\r\x1b[K")
-    assert out == piped.stdout and "loss-10pct" in out
+    assert "loss-10pct" in out and "\x1b" not in out
