@@ -21,9 +21,10 @@ From a recording written by :class:`canloop.recording.mcapfile.Recorder` (comple
   the recording;
 - ``faults`` {watchdog_trips, late_frames, rejected_frames, restarts} from the node events;
 - ``heartbeats``: every node's heartbeats as the bus carried them (:func:`heartbeat_report`): how many, the
-  largest gap, first and last state, the slots skipped (index jumps outside a restart), and each silence longer than the consumer's timeout
-  (:mod:`canloop.nodes.heartbeat`: 3 periods) as ``lost`` {node, last_s, last_state, until_s} (``until_s``
-  null: silent to the end of the recording), read from the frames alone, as a listener on the bus would have;
+  largest gap, first and last state, the slots skipped (index jumps outside a restart), and each silence longer
+  than the consumer's timeout (:func:`canloop.nodes.heartbeat.consumer_timeout_s` at the recording's speed) as
+  ``lost`` {node, last_s, last_state, until_s} (``until_s`` null: silent to the end of the recording), read from
+  the frames alone, as a listener on the bus would have;
 - ``recovered``: what the reader got out of the file (:func:`canloop.recording.mcapfile.read_recording`).
 
 ``--candump OUT.log`` writes the frames as ``candump -L`` lines (readable by python-can's ``can.LogReader``,
@@ -205,7 +206,7 @@ def heartbeat_report(recording: Any) -> dict[str, Any]:
     import can
 
     from canloop.busconf.codec import FrameRejected, Heartbeat, default_codec
-    from canloop.nodes.heartbeat import HeartbeatConsumer
+    from canloop.nodes.heartbeat import HeartbeatConsumer, consumer_timeout_s
 
     codec = default_codec()
     names = [name for name in codec.messages if name.endswith("Heartbeat")]
@@ -227,7 +228,12 @@ def heartbeat_report(recording: Any) -> dict[str, Any]:
     if not beats or not period:
         return report
     heard = sorted({hb.node for _, hb in beats}, key=[name[: -len("Heartbeat")] for name in names].index)
-    consumer = HeartbeatConsumer(tuple(heard), period, start_s=0.0)
+    try:
+        speed = float(recording.metadata.get("speed") or 1.0)
+    except (TypeError, ValueError):
+        speed = 1.0  # a damaged speed in the metadata: supervise as at real time
+    speed = speed if math.isfinite(speed) and speed > 0 else 1.0
+    consumer = HeartbeatConsumer(tuple(heard), period, start_s=0.0, timeout_s=consumer_timeout_s(period, speed))
     report["timeout_s"] = consumer.timeout_s
     report["never_heard"] = [name[: -len("Heartbeat")] for name in names if name[: -len("Heartbeat")] not in heard]
     per_node: dict[str, dict[str, Any]] = {node: {"count": 0, "first_state": None, "last_state": None,

@@ -15,8 +15,9 @@ recorder)
 
 Consumer (:class:`HeartbeatConsumer`, the launcher's and ``canloop replay``'s supervision)
     For each expected node: the instant and state of its last heartbeat. A node is *lost* when no heartbeat of it
-    came for ``timeout_s`` (default :data:`CONSUMER_PERIODS` periods: the producer may be a sampling period late
-    on each side, and a loaded host must not raise a false alarm) since the last one, or since supervision began
+    came for ``timeout_s`` (:func:`consumer_timeout_s`: :data:`CONSUMER_PERIODS` periods, the producer being up to
+    a sampling period late on each side, and at least :data:`CONSUMER_MIN_WALL_S` of wall time, so that a loaded
+    host raises no false alarm) since the last one, or since supervision began
     for a node never heard. Each silence is reported once; a heartbeat after it is a recovery (a ``BootUp`` one:
     the node was restarted). A node whose last heartbeat was ``Stopped`` left on purpose and is no longer
     supervised; :meth:`HeartbeatConsumer.expect_boot` pauses a node's supervision until its next ``BootUp`` (a
@@ -33,6 +34,15 @@ from canloop.busconf.messages import Heartbeat
 
 #: heartbeat periods of silence after which a node is lost (CANopen's consumer heartbeat time, above the producer's)
 CONSUMER_PERIODS = 3.0
+#: ... and at least this much wall time: a process without real-time priority on a loaded host is at times not
+#: scheduled for a tenth of a second or more, which at ``--speed 20`` is 3 periods of experiment time already
+CONSUMER_MIN_WALL_S = 0.5
+
+
+def consumer_timeout_s(period_s: float, speed: float = 1.0) -> float:
+    """The silence (experiment seconds) after which a node is lost at ``speed``: :data:`CONSUMER_PERIODS`
+    periods, and at least :data:`CONSUMER_MIN_WALL_S` of wall time (3 s at speed 1 to 10, 10 s at speed 20)."""
+    return max(CONSUMER_PERIODS * period_s, CONSUMER_MIN_WALL_S * speed)
 
 BOOT_UP = "BootUp"
 OPERATIONAL = "Operational"

@@ -19,7 +19,7 @@ import threading
 import time
 from typing import Any, Callable
 
-from canloop.nodes.heartbeat import HeartbeatChange, HeartbeatConsumer
+from canloop.nodes.heartbeat import HeartbeatChange, HeartbeatConsumer, consumer_timeout_s
 
 #: nice value of the supervision thread: it reads every frame on the bus, so it yields to the loop's processes
 #: (its lateness cannot raise a false alarm: silences are judged on receive timestamps, after draining the socket)
@@ -51,7 +51,9 @@ class HeartbeatWatch:
         codec = FrameCodec()
         self.receiver = Receiver(codec, messages=names)
         self._ids = {codec.spec(name).frame_id for name in names}
-        self.consumer = HeartbeatConsumer(tuple(DBC_NODE_OF.values()), heartbeat_period_s(), start_s=0.0)
+        period = heartbeat_period_s()
+        self.consumer = HeartbeatConsumer(tuple(DBC_NODE_OF.values()), period, start_s=0.0,
+                                          timeout_s=consumer_timeout_s(period, self.speed))
         self._lock = threading.Lock()
         self._changes: list[HeartbeatChange] = []
         self._stop = threading.Event()

@@ -71,3 +71,10 @@ def test_never_heard_node_is_lost_after_the_timeout_and_bad_periods_refused():
         HeartbeatProducer("Sensor", 0.0)
     with pytest.raises(ValueError):
         HeartbeatConsumer(("Sensor",), float("nan"))
+
+
+def test_the_timeout_is_three_periods_and_at_least_half_a_second_of_wall_time():
+    from canloop.nodes.heartbeat import consumer_timeout_s
+
+    assert consumer_timeout_s(1.0, 1.0) == 3.0 and consumer_timeout_s(1.0, 6.0) == 3.0
+    assert consumer_timeout_s(1.0, 10.0) == 5.0 and consumer_timeout_s(1.0, 20.0) == 10.0  # 0.5 s of wall time
