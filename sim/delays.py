@@ -130,6 +130,17 @@ class DelaySequence:
         pub = paper.PUBLISHED[self.name]
         scale = h / paper.H_S  # as values() scales them
         return pub.mean_ms / 1000.0 * scale, pub.std_s * scale
+    def support(self, h: float = paper.H_S) -> tuple[float, float]:
+        """The interval the sequence's values lie in, seconds (for histograms whose bins must end at its bounds):
+        [0, 0.75 h] for rd75, [0, h] for the other random ones (truncated to [0, h)), the value for const and ref,
+        the trace's range for a file."""
+        if self.kind == "ref":
+            return 0.0, 0.0
+        if self.kind == "const":
+            return self.const_s, self.const_s
+        if self.kind == "file":
+            return float(min(self.trace)), float(max(self.trace))
+        return 0.0, (0.75 * h if self.name == "rd75" else h)
 
     def describe(self, n: int) -> str:
         if self.kind == "file" and len(self.trace) < n:

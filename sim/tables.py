@@ -15,6 +15,7 @@ import numpy as np
 from scipy import stats
 
 from canloop import paper
+from canloop.progress import ProgressFn, no_progress
 from canloop.sim.experiment import ExperimentConfig, NodeTiming, Reference, improvement_pct
 from canloop.nodes.identification import RLSSettings
 from canloop.plant.model import discrete_parameters
@@ -43,11 +44,20 @@ def run_one(cfg: ExperimentConfig) -> RunResult:
     return _run_result(run_experiment(cfg))
 
 
-def run_many(configs: list[ExperimentConfig], workers: int | None = None, scheduler: str | None = None) -> list[RunResult]:
-    """The experiments on the sweeps' engine (a local Dask cluster of ``workers`` processes, or ``scheduler``)."""
+def run_many(configs: list[ExperimentConfig], workers: int | None = None, scheduler: str | None = None,
+             progress: ProgressFn = no_progress, label: str = "experiments") -> list[RunResult]:
+    """The experiments on the sweeps' engine (a local Dask cluster of ``workers`` processes, or ``scheduler``), in
+    order; ``progress(label, done, total)`` after each (:mod:`canloop.progress`)."""
     from canloop.sim.engine import run_configs
 
-    return [_run_result(row) for row in run_configs(configs, workers=workers, scheduler=scheduler)]
+    total, done = len(configs), [0]
+    progress(label, 0, total)
+
+    def step(n: int) -> None:
+        done[0] += n
+        progress(label, done[0], total)
+
+    return [_run_result(row) for row in run_configs(configs, workers=workers, scheduler=scheduler, progress=step)]
 
 
 def mean_ci(values: list[float]) -> tuple[float, float, float]:
@@ -79,7 +89,7 @@ def _interval(m_lo_hi: tuple[float, float, float]) -> dict:
 
 
 def paper_table(seeds: int = 30, base: ExperimentConfig | None = None, delays=paper.DELAY_NAMES, workers=None,
-                scheduler: str | None = None) -> dict:
+                scheduler: str | None = None, progress: ProgressFn = no_progress) -> dict:
     """Both tables: per delay, the actual delay statistics, ISE of model 1 and 2, improvement, identification."""
     base = base or ExperimentConfig()
     configs, keys = [], []
@@ -88,7 +98,7 @@ def paper_table(seeds: int = 30, base: ExperimentConfig | None = None, delays=pa
             for s in range(1 if d == "ref" else seeds):
                 configs.append(base.with_(model=model, delay=d, seed=s))
                 keys.append((d, model))
-    results = run_many(configs, workers, scheduler)
+    results = run_many(configs, workers, scheduler, progress, "paper's tables")
     by: dict[tuple[str, int], list[RunResult]] = {}
     for key, res in zip(keys, results):
         by.setdefault(key, []).append(res)
@@ -164,7 +174,7 @@ def sensitivity_variants(base: ExperimentConfig) -> list[tuple[str, ExperimentCo
 
 
 def sensitivity_table(seeds: int = 10, base: ExperimentConfig | None = None, delays=("rd100", "invgam"), workers=None,
-                      scheduler: str | None = None) -> dict:
+                      scheduler: str | None = None, progress: ProgressFn = no_progress) -> dict:
     base = base or ExperimentConfig()
     variants = sensitivity_variants(base)
     configs, keys = [], []
@@ -174,7 +184,7 @@ def sensitivity_table(seeds: int = 10, base: ExperimentConfig | None = None, del
                 for s in range(1 if d == "ref" else seeds):
                     configs.append(cfg.with_(model=model, delay=d, seed=s))
                     keys.append((vi, d, model))
-    results = run_many(configs, workers, scheduler)
+    results = run_many(configs, workers, scheduler, progress, "sensitivity")
     by: dict = {}
     for key, res in zip(keys, results):
         by.setdefault(key, []).append(res.ise)

@@ -102,10 +102,20 @@ def test_up_sh_runs_five_named_processes_and_records_every_sample(tmp_path):
     assert rec.recovered["complete"]
     assert [s["k"] for s in rec.samples] == list(range(122))
     assert all(s["t_actuation_s"] is not None and s["u"] is not None for s in rec.samples)
-    by_id = {0x110: 0, 0x100: 0}
+    by_id: dict[int, int] = {}
     for frame in rec.frames:
-        by_id[frame["id"]] += 1
-    assert by_id == {0x110: 122, 0x100: 122}
+        by_id[frame["id"]] = by_id.get(frame["id"], 0) + 1
+    assert by_id[0x110] == 122 and by_id[0x100] == 122  # one Measurement and one Control per sample
+    assert set(by_id) == {0x100, 0x110, 0x701, 0x702, 0x703, 0x704}  # and the four nodes' heartbeats
+    from canloop.analysis.replay import summarize
+
+    beats = summarize(rec)["heartbeats"]
+    assert beats["lost"] == [] and beats["never_heard"] == []
+    # one slot per second of a 40 s run, BootUp at 0 to Stopped after 40 s: each slot sent, or skipped (the node
+    # was busy past the next slot: a loaded host), never two for one slot
+    assert all(info["count"] + info["skipped"] >= 41 and info["count"] >= 20 for info in beats["nodes"].values())
+    assert {node: (info["first_state"], info["last_state"]) for node, info in beats["nodes"].items()} == {
+        node: ("BootUp", "Stopped") for node in ("Sensor", "Controller", "Actuator", "Monitor")}
     assert rec.metadata["config"]["seed"] == 1 and rec.metadata["speed"] == 20
     assert {name: info["pid"] for name, info in rec.metadata["nodes"].items()} == {
         name: pid for name, (pid, _) in seen.items()}
@@ -117,8 +127,6 @@ def test_up_sh_runs_five_named_processes_and_records_every_sample(tmp_path):
     assert stops == set(NODES)  # every node stopped cleanly and said so
     # the ISE printed is the recording's (canloop replay recomputes the same number)
     ise_line = next(line for line in out.splitlines() if line.startswith("ISE"))
-    from canloop.analysis.replay import summarize
-
     assert f"{summarize(rec)['ise']:.4f}" in ise_line
 
 
@@ -196,7 +204,13 @@ def test_restart_brings_a_killed_controller_back_from_its_last_estimate(tmp_path
     assert any(e["kind"] == "watchdog_trip" for e in rec.events)
     from canloop.analysis.replay import summarize
 
-    assert summarize(rec)["faults"]["restarts"] == 1
+    report = summarize(rec)
+    assert report["faults"]["restarts"] == 1
+    # the bus shows the outage too: the controller's heartbeat stops at the kill and comes back with the restart
+    (loss,) = report["heartbeats"]["lost"]
+    assert loss["node"] == "Controller" and loss["until_s"] is not None
+    assert loss["last_s"] <= restarts[0]["t_s"] <= loss["until_s"] + 0.5
+    assert report["heartbeats"]["nodes"]["Controller"]["last_state"] == "Stopped"
 
 
 def test_ctrl_c_on_up_sh_stops_everything_and_closes_the_recording(tmp_path):
