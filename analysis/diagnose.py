@@ -34,6 +34,16 @@ HELP = "find where the nominal model is wrong in measured data (CSV or MCAP), na
 BIC_MARGIN = 10.0
 MIXING_MARGIN = 2.0  # log-likelihood advantage a continuous delay distribution needs over "0 or a full period"
 FOLDS = 5
+MAX_CAUSES = 3
+# practical significance (README, "Diagnosing measured data"): a detectable cause is named only when modelling it
+# removes model error worth at least 1 % of the output's variation on held-out data, or, for a delay, changes
+# the loop's ISE by at least 1 %
+FIT_GAIN_MIN = 1.0  # NRMSE fit points, held out
+ISE_CHANGE_MIN = 1.0  # percent of the ISE, model 2 against model 1 on the diagnosed delay
+SIGNIFICANCE_RULE = ("named when delta BIC > margin (detectable) and the held-out simulation fit gains at least "
+                     "fit_gain_min_points, or, for a delay cause, the ISE changes by at least ise_change_min_pct; "
+                     "quantization when q^2/12 is at least quantization_share_min of the residual variance; "
+                     "detectable but below: minor")
 
 
 def add_arguments(parser) -> None:
@@ -121,7 +131,7 @@ def _diagnose(record, plant, h_override, control_gain):
 
     started = time.perf_counter()
     h = record.h
-    notes = []
+    notes = list(getattr(record, "notes", []) or [])
     if h_override is not None:
         if abs(h_override - record.h) > 0.25 * record.h:
             raise InputError(f"--h {h_override!r} s contradicts the sampling of {record.source} "
@@ -137,81 +147,211 @@ def _diagnose(record, plant, h_override, control_gain):
         t_act = t_grid + (record.t_act - record.t)  # the measured delays, on the grid
     nominal_plant = NominalPlant(plant, h, n)
     ctx = dc.Context(nominal_plant, t_grid, record.y, record.u, t_act, nominal_plant.simulate(record.u))
+    y = record.y
 
-    nominal = dc.fit_nominal(ctx)
-    e_nom = record.y - nominal.yhat
+    nominal = dc.evaluate(ctx, dc.Model())
+    e_nom = y - nominal.yhat
     evidence = residual_evidence(t_grid, e_nom, record.u)
-    fit_nom = nrmse_fit_pct(record.y, nominal.yhat)
+    fit_nom = nrmse_fit_pct(y, nominal.yhat)
+    log_n = math.log(n)
 
-    fits = {c: fitter(ctx) for c, fitter in dc.FITTERS.items()}
+    def delta_bic(ev, ref) -> float:
+        return 2 * (ev.loglik - ref.loglik) - (ev.n_params - ref.n_params) * log_n
+
+    # -- candidates -------------------------------------------------------------------------------------------
+    candidates = [c for c in dc.CAUSES if c != "quantization"]
     excluded = {}
     if t_act is not None:
         tau = (t_act - t_grid)[np.isfinite(t_act)]
-        loss = 1.0 - float(np.mean(np.isfinite(t_act)))
-        timing = ("packet_loss" if loss >= 0.01 else
-                  "fractional_delay" if np.std(tau) > 0.01 * h else "constant_delay")
-        for c in ("packet_loss", "fractional_delay", "constant_delay"):
-            if c != timing:
-                excluded[c] = "excluded by the measured t_act"
-                fits.pop(c)
-    log_n = math.log(n)
+        lost = int(np.sum(~np.isfinite(t_act)))
+        kind = "fractional_delay" if tau.size > 1 and np.std(tau) > 0.01 * h else "constant_delay"
+        other = "constant_delay" if kind == "fractional_delay" else "fractional_delay"
+        excluded[other] = (f"excluded by the measured t_act (delay std {np.std(tau) * 1e3:.3g} ms "
+                           f"{'>' if kind == 'fractional_delay' else '<='} 1 % of h)")
+        if not lost:
+            excluded["packet_loss"] = "excluded by the measured t_act (no update lost)"
+    candidates = [c for c in candidates if c not in excluded]
+    singles = {c: dc.fit_model(ctx, (c,)) for c in candidates}
+    fits_by_set = {frozenset(): nominal, **{frozenset([c]): ev for c, ev in singles.items()}}
+
+    # -- held-out gain: 5-fold blocked cross-validation ---------------------------------------------------------
+    fold = np.minimum((np.arange(n) * FOLDS) // n, FOLDS - 1)
+    heldout_cache: dict = {}
+
+    def heldout(causes) -> dict:
+        key = frozenset(causes)
+        if key not in heldout_cache:
+            start = fits_by_set[key].model
+            pred = np.empty(n)
+            for f_i in range(FOLDS):
+                test = fold == f_i
+                pred[test] = dc.heldout_prediction(ctx, tuple(key), ~test, start)[test]
+            pred1 = one_step_prediction(nominal_plant.a, y, pred)
+            skip = nominal_plant.order
+            heldout_cache[key] = {
+                "fit_pct": nrmse_fit_pct(y, pred),
+                "rms": float(np.sqrt(np.mean((y - pred) ** 2))),
+                "one_step_rms": float(np.sqrt(np.mean((y - pred1)[skip:] ** 2))),
+                "yhat": pred,
+            }
+        return heldout_cache[key]
+
+    control_cache: dict = {}
+
+    def control_of(cause, ev) -> dict | None:
+        if cause not in dc.DELAY_CAUSES or not control_gain:
+            return None
+        key = frozenset(ev.causes)
+        if key not in control_cache:
+            control_cache[key] = control_gain_ise(plant, h, cause, dc.estimates(ctx, ev)[cause], t_act, t_grid)
+        return control_cache[key]
+
+    # -- stage 1: each cause alone against the nominal model -----------------------------------------------------
+    quant0 = dc.quantization_finding(ctx, nominal.lf.rss / n)
     ranking = []
-    for c, f in fits.items():
-        dbic = 2 * (f.loglik - nominal.loglik) - f.n_params * log_n
-        if c == "quantization" and not f.structural:
-            dbic = min(dbic, 0.0) if f.estimate["step"] else -math.inf
-        ranking.append({"cause": c, "delta_bic": dbic, "structural": f.structural, "estimate": f.estimate,
-                        "uncertainty": f.uncertainty, "fit_pct": nrmse_fit_pct(record.y, f.yhat)})
-    ranking.sort(key=lambda r: (not r["structural"], -r["delta_bic"]))
+    for c, ev in singles.items():
+        est = dc.estimates(ctx, ev)[c]
+        iv = dc.intervals(ctx, ev)[c]
+        ranking.append({"cause": c, "delta_bic": delta_bic(ev, nominal), "structural": False, "estimate": est,
+                        "interval": iv, "uncertainty": dc.half_widths(iv), "fit_pct": nrmse_fit_pct(y, ev.yhat)})
+    if quant0 is not None:
+        ranking.append({"cause": "quantization", "delta_bic": None,
+                        "structural": quant0["share"] >= dc.QUANTIZATION_SHARE, "estimate": {"step": quant0["step"]},
+                        "interval": {"step": quant0["interval"]}, "uncertainty": dc.half_widths({"step": quant0["interval"]}),
+                        "fit_pct": nrmse_fit_pct(y, dc.quantize(nominal.yhat, quant0["step"], quant0["offset"]))})
+    ranking.sort(key=lambda r: (not r["structural"], -(r["delta_bic"] if r["delta_bic"] is not None else -math.inf)))
+    dbic0 = {r["cause"]: r["delta_bic"] for r in ranking if r["delta_bic"] is not None}
     mixing = None
-    top2 = {r["cause"] for r in ranking[:2] if r["delta_bic"] > BIC_MARGIN}
-    if t_act is None and top2 == {"fractional_delay", "packet_loss"}:
+    top2 = [c for c in sorted(dbic0, key=lambda c: -dbic0[c])[:2] if dbic0[c] > BIC_MARGIN]
+    if t_act is None and set(top2) == {"fractional_delay", "packet_loss"}:
         # both say "the input switched late"; the per-sample delay distribution tells them apart
         mixing = dc.mixing_comparison(ctx)
         if "loglik_beta" in mixing:
             lossy = mixing["loglik_beta"] - mixing["loglik_two_point"] < MIXING_MARGIN
             mixing["supports"] = "packet_loss" if lossy else "fractional_delay"
-            if ranking[0]["cause"] != mixing["supports"]:
-                ranking[0], ranking[1] = ranking[1], ranking[0]
-    best = ranking[0]
-    named = best["cause"] if (best["structural"] or best["delta_bic"] > BIC_MARGIN) else "none"
-    extended = fits[named] if named != "none" else nominal
+            loser = "fractional_delay" if lossy else "packet_loss"
+            excluded[loser] = f"the per-sample delay distribution supports {mixing['supports']}"
+            dbic0[loser] = min(dbic0[loser], dbic0[mixing["supports"]] - 1e-9)
+            i, j = (next(i for i, r in enumerate(ranking) if r["cause"] == c) for c in (mixing["supports"], loser))
+            if i > j:
+                ranking[i], ranking[j] = ranking[j], ranking[i]
 
-    # held-out gain: 5-fold blocked cross-validation
-    fold = np.minimum((np.arange(n) * FOLDS) // n, FOLDS - 1)
-    candidates = ["none"] if named == "none" else ["none", named]
-    held = {c: np.empty(n) for c in candidates}
-    for f_i in range(FOLDS):
-        train = fold != f_i
-        for c in candidates:
-            held[c][~train] = dc.heldout_prediction(ctx, c, train)[~train]
-    heldout = {}
-    for c in candidates:
-        pred1 = one_step_prediction(nominal_plant.a, record.y, held[c])
-        skip = nominal_plant.order
-        heldout[c] = {
-            "fit_pct": nrmse_fit_pct(record.y, held[c]),
-            "rms": float(np.sqrt(np.mean((record.y - held[c]) ** 2))),
-            "one_step_rms": float(np.sqrt(np.mean((record.y - pred1)[skip:] ** 2))),
-        }
+    # -- greedy forward selection: statistically detectable, then practically significant -----------------------
+    named: list[str] = []
+    current = nominal
+    minor: dict[str, dict] = {}
+    while len(named) < MAX_CAUSES:
+        pool = [c for c in candidates if c not in named and c not in minor
+                and not (named and c in excluded)
+                and not any(ex <= frozenset(named + [c]) for ex in dc.EXCLUSIVE)]
+        if not pool:
+            break
+        if named:
+            fits = {}
+            for c in pool:
+                start = current.model.with_(c, **singles[c].model.params[c])
+                fits[c] = dc.fit_model(ctx, named + [c], start=start)
+                fits_by_set[frozenset(named + [c])] = fits[c]
+            score = {c: delta_bic(fits[c], current) for c in pool}
+        else:
+            fits = singles
+            score = {c: dbic0[c] for c in pool}
+        pick = None
+        for c in sorted(pool, key=lambda c: -score[c]):
+            if score[c] <= BIC_MARGIN:
+                break
+            gain_fit = heldout(named + [c])["fit_pct"] - heldout(named)["fit_pct"]
+            ctl = control_of(c, fits[c])
+            ise = ctl.get("ise_reduction_pct") if ctl and ctl.get("available") else None
+            if gain_fit >= FIT_GAIN_MIN or (ise is not None and abs(ise) >= ISE_CHANGE_MIN):
+                pick = c
+                break
+            ev = fits[c]
+            iv = dc.intervals(ctx, ev)[c]
+            why = f"held-out fit gain {gain_fit:+.3g} points < {FIT_GAIN_MIN:g}"
+            if c in dc.DELAY_CAUSES:
+                why += (f"; ISE change {ise:+.3g} % (|change| < {ISE_CHANGE_MIN:g} %)" if ise is not None
+                        else "; control gain not computed (--no-control-gain): judged on the fit alone")
+            minor[c] = {"cause": c, "estimate": dc.estimates(ctx, ev)[c], "interval": iv,
+                        "uncertainty": dc.half_widths(iv), "delta_bic": score[c],
+                        "alongside": list(named), "gain": gain_fit, "ise_change_pct": ise,
+                        "why": "detectable (delta BIC " f"{score[c]:.1f} > {BIC_MARGIN:g}) but negligible: " + why}
+        if pick is None:
+            break
+        named.append(pick)
+        current = fits[pick]
+
+    for a, b in (dc.DELAY_CAUSES, dc.DELAY_CAUSES[::-1]):  # nested: one delay is reported, the better supported
+        if a in minor and b in minor and (minor[a]["delta_bic"] or 0) < (minor[b]["delta_bic"] or 0):
+            del minor[a]
+
+    # -- the extended model, its causes in order of their gain --------------------------------------------------
+    final = current
+    est_all = dc.estimates(ctx, final)
+    iv_all = dc.intervals(ctx, final)
+    full = heldout(named)
+    causes = []
+    for c in named:
+        rest = [d for d in named if d != c]
+        if rest:
+            fits_by_set.setdefault(frozenset(rest), dc.fit_model(ctx, rest, start=final.model.without(c)))
+        causes.append({"cause": c, "estimate": est_all[c], "interval": iv_all[c],
+                       "uncertainty": dc.half_widths(iv_all[c]), "gain": full["fit_pct"] - heldout(rest)["fit_pct"]})
+    causes.sort(key=lambda r: -r["gain"])
+    yhat_ext = final.yhat
+    held_ext = full["yhat"]
+    quant = dc.quantization_finding(ctx, final.lf.rss / n)
+    if quant is not None:
+        q_iv = {"step": quant["interval"]}
+        q_gain = nrmse_fit_pct(y, dc.quantize(held_ext, quant["step"], quant["offset"])) - full["fit_pct"]
+        share_txt = f"q^2/12 is {100 * quant['share']:.3g} % of the residual variance"
+        if quant["share"] >= dc.QUANTIZATION_SHARE:
+            causes.append({"cause": "quantization", "estimate": {"step": quant["step"]}, "interval": q_iv,
+                           "uncertainty": dc.half_widths(q_iv), "gain": q_gain,
+                           "residual_variance_share": quant["share"]})
+            yhat_ext = dc.quantize(yhat_ext, quant["step"], quant["offset"])
+        else:
+            minor["quantization"] = {"cause": "quantization", "estimate": {"step": quant["step"]}, "interval": q_iv,
+                                     "uncertainty": dc.half_widths(q_iv), "delta_bic": None, "alongside": list(named),
+                                     "gain": q_gain, "ise_change_pct": None, "residual_variance_share": quant["share"],
+                                     "why": f"all values on a lattice, but negligible: {share_txt} "
+                                            f"(< {100 * dc.QUANTIZATION_SHARE:g} %)"}
+    cause = causes[0]["cause"] if causes else "none"
+    names = [r["cause"] for r in causes]
+
     for r in ranking:
-        if r["cause"] in heldout:
-            r["heldout_fit_pct"] = heldout[r["cause"]]["fit_pct"]
+        key = frozenset([r["cause"]])
+        if key in heldout_cache:
+            r["heldout_fit_pct"] = heldout_cache[key]["fit_pct"]
 
+    nom_h = heldout([])
     gain = {
         "prediction": {
-            "method": f"{FOLDS}-fold blocked cross-validation (parameters fitted on 4/5, the other 1/5 predicted)",
-            "nominal": heldout["none"],
-            "extended": heldout[named],
-            "fit_pct_gain": heldout[named]["fit_pct"] - heldout["none"]["fit_pct"],
-            "one_step_rms_ratio": heldout[named]["one_step_rms"] / max(heldout["none"]["one_step_rms"], 1e-300),
+            "method": f"{FOLDS}-fold blocked cross-validation (the causes' parameters fitted on 4/5, the other 1/5 "
+                      "predicted; the initial state, a nuisance of every model, fitted on the whole record)",
+            "nominal": {k: v for k, v in nom_h.items() if k != "yhat"},
+            "extended": {k: v for k, v in full.items() if k != "yhat"},
+            "fit_pct_gain": full["fit_pct"] - nom_h["fit_pct"],
+            "one_step_rms_ratio": full["one_step_rms"] / max(nom_h["one_step_rms"], 1e-300),
         },
+        "over_single": None,
         "control": None,
     }
-    if named in ("fractional_delay", "constant_delay") and control_gain:
-        gain["control"] = control_gain_ise(plant, h, named, extended, t_act, t_grid)
+    if len(named) > 1:
+        gain["prediction"]["over_single"] = None
+        gain["over_single"] = {c: {"single_heldout_fit_pct": heldout([c])["fit_pct"],
+                                   "fit_pct_gain": full["fit_pct"] - heldout([c])["fit_pct"]} for c in named}
+    delay_named = [c for c in named if c in dc.DELAY_CAUSES]
+    if delay_named and control_gain:
+        gain["control"] = control_of(delay_named[0], final) if len(named) == 1 else control_gain_ise(
+            plant, h, delay_named[0], est_all[delay_named[0]], t_act, t_grid)
+    elif delay_named:
+        notes.append("control gain not computed (--no-control-gain)")
 
-    uses_t_act = bool(extended.extra.get("uses_t_act")) if named != "none" else False
+    uses_t_act = t_act is not None and any(c in dc.TIMING_CAUSES for c in named)
+    first = causes[0] if causes else {"estimate": {}, "uncertainty": {}, "interval": {}}
+    model_text = "; ".join(dc.describe(ctx, r["cause"], r["estimate"]) for r in
+                           sorted(causes, key=lambda r: dc.SIGNAL_PATH.index(r["cause"])))
     report = {
         "source": record.source,
         "input": {
@@ -219,30 +359,42 @@ def _diagnose(record, plant, h_override, control_gain):
             "max_sampling_jitter_s": jitter, "closed_loop": record.closed_loop_hint,
             "t_act_present": t_act is not None, "t_act_used": t_act is not None,
             "plant": {"num": list(plant.num), "den": list(plant.den)},
+            "truncated": bool(getattr(record, "truncated", False)),
         },
-        "cause": named,
-        "estimate": extended.estimate if named != "none" else {},
-        "uncertainty": extended.uncertainty if named != "none" else {},
-        "nominal": {"model": nominal.model, "fit_pct": fit_nom, "residual": evidence},
-        "extended": {"cause": named, "model": extended.model, "fit_pct": nrmse_fit_pct(record.y, extended.yhat),
-                     "heldout_fit_pct": heldout[named]["fit_pct"], "uses_t_act": uses_t_act,
-                     "notes": extended.notes},
+        "cause": cause,
+        "estimate": first["estimate"],
+        "uncertainty": first["uncertainty"],
+        "interval": first["interval"],
+        "causes": causes,
+        "minor": sorted(minor.values(), key=lambda r: -(r["gain"] if r["gain"] is not None else -math.inf)),
+        "nominal": {"model": nominal_model_text(), "fit_pct": fit_nom, "residual": evidence},
+        "extended": {"cause": cause, "causes": names, "model": model_text or nominal_model_text(),
+                     "fit_pct": nrmse_fit_pct(y, yhat_ext), "heldout_fit_pct": full["fit_pct"],
+                     "uses_t_act": uses_t_act, "notes": dc.notes(ctx, final)},
         "gain": gain,
         "ranking": ranking,
         "excluded": excluded,
         "delay_distribution": mixing,
         "selection": {"criterion": "BIC (Gaussian output-error likelihood)", "margin": BIC_MARGIN,
-                      "delta_bic": "BIC(nominal) - BIC(extension); > margin names the extension"},
+                      "delta_bic": "BIC(model without the cause) - BIC(model with it); > margin: detectable",
+                      "significance": {"fit_gain_min_points": FIT_GAIN_MIN, "ise_change_min_pct": ISE_CHANGE_MIN,
+                                       "quantization_share_min": dc.QUANTIZATION_SHARE,
+                                       "rule": SIGNIFICANCE_RULE},
+                      "interval_level": dc.LEVEL, "max_causes": MAX_CAUSES},
         "notes": notes + (["t_act present: delays and lost updates read from it"] if t_act is not None else
                           ["no t_act: delays and lost updates inferred from y and u"]),
         "elapsed_s": time.perf_counter() - started,
     }
-    arrays = {"t": t_grid, "y": record.y, "u": record.u, "nominal": nominal.yhat, "extended": extended.yhat,
-              "heldout_extended": held[named], "residual": e_nom}
+    arrays = {"t": t_grid, "y": y, "u": record.u, "nominal": nominal.yhat, "extended": yhat_ext,
+              "heldout_extended": held_ext, "residual": e_nom}
     return _clean(report), arrays
 
 
-def control_gain_ise(plant, h, cause, fit, t_act, t_grid, seeds: int = 5) -> dict:
+def nominal_model_text() -> str:
+    return "nominal plant, u(k) held from t_k"
+
+
+def control_gain_ise(plant, h, cause, estimate, t_act, t_grid, seeds: int = 5) -> dict:
     """ISE of the loop with the controller on model 1 and on model 2, on the nominal plant with the diagnosed
     delay (the measured sequence when t_act is present, else a truncated normal with the estimated moments)."""
     import math
@@ -258,14 +410,14 @@ def control_gain_ise(plant, h, cause, fit, t_act, t_grid, seeds: int = 5) -> dic
         return {"available": False, "reason": f"canloop.sim not importable ({err})"}
     tmp = None
     if cause == "constant_delay":
-        spec = f"const:{fit.estimate['delay_s']!r}"
-        what = f"constant delay {fit.estimate['delay_s']:.4g} s"
+        spec = f"const:{estimate['delay_s']!r}"
+        what = f"constant delay {estimate['delay_s']:.4g} s"
     else:
         if t_act is not None:
             tau = (t_act - t_grid)[np.isfinite(t_act)]
             what = f"the measured delay sequence ({tau.size} values)"
         else:
-            mean, std = fit.estimate["mean_s"], fit.estimate["std_s"]
+            mean, std = estimate["mean_s"], estimate["std_s"]
             rng = np.random.default_rng(0)
             tau = rng.normal(mean, max(std, 1e-9), 4000)
             tau = tau[(tau >= 0) & (tau < h)][:400]
@@ -292,16 +444,23 @@ def control_gain_ise(plant, h, cause, fit, t_act, t_grid, seeds: int = 5) -> dic
         "ise_reduction_pct": 100.0 * (i1 - i2) / i1 if i1 and math.isfinite(i1) else None,
         "seeds": seeds,
         "note": "model 2 has one extra numerator coefficient (eq. 19): delays beyond one period are only partly "
-                "covered by it" if cause == "constant_delay" and fit.estimate["delay_s"] >= h else None,
+                "covered by it" if cause == "constant_delay" and estimate["delay_s"] >= h else None,
     }
 
 
-def _fmt_est(est: dict, unc: dict) -> str:
-    return ", ".join(f"{k} = {v:.4g} +- {unc.get(k, float('nan')):.2g}" for k, v in est.items())
+def _fmt_est(est: dict, iv: dict) -> str:
+    def one(k, v):
+        lo_hi = iv.get(k)
+        if lo_hi is None or None in lo_hi:
+            return f"{k} = {v:.4g}"
+        return f"{k} = {v:.4g} [{lo_hi[0]:.4g}, {lo_hi[1]:.4g}]"
+
+    return ", ".join(one(k, v) for k, v in est.items())
 
 
 def render(rep: dict) -> str:
     inp, nom, ev = rep["input"], rep["nominal"], rep["nominal"]["residual"]
+    sig = rep["selection"]["significance"]
     lines = [
         f"canloop diagnose {rep['source']}: {inp['samples']} samples, h = {inp['h_s']:.4g} s, "
         f"{inp['duration_s']:.1f} s, {'closed' if inp['closed_loop'] else 'open (no reference)'} loop, "
@@ -323,29 +482,45 @@ def render(rep: dict) -> str:
         lines.append(f"  wrong most at: {where}")
     lines.append("")
     if rep["cause"] == "none":
-        lines.append("Cause: none - the nominal model explains the data to within its noise")
+        lines.append("Cause: none - the nominal model explains the data to within its noise"
+                     + (", or what it misses is negligible (minor, below)" if rep["minor"] else ""))
     else:
-        lines.append(f"Cause: {rep['cause']}: {_fmt_est(rep['estimate'], rep['uncertainty'])}")
+        if len(rep["causes"]) == 1:
+            r = rep["causes"][0]
+            lines.append(f"Cause: {r['cause']}: {_fmt_est(r['estimate'], r['interval'])} (95 % intervals; held-out "
+                         f"gain {r['gain']:+.2f} fit points)")
+        else:
+            lines.append("Causes, in order of their held-out gain (estimates with 95 % intervals):")
+            for r in rep["causes"]:
+                lines.append(f"  {r['cause']:20s} {_fmt_est(r['estimate'], r['interval'])}  "
+                             f"(gain {r['gain']:+.2f} fit points)")
+    for r in rep["minor"]:
+        lines.append(f"  minor: {r['cause']:13s} {_fmt_est(r['estimate'], r['interval'])}: {r['why']}")
     lines.append(f"Extended model: {rep['extended']['model']}")
     for note in rep["extended"]["notes"]:
         lines.append(f"  {note}")
     lines.append("")
-    lines.append("Ranking (delta BIC = BIC nominal - BIC extension; named above " f"{rep['selection']['margin']:g}):")
+    lines.append(f"Ranking, each cause alone (delta BIC = BIC nominal - BIC extension; detectable above "
+                 f"{rep['selection']['margin']:g}; named when the held-out fit gains >= {sig['fit_gain_min_points']:g} "
+                 f"point or a delay changes the ISE by >= {sig['ise_change_min_pct']:g} %):")
     for r in rep["ranking"]:
         dbic = r["delta_bic"]
         tag = "structural" if r["structural"] else (f"{dbic:9.1f}" if dbic is not None else "      n/a")
         hold = f", held-out fit {r['heldout_fit_pct']:.1f} %" if r.get("heldout_fit_pct") is not None else ""
         lines.append(f"  {r['cause']:20s} {tag:>10s}  fit {r['fit_pct']:.1f} %{hold}  "
-                     f"({_fmt_est(r['estimate'], r['uncertainty'])})")
+                     f"({_fmt_est(r['estimate'], r['interval'])})")
     for c, why in rep["excluded"].items():
         lines.append(f"  {c:20s} {why}")
     g = rep["gain"]["prediction"]
     lines.append("")
     lines.append(f"Gain on held-out data ({g['method']}):")
-    lines.append(f"  simulation fit   nominal {g['nominal']['fit_pct']:.1f} %  extended {g['extended']['fit_pct']:.1f} %"
-                 f"  ({g['fit_pct_gain']:+.1f} points)")
+    lines.append(f"  simulation fit   nominal {g['nominal']['fit_pct']:.2f} %  extended {g['extended']['fit_pct']:.2f} %"
+                 f"  ({g['fit_pct_gain']:+.2f} points)")
     lines.append(f"  one-step RMS     nominal {g['nominal']['one_step_rms']:.4g}  extended "
                  f"{g['extended']['one_step_rms']:.4g}  (x {g['one_step_rms_ratio']:.3f})")
+    for c, o in (rep["gain"].get("over_single") or {}).items():
+        lines.append(f"  over {c} alone: its held-out fit {o['single_heldout_fit_pct']:.2f} %, the extended model "
+                     f"{o['fit_pct_gain']:+.2f} points")
     c = rep["gain"]["control"]
     if c:
         if c.get("available"):
@@ -359,4 +534,6 @@ def render(rep: dict) -> str:
         lines.append(f"note: {note}")
     if rep.get("plots"):
         lines.append(f"plots: {', '.join(rep['plots'])}")
+    if rep.get("html"):
+        lines.append(f"report: {rep['html']}")
     return "\n".join(lines)

@@ -1,9 +1,25 @@
-"""The explanations ``canloop diagnose`` tests: each a model extension with parameters fitted to the data.
+"""The explanations ``canloop diagnose`` tests: model extensions with parameters fitted to the data, alone or
+several at once.
 
-Every cause is a function ``fit(ctx, mask) -> CauseFit`` (the fit on the masked samples, the simulation over the
-whole record) and a deterministic predictor for held-out data. Likelihoods are Gaussian in the output error with
-the noise variance profiled out, so they compare across causes; the selection (in :mod:`.diagnose`) uses them
-through BIC, and the reported gain uses blocked cross-validation.
+An extended model (:class:`Model`) holds any set of the causes, composed along the signal path of
+:mod:`canloop.plant.effects`::
+
+    u(k) --[packet loss: hold the last u]--> saturation --> deadzone --> x gain --> (+ load step)
+         --> plant, u applied at t_k + delay (eqs. 12-19; or at the measured t_act) --> (+ sensor bias) --> y
+
+Its nonlinear parameters (the delay, the limit, the width, the load's time, the lost updates) are held in the
+model; its linear ones (the gain ratio, the load's magnitude, the bias, and the initial state x(t_0), which every
+model fits) are fitted by least squares at every evaluation (:func:`evaluate`). One cause's parameter is searched
+with the others held (:func:`search`); a model of several causes is fitted by cycling over them
+(:func:`fit_model`, coordinate descent started from each cause's own fit). Likelihoods are Gaussian in the
+output error with the noise variance profiled out (the variance-components likelihood when the model holds a
+fractional delay, plus the Bernoulli prior of the decoded losses), so that models of any set of causes compare by
+BIC. Every estimate carries a 95 % interval (:func:`intervals`): the profile likelihood (a drop of
+chi2_1(0.95) / 2 = 1.92 in log likelihood) for a nonlinear parameter, Student's t for a linear one, Wilson's
+interval for a rate, the t and chi-square intervals of a sample for delays read from t_act. A profile is taken
+with the other causes' parameters held at their estimates (conditional, not re-maximised).
+
+Quantization is not a model extension: it is established by the data's structure (:func:`quantization_finding`).
 
 Fractional delay without t_act: what is identifiable
 ----------------------------------------------------
@@ -33,14 +49,16 @@ prior cost 2 sigma^2 log((1-p)/p)), alternated with re-estimating p and sigma. A
 |u(k) - u(k-1)| is large against the noise; the rate is counted over those samples.
 """
 
+
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy import stats
 
-from .ident import CauseFit, NominalPlant, Projector, fit_linear, profile_interval, scalar_search
+from .ident import LinearFit, NominalPlant, Projector, fit_linear, profile_interval, scalar_search
 
 CAUSES = (
     "fractional_delay",
@@ -53,6 +71,18 @@ CAUSES = (
     "load_disturbance",
     "sensor_bias",
 )
+DELAY_CAUSES = ("fractional_delay", "constant_delay")
+TIMING_CAUSES = ("fractional_delay", "constant_delay", "packet_loss")
+# the order along the signal path (descriptions, and the order the coordinate descent cycles in)
+SIGNAL_PATH = ("packet_loss", "actuator_saturation", "deadzone", "gain_mismatch", "load_disturbance",
+               "fractional_delay", "constant_delay", "sensor_bias", "quantization")
+# a constant delay is a fractional delay without variation (nested): one record has one of them
+EXCLUSIVE = (frozenset(DELAY_CAUSES),)
+N_PARAMS = {"fractional_delay": 2, "constant_delay": 1, "actuator_saturation": 1, "deadzone": 1,
+            "quantization": 1, "gain_mismatch": 1, "packet_loss": 1, "load_disturbance": 2, "sensor_bias": 1}
+LEVEL = 0.95
+CHI2_1 = float(stats.chi2.ppf(LEVEL, 1))  # 3.84: the profile-likelihood drop (in -2 log L) of a 95 % interval
+Z = float(stats.norm.ppf(0.5 + LEVEL / 2))
 
 
 def gaussian_loglik(rss: float, m: int) -> float:
@@ -67,16 +97,9 @@ class Context:
     t: np.ndarray  # sampling instants on the grid t_0 + k h
     y: np.ndarray
     u: np.ndarray
-    t_act: np.ndarray | None
+    t_act: np.ndarray | None  # measured actuation instants on the grid's time base (NaN: never applied)
     base0: np.ndarray  # nominal simulation from rest
-    _projectors: dict = field(default_factory=dict, repr=False)
-
-    def projector(self, mask) -> Projector:
-        """rss after fitting the initial state on the masked samples, for many trial bases (cached per mask)."""
-        key = None if mask is None else np.asarray(mask).tobytes()
-        if key not in self._projectors:
-            self._projectors[key] = Projector(self.y, self.free, mask)
-        return self._projectors[key]
+    _cache: dict = field(default_factory=dict, repr=False)
 
     @property
     def n(self) -> int:
@@ -86,77 +109,65 @@ class Context:
     def free(self) -> list[np.ndarray]:
         return [self.plant.free[:, i] for i in range(self.plant.order)]
 
-    def sigma2(self, rss: float, mask) -> float:
-        m = self.n if mask is None else int(np.sum(mask))
-        return rss / max(m - self.plant.order - 1, 1)
+    @property
+    def measured_timing(self) -> bool:
+        return self.t_act is not None
 
 
 def _m(ctx: Context, mask) -> int:
     return ctx.n if mask is None else int(np.sum(mask))
 
 
-def fit_nominal(ctx: Context, mask=None) -> CauseFit:
-    lf = fit_linear(ctx.y, ctx.base0, ctx.free, mask)
-    return CauseFit("none", {}, {}, lf.yhat, gaussian_loglik(lf.rss, _m(ctx, mask)), 0,
-                    "nominal plant, u(k) held from t_k")
+# -- the extended model --------------------------------------------------------------------------------------------
+
+class Model:
+    """A set of causes with their nonlinear parameters (cause -> {name: value}); immutable by convention."""
+
+    def __init__(self, params: dict | None = None):
+        self.params = {c: dict(v) for c, v in (params or {}).items()}
+
+    @property
+    def causes(self) -> tuple[str, ...]:
+        return tuple(c for c in SIGNAL_PATH if c in self.params)
+
+    def __contains__(self, cause: str) -> bool:
+        return cause in self.params
+
+    def with_(self, cause: str, **values) -> "Model":
+        new = Model(self.params)
+        new.params.setdefault(cause, {}).update(values)
+        return new
+
+    def without(self, cause: str) -> "Model":
+        return Model({c: v for c, v in self.params.items() if c != cause})
+
+    def get(self, cause: str, key: str, default=None):
+        return self.params.get(cause, {}).get(key, default)
+
+    @property
+    def delay_s(self) -> float:
+        for c in DELAY_CAUSES:
+            if c in self.params:
+                return float(self.params[c].get("delay_s", 0.0))
+        return 0.0
 
 
-def fit_gain(ctx: Context, mask=None) -> CauseFit:
-    lf = fit_linear(ctx.y, np.zeros(ctx.n), [ctx.base0] + ctx.free, mask)
-    s2 = ctx.sigma2(lf.rss, mask)
-    g = float(lf.coef[0])
-    return CauseFit("gain_mismatch", {"gain_ratio": g}, {"gain_ratio": math.sqrt(s2 * lf.cov_unscaled[0, 0])},
-                    lf.yhat, gaussian_loglik(lf.rss, _m(ctx, mask)), 1, f"plant gain x {g:.4g}")
+def hold(w: np.ndarray, lost: np.ndarray) -> np.ndarray:
+    """The actuator's input when the updates in ``lost`` never arrive: the last applied value is held."""
+    out = w.copy()
+    for k in np.flatnonzero(lost):
+        out[k] = out[k - 1] if k > 0 else 0.0
+    return out
 
 
-def fit_bias(ctx: Context, mask=None) -> CauseFit:
-    lf = fit_linear(ctx.y, ctx.base0, [np.ones(ctx.n)] + ctx.free, mask)
-    s2 = ctx.sigma2(lf.rss, mask)
-    b = float(lf.coef[0])
-    return CauseFit("sensor_bias", {"bias": b}, {"bias": math.sqrt(s2 * lf.cov_unscaled[0, 0])},
-                    lf.yhat, gaussian_loglik(lf.rss, _m(ctx, mask)), 1, f"measured y = plant output + {b:.4g}")
-
-
-def fit_load(ctx: Context, mask=None) -> CauseFit:
-    h = ctx.plant.h
-    t = ctx.t
-
-    proj = ctx.projector(mask)
-
-    def rss(T: float) -> float:
-        return float(proj.rss_extra_column(ctx.base0, ctx.plant.step(t - T))[0])
-
-    def rss_many(Ts: np.ndarray) -> np.ndarray:
-        return proj.rss_extra_column(ctx.base0, ctx.plant.step(t[:, None] - Ts[None, :]))
-
-    grid = np.arange(t[0], t[-1] - 3 * h, h / 2)
-    T, rmin, _ = scalar_search(rss, grid, fun_many=rss_many)
-    lf = fit_linear(ctx.y, ctx.base0, [ctx.plant.step(t - T)] + ctx.free, mask)
-    s2 = ctx.sigma2(lf.rss, mask)
-    lo, hi = profile_interval(rss, T, rmin, s2, t[0], t[-1], h / 8)
-    m = float(lf.coef[0])
-    return CauseFit("load_disturbance", {"time_s": float(T), "magnitude": m},
-                    {"time_s": (hi - lo) / 2, "magnitude": math.sqrt(s2 * lf.cov_unscaled[0, 0])},
-                    lf.yhat, gaussian_loglik(lf.rss, _m(ctx, mask)), 2,
-                    f"plant input u + {m:.4g} from t = {T:.4g} s")
-
-
-def _fit_input_map(ctx: Context, mask, cause: str, key: str, transform, grid, describe) -> CauseFit:
-    proj = ctx.projector(mask)
-
-    def rss(p: float) -> float:
-        return proj.rss(ctx.plant.simulate(transform(ctx.u, p)))
-
-    def rss_many(ps: np.ndarray) -> np.ndarray:
-        return proj.rss_many(ctx.plant.simulate_many(np.column_stack([transform(ctx.u, p) for p in ps])))
-
-    p, rmin, _ = scalar_search(rss, grid, fun_many=rss_many)
-    lf = fit_linear(ctx.y, ctx.plant.simulate(transform(ctx.u, p)), ctx.free, mask)
-    s2 = ctx.sigma2(lf.rss, mask)
-    span = float(grid[-1] - grid[0])
-    lo, hi = profile_interval(rss, p, rmin, s2, float(grid[0]), float(grid[-1]) * 1.5, span / 200)
-    return CauseFit(cause, {key: float(p)}, {key: (hi - lo) / 2}, lf.yhat, gaussian_loglik(lf.rss, _m(ctx, mask)),
-                    1, describe(p))
+def expected_hold(w: np.ndarray, rate: float) -> np.ndarray:
+    """E[held input] when each update is lost with probability ``rate`` (what a user could predict with)."""
+    out = np.empty_like(w)
+    prev = 0.0
+    for k in range(w.size):
+        prev = (1 - rate) * w[k] + rate * prev
+        out[k] = prev
+    return out
 
 
 def saturate(u: np.ndarray, limit: float) -> np.ndarray:
@@ -167,89 +178,558 @@ def deadzone(u: np.ndarray, width: float) -> np.ndarray:
     return np.sign(u) * np.maximum(np.abs(u) - width, 0.0)
 
 
-def fit_saturation(ctx: Context, mask=None) -> CauseFit:
-    au = np.abs(ctx.u)
-    top = float(np.max(au))
-    q30 = max(float(np.quantile(au, 0.3)), 1e-9 * top, 1e-300)
-    grid = np.unique(np.concatenate([np.quantile(au, np.linspace(0.3, 1.0, 24)), np.geomspace(q30, top, 40),
-                                     [top * 1.01]]))
-    grid = grid[grid > 0]
-    return _fit_input_map(ctx, mask, "actuator_saturation", "limit", saturate, grid,
-                          lambda p: f"actuator clips u to +-{p:.4g}")
+def _maps(model: Model, w: np.ndarray, skip: str | None = None) -> np.ndarray:
+    """The actuator's static maps (saturation, then deadzone) of the model, except ``skip``."""
+    limit = model.get("actuator_saturation", "limit")
+    if limit is not None and skip != "actuator_saturation":
+        w = saturate(w, limit)
+    width = model.get("deadzone", "width")
+    if width is not None and skip != "deadzone":
+        w = deadzone(w, width)
+    return w
 
 
-def fit_deadzone(ctx: Context, mask=None) -> CauseFit:
-    au = np.abs(ctx.u)
-    q80 = float(np.quantile(au, 0.8))
-    grid = np.unique(np.concatenate([[0.0], np.quantile(au, np.linspace(0.02, 0.8, 24)), np.linspace(0, q80, 40)]))
-    return _fit_input_map(ctx, mask, "deadzone", "width", deadzone, grid,
-                          lambda p: f"actuator deadzone of half-width {p:.4g}")
+def plant_input(ctx: Context, model: Model, expected_loss: bool = False) -> np.ndarray:
+    """The plant's input before the gain: the recorded u through the model's actuator (losses held, maps).
+    Holding a lost update and a static map commute, so the maps may be applied first."""
+    w = _maps(model, ctx.u)
+    if "packet_loss" in model and not ctx.measured_timing:
+        if expected_loss:
+            w = expected_hold(w, model.get("packet_loss", "rate", 0.0))
+        else:
+            lost = model.get("packet_loss", "lost")
+            if lost is not None:
+                w = hold(w, lost)
+    return w
 
 
-def _delay_search(ctx: Context, mask, upper: float):
-    h = ctx.plant.h
+class Timing:
+    """How the model applies the plant input: held from t_k + delay on the grid (eqs. 14-19), or switched at
+    measured instants (t_act present and a timing cause in the model)."""
 
-    proj = ctx.projector(mask)
+    def __init__(self, ctx: Context, model: Model):
+        self.plant = ctx.plant
+        self.delay_s = model.delay_s
+        self.events = None
+        if ctx.measured_timing and any(c in model for c in TIMING_CAUSES):
+            key = ("events", "packet_loss" in model, any(c in model for c in DELAY_CAUSES))
+            if key not in ctx._cache:
+                ctx._cache[key] = _event_matrix(ctx, *key[1:])
+            self.events = ctx._cache[key]
 
-    def rss(D: float) -> float:
-        return proj.rss(ctx.plant.simulate(ctx.u, D))
+    def simulate(self, w: np.ndarray) -> np.ndarray:
+        """Plant output from rest for the input w (n) or for each column of w (n x G)."""
+        if self.events is None:
+            if w.ndim == 1:
+                return self.plant.simulate(w, self.delay_s)
+            return self.plant.simulate_many(w, self.delay_s)
+        S, idx = self.events
+        wk = w[idx]
+        dw = np.diff(np.concatenate([np.zeros((1,) + wk.shape[1:]), wk]), axis=0)
+        return S @ dw
 
-    def rss_many(Ds: np.ndarray) -> np.ndarray:
-        return proj.rss_many(ctx.plant.simulate_delays(ctx.u, Ds))
 
-    grid = np.arange(0.0, upper + 1e-12, h / 12)
-    D, rmin, _ = scalar_search(rss, grid, fun_many=rss_many)
-    return D, rmin, rss
+def _event_matrix(ctx: Context, hold_lost: bool, delays: bool):
+    """Step-response matrix of the measured actuation events: y = S @ diff(w[idx]). With the loss cause, a lost
+    update is held over (no event); without it, it is taken as applied (at t_k + the median measured delay when
+    the model holds the delays, else at t_k). With a delay cause, applied updates switch at t_act; without
+    one, at t_k."""
+    ok = np.isfinite(ctx.t_act)
+    tau = ctx.t_act - ctx.t
+    med = float(np.median(tau[ok])) if ok.any() else 0.0
+    te = np.where(ok, ctx.t_act, ctx.t + med) if delays else ctx.t.copy()
+    keep = ok if hold_lost else np.ones(ctx.n, bool)
+    k_idx = np.flatnonzero(keep)
+    order = np.argsort(te[k_idx], kind="stable")
+    idx = k_idx[order]
+    S = ctx.plant.step(ctx.t[:, None] - te[idx][None, :])
+    return S, idx
 
 
-def _delay_upper(ctx: Context) -> float:
+def design(ctx: Context, model: Model, sim: np.ndarray):
+    """(base, columns, names of the effect columns): y = base + columns @ coef, the initial state last."""
+    base = sim
+    cols, names = [], []
+    if "gain_mismatch" in model:
+        cols.append(sim)
+        names.append(("gain_mismatch", "gain_ratio"))
+        base = np.zeros(ctx.n)
+    if "load_disturbance" in model:
+        cols.append(ctx.plant.step(ctx.t - model.get("load_disturbance", "time_s")))
+        names.append(("load_disturbance", "magnitude"))
+    if "sensor_bias" in model:
+        cols.append(np.ones(ctx.n))
+        names.append(("sensor_bias", "bias"))
+    return base, cols + ctx.free, names
+
+
+@dataclass
+class Evaluation:
+    """A model evaluated on (the masked samples of) a record."""
+
+    model: Model
+    lf: LinearFit
+    names: list  # (cause, key) of the first len(names) linear coefficients
+    loglik: float
+    n_params: int
+    mask: np.ndarray | None
+    re: tuple | None = None  # fractional delay: (loglik, sigma, sigma_v, profile)
+    loss: dict | None = None  # blind packet loss: n_lost, n_opp
+
+    @property
+    def yhat(self) -> np.ndarray:
+        return self.lf.yhat
+
+    @property
+    def causes(self) -> tuple[str, ...]:
+        return self.model.causes
+
+    def coef(self, cause: str, key: str) -> float:
+        return float(self.lf.coef[self.names.index((cause, key))])
+
+
+def n_params(ctx: Context, model: Model) -> int:
+    return sum(0 if (ctx.measured_timing and c in TIMING_CAUSES) else N_PARAMS[c] for c in model.causes)
+
+
+def _effective_du(ctx: Context, model: Model, w: np.ndarray, lf: LinearFit, names) -> np.ndarray:
+    g = float(lf.coef[names.index(("gain_mismatch", "gain_ratio"))]) if "gain_mismatch" in model else 1.0
+    return g * np.diff(np.concatenate([[0.0], w]))
+
+
+def evaluate(ctx: Context, model: Model, mask=None, re: bool = True) -> Evaluation:
+    """Simulate the model, fit its linear parameters on the masked samples, and its log likelihood there."""
+    w = plant_input(ctx, model)
+    sim = Timing(ctx, model).simulate(w)
+    base, cols, names = design(ctx, model, sim)
+    lf = fit_linear(ctx.y, base, cols, mask)
+    m = _m(ctx, mask)
+    ll = gaussian_loglik(lf.rss, m)
+    rel = None
+    if re and "fractional_delay" in model and not ctx.measured_timing:
+        e = ctx.y - lf.yhat
+        J = _delay_jacobian(ctx, model.delay_s, _effective_du(ctx, model, w, lf, names))
+        if mask is not None:
+            e, J = e[mask], J[mask]
+        rel = random_effects_loglik(e, J)
+        ll = rel[0]
+    loss = None
+    if "packet_loss" in model and not ctx.measured_timing:
+        n_lost, n_opp = model.get("packet_loss", "n_lost", 0), model.get("packet_loss", "n_opp", 0)
+        rate = model.get("packet_loss", "prior_rate", 0.0)
+        if n_lost and 0 < rate < 1:
+            ll += n_lost * math.log(rate) + (n_opp - n_lost) * math.log(1 - rate)
+        loss = {"n_lost": n_lost, "n_opp": n_opp}
+    return Evaluation(model, lf, names, ll, n_params(ctx, model), mask, rel, loss)
+
+
+# -- searching one cause's parameter with the others held ----------------------------------------------------------
+
+class _Rss:
+    """rss of the model for many trial plant outputs (a varied delay, limit or width), the model's other linear
+    columns fitted (one SVD for the whole grid)."""
+
+    def __init__(self, ctx: Context, model: Model, mask):
+        base, cols, names = design(ctx, model, np.zeros(ctx.n))
+        self.gain = "gain_mismatch" in model
+        fixed = cols[1:] if self.gain else cols
+        self.proj = Projector(ctx.y, fixed, mask)
+        self.zero = np.zeros(ctx.n)
+
+    def __call__(self, sims: np.ndarray) -> np.ndarray:
+        sims = sims if sims.ndim == 2 else sims[:, None]
+        if self.gain:
+            return self.proj.rss_extra_column(self.zero, sims)
+        return self.proj.rss_many(sims)
+
+
+def _profile(fun, best: float, fmin: float, threshold: float, lower: float, upper: float, step: float,
+             bisections: int = 12) -> tuple[float, float]:
+    return profile_interval(fun, best, fmin, threshold, lower, upper, step, bisections=bisections)
+
+
+def delay_upper(ctx: Context) -> float:
     h = ctx.plant.h
     return float(min(max(6 * h, 2.0), ctx.n * h / 4))
 
 
-def fit_constant_delay(ctx: Context, mask=None) -> CauseFit:
-    if ctx.t_act is not None:
-        return _fit_measured_timing(ctx, mask, "constant_delay")
-    D, rmin, rss = _delay_search(ctx, mask, _delay_upper(ctx))
-    lf = fit_linear(ctx.y, ctx.plant.simulate(ctx.u, D), ctx.free, mask)
-    s2 = ctx.sigma2(lf.rss, mask)
-    lo, hi = profile_interval(rss, D, rmin, s2, 0.0, _delay_upper(ctx) * 1.5, ctx.plant.h / 100)
-    return CauseFit("constant_delay", {"delay_s": float(D)}, {"delay_s": (hi - lo) / 2}, lf.yhat,
-                    gaussian_loglik(lf.rss, _m(ctx, mask)), 1,
-                    f"u(k) applied at t_k + {D:.4g} s (eqs. 14-19 with the integer part {int(D // ctx.plant.h)})")
+def _search_delay(ctx: Context, model: Model, cause: str, mask, upper: float) -> tuple[Model, dict]:
+    """Output-error search of the delay on a grid of h/12, refined by golden section."""
+    h = ctx.plant.h
+    w = plant_input(ctx, model)
+    rss = _Rss(ctx, model, mask)
+
+    def many(Ds):
+        return rss(ctx.plant.simulate_delays(w, np.asarray(Ds, float)))
+
+    grid = np.arange(0.0, upper + 1e-12, h / 12)
+    D, rmin, _ = scalar_search(lambda D: float(many([D])[0]), grid, fun_many=many)
+    return model.with_(cause, delay_s=float(D)), {"rss": lambda D: float(many([D])[0]), "best": D, "rmin": rmin}
 
 
-def _measured_events(ctx: Context):
-    """Events (t_act, u) of the updates that were applied; the grid's t_0 + k h stands for the sampling instants."""
+def _input_map_grid(ctx: Context, model: Model, cause: str) -> tuple[np.ndarray, np.ndarray]:
+    """(the input the map acts on, the grid of its parameter)."""
+    u = ctx.u if cause == "actuator_saturation" else _maps(model, ctx.u, skip="deadzone")
+    au = np.abs(u)
+    top = float(np.max(au)) if au.size else 0.0
+    if cause == "actuator_saturation":
+        q30 = max(float(np.quantile(au, 0.3)), 1e-9 * top, 1e-300)
+        grid = np.unique(np.concatenate([np.quantile(au, np.linspace(0.3, 1.0, 24)), np.geomspace(q30, top, 40),
+                                         [top * 1.01]]))
+        return u, grid[grid > 0]
+    q80 = float(np.quantile(au, 0.8))
+    return u, np.unique(np.concatenate([[0.0], np.quantile(au, np.linspace(0.02, 0.8, 24)),
+                                        np.linspace(0, q80, 40)]))
+
+
+def _search_map(ctx: Context, model: Model, cause: str, mask) -> tuple[Model, dict]:
+    key = "limit" if cause == "actuator_saturation" else "width"
+    _, grid = _input_map_grid(ctx, model, cause)
+    timing = Timing(ctx, model)
+    rss = _Rss(ctx, model, mask)
+
+    def inputs(ps) -> np.ndarray:
+        cols = [plant_input(ctx, model.with_(cause, **{key: float(p)})) for p in ps]
+        return np.column_stack(cols)
+
+    def many(ps):
+        return rss(timing.simulate(inputs(ps)))
+
+    p, rmin, _ = scalar_search(lambda p: float(many([p])[0]), grid, fun_many=many)
+    return model.with_(cause, **{key: float(p)}), {"rss": lambda p: float(many([p])[0]), "best": p, "rmin": rmin,
+                                                   "grid": grid}
+
+
+def _search_load(ctx: Context, model: Model, mask) -> tuple[Model, dict]:
+    h, t = ctx.plant.h, ctx.t
+    probe = model.without("load_disturbance")
+    sim = Timing(ctx, probe).simulate(plant_input(ctx, probe))
+    base, cols, _ = design(ctx, probe, sim)
+    proj = Projector(ctx.y, cols, mask)
+
+    def many(Ts):
+        Ts = np.asarray(Ts, float)
+        return proj.rss_extra_column(base, ctx.plant.step(t[:, None] - Ts[None, :]))
+
+    grid = np.arange(t[0], t[-1] - 3 * h, h / 2)
+    T, rmin, _ = scalar_search(lambda T: float(many([T])[0]), grid, fun_many=many)
+    return model.with_("load_disturbance", time_s=float(T)), {"rss": lambda T: float(many([T])[0]), "best": T,
+                                                               "rmin": rmin}
+
+
+def _search_fractional(ctx: Context, model: Model, mask, heldout: bool) -> tuple[Model, dict]:
+    """The mean delay by maximum likelihood under the variance-components model (GLS: the samples after large
+    input changes, where the varying delay shows most, weigh less than in the output-error fit). For held-out
+    prediction (``heldout``) only the deterministic part matters: the output-error search of the mean."""
+    h = ctx.plant.h
+    upper = h * (1 - 1e-9)
+    start = model.get("fractional_delay", "delay_s")
+    probe, info = _search_delay(ctx, model.with_("fractional_delay"), "fractional_delay", mask, upper)
+    if heldout:
+        return probe, info
+    D0 = probe.delay_s if start is None else start
+    cache: dict[float, Evaluation] = {}
+
+    def negll(D: float) -> float:
+        D = float(D)
+        if D not in cache:
+            cache[D] = evaluate(ctx, model.with_("fractional_delay", delay_s=D), mask)
+        return -cache[D].loglik
+
+    grid = np.unique(np.clip(np.concatenate([D0 + np.linspace(-0.2, 0.2, 7) * h, [probe.delay_s]]), 0.0, upper))
+    D, nll, _ = scalar_search(negll, grid, refine=6)
+    return model.with_("fractional_delay", delay_s=float(D)), {"negll": negll, "best": D, "nll": nll,
+                                                                "eval": cache[D]}
+
+
+def _search_loss(ctx: Context, model: Model, mask, lookahead: int = 6, iterations: int = 3) -> Model:
+    """Greedy lost/applied decisions, sample by sample (see the module docstring), given the other causes."""
+    n = ctx.n
+    rest = model.without("packet_loss")
+    ev0 = evaluate(ctx, rest, mask, re=False)
+    w = plant_input(ctx, rest)
+    du_scale = ev0.coef("gain_mismatch", "gain_ratio") if "gain_mismatch" in rest else 1.0
+    pulse = np.zeros(n)
+    pulse[0] = 1.0
+    p_imp = du_scale * Timing(ctx, rest).simulate(pulse)
+    r0 = ctx.y - ev0.yhat
+    sigma2 = max(ev0.lf.rss / _m(ctx, mask), 1e-12)
+    rate = 0.2
+    energy = np.sum(p_imp[1:lookahead + 1] ** 2)
+    use = np.ones(n, bool) if mask is None else mask
+    best = model.with_("packet_loss", lost=np.zeros(n, bool), rate=0.0, n_lost=0, n_opp=0, prior_rate=0.0)
+    for _ in range(iterations):
+        r = r0.copy()
+        wk = w.copy()
+        lost = np.zeros(n, bool)
+        opportunities = np.zeros(n, bool)
+        cost = 2 * sigma2 * math.log((1 - rate) / rate)
+        for k in range(1, n - 1):
+            delta = wk[k - 1] - w[k]
+            if delta == 0.0:
+                continue
+            if delta * delta * energy > 9 * sigma2:
+                opportunities[k] = True
+            i1 = min(n, k + 1 + lookahead)
+            eff = delta * p_imp[1:i1 - k]
+            seg = r[k + 1:i1]
+            um = use[k + 1:i1]
+            gain = float(np.sum((2 * seg * eff - eff * eff)[um]))
+            if gain > cost:
+                lost[k] = True
+                wk[k] = wk[k - 1]
+                r[k + 1:] -= delta * p_imp[1:n - k]
+        n_opp = int(opportunities[use].sum())
+        n_lost = int((lost & opportunities)[use].sum())
+        est = n_lost / max(n_opp, 1)
+        best = model.with_("packet_loss", lost=lost, rate=float(est), n_lost=n_lost, n_opp=n_opp, prior_rate=rate)
+        ev = evaluate(ctx, best, mask, re=False)
+        sigma2 = max(ev.lf.rss / _m(ctx, mask), 1e-12)
+        rate = min(max(n_lost / max(n_opp, 1), 0.5 / max(n_opp, 1)), 0.6)
+    return best
+
+
+def search(ctx: Context, model: Model, cause: str, mask=None, heldout: bool = False) -> Model:
+    """The model with ``cause``'s parameters fitted, the other causes' held."""
+    if cause in ("gain_mismatch", "sensor_bias"):
+        return model.with_(cause)  # linear: fitted at every evaluation
+    if ctx.measured_timing and cause in TIMING_CAUSES:
+        return model.with_(cause)  # measured: nothing to fit
+    if cause == "constant_delay":
+        return _search_delay(ctx, model, cause, mask, delay_upper(ctx))[0]
+    if cause == "fractional_delay":
+        return _search_fractional(ctx, model, mask, heldout)[0]
+    if cause in ("actuator_saturation", "deadzone"):
+        return _search_map(ctx, model, cause, mask)[0]
+    if cause == "load_disturbance":
+        return _search_load(ctx, model, mask)[0]
+    if cause == "packet_loss":
+        return _search_loss(ctx, model, mask)
+    raise ValueError(cause)
+
+
+def fit_model(ctx: Context, causes, mask=None, start: Model | None = None, heldout: bool = False,
+              rounds: int = 2) -> Evaluation:
+    """The model holding ``causes``, fitted on the masked samples: each cause not in ``start`` searched given
+    the others, then ``rounds`` cycles over all of them (coordinate descent; one cause: one search)."""
+    causes = [c for c in SIGNAL_PATH if c in causes]
+    model = Model({c: start.params[c] for c in causes if start is not None and c in start})
+    for c in causes:
+        if c not in model:
+            model = search(ctx, model, c, mask, heldout)
+    if len(causes) > 1:
+        for _ in range(rounds):
+            for c in causes:
+                model = search(ctx, model, c, mask, heldout)
+    elif start is not None and causes and causes[0] in start:
+        model = search(ctx, model, causes[0], mask, heldout)
+    return evaluate(ctx, model, mask, re=not heldout)
+
+
+# -- estimates and their intervals ---------------------------------------------------------------------------------
+
+def wilson(k: int, n: int) -> tuple[float, float]:
+    """Wilson's score interval of a binomial proportion k / n at LEVEL."""
+    if n <= 0:
+        return 0.0, 1.0
+    p = k / n
+    den = 1 + Z * Z / n
+    mid = (p + Z * Z / (2 * n)) / den
+    half = Z * math.sqrt(p * (1 - p) / n + Z * Z / (4 * n * n)) / den
+    return max(0.0, mid - half), min(1.0, mid + half)
+
+
+def _measured_delays(ctx: Context) -> np.ndarray:
     ok = np.isfinite(ctx.t_act)
-    return ctx.t_act[ok], ctx.u[ok], ok
+    return (ctx.t_act - ctx.t)[ok]
 
 
-def _fit_measured_timing(ctx: Context, mask, cause: str) -> CauseFit:
-    """t_act present: the actual actuation instants (and the lost updates, t_act empty) are measured facts."""
-    te, we, ok = _measured_events(ctx)
-    base = ctx.plant.simulate_events(ctx.t, te, we)
-    lf = fit_linear(ctx.y, base, ctx.free, mask)
-    tau = te - ctx.t[ok]
-    n_ok = max(tau.size, 2)
-    rate = 1.0 - ok.mean()
-    est = {
-        "fractional_delay": ({"mean_s": float(np.mean(tau)), "std_s": float(np.std(tau, ddof=1))},
-                             {"mean_s": float(np.std(tau, ddof=1) / math.sqrt(n_ok)),
-                              "std_s": float(np.std(tau, ddof=1) / math.sqrt(2 * (n_ok - 1)))}),
-        "constant_delay": ({"delay_s": float(np.mean(tau))}, {"delay_s": float(np.std(tau, ddof=1) / math.sqrt(n_ok))}),
-        "packet_loss": ({"rate": float(rate)}, {"rate": float(math.sqrt(max(rate * (1 - rate), 1e-12) / ctx.n))}),
-    }[cause]
-    return CauseFit(cause, est[0], est[1], lf.yhat, gaussian_loglik(lf.rss, _m(ctx, mask)), 0,
-                    "u(k) applied at the measured t_act (empty t_act: update lost, previous u held)",
-                    notes=["estimate read from the measured t_act"], extra={"uses_t_act": True})
+def estimates(ctx: Context, ev: Evaluation) -> dict[str, dict[str, float]]:
+    """cause -> {parameter: estimate} of an evaluated model."""
+    out = {}
+    model = ev.model
+    for c in model.causes:
+        if c == "gain_mismatch":
+            out[c] = {"gain_ratio": ev.coef(c, "gain_ratio")}
+        elif c == "sensor_bias":
+            out[c] = {"bias": ev.coef(c, "bias")}
+        elif c == "load_disturbance":
+            out[c] = {"time_s": float(model.get(c, "time_s")), "magnitude": ev.coef(c, "magnitude")}
+        elif c == "actuator_saturation":
+            out[c] = {"limit": float(model.get(c, "limit"))}
+        elif c == "deadzone":
+            out[c] = {"width": float(model.get(c, "width"))}
+        elif ctx.measured_timing and c in TIMING_CAUSES:
+            tau = _measured_delays(ctx)
+            if c == "packet_loss":
+                out[c] = {"rate": float(1.0 - np.mean(np.isfinite(ctx.t_act)))}
+            elif c == "constant_delay":
+                out[c] = {"delay_s": float(np.mean(tau))}
+            else:
+                out[c] = {"mean_s": float(np.mean(tau)), "std_s": float(np.std(tau, ddof=1))}
+        elif c == "constant_delay":
+            out[c] = {"delay_s": float(model.delay_s)}
+        elif c == "fractional_delay":
+            sigma = ev.re[1] if ev.re is not None else 0.0
+            out[c] = {"mean_s": float(model.delay_s), "std_s": float(min(sigma, ctx.plant.h / math.sqrt(12) * 1.2))}
+        elif c == "packet_loss":
+            out[c] = {"rate": float(model.get(c, "rate", 0.0))}
+    return out
 
 
-def _delay_jacobian(ctx: Context, tau_bar: float) -> np.ndarray:
+def _linear_interval(ev: Evaluation, cause: str, key: str) -> tuple[float, float]:
+    i = ev.names.index((cause, key))
+    dof = max(ev.lf.dof, 1)
+    s2 = ev.lf.rss / dof
+    half = float(stats.t.ppf(0.5 + LEVEL / 2, dof)) * math.sqrt(max(s2 * ev.lf.cov_unscaled[i, i], 0.0))
+    c = float(ev.lf.coef[i])
+    return c - half, c + half
+
+
+def intervals(ctx: Context, ev: Evaluation) -> dict[str, dict[str, list[float]]]:
+    """cause -> {parameter: [low, high]}, 95 % (see the module docstring)."""
+    out: dict[str, dict[str, list[float]]] = {}
+    model, mask = ev.model, ev.mask
+    m = _m(ctx, mask)
+    h = ctx.plant.h
+    est = estimates(ctx, ev)
+
+    def oe_profile(rss_fun, best, rmin, lower, upper, step):
+        # -2 log L = m log(rss) + const: the drop CHI2_1 is rss <= rmin exp(CHI2_1 / m)
+        lo, hi = _profile(lambda p: m * math.log(max(rss_fun(p), 1e-300)), best, m * math.log(max(rmin, 1e-300)),
+                          CHI2_1, lower, upper, step)
+        return [float(lo), float(hi)]
+
+    for c in model.causes:
+        if c in ("gain_mismatch", "sensor_bias"):
+            key = "gain_ratio" if c == "gain_mismatch" else "bias"
+            out[c] = {key: list(_linear_interval(ev, c, key))}
+        elif ctx.measured_timing and c in TIMING_CAUSES:
+            tau = _measured_delays(ctx)
+            nt = max(tau.size, 2)
+            if c == "packet_loss":
+                lost = int(np.sum(~np.isfinite(ctx.t_act)))
+                out[c] = {"rate": list(wilson(lost, ctx.n))}
+            else:
+                s = float(np.std(tau, ddof=1)) if tau.size > 1 else 0.0
+                half = float(stats.t.ppf(0.5 + LEVEL / 2, nt - 1)) * s / math.sqrt(nt)
+                mean = float(np.mean(tau))
+                if c == "constant_delay":
+                    out[c] = {"delay_s": [mean - half, mean + half]}
+                else:
+                    lo_q, hi_q = stats.chi2.ppf([0.5 + LEVEL / 2, 0.5 - LEVEL / 2], nt - 1)
+                    out[c] = {"mean_s": [mean - half, mean + half],
+                              "std_s": [s * math.sqrt((nt - 1) / lo_q), s * math.sqrt((nt - 1) / hi_q)]}
+        elif c == "constant_delay":
+            _, info = _search_delay(ctx, model, c, mask, delay_upper(ctx))
+            D = model.delay_s
+            out[c] = {"delay_s": oe_profile(info["rss"], D, info["rss"](D), 0.0, delay_upper(ctx) * 1.5, h / 100)}
+        elif c in ("actuator_saturation", "deadzone"):
+            key = "limit" if c == "actuator_saturation" else "width"
+            _, info = _search_map(ctx, model, c, mask)
+            p = float(model.get(c, key))
+            grid = info["grid"]
+            span = float(grid[-1] - grid[0]) or max(abs(p), 1e-6)
+            out[c] = {key: oe_profile(info["rss"], p, info["rss"](p), float(grid[0]), float(grid[-1]) * 1.5,
+                                      span / 200)}
+        elif c == "load_disturbance":
+            _, info = _search_load(ctx, model, mask)
+            T = float(model.get(c, "time_s"))
+            out[c] = {"time_s": oe_profile(info["rss"], T, info["rss"](T), float(ctx.t[0]), float(ctx.t[-1]), h / 8),
+                      "magnitude": list(_linear_interval(ev, c, "magnitude"))}
+        elif c == "fractional_delay":
+            D = model.delay_s
+            cache: dict[float, float] = {}
+
+            def negll(x: float) -> float:
+                x = float(x)
+                if x not in cache:
+                    cache[x] = -evaluate(ctx, model.with_(c, delay_s=x), mask).loglik
+                return cache[x]
+
+            lo, hi = _profile(negll, D, negll(D), CHI2_1 / 2, 0.0, h * (1 - 1e-9), h / 40, bisections=6)
+            std_iv = [0.0, h / math.sqrt(12) * 1.2]
+            if ev.re is not None:
+                prof = ev.re[3]
+                inside = prof[prof[:, 1] >= ev.re[0] - CHI2_1 / 2, 0]
+                if inside.size:
+                    std_iv = [float(inside.min()), float(min(inside.max(), h / math.sqrt(12) * 1.2))]
+            std_iv = [min(std_iv[0], est[c]["std_s"]), max(std_iv[1], est[c]["std_s"])]
+            out[c] = {"mean_s": [float(lo), float(hi)], "std_s": std_iv}
+        elif c == "packet_loss":
+            n_lost, n_opp = int(model.get(c, "n_lost", 0)), int(model.get(c, "n_opp", 0))
+            out[c] = {"rate": list(wilson(n_lost, n_opp))}
+    return out
+
+
+def half_widths(iv: dict[str, list[float]]) -> dict[str, float]:
+    """The 'uncertainty' of the JSON report: a standard error read off the 95 % interval (half-width / 1.96)."""
+    return {k: (hi - lo) / (2 * Z) for k, (lo, hi) in iv.items()}
+
+
+def describe(ctx: Context, cause: str, est: dict[str, float]) -> str:
+    """The extension in words."""
+    h = ctx.plant.h
+    if ctx.measured_timing and cause in TIMING_CAUSES:
+        return {"packet_loss": "lost updates (empty t_act): the actuator holds the last u",
+                "constant_delay": "u(k) applied at the measured t_act",
+                "fractional_delay": "u(k) applied at the measured t_act"}[cause]
+    if cause == "fractional_delay":
+        return (f"u(k) applied at t_k + tau_k, tau_k random with mean {est['mean_s']:.4g} s and std "
+                f"{est['std_s']:.3g} s (model 2, eqs. 12-19); simulated with the mean")
+    if cause == "constant_delay":
+        D = est["delay_s"]
+        return f"u(k) applied at t_k + {D:.4g} s (eqs. 14-19 with the integer part {int(D // h)})"
+    return {
+        "actuator_saturation": lambda: f"actuator clips u to +-{est['limit']:.4g}",
+        "deadzone": lambda: f"actuator deadzone of half-width {est['width']:.4g}",
+        "gain_mismatch": lambda: f"plant gain x {est['gain_ratio']:.4g}",
+        "packet_loss": lambda: f"each control update lost with probability {est['rate']:.3g}, actuator holds the last u",
+        "load_disturbance": lambda: f"plant input u + {est['magnitude']:.4g} from t = {est['time_s']:.4g} s",
+        "sensor_bias": lambda: f"measured y = plant output + {est['bias']:.4g}",
+        "quantization": lambda: f"measured y = {est['step']:.4g} round(plant output / {est['step']:.4g})",
+    }[cause]()
+
+
+def notes(ctx: Context, ev: Evaluation) -> list[str]:
+    out = []
+    for c in ev.model.causes:
+        if ctx.measured_timing and c in TIMING_CAUSES:
+            out.append(f"{c}: estimate read from the measured t_act")
+        elif c == "packet_loss":
+            out.append(f"packet_loss: {ev.loss['n_lost']} losses decoded among {ev.loss['n_opp']} samples where "
+                       "the input changed enough to show one")
+    return out
+
+
+# -- held-out prediction -------------------------------------------------------------------------------------------
+
+def heldout_prediction(ctx: Context, causes, mask: np.ndarray, start: Model | None = None) -> np.ndarray:
+    """The model's output over the whole record with the causes' parameters (nonlinear and linear) fitted on
+    ``mask`` only and the initial state, a nuisance every model has, fitted on the whole record. For the random
+    latent causes the deterministic part a user could predict with: the mean delay, the expected input under
+    the loss rate."""
+    if not causes:
+        return fit_linear(ctx.y, ctx.base0, ctx.free).yhat
+    ev = fit_model(ctx, causes, mask, start=start, heldout=True, rounds=1)
+    model = ev.model
+    w = plant_input(ctx, model, expected_loss=True)
+    sim = Timing(ctx, model).simulate(w)
+    base, cols, names = design(ctx, model, sim)
+    k = len(names)
+    fixed = base + (np.column_stack(cols[:k]) @ ev.lf.coef[:k] if k else 0.0)
+    return fit_linear(ctx.y, fixed, ctx.free).yhat
+
+
+# -- fractional delay: the variance-components likelihood ---------------------------------------------------------
+
+def _delay_jacobian(ctx: Context, tau_bar: float, du: np.ndarray | None = None) -> np.ndarray:
     """J_ij = -(u_j - u_{j-1}) g(t_i - t_j - tau_bar) for t_i - t_j > tau_bar. On the grid t_i - t_j = (i - j) h,
-    so J is a lower-triangular Toeplitz matrix times diag(du): g is evaluated on n lags, not n^2."""
+    so J is a lower-triangular Toeplitz matrix times diag(du): g is evaluated on n lags, not n^2. ``du``: the
+    plant input's changes (default: the recorded u's)."""
     n, h = ctx.n, ctx.plant.h
-    du = np.diff(np.concatenate([[0.0], ctx.u]))
+    if du is None:
+        du = np.diff(np.concatenate([[0.0], ctx.u]))
     lag = np.arange(n) * h - tau_bar
     g = ctx.plant.impulse(lag) * (lag > 0)
     diff = np.subtract.outer(np.arange(n), np.arange(n))
@@ -322,44 +802,6 @@ def random_effects_loglik(e: np.ndarray, J: np.ndarray, window: int = 400):
     return ll, math.sqrt(best_lam * sv2), math.sqrt(sv2), profile
 
 
-def _re_at(ctx: Context, mask, D: float):
-    lf = fit_linear(ctx.y, ctx.plant.simulate(ctx.u, D), ctx.free, mask)
-    e = ctx.y - lf.yhat
-    J = _delay_jacobian(ctx, D)
-    if mask is not None:
-        e, J = e[mask], J[mask]
-    return random_effects_loglik(e, J), lf
-
-
-def fit_fractional_delay(ctx: Context, mask=None) -> CauseFit:
-    if ctx.t_act is not None:
-        return _fit_measured_timing(ctx, mask, "fractional_delay")
-    h = ctx.plant.h
-    D0, _, _ = _delay_search(ctx, mask, h * (1 - 1e-9))
-    # the mean delay by maximum likelihood under the variance-components model (GLS: the samples after large
-    # input changes, where the varying delay shows most, weigh less than in the output-error fit)
-    cache: dict[float, tuple] = {}
-
-    def negll(D: float) -> float:
-        if D not in cache:
-            cache[D] = _re_at(ctx, mask, D)
-        return -cache[D][0][0]
-
-    grid = np.clip(D0 + np.linspace(-0.2, 0.2, 7) * h, 0.0, h * (1 - 1e-9))
-    D, nll, _ = scalar_search(negll, grid, refine=6)
-    (ll, sigma, sigma_v, profile), lf = cache[D]
-    lo, hi = profile_interval(negll, D, nll, 0.5, 0.0, h * (1 - 1e-9), h / 40, bisections=5)
-    # 1-sigma interval of the std from the profile likelihood (drop of 0.5)
-    inside = profile[profile[:, 1] >= ll - 0.5, 0]
-    sig_unc = float((inside.max() - inside.min()) / 2) if inside.size else h / 4
-    sigma = min(sigma, h / math.sqrt(12) * 1.2)
-    return CauseFit("fractional_delay", {"mean_s": float(D), "std_s": float(sigma)},
-                    {"mean_s": (hi - lo) / 2, "std_s": sig_unc}, lf.yhat, ll, 2,
-                    f"u(k) applied at t_k + tau_k, tau_k random with mean {D:.4g} s and std {sigma:.3g} s "
-                    "(model 2, eqs. 12-19); simulated with the mean",
-                    extra={"noise_std": sigma_v})
-
-
 def delay_evidence(ctx: Context, lookahead: int = 6, n_grid: int = 9):
     """Per-sample likelihoods L_k(tau) of the delay of update k on a grid of [0, h] (tau = h: the update was
     lost or came a full period late), decoded in time order from the nominal residual, at the samples where the
@@ -425,62 +867,6 @@ def mixing_comparison(ctx: Context) -> dict:
             "beta_shape": [float(v) for v in np.exp(best.x)]}
 
 
-def decode_losses(ctx: Context, x0_fit, mask=None, lookahead: int = 6, iterations: int = 3):
-    """Greedy lost/applied decisions, sample by sample (see the module docstring)."""
-    n = ctx.n
-    p_imp = ctx.plant.pulse_response(n)
-    r0 = ctx.y - x0_fit.yhat
-    sigma2 = max(x0_fit.rss / n, 1e-12)
-    rate = 0.2
-    energy = np.sum(p_imp[1:lookahead + 1] ** 2)
-    w = ctx.u.copy()
-    use = np.ones(n, bool) if mask is None else mask
-    for _ in range(iterations):
-        r = r0.copy()
-        w = ctx.u.copy()
-        lost = np.zeros(n, bool)
-        opportunities = np.zeros(n, bool)
-        cost = 2 * sigma2 * math.log((1 - rate) / rate)
-        for k in range(1, n - 1):
-            delta = w[k - 1] - ctx.u[k]
-            if delta == 0.0:
-                continue
-            if delta * delta * energy > 9 * sigma2:
-                opportunities[k] = True
-            i1 = min(n, k + 1 + lookahead)
-            eff = delta * p_imp[1:i1 - k]
-            seg = r[k + 1:i1]
-            um = use[k + 1:i1]
-            gain = float(np.sum((2 * seg * eff - eff * eff)[um]))
-            if gain > cost:
-                lost[k] = True
-                w[k] = w[k - 1]
-                r[k + 1:] -= delta * p_imp[1:n - k]
-        lf = fit_linear(ctx.y, ctx.plant.simulate(w), ctx.free, mask)
-        sigma2 = max(lf.rss / _m(ctx, mask), 1e-12)
-        n_opp = int(opportunities[use].sum())
-        n_lost = int((lost & opportunities)[use].sum())
-        rate = min(max(n_lost / max(n_opp, 1), 0.5 / max(n_opp, 1)), 0.6)
-    return w, lost, opportunities, rate, lf, n_opp, n_lost
-
-
-def fit_packet_loss(ctx: Context, mask=None) -> CauseFit:
-    if ctx.t_act is not None:
-        return _fit_measured_timing(ctx, mask, "packet_loss")
-    nominal = fit_linear(ctx.y, ctx.base0, ctx.free, mask)
-    w, lost, opp, rate, lf, n_opp, n_lost = decode_losses(ctx, nominal, mask)
-    ll = gaussian_loglik(lf.rss, _m(ctx, mask))
-    if n_lost:
-        ll += n_lost * math.log(rate) + (n_opp - n_lost) * math.log(1 - rate)
-    est_rate = n_lost / max(n_opp, 1)
-    return CauseFit("packet_loss", {"rate": float(est_rate)},
-                    {"rate": float(math.sqrt(max(est_rate * (1 - est_rate), 0.25 / max(n_opp, 1)) / max(n_opp, 1)))},
-                    lf.yhat, ll, 1,
-                    f"each control update lost with probability {est_rate:.3g}, actuator holds the last u",
-                    notes=[f"{n_lost} losses decoded among {n_opp} samples where the input changed enough to show one"],
-                    extra={"lost": lost, "opportunities": n_opp})
-
-
 def lattice(y: np.ndarray) -> tuple[float, float] | None:
     """(step, offset) when every y lies on offset + n step with repeated values, else None."""
     vals = np.unique(y)
@@ -512,56 +898,20 @@ def quantize(y: np.ndarray, step: float, offset: float) -> np.ndarray:
     return offset + step * np.round((y - offset) / step)
 
 
-def fit_quantization(ctx: Context, mask=None) -> CauseFit:
+QUANTIZATION_SHARE = 0.1  # q^2/12 at least this share of the residual variance: named (see diagnose.py)
+
+
+def quantization_finding(ctx: Context, residual_variance: float) -> dict | None:
+    """The lattice of the measured values, if there is one: its step (with an interval from the lattice fit's
+    resolution), offset, and the share of the residual variance its rounding error q^2/12 accounts for."""
     found = lattice(ctx.y)
-    nominal = fit_linear(ctx.y, ctx.base0, ctx.free, mask)
-    m = _m(ctx, mask)
     if found is None:
-        return CauseFit("quantization", {"step": 0.0}, {"step": 0.0}, nominal.yhat,
-                        gaussian_loglik(nominal.rss, m), 1, "no lattice in the measured values",
-                        notes=["measured values do not lie on a lattice"])
+        return None
     q, off = found
-    yq = quantize(nominal.yhat, q, off)
-    sel = slice(None) if mask is None else mask
-    rss_q = float(np.sum((ctx.y - yq)[sel] ** 2))
-    share = (q * q / 12) / max(nominal.rss / m, 1e-300)
-    fit = CauseFit("quantization", {"step": q}, {"step": abs(q) * 1e-9}, yq, gaussian_loglik(rss_q, m), 1,
-                   f"measured y = {q:.4g} round(plant output / {q:.4g})",
-                   notes=[f"all {ctx.n} measured values on a lattice of step {q:.6g} "
-                          f"({np.unique(ctx.y).size} distinct); q^2/12 is {100 * min(share, 9.99):.0f} % "
-                          "of the nominal residual variance"],
-                   structural=share >= 0.1, extra={"offset": off, "share": share})
-    return fit
-
-
-FITTERS = {
-    "fractional_delay": fit_fractional_delay,
-    "constant_delay": fit_constant_delay,
-    "actuator_saturation": fit_saturation,
-    "deadzone": fit_deadzone,
-    "quantization": fit_quantization,
-    "gain_mismatch": fit_gain,
-    "packet_loss": fit_packet_loss,
-    "load_disturbance": fit_load,
-    "sensor_bias": fit_bias,
-}
-
-
-def heldout_prediction(ctx: Context, cause: str, mask: np.ndarray) -> np.ndarray:
-    """The extended model's output over the whole record with its parameters fitted on ``mask`` only; for the
-    random-latent causes (variable delay, losses) the deterministic part a user could predict with: the mean
-    delay, the expected input under the loss rate."""
-    if cause == "none":
-        return fit_nominal(ctx, mask).yhat
-    if cause == "packet_loss" and ctx.t_act is None:
-        rate = fit_packet_loss(ctx, mask).estimate["rate"]
-        w = np.empty(ctx.n)
-        prev = 0.0
-        for k in range(ctx.n):
-            prev = (1 - rate) * ctx.u[k] + rate * prev
-            w[k] = prev
-        return fit_linear(ctx.y, ctx.plant.simulate(w), ctx.free, mask).yhat
-    if cause == "fractional_delay" and ctx.t_act is None:
-        D, _, _ = _delay_search(ctx, mask, ctx.plant.h * (1 - 1e-9))
-        return fit_linear(ctx.y, ctx.plant.simulate(ctx.u, D), ctx.free, mask).yhat
-    return FITTERS[cause](ctx, mask).yhat
+    idx = np.round((ctx.y - off) / q)
+    span = max(float(np.max(idx) - np.min(idx)), 1.0)
+    # every value is within 1e-3 q of the lattice (lattice()), so the step is known to 2e-3 q / span
+    res = 2e-3 * abs(q) / span
+    share = (q * q / 12) / max(residual_variance, 1e-300)
+    return {"step": float(q), "offset": float(off), "share": float(share), "distinct": int(np.unique(ctx.y).size),
+            "interval": [float(q - res), float(q + res)]}

@@ -140,9 +140,9 @@ class NominalPlant:
         b = self.b(tau)
         return signal.lfilter(np.concatenate([[0.0], b]), np.concatenate([[1.0], -self.a]), w)
 
-    def simulate_many(self, W: np.ndarray) -> np.ndarray:
-        """:meth:`simulate` (tau = 0) of each column of W (n x G) in one call."""
-        b = self.b(0.0)
+    def simulate_many(self, W: np.ndarray, tau: float = 0.0) -> np.ndarray:
+        """:meth:`simulate` of each column of W (n x G) in one call, all with the same delay tau."""
+        b = self.b(tau)
         return signal.lfilter(np.concatenate([[0.0], b]), np.concatenate([[1.0], -self.a]), W, axis=0)
 
     def simulate_delays(self, w: np.ndarray, taus: np.ndarray) -> np.ndarray:
