@@ -34,6 +34,10 @@ HELP = "find where the nominal model is wrong in measured data (CSV or MCAP), na
 BIC_MARGIN = 10.0
 MIXING_MARGIN = 2.0  # log-likelihood advantage a continuous delay distribution needs over "0 or a full period"
 FOLDS = 5
+# cross-validation folds are blocks of 5 samples taken in turn: every fold spans the record (an effect that shows
+# in one part of it, a load step, a limit reached once, is seen by every fit), and neighbouring samples, whose
+# errors a wrong model correlates, are held out together
+FOLD_BLOCK = 5
 MAX_CAUSES = 3
 # practical significance (README, "Diagnosing measured data"): a detectable cause is named only when modelling it
 # removes model error worth at least 1 % of the output's variation on held-out data, or, for a delay, changes
@@ -174,8 +178,8 @@ def _diagnose(record, plant, h_override, control_gain):
     singles = {c: dc.fit_model(ctx, (c,)) for c in candidates}
     fits_by_set = {frozenset(): nominal, **{frozenset([c]): ev for c, ev in singles.items()}}
 
-    # -- held-out gain: 5-fold blocked cross-validation ---------------------------------------------------------
-    fold = np.minimum((np.arange(n) * FOLDS) // n, FOLDS - 1)
+    # -- held-out gain: 5-fold cross-validation over blocks of FOLD_BLOCK samples taken in turn ------------------
+    fold = (np.arange(n) // FOLD_BLOCK) % FOLDS
     heldout_cache: dict = {}
 
     def heldout(causes) -> dict:
@@ -195,6 +199,18 @@ def _diagnose(record, plant, h_override, control_gain):
                 "yhat": pred,
             }
         return heldout_cache[key]
+
+    def fit_set(causes, start=None):
+        """The model of a set of causes, fitted from each cause's own fit and from ``start`` (the better kept:
+        coordinate descent can stop in a poor local optimum)."""
+        key = frozenset(causes)
+        if key not in fits_by_set:
+            own = dc.Model({c: singles[c].model.params[c] for c in causes})
+            evs = [dc.fit_model(ctx, list(causes), start=own)]
+            if start is not None and set(start.causes) == set(causes):
+                evs.append(dc.fit_model(ctx, list(causes), start=start))
+            fits_by_set[key] = max(evs, key=lambda ev: ev.loglik)
+        return fits_by_set[key]
 
     control_cache: dict = {}
 
@@ -221,65 +237,77 @@ def _diagnose(record, plant, h_override, control_gain):
                         "fit_pct": nrmse_fit_pct(y, dc.quantize(nominal.yhat, quant0["step"], quant0["offset"]))})
     ranking.sort(key=lambda r: (not r["structural"], -(r["delta_bic"] if r["delta_bic"] is not None else -math.inf)))
     dbic0 = {r["cause"]: r["delta_bic"] for r in ranking if r["delta_bic"] is not None}
+    exclusive = dc.EXCLUSIVE if t_act is not None else dc.EXCLUSIVE_BLIND
     mixing = None
-    top2 = [c for c in sorted(dbic0, key=lambda c: -dbic0[c])[:2] if dbic0[c] > BIC_MARGIN]
-    if t_act is None and set(top2) == {"fractional_delay", "packet_loss"}:
-        # both say "the input switched late"; the per-sample delay distribution tells them apart
-        mixing = dc.mixing_comparison(ctx)
-        if "loglik_beta" in mixing:
-            lossy = mixing["loglik_beta"] - mixing["loglik_two_point"] < MIXING_MARGIN
-            mixing["supports"] = "packet_loss" if lossy else "fractional_delay"
-            loser = "fractional_delay" if lossy else "packet_loss"
-            excluded[loser] = f"the per-sample delay distribution supports {mixing['supports']}"
-            dbic0[loser] = min(dbic0[loser], dbic0[mixing["supports"]] - 1e-9)
-            i, j = (next(i for i, r in enumerate(ranking) if r["cause"] == c) for c in (mixing["supports"], loser))
-            if i > j:
-                ranking[i], ranking[j] = ranking[j], ranking[i]
+
+    def decide_mixing(pool, score, base):
+        """Without t_act, a fractional delay and packet loss both detectable: the per-sample delay distribution
+        (decoded from the residual of the causes named so far) decides which of the two stays a candidate."""
+        nonlocal mixing
+        pair = ("fractional_delay", "packet_loss")
+        if t_act is not None or not all(c in pool and score[c] > BIC_MARGIN for c in pair):
+            return None
+        mixing = dc.mixing_comparison(ctx, base)
+        mixing["alongside"] = list(base.causes)
+        if "loglik_beta" not in mixing:
+            return None
+        lossy = mixing["loglik_beta"] - mixing["loglik_two_point"] < MIXING_MARGIN
+        mixing["supports"] = "packet_loss" if lossy else "fractional_delay"
+        return "fractional_delay" if lossy else "packet_loss"
 
     # -- greedy forward selection: statistically detectable, then practically significant -----------------------
-    named: list[str] = []
-    current = nominal
-    minor: dict[str, dict] = {}
-    while len(named) < MAX_CAUSES:
-        pool = [c for c in candidates if c not in named and c not in minor
-                and not (named and c in excluded)
-                and not any(ex <= frozenset(named + [c]) for ex in dc.EXCLUSIVE)]
-        if not pool:
+    def forward(named, current):
+        """Add causes while one is detectable and matters; returns the set, its fit, and the causes detectable
+        but negligible alongside it (minor)."""
+        named = list(named)
+        while True:
+            minor: dict[str, dict] = {}
+            pool = [c for c in candidates if c not in named
+                    and not any(ex <= frozenset(named + [c]) for ex in exclusive)]
+            if not pool or len(named) >= MAX_CAUSES:
+                return named, current, minor
+            if named:
+                fits = {c: fit_set(named + [c], start=current.model.with_(c, **singles[c].model.params[c]))
+                        for c in pool}
+                score = {c: delta_bic(fits[c], current) for c in pool}
+            else:
+                fits = singles
+                score = {c: dbic0[c] for c in pool}
+            loser = decide_mixing(pool, score, current)
+            if loser is not None:
+                score[loser] = -math.inf
+                if not named:  # the ranking shows the supported one first
+                    i, j = (next(i for i, r in enumerate(ranking) if r["cause"] == c)
+                            for c in (mixing["supports"], loser))
+                    if i > j:
+                        ranking[i], ranking[j] = ranking[j], ranking[i]
+            pick = None
+            for c in sorted(pool, key=lambda c: -score[c]):
+                if score[c] <= BIC_MARGIN:
+                    break
+                gain_fit = heldout(named + [c])["fit_pct"] - heldout(named)["fit_pct"]
+                ctl = control_of(c, fits[c])
+                ise = ctl.get("ise_reduction_pct") if ctl and ctl.get("available") else None
+                if gain_fit >= FIT_GAIN_MIN or (ise is not None and abs(ise) >= ISE_CHANGE_MIN):
+                    pick = c
+                    break
+                minor[c] = _minor_entry(ctx, fits[c], c, named, score[c], gain_fit, ise)
+            if pick is None:
+                return named, current, minor
+            named.append(pick)
+            current = fits[pick]
+
+    named, current = [], nominal
+    visited = set()
+    for _ in range(4):
+        named, current, minor = forward(named, current)
+        visited.add(frozenset(named))
+        refined, refined_fit = _refine(ctx, named, current, exclusive,
+                                       plausible=[c for c in candidates if (dbic0.get(c) or -math.inf) > BIC_MARGIN],
+                                       fit_set=fit_set, heldout=heldout, control_of=control_of, delta_bic=delta_bic)
+        if frozenset(refined) in visited:  # unchanged, or back to a set already selected: stop there
             break
-        if named:
-            fits = {}
-            for c in pool:
-                start = current.model.with_(c, **singles[c].model.params[c])
-                fits[c] = dc.fit_model(ctx, named + [c], start=start)
-                fits_by_set[frozenset(named + [c])] = fits[c]
-            score = {c: delta_bic(fits[c], current) for c in pool}
-        else:
-            fits = singles
-            score = {c: dbic0[c] for c in pool}
-        pick = None
-        for c in sorted(pool, key=lambda c: -score[c]):
-            if score[c] <= BIC_MARGIN:
-                break
-            gain_fit = heldout(named + [c])["fit_pct"] - heldout(named)["fit_pct"]
-            ctl = control_of(c, fits[c])
-            ise = ctl.get("ise_reduction_pct") if ctl and ctl.get("available") else None
-            if gain_fit >= FIT_GAIN_MIN or (ise is not None and abs(ise) >= ISE_CHANGE_MIN):
-                pick = c
-                break
-            ev = fits[c]
-            iv = dc.intervals(ctx, ev)[c]
-            why = f"held-out fit gain {gain_fit:+.3g} points < {FIT_GAIN_MIN:g}"
-            if c in dc.DELAY_CAUSES:
-                why += (f"; ISE change {ise:+.3g} % (|change| < {ISE_CHANGE_MIN:g} %)" if ise is not None
-                        else "; control gain not computed (--no-control-gain): judged on the fit alone")
-            minor[c] = {"cause": c, "estimate": dc.estimates(ctx, ev)[c], "interval": iv,
-                        "uncertainty": dc.half_widths(iv), "delta_bic": score[c],
-                        "alongside": list(named), "gain": gain_fit, "ise_change_pct": ise,
-                        "why": "detectable (delta BIC " f"{score[c]:.1f} > {BIC_MARGIN:g}) but negligible: " + why}
-        if pick is None:
-            break
-        named.append(pick)
-        current = fits[pick]
+        named, current = refined, refined_fit
 
     for a, b in (dc.DELAY_CAUSES, dc.DELAY_CAUSES[::-1]):  # nested: one delay is reported, the better supported
         if a in minor and b in minor and (minor[a]["delta_bic"] or 0) < (minor[b]["delta_bic"] or 0):
@@ -294,13 +322,15 @@ def _diagnose(record, plant, h_override, control_gain):
     for c in named:
         rest = [d for d in named if d != c]
         if rest:
-            fits_by_set.setdefault(frozenset(rest), dc.fit_model(ctx, rest, start=final.model.without(c)))
+            fit_set(rest, start=final.model.without(c))
         causes.append({"cause": c, "estimate": est_all[c], "interval": iv_all[c],
                        "uncertainty": dc.half_widths(iv_all[c]), "gain": full["fit_pct"] - heldout(rest)["fit_pct"]})
     causes.sort(key=lambda r: -r["gain"])
     yhat_ext = final.yhat
     held_ext = full["yhat"]
-    quant = dc.quantization_finding(ctx, final.lf.rss / n)
+    # the residual variance the rounding error is compared with: the noise's (sigma_v of the variance components
+    # when the model holds a fractional delay, whose varying part is not noise)
+    quant = dc.quantization_finding(ctx, final.re[2] ** 2 if final.re is not None else final.lf.rss / n)
     if quant is not None:
         q_iv = {"step": quant["interval"]}
         q_gain = nrmse_fit_pct(y, dc.quantize(held_ext, quant["step"], quant["offset"])) - full["fit_pct"]
@@ -327,8 +357,9 @@ def _diagnose(record, plant, h_override, control_gain):
     nom_h = heldout([])
     gain = {
         "prediction": {
-            "method": f"{FOLDS}-fold blocked cross-validation (the causes' parameters fitted on 4/5, the other 1/5 "
-                      "predicted; the initial state, a nuisance of every model, fitted on the whole record)",
+            "method": f"{FOLDS}-fold cross-validation, blocks of {FOLD_BLOCK} samples in turn (the causes' parameters "
+                      "fitted on 4/5, the other 1/5 predicted; the initial state, a nuisance of every model, fitted "
+                      "on the whole record)",
             "nominal": {k: v for k, v in nom_h.items() if k != "yhat"},
             "extended": {k: v for k, v in full.items() if k != "yhat"},
             "fit_pct_gain": full["fit_pct"] - nom_h["fit_pct"],
@@ -388,6 +419,82 @@ def _diagnose(record, plant, h_override, control_gain):
     arrays = {"t": t_grid, "y": y, "u": record.u, "nominal": nominal.yhat, "extended": yhat_ext,
               "heldout_extended": held_ext, "residual": e_nom}
     return _clean(report), arrays
+
+
+def _minor_entry(ctx, ev, cause, alongside, dbic, gain_fit, ise) -> dict:
+    from . import diagnose_causes as dc
+
+    iv = dc.intervals(ctx, ev)[cause]
+    why = f"held-out fit gain {gain_fit:+.3g} points < {FIT_GAIN_MIN:g}"
+    if cause in dc.DELAY_CAUSES:
+        why += (f"; ISE change {ise:+.3g} % (|change| < {ISE_CHANGE_MIN:g} %)" if ise is not None
+                else "; control gain not computed (--no-control-gain): judged on the fit alone")
+    where = f" alongside {' and '.join(alongside)}" if alongside else ""
+    return {"cause": cause, "estimate": dc.estimates(ctx, ev)[cause], "interval": iv, "uncertainty": dc.half_widths(iv),
+            "delta_bic": dbic, "alongside": list(alongside), "gain": gain_fit, "ise_change_pct": ise,
+            "why": f"detectable{where} (delta BIC {dbic:.1f} > {BIC_MARGIN:g}) but negligible: {why}"}
+
+
+def _refine(ctx, named, current, exclusive, plausible, fit_set, heldout, control_of, delta_bic):
+    """After the forward selection: drop a named cause the others make redundant (its removal costs no more than
+    the BIC margin, or less than the significance thresholds), and swap a named cause for a plausible one
+    (detectable alone) when the model with it has the lower BIC and it matters. Twice at most."""
+    import math
+
+    from . import diagnose_causes as dc
+
+    def bic(ev):
+        return -2 * ev.loglik + ev.n_params * math.log(ctx.n)
+
+    def matters(c, full, rest) -> bool:
+        g = heldout(full)["fit_pct"] - heldout(rest)["fit_pct"]
+        ctl = control_of(c, fit_set(full)) if c in dc.DELAY_CAUSES else None
+        ise = ctl.get("ise_reduction_pct") if ctl and ctl.get("available") else None
+        return g >= FIT_GAIN_MIN or (ise is not None and abs(ise) >= ISE_CHANGE_MIN)
+
+    named = list(named)
+    for _ in range(2):
+        changed = False
+        if len(named) > 1:
+            for c in list(named):
+                rest = [d for d in named if d != c]
+                ev_rest = fit_set(rest, start=current.model.without(c))
+                if delta_bic(current, ev_rest) <= BIC_MARGIN or not matters(c, named, rest):
+                    named, current, changed = rest, ev_rest, True
+                    break
+        best = None
+        for c in named:
+            rest = [d for d in named if d != c]
+            for alt in plausible:
+                trial = rest + [alt]
+                if alt in named or any(ex <= frozenset(trial) for ex in exclusive):
+                    continue
+                if {alt, c} == {"fractional_delay", "packet_loss"}:
+                    # the per-sample delay distribution decides between these two, read alongside the rest
+                    mix = dc.mixing_comparison(ctx, fit_set(rest) if rest else None)
+                    lossy = ("loglik_beta" in mix
+                             and mix["loglik_beta"] - mix["loglik_two_point"] < MIXING_MARGIN)
+                    if "loglik_beta" in mix and (alt == "packet_loss") == lossy:
+                        ev = fit_set(trial, start=current.model.without(c))
+                        if matters(alt, trial, rest):
+                            best = (trial, ev, alt, rest)
+                            break
+                    continue
+                ev = fit_set(trial, start=current.model.without(c))
+                # better supported, and not worse on held-out data by a significant amount (a likelihood that
+                # absorbs misfit as variance, the fractional delay's, must not trade away a cause that predicts)
+                if (bic(ev) < bic(current) and heldout(trial)["fit_pct"] > heldout(named)["fit_pct"] - FIT_GAIN_MIN
+                        and (best is None or bic(ev) < bic(best[1]))):
+                    best = (trial, ev, alt, rest)
+            if best is not None and {best[2], c} == {"fractional_delay", "packet_loss"}:
+                break
+        if best is not None:
+            trial, ev, alt, rest = best
+            if matters(alt, trial, rest):
+                named, current, changed = trial, ev, True
+        if not changed:
+            break
+    return named, current
 
 
 def nominal_model_text() -> str:

@@ -37,6 +37,7 @@ RANGES = {
     "sensor_bias": "bias +-[0.03, 0.3]",
     "none": "noise only",
 }
+# in a pair, closed loop: constant delay up to 0.25 s and gain ratio up to 1.3 (the model-1 loop stays stable)
 
 
 def tolerance(cause: str, key: str, truth: dict[str, float], h: float) -> float:
@@ -59,9 +60,9 @@ def tolerance(cause: str, key: str, truth: dict[str, float], h: float) -> float:
 
 @dataclass
 class Case:
-    cause: str
+    cause: str  # the first of ``causes`` ("none" when there is none)
     loop: str  # "closed" | "open"
-    truth: dict[str, float]
+    truth: dict[str, float]  # the first cause's true parameters
     effects: PlantEffects
     delay: str
     seed: int
@@ -71,6 +72,9 @@ class Case:
     r: np.ndarray | None
     t_act: np.ndarray
     info: dict = field(default_factory=dict)
+    causes: tuple[str, ...] = ()  # every hidden cause (empty: none)
+    truths: dict[str, dict[str, float]] = field(default_factory=dict)  # cause -> its true parameters
+    minor: dict | None = None  # a "none" case with a negligible effect: {"effect": ..., **its size}
 
     def write_csv(self, path, with_t_act: bool = False) -> None:
         from .diagnose_data import write_csv
@@ -135,47 +139,57 @@ def closed_loop(effects: PlantEffects, delay: str, seed: int, duration_s: float 
     return tr.t, tr.y, u, tr.r, tr.t_act
 
 
-def draw_case(seed: int, cause: str | None = None, loop: str | None = None, duration_s: float = 60.0,
-              noise_std: float | None = None) -> Case:
-    rng = np.random.default_rng([seed, 0xD1A6])
-    cause = cause or str(rng.choice(CAUSES_ALL))
-    loop = loop or str(rng.choice(["closed", "open"]))
-    noise = float(rng.uniform(0.005, 0.02)) if noise_std is None else noise_std
+# pairs of causes a record can hold: any two of the nine, except the two delays (a constant delay is a fractional
+# one that does not vary: one record has one delay sequence)
+PAIRS = tuple((a, b) for i, a in enumerate(CAUSES) for b in CAUSES[i + 1:]
+              if {a, b} != {"fractional_delay", "constant_delay"})
+
+# negligible effects for the "none" cases with a minor effect: a real loop's computation delay (the false alarm
+# of issue 12), and a gain, bias or load far below what changes the fit by a point
+MINOR_RANGES = {
+    "computation_delay": "const:D, D in [1, 3] ms (closed loop: at least the loop's own 1.9 ms)",
+    "gain": "ratio 1 +- [0.002, 0.005]",
+    "bias": "bias +-[0.001, 0.003]",
+}
+
+
+def _run(loop: str, fx: dict, delay: str, seed: int, duration_s: float):
+    effects = PlantEffects(**fx)
+    if loop == "closed":
+        t, y, u, r, t_act = closed_loop(effects, delay, seed, duration_s)
+    else:
+        t, y, u, t_act, _ = open_loop(effects, delay, seed, duration_s)
+        r = None
+    return effects, t, y, u, r, t_act
+
+
+def _draw_effect(rng, cause: str, loop: str, duration_s: float, fx: dict, pair: bool) -> tuple[str | None, dict]:
+    """Draw one cause's size into ``fx`` (PlantEffects fields); returns (delay spec or None, truth)."""
     sign = float(rng.choice([-1.0, 1.0]))
-    fx: dict = {"noise_std": noise, "seed": seed}
-    delay = "ref" if loop == "closed" else "const:0"
     truth: dict[str, float] = {}
+    delay = None
     if cause == "fractional_delay":
         delay = str(rng.choice(["rd75", "rd100", "norm", "invgam"]))
     elif cause == "constant_delay":
-        # closed loop: the model-1 loop goes unstable beyond about one period of dead time
-        d = float(rng.uniform(0.08, 0.3) if loop == "closed" else rng.uniform(0.08, 0.9))
+        # closed loop: the model-1 loop goes unstable beyond about one period of dead time (less with a second
+        # effect that raises the loop gain)
+        hi = (0.25 if pair else 0.3) if loop == "closed" else 0.9
+        d = float(rng.uniform(0.08, hi))
         delay = f"const:{d!r}"
         truth["delay_s"] = d
     elif cause == "actuator_saturation":
-        # relative to the largest |u| of the same run without the effect, so that the limit binds
-        nominal = PlantEffects(noise_std=noise, seed=seed)
-        u_nom = (closed_loop(nominal, delay, seed, duration_s) if loop == "closed"
-                 else open_loop(nominal, delay, seed, duration_s))[2]
-        lim = float(rng.uniform(0.5, 0.85)) * float(np.max(np.abs(u_nom)))
-        fx["saturation_limit"] = lim
-        truth["limit"] = lim
+        truth["limit_fraction"] = float(rng.uniform(0.5, 0.85))  # of max |u| without it; resolved by the caller
     elif cause == "deadzone":
-        w = float(rng.uniform(0.1, 0.4))
-        fx["deadzone_width"] = w
-        truth["width"] = w
+        truth["width"] = fx["deadzone_width"] = float(rng.uniform(0.1, 0.4))
     elif cause == "quantization":
-        q = float(rng.uniform(0.02, 0.1))
-        fx["quantization_step"] = q
-        truth["step"] = q
+        truth["step"] = fx["quantization_step"] = float(rng.uniform(0.02, 0.1))
     elif cause == "gain_mismatch":
         g = float(rng.uniform(0.6, 0.85) if rng.random() < 0.5 else rng.uniform(1.15, 1.5))
-        fx["gain_ratio"] = g
-        truth["gain_ratio"] = g
+        if pair and loop == "closed":
+            g = min(g, 1.3)
+        truth["gain_ratio"] = fx["gain_ratio"] = g
     elif cause == "packet_loss":
-        p = float(rng.uniform(0.1, 0.4))
-        fx["packet_loss_rate"] = p
-        truth["rate"] = p
+        truth["rate"] = fx["packet_loss_rate"] = float(rng.uniform(0.1, 0.4))
     elif cause == "load_disturbance":
         T = float(rng.uniform(8.0, min(45.0, duration_s - 10)))
         m = sign * float(rng.uniform(0.2, 0.8))
@@ -183,16 +197,83 @@ def draw_case(seed: int, cause: str | None = None, loop: str | None = None, dura
         fx["load_step_magnitude"] = m
         truth.update(time_s=T, magnitude=m)
     elif cause == "sensor_bias":
-        b = sign * float(rng.uniform(0.03, 0.3))
-        fx["sensor_bias"] = b
-        truth["bias"] = b
-    effects = PlantEffects(**fx)
-    if loop == "closed":
-        t, y, u, r, t_act = closed_loop(effects, delay, seed, duration_s)
-    else:
-        t, y, u, t_act, _ = open_loop(effects, delay, seed, duration_s)
-        r = None
-    if cause == "fractional_delay":
+        truth["bias"] = fx["sensor_bias"] = sign * float(rng.uniform(0.03, 0.3))
+    return delay, truth
+
+
+Y_BOUND = 4.0  # a closed-loop record whose |y| exceeds this ran away (the reference is +-1): its sizes are redrawn
+
+
+def draw_case(seed: int, cause: str | None = None, loop: str | None = None, duration_s: float = 60.0,
+              noise_std: float | None = None, causes: tuple[str, ...] | None = None) -> Case:
+    """A record with the hidden ``causes`` (or the one ``cause``; drawn at random, with ``none``, if neither is
+    given), each of a random size from ``RANGES``, closed or open loop, white measurement noise. A closed loop
+    that runs away (two effects together can destabilise the model-1 loop) is drawn again with new sizes."""
+    for attempt in range(20):
+        case = _draw_case(seed, cause, loop, duration_s, noise_std, causes, attempt)
+        if case.loop == "open" or float(np.max(np.abs(case.y))) <= Y_BOUND:
+            break
+    return case
+
+
+def _draw_case(seed, cause, loop, duration_s, noise_std, causes, attempt) -> Case:
+    rng = np.random.default_rng([seed, 0xD1A6] + ([attempt] if attempt else []))
+    if causes is None:
+        cause = cause or str(rng.choice(CAUSES_ALL))
+        causes = () if cause == "none" else (cause,)
+    causes = tuple(c for c in causes if c != "none")
+    loop = loop or str(rng.choice(["closed", "open"]))
+    noise = float(rng.uniform(0.005, 0.02)) if noise_std is None else noise_std
+    fx: dict = {"noise_std": noise, "seed": seed}
+    delay = "ref" if loop == "closed" else "const:0"
+    truths: dict[str, dict[str, float]] = {}
+    for c in causes:
+        d, truths[c] = _draw_effect(rng, c, loop, duration_s, fx, pair=len(causes) > 1)
+        delay = d or delay
+    if "actuator_saturation" in causes:
+        # relative to the largest |u| of the same run without the saturation, so that the limit binds
+        # (or of the nominal run, when the other effect made the loop without the limit run away)
+        top = float(np.max(np.abs(_run(loop, fx, delay, seed, duration_s)[3])))
+        if len(causes) > 1:
+            nominal_fx = {"noise_std": noise, "seed": seed}
+            top = min(top, float(np.max(np.abs(_run(loop, nominal_fx, delay, seed, duration_s)[3]))))
+        lim = truths["actuator_saturation"].pop("limit_fraction") * top
+        fx["saturation_limit"] = lim
+        truths["actuator_saturation"]["limit"] = lim
+    effects, t, y, u, r, t_act = _run(loop, fx, delay, seed, duration_s)
+    info = {"noise_std": noise, "attempt": attempt}
+    if "fractional_delay" in causes:
         tau = (t_act - t)[np.isfinite(t_act)]
-        truth.update(mean_s=float(np.mean(tau)), std_s=float(np.std(tau)))
-    return Case(cause, loop, truth, effects, delay, seed, t, y, u, r, t_act, {"noise_std": noise})
+        truths["fractional_delay"].update(mean_s=float(np.mean(tau)), std_s=float(np.std(tau)))
+    first = causes[0] if causes else "none"
+    return Case(first, loop, truths.get(first, {}), effects, delay, seed, t, y, u, r, t_act, info, causes, truths)
+
+
+def draw_pair_case(seed: int, loop: str | None = None, duration_s: float = 60.0) -> Case:
+    """Two hidden causes, the pair drawn at random from ``PAIRS``, each of a random size."""
+    rng = np.random.default_rng([seed, 0x9A125])
+    pair = PAIRS[int(rng.integers(len(PAIRS)))]
+    return draw_case(seed, loop=loop or str(rng.choice(["closed", "open"])), duration_s=duration_s, causes=pair)
+
+
+def draw_minor_case(seed: int, loop: str | None = None, effect: str | None = None, duration_s: float = 60.0) -> Case:
+    """A record with no cause but one negligible effect (``MINOR_RANGES``) and little noise (std 0.0005-0.002),
+    so that the effect is detectable: the right answer is ``none``, with the effect under ``minor``."""
+    rng = np.random.default_rng([seed, 0x3140A])
+    loop = loop or str(rng.choice(["closed", "open"]))
+    effect = effect or str(rng.choice(list(MINOR_RANGES)))
+    noise = float(rng.uniform(0.0005, 0.002))
+    fx: dict = {"noise_std": noise, "seed": seed}
+    size: dict[str, float] = {}
+    delay = "ref" if loop == "closed" else "const:0"
+    if effect == "computation_delay":
+        delay = f"const:{float(rng.uniform(0.001, 0.003))!r}"
+    elif effect == "gain":
+        size["gain_ratio"] = fx["gain_ratio"] = 1.0 + float(rng.choice([-1, 1]) * rng.uniform(0.002, 0.005))
+    else:
+        size["bias"] = fx["sensor_bias"] = float(rng.choice([-1, 1]) * rng.uniform(0.001, 0.003))
+    effects, t, y, u, r, t_act = _run(loop, fx, delay, seed, duration_s)
+    if effect == "computation_delay":
+        size["delay_s"] = float(np.mean((t_act - t)[np.isfinite(t_act)]))
+    return Case("none", loop, {}, effects, delay, seed, t, y, u, r, t_act, {"noise_std": noise}, (), {},
+                {"effect": effect, **size})

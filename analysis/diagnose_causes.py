@@ -76,8 +76,11 @@ TIMING_CAUSES = ("fractional_delay", "constant_delay", "packet_loss")
 # the order along the signal path (descriptions, and the order the coordinate descent cycles in)
 SIGNAL_PATH = ("packet_loss", "actuator_saturation", "deadzone", "gain_mismatch", "load_disturbance",
                "fractional_delay", "constant_delay", "sensor_bias", "quantization")
-# a constant delay is a fractional delay without variation (nested): one record has one of them
+# a constant delay is a fractional delay without variation (nested): one record has one of them. Without t_act a
+# varying delay and lost updates both make the input switch late; which of the two the record holds is decided by
+# the distribution of its per-sample delays (mixing_comparison), not by holding both
 EXCLUSIVE = (frozenset(DELAY_CAUSES),)
+EXCLUSIVE_BLIND = (frozenset(DELAY_CAUSES), frozenset({"fractional_delay", "packet_loss"}))
 N_PARAMS = {"fractional_delay": 2, "constant_delay": 1, "actuator_saturation": 1, "deadzone": 1,
             "quantization": 1, "gain_mismatch": 1, "packet_loss": 1, "load_disturbance": 2, "sensor_bias": 1}
 LEVEL = 0.95
@@ -153,20 +156,13 @@ class Model:
 
 
 def hold(w: np.ndarray, lost: np.ndarray) -> np.ndarray:
-    """The actuator's input when the updates in ``lost`` never arrive: the last applied value is held."""
-    out = w.copy()
-    for k in np.flatnonzero(lost):
-        out[k] = out[k - 1] if k > 0 else 0.0
-    return out
-
-
-def expected_hold(w: np.ndarray, rate: float) -> np.ndarray:
-    """E[held input] when each update is lost with probability ``rate`` (what a user could predict with)."""
-    out = np.empty_like(w)
-    prev = 0.0
-    for k in range(w.size):
-        prev = (1 - rate) * w[k] + rate * prev
-        out[k] = prev
+    """The actuator's input when the updates in ``lost`` never arrive: the last applied value is held (0 before
+    the first). ``w`` is one input (n) or one per column (n x G)."""
+    if not np.any(lost):
+        return w
+    src = np.maximum.accumulate(np.where(lost, -1, np.arange(lost.size)))
+    out = w[np.maximum(src, 0)]
+    out[src < 0] = 0.0
     return out
 
 
@@ -178,28 +174,26 @@ def deadzone(u: np.ndarray, width: float) -> np.ndarray:
     return np.sign(u) * np.maximum(np.abs(u) - width, 0.0)
 
 
-def _maps(model: Model, w: np.ndarray, skip: str | None = None) -> np.ndarray:
-    """The actuator's static maps (saturation, then deadzone) of the model, except ``skip``."""
-    limit = model.get("actuator_saturation", "limit")
+def _maps(model: Model, w: np.ndarray, skip: str | None = None, limit=None, width=None) -> np.ndarray:
+    """The actuator's static maps (saturation, then deadzone) of the model, except ``skip``; ``limit`` or
+    ``width`` (arrays, one per column of the result) replace the model's."""
+    limit = model.get("actuator_saturation", "limit") if limit is None else limit
     if limit is not None and skip != "actuator_saturation":
         w = saturate(w, limit)
-    width = model.get("deadzone", "width")
+    width = model.get("deadzone", "width") if width is None else width
     if width is not None and skip != "deadzone":
         w = deadzone(w, width)
     return w
 
 
-def plant_input(ctx: Context, model: Model, expected_loss: bool = False) -> np.ndarray:
+def plant_input(ctx: Context, model: Model) -> np.ndarray:
     """The plant's input before the gain: the recorded u through the model's actuator (losses held, maps).
     Holding a lost update and a static map commute, so the maps may be applied first."""
     w = _maps(model, ctx.u)
     if "packet_loss" in model and not ctx.measured_timing:
-        if expected_loss:
-            w = expected_hold(w, model.get("packet_loss", "rate", 0.0))
-        else:
-            lost = model.get("packet_loss", "lost")
-            if lost is not None:
-                w = hold(w, lost)
+        lost = model.get("packet_loss", "lost")
+        if lost is not None:
+            w = hold(w, lost)
     return w
 
 
@@ -373,8 +367,9 @@ def _input_map_grid(ctx: Context, model: Model, cause: str) -> tuple[np.ndarray,
     au = np.abs(u)
     top = float(np.max(au)) if au.size else 0.0
     if cause == "actuator_saturation":
-        q30 = max(float(np.quantile(au, 0.3)), 1e-9 * top, 1e-300)
-        grid = np.unique(np.concatenate([np.quantile(au, np.linspace(0.3, 1.0, 24)), np.geomspace(q30, top, 40),
+        # down to the 5 % quantile of |u|: a controller winding up against the limit records |u| far above it
+        q05 = max(float(np.quantile(au, 0.05)), 1e-9 * top, 1e-300)
+        grid = np.unique(np.concatenate([np.quantile(au, np.linspace(0.05, 1.0, 40)), np.geomspace(q05, top, 60),
                                          [top * 1.01]]))
         return u, grid[grid > 0]
     q80 = float(np.quantile(au, 0.8))
@@ -388,9 +383,12 @@ def _search_map(ctx: Context, model: Model, cause: str, mask) -> tuple[Model, di
     timing = Timing(ctx, model)
     rss = _Rss(ctx, model, mask)
 
+    lost = model.get("packet_loss", "lost") if "packet_loss" in model and not ctx.measured_timing else None
+
     def inputs(ps) -> np.ndarray:
-        cols = [plant_input(ctx, model.with_(cause, **{key: float(p)})) for p in ps]
-        return np.column_stack(cols)
+        ps = np.asarray(ps, float)[None, :]
+        W = _maps(model, ctx.u[:, None], **{key: ps})
+        return hold(W, lost) if lost is not None else W
 
     def many(ps):
         return rss(timing.simulate(inputs(ps)))
@@ -411,8 +409,14 @@ def _search_load(ctx: Context, model: Model, mask) -> tuple[Model, dict]:
         Ts = np.asarray(Ts, float)
         return proj.rss_extra_column(base, ctx.plant.step(t[:, None] - Ts[None, :]))
 
-    grid = np.arange(t[0], t[-1] - 3 * h, h / 2)
-    T, rmin, _ = scalar_search(lambda T: float(many([T])[0]), grid, fun_many=many)
+    # a step needs samples on both sides: three after it, and before it as many as fix the level it steps from
+    # (three, and the two initial-state coefficients a load at the record's start would trade with)
+    grid = np.arange(t[0] + 5 * h, t[-1] - 3 * h, h / 2)
+    if "load_steps" not in ctx._cache:
+        ctx._cache["load_steps"] = ctx.plant.step(t[:, None] - grid[None, :])
+    steps = ctx._cache["load_steps"]
+    T, rmin, _ = scalar_search(lambda T: float(many([T])[0]), grid,
+                               fun_many=lambda Ts: proj.rss_extra_column(base, steps))
     return model.with_("load_disturbance", time_s=float(T)), {"rss": lambda T: float(many([T])[0]), "best": T,
                                                                "rmin": rmin}
 
@@ -442,55 +446,82 @@ def _search_fractional(ctx: Context, model: Model, mask, heldout: bool) -> tuple
                                                                 "eval": cache[D]}
 
 
-def _search_loss(ctx: Context, model: Model, mask, lookahead: int = 6, iterations: int = 3) -> Model:
-    """Greedy lost/applied decisions, sample by sample (see the module docstring), given the other causes."""
-    n = ctx.n
+def _loss_setup(ctx: Context, model: Model, mask, lookahead: int):
     rest = model.without("packet_loss")
     ev0 = evaluate(ctx, rest, mask, re=False)
     w = plant_input(ctx, rest)
     du_scale = ev0.coef("gain_mismatch", "gain_ratio") if "gain_mismatch" in rest else 1.0
-    pulse = np.zeros(n)
+    pulse = np.zeros(ctx.n)
     pulse[0] = 1.0
     p_imp = du_scale * Timing(ctx, rest).simulate(pulse)
+    return ev0, w, p_imp, float(np.sum(p_imp[1:lookahead + 1] ** 2))
+
+
+def _decode_pass(ctx: Context, w, p_imp, energy, r0, sigma2, rate, use, lookahead: int):
+    """One greedy pass: update k is declared lost when the residual it explains (over the next ``lookahead``
+    samples, masked) exceeds the Bernoulli prior's cost 2 sigma^2 log((1 - p) / p)."""
+    n = ctx.n
+    r = r0.copy()
+    wk = w.copy()
+    lost = np.zeros(n, bool)
+    opportunities = np.zeros(n, bool)
+    cost = 2 * sigma2 * math.log((1 - rate) / rate)
+    for k in range(1, n - 1):
+        delta = wk[k - 1] - w[k]
+        if delta == 0.0:
+            continue
+        if delta * delta * energy > 9 * sigma2:
+            opportunities[k] = True
+        i1 = min(n, k + 1 + lookahead)
+        eff = delta * p_imp[1:i1 - k]
+        seg = r[k + 1:i1]
+        um = use[k + 1:i1]
+        gain = float(np.sum((2 * seg * eff - eff * eff)[um]))
+        if gain > cost:
+            lost[k] = True
+            wk[k] = wk[k - 1]
+            r[k + 1:] -= delta * p_imp[1:n - k]
+    return lost, opportunities
+
+
+def _search_loss(ctx: Context, model: Model, mask, lookahead: int = 6, iterations: int = 3) -> Model:
+    """Greedy lost/applied decisions, sample by sample (see the module docstring), given the other causes,
+    alternated with re-estimating the rate and the noise variance."""
+    n = ctx.n
+    ev0, w, p_imp, energy = _loss_setup(ctx, model, mask, lookahead)
     r0 = ctx.y - ev0.yhat
     sigma2 = max(ev0.lf.rss / _m(ctx, mask), 1e-12)
     rate = 0.2
-    energy = np.sum(p_imp[1:lookahead + 1] ** 2)
     use = np.ones(n, bool) if mask is None else mask
-    best = model.with_("packet_loss", lost=np.zeros(n, bool), rate=0.0, n_lost=0, n_opp=0, prior_rate=0.0)
+    best = model
     for _ in range(iterations):
-        r = r0.copy()
-        wk = w.copy()
-        lost = np.zeros(n, bool)
-        opportunities = np.zeros(n, bool)
-        cost = 2 * sigma2 * math.log((1 - rate) / rate)
-        for k in range(1, n - 1):
-            delta = wk[k - 1] - w[k]
-            if delta == 0.0:
-                continue
-            if delta * delta * energy > 9 * sigma2:
-                opportunities[k] = True
-            i1 = min(n, k + 1 + lookahead)
-            eff = delta * p_imp[1:i1 - k]
-            seg = r[k + 1:i1]
-            um = use[k + 1:i1]
-            gain = float(np.sum((2 * seg * eff - eff * eff)[um]))
-            if gain > cost:
-                lost[k] = True
-                wk[k] = wk[k - 1]
-                r[k + 1:] -= delta * p_imp[1:n - k]
+        lost, opportunities = _decode_pass(ctx, w, p_imp, energy, r0, sigma2, rate, use, lookahead)
         n_opp = int(opportunities[use].sum())
         n_lost = int((lost & opportunities)[use].sum())
         est = n_lost / max(n_opp, 1)
-        best = model.with_("packet_loss", lost=lost, rate=float(est), n_lost=n_lost, n_opp=n_opp, prior_rate=rate)
+        best = model.with_("packet_loss", lost=lost, rate=float(est), n_lost=n_lost, n_opp=n_opp, prior_rate=rate,
+                           sigma2=sigma2)
         ev = evaluate(ctx, best, mask, re=False)
         sigma2 = max(ev.lf.rss / _m(ctx, mask), 1e-12)
         rate = min(max(n_lost / max(n_opp, 1), 0.5 / max(n_opp, 1)), 0.6)
-    return best
+    return best.with_("packet_loss", sigma2=sigma2)
+
+
+def decode_with(ctx: Context, model: Model, lookahead: int = 6) -> Model:
+    """The lost updates of the whole record decoded with the model's rate and noise variance held (fitted
+    elsewhere): for held-out prediction, where which updates were lost is a latent fact of the record to be read
+    from its data (as a measured t_act gives it), and the rate a parameter that has to generalise."""
+    ev0, w, p_imp, energy = _loss_setup(ctx, model, None, lookahead)
+    n_opp = max(int(model.get("packet_loss", "n_opp", 0)), 1)
+    rate = min(max(float(model.get("packet_loss", "rate", 0.0)), 0.5 / n_opp), 0.6)
+    sigma2 = float(model.get("packet_loss", "sigma2", max(ev0.lf.rss / ctx.n, 1e-12)))
+    lost, _ = _decode_pass(ctx, w, p_imp, energy, ctx.y - ev0.yhat, sigma2, rate, np.ones(ctx.n, bool), lookahead)
+    return model.with_("packet_loss", lost=lost)
 
 
 def search(ctx: Context, model: Model, cause: str, mask=None, heldout: bool = False) -> Model:
-    """The model with ``cause``'s parameters fitted, the other causes' held."""
+    """The model with ``cause``'s parameters fitted, the other causes' held. ``heldout``: only the deterministic
+    part is needed (the fractional delay's mean by output error, not by the variance-components likelihood)."""
     if cause in ("gain_mismatch", "sensor_bias"):
         return model.with_(cause)  # linear: fitted at every evaluation
     if ctx.measured_timing and cause in TIMING_CAUSES:
@@ -509,19 +540,31 @@ def search(ctx: Context, model: Model, cause: str, mask=None, heldout: bool = Fa
 
 
 def fit_model(ctx: Context, causes, mask=None, start: Model | None = None, heldout: bool = False,
-              rounds: int = 2) -> Evaluation:
+              rounds: int = 4, tol: float = 0.05) -> Evaluation:
     """The model holding ``causes``, fitted on the masked samples: each cause not in ``start`` searched given
-    the others, then ``rounds`` cycles over all of them (coordinate descent; one cause: one search)."""
+    the others, then cycles over all of them (coordinate descent; one cause: one search) until the log
+    likelihood gains less than ``tol`` in a cycle, ``rounds`` at most (parameters that trade with each other, a
+    delay and a limit, converge along their ridge in a few)."""
     causes = [c for c in SIGNAL_PATH if c in causes]
     model = Model({c: start.params[c] for c in causes if start is not None and c in start})
     for c in causes:
         if c not in model:
             model = search(ctx, model, c, mask, heldout)
     if len(causes) > 1:
+        # the cycles move the fractional delay's mean by output error (cheap); the variance-components search
+        # refines it once the other causes have settled
+        ll = -math.inf
         for _ in range(rounds):
             for c in causes:
-                model = search(ctx, model, c, mask, heldout)
-    elif start is not None and causes and causes[0] in start:
+                model = search(ctx, model, c, mask, heldout=True if c == "fractional_delay" else heldout)
+            ev = evaluate(ctx, model, mask, re=False)
+            if ev.loglik < ll + tol:
+                break
+            ll = ev.loglik
+        if "fractional_delay" in causes and not heldout:
+            model = search(ctx, model, "fractional_delay", mask)
+        return evaluate(ctx, model, mask, re=not heldout)
+    if start is not None and causes and causes[0] in start:
         model = search(ctx, model, causes[0], mask, heldout)
     return evaluate(ctx, model, mask, re=not heldout)
 
@@ -635,7 +678,8 @@ def intervals(ctx: Context, ev: Evaluation) -> dict[str, dict[str, list[float]]]
         elif c == "load_disturbance":
             _, info = _search_load(ctx, model, mask)
             T = float(model.get(c, "time_s"))
-            out[c] = {"time_s": oe_profile(info["rss"], T, info["rss"](T), float(ctx.t[0]), float(ctx.t[-1]), h / 8),
+            out[c] = {"time_s": oe_profile(info["rss"], T, info["rss"](T), float(ctx.t[0] + 5 * h), float(ctx.t[-1]),
+                                           h / 8),
                       "magnitude": list(_linear_interval(ev, c, "magnitude"))}
         elif c == "fractional_delay":
             D = model.delay_s
@@ -706,15 +750,16 @@ def notes(ctx: Context, ev: Evaluation) -> list[str]:
 
 def heldout_prediction(ctx: Context, causes, mask: np.ndarray, start: Model | None = None) -> np.ndarray:
     """The model's output over the whole record with the causes' parameters (nonlinear and linear) fitted on
-    ``mask`` only and the initial state, a nuisance every model has, fitted on the whole record. For the random
-    latent causes the deterministic part a user could predict with: the mean delay, the expected input under
-    the loss rate."""
+    ``mask`` only and the initial state, a nuisance every model has, fitted on the whole record. A fractional
+    delay predicts with its mean (the tau_k are not identifiable one by one); lost updates, which are, are
+    decoded from the whole record with the rate and noise variance fitted on ``mask`` (:func:`decode_with`)."""
     if not causes:
         return fit_linear(ctx.y, ctx.base0, ctx.free).yhat
     ev = fit_model(ctx, causes, mask, start=start, heldout=True, rounds=1)
     model = ev.model
-    w = plant_input(ctx, model, expected_loss=True)
-    sim = Timing(ctx, model).simulate(w)
+    if "packet_loss" in model and not ctx.measured_timing:
+        model = decode_with(ctx, model)
+    sim = Timing(ctx, model).simulate(plant_input(ctx, model))
     base, cols, names = design(ctx, model, sim)
     k = len(names)
     fixed = base + (np.column_stack(cols[:k]) @ ev.lf.coef[:k] if k else 0.0)
@@ -802,22 +847,27 @@ def random_effects_loglik(e: np.ndarray, J: np.ndarray, window: int = 400):
     return ll, math.sqrt(best_lam * sv2), math.sqrt(sv2), profile
 
 
-def delay_evidence(ctx: Context, lookahead: int = 6, n_grid: int = 9):
+def delay_evidence(ctx: Context, base: Evaluation | None = None, lookahead: int = 6, n_grid: int = 9):
     """Per-sample likelihoods L_k(tau) of the delay of update k on a grid of [0, h] (tau = h: the update was
-    lost or came a full period late), decoded in time order from the nominal residual, at the samples where the
-    input change is visible above the noise. Returns (grid, log L matrix)."""
+    lost or came a full period late), decoded in time order from the residual of ``base`` (a model of the other
+    causes; default the nominal one), at the samples where the input change is visible above the noise.
+    Returns (grid, log L matrix)."""
     h, n = ctx.plant.h, ctx.n
-    nominal = fit_linear(ctx.y, ctx.base0, ctx.free)
-    sigma2 = max(nominal.rss / n, 1e-12)
+    if base is None:
+        base = evaluate(ctx, Model(), re=False)
+    sigma2 = max(base.lf.rss / n, 1e-12)
+    w = plant_input(ctx, base.model)
+    if "gain_mismatch" in base.model:
+        w = w * base.coef("gain_mismatch", "gain_ratio")
     grid = np.linspace(0.0, h, n_grid)
     offs = np.arange(n) * h
     # P[g, m]: output m samples after the interval start for a unit input on [0, tau_g)
     P = np.array([ctx.plant.step(offs) - ctx.plant.step(offs - tg) for tg in grid])
-    r = ctx.y - nominal.yhat
+    r = ctx.y - base.yhat
     w_prev = 0.0
     rows = []
     for k in range(n - 1):
-        delta = w_prev - ctx.u[k]
+        delta = w_prev - w[k]
         i1 = min(n, k + 1 + lookahead)
         eff = delta * P[:, 1:i1 - k]
         seg = r[k + 1:i1]
@@ -829,17 +879,18 @@ def delay_evidence(ctx: Context, lookahead: int = 6, n_grid: int = 9):
         else:
             g = 0
         r[k + 1:] -= delta * P[g, 1:n - k]
-        w_prev = w_prev if g == n_grid - 1 else ctx.u[k]
+        w_prev = w_prev if g == n_grid - 1 else w[k]
     return grid, np.array(rows).reshape(-1, n_grid)
 
 
-def mixing_comparison(ctx: Context) -> dict:
+def mixing_comparison(ctx: Context, base: Evaluation | None = None) -> dict:
     """Which distribution of the per-sample delay the data support: a two-point one (0 or a full period: lost
     updates, packet_loss) or a continuous one on [0, h] (a Beta distribution: fractional_delay). Log marginal
-    likelihood sum_k log sum_g pi_g L_k(tau_g) of each, maximised over its parameters."""
-    from scipy import optimize, stats
+    likelihood sum_k log sum_g pi_g L_k(tau_g) of each, maximised over its parameters; the delays decoded from
+    the residual of ``base`` (the other causes)."""
+    from scipy import optimize
 
-    grid, logL = delay_evidence(ctx)
+    grid, logL = delay_evidence(ctx, base)
     if logL.shape[0] < 5:
         return {"samples": int(logL.shape[0])}
     L = np.exp(logL)

@@ -1,14 +1,24 @@
 """Benchmark of ``canloop diagnose`` on random hidden-effect cases (prints figures, asserts nothing).
 
-Each case: one cause drawn at random (or none), a random size from ``diagnose_cases.RANGES``, closed or open
-loop at random, measurement noise std in [0.005, 0.02], 60 s at h = 0.33 s, no t_act (blind). Prints the
-confusion matrix (true cause x named cause), the estimate errors against ``diagnose_cases.tolerance``, the
-false-alarm rate (a cause named on data without one) and the wall time per diagnosis (control-gain loop
-simulations excluded; they are reported separately on one delay case). Then, with the worker pool closed, the
-quiet single-process time: ``--quiet`` of the same cases diagnosed one after the other in this process, and one
-fractional-delay case with the control gain (the default of ``canloop diagnose``).
+Four sets, all blind (no t_act), measurement noise std in [0.005, 0.02] unless said, h = 0.33 s:
 
-    .venv/bin/python benchmarks/bench_diagnose.py [--cases 200] [--seed 0] [--jobs 2] [--quiet 20]
+- ``--cases``: one cause drawn at random (or none), a random size from ``diagnose_cases.RANGES``, closed or open
+  loop at random, 60 s. Confusion matrix (true cause x named cause), false alarms, estimate errors against
+  ``diagnose_cases.tolerance``, 95 % interval coverage, the named cause's held-out gain.
+- ``--pairs``: two causes (``diagnose_cases.PAIRS``, drawn at random) of random sizes, 60 s: both named, each
+  estimate within tolerance, coverage, what was named instead.
+- ``--minor``: no cause, one negligible effect (``diagnose_cases.MINOR_RANGES``: a computation delay of 1-3 ms,
+  a gain 1 +- 0.2-0.5 %, a bias of 0.001-0.003) with noise std 0.0005-0.002 so that it is detectable: the right
+  answer is ``none``; how often the effect is reported under ``minor``.
+- ``--short``: a fractional delay in 40 s of closed loop (two large reference changes): the blind mean within
+  0.12 h, and the 95 % interval's coverage of the truth (``--plots DIR`` draws the intervals against the truth).
+
+Then the wall and CPU time per diagnosis (control-gain loop simulations excluded; reported on one case; on a
+machine others share, the CPU time is the figure that does not depend on them), and with the
+worker pool closed the quiet single-process time of ``--quiet`` single-cause cases.
+
+    .venv/bin/python benchmarks/bench_diagnose.py [--cases 200] [--pairs 100] [--minor 40] [--short 30]
+        [--seed 0] [--jobs 2] [--quiet 20] [--plots DIR]
 """
 
 from __future__ import annotations
@@ -19,6 +29,8 @@ from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
+H = 0.33
+
 
 def _record(case, name: str):
     from canloop.analysis.diagnose_data import MeasuredRecord
@@ -26,48 +38,77 @@ def _record(case, name: str):
     return MeasuredRecord(name, case.t, case.y, case.u, case.r, None, float(np.median(np.diff(case.t))), "csv")
 
 
-def one(seed: int) -> dict:
+def _draw(kind: str, seed: int):
+    from canloop.analysis import diagnose_cases as cases
+
+    if kind == "single":
+        return cases.draw_case(seed)
+    if kind == "pair":
+        return cases.draw_pair_case(seed)
+    if kind == "minor":
+        return cases.draw_minor_case(seed)
+    return cases.draw_case(seed, "fractional_delay", "closed", duration_s=40.0)
+
+
+def one(job: tuple[str, int]) -> dict:
     from canloop.analysis.diagnose import diagnose
-    from canloop.analysis.diagnose_cases import draw_case, tolerance
+    from canloop.analysis.diagnose_cases import tolerance
     from canloop.plant import paper_plant
 
-    case = draw_case(seed)
-    rec = _record(case, f"case{seed}")
-    t0 = time.perf_counter()
+    kind, seed = job
+    case = _draw(kind, seed)
+    rec = _record(case, f"{kind}{seed}")
+    t0, c0 = time.perf_counter(), time.process_time()
     rep, _ = diagnose(rec, paper_plant(), control_gain=False)
-    elapsed = time.perf_counter() - t0
-    errors = {}
-    if rep["cause"] == case.cause:
-        for key, true in case.truth.items():
-            err = abs(rep["estimate"][key] - true)
-            errors[key] = (err, tolerance(case.cause, key, case.truth, 0.33))
-    return {"seed": seed, "true": case.cause, "loop": case.loop, "named": rep["cause"], "errors": errors,
-            "elapsed": elapsed, "truth": case.truth, "estimate": rep["estimate"]}
+    elapsed, cpu = time.perf_counter() - t0, time.process_time() - c0
+    named = [r["cause"] for r in rep["causes"]]
+    found = {r["cause"]: r for r in rep["causes"]}
+    checks = []  # (cause, key, |error|, tolerance, covered, interval width)
+    for c, truth in case.truths.items():
+        if c not in found:
+            continue
+        for key, true in truth.items():
+            est = found[c]["estimate"][key]
+            lo, hi = found[c]["interval"][key]
+            checks.append((c, key, abs(est - true), tolerance(c, key, truth, H), lo <= true <= hi, hi - lo,
+                           true, est, lo, hi))
+    minor = [m["cause"] for m in rep["minor"]]
+    return {"kind": kind, "seed": seed, "causes": case.causes, "loop": case.loop, "named": named,
+            "cause": rep["cause"], "checks": checks, "elapsed": elapsed, "cpu": cpu, "truths": case.truths,
+            "minor_effect": case.minor, "minor": minor, "minor_reports": rep["minor"],
+            "gains": {r["cause"]: r["gain"] for r in rep["causes"]}}
 
 
-def main() -> None:
+def _estimates_table(results: list[dict], title: str) -> None:
+    per: dict[tuple[str, str], list] = {}
+    for r in results:
+        for c, key, err, tol, cov, width, *_ in r["checks"]:
+            per.setdefault((c, key), []).append((err, tol, cov, width))
+    print(f"\n{title}: median |error|, max |error|, within tolerance, 95 % interval covers the truth, median width")
+    tot_cov = tot = 0
+    for (cause, key), vals in sorted(per.items()):
+        e = np.array([v[0] for v in vals])
+        ok = sum(v[0] <= v[1] for v in vals)
+        cov = sum(v[2] for v in vals)
+        tot_cov += cov
+        tot += len(vals)
+        print(f"  {cause:20s} {key:11s} median {np.median(e):.4g}  max {np.max(e):.4g}  within {ok}/{len(vals)}  "
+              f"covered {cov}/{len(vals)}  width {np.median([v[3] for v in vals]):.3g}")
+    if tot:
+        print(f"  all estimates: interval covers the truth in {tot_cov}/{tot} = {100 * tot_cov / tot:.1f} %")
+
+
+def report_singles(results: list[dict]) -> None:
     from canloop.analysis.diagnose_cases import CAUSES_ALL
-
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--cases", type=int, default=200)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--jobs", type=int, default=2)
-    ap.add_argument("--quiet", type=int, default=20, help="cases timed again one at a time in this process")
-    args = ap.parse_args()
-    seeds = [args.seed * 100_000 + 1000 + i for i in range(args.cases)]
-    t0 = time.perf_counter()
-    with ProcessPoolExecutor(args.jobs) as pool:
-        results = list(pool.map(one, seeds, chunksize=4))
-    wall = time.perf_counter() - t0
 
     names = list(CAUSES_ALL)
     idx = {c: i for i, c in enumerate(names)}
     conf = np.zeros((len(names), len(names)), int)
     for r in results:
-        conf[idx[r["true"]], idx[r["named"]]] += 1
+        conf[idx[r["causes"][0] if r["causes"] else "none"], idx[r["cause"]]] += 1
     short = {c: c[:8] for c in names}
-    print(f"{len(results)} cases, blind (no t_act), 60 s records, noise std 0.005-0.02\n")
-    print("confusion matrix (rows: hidden cause, columns: named cause)")
+    print(f"\n== single causes: {len(results)} cases, blind (no t_act), 60 s records, noise std 0.005-0.02")
+    print("confusion matrix (rows: hidden cause, columns: named cause, the first of `causes`)")
     print(" " * 20 + "".join(f"{short[c]:>9s}" for c in names) + "   correct")
     for c in names:
         row = conf[idx[c]]
@@ -75,36 +116,157 @@ def main() -> None:
         acc = f"{100 * row[idx[c]] / tot:5.1f} %" if tot else "   - "
         print(f"{c:20s}" + "".join(f"{v:9d}" for v in row) + f"   {acc} of {tot}")
     correct = int(np.trace(conf))
-    print(f"\noverall correct cause: {correct}/{len(results)} = {100 * correct / len(results):.1f} %")
+    print(f"overall correct cause: {correct}/{len(results)} = {100 * correct / len(results):.1f} %")
     nn = conf[idx["none"]].sum()
     fa = nn - conf[idx["none"], idx["none"]]
-    print(f"false-alarm rate (a cause named on no-effect data): {fa}/{nn}"
-          + (f" = {100 * fa / nn:.1f} %" if nn else ""))
-    missed = sum(conf[idx[c], idx["none"]] for c in names if c != "none")
-    print(f"missed effects (named none): {missed}/{len(results) - nn}")
+    print(f"false alarms (a cause named on no-effect data): {fa}/{nn}")
+    extra = sum(1 for r in results if r["causes"] and len(r["named"]) > 1)
+    print(f"a second cause named besides a single one: {extra}/{len(results) - nn}")
+    gains = [r["gains"][r["causes"][0]] for r in results if r["causes"] and r["cause"] == r["causes"][0]
+             and r["causes"][0] != "quantization"]
+    if gains:
+        print(f"held-out fit gain of the named cause (points): min {min(gains):.2f}, 10th percentile "
+              f"{np.quantile(gains, 0.1):.2f}, median {np.median(gains):.2f}")
+    _estimates_table([r for r in results if r["causes"] and r["cause"] == r["causes"][0]], "estimates")
+    wrong = [r for r in results if (r["causes"][0] if r["causes"] else "none") != r["cause"]]
+    for r in wrong[:20]:
+        truth = {c: {k: round(v, 4) for k, v in t.items()} for c, t in r["truths"].items()}
+        print(f"  missed {r['seed']}: {r['loop']}, {r['causes'] or 'none'} -> {r['named'] or 'none'} {truth}")
 
-    print("\nestimate errors (correctly named cases): median |error|, max |error|, within tolerance")
-    per: dict[tuple[str, str], list] = {}
+
+def report_pairs(results: list[dict]) -> None:
+    print(f"\n== pairs: {len(results)} cases, two causes drawn at random, blind, 60 s")
+    both = [r for r in results if set(r["named"]) == set(r["causes"])]
+    superset = [r for r in results if set(r["causes"]) < set(r["named"])]
+    one = [r for r in results if len(set(r["named"]) & set(r["causes"])) == 1 and r not in superset]
+    first_ok = sum(1 for r in results if r["cause"] in r["causes"])
+    print(f"both named, nothing else: {len(both)}/{len(results)} = {100 * len(both) / len(results):.1f} %; both and a "
+          f"third: {len(superset)}; one of the two: {len(one)}; neither: "
+          f"{len(results) - len(both) - len(superset) - len(one)}; first named is one of the two: {first_ok}")
+    loops = {lp: [r for r in results if r["loop"] == lp] for lp in ("closed", "open")}
+    print("  by loop: " + ", ".join(f"{lp} {sum(set(r['named']) == set(r['causes']) for r in rs)}/{len(rs)}"
+                                    for lp, rs in loops.items()))
+    per_cause: dict[str, list[int]] = {}
     for r in results:
-        for key, (err, tol) in r["errors"].items():
-            per.setdefault((r["true"], key), []).append((err, tol))
-    for (cause, key), vals in sorted(per.items()):
-        e = np.array([v[0] for v in vals])
-        ok = sum(v[0] <= v[1] for v in vals)
-        print(f"  {cause:20s} {key:11s} median {np.median(e):.4g}  max {np.max(e):.4g}  within {ok}/{len(vals)}")
-
-    el = np.array([r["elapsed"] for r in results])
-    print(f"\ntime per diagnosis (60 s record, {args.jobs} worker processes on a shared machine): median "
-          f"{np.median(el):.2f} s, 90th percentile {np.quantile(el, 0.9):.2f} s, max {np.max(el):.2f} s; "
-          f"total wall {wall:.1f} s")
-    if args.quiet:
-        quiet_times(seeds[:args.quiet])
-    wrong = [r for r in results if r["true"] != r["named"]]
+        for c in r["causes"]:
+            per_cause.setdefault(c, [0, 0])
+            per_cause[c][1] += 1
+            per_cause[c][0] += c in r["named"]
+    print("  each cause named when it is one of a pair: " +
+          ", ".join(f"{c} {a}/{b}" for c, (a, b) in sorted(per_cause.items())))
+    _estimates_table(results, "estimates of the causes named right")
+    wrong = [r for r in results if set(r["named"]) != set(r["causes"])]
     if wrong:
-        print("\nmisdiagnosed cases (seed: loop, hidden -> named, truth):")
-        for r in wrong[:30]:
-            truth = {k: round(v, 4) for k, v in r["truth"].items()}
-            print(f"  {r['seed']}: {r['loop']}, {r['true']} -> {r['named']} {truth}")
+        print("  not exactly the pair (seed: loop, hidden -> named, truth):")
+    for r in wrong[:40]:
+        truth = {c: {k: round(v, 4) for k, v in t.items()} for c, t in r["truths"].items()}
+        print(f"    {r['seed']}: {r['loop']}, {'+'.join(r['causes'])} -> {'+'.join(r['named']) or 'none'} {truth}")
+
+
+def report_minor(results: list[dict]) -> None:
+    print(f"\n== none with a minor effect: {len(results)} cases (noise std 0.0005-0.002), the right answer is none")
+    fa = [r for r in results if r["named"]]
+    print(f"false alarms (a cause named): {len(fa)}/{len(results)}")
+    kinds: dict[str, list] = {}
+    for r in results:
+        kinds.setdefault(r["minor_effect"]["effect"], []).append(r)
+    expect = {"computation_delay": ("constant_delay", "fractional_delay"), "gain": ("gain_mismatch",),
+              "bias": ("sensor_bias",)}
+    for eff, rs in sorted(kinds.items()):
+        reported = [r for r in rs if any(m in expect[eff] for m in r["minor"])]
+        line = f"  {eff:18s} {len(rs):3d} cases: none {sum(not r['named'] for r in rs)}, the effect under minor " \
+               f"{len(reported)}"
+        gains = [m["gain"] for r in rs for m in r["minor_reports"] if m["cause"] in expect[eff]]
+        if gains:
+            line += f" (held-out fit gain max {max(gains):.3f} points)"
+        if eff == "computation_delay" and reported:
+            errs = []
+            for r in reported:
+                m = next(m for m in r["minor_reports"] if m["cause"] in expect[eff])
+                key = "delay_s" if m["cause"] == "constant_delay" else "mean_s"
+                errs.append(abs(m["estimate"][key] - r["minor_effect"]["delay_s"]))
+            line += f"; delay estimate |error| median {np.median(errs) * 1e3:.2f} ms, max {max(errs) * 1e3:.2f} ms"
+        print(line)
+    for r in fa[:20]:
+        print(f"    false alarm {r['seed']}: {r['loop']}, {r['minor_effect']} -> {r['named']}")
+
+
+def report_short(results: list[dict], plots: str | None) -> None:
+    print(f"\n== fractional delay, 40 s closed loop (two large reference changes): {len(results)} cases")
+    named = [r for r in results if r["cause"] == "fractional_delay"]
+    print(f"named fractional_delay: {len(named)}/{len(results)}; named instead: "
+          + ", ".join(sorted({'+'.join(r['named']) or 'none' for r in results if r not in named})))
+    rows = [ch for r in named for ch in r["checks"] if ch[1] == "mean_s"]
+    if rows:
+        within = sum(ch[2] <= 0.12 * H for ch in rows)
+        cov = sum(ch[4] for ch in rows)
+        print(f"mean within 0.12 h: {within}/{len(rows)}; 95 % interval covers the truth: {cov}/{len(rows)} "
+              f"= {100 * cov / len(rows):.0f} %; median width {np.median([ch[5] for ch in rows]) / H:.2f} h, "
+              f"median |error| {np.median([ch[2] for ch in rows]) / H:.3f} h")
+    if plots and rows:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+        from pathlib import Path
+
+        Path(plots).mkdir(parents=True, exist_ok=True)
+        order = sorted(range(len(rows)), key=lambda i: rows[i][6])
+        fig, ax = plt.subplots(figsize=(9, 4.5))
+        for j, i in enumerate(order):
+            _, _, _, _, cov, _, true, est, lo, hi = rows[i]
+            ax.plot([j, j], [lo / H, hi / H], color="tab:blue" if cov else "tab:red", lw=2)
+            ax.plot(j, est / H, "o", color="tab:blue" if cov else "tab:red", ms=4)
+            ax.plot(j, true / H, "k_", ms=10, mew=2)
+        ax.set_xlabel("case (sorted by the true mean delay)")
+        ax.set_ylabel("mean delay / h")
+        ax.set_title("40 s closed-loop records: blind estimate and 95 % interval (red: misses) against the truth (black)")
+        ax.xaxis.get_major_locator().set_params(integer=True)
+        fig.tight_layout()
+        path = Path(plots) / "bench_short_delay_intervals.png"
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        print(f"figure: {path}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cases", type=int, default=200)
+    ap.add_argument("--pairs", type=int, default=100)
+    ap.add_argument("--minor", type=int, default=40)
+    ap.add_argument("--short", type=int, default=30)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--quiet", type=int, default=20, help="cases timed again one at a time in this process")
+    ap.add_argument("--plots", metavar="DIR", help="write the short-record interval figure to DIR")
+    args = ap.parse_args()
+    base = args.seed * 100_000
+    jobs = ([("single", base + 1000 + i) for i in range(args.cases)]
+            + [("pair", base + 20_000 + i) for i in range(args.pairs)]
+            + [("minor", base + 40_000 + i) for i in range(args.minor)]
+            + [("short", base + 60_000 + i) for i in range(args.short)])
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(args.jobs) as pool:
+        results = list(pool.map(one, jobs, chunksize=2))
+    wall = time.perf_counter() - t0
+    by = {k: [r for r in results if r["kind"] == k] for k in ("single", "pair", "minor", "short")}
+    if by["single"]:
+        report_singles(by["single"])
+    if by["pair"]:
+        report_pairs(by["pair"])
+    if by["minor"]:
+        report_minor(by["minor"])
+    if by["short"]:
+        report_short(by["short"], args.plots)
+    print(f"\ntime per diagnosis ({args.jobs} worker processes on a shared machine; total wall {wall:.1f} s):")
+    for k, rs in by.items():
+        if rs:
+            el = np.array([r["elapsed"] for r in rs])
+            cpu = np.array([r["cpu"] for r in rs])
+            print(f"  {k:7s} wall median {np.median(el):.2f} s, 90th percentile {np.quantile(el, 0.9):.2f} s, "
+                  f"max {np.max(el):.2f} s; CPU median {np.median(cpu):.2f} s, max {np.max(cpu):.2f} s")
+    if args.quiet:
+        quiet_times([base + 1000 + i for i in range(args.quiet)])
 
 
 def quiet_times(seeds: list[int]) -> None:
@@ -121,7 +283,7 @@ def quiet_times(seeds: list[int]) -> None:
         diagnose(rec, paper_plant(), control_gain=False)
         el.append(time.perf_counter() - t0)
     el = np.array(el)
-    print(f"single process, one at a time ({len(el)} of the cases): median {np.median(el):.3f} s, "
+    print(f"single process, one at a time ({len(el)} single-cause cases): median {np.median(el):.3f} s, "
           f"90th percentile {np.quantile(el, 0.9):.3f} s, max {np.max(el):.3f} s")
     case = draw_case(13, "fractional_delay", "closed")
     t0 = time.perf_counter()
