@@ -32,7 +32,7 @@ from __future__ import annotations
 HELP = "find where the nominal model is wrong in measured data (CSV or MCAP), name the cause, measure the gain"
 
 BIC_MARGIN = 10.0
-MIXING_MARGIN = 2.0  # log-likelihood advantage a continuous delay distribution needs over "0 or a full period"
+MIXING_MARGIN = 1.0  # log-likelihood advantage a continuous delay distribution needs over "0 or a full period"
 FOLDS = 5
 # cross-validation folds are blocks of 5 samples taken in turn: every fold spans the record (an effect that shows
 # in one part of it, a load step, a limit reached once, is seen by every fit), and neighbouring samples, whose
@@ -56,6 +56,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--h", type=float, metavar="S", help="sampling period of the nominal model (default: from t)")
     parser.add_argument("--json", action="store_true", help="one JSON document on stdout")
     parser.add_argument("--plots", metavar="DIR", help="write PNG figures (outputs, residual diagnostics) to DIR")
+    parser.add_argument("--html", metavar="FILE", help="write the diagnosis as one self-contained HTML report")
     parser.add_argument("--ignore-t-act", action="store_true", help="do not use the t_act column even if present")
     parser.add_argument("--no-control-gain", action="store_true", help="skip the closed-loop ISE comparison")
 
@@ -72,6 +73,13 @@ def run(args) -> int:
     if args.h is not None and not (math.isfinite(args.h) and args.h > 0):
         raise InputError(f"--h {args.h!r}: must be a number of seconds > 0")
     plant = ContinuousPlant.parse(args.plant) if args.plant else paper_plant()
+    html_path = None
+    if args.html:
+        from pathlib import Path
+
+        from .replay import _atomic_target
+
+        html_path = _atomic_target(Path(args.html))
     record = read_measured(args.data)
     if args.ignore_t_act:
         record.t_act = None
@@ -80,6 +88,10 @@ def run(args) -> int:
         from .diagnose_plots import write_plots
 
         report["plots"] = write_plots(args.plots, report, arrays)
+    if html_path is not None:
+        from .diagnose_report import write_html
+
+        report["html"] = write_html(html_path, report, arrays)
     if args.json:
         print(json.dumps(report, indent=1, allow_nan=False, default=_jsonable))
     else:
@@ -241,11 +253,13 @@ def _diagnose(record, plant, h_override, control_gain):
     mixing = None
 
     def decide_mixing(pool, score, base):
-        """Without t_act, a fractional delay and packet loss both detectable: the per-sample delay distribution
-        (decoded from the residual of the causes named so far) decides which of the two stays a candidate."""
+        """Without t_act, a fractional delay and packet loss the two best supported candidates: the per-sample
+        delay distribution (decoded from the residual of the causes named so far) decides which of the two stays
+        a candidate."""
         nonlocal mixing
         pair = ("fractional_delay", "packet_loss")
-        if t_act is not None or not all(c in pool and score[c] > BIC_MARGIN for c in pair):
+        top2 = sorted(pool, key=lambda c: -score[c])[:2]
+        if t_act is not None or set(top2) != set(pair) or not all(score[c] > BIC_MARGIN for c in pair):
             return None
         mixing = dc.mixing_comparison(ctx, base)
         mixing["alongside"] = list(base.causes)
@@ -282,16 +296,29 @@ def _diagnose(record, plant, h_override, control_gain):
                     if i > j:
                         ranking[i], ranking[j] = ranking[j], ranking[i]
             pick = None
+            base = list(named)  # what a candidate must explain more than: the named causes and the minor ones
             for c in sorted(pool, key=lambda c: -score[c]):
                 if score[c] <= BIC_MARGIN:
                     break
-                gain_fit = heldout(named + [c])["fit_pct"] - heldout(named)["fit_pct"]
-                ctl = control_of(c, fits[c])
+                if len(base) > len(named):
+                    # explanations compete for the same deviation: once a better supported one is negligible,
+                    # a candidate is judged on what it adds to it
+                    if any(ex <= frozenset(base + [c]) for ex in exclusive):
+                        continue
+                    with_c = fit_set(base + [c], start=fit_set(base).model.with_(c, **singles[c].model.params[c]))
+                    d = delta_bic(with_c, fit_set(base))
+                    if d <= BIC_MARGIN:
+                        continue
+                else:
+                    with_c, d = fits[c], score[c]
+                gain_fit = heldout(base + [c])["fit_pct"] - heldout(base)["fit_pct"]
+                ctl = control_of(c, with_c)
                 ise = ctl.get("ise_reduction_pct") if ctl and ctl.get("available") else None
                 if gain_fit >= FIT_GAIN_MIN or (ise is not None and abs(ise) >= ISE_CHANGE_MIN):
                     pick = c
                     break
-                minor[c] = _minor_entry(ctx, fits[c], c, named, score[c], gain_fit, ise)
+                minor[c] = _minor_entry(ctx, with_c, c, base, d, gain_fit, ise)
+                base.append(c)
             if pick is None:
                 return named, current, minor
             named.append(pick)
@@ -303,7 +330,8 @@ def _diagnose(record, plant, h_override, control_gain):
         named, current, minor = forward(named, current)
         visited.add(frozenset(named))
         refined, refined_fit = _refine(ctx, named, current, exclusive,
-                                       plausible=[c for c in candidates if (dbic0.get(c) or -math.inf) > BIC_MARGIN],
+                                       plausible=sorted((c for c in candidates if (dbic0.get(c) or -math.inf)
+                                                         > BIC_MARGIN), key=lambda c: -dbic0[c]),
                                        fit_set=fit_set, heldout=heldout, control_of=control_of, delta_bic=delta_bic)
         if frozenset(refined) in visited:  # unchanged, or back to a set already selected: stop there
             break
@@ -438,7 +466,8 @@ def _minor_entry(ctx, ev, cause, alongside, dbic, gain_fit, ise) -> dict:
 def _refine(ctx, named, current, exclusive, plausible, fit_set, heldout, control_of, delta_bic):
     """After the forward selection: drop a named cause the others make redundant (its removal costs no more than
     the BIC margin, or less than the significance thresholds), and swap a named cause for a plausible one
-    (detectable alone) when the model with it has the lower BIC and it matters. Twice at most."""
+    (detectable alone; ``plausible`` is in the order of their support alone) when the model with it has the lower
+    BIC and it matters. Twice at most."""
     import math
 
     from . import diagnose_causes as dc
@@ -470,7 +499,10 @@ def _refine(ctx, named, current, exclusive, plausible, fit_set, heldout, control
                 if alt in named or any(ex <= frozenset(trial) for ex in exclusive):
                     continue
                 if {alt, c} == {"fractional_delay", "packet_loss"}:
-                    # the per-sample delay distribution decides between these two, read alongside the rest
+                    # the per-sample delay distribution decides between these two, read alongside the rest, when
+                    # they are the two best supported alone (as in the forward selection)
+                    if set(plausible[:2]) != {alt, c}:
+                        continue
                     mix = dc.mixing_comparison(ctx, fit_set(rest) if rest else None)
                     lossy = ("loglik_beta" in mix
                              and mix["loglik_beta"] - mix["loglik_two_point"] < MIXING_MARGIN)
@@ -503,7 +535,8 @@ def nominal_model_text() -> str:
 
 def control_gain_ise(plant, h, cause, estimate, t_act, t_grid, seeds: int = 5) -> dict:
     """ISE of the loop with the controller on model 1 and on model 2, on the nominal plant with the diagnosed
-    delay (the measured sequence when t_act is present, else a truncated normal with the estimated moments)."""
+    delay (the measured sequence when t_act is present, else the Beta distribution on [0, h) with the estimated
+    mean and standard deviation)."""
     import math
     import os
     import tempfile
@@ -524,11 +557,15 @@ def control_gain_ise(plant, h, cause, estimate, t_act, t_grid, seeds: int = 5) -
             tau = (t_act - t_grid)[np.isfinite(t_act)]
             what = f"the measured delay sequence ({tau.size} values)"
         else:
-            mean, std = estimate["mean_s"], estimate["std_s"]
+            mean, std = min(max(estimate["mean_s"], 0.0), h * (1 - 1e-9)), estimate["std_s"]
             rng = np.random.default_rng(0)
-            tau = rng.normal(mean, max(std, 1e-9), 4000)
-            tau = tau[(tau >= 0) & (tau < h)][:400]
-            what = f"a truncated normal with mean {mean:.4g} s, std {std:.3g} s"
+            m, v = mean / h, min((std / h) ** 2, 0.99 * (mean / h) * (1 - mean / h))
+            if v <= 1e-12 or m <= 0:
+                tau = np.full(400, mean)
+            else:  # the Beta distribution on [0, h) with the estimated mean and standard deviation
+                k = m * (1 - m) / v - 1
+                tau = np.minimum(h * rng.beta(m * k, (1 - m) * k, 400), h * (1 - 1e-9))
+            what = f"a Beta distribution on [0, h) with mean {mean:.4g} s, std {std:.3g} s"
         fd, tmp = tempfile.mkstemp(suffix=".txt", prefix="canloop_diag_")
         with os.fdopen(fd, "w") as f:
             f.write("\n".join(repr(float(v)) for v in tau))

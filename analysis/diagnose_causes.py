@@ -305,7 +305,9 @@ def evaluate(ctx: Context, model: Model, mask=None, re: bool = True) -> Evaluati
         J = _delay_jacobian(ctx, model.delay_s, _effective_du(ctx, model, w, lf, names))
         if mask is not None:
             e, J = e[mask], J[mask]
-        rel = random_effects_loglik(e, J)
+        # a delay in [0, h) with the mean tau_bar cannot vary more than sigma_bound: a larger sigma would be the
+        # variance components absorbing some other misfit after the input's changes
+        rel = random_effects_loglik(e, J, sigma_max=sigma_bound(model.delay_s, ctx.plant.h))
         ll = rel[0]
     loss = None
     if "packet_loss" in model and not ctx.measured_timing:
@@ -613,8 +615,7 @@ def estimates(ctx: Context, ev: Evaluation) -> dict[str, dict[str, float]]:
         elif c == "constant_delay":
             out[c] = {"delay_s": float(model.delay_s)}
         elif c == "fractional_delay":
-            sigma = ev.re[1] if ev.re is not None else 0.0
-            out[c] = {"mean_s": float(model.delay_s), "std_s": float(min(sigma, ctx.plant.h / math.sqrt(12) * 1.2))}
+            out[c] = {"mean_s": float(model.delay_s), "std_s": float(ev.re[1] if ev.re is not None else 0.0)}
         elif c == "packet_loss":
             out[c] = {"rate": float(model.get(c, "rate", 0.0))}
     return out
@@ -692,18 +693,87 @@ def intervals(ctx: Context, ev: Evaluation) -> dict[str, dict[str, list[float]]]
                 return cache[x]
 
             lo, hi = _profile(negll, D, negll(D), CHI2_1 / 2, 0.0, h * (1 - 1e-9), h / 40, bisections=6)
-            std_iv = [0.0, h / math.sqrt(12) * 1.2]
+            if ev.re is not None:
+                # the mean of tau_k is read from the few input changes that show it: with tau_j random, change j
+                # tells tau_j to within sigma_v^2 / w_j (w_j = |J_j|^2, the energy of its delay column), so it
+                # reads the mean with the variance sigma^2 + sigma_v^2 / w_j. The fit weighs the changes by w_j
+                # (a big change counts more), so the mean it finds has the variance
+                # sum a_j^2 (sigma^2 + sigma_v^2 / w_j), a_j = w_j / sum w; Student's t on the effective number
+                # of changes (sigma is estimated from them). The interval is the wider of this one and the
+                # profile likelihood's, which takes the tau_j at the changes as the mean's only evidence
+                sigma, sigma_v = ev.re[1], ev.re[2]
+                w_in = plant_input(ctx, model)
+                J = _delay_jacobian(ctx, D, _effective_du(ctx, model, w_in, ev.lf, ev.names))
+                if mask is not None:
+                    J = J[mask]
+                wj = np.sum(J * J, axis=0)
+                wj = wj[wj > 0]
+                if wj.size and sigma > 0:
+                    a = wj / np.sum(wj)
+                    var = float(np.sum(a * a * (sigma * sigma + sigma_v * sigma_v / wj)))
+                    n_eff = 1.0 / float(np.sum(a * a))
+                    half = float(stats.t.ppf(0.5 + LEVEL / 2, max(n_eff - 1, 1))) * math.sqrt(var)
+                    lo, hi = min(lo, max(D - half, 0.0)), max(hi, min(D + half, h))
+            std_iv = [0.0, sigma_bound(D, h)]
             if ev.re is not None:
                 prof = ev.re[3]
                 inside = prof[prof[:, 1] >= ev.re[0] - CHI2_1 / 2, 0]
                 if inside.size:
-                    std_iv = [float(inside.min()), float(min(inside.max(), h / math.sqrt(12) * 1.2))]
+                    std_iv = [float(inside.min()), float(inside.max())]
             std_iv = [min(std_iv[0], est[c]["std_s"]), max(std_iv[1], est[c]["std_s"])]
             out[c] = {"mean_s": [float(lo), float(hi)], "std_s": std_iv}
         elif c == "packet_loss":
             n_lost, n_opp = int(model.get(c, "n_lost", 0)), int(model.get(c, "n_opp", 0))
             out[c] = {"rate": list(wilson(n_lost, n_opp))}
+    if len(model.causes) > 1:
+        # several causes: their parameters trade with each other (a gain and a limit, a bias and a load), which a
+        # profile with the others held does not see; widen each interval to the joint linearised one
+        for (c, key), (value, se, dof) in joint_standard_errors(ctx, ev).items():
+            half = float(stats.t.ppf(0.5 + LEVEL / 2, max(dof, 1))) * se
+            lo, hi = out[c][key]
+            out[c][key] = [min(lo, value - half), max(hi, value + half)]
     return out
+
+
+# nonlinear parameters in the joint linearisation: (cause, key, finite-difference step as a fraction of h or of
+# the value)
+_NONLINEAR = (("constant_delay", "delay_s"), ("fractional_delay", "delay_s"), ("actuator_saturation", "limit"),
+              ("deadzone", "width"), ("load_disturbance", "time_s"))
+
+
+def joint_standard_errors(ctx: Context, ev: Evaluation) -> dict[tuple[str, str], tuple[float, float, int]]:
+    """(cause, key) -> (estimate, standard error, degrees of freedom) from the Gauss-Newton covariance
+    s^2 (G^T G)^-1 of all the model's parameters at once: G holds the output's derivative with respect to each
+    nonlinear parameter (central differences, the linear coefficients held) and the linear columns (effects and
+    initial state). Blind-timing latents (lost updates) and measured timings are not parameters here."""
+    model, mask = ev.model, ev.mask
+    h = ctx.plant.h
+    sel = slice(None) if mask is None else mask
+
+    def output(mdl: Model) -> np.ndarray:
+        sim = Timing(ctx, mdl).simulate(plant_input(ctx, mdl))
+        base, cols, _ = design(ctx, mdl, sim)
+        return base + np.column_stack(cols) @ ev.lf.coef
+
+    cols, keys = [], []
+    for c, key in _NONLINEAR:
+        if c not in model or (ctx.measured_timing and c in TIMING_CAUSES):
+            continue
+        value = float(model.get(c, key))
+        step = h / 50 if key in ("delay_s", "time_s") else max(abs(value) * 0.01, 1e-6)
+        lo = max(value - step, 0.0) if key != "time_s" else value - step
+        hi = value + step
+        cols.append((output(model.with_(c, **{key: hi})) - output(model.with_(c, **{key: lo}))) / (hi - lo))
+        keys.append((c, "mean_s" if c == "fractional_delay" else key, value))
+    sim = Timing(ctx, model).simulate(plant_input(ctx, model))
+    _, lin_cols, names = design(ctx, model, sim)
+    for i, (c, key) in enumerate(names):
+        keys.append((c, key, float(ev.lf.coef[i])))
+    G = np.column_stack(cols + lin_cols)[sel]
+    dof = G.shape[0] - G.shape[1]
+    s2 = ev.lf.rss / max(dof, 1)
+    cov = s2 * np.linalg.pinv(G.T @ G)
+    return {(c, key): (value, math.sqrt(max(cov[i, i], 0.0)), dof) for i, (c, key, value) in enumerate(keys)}
 
 
 def half_widths(iv: dict[str, list[float]]) -> dict[str, float]:
@@ -802,10 +872,10 @@ def _spectrum(Jw: np.ndarray, ew: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.maximum(s, 0.0), (Q.T @ ew) ** 2
 
 
-def random_effects_loglik(e: np.ndarray, J: np.ndarray, window: int = 400):
-    """max over (sigma_v, sigma) of log N(e; 0, sigma_v^2 I + sigma^2 J J^T); returns (loglik, sigma, sigma_v,
-    profile) where profile is an array of (sigma, log likelihood maximised over sigma_v) rows. Long records are cut into
-    windows (the coupling across a window edge is one plant settling time, ignored).
+def random_effects_loglik(e: np.ndarray, J: np.ndarray, window: int = 400, sigma_max: float = math.inf):
+    """max over (sigma_v, sigma <= sigma_max) of log N(e; 0, sigma_v^2 I + sigma^2 J J^T); returns (loglik, sigma,
+    sigma_v, profile) where profile is an array of (sigma, log likelihood maximised over sigma_v) rows. Long
+    records are cut into windows (the coupling across a window edge is one plant settling time, ignored).
 
     With J J^T = Q diag(s) Q^T and lambda = sigma^2 / sigma_v^2, the likelihood is a function of lambda alone once
     sigma_v^2 is profiled out: sigma_v^2 = sum (Q^T e)^2 / (1 + lambda s) / m."""
@@ -830,21 +900,29 @@ def random_effects_loglik(e: np.ndarray, J: np.ndarray, window: int = 400):
         ll, sv2 = ll_lambdas(np.array([lam]))
         return float(ll[0]), float(sv2[0])
 
-    lams = np.concatenate([[0.0], np.logspace(-3, 5, 60)]) / max(s_mean, 1e-300)
-    lls = ll_lambdas(lams)[0]
-    i = int(np.argmax(lls))
-    best_lam = lams[i]
-    if 0 < i < len(lams) - 1:
-        lo, hi = math.log(lams[i - 1]) if lams[i - 1] > 0 else math.log(lams[i]) - 2, math.log(lams[i + 1])
-        lam, negll, _ = scalar_search(lambda x: -ll_lambda(math.exp(x))[0], np.linspace(lo, hi, 5))
-        best_lam = math.exp(lam)
-    ll, sv2 = ll_lambda(best_lam)
-
-    # the profile over sigma: on a fine lambda grid, sigma(lambda) = sqrt(lambda sv2(lambda)) with its log likelihood
+    # the profile over sigma: on a fine lambda grid, sigma(lambda) = sqrt(lambda sv2(lambda)) with its log
+    # likelihood; the maximum among the sigmas a delay can have (<= sigma_max), refined between grid neighbours
     fine = np.concatenate([[0.0], np.logspace(-4, 6, 300)]) / max(s_mean, 1e-300)
     ll_f, sv2_f = ll_lambdas(fine)
-    profile = np.column_stack([np.sqrt(fine * sv2_f), ll_f])
+    sig_f = np.sqrt(fine * sv2_f)
+    allowed = sig_f <= sigma_max
+    allowed[0] = True
+    i = int(np.argmax(np.where(allowed, ll_f, -np.inf)))
+    best_lam = fine[i]
+    if 0 < i < len(fine) - 1 and allowed[i + 1]:
+        lo, hi = math.log(fine[i - 1]) if fine[i - 1] > 0 else math.log(fine[i]) - 2, math.log(fine[i + 1])
+        lam, _, _ = scalar_search(lambda x: -ll_lambda(math.exp(x))[0], np.linspace(lo, hi, 5))
+        best_lam = math.exp(lam)
+    ll, sv2 = ll_lambda(best_lam)
+    profile = np.column_stack([sig_f, ll_f])[allowed]
     return ll, math.sqrt(best_lam * sv2), math.sqrt(sv2), profile
+
+
+def sigma_bound(mean_s: float, h: float) -> float:
+    """The largest standard deviation a delay in [0, h] with this mean can have (Bhatia and Davis, 2000:
+    var <= (mean - 0) (h - mean), reached by the two-point distribution on 0 and h)."""
+    m = min(max(mean_s, 0.0), h)
+    return math.sqrt(m * (h - m))
 
 
 def delay_evidence(ctx: Context, base: Evaluation | None = None, lookahead: int = 6, n_grid: int = 9):

@@ -13,8 +13,9 @@ Four sets, all blind (no t_act), measurement noise std in [0.005, 0.02] unless s
 - ``--short``: a fractional delay in 40 s of closed loop (two large reference changes): the blind mean within
   0.12 h, and the 95 % interval's coverage of the truth (``--plots DIR`` draws the intervals against the truth).
 
-Then the wall and CPU time per diagnosis (control-gain loop simulations excluded; reported on one case; on a
-machine others share, the CPU time is the figure that does not depend on them), and with the
+Every diagnosis runs as the command line's does, with the control gain of a delay cause (its loop simulations
+included in the time). Then the wall and CPU time per diagnosis (on a machine others share, the CPU time is the
+figure that does not depend on them), and with the
 worker pool closed the quiet single-process time of ``--quiet`` single-cause cases.
 
     .venv/bin/python benchmarks/bench_diagnose.py [--cases 200] [--pairs 100] [--minor 40] [--short 30]
@@ -59,7 +60,7 @@ def one(job: tuple[str, int]) -> dict:
     case = _draw(kind, seed)
     rec = _record(case, f"{kind}{seed}")
     t0, c0 = time.perf_counter(), time.process_time()
-    rep, _ = diagnose(rec, paper_plant(), control_gain=False)
+    rep, _ = diagnose(rec, paper_plant())  # as the command line does: with the control gain of a delay
     elapsed, cpu = time.perf_counter() - t0, time.process_time() - c0
     named = [r["cause"] for r in rep["causes"]]
     found = {r["cause"]: r for r in rep["causes"]}
