@@ -289,32 +289,41 @@ def _diagnose(record, plant, h_override, control_gain):
                 score = {c: dbic0[c] for c in pool}
             loser = decide_mixing(pool, score, current)
             if loser is not None:
-                score[loser] = -math.inf
+                # the supported one is judged first; the other only if that one turns out negligible
+                winner = mixing["supports"]
+                score[winner], score[loser] = max(score[winner], score[loser]), min(score[winner], score[loser])
                 if not named:  # the ranking shows the supported one first
                     i, j = (next(i for i, r in enumerate(ranking) if r["cause"] == c)
                             for c in (mixing["supports"], loser))
                     if i > j:
                         ranking[i], ranking[j] = ranking[j], ranking[i]
             pick = None
-            base = list(named)  # what a candidate must explain more than: the named causes and the minor ones
+            base = list(named)  # the named causes and the minor ones found so far at this stage
             for c in sorted(pool, key=lambda c: -score[c]):
                 if score[c] <= BIC_MARGIN:
                     break
-                if len(base) > len(named):
-                    # explanations compete for the same deviation: once a better supported one is negligible,
-                    # a candidate is judged on what it adds to it
-                    if any(ex <= frozenset(base + [c]) for ex in exclusive):
-                        continue
-                    with_c = fit_set(base + [c], start=fit_set(base).model.with_(c, **singles[c].model.params[c]))
-                    d = delta_bic(with_c, fit_set(base))
-                    if d <= BIC_MARGIN:
+                gain_fit = heldout(named + [c])["fit_pct"] - heldout(named)["fit_pct"]
+                if gain_fit >= FIT_GAIN_MIN:
+                    pick = c
+                    break
+                with_c, d = fits[c], score[c]
+                ise = None
+                if c in dc.DELAY_CAUSES and len(base) > len(named):
+                    # a delay named for its control gain must be detectable beyond the negligible effects better
+                    # supported than it: a varying delay's likelihood can absorb their deviation after the input's
+                    # changes, and its ISE change would then be the other effect's
+                    if not any(ex <= frozenset(base + [c]) for ex in exclusive):
+                        with_c = fit_set(base + [c], start=fit_set(base).model.with_(c, **singles[c].model.params[c]))
+                        d = delta_bic(with_c, fit_set(base))
+                    if d > BIC_MARGIN and not any(ex <= frozenset(base + [c]) for ex in exclusive):
+                        ctl = control_of(c, with_c)
+                        ise = ctl.get("ise_reduction_pct") if ctl and ctl.get("available") else None
+                    else:
                         continue
                 else:
-                    with_c, d = fits[c], score[c]
-                gain_fit = heldout(base + [c])["fit_pct"] - heldout(base)["fit_pct"]
-                ctl = control_of(c, with_c)
-                ise = ctl.get("ise_reduction_pct") if ctl and ctl.get("available") else None
-                if gain_fit >= FIT_GAIN_MIN or (ise is not None and abs(ise) >= ISE_CHANGE_MIN):
+                    ctl = control_of(c, with_c)
+                    ise = ctl.get("ise_reduction_pct") if ctl and ctl.get("available") else None
+                if ise is not None and abs(ise) >= ISE_CHANGE_MIN:
                     pick = c
                     break
                 minor[c] = _minor_entry(ctx, with_c, c, base, d, gain_fit, ise)

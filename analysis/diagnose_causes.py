@@ -400,6 +400,18 @@ def _search_map(ctx: Context, model: Model, cause: str, mask) -> tuple[Model, di
                                                    "grid": grid}
 
 
+def load_start(ctx: Context) -> float:
+    """The earliest load-step time searched. A step is told from a sensor bias by the level before it, and that
+    level is not known while the fitted initial state's free response has not decayed: the search starts two
+    time constants of the plant's slowest mode after the record's start (the free response down to e^-2, 14 %),
+    and at least 5 samples in (three, and the two initial-state coefficients)."""
+    lam = np.linalg.eigvals(ctx.plant.A)
+    slowest = float(np.min(np.abs(lam.real))) if lam.size else 0.0
+    settle = 2.0 / slowest if slowest > 0 else 0.0
+    h = ctx.plant.h
+    return float(ctx.t[0] + min(max(5 * h, settle), 0.25 * (ctx.t[-1] - ctx.t[0])))
+
+
 def _search_load(ctx: Context, model: Model, mask) -> tuple[Model, dict]:
     h, t = ctx.plant.h, ctx.t
     probe = model.without("load_disturbance")
@@ -411,9 +423,7 @@ def _search_load(ctx: Context, model: Model, mask) -> tuple[Model, dict]:
         Ts = np.asarray(Ts, float)
         return proj.rss_extra_column(base, ctx.plant.step(t[:, None] - Ts[None, :]))
 
-    # a step needs samples on both sides: three after it, and before it as many as fix the level it steps from
-    # (three, and the two initial-state coefficients a load at the record's start would trade with)
-    grid = np.arange(t[0] + 5 * h, t[-1] - 3 * h, h / 2)
+    grid = np.arange(load_start(ctx), t[-1] - 3 * h, h / 2)
     if "load_steps" not in ctx._cache:
         ctx._cache["load_steps"] = ctx.plant.step(t[:, None] - grid[None, :])
     steps = ctx._cache["load_steps"]
@@ -679,8 +689,7 @@ def intervals(ctx: Context, ev: Evaluation) -> dict[str, dict[str, list[float]]]
         elif c == "load_disturbance":
             _, info = _search_load(ctx, model, mask)
             T = float(model.get(c, "time_s"))
-            out[c] = {"time_s": oe_profile(info["rss"], T, info["rss"](T), float(ctx.t[0] + 5 * h), float(ctx.t[-1]),
-                                           h / 8),
+            out[c] = {"time_s": oe_profile(info["rss"], T, info["rss"](T), load_start(ctx), float(ctx.t[-1]), h / 8),
                       "magnitude": list(_linear_interval(ev, c, "magnitude"))}
         elif c == "fractional_delay":
             D = model.delay_s
@@ -997,9 +1006,10 @@ def mixing_comparison(ctx: Context, base: Evaluation | None = None) -> dict:
 
 
 def lattice(y: np.ndarray) -> tuple[float, float] | None:
-    """(step, offset) when every y lies on offset + n step with repeated values, else None."""
+    """(step, offset) when every y lies on offset + n step, else None. A step finer than 1e-5 of the values' size
+    is the resolution of the number format they were carried in (float32: 6e-8), not a quantiser's."""
     vals = np.unique(y)
-    if vals.size > 0.7 * y.size or vals.size < 3:
+    if vals.size < 3:
         return None
     d = np.diff(vals)
     scale = max(float(np.max(np.abs(vals))), 1e-300)
@@ -1009,6 +1019,8 @@ def lattice(y: np.ndarray) -> tuple[float, float] | None:
     dmin = float(np.min(d))
     for div in (1, 2, 3, 4, 5):
         q = dmin / div
+        if q < 1e-5 * scale:
+            break
         x = vals - vals[0]
         for _ in range(3):  # refine the step by least squares on the integer indices
             idx = np.round(x / q)

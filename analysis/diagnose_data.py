@@ -11,7 +11,7 @@ from __future__ import annotations
 import csv
 import math
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -34,6 +34,8 @@ class MeasuredRecord:
     t_act: np.ndarray | None  # NaN: u(k) never applied
     h: float  # sampling period inferred from t (median spacing)
     kind: str  # "csv" | "mcap"
+    truncated: bool = False  # a recording cut short (no MCAP footer): what it holds
+    notes: list[str] = field(default_factory=list)
 
     @property
     def n(self) -> int:
@@ -110,16 +112,27 @@ def read_csv(path: Path) -> MeasuredRecord:
 
 
 def read_mcap(path: Path) -> MeasuredRecord:
+    """A canloop recording, complete or truncated (a recorder killed mid-run): a truncated one is diagnosed from
+    the samples it holds, and says so; its trailing samples whose actuation record did not make it into the file
+    are dropped (they would read as lost updates)."""
     from canloop.recording import read_recording
 
     rec = read_recording(path)
-    if not rec.recovered.get("complete", True):
-        raise InputError(
-            f"{path}: truncated MCAP (no footer; the first incomplete record is at byte "
-            f"{rec.recovered.get('truncated_at_bytes')}); diagnose needs a complete recording "
-            "(the readable part can be exported with the recording reader)"
-        )
+    truncated = not rec.recovered.get("complete", True)
     samples = [s for s in rec.samples if s.get("y") is not None and s.get("u") is not None]
+    notes = []
+    if truncated:
+        acted = [i for i, s in enumerate(samples) if s.get("t_actuation_s") is not None]
+        dropped = len(samples) - (acted[-1] + 1) if acted else 0
+        samples = samples[:len(samples) - dropped]
+        if len(samples) < MIN_SAMPLES:
+            raise InputError(
+                f"{path}: truncated MCAP (no footer; the first incomplete record is at byte "
+                f"{rec.recovered.get('truncated_at_bytes')}) holds {len(samples)} complete samples; diagnose needs "
+                f"at least {MIN_SAMPLES}")
+        notes.append(f"truncated recording (no footer, cut at byte {rec.recovered.get('truncated_at_bytes')}): "
+                     f"diagnosed from the {len(samples)} samples it holds"
+                     + (f"; the last {dropped} dropped, their actuation not recorded before the cut" if dropped else ""))
     if not samples:
         raise InputError(f"{path}: no /loop/sample records with both y and u (is this a canloop recording?)")
 
@@ -135,7 +148,10 @@ def read_mcap(path: Path) -> MeasuredRecord:
     if not np.any(np.isfinite(t_act)):
         t_act = None
     ks = [s["k"] for s in samples]
-    return _checked(str(path), "mcap", t, col("y"), col("u"), r, t_act, lambda i: f"sample k={ks[i]}")
+    record = _checked(str(path), "mcap", t, col("y"), col("u"), r, t_act, lambda i: f"sample k={ks[i]}")
+    record.truncated = truncated
+    record.notes = notes
+    return record
 
 
 def _checked(source, kind, t, y, u, r, t_act, where) -> MeasuredRecord:

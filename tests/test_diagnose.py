@@ -283,12 +283,23 @@ def test_mcap_recording_with_injected_delay(tmp_path, capsys):
     assert abs(rep2["estimate"]["mean_s"] - case.truth["mean_s"]) < tolerance("fractional_delay", "mean_s", case.truth, H)
 
 
-def test_truncated_mcap_is_one_line_exit_2(tmp_path, capsys):
-    case = draw_case(36, "none", "open")
+def test_truncated_mcap_is_diagnosed_from_what_it_holds(tmp_path, capsys):
+    """A recorder killed mid-run leaves a file without a footer: the samples it holds are diagnosed, and the
+    report says so; cut too short to tell causes apart, it is one line and exit 2."""
+    case = draw_case(36, "constant_delay", "open")
     path = tmp_path / "run.mcap"
     _write_mcap(path, case)
     data = path.read_bytes()
     cut = tmp_path / "cut.mcap"
-    cut.write_bytes(data[: len(data) // 2])
-    code, _, err = run_cli(capsys, cut)
+    cut.write_bytes(data[: int(len(data) * 0.7)])
+    rep = diagnose_json(capsys, cut)
+    assert rep["input"]["truncated"] is True
+    assert 40 <= rep["input"]["samples"] < case.t.size
+    assert any("truncated recording" in note for note in rep["notes"])
+    assert rep["cause"] == "constant_delay"  # read from the t_act it holds
+    tau = (case.t_act - case.t)[: rep["input"]["samples"]]
+    assert rep["estimate"]["delay_s"] == pytest.approx(np.mean(tau), abs=1e-9)
+    tiny = tmp_path / "tiny.mcap"
+    tiny.write_bytes(data[: len(data) // 20])
+    code, _, err = run_cli(capsys, tiny)
     assert code == 2 and "truncated" in err and len(err.strip().splitlines()) == 1

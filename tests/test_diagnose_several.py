@@ -1,0 +1,245 @@
+"""canloop diagnose on what real records hold (issue 12): negligible effects are minor, not causes; two causes at
+once are both named; short records carry honest intervals; every estimate has one; the report is readable.
+
+Every record is drawn at random by :mod:`canloop.analysis.diagnose_cases` (seeds 31000-31999 here; the benchmark
+uses 1000-69999 and the calibration of the mixing margin 570000-570015), written as a CSV without the truth or
+t_act, and diagnosed blind through the command line. Tolerances are ``diagnose_cases.tolerance``.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import re
+from html.parser import HTMLParser
+
+import numpy as np
+import pytest
+
+from canloop.analysis.diagnose_cases import draw_case, draw_minor_case, draw_pair_case, tolerance
+from canloop.cli import main
+
+H = 0.33
+
+
+def diagnose_json(capsys, path, *extra) -> dict:
+    code = main(["diagnose", str(path), "--json", *map(str, extra)])
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    return json.loads(out)
+
+
+def blind(tmp_path, case, name="measured.csv"):
+    path = tmp_path / name
+    case.write_csv(path)
+    assert "t_act" not in path.read_text().splitlines()[0]
+    return path
+
+
+def assert_estimates(rep: dict, case) -> None:
+    found = {r["cause"]: r for r in rep["causes"]}
+    for cause, truth in case.truths.items():
+        for key, true in truth.items():
+            est = found[cause]["estimate"][key]
+            assert abs(est - true) <= tolerance(cause, key, truth, H), (cause, key, est, true)
+
+
+# --- practical significance: a detectable effect that changes nothing is minor ---------------------------------
+
+@pytest.mark.parametrize("seed,loop", [(31001, "closed"), (31002, "open")])
+def test_a_computation_delay_is_minor_not_a_cause(tmp_path, capsys, seed, loop):
+    """The false alarm of issue 12: a loop's computation delay of a couple of milliseconds, in data quiet enough
+    that it is detectable, is reported under minor (size, gain, why) and the cause is none."""
+    case = draw_minor_case(seed, loop, "computation_delay")
+    rep = diagnose_json(capsys, blind(tmp_path, case))
+    assert rep["cause"] == "none" and rep["causes"] == []
+    delays = [m for m in rep["minor"] if m["cause"] in ("constant_delay", "fractional_delay")]
+    assert delays, rep["ranking"][:3]
+    m = delays[0]
+    key = "delay_s" if m["cause"] == "constant_delay" else "mean_s"
+    true = case.minor["delay_s"]
+    assert abs(m["estimate"][key] - true) < 0.5e-3  # its size, to half a millisecond
+    assert m["delta_bic"] > rep["selection"]["margin"]  # detectable ...
+    assert m["gain"] < rep["selection"]["significance"]["fit_gain_min_points"]  # ... but negligible,
+    assert abs(m["ise_change_pct"]) < rep["selection"]["significance"]["ise_change_min_pct"]  # for the loop too
+    assert "negligible" in m["why"]
+
+
+@pytest.mark.parametrize("seed,effect", [(31003, "gain"), (31004, "bias")])
+def test_a_negligible_gain_or_bias_is_not_a_cause(tmp_path, capsys, seed, effect):
+    case = draw_minor_case(seed, None, effect)
+    rep = diagnose_json(capsys, blind(tmp_path, case))
+    assert rep["cause"] == "none" and rep["causes"] == []
+    for m in rep["minor"]:
+        assert m["gain"] < 1.0 and "why" in m
+
+
+def test_the_same_delay_large_is_named(tmp_path, capsys):
+    """The rule names what matters: a constant delay of 0.2 s in the same kind of quiet record is the cause."""
+    case = draw_case(31005, "constant_delay", "open", noise_std=0.001)
+    rep = diagnose_json(capsys, blind(tmp_path, case))
+    assert rep["cause"] == "constant_delay"
+    assert rep["causes"][0]["gain"] >= rep["selection"]["significance"]["fit_gain_min_points"]
+
+
+# --- several causes at once -----------------------------------------------------------------------------------
+
+# the pairs the issue names, in both loops, sizes drawn at random
+NAMED_PAIRS = [
+    (("fractional_delay", "actuator_saturation"), "open", 31101),
+    (("gain_mismatch", "sensor_bias"), "closed", 31102),
+    (("gain_mismatch", "sensor_bias"), "open", 31103),
+    (("packet_loss", "quantization"), "open", 31104),
+    (("packet_loss", "quantization"), "closed", 31105),
+]
+
+
+@pytest.mark.parametrize("causes,loop,seed", NAMED_PAIRS)
+def test_two_causes_both_named_with_their_estimates(tmp_path, capsys, causes, loop, seed):
+    case = draw_case(seed, loop=loop, causes=causes)
+    rep = diagnose_json(capsys, blind(tmp_path, case), "--no-control-gain")
+    named = [r["cause"] for r in rep["causes"]]
+    assert set(named) == set(causes), (named, case.truths)
+    assert rep["cause"] == named[0]  # `cause` stays: the first, the largest gain
+    gains = [r["gain"] for r in rep["causes"]]
+    assert gains == sorted(gains, reverse=True)
+    assert_estimates(rep, case)
+    assert set(rep["extended"]["causes"]) == set(causes)  # one extended model holds both
+    modelled = [c for c in causes if c != "quantization"]  # (quantization is read from the values, not fitted)
+    if len(modelled) == 2:  # ... and its gain over each single-cause model is shown
+        assert set(rep["gain"]["over_single"]) == set(causes)
+        assert all(o["fit_pct_gain"] > 0 for o in rep["gain"]["over_single"].values())
+
+
+def test_random_pairs_blind(tmp_path, capsys):
+    """Ten pairs drawn at random (PAIRS, random sizes, closed or open loop): at least eight named exactly (the
+    benchmark names 85-90 % of pairs exactly), and every estimate of a pair named exactly within tolerance.
+    Blind, a fractional delay with lost updates is named as the one of the two its per-sample delays support
+    (the README's stated limit), which counts as exact here; its estimate then holds both (a lost update reads
+    as a delay of a full period) and is not checked."""
+    exact = 0
+    for seed in range(31200, 31210):
+        case = draw_pair_case(seed)
+        rep = diagnose_json(capsys, blind(tmp_path, case, f"pair{seed}.csv"), "--no-control-gain")
+        named = {r["cause"]: r for r in rep["causes"]}
+        expected = set(case.causes)
+        if expected == {"fractional_delay", "packet_loss"} and len(named) == 1 and set(named) < expected:
+            exact += 1
+            continue
+        if set(named) != expected:
+            continue
+        exact += 1
+        for cause in expected:
+            truth = case.truths[cause]
+            for key, true in truth.items():
+                assert abs(named[cause]["estimate"][key] - true) <= tolerance(cause, key, truth, H), (
+                    seed, cause, key, named[cause]["estimate"][key], true)
+    assert exact >= 8
+
+
+def test_two_causes_with_t_act(tmp_path, capsys):
+    """With the actuation instants both timing effects are measured: lost updates and a constant delay."""
+    case = draw_case(31106, loop="open", causes=("constant_delay", "packet_loss"))
+    path = tmp_path / "with_tact.csv"
+    case.write_csv(path, with_t_act=True)
+    rep = diagnose_json(capsys, path, "--no-control-gain")
+    assert {r["cause"] for r in rep["causes"]} == {"constant_delay", "packet_loss"}
+    found = {r["cause"]: r["estimate"] for r in rep["causes"]}
+    tau = (case.t_act - case.t)[np.isfinite(case.t_act)]
+    assert found["packet_loss"]["rate"] == pytest.approx(np.mean(~np.isfinite(case.t_act)), abs=1e-12)
+    assert found["constant_delay"]["delay_s"] == pytest.approx(np.mean(tau), abs=1e-9)
+
+
+# --- short records, intervals ---------------------------------------------------------------------------------
+
+def test_short_record_fractional_delay_intervals_cover_the_truth(tmp_path, capsys):
+    """40 s of closed loop, two large reference changes: the blind mean of a fractional delay is rough, and the
+    tool says so: its 95 % interval covers the record's true mean delay in at least 8 of 10 records."""
+    covered = named = 0
+    for seed in range(31300, 31310):
+        case = draw_case(seed, "fractional_delay", "closed", duration_s=40.0)
+        rep = diagnose_json(capsys, blind(tmp_path, case, f"short{seed}.csv"))
+        found = {r["cause"]: r for r in rep["causes"]}
+        if "fractional_delay" not in found:
+            continue
+        named += 1
+        lo, hi = found["fractional_delay"]["interval"]["mean_s"]
+        covered += lo <= case.truth["mean_s"] <= hi
+    assert named >= 9 and covered >= 8, (named, covered)
+
+
+def test_every_estimate_has_an_interval(tmp_path, capsys):
+    case = draw_case(31401, loop="closed", causes=("gain_mismatch", "load_disturbance"))
+    rep = diagnose_json(capsys, blind(tmp_path, case), "--no-control-gain")
+    rows = rep["causes"] + rep["minor"] + rep["ranking"]
+    assert rows
+    for r in rows:
+        assert set(r["interval"]) == set(r["estimate"]), r
+        for key, value in r["estimate"].items():
+            lo, hi = r["interval"][key]
+            assert lo <= value <= hi, (r["cause"], key, lo, value, hi)
+    assert rep["interval"] == rep["causes"][0]["interval"]  # the first cause's, beside `estimate`
+
+
+# --- figures and the HTML report ------------------------------------------------------------------------------
+
+def test_residual_figures_label_every_axis_and_lags_are_integers(tmp_path):
+    import matplotlib.pyplot as plt
+
+    from canloop.analysis.diagnose import diagnose
+    from canloop.analysis.diagnose_data import read_measured
+    from canloop.analysis.diagnose_plots import figures
+    from canloop.plant import paper_plant
+
+    case = draw_case(31501, "constant_delay", "closed")
+    report, arrays = diagnose(read_measured(blind(tmp_path, case)), paper_plant(), control_gain=False)
+    figs = figures(report, arrays)
+    assert [name for name, _ in figs] == ["diagnose_outputs", "diagnose_residuals"]
+    for name, fig in figs:
+        fig.canvas.draw()
+        for ax in fig.axes:
+            assert ax.get_xlabel() and ax.get_ylabel(), (name, ax.get_title())
+            if "lag" in ax.get_xlabel():
+                ticks = [t for t in ax.get_xticks() if ax.get_xlim()[0] <= t <= ax.get_xlim()[1]]
+                assert ticks and all(float(t).is_integer() for t in ticks), ticks
+        plt.close(fig)
+
+
+class _Collect(HTMLParser):
+    def __init__(self):
+        super().__init__()
+        self.tags, self.srcs, self.text = [], [], []
+
+    def handle_starttag(self, tag, attrs):
+        self.tags.append(tag)
+        self.srcs += [v for k, v in attrs if k in ("src", "href")]
+
+    def handle_data(self, data):
+        self.text.append(data)
+
+
+def test_html_report_is_self_contained(tmp_path, capsys):
+    case = draw_case(31502, loop="open", causes=("gain_mismatch", "sensor_bias"))
+    out = tmp_path / "report.html"
+    code = main(["diagnose", str(blind(tmp_path, case)), "--no-control-gain", "--html", str(out)])
+    capsys.readouterr()
+    assert code == 0
+    page = _Collect()
+    page.feed(out.read_text())
+    text = " ".join(page.text)
+    assert "gain_mismatch" in text and "sensor_bias" in text and "95 % interval" in text
+    assert "held-out" in text and "Ranking" in text
+    assert page.tags.count("img") == 2 and page.tags.count("table") >= 3
+    assert all(src.startswith("data:image/png;base64,") for src in page.srcs)  # nothing fetched from elsewhere
+    for src in page.srcs:
+        png = base64.b64decode(src.split(",", 1)[1])
+        assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+    est = re.search(r"gain_ratio = ([0-9.]+) \[([0-9.]+), ([0-9.]+)\]", text)
+    assert est and float(est[2]) <= case.truths["gain_mismatch"]["gain_ratio"] <= float(est[3])
+
+
+def test_html_to_a_missing_folder_is_one_line_exit_2(tmp_path, capsys):
+    case = draw_case(31503, "none", "open")
+    code = main(["diagnose", str(blind(tmp_path, case)), "--html", str(tmp_path / "no" / "r.html")])
+    _, err = capsys.readouterr()
+    assert code == 2 and "does not exist" in err and len(err.strip().splitlines()) == 1
