@@ -30,7 +30,7 @@ RANGES = {
     "constant_delay": "const:D, D in [0.08, 0.9] s (open loop), [0.08, 0.3] s (closed loop: stays stable)",
     "actuator_saturation": "limit in [0.5, 0.85] x max |u| of the same run without the effect",
     "deadzone": "width in [0.1, 0.4]",
-    "quantization": "step in [0.02, 0.1]",
+    "quantization": "step in [0.02, 0.1], at least 2 noise std",
     "gain_mismatch": "ratio in [0.6, 0.85] or [1.15, 1.5]",
     "packet_loss": "rate in [0.1, 0.4]",
     "load_disturbance": "time in [8, 45] s, magnitude +-[0.2, 0.8]",
@@ -145,11 +145,12 @@ PAIRS = tuple((a, b) for i, a in enumerate(CAUSES) for b in CAUSES[i + 1:]
               if {a, b} != {"fractional_delay", "constant_delay"})
 
 # negligible effects for the "none" cases with a minor effect: a real loop's computation delay (the false alarm
-# of issue 12), and a gain, bias or load far below what changes the fit by a point
+# of issue 12), a gain or bias far below what changes the fit by a point, a quantizer finer than the noise
 MINOR_RANGES = {
     "computation_delay": "const:D, D in [1, 3] ms (closed loop: at least the loop's own 1.9 ms)",
     "gain": "ratio 1 +- [0.002, 0.005]",
     "bias": "bias +-[0.001, 0.003]",
+    "quantization": "step in [0.3, 0.6] noise std (its rounding under 3 % of the residual variance)",
 }
 
 
@@ -182,7 +183,8 @@ def _draw_effect(rng, cause: str, loop: str, duration_s: float, fx: dict, pair: 
     elif cause == "deadzone":
         truth["width"] = fx["deadzone_width"] = float(rng.uniform(0.1, 0.4))
     elif cause == "quantization":
-        truth["step"] = fx["quantization_step"] = float(rng.uniform(0.02, 0.1))
+        # at least twice the noise std: the rounding then makes at least a quarter of the residual variance
+        truth["step"] = fx["quantization_step"] = max(float(rng.uniform(0.02, 0.1)), 2 * fx["noise_std"])
     elif cause == "gain_mismatch":
         g = float(rng.uniform(0.6, 0.85) if rng.random() < 0.5 else rng.uniform(1.15, 1.5))
         if pair and loop == "closed":
@@ -268,6 +270,8 @@ def draw_minor_case(seed: int, loop: str | None = None, effect: str | None = Non
     delay = "ref" if loop == "closed" else "const:0"
     if effect == "computation_delay":
         delay = f"const:{float(rng.uniform(0.001, 0.003))!r}"
+    elif effect == "quantization":
+        size["step"] = fx["quantization_step"] = float(rng.uniform(0.3, 0.6)) * noise
     elif effect == "gain":
         size["gain_ratio"] = fx["gain_ratio"] = 1.0 + float(rng.choice([-1, 1]) * rng.uniform(0.002, 0.005))
     else:

@@ -482,8 +482,9 @@ def _decode_pass(ctx: Context, w, p_imp, energy, r0, sigma2, rate, use, lookahea
         delta = wk[k - 1] - w[k]
         if delta == 0.0:
             continue
-        if delta * delta * energy > 9 * sigma2:
-            opportunities[k] = True
+        if delta * delta * energy <= 9 * sigma2:
+            continue  # a loss is only visible, and only decided, where the change stands out of the noise
+        opportunities[k] = True
         i1 = min(n, k + 1 + lookahead)
         eff = delta * p_imp[1:i1 - k]
         seg = r[k + 1:i1]

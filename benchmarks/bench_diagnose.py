@@ -8,8 +8,8 @@ Four sets, all blind (no t_act), measurement noise std in [0.005, 0.02] unless s
 - ``--pairs``: two causes (``diagnose_cases.PAIRS``, drawn at random) of random sizes, 60 s: both named, each
   estimate within tolerance, coverage, what was named instead.
 - ``--minor``: no cause, one negligible effect (``diagnose_cases.MINOR_RANGES``: a computation delay of 1-3 ms,
-  a gain 1 +- 0.2-0.5 %, a bias of 0.001-0.003) with noise std 0.0005-0.002 so that it is detectable: the right
-  answer is ``none``; how often the effect is reported under ``minor``.
+  a gain 1 +- 0.2-0.5 %, a bias of 0.001-0.003, a quantizer finer than the noise) with noise std 0.0005-0.002 so
+  that it is detectable: the right answer is ``none``; how often the effect is reported under ``minor``.
 - ``--short``: a fractional delay in 40 s of closed loop (two large reference changes): the blind mean within
   0.12 h, and the 95 % interval's coverage of the truth (``--plots DIR`` draws the intervals against the truth).
 
@@ -172,7 +172,7 @@ def report_minor(results: list[dict]) -> None:
     for r in results:
         kinds.setdefault(r["minor_effect"]["effect"], []).append(r)
     expect = {"computation_delay": ("constant_delay", "fractional_delay"), "gain": ("gain_mismatch",),
-              "bias": ("sensor_bias",)}
+              "bias": ("sensor_bias",), "quantization": ("quantization",)}
     for eff, rs in sorted(kinds.items()):
         reported = [r for r in rs if any(m in expect[eff] for m in r["minor"])]
         line = f"  {eff:18s} {len(rs):3d} cases: none {sum(not r['named'] for r in rs)}, the effect under minor " \
