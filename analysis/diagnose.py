@@ -7,21 +7,27 @@ eqs. 12-19) and measured the gain (ISE, Table 1). Here, for any record:
 1. Nominal simulation: the nominal plant (eq. 1 or ``--plant``) driven by the recorded u(k), held from t_k, the
    initial state fitted. Residual diagnostics (:mod:`.diagnose_evidence`): NRMSE fit, autocorrelation,
    cross-correlation with u (Ljung's bound), residual after large input changes, and where in time it is wrong.
-2. Explanations (:mod:`.diagnose_causes`), each a model extension with fitted parameters. They are compared by
-   BIC, -2 log L + k log N with the Gaussian output-error likelihood (the variance-components likelihood for the
-   fractional delay), never by the in-sample fit: an extension is named only when its BIC is lower than the
-   nominal model's by more than ``BIC_MARGIN`` (10, "very strong" on Kass and Raftery's scale), so that data
-   the nominal model explains to within its noise comes back ``none``. Quantization is established by the data's
-   structure (every value on one lattice, values repeated) and named when q^2/12 is at least 10 % of the
-   residual variance. A varying delay and lost updates both make the input switch late; when both lead, the
-   per-sample delay likelihoods decide (:func:`.diagnose_causes.mixing_comparison`): lost updates give delays of
-   0 or a full period (a two-point distribution), a fractional delay a continuous one (a Beta distribution on
-   [0, h], which needs a log-likelihood ``MIXING_MARGIN`` above the two-point one).
-3. The gain, on held-out data: 5-fold blocked cross-validation (contiguous fifths; parameters and initial state
-   fitted on four, the fifth predicted), the simulation fit and the one-step prediction error (the ARX predictor
-   of eqs. 20-21 around each model) of the nominal against the extended model. For the delay causes also the
-   control gain as the paper measured it: the loop simulated (:func:`canloop.sim.simulate`) with the controller
-   built on model 1 and on model 2, on the nominal plant with the diagnosed delay, ISE of each (mean of 5 seeds).
+2. Explanations (:mod:`.diagnose_causes`), model extensions with fitted parameters, composed along the signal path
+   so that one extended model holds several causes. They are compared by BIC, -2 log L + k log N with the
+   Gaussian output-error likelihood (the variance-components likelihood for the fractional delay), never by the
+   in-sample fit: a cause is *detectable* when adding it lowers the BIC by more than ``BIC_MARGIN`` (10, "very
+   strong" on Kass and Raftery's scale). Quantization is established by the data's structure (every value on one
+   lattice). A varying delay and lost updates both make the input switch late; when both lead, the per-sample
+   delay likelihoods decide (:func:`.diagnose_causes.mixing_comparison`): lost updates give delays of 0 or a full
+   period (a two-point distribution), a fractional delay a continuous one (a Beta distribution on [0, h], which
+   needs a log-likelihood ``MIXING_MARGIN`` above the two-point one).
+3. The gain, on held-out data: 5-fold cross-validation over blocks of ``FOLD_BLOCK`` samples taken in turn (the
+   causes' parameters fitted on four folds, the fifth predicted; the initial state, a nuisance of every model,
+   fitted on the whole record), the simulation fit and the one-step prediction error (the ARX predictor of
+   eqs. 20-21 around each model). For the delay causes also the control gain as the paper measured it: the loop
+   simulated (:func:`canloop.sim.simulate`) with the controller built on model 1 and on model 2, on the nominal
+   plant with the diagnosed delay, ISE of each (mean of 5 seeds).
+4. Practical significance: a detectable cause is *named* only when it matters, its held-out fit gain at least
+   ``FIT_GAIN_MIN`` points or, for a delay, its ISE change at least ``ISE_CHANGE_MIN`` % (quantization: q^2/12 at
+   least 10 % of the residual variance); detectable but negligible, it is reported under ``minor``. Causes are
+   added greedily, best supported first, up to ``MAX_CAUSES``; then one made redundant by the others is dropped
+   and one is swapped for a better supported one (:func:`_refine`). ``causes`` lists them in order of their gain
+   (the held-out fit the model loses without each); ``cause`` is the first.
 
 When t_act is present it is used: the delays and lost updates are then measured, not inferred, and the delay /
 loss explanations simulate the plant with the actual actuation instants.
@@ -245,7 +251,8 @@ def _diagnose(record, plant, h_override, control_gain):
     if quant0 is not None:
         ranking.append({"cause": "quantization", "delta_bic": None,
                         "structural": quant0["share"] >= dc.QUANTIZATION_SHARE, "estimate": {"step": quant0["step"]},
-                        "interval": {"step": quant0["interval"]}, "uncertainty": dc.half_widths({"step": quant0["interval"]}),
+                        "interval": {"step": quant0["interval"]},
+                        "uncertainty": dc.half_widths({"step": quant0["interval"]}),
                         "fit_pct": nrmse_fit_pct(y, dc.quantize(nominal.yhat, quant0["step"], quant0["offset"]))})
     ranking.sort(key=lambda r: (not r["structural"], -(r["delta_bic"] if r["delta_bic"] is not None else -math.inf)))
     dbic0 = {r["cause"]: r["delta_bic"] for r in ranking if r["delta_bic"] is not None}
@@ -667,7 +674,8 @@ def render(rep: dict) -> str:
     g = rep["gain"]["prediction"]
     lines.append("")
     lines.append(f"Gain on held-out data ({g['method']}):")
-    lines.append(f"  simulation fit   nominal {g['nominal']['fit_pct']:.2f} %  extended {g['extended']['fit_pct']:.2f} %"
+    lines.append(f"  simulation fit   nominal {g['nominal']['fit_pct']:.2f} %  "
+                 f"extended {g['extended']['fit_pct']:.2f} %"
                  f"  ({g['fit_pct_gain']:+.2f} points)")
     lines.append(f"  one-step RMS     nominal {g['nominal']['one_step_rms']:.4g}  extended "
                  f"{g['extended']['one_step_rms']:.4g}  (x {g['one_step_rms_ratio']:.3f})")

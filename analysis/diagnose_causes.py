@@ -808,7 +808,8 @@ def describe(ctx: Context, cause: str, est: dict[str, float]) -> str:
         "actuator_saturation": lambda: f"actuator clips u to +-{est['limit']:.4g}",
         "deadzone": lambda: f"actuator deadzone of half-width {est['width']:.4g}",
         "gain_mismatch": lambda: f"plant gain x {est['gain_ratio']:.4g}",
-        "packet_loss": lambda: f"each control update lost with probability {est['rate']:.3g}, actuator holds the last u",
+        "packet_loss": lambda: (f"each control update lost with probability {est['rate']:.3g}, actuator holds the "
+                                "last u"),
         "load_disturbance": lambda: f"plant input u + {est['magnitude']:.4g} from t = {est['time_s']:.4g} s",
         "sensor_bias": lambda: f"measured y = plant output + {est['bias']:.4g}",
         "quantization": lambda: f"measured y = {est['step']:.4g} round(plant output / {est['step']:.4g})",

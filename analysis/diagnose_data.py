@@ -132,7 +132,8 @@ def read_mcap(path: Path) -> MeasuredRecord:
                 f"at least {MIN_SAMPLES}")
         notes.append(f"truncated recording (no footer, cut at byte {rec.recovered.get('truncated_at_bytes')}): "
                      f"diagnosed from the {len(samples)} samples it holds"
-                     + (f"; the last {dropped} dropped, their actuation not recorded before the cut" if dropped else ""))
+                     + (f"; the last {dropped} dropped, their actuation not recorded before the cut"
+                        if dropped else ""))
     if not samples:
         raise InputError(f"{path}: no /loop/sample records with both y and u (is this a canloop recording?)")
 

@@ -139,6 +139,11 @@ def render_html(report: dict, arrays: dict) -> str:
 def write_html(path: Path, report: dict, arrays: dict) -> str:
     from .replay import _write_atomically
 
+    import os
+
     text = render_html(report, arrays)
     _write_atomically(path, lambda stream: stream.write(text))
+    mask = os.umask(0)
+    os.umask(mask)
+    os.chmod(path, 0o666 & ~mask)  # a page to open and share, not a private temporary file
     return str(path)

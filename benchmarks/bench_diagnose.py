@@ -221,7 +221,7 @@ def report_short(results: list[dict], plots: str | None) -> None:
             ax.plot(j, true / H, "k_", ms=10, mew=2)
         ax.set_xlabel("case (sorted by the true mean delay)")
         ax.set_ylabel("mean delay / h")
-        ax.set_title("40 s closed-loop records: blind estimate and 95 % interval (red: misses) against the truth (black)")
+        ax.set_title("40 s closed-loop records: blind estimate and 95 % interval (red: misses), truth (black)")
         ax.xaxis.get_major_locator().set_params(integer=True)
         fig.tight_layout()
         path = Path(plots) / "bench_short_delay_intervals.png"
