@@ -153,13 +153,14 @@ def test_plots_show_the_data_and_the_residual_diagnostics(tmp_path, capsys, save
     np.testing.assert_array_equal(y, case.y)
     np.testing.assert_array_equal(saved_figures.line(inputs, index=0)[1], case.u)
     labels = [ln.get_label() for ln in outputs.get_lines()]
-    assert labels == ["measured y", f"nominal (fit {rep['nominal']['fit_pct']:.1f} %)",
+    assert labels == ["measured y", f"nominal model (fit {rep['nominal']['fit_pct']:.1f} %)",
                       f"extended: constant_delay (fit {rep['extended']['fit_pct']:.1f} %)"]
     nominal = saved_figures.line(outputs, labels[1])[1]
     extended = saved_figures.line(outputs, labels[2])[1]
     # the extension fits the measured y better than the nominal model, as its fit % says
     assert np.sum((y - extended) ** 2) < np.sum((y - nominal) ** 2)
-    assert (outputs.get_ylabel(), inputs.get_ylabel(), inputs.get_xlabel()) == ("y", "u (recorded)", "t (s)")
+    assert (outputs.get_ylabel(), inputs.get_ylabel(), inputs.get_xlabel()) == (
+        "output y", "recorded control value u", "time t (s)")
     residual_ax, _, acf_ax, ccf_ax = saved_figures["diagnose_residuals.png"].axes
     np.testing.assert_allclose(saved_figures.line(residual_ax, index=0)[1], y - nominal, rtol=0, atol=1e-12)
     ev = rep["nominal"]["residual"]
@@ -168,7 +169,7 @@ def test_plots_show_the_data_and_the_residual_diagnostics(tmp_path, capsys, save
         np.testing.assert_allclose(stem.markerline.get_xdata(), ev[key]["lags"])
         np.testing.assert_allclose(stem.markerline.get_ydata(), ev[key]["rho"])
         bounds = sorted(ln.get_ydata()[0] for ln in ax.get_lines() if ln is not stem.markerline
-                        and ln is not stem.baseline)
+                        and ln is not stem.baseline and ln.get_ydata()[0] != 0.0)  # not the zero line
         assert bounds == pytest.approx([-ev[key]["bound_99"], ev[key]["bound_99"]])
 
 
