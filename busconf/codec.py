@@ -65,7 +65,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
-from canloop.busconf.messages import Control, Heartbeat, Measurement
+from canloop.busconf.messages import Actuated, Control, Heartbeat, Measurement
 from canloop.errors import InputError
 
 DBC_PATH = Path(__file__).with_name("canloop.dbc")
@@ -379,7 +379,8 @@ class FrameCodec:
     def to_payload(self, decoded: Decoded, seq: int | None = None) -> Any:
         """The node dataclass for a decoded frame (``seq`` = unwrapped sequence index, default the raw one).
 
-        Measurement -> ``Measurement(k, y)``, Control -> ``Control(k, u)``, heartbeats -> :class:`Heartbeat`;
+        Measurement -> ``Measurement(k, y)``, Control -> ``Control(k, u)``, Actuated -> ``Actuated(k, delay_s)``,
+        heartbeats -> :class:`Heartbeat`;
         any other message is returned as the :class:`Decoded` itself.
         """
         s = decoded.signals
@@ -388,6 +389,8 @@ class FrameCodec:
             return Measurement(k=k, y=float(s["y"]))
         if decoded.name == "Control":
             return Control(k=k, u=float(s["u"]))
+        if decoded.name == "Actuated":
+            return Actuated(k=k, delay_s=float(s["delay_s"]))
         if decoded.name.endswith("Heartbeat"):
             table = self.value_table(decoded.name, "state")
             return Heartbeat(

@@ -1,7 +1,7 @@
 """What the nodes say to each other, independent of how it is carried (CAN frame or virtual-bus event).
 
-These are the decoded contents of the DBC messages in busconf/canloop.dbc (``Measurement``, ``Control`` and the
-heartbeats); encoding to bytes (with the sequence counter and end-to-end protection) is the codec's job
+These are the decoded contents of the DBC messages in busconf/canloop.dbc (``Measurement``, ``Control``,
+``Actuated`` and the heartbeats); encoding to bytes (with the sequence counter and end-to-end protection) is the codec's job
 (:mod:`canloop.busconf.codec`), not the nodes'. They live in the bus room so that the codec needs no node code;
 the nodes (:mod:`canloop.nodes`) import them from here.
 """
@@ -25,6 +25,15 @@ class Control:
 
     k: int
     u: float
+
+
+@dataclass(frozen=True, slots=True)
+class Actuated:
+    """Actuator -> controller: u(k) was written to the plant at t_k + delay_s (the measured-delay compensator,
+    :mod:`canloop.nodes.compensation`). The instant is on the time base the nodes share (t_k = t0 + k h)."""
+
+    k: int
+    delay_s: float
 
 
 @dataclass(frozen=True, slots=True)

@@ -86,6 +86,15 @@ class Actuator:
         """Injected delay of sample k (the sequence is repeated if the run outlasts it)."""
         return float(self.delays_s[k % len(self.delays_s)])
 
+    def due_delay(self, k: int) -> float:
+        """When u(k) is due, after t_k: the injected delay (a compensator's actuator may hold it longer)."""
+        return self.tau(k)
+
+    def report(self, k: int, t: float):
+        """What the actuator tells the controller after writing u(k) at t: nothing (the paper's actuator). The
+        measured-delay compensator's actuator returns an ``Actuated`` message (:mod:`canloop.nodes.compensation`)."""
+        return None
+
     def on_control(self, t_arrival: float, c: Control) -> Actuation | None:
         if self.last_scheduled_k is not None and c.k <= self.last_scheduled_k:
             self.events["duplicate" if c.k == self.last_scheduled_k else "out_of_order"] += 1
@@ -98,7 +107,7 @@ class Actuator:
             self.tripped = False
             self.events["watchdog_recover"] += 1
         t_k = self.t0 + c.k * self.h
-        t_due = t_k + self.tau(c.k)
+        t_due = t_k + self.due_delay(c.k)
         t_ready = t_arrival + self.computation_s
         overrun = t_ready > t_due
         if overrun:

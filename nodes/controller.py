@@ -88,7 +88,7 @@ class AdaptiveController:
         if theta is not None:
             self.rls.theta = [float(v) for v in theta]
             try:
-                self.rst = pole_placement(self.rls.theta_list(), self.settings.design)
+                self.rst = pole_placement(self.design_theta(), self.settings.design)
             except DesignRefused:
                 self.events["design_refused"] += 1
         self._valid = 0
@@ -97,7 +97,7 @@ class AdaptiveController:
 
     def _steady_history(self, y: float, r: float) -> None:
         """Fill the past with the steady state of output y: u = y A(1) / B(1) under the current estimate."""
-        theta = self.rls.theta_list()
+        theta = self.design_theta()
         a_sum, b_sum = 1.0 - theta[0] - theta[1], sum(theta[N_A:])
         u_ss = y * a_sum / b_sum if abs(b_sum) > 1e-9 and math.isfinite(b_sum) else 0.0
         depth = len(self._y)
@@ -128,14 +128,13 @@ class AdaptiveController:
 
         # Identification: phi(k) = [y(k-1), y(k-2), u(k-1), ...] (eq. 20/21), only over samples that happened.
         if self._valid >= max(N_A, self._nb):
-            phi = self.rls.regressor(self._y, self._u)
-            self.last_error = self.rls.update(phi, y)
+            self.last_error = self._identify(k, y)
         else:
             self.last_error = float("nan")
 
         # Design: solve the Diophantine equation for the new estimate (eqs. 22-23).
         try:
-            self.rst = pole_placement(self.rls.theta_list(), self.settings.design)
+            self.rst = pole_placement(self.design_theta(), self.settings.design)
         except DesignRefused:
             self.events["design_refused"] += 1
 
@@ -149,6 +148,15 @@ class AdaptiveController:
         self._push(y, u, r)
         self._valid += 1
         return Control(k, u)
+
+    def _identify(self, k: int, y: float) -> float:
+        """One identifier step with y(k) and phi(k) (eq. 20/21); the a-priori prediction error. A compensator's
+        controller (:mod:`canloop.nodes.compensation`) overrides this and :meth:`design_theta`."""
+        return self.rls.update(self.rls.regressor(self._y, self._u), y)
+
+    def design_theta(self) -> list[float]:
+        """The model the design solves for, [a_1, a_2, b_1, ..] in eq. 20/21 order: the estimate itself."""
+        return self.rls.theta_list()
 
     def _control_law(self, y: float, r: float) -> float:
         """R u(k) = T r(k) - S y(k): eq. 22 (model 1) or eq. 23 (model 2) with R monic."""

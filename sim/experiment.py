@@ -23,6 +23,7 @@ from canloop import paper, settings_json
 from canloop.busconf.canbus import PeriodicSource
 from canloop.errors import InputError
 from canloop.nodes.actuator import WatchdogSettings
+from canloop.nodes.compensation import COMPENSATORS
 from canloop.nodes.controller import ControllerSettings
 from canloop.nodes.design import DesignSpec
 from canloop.nodes.identification import RLSSettings
@@ -170,6 +171,12 @@ class ExperimentConfig:
     # resumes from the last estimate ("estimate") or re-initialises ("initial"): AdaptiveController.resume
     controller_restarts: tuple[tuple[float, float], ...] = ()
     restart_from: str = "estimate"
+    # issue 11: the delay compensator, a name of canloop.nodes.compensation.COMPENSATORS: "none" (the paper's
+    # models 1 and 2), "buffered" (the actuator holds u(k) until t_k + d) or "measured" (the actuator reports
+    # each actuation instant; model 2's structure with the numerator a function of the known delay)
+    compensator: str = "none"
+    buffer_s: float | None = None  # buffered: d, 0 <= d < h; None: buffer_percentile of the delays (LoopSetup)
+    buffer_percentile: float = 99.0
 
     def __post_init__(self) -> None:
         if self.model not in (1, 2):
@@ -187,6 +194,27 @@ class ExperimentConfig:
             raise InputError(f"restart_from {self.restart_from!r}: use estimate or initial")
         if self.bitrate_bps <= 0:
             raise InputError(f"bit rate {self.bitrate_bps!r}: must be > 0 bit/s")
+        if self.compensator not in COMPENSATORS:
+            raise InputError(f"compensator {self.compensator!r}: use one of {', '.join(COMPENSATORS)}")
+        if self.compensator == "measured" and self.model != 2:
+            raise InputError(f"compensator measured with model {self.model}: it has model 2's structure (eq. 21, "
+                             "its numerator a function of the measured delay); leave the model at 2")
+        if self.buffer_s is not None:
+            if self.compensator != "buffered":
+                raise InputError(f"buffer {self.buffer_s!r} s: only the buffered compensator holds u(k) to t_k + d")
+            if not (isinstance(self.buffer_s, (int, float)) and math.isfinite(self.buffer_s)
+                    and 0.0 <= self.buffer_s < self.h):
+                raise InputError(f"buffer {self.buffer_s!r} s: the fixed actuation instant t_k + d must lie within "
+                                 f"the sampling period, 0 <= d < h = {self.h:g} s")
+        if not (math.isfinite(self.buffer_percentile) and 0.0 < self.buffer_percentile <= 100.0):
+            raise InputError(f"buffer percentile {self.buffer_percentile!r}: must be in (0, 100]")
+
+    @property
+    def loop_name(self) -> str:
+        """What the table rows call this loop: ``model 1``, ``model 2``, ``buffered`` or ``measured``."""
+        if self.compensator == "none":
+            return f"model {self.model}"
+        return self.compensator if self.model == 2 else f"{self.compensator}, model {self.model}"
 
     @property
     def n_samples(self) -> int:

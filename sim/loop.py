@@ -33,7 +33,7 @@ from enum import IntEnum
 
 import numpy as np
 
-from canloop.sim.experiment import ExperimentConfig, diverged, ise_continuous, ise_coverage, ise_sampled
+from canloop.sim.experiment import LOOP_MESSAGES, ExperimentConfig, diverged, ise_continuous, ise_coverage, ise_sampled
 from canloop.sim.setup import LoopSetup
 from canloop.nodes.actuator import Actuation
 from canloop.busconf.messages import Control, Measurement
@@ -56,7 +56,7 @@ class Trace:
     t_act: np.ndarray  # instant u(k) was written to the plant
     t_meas_rx: np.ndarray  # measurement frame received by the controller
     t_ctrl_rx: np.ndarray  # control frame received by the actuator
-    theta: np.ndarray  # estimate after sample k, eq. 20/21 order
+    theta: np.ndarray  # estimate after sample k, eq. 20/21 order (measured: canloop.nodes.compensation's)
     prediction_error: np.ndarray
     ise_sampled: float
     events: dict[str, int] = field(default_factory=dict)
@@ -77,6 +77,7 @@ class Trace:
         return self.ise_continuous if self.config.ise_definition == "continuous" else self.ise_sampled
     watchdog_log: list[tuple[float, str]] = field(default_factory=list)  # (instant, "trip" | "recover")
     applied_k: list[int] = field(default_factory=list)  # sample index of every value written, in write order
+    design_theta: np.ndarray | None = None  # the model the last design solved for (eq. 20/21 order)
 
     @property
     def tau_actual(self) -> np.ndarray:
@@ -125,6 +126,7 @@ class EventKind(IntEnum):
     WATCHDOG = 5
     INTRUDE = 6
     RESTART = 7
+    DELIVER_REPORT = 8  # the measured compensator's Actuated frame; last, so it moves nothing else
 
 
 def simulate(cfg: ExperimentConfig, integrator=PlantIntegrator) -> Trace:
@@ -152,6 +154,7 @@ class _Run:
 
         codec = default_codec()  # frame layouts and quantisation from busconf/canloop.dbc
         self.meas_spec, self.ctrl_spec = codec.spec("Measurement"), codec.spec("Control")
+        self.report_spec = codec.spec("Actuated")
         self.quantise_u = codec.quantiser("Control", "u")
 
         self.plant = integrator(cfg.plant, record=True)
@@ -165,7 +168,8 @@ class _Run:
         ]
         self.bus = CanBusModel(cfg.bitrate_bps, sources=sources, seed=cfg.seed)
         self.timing = cfg.timing
-        self.link = _FramedLink(codec, cfg.bus_faults, h) if cfg.bus_faults.active else _PlainLink()
+        self.link = (_FramedLink(codec, cfg.bus_faults, h, setup.compensator.reports_actuation)
+                     if cfg.bus_faults.active else _PlainLink())
 
         nan = np.full(n, np.nan)
         self.t_s = np.arange(n) * h
@@ -189,6 +193,7 @@ class _Run:
             EventKind.WATCHDOG: self._on_watchdog,
             EventKind.INTRUDE: self._on_intrude,
             EventKind.RESTART: self._on_restart,
+            EventKind.DELIVER_REPORT: self._on_deliver_report,
         }
 
     def at(self, t: float, kind: EventKind, payload=None) -> None:
@@ -277,6 +282,19 @@ class _Run:
             self.plant.apply_at(t, self.fx.actuate(u) + self.fx.load(t))
             self.t_act[a.k] = t
             self.applied_k.append(a.k)
+            report = self.actuator.report(a.k, t)
+            if report is not None:  # the measured compensator: Actuated(k, delay) back to the controller
+                tx = self.bus.transmit(t + self.timing.actuator_s, self.report_spec.frame_id, self.report_spec.dlc)
+                for t_rx, frame in self.link.send("Actuated", report, tx, self.bus):
+                    self.at(t_rx, EventKind.DELIVER_REPORT, frame)
+
+    def _on_deliver_report(self, t: float, frame) -> None:
+        """The controller receives an Actuated frame: the instant u(k) was written (the measured compensator)."""
+        if self.controller_down:
+            return
+        report = self.link.to_controller(frame, self.n)
+        if report is not None:
+            self.controller.on_actuated(report)
 
     def _on_load(self, t: float, _payload) -> None:
         self.plant.apply_at(t, self.fx.actuate(self.actuator.u) + self.fx.load(t))
@@ -348,6 +366,7 @@ class _Run:
             output_at=plant.outputs,
             watchdog_log=self.watchdog_log,
             applied_k=self.applied_k,
+            design_theta=np.array(self.controller.design_theta()),
         )
 
 
@@ -388,7 +407,7 @@ class _FramedLink:
     ``reordered``, ``corrupted``, and ``intruder.random`` / ``intruder.forged`` / ``intruder.replay``.
     """
 
-    def __init__(self, codec, faults, h: float) -> None:
+    def __init__(self, codec, faults, h: float, reports: bool = False) -> None:
         from collections import Counter
 
         from canloop.busconf.codec import Receiver
@@ -398,8 +417,9 @@ class _FramedLink:
         self.h = h
         self.rng = np.random.default_rng(np.random.SeedSequence([int(faults.seed), 0xFA017]))
         self.intruder_rng = np.random.default_rng(np.random.SeedSequence([int(faults.seed), 0x1A7]))
-        self.counters = {"Measurement": 0, "Control": 0}
-        self.controller_rx = Receiver(codec, ("Measurement",))
+        self.counters = {"Measurement": 0, "Control": 0, "Actuated": 0}
+        self.controller_messages = ("Measurement", "Actuated") if reports else ("Measurement",)
+        self.controller_rx = Receiver(codec, self.controller_messages)
         self.retired_rx: list = []  # receivers of controller nodes that were restarted
         self.actuator_rx = Receiver(codec, ("Control",))
         self.sent_control: list = []  # valid Control frames as sent (what an intruder can record and replay)
@@ -417,6 +437,8 @@ class _FramedLink:
         msg = self._encode(name, obj)
         if name == "Control":
             self.sent_control.append(msg)
+        if name not in LOOP_MESSAGES:  # the compensator's report: never faulted, and no draw (the faults of the
+            return [(tx.end_s, (msg, "loop"))]  # loop's frames are the same with and without it)
         f = self.faults
         draw = self.rng.random(4)  # always four draws per frame: the fault stream does not shift with the rates
         where = int(self.rng.integers(0, 8))
@@ -456,7 +478,7 @@ class _FramedLink:
         from canloop.busconf.codec import Receiver
 
         self.retired_rx.append(self.controller_rx)
-        self.controller_rx = Receiver(self.codec, ("Measurement",))
+        self.controller_rx = Receiver(self.codec, self.controller_messages)
         self.controller_rx.guard.prime("Measurement", math.ceil(t / self.h - 1e-9) - 1)
 
     def intruder_instants(self, duration_s: float) -> list[float]:

@@ -4,19 +4,64 @@ The virtual-time runtime (:func:`canloop.sim.loop.simulate`) and the real-proces
 (:mod:`canloop.realtime.drivers`) build their sensor, controller and actuator here, from the same
 :class:`~canloop.sim.experiment.ExperimentConfig`, and share the rules that depend on the experiment's length
 (:meth:`LoopSetup.counts_as_outage`).
+
+The compensator (``cfg.compensator``, :data:`canloop.nodes.compensation.COMPENSATORS`) decides which controller and
+actuator objects are built (:data:`NODE_BUILDERS`): the paper's for ``none``, the buffered actuator and a
+controller starting from the exact model at tau = d for ``buffered``, the reporting actuator and the
+measured-delay controller for ``measured``. d defaults to :func:`default_buffer_s`.
 """
 
 from __future__ import annotations
 
+import functools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from functools import cached_property
 
 import numpy as np
 
+from canloop.errors import InputError
 from canloop.nodes.actuator import Actuator
+from canloop.nodes.compensation import COMPENSATORS, BufferedActuator, MeasuredDelayController, ReportingActuator
 from canloop.nodes.controller import AdaptiveController
 from canloop.nodes.sensor import Sensor
 from canloop.sim.experiment import ExperimentConfig
+
+#: draws of a delay spec's generator for the buffer's percentile (independent of the run's seed)
+BUFFER_DRAWS = 200_000
+#: the buffer is never set below the loop's own delay (computation and two frames) plus this margin
+BUFFER_MARGIN_S = 1e-4
+
+
+@functools.lru_cache(maxsize=64)
+def delay_percentile(spec: str, h: float, percentile: float) -> float:
+    """The percentile of a delay spec's distribution, from BUFFER_DRAWS draws of its own generator (seed 0)."""
+    from canloop.sim.delays import parse_delay
+
+    draws = parse_delay(spec).values(BUFFER_DRAWS, 0, h)
+    return float(np.percentile(draws, percentile, method="higher"))
+
+
+def natural_delay_s(cfg: ExperimentConfig) -> float:
+    """The loop's own sampling-to-actuation delay without contention: the three nodes' computation times and the
+    Measurement and Control frames (worst-case stuffing) at the configured bit rate."""
+    from canloop.busconf.canbus import frame_time_s
+
+    t = cfg.timing
+    return t.sensor_s + t.controller_s + t.actuator_s + 2 * frame_time_s(cfg.bitrate_bps, 8)
+
+
+def default_buffer_s(cfg: ExperimentConfig) -> float:
+    """d of the buffered compensator when ``cfg.buffer_s`` is None: the ``buffer_percentile``-th percentile of
+    the delay sequence's distribution (99 by default: a frame later than t_k + d, 1 % of them, is applied on
+    arrival), and no less than the loop's own delay (:func:`natural_delay_s`) plus 0.1 ms. An InputError when
+    that is not below h: a buffer cannot hold every sample to a fixed instant within its period."""
+    d = max(delay_percentile(cfg.delay, cfg.h, cfg.buffer_percentile), natural_delay_s(cfg) + BUFFER_MARGIN_S)
+    if d >= cfg.h:
+        raise InputError(f"delay {cfg.delay!r}: its {cfg.buffer_percentile:g}th percentile, {d:g} s, is not within "
+                         f"the period h = {cfg.h:g} s: the buffered compensator needs a fixed actuation instant "
+                         "t_k + d with d < h; give --buffer D below h (later frames are applied on arrival)")
+    return d
 
 
 @dataclass
@@ -32,6 +77,25 @@ class LoopSetup:
         if not (math.isfinite(self.speed) and self.speed > 0):
             raise ValueError(f"speed must be a finite number > 0, got {self.speed!r}")
         self.taus = parse_delay(self.cfg.delay).values(self.cfg.n_samples, self.cfg.seed, self.cfg.h)
+        if self.cfg.compensator == "buffered":
+            self.buffer_s  # noqa: B018 - a buffer beyond the period fails here, before a node is built
+        if self.cfg.compensator == "measured" and np.any(self.taus >= self.h):
+            outside = float(np.mean(self.taus >= self.h))
+            raise InputError(f"delay {self.cfg.delay!r}: {outside:.1%} of its delays are not within the period "
+                             f"[0, h = {self.h:g} s); the measured compensator's model (eq. 14 with "
+                             "Gamma_2(tau), Gamma_3(tau)) holds delays shorter than a period")
+
+    @property
+    def compensator(self):
+        """The compensator's description (:class:`canloop.nodes.compensation.Compensator`)."""
+        return COMPENSATORS[self.cfg.compensator]
+
+    @cached_property
+    def buffer_s(self) -> float | None:
+        """The buffered compensator's d (``cfg.buffer_s`` or :func:`default_buffer_s`); None for the others."""
+        if self.cfg.compensator != "buffered":
+            return None
+        return self.cfg.buffer_s if self.cfg.buffer_s is not None else default_buffer_s(self.cfg)
 
     @property
     def n(self) -> int:
@@ -53,14 +117,59 @@ class LoopSetup:
         return Sensor(self.h, quantise=quantiser("Measurement", "y"))
 
     def controller(self) -> AdaptiveController:
-        return AdaptiveController(self.cfg.controller_settings(), self.cfg.reference)
+        return NODE_BUILDERS[self.cfg.compensator][0](self)
 
     def actuator(self, computation_s: float = 0.0) -> Actuator:
         """The actuator. ``computation_s``: its modelled computation time (virtual time: the configured
         ``timing.actuator_s``; the processes: 0, their real computation time is in the measured instant)."""
-        return Actuator(self.taus, self.h, computation_s=computation_s, watchdog=self.cfg.watchdog)
+        return NODE_BUILDERS[self.cfg.compensator][1](self, computation_s=computation_s, watchdog=self.cfg.watchdog)
 
     def counts_as_outage(self, deadline_s: float) -> bool:
         """A watchdog deadline inside the experiment is an outage; one after its end is the loop's last frame
         having been sent (no trip, in both runtimes)."""
         return deadline_s <= self.cfg.duration_s
+
+
+def _paper_controller(setup: LoopSetup) -> AdaptiveController:
+    return AdaptiveController(setup.cfg.controller_settings(), setup.cfg.reference)
+
+
+def _buffered_controller(setup: LoopSetup) -> AdaptiveController:
+    """Model 1 or 2 starting from the nominal plant's exact parameters at the constant delay d (eq. 18)."""
+    cfg, settings = setup.cfg, setup.cfg.controller_settings()
+    if cfg.rls.theta0 is None:
+        from canloop.nodes.identification import n_b
+        from canloop.plant.model import discrete_parameters
+
+        theta0 = discrete_parameters(cfg.plant, cfg.h, setup.buffer_s, n_b(cfg.model))
+        settings = replace(settings, rls=replace(settings.rls, theta0=tuple(float(v) for v in theta0)))
+    return AdaptiveController(settings, cfg.reference)
+
+
+def _measured_controller(setup: LoopSetup) -> AdaptiveController:
+    from canloop.plant.delay_dependence import measured_parameters
+
+    cfg = setup.cfg
+    return MeasuredDelayController(cfg.controller_settings(), cfg.reference, measured_parameters(cfg.plant, cfg.h))
+
+
+def _paper_actuator(setup: LoopSetup, **kwargs) -> Actuator:
+    return Actuator(setup.taus, setup.h, **kwargs)
+
+
+def _buffered_actuator(setup: LoopSetup, **kwargs) -> Actuator:
+    return BufferedActuator(setup.taus, setup.h, setup.buffer_s, **kwargs)
+
+
+def _reporting_actuator(setup: LoopSetup, **kwargs) -> Actuator:
+    from canloop.busconf.codec import quantiser
+
+    return ReportingActuator(setup.taus, setup.h, quantise=quantiser("Actuated", "delay_s"), **kwargs)
+
+
+#: compensator name -> (controller builder, actuator builder), each taking the LoopSetup
+NODE_BUILDERS = {
+    "none": (_paper_controller, _paper_actuator),
+    "buffered": (_buffered_controller, _buffered_actuator),
+    "measured": (_measured_controller, _reporting_actuator),
+}
