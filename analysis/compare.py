@@ -202,12 +202,20 @@ def _fmt(value: Any, spec: str = ".5f") -> str:
     return "-" if value is None else format(value, spec)
 
 
+def _loop_name(cfg: dict[str, Any]) -> str:
+    """model 1 / model 2, or the compensator's name (a recording made before compensators: model N)."""
+    compensator = cfg.get("compensator", "none")
+    if compensator == "none":
+        return f"model {cfg['model']}"
+    return compensator if cfg["model"] == 2 else f"{compensator}, model {cfg['model']}"
+
+
 def human(doc: dict[str, Any], top: int = 10, show_all: bool = False) -> str:
     from canloop.sim.experiment import ise_partial_note
 
     cfg = doc["config"]
     lines = [
-        f"recording   {doc['file']}: model {cfg['model']}, {cfg['delay']}, seed {cfg['seed']}, speed "
+        f"recording   {doc['file']}: {_loop_name(cfg)}, {cfg['delay']}, seed {cfg['seed']}, speed "
         f"{_fmt(doc['speed'], 'g')}; {doc['samples_recorded']} of {doc['samples']} samples recorded"
         + (f", {len(doc['samples_not_actuated'])} never actuated" if doc["samples_not_actuated"] else ""),
         *([f"config      {doc['config_note']}"] if doc.get("config_note") else []),

@@ -49,7 +49,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -87,6 +87,17 @@ COMPENSATORS = {c.name: c for c in (
                 "shared time base; delays below a period, reported by the actuator; independent from sample to "
                 "sample", 3, True),
 )}
+
+
+def measured_regressor(y_past: Sequence[float], u_past: Sequence[float], tau_past: Sequence[float], h: float,
+                       degree: int = BASIS_DEGREE) -> list[float]:
+    """phi(k) of the delay-dependent model (module docstring) from y_past = [y(k-1), y(k-2)], u_past = [u(k-1),
+    u(k-2), u(k-3)] and tau_past = [tau_(k-1), tau_(k-2)]: y(k) = phi(k)^T theta."""
+    phi = [float(v) for v in y_past[:N_A]] + [float(v) for v in u_past[:N_A]]
+    for m in range(N_A):
+        du = float(u_past[m + 1]) - float(u_past[m])  # u(k-m-2) - u(k-m-1)
+        phi += [v * du for v in basis(float(tau_past[m]) / h, degree)]
+    return phi
 
 
 class BufferedActuator(Actuator):
@@ -134,7 +145,10 @@ class MeasuredDelayController(AdaptiveController):
                  degree: int = BASIS_DEGREE):
         if settings.model != 2:
             raise ValueError("the measured-delay controller has model 2's structure (eq. 21, 23); model must be 2")
-        super().__init__(settings, reference)
+        # the base class builds model 2's identifier from theta0, which here may hold this model's parameters:
+        # it starts from the nominal plant, and theta(0) is set below
+        super().__init__(replace(settings, rls=replace(settings.rls, theta0=None)), reference)
+        self.settings = settings
         self.degree = int(degree)
         n_params = 2 * N_A + N_A * self.degree
         nominal = [float(v) for v in nominal]
@@ -212,10 +226,7 @@ class MeasuredDelayController(AdaptiveController):
         if tau1 is None or tau2 is None:
             self.events["identification_skipped"] += 1
             return float("nan")
-        du1, du2 = us[1] - us[0], us[2] - us[1]  # u(j-2) - u(j-1), u(j-3) - u(j-2)
-        phi = (list(ys) + list(us[:N_A]) + [v * du1 for v in basis(tau1 / self.h, self.degree)]
-               + [v * du2 for v in basis(tau2 / self.h, self.degree)])
-        return self.rls.update(phi, y_j)
+        return self.rls.update(measured_regressor(ys, us, (tau1, tau2), self.h, self.degree), y_j)
 
     def design_theta(self) -> list[float]:
         """[a_1, a_2, b_1, b_2, b_3] (eq. 21 order) of E[B(tau)]: b_i = b0_i - E[d_i] + E[d_(i-1)], E[d_m] =

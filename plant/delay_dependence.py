@@ -28,7 +28,7 @@ import functools
 
 import numpy as np
 
-from .model import ContinuousPlant, fractional_delay_matrices
+from .model import ContinuousPlant, fractional_delay_matrices, zoh
 
 #: degree of the polynomial basis in s = tau / h for d_m(tau): 3 (fit error 0.02 % of max |d_1| here)
 BASIS_DEGREE = 3
@@ -36,6 +36,7 @@ BASIS_DEGREE = 3
 FIT_POINTS = 200
 
 
+@functools.lru_cache(maxsize=32)
 def _structure(plant: ContinuousPlant, h: float):
     """(c, F, C, Gamma_1): the characteristic polynomial's coefficients [1, c_1 .. c_n], the matrices F_m."""
     Phi, gammas, _ = fractional_delay_matrices(plant, h, 0.0)
@@ -72,10 +73,28 @@ def basis(s: float, degree: int = BASIS_DEGREE) -> list[float]:
     return out
 
 
+def _delay_terms_on_grid(plant: ContinuousPlant, h: float, points: int) -> tuple[np.ndarray, np.ndarray]:
+    """(tau_i, d_m(tau_i)) on tau_i = i h / points: two matrix exponentials, the grid by the semigroup property
+    (e^(M i delta) = (e^(M delta))^i for Van Loan's augmented M), so building a controller stays fast."""
+    A, B, _ = plant.state_space
+    n = A.shape[0]
+    _, F, C, _ = _structure(plant, h)
+    rows = np.array([C @ Fm for Fm in F])  # (n, n): d_m = rows[m] Gamma_3
+    Phi, _ = zoh(A, B, h)
+    step_Phi, step_int = zoh(A, B, h / points)
+    E, integral = np.eye(n), np.zeros(n)  # e^(A tau), int_0^tau e^(A s) ds B
+    taus, out = np.arange(points) * (h / points), np.empty((points, n))
+    for i in range(points):
+        # Gamma_3(tau) = e^(A (h - tau)) int_0^tau e^(A s) ds B = Phi e^(-A tau) int_0^tau ... (eq. 17)
+        out[i] = rows @ (Phi @ np.linalg.solve(E, integral))
+        integral = integral + E @ step_int
+        E = E @ step_Phi
+    return taus, out
+
+
 @functools.lru_cache(maxsize=32)
 def _fit(plant: ContinuousPlant, h: float, degree: int) -> tuple[np.ndarray, float]:
-    taus = np.arange(FIT_POINTS) * (h / FIT_POINTS)
-    exact = np.array([delay_terms(plant, h, t) for t in taus])  # (points, n)
+    taus, exact = _delay_terms_on_grid(plant, h, FIT_POINTS)  # (points, n)
     X = np.array([basis(t / h, degree) for t in taus])
     coef, *_ = np.linalg.lstsq(X, exact, rcond=None)  # (degree, n)
     return coef.T.copy(), float(np.max(np.abs(X @ coef - exact)))

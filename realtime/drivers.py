@@ -41,7 +41,7 @@ from typing import Any, Callable, Protocol
 
 from canloop.sim.setup import LoopSetup
 from canloop.nodes.actuator import Actuation
-from canloop.busconf.messages import Control, Measurement
+from canloop.busconf.messages import Actuated, Control, Measurement
 
 #: wall seconds a receiving loop waits at most before it looks at its stop flag and the clock again
 POLL_WALL_S = 0.05
@@ -175,7 +175,9 @@ class ControllerDriver(_Driver):
 
         self.controller = setup.controller()
         self.codec = codec or FrameCodec()
-        self.receiver = Receiver(self.codec, messages=("Measurement",))
+        # the measured compensator's controller also consumes the actuator's reports (Actuated)
+        reports = ("Actuated",) if setup.compensator.reports_actuation else ()
+        self.receiver = Receiver(self.codec, messages=("Measurement",) + reports)
         self.mirror = EventMirror(self.controller.events, sink, self.RENAME)
         cfg = setup.cfg
         self._window = cfg.ise_window_s
@@ -199,6 +201,10 @@ class ControllerDriver(_Driver):
             m = self.receiver.receive(msg)
         except FrameRejected as err:
             self.reject(err, msg, t_rx)
+            return
+        if isinstance(m, Actuated):
+            self.controller.on_actuated(m)
+            self.mirror.sync(t_rx, m.k)
             return
         if not isinstance(m, Measurement):
             return
@@ -296,6 +302,10 @@ class ActuatorDriver(_Driver):
             self.work_ns.append(time.perf_counter_ns() - woke)
             t_act = t
             self.actuated += 1
+            report = self.actuator.report(a.k, t)
+            if report is not None:  # the measured compensator: when u(k) was written, back to the controller
+                self.bus.send(self.codec.encode_payload(report))
+                self.frames_sent += 1
         self.mirror.sync(t, a.k)
         self.recorded.add(a.k)
         self.sink.sample({

@@ -353,12 +353,14 @@ class Launcher:
 
 
 def default_run_dir(root: Path, setup: Any) -> Path:
-    """``<root>/<YYYYmmdd-HHMMSS>-m<model>-<delay>-s<seed>`` (``-2``, ``-3`` ... when it exists)."""
+    """``<root>/<YYYYmmdd-HHMMSS>-m<model>-<delay>-s<seed>`` (``-2``, ``-3`` ... when it exists); a compensator's
+    name instead of ``m<model>``."""
     import re
 
     cfg = setup.cfg
     delay = re.sub(r"[^A-Za-z0-9.]+", "_", cfg.delay)[:40]
-    base = f"{time.strftime('%Y%m%d-%H%M%S')}-m{cfg.model}-{delay}-s{cfg.seed}"
+    loop = f"m{cfg.model}" if cfg.compensator == "none" else cfg.compensator
+    base = f"{time.strftime('%Y%m%d-%H%M%S')}-{loop}-{delay}-s{cfg.seed}"
     path = root / base
     i = 2
     while path.exists():

@@ -103,6 +103,8 @@ class Trace:
             "ise_sampled": self.ise_sampled,
             "ise_continuous": self.ise_continuous,
             "theta": [float(v) for v in self.theta[-1]],
+            "compensator": self.config.compensator,
+            "design_theta": None if self.design_theta is None else [float(v) for v in self.design_theta],
             "delay_mean_ms": float(np.mean(tau[ok]) * 1000.0),
             "delay_std_s": float(np.std(tau[ok])),
             "delay_injected_mean_ms": float(np.mean(self.tau_injected) * 1000.0),

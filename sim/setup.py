@@ -79,6 +79,12 @@ class LoopSetup:
         self.taus = parse_delay(self.cfg.delay).values(self.cfg.n_samples, self.cfg.seed, self.cfg.h)
         if self.cfg.compensator == "buffered":
             self.buffer_s  # noqa: B018 - a buffer beyond the period fails here, before a node is built
+        if self.cfg.compensator == "measured":
+            from canloop.plant.delay_dependence import measured_parameters
+
+            # the nominal plant's parameters of the delay-dependent model: computed here, before a runtime's
+            # clock starts, not when the controller node is built
+            self.measured_nominal = measured_parameters(self.cfg.plant, self.cfg.h)
         if self.cfg.compensator == "measured" and np.any(self.taus >= self.h):
             outside = float(np.mean(self.taus >= self.h))
             raise InputError(f"delay {self.cfg.delay!r}: {outside:.1%} of its delays are not within the period "
@@ -147,10 +153,8 @@ def _buffered_controller(setup: LoopSetup) -> AdaptiveController:
 
 
 def _measured_controller(setup: LoopSetup) -> AdaptiveController:
-    from canloop.plant.delay_dependence import measured_parameters
-
     cfg = setup.cfg
-    return MeasuredDelayController(cfg.controller_settings(), cfg.reference, measured_parameters(cfg.plant, cfg.h))
+    return MeasuredDelayController(cfg.controller_settings(), cfg.reference, setup.measured_nominal)
 
 
 def _paper_actuator(setup: LoopSetup, **kwargs) -> Actuator:

@@ -44,9 +44,14 @@ def configs(draw) -> ExperimentConfig:
                                         name=draw(maybe(st.text(max_size=8))))
                          for _ in range(draw(st.integers(0, 3))))
     restarts = tuple(sorted((a, a + b) for a, b in draw(st.lists(st.tuples(positive, positive), max_size=2))))
+    h = draw(positive)
+    compensator = draw(st.sampled_from(["none", "buffered", "measured"]))
+    buffer_s = draw(maybe(st.floats(0.0, h, exclude_max=True))) if compensator == "buffered" else None
     return ExperimentConfig(
-        model=draw(st.sampled_from([1, 2])), delay=draw(st.sampled_from(["rd100", "const:0.1", "gam", "ref"])),
-        seed=draw(st.integers(0, 10**6)), duration_s=draw(positive), h=draw(positive),
+        compensator=compensator, buffer_s=buffer_s,
+        buffer_percentile=draw(st.floats(0.0, 100.0, exclude_min=True)),
+        model=2 if compensator == "measured" else draw(st.sampled_from([1, 2])), delay=draw(st.sampled_from(["rd100", "const:0.1", "gam", "ref"])),
+        seed=draw(st.integers(0, 10**6)), duration_s=draw(positive), h=h,
         plant=ContinuousPlant((draw(positive),), (1.0, draw(positive), draw(positive))), effects=effects,
         reference=Reference(draw(st.sampled_from(["square", "step"])), draw(finite)),
         ise_definition=draw(st.sampled_from(["sampled", "continuous"])),

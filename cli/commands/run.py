@@ -2,7 +2,15 @@
 
 from __future__ import annotations
 
-from ._common import check_record_path, model_number, nonnegative_int, positive_float, print_json
+from ._common import (
+    add_compensator_arguments,
+    check_record_path,
+    compensator_fields,
+    model_number,
+    nonnegative_int,
+    positive_float,
+    print_json,
+)
 
 HELP = ("run the loop as real processes (plant, sensor, controller, actuator, recorder) over CAN, recorded to MCAP; "
         "prints the ISE and the recording's path")
@@ -16,6 +24,7 @@ def add_arguments(p) -> None:
                    "(default rd100)")
     p.add_argument("--seed", type=nonnegative_int, default=0, help="seed of the delay sequence (default 0)")
     p.add_argument("--duration", type=positive_float, default=40.0, help="experiment seconds (default 40)")
+    add_compensator_arguments(p)
     p.add_argument("--speed", type=positive_float, default=1.0,
                    help="run S times faster than real time: sampling period h/S of wall time (default 1)")
     add_bus_arguments(p)
@@ -74,7 +83,7 @@ def run(args) -> int:
     parse_delay(args.delay)  # a bad spec fails here, before anything is started
     watchdog = parse_watchdog(args.watchdog) if args.watchdog else (parse_watchdog("3") if args.restart else None)
     cfg = ExperimentConfig(model=args.model, delay=args.delay, seed=args.seed, duration_s=args.duration,
-                           watchdog=watchdog, u_limit=args.u_limit)
+                           watchdog=watchdog, u_limit=args.u_limit, **compensator_fields(args))
     setup = LoopSetup(cfg, args.speed)
     if args.affinity not in ("none", "auto"):
         try:
@@ -103,7 +112,7 @@ def run(args) -> int:
                         bus_config_path=args.bus_config)
     launcher.max_restarts = args.restart
     if not args.json:
-        launcher.log(f"run {run_dir}: model {cfg.model}, delay {cfg.delay}, seed {cfg.seed}, {cfg.duration_s:g} s "
+        launcher.log(f"run {run_dir}: {cfg.loop_name}, delay {cfg.delay}, seed {cfg.seed}, {cfg.duration_s:g} s "
                      f"at speed {args.speed:g} ({cfg.duration_s / args.speed:.1f} s of wall time) on "
                      f"{bus.interface}:{bus.channel}")
         launcher.log(f"bus {bus.spec()} ({bus.source['channel']}); watch it: canloop dump --bus '{bus.spec()}'")
@@ -194,7 +203,10 @@ def human(doc: dict) -> str:
         partial = ise_partial_note(doc["ise_coverage"], tuple(cfg["ise_window_s"]))
     sim_cov = doc["ise_simulated_coverage"]
     sim_ise = f"{doc['ise_simulated']:.4f}" if sim_cov["covered_s"] is not None else "-"
-    lines.append(f"ISE         {ise}{partial} (model {cfg['model']}, {cfg['delay']}, seed {cfg['seed']}; "
+    loop = f"model {cfg['model']}"
+    if cfg.get("compensator", "none") != "none":
+        loop = cfg["compensator"] + ("" if cfg["model"] == 2 else f", model {cfg['model']}")
+    lines.append(f"ISE         {ise}{partial} ({loop}, {cfg['delay']}, seed {cfg['seed']}; "
                  f"the simulation of the same run: {sim_ise}{ise_partial_note(sim_cov, tuple(cfg['ise_window_s']))})")
     rep = doc["replay"]
     if rep:

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 from ._common import (
+    add_compensator_arguments,
     add_reading_arguments,
+    compensator_fields,
     check_record_path,
     model_number,
     nonnegative_int,
@@ -21,6 +23,7 @@ def add_arguments(p) -> None:
     p.add_argument("--seed", type=nonnegative_int, default=0)
     p.add_argument("--duration", type=positive_float, default=40.0, help="seconds (default 40)")
     add_reading_arguments(p)
+    add_compensator_arguments(p)
     p.add_argument("--u-limit", type=positive_float, metavar="U",
                    help="clip |u| to U in the controller, with anti-windup (default: no limit, as in the paper)")
     p.add_argument("--record", metavar="FILE.mcap",
@@ -45,7 +48,11 @@ def run(args) -> int:
         ise_definition=args.ise,
         reference=Reference.parse(args.reference),
         u_limit=args.u_limit,
+        **compensator_fields(args),
     )
+    from canloop.sim.setup import LoopSetup
+
+    setup = LoopSetup(cfg)  # a buffer beyond the period, a sequence the compensator cannot hold: fails here
     record = None if args.record is None else Path(args.record)
     if record is not None:
         check_record_path(record)
@@ -67,7 +74,8 @@ def run(args) -> int:
         print_json(doc)
         return 0
     theta = ", ".join(f"{v:.4f}" for v in doc["theta"])
-    print(f"model {cfg.model}, delay {cfg.delay}, seed {cfg.seed}, {doc['samples']} samples of h = {cfg.h} s")
+    buffer = f" (d = {setup.buffer_s * 1e3:.1f} ms)" if setup.buffer_s is not None else ""
+    print(f"{cfg.loop_name}{buffer}, delay {cfg.delay}, seed {cfg.seed}, {doc['samples']} samples of h = {cfg.h} s")
     window = f"{cfg.ise_window_s[0]:g}-{cfg.ise_window_s[1]:g} s"
     if doc["diverged"]:
         print(f"ISE ({cfg.ise_definition}, {window}): none, the loop DIVERGED (max |y| {doc['y_max_abs']:.3g}, "
@@ -76,7 +84,11 @@ def run(args) -> int:
         ise = "-" if doc["ise_coverage"]["covered_s"] is None else f"{doc['ise']:.4f}"
         print(f"ISE ({cfg.ise_definition}, {window}): {ise}{ise_partial_note(doc['ise_coverage'], cfg.ise_window_s)}")
     print(f"actual sampling-to-actuation delay: mean {doc['delay_mean_ms']:.1f} ms, std {doc['delay_std_s']:.3f} s")
-    print(f"final theta (eq. {20 if cfg.model == 1 else 21} order): [{theta}]")
+    if cfg.compensator == "measured":
+        print(f"final theta [a1, a2, b0_1, b0_2, p_1j, p_2j] (canloop.nodes.compensation): [{theta}]")
+        print("designed for E[B(tau)] (eq. 21 order): [" + ", ".join(f"{v:.4f}" for v in doc["design_theta"]) + "]")
+    else:
+        print(f"final theta (eq. {20 if cfg.model == 1 else 21} order): [{theta}]")
     if doc["events"]:
         print("events: " + ", ".join(f"{k} {v}" for k, v in sorted(doc["events"].items())))
     for p in doc.get("plots", []):
