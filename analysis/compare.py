@@ -98,7 +98,12 @@ def compare_recording(recording: Any, tolerances: dict[str, float] | None = None
         "delay": trace.t_act - trace.t,
         "tau_injected": trace.tau_injected,
     }
-    overrun_sim = np.isfinite(trace.t_act) & (trace.t_act - trace.t > trace.tau_injected + 1e-12)
+    due = trace.tau_injected  # when u(k) was due after t_k: tau_k, or max(d, tau_k) under the buffer
+    if cfg.compensator == "buffered":
+        from canloop.sim.setup import LoopSetup
+
+        due = np.maximum(LoopSetup(cfg).buffer_s, due)
+    overrun_sim = np.isfinite(trace.t_act) & (trace.t_act - trace.t > due + 1e-12)
     diff = {name: emu[name] - sim[name] for name in ("y", "u", "delay", "tau_injected")}
     diff["theta"] = np.nanmax(np.abs(theta_emu - trace.theta), axis=1, initial=-np.inf)
     diff["theta"][~np.isfinite(diff["theta"])] = np.nan

@@ -9,7 +9,8 @@ From a recording written by :class:`canloop.recording.mcapfile.Recorder` (comple
   ``ise_window_source`` say which), next to ``ise_recorded``, the running ISE the nodes recorded last.
 - injected against actual sampling-to-actuation delay (tau_k of the sequence against t_act,k - t_k), as
   ``delay_injected_ms`` and ``delay_actual_ms`` {mean, std} (std: population, ddof = 0);
-- timing fidelity: ``actuation_error_ms`` = |t_act,k - (t_k + tau_k)| and ``sampling_jitter_ms`` =
+- timing fidelity: ``actuation_error_ms`` = |t_act,k - (t_k + tau_k)| (t_k + max(d, tau_k) under the buffered
+  compensator) and ``sampling_jitter_ms`` =
   |t_k - k h - offset| (offset: the median of t_k - k h, so a constant start-up offset is not counted as
   jitter), each {median, p99, max} (p99 by linear interpolation between order statistics, numpy's default);
 - frame counts: ``frames`` {total, lost, rejected, by_message}; ``lost`` counts the loop's missing frames:
@@ -169,6 +170,17 @@ def _frame_accounting(frames: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
+def _buffer_s(metadata: dict) -> float | None:
+    """d of a recording made under the buffered compensator (its configuration's), else None."""
+    config = metadata.get("config")
+    if not isinstance(config, dict) or config.get("compensator") != "buffered":
+        return None
+    from canloop.sim.experiment import ExperimentConfig
+    from canloop.sim.setup import LoopSetup
+
+    return LoopSetup(ExperimentConfig.from_json(config, "recording metadata config")).buffer_s
+
+
 def summarize(recording: Any) -> dict[str, Any]:
     """The replay report of a :class:`canloop.recording.mcapfile.Recording` (the ``--json`` document)."""
     from canloop import paper
@@ -192,6 +204,10 @@ def summarize(recording: Any) -> dict[str, Any]:
         ise = None  # nothing of the window: no ISE at all
 
     actuation_error_ms = [abs(s["actuation_error_s"]) * 1e3 for s in samples if s["actuation_error_s"] is not None]
+    hold_s = _buffer_s(metadata)
+    if hold_s is not None:  # the buffered compensator: u(k) was due at t_k + max(d, tau_k), not t_k + tau_k
+        actuation_error_ms = [abs(s["t_actuation_s"] - s["t_sample_s"] - max(hold_s, s["tau_injected_s"])) * 1e3
+                              for s in samples if s["actuation_error_s"] is not None]
     timed = [s for s in samples if s["t_sample_s"] is not None]
     jitter_ms: list[float] = []
     if timed:

@@ -100,6 +100,26 @@ def measured_regressor(y_past: Sequence[float], u_past: Sequence[float], tau_pas
     return phi
 
 
+def expected_model(theta: Sequence[float], moments: Sequence[float], degree: int = BASIS_DEGREE) -> list[float]:
+    """[a_1, a_2, b_1, b_2, b_3] (eq. 21 order) of the delay-dependent estimate ``theta`` with the numerator
+    E[B(tau)]: b_i = b0_i - E[d_i] + E[d_(i-1)], E[d_m] = sum_j p_(m,j) E[s^j], ``moments`` = E[s^j]
+    (:func:`canloop.plant.delay_dependence.numerator`)."""
+    th = [float(v) for v in theta]
+    d = [sum(p * m for p, m in zip(th[2 * N_A + i * degree: 2 * N_A + (i + 1) * degree], moments))
+         for i in range(N_A)]
+    return th[:N_A] + numerator(th[N_A: 2 * N_A], d)
+
+
+def delay_moments(delays_s: Sequence[float], h: float, forgetting: float, degree: int = BASIS_DEGREE) -> list[float]:
+    """E[s^j], s = tau / h, over delays in the order they were reported, exponentially forgotten (the newest
+    weighs 1, the one before lambda, ...): what the controller holds after folding them in."""
+    weight, sums = 0.0, [0.0] * degree
+    for tau in delays_s:
+        weight = forgetting * weight + 1.0
+        sums = [forgetting * v + b for v, b in zip(sums, basis(float(tau) / h, degree))]
+    return [v / weight for v in sums] if weight else [0.0] * degree
+
+
 class BufferedActuator(Actuator):
     """Holds u(k) until t_k + max(d, tau_k): the fixed actuation instant t_k + d unless the frame comes later
     (then on arrival, counted as ``buffer_late``, as every rule of :class:`Actuator` still applies)."""
@@ -229,13 +249,8 @@ class MeasuredDelayController(AdaptiveController):
         return self.rls.update(measured_regressor(ys, us, (tau1, tau2), self.h, self.degree), y_j)
 
     def design_theta(self) -> list[float]:
-        """[a_1, a_2, b_1, b_2, b_3] (eq. 21 order) of E[B(tau)]: b_i = b0_i - E[d_i] + E[d_(i-1)], E[d_m] =
-        sum_j p_(m,j) E[s^j] (:func:`canloop.plant.delay_dependence.numerator`)."""
-        th = self.rls.theta_list()
-        moments = self.delay_moments
-        P = self.degree
-        d = [sum(p * m for p, m in zip(th[2 * N_A + i * P: 2 * N_A + (i + 1) * P], moments)) for i in range(N_A)]
-        return th[:N_A] + numerator(th[N_A: 2 * N_A], d)
+        """The model of E[B(tau)] the design solves for (:func:`expected_model`)."""
+        return expected_model(self.rls.theta_list(), self.delay_moments, self.degree)
 
     def resume(self, theta=None) -> None:
         self._pending = None

@@ -304,3 +304,16 @@ def rst_from_json(doc: object, where: str) -> RST:
     if not math.isclose(polys[0][0], 1.0, rel_tol=0, abs_tol=1e-12):
         raise InputError(f"{where}: R[0] = {polys[0][0]!r}; R must be monic (R[0] = 1)")
     return RST(polys[0], polys[1], polys[2], condition=float("nan"))
+
+
+def held_distribution(delays: DelayDistribution, hold_s: float) -> DelayDistribution:
+    """The delay the plant sees under the buffered compensator, max(d, tau) (:mod:`canloop.nodes.compensation`):
+    every value below d moves to d, its probability with it."""
+    if not (math.isfinite(hold_s) and hold_s >= 0):
+        raise InputError(f"buffer {hold_s!r} s: must be a finite number >= 0")
+    merged: dict[float, float] = {}
+    for v, p in zip(delays.values_s, delays.probabilities):
+        key = max(float(hold_s), float(v))
+        merged[key] = merged.get(key, 0.0) + float(p)
+    values = sorted(merged)
+    return DelayDistribution(tuple(values), tuple(merged[v] for v in values))

@@ -51,11 +51,16 @@ def run_one(cfg: ExperimentConfig) -> RunResult:
 
 
 def run_many(configs: list[ExperimentConfig], workers: int | None = None) -> list[RunResult]:
+    return run_many_with(run_one, configs, workers)
+
+
+def run_many_with(function, configs: list, workers: int | None = None) -> list:
+    """``[function(c) for c in configs]``, spread over ``workers`` processes (default: all cores)."""
     workers = workers or os.cpu_count() or 1
     if workers == 1 or len(configs) < 8:
-        return [run_one(c) for c in configs]
+        return [function(c) for c in configs]
     with ProcessPoolExecutor(max_workers=workers) as pool:
-        return list(pool.map(run_one, configs, chunksize=max(1, len(configs) // (4 * workers))))
+        return list(pool.map(function, configs, chunksize=max(1, len(configs) // (4 * workers))))
 
 
 def mean_ci(values: list[float]) -> tuple[float, float, float]:

@@ -221,3 +221,145 @@ def test_command_line_bad_compensator_input_is_one_line_and_exit_2(flags, words,
     assert main(["sim", *flags]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and words in err
+
+
+def test_cost_of_a_measured_recording_designs_for_the_runs_expected_numerator(tmp_path, capsys):
+    import json
+
+    from canloop.cli.app import main
+    from canloop.nodes.design import DesignSpec, pole_placement
+    from canloop.recording.mcapfile import record_trace
+
+    tr = simulate(ExperimentConfig(delay="rd100", compensator="measured"))
+    path = tmp_path / "measured.mcap"
+    record_trace(tr, path)
+    assert main(["cost", "--delay", "rd100", "--controller", str(path), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    rst = pole_placement(tr.design_theta, DesignSpec())
+    np.testing.assert_allclose(doc["R"], rst.R, atol=1e-9)
+    np.testing.assert_allclose(doc["S"], rst.S, atol=1e-9)
+
+
+@pytest.mark.parametrize("text", ['{"R": [1, 0.5], "S": [1]}', "not json at all", '{"R": [2, 1], "S": [1], "T": [1]}'])
+def test_a_controller_file_that_is_not_one_is_one_line_and_exit_2(tmp_path, capsys, text):
+    from canloop.cli.app import main
+
+    path = tmp_path / "controller.json"
+    path.write_text(text)
+    assert main(["cost", "--delay", "rd100", "--controller", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "controller" in err
+
+
+# --- both runtimes: the wall-clock loop (threads on python-can's virtual bus) against the simulation ----------
+
+@pytest.fixture(scope="module", params=[("measured", None), ("buffered", 0.2)], ids=["measured", "buffered"])
+def wallclock_run(request, tmp_path_factory):
+    from canloop.realtime.inprocess import run_inprocess
+    from canloop.recording.mcapfile import read_recording
+
+    compensator, buffer_s = request.param
+    # delays drawn uniformly on [80, 250] ms: 80 ms of experiment time (27 ms of wall time at speed 3) from the
+    # loop's own delay and from the next sample, so that a loaded machine's scheduling hiccups (the threads
+    # share a GIL) do not make the wall-clock loop another experiment
+    folder = tmp_path_factory.mktemp("compensated")
+    delays = folder / "delays.txt"
+    delays.write_text("\n".join(f"{v:.6f}" for v in np.random.default_rng(11).uniform(0.08, 0.25, 60)))
+    cfg = ExperimentConfig(delay=f"file:{delays}", duration_s=10.0, compensator=compensator, buffer_s=buffer_s)
+    path = folder / "loop.mcap"
+    run = run_inprocess(cfg, speed=3.0, record=path, start_lead_s=3.0)  # the drivers are built after t0 is set
+    return cfg, run, read_recording(path), simulate(cfg)
+
+
+def test_the_wall_clock_loop_runs_the_compensator_and_compare_holds_it_to_the_simulation(wallclock_run):
+    from canloop.analysis.compare import compare_recording
+
+    cfg, run, rec, trace = wallclock_run
+    assert run.errors == {}
+    n = cfg.n_samples
+    assert [s["k"] for s in rec.samples] == list(range(n))
+    actuated = sum(s["t_actuation_s"] is not None for s in rec.samples)
+    assert actuated >= n - 2  # a frame the loaded machine made late may be superseded by the next one
+    by_id = {i: sum(f["id"] == i for f in rec.frames) for i in (0x100, 0x110, 0x120)}
+    # one Measurement and one Control frame per sample, and under measured one Actuated per value written
+    assert by_id == {0x100: n, 0x110: n, 0x120: actuated if cfg.compensator == "measured" else 0}
+    doc = compare_recording(rec)
+    assert doc["summary"]["tau_injected"]["max_abs"] == 0.0
+    assert all(doc["summary"][q]["compared"] >= n - 2 for q in ("y", "u", "delay", "theta"))
+    # the same objects in the same order: u agrees with the simulation sample by sample except where the wall
+    # clock's timing made a difference (a sample or an actuation late by a loaded machine's scheduling, times
+    # the speed factor), which the adaptive loop then carries
+    du = np.array([abs(s["u"] - trace.u[s["k"]]) for s in rec.samples])
+    assert du[0] == pytest.approx(0.0, abs=1e-12) and np.median(du) < 0.05
+    delay = np.array([np.nan if s["actuation_delay_s"] is None else s["actuation_delay_s"] for s in rec.samples])
+    if cfg.compensator == "buffered":  # the plant saw max(d, tau) there too
+        assert np.nanmedian(np.abs(delay - np.maximum(0.2, trace.tau_injected))) < 1e-3
+    # and where they differ, it is the timing, never the logic: the frames the controller received (the recorder
+    # heard them in the same order on the virtual bus), fed to a controller object of the same setup, give the
+    # recorded u and theta to the bit, Actuated reports included
+    from canloop.busconf.codec import FrameCodec, Receiver
+    from canloop.busconf.messages import Actuated, Measurement
+
+    codec = FrameCodec()
+    receiver = Receiver(codec, ("Measurement", "Actuated"))
+    controller = LoopSetup(cfg).controller()
+    recorded = {s["k"]: s for s in rec.samples}
+    checked = reports = 0
+    for frame in sorted(rec.frames, key=lambda f: f["header"]["seq"]):
+        obj = receiver.receive(_can_message(frame))
+        if isinstance(obj, Actuated):
+            controller.on_actuated(obj)
+            reports += 1
+        elif isinstance(obj, Measurement):
+            c = controller.on_measurement(obj)
+            assert c.u == recorded[c.k]["u"]
+            assert list(controller.theta) == recorded[c.k]["theta"]
+            checked += 1
+    assert checked == n and reports == (actuated if cfg.compensator == "measured" else 0)
+
+
+def _can_message(frame: dict):
+    import base64
+
+    import can
+
+    return can.Message(arbitration_id=frame["id"], is_extended_id=frame["is_extended"], dlc=frame["dlc"],
+                       data=base64.b64decode(frame["data"]))
+
+
+def test_table_compensators_puts_both_beside_models_1_and_2_with_the_same_runs(capsys):
+    import json
+
+    from canloop.cli.app import main
+
+    assert main(["table", "--seeds", "1", "--compensators", "--no-cost", "--workers", "1", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    comp = doc["compensators"]
+    assert comp["loops"] == ["model 1", "model 2", "buffered", "measured"]
+    for row, paper_row in zip(comp["rows"], doc["rows"]):
+        assert row["delay"] == paper_row["delay"]
+        # models 1 and 2 in the comparison are the paper table's runs, to the bit
+        assert row["loops"]["model 1"]["ise"]["mean"] == paper_row["ise_model1"]
+        assert row["loops"]["model 2"]["ise"]["mean"] == paper_row["ise_model2"]
+    ref = comp["rows"][0]["loops"]
+    assert ref["measured"]["ise"]["mean"] == pytest.approx(ref["model 2"]["ise"]["mean"], abs=5e-3)
+
+
+def test_the_comparison_prices_each_converged_controller_analytically():
+    from canloop.nodes.design import DesignSpec, pole_placement
+    from canloop.sim.comparison import compensator_table, run_with_cost
+    from canloop.sim.cost import analytic_cost, delay_distribution, held_distribution
+
+    doc = compensator_table(seeds=2, delays=("rd100",), loops=("buffered", "measured"), workers=1)
+    for name in ("buffered", "measured"):
+        e = doc["rows"][0]["loops"][name]
+        assert e["adaptation"]["mean"] == pytest.approx(e["ise"]["mean"] - e["expected_ise_converged"]["mean"])
+    # one buffered run by hand: its final design, frozen, under max(d, tau) of rd100's distribution
+    cfg = ExperimentConfig(delay="rd100", seed=1, compensator="buffered")
+    tr = simulate(cfg)
+    d = LoopSetup(cfg).buffer_s
+    by_hand = analytic_cost(pole_placement(tr.design_theta, DesignSpec()),
+                            held_distribution(delay_distribution("rd100", H), d), cfg)["expected_ise"]
+    assert run_with_cost(cfg).expected_ise == pytest.approx(by_hand, rel=1e-12)
+    # a constant d and the exact model from the start: the frozen loop is the adaptive one (no late frame here)
+    assert by_hand == pytest.approx(tr.ise, abs=2e-3)

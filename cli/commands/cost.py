@@ -47,8 +47,17 @@ def _controller(source: str):
         thetas = [s["theta"] for s in rec.samples if s.get("theta")]
         if not thetas:
             raise InputError(f"--controller {source}: the recording holds no estimate (theta) to design from")
+        theta = thetas[-1]
+        if cfg.compensator == "measured":  # the design's model: E[B(tau)] over the delays the run reported
+            from canloop.nodes.compensation import delay_moments, expected_model
+
+            last = max(int(s["k"]) for s in rec.samples)
+            delays = [round(float(s["actuation_delay_s"]), 6) for s in sorted(rec.samples, key=lambda s: s["k"])
+                      if s.get("actuation_delay_s") is not None and int(s["k"]) <= last - 2
+                      and 0 <= float(s["actuation_delay_s"]) < cfg.h]
+            theta = expected_model(theta, delay_moments(delays, cfg.h, cfg.rls.forgetting))
         try:
-            rst = pole_placement(thetas[-1], DesignSpec(h=cfg.h, extra_pole=cfg.extra_pole))
+            rst = pole_placement(theta, DesignSpec(h=cfg.h, extra_pole=cfg.extra_pole))
         except DesignRefused as err:
             raise InputError(f"--controller {source}: its final estimate admits no design ({err})") from None
         return rst, cfg, f"the final estimate of {path} (sample {len(thetas) - 1})"
@@ -70,6 +79,13 @@ def run(args) -> int:
             raise InputError(f"{flag} {value!r}: must be a finite number >= 0")
     rst, cfg, origin = _controller(args.controller)
     delays = delay_distribution(args.delay, cfg.h)
+    if cfg.compensator == "buffered":  # the plant sees max(d, tau): the actuator held u(k) to t_k + d
+        from canloop.sim.cost import held_distribution
+        from canloop.sim.setup import LoopSetup
+
+        d = LoopSetup(cfg).buffer_s
+        delays = held_distribution(delays, d)
+        origin += f", buffered: the plant sees max(d = {d * 1e3:.1f} ms, tau)"
     doc = analytic_cost(rst, delays, cfg, args.process_noise, args.measurement_noise)
     doc["controller_from"] = origin
     doc["delay"]["spec"] = args.delay

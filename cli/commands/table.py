@@ -12,6 +12,10 @@ def add_arguments(p) -> None:
     add_reading_arguments(p)
     p.add_argument("--sensitivity", action="store_true", help="also vary the paper's unstated choices one at a time")
     p.add_argument("--sensitivity-seeds", type=positive_int, default=10, help="seeds per run in --sensitivity")
+    p.add_argument("--compensators", action="store_true",
+                   help="also the comparison of models 1 and 2 with the buffered and measured compensators, each "
+                        "run's ISE beside the analytic E[ISE] of the controller it converged to (canloop cost)")
+    p.add_argument("--no-cost", action="store_true", help="with --compensators: the ISE only, no analytic cost")
     p.add_argument("--workers", type=positive_int, help="processes (default: all cores)")
     p.add_argument("--json", action="store_true")
     p.add_argument("--plots", metavar="DIR", help="write figures like the paper's 2-7 as PNG into DIR")
@@ -30,6 +34,10 @@ def run(args) -> int:
     doc = paper_table(args.seeds, base, workers=args.workers)
     if args.sensitivity:
         doc["sensitivity"] = sensitivity_table(args.sensitivity_seeds, base, workers=args.workers)
+    if args.compensators:
+        from canloop.sim.comparison import compensator_table
+
+        doc["compensators"] = compensator_table(args.seeds, base, cost=not args.no_cost, workers=args.workers)
     if out is not None:
         from canloop.analysis.figures import plot_paper_figures
 
@@ -77,6 +85,11 @@ def render_tables(doc: dict) -> str:
             f"{i1['a_bias'][0]:+8.4f} {i1['a_bias'][1]:+8.4f} {i2['a_bias'][0]:+8.4f} {i2['a_bias'][1]:+8.4f} "
             f"{i1['b_sum_bias']:+12.4f} {i2['b_sum_bias']:+12.4f}"
         )
+    if doc.get("compensators"):
+        from canloop.sim.comparison import render
+
+        lines.append("")
+        lines.append(render(doc["compensators"]))
     sens = doc.get("sensitivity")
     if sens:
         lines.append("")
