@@ -98,7 +98,12 @@ def compare_recording(recording: Any, tolerances: dict[str, float] | None = None
         "delay": trace.t_act - trace.t,
         "tau_injected": trace.tau_injected,
     }
-    overrun_sim = np.isfinite(trace.t_act) & (trace.t_act - trace.t > trace.tau_injected + 1e-12)
+    due = trace.tau_injected  # when u(k) was due after t_k: tau_k, or max(d, tau_k) under the buffer
+    if cfg.compensator == "buffered":
+        from canloop.sim.setup import LoopSetup
+
+        due = np.maximum(LoopSetup(cfg).buffer_s, due)
+    overrun_sim = np.isfinite(trace.t_act) & (trace.t_act - trace.t > due + 1e-12)
     diff = {name: emu[name] - sim[name] for name in ("y", "u", "delay", "tau_injected")}
     diff["theta"] = np.nanmax(np.abs(theta_emu - trace.theta), axis=1, initial=-np.inf)
     diff["theta"][~np.isfinite(diff["theta"])] = np.nan
@@ -202,12 +207,20 @@ def _fmt(value: Any, spec: str = ".5f") -> str:
     return "-" if value is None else format(value, spec)
 
 
+def _loop_name(cfg: dict[str, Any]) -> str:
+    """model 1 / model 2, or the compensator's name (a recording made before compensators: model N)."""
+    compensator = cfg.get("compensator", "none")
+    if compensator == "none":
+        return f"model {cfg['model']}"
+    return compensator if cfg["model"] == 2 else f"{compensator}, model {cfg['model']}"
+
+
 def human(doc: dict[str, Any], top: int = 10, show_all: bool = False) -> str:
     from canloop.sim.experiment import ise_partial_note
 
     cfg = doc["config"]
     lines = [
-        f"recording   {doc['file']}: model {cfg['model']}, {cfg['delay']}, seed {cfg['seed']}, speed "
+        f"recording   {doc['file']}: {_loop_name(cfg)}, {cfg['delay']}, seed {cfg['seed']}, speed "
         f"{_fmt(doc['speed'], 'g')}; {doc['samples_recorded']} of {doc['samples']} samples recorded"
         + (f", {len(doc['samples_not_actuated'])} never actuated" if doc["samples_not_actuated"] else ""),
         *([f"config      {doc['config_note']}"] if doc.get("config_note") else []),

@@ -60,6 +60,18 @@ def run_many(configs: list[ExperimentConfig], workers: int | None = None, schedu
     return [_run_result(row) for row in run_configs(configs, workers=workers, scheduler=scheduler, progress=step)]
 
 
+def run_many_with(function, configs: list, workers: int | None = None) -> list:
+    """``[function(c) for c in configs]``, spread over ``workers`` processes (default: all cores)."""
+    import os
+    from concurrent.futures import ProcessPoolExecutor
+
+    workers = workers or os.cpu_count() or 1
+    if workers == 1 or len(configs) < 8:
+        return [function(c) for c in configs]
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        return list(pool.map(function, configs, chunksize=max(1, len(configs) // (4 * workers))))
+
+
 def mean_ci(values: list[float]) -> tuple[float, float, float]:
     """Mean and its 95 % Student-t interval."""
     v = np.asarray(values, float)
