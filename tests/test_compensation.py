@@ -292,7 +292,6 @@ def test_the_wall_clock_loop_runs_the_compensator_and_compare_holds_it_to_the_si
     # (how close u stays to the simulation's is the machine's business: canloop compare reports it)
     du = np.array([abs(s["u"] - trace.u[s["k"]]) for s in rec.samples])
     assert du[0] == pytest.approx(0.0, abs=1e-12)
-    delay = np.array([np.nan if s["actuation_delay_s"] is None else s["actuation_delay_s"] for s in rec.samples])
     if cfg.compensator == "buffered":  # u(k) is never written before t_k + max(d, tau_k), the buffer's instant
         t_act = np.array([np.nan if s["t_actuation_s"] is None else s["t_actuation_s"] for s in rec.samples])
         k = np.array([s["k"] for s in rec.samples])
