@@ -6,7 +6,7 @@
 - the framed path's cost: one 40 s experiment with every frame encoded and checked (E2E, freshness) against the
   default path that only applies the frames' quantisation (the two give the same result to the bit);
 - with --seeds N: the virtual-time campaign over seeds 0..N-1 for models 1 and 2, the scenario runs that were not
-  survived, by scenario and by failed check (the campaign's default is one seed, 0);
+  survived, per model x scenario x failed check (the campaign's default is one seed, 0);
 - with --processes: each real-process scenario's wall time, the launcher's detection latency of a SIGKILLed
   node against the sampling period (wall), and the ISE of the process runs against the simulation.
 """
@@ -26,6 +26,58 @@ def _median_ms(fn, repeat: int) -> float:
         fn()
         times.append((time.perf_counter() - start) * 1e3)
     return statistics.median(times)
+
+
+CHECK_ABBREV = {"kept_sampling": "kept", "ise_bounded": "ise", "no_bad_frame_accepted": "bad-frame",
+                "applied_in_sample_order": "order", "u_within_limit": "u", "y_bounded": "y",
+                "outage_detected": "outage"}
+
+
+def sweep_seeds(base, seeds: int, models=(1, 2)) -> dict:
+    """The virtual-time campaign on seeds 0..seeds-1 for each model: {(model, scenario): (runs, failed, checks)}.
+
+    Same scenarios and the same definition of survived as ``canloop faults`` (:func:`canloop.faults.run_scenario`);
+    the MCAP read-back (records lost) is skipped: it is not part of "survived".
+    """
+    from collections import Counter
+
+    from canloop.faults import SCENARIOS, run_scenario
+
+    out: dict = {}
+    for model in models:
+        for seed in range(seeds):
+            cfg = replace(base, model=model, seed=seed)
+            nominal: dict = {}
+            for s in SCENARIOS:
+                row = run_scenario(s, cfg, nominal, check_records=False)
+                runs, failed, checks = out.get((model, s.name), (0, 0, Counter()))
+                if not row.survived:
+                    failed += 1
+                    checks.update(name for name, ok in row.checks.items() if not ok)
+                out[(model, s.name)] = (runs + 1, failed, checks)
+    return out
+
+
+def seed_sweep_table(result: dict, seeds: int, title: str = "") -> str:
+    """Runs not survived per model x scenario, and which checks failed (a run can fail several)."""
+    from canloop.faults import SCENARIOS
+
+    models = sorted({m for m, _ in result})
+    lines = [f"virtual-time campaign, seeds 0-{seeds - 1}{': ' + title if title else ''}: runs not survived "
+             f"(of {seeds}) and the failed checks"]
+    lines.append(f"{'scenario':24}" + "".join(f" {'model ' + str(m):34}" for m in models))
+    totals = {m: [0, 0] for m in models}
+    for s in SCENARIOS:
+        cells = []
+        for m in models:
+            runs, failed, checks = result[(m, s.name)]
+            totals[m][0] += runs
+            totals[m][1] += failed
+            detail = ", ".join(f"{CHECK_ABBREV.get(c, c)} {n}" for c, n in sorted(checks.items()))
+            cells.append(f" {failed:3d}  {detail:29}" if failed else f" {0:3d}  {'':29}")
+        lines.append(f"{s.name:24}" + "".join(cells))
+    lines.append(f"{'total':24}" + "".join(f" {totals[m][1]:3d} of {totals[m][0]:<27}" for m in models))
+    return "\n".join(lines)
 
 
 def main() -> None:
@@ -56,21 +108,8 @@ def main() -> None:
     doc = run_campaign(replace(base, watchdog=WATCHDOG))
     print(f"whole virtual-time campaign: {time.perf_counter() - start:.2f} s, all survived: {doc['all_survived']}")
     if args.seeds:
-        from collections import Counter
-
-        for model in (1, 2):
-            failed: Counter[str] = Counter()
-            checks: Counter[str] = Counter()
-            runs = 0
-            for seed in range(args.seeds):
-                doc = run_campaign(replace(base, model=model, seed=seed))
-                for row in doc["scenarios"]:
-                    runs += 1
-                    if not row["survived"]:
-                        failed[row["name"]] += 1
-                        checks.update(name for name, ok in row["checks"].items() if not ok)
-            print(f"model {model}, seeds 0-{args.seeds - 1}: {sum(failed.values())} of {runs} scenario runs not "
-                  f"survived; by scenario {dict(failed)}; failed checks {dict(checks)}")
+        print()
+        print(seed_sweep_table(sweep_seeds(base, args.seeds), args.seeds))
     if args.processes:
         start = time.perf_counter()
         rows = run_process_scenarios(base)
