@@ -41,7 +41,7 @@ def sweep_seeds(base, seeds: int, models=(1, 2)) -> dict:
     """
     from collections import Counter
 
-    from canloop.faults import SCENARIOS, run_scenario
+    from canloop.faults.campaign import SCENARIOS, run_scenario
 
     out: dict = {}
     for model in models:
@@ -60,7 +60,7 @@ def sweep_seeds(base, seeds: int, models=(1, 2)) -> dict:
 
 def seed_sweep_table(result: dict, seeds: int, title: str = "") -> str:
     """Runs not survived per model x scenario, and which checks failed (a run can fail several)."""
-    from canloop.faults import SCENARIOS
+    from canloop.faults.campaign import SCENARIOS
 
     models = sorted({m for m, _ in result})
     lines = [f"virtual-time campaign, seeds 0-{seeds - 1}{': ' + title if title else ''}: runs not survived "
