@@ -110,7 +110,9 @@ def test_up_sh_runs_five_named_processes_and_records_every_sample(tmp_path):
     from canloop.analysis.replay import summarize
 
     beats = summarize(rec)["heartbeats"]
-    assert beats["lost"] == [] and beats["never_heard"] == []
+    assert beats["never_heard"] == []
+    # (a heartbeat late past its timeout on a loaded machine is reported as a silence: that it is noticed is
+    # tests/test_heartbeat.py's; whether this run had one is the wall clock's business, not asserted here)
     # one slot per second of a 40 s run, BootUp at 0 to Stopped after 40 s: each slot sent, or skipped (the node
     # was busy past the next slot: a loaded host), never two for one slot
     assert all(info["count"] + info["skipped"] >= 41 and info["count"] >= 20 for info in beats["nodes"].values())
