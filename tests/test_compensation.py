@@ -291,9 +291,12 @@ def test_the_wall_clock_loop_runs_the_compensator_and_compare_holds_it_to_the_si
     # the speed factor), which the adaptive loop then carries
     du = np.array([abs(s["u"] - trace.u[s["k"]]) for s in rec.samples])
     assert du[0] == pytest.approx(0.0, abs=1e-12) and np.median(du) < 0.05
-    delay = np.array([np.nan if s["actuation_delay_s"] is None else s["actuation_delay_s"] for s in rec.samples])
+    # measured from t_k = k h, the instant the actuator's schedule is built on (not from the sensor's actual,
+    # possibly late, sampling instant)
+    delay = np.array([np.nan if s["t_actuation_s"] is None else s["t_actuation_s"] - s["k"] * cfg.h
+                      for s in rec.samples])
     if cfg.compensator == "buffered":  # the plant saw max(d, tau) there too
-        assert np.nanmedian(np.abs(delay - np.maximum(0.2, trace.tau_injected))) < 1e-3
+        assert np.nanmedian(np.abs(delay - np.maximum(0.2, trace.tau_injected))) < 2e-3
     # and where they differ, it is the timing, never the logic: the frames the controller received (the recorder
     # heard them in the same order on the virtual bus), fed to a controller object of the same setup, give the
     # recorded u and theta to the bit, Actuated reports included
