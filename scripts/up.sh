@@ -2,8 +2,8 @@
 # Run canloop's distributed loop: plant, sensor, controller, actuator and the recorder as five OS processes
 # over CAN, then print the ISE and the recording's path.
 #
-#   scripts/up.sh [--model 1|2] [--compensator none|buffered|measured] [--delay SPEC] [--seed N] [--duration S]
-#                 [--speed S] [--bus BUS] [--record FILE.mcap] [any other `canloop run` flag: canloop run --help]
+#   scripts/up.sh [--model 1|2] [--delay SPEC] [--seed N] [--duration S] [--speed S] [--bus BUS]
+#                 [--record FILE.mcap] [any other `canloop run` flag, see `canloop run --help`]
 #
 # Defaults: model 2, rd100, seed 0, 40 s, speed 1, the bus `canloop bus` resolves (SocketCAN vcan0 when it
 # exists, else udp_multicast confined to this host), a recording under runs/ (ignored by git).

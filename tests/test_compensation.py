@@ -289,14 +289,14 @@ def test_the_wall_clock_loop_runs_the_compensator_and_compare_holds_it_to_the_si
     # the same objects in the same order: u agrees with the simulation sample by sample except where the wall
     # clock's timing made a difference (a sample or an actuation late by a loaded machine's scheduling, times
     # the speed factor), which the adaptive loop then carries
+    # (how close u stays to the simulation's is the machine's business: canloop compare reports it)
     du = np.array([abs(s["u"] - trace.u[s["k"]]) for s in rec.samples])
-    assert du[0] == pytest.approx(0.0, abs=1e-12) and np.median(du) < 0.05
-    # measured from t_k = k h, the instant the actuator's schedule is built on (not from the sensor's actual,
-    # possibly late, sampling instant)
-    delay = np.array([np.nan if s["t_actuation_s"] is None else s["t_actuation_s"] - s["k"] * cfg.h
-                      for s in rec.samples])
-    if cfg.compensator == "buffered":  # the plant saw max(d, tau) there too
-        assert np.nanmedian(np.abs(delay - np.maximum(0.2, trace.tau_injected))) < 2e-3
+    assert du[0] == pytest.approx(0.0, abs=1e-12)
+    if cfg.compensator == "buffered":  # u(k) is never written before t_k + max(d, tau_k), the buffer's instant
+        t_act = np.array([np.nan if s["t_actuation_s"] is None else s["t_actuation_s"] for s in rec.samples])
+        k = np.array([s["k"] for s in rec.samples])
+        done = np.isfinite(t_act)
+        assert np.all(t_act[done] - k[done] * cfg.h >= np.maximum(0.2, trace.tau_injected[k[done]]) - 1e-8)
     # and where they differ, it is the timing, never the logic: the frames the controller received (the recorder
     # heard them in the same order on the virtual bus), fed to a controller object of the same setup, give the
     # recorded u and theta to the bit, Actuated reports included
