@@ -143,11 +143,11 @@ def _discrete_parameters(plant: ContinuousPlant, h: float, tau: float, n_b: int)
     a = -np.real(den[1:])
     b = np.zeros(n + len(gammas))  # coefficients of q^-1, q^-2, ...
     for i, Gamma in enumerate(gammas):
-        # C (qI - Phi)^-1 Gamma = N(q) / det(qI - Phi), N of degree n-1: numerator via ss2tf.
-        from scipy import signal
-
-        num, _ = signal.ss2tf(Phi, Gamma.reshape(-1, 1), C.reshape(1, -1), np.zeros((1, 1)))
-        num = np.real(num[0])[-n:]  # q^{n-1} .. q^0
+        # C (qI - Phi)^-1 Gamma = N(q) / det(qI - Phi), N of degree n-1: N = det(qI - Phi + Gamma C) - det(qI - Phi)
+        # (the matrix determinant lemma; scipy.signal.ss2tf's formula for one input and D = 0, without importing
+        # scipy.signal, which costs a node process 0.5 s of start-up here and 20 s in the emulated test guest)
+        num = np.poly(Phi - np.outer(Gamma, C)) - den
+        num = np.real(num)[-n:]  # q^{n-1} .. q^0
         # divided by q^n: q^{n-1-j} -> q^{-(1+j)}; the u(k-i) term adds i more delays.
         b[i : i + n] += num
     b = b[:n_b] if len(b) >= n_b else np.concatenate([b, np.zeros(n_b - len(b))])
