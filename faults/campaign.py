@@ -471,7 +471,7 @@ def _process_run(base: ExperimentConfig, speed: float, directory: Path, restart:
     box: dict[str, Any] = {}
 
     def side() -> None:
-        start = _wait_start(run_dir)
+        start = _wait_start(run_dir, launcher.startup_timeout_s)
         if start is not None and during is not None:
             box["during"] = during(start, bus.spec())
         box["start"] = start
@@ -479,7 +479,7 @@ def _process_run(base: ExperimentConfig, speed: float, directory: Path, restart:
     thread = threading.Thread(target=side, daemon=True)
     thread.start()
     result = launcher.run()
-    thread.join(timeout=120)
+    thread.join(timeout=launcher.startup_timeout_s)
     summary = None
     recording_error = None
     if result.record.exists():

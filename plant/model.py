@@ -13,7 +13,6 @@ from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
-from scipy import linalg
 
 from canloop import paper
 from canloop.errors import InputError
@@ -90,6 +89,8 @@ def zoh(A: np.ndarray, B: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]
 
     Computed exactly with Van Loan's augmented matrix exponential, valid for any A (singular, defective).
     """
+    from scipy import linalg  # here, not at the top: the sensor, actuator and recorder processes never need it
+
     n = A.shape[0]
     M = np.zeros((n + 1, n + 1))
     M[:n, :n] = A

@@ -32,6 +32,26 @@ from canloop.realtime.rundir import LOOP_NODES, NODES, RunDir, write_json
 #: Wall seconds between "everyone is ready" and t0: long enough for the start file to reach every node.
 START_LEAD_S = 0.3
 READY_TIMEOUT_S = 120.0
+#: environment variable that lengthens the start-up timeouts (the emulated test guest of scripts/vcan-vm.sh, where
+#: importing a node takes a minute, sets it)
+STARTUP_TIMEOUT_ENV = "CANLOOP_STARTUP_TIMEOUT_S"
+
+
+def startup_timeout_s(environ: Any = None) -> float:
+    """Seconds every node may take to become ready (and to connect to the plant and the recorder):
+    ``$CANLOOP_STARTUP_TIMEOUT_S`` when set, else :data:`READY_TIMEOUT_S`."""
+    from canloop.errors import InputError
+
+    text = (os.environ if environ is None else environ).get(STARTUP_TIMEOUT_ENV, "").strip()
+    if not text:
+        return READY_TIMEOUT_S
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not (value > 0 and value < float("inf")):
+        raise InputError(f"environment {STARTUP_TIMEOUT_ENV}={text!r}: not a number of seconds > 0")
+    return value
 TERM_GRACE_S = 3.0
 
 
@@ -137,6 +157,7 @@ class Launcher:
         self.failures: list[str] = []
         self._interrupt: int | None = None
         self.poll_s = min(0.02, setup.h / setup.speed / 4)
+        self.startup_timeout_s = startup_timeout_s()
 
     # -- hooks (issue 5: watchdog/--restart) -------------------------------------------------------------
 
@@ -256,6 +277,8 @@ class Launcher:
             "affinity": self.affinity,
             "spin_ns": self.spin_ns,
             "launcher_pid": os.getpid(),
+            "connect_timeout_s": self.startup_timeout_s,
+            "startup_timeout_s": self.startup_timeout_s,
         })
 
     def _describe_failure(self, node: NodeProcess) -> str:
@@ -301,7 +324,7 @@ class Launcher:
         return result
 
     def _wait_ready(self) -> str:
-        deadline = time.monotonic() + READY_TIMEOUT_S
+        deadline = time.monotonic() + self.startup_timeout_s
         while True:
             if self._interrupt:
                 self.failures.append(f"interrupted by {signal.Signals(self._interrupt).name} during start-up")
@@ -314,7 +337,8 @@ class Launcher:
                 break
             if time.monotonic() > deadline:
                 missing = [n for n in NODES if n not in ready]
-                self.failures.append(f"not ready after {READY_TIMEOUT_S:g} s: {', '.join(missing)}")
+                self.failures.append(f"not ready after {self.startup_timeout_s:g} s: {', '.join(missing)} "
+                                     f"(${STARTUP_TIMEOUT_ENV} lengthens it)")
                 return "startup_failed"
             time.sleep(0.01)
         mono = time.monotonic_ns()

@@ -58,6 +58,7 @@ def run_node(name: str, run_dir: str) -> int:
     setup = LoopSetup(ExperimentConfig.from_json(conf["experiment"], f"{rd.config_path}: experiment"), float(conf["speed"]))
     spin_ns = int(conf.get("spin_ns", wallclock.DEFAULT_SPIN_NS))
     connect_s = float(conf.get("connect_timeout_s", 60.0))
+    startup_s = float(conf.get("startup_timeout_s", 120.0))
 
     def bus_open():
         from canloop.busconf.config import load_bus_config
@@ -93,7 +94,7 @@ def run_node(name: str, run_dir: str) -> int:
         report = wallclock.prepare_process(name, conf.get("rt", "auto"), conf.get("affinity", "none"))
         bus_facts = _bus_facts(driver.bus) if driver is not None else {}
         rd.mark_ready(name, {"pid": os.getpid(), "realtime": report.to_json(), "bus": bus_facts})
-        start = rd.wait_start(stop)
+        start = rd.wait_start(stop, timeout_s=startup_s)
         if not start:
             return 0
         clock = wallclock.Clock(start["t0_ns"], setup.speed, spin_ns, should_stop=stop)
@@ -221,7 +222,7 @@ def _run_recorder(rd: RunDir, conf: dict, setup, stop, spin_ns: int, bus_open) -
     try:
         report = wallclock.prepare_process("recorder", conf.get("rt", "auto"), conf.get("affinity", "none"))
         rd.mark_ready("recorder", {"pid": os.getpid(), "realtime": report.to_json(), "bus": _bus_facts(bus)})
-        start = rd.wait_start(stop)
+        start = rd.wait_start(stop, timeout_s=float(conf.get("startup_timeout_s", 120.0)))
         if not start:
             return 0
         clock = wallclock.Clock(start["t0_ns"], setup.speed, spin_ns, should_stop=stop)

@@ -104,7 +104,7 @@ install_packages() {
 
 build_guest() {  # $cache/{vmlinux,initramfs.cpio.gz} for kernel $1, unless the stamp says they are current
     local k="$1" stamp want tmp m f order=""
-    want="$k $(sha256sum "$root/scripts/vcanvm/init" | cut -c1-16)"
+    want="$k $(cat "$root/scripts/vcanvm/init" "${BASH_SOURCE[0]}" | sha256sum | cut -c1-16)"
     stamp="$(cat "$cache/stamp" 2>/dev/null || true)"
     if [ "$stamp" = "$want" ] && [ -s "$cache/vmlinux" ] && [ -s "$cache/initramfs.cpio.gz" ]; then return 0; fi
     say "building the guest (kernel $k) in $cache"
@@ -113,7 +113,7 @@ build_guest() {  # $cache/{vmlinux,initramfs.cpio.gz} for kernel $1, unless the 
     cp /bin/busybox "$tmp/root/bin/" && install -m 755 "$root/scripts/vcanvm/init" "$tmp/root/init" || {
         rm -rf "$tmp"; cannot "cannot copy busybox and the init into $tmp"; }
     local files
-    files="$(for m in virtio_pci 9pnet_virtio 9p overlay can_raw vcan; do modprobe -S "$k" --show-depends "$m"; done |
+    files="$(for m in virtio_pci 9pnet_virtio 9p overlay virtio_blk ext4 can_raw vcan; do modprobe -S "$k" --show-depends "$m"; done |
              awk '$1=="insmod"{print $2}' | awk '!s[$0]++')"
     [ -n "$files" ] || { rm -rf "$tmp"; cannot "modprobe -S $k --show-depends found no modules"; }
     for f in $files; do
@@ -134,6 +134,31 @@ open(sys.argv[2], "wb").write(lzma.LZMADecompressor().decompress(data[start:]))
 PY
     mv "$tmp/initramfs.cpio.gz" "$tmp/vmlinux" "$cache/" && echo "$want" > "$cache/stamp"
     rm -rf "$tmp"
+}
+
+python_image() {  # $cache/python-<venv hash>.ext4: the interpreter's standard library and the venv's packages
+    # Python under TCG spends half its start-up in 9p file-system calls (a node process: ~50 s of CPU from 9p,
+    # ~25 s from a block device); a read-only ext4 image of the two trees the imports read, bind-mounted over
+    # them in the guest, halves the start-up of every process. The checkout itself stays on 9p (live sources).
+    local py="$root/.venv/bin/python" stdlib site key name img staging size
+    read -r stdlib site < <("$py" -c 'import sysconfig as s; p = s.get_paths(); print(p["stdlib"], p["purelib"])') || return 1
+    key="$( { echo "$stdlib $site"; ls -l --time-style=+%s "$site" "$root/.venv" "$stdlib"; } | sha256sum | cut -c1-16)"
+    name="python-$(echo "$root/.venv" | sha256sum | cut -c1-12)"
+    img="$cache/$name.ext4"
+    printf 'stdlib %s\nsite %s\n' "$stdlib" "$site" > "$1"
+    if [ "$(cat "$cache/$name.key" 2>/dev/null)" = "$key" ] && [ -s "$img" ]; then echo "$img"; return 0; fi
+    say "building the guest's Python image ($img; once per venv change)"
+    staging="$(mktemp -d "$cache/image.XXXXXX")"
+    mkdir -p "$staging/stdlib" "$staging/site"
+    tar -C "$stdlib" --exclude=./site-packages --exclude=./dist-packages --exclude=./test -cf - . | tar -C "$staging/stdlib" -xf - &&
+        tar -C "$site" -cf - . | tar -C "$staging/site" -xf - || { rm -rf "$staging"; return 1; }
+    size=$(( $(du -sm "$staging" | cut -f1) * 5 / 4 + 64 ))
+    rm -f "$img"
+    mke2fs -q -t ext4 -O ^has_journal -L canloop-python -d "$staging" "$img" "${size}M" >/dev/null 2>&1 || {
+        rm -rf "$staging" "$img"; return 1; }
+    rm -rf "$staging"
+    echo "$key" > "$cache/$name.key"
+    echo "$img"
 }
 
 # -- one guest at a time (a TCG guest takes whole CPUs) ----------------------------------------------------------
@@ -171,6 +196,16 @@ fi
 # -- the guest's run ---------------------------------------------------------------------------------------------
 cd "$root"
 run="$(mktemp -d "$cache/run.XXXXXX")"
+drive=()
+if image="$(python_image "$run/binds")"; then
+    drive=(-drive "file=$image,if=virtio,format=raw,readonly=on")
+else
+    say "no Python image (mke2fs missing or failed): the guest reads Python over 9p, about twice as slowly"
+    rm -f "$run/binds"
+fi
+# bytecode for the checkout's own modules (the host may run with PYTHONDONTWRITEBYTECODE): compiling them in every
+# guest process would cost seconds each
+PYTHONDONTWRITEBYTECODE= "$root/.venv/bin/python" -m compileall -q -j 0 -x '/\.(venv|git)/' "$root" >/dev/null 2>&1 || true
 qpid=""
 cleanup() { [ -n "$qpid" ] && kill "$qpid" 2>/dev/null; rm -rf "$run"; }
 trap cleanup EXIT
@@ -180,6 +215,8 @@ trap 'say "interrupted"; exit 130' INT TERM
     while IFS='=' read -r name value; do
         case "$name" in CANLOOP_VCANVM_*|CANLOOP_IN_VCANVM) ;; CANLOOP_*) printf 'export %s=%q\n' "$name" "${!name}" ;; esac
     done < <(env)
+    # a node process takes a minute to import under emulation: the launcher's start-up timeouts are lengthened
+    echo ': "${CANLOOP_STARTUP_TIMEOUT_S:=600}"; export CANLOOP_STARTUP_TIMEOUT_S'
     if [ "$#" -eq 1 ]; then printf '%s\n' "$1"; else printf '%q ' "$@"; echo; fi
 } > "$run/cmd.sh"
 : > "$run/out"; : > "$run/err"
@@ -189,7 +226,7 @@ timeout -k 5 "$timeout_s" qemu-system-x86_64 "${accel_args[@]}" -smp "$cpus" -m 
     -serial "file:$run/console.log" -kernel "$cache/vmlinux" -initrd "$cache/initramfs.cpio.gz" \
     -append "console=ttyS0 quiet loglevel=3 panic=-1 cryptomgr.notests tsc=reliable no_timer_check mitigations=off i8042.noprobe vcanrun=$run" \
     -virtfs local,path=/,mount_tag=hostroot,security_model=none,readonly=on,multidevs=remap \
-    -virtfs "local,path=$run,mount_tag=io,security_model=none" \
+    -virtfs "local,path=$run,mount_tag=io,security_model=none" "${drive[@]}" \
     </dev/null >"$run/qemu.log" 2>&1 &
 qpid=$!
 tail -n +1 -f --pid="$qpid" "$run/out" &
