@@ -257,6 +257,7 @@ def summarize(recording: Any) -> dict[str, Any]:
         "events": events_by_node,
         "metadata": {key: metadata[key] for key in ("run", "seed", "config", "bus", "nodes") if key in metadata},
         "recovered": recording.recovered,
+        "emulated_cpu": bool(metadata.get("emulated_cpu")),
     }
 
 
@@ -351,7 +352,9 @@ def replay_to_bus(recording: Any, bus: Any, speed: float = 1.0) -> dict[str, Any
     for message in can.MessageSync(messages, timestamps=True, skip=3600.0):
         bus.send(message)
         sent += 1
-    return {"frames_sent": sent, "wall_s": time.perf_counter() - start, "speed": speed}
+    from canloop.realtime.clock import emulated_cpu
+
+    return {"frames_sent": sent, "wall_s": time.perf_counter() - start, "speed": speed, "emulated_cpu": emulated_cpu()}
 
 
 def write_plots(recording: Any, directory: Path) -> list[str]:
@@ -406,6 +409,8 @@ def _format_stats(stats: dict[str, float | None], keys: tuple[str, ...]) -> str:
 
 
 def _human(report: dict[str, Any]) -> str:
+    from canloop.realtime.clock import EMULATED_TIMING_NOTE
+
     rec = report["recovered"]
     status = "complete" if rec["complete"] else f"TRUNCATED at byte {rec['truncated_at_bytes']} of {rec['bytes']}"
     ise = "-" if report["ise"] is None else f"{report['ise']:.4f}"
@@ -421,6 +426,7 @@ def _human(report: dict[str, Any]) -> str:
         f"actual {_format_stats(report['delay_actual_ms'], ('mean', 'std'))}",
         f"actuation error (ms)  {_format_stats(report['actuation_error_ms'], ('median', 'p99', 'max'))}",
         f"sampling jitter (ms)  {_format_stats(report['sampling_jitter_ms'], ('median', 'p99', 'max'))}",
+        *([f"note        {EMULATED_TIMING_NOTE}"] if report.get("emulated_cpu") else []),
         f"frames      {frames['total']} recorded, {frames['lost']} lost ({frames['lost_measurement']} measurement, "
         f"{frames['lost_control']} control), {frames['rejected']} rejected; "
         + ", ".join(f"{name} {count}" for name, count in frames["by_message"].items()),
@@ -429,6 +435,8 @@ def _human(report: dict[str, Any]) -> str:
         f"faults      overruns {report['overruns']}, watchdog trips {faults['watchdog_trips']}, late frames "
         f"{faults['late_frames']}, restarts {faults['restarts']}",
     ]
+    if "to_bus" in report and report["to_bus"].get("emulated_cpu"):
+        lines.append(f"note        to_bus pacing: {EMULATED_TIMING_NOTE}")
     for key in ("candump", "plots", "to_bus"):
         if key in report:
             lines.append(f"{key:<11} {json.dumps(report[key])}")

@@ -10,12 +10,36 @@ the control network hold everywhere:
   sends (``Message.channel``, which python-can's msgpack transport carries) with a per-bus token and drops frames
   carrying its own token, so a bus behaves like SocketCAN (no own frames unless asked). Received frames get the
   bus's channel as ``channel``, as SocketCAN does.
-* The receive socket buffer is enlarged (default 4 MiB, capped by net.core.rmem_max) so that a briefly busy
-  reader does not lose frames (python-can's default buffer holds about 256).
+* The receive socket buffer is enlarged (default 4 MiB; SO_RCVBUFFORCE where permitted, else SO_RCVBUF, which
+  net.core.rmem_max caps) so that a briefly busy reader does not lose frames. A stock kernel's rmem_max
+  (212 992 B) keeps 278 CAN frames on SocketCAN and 555 with SO_RCVBUF; 4 MiB forced keeps more than 6000
+  (measured on vcan0 in the test guest). Overflowing frames are dropped by the kernel without a word, on both buses.
 * Receive timestamps on udp_multicast are the receiver's kernel wall clock (SO_TIMESTAMPNS), like SocketCAN.
 * ``socketcan``: opened on the configured interface; a missing interface is an InputError naming it and
   pointing to scripts/vcan.sh.
 * ``virtual``: python-can's in-process bus (tests, in-process runs), never receiving its own frames.
+
+What SocketCAN does differently from the fallback bus, and how :func:`open_bus` makes them agree (each found on
+vcan0 in the test guest of scripts/vcan-vm.sh, tests/test_socketcan.py):
+
+* **Own frames**: SocketCAN loops every frame back to the host's other sockets (CAN_RAW_LOOPBACK, how the nodes
+  of one host hear each other) but not to the sending socket (``receive_own_messages`` False); udp_multicast
+  hands every socket its own datagrams back, which :class:`HostLocalUdpMulticastBus` drops. Same result.
+* **Direction**: python-can's SocketCAN marks every frame created on this host (all of vcan0's) ``is_rx`` False
+  (MSG_DONTROUTE); canloop's buses mark what they receive ``is_rx`` True on both.
+* **Receive filters**: ``can_filters`` are applied by the kernel on SocketCAN (a filtered-out frame never wakes
+  the reader), by python-can after each datagram on udp_multicast; the same filters pass the same frames.
+  The loop's nodes open the bus with :meth:`canloop.busconf.codec.FrameCodec.receive_filters` (the frames the DBC
+  names them a receiver of); the recorder and ``canloop dump`` take everything.
+* **Error frames**: python-can's SocketCAN subscribes every socket to all error classes (CAN_RAW_ERR_FILTER); on
+  a real interface that is bus errors and controller state changes. ``error_frames=False`` (the nodes, which
+  can do nothing with them) turns that off in the kernel, and drops them on udp_multicast; the recorder and
+  ``canloop dump`` keep them (``candump`` shows them only with ``-e``).
+* **CAN FD**: vcan0 carries FD frames (MTU 72); a classic SocketCAN socket never receives them, udp_multicast
+  delivers them to everyone. canloop's control network is classic CAN: its buses are classic on both (FD frames
+  dropped and counted on udp_multicast, kept from the socket by the kernel on SocketCAN; ``candump`` sees them).
+* **Send buffer**: a real interface's transmit queue (txqueuelen 10 on can0 by default) can be full: python-can
+  raises CanOperationError (ENOBUFS); vcan delivers at once and never fills (6000 frames in a burst, measured).
 """
 
 from __future__ import annotations
@@ -36,6 +60,8 @@ DEFAULT_RECEIVE_BUFFER_BYTES = 4 << 20  # capped by net.core.rmem_max
 
 _OPENED: weakref.WeakSet = weakref.WeakSet()
 _UDP_BUS_CLASS: list[type] = []  # filled on first use, so importing this module does not import python-can
+_SOCKETCAN_BUS_CLASS: list[type] = []
+SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)  # Linux; needs CAP_NET_ADMIN, exceeds net.core.rmem_max
 
 
 def _udp_bus_class() -> type:
@@ -49,14 +75,18 @@ def _udp_bus_class() -> type:
     class HostLocalUdpMulticastBus(UdpMulticastBus):
         """python-can's udp_multicast, hop limit 0, without its own frames coming back."""
 
-        def __init__(self, channel: str, port: int, hop_limit: int = 0, **kwargs: Any) -> None:
+        def __init__(self, channel: str, port: int, hop_limit: int = 0, error_frames: bool = True,
+                     **kwargs: Any) -> None:
             if hop_limit != 0:
                 raise ValueError(f"hop_limit must be 0 (got {hop_limit}): the fallback bus stays on this host")
             super().__init__(channel=channel, port=port, hop_limit=0, **kwargs)
             self._own_tag = f"canloop/{os.getpid()}/{uuid.uuid4().hex[:12]}"
             self._channel_name = channel
+            self._error_frames = bool(error_frames)
             self.own_frames_dropped = 0
             self.foreign_datagrams_dropped = 0
+            self.error_frames_dropped = 0
+            self.fd_frames_dropped = 0
             _confine_receive_side(self)
 
         def send(self, msg, timeout=None):  # type: ignore[override]
@@ -71,12 +101,38 @@ def _udp_bus_class() -> type:
             if msg.channel == self._own_tag:
                 self.own_frames_dropped += 1
                 return None, False  # BusABC.recv keeps waiting for the rest of the timeout
+            if msg.is_fd:  # a classic CAN socket on SocketCAN never receives FD frames
+                self.fd_frames_dropped += 1
+                return None, False
+            if msg.is_error_frame and not self._error_frames:  # as CAN_RAW_ERR_FILTER 0 on SocketCAN
+                self.error_frames_dropped += 1
+                return None, False
             msg.channel = self._channel_name
             msg.is_rx = True
             return msg, filtered
 
     _UDP_BUS_CLASS.append(HostLocalUdpMulticastBus)
     return HostLocalUdpMulticastBus
+
+
+def _socketcan_bus_class() -> type:
+    """:class:`CanloopSocketcanBus`, defined on first use (it subclasses python-can's SocketcanBus)."""
+    if _SOCKETCAN_BUS_CLASS:
+        return _SOCKETCAN_BUS_CLASS[0]
+    from can.interfaces.socketcan import SocketcanBus
+
+    class CanloopSocketcanBus(SocketcanBus):
+        """python-can's SocketCAN, marking what it receives as received (python-can marks every frame created on
+        this host, all of vcan0's, ``is_rx`` False)."""
+
+        def _recv_internal(self, timeout):  # type: ignore[override]
+            msg, filtered = super()._recv_internal(timeout)
+            if msg is not None:
+                msg.is_rx = True
+            return msg, filtered
+
+    _SOCKETCAN_BUS_CLASS.append(CanloopSocketcanBus)
+    return CanloopSocketcanBus
 
 
 def _local_addresses() -> frozenset[str]:
@@ -192,15 +248,28 @@ def opened_buses() -> list[Any]:
     return [bus for bus in list(_OPENED) if not getattr(bus, "_is_shutdown", False)]
 
 
+def _enlarge_receive_buffer(bus: Any, size: int) -> None:
+    """SO_RCVBUFFORCE where permitted (root, CAP_NET_ADMIN), else SO_RCVBUF (capped by net.core.rmem_max)."""
+    with _socket_of(bus) as sock:
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, SO_RCVBUFFORCE, int(size))
+        except OSError:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, int(size))
+
+
 def open_bus(
     config: BusConfig | None = None,
     *,
     can_filters: list[dict[str, Any]] | None = None,
     receive_buffer_bytes: int = DEFAULT_RECEIVE_BUFFER_BYTES,
+    error_frames: bool = True,
     **overrides: Any,
 ):
     """Open the configured bus (``config`` default: :func:`load_bus_config`) as a ``can.BusABC``.
 
+    ``can_filters`` (python-can's): only matching frames are received (in the kernel on SocketCAN).
+    ``error_frames`` False: no error frames are received (the nodes; see the module docstring). The bus is
+    classic CAN on every interface (no FD frames are received).
     ``overrides`` are extra python-can keyword arguments (they win over ``config.options``); ``hop_limit`` other
     than 0 and ``receive_own_messages`` are refused. Raises InputError for a bus that cannot be opened here.
     """
@@ -217,7 +286,8 @@ def open_bus(
             raise InputError(f"{where}: hop_limit {hop!r} refused; canloop opens udp_multicast only with hop_limit 0")
         bus_class = _udp_bus_class()
         try:
-            bus = bus_class(channel=config.channel, hop_limit=0, can_filters=can_filters, **options)
+            bus = bus_class(channel=config.channel, hop_limit=0, can_filters=can_filters, error_frames=error_frames,
+                            **options)
         except can.CanError as err:
             raise InputError(f"{where}: cannot open ({err}; cause: {err.__cause__})") from None
         hops = multicast_hops(bus)
@@ -225,8 +295,7 @@ def open_bus(
             bus.shutdown()
             raise RuntimeError(f"{where}: socket multicast hop limit reads {hops}, not 0; bus closed")
         if receive_buffer_bytes:
-            with _socket_of(bus) as sock:
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, int(receive_buffer_bytes))
+            _enlarge_receive_buffer(bus, receive_buffer_bytes)
     elif config.interface == "virtual":
         bus = can.Bus(interface="virtual", channel=config.channel, receive_own_messages=False,
                       can_filters=can_filters, **options)
@@ -236,11 +305,15 @@ def open_bus(
                 f"{where}: no network interface {config.channel!r} (create vcan0 with scripts/vcan.sh, "
                 "or choose another bus with --bus)"
             )
+        if options.pop("fd", False):
+            raise InputError(f"{where}: fd refused; canloop's control network is classic CAN")
         try:
-            bus = can.Bus(interface="socketcan", channel=config.channel, receive_own_messages=False,
-                          can_filters=can_filters, **options)
+            bus = _socketcan_bus_class()(channel=config.channel, receive_own_messages=False, fd=False,
+                                         ignore_rx_error_frames=not error_frames, can_filters=can_filters, **options)
         except (can.CanError, OSError) as err:
             raise InputError(f"{where}: cannot open ({err})") from None
+        if receive_buffer_bytes:
+            _enlarge_receive_buffer(bus, receive_buffer_bytes)
     else:
         try:
             bus = can.Bus(interface=config.interface, channel=config.channel, bitrate=config.bitrate,
@@ -290,3 +363,42 @@ def format_candump_line(msg: Any, channel: str) -> str:
         flags = (CANFD_BRS if msg.bitrate_switch else 0) | (CANFD_ESI if msg.error_state_indicator else 0)
         return f"{head}#{flags:X}{bytes(msg.data).hex().upper()}"
     return head + bytes(msg.data).hex().upper()
+
+
+#: the frames that say a canloop loop is running on a bus (sent every sampling period by the sensor and the
+#: controller)
+LOOP_MESSAGES = ("Measurement", "Control")
+#: how long ``canloop run`` listens before it starts: a run at real time (or faster) sends a Measurement frame at
+#: least every h = 0.33 s
+BUSY_LISTEN_S = 0.5
+
+
+def loop_frames_heard(config: BusConfig, window_s: float = BUSY_LISTEN_S,
+                      messages: tuple[str, ...] = LOOP_MESSAGES) -> dict[str, int]:
+    """Listen on the bus for ``window_s`` seconds for another loop's frames: {message name: frames heard}
+    (empty when the bus is quiet). Only valid frames of ``messages`` count (the E2E check passes), so
+    background traffic and intruder junk do not make a bus busy."""
+    from canloop.busconf.codec import FrameCodec, FrameRejected
+
+    codec = FrameCodec()
+    filters = []
+    for name in messages:
+        spec = codec.spec(name)
+        filters.append({"can_id": spec.frame_id, "can_mask": 0x1FFFFFFF if spec.is_extended else 0x7FF,
+                        "extended": spec.is_extended})
+    heard: dict[str, int] = {}
+    bus = open_bus(config, can_filters=filters, error_frames=False, receive_buffer_bytes=0)
+    try:
+        deadline = time.monotonic() + window_s
+        while (left := deadline - time.monotonic()) > 0:
+            msg = bus.recv(left)
+            if msg is None:
+                continue
+            try:
+                name = codec.decode(msg).name
+            except FrameRejected:
+                continue
+            heard[name] = heard.get(name, 0) + 1
+    finally:
+        bus.shutdown()
+    return heard

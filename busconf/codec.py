@@ -277,6 +277,26 @@ class FrameCodec:
         except KeyError:
             raise ValueError(f"no message {name!r} in {self.dbc_path} (known: {', '.join(self._by_name)})") from None
 
+    def received_by(self, dbc_node: str) -> tuple[str, ...]:
+        """The messages with a signal the DBC lists ``dbc_node`` (e.g. ``"Actuator"``) as a receiver of."""
+        return tuple(name for name, comp in self._by_name.items()
+                     if any(dbc_node in sig.receivers for sig in comp.message.signals))
+
+    def receive_filters(self, dbc_node: str) -> list[dict[str, Any]]:
+        """python-can ``can_filters`` that pass exactly the frames of :meth:`received_by` (identifier and 11/29-bit
+        format). On SocketCAN the kernel applies them, so a node never wakes up for a frame it does not consume
+        (a flood of Interference frames reaches the recorder only); on udp_multicast python-can applies the same
+        filters after reading each datagram. A ValueError for a node the DBC does not know."""
+        known = [node.name for node in self.db.nodes]
+        if dbc_node not in known:
+            raise ValueError(f"no node {dbc_node!r} in {self.dbc_path} (known: {', '.join(known)})")
+        filters = []
+        for name in self.received_by(dbc_node):
+            spec = self.spec(name)
+            filters.append({"can_id": spec.frame_id, "can_mask": 0x1FFFFFFF if spec.is_extended else 0x7FF,
+                            "extended": spec.is_extended})
+        return filters
+
     def value_table(self, name: str, signal: str) -> dict[int, str]:
         """The DBC value table (VAL_) of a signal, raw value -> name."""
         sig = self._compiled(name).message.get_signal_by_name(signal)

@@ -19,6 +19,8 @@ else ``virtual`` (in-process only, what tests use). The default channel and opti
     INTERFACE                     udp_multicast | virtual | socketcan | any python-can interface
     INTERFACE:CHANNEL             socketcan:vcan0, virtual:loop1, udp_multicast:239.74.163.2,
                                   udp_multicast:ff15::1 (everything after the first ':' is the channel)
+    INTERFACE,CHANNEL             the same, python-can's order of -i and -c: socketcan,vcan0 (a first option
+                                  without '=' is the channel)
     SPEC,KEY=VALUE[,KEY=VALUE]    python-can options: udp_multicast,port=43114  (values: integers,
                                   true/false, otherwise strings)
 
@@ -123,6 +125,8 @@ def parse_bus_spec(spec: str) -> tuple[str | None, str | None, dict[str, Any]]:
         raise InputError(f"{where}: empty (accepted: auto, INTERFACE, INTERFACE:CHANNEL, with ,KEY=VALUE options)")
     head, *pairs = text.split(",")
     options: dict[str, Any] = {}
+    if pairs and "=" not in pairs[0] and ":" not in head and pairs[0].strip():
+        head = f"{head}:{pairs.pop(0).strip()}"  # INTERFACE,CHANNEL
     for pair in pairs:
         key, sep, value = pair.partition("=")
         if not sep or not key.strip() or not value.strip():

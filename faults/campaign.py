@@ -446,8 +446,11 @@ def _sleep_until_experiment(start: dict[str, Any], t_s: float, speed: float) -> 
 
 
 def _process_run(base: ExperimentConfig, speed: float, directory: Path, restart: bool = False,
-                 during: Callable[[dict[str, Any], str], Any] | None = None) -> dict[str, Any]:
-    """One run of the five processes with ``during(start_json, bus_spec)`` running in a thread once t0 is set."""
+                 during: Callable[[dict[str, Any], str], Any] | None = None,
+                 prepare: Callable[[Path, str], Any] | None = None, bus_spec: str | None = None) -> dict[str, Any]:
+    """One run of the five processes on ``bus_spec`` (default: udp_multicast on a free port), with
+    ``prepare(run_dir, bus_spec)`` called before the nodes start and ``during(start_json, bus_spec)`` running in
+    a thread once t0 is set."""
     import threading
     import time
 
@@ -455,7 +458,7 @@ def _process_run(base: ExperimentConfig, speed: float, directory: Path, restart:
     from canloop.realtime.launcher import Launcher
     from canloop.realtime.drivers import LoopSetup
 
-    bus = load_bus_config(f"udp_multicast,port={_free_port()}", environ={})
+    bus = load_bus_config(bus_spec or f"udp_multicast,port={_free_port()}", environ={})
     setup = LoopSetup(base, speed)
     detections: list[tuple[str, float, str]] = []
     lines: list[str] = []
@@ -476,6 +479,8 @@ def _process_run(base: ExperimentConfig, speed: float, directory: Path, restart:
             box["during"] = during(start, bus.spec())
         box["start"] = start
 
+    if prepare is not None:
+        prepare(run_dir, bus.spec())
     thread = threading.Thread(target=side, daemon=True)
     thread.start()
     result = launcher.run()
@@ -515,23 +520,36 @@ def _kill_at(node: str, t_s: float, speed: float):
 
 
 def _intruders(speed: float, plan: list[tuple[float, list[str]]]):
+    """(prepare, during) for :func:`_process_run`: every intruder process of ``plan`` is started with the nodes
+    and waits for its experiment time itself (``--run-dir DIR --at T``), so its start-up time (a second here, a
+    minute in the emulated test guest) does not shift when it acts."""
     import json
     import subprocess
     import sys
 
+    procs: list[tuple[list[str], Any]] = []
+
+    def prepare(run_dir: Path, bus_spec: str) -> None:
+        for t_s, args in plan:
+            argv = [sys.executable, "-m", "canloop.faults.intruder", "--bus", bus_spec, "--json",
+                    "--run-dir", str(run_dir), "--at", repr(float(t_s)), *args]
+            procs.append((args, subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)))
+
     def during(start: dict[str, Any], bus_spec: str) -> list[dict[str, Any]]:
         out = []
-        for t_s, args in plan:
-            _sleep_until_experiment(start, t_s, speed)
-            proc = subprocess.run([sys.executable, "-m", "canloop.faults.intruder", "--bus", bus_spec, "--json", *args],
-                                  capture_output=True, text=True, timeout=120)
-            entry = {"args": args, "returncode": proc.returncode, "stderr": proc.stderr.strip()[-300:]}
+        for args, proc in procs:
+            try:
+                stdout, stderr = proc.communicate(timeout=120 + max(t for t, _ in plan) / speed)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                stdout, stderr = proc.communicate()
+            entry = {"args": args, "returncode": proc.returncode, "stderr": stderr.strip()[-300:]}
             if proc.returncode == 0:
-                entry.update(json.loads(proc.stdout))
+                entry.update(json.loads(stdout))
             out.append(entry)
         return out
 
-    return during
+    return prepare, during
 
 
 def _records_lost_in(samples: list[dict[str, Any]], up_to_k: int | None = None) -> int:
@@ -547,8 +565,9 @@ def _node_events(summary: dict[str, Any], node: str, kind: str) -> list[dict[str
 
 
 def run_process_scenarios(base: ExperimentConfig, names: list[str] | None = None,
-                          speed: float = PROCESS_SPEED) -> list[dict[str, Any]]:
-    """The real-process scenarios (see the comment above :data:`PROCESS_SCENARIOS`), as JSON rows."""
+                          speed: float = PROCESS_SPEED, bus: str | None = None) -> list[dict[str, Any]]:
+    """The real-process scenarios (see the comment above :data:`PROCESS_SCENARIOS`), as JSON rows; ``bus`` a
+    ``--bus`` SPEC (default: udp_multicast, hop limit 0, on a free port per scenario)."""
     from canloop.sim.loop import simulate
 
     base = replace(base, watchdog=base.watchdog or WATCHDOG)
@@ -559,20 +578,21 @@ def run_process_scenarios(base: ExperimentConfig, names: list[str] | None = None
         if names is not None and scenario.name not in names:
             continue
         with tempfile.TemporaryDirectory(prefix="canloop-faults-") as tmp:
-            rows.append(_run_process_scenario(scenario, base, speed, Path(tmp), ise_nominal, h_wall))
+            rows.append(_run_process_scenario(scenario, base, speed, Path(tmp), ise_nominal, h_wall, bus))
     return rows
 
 
 def _run_process_scenario(scenario: ProcessScenario, base: ExperimentConfig, speed: float, tmp: Path,
-                          ise_nominal: float, h_wall: float) -> dict[str, Any]:
+                          ise_nominal: float, h_wall: float, bus_spec: str | None = None) -> dict[str, Any]:
     duration = base.duration_s
     checks: dict[str, bool] = {}
-    details: dict[str, Any] = {"speed": speed}
+    details: dict[str, Any] = {"speed": speed, "bus": bus_spec or "udp_multicast (a free port)"}
     injected, detected, ise, lost = 0, 0, None, 0
     if scenario.name.startswith("process-kill"):
         restart = scenario.name.endswith("restart")
         t_kill = duration * (0.7 if restart else 0.4)
-        run = _process_run(base, speed, tmp, restart=restart, during=_kill_at("controller", t_kill, speed))
+        run = _process_run(base, speed, tmp, restart=restart, during=_kill_at("controller", t_kill, speed),
+                           bus_spec=bus_spec)
         result, summary = run["result"], run["summary"]
         kill = run["during"] or {}
         injected = 1 if kill else 0
@@ -608,7 +628,8 @@ def _run_process_scenario(scenario: ProcessScenario, base: ExperimentConfig, spe
                     (0.6 * duration, ["--mode", "replay", "--listen", "0.5", "--count", "40", "--rate", "200"])]
         else:
             plan = [(0.5 * duration, ["--mode", "flood", "--duration", "0.3"])]
-        run = _process_run(base, speed, tmp, during=_intruders(speed, plan))
+        prepare, during = _intruders(speed, plan)
+        run = _process_run(base, speed, tmp, during=during, prepare=prepare, bus_spec=bus_spec)
         result, summary = run["result"], run["summary"]
         sent = run["during"] or []
         details.update({"intruders": [{k: v for k, v in e.items() if k != "stderr" or e["returncode"]}

@@ -58,6 +58,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="replay: take the frames from FILE (.mcap recording or candump -L .log)")
     parser.add_argument("--u", type=float, default=10.0, help="forged: the control value it tries to apply")
     parser.add_argument("--seed", type=int, default=0, help="random: seed of the payloads")
+    parser.add_argument("--run-dir", metavar="DIR",
+                        help="act at --at seconds of experiment time of the run in DIR (canloop run --run-dir): "
+                             "the intruder starts up first, then waits for that run's start")
+    parser.add_argument("--at", type=float, default=0.0, metavar="T",
+                        help="with --run-dir: the experiment time (s) to start acting at (default 0)")
     parser.add_argument("--json", action="store_true", help="print the summary as one JSON document")
 
 
@@ -209,6 +214,29 @@ def send(bus: Any, stream: Iterator[Any], *, rate_hz: float = 20.0, count: int |
     return {"sent": sent, "send_errors": errors, "elapsed_s": round(time.monotonic() - start, 6)}
 
 
+def wait_for_run(run_dir: str, at_s: float, timeout_s: float) -> float:
+    """Sleep until experiment time ``at_s`` of the run in ``run_dir`` (its start.json: t0 on CLOCK_MONOTONIC; its
+    config.json: the speed). Returns how late it woke, in experiment seconds; InputError if the run never
+    starts within ``timeout_s``."""
+    import time
+
+    from canloop.errors import InputError
+    from canloop.realtime.rundir import RunDir
+
+    rd = RunDir(run_dir)
+    try:
+        start = rd.wait_start(timeout_s=timeout_s, poll_s=0.01)
+        speed = float(rd.config()["speed"])
+    except TimeoutError:
+        raise InputError(f"--run-dir {run_dir}: the run did not start within {timeout_s:g} s") from None
+    except (OSError, ValueError, KeyError) as err:
+        raise InputError(f"--run-dir {run_dir}: not a run directory ({err})") from None
+    target_ns = int(start["t0_ns"]) + int(at_s / speed * 1e9)
+    while (left := (target_ns - time.monotonic_ns()) / 1e9) > 0:
+        time.sleep(min(left, 0.05))
+    return (time.monotonic_ns() - target_ns) / 1e9 * speed
+
+
 def _bus_frame_rate(config: Any) -> float:
     """The most 8-byte frames per second a classic CAN bus at the configured bit rate carries (no stuffing)."""
     from canloop.busconf.canbus import frame_bits
@@ -239,6 +267,10 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--listen {args.listen!r}: must be a number of seconds >= 0")
     if args.source is not None and args.mode != "replay":
         raise InputError(f"--from is for --mode replay, not {args.mode}")
+    if not (math.isfinite(args.at) and args.at >= 0):
+        raise InputError(f"--at {args.at!r}: must be a number of seconds >= 0")
+    if args.run_dir is None and args.at:
+        raise InputError("--at needs --run-dir: the experiment time of which run")
     codec = FrameCodec()
     recorded = frames_from_file(args.source, codec) if args.source else None
     config = config_from_args(args)
@@ -254,6 +286,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         if config.interface == "udp_multicast":
             summary["multicast_hops"] = multicast_hops(bus)
+        if args.run_dir is not None:
+            from canloop.realtime.launcher import startup_timeout_s
+
+            summary["late_s"] = round(wait_for_run(args.run_dir, args.at, startup_timeout_s()), 6)
         last_heard = None
         if args.mode in ("replay", "forged") and recorded is None and args.listen > 0:
             heard = listen_for_control(bus, codec, args.listen)

@@ -312,3 +312,15 @@ class StopFlag:
         for sig in signals:
             signal.signal(sig, lambda signum, _frame: self.set(signum))
         return self
+
+
+#: set by the test guest (scripts/vcan-vm.sh) in every command it runs
+EMULATED_CPU_ENV = "CANLOOP_IN_VCANVM"
+#: printed beside every timing figure measured there
+EMULATED_TIMING_NOTE = ("timing measured on an emulated CPU (the QEMU test guest of scripts/vcan-vm.sh, Python 10-40x "
+                        "slower than on the host): not the host's timing; this run shows behaviour only")
+
+
+def emulated_cpu() -> bool:
+    """Whether this process runs in canloop's emulated test guest (QEMU TCG), whose timing is not the host's."""
+    return bool(os.environ.get(EMULATED_CPU_ENV))

@@ -20,6 +20,10 @@ from canloop.realtime import clock as wallclock
 from canloop.realtime.rundir import NODES, RunDir
 
 
+#: the loop's node processes by their DBC node names (busconf/canloop.dbc BU_)
+DBC_NODE = {"sensor": "Sensor", "controller": "Controller", "actuator": "Actuator"}
+
+
 def _wall_offset_ns() -> int:
     """CLOCK_REALTIME - CLOCK_MONOTONIC, now (to map kernel receive timestamps to the monotonic base)."""
     a = time.monotonic_ns()
@@ -61,11 +65,18 @@ def run_node(name: str, run_dir: str) -> int:
     startup_s = float(conf.get("startup_timeout_s", 120.0))
 
     def bus_open():
+        """The loop's nodes hear only what the DBC names them a receiver of (kernel filters on SocketCAN) and no
+        error frames; the recorder (the DBC's Monitor) hears everything, as candump does."""
         from canloop.busconf.config import load_bus_config
         from canloop.busconf.busio import open_bus
 
         b = conf["bus"]
-        return open_bus(load_bus_config(conf["bus_spec"], b.get("bitrate"), config_path=conf.get("bus_config")))
+        config = load_bus_config(conf["bus_spec"], b.get("bitrate"), config_path=conf.get("bus_config"))
+        if name not in DBC_NODE:
+            return open_bus(config)
+        from canloop.busconf.codec import FrameCodec
+
+        return open_bus(config, can_filters=FrameCodec().receive_filters(DBC_NODE[name]), error_frames=False)
 
     resources: list[Any] = []
     try:
@@ -235,6 +246,7 @@ def _run_recorder(rd: RunDir, conf: dict, setup, stop, spin_ns: int, bus_open) -
             "delay": setup.cfg.delay,
             "speed": setup.speed,
             "runtime": "processes",
+            "emulated_cpu": wallclock.emulated_cpu(),
             "run_dir": str(rd.path),
             "bus": conf["bus"],
             "nodes": {node: {"pid": pid, "comm": wallclock.PROCESS_TITLES.get(node)}

@@ -184,10 +184,10 @@ if [ "$#" -eq 0 ]; then
     # the default command: the tests marked socketcan, chosen on the host (collecting the whole suite in the
     # guest would take minutes)
     source "$root/scripts/_venv.sh" test
-    mapfile -t tests < <(cd "$root" && python -m pytest --collect-only -q -m socketcan -p no:cacheprovider 2>/dev/null |
+    mapfile -t tests < <(cd "$root" && PYTHONDONTWRITEBYTECODE= python -m pytest --collect-only -q -m socketcan -p no:cacheprovider 2>/dev/null |
                          grep '::' | sed 's/::.*//' | sort -u)
     [ "${#tests[@]}" -gt 0 ] || { say "no test is marked socketcan"; exit 5; }
-    set -- .venv/bin/python -m pytest -q -rs -p no:cacheprovider -m socketcan "${tests[@]}"
+    set -- .venv/bin/python -m pytest -q -rsP -p no:cacheprovider -m socketcan "${tests[@]}"
 else
     # the command may use the checkout's .venv: make sure it exists (the guest has no network to create it)
     [ -x "$root/.venv/bin/python" ] || source "$root/scripts/_venv.sh" test

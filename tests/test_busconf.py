@@ -118,12 +118,16 @@ def test_environment_read_like_python_can(monkeypatch, no_vcan):
     ("udp_multicast:ff15::1,port=43114", ("udp_multicast", "ff15::1", {"port": 43114})),
     ("udp_multicast:ff15:7079:7468:6f6e:6465:6d6f:6d63:6173", ("udp_multicast", UDP_DEFAULT_GROUP_IPV6, {})),
     ("virtual:x,flag=true,name=abc", ("virtual", "x", {"flag": True, "name": "abc"})),
+    # python-can's -i/-c order, as the issue writes it: canloop replay --to-bus socketcan,vcan0
+    ("socketcan,vcan0", ("socketcan", "vcan0", {})),
+    ("udp_multicast,ff15::1,port=43114", ("udp_multicast", "ff15::1", {"port": 43114})),
 ])
 def test_spec_syntax(spec, expected):
     assert parse_bus_spec(spec) == expected
 
 
-@pytest.mark.parametrize("spec", ["", "socketcan:", ":vcan0", "virtual,noequals", "auto:vcan0", "virtual,=1"])
+@pytest.mark.parametrize("spec", ["", "socketcan:", ":vcan0", "virtual:x,noequals", "auto:vcan0", "auto,vcan0",
+                                  "virtual,=1"])
 def test_bad_spec_names_the_flag(spec):
     with pytest.raises(InputError, match=r"--bus"):
         parse_bus_spec(spec)

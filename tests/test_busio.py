@@ -157,6 +157,102 @@ def test_socketcan_vcan0_exchange():
         b.shutdown()
 
 
+# ---------------------------------------------------- SocketCAN and the fallback bus behave alike (issue 14)
+VCAN0 = Path("/sys/class/net/vcan0")
+BUS_KINDS = [
+    pytest.param("udp_multicast", id="udp_multicast"),
+    pytest.param("socketcan", id="socketcan", marks=[
+        pytest.mark.socketcan,
+        pytest.mark.skipif(not VCAN0.exists(), reason="no vcan0 here (scripts/vcan.sh, or scripts/vcan-vm.sh)")]),
+]
+
+
+def _config(kind: str) -> BusConfig:
+    return _udp(port=PORT + 7) if kind == "udp_multicast" else load_bus_config("socketcan:vcan0", environ={})
+
+
+def _drain(bus, wait_s: float = 0.3) -> list:
+    out = []
+    while (msg := bus.recv(wait_s)) is not None:
+        out.append(msg)
+        wait_s = 0.05
+    return out
+
+
+@pytest.mark.parametrize("kind", BUS_KINDS)
+def test_own_frames_filters_error_and_fd_frames_alike_on_both_buses(kind):
+    """What a node's bus receives is the same on SocketCAN (kernel filters, CAN_RAW_ERR_FILTER, classic socket)
+    and on udp_multicast (canloop's drops): only the frames the DBC names the node a receiver of, no error frames,
+    no CAN FD frames, never its own; a monitor's bus (the recorder's) gets everything classic, error frames too."""
+    codec = FrameCodec()
+    cfg = _config(kind)
+    sender = open_bus(cfg)
+    actuator = open_bus(cfg, can_filters=codec.receive_filters("Actuator"), error_frames=False)
+    monitor = open_bus(cfg)
+    try:
+        _drain(actuator, 0.05), _drain(monitor, 0.05)
+        frames = [
+            codec.encode_payload(Measurement(k=1, y=0.5)),
+            codec.encode_payload(Control(k=1, u=2.0)),
+            codec.encode("Interference", {"seq": 1, "fill": 0}),
+            can.Message(arbitration_id=0x100, is_extended_id=True, data=bytes(8)),  # 29-bit, same number as Control
+            can.Message(arbitration_id=0x80, is_extended_id=False, is_error_frame=True, data=bytes(8), dlc=8),
+        ]
+        for msg in frames:
+            sender.send(msg)
+        fd = can.Bus(interface="socketcan", channel="vcan0", fd=True) if kind == "socketcan" else sender
+        try:
+            fd.send(can.Message(arbitration_id=0x100, is_fd=True, is_extended_id=False, data=bytes(12)))
+        finally:
+            if fd is not sender:
+                fd.shutdown()
+        at_actuator = _drain(actuator)
+        at_monitor = _drain(monitor)
+        assert _drain(sender, 0.1) == []  # no own frames back
+    finally:
+        for bus in (sender, actuator, monitor):
+            bus.shutdown()
+    assert [(m.arbitration_id, m.is_extended_id) for m in at_actuator] == [(0x100, False)]
+    assert at_actuator[0].is_rx and at_actuator[0].channel == cfg.channel
+    assert [(m.arbitration_id, m.is_extended_id, m.is_error_frame) for m in at_monitor] == [
+        (0x110, False, False), (0x100, False, False), (0x001, False, False), (0x100, True, False),
+        (0x80, False, True)]  # the error frame is kept by the monitor, the FD frame by nobody
+
+
+@pytest.mark.parametrize("kind", BUS_KINDS)
+def test_a_reader_that_does_not_read_keeps_a_burst_of_1000_frames(kind):
+    """The receive buffer: a stock kernel's SO_RCVBUF keeps 278 CAN frames; canloop's buses keep a burst of 1000
+    (SO_RCVBUFFORCE where permitted, as here: root)."""
+    codec = FrameCodec()
+    cfg = _config(kind)
+    sender, reader = open_bus(cfg), open_bus(cfg)
+    try:
+        _drain(reader, 0.05)
+        for i in range(1000):
+            sender.send(codec.encode("Interference", {"seq": i, "fill": 0}))
+        got = [codec.decode(m).signals["seq"] for m in _drain(reader, 1.0)]
+    finally:
+        sender.shutdown()
+        reader.shutdown()
+    assert got == list(range(1000))
+
+
+@pytest.mark.socketcan
+@pytest.mark.skipif(not VCAN0.exists(), reason="no vcan0 here (scripts/vcan.sh, or scripts/vcan-vm.sh)")
+def test_socketcan_receivers_share_the_kernels_timestamp():
+    """On SocketCAN every receiver gets the frame's one kernel timestamp (a recording and candump agree to the
+    microsecond); on udp_multicast each socket stamps its own copy."""
+    cfg = load_bus_config("socketcan:vcan0", environ={})
+    a, b, c = open_bus(cfg), open_bus(cfg), open_bus(cfg)
+    try:
+        a.send(FrameCodec().encode_payload(Control(k=3, u=1.0)))
+        got_b, got_c = b.recv(1.0), c.recv(1.0)
+    finally:
+        for bus in (a, b, c):
+            bus.shutdown()
+    assert got_b.timestamp == got_c.timestamp and abs(got_b.timestamp - time.time()) < 5.0
+
+
 # ------------------------------------------------------------------------------------------------ candump -L
 def _sample_messages():
     codec = FrameCodec()

@@ -242,6 +242,87 @@ def test_bad_input_is_one_line_and_starts_nothing(tmp_path, flags, expected):
     assert not (run_dir / "config.json").exists()  # nothing was started
 
 
+class _LoopFrames:
+    """Valid Measurement frames every 0.1 s on a bus, as another run's sensor sends them."""
+
+    def __init__(self, spec: str):
+        import threading
+
+        from canloop.busconf.busio import open_bus
+        from canloop.busconf.codec import FrameCodec
+        from canloop.busconf.config import load_bus_config
+        from canloop.busconf.messages import Measurement
+
+        self.bus = open_bus(load_bus_config(spec, environ={}))
+        self.stop = threading.Event()
+        codec = FrameCodec()
+
+        def send() -> None:
+            k = 0
+            while not self.stop.wait(0.1):
+                self.bus.send(codec.encode_payload(Measurement(k=k, y=0.0)))
+                k += 1
+
+        self.thread = threading.Thread(target=send, daemon=True)
+        self.thread.start()
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join()
+        self.bus.shutdown()
+
+
+def test_a_run_on_a_busy_bus_is_refused_in_one_line_unless_shared(tmp_path):
+    """Another run's loop frames on the bus: `canloop run` refuses (one line naming the bus and --share-bus, exit
+    2, nothing created); with --share-bus it starts and completes beside them."""
+    from canloop.busconf.config import load_bus_config
+
+    bus = _bus()
+    spec = load_bus_config(bus, environ={}).spec()
+    refused_dir = tmp_path / "runs" / "refused"
+    shared_dir = tmp_path / "runs" / "shared"
+    other = _LoopFrames(bus)
+    try:
+        proc = subprocess.run([sys.executable, "-m", "canloop", "run", "--run-dir", str(refused_dir), "--bus", bus,
+                               "--duration", "2", "--speed", "10"], cwd=ROOT, capture_output=True, text=True,
+                              timeout=60)
+        assert proc.returncode == 2, proc.stderr
+        (line,) = proc.stderr.strip().splitlines()
+        assert f"bus {spec} is busy" in line and "Measurement" in line and "--share-bus" in line, line
+        assert not refused_dir.exists()
+        shared = start([sys.executable, "-m", "canloop", "run", "--run-dir", str(shared_dir), "--bus", bus,
+                        "--duration", "2", "--speed", "10", "--share-bus"], shared_dir)
+        first = shared.stderr.readline()
+        assert first.startswith(f"canloop: run {shared_dir}"), first  # past the check: it starts
+    finally:
+        other.close()
+    _out, err = shared.communicate(timeout=120)
+    assert shared.returncode == 0, err
+    assert (shared_dir / "canloop.mcap").exists()
+
+
+def test_a_run_whose_run_directory_is_up_on_the_bus_is_refused(tmp_path):
+    """A live run directory on the same bus (its launcher's pid alive, its config.json naming the bus) is a busy
+    bus even before its frames flow (a run still starting)."""
+    import json
+
+    bus = _bus()
+    runs = tmp_path / "runs"
+    up = runs / "20260101-000000-m2-rd100-s0"
+    up.mkdir(parents=True)
+    from canloop.busconf.config import load_bus_config
+
+    (up / "config.json").write_text(json.dumps({"bus_spec": load_bus_config(bus, environ={}).spec()}))
+    (up / "canloop.pid").write_text(f"{os.getpid()} {os.getpgid(0)}\n")
+    proc = subprocess.run([sys.executable, "-m", "canloop", "run", "--bus", bus, "--duration", "2"], cwd=ROOT,
+                          env={**os.environ, "CANLOOP_RUNS_DIR": str(runs)}, capture_output=True, text=True,
+                          timeout=60)
+    assert proc.returncode == 2
+    (line,) = proc.stderr.strip().splitlines()
+    assert f"run {up} is up on it" in line and "--share-bus" in line
+    assert sorted(p.name for p in runs.iterdir()) == [up.name]
+
+
 @pytest.mark.parametrize("delay", ["invgam", "rd100"])
 def test_diagnose_finds_the_injected_delay_in_a_process_recording(tmp_path, delay):
     """A recording from the node processes with a delay sequence injected comes back fractional_delay with the

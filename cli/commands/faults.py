@@ -24,6 +24,9 @@ def add_arguments(p) -> None:
                    help="also run the real-process scenarios (node SIGKILL, --restart, intruder process; slow)")
     p.add_argument("--speed", type=float, default=None, metavar="S",
                    help="with --processes: run the processes S times faster than real time (default 10)")
+    p.add_argument("--bus", metavar="SPEC", default=None,
+                   help="with --processes: the bus of the process runs, e.g. socketcan:vcan0 (default: udp_multicast, "
+                        "hop limit 0, on a free port per scenario)")
     p.add_argument("--json", action="store_true", help="print one JSON document")
 
 
@@ -53,6 +56,19 @@ def run(args) -> int:
     parse_delay(args.delay)
     base = ExperimentConfig(model=args.model, delay=args.delay, seed=args.seed)
     options = {} if args.speed is None else {"speed": args.speed}
+    if args.bus is not None:
+        from canloop.busconf.config import load_bus_config
+
+        if not args.processes:
+            raise InputError("--bus is for the real-process scenarios: add --processes")
+        bus = load_bus_config(args.bus)
+        if bus.interface == "virtual":
+            raise InputError(f"--bus {args.bus}: the virtual bus lives inside one process; the process scenarios "
+                             "need udp_multicast or socketcan")
+        from canloop.busconf.busio import open_bus
+
+        open_bus(bus).shutdown()  # a missing interface is one line here, not a failed node later
+        options["bus"] = bus.spec()
     doc = run_campaign(base, names=args.only, processes=args.processes, process_options=options)
     if args.json:
         print_json(doc)

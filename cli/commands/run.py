@@ -37,6 +37,9 @@ def add_arguments(p) -> None:
     p.add_argument("--watchdog", metavar="PERIODS[:ACTION]",
                    help="actuator watchdog: no valid control frame for PERIODS sample periods -> ACTION, hold "
                         "(default) or safe=VALUE, e.g. 3 or 3:safe=0; on by default (3:hold) with --restart")
+    p.add_argument("--share-bus", action="store_true",
+                   help="start even when another canloop run is on the bus (its frames are heard, or its run "
+                        "directory is up); by default such a run is refused")
     p.add_argument("--json", action="store_true", help="print one JSON document on stdout")
 
 
@@ -89,6 +92,8 @@ def run(args) -> int:
     record = Path(args.record) if args.record else run_dir / "canloop.mcap"
     if args.record:
         check_record_path(record)
+    if not args.share_bus:  # the last check: it listens on the bus for half a second
+        refuse_busy_bus(bus, runs_root())
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
     except OSError as err:
@@ -103,9 +108,6 @@ def run(args) -> int:
         launcher.log(f"run {run_dir}: model {cfg.model}, delay {cfg.delay}, seed {cfg.seed}, {cfg.duration_s:g} s "
                      f"at speed {args.speed:g} ({cfg.duration_s / args.speed:.1f} s of wall time) on "
                      f"{bus.interface}:{bus.channel}")
-    for other in _live_runs_on(bus, runs_root()):
-        launcher.log(f"warning: run {other} is up on the same bus ({bus.spec()}); the two loops will hear each "
-                     "other's frames (their E2E and sequence checks reject most, not all): use --bus ...,port=N")
     result = launcher.run()
     for line in result.failures:
         launcher.log(line)
@@ -139,7 +141,11 @@ def report(result, setup, bus) -> dict:
         "ise": None,
         "ise_simulated": float(simulate(setup.cfg).ise),
         "replay": None,
+        "emulated_cpu": False,
     }
+    from canloop.realtime.clock import emulated_cpu
+
+    doc["emulated_cpu"] = emulated_cpu()
     if result.record.exists() and result.record.stat().st_size:
         from canloop.analysis.replay import summarize
         from canloop.errors import InputError
@@ -155,6 +161,26 @@ def report(result, setup, bus) -> dict:
     else:
         doc["failures"].append(f"no recording at {result.record}")
     return doc
+
+
+def refuse_busy_bus(bus, root) -> None:
+    """InputError (one line, exit 2) when another canloop run is on ``bus``: its run directory under ``root`` is
+    up, or its Measurement/Control frames are heard within :data:`canloop.busconf.busio.BUSY_LISTEN_S` (which also
+    finds runs of other checkouts, users or hosts sharing the bus). Two loops on one bus hear each other's frames;
+    their E2E and sequence checks reject most, not all."""
+    from canloop.busconf.busio import BUSY_LISTEN_S, loop_frames_heard
+    from canloop.errors import InputError
+
+    others = _live_runs_on(bus, root)
+    if others:
+        raise InputError(f"bus {bus.spec()} is busy: run {others[0]} is up on it; stop it (scripts/down.sh), "
+                         "choose another bus (--bus), or pass --share-bus to run beside it")
+    heard = loop_frames_heard(bus)
+    if heard:
+        frames = ", ".join(f"{n} {name}" for name, n in sorted(heard.items()))
+        raise InputError(f"bus {bus.spec()} is busy: another canloop run's frames are on it ({frames} in "
+                         f"{BUSY_LISTEN_S:g} s); stop that run, choose another bus (--bus), or pass --share-bus "
+                         "to run beside it")
 
 
 def _live_runs_on(bus, root) -> list:
@@ -204,6 +230,10 @@ def human(doc: dict) -> str:
                      f"{fr['rejected']} rejected; overruns {rep['overruns']}")
         lines.append(f"sampling    jitter {_stats(rep['sampling_jitter_ms'], speed)}")
         lines.append(f"actuation   error {_stats(rep['actuation_error_ms'], speed)} (overruns included)")
+    if doc.get("emulated_cpu"):
+        from canloop.realtime.clock import EMULATED_TIMING_NOTE
+
+        lines.append(f"note        {EMULATED_TIMING_NOTE}")
     rt = doc.get("realtime") or {}
     if rt:
         sched = ", ".join(f"{name} {info['scheduler']}" + (f" {info['priority']}" if info.get("priority") else "")

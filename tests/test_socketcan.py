@@ -1,0 +1,264 @@
+"""The main configuration, for real: the loop's processes on vcan0 through python-can's socketcan, watched with
+candump (issue 14).
+
+These need vcan0 and can-utils: on a host without CAN in its kernel they skip here and run in the test guest
+(scripts/vcan-vm.sh, which scripts/test.sh starts), where a skip counts as a failure (tests/conftest.py).
+Python runs 10-40 times slower there than on the host, so everything here is behaviour, never timing: the
+figures printed come with the emulated-CPU note.
+
+One run of ``scripts/up.sh`` (no bus flag: it must resolve vcan0 by itself) with ``candump -L vcan0`` beside it
+serves most tests: while it runs, an error frame and a CAN FD frame are put on vcan0 and a second run is started
+(and must be refused). Then the recording is replayed onto vcan0, and the campaign's bus scenarios (intruder,
+flood) run on vcan0.
+"""
+
+from __future__ import annotations
+
+import base64
+import io
+import json
+import math
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from contextlib import redirect_stderr
+from pathlib import Path
+
+import can
+import pytest
+
+from canloop.recording.mcapfile import read_recording
+
+ROOT = Path(__file__).resolve().parents[1]
+VCAN0 = Path("/sys/class/net/vcan0")
+CANDUMP = shutil.which("candump")
+#: the main run: 40 s of experiment at twice real time (h / 2 = 165 ms per sample of wall time: room for an
+#: emulated CPU), ISE over the paper's whole window
+SPEED, DURATION_S = 2.0, 40.0
+STARTUP_S = float(os.environ.get("CANLOOP_STARTUP_TIMEOUT_S") or 120)
+
+pytestmark = [
+    pytest.mark.socketcan,
+    pytest.mark.skipif(not VCAN0.exists(), reason="no vcan0 here (scripts/vcan.sh; on a host without CAN in its "
+                                                  "kernel, scripts/vcan-vm.sh runs these in a guest)"),
+    pytest.mark.skipif(CANDUMP is None, reason="candump is not installed (apt-get install can-utils)"),
+    pytest.mark.timeout(1800),
+]
+
+CANDUMP_LINE = re.compile(r"^\((\d+\.\d{6})\) (\S+) ([0-9A-F]{3}|[0-9A-F]{8})#(#[0-9A-F])?([0-9A-F]*|R\d*)$")
+
+
+def _candump(path: Path) -> subprocess.Popen:
+    proc = subprocess.Popen([CANDUMP, "-L", "vcan0"], stdout=path.open("w"), stderr=subprocess.PIPE)
+    time.sleep(0.5)  # candump binds before the first frame we care about
+    assert proc.poll() is None, proc.stderr.read()
+    return proc
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    proc.send_signal(signal.SIGINT)
+    proc.wait(timeout=30)
+
+
+def _parse_candump(path: Path) -> list[dict]:
+    """candump -L lines as dicts: t (seconds), channel, id, extended, fd, data (bytes)."""
+    out = []
+    for line in path.read_text().splitlines():
+        m = CANDUMP_LINE.match(line)
+        assert m, f"not a candump -L line: {line!r}"
+        ts, channel, ident, fd, data = m.groups()
+        out.append({"t": float(ts), "channel": channel, "id": int(ident, 16), "extended": len(ident) == 8,
+                    "fd": fd is not None, "data": bytes.fromhex(data)})
+    return out
+
+
+def _env() -> dict[str, str]:
+    """No python-can environment: the bus must come from canloop's own default resolution (vcan0 exists)."""
+    return {k: v for k, v in os.environ.items() if not k.startswith("CAN_")}
+
+
+def _wait_for(path: Path, timeout_s: float, proc: subprocess.Popen) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not path.exists():
+        assert proc.poll() is None, f"the run ended before {path.name}: {proc.communicate()}"
+        assert time.monotonic() < deadline, f"{path} not written within {timeout_s:g} s"
+        time.sleep(0.1)
+
+
+@pytest.fixture(scope="module")
+def vcan_run(tmp_path_factory):
+    """scripts/up.sh on vcan0 (no bus flag) with candump -L beside it; during the run an error frame and a CAN FD
+    frame go onto vcan0 and a second `canloop run` is attempted."""
+    from canloop.cli.app import main as canloop_main
+
+    base = tmp_path_factory.mktemp("vcan")
+    runs = base / "runs"
+    run_dir = runs / "main"
+    dump = _candump(base / "candump.log")
+    proc = subprocess.Popen(
+        [str(ROOT / "scripts" / "up.sh"), "--speed", str(SPEED), "--duration", str(DURATION_S), "--rt", "off",
+         "--affinity", "none", "--run-dir", str(run_dir)],
+        cwd=ROOT, env={**_env(), "CANLOOP_RUNS_DIR": str(runs)}, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        text=True)
+    second: dict = {}
+    try:
+        _wait_for(run_dir / "start.json", STARTUP_S + 60, proc)
+        with can.Bus(interface="socketcan", channel="vcan0", fd=True) as raw:  # not through open_bus: any socket
+            raw.send(can.Message(arbitration_id=0x80, is_extended_id=False, is_error_frame=True, dlc=8,
+                                 data=bytes(8)))
+            raw.send(can.Message(arbitration_id=0x123, is_extended_id=False, is_fd=True, data=bytes(range(12))))
+        time.sleep(2 * 0.33 / SPEED)  # at least one sample of the loop on the bus
+        # the second run: the command line in this process (a new interpreter takes too long in the guest)
+        other = base / "other-runs"
+        stderr = io.StringIO()
+        os.environ["CANLOOP_RUNS_DIR"] = str(other)
+        try:
+            with redirect_stderr(stderr):
+                second["rc"] = canloop_main(["run", "--duration", "4", "--speed", "20", "--run-dir",
+                                             str(other / "second")])
+        finally:
+            del os.environ["CANLOOP_RUNS_DIR"]
+        second["stderr"] = stderr.getvalue()
+        second["created"] = other.exists()
+        second["main_still_running"] = proc.poll() is None
+        out, err = proc.communicate(timeout=STARTUP_S + 10 * DURATION_S / SPEED + 300)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+        time.sleep(0.3)
+        _stop(dump)
+    result = json.loads((run_dir / "result.json").read_text())
+    return {"rc": proc.returncode, "stdout": out, "stderr": err, "result": result, "run_dir": run_dir,
+            "recording": read_recording(result["recording"]), "candump": base / "candump.log", "second": second,
+            "base": base}
+
+
+def test_up_sh_resolves_vcan0_without_a_flag_and_completes_beside_the_simulation(vcan_run):
+    result = vcan_run["result"]
+    assert vcan_run["rc"] == 0, vcan_run["stderr"]
+    assert result["outcome"] == "completed" and result["failures"] == []
+    bus = result["bus"]
+    assert (bus["interface"], bus["channel"]) == ("socketcan", "vcan0")
+    assert bus["source"]["interface"].startswith("default: /sys/class/net/vcan0 exists")
+    replay = result["replay"]
+    assert replay["samples"] == 122 and replay["frames"]["lost"] == 0 and replay["frames"]["rejected"] == 0
+    assert math.isfinite(result["ise"])
+    ise_line = next(line for line in vcan_run["stdout"].splitlines() if line.startswith("ISE"))
+    assert f"the simulation of the same run: {result['ise_simulated']:.4f}" in ise_line
+    if os.environ.get("CANLOOP_IN_VCANVM"):  # timing figures printed there say where they come from
+        assert result["emulated_cpu"] and "emulated CPU" in vcan_run["stdout"]
+        assert vcan_run["recording"].metadata["emulated_cpu"] is True
+    print(f"\nvcan0 run: {ise_line}\n(emulated CPU: ISE and timing are behaviour, not the host's figures)")
+
+
+def test_candump_captures_the_loop_frame_for_frame_as_recorded(vcan_run):
+    """candump -L and the recorder hear the same frames with the same kernel timestamps; the two SocketCAN
+    differences put on the bus during the run show: the error frame is recorded (candump shows it only with -e),
+    the CAN FD frame reaches candump but no canloop socket (classic CAN)."""
+    dumped = _parse_candump(vcan_run["candump"])
+    recorded = vcan_run["recording"].frames
+    assert {d["channel"] for d in dumped} == {"vcan0"}
+    classic = [d for d in dumped if not d["fd"]]
+    data_frames = [f for f in recorded if not f["is_error"]]
+    ours = [(f["id"], f["is_extended"], base64.b64decode(f["data"])) for f in data_frames]
+    assert len(ours) >= 2 * 122
+    # candump ran before and after the recorder: the recording is a contiguous stretch of candump's log
+    theirs = [(d["id"], d["extended"], d["data"]) for d in classic]
+    start = theirs.index(ours[0])
+    assert theirs[start:start + len(ours)] == ours
+    # the same kernel timestamp (candump prints it truncated to the microsecond, the recording keeps a float)
+    skew = [abs(d["t"] - f["bus_timestamp_s"]) for d, f in zip(classic[start:], data_frames)]
+    assert max(skew) < 2e-6
+    assert [(d["id"], len(d["data"])) for d in dumped if d["fd"]] == [(0x123, 12)]
+    assert [(f["id"], f["is_error"]) for f in recorded if f["is_error"]] == [(0x80, True)]
+    rejected = [e for e in vcan_run["recording"].events if e["kind"] == "rejected"]
+    assert rejected == []  # neither frame reached a node
+
+
+def test_candump_log_decodes_with_cantools_as_the_recording_holds(vcan_run):
+    """`python -m cantools decode busconf/canloop.dbc` on candump's log gives, sample by sample, the y and u the
+    recording holds."""
+    proc = subprocess.run([sys.executable, "-m", "cantools", "decode", "--single-line", str(ROOT / "busconf" /
+                                                                                      "canloop.dbc")],
+                          stdin=vcan_run["candump"].open(), capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    decoded = {"Measurement": {}, "Control": {}}
+    for line in proc.stdout.splitlines():
+        m = re.search(r":: (Measurement|Control)\((.*)\)$", line)
+        if m:
+            fields = dict(part.split(": ") for part in m.group(2).split(", "))
+            decoded[m.group(1)][int(fields["k"])] = float(fields["y" if m.group(1) == "Measurement" else "u"])
+    samples = {s["k"]: s for s in vcan_run["recording"].samples}
+    assert sorted(decoded["Measurement"]) == list(range(122)) == sorted(decoded["Control"])
+    for k, y in decoded["Measurement"].items():
+        assert y == pytest.approx(samples[k]["y"], rel=1e-6, abs=1e-12)
+    for k, u in decoded["Control"].items():
+        assert u == pytest.approx(samples[k]["u"], rel=1e-6, abs=1e-12)
+
+
+def test_a_second_run_on_the_busy_vcan0_is_refused_in_one_line(vcan_run):
+    second = vcan_run["second"]
+    assert second["main_still_running"], "the second run came after the first had ended: nothing was tested"
+    assert second["rc"] == 2
+    (line,) = second["stderr"].strip().splitlines()
+    assert line.startswith("canloop run: error: bus socketcan:vcan0 is busy: another canloop run's frames"), line
+    assert "--share-bus" in line and not second["created"]
+
+
+def test_replay_to_vcan0_puts_the_recording_back_at_its_recorded_timing(vcan_run, tmp_path):
+    """`canloop replay REC --to-bus socketcan,vcan0` (python-can's order) with candump beside: the recorded frames
+    come back in order, never earlier than their recorded spacing (divided by --speed). How late they are is
+    printed: in the emulated guest that is not a timing figure."""
+    rec = vcan_run["recording"]
+    dump_log = tmp_path / "replayed.log"
+    dump = _candump(dump_log)
+    try:
+        proc = subprocess.run([sys.executable, "-m", "canloop", "replay", str(rec.path), "--to-bus", "socketcan,vcan0",
+                               "--speed", str(SPEED), "--json"], cwd=ROOT, capture_output=True, text=True,
+                              timeout=STARTUP_S + 10 * DURATION_S / SPEED + 300)
+        time.sleep(0.3)
+    finally:
+        _stop(dump)
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads(proc.stdout)
+    assert report["to_bus"]["frames_sent"] == len(rec.frames)
+    dumped = [d for d in _parse_candump(dump_log) if not d["fd"]]
+    sent = [f for f in rec.frames if not f["is_error"]]  # (candump shows error frames only with -e)
+    assert [(d["id"], d["data"]) for d in dumped] == [(f["id"], base64.b64decode(f["data"])) for f in sent]
+    t0_rec, t0_dump = sent[0]["log_time_ns"] / 1e9, dumped[0]["t"]
+    late_ms = [((d["t"] - t0_dump) - (f["log_time_ns"] / 1e9 - t0_rec) / SPEED) * 1e3 for d, f in zip(dumped, sent)]
+    assert min(late_ms) > -1.0  # paced: never ahead of the recorded schedule
+    late_ms.sort()
+    print(f"\nreplay onto vcan0: {len(dumped)} frames, lateness median {late_ms[len(late_ms) // 2]:.2f} ms, max "
+          f"{late_ms[-1]:.2f} ms" + (" (emulated CPU: not a timing figure)" if os.environ.get("CANLOOP_IN_VCANVM")
+                                    else ""))
+
+
+def test_the_bus_fault_scenarios_run_on_vcan0(vcan_run):
+    """The campaign's scenarios that involve the bus (forged and replayed Control frames from an intruder
+    process, a flood of Interference frames) on vcan0: every intruder frame is rejected, the flood never reaches a
+    node (kernel filters), the loop completes. (The ISE bound depends on timing, which the guest does not have:
+    reported, not asserted.)"""
+    from canloop.faults.campaign import run_process_scenarios
+    from canloop.sim.experiment import ExperimentConfig
+
+    rows = {r["name"]: r for r in run_process_scenarios(ExperimentConfig(duration_s=20.0), bus="socketcan:vcan0",
+                                                         names=["process-intruder", "process-flood"], speed=SPEED)}
+    intruder, flood = rows["process-intruder"], rows["process-flood"]
+    for row in (intruder, flood):
+        assert row["details"]["bus"] == "socketcan:vcan0"
+        assert all(ok for check, ok in row["checks"].items() if check != "ise_bounded"), row["checks"]
+        assert math.isfinite(row["ise"]) and row["records_lost"] == 0
+        print(f"\n{row['name']} on vcan0: ISE {row['ise']:.4f} (fault-free simulation {row['ise_nominal']:.4f}; "
+              "emulated CPU: behaviour only)" if os.environ.get("CANLOOP_IN_VCANVM") else "")
+    assert [e["sent"] for e in intruder["details"]["intruders"]] == [40, 40]
+    assert intruder["details"]["actuator_rejected"].get("crc_mismatch") == 40  # the forged ones
+    assert intruder["detected"] == intruder["injected"] == 80
+    (sent,) = flood["details"]["intruders"]
+    assert sent["sent"] > 0
+    assert flood["details"]["frames"]["rejected"] == 0  # Interference is filtered out of every node's socket
