@@ -142,7 +142,9 @@ python_image() {  # $cache/python-<venv hash>.ext4: the interpreter's standard l
     # them in the guest, halves the start-up of every process. The checkout itself stays on 9p (live sources).
     local py="$root/.venv/bin/python" stdlib site key name img staging size
     read -r stdlib site < <("$py" -c 'import sysconfig as s; p = s.get_paths(); print(p["stdlib"], p["purelib"])') || return 1
-    key="$( { echo "$stdlib $site"; ls -l --time-style=+%s "$site" "$root/.venv" "$stdlib"; } | sha256sum | cut -c1-16)"
+    # the key: what is installed (the names in site-packages, the install stamps), not when a .pyc was last written
+    key="$( { echo "$stdlib $site"; ls "$site" "$stdlib"; ls -l --time-style=+%s "$root/.venv/pyvenv.cfg" \
+              "$root"/.venv/.canloop-installed*; } 2>/dev/null | sha256sum | cut -c1-16)"
     name="python-$(echo "$root/.venv" | sha256sum | cut -c1-12)"
     img="$cache/$name.ext4"
     printf 'stdlib %s\nsite %s\n' "$stdlib" "$site" > "$1"
@@ -187,7 +189,7 @@ if [ "$#" -eq 0 ]; then
     mapfile -t tests < <(cd "$root" && PYTHONDONTWRITEBYTECODE= python -m pytest --collect-only -q -m socketcan -p no:cacheprovider 2>/dev/null |
                          grep '::' | sed 's/::.*//' | sort -u)
     [ "${#tests[@]}" -gt 0 ] || { say "no test is marked socketcan"; exit 5; }
-    set -- .venv/bin/python -m pytest -q -rsP -p no:cacheprovider -m socketcan "${tests[@]}"
+    set -- .venv/bin/python -m pytest -q -rsP --durations=5 -p no:cacheprovider -m socketcan "${tests[@]}"
 else
     # the command may use the checkout's .venv: make sure it exists (the guest has no network to create it)
     [ -x "$root/.venv/bin/python" ] || source "$root/scripts/_venv.sh" test

@@ -8,7 +8,7 @@ import math
 import pytest
 
 from canloop.sim.experiment import ExperimentConfig
-from canloop.faults.campaign import run_process_scenarios
+from canloop.faults.campaign import _free_port, run_process_scenarios
 
 pytestmark = pytest.mark.processes
 
@@ -25,7 +25,8 @@ def test_sigkill_is_named_within_a_period_and_the_rest_stops_cleanly():
 
 
 def test_restart_and_intruder_process_against_the_running_loop():
-    rows = {r["name"]: r for r in run_process_scenarios(ExperimentConfig(),
+    bus = f"udp_multicast,port={_free_port()}"  # a bus given (as --bus socketcan:vcan0 is in the guest)
+    rows = {r["name"]: r for r in run_process_scenarios(ExperimentConfig(), bus=bus,
                                                          names=["process-kill-restart", "process-intruder"])}
     restart = rows["process-kill-restart"]
     assert restart["details"]["restarts"] == 1 and restart["details"]["outcome"] == "completed"
@@ -35,6 +36,7 @@ def test_restart_and_intruder_process_against_the_running_loop():
     assert all(ok for check, ok in restart["checks"].items() if check != "ise_bounded"), restart["checks"]
     assert math.isfinite(restart["ise"])
     intruder = rows["process-intruder"]
+    assert intruder["details"]["bus"] == restart["details"]["bus"] == bus
     sent = [e["sent"] for e in intruder["details"]["intruders"]]
     assert sent == [40, 40] and all(e["multicast_hops"] == 0 for e in intruder["details"]["intruders"])
     assert intruder["details"]["actuator_rejected"].get("crc_mismatch") == 40  # the forged ones

@@ -6,10 +6,12 @@ These need vcan0 and can-utils: on a host without CAN in its kernel they skip he
 Python runs 10-40 times slower there than on the host, so everything here is behaviour, never timing: the
 figures printed come with the emulated-CPU note.
 
-One run of ``scripts/up.sh`` (no bus flag: it must resolve vcan0 by itself) with ``candump -L vcan0`` beside it
-serves most tests: while it runs, an error frame and a CAN FD frame are put on vcan0 and a second run is started
-(and must be refused). Then the recording is replayed onto vcan0, and the campaign's bus scenarios (intruder,
-flood) run on vcan0.
+A Python process takes 20-40 s to start in the guest, so one run of ``scripts/up.sh`` (no bus flag: it must
+resolve vcan0 by itself) carries everything that involves the bus, with ``candump -L vcan0`` beside it: an
+error frame and a CAN FD frame put on vcan0, a second run that must be refused, and the campaign's bus faults
+(an intruder process sending forged, then replayed Control frames, and a flood of Interference frames; the
+campaign itself runs on vcan0 with ``canloop faults --processes --bus socketcan:vcan0``). Then the recording is
+replayed onto vcan0.
 """
 
 from __future__ import annotations
@@ -36,9 +38,14 @@ from canloop.recording.mcapfile import read_recording
 ROOT = Path(__file__).resolve().parents[1]
 VCAN0 = Path("/sys/class/net/vcan0")
 CANDUMP = shutil.which("candump")
-#: the main run: 40 s of experiment at twice real time (h / 2 = 165 ms per sample of wall time: room for an
-#: emulated CPU), ISE over the paper's whole window
-SPEED, DURATION_S = 2.0, 40.0
+#: the main run: the paper's 40 s at real time (an emulated CPU needs the whole period; at twice real time a run
+#: there overran, diverged and the controller died encoding u = 8e38), ISE over the paper's whole window
+SPEED, DURATION_S = 1.0, 40.0
+#: the bus faults during the main run (experiment seconds, intruder arguments), as the campaign's process-intruder
+#: and process-flood scenarios
+INTRUDERS = [(12.0, ["--mode", "forged", "--listen", "0.3", "--count", "40", "--rate", "200"]),
+             (24.0, ["--mode", "replay", "--listen", "0.5", "--count", "40", "--rate", "200"]),
+             (30.0, ["--mode", "flood", "--duration", "0.3"])]
 STARTUP_S = float(os.environ.get("CANLOOP_STARTUP_TIMEOUT_S") or 120)
 
 pytestmark = [
@@ -53,7 +60,9 @@ CANDUMP_LINE = re.compile(r"^\((\d+\.\d{6})\) (\S+) ([0-9A-F]{3}|[0-9A-F]{8})#(#
 
 
 def _candump(path: Path) -> subprocess.Popen:
-    proc = subprocess.Popen([CANDUMP, "-L", "vcan0"], stdout=path.open("w"), stderr=subprocess.PIPE)
+    # -r: a receive buffer that holds the flood (a stock kernel's default keeps 278 frames); -d: say if it dropped
+    proc = subprocess.Popen([CANDUMP, "-L", "-d", "-r", str(8 << 20), "vcan0"], stdout=path.open("w"),
+                            stderr=subprocess.PIPE)
     time.sleep(0.5)  # candump binds before the first frame we care about
     assert proc.poll() is None, proc.stderr.read()
     return proc
@@ -68,6 +77,7 @@ def _parse_candump(path: Path) -> list[dict]:
     """candump -L lines as dicts: t (seconds), channel, id, extended, fd, data (bytes)."""
     out = []
     for line in path.read_text().splitlines():
+        assert not line.startswith("DROPCOUNT"), f"candump dropped frames: {line}"
         m = CANDUMP_LINE.match(line)
         assert m, f"not a candump -L line: {line!r}"
         ts, channel, ident, fd, data = m.groups()
@@ -92,8 +102,13 @@ def _wait_for(path: Path, timeout_s: float, proc: subprocess.Popen) -> None:
 @pytest.fixture(scope="module")
 def vcan_run(tmp_path_factory):
     """scripts/up.sh on vcan0 (no bus flag) with candump -L beside it; during the run an error frame and a CAN FD
-    frame go onto vcan0 and a second `canloop run` is attempted."""
-    from canloop.cli.app import main as canloop_main
+    frame go onto vcan0, a second `canloop run` is attempted and the intruders of :data:`INTRUDERS` act."""
+    # what the second run needs, imported before the loop starts (imports take CPU the loop needs in the guest)
+    from canloop.busconf import busio  # noqa: F401
+    from canloop.cli import app
+    from canloop.cli.commands import run as run_command  # noqa: F401
+    from canloop.realtime import drivers, launcher  # noqa: F401
+    import can.interfaces.socketcan  # noqa: F401
 
     base = tmp_path_factory.mktemp("vcan")
     runs = base / "runs"
@@ -104,6 +119,10 @@ def vcan_run(tmp_path_factory):
          "--affinity", "none", "--run-dir", str(run_dir)],
         cwd=ROOT, env={**_env(), "CANLOOP_RUNS_DIR": str(runs)}, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
         text=True)
+    intruders = [subprocess.Popen([sys.executable, "-m", "canloop.faults.intruder", "--bus", "socketcan:vcan0",
+                                   "--json", "--run-dir", str(run_dir), "--at", str(at), *args], cwd=ROOT,
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                 for at, args in INTRUDERS]
     second: dict = {}
     try:
         _wait_for(run_dir / "start.json", STARTUP_S + 60, proc)
@@ -111,31 +130,36 @@ def vcan_run(tmp_path_factory):
             raw.send(can.Message(arbitration_id=0x80, is_extended_id=False, is_error_frame=True, dlc=8,
                                  data=bytes(8)))
             raw.send(can.Message(arbitration_id=0x123, is_extended_id=False, is_fd=True, data=bytes(range(12))))
-        time.sleep(2 * 0.33 / SPEED)  # at least one sample of the loop on the bus
-        # the second run: the command line in this process (a new interpreter takes too long in the guest)
+        time.sleep(3 * 0.33 / SPEED)  # loop frames on the bus
+        # the second run: the command line in this process (a new interpreter takes long in the guest)
         other = base / "other-runs"
         stderr = io.StringIO()
         os.environ["CANLOOP_RUNS_DIR"] = str(other)
         try:
             with redirect_stderr(stderr):
-                second["rc"] = canloop_main(["run", "--duration", "4", "--speed", "20", "--run-dir",
-                                             str(other / "second")])
+                second["rc"] = app.main(["run", "--duration", "4", "--speed", "20", "--run-dir", str(other / "x")])
         finally:
             del os.environ["CANLOOP_RUNS_DIR"]
         second["stderr"] = stderr.getvalue()
         second["created"] = other.exists()
         second["main_still_running"] = proc.poll() is None
         out, err = proc.communicate(timeout=STARTUP_S + 10 * DURATION_S / SPEED + 300)
+        sent = []
+        for intruder in intruders:
+            i_out, i_err = intruder.communicate(timeout=120)
+            assert intruder.returncode == 0, i_err
+            sent.append(json.loads(i_out))
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
+        for p in [proc, *intruders]:
+            if p.poll() is None:
+                p.kill()
+                p.communicate()
         time.sleep(0.3)
         _stop(dump)
     result = json.loads((run_dir / "result.json").read_text())
     return {"rc": proc.returncode, "stdout": out, "stderr": err, "result": result, "run_dir": run_dir,
             "recording": read_recording(result["recording"]), "candump": base / "candump.log", "second": second,
-            "base": base}
+            "intruders": sent, "base": base}
 
 
 def test_up_sh_resolves_vcan0_without_a_flag_and_completes_beside_the_simulation(vcan_run):
@@ -146,14 +170,34 @@ def test_up_sh_resolves_vcan0_without_a_flag_and_completes_beside_the_simulation
     assert (bus["interface"], bus["channel"]) == ("socketcan", "vcan0")
     assert bus["source"]["interface"].startswith("default: /sys/class/net/vcan0 exists")
     replay = result["replay"]
-    assert replay["samples"] == 122 and replay["frames"]["lost"] == 0 and replay["frames"]["rejected"] == 0
+    assert replay["samples"] == 122 and replay["frames"]["lost"] == 0
     assert math.isfinite(result["ise"])
     ise_line = next(line for line in vcan_run["stdout"].splitlines() if line.startswith("ISE"))
     assert f"the simulation of the same run: {result['ise_simulated']:.4f}" in ise_line
     if os.environ.get("CANLOOP_IN_VCANVM"):  # timing figures printed there say where they come from
         assert result["emulated_cpu"] and "emulated CPU" in vcan_run["stdout"]
         assert vcan_run["recording"].metadata["emulated_cpu"] is True
-    print(f"\nvcan0 run: {ise_line}\n(emulated CPU: ISE and timing are behaviour, not the host's figures)")
+    print(f"\nvcan0 run: {ise_line}" + ("\n(emulated CPU: behaviour, not the host's figures)"
+                                        if os.environ.get("CANLOOP_IN_VCANVM") else ""))
+
+
+def test_intruder_and_flood_on_vcan0_are_rejected_or_filtered_and_the_loop_completes(vcan_run):
+    """The campaign's bus faults on vcan0: every forged frame fails the E2E check (crc_mismatch), every replayed
+    one is stale or a duplicate; the flood of Interference frames is heard by the recorder, frame for frame, and
+    by no node (the kernel filters keep it out of their sockets); nothing is lost."""
+    forged, replayed, flood = vcan_run["intruders"]
+    assert (forged["sent"], replayed["sent"]) == (40, 40) and flood["sent"] > 0
+    assert all(e["late_s"] < 2.0 for e in vcan_run["intruders"])  # they acted at their instant, during the run
+    rejected: dict[str, int] = {}
+    for event in vcan_run["recording"].events:
+        if event["kind"] == "rejected":
+            assert event["node"] == "actuator" and event["detail"]["id"] == "0x100", event
+            rejected[event["detail"]["reason"]] = rejected.get(event["detail"]["reason"], 0) + 1
+    assert rejected.get("crc_mismatch") == 40
+    assert rejected.get("stale", 0) + rejected.get("duplicate", 0) == 40 and sum(rejected.values()) == 80
+    frames = vcan_run["result"]["replay"]["frames"]
+    assert frames["by_message"]["Interference"] == flood["sent"]
+    assert frames["rejected"] == 80 and frames["lost"] == 0
 
 
 def test_candump_captures_the_loop_frame_for_frame_as_recorded(vcan_run):
@@ -166,7 +210,7 @@ def test_candump_captures_the_loop_frame_for_frame_as_recorded(vcan_run):
     classic = [d for d in dumped if not d["fd"]]
     data_frames = [f for f in recorded if not f["is_error"]]
     ours = [(f["id"], f["is_extended"], base64.b64decode(f["data"])) for f in data_frames]
-    assert len(ours) >= 2 * 122
+    assert len(ours) >= 2 * 122 + 80
     # candump ran before and after the recorder: the recording is a contiguous stretch of candump's log
     theirs = [(d["id"], d["extended"], d["data"]) for d in classic]
     start = theirs.index(ours[0])
@@ -176,29 +220,41 @@ def test_candump_captures_the_loop_frame_for_frame_as_recorded(vcan_run):
     assert max(skew) < 2e-6
     assert [(d["id"], len(d["data"])) for d in dumped if d["fd"]] == [(0x123, 12)]
     assert [(f["id"], f["is_error"]) for f in recorded if f["is_error"]] == [(0x80, True)]
-    rejected = [e for e in vcan_run["recording"].events if e["kind"] == "rejected"]
-    assert rejected == []  # neither frame reached a node
+    assert not [e for e in vcan_run["recording"].events if e["kind"] == "rejected"
+                and e["detail"]["id"] in ("0x080", "0x123")]  # neither reached a node
 
 
 def test_candump_log_decodes_with_cantools_as_the_recording_holds(vcan_run):
-    """`python -m cantools decode busconf/canloop.dbc` on candump's log gives, sample by sample, the y and u the
-    recording holds."""
-    proc = subprocess.run([sys.executable, "-m", "cantools", "decode", "--single-line", str(ROOT / "busconf" /
-                                                                                      "canloop.dbc")],
+    """`python -m cantools decode busconf/canloop.dbc` on candump's log: every Measurement and Control frame decodes
+    to the k and y or u canloop's codec reads from the same bytes, and for the loop's own frames (the ones that
+    pass the E2E check) to the y and u the recording holds for that sample."""
+    from canloop.busconf.codec import FrameCodec, FrameRejected
+
+    proc = subprocess.run([sys.executable, "-m", "cantools", "decode", "--single-line",
+                           str(ROOT / "busconf" / "canloop.dbc")],
                           stdin=vcan_run["candump"].open(), capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
-    decoded = {"Measurement": {}, "Control": {}}
-    for line in proc.stdout.splitlines():
-        m = re.search(r":: (Measurement|Control)\((.*)\)$", line)
-        if m:
-            fields = dict(part.split(": ") for part in m.group(2).split(", "))
-            decoded[m.group(1)][int(fields["k"])] = float(fields["y" if m.group(1) == "Measurement" else "u"])
+    codec = FrameCodec()
     samples = {s["k"]: s for s in vcan_run["recording"].samples}
-    assert sorted(decoded["Measurement"]) == list(range(122)) == sorted(decoded["Control"])
-    for k, y in decoded["Measurement"].items():
-        assert y == pytest.approx(samples[k]["y"], rel=1e-6, abs=1e-12)
-    for k, u in decoded["Control"].items():
-        assert u == pytest.approx(samples[k]["u"], rel=1e-6, abs=1e-12)
+    checked = {"Measurement": set(), "Control": set()}
+    for line in proc.stdout.splitlines():
+        m = re.match(r"^\((\d+\.\d+)\) vcan0 (1[01]0)#([0-9A-F]{16}) :: (Measurement|Control)\((.*)\)$", line)
+        if not m:
+            continue
+        name, fields = m.group(4), dict(part.split(": ") for part in m.group(5).split(", "))
+        signal_name = "y" if name == "Measurement" else "u"
+        value = float(fields[signal_name])
+        msg = can.Message(arbitration_id=int(m.group(2), 16), is_extended_id=False, data=bytes.fromhex(m.group(3)))
+        try:
+            ours = codec.decode(msg)
+        except FrameRejected:
+            continue  # the forged frames: cantools decodes them too (it checks no CRC)
+        assert ours.name == name and ours.signals["k"] == int(fields["k"])
+        assert value == pytest.approx(ours.signals[signal_name], rel=1e-7, abs=1e-30)
+        k = int(fields["k"])
+        assert value == pytest.approx(samples[k][signal_name], rel=1e-6, abs=1e-12), (name, k)
+        checked[name].add(k)
+    assert sorted(checked["Measurement"]) == list(range(122)) == sorted(checked["Control"])
 
 
 def test_a_second_run_on_the_busy_vcan0_is_refused_in_one_line(vcan_run):
@@ -231,34 +287,13 @@ def test_replay_to_vcan0_puts_the_recording_back_at_its_recorded_timing(vcan_run
     sent = [f for f in rec.frames if not f["is_error"]]  # (candump shows error frames only with -e)
     assert [(d["id"], d["data"]) for d in dumped] == [(f["id"], base64.b64decode(f["data"])) for f in sent]
     t0_rec, t0_dump = sent[0]["log_time_ns"] / 1e9, dumped[0]["t"]
+    # paced, not as fast as it can: the replay spans the recorded time (python-can's MessageSync anchors its
+    # schedule at its start, not at the first frame's send, so a frame may be a few ms "early" against the first)
+    span_recorded = (sent[-1]["log_time_ns"] - sent[0]["log_time_ns"]) / 1e9 / SPEED
+    assert dumped[-1]["t"] - t0_dump >= 0.95 * span_recorded
     late_ms = [((d["t"] - t0_dump) - (f["log_time_ns"] / 1e9 - t0_rec) / SPEED) * 1e3 for d, f in zip(dumped, sent)]
-    assert min(late_ms) > -1.0  # paced: never ahead of the recorded schedule
     late_ms.sort()
-    print(f"\nreplay onto vcan0: {len(dumped)} frames, lateness median {late_ms[len(late_ms) // 2]:.2f} ms, max "
+    print(f"\nreplay onto vcan0: {len(dumped)} frames over {dumped[-1]['t'] - t0_dump:.1f} s (recorded "
+          f"{span_recorded:.1f} s); against the first frame: median {late_ms[len(late_ms) // 2]:.2f} ms, max "
           f"{late_ms[-1]:.2f} ms" + (" (emulated CPU: not a timing figure)" if os.environ.get("CANLOOP_IN_VCANVM")
                                     else ""))
-
-
-def test_the_bus_fault_scenarios_run_on_vcan0(vcan_run):
-    """The campaign's scenarios that involve the bus (forged and replayed Control frames from an intruder
-    process, a flood of Interference frames) on vcan0: every intruder frame is rejected, the flood never reaches a
-    node (kernel filters), the loop completes. (The ISE bound depends on timing, which the guest does not have:
-    reported, not asserted.)"""
-    from canloop.faults.campaign import run_process_scenarios
-    from canloop.sim.experiment import ExperimentConfig
-
-    rows = {r["name"]: r for r in run_process_scenarios(ExperimentConfig(duration_s=20.0), bus="socketcan:vcan0",
-                                                         names=["process-intruder", "process-flood"], speed=SPEED)}
-    intruder, flood = rows["process-intruder"], rows["process-flood"]
-    for row in (intruder, flood):
-        assert row["details"]["bus"] == "socketcan:vcan0"
-        assert all(ok for check, ok in row["checks"].items() if check != "ise_bounded"), row["checks"]
-        assert math.isfinite(row["ise"]) and row["records_lost"] == 0
-        print(f"\n{row['name']} on vcan0: ISE {row['ise']:.4f} (fault-free simulation {row['ise_nominal']:.4f}; "
-              "emulated CPU: behaviour only)" if os.environ.get("CANLOOP_IN_VCANVM") else "")
-    assert [e["sent"] for e in intruder["details"]["intruders"]] == [40, 40]
-    assert intruder["details"]["actuator_rejected"].get("crc_mismatch") == 40  # the forged ones
-    assert intruder["detected"] == intruder["injected"] == 80
-    (sent,) = flood["details"]["intruders"]
-    assert sent["sent"] > 0
-    assert flood["details"]["frames"]["rejected"] == 0  # Interference is filtered out of every node's socket
