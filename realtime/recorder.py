@@ -127,13 +127,22 @@ class AssemblerSink:
         self.assembler.event(self.node, kind, t_s, detail)
 
 
+#: wall seconds a received frame's bus timestamp may be older than its reading and still be trusted
+BACKLOG_TRUSTED_S = 60.0
+
+
 def frame_time(msg: Any, clock: Any, t0_wall_ns: int) -> float:
-    """Experiment time of a received frame: its bus timestamp (kernel wall clock) when it is plausible (within
-    a second of now), else the receive instant on the monotonic clock."""
+    """Experiment time of a received frame: its bus timestamp (the kernel's receive time, a wall clock, on
+    SocketCAN and udp_multicast) when it is plausible, else the receive instant on the monotonic clock.
+
+    Plausible: not ahead of now (by more than a second) and not older than :data:`BACKLOG_TRUSTED_S`; a timestamp
+    of another clock (a hardware counter, seconds since boot) is hours or years off. A reader that fell behind
+    (a second or more of frames queued in its socket: seen in the emulated test guest) still stamps each frame
+    with the instant it was received, so the recording keeps the bus's order and candump's timestamps."""
     now = clock.now()
     if msg.timestamp:
         t = (msg.timestamp * 1e9 - t0_wall_ns) * clock.speed / 1e9
-        if abs(t - now) < 1.0 * clock.speed:
+        if -BACKLOG_TRUSTED_S * clock.speed < t - now < 1.0 * clock.speed:
             return t
     return now
 

@@ -21,8 +21,10 @@
 # Exit status: COMMAND's; 77 when the guest cannot be had here (the reason is one line on stderr); 124 when the
 # guest did not finish within the timeout; 125 when it broke down (its console is shown).
 # Environment: CANLOOP_VCANVM_TIMEOUT (s, default 900), CANLOOP_VCANVM_MEM (MiB, 2048), CANLOOP_VCANVM_CPUS (2),
-# CANLOOP_VCANVM_ACCEL (tcg; kvm on a host whose KVM runs a stock kernel). Every other CANLOOP_* variable is
-# passed to the command; the command also sees CANLOOP_IN_VCANVM=1.
+# CANLOOP_VCANVM_ACCEL (tcg; kvm on a host whose KVM runs a stock kernel), CANLOOP_VCANVM_KEEP=DIR (what the
+# command writes to $CANLOOP_VCANVM_OUT in the guest is copied to DIR: the SocketCAN tests leave their candump log,
+# recording and node logs there). Every other CANLOOP_* variable is passed to the command; the command also sees
+# CANLOOP_IN_VCANVM=1.
 set -uo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cache="${CANLOOP_VCANVM_DIR:-${XDG_CACHE_HOME:-$HOME/.cache}/canloop/vcanvm}"
@@ -219,6 +221,7 @@ trap 'say "interrupted"; exit 130' INT TERM
     done < <(env)
     # a node process takes a minute to import under emulation: the launcher's start-up timeouts are lengthened
     echo ': "${CANLOOP_STARTUP_TIMEOUT_S:=600}"; export CANLOOP_STARTUP_TIMEOUT_S'
+    [ -n "${CANLOOP_VCANVM_KEEP:-}" ] && printf 'mkdir -p %q && export CANLOOP_VCANVM_OUT=%q\n' "$run/keep" "$run/keep"
     if [ "$#" -eq 1 ]; then printf '%s\n' "$1"; else printf '%q ' "$@"; echo; fi
 } > "$run/cmd.sh"
 : > "$run/out"; : > "$run/err"
@@ -240,6 +243,10 @@ qpid=""
 wait "$tail_out" "$tail_err" 2>/dev/null
 t_end=$(date +%s.%N)
 
+if [ -n "${CANLOOP_VCANVM_KEEP:-}" ] && [ -d "$run/keep" ]; then
+    mkdir -p "$CANLOOP_VCANVM_KEEP" && cp -a "$run/keep/." "$CANLOOP_VCANVM_KEEP/" &&
+        say "kept what the command left in \$CANLOOP_VCANVM_OUT: $CANLOOP_VCANVM_KEEP"
+fi
 if [ ! -f "$run/rc" ]; then
     if [ "$qemu_rc" = 124 ] || [ "$qemu_rc" = 137 ]; then
         say "the guest did not finish within ${timeout_s} s (CANLOOP_VCANVM_TIMEOUT or --timeout); stopped"

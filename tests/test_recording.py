@@ -290,3 +290,26 @@ def test_non_finite_theta_entries_become_null(tmp_path):
     with Recorder(path, {}) as rec:
         rec.record_sample({"k": 0, "t_sample_s": 0.0, "theta": [1.0, math.inf, -2.0]})
     assert read_recording(path).samples[0]["theta"] == [1.0, None, -2.0]
+
+
+def test_a_backlogged_frame_keeps_its_kernel_timestamp_and_a_foreign_clock_does_not():
+    """The recorder stamps a frame with its bus timestamp (the kernel's receive time) even when it reads it seconds
+    late (a backlog, as in the emulated test guest, reordered the recording when a second was the limit); a
+    timestamp of another clock, or from the future, gives way to the receive instant."""
+    import can
+
+    from canloop.realtime.recorder import frame_time
+
+    class Clock:
+        speed = 2.0
+
+        def now(self):
+            return 30.0
+
+    t0_wall_ns = 1_700_000_000 * 10**9
+    at = lambda t_s: can.Message(timestamp=(t0_wall_ns + t_s / Clock.speed * 1e9) / 1e9)  # noqa: E731
+    assert frame_time(at(25.0), Clock(), t0_wall_ns) == pytest.approx(25.0, abs=1e-6)  # 2.5 s of wall behind
+    assert frame_time(at(30.5), Clock(), t0_wall_ns) == pytest.approx(30.5, abs=1e-6)
+    assert frame_time(at(40.0), Clock(), t0_wall_ns) == 30.0  # 5 s ahead: not this clock
+    assert frame_time(can.Message(timestamp=12345.6), Clock(), t0_wall_ns) == 30.0  # seconds since boot
+    assert frame_time(can.Message(timestamp=0.0), Clock(), t0_wall_ns) == 30.0

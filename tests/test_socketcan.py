@@ -156,6 +156,10 @@ def vcan_run(tmp_path_factory):
                 p.communicate()
         time.sleep(0.3)
         _stop(dump)
+        keep = os.environ.get("CANLOOP_VCANVM_OUT")  # scripts/vcan-vm.sh brings this directory back to the host
+        if keep:
+            shutil.copytree(base, Path(keep) / "test_socketcan", dirs_exist_ok=True,
+                            ignore=shutil.ignore_patterns("*.sock", "ready"))
     result = json.loads((run_dir / "result.json").read_text())
     return {"rc": proc.returncode, "stdout": out, "stderr": err, "result": result, "run_dir": run_dir,
             "recording": read_recording(result["recording"]), "candump": base / "candump.log", "second": second,
@@ -218,6 +222,9 @@ def test_candump_captures_the_loop_frame_for_frame_as_recorded(vcan_run):
     # the same kernel timestamp (candump prints it truncated to the microsecond, the recording keeps a float)
     skew = [abs(d["t"] - f["bus_timestamp_s"]) for d, f in zip(classic[start:], data_frames)]
     assert max(skew) < 2e-6
+    # and each frame is recorded at that instant (log time = kernel timestamp at speed 1), so the recording's
+    # order is the bus's even when the recorder reads late
+    assert SPEED == 1.0 and max(abs(f["log_time_ns"] / 1e9 - f["bus_timestamp_s"]) for f in data_frames) < 1e-3
     assert [(d["id"], len(d["data"])) for d in dumped if d["fd"]] == [(0x123, 12)]
     assert [(f["id"], f["is_error"]) for f in recorded if f["is_error"]] == [(0x80, True)]
     assert not [e for e in vcan_run["recording"].events if e["kind"] == "rejected"
