@@ -246,6 +246,19 @@ def _bus_frame_rate(config: Any) -> float:
 
 def run(args: argparse.Namespace) -> int:
     import json
+
+    summary = attack(args)
+    if args.json:
+        json.dump(summary, sys.stdout)
+        sys.stdout.write("\n")
+    else:
+        print(" ".join(f"{k}={v}" for k, v in summary.items()))
+    return 0
+
+
+def attack(args: argparse.Namespace) -> dict[str, Any]:
+    """What ``run`` does, without printing: checks the arguments (InputError), opens the bus, waits for the run
+    (``--run-dir``/``--at``), listens, sends, and returns the summary."""
     import math
 
     from canloop.busconf.codec import FrameCodec
@@ -305,12 +318,7 @@ def run(args: argparse.Namespace) -> int:
         summary.update(send(bus, stream, rate_hz=args.rate, count=args.count, duration_s=args.duration))
     finally:
         bus.shutdown()
-    if args.json:
-        json.dump(summary, sys.stdout)
-        sys.stdout.write("\n")
-    else:
-        print(" ".join(f"{k}={v}" for k, v in summary.items()))
-    return 0
+    return summary
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -26,6 +26,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 from contextlib import redirect_stderr
 from pathlib import Path
@@ -38,13 +39,16 @@ from canloop.recording.mcapfile import read_recording
 ROOT = Path(__file__).resolve().parents[1]
 VCAN0 = Path("/sys/class/net/vcan0")
 CANDUMP = shutil.which("candump")
-#: the main run: the paper's 40 s at real time (an emulated CPU needs the whole period; at twice real time a run
-#: there overran, diverged and the controller died encoding u = 8e38), ISE over the paper's whole window
-SPEED, DURATION_S = 1.0, 40.0
+#: the main run: the paper's 40 s at half real time, ISE over the paper's whole window. An emulated CPU on a shared
+#: host needs it: at twice real time a guest run overran most samples, diverged and the controller died encoding
+#: u = 8e38; at real time 66 of 122 samples overran (the controller took 100-180 ms of wall time per sample)
+SPEED, DURATION_S = 0.5, 40.0
+#: the replay of that recording onto vcan0, faster than recorded (its timing is divided by it)
+REPLAY_SPEED = 4.0
 #: the bus faults during the main run (experiment seconds, intruder arguments), as the campaign's process-intruder
-#: and process-flood scenarios
-INTRUDERS = [(12.0, ["--mode", "forged", "--listen", "0.3", "--count", "40", "--rate", "200"]),
-             (24.0, ["--mode", "replay", "--listen", "0.5", "--count", "40", "--rate", "200"]),
+#: and process-flood scenarios; the listening windows span several periods (the guest's loop is late)
+INTRUDERS = [(12.0, ["--mode", "forged", "--listen", "1.0", "--count", "40", "--rate", "200"]),
+             (24.0, ["--mode", "replay", "--listen", "1.5", "--count", "40", "--rate", "200"]),
              (30.0, ["--mode", "flood", "--duration", "0.3"])]
 STARTUP_S = float(os.environ.get("CANLOOP_STARTUP_TIMEOUT_S") or 120)
 
@@ -108,6 +112,8 @@ def vcan_run(tmp_path_factory):
     from canloop.cli import app
     from canloop.cli.commands import run as run_command  # noqa: F401
     from canloop.realtime import drivers, launcher  # noqa: F401
+    from canloop.errors import OneLineArgumentParser
+    from canloop.faults import intruder
     import can.interfaces.socketcan  # noqa: F401
 
     base = tmp_path_factory.mktemp("vcan")
@@ -119,10 +125,23 @@ def vcan_run(tmp_path_factory):
          "--affinity", "none", "--run-dir", str(run_dir)],
         cwd=ROOT, env={**_env(), "CANLOOP_RUNS_DIR": str(runs)}, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
         text=True)
-    intruders = [subprocess.Popen([sys.executable, "-m", "canloop.faults.intruder", "--bus", "socketcan:vcan0",
-                                   "--json", "--run-dir", str(run_dir), "--at", str(at), *args], cwd=ROOT,
-                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-                 for at, args in INTRUDERS]
+    # the intruders: the intruder command's own parser and attack, in threads of this process (three more
+    # interpreters would add a minute and a half of start-up in the guest)
+    sent: list = [None] * len(INTRUDERS)
+    threads = []
+    for i, (at, args) in enumerate(INTRUDERS):
+        parser = OneLineArgumentParser(prog="intruder")
+        intruder.add_arguments(parser)
+        parsed = parser.parse_args(["--bus", "socketcan:vcan0", "--run-dir", str(run_dir), "--at", str(at), *args])
+
+        def attack(i=i, parsed=parsed):
+            try:
+                sent[i] = intruder.attack(parsed)
+            except Exception as err:  # reported by the tests that read it
+                sent[i] = {"error": repr(err)}
+
+        threads.append(threading.Thread(target=attack, daemon=True))
+        threads[-1].start()
     second: dict = {}
     try:
         _wait_for(run_dir / "start.json", STARTUP_S + 60, proc)
@@ -144,16 +163,12 @@ def vcan_run(tmp_path_factory):
         second["created"] = other.exists()
         second["main_still_running"] = proc.poll() is None
         out, err = proc.communicate(timeout=STARTUP_S + 10 * DURATION_S / SPEED + 300)
-        sent = []
-        for intruder in intruders:
-            i_out, i_err = intruder.communicate(timeout=120)
-            assert intruder.returncode == 0, i_err
-            sent.append(json.loads(i_out))
+        for thread in threads:
+            thread.join(timeout=60)
     finally:
-        for p in [proc, *intruders]:
-            if p.poll() is None:
-                p.kill()
-                p.communicate()
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
         time.sleep(0.3)
         _stop(dump)
         keep = os.environ.get("CANLOOP_VCANVM_OUT")  # scripts/vcan-vm.sh brings this directory back to the host
@@ -190,7 +205,7 @@ def test_intruder_and_flood_on_vcan0_are_rejected_or_filtered_and_the_loop_compl
     one is stale or a duplicate; the flood of Interference frames is heard by the recorder, frame for frame, and
     by no node (the kernel filters keep it out of their sockets); nothing is lost."""
     forged, replayed, flood = vcan_run["intruders"]
-    assert (forged["sent"], replayed["sent"]) == (40, 40) and flood["sent"] > 0
+    assert (forged.get("sent"), replayed.get("sent")) == (40, 40) and flood.get("sent", 0) > 0, vcan_run["intruders"]
     assert all(e["late_s"] < 2.0 for e in vcan_run["intruders"])  # they acted at their instant, during the run
     rejected: dict[str, int] = {}
     for event in vcan_run["recording"].events:
@@ -222,9 +237,10 @@ def test_candump_captures_the_loop_frame_for_frame_as_recorded(vcan_run):
     # the same kernel timestamp (candump prints it truncated to the microsecond, the recording keeps a float)
     skew = [abs(d["t"] - f["bus_timestamp_s"]) for d, f in zip(classic[start:], data_frames)]
     assert max(skew) < 2e-6
-    # and each frame is recorded at that instant (log time = kernel timestamp at speed 1), so the recording's
-    # order is the bus's even when the recorder reads late
-    assert SPEED == 1.0 and max(abs(f["log_time_ns"] / 1e9 - f["bus_timestamp_s"]) for f in data_frames) < 1e-3
+    # and each frame is recorded at that instant (in experiment time: t0 + (timestamp - t0) x speed), so the
+    # recording's order is the bus's even when the recorder reads late
+    t0 = vcan_run["recording"].metadata["clock"]["t0_wall_ns"] / 1e9
+    assert max(abs(f["log_time_ns"] / 1e9 - (t0 + (f["bus_timestamp_s"] - t0) * SPEED)) for f in data_frames) < 1e-3
     assert [(d["id"], len(d["data"])) for d in dumped if d["fd"]] == [(0x123, 12)]
     assert [(f["id"], f["is_error"]) for f in recorded if f["is_error"]] == [(0x80, True)]
     assert not [e for e in vcan_run["recording"].events if e["kind"] == "rejected"
@@ -275,14 +291,14 @@ def test_a_second_run_on_the_busy_vcan0_is_refused_in_one_line(vcan_run):
 
 def test_replay_to_vcan0_puts_the_recording_back_at_its_recorded_timing(vcan_run, tmp_path):
     """`canloop replay REC --to-bus socketcan,vcan0` (python-can's order) with candump beside: the recorded frames
-    come back in order, never earlier than their recorded spacing (divided by --speed). How late they are is
-    printed: in the emulated guest that is not a timing figure."""
+    come back in order, paced over the recorded span (divided by --speed). How late they are is printed: in the
+    emulated guest that is not a timing figure."""
     rec = vcan_run["recording"]
     dump_log = tmp_path / "replayed.log"
     dump = _candump(dump_log)
     try:
         proc = subprocess.run([sys.executable, "-m", "canloop", "replay", str(rec.path), "--to-bus", "socketcan,vcan0",
-                               "--speed", str(SPEED), "--json"], cwd=ROOT, capture_output=True, text=True,
+                               "--speed", str(REPLAY_SPEED), "--json"], cwd=ROOT, capture_output=True, text=True,
                               timeout=STARTUP_S + 10 * DURATION_S / SPEED + 300)
         time.sleep(0.3)
     finally:
@@ -296,9 +312,10 @@ def test_replay_to_vcan0_puts_the_recording_back_at_its_recorded_timing(vcan_run
     t0_rec, t0_dump = sent[0]["log_time_ns"] / 1e9, dumped[0]["t"]
     # paced, not as fast as it can: the replay spans the recorded time (python-can's MessageSync anchors its
     # schedule at its start, not at the first frame's send, so a frame may be a few ms "early" against the first)
-    span_recorded = (sent[-1]["log_time_ns"] - sent[0]["log_time_ns"]) / 1e9 / SPEED
+    span_recorded = (sent[-1]["log_time_ns"] - sent[0]["log_time_ns"]) / 1e9 / REPLAY_SPEED
     assert dumped[-1]["t"] - t0_dump >= 0.95 * span_recorded
-    late_ms = [((d["t"] - t0_dump) - (f["log_time_ns"] / 1e9 - t0_rec) / SPEED) * 1e3 for d, f in zip(dumped, sent)]
+    late_ms = [((d["t"] - t0_dump) - (f["log_time_ns"] / 1e9 - t0_rec) / REPLAY_SPEED) * 1e3
+               for d, f in zip(dumped, sent)]
     late_ms.sort()
     print(f"\nreplay onto vcan0: {len(dumped)} frames over {dumped[-1]['t'] - t0_dump:.1f} s (recorded "
           f"{span_recorded:.1f} s); against the first frame: median {late_ms[len(late_ms) // 2]:.2f} ms, max "
