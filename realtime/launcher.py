@@ -31,6 +31,16 @@ from canloop.realtime.rundir import LOOP_NODES, NODES, RunDir, write_json
 
 #: Wall seconds between "everyone is ready" and t0: long enough for the start file to reach every node.
 START_LEAD_S = 0.3
+#: ... or this fraction of the time the nodes took to become ready, when that is longer (at most
+#: START_LEAD_MAX_S): where starting a node takes minutes (the emulated test guest), reading the start file can
+#: take over a second, and a node that starts after t0 takes itself for a restart (the sensor skips sample 0)
+START_LEAD_FRACTION = 0.02
+START_LEAD_MAX_S = 5.0
+
+
+def start_lead_s(ready_after_s: float) -> float:
+    """Wall seconds from "every node is ready" (after ``ready_after_s`` of start-up) to t0."""
+    return min(START_LEAD_MAX_S, max(START_LEAD_S, START_LEAD_FRACTION * ready_after_s))
 READY_TIMEOUT_S = 120.0
 #: environment variable that lengthens the start-up timeouts (the emulated test guest of scripts/vcan-vm.sh, where
 #: importing a node takes a minute, sets it)
@@ -324,7 +334,8 @@ class Launcher:
         return result
 
     def _wait_ready(self) -> str:
-        deadline = time.monotonic() + self.startup_timeout_s
+        started = time.monotonic()
+        deadline = started + self.startup_timeout_s
         while True:
             if self._interrupt:
                 self.failures.append(f"interrupted by {signal.Signals(self._interrupt).name} during start-up")
@@ -343,7 +354,7 @@ class Launcher:
             time.sleep(0.01)
         mono = time.monotonic_ns()
         wall = time.time_ns()
-        self.t0_ns = mono + int(START_LEAD_S * 1e9)
+        self.t0_ns = mono + int(start_lead_s(time.monotonic() - started) * 1e9)
         write_json(self.rd.start_path, {
             "t0_ns": self.t0_ns,
             "t0_wall_ns": wall + (self.t0_ns - mono),

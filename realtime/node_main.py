@@ -20,6 +20,10 @@ from canloop.realtime import clock as wallclock
 from canloop.realtime.rundir import NODES, RunDir
 
 
+#: how often a ready node looks for the launcher's start file: well inside the launcher's lead (0.3 s or more);
+#: five nodes looking every 2 ms took a noticeable share of the emulated test guest's CPU from the nodes still
+#: starting
+START_POLL_S = 0.01
 #: the loop's node processes by their DBC node names (busconf/canloop.dbc BU_)
 DBC_NODE = {"sensor": "Sensor", "controller": "Controller", "actuator": "Actuator"}
 
@@ -105,7 +109,7 @@ def run_node(name: str, run_dir: str) -> int:
         report = wallclock.prepare_process(name, conf.get("rt", "auto"), conf.get("affinity", "none"))
         bus_facts = _bus_facts(driver.bus) if driver is not None else {}
         rd.mark_ready(name, {"pid": os.getpid(), "realtime": report.to_json(), "bus": bus_facts})
-        start = rd.wait_start(stop, timeout_s=startup_s)
+        start = rd.wait_start(stop, timeout_s=startup_s, poll_s=START_POLL_S)
         if not start:
             return 0
         clock = wallclock.Clock(start["t0_ns"], setup.speed, spin_ns, should_stop=stop)
@@ -233,7 +237,7 @@ def _run_recorder(rd: RunDir, conf: dict, setup, stop, spin_ns: int, bus_open) -
     try:
         report = wallclock.prepare_process("recorder", conf.get("rt", "auto"), conf.get("affinity", "none"))
         rd.mark_ready("recorder", {"pid": os.getpid(), "realtime": report.to_json(), "bus": _bus_facts(bus)})
-        start = rd.wait_start(stop, timeout_s=float(conf.get("startup_timeout_s", 120.0)))
+        start = rd.wait_start(stop, timeout_s=float(conf.get("startup_timeout_s", 120.0)), poll_s=START_POLL_S)
         if not start:
             return 0
         clock = wallclock.Clock(start["t0_ns"], setup.speed, spin_ns, should_stop=stop)
