@@ -7,21 +7,27 @@ eqs. 12-19) and measured the gain (ISE, Table 1). Here, for any record:
 1. Nominal simulation: the nominal plant (eq. 1 or ``--plant``) driven by the recorded u(k), held from t_k, the
    initial state fitted. Residual diagnostics (:mod:`.diagnose_evidence`): NRMSE fit, autocorrelation,
    cross-correlation with u (Ljung's bound), residual after large input changes, and where in time it is wrong.
-2. Explanations (:mod:`.diagnose_causes`), each a model extension with fitted parameters. They are compared by
-   BIC, -2 log L + k log N with the Gaussian output-error likelihood (the variance-components likelihood for the
-   fractional delay), never by the in-sample fit: an extension is named only when its BIC is lower than the
-   nominal model's by more than ``BIC_MARGIN`` (10, "very strong" on Kass and Raftery's scale), so that data
-   the nominal model explains to within its noise comes back ``none``. Quantization is established by the data's
-   structure (every value on one lattice, values repeated) and named when q^2/12 is at least 10 % of the
-   residual variance. A varying delay and lost updates both make the input switch late; when both lead, the
-   per-sample delay likelihoods decide (:func:`.diagnose_causes.mixing_comparison`): lost updates give delays of
-   0 or a full period (a two-point distribution), a fractional delay a continuous one (a Beta distribution on
-   [0, h], which needs a log-likelihood ``MIXING_MARGIN`` above the two-point one).
-3. The gain, on held-out data: 5-fold blocked cross-validation (contiguous fifths; parameters and initial state
-   fitted on four, the fifth predicted), the simulation fit and the one-step prediction error (the ARX predictor
-   of eqs. 20-21 around each model) of the nominal against the extended model. For the delay causes also the
-   control gain as the paper measured it: the loop simulated (:func:`canloop.sim.loop.simulate`) with the controller
-   built on model 1 and on model 2, on the nominal plant with the diagnosed delay, ISE of each (mean of 5 seeds).
+2. Explanations (:mod:`.diagnose_causes`), model extensions with fitted parameters, composed along the signal path
+   so that one extended model holds several causes. They are compared by BIC, -2 log L + k log N with the
+   Gaussian output-error likelihood (the variance-components likelihood for the fractional delay), never by the
+   in-sample fit: a cause is *detectable* when adding it lowers the BIC by more than ``BIC_MARGIN`` (10, "very
+   strong" on Kass and Raftery's scale). Quantization is established by the data's structure (every value on one
+   lattice). A varying delay and lost updates both make the input switch late; when both lead, the per-sample
+   delay likelihoods decide (:func:`.diagnose_causes.mixing_comparison`): lost updates give delays of 0 or a full
+   period (a two-point distribution), a fractional delay a continuous one (a Beta distribution on [0, h], which
+   needs a log-likelihood ``MIXING_MARGIN`` above the two-point one).
+3. The gain, on held-out data: 5-fold cross-validation over blocks of ``FOLD_BLOCK`` samples taken in turn (the
+   causes' parameters fitted on four folds, the fifth predicted; the initial state, a nuisance of every model,
+   fitted on the whole record), the simulation fit and the one-step prediction error (the ARX predictor of
+   eqs. 20-21 around each model). For the delay causes also the control gain as the paper measured it: the loop
+   simulated (:func:`canloop.sim.loop.simulate`) with the controller built on model 1 and on model 2, on the nominal
+   plant with the diagnosed delay, ISE of each (mean of 5 seeds).
+4. Practical significance: a detectable cause is *named* only when it matters, its held-out fit gain at least
+   ``FIT_GAIN_MIN`` points or, for a delay, its ISE change at least ``ISE_CHANGE_MIN`` % (quantization: q^2/12 at
+   least 10 % of the residual variance); detectable but negligible, it is reported under ``minor``. Causes are
+   added greedily, best supported first, up to ``MAX_CAUSES``; then one made redundant by the others is dropped
+   and one is swapped for a better supported one (:func:`_refine`). ``causes`` lists them in order of their gain
+   (the held-out fit the model loses without each); ``cause`` is the first.
 
 When t_act is present it is used: the delays and lost updates are then measured, not inferred, and the delay /
 loss explanations simulate the plant with the actual actuation instants.
@@ -32,8 +38,22 @@ from __future__ import annotations
 HELP = "find where the nominal model is wrong in measured data (CSV or MCAP), name the cause, measure the gain"
 
 BIC_MARGIN = 10.0
-MIXING_MARGIN = 2.0  # log-likelihood advantage a continuous delay distribution needs over "0 or a full period"
+MIXING_MARGIN = 1.0  # log-likelihood advantage a continuous delay distribution needs over "0 or a full period"
 FOLDS = 5
+# cross-validation folds are blocks of 5 samples taken in turn: every fold spans the record (an effect that shows
+# in one part of it, a load step, a limit reached once, is seen by every fit), and neighbouring samples, whose
+# errors a wrong model correlates, are held out together
+FOLD_BLOCK = 5
+MAX_CAUSES = 3
+# practical significance (README, "Diagnosing measured data"): a detectable cause is named only when modelling it
+# removes model error worth at least 1 % of the output's variation on held-out data, or, for a delay, changes
+# the loop's ISE by at least 1 %
+FIT_GAIN_MIN = 1.0  # NRMSE fit points, held out
+ISE_CHANGE_MIN = 1.0  # percent of the ISE, model 2 against model 1 on the diagnosed delay
+SIGNIFICANCE_RULE = ("named when delta BIC > margin (detectable) and the held-out simulation fit gains at least "
+                     "fit_gain_min_points, or, for a delay cause, the ISE changes by at least ise_change_min_pct; "
+                     "quantization when q^2/12 is at least quantization_share_min of the residual variance; "
+                     "detectable but below: minor")
 
 
 def add_arguments(parser) -> None:
@@ -42,6 +62,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--h", type=float, metavar="S", help="sampling period of the nominal model (default: from t)")
     parser.add_argument("--json", action="store_true", help="one JSON document on stdout")
     parser.add_argument("--plots", metavar="DIR", help="write PNG figures (outputs, residual diagnostics) to DIR")
+    parser.add_argument("--html", metavar="FILE", help="write the diagnosis as one self-contained HTML report")
     parser.add_argument("--ignore-t-act", action="store_true", help="do not use the t_act column even if present")
     parser.add_argument("--no-control-gain", action="store_true", help="skip the closed-loop ISE comparison")
 
@@ -58,6 +79,13 @@ def run(args) -> int:
     if args.h is not None and not (math.isfinite(args.h) and args.h > 0):
         raise InputError(f"--h {args.h!r}: must be a number of seconds > 0")
     plant = ContinuousPlant.parse(args.plant) if args.plant else paper_plant()
+    html_path = None
+    if args.html:
+        from pathlib import Path
+
+        from .replay import _atomic_target
+
+        html_path = _atomic_target(Path(args.html))
     record = read_measured(args.data)
     if args.ignore_t_act:
         record.t_act = None
@@ -66,6 +94,10 @@ def run(args) -> int:
         from .diagnose_plots import write_plots
 
         report["plots"] = write_plots(args.plots, report, arrays)
+    if html_path is not None:
+        from .diagnose_report import write_html
+
+        report["html"] = write_html(html_path, report, arrays)
     if args.json:
         print(json.dumps(report, indent=1, allow_nan=False, default=_jsonable))
     else:
@@ -121,7 +153,7 @@ def _diagnose(record, plant, h_override, control_gain):
 
     started = time.perf_counter()
     h = record.h
-    notes = []
+    notes = list(getattr(record, "notes", []) or [])
     if h_override is not None:
         if abs(h_override - record.h) > 0.25 * record.h:
             raise InputError(f"--h {h_override!r} s contradicts the sampling of {record.source} "
@@ -137,81 +169,264 @@ def _diagnose(record, plant, h_override, control_gain):
         t_act = t_grid + (record.t_act - record.t)  # the measured delays, on the grid
     nominal_plant = NominalPlant(plant, h, n)
     ctx = dc.Context(nominal_plant, t_grid, record.y, record.u, t_act, nominal_plant.simulate(record.u))
+    y = record.y
 
-    nominal = dc.fit_nominal(ctx)
-    e_nom = record.y - nominal.yhat
+    nominal = dc.evaluate(ctx, dc.Model())
+    e_nom = y - nominal.yhat
     evidence = residual_evidence(t_grid, e_nom, record.u)
-    fit_nom = nrmse_fit_pct(record.y, nominal.yhat)
+    fit_nom = nrmse_fit_pct(y, nominal.yhat)
+    log_n = math.log(n)
 
-    fits = {c: fitter(ctx) for c, fitter in dc.FITTERS.items()}
+    def delta_bic(ev, ref) -> float:
+        return 2 * (ev.loglik - ref.loglik) - (ev.n_params - ref.n_params) * log_n
+
+    # -- candidates -------------------------------------------------------------------------------------------
+    candidates = [c for c in dc.CAUSES if c != "quantization"]
     excluded = {}
     if t_act is not None:
         tau = (t_act - t_grid)[np.isfinite(t_act)]
-        loss = 1.0 - float(np.mean(np.isfinite(t_act)))
-        timing = ("packet_loss" if loss >= 0.01 else
-                  "fractional_delay" if np.std(tau) > 0.01 * h else "constant_delay")
-        for c in ("packet_loss", "fractional_delay", "constant_delay"):
-            if c != timing:
-                excluded[c] = "excluded by the measured t_act"
-                fits.pop(c)
-    log_n = math.log(n)
+        lost = int(np.sum(~np.isfinite(t_act)))
+        kind = "fractional_delay" if tau.size > 1 and np.std(tau) > 0.01 * h else "constant_delay"
+        other = "constant_delay" if kind == "fractional_delay" else "fractional_delay"
+        excluded[other] = (f"excluded by the measured t_act (delay std {np.std(tau) * 1e3:.3g} ms "
+                           f"{'>' if kind == 'fractional_delay' else '<='} 1 % of h)")
+        if not lost:
+            excluded["packet_loss"] = "excluded by the measured t_act (no update lost)"
+    candidates = [c for c in candidates if c not in excluded]
+    singles = {c: dc.fit_model(ctx, (c,)) for c in candidates}
+    fits_by_set = {frozenset(): nominal, **{frozenset([c]): ev for c, ev in singles.items()}}
+
+    # -- held-out gain: 5-fold cross-validation over blocks of FOLD_BLOCK samples taken in turn ------------------
+    fold = (np.arange(n) // FOLD_BLOCK) % FOLDS
+    heldout_cache: dict = {}
+
+    def heldout(causes) -> dict:
+        key = frozenset(causes)
+        if key not in heldout_cache:
+            start = fits_by_set[key].model
+            pred = np.empty(n)
+            for f_i in range(FOLDS):
+                test = fold == f_i
+                pred[test] = dc.heldout_prediction(ctx, tuple(key), ~test, start)[test]
+            pred1 = one_step_prediction(nominal_plant.a, y, pred)
+            skip = nominal_plant.order
+            heldout_cache[key] = {
+                "fit_pct": nrmse_fit_pct(y, pred),
+                "rms": float(np.sqrt(np.mean((y - pred) ** 2))),
+                "one_step_rms": float(np.sqrt(np.mean((y - pred1)[skip:] ** 2))),
+                "yhat": pred,
+            }
+        return heldout_cache[key]
+
+    def fit_set(causes, start=None):
+        """The model of a set of causes, fitted from each cause's own fit and from ``start`` (the better kept:
+        coordinate descent can stop in a poor local optimum)."""
+        key = frozenset(causes)
+        if key not in fits_by_set:
+            own = dc.Model({c: singles[c].model.params[c] for c in causes})
+            evs = [dc.fit_model(ctx, list(causes), start=own)]
+            if start is not None and set(start.causes) == set(causes):
+                evs.append(dc.fit_model(ctx, list(causes), start=start))
+            fits_by_set[key] = max(evs, key=lambda ev: ev.loglik)
+        return fits_by_set[key]
+
+    control_cache: dict = {}
+
+    def control_of(cause, ev) -> dict | None:
+        if cause not in dc.DELAY_CAUSES or not control_gain:
+            return None
+        key = frozenset(ev.causes)
+        if key not in control_cache:
+            control_cache[key] = control_gain_ise(plant, h, cause, dc.estimates(ctx, ev)[cause], t_act, t_grid)
+        return control_cache[key]
+
+    # -- stage 1: each cause alone against the nominal model -----------------------------------------------------
+    quant0 = dc.quantization_finding(ctx, nominal.lf.rss / n)
     ranking = []
-    for c, f in fits.items():
-        dbic = 2 * (f.loglik - nominal.loglik) - f.n_params * log_n
-        if c == "quantization" and not f.structural:
-            dbic = min(dbic, 0.0) if f.estimate["step"] else -math.inf
-        ranking.append({"cause": c, "delta_bic": dbic, "structural": f.structural, "estimate": f.estimate,
-                        "uncertainty": f.uncertainty, "fit_pct": nrmse_fit_pct(record.y, f.yhat)})
-    ranking.sort(key=lambda r: (not r["structural"], -r["delta_bic"]))
+    for c, ev in singles.items():
+        est = dc.estimates(ctx, ev)[c]
+        iv = dc.intervals(ctx, ev)[c]
+        ranking.append({"cause": c, "delta_bic": delta_bic(ev, nominal), "structural": False, "estimate": est,
+                        "interval": iv, "uncertainty": dc.half_widths(iv), "fit_pct": nrmse_fit_pct(y, ev.yhat)})
+    if quant0 is not None:
+        ranking.append({"cause": "quantization", "delta_bic": None,
+                        "structural": quant0["share"] >= dc.QUANTIZATION_SHARE, "estimate": {"step": quant0["step"]},
+                        "interval": {"step": quant0["interval"]},
+                        "uncertainty": dc.half_widths({"step": quant0["interval"]}),
+                        "fit_pct": nrmse_fit_pct(y, dc.quantize(nominal.yhat, quant0["step"], quant0["offset"]))})
+    ranking.sort(key=lambda r: (not r["structural"], -(r["delta_bic"] if r["delta_bic"] is not None else -math.inf)))
+    dbic0 = {r["cause"]: r["delta_bic"] for r in ranking if r["delta_bic"] is not None}
+    exclusive = dc.EXCLUSIVE if t_act is not None else dc.EXCLUSIVE_BLIND
     mixing = None
-    top2 = {r["cause"] for r in ranking[:2] if r["delta_bic"] > BIC_MARGIN}
-    if t_act is None and top2 == {"fractional_delay", "packet_loss"}:
-        # both say "the input switched late"; the per-sample delay distribution tells them apart
-        mixing = dc.mixing_comparison(ctx)
-        if "loglik_beta" in mixing:
-            lossy = mixing["loglik_beta"] - mixing["loglik_two_point"] < MIXING_MARGIN
-            mixing["supports"] = "packet_loss" if lossy else "fractional_delay"
-            if ranking[0]["cause"] != mixing["supports"]:
-                ranking[0], ranking[1] = ranking[1], ranking[0]
-    best = ranking[0]
-    named = best["cause"] if (best["structural"] or best["delta_bic"] > BIC_MARGIN) else "none"
-    extended = fits[named] if named != "none" else nominal
 
-    # held-out gain: 5-fold blocked cross-validation
-    fold = np.minimum((np.arange(n) * FOLDS) // n, FOLDS - 1)
-    candidates = ["none"] if named == "none" else ["none", named]
-    held = {c: np.empty(n) for c in candidates}
-    for f_i in range(FOLDS):
-        train = fold != f_i
-        for c in candidates:
-            held[c][~train] = dc.heldout_prediction(ctx, c, train)[~train]
-    heldout = {}
-    for c in candidates:
-        pred1 = one_step_prediction(nominal_plant.a, record.y, held[c])
-        skip = nominal_plant.order
-        heldout[c] = {
-            "fit_pct": nrmse_fit_pct(record.y, held[c]),
-            "rms": float(np.sqrt(np.mean((record.y - held[c]) ** 2))),
-            "one_step_rms": float(np.sqrt(np.mean((record.y - pred1)[skip:] ** 2))),
-        }
+    def decide_mixing(pool, score, base):
+        """Without t_act, a fractional delay and packet loss the two best supported candidates: the per-sample
+        delay distribution (decoded from the residual of the causes named so far) decides which of the two stays
+        a candidate."""
+        nonlocal mixing
+        pair = ("fractional_delay", "packet_loss")
+        top2 = sorted(pool, key=lambda c: -score[c])[:2]
+        if t_act is not None or set(top2) != set(pair) or not all(score[c] > BIC_MARGIN for c in pair):
+            return None
+        mixing = dc.mixing_comparison(ctx, base)
+        mixing["alongside"] = list(base.causes)
+        if "loglik_beta" not in mixing:
+            return None
+        lossy = mixing["loglik_beta"] - mixing["loglik_two_point"] < MIXING_MARGIN
+        mixing["supports"] = "packet_loss" if lossy else "fractional_delay"
+        return "fractional_delay" if lossy else "packet_loss"
+
+    # -- greedy forward selection: statistically detectable, then practically significant -----------------------
+    def forward(named, current):
+        """Add causes while one is detectable and matters; returns the set, its fit, and the causes detectable
+        but negligible alongside it (minor)."""
+        named = list(named)
+        while True:
+            minor: dict[str, dict] = {}
+            pool = [c for c in candidates if c not in named
+                    and not any(ex <= frozenset(named + [c]) for ex in exclusive)]
+            if not pool or len(named) >= MAX_CAUSES:
+                return named, current, minor
+            if named:
+                fits = {c: fit_set(named + [c], start=current.model.with_(c, **singles[c].model.params[c]))
+                        for c in pool}
+                score = {c: delta_bic(fits[c], current) for c in pool}
+            else:
+                fits = singles
+                score = {c: dbic0[c] for c in pool}
+            loser = decide_mixing(pool, score, current)
+            if loser is not None:
+                # the supported one is judged first; the other only if that one turns out negligible
+                winner = mixing["supports"]
+                score[winner], score[loser] = max(score[winner], score[loser]), min(score[winner], score[loser])
+                if not named:  # the ranking shows the supported one first
+                    i, j = (next(i for i, r in enumerate(ranking) if r["cause"] == c)
+                            for c in (mixing["supports"], loser))
+                    if i > j:
+                        ranking[i], ranking[j] = ranking[j], ranking[i]
+            pick = None
+            base = list(named)  # the named causes and the minor ones found so far at this stage
+            for c in sorted(pool, key=lambda c: -score[c]):
+                if score[c] <= BIC_MARGIN:
+                    break
+                gain_fit = heldout(named + [c])["fit_pct"] - heldout(named)["fit_pct"]
+                if gain_fit >= FIT_GAIN_MIN:
+                    pick = c
+                    break
+                with_c, d = fits[c], score[c]
+                ise = None
+                if c in dc.DELAY_CAUSES and len(base) > len(named):
+                    # a delay named for its control gain must be detectable beyond the negligible effects better
+                    # supported than it: a varying delay's likelihood can absorb their deviation after the input's
+                    # changes, and its ISE change would then be the other effect's
+                    if not any(ex <= frozenset(base + [c]) for ex in exclusive):
+                        with_c = fit_set(base + [c], start=fit_set(base).model.with_(c, **singles[c].model.params[c]))
+                        d = delta_bic(with_c, fit_set(base))
+                    if d > BIC_MARGIN and not any(ex <= frozenset(base + [c]) for ex in exclusive):
+                        ctl = control_of(c, with_c)
+                        ise = ctl.get("ise_reduction_pct") if ctl and ctl.get("available") else None
+                    else:
+                        continue
+                else:
+                    ctl = control_of(c, with_c)
+                    ise = ctl.get("ise_reduction_pct") if ctl and ctl.get("available") else None
+                if ise is not None and abs(ise) >= ISE_CHANGE_MIN:
+                    pick = c
+                    break
+                minor[c] = _minor_entry(ctx, with_c, c, base, d, gain_fit, ise)
+                base.append(c)
+            if pick is None:
+                return named, current, minor
+            named.append(pick)
+            current = fits[pick]
+
+    named, current = [], nominal
+    visited = set()
+    for _ in range(4):
+        named, current, minor = forward(named, current)
+        visited.add(frozenset(named))
+        refined, refined_fit = _refine(ctx, named, current, exclusive,
+                                       plausible=sorted((c for c in candidates if (dbic0.get(c) or -math.inf)
+                                                         > BIC_MARGIN), key=lambda c: -dbic0[c]),
+                                       fit_set=fit_set, heldout=heldout, control_of=control_of, delta_bic=delta_bic)
+        if frozenset(refined) in visited:  # unchanged, or back to a set already selected: stop there
+            break
+        named, current = refined, refined_fit
+
+    for a, b in (dc.DELAY_CAUSES, dc.DELAY_CAUSES[::-1]):  # nested: one delay is reported, the better supported
+        if a in minor and b in minor and (minor[a]["delta_bic"] or 0) < (minor[b]["delta_bic"] or 0):
+            del minor[a]
+
+    # -- the extended model, its causes in order of their gain --------------------------------------------------
+    final = current
+    est_all = dc.estimates(ctx, final)
+    iv_all = dc.intervals(ctx, final)
+    full = heldout(named)
+    causes = []
+    for c in named:
+        rest = [d for d in named if d != c]
+        if rest:
+            fit_set(rest, start=final.model.without(c))
+        causes.append({"cause": c, "estimate": est_all[c], "interval": iv_all[c],
+                       "uncertainty": dc.half_widths(iv_all[c]), "gain": full["fit_pct"] - heldout(rest)["fit_pct"]})
+    causes.sort(key=lambda r: -r["gain"])
+    yhat_ext = final.yhat
+    held_ext = full["yhat"]
+    # the residual variance the rounding error is compared with: the noise's (sigma_v of the variance components
+    # when the model holds a fractional delay, whose varying part is not noise)
+    quant = dc.quantization_finding(ctx, final.re[2] ** 2 if final.re is not None else final.lf.rss / n)
+    if quant is not None:
+        q_iv = {"step": quant["interval"]}
+        q_gain = nrmse_fit_pct(y, dc.quantize(held_ext, quant["step"], quant["offset"])) - full["fit_pct"]
+        share_txt = f"q^2/12 is {100 * quant['share']:.3g} % of the residual variance"
+        if quant["share"] >= dc.QUANTIZATION_SHARE:
+            causes.append({"cause": "quantization", "estimate": {"step": quant["step"]}, "interval": q_iv,
+                           "uncertainty": dc.half_widths(q_iv), "gain": q_gain,
+                           "residual_variance_share": quant["share"]})
+            yhat_ext = dc.quantize(yhat_ext, quant["step"], quant["offset"])
+        else:
+            minor["quantization"] = {"cause": "quantization", "estimate": {"step": quant["step"]}, "interval": q_iv,
+                                     "uncertainty": dc.half_widths(q_iv), "delta_bic": None, "alongside": list(named),
+                                     "gain": q_gain, "ise_change_pct": None, "residual_variance_share": quant["share"],
+                                     "why": f"all values on a lattice, but negligible: {share_txt} "
+                                            f"(< {100 * dc.QUANTIZATION_SHARE:g} %)"}
+    cause = causes[0]["cause"] if causes else "none"
+    names = [r["cause"] for r in causes]
+
     for r in ranking:
-        if r["cause"] in heldout:
-            r["heldout_fit_pct"] = heldout[r["cause"]]["fit_pct"]
+        key = frozenset([r["cause"]])
+        if key in heldout_cache:
+            r["heldout_fit_pct"] = heldout_cache[key]["fit_pct"]
 
+    nom_h = heldout([])
     gain = {
         "prediction": {
-            "method": f"{FOLDS}-fold blocked cross-validation (parameters fitted on 4/5, the other 1/5 predicted)",
-            "nominal": heldout["none"],
-            "extended": heldout[named],
-            "fit_pct_gain": heldout[named]["fit_pct"] - heldout["none"]["fit_pct"],
-            "one_step_rms_ratio": heldout[named]["one_step_rms"] / max(heldout["none"]["one_step_rms"], 1e-300),
+            "method": f"{FOLDS}-fold cross-validation, blocks of {FOLD_BLOCK} samples in turn (the causes' parameters "
+                      "fitted on 4/5, the other 1/5 predicted; the initial state, a nuisance of every model, fitted "
+                      "on the whole record)",
+            "nominal": {k: v for k, v in nom_h.items() if k != "yhat"},
+            "extended": {k: v for k, v in full.items() if k != "yhat"},
+            "fit_pct_gain": full["fit_pct"] - nom_h["fit_pct"],
+            "one_step_rms_ratio": full["one_step_rms"] / max(nom_h["one_step_rms"], 1e-300),
         },
+        "over_single": None,
         "control": None,
     }
-    if named in ("fractional_delay", "constant_delay") and control_gain:
-        gain["control"] = control_gain_ise(plant, h, named, extended, t_act, t_grid)
+    if len(named) > 1:
+        gain["prediction"]["over_single"] = None
+        gain["over_single"] = {c: {"single_heldout_fit_pct": heldout([c])["fit_pct"],
+                                   "fit_pct_gain": full["fit_pct"] - heldout([c])["fit_pct"]} for c in named}
+    delay_named = [c for c in named if c in dc.DELAY_CAUSES]
+    if delay_named and control_gain:
+        gain["control"] = control_of(delay_named[0], final) if len(named) == 1 else control_gain_ise(
+            plant, h, delay_named[0], est_all[delay_named[0]], t_act, t_grid)
+    elif delay_named:
+        notes.append("control gain not computed (--no-control-gain)")
 
-    uses_t_act = bool(extended.extra.get("uses_t_act")) if named != "none" else False
+    uses_t_act = t_act is not None and any(c in dc.TIMING_CAUSES for c in named)
+    first = causes[0] if causes else {"estimate": {}, "uncertainty": {}, "interval": {}}
+    model_text = "; ".join(dc.describe(ctx, r["cause"], r["estimate"]) for r in
+                           sorted(causes, key=lambda r: dc.SIGNAL_PATH.index(r["cause"])))
     report = {
         "source": record.source,
         "input": {
@@ -219,32 +434,125 @@ def _diagnose(record, plant, h_override, control_gain):
             "max_sampling_jitter_s": jitter, "closed_loop": record.closed_loop_hint,
             "t_act_present": t_act is not None, "t_act_used": t_act is not None,
             "plant": {"num": list(plant.num), "den": list(plant.den)},
+            "truncated": bool(getattr(record, "truncated", False)),
         },
-        "cause": named,
-        "estimate": extended.estimate if named != "none" else {},
-        "uncertainty": extended.uncertainty if named != "none" else {},
-        "nominal": {"model": nominal.model, "fit_pct": fit_nom, "residual": evidence},
-        "extended": {"cause": named, "model": extended.model, "fit_pct": nrmse_fit_pct(record.y, extended.yhat),
-                     "heldout_fit_pct": heldout[named]["fit_pct"], "uses_t_act": uses_t_act,
-                     "notes": extended.notes},
+        "cause": cause,
+        "estimate": first["estimate"],
+        "uncertainty": first["uncertainty"],
+        "interval": first["interval"],
+        "causes": causes,
+        "minor": sorted(minor.values(), key=lambda r: -(r["gain"] if r["gain"] is not None else -math.inf)),
+        "nominal": {"model": nominal_model_text(), "fit_pct": fit_nom, "residual": evidence},
+        "extended": {"cause": cause, "causes": names, "model": model_text or nominal_model_text(),
+                     "fit_pct": nrmse_fit_pct(y, yhat_ext), "heldout_fit_pct": full["fit_pct"],
+                     "uses_t_act": uses_t_act, "notes": dc.notes(ctx, final)},
         "gain": gain,
         "ranking": ranking,
         "excluded": excluded,
         "delay_distribution": mixing,
         "selection": {"criterion": "BIC (Gaussian output-error likelihood)", "margin": BIC_MARGIN,
-                      "delta_bic": "BIC(nominal) - BIC(extension); > margin names the extension"},
+                      "delta_bic": "BIC(model without the cause) - BIC(model with it); > margin: detectable",
+                      "significance": {"fit_gain_min_points": FIT_GAIN_MIN, "ise_change_min_pct": ISE_CHANGE_MIN,
+                                       "quantization_share_min": dc.QUANTIZATION_SHARE,
+                                       "rule": SIGNIFICANCE_RULE},
+                      "interval_level": dc.LEVEL, "max_causes": MAX_CAUSES},
         "notes": notes + (["t_act present: delays and lost updates read from it"] if t_act is not None else
                           ["no t_act: delays and lost updates inferred from y and u"]),
         "elapsed_s": time.perf_counter() - started,
     }
-    arrays = {"t": t_grid, "y": record.y, "u": record.u, "nominal": nominal.yhat, "extended": extended.yhat,
-              "heldout_extended": held[named], "residual": e_nom}
+    arrays = {"t": t_grid, "y": y, "u": record.u, "nominal": nominal.yhat, "extended": yhat_ext,
+              "heldout_extended": held_ext, "residual": e_nom}
     return _clean(report), arrays
 
 
-def control_gain_ise(plant, h, cause, fit, t_act, t_grid, seeds: int = 5) -> dict:
+def _minor_entry(ctx, ev, cause, alongside, dbic, gain_fit, ise) -> dict:
+    from . import diagnose_causes as dc
+
+    iv = dc.intervals(ctx, ev)[cause]
+    why = f"held-out fit gain {gain_fit:+.3g} points < {FIT_GAIN_MIN:g}"
+    if cause in dc.DELAY_CAUSES:
+        why += (f"; ISE change {ise:+.3g} % (|change| < {ISE_CHANGE_MIN:g} %)" if ise is not None
+                else "; control gain not computed (--no-control-gain): judged on the fit alone")
+    where = f" alongside {' and '.join(alongside)}" if alongside else ""
+    return {"cause": cause, "estimate": dc.estimates(ctx, ev)[cause], "interval": iv, "uncertainty": dc.half_widths(iv),
+            "delta_bic": dbic, "alongside": list(alongside), "gain": gain_fit, "ise_change_pct": ise,
+            "why": f"detectable{where} (delta BIC {dbic:.1f} > {BIC_MARGIN:g}) but negligible: {why}"}
+
+
+def _refine(ctx, named, current, exclusive, plausible, fit_set, heldout, control_of, delta_bic):
+    """After the forward selection: drop a named cause the others make redundant (its removal costs no more than
+    the BIC margin, or less than the significance thresholds), and swap a named cause for a plausible one
+    (detectable alone; ``plausible`` is in the order of their support alone) when the model with it has the lower
+    BIC and it matters. Twice at most."""
+    import math
+
+    from . import diagnose_causes as dc
+
+    def bic(ev):
+        return -2 * ev.loglik + ev.n_params * math.log(ctx.n)
+
+    def matters(c, full, rest) -> bool:
+        g = heldout(full)["fit_pct"] - heldout(rest)["fit_pct"]
+        ctl = control_of(c, fit_set(full)) if c in dc.DELAY_CAUSES else None
+        ise = ctl.get("ise_reduction_pct") if ctl and ctl.get("available") else None
+        return g >= FIT_GAIN_MIN or (ise is not None and abs(ise) >= ISE_CHANGE_MIN)
+
+    named = list(named)
+    for _ in range(2):
+        changed = False
+        if len(named) > 1:
+            for c in list(named):
+                rest = [d for d in named if d != c]
+                ev_rest = fit_set(rest, start=current.model.without(c))
+                if delta_bic(current, ev_rest) <= BIC_MARGIN or not matters(c, named, rest):
+                    named, current, changed = rest, ev_rest, True
+                    break
+        best = None
+        for c in named:
+            rest = [d for d in named if d != c]
+            for alt in plausible:
+                trial = rest + [alt]
+                if alt in named or any(ex <= frozenset(trial) for ex in exclusive):
+                    continue
+                if {alt, c} == {"fractional_delay", "packet_loss"}:
+                    # the per-sample delay distribution decides between these two, read alongside the rest, when
+                    # they are the two best supported alone (as in the forward selection)
+                    if set(plausible[:2]) != {alt, c}:
+                        continue
+                    mix = dc.mixing_comparison(ctx, fit_set(rest) if rest else None)
+                    lossy = ("loglik_beta" in mix
+                             and mix["loglik_beta"] - mix["loglik_two_point"] < MIXING_MARGIN)
+                    if "loglik_beta" in mix and (alt == "packet_loss") == lossy:
+                        ev = fit_set(trial, start=current.model.without(c))
+                        if matters(alt, trial, rest):
+                            best = (trial, ev, alt, rest)
+                            break
+                    continue
+                ev = fit_set(trial, start=current.model.without(c))
+                # better supported, and not worse on held-out data by a significant amount (a likelihood that
+                # absorbs misfit as variance, the fractional delay's, must not trade away a cause that predicts)
+                if (bic(ev) < bic(current) and heldout(trial)["fit_pct"] > heldout(named)["fit_pct"] - FIT_GAIN_MIN
+                        and (best is None or bic(ev) < bic(best[1]))):
+                    best = (trial, ev, alt, rest)
+            if best is not None and {best[2], c} == {"fractional_delay", "packet_loss"}:
+                break
+        if best is not None:
+            trial, ev, alt, rest = best
+            if matters(alt, trial, rest):
+                named, current, changed = trial, ev, True
+        if not changed:
+            break
+    return named, current
+
+
+def nominal_model_text() -> str:
+    return "nominal plant, u(k) held from t_k"
+
+
+def control_gain_ise(plant, h, cause, estimate, t_act, t_grid, seeds: int = 5) -> dict:
     """ISE of the loop with the controller on model 1 and on model 2, on the nominal plant with the diagnosed
-    delay (the measured sequence when t_act is present, else a truncated normal with the estimated moments)."""
+    delay (the measured sequence when t_act is present, else the Beta distribution on [0, h) with the estimated
+    mean and standard deviation)."""
     import math
     import os
     import tempfile
@@ -258,18 +566,22 @@ def control_gain_ise(plant, h, cause, fit, t_act, t_grid, seeds: int = 5) -> dic
         return {"available": False, "reason": f"canloop.sim.loop not importable ({err})"}
     tmp = None
     if cause == "constant_delay":
-        spec = f"const:{fit.estimate['delay_s']!r}"
-        what = f"constant delay {fit.estimate['delay_s']:.4g} s"
+        spec = f"const:{estimate['delay_s']!r}"
+        what = f"constant delay {estimate['delay_s']:.4g} s"
     else:
         if t_act is not None:
             tau = (t_act - t_grid)[np.isfinite(t_act)]
             what = f"the measured delay sequence ({tau.size} values)"
         else:
-            mean, std = fit.estimate["mean_s"], fit.estimate["std_s"]
+            mean, std = min(max(estimate["mean_s"], 0.0), h * (1 - 1e-9)), estimate["std_s"]
             rng = np.random.default_rng(0)
-            tau = rng.normal(mean, max(std, 1e-9), 4000)
-            tau = tau[(tau >= 0) & (tau < h)][:400]
-            what = f"a truncated normal with mean {mean:.4g} s, std {std:.3g} s"
+            m, v = mean / h, min((std / h) ** 2, 0.99 * (mean / h) * (1 - mean / h))
+            if v <= 1e-12 or m <= 0:
+                tau = np.full(400, mean)
+            else:  # the Beta distribution on [0, h) with the estimated mean and standard deviation
+                k = m * (1 - m) / v - 1
+                tau = np.minimum(h * rng.beta(m * k, (1 - m) * k, 400), h * (1 - 1e-9))
+            what = f"a Beta distribution on [0, h) with mean {mean:.4g} s, std {std:.3g} s"
         fd, tmp = tempfile.mkstemp(suffix=".txt", prefix="canloop_diag_")
         with os.fdopen(fd, "w") as f:
             f.write("\n".join(repr(float(v)) for v in tau))
@@ -292,16 +604,23 @@ def control_gain_ise(plant, h, cause, fit, t_act, t_grid, seeds: int = 5) -> dic
         "ise_reduction_pct": 100.0 * (i1 - i2) / i1 if i1 and math.isfinite(i1) else None,
         "seeds": seeds,
         "note": "model 2 has one extra numerator coefficient (eq. 19): delays beyond one period are only partly "
-                "covered by it" if cause == "constant_delay" and fit.estimate["delay_s"] >= h else None,
+                "covered by it" if cause == "constant_delay" and estimate["delay_s"] >= h else None,
     }
 
 
-def _fmt_est(est: dict, unc: dict) -> str:
-    return ", ".join(f"{k} = {v:.4g} +- {unc.get(k, float('nan')):.2g}" for k, v in est.items())
+def _fmt_est(est: dict, iv: dict) -> str:
+    def one(k, v):
+        lo_hi = iv.get(k)
+        if lo_hi is None or None in lo_hi:
+            return f"{k} = {v:.4g}"
+        return f"{k} = {v:.4g} [{lo_hi[0]:.4g}, {lo_hi[1]:.4g}]"
+
+    return ", ".join(one(k, v) for k, v in est.items())
 
 
 def render(rep: dict) -> str:
     inp, nom, ev = rep["input"], rep["nominal"], rep["nominal"]["residual"]
+    sig = rep["selection"]["significance"]
     lines = [
         f"canloop diagnose {rep['source']}: {inp['samples']} samples, h = {inp['h_s']:.4g} s, "
         f"{inp['duration_s']:.1f} s, {'closed' if inp['closed_loop'] else 'open (no reference)'} loop, "
@@ -323,29 +642,46 @@ def render(rep: dict) -> str:
         lines.append(f"  wrong most at: {where}")
     lines.append("")
     if rep["cause"] == "none":
-        lines.append("Cause: none - the nominal model explains the data to within its noise")
+        lines.append("Cause: none - the nominal model explains the data to within its noise"
+                     + (", or what it misses is negligible (minor, below)" if rep["minor"] else ""))
     else:
-        lines.append(f"Cause: {rep['cause']}: {_fmt_est(rep['estimate'], rep['uncertainty'])}")
+        if len(rep["causes"]) == 1:
+            r = rep["causes"][0]
+            lines.append(f"Cause: {r['cause']}: {_fmt_est(r['estimate'], r['interval'])} (95 % intervals; held-out "
+                         f"gain {r['gain']:+.2f} fit points)")
+        else:
+            lines.append("Causes, in order of their held-out gain (estimates with 95 % intervals):")
+            for r in rep["causes"]:
+                lines.append(f"  {r['cause']:20s} {_fmt_est(r['estimate'], r['interval'])}  "
+                             f"(gain {r['gain']:+.2f} fit points)")
+    for r in rep["minor"]:
+        lines.append(f"  minor: {r['cause']:13s} {_fmt_est(r['estimate'], r['interval'])}: {r['why']}")
     lines.append(f"Extended model: {rep['extended']['model']}")
     for note in rep["extended"]["notes"]:
         lines.append(f"  {note}")
     lines.append("")
-    lines.append("Ranking (delta BIC = BIC nominal - BIC extension; named above " f"{rep['selection']['margin']:g}):")
+    lines.append(f"Ranking, each cause alone (delta BIC = BIC nominal - BIC extension; detectable above "
+                 f"{rep['selection']['margin']:g}; named when the held-out fit gains >= {sig['fit_gain_min_points']:g} "
+                 f"point or a delay changes the ISE by >= {sig['ise_change_min_pct']:g} %):")
     for r in rep["ranking"]:
         dbic = r["delta_bic"]
         tag = "structural" if r["structural"] else (f"{dbic:9.1f}" if dbic is not None else "      n/a")
         hold = f", held-out fit {r['heldout_fit_pct']:.1f} %" if r.get("heldout_fit_pct") is not None else ""
         lines.append(f"  {r['cause']:20s} {tag:>10s}  fit {r['fit_pct']:.1f} %{hold}  "
-                     f"({_fmt_est(r['estimate'], r['uncertainty'])})")
+                     f"({_fmt_est(r['estimate'], r['interval'])})")
     for c, why in rep["excluded"].items():
         lines.append(f"  {c:20s} {why}")
     g = rep["gain"]["prediction"]
     lines.append("")
     lines.append(f"Gain on held-out data ({g['method']}):")
-    lines.append(f"  simulation fit   nominal {g['nominal']['fit_pct']:.1f} %  extended {g['extended']['fit_pct']:.1f} %"
-                 f"  ({g['fit_pct_gain']:+.1f} points)")
+    lines.append(f"  simulation fit   nominal {g['nominal']['fit_pct']:.2f} %  "
+                 f"extended {g['extended']['fit_pct']:.2f} %"
+                 f"  ({g['fit_pct_gain']:+.2f} points)")
     lines.append(f"  one-step RMS     nominal {g['nominal']['one_step_rms']:.4g}  extended "
                  f"{g['extended']['one_step_rms']:.4g}  (x {g['one_step_rms_ratio']:.3f})")
+    for c, o in (rep["gain"].get("over_single") or {}).items():
+        lines.append(f"  over {c} alone: its held-out fit {o['single_heldout_fit_pct']:.2f} %, the extended model "
+                     f"{o['fit_pct_gain']:+.2f} points")
     c = rep["gain"]["control"]
     if c:
         if c.get("available"):
@@ -359,4 +695,6 @@ def render(rep: dict) -> str:
         lines.append(f"note: {note}")
     if rep.get("plots"):
         lines.append(f"plots: {', '.join(rep['plots'])}")
+    if rep.get("html"):
+        lines.append(f"report: {rep['html']}")
     return "\n".join(lines)

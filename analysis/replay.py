@@ -9,7 +9,8 @@ From a recording written by :class:`canloop.recording.mcapfile.Recorder` (comple
   ``ise_window_source`` say which), next to ``ise_recorded``, the running ISE the nodes recorded last.
 - injected against actual sampling-to-actuation delay (tau_k of the sequence against t_act,k - t_k), as
   ``delay_injected_ms`` and ``delay_actual_ms`` {mean, std} (std: population, ddof = 0);
-- timing fidelity: ``actuation_error_ms`` = |t_act,k - (t_k + tau_k)| and ``sampling_jitter_ms`` =
+- timing fidelity: ``actuation_error_ms`` = |t_act,k - (t_k + tau_k)| (t_k + max(d, tau_k) under the buffered
+  compensator) and ``sampling_jitter_ms`` =
   |t_k - k h - offset| (offset: the median of t_k - k h, so a constant start-up offset is not counted as
   jitter), each {median, p99, max} (p99 by linear interpolation between order statistics, numpy's default);
 - frame counts: ``frames`` {total, lost, rejected, by_message}; ``lost`` counts the loop's missing frames:
@@ -17,13 +18,20 @@ From a recording written by :class:`canloop.recording.mcapfile.Recorder` (comple
   lost control frame), up to the last actuated sample (a run cut short is not a loss); ``rejected`` counts the
   nodes' ``rejected`` events; ``by_message`` names frames by the DBC of :mod:`canloop.busconf`; beyond the
   required keys, ``invalid`` {reason: n} counts recorded frames the codec refuses (E2E, freshness) as an
-  observer of the bus would, and ``sequence_gaps`` {message: n} the indices missing from the recording;
+  observer of the bus would, and ``sequence_gaps`` {message: n} the indices of the loop's messages missing from
+  the recording;
 - ``faults`` {watchdog_trips, late_frames, rejected_frames, restarts} from the node events;
+- ``heartbeats``: every node's heartbeats as the bus carried them (:func:`heartbeat_report`): how many, the
+  largest gap, first and last state, the slots skipped (index jumps outside a restart), and each silence longer
+  than the consumer's timeout (:func:`canloop.nodes.heartbeat.consumer_timeout_s` at the recording's speed) as
+  ``lost`` {node, last_s, last_state, until_s} (``until_s`` null: silent to the end of the recording), read from
+  the frames alone, as a listener on the bus would have;
 - ``recovered``: what the reader got out of the file (:func:`canloop.recording.mcapfile.read_recording`).
 
 ``--candump OUT.log`` writes the frames as ``candump -L`` lines (readable by python-can's ``can.LogReader``,
-``canplayer`` and ``python -m cantools decode busconf/canloop.dbc``), atomically. ``--to-bus BUS`` sends them
-onto a bus at their recorded timing, as ``canplayer`` does. ``--plots DIR`` writes PNGs of y, r, u against time
+``canplayer`` and ``python -m cantools decode busconf/canloop.dbc``), atomically, the channel named as
+``canloop dump`` names it. ``--to-bus BUS`` sends them onto a bus at their recorded timing, as ``canplayer`` does.
+``--live [PORT]`` serves the recording over Foxglove's WebSocket protocol (:mod:`canloop.recording.live`). ``--plots DIR`` writes PNGs of y, r, u against time
 and of injected against actual delay.
 """
 
@@ -35,7 +43,6 @@ import math
 import os
 import re
 import sys
-import tempfile
 from pathlib import Path
 from typing import Any, Callable
 
@@ -54,13 +61,30 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--candump-channel",
         metavar="IFACE",
-        help="interface name written in the candump log (default: the recorded channel when it is a valid "
-        "interface name, else vcan0)",
+        help="interface name written in the candump log (default: the name canloop dump gives the recorded bus: "
+        "udpmc0 on udp_multicast, the interface on SocketCAN; else the recorded channel, or vcan0)",
     )
     parser.add_argument("--to-bus", metavar="BUS", help="replay the frames onto BUS at their recorded timing")
     parser.add_argument(
-        "--speed", type=float, default=1.0, metavar="S", help="with --to-bus: replay S times faster (default 1)"
+        "--speed", type=float, default=1.0, metavar="S",
+        help="with --to-bus or --live: replay S times faster (default 1)"
     )
+    parser.add_argument("--live", type=_port, nargs="?", const=8765, default=None, metavar="PORT",
+                        help="serve the recording over Foxglove's WebSocket protocol on PORT (default 8765; 0: any "
+                             "free port) once a client subscribes, at its recorded timing, then until Ctrl-C")
+    parser.add_argument("--live-host", default=None, metavar="ADDR",
+                        help="address the live view binds (default 127.0.0.1, this machine only)")
+
+
+def _port(text: str) -> int:
+    """A TCP port 0..65535 for ``--live`` (0: any free port)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a port number") from None
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"{text!r}: a port is 0..65535 (0: any free port)")
+    return value
 
 
 # --- metrics -------------------------------------------------------------------------------------------------
@@ -165,8 +189,99 @@ def _frame_accounting(frames: list[dict[str, Any]]) -> dict[str, Any]:
     return {
         "by_message": dict(sorted(by_message.items())),
         "invalid": dict(sorted(invalid.items())),
-        "sequence_gaps": {name: int(count) for name, count in sorted(guard.lost.items())},
+        # the loop's messages only: a heartbeat's index jumps by design when its node skipped a slot (counted by
+        # heartbeat_report as ``skipped``), which is not a frame lost
+        "sequence_gaps": {name: int(count) for name, count in sorted(guard.lost.items())
+                          if not name.endswith("Heartbeat")},
     }
+
+
+def heartbeat_report(recording: Any) -> dict[str, Any]:
+    """What the recorded heartbeat frames say (see the module docstring): a
+    :class:`~canloop.nodes.heartbeat.HeartbeatConsumer` run over the frames in log order, in experiment time.
+
+    Supervised are the nodes heard at least once (a recording of the in-process loop has no Monitor); the DBC's
+    heartbeat nodes never heard are listed in ``never_heard`` when any heartbeat is recorded at all."""
+    import base64
+
+    import can
+
+    from canloop.busconf.codec import FrameRejected, Heartbeat, default_codec
+    from canloop.nodes.heartbeat import HeartbeatConsumer, consumer_timeout_s
+
+    codec = default_codec()
+    names = [name for name in codec.messages if name.endswith("Heartbeat")]
+    by_id = {codec.spec(name).frame_id: name for name in names}
+    t0_ns = recording.t0_ns
+    beats: list[tuple[float, Heartbeat]] = []
+    for frame in recording.frames:
+        if frame["id"] not in by_id or frame["is_extended"]:
+            continue
+        msg = can.Message(arbitration_id=frame["id"], is_extended_id=False, dlc=frame["dlc"],
+                          data=base64.b64decode(frame["data"]))
+        try:
+            heartbeat = codec.to_payload(codec.decode(msg))
+        except FrameRejected:
+            continue  # counted as invalid by the frame accounting
+        beats.append(((frame["log_time_ns"] - t0_ns) / 1e9, heartbeat))
+    period = codec.spec(names[0]).cycle_time_s if names else None
+    report: dict[str, Any] = {"period_s": period, "timeout_s": None, "nodes": {}, "lost": [], "never_heard": []}
+    if not beats or not period:
+        return report
+    heard = sorted({hb.node for _, hb in beats}, key=[name[: -len("Heartbeat")] for name in names].index)
+    try:
+        speed = float(recording.metadata.get("speed") or 1.0)
+    except (TypeError, ValueError):
+        speed = 1.0  # a damaged speed in the metadata: supervise as at real time
+    speed = speed if math.isfinite(speed) and speed > 0 else 1.0
+    consumer = HeartbeatConsumer(tuple(heard), period, start_s=0.0, timeout_s=consumer_timeout_s(period, speed))
+    report["timeout_s"] = consumer.timeout_s
+    report["never_heard"] = [name[: -len("Heartbeat")] for name in names if name[: -len("Heartbeat")] not in heard]
+    per_node: dict[str, dict[str, Any]] = {node: {"count": 0, "first_state": None, "last_state": None,
+                                                 "last_s": None, "max_gap_s": None, "skipped": 0} for node in heard}
+    last_index: dict[str, int] = {}
+    open_losses: dict[str, dict[str, Any]] = {}
+
+    def note(changes: list[Any]) -> None:
+        for change in changes:
+            if change.kind == "lost":
+                loss = {"node": change.node, "last_s": change.last_s, "last_state": change.last_state, "until_s": None}
+                open_losses[change.node] = loss
+                report["lost"].append(loss)
+            elif change.node in open_losses:
+                open_losses.pop(change.node)["until_s"] = change.t_s
+
+    for t_s, hb in beats:
+        note(consumer.check(t_s))
+        info = per_node[hb.node]
+        if info["last_s"] is not None:
+            gap = t_s - info["last_s"]
+            info["max_gap_s"] = gap if info["max_gap_s"] is None else max(info["max_gap_s"], gap)
+        if hb.node in last_index and hb.count > last_index[hb.node] + 1 and hb.state != "BootUp":
+            info["skipped"] += hb.count - last_index[hb.node] - 1  # slots the node was too busy to serve
+        last_index[hb.node] = hb.count
+        info["count"] += 1
+        info["first_state"] = info["first_state"] or hb.state
+        info["last_state"] = hb.state
+        info["last_s"] = t_s
+        change = consumer.heard(hb, t_s)
+        note([change] if change is not None else [])
+    ends = [(frame["log_time_ns"] - t0_ns) / 1e9 for frame in recording.frames[-1:]]
+    ends += [(event["log_time_ns"] - t0_ns) / 1e9 for event in recording.events[-1:]]
+    note(consumer.check(max(ends)))
+    report["nodes"] = per_node
+    return report
+
+
+def _buffer_s(metadata: dict) -> float | None:
+    """d of a recording made under the buffered compensator (its configuration's), else None."""
+    config = metadata.get("config")
+    if not isinstance(config, dict) or config.get("compensator") != "buffered":
+        return None
+    from canloop.sim.experiment import ExperimentConfig
+    from canloop.sim.setup import LoopSetup
+
+    return LoopSetup(ExperimentConfig.from_json(config, "recording metadata config")).buffer_s
 
 
 def summarize(recording: Any) -> dict[str, Any]:
@@ -185,8 +300,17 @@ def summarize(recording: Any) -> dict[str, Any]:
     ise = (recomputed_ise([s["t_sample_s"] for s in scored], [s["r"] for s in scored], [s["y"] for s in scored],
                           window, h_s) if scored else None)
     running = [s["ise"] for s in samples if s["ise"] is not None]
+    from canloop.sim.experiment import ise_coverage
+
+    coverage = ise_coverage([s["k"] for s in scored], h_s, window)
+    if coverage["covered_s"] is None:
+        ise = None  # nothing of the window: no ISE at all
 
     actuation_error_ms = [abs(s["actuation_error_s"]) * 1e3 for s in samples if s["actuation_error_s"] is not None]
+    hold_s = _buffer_s(metadata)
+    if hold_s is not None:  # the buffered compensator: u(k) was due at t_k + max(d, tau_k), not t_k + tau_k
+        actuation_error_ms = [abs(s["t_actuation_s"] - s["t_sample_s"] - max(hold_s, s["tau_injected_s"])) * 1e3
+                              for s in samples if s["actuation_error_s"] is not None]
     timed = [s for s in samples if s["t_sample_s"] is not None]
     jitter_ms: list[float] = []
     if timed:
@@ -229,6 +353,8 @@ def summarize(recording: Any) -> dict[str, Any]:
     return {
         "file": str(recording.path),
         "ise": ise,
+        "ise_complete": coverage["complete"],
+        "ise_coverage": coverage,
         "ise_recorded": running[-1] if running else None,
         "ise_window_s": list(window),
         "ise_window_source": window_source,
@@ -254,6 +380,7 @@ def summarize(recording: Any) -> dict[str, Any]:
             "rejected_frames": counts.get("rejected", 0),
             "restarts": counts.get("restart", 0),
         },
+        "heartbeats": heartbeat_report(recording),
         "events": events_by_node,
         "metadata": {key: metadata[key] for key in ("run", "seed", "config", "bus", "nodes") if key in metadata},
         "recovered": recording.recovered,
@@ -274,18 +401,11 @@ def _atomic_target(path: Path) -> Path:
 
 
 def _write_atomically(path: Path, write: Callable[[Any], None], mode: str = "w") -> None:
-    """Write to a temporary file beside ``path`` and rename it into place: a failure leaves nothing behind."""
-    handle, tmp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(handle, mode) as stream:
-            write(stream)
-        os.replace(tmp_name, path)
-    except BaseException:
-        try:
-            os.unlink(tmp_name)
-        except FileNotFoundError:
-            pass
-        raise
+    """Write to a temporary file beside ``path`` and rename it into place: a failure leaves nothing behind; the
+    file gets the ordinary mode, 0666 minus the umask (:func:`canloop.files.write_atomically`)."""
+    from canloop.files import write_atomically
+
+    write_atomically(path, write, mode)
 
 
 def candump_lines(frames: list[dict[str, Any]], channel: str | None = None) -> list[str]:
@@ -313,10 +433,26 @@ def candump_lines(frames: list[dict[str, Any]], channel: str | None = None) -> l
     return lines
 
 
+def recorded_channel_name(recording: Any) -> str | None:
+    """The channel name ``canloop dump`` printed for the bus this recording was made on (``udpmc0`` on
+    udp_multicast, the interface on SocketCAN: :func:`canloop.busconf.busio.log_channel_name`), or None when
+    the recording does not say which bus it was."""
+    from canloop.busconf.busio import channel_name_of
+
+    bus = recording.metadata.get("bus")
+    if not isinstance(bus, dict) or not isinstance(bus.get("interface"), str):
+        return None
+    name = channel_name_of(bus["interface"], bus.get("channel"))
+    return name if _IFACE_NAME.match(name) else None
+
+
 def export_candump(recording: Any, path: Path, channel: str | None = None) -> dict[str, Any]:
+    """The frames as a ``candump -L`` log, channel named as ``canloop dump`` names it (unless ``channel``)."""
+    channel = channel or recorded_channel_name(recording)
     lines = candump_lines(recording.frames, channel)
     _write_atomically(path, lambda stream: stream.writelines(lines))
-    return {"path": str(path), "frames": len(lines)}
+    shown = channel or (lines[0].split()[1] if lines else "vcan0")
+    return {"path": str(path), "frames": len(lines), "channel": shown}
 
 
 def _open_bus(spec: str) -> Any:
@@ -372,32 +508,36 @@ def write_plots(recording: Any, directory: Path) -> list[str]:
         return [math.nan if s[name] is None else s[name] for s in samples]
 
     written = []
-    fig, (ax_y, ax_u) = plt.subplots(2, 1, sharex=True, figsize=(8, 5))
+    from canloop.analysis.figures import legend_outside
+
+    fig, (ax_y, ax_u) = plt.subplots(2, 1, sharex=True, figsize=(8, 5), layout="constrained")
     ax_y.step(t, series("r"), where="post", label="r", color="k", linewidth=1)
     ax_y.plot(t, series("y"), ".-", label="y", markersize=3)
     ax_y.set_ylabel("output")
-    ax_y.legend(loc="best")
+    legend_outside(ax_y)
     ax_u.step(t, series("u"), where="post", label="u", color="C1")
     ax_u.set_ylabel("control u")
     ax_u.set_xlabel("experiment time (s)")
+    legend_outside(ax_u)
     fig.suptitle(recording.path.name)
     written.append(_save_figure(fig, directory / "replay_signals.png"))
     plt.close(fig)
 
-    fig, ax = plt.subplots(figsize=(8, 3.5))
+    fig, ax = plt.subplots(figsize=(8, 3.5), layout="constrained")
     k = [s["k"] for s in samples]
     ax.plot(k, [v * 1e3 for v in series("tau_injected_s")], "o", markersize=3, label="injected tau_k")
     ax.plot(k, [v * 1e3 for v in series("actuation_delay_s")], "x", markersize=3, label="actual t_act - t_k")
     ax.set_xlabel("sample k")
     ax.set_ylabel("sampling-to-actuation delay (ms)")
-    ax.legend(loc="best")
+    legend_outside(ax)
     written.append(_save_figure(fig, directory / "replay_delays.png"))
     plt.close(fig)
     return written
 
 
 def _save_figure(fig: Any, path: Path) -> str:
-    _write_atomically(path, lambda stream: fig.savefig(stream, format="png", dpi=110), mode="wb")
+    _write_atomically(path, lambda stream: fig.savefig(stream, format="png", dpi=110, bbox_inches="tight"),
+                      mode="wb")
     return str(path)
 
 
@@ -408,6 +548,35 @@ def _format_stats(stats: dict[str, float | None], keys: tuple[str, ...]) -> str:
     return ", ".join(f"{key} {'-' if stats[key] is None else f'{stats[key]:.3f}'}" for key in keys)
 
 
+def _counts(counts: dict[str, int]) -> str:
+    """``{'duplicate': 117, 'stale': 120}`` as ``117 duplicate, 120 stale`` (``none`` when empty)."""
+    return ", ".join(f"{count} {name}" for name, count in counts.items()) or "none"
+
+
+def heartbeat_line(hb: dict[str, Any]) -> str:
+    if not hb["nodes"]:
+        return "none recorded"
+    counts = ", ".join(f"{node} {info['count']}" for node, info in hb["nodes"].items())
+    gaps = [info["max_gap_s"] for info in hb["nodes"].values() if info["max_gap_s"] is not None]
+    text = f"{counts} (one per {hb['period_s']:g} s of experiment time"
+    text += f", largest gap {max(gaps):.2f} s)" if gaps else ")"
+    lost = []
+    for loss in hb["lost"]:
+        since = "the start" if loss["last_s"] is None else f"t = {loss['last_s']:.2f} s ({loss['last_state']})"
+        until = "the end of the recording" if loss["until_s"] is None else f"t = {loss['until_s']:.2f} s"
+        lost.append(f"{loss['node']} silent from {since} to {until}")
+    if lost:
+        text += "; lost: " + "; ".join(lost)
+    not_stopped = [node for node, info in hb["nodes"].items() if info["last_state"] != "Stopped"]
+    if not lost and not not_stopped:
+        text += "; every node's last was Stopped"
+    elif not_stopped and not lost:
+        text += f"; last state not Stopped: {', '.join(not_stopped)}"
+    if hb["never_heard"]:
+        text += f"; never heard: {', '.join(hb['never_heard'])}"
+    return text
+
+
 def _human(report: dict[str, Any]) -> str:
     from canloop.realtime.clock import EMULATED_TIMING_NOTE
 
@@ -415,13 +584,16 @@ def _human(report: dict[str, Any]) -> str:
     status = "complete" if rec["complete"] else f"TRUNCATED at byte {rec['truncated_at_bytes']} of {rec['bytes']}"
     ise = "-" if report["ise"] is None else f"{report['ise']:.4f}"
     ise_rec = "-" if report["ise_recorded"] is None else f"{report['ise_recorded']:.4f}"
+    from canloop.sim.experiment import ise_partial_note
+
+    partial = ise_partial_note(report["ise_coverage"], tuple(report["ise_window_s"]))
     frames = report["frames"]
     faults = report["faults"]
     lines = [
         f"recording   {report['file']}: {status}; {rec['messages']} messages in {rec['chunks']} chunks recovered",
         f"samples     {report['samples']} (h = {report['h_s']} s, from the {report['h_source']})",
         f"ISE         {ise} over t = {report['ise_window_s'][0]:g}..{report['ise_window_s'][1]:g} s "
-        f"(window from the {report['ise_window_source']}); running ISE recorded by the nodes: {ise_rec}",
+        f"(window from the {report['ise_window_source']}){partial}; running ISE recorded by the nodes: {ise_rec}",
         f"delay (ms)  injected {_format_stats(report['delay_injected_ms'], ('mean', 'std'))}; "
         f"actual {_format_stats(report['delay_actual_ms'], ('mean', 'std'))}",
         f"actuation error (ms)  {_format_stats(report['actuation_error_ms'], ('median', 'p99', 'max'))}",
@@ -430,16 +602,24 @@ def _human(report: dict[str, Any]) -> str:
         f"frames      {frames['total']} recorded, {frames['lost']} lost ({frames['lost_measurement']} measurement, "
         f"{frames['lost_control']} control), {frames['rejected']} rejected; "
         + ", ".join(f"{name} {count}" for name, count in frames["by_message"].items()),
-        f"            refused by the codec as an observer: {frames['invalid'] or 'none'}; "
-        f"sequence gaps: {({n: c for n, c in frames['sequence_gaps'].items() if c}) or 'none'}",
+        f"            refused by the codec as an observer: {_counts(frames['invalid'])}; sequence gaps: "
+        f"{_counts({name: count for name, count in frames['sequence_gaps'].items() if count})}",
         f"faults      overruns {report['overruns']}, watchdog trips {faults['watchdog_trips']}, late frames "
         f"{faults['late_frames']}, restarts {faults['restarts']}",
+        f"heartbeats  {heartbeat_line(report['heartbeats'])}",
     ]
-    if "to_bus" in report and report["to_bus"].get("emulated_cpu"):
-        lines.append(f"note        to_bus pacing: {EMULATED_TIMING_NOTE}")
-    for key in ("candump", "plots", "to_bus"):
-        if key in report:
-            lines.append(f"{key:<11} {json.dumps(report[key])}")
+    if "candump" in report:
+        c = report["candump"]
+        lines.append(f"candump     {c['frames']} frames written to {c['path']} (channel {c['channel']})")
+    if "plots" in report:
+        folder = os.path.dirname(report["plots"][0]) if report["plots"] else "-"
+        lines.append(f"plots       {', '.join(os.path.basename(p) for p in report['plots'])} in {folder}")
+    if "to_bus" in report:
+        b = report["to_bus"]
+        lines.append(f"to bus      {b['frames_sent']} frames sent to {b['bus']} in {b['wall_s']:.1f} s of wall time "
+                     f"(speed {b['speed']:g})")
+        if b.get("emulated_cpu"):
+            lines.append(f"note        the replay's pacing: {EMULATED_TIMING_NOTE}")
     return "\n".join(lines)
 
 
@@ -448,6 +628,8 @@ def run(args: argparse.Namespace) -> int:
 
     if not args.speed > 0 or not math.isfinite(args.speed):
         raise InputError(f"--speed {args.speed}: must be a positive number")
+    if args.live is not None and args.to_bus:
+        raise InputError("--live and --to-bus: choose one way to replay the recording")
     candump_path = _atomic_target(Path(args.candump)) if args.candump else None
     if args.plots and Path(args.plots).exists() and not Path(args.plots).is_dir():
         raise InputError(f"--plots {args.plots}: exists and is not a directory")
@@ -461,6 +643,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"{args.file}: an MCAP file, but not a canloop recording (no /can/frames, /loop/sample "
                          "or canloop metadata in it)")
     report = summarize(recording)
+    live = _open_live(args) if (args.live is not None or args.live_host is not None) else None  # fails first
     if candump_path is not None:
         report["candump"] = export_candump(recording, candump_path, args.candump_channel)
     if args.plots:
@@ -477,4 +660,49 @@ def run(args: argparse.Namespace) -> int:
         sys.stdout.write("\n")
     else:
         print(_human(report))
+    sys.stdout.flush()
+    if live is not None:
+        return _serve_live(live, recording.path, args.speed)
     return 0
+
+
+def _open_live(args: argparse.Namespace) -> Any:
+    from canloop.recording.live import DEFAULT_HOST, DEFAULT_PORT, LiveServer
+
+    host = args.live_host or DEFAULT_HOST
+    return LiveServer(host, DEFAULT_PORT if args.live is None else args.live)
+
+
+def _serve_live(server: Any, path: Path, speed: float) -> int:
+    """Wait for a Foxglove client, send it the recording at its recorded timing, then serve until Ctrl-C."""
+    import signal
+    import time
+
+    from canloop.recording.live import advertise_recording, is_loopback, publish_recording
+
+    stop = {"now": False}
+
+    def on_signal(_signum: int, _frame: Any) -> None:
+        stop["now"] = True
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    say = lambda text: print(f"canloop replay: {text}", file=sys.stderr, flush=True)  # noqa: E731
+    try:
+        where = "this machine only" if is_loopback(server.host) else \
+            f"ANY machine that reaches {server.host} (bound on purpose with --live-host)"
+        say(f"live view: {server.url} (reachable from {where}); waiting for a Foxglove client to subscribe "
+            "(in Foxglove: Open connection, Foxglove WebSocket, that URL; Ctrl-C to stop)")
+        messages = advertise_recording(server, path)
+        while not stop["now"] and not server.wait_for_subscriber(0.2):
+            pass
+        if stop["now"]:
+            return 0
+        sent = publish_recording(server, messages, speed, should_stop=lambda: stop["now"])
+        say(f"sent {sent} messages of {path} at {speed:g}x their recorded timing; serving until Ctrl-C")
+        while not stop["now"]:
+            time.sleep(0.2)
+        return 0
+    finally:
+        server.close()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)

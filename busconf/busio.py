@@ -11,9 +11,10 @@ the control network hold everywhere:
   carrying its own token, so a bus behaves like SocketCAN (no own frames unless asked). Received frames get the
   bus's channel as ``channel``, as SocketCAN does.
 * The receive socket buffer is enlarged (default 4 MiB; SO_RCVBUFFORCE where permitted, else SO_RCVBUF, which
-  net.core.rmem_max caps) so that a briefly busy reader does not lose frames. A stock kernel's rmem_max
-  (212 992 B) keeps 278 CAN frames on SocketCAN and 555 with SO_RCVBUF; 4 MiB forced keeps more than 6000
-  (measured on vcan0 in the test guest). Overflowing frames are dropped by the kernel without a word, on both buses.
+  net.core.rmem_max caps) so that a briefly busy reader does not lose frames: python-can's default buffer holds
+  about 166 frames on udp_multicast (4 MiB about 6500); a stock kernel's rmem_max (212 992 B) keeps 278 CAN frames on
+  SocketCAN and 555 with SO_RCVBUF, 4 MiB forced more than 6000 (measured on vcan0 in the test guest).
+  Overflowing frames are dropped by the kernel without a word, on both buses.
 * Receive timestamps on udp_multicast are the receiver's kernel wall clock (SO_TIMESTAMPNS), like SocketCAN.
 * ``socketcan``: opened on the configured interface; a missing interface is an InputError naming it and
   pointing to scripts/vcan.sh.
@@ -332,11 +333,17 @@ def receive_buffer_bytes(bus: Any) -> int:
 
 def log_channel_name(config: BusConfig) -> str:
     """The channel column of candump-style lines: the interface name on SocketCAN, ``udpmc0`` on udp_multicast
-    (an IPv6 group is no interface name for canplayer), the channel name on virtual buses."""
-    if config.interface == "udp_multicast":
+    (an IPv6 group is no interface name for canplayer), the channel name on virtual buses. ``canloop dump`` and
+    ``canloop replay --candump`` both name the channel this way (the replay from the recording's bus metadata)."""
+    return channel_name_of(config.interface, config.channel)
+
+
+def channel_name_of(interface: str, channel: Any) -> str:
+    """:func:`log_channel_name` from an interface and channel (e.g. a recording's ``bus`` metadata)."""
+    if interface == "udp_multicast":
         return "udpmc0"
-    name = "".join(ch if ch.isalnum() or ch in "_-." else "_" for ch in str(config.channel))
-    return name or config.interface
+    name = "".join(ch if ch.isalnum() or ch in "_-." else "_" for ch in str(channel or ""))
+    return name or str(interface)
 
 
 CAN_ERR_FLAG = 0x20000000

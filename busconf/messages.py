@@ -1,8 +1,9 @@
 """What the nodes say to each other, independent of how it is carried (CAN frame or virtual-bus event).
 
-These are the decoded contents of the DBC messages in busconf/canloop.dbc (``Measurement`` and ``Control``);
-encoding to bytes (with the sequence counter and end-to-end protection) is the codec's job
-(:mod:`canloop.busconf.codec`), not the nodes'.
+These are the decoded contents of the DBC messages in busconf/canloop.dbc (``Measurement``, ``Control``,
+``Actuated`` and the four ``<Node>Heartbeat`` messages); encoding to bytes (with the sequence counter and end-to-end protection) is the codec's job
+(:mod:`canloop.busconf.codec`), not the nodes'. They live in the bus room so that the codec needs no node code;
+the nodes (:mod:`canloop.nodes`) import them from here.
 """
 
 from __future__ import annotations
@@ -24,3 +25,27 @@ class Control:
 
     k: int
     u: float
+
+
+@dataclass(frozen=True, slots=True)
+class Actuated:
+    """Actuator -> controller: u(k) was written to the plant at t_k + delay_s (the measured-delay compensator,
+    :mod:`canloop.nodes.compensation`). The instant is on the time base the nodes share (t_k = t0 + k h)."""
+
+    k: int
+    delay_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class Heartbeat:
+    """CANopen-like heartbeat of one node (DBC ``<node>Heartbeat``, 0x700 + node id).
+
+    ``node`` is the DBC node name (Sensor, Controller, Actuator, Monitor), ``state`` a name of the DBC value table
+    (BootUp, Operational, Stopped, PreOperational), ``count`` the heartbeat's index j on the node's schedule
+    (:mod:`canloop.nodes.heartbeat`), ``rejected`` the frames the node has rejected so far.
+    """
+
+    node: str
+    state: str
+    count: int
+    rejected: int = 0

@@ -59,6 +59,7 @@ from typing import Any, Callable
 import numpy as np
 
 from canloop.busconf.canbus import PeriodicSource
+from canloop.progress import ProgressFn, no_progress
 from canloop.sim.experiment import BusFaults, ExperimentConfig
 from canloop.nodes.actuator import WatchdogSettings
 
@@ -74,12 +75,18 @@ NO_EXCITATION_S = 400.0
 _VALID_ORIGINS = ("loop", "reordered")  # a held-back frame that nothing overtook is still the newest valid one
 
 
+Score = tuple[int, "int | None", dict[str, Any]]
+
+
 @dataclass(frozen=True)
 class Scenario:
     name: str
     description: str
     unit: str  # "frames", "outages" or "samples"
     configure: Callable[[ExperimentConfig], ExperimentConfig]
+    # how its run is scored: (scenario, trace) -> (injected, detected or None, details); the rule belongs to
+    # the scenario (python-can's registry pattern), not to a test of its name
+    score: Callable[..., Any]
     outages: int = 0  # outages the scenario puts in (for unit "outages")
     # the fault-free run is the base configuration itself (the scenario's change *is* the fault, e.g. a u
     # limit); otherwise it is the scenario's configuration without its bus faults and added interference
@@ -114,39 +121,98 @@ def _saturation(cfg: ExperimentConfig) -> ExperimentConfig:
     return replace(cfg, u_limit=1.5)
 
 
+def score_loss(scenario: Scenario, trace: Any) -> Score:
+    """Lost frames against the gaps the receivers counted (a lost measurement is one gap at the controller and,
+    since no control follows, one at the actuator; counted once)."""
+    ev = trace.events
+    ctrl_missing = ev.get("controller.missing", 0)
+    # a loss after the last frame a receiver got leaves no gap to see (the watchdog would, had the run gone on)
+    return (_sum(ev, "bus.injected.loss."), ctrl_missing + max(0, ev.get("actuator.missing", 0) - ctrl_missing),
+            {"lost_measurement": ev.get("bus.injected.loss.Measurement", 0),
+             "lost_control": ev.get("bus.injected.loss.Control", 0),
+             "lost_after_last_frame": _lost_after_last(trace)})
+
+
+def score_duplicates(scenario: Scenario, trace: Any) -> Score:
+    ev = trace.events
+    return _sum(ev, "bus.injected.duplicate."), _sum(ev, "bus.rejected.duplicate/"), {}
+
+
+def score_reorder(scenario: Scenario, trace: Any) -> Score:
+    """Held-back frames rejected as stale, plus those that nothing newer overtook (applied in order: fine)."""
+    ev = trace.events
+    in_order = ev.get("bus.accepted.reordered", 0)
+    return (_sum(ev, "bus.injected.reorder."), _sum(ev, "bus.rejected.reordered/") + in_order,
+            {"held_back_but_not_overtaken": in_order})
+
+
+def score_corrupt(scenario: Scenario, trace: Any) -> Score:
+    ev = trace.events
+    return _sum(ev, "bus.injected.corrupt."), _sum(ev, "bus.rejected.corrupted/"), {}
+
+
+def score_intruder(scenario: Scenario, trace: Any) -> Score:
+    ev = trace.events
+    return (_sum(ev, "bus.injected.intruder."), _sum(ev, "bus.rejected.intruder."),
+            {"rejected_by_reason": {k.split("/", 1)[1]: v for k, v in ev.items()
+                                    if k.startswith("bus.rejected.intruder.")}})
+
+
+def score_outage(scenario: Scenario, trace: Any) -> Score:
+    """The outages the scenario puts in, against the watchdog's trips."""
+    ev = trace.events
+    return (scenario.outages, ev.get("actuator.watchdog_trip", 0),
+            {"frames_lost": _sum(ev, "bus.injected.loss."), "babbler_frames": ev.get("bus.interference.babbler", 0),
+             "late_frames": ev.get("actuator.late", 0),
+             "watchdog": [{"t_s": round(t, 6), "event": what} for t, what in trace.watchdog_log]})
+
+
+def score_saturation(scenario: Scenario, trace: Any) -> Score:
+    """Samples whose u reached the limit, against the controller's count of saturated samples."""
+    injected = int(np.sum(np.abs(trace.u[np.isfinite(trace.u)]) >= trace.config.u_limit))
+    return injected, trace.events.get("controller.saturated", 0), {}
+
+
+def score_stress(scenario: Scenario, trace: Any) -> Score:
+    """A stress run without a fault to detect: the samples it ran, and where the estimate ended."""
+    return int(trace.t.size), None, {"theta_final": [float(v) for v in trace.theta[-1]]}
+
+
 #: The virtual-time scenarios, in table order.
 SCENARIOS: tuple[Scenario, ...] = (
-    Scenario("loss-10pct", "each loop frame lost with probability 0.1", "frames", _faults(loss=0.1)),
+    Scenario("loss-10pct", "each loop frame lost with probability 0.1", "frames", _faults(loss=0.1),
+             score_loss),
     Scenario("duplicates-20pct", "each loop frame received twice with probability 0.2", "frames",
-             _faults(duplicate=0.2)),
+             _faults(duplicate=0.2), score_duplicates),
     Scenario("reorder-10pct", "each loop frame held back 1.5 h with probability 0.1 (arrives after newer ones)",
-             "frames", _faults(reorder=0.1)),
+             "frames", _faults(reorder=0.1), score_reorder),
     Scenario("corrupt-10pct", "one byte of each loop frame corrupted with probability 0.1", "frames",
-             _faults(corrupt=0.1)),
+             _faults(corrupt=0.1), score_corrupt),
     Scenario("burst-loss-2s", "every loop frame lost for 2 s (16-18 s)", "outages",
-             _faults(loss=1.0, window_s=FAULT_WINDOW_S), outages=1),
+             _faults(loss=1.0, window_s=FAULT_WINDOW_S), score_outage, outages=1),
     Scenario("controller-silent-2s", "no control frame for 2 s (16-18 s); watchdog holds the last u", "outages",
-             _faults(loss=1.0, messages=("Control",), window_s=FAULT_WINDOW_S), outages=1),
+             _faults(loss=1.0, messages=("Control",), window_s=FAULT_WINDOW_S), score_outage, outages=1),
     Scenario("controller-silent-safe", "as controller-silent-2s, watchdog writes the safe value u = 0", "outages",
-             _safe_silence, outages=1),
+             _safe_silence, score_outage, outages=1),
     Scenario("controller-restart", "the controller node dies at 16 s, a new one starts at 17 s and resumes from "
              "the last estimate", "outages", lambda cfg: replace(cfg, controller_restarts=((16.0, 17.0),),
-                                                                 restart_from="estimate"), outages=1),
+                                                                 restart_from="estimate"), score_outage,
+             outages=1),
     Scenario("controller-reinit", "as controller-restart, the new node re-initialises (initial estimate)",
              "outages", lambda cfg: replace(cfg, controller_restarts=((16.0, 17.0),), restart_from="initial"),
-             outages=1),
+             score_outage, outages=1),
     Scenario("babbling-node-2s", "a node floods id 0x001 for 2 s (16-18 s): arbitration starves the loop",
-             "outages", _babbler, outages=1),
+             "outages", _babbler, score_outage, outages=1),
     Scenario("intruder-random", "an intruder sends 8 random bytes with Control's id every 50 ms", "frames",
-             _faults(intruder="random", intruder_period_s=0.05)),
+             _faults(intruder="random", intruder_period_s=0.05), score_intruder),
     Scenario("intruder-forged", "well-formed Control frames (next k, next counter, u = 10) without valid E2E CRC",
-             "frames", _faults(intruder="forged", intruder_period_s=0.05)),
+             "frames", _faults(intruder="forged", intruder_period_s=0.05), score_intruder),
     Scenario("intruder-replay", "replays of valid Control frames recorded 5 frames earlier, every 50 ms", "frames",
-             _faults(intruder="replay", intruder_period_s=0.05)),
+             _faults(intruder="replay", intruder_period_s=0.05), score_intruder),
     Scenario("saturation", "|u| limited to 1.5 (anti-windup in the controller)", "samples", _saturation,
-             nominal_is_base=True),
+             score_saturation, nominal_is_base=True),
     Scenario("no-excitation-400s", "400 s with r = 0: no excitation for the identifier (its own nominal)",
-             "samples", _no_excitation),
+             "samples", _no_excitation, score_stress),
 )
 
 
@@ -191,49 +257,10 @@ def _sum(events: dict[str, int], prefix: str) -> int:
 
 
 def count_injected_detected(scenario: Scenario, trace: Any) -> tuple[int, int | None, dict[str, Any]]:
-    """(injected, detected, details) of one run, by the rules in the module docstring."""
-    ev = trace.events
-    details: dict[str, Any] = {}
-    name = scenario.name
-    if name.startswith("loss"):
-        injected = _sum(ev, "bus.injected.loss.")
-        ctrl_missing = ev.get("controller.missing", 0)
-        detected = ctrl_missing + max(0, ev.get("actuator.missing", 0) - ctrl_missing)
-        details["lost_measurement"] = ev.get("bus.injected.loss.Measurement", 0)
-        details["lost_control"] = ev.get("bus.injected.loss.Control", 0)
-        # a loss after the last frame a receiver got leaves no gap to see (the watchdog would, had the run gone on)
-        details["lost_after_last_frame"] = _lost_after_last(trace)
-    elif name.startswith("duplicates"):
-        injected = _sum(ev, "bus.injected.duplicate.")
-        detected = _sum(ev, "bus.rejected.duplicate/")
-    elif name.startswith("reorder"):
-        injected = _sum(ev, "bus.injected.reorder.")
-        detected = _sum(ev, "bus.rejected.reordered/")
-        details["held_back_but_not_overtaken"] = ev.get("bus.accepted.reordered", 0)
-        detected += details["held_back_but_not_overtaken"]  # applied in order: nothing newer had come
-    elif name.startswith("corrupt"):
-        injected = _sum(ev, "bus.injected.corrupt.")
-        detected = _sum(ev, "bus.rejected.corrupted/")
-    elif name.startswith("intruder"):
-        injected = _sum(ev, "bus.injected.intruder.")
-        detected = _sum(ev, "bus.rejected.intruder.")
-        details["rejected_by_reason"] = {k.split("/", 1)[1]: v for k, v in ev.items()
-                                         if k.startswith("bus.rejected.intruder.")}
-    elif scenario.unit == "outages":
-        injected = scenario.outages
-        detected = ev.get("actuator.watchdog_trip", 0)
-        details["frames_lost"] = _sum(ev, "bus.injected.loss.")
-        details["babbler_frames"] = ev.get("bus.interference.babbler", 0)
-        details["late_frames"] = ev.get("actuator.late", 0)
-        details["watchdog"] = [{"t_s": round(t, 6), "event": what} for t, what in trace.watchdog_log]
-    elif name == "saturation":
-        injected = int(np.sum(np.abs(trace.u[np.isfinite(trace.u)]) >= trace.config.u_limit))
-        detected = ev.get("controller.saturated", 0)
-    else:  # stress run without a fault to detect
-        injected = int(trace.t.size)
-        detected = None
-        details["theta_final"] = [float(v) for v in trace.theta[-1]]
-    details["events"] = dict(sorted(ev.items()))
+    """(injected, detected, details) of one run: the scenario's own rule (:attr:`Scenario.score`, module
+    docstring), and the run's events."""
+    injected, detected, details = scenario.score(scenario, trace)
+    details["events"] = dict(sorted(trace.events.items()))
     return int(injected), (None if detected is None else int(detected)), details
 
 
@@ -338,14 +365,22 @@ def run_scenario(scenario: Scenario, base: ExperimentConfig, nominal: dict[tuple
 
 
 def run_campaign(base: ExperimentConfig | None = None, names: list[str] | None = None,
-                 processes: bool = False, process_options: dict[str, Any] | None = None) -> dict[str, Any]:
-    """The whole campaign: ``{"scenarios": [...], "base": {...}, "bounds": {...}}`` (the ``--json`` document)."""
+                 processes: bool = False, process_options: dict[str, Any] | None = None,
+                 progress: ProgressFn = no_progress) -> dict[str, Any]:
+    """The whole campaign: ``{"scenarios": [...], "base": {...}, "bounds": {...}}`` (the ``--json`` document);
+    ``progress(label, done, total)`` after each scenario (:mod:`canloop.progress`)."""
     base = base or ExperimentConfig()
     selected = [s for s in SCENARIOS if names is None or s.name in names]
     nominal: dict[tuple, float] = {}
-    results = [run_scenario(s, base, nominal).to_json() for s in selected]
+    results = []
+    for scenario in selected:
+        progress("fault scenarios", len(results), len(selected))
+        results.append(run_scenario(scenario, base, nominal).to_json())
+    progress("fault scenarios", len(results), len(selected))
     if processes:
-        results += run_process_scenarios(base, names=names, **(process_options or {}))
+        from canloop.faults.processes import run_process_scenarios
+
+        results += run_process_scenarios(base, names=names, progress=progress, **(process_options or {}))
     return {
         "base": {"model": base.model, "delay": base.delay, "seed": base.seed, "duration_s": base.duration_s},
         "bounds": {"ise_factor": ISE_BOUND_FACTOR, "y_factor": Y_BOUND_FACTOR,
@@ -354,315 +389,6 @@ def run_campaign(base: ExperimentConfig | None = None, names: list[str] | None =
         "scenarios": results,
         "all_survived": all(r["survived"] for r in results),
     }
-
-
-# --- real-process scenarios (--processes) -------------------------------------------------------------------
-#
-# The loop as five OS processes (canloop.realtime.launcher.Launcher, what `canloop run` and scripts/up.sh start) on
-# udp_multicast (hop limit 0) on a port of its own, at ``speed`` times real time. The fault-free reference is the
-# virtual-time simulation of the same model, delay and seed (the emulation's own ISE sits close to it: see
-# `canloop compare`). ``survived`` for these:
-#
-# - process-kill-stop: the launcher names the killed node and how ("killed by signal 9 (SIGKILL)") within one
-#   sampling period of wall time, stops the rest cleanly (no process of the run left), and the recording is
-#   readable up to the fault (records_lost: sample indices missing below the last recorded one). The loop is
-#   stopped on purpose, so ``ise`` is null;
-# - process-kill-restart: the launcher restarts the node and the run completes; the actuator's watchdog covers
-#   the outage (survived: kept sampling, ISE bounded, nothing unsafe applied, as for the virtual-time ones);
-# - process-intruder: an intruder process (python -m canloop.faults.intruder) sends forged and then replayed Control
-#   frames at the running loop: every one is rejected by the actuator (by reason) and the run completes;
-# - process-flood: an intruder floods the bus (babbling node at the maximum rate) for a moment: the loop loses
-#   frames, notices (gaps, watchdog), and completes.
-
-PROCESS_SPEED = 10.0
-
-
-@dataclass(frozen=True)
-class ProcessScenario:
-    name: str
-    description: str
-    unit: str
-
-
-PROCESS_SCENARIOS: tuple[ProcessScenario, ...] = (
-    ProcessScenario("process-kill-stop", "SIGKILL the controller process at 40 % of the run; the launcher stops "
-                    "the rest", "outages"),
-    ProcessScenario("process-kill-restart", "SIGKILL the controller process at 70 % of the run; the launcher "
-                    "restarts it (what up.sh --restart is to do)", "outages"),
-    ProcessScenario("process-intruder", "an intruder process sends forged, then replayed Control frames at the "
-                    "running loop", "frames"),
-    ProcessScenario("process-flood", "an intruder process floods the bus with id 0x001 at the CAN bus's maximum frame rate for "
-                    "0.3 s of wall time", "outages"),
-)
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket(socket.AF_INET6, socket.SOCK_DGRAM) as sock:
-        sock.bind(("::1", 0))
-        return sock.getsockname()[1]
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    try:  # a zombie is dead for our purpose
-        with open(f"/proc/{pid}/stat") as fh:
-            return fh.read().split(")")[-1].split()[0] != "Z"
-    except OSError:
-        return False
-
-
-def _wait_start(run_dir: Path, timeout_s: float = 120.0) -> dict[str, Any] | None:
-    import json
-    import time
-
-    path = run_dir / "start.json"
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if path.exists():
-            try:
-                return json.loads(path.read_text())
-            except ValueError:
-                pass
-        time.sleep(0.01)
-    return None
-
-
-def _sleep_until_experiment(start: dict[str, Any], t_s: float, speed: float) -> None:
-    import time
-
-    target_ns = start["t0_ns"] + int(t_s / speed * 1e9)
-    while True:
-        left = (target_ns - time.monotonic_ns()) / 1e9
-        if left <= 0:
-            return
-        time.sleep(min(left, 0.05))
-
-
-def _process_run(base: ExperimentConfig, speed: float, directory: Path, restart: bool = False,
-                 during: Callable[[dict[str, Any], str], Any] | None = None,
-                 prepare: Callable[[Path, str], Any] | None = None, bus_spec: str | None = None) -> dict[str, Any]:
-    """One run of the five processes on ``bus_spec`` (default: udp_multicast on a free port), with
-    ``prepare(run_dir, bus_spec)`` called before the nodes start and ``during(start_json, bus_spec)`` running in
-    a thread once t0 is set."""
-    import threading
-    import time
-
-    from canloop.busconf.config import load_bus_config
-    from canloop.realtime.launcher import Launcher
-    from canloop.realtime.drivers import LoopSetup
-
-    bus = load_bus_config(bus_spec or f"udp_multicast,port={_free_port()}", environ={})
-    setup = LoopSetup(base, speed)
-    detections: list[tuple[str, float, str]] = []
-    lines: list[str] = []
-
-    class CampaignLauncher(Launcher):
-        def on_node_exit(self, node):  # noqa: D401 - the launcher's hook
-            detections.append((node.name, time.monotonic(), node.to_json()["status"] or ""))
-            return "restart" if restart and node.restarts == 0 else "stop"
-
-    run_dir = directory / "run"
-    launcher = CampaignLauncher(setup, bus, run_dir, run_dir / "canloop.mcap", rt="off", affinity="none",
-                                log=lines.append)
-    box: dict[str, Any] = {}
-
-    def side() -> None:
-        start = _wait_start(run_dir, launcher.startup_timeout_s)
-        if start is not None and during is not None:
-            box["during"] = during(start, bus.spec())
-        box["start"] = start
-
-    if prepare is not None:
-        prepare(run_dir, bus.spec())
-    thread = threading.Thread(target=side, daemon=True)
-    thread.start()
-    result = launcher.run()
-    thread.join(timeout=launcher.startup_timeout_s)
-    summary = None
-    recording_error = None
-    if result.record.exists():
-        from canloop.analysis.replay import summarize
-        from canloop.errors import InputError
-        from canloop.recording.mcapfile import read_recording
-
-        try:
-            rec = read_recording(result.record)
-            summary = summarize(rec)
-            summary["_events"] = rec.events
-            summary["_samples"] = rec.samples
-        except InputError as err:
-            recording_error = str(err)
-    start = box.get("start") or {}
-    return {"result": result, "summary": summary, "recording_error": recording_error, "start": start,
-            "during": box.get("during"), "detections": detections, "log": lines, "bus": bus.spec(),
-            "left_running": [pid for pid in (start.get("pids") or {}).values() if _alive(pid)]}
-
-
-def _kill_at(node: str, t_s: float, speed: float):
-    import signal
-    import time
-
-    def during(start: dict[str, Any], bus_spec: str) -> dict[str, Any]:
-        _sleep_until_experiment(start, t_s, speed)
-        pid = start["pids"][node]
-        killed = time.monotonic()
-        os.kill(pid, signal.SIGKILL)
-        return {"killed_mono": killed, "pid": pid, "t_s": t_s}
-
-    return during
-
-
-def _intruders(speed: float, plan: list[tuple[float, list[str]]]):
-    """(prepare, during) for :func:`_process_run`: every intruder process of ``plan`` is started with the nodes
-    and waits for its experiment time itself (``--run-dir DIR --at T``), so its start-up time (a second here, a
-    minute in the emulated test guest) does not shift when it acts."""
-    import json
-    import subprocess
-    import sys
-
-    procs: list[tuple[list[str], Any]] = []
-
-    def prepare(run_dir: Path, bus_spec: str) -> None:
-        for t_s, args in plan:
-            argv = [sys.executable, "-m", "canloop.faults.intruder", "--bus", bus_spec, "--json",
-                    "--run-dir", str(run_dir), "--at", repr(float(t_s)), *args]
-            procs.append((args, subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)))
-
-    def during(start: dict[str, Any], bus_spec: str) -> list[dict[str, Any]]:
-        out = []
-        for args, proc in procs:
-            try:
-                stdout, stderr = proc.communicate(timeout=120 + max(t for t, _ in plan) / speed)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                stdout, stderr = proc.communicate()
-            entry = {"args": args, "returncode": proc.returncode, "stderr": stderr.strip()[-300:]}
-            if proc.returncode == 0:
-                entry.update(json.loads(stdout))
-            out.append(entry)
-        return out
-
-    return prepare, during
-
-
-def _records_lost_in(samples: list[dict[str, Any]], up_to_k: int | None = None) -> int:
-    ks = sorted(int(s["k"]) for s in samples if s.get("t_sample_s") is not None)
-    if not ks:
-        return 0
-    last = ks[-1] if up_to_k is None else min(ks[-1], up_to_k)
-    return (last + 1) - len([k for k in ks if k <= last])
-
-
-def _node_events(summary: dict[str, Any], node: str, kind: str) -> list[dict[str, Any]]:
-    return [e for e in summary["_events"] if e.get("node") == node and e.get("kind") == kind]
-
-
-def run_process_scenarios(base: ExperimentConfig, names: list[str] | None = None,
-                          speed: float = PROCESS_SPEED, bus: str | None = None) -> list[dict[str, Any]]:
-    """The real-process scenarios (see the comment above :data:`PROCESS_SCENARIOS`), as JSON rows; ``bus`` a
-    ``--bus`` SPEC (default: udp_multicast, hop limit 0, on a free port per scenario)."""
-    from canloop.sim.loop import simulate
-
-    base = replace(base, watchdog=base.watchdog or WATCHDOG)
-    ise_nominal = float(simulate(base).ise)
-    h_wall = base.h / speed
-    rows = []
-    for scenario in PROCESS_SCENARIOS:
-        if names is not None and scenario.name not in names:
-            continue
-        with tempfile.TemporaryDirectory(prefix="canloop-faults-") as tmp:
-            rows.append(_run_process_scenario(scenario, base, speed, Path(tmp), ise_nominal, h_wall, bus))
-    return rows
-
-
-def _run_process_scenario(scenario: ProcessScenario, base: ExperimentConfig, speed: float, tmp: Path,
-                          ise_nominal: float, h_wall: float, bus_spec: str | None = None) -> dict[str, Any]:
-    duration = base.duration_s
-    checks: dict[str, bool] = {}
-    details: dict[str, Any] = {"speed": speed, "bus": bus_spec or "udp_multicast (a free port)"}
-    injected, detected, ise, lost = 0, 0, None, 0
-    if scenario.name.startswith("process-kill"):
-        restart = scenario.name.endswith("restart")
-        t_kill = duration * (0.7 if restart else 0.4)
-        run = _process_run(base, speed, tmp, restart=restart, during=_kill_at("controller", t_kill, speed),
-                           bus_spec=bus_spec)
-        result, summary = run["result"], run["summary"]
-        kill = run["during"] or {}
-        injected = 1 if kill else 0
-        named = [d for d in run["detections"] if d[0] == "controller" and "SIGKILL" in d[2]]
-        latency = (named[0][1] - kill["killed_mono"]) if named and kill else None
-        detected = int(latency is not None and latency <= h_wall)
-        details.update({"t_kill_s": t_kill, "detection_latency_wall_s": latency, "period_wall_s": h_wall,
-                        "failures": result.failures, "outcome": result.outcome,
-                        "restarts": result.nodes.get("controller", {}).get("restarts"),
-                        "left_running": run["left_running"], "recording_error": run["recording_error"]})
-        checks["recording_readable"] = summary is not None
-        checks["nothing_left_running"] = not run["left_running"]
-        if summary is not None:
-            samples = summary["_samples"]
-            if restart:
-                lost = _records_lost_in(samples)
-                ise = summary["ise"]
-                details["watchdog_trips"] = summary["faults"]["watchdog_trips"]
-                checks["completed"] = result.outcome == "completed"
-                checks["ise_bounded"] = ise is not None and ise <= ISE_BOUND_FACTOR * ise_nominal
-                checks["watchdog_covered_outage"] = summary["faults"]["watchdog_trips"] >= 1
-            else:
-                k_kill = int(t_kill / base.h)
-                lost = _records_lost_in(samples, up_to_k=k_kill - 1)
-                recorded = [s["k"] for s in samples if s.get("u") is not None]
-                details["last_sample_with_u"] = max(recorded) if recorded else None
-                checks["stopped_cleanly"] = result.outcome == "node_failed" and bool(named)
-                checks["recorded_up_to_fault"] = bool(recorded) and max(recorded) >= k_kill - 2
-        checks["detected_within_a_period"] = bool(detected)
-    else:
-        if scenario.name == "process-intruder":
-            plan = [(0.3 * duration, ["--mode", "forged", "--listen", "0.3", "--count", "40", "--rate", "200"]),
-                    (0.6 * duration, ["--mode", "replay", "--listen", "0.5", "--count", "40", "--rate", "200"])]
-        else:
-            plan = [(0.5 * duration, ["--mode", "flood", "--duration", "0.3"])]
-        prepare, during = _intruders(speed, plan)
-        run = _process_run(base, speed, tmp, during=during, prepare=prepare, bus_spec=bus_spec)
-        result, summary = run["result"], run["summary"]
-        sent = run["during"] or []
-        details.update({"intruders": [{k: v for k, v in e.items() if k != "stderr" or e["returncode"]}
-                                      for e in sent], "outcome": result.outcome, "failures": result.failures})
-        checks["completed"] = result.outcome == "completed"
-        checks["recording_readable"] = summary is not None
-        if summary is not None:
-            ise = summary["ise"]
-            lost = _records_lost_in(summary["_samples"])
-            checks["ise_bounded"] = ise is not None and ise <= ISE_BOUND_FACTOR * ise_nominal
-            rejected = _node_events(summary, "actuator", "rejected")
-            by_reason: dict[str, int] = {}
-            for e in rejected:
-                reason = (e.get("detail") or {}).get("reason", "?")
-                by_reason[reason] = by_reason.get(reason, 0) + 1
-            details["actuator_rejected"] = by_reason
-            details["frames"] = {k: summary["frames"][k] for k in ("total", "lost", "rejected")}
-            if scenario.name == "process-intruder":
-                injected = sum(e.get("sent", 0) for e in sent)
-                detected = sum(by_reason.get(r, 0) for r in ("crc_mismatch", "stale", "duplicate", "malformed"))
-                checks["every_intruder_frame_rejected"] = injected > 0 and detected == injected
-                checks["intruders_ran"] = all(e["returncode"] == 0 for e in sent) and len(sent) == len(plan)
-            else:
-                injected = 1 if sent and sent[0].get("sent") else 0
-                details["flood_frames"] = sent[0].get("sent") if sent else 0
-                gaps = sum(n for n in summary["frames"].get("sequence_gaps", {}).values())
-                details["sequence_gaps"] = gaps
-                detected = int(gaps > 0 or summary["faults"]["watchdog_trips"] > 0
-                               or summary["frames"]["lost"] > 0)
-    survived = all(checks.values())
-    return {"name": scenario.name, "description": scenario.description, "runtime": "processes",
-            "unit": scenario.unit, "injected": injected, "detected": detected, "survived": survived,
-            "ise": ise, "ise_nominal": ise_nominal, "records_lost": lost, "checks": checks, "details": details}
 
 
 def render_table(doc: dict[str, Any]) -> str:

@@ -39,7 +39,6 @@ from typing import Any, Iterator
 HELP = "an intruder on the control network: random, forged or replayed Control frames, or a flood (tests only)"
 
 MODES = ("random", "forged", "replay", "flood")
-FORGED_DATA_ID = 0x00  # what an intruder without the DBC's E2EDataIDs puts in the CRC
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -58,37 +57,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="replay: take the frames from FILE (.mcap recording or candump -L .log)")
     parser.add_argument("--u", type=float, default=10.0, help="forged: the control value it tries to apply")
     parser.add_argument("--seed", type=int, default=0, help="random: seed of the payloads")
-    parser.add_argument("--run-dir", metavar="DIR",
-                        help="act at --at seconds of experiment time of the run in DIR (canloop run --run-dir): "
-                             "the intruder starts up first, then waits for that run's start")
-    parser.add_argument("--at", type=float, default=0.0, metavar="T",
-                        help="with --run-dir: the experiment time (s) to start acting at (default 0)")
+    parser.add_argument("--at-monotonic-ns", type=int, default=None, metavar="NS",
+                        help="start (listening, then sending) at this CLOCK_MONOTONIC instant, after the bus is open: "
+                             "a scheduled intruder whose start-up time does not decide when it acts")
     parser.add_argument("--json", action="store_true", help="print the summary as one JSON document")
 
 
 def forged_frame(codec: Any, k: int, counter: int, u: float) -> Any:
-    """A Control frame in the DBC's layout for sample k with alive counter ``counter`` and value u, whose CRC is
-    computed with :data:`FORGED_DATA_ID` instead of the message's data ID (so the E2E check must fail)."""
-    import can
-    from cantools.autosar.end_to_end import compute_profile2_crc
+    """A Control frame for sample k, alive counter ``counter`` and value u with the wrong E2E data ID
+    (:func:`canloop.busconf.forgery.forged_control`)."""
+    from canloop.busconf.forgery import forged_control
 
-    valid = codec.encode("Control", {"k": k, "u": u}, counter=counter % 16)
-    data = bytearray(valid.data)
-    data[0] = compute_profile2_crc(bytes(data), FORGED_DATA_ID)
-    return can.Message(arbitration_id=valid.arbitration_id, is_extended_id=valid.is_extended_id, dlc=valid.dlc,
-                       data=bytes(data))
-
-
-def random_frame(codec: Any, rng: Any) -> Any:
-    import can
-
-    spec = codec.spec("Control")
-    data = bytes(rng.getrandbits(8) for _ in range(spec.dlc))
-    return can.Message(arbitration_id=spec.frame_id, is_extended_id=spec.is_extended, dlc=spec.dlc, data=data)
-
-
-def flood_frame(codec: Any, i: int) -> Any:
-    return codec.encode("Interference", {"seq": i % (1 << 32), "fill": 0xFFFFFFFF})
+    return forged_control(codec, k, counter, u)
 
 
 def valid_control_frames(messages: Any, codec: Any) -> list[Any]:
@@ -156,15 +136,15 @@ def frames(mode: str, codec: Any, *, seed: int = 0, recorded: list[Any] | None =
     """The endless stream of frames one intruder mode sends (replay: ``recorded`` in a loop)."""
     import random
 
+    from canloop.busconf.forgery import after, flood_frame, random_control
+
     rng = random.Random(seed)
     if mode == "random":
+        dlc = codec.spec("Control").dlc
         while True:
-            yield random_frame(codec, rng)
+            yield random_control(codec, bytes(rng.getrandbits(8) for _ in range(dlc)))
     elif mode == "forged":
-        k, counter = 0, 0
-        if last_heard is not None:
-            decoded = codec.decode(last_heard)
-            k, counter = decoded.seq + 1, (decoded.counter + 1) % 16
+        k, counter = after(codec, last_heard)
         while True:
             yield forged_frame(codec, k, counter, u)
             k, counter = k + 1, (counter + 1) % 16
@@ -214,29 +194,6 @@ def send(bus: Any, stream: Iterator[Any], *, rate_hz: float = 20.0, count: int |
     return {"sent": sent, "send_errors": errors, "elapsed_s": round(time.monotonic() - start, 6)}
 
 
-def wait_for_run(run_dir: str, at_s: float, timeout_s: float) -> float:
-    """Sleep until experiment time ``at_s`` of the run in ``run_dir`` (its start.json: t0 on CLOCK_MONOTONIC; its
-    config.json: the speed). Returns how late it woke, in experiment seconds; InputError if the run never
-    starts within ``timeout_s``."""
-    import time
-
-    from canloop.errors import InputError
-    from canloop.realtime.rundir import RunDir
-
-    rd = RunDir(run_dir)
-    try:
-        start = rd.wait_start(timeout_s=timeout_s, poll_s=0.01)
-        speed = float(rd.config()["speed"])
-    except TimeoutError:
-        raise InputError(f"--run-dir {run_dir}: the run did not start within {timeout_s:g} s") from None
-    except (OSError, ValueError, KeyError) as err:
-        raise InputError(f"--run-dir {run_dir}: not a run directory ({err})") from None
-    target_ns = int(start["t0_ns"]) + int(at_s / speed * 1e9)
-    while (left := (target_ns - time.monotonic_ns()) / 1e9) > 0:
-        time.sleep(min(left, 0.05))
-    return (time.monotonic_ns() - target_ns) / 1e9 * speed
-
-
 def _bus_frame_rate(config: Any) -> float:
     """The most 8-byte frames per second a classic CAN bus at the configured bit rate carries (no stuffing)."""
     from canloop.busconf.canbus import frame_bits
@@ -257,8 +214,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def attack(args: argparse.Namespace) -> dict[str, Any]:
-    """What ``run`` does, without printing: checks the arguments (InputError), opens the bus, waits for the run
-    (``--run-dir``/``--at``), listens, sends, and returns the summary."""
+    """What ``run`` does, without printing: checks the arguments (InputError), opens the bus, waits for
+    ``--at-monotonic-ns``, listens, sends, and returns the summary (the SocketCAN tests run it in threads)."""
     import math
 
     from canloop.busconf.codec import FrameCodec
@@ -280,10 +237,6 @@ def attack(args: argparse.Namespace) -> dict[str, Any]:
         raise InputError(f"--listen {args.listen!r}: must be a number of seconds >= 0")
     if args.source is not None and args.mode != "replay":
         raise InputError(f"--from is for --mode replay, not {args.mode}")
-    if not (math.isfinite(args.at) and args.at >= 0):
-        raise InputError(f"--at {args.at!r}: must be a number of seconds >= 0")
-    if args.run_dir is None and args.at:
-        raise InputError("--at needs --run-dir: the experiment time of which run")
     codec = FrameCodec()
     recorded = frames_from_file(args.source, codec) if args.source else None
     config = config_from_args(args)
@@ -299,10 +252,12 @@ def attack(args: argparse.Namespace) -> dict[str, Any]:
     try:
         if config.interface == "udp_multicast":
             summary["multicast_hops"] = multicast_hops(bus)
-        if args.run_dir is not None:
-            from canloop.realtime.launcher import startup_timeout_s
+        if args.at_monotonic_ns is not None:
+            import time
 
-            summary["late_s"] = round(wait_for_run(args.run_dir, args.at, startup_timeout_s()), 6)
+            summary["late_start_s"] = max(0.0, (time.monotonic_ns() - args.at_monotonic_ns) / 1e9)
+            while (left := (args.at_monotonic_ns - time.monotonic_ns()) / 1e9) > 0:
+                time.sleep(min(left, 0.05))
         last_heard = None
         if args.mode in ("replay", "forged") and recorded is None and args.listen > 0:
             heard = listen_for_control(bus, codec, args.listen)

@@ -2,7 +2,7 @@
 
 The node logic (:mod:`canloop.nodes.sensor`, :mod:`~canloop.nodes.controller`, :mod:`~canloop.nodes.actuator`) is
 the same objects :func:`canloop.sim.loop.simulate` drives in virtual time, built the same way from the same
-:class:`~canloop.sim.experiment.ExperimentConfig` (:class:`LoopSetup`), called in the same order for each sample:
+:class:`~canloop.sim.experiment.ExperimentConfig` (:class:`canloop.sim.setup.LoopSetup`), called in the same order for each sample:
 
 1. sensor, at t_k = k h on the absolute schedule (:meth:`canloop.realtime.clock.Clock.sleep_until`): read y(t_k) from
    the plant's analogue input, ``Sensor.measure``, send the Measurement frame;
@@ -24,6 +24,13 @@ throughout (``--speed S``: the clock runs S times faster).
 The actuator's watchdog (``cfg.watchdog``, :class:`~canloop.nodes.actuator.WatchdogSettings`) is checked at its
 deadline like any other timed action, with the simulation's rule (no trip after the experiment's end).
 
+Heartbeats (:mod:`canloop.nodes.heartbeat`): every driver sends its node's heartbeat every period of experiment
+time (the DBC's ``GenMsgCycleTime``, 1 s) when its sample work is done: the sensor right after its Measurement
+frame, the controller after its Control frame (or when no frame came for a poll interval), the actuator when no
+actuation or watchdog deadline is within :data:`HEARTBEAT_QUIET_WALL_S`; ``BootUp`` first, ``Stopped`` last when
+the driver ends cleanly. A heartbeat therefore never sits between a sampling instant and its control frame or its
+actuation.
+
 Hooks for supervision (issue 5): every driver has small methods (``handle_frame``, ``idle``, and the
 actuator's ``next_deadline``) and keeps all state in attributes, and a restarted node resumes: the sensor starts
 at the first sample whose instant is still ahead, the controller and actuator accept the next sample they are
@@ -36,19 +43,28 @@ import heapq
 import math
 import time
 from collections import Counter
-from dataclasses import dataclass
 from typing import Any, Callable, Protocol
 
-import numpy as np
 
-from canloop.sim.experiment import ExperimentConfig
-from canloop.nodes.actuator import Actuation, Actuator
-from canloop.nodes.controller import AdaptiveController
-from canloop.busconf.messages import Control, Measurement
-from canloop.nodes.sensor import Sensor
+from canloop.sim.setup import LoopSetup
+from canloop.nodes.actuator import Actuation
+from canloop.nodes.heartbeat import HeartbeatProducer
+from canloop.busconf.messages import Actuated, Control, Measurement
 
 #: wall seconds a receiving loop waits at most before it looks at its stop flag and the clock again
 POLL_WALL_S = 0.05
+#: the actuator sends a due heartbeat only when its next deadline is at least this far away (wall seconds)
+HEARTBEAT_QUIET_WALL_S = 0.002
+
+
+def heartbeat_period_s(node: str = "Sensor") -> float:
+    """The heartbeat period of a DBC node (``GenMsgCycleTime`` of its heartbeat message), experiment seconds."""
+    from canloop.busconf.codec import default_codec
+
+    period = default_codec().spec(f"{node}Heartbeat").cycle_time_s
+    if not period:
+        raise ValueError(f"the DBC gives {node}Heartbeat no GenMsgCycleTime")
+    return period
 
 
 class PlantPort(Protocol):
@@ -69,47 +85,6 @@ class NullSink:
 
     def event(self, kind: str, t_s: float, detail: dict[str, Any] | None = None) -> None:
         pass
-
-
-@dataclass
-class LoopSetup:
-    """What every node of a run derives from the configuration, identically in every runtime."""
-
-    cfg: ExperimentConfig
-    speed: float = 1.0
-
-    def __post_init__(self) -> None:
-        from canloop.sim.delays import parse_delay
-
-        if not (math.isfinite(self.speed) and self.speed > 0):
-            raise ValueError(f"speed must be a finite number > 0, got {self.speed!r}")
-        self.taus = parse_delay(self.cfg.delay).values(self.cfg.n_samples, self.cfg.seed, self.cfg.h)
-
-    @property
-    def n(self) -> int:
-        return self.cfg.n_samples
-
-    @property
-    def h(self) -> float:
-        return self.cfg.h
-
-    @property
-    def end_s(self) -> float:
-        """Experiment time by which every node is done: the last actuation (t_(n-1) + tau_(n-1), which may be
-        more than a period) plus two periods for the frames still in flight."""
-        return (self.n - 1) * self.h + max(self.h, float(np.max(self.taus))) + 2 * self.h
-
-    def sensor(self) -> Sensor:
-        from canloop.busconf.codec import quantiser
-
-        return Sensor(self.h, quantise=quantiser("Measurement", "y"))
-
-    def controller(self) -> AdaptiveController:
-        return AdaptiveController(self.cfg.controller_settings(), self.cfg.reference)
-
-    def actuator(self) -> Actuator:
-        # computation_s = 0: the actuator's real computation time is in the measured actuation instant
-        return Actuator(self.taus, self.h, computation_s=0.0, watchdog=getattr(self.cfg, "watchdog", None))
 
 
 class EventMirror:
@@ -140,6 +115,7 @@ def _frame_id(msg: Any) -> str:
 
 class _Driver:
     name = "node"
+    dbc_node = "Node"  # the node's name in the DBC (its heartbeat message is f"{dbc_node}Heartbeat")
 
     def __init__(self, setup: LoopSetup, clock, bus, sink: RecordSink, should_stop: Callable[[], bool]):
         self.setup = setup
@@ -151,6 +127,31 @@ class _Driver:
         self.frames_received = 0
         self.rejected: Counter[str] = Counter()
         self.work_ns: list[int] = []  # per sample: wall ns from the triggering instant to the output sent
+        self.resumed = False  # set by the process runtime when this node is a restart (its heartbeat index moves on)
+        self.heartbeat: HeartbeatProducer | None = None
+        self.heartbeats_sent = 0
+
+    def _rejected_total(self) -> int:
+        receiver = getattr(self, "receiver", None)
+        return receiver.rejected_total if receiver is not None else sum(self.rejected.values())
+
+    def send_heartbeat(self, final: bool = False) -> None:
+        """Send the heartbeat that is due now (BootUp first), or with ``final`` the Stopped one."""
+        if self.heartbeat is None:
+            self.heartbeat = HeartbeatProducer(self.dbc_node, heartbeat_period_s(self.dbc_node), resumed=self.resumed)
+        now = self.clock.now()
+        if now < 0.0 and not final:
+            return  # the run starts at t = 0: a node waiting for it is not yet up
+        hb = self.heartbeat.stopped(now, self._rejected_total()) if final else \
+            self.heartbeat.due(now, self._rejected_total())
+        if hb is None:
+            return
+        try:
+            self.bus.send(self.codec.encode_payload(hb))
+        except Exception as err:  # a full socket buffer must not stop the loop; the silence is what supervision sees
+            self.sink.event("heartbeat_send_failed", now, {"why": f"{type(err).__name__}: {err}"})
+            return
+        self.heartbeats_sent += 1
 
     def reject(self, err: Any, msg: Any, t: float) -> None:
         self.rejected[err.reason] += 1
@@ -163,13 +164,14 @@ class _Driver:
             stats = {"median": work[len(work) // 2] / 1e3, "p99": work[min(len(work) - 1, int(0.99 * len(work)))] / 1e3,
                      "max": work[-1] / 1e3, "n": len(work)}
         return {"frames_sent": self.frames_sent, "frames_received": self.frames_received,
-                "rejected": dict(self.rejected), "work_us": stats}
+                "heartbeats_sent": self.heartbeats_sent, "rejected": dict(self.rejected), "work_us": stats}
 
 
 class SensorDriver(_Driver):
     """Samples every h on the absolute schedule t_k = t0 + k h (no drift) and sends Measurement(k, y)."""
 
     name = "sensor"
+    dbc_node = "Sensor"
 
     def __init__(self, setup: LoopSetup, clock, bus, plant: PlantPort, sink: RecordSink,
                  should_stop: Callable[[], bool], codec=None):
@@ -202,7 +204,9 @@ class SensorDriver(_Driver):
             self.frames_sent += 1
             self.samples += 1
             self.sink.sample({"k": k, "t_sample_s": t_k, "y": m.y, "node": self.name})
+            self.send_heartbeat()  # after the sample's frame: off its critical path
             k = self.next_k = k + 1
+        self.send_heartbeat(final=True)
 
     def summary(self) -> dict[str, Any]:
         return {**super().summary(), "samples": self.samples}
@@ -212,6 +216,7 @@ class ControllerDriver(_Driver):
     """On each valid Measurement frame: identify, redesign, compute u(k) (eqs. 20-23), send Control(k, u)."""
 
     name = "controller"
+    dbc_node = "Controller"
     RENAME = {"missing": "sequence_gap"}
 
     def __init__(self, setup: LoopSetup, clock, bus, sink: RecordSink, should_stop: Callable[[], bool], codec=None):
@@ -220,7 +225,9 @@ class ControllerDriver(_Driver):
 
         self.controller = setup.controller()
         self.codec = codec or FrameCodec()
-        self.receiver = Receiver(self.codec, messages=("Measurement",))
+        # the measured compensator's controller also consumes the actuator's reports (Actuated)
+        reports = ("Actuated",) if setup.compensator.reports_actuation else ()
+        self.receiver = Receiver(self.codec, messages=("Measurement",) + reports)
         self.mirror = EventMirror(self.controller.events, sink, self.RENAME)
         cfg = setup.cfg
         self._window = cfg.ise_window_s
@@ -244,6 +251,10 @@ class ControllerDriver(_Driver):
             m = self.receiver.receive(msg)
         except FrameRejected as err:
             self.reject(err, msg, t_rx)
+            return
+        if isinstance(m, Actuated):
+            self.controller.on_actuated(m)
+            self.mirror.sync(t_rx, m.k)
             return
         if not isinstance(m, Measurement):
             return
@@ -280,8 +291,10 @@ class ControllerDriver(_Driver):
             msg = self.bus.recv(POLL_WALL_S)
             if msg is None:
                 self.idle()
-                continue
-            self.handle_frame(msg)
+            else:
+                self.handle_frame(msg)
+            self.send_heartbeat()  # after the control frame (or a quiet poll interval)
+        self.send_heartbeat(final=True)
 
     def summary(self) -> dict[str, Any]:
         return {**super().summary(), "last_k": self.last_k, "ise": self.ise,
@@ -292,6 +305,7 @@ class ActuatorDriver(_Driver):
     """Applies u(k) at t_k + tau_k (absolute sleep, busy-wait tail), or at once when its frame comes late."""
 
     name = "actuator"
+    dbc_node = "Actuator"
     RENAME = {"late": "late_frame", "missing": "sequence_gap"}
 
     def __init__(self, setup: LoopSetup, clock, bus, plant: PlantPort, sink: RecordSink,
@@ -341,6 +355,10 @@ class ActuatorDriver(_Driver):
             self.work_ns.append(time.perf_counter_ns() - woke)
             t_act = t
             self.actuated += 1
+            report = self.actuator.report(a.k, t)
+            if report is not None:  # the measured compensator: when u(k) was written, back to the controller
+                self.bus.send(self.codec.encode_payload(report))
+                self.frames_sent += 1
         self.mirror.sync(t, a.k)
         self.recorded.add(a.k)
         self.sink.sample({
@@ -357,7 +375,7 @@ class ActuatorDriver(_Driver):
         if self.pending:
             candidates.append((self.pending[0][0], "actuate"))
         deadline = self.actuator.watchdog_deadline()
-        if deadline is not None and deadline <= self.setup.cfg.duration_s:  # after the run: not an outage
+        if deadline is not None and self.setup.counts_as_outage(deadline):
             candidates.append((deadline, "watchdog"))
         return min(candidates) if candidates else None
 
@@ -410,7 +428,18 @@ class ActuatorDriver(_Driver):
                     self.idle()
             if msg is not None:
                 self.handle_frame(msg)
+            self._heartbeat_when_quiet(spin_s)
+        self.send_heartbeat(final=True)
         self.finish()
+
+    def _heartbeat_when_quiet(self, spin_s: float) -> None:
+        """Send a due heartbeat unless an actuation or the watchdog's deadline is imminent."""
+        if self.heartbeat is not None and self.clock.now() < (self.heartbeat.next_due_s() or 0.0):
+            return
+        due = self.next_deadline()
+        if due is not None and self.clock.wall_seconds_until(due[0]) - spin_s < HEARTBEAT_QUIET_WALL_S:
+            return
+        self.send_heartbeat()
 
     def finish(self) -> None:
         """Record the samples that were never actuated (up to the last sample the clock reached), so that the

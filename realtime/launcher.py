@@ -9,7 +9,11 @@
 3. Supervise: poll the children (``os.wait4``, with their CPU time) every min(20 ms, h / 4S): a node that exits
    before its work is done, or with a non-zero code, or by a signal, is reported by name and how (exit code or
    signal), and what :meth:`Launcher.on_node_exit` decides is done (default: stop the rest cleanly; issue 5
-   overrides it to restart the node, see :meth:`Launcher.restart`).
+   overrides it to restart the node, see :meth:`Launcher.restart`). And from the bus itself
+   (:class:`~canloop.realtime.heartbeat_watch.HeartbeatWatch`): a node whose heartbeat stops is named with the
+   instant of its last heartbeat (after 3 heartbeat periods of experiment time); a loop node still silent
+   :data:`HUNG_WALL_S` later while its process is there (hung, stopped, cut off from the bus) is killed (SIGKILL)
+   and then handled like a node that died; a silent recorder is only reported (it holds the recording).
 4. Stop in order: loop nodes (SIGTERM, then SIGKILL after a grace period), then the plant, then the recorder last
    (so it records everyone's ``stop``), then SIGKILL to whatever is left of the process group.
 5. Read the recording back and summarise it (:func:`canloop.analysis.replay.summarize`) next to the simulation of
@@ -63,6 +67,8 @@ def startup_timeout_s(environ: Any = None) -> float:
         raise InputError(f"environment {STARTUP_TIMEOUT_ENV}={text!r}: not a number of seconds > 0")
     return value
 TERM_GRACE_S = 3.0
+#: wall seconds of heartbeat silence after which a loop node whose process is still there counts as hung (killed)
+HUNG_WALL_S = 2.0
 
 
 def describe_status(status: int) -> str:
@@ -134,6 +140,9 @@ class LaunchResult:
     failures: list[str] = field(default_factory=list)
     wall_s: float = 0.0
     exit_code: int = 0
+    live_url: str | None = None
+    heartbeat_losses: list[str] = field(default_factory=list)
+    startup_s: float | None = None  # wall seconds from the launch to t0 (processes started, imported, ready)
 
 
 class Launcher:
@@ -149,6 +158,7 @@ class Launcher:
         spin_ns: int | None = None,
         bus_config_path: str | None = None,
         log: Callable[[str], None] | None = None,
+        live: dict[str, Any] | None = None,
     ):
         from canloop.realtime import clock as wallclock
 
@@ -160,14 +170,22 @@ class Launcher:
         self.affinity = affinity
         self.spin_ns = wallclock.DEFAULT_SPIN_NS if spin_ns is None else int(spin_ns)
         self.bus_config_path = bus_config_path
+        self.live = live  # {"host", "port"}: the recorder serves the run over Foxglove's WebSocket protocol
+        self.live_url: str | None = None
         self.log = log or (lambda text: print(f"canloop: {text}", file=sys.stderr, flush=True))
         self.nodes: dict[str, NodeProcess] = {}
         self.pgid: int | None = None
         self.t0_ns: int | None = None
+        self.t0_wall_ns: int | None = None
         self.failures: list[str] = []
         self._interrupt: int | None = None
         self.poll_s = min(0.02, setup.h / setup.speed / 4)
         self.startup_timeout_s = startup_timeout_s()
+        self.watch: Any = None  # the HeartbeatWatch, from t0 on
+        self.heartbeat_losses: list[str] = []
+        self._silent: dict[str, tuple[Any, float]] = {}
+        self.startup_s: float | None = None
+        self._launched_mono: float | None = None  # node -> (its loss, when noticed, monotonic s)
 
     # -- hooks (issue 5: watchdog/--restart) -------------------------------------------------------------
 
@@ -188,6 +206,8 @@ class Launcher:
         """Start node ``name`` again in the same run (it resumes from the clock: see canloop.realtime.drivers)."""
         old = self.nodes[name]
         self.rd.ready_path(name).unlink(missing_ok=True)
+        if self.watch is not None:
+            self.watch.expect_boot(name)
         new = self._spawn(name)
         new.restarts = old.restarts + 1
         return new
@@ -289,6 +309,7 @@ class Launcher:
             "launcher_pid": os.getpid(),
             "connect_timeout_s": self.startup_timeout_s,
             "startup_timeout_s": self.startup_timeout_s,
+            "live": self.live,
         })
 
     def _describe_failure(self, node: NodeProcess) -> str:
@@ -309,17 +330,26 @@ class Launcher:
         wallclock.set_process_name(wallclock.PROCESS_TITLES["launcher"])
         previous = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGINT, signal.SIGTERM,
                                                                          signal.SIGHUP)}
-        start_mono = time.monotonic()
+        start_mono = self._launched_mono = time.monotonic()
         outcome = "completed"
+        watch_bus = None
         try:
             self.write_config()
             for name in NODES:
                 self._spawn(name)
             self.rd.pid_path.write_text(f"{os.getpid()} {self.pgid}\n")
+            watch_bus = self._open_watch_bus()
             outcome = self._wait_ready()
             if outcome == "ready":
+                self._say_live()
+                if watch_bus is not None:
+                    self._start_watch(watch_bus)
                 outcome = self._supervise()
         finally:
+            if self.watch is not None:
+                self.watch.stop()
+            if watch_bus is not None:
+                watch_bus.shutdown()
             self.stop_all()
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
@@ -330,7 +360,8 @@ class Launcher:
                 self.failures.append(self._describe_failure(node))
         exit_code = {"completed": 0, "interrupted": 130 if self._interrupt == signal.SIGINT else 143}.get(outcome, 1)
         result = LaunchResult(self.rd.path, self.record, outcome, {n: p.to_json() for n, p in self.nodes.items()},
-                              self.failures, time.monotonic() - start_mono, exit_code)
+                              self.failures, time.monotonic() - start_mono, exit_code, self.live_url,
+                              list(self.heartbeat_losses), self.startup_s)
         return result
 
     def _wait_ready(self) -> str:
@@ -355,13 +386,77 @@ class Launcher:
         mono = time.monotonic_ns()
         wall = time.time_ns()
         self.t0_ns = mono + int(start_lead_s(time.monotonic() - started) * 1e9)
+        self.t0_wall_ns = wall + (self.t0_ns - mono)
+        if self._launched_mono is not None:
+            self.startup_s = self.t0_ns / 1e9 - self._launched_mono
         write_json(self.rd.start_path, {
             "t0_ns": self.t0_ns,
-            "t0_wall_ns": wall + (self.t0_ns - mono),
+            "t0_wall_ns": self.t0_wall_ns,
             "pids": {name: node.pid for name, node in self.nodes.items()},
             "pgid": self.pgid,
         })
         return "ready"
+
+    def _say_live(self) -> None:
+        live = (self.rd.ready().get("recorder") or {}).get("live")
+        if not live:
+            return
+        from canloop.recording.live import is_loopback
+
+        self.live_url = live["url"]
+        where = "this machine only" if is_loopback(live["host"]) else \
+            f"ANY machine that reaches {live['host']} (bound on purpose with --live-host)"
+        self.log(f"live view: {live['url']} (reachable from {where}); in Foxglove: Open connection, Foxglove "
+                 "WebSocket, that URL; panels: docs/foxglove-layout.json")
+
+    def _open_watch_bus(self) -> Any:
+        """The launcher's own bus connection for the heartbeat supervision (None, and said, when it cannot)."""
+        from canloop.busconf.busio import open_bus
+
+        try:
+            return open_bus(self.bus)
+        except Exception as err:  # the nodes will say what is wrong with the bus; the run can go on without this
+            self.log(f"warning: heartbeat supervision off, the bus cannot be opened here ({err})")
+            return None
+
+    def _start_watch(self, bus: Any) -> None:
+        from canloop.realtime.heartbeat_watch import HeartbeatWatch
+
+        t0_ns, speed = self.t0_ns, self.setup.speed
+        self.watch = HeartbeatWatch(bus, lambda: (time.monotonic_ns() - t0_ns) * speed / 1e9, self.t0_wall_ns,
+                                    speed).start()
+
+    def _on_heartbeat_changes(self) -> None:
+        """A node whose heartbeat stops is reported at once (the consumer's timeout, 3 periods of experiment time);
+        a loop node still silent after :data:`HUNG_WALL_S` of wall time (and at least that timeout) while its process
+        is there is hung: it is killed, and then handled like a node that died. The grace keeps a process that a
+        loaded host merely delayed from being killed for it."""
+        from canloop.realtime.heartbeat_watch import PROCESS_OF
+
+        for change in self.watch.changes():
+            name = PROCESS_OF[change.node]
+            node = self.nodes.get(name)
+            if node is None or not node.running:
+                continue  # it exited: the exit is what was reported
+            text = f"node {name} (pid {node.pid}): {change.describe(self.watch.timeout_s)}"
+            self.log(text)
+            if change.kind == "lost":
+                self.heartbeat_losses.append(text)
+                self._silent[name] = (change, time.monotonic())
+            else:
+                self._silent.pop(name, None)
+        for name, (change, noticed) in list(self._silent.items()):
+            node = self.nodes[name]
+            if not node.running:
+                self._silent.pop(name)
+                continue
+            silent_wall = time.monotonic() - noticed + self.watch.timeout_s / self.setup.speed
+            if name in LOOP_NODES and silent_wall >= HUNG_WALL_S:
+                self._silent.pop(name)
+                self.failures.append(f"node {name} (pid {node.pid}): {change.describe(self.watch.timeout_s)}, "
+                                     f"still silent after {silent_wall:.1f} s of wall time while its process is "
+                                     "there: hung, SIGKILL")
+                self._signal(node, signal.SIGKILL)
 
     def _supervise(self) -> str:
         setup = self.setup
@@ -370,6 +465,8 @@ class Launcher:
             if self._interrupt:
                 self.failures.append(f"interrupted by {signal.Signals(self._interrupt).name}")
                 return "interrupted"
+            if self.watch is not None:
+                self._on_heartbeat_changes()
             for node in self._reap_all():
                 if node.name in LOOP_NODES and node.clean:
                     continue
@@ -388,12 +485,14 @@ class Launcher:
 
 
 def default_run_dir(root: Path, setup: Any) -> Path:
-    """``<root>/<YYYYmmdd-HHMMSS>-m<model>-<delay>-s<seed>`` (``-2``, ``-3`` ... when it exists)."""
+    """``<root>/<YYYYmmdd-HHMMSS>-m<model>-<delay>-s<seed>`` (``-2``, ``-3`` ... when it exists); a compensator's
+    name instead of ``m<model>``."""
     import re
 
     cfg = setup.cfg
     delay = re.sub(r"[^A-Za-z0-9.]+", "_", cfg.delay)[:40]
-    base = f"{time.strftime('%Y%m%d-%H%M%S')}-m{cfg.model}-{delay}-s{cfg.seed}"
+    loop = f"m{cfg.model}" if cfg.compensator == "none" else cfg.compensator
+    base = f"{time.strftime('%Y%m%d-%H%M%S')}-{loop}-{delay}-s{cfg.seed}"
     path = root / base
     i = 2
     while path.exists():
@@ -405,3 +504,21 @@ def default_run_dir(root: Path, setup: Any) -> Path:
 def runs_root() -> Path:
     """Where runs go: $CANLOOP_RUNS_DIR (scripts/up.sh sets it to the checkout's runs/), else ./runs."""
     return Path(os.environ.get("CANLOOP_RUNS_DIR") or "runs")
+
+
+def live_runs(root: Path | None = None) -> list[tuple[Path, str]]:
+    """(run directory, bus SPEC) of every run under ``root`` (default :func:`runs_root`) whose launcher is alive:
+    what ``canloop bus`` lists and what a new run checks against."""
+    import json
+
+    root = runs_root() if root is None else root
+    found = []
+    for pid_file in sorted(root.glob("*/canloop.pid")) if root.is_dir() else []:
+        try:
+            pid = int(pid_file.read_text().split()[0])
+            os.kill(pid, 0)
+            other = json.loads((pid_file.parent / "config.json").read_text())
+        except (OSError, ValueError, IndexError):
+            continue
+        found.append((pid_file.parent, str(other.get("bus_spec", "?"))))
+    return found

@@ -59,7 +59,7 @@ def run_node(name: str, run_dir: str) -> int:
         print(f"{name}: launcher {launcher_pid} is gone before start-up; exiting", file=sys.stderr)
         return 1
 
-    from canloop.realtime.drivers import LoopSetup
+    from canloop.sim.setup import LoopSetup
     from canloop.sim.experiment import ExperimentConfig
     from canloop.realtime import loopback
 
@@ -157,7 +157,7 @@ def _save_estimate(rd: RunDir, k: int, theta: list[float], experiment: str) -> N
     import json
 
     path = rd.path / ESTIMATE_FILE
-    tmp = path.with_suffix(".tmp")
+    tmp = path.with_suffix(".tmp")  # a fixed name: one writer, and its mode is open()'s, 0666 minus the umask
     tmp.write_text(json.dumps({"k": k, "theta": theta, "experiment": experiment}))
     os.replace(tmp, path)
 
@@ -193,6 +193,7 @@ def _resume_after_restart(name: str, driver: Any, rd: RunDir, clock: Any, sink: 
 
     k_next = max(0, math.ceil(clock.now() / driver.setup.h - 1e-9))
     detail: dict[str, Any] = {"k_next": k_next}
+    driver.resumed = True  # its heartbeat index continues after the last one the dead instance may have sent
     if name == "controller":
         saved = _load_estimate(rd, len(driver.controller.theta), driver.setup.cfg.digest())
         if saved is None:
@@ -229,14 +230,27 @@ def _build_driver(name, setup, bus, plant, sink, stop, spin_ns):
 
 def _run_recorder(rd: RunDir, conf: dict, setup, stop, spin_ns: int, bus_open) -> int:
     from canloop.realtime import loopback
-    from canloop.realtime.recorder import BusListener, RecordAssembler
+    from canloop.realtime.recorder import BusListener, MonitorHeartbeat, RecordAssembler
     from canloop.recording.mcapfile import Recorder
 
     bus = bus_open()
     server = loopback.MessageServer(loopback.address(rd.path, "recorder"))
+    live = None
     try:
+        ready: dict[str, Any] = {"pid": os.getpid(), "bus": _bus_facts(bus)}
+        if conf.get("live"):
+            from canloop.errors import InputError
+            from canloop.recording.live import LiveServer
+
+            try:
+                live = LiveServer(conf["live"]["host"], int(conf["live"]["port"]))
+            except InputError as err:  # one line in the log, which the launcher quotes
+                print(f"recorder: {err}", file=sys.stderr, flush=True)
+                return 1
+            ready["live"] = {"host": live.host, "port": live.port, "url": live.url}
+            live.advertise_recording_channels(NODES)  # all of them before any client connects: see its docstring
         report = wallclock.prepare_process("recorder", conf.get("rt", "auto"), conf.get("affinity", "none"))
-        rd.mark_ready("recorder", {"pid": os.getpid(), "realtime": report.to_json(), "bus": _bus_facts(bus)})
+        rd.mark_ready("recorder", {**ready, "realtime": report.to_json()})
         start = rd.wait_start(stop, timeout_s=float(conf.get("startup_timeout_s", 120.0)), poll_s=START_POLL_S)
         if not start:
             return 0
@@ -261,14 +275,19 @@ def _run_recorder(rd: RunDir, conf: dict, setup, stop, spin_ns: int, bus_open) -
                       "speed": setup.speed, "experiment_time_s": "(monotonic_ns - t0_monotonic_ns) * speed / 1e9",
                       "log_time_ns": "t0_wall_ns + experiment_time_s * 1e9"},
         }
-        recorder = Recorder(conf["record"], metadata, t0_ns=t0_wall_ns, default_channel=conf["bus"].get("channel"))
+        if live is not None:
+            metadata["live"] = {"url": live.url}
+        recorder = Recorder(conf["record"], metadata, t0_ns=t0_wall_ns, default_channel=conf["bus"].get("channel"),
+                            live=live)
         assembler = RecordAssembler(recorder, t0_wall_ns, setup.speed)
         assembler.event("recorder", "start", clock.now(), {"pid": os.getpid(), "realtime": report.to_json()})
         cpu_start = time.process_time()
         listener = BusListener(bus, assembler, clock, t0_wall_ns).start()
+        heartbeat = MonitorHeartbeat(bus, assembler, clock)
         while not stop:
             for _conn, data in server.poll(0.05):
                 assembler.handle(data)
+            heartbeat.send()
         # the launcher stops the recorder last: drain what the nodes sent before they exited
         deadline = time.monotonic() + 1.0
         while time.monotonic() < deadline:
@@ -277,11 +296,14 @@ def _run_recorder(rd: RunDir, conf: dict, setup, stop, spin_ns: int, bus_open) -
                 break
             for _conn, data in batch:
                 assembler.handle(data)
+        heartbeat.send(final=True)
         listener.stop()
         assembler.event("recorder", "stop", clock.now(), {**assembler.counts, "bus_errors": listener.errors,
                                                          "cpu_loop_s": time.process_time() - cpu_start})
         assembler.close()
         return 0
     finally:
+        if live is not None:
+            live.close()
         server.close()
         bus.shutdown()

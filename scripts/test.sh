@@ -8,6 +8,12 @@
 # guest that cannot be had here (no root to install it, no package archive, not x86_64 Linux) is skipped with
 # the reason.
 set -uo pipefail
+case "${1:-}" in
+    -h|--help)
+        sed -n '2,9p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
+        exit 0
+        ;;
+esac
 cd "$(dirname "$0")/.."
 source scripts/_venv.sh test
 python -m pytest -q "$@"

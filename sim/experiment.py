@@ -23,6 +23,7 @@ from canloop import paper, settings_json
 from canloop.busconf.canbus import PeriodicSource
 from canloop.errors import InputError
 from canloop.nodes.actuator import WatchdogSettings
+from canloop.nodes.compensation import COMPENSATORS
 from canloop.nodes.controller import ControllerSettings
 from canloop.nodes.design import DesignSpec
 from canloop.nodes.identification import RLSSettings
@@ -170,6 +171,12 @@ class ExperimentConfig:
     # resumes from the last estimate ("estimate") or re-initialises ("initial"): AdaptiveController.resume
     controller_restarts: tuple[tuple[float, float], ...] = ()
     restart_from: str = "estimate"
+    # issue 11: the delay compensator, a name of canloop.nodes.compensation.COMPENSATORS: "none" (the paper's
+    # models 1 and 2), "buffered" (the actuator holds u(k) until t_k + d) or "measured" (the actuator reports
+    # each actuation instant; model 2's structure with the numerator a function of the known delay)
+    compensator: str = "none"
+    buffer_s: float | None = None  # buffered: d, 0 <= d < h; None: buffer_percentile of the delays (LoopSetup)
+    buffer_percentile: float = 99.0
 
     def __post_init__(self) -> None:
         if self.model not in (1, 2):
@@ -187,6 +194,27 @@ class ExperimentConfig:
             raise InputError(f"restart_from {self.restart_from!r}: use estimate or initial")
         if self.bitrate_bps <= 0:
             raise InputError(f"bit rate {self.bitrate_bps!r}: must be > 0 bit/s")
+        if self.compensator not in COMPENSATORS:
+            raise InputError(f"compensator {self.compensator!r}: use one of {', '.join(COMPENSATORS)}")
+        if self.compensator == "measured" and self.model != 2:
+            raise InputError(f"compensator measured with model {self.model}: it has model 2's structure (eq. 21, "
+                             "its numerator a function of the measured delay); leave the model at 2")
+        if self.buffer_s is not None:
+            if self.compensator != "buffered":
+                raise InputError(f"buffer {self.buffer_s!r} s: only the buffered compensator holds u(k) to t_k + d")
+            if not (isinstance(self.buffer_s, (int, float)) and math.isfinite(self.buffer_s)
+                    and 0.0 <= self.buffer_s < self.h):
+                raise InputError(f"buffer {self.buffer_s!r} s: the fixed actuation instant t_k + d must lie within "
+                                 f"the sampling period, 0 <= d < h = {self.h:g} s")
+        if not (math.isfinite(self.buffer_percentile) and 0.0 < self.buffer_percentile <= 100.0):
+            raise InputError(f"buffer percentile {self.buffer_percentile!r}: must be in (0, 100]")
+
+    @property
+    def loop_name(self) -> str:
+        """What the table rows call this loop: ``model 1``, ``model 2``, ``buffered`` or ``measured``."""
+        if self.compensator == "none":
+            return f"model {self.model}"
+        return self.compensator if self.model == 2 else f"{self.compensator}, model {self.model}"
 
     @property
     def n_samples(self) -> int:
@@ -251,6 +279,44 @@ def legacy_note(data: object) -> str | None:
     known = sorted(k for k in data if k not in _LEGACY_KEYS)
     return (f"configuration written before version {CONFIG_VERSION}: read its {len(known)} fields "
             f"({', '.join(known)}); any other field takes its default")
+
+
+#: A loop whose output leaves DIVERGED_FACTOR times the reference's amplitude (or any finite number) has lost
+#: control: its ISE is not a performance figure. The fault campaign calls 5 times the amplitude unsafe; the
+#: largest |y| over the 30-seed table under both reference readings is 4.5 times the amplitude (model 1, rd100,
+#: seed 11, step 0 -> 2 -> 0: the near-divergent transient the README names), so 100 is far beyond anything a
+#: loop in control does, and a run that reaches it is reported as diverged.
+DIVERGED_FACTOR = 100.0
+
+
+def diverged(y: np.ndarray, reference: "Reference") -> bool:
+    """True when the output left the sane bound (:data:`DIVERGED_FACTOR`) or stopped being a finite number."""
+    measured = y[~np.isnan(y)]
+    bound = DIVERGED_FACTOR * max(abs(reference.amplitude), 1.0)
+    return bool(measured.size and (not np.all(np.isfinite(measured)) or np.max(np.abs(measured)) > bound))
+
+
+def ise_coverage(ks, h: float, window: tuple[float, float]) -> dict:
+    """Whether the samples ``ks`` (sample indices, t_k = k h) hold every sample of the ISE window: an ISE over
+    part of its window (a run stopped early, a truncated recording) is not the paper's figure and must say so.
+    ``{"complete", "samples", "samples_expected", "covered_s": [first, last] or None}``."""
+    first = math.ceil(window[0] / h - 1e-9)
+    last = math.floor(window[1] / h + 1e-9)
+    expected = set(range(first, last + 1))
+    have = sorted(expected.intersection(int(k) for k in ks))
+    return {"complete": len(have) == len(expected), "samples": len(have), "samples_expected": len(expected),
+            "covered_s": [have[0] * h, have[-1] * h] if have else None}
+
+
+def ise_partial_note(coverage: dict, window: tuple[float, float]) -> str:
+    """The words a partial ISE is printed with (empty when the window is covered)."""
+    if coverage["complete"]:
+        return ""
+    if coverage["covered_s"] is None:
+        return f" (NONE of the window {window[0]:g}-{window[1]:g} s was recorded: no ISE)"
+    a, b = coverage["covered_s"]
+    return (f" (PARTIAL: {coverage['samples']} of the window's {coverage['samples_expected']} samples, "
+            f"{a:.2f}-{b:.2f} s of {window[0]:g}-{window[1]:g} s)")
 
 
 def ise_sampled(t: np.ndarray, e: np.ndarray, h: float, window: tuple[float, float]) -> float:

@@ -1,7 +1,9 @@
 """canloop diagnose: hidden effects found blind, `none` stays `none`, bad input is one line and exit 2.
 
 Known answers here come from the data generator (which knows the truth and never hands it to diagnose: the CSV
-holds t, y, u, r only) and from independent computations (exact event-by-event integration, scipy's step).
+holds t, y, u, r only), from records made outside canloop (scipy's integration of the plant, with the effect,
+its size and the tolerance set in the test) and from independent computations (exact event-by-event integration,
+scipy's step).
 """
 
 from __future__ import annotations
@@ -70,6 +72,40 @@ def test_hidden_effect_found_blind(tmp_path, capsys, cause, loop, seed):
         assert rep["ranking"][0]["cause"] == cause
 
 
+def _scipy_open_loop_record(path, gain=1.0, delay_s=0.0, bias=0.0, seed=5):
+    """A 60 s open-loop record made outside canloop: seeded random steps of u held 4-10 samples, the plant
+    1.5 gain / (s^2 + 0.5 s + 1.5) integrated by scipy (tests/harness.py) with u(k) applied from t_k + delay_s,
+    read at t_k, plus bias and white noise of std 0.005."""
+    from harness import plant_output_at
+
+    n, rng = 182, np.random.default_rng(seed)
+    u = np.empty(n)
+    k = 0
+    while k < n:
+        span = int(rng.integers(4, 11))
+        u[k:k + span] = rng.uniform(-1.0, 1.0)
+        k += span
+    t = np.arange(n) * H
+    y = plant_output_at(t, t + delay_s, u, num=(1.5 * gain,)) + bias + 0.005 * rng.standard_normal(n)
+    path.write_text("t,y,u\n" + "".join(f"{float(a)!r},{float(b)!r},{float(c)!r}\n" for a, b, c in zip(t, y, u)))
+    return path
+
+
+@pytest.mark.parametrize("cause, effect, key, truth, tol", [
+    ("none", {}, None, None, None),
+    ("gain_mismatch", {"gain": 1.25}, "gain_ratio", 1.25, 0.0125),  # 1 %
+    ("constant_delay", {"delay_s": 0.1}, "delay_s", 0.1, 0.005),  # 5 ms, 1.5 % of h
+    ("constant_delay", {"delay_s": 0.25}, "delay_s", 0.25, 0.005),
+    ("sensor_bias", {"bias": 0.1}, "bias", 0.1, 0.005),  # the noise's std
+])
+def test_an_effect_made_outside_canloop_is_found_blind(tmp_path, capsys, cause, effect, key, truth, tol):
+    """The truth and the pass bound set here, not by the project's case generator (diagnose_cases)."""
+    rep = diagnose_json(capsys, _scipy_open_loop_record(tmp_path / "scipy.csv", **effect))
+    assert rep["cause"] == cause, rep["ranking"][:3]
+    if key is not None:
+        assert abs(rep["estimate"][key] - truth) <= tol, rep["estimate"]
+
+
 def test_t_act_is_used_and_gives_the_measured_delay_statistics(tmp_path, capsys):
     case = draw_case(31, "fractional_delay", "closed")
     path = tmp_path / "with_tact.csv"
@@ -92,7 +128,7 @@ def test_packet_loss_rate_from_t_act(tmp_path, capsys):
     assert rep["estimate"]["rate"] == pytest.approx(np.mean(~np.isfinite(case.t_act)), abs=1e-12)
 
 
-def test_human_output_and_plots(tmp_path, capsys):
+def test_human_output_and_plots(tmp_path, capsys, saved_figures):
     case = draw_case(33, "constant_delay", "closed")
     path = tmp_path / "d.csv"
     case.write_csv(path)
@@ -101,8 +137,40 @@ def test_human_output_and_plots(tmp_path, capsys):
     assert "Cause: constant_delay" in out
     assert "Ranking" in out and "Gain on held-out data" in out
     assert "control (ISE" in out  # the delay causes get the closed-loop comparison
-    assert (tmp_path / "plots" / "diagnose_outputs.png").stat().st_size > 1000
-    assert (tmp_path / "plots" / "diagnose_residuals.png").stat().st_size > 1000
+    for name in ("diagnose_outputs.png", "diagnose_residuals.png"):
+        saved_figures.assert_drawn(tmp_path / "plots" / name)
+
+
+def test_plots_show_the_data_and_the_residual_diagnostics(tmp_path, capsys, saved_figures):
+    """The figures' lines are the measured data, the fits and the residual statistics the JSON report gives."""
+    case = draw_case(33, "constant_delay", "closed")
+    path = tmp_path / "d.csv"
+    case.write_csv(path)
+    rep = diagnose_json(capsys, path, "--plots", tmp_path / "plots")
+    outputs, inputs = saved_figures["diagnose_outputs.png"].axes
+    t, y = saved_figures.line(outputs, "measured y")
+    np.testing.assert_allclose(t, case.t, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(y, case.y)
+    np.testing.assert_array_equal(saved_figures.line(inputs, index=0)[1], case.u)
+    labels = [ln.get_label() for ln in outputs.get_lines()]
+    assert labels == ["measured y", f"nominal model (fit {rep['nominal']['fit_pct']:.1f} %)",
+                      f"extended: constant_delay (fit {rep['extended']['fit_pct']:.1f} %)"]
+    nominal = saved_figures.line(outputs, labels[1])[1]
+    extended = saved_figures.line(outputs, labels[2])[1]
+    # the extension fits the measured y better than the nominal model, as its fit % says
+    assert np.sum((y - extended) ** 2) < np.sum((y - nominal) ** 2)
+    assert (outputs.get_ylabel(), inputs.get_ylabel(), inputs.get_xlabel()) == (
+        "output y", "recorded control value u", "time t (s)")
+    residual_ax, _, acf_ax, ccf_ax = saved_figures["diagnose_residuals.png"].axes
+    np.testing.assert_allclose(saved_figures.line(residual_ax, index=0)[1], y - nominal, rtol=0, atol=1e-12)
+    ev = rep["nominal"]["residual"]
+    for ax, key in ((acf_ax, "autocorrelation"), (ccf_ax, "cross_correlation_u")):
+        (stem,) = ax.containers
+        np.testing.assert_allclose(stem.markerline.get_xdata(), ev[key]["lags"])
+        np.testing.assert_allclose(stem.markerline.get_ydata(), ev[key]["rho"])
+        bounds = sorted(ln.get_ydata()[0] for ln in ax.get_lines() if ln is not stem.markerline
+                        and ln is not stem.baseline and ln.get_ydata()[0] != 0.0)  # not the zero line
+        assert bounds == pytest.approx([-ev[key]["bound_99"], ev[key]["bound_99"]])
 
 
 def test_columns_in_any_order_and_plant_override(tmp_path, capsys):
@@ -283,12 +351,23 @@ def test_mcap_recording_with_injected_delay(tmp_path, capsys):
     assert abs(rep2["estimate"]["mean_s"] - case.truth["mean_s"]) < tolerance("fractional_delay", "mean_s", case.truth, H)
 
 
-def test_truncated_mcap_is_one_line_exit_2(tmp_path, capsys):
-    case = draw_case(36, "none", "open")
+def test_truncated_mcap_is_diagnosed_from_what_it_holds(tmp_path, capsys):
+    """A recorder killed mid-run leaves a file without a footer: the samples it holds are diagnosed, and the
+    report says so; cut too short to tell causes apart, it is one line and exit 2."""
+    case = draw_case(36, "constant_delay", "open")
     path = tmp_path / "run.mcap"
     _write_mcap(path, case)
     data = path.read_bytes()
     cut = tmp_path / "cut.mcap"
-    cut.write_bytes(data[: len(data) // 2])
-    code, _, err = run_cli(capsys, cut)
+    cut.write_bytes(data[: int(len(data) * 0.7)])
+    rep = diagnose_json(capsys, cut)
+    assert rep["input"]["truncated"] is True
+    assert 40 <= rep["input"]["samples"] < case.t.size
+    assert any("truncated recording" in note for note in rep["notes"])
+    assert rep["cause"] == "constant_delay"  # read from the t_act it holds
+    tau = (case.t_act - case.t)[: rep["input"]["samples"]]
+    assert rep["estimate"]["delay_s"] == pytest.approx(np.mean(tau), abs=1e-9)
+    tiny = tmp_path / "tiny.mcap"
+    tiny.write_bytes(data[: len(data) // 20])
+    code, _, err = run_cli(capsys, tiny)
     assert code == 2 and "truncated" in err and len(err.strip().splitlines()) == 1

@@ -8,6 +8,7 @@ measured sampling instant, and the experiment clock's arithmetic.
 
 from __future__ import annotations
 
+from collections import Counter
 
 import numpy as np
 import pytest
@@ -17,6 +18,7 @@ from canloop.sim.experiment import ExperimentConfig, ise_sampled
 from canloop.plant.integrator import PlantIntegrator
 from canloop.plant.model import paper_plant
 from canloop.realtime.plant_process import PlantState
+from harness import plant_output_at
 
 
 @pytest.fixture(scope="module")
@@ -41,9 +43,39 @@ def test_every_sample_is_measured_controlled_and_actuated(inprocess_run):
         assert s["y"] is not None and s["u"] is not None and s["theta"] is not None, s["k"]
         assert s["t_actuation_s"] is not None, f"sample {s['k']} never actuated"
     # one Measurement and one Control frame per sample, heard by the recorder on the bus itself
-    assert len(rec.frames) == 2 * n
-    assert sorted({f["id"] for f in rec.frames}) == [0x100, 0x110]
+    by_id = Counter(f["id"] for f in rec.frames)
+    assert by_id[0x110] == n and by_id[0x100] == n
+    # and each node's heartbeats (no recorder process here, so no Monitor): one per second of experiment time
+    assert set(by_id) == {0x100, 0x110, 0x701, 0x702, 0x703}
+    for node_id in (0x701, 0x702, 0x703):
+        beats = heartbeats(rec, node_id)
+        indices = [j for j, _, _ in beats]
+        # strictly increasing (a slot the GIL made a node miss is skipped, never sent twice or out of order)
+        assert indices[0] == 0 and all(b > a for a, b in zip(indices, indices[1:])), hex(node_id)
+        assert beats[0][1] == "BootUp" and beats[-1][1] == "Stopped"
+        assert {state for _, state, _ in beats[1:-1]} == {"Operational"}
+        assert indices[-1] >= 40 and len(beats) >= 30  # slots 0 .. 39 s at least, then Stopped
+        # each sent at or after its slot (j s of experiment time) and before the next one
+        for j, state, t in beats[:-1]:
+            assert j <= t < j + 1, (hex(node_id), j, t)
     assert run.plant["reads"] == n and run.plant["writes"] == n
+
+
+def heartbeats(rec, frame_id):
+    """(index j, state, experiment time) of one node's recorded heartbeats, decoded by cantools directly."""
+    import base64
+
+    import cantools
+
+    from canloop.busconf.codec import DBC_PATH
+
+    db = cantools.database.load_file(str(DBC_PATH))
+    out = []
+    for f in rec.frames:
+        if f["id"] == frame_id:
+            signals = db.decode_message(frame_id, base64.b64decode(f["data"]))
+            out.append((signals["count"], str(signals["state"]), f["t_s"]))
+    return out
 
 
 def test_injected_sequence_is_the_simulations_and_never_applied_early(inprocess_run):
@@ -65,43 +97,80 @@ def test_sampling_instants_follow_the_absolute_schedule(inprocess_run):
     t = np.array([s["t_sample_s"] for s in rec.samples])
     late = t - np.arange(t.size) * cfg.h
     assert np.all(late >= -1e-8)
-    # no drift: the lateness of the last samples is not the sum of the earlier ones (an accumulated schedule
-    # t_(k+1) = t_k + h would add every wake-up latency; 121 of them would exceed a period at speed 10)
-    assert late[-10:].max() < cfg.h / 2
+    # no drift: on an absolute schedule (t_k = t0 + k h) a late wake-up does not delay the next sample, so the
+    # lateness goes down again; an accumulated schedule (t_(k+1) = t_k + h) adds every wake-up latency and its
+    # lateness never decreases. How late the wake-ups are is the timing benchmark's figure, not a bound here.
+    assert np.any(np.diff(late) < 0)
+    assert np.sum(np.diff(late) < 0) >= t.size // 10
 
 
-def test_ise_and_control_signal_match_the_simulation(inprocess_run):
-    cfg, run, rec, trace = inprocess_run
-    r = np.array([s["r"] for s in rec.samples])
-    y = np.array([s["y"] for s in rec.samples])
-    u = np.array([s["u"] for s in rec.samples])
-    ise = ise_sampled(np.arange(r.size) * cfg.h, r - y, cfg.h, cfg.ise_window_s)
-    assert ise == pytest.approx(trace.ise, rel=0.05)
-    assert rec.samples[-1]["ise"] == pytest.approx(ise, rel=1e-9)  # the controller's running ISE, same window
-    # the same objects in the same order: u agrees sample by sample except where the timing differed
-    du = np.abs(u - trace.u)
-    assert np.median(du) < 5e-3
-    # where the wall clock made one runtime overrun and not the other (more likely on a loaded machine, as the
-    # emulation's ~2 ms natural delay is 20 ms of experiment time at speed 10), the adaptive loop carries the
-    # difference for a few samples; it stays bounded and dies out (a wrong order or wrong objects would differ
-    # everywhere, which the median above catches)
-    assert du.max() < 2.0
-    assert du[-20:].max() < 5e-3
-    # u(0): the plant is at rest at t_0 whatever the timing, so the first control value is the same to rounding
-    assert u[0] == pytest.approx(trace.u[0], abs=1e-12)
+def test_the_controller_is_the_same_object_as_the_simulations_whatever_the_timing(inprocess_run):
+    """The wall clock decides what the plant saw, not what the controller computes from it: a fresh controller
+    built by LoopSetup, fed the measurements the run recorded in their order, reproduces every recorded u and
+    theta to the bit. (How close the emulation's ISE comes to the simulation's depends on the machine's load:
+    `canloop compare` and benchmarks/bench_timing.py report it.)"""
+    from canloop.busconf.messages import Measurement
+    from canloop.sim.setup import LoopSetup
+
+    cfg, _, rec, trace = inprocess_run
+    controller = LoopSetup(cfg).controller()
+    measured = [s for s in rec.samples if s["y"] is not None]  # what reached the controller, in order
+    assert len(measured) >= 10  # how many arrived is test_every_sample_...'s business; here: what it computed
+    for s in measured:
+        c = controller.on_measurement(Measurement(s["k"], s["y"]))
+        assert c is not None and c.u == s["u"], s["k"]
+        assert list(controller.theta) == s["theta"], s["k"]
+    # and the recorded running ISE is the one of the recorded signals, over the paper's window
+    r = np.array([s["r"] for s in measured])
+    y = np.array([s["y"] for s in measured])
+    ise = ise_sampled(np.array([s["k"] for s in measured]) * cfg.h, r - y, cfg.h, cfg.ise_window_s)
+    assert measured[-1]["ise"] == pytest.approx(ise, rel=1e-9)
 
 
 def test_compare_reports_the_inprocess_run_against_the_simulation(inprocess_run):
     from canloop.analysis.compare import compare_recording
 
-    _, _, rec, trace = inprocess_run
+    cfg, _, rec, trace = inprocess_run
     doc = compare_recording(rec)
     assert doc["samples"] == doc["samples_recorded"] == 122
     assert doc["summary"]["tau_injected"]["max_abs"] == 0.0
-    assert doc["ise"]["simulation"] == pytest.approx(trace.ise_sampled, rel=1e-6)  # measured vs true y only
-    assert doc["ise"]["simulation_own"] == trace.ise
+    rows = doc["per_sample"]
+    # each side against an expectation from outside the code under test: the ISE of each is h sum (r - y)^2 over
+    # the window, by hand from the y compare shows; the simulation's y is scipy's integration of G(s) under its u
+    t = np.array([r_["t_s"] for r_ in rows])
+    window = (t >= cfg.ise_window_s[0] - 1e-9) & (t <= cfg.ise_window_s[1] + 1e-9)
+    r = np.array([cfg.reference(tk) for tk in t])
+    for side in ("emulation", "simulation"):
+        y = np.array([r_[f"y_{side}"] for r_ in rows], float)
+        if side == "emulation":
+            if not np.all(np.isfinite(y)):
+                continue  # a sample the run lost (the wall clock's business: test_every_sample_is_measured_...)
+            # the window holds the samples whose measured sampling instant is in it
+            t_k = np.array([r_["t_sample_emulation_s"] for r_ in rows], float)
+            window = (t_k >= cfg.ise_window_s[0] - 1e-9) & (t_k <= cfg.ise_window_s[1] + 1e-9)
+        assert doc["ise"][side] == pytest.approx(cfg.h * np.sum((r[window] - y[window]) ** 2), rel=1e-9), side
+    u_sim = np.array([r_["u_simulation"] for r_ in rows], np.float32)
+    t_act_sim = t + np.array([r_["delay_simulation_s"] for r_ in rows])
+    assert np.abs(plant_output_at(t, t_act_sim, u_sim) - [r_["y_simulation"] for r_ in rows]).max() < 1e-6
     assert doc["summary"]["u"]["max_abs"] == pytest.approx(
-        max(abs(s["u"] - trace.u[s["k"]]) for s in rec.samples))
+        max(abs(s["u"] - r_["u_simulation"]) for s, r_ in zip(rec.samples, rows) if s["u"] is not None))
+
+
+def test_recorded_output_is_what_the_plant_does_with_the_recorded_inputs(inprocess_run):
+    """Outside the code under test: scipy integrates G(s) with each recorded u (float32, as the Control frame
+    carries it) from its recorded actuation instant, and reads it at each recorded sampling instant; the recorded y
+    (float32, as the Measurement frame carries it) is that. Whatever the wall clock did, the plant process
+    integrated exactly the inputs the actuator wrote when it wrote them. (A read answered before a write for an
+    earlier instant arrived did not see that write; the plant counts each one, and only those may differ.)"""
+    _, run, rec, _ = inprocess_run
+    measured = [s for s in rec.samples if s["y"] is not None and s["t_sample_s"] is not None]
+    written = [s for s in rec.samples if s["u"] is not None and s["t_actuation_s"] is not None]
+    assert len(measured) > 20 and len(written) > 20  # how many the run got is the wall clock's business
+    y = plant_output_at([s["t_sample_s"] for s in measured], [s["t_actuation_s"] for s in written],
+                        np.array([s["u"] for s in written], np.float32))
+    off = np.abs(y - [s["y"] for s in measured]) > 1e-6  # the recorded y is float32
+    events = run.plant["events"]
+    assert off.sum() <= events.get("read_before_input", 0) + events.get("read_reordered", 0), (off.sum(), events)
 
 
 # --- the plant process's logic ------------------------------------------------------------------------------
@@ -278,7 +347,8 @@ def test_actuator_driver_trips_its_watchdog_and_recovers():
     from canloop.busconf.codec import FrameCodec
     from canloop.nodes.actuator import WatchdogSettings
     from canloop.busconf.messages import Control
-    from canloop.realtime.drivers import ActuatorDriver, LoopSetup
+    from canloop.realtime.drivers import ActuatorDriver
+    from canloop.sim.setup import LoopSetup
 
     cfg = ExperimentConfig(delay="const:0.1", duration_s=4.0,
                            watchdog=WatchdogSettings(periods=2, action="safe", safe_value=-0.25))

@@ -102,10 +102,22 @@ def test_up_sh_runs_five_named_processes_and_records_every_sample(tmp_path):
     assert rec.recovered["complete"]
     assert [s["k"] for s in rec.samples] == list(range(122))
     assert all(s["t_actuation_s"] is not None and s["u"] is not None for s in rec.samples)
-    by_id = {0x110: 0, 0x100: 0}
+    by_id: dict[int, int] = {}
     for frame in rec.frames:
-        by_id[frame["id"]] += 1
-    assert by_id == {0x110: 122, 0x100: 122}
+        by_id[frame["id"]] = by_id.get(frame["id"], 0) + 1
+    assert by_id[0x110] == 122 and by_id[0x100] == 122  # one Measurement and one Control per sample
+    assert set(by_id) == {0x100, 0x110, 0x701, 0x702, 0x703, 0x704}  # and the four nodes' heartbeats
+    from canloop.analysis.replay import summarize
+
+    beats = summarize(rec)["heartbeats"]
+    assert beats["never_heard"] == []
+    # (a heartbeat late past its timeout on a loaded machine is reported as a silence: that it is noticed is
+    # tests/test_heartbeat.py's; whether this run had one is the wall clock's business, not asserted here)
+    # one slot per second of a 40 s run, BootUp at 0 to Stopped after 40 s: each slot sent, or skipped (the node
+    # was busy past the next slot: a loaded host), never two for one slot
+    assert all(info["count"] + info["skipped"] >= 41 and info["count"] >= 20 for info in beats["nodes"].values())
+    assert {node: (info["first_state"], info["last_state"]) for node, info in beats["nodes"].items()} == {
+        node: ("BootUp", "Stopped") for node in ("Sensor", "Controller", "Actuator", "Monitor")}
     assert rec.metadata["config"]["seed"] == 1 and rec.metadata["speed"] == 20
     assert {name: info["pid"] for name, info in rec.metadata["nodes"].items()} == {
         name: pid for name, (pid, _) in seen.items()}
@@ -117,8 +129,6 @@ def test_up_sh_runs_five_named_processes_and_records_every_sample(tmp_path):
     assert stops == set(NODES)  # every node stopped cleanly and said so
     # the ISE printed is the recording's (canloop replay recomputes the same number)
     ise_line = next(line for line in out.splitlines() if line.startswith("ISE"))
-    from canloop.analysis.replay import summarize
-
     assert f"{summarize(rec)['ise']:.4f}" in ise_line
 
 
@@ -152,14 +162,17 @@ def test_restart_brings_a_killed_controller_back_from_its_last_estimate(tmp_path
     import json
 
     run_dir = tmp_path / "runs" / "restart"
-    proc = start([str(ROOT / "scripts" / "up.sh"), "--speed", "10", "--duration", "30", "--restart",
+    # speed 4, 40 s: 10 s of wall time, so a restart that takes seconds on a loaded machine still lands in the run
+    proc = start([str(ROOT / "scripts" / "up.sh"), "--speed", "4", "--duration", "40", "--restart",
                   "--bus", _bus(), "--run-dir", str(run_dir), "--json"], run_dir)
     start_file = run_dir / "start.json"
     assert wait_for(start_file.exists, 120.0), proc.communicate(timeout=10)
-    pids = json.loads(start_file.read_text())["pids"]
-    time.sleep(1.3)  # about 10 s of experiment time into the run
-    os.kill(pids["controller"], signal.SIGKILL)
-    out, err = proc.communicate(timeout=60)
+    started = json.loads(start_file.read_text())
+    t_kill_s = 8.0  # experiment seconds: killed on the experiment's clock, not after a guessed sleep
+    while time.monotonic_ns() < started["t0_ns"] + int(t_kill_s / 4 * 1e9):
+        time.sleep(0.01)
+    os.kill(started["pids"]["controller"], signal.SIGKILL)
+    out, err = proc.communicate(timeout=120)
     assert proc.returncode == 0, err
     assert "node controller" in err and "killed by signal 9 (SIGKILL)" in err
     assert "restarting controller (restart 1 of at most 3)" in err
@@ -171,14 +184,35 @@ def test_restart_brings_a_killed_controller_back_from_its_last_estimate(tmp_path
     assert [e["node"] for e in restarts] == ["controller"]
     assert restarts[0]["detail"]["resumed_from"] == "last saved estimate"
     k_restart = restarts[0]["detail"]["k_next"]
-    assert 5 < k_restart < 85
+    assert int(t_kill_s / 0.33) <= k_restart <= 121  # after the kill, inside the run (how soon: the wall clock's)
     # after the restart the loop is controlled again, to the last sample
     controlled_after = [s["k"] for s in rec.samples if s["u"] is not None and s["k"] >= k_restart]
-    assert controlled_after and controlled_after[-1] == 90  # 30 s / 0.33 s: k = 0 .. 90
+    assert controlled_after and controlled_after[-1] == 121  # 40 s / 0.33 s: k = 0 .. 121
+    # the estimate is continuous across the restart: the new controller's first recorded theta is, to the bit, the
+    # one the killed controller recorded with its last control frame (the identifier waits for measured samples
+    # before it updates), and that is not the nominal model a re-initialised controller would start from
+    import numpy as np
+
+    from canloop.sim.experiment import ExperimentConfig
+    from canloop.sim.setup import LoopSetup
+
+    by_k = {s["k"]: s for s in rec.samples}
+    saved = by_k[restarts[0]["detail"]["estimate_k"]]["theta"]
+    after = [by_k[k]["theta"] for k in sorted(by_k) if k >= k_restart and by_k[k]["theta"] is not None]
+    assert saved is not None and after, (k_restart, restarts[0]["detail"])
+    assert after[0] == saved
+    nominal = LoopSetup(ExperimentConfig()).controller().theta
+    assert np.abs(np.asarray(saved) - nominal).max() > 1e-2
     assert any(e["kind"] == "watchdog_trip" for e in rec.events)
     from canloop.analysis.replay import summarize
 
-    assert summarize(rec)["faults"]["restarts"] == 1
+    report = summarize(rec)
+    assert report["faults"]["restarts"] == 1
+    # the bus shows the outage too: the controller's heartbeat stops at the kill and comes back with the restart
+    (loss,) = report["heartbeats"]["lost"]
+    assert loss["node"] == "Controller" and loss["until_s"] is not None
+    assert loss["last_s"] <= restarts[0]["t_s"] <= loss["until_s"] + 0.5
+    assert report["heartbeats"]["nodes"]["Controller"]["last_state"] == "Stopped"
 
 
 def test_ctrl_c_on_up_sh_stops_everything_and_closes_the_recording(tmp_path):
@@ -348,3 +382,44 @@ def test_diagnose_finds_the_injected_delay_in_a_process_recording(tmp_path, dela
         if not extra:
             assert rep["extended"]["uses_t_act"]
             assert abs(rep["estimate"]["mean_s"] - injected.mean()) < tolerance_s, rep["estimate"]
+
+
+@pytest.mark.skipif(Path("/sys/class/net/vcan0").exists(), reason="the default bus here is SocketCAN vcan0")
+def test_two_runs_started_at_once_on_the_default_bus_never_hear_each_other(tmp_path):
+    """Issue 9: two `canloop run` with no bus flag, side by side. Each gets a udp_multicast group and port of its
+    own, so each recording holds its own loop's frames and nothing else: one Measurement and one Control frame
+    per sample (the issue's measurement before: about 480 frames each instead of 244)."""
+    env = {**os.environ, "CANLOOP_RUNS_DIR": str(tmp_path)}
+    for key in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_CONFIG"):
+        env.pop(key, None)
+    procs = []
+    for name in ("first", "second"):
+        procs.append(subprocess.Popen(
+            [sys.executable, "-m", "canloop", "run", "--run-dir", str(tmp_path / name), "--speed", "10",
+             "--duration", "12", "--json"], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+            text=True))
+    import json
+
+    docs = []
+    for proc in procs:
+        out, err = proc.communicate(timeout=300)
+        assert proc.returncode == 0, err
+        docs.append(json.loads(out))
+        assert docs[-1]["bus"]["source"]["channel"].startswith("per run")
+    specs = [doc["bus"]["options"]["port"] for doc in docs], [doc["bus"]["channel"] for doc in docs]
+    assert len(set(specs[0])) == 2 and len(set(specs[1])) == 2  # two buses
+    for name in ("first", "second"):
+        rec = read_recording(tmp_path / name / "canloop.mcap")
+        by_id: dict[int, list[int]] = {}
+        from canloop.busconf.codec import default_codec
+
+        codec = default_codec()
+        for msg in rec.can_messages():
+            decoded = codec.decode(msg)
+            by_id.setdefault(decoded.name, []).append(decoded.seq)
+        n = len(rec.samples)
+        assert n >= 30
+        for message in ("Measurement", "Control"):
+            ks = by_id.get(message, [])
+            assert len(ks) == len(set(ks)) <= n, (name, message, len(ks), n)  # no frame twice: no other loop
+            assert len(ks) >= n - 2, (name, message, len(ks), n)

@@ -125,26 +125,28 @@ def vcan_run(tmp_path_factory):
          "--affinity", "none", "--run-dir", str(run_dir)],
         cwd=ROOT, env={**_env(), "CANLOOP_RUNS_DIR": str(runs)}, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
         text=True)
-    # the intruders: the intruder command's own parser and attack, in threads of this process (three more
-    # interpreters would add a minute and a half of start-up in the guest)
     sent: list = [None] * len(INTRUDERS)
     threads = []
-    for i, (at, args) in enumerate(INTRUDERS):
-        parser = OneLineArgumentParser(prog="intruder")
-        intruder.add_arguments(parser)
-        parsed = parser.parse_args(["--bus", "socketcan:vcan0", "--run-dir", str(run_dir), "--at", str(at), *args])
-
-        def attack(i=i, parsed=parsed):
-            try:
-                sent[i] = intruder.attack(parsed)
-            except Exception as err:  # reported by the tests that read it
-                sent[i] = {"error": repr(err)}
-
-        threads.append(threading.Thread(target=attack, daemon=True))
-        threads[-1].start()
     second: dict = {}
     try:
         _wait_for(run_dir / "start.json", STARTUP_S + 60, proc)
+        t0_ns = json.loads((run_dir / "start.json").read_text())["t0_ns"]
+        # the intruders: the intruder command's own parser and attack, in threads of this process (three more
+        # interpreters would add a minute and a half of start-up in the guest), each told its instant
+        for i, (at, args) in enumerate(INTRUDERS):
+            parser = OneLineArgumentParser(prog="intruder")
+            intruder.add_arguments(parser)
+            parsed = parser.parse_args(["--bus", "socketcan:vcan0", "--at-monotonic-ns",
+                                        str(t0_ns + int(at / SPEED * 1e9)), *args])
+
+            def attack(i=i, parsed=parsed):
+                try:
+                    sent[i] = intruder.attack(parsed)
+                except Exception as err:  # reported by the tests that read it
+                    sent[i] = {"error": repr(err)}
+
+            threads.append(threading.Thread(target=attack, daemon=True))
+            threads[-1].start()
         with can.Bus(interface="socketcan", channel="vcan0", fd=True) as raw:  # not through open_bus: any socket
             raw.send(can.Message(arbitration_id=0x80, is_extended_id=False, is_error_frame=True, dlc=8,
                                  data=bytes(8)))
@@ -206,7 +208,7 @@ def test_intruder_and_flood_on_vcan0_are_rejected_or_filtered_and_the_loop_compl
     by no node (the kernel filters keep it out of their sockets); nothing is lost."""
     forged, replayed, flood = vcan_run["intruders"]
     assert (forged.get("sent"), replayed.get("sent")) == (40, 40) and flood.get("sent", 0) > 0, vcan_run["intruders"]
-    assert all(e["late_s"] < 2.0 for e in vcan_run["intruders"])  # they acted at their instant, during the run
+    assert all(e["late_start_s"] < 2.0 for e in vcan_run["intruders"])  # they acted at their instant, in the run
     rejected: dict[str, int] = {}
     for event in vcan_run["recording"].events:
         if event["kind"] == "rejected":
@@ -228,19 +230,24 @@ def test_candump_captures_the_loop_frame_for_frame_as_recorded(vcan_run):
     assert {d["channel"] for d in dumped} == {"vcan0"}
     classic = [d for d in dumped if not d["fd"]]
     data_frames = [f for f in recorded if not f["is_error"]]
-    ours = [(f["id"], f["is_extended"], base64.b64decode(f["data"])) for f in data_frames]
-    assert len(ours) >= 2 * 122 + 80
-    # candump ran before and after the recorder: the recording is a contiguous stretch of candump's log
+    assert len(data_frames) >= 2 * 122 + 80
+    key = lambda f: (f["id"], f["is_extended"], base64.b64decode(f["data"]))  # noqa: E731
+    # what the recorder heard: the same frames as candump, in the same order, with the same kernel timestamp
+    # (candump prints it truncated to the microsecond, the recording keeps a float); candump ran before and after
+    # the recorder, so the recording is a stretch of candump's log. The recorder's own heartbeats (recorded as
+    # sent, at its clock) are among candump's frames too.
+    heard = [f for f in data_frames if f["direction"] == "rx"]
+    own = [f for f in data_frames if f["direction"] == "tx"]
     theirs = [(d["id"], d["extended"], d["data"]) for d in classic]
-    start = theirs.index(ours[0])
-    assert theirs[start:start + len(ours)] == ours
-    # the same kernel timestamp (candump prints it truncated to the microsecond, the recording keeps a float)
-    skew = [abs(d["t"] - f["bus_timestamp_s"]) for d, f in zip(classic[start:], data_frames)]
-    assert max(skew) < 2e-6
+    start = theirs.index(key(heard[0]))
+    stretch = [d for d in classic[start:] if (d["id"], d["extended"], d["data"]) not in {key(f) for f in own}]
+    assert [(d["id"], d["extended"], d["data"]) for d in stretch[:len(heard)]] == [key(f) for f in heard]
+    assert max(abs(d["t"] - f["bus_timestamp_s"]) for d, f in zip(stretch, heard)) < 2e-6
+    assert all(key(f) in set(theirs) for f in own)
     # and each frame is recorded at that instant (in experiment time: t0 + (timestamp - t0) x speed), so the
     # recording's order is the bus's even when the recorder reads late
     t0 = vcan_run["recording"].metadata["clock"]["t0_wall_ns"] / 1e9
-    assert max(abs(f["log_time_ns"] / 1e9 - (t0 + (f["bus_timestamp_s"] - t0) * SPEED)) for f in data_frames) < 1e-3
+    assert max(abs(f["log_time_ns"] / 1e9 - (t0 + (f["bus_timestamp_s"] - t0) * SPEED)) for f in heard) < 1e-3
     assert [(d["id"], len(d["data"])) for d in dumped if d["fd"]] == [(0x123, 12)]
     assert [(f["id"], f["is_error"]) for f in recorded if f["is_error"]] == [(0x80, True)]
     assert not [e for e in vcan_run["recording"].events if e["kind"] == "rejected"

@@ -51,6 +51,22 @@ def add_reading_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
+def add_compensator_arguments(p: argparse.ArgumentParser) -> None:
+    """--compensator and --buffer (issue 11; canloop.nodes.compensation)."""
+    p.add_argument("--compensator", choices=("none", "buffered", "measured"), default="none",
+                   help="none: the paper's models 1 and 2 (default); buffered: the actuator holds u(k) until the "
+                        "fixed instant t_k + d (Luck & Ray); measured: the actuator reports each actuation "
+                        "instant and the controller identifies the delay-dependent model (Nilsson et al.)")
+    p.add_argument("--buffer", type=float, metavar="D",
+                   help="buffered: the fixed delay d in seconds, 0 <= d < h (default: the 99th percentile of the "
+                        "delay sequence, at least the loop's own delay)")
+
+
+def compensator_fields(args) -> dict:
+    """The ExperimentConfig fields --compensator and --buffer give."""
+    return {"compensator": args.compensator, "buffer_s": args.buffer}
+
+
 def print_json(doc) -> None:
     json.dump(doc, sys.stdout, indent=2, allow_nan=True, default=float)
     sys.stdout.write("\n")
@@ -86,3 +102,36 @@ def check_record_path(path) -> None:
         raise InputError(f"--record {path}: folder {path.parent} does not exist")
     if not os.access(path.parent, os.W_OK):
         raise InputError(f"--record {path}: folder {path.parent} is not writable")
+
+
+def port_number(text: str) -> int:
+    """A TCP port 0..65535 (0: any free port)."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a port number") from None
+    if not 0 <= v <= 65535:
+        raise argparse.ArgumentTypeError(f"{text!r}: a port is 0..65535 (0: any free port)")
+    return v
+
+
+def check_live_port(host: str, port: int) -> None:
+    """The live view's address can be bound now (InputError naming it, and why, when not); port 0 always can."""
+    import socket
+
+    from canloop.errors import InputError
+
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    except socket.gaierror as err:
+        raise InputError(f"--live-host {host!r}: not an address of this machine ({err.strerror})") from None
+    if port == 0:
+        return
+    family, kind, proto, _, address = infos[0]
+    with socket.socket(family, kind, proto) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            probe.bind(address)
+        except OSError as err:
+            raise InputError(f"--live {port}: cannot serve on {host}:{port} ({err.strerror}); choose another "
+                             "port, or 0 for any free one") from None

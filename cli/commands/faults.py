@@ -36,7 +36,8 @@ def run(args) -> int:
     from canloop.sim.delays import parse_delay
     from canloop.errors import InputError
     from canloop.sim.experiment import ExperimentConfig
-    from canloop.faults.campaign import PROCESS_SCENARIOS, SCENARIOS, render_table, run_campaign
+    from canloop.faults.campaign import SCENARIOS, render_table, run_campaign
+    from canloop.faults.processes import PROCESS_SCENARIOS
 
     known = [s.name for s in SCENARIOS]
     process_known = [s.name for s in PROCESS_SCENARIOS]
@@ -69,7 +70,11 @@ def run(args) -> int:
 
         open_bus(bus).shutdown()  # a missing interface is one line here, not a failed node later
         options["bus"] = bus.spec()
-    doc = run_campaign(base, names=args.only, processes=args.processes, process_options=options)
+    from canloop.progress import TerminalProgress
+
+    with TerminalProgress() as progress:  # on stderr, and only when it is a terminal
+        doc = run_campaign(base, names=args.only, processes=args.processes, process_options=options,
+                           progress=progress)
     if args.json:
         print_json(doc)
     else:

@@ -2,7 +2,17 @@
 
 from __future__ import annotations
 
-from ._common import check_record_path, model_number, nonnegative_int, positive_float, print_json
+from ._common import (
+    add_compensator_arguments,
+    check_live_port,
+    check_record_path,
+    compensator_fields,
+    model_number,
+    nonnegative_int,
+    port_number,
+    positive_float,
+    print_json,
+)
 
 HELP = ("run the loop as real processes (plant, sensor, controller, actuator, recorder) over CAN, recorded to MCAP; "
         "prints the ISE and the recording's path")
@@ -16,6 +26,7 @@ def add_arguments(p) -> None:
                    "(default rd100)")
     p.add_argument("--seed", type=nonnegative_int, default=0, help="seed of the delay sequence (default 0)")
     p.add_argument("--duration", type=positive_float, default=40.0, help="experiment seconds (default 40)")
+    add_compensator_arguments(p)
     p.add_argument("--speed", type=positive_float, default=1.0,
                    help="run S times faster than real time: sampling period h/S of wall time (default 1)")
     add_bus_arguments(p)
@@ -40,6 +51,12 @@ def add_arguments(p) -> None:
     p.add_argument("--share-bus", action="store_true",
                    help="start even when another canloop run is on the bus (its frames are heard, or its run "
                         "directory is up); by default such a run is refused")
+    p.add_argument("--live", type=port_number, nargs="?", const=8765, default=None, metavar="PORT",
+                   help="serve the running loop over Foxglove's WebSocket protocol on PORT (default 8765; 0: any "
+                        "free port): the recording's channels, live; ws://127.0.0.1:PORT in Foxglove")
+    p.add_argument("--live-host", default=None, metavar="ADDR",
+                   help="address the live view binds (default 127.0.0.1, this machine only); another address "
+                        "makes it reachable from other machines, and the run says so")
     p.add_argument("--json", action="store_true", help="print one JSON document on stdout")
 
 
@@ -62,6 +79,8 @@ def parse_watchdog(text: str):
 
 
 def run(args) -> int:
+    import os
+    import time
     from pathlib import Path
 
     from canloop.busconf.config import config_from_args
@@ -69,13 +88,13 @@ def run(args) -> int:
     from canloop.errors import InputError
     from canloop.sim.experiment import ExperimentConfig
     from canloop.realtime.launcher import Launcher, default_run_dir, runs_root
-    from canloop.realtime.drivers import LoopSetup
+    from canloop.sim.setup import LoopSetup
     from canloop.realtime.clock import parse_cpu_list
 
     parse_delay(args.delay)  # a bad spec fails here, before anything is started
     watchdog = parse_watchdog(args.watchdog) if args.watchdog else (parse_watchdog("3") if args.restart else None)
     cfg = ExperimentConfig(model=args.model, delay=args.delay, seed=args.seed, duration_s=args.duration,
-                           watchdog=watchdog, u_limit=args.u_limit)
+                           watchdog=watchdog, u_limit=args.u_limit, **compensator_fields(args))
     setup = LoopSetup(cfg, args.speed)
     if args.affinity not in ("none", "auto"):
         try:
@@ -92,22 +111,31 @@ def run(args) -> int:
     record = Path(args.record) if args.record else run_dir / "canloop.mcap"
     if args.record:
         check_record_path(record)
-    if not args.share_bus:  # the last check: it listens on the bus for half a second
-        refuse_busy_bus(bus, runs_root())
+    run_bus = bus.per_run(f"{run_dir.resolve()}:{os.getpid()}:{time.time_ns()}")
+    if run_bus is bus and not args.share_bus:  # a bus runs can share (SocketCAN, a chosen group or port); last
+        refuse_busy_bus(bus, runs_root())      # check: it listens on the bus for half a second
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         raise InputError(f"run directory {run_dir}: cannot be created ({err.strerror})") from None
     record = record.resolve()
+    bus = run_bus
 
+    live = None
+    if args.live is not None or args.live_host is not None:
+        from canloop.recording.live import DEFAULT_HOST, DEFAULT_PORT
+
+        live = {"host": args.live_host or DEFAULT_HOST, "port": DEFAULT_PORT if args.live is None else args.live}
+        check_live_port(live["host"], live["port"])
     launcher = Launcher(setup, bus, run_dir.resolve(), record, rt=args.rt, affinity=args.affinity,
                         spin_ns=None if args.spin_us is None else int(args.spin_us * 1000),
-                        bus_config_path=args.bus_config)
+                        bus_config_path=args.bus_config, live=live)
     launcher.max_restarts = args.restart
     if not args.json:
-        launcher.log(f"run {run_dir}: model {cfg.model}, delay {cfg.delay}, seed {cfg.seed}, {cfg.duration_s:g} s "
+        launcher.log(f"run {run_dir}: {cfg.loop_name}, delay {cfg.delay}, seed {cfg.seed}, {cfg.duration_s:g} s "
                      f"at speed {args.speed:g} ({cfg.duration_s / args.speed:.1f} s of wall time) on "
                      f"{bus.interface}:{bus.channel}")
+        launcher.log(f"bus {bus.spec()} ({bus.source['channel']}); watch it: canloop dump --bus '{bus.spec()}'")
     result = launcher.run()
     for line in result.failures:
         launcher.log(line)
@@ -125,6 +153,7 @@ def run(args) -> int:
 def report(result, setup, bus) -> dict:
     """The run's summary: outcome, nodes (exit status, CPU), and what the recording says (canloop replay's
     figures) next to the virtual-time simulation of the same model, delay and seed."""
+    from canloop.sim.experiment import ise_coverage
     from canloop.sim.loop import simulate
 
     doc = {
@@ -136,10 +165,15 @@ def report(result, setup, bus) -> dict:
         "speed": setup.speed,
         "bus": bus.to_json(),
         "wall_s": result.wall_s,
+        "startup_s": getattr(result, "startup_s", None),
         "nodes": result.nodes,
         "realtime": _realtime(result.run_dir),
+        "live": getattr(result, "live_url", None),
         "ise": None,
+        "ise_complete": False,
+        "ise_coverage": None,
         "ise_simulated": float(simulate(setup.cfg).ise),
+        "ise_simulated_coverage": ise_coverage(range(setup.n), setup.h, setup.cfg.ise_window_s),
         "replay": None,
         "emulated_cpu": False,
     }
@@ -158,6 +192,8 @@ def report(result, setup, bus) -> dict:
         else:
             doc["replay"] = summary
             doc["ise"] = summary["ise"]
+            doc["ise_complete"] = summary["ise_complete"]
+            doc["ise_coverage"] = summary["ise_coverage"]
     else:
         doc["failures"].append(f"no recording at {result.record}")
     return doc
@@ -170,8 +206,9 @@ def refuse_busy_bus(bus, root) -> None:
     their E2E and sequence checks reject most, not all."""
     from canloop.busconf.busio import BUSY_LISTEN_S, loop_frames_heard
     from canloop.errors import InputError
+    from canloop.realtime.launcher import live_runs
 
-    others = _live_runs_on(bus, root)
+    others = [d for d, spec in live_runs(root) if spec == bus.spec()]
     if others:
         raise InputError(f"bus {bus.spec()} is busy: run {others[0]} is up on it; stop it (scripts/down.sh), "
                          "choose another bus (--bus), or pass --share-bus to run beside it")
@@ -181,24 +218,6 @@ def refuse_busy_bus(bus, root) -> None:
         raise InputError(f"bus {bus.spec()} is busy: another canloop run's frames are on it ({frames} in "
                          f"{BUSY_LISTEN_S:g} s); stop that run, choose another bus (--bus), or pass --share-bus "
                          "to run beside it")
-
-
-def _live_runs_on(bus, root) -> list:
-    """Run directories under ``root`` whose launcher is alive and that use the same bus."""
-    import json
-    import os
-
-    found = []
-    for pid_file in sorted(root.glob("*/canloop.pid")) if root.is_dir() else []:
-        try:
-            pid = int(pid_file.read_text().split()[0])
-            os.kill(pid, 0)
-            other = json.loads((pid_file.parent / "config.json").read_text())
-        except (OSError, ValueError, IndexError):
-            continue
-        if other.get("bus_spec") == bus.spec():
-            found.append(pid_file.parent)
-    return found
 
 
 def _realtime(run_dir) -> dict:
@@ -220,9 +239,20 @@ def human(doc: dict) -> str:
     speed = doc["speed"]
     lines = []
     ise = "-" if doc["ise"] is None else f"{doc['ise']:.4f}"
-    lines.append(f"outcome     {doc['outcome']} ({doc['wall_s']:.1f} s of wall time)")
-    lines.append(f"ISE         {ise} (model {cfg['model']}, {cfg['delay']}, seed {cfg['seed']}; "
-                 f"the simulation of the same run: {doc['ise_simulated']:.4f})")
+    startup = "" if doc.get("startup_s") is None else f", of which {doc['startup_s']:.1f} s start-up until t = 0"
+    lines.append(f"outcome     {doc['outcome']} ({doc['wall_s']:.1f} s of wall time{startup})")
+    from canloop.sim.experiment import ise_partial_note
+
+    partial = ""
+    if doc["ise_coverage"] is not None:
+        partial = ise_partial_note(doc["ise_coverage"], tuple(cfg["ise_window_s"]))
+    sim_cov = doc["ise_simulated_coverage"]
+    sim_ise = f"{doc['ise_simulated']:.4f}" if sim_cov["covered_s"] is not None else "-"
+    loop = f"model {cfg['model']}"
+    if cfg.get("compensator", "none") != "none":
+        loop = cfg["compensator"] + ("" if cfg["model"] == 2 else f", model {cfg['model']}")
+    lines.append(f"ISE         {ise}{partial} ({loop}, {cfg['delay']}, seed {cfg['seed']}; "
+                 f"the simulation of the same run: {sim_ise}{ise_partial_note(sim_cov, tuple(cfg['ise_window_s']))})")
     rep = doc["replay"]
     if rep:
         fr = rep["frames"]
@@ -246,6 +276,13 @@ def human(doc: dict) -> str:
             lines.append(f"note        {note}")
     cpu = ", ".join(f"{name} {info['cpu_s']:.2f}" for name, info in doc["nodes"].items() if info["cpu_s"] is not None)
     lines.append(f"cpu (s)     {cpu}")
+    hb = (rep or {}).get("heartbeats")
+    if hb:
+        from canloop.analysis.replay import heartbeat_line
+
+        lines.append(f"heartbeats  {heartbeat_line(hb)}")
+    if doc.get("live"):
+        lines.append(f"live view   was served on {doc['live']}")
     for failure in doc["failures"]:
         lines.append(f"failure     {failure}")
     recovered = (rep or {}).get("recovered") or {}
