@@ -93,8 +93,10 @@ def _sleep_until_experiment(start: dict[str, Any], t_s: float, speed: float) -> 
 
 
 def _process_run(base: ExperimentConfig, speed: float, directory: Path, restart: bool = False,
-                 during: Callable[[dict[str, Any], str], Any] | None = None) -> dict[str, Any]:
-    """One run of the five processes with ``during(start_json, bus_spec)`` running in a thread once t0 is set."""
+                 during: Callable[[dict[str, Any], str], Any] | None = None,
+                 bus_spec: str | None = None) -> dict[str, Any]:
+    """One run of the five processes on ``bus_spec`` (default: udp_multicast on a free port) with
+    ``during(start_json, bus_spec)`` running in a thread once t0 is set."""
     import threading
     import time
 
@@ -102,7 +104,7 @@ def _process_run(base: ExperimentConfig, speed: float, directory: Path, restart:
     from canloop.realtime.launcher import Launcher
     from canloop.sim.setup import LoopSetup
 
-    bus = load_bus_config(f"udp_multicast,port={_free_port()}", environ={})
+    bus = load_bus_config(bus_spec or f"udp_multicast,port={_free_port()}", environ={})
     setup = LoopSetup(base, speed)
     detections: list[tuple[str, float, str]] = []
     lines: list[str] = []
@@ -118,7 +120,7 @@ def _process_run(base: ExperimentConfig, speed: float, directory: Path, restart:
     box: dict[str, Any] = {}
 
     def side() -> None:
-        start = _wait_start(run_dir)
+        start = _wait_start(run_dir, launcher.startup_timeout_s)
         if start is not None and during is not None:
             box["during"] = during(start, bus.spec())
         box["start"] = start
@@ -126,7 +128,7 @@ def _process_run(base: ExperimentConfig, speed: float, directory: Path, restart:
     thread = threading.Thread(target=side, daemon=True)
     thread.start()
     result = launcher.run()
-    thread.join(timeout=120)
+    thread.join(timeout=launcher.startup_timeout_s)
     summary = None
     recording_error = None
     if result.record.exists():
@@ -201,9 +203,11 @@ def _node_events(summary: dict[str, Any], node: str, kind: str) -> list[dict[str
 
 
 def run_process_scenarios(base: ExperimentConfig, names: list[str] | None = None,
-                          speed: float = PROCESS_SPEED, progress: ProgressFn = no_progress) -> list[dict[str, Any]]:
+                          speed: float = PROCESS_SPEED, progress: ProgressFn = no_progress,
+                          bus: str | None = None) -> list[dict[str, Any]]:
     """The real-process scenarios (module docstring; :data:`PROCESS_SCENARIOS`), as JSON rows;
-    ``progress(label, done, total)`` after each (:mod:`canloop.progress`)."""
+    ``progress(label, done, total)`` after each (:mod:`canloop.progress`); ``bus`` a ``--bus`` SPEC (default:
+    udp_multicast, hop limit 0, on a free port per scenario; ``canloop faults --processes --bus socketcan:vcan0``)."""
     from canloop.sim.loop import simulate
 
     base = replace(base, watchdog=base.watchdog or WATCHDOG)
@@ -214,14 +218,14 @@ def run_process_scenarios(base: ExperimentConfig, names: list[str] | None = None
     for scenario in selected:
         progress("process scenarios", len(rows), len(selected))
         with tempfile.TemporaryDirectory(prefix="canloop-faults-") as tmp:
-            rows.append(_run_process_scenario(scenario, base, speed, Path(tmp), ise_nominal, h_wall))
+            rows.append(_run_process_scenario(scenario, base, speed, Path(tmp), ise_nominal, h_wall, bus))
     progress("process scenarios", len(rows), len(selected))
     return rows
 
 
 def _run_process_scenario(scenario: ProcessScenario, base: ExperimentConfig, speed: float, tmp: Path,
-                          ise_nominal: float, h_wall: float) -> dict[str, Any]:
-    run = _ScenarioRun(base, speed, tmp, ise_nominal, h_wall)
+                          ise_nominal: float, h_wall: float, bus: str | None = None) -> dict[str, Any]:
+    run = _ScenarioRun(base, speed, tmp, ise_nominal, h_wall, bus)
     scenario.run(run)
     survived = all(run.checks.values())
     return {"name": scenario.name, "description": scenario.description, "runtime": "processes",
@@ -239,6 +243,7 @@ class _ScenarioRun:
     tmp: Path
     ise_nominal: float
     h_wall: float
+    bus: str | None = None  # a --bus SPEC; None: udp_multicast on a free port
     injected: int = 0
     detected: int | None = 0
     ise: float | None = None
@@ -248,6 +253,7 @@ class _ScenarioRun:
 
     def __post_init__(self) -> None:
         self.details["speed"] = self.speed
+        self.details["bus"] = self.bus or "udp_multicast (a free port)"
 
 
 def _kill_controller(restart: bool) -> Callable[[_ScenarioRun], None]:
@@ -258,7 +264,8 @@ def _kill_controller(restart: bool) -> Callable[[_ScenarioRun], None]:
         base, speed, tmp, ise_nominal, h_wall = r.base, r.speed, r.tmp, r.ise_nominal, r.h_wall
         duration, checks, details = base.duration_s, r.checks, r.details
         t_kill = duration * (0.7 if restart else 0.4)
-        run = _process_run(base, speed, tmp, restart=restart, during=_kill_at("controller", t_kill, speed))
+        run = _process_run(base, speed, tmp, restart=restart, during=_kill_at("controller", t_kill, speed),
+                           bus_spec=r.bus)
         result, summary = run["result"], run["summary"]
         kill = run["during"] or {}
         r.injected = 1 if kill else 0
@@ -304,7 +311,7 @@ def _intruders_against_the_loop(flood: bool) -> Callable[[_ScenarioRun], None]:
                     (0.6 * duration, ["--mode", "replay", "--listen", "0.5", "--count", "40", "--rate", "200"])]
         else:
             plan = [(0.5 * duration, ["--mode", "flood", "--duration", "0.3"])]
-        run = _process_run(base, speed, tmp, during=_intruders(speed, plan))
+        run = _process_run(base, speed, tmp, during=_intruders(speed, plan), bus_spec=r.bus)
         result, summary = run["result"], run["summary"]
         sent = run["during"] or []
         details.update({"intruders": [{k: v for k, v in e.items() if k != "stderr" or e["returncode"]}

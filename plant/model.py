@@ -13,7 +13,6 @@ from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
-from scipy import linalg
 
 from canloop import paper
 from canloop.errors import InputError
@@ -90,6 +89,8 @@ def zoh(A: np.ndarray, B: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]
 
     Computed exactly with Van Loan's augmented matrix exponential, valid for any A (singular, defective).
     """
+    from scipy import linalg  # here, not at the top: the sensor, actuator and recorder processes never need it
+
     n = A.shape[0]
     M = np.zeros((n + 1, n + 1))
     M[:n, :n] = A
@@ -143,11 +144,11 @@ def _discrete_parameters(plant: ContinuousPlant, h: float, tau: float, n_b: int)
     a = -np.real(den[1:])
     b = np.zeros(n + len(gammas))  # coefficients of q^-1, q^-2, ...
     for i, Gamma in enumerate(gammas):
-        # C (qI - Phi)^-1 Gamma = N(q) / det(qI - Phi), N of degree n-1: numerator via ss2tf.
-        from scipy import signal
-
-        num, _ = signal.ss2tf(Phi, Gamma.reshape(-1, 1), C.reshape(1, -1), np.zeros((1, 1)))
-        num = np.real(num[0])[-n:]  # q^{n-1} .. q^0
+        # C (qI - Phi)^-1 Gamma = N(q) / det(qI - Phi), N of degree n-1: N = det(qI - Phi + Gamma C) - det(qI - Phi)
+        # (the matrix determinant lemma; scipy.signal.ss2tf's formula for one input and D = 0, without importing
+        # scipy.signal, which costs a node process 0.5 s of start-up here and 20 s in the emulated test guest)
+        num = np.poly(Phi - np.outer(Gamma, C)) - den
+        num = np.real(num)[-n:]  # q^{n-1} .. q^0
         # divided by q^n: q^{n-1-j} -> q^{-(1+j)}; the u(k-i) term adds i more delays.
         b[i : i + n] += num
     b = b[:n_b] if len(b) >= n_b else np.concatenate([b, np.zeros(n_b - len(b))])

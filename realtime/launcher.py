@@ -35,7 +35,37 @@ from canloop.realtime.rundir import LOOP_NODES, NODES, RunDir, write_json
 
 #: Wall seconds between "everyone is ready" and t0: long enough for the start file to reach every node.
 START_LEAD_S = 0.3
+#: ... or this fraction of the time the nodes took to become ready, when that is longer (at most
+#: START_LEAD_MAX_S): where starting a node takes minutes (the emulated test guest), reading the start file can
+#: take over a second, and a node that starts after t0 takes itself for a restart (the sensor skips sample 0)
+START_LEAD_FRACTION = 0.02
+START_LEAD_MAX_S = 5.0
+
+
+def start_lead_s(ready_after_s: float) -> float:
+    """Wall seconds from "every node is ready" (after ``ready_after_s`` of start-up) to t0."""
+    return min(START_LEAD_MAX_S, max(START_LEAD_S, START_LEAD_FRACTION * ready_after_s))
 READY_TIMEOUT_S = 120.0
+#: environment variable that lengthens the start-up timeouts (the emulated test guest of scripts/vcan-vm.sh, where
+#: importing a node takes a minute, sets it)
+STARTUP_TIMEOUT_ENV = "CANLOOP_STARTUP_TIMEOUT_S"
+
+
+def startup_timeout_s(environ: Any = None) -> float:
+    """Seconds every node may take to become ready (and to connect to the plant and the recorder):
+    ``$CANLOOP_STARTUP_TIMEOUT_S`` when set, else :data:`READY_TIMEOUT_S`."""
+    from canloop.errors import InputError
+
+    text = (os.environ if environ is None else environ).get(STARTUP_TIMEOUT_ENV, "").strip()
+    if not text:
+        return READY_TIMEOUT_S
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not (value > 0 and value < float("inf")):
+        raise InputError(f"environment {STARTUP_TIMEOUT_ENV}={text!r}: not a number of seconds > 0")
+    return value
 TERM_GRACE_S = 3.0
 #: wall seconds of heartbeat silence after which a loop node whose process is still there counts as hung (killed)
 HUNG_WALL_S = 2.0
@@ -150,6 +180,7 @@ class Launcher:
         self.failures: list[str] = []
         self._interrupt: int | None = None
         self.poll_s = min(0.02, setup.h / setup.speed / 4)
+        self.startup_timeout_s = startup_timeout_s()
         self.watch: Any = None  # the HeartbeatWatch, from t0 on
         self.heartbeat_losses: list[str] = []
         self._silent: dict[str, tuple[Any, float]] = {}
@@ -276,6 +307,8 @@ class Launcher:
             "affinity": self.affinity,
             "spin_ns": self.spin_ns,
             "launcher_pid": os.getpid(),
+            "connect_timeout_s": self.startup_timeout_s,
+            "startup_timeout_s": self.startup_timeout_s,
             "live": self.live,
         })
 
@@ -332,7 +365,8 @@ class Launcher:
         return result
 
     def _wait_ready(self) -> str:
-        deadline = time.monotonic() + READY_TIMEOUT_S
+        started = time.monotonic()
+        deadline = started + self.startup_timeout_s
         while True:
             if self._interrupt:
                 self.failures.append(f"interrupted by {signal.Signals(self._interrupt).name} during start-up")
@@ -345,12 +379,13 @@ class Launcher:
                 break
             if time.monotonic() > deadline:
                 missing = [n for n in NODES if n not in ready]
-                self.failures.append(f"not ready after {READY_TIMEOUT_S:g} s: {', '.join(missing)}")
+                self.failures.append(f"not ready after {self.startup_timeout_s:g} s: {', '.join(missing)} "
+                                     f"(${STARTUP_TIMEOUT_ENV} lengthens it)")
                 return "startup_failed"
             time.sleep(0.01)
         mono = time.monotonic_ns()
         wall = time.time_ns()
-        self.t0_ns = mono + int(START_LEAD_S * 1e9)
+        self.t0_ns = mono + int(start_lead_s(time.monotonic() - started) * 1e9)
         self.t0_wall_ns = wall + (self.t0_ns - mono)
         if self._launched_mono is not None:
             self.startup_s = self.t0_ns / 1e9 - self._launched_mono

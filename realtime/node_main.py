@@ -20,6 +20,14 @@ from canloop.realtime import clock as wallclock
 from canloop.realtime.rundir import NODES, RunDir
 
 
+#: how often a ready node looks for the launcher's start file: well inside the launcher's lead (0.3 s or more);
+#: five nodes looking every 2 ms took a noticeable share of the emulated test guest's CPU from the nodes still
+#: starting
+START_POLL_S = 0.01
+#: the loop's node processes by their DBC node names (busconf/canloop.dbc BU_)
+DBC_NODE = {"sensor": "Sensor", "controller": "Controller", "actuator": "Actuator"}
+
+
 def _wall_offset_ns() -> int:
     """CLOCK_REALTIME - CLOCK_MONOTONIC, now (to map kernel receive timestamps to the monotonic base)."""
     a = time.monotonic_ns()
@@ -58,13 +66,21 @@ def run_node(name: str, run_dir: str) -> int:
     setup = LoopSetup(ExperimentConfig.from_json(conf["experiment"], f"{rd.config_path}: experiment"), float(conf["speed"]))
     spin_ns = int(conf.get("spin_ns", wallclock.DEFAULT_SPIN_NS))
     connect_s = float(conf.get("connect_timeout_s", 60.0))
+    startup_s = float(conf.get("startup_timeout_s", 120.0))
 
     def bus_open():
+        """The loop's nodes hear only what the DBC names them a receiver of (kernel filters on SocketCAN) and no
+        error frames; the recorder (the DBC's Monitor) hears everything, as candump does."""
         from canloop.busconf.config import load_bus_config
         from canloop.busconf.busio import open_bus
 
         b = conf["bus"]
-        return open_bus(load_bus_config(conf["bus_spec"], b.get("bitrate"), config_path=conf.get("bus_config")))
+        config = load_bus_config(conf["bus_spec"], b.get("bitrate"), config_path=conf.get("bus_config"))
+        if name not in DBC_NODE:
+            return open_bus(config)
+        from canloop.busconf.codec import FrameCodec
+
+        return open_bus(config, can_filters=FrameCodec().receive_filters(DBC_NODE[name]), error_frames=False)
 
     resources: list[Any] = []
     try:
@@ -93,7 +109,7 @@ def run_node(name: str, run_dir: str) -> int:
         report = wallclock.prepare_process(name, conf.get("rt", "auto"), conf.get("affinity", "none"))
         bus_facts = _bus_facts(driver.bus) if driver is not None else {}
         rd.mark_ready(name, {"pid": os.getpid(), "realtime": report.to_json(), "bus": bus_facts})
-        start = rd.wait_start(stop)
+        start = rd.wait_start(stop, timeout_s=startup_s, poll_s=START_POLL_S)
         if not start:
             return 0
         clock = wallclock.Clock(start["t0_ns"], setup.speed, spin_ns, should_stop=stop)
@@ -235,7 +251,7 @@ def _run_recorder(rd: RunDir, conf: dict, setup, stop, spin_ns: int, bus_open) -
             live.advertise_recording_channels(NODES)  # all of them before any client connects: see its docstring
         report = wallclock.prepare_process("recorder", conf.get("rt", "auto"), conf.get("affinity", "none"))
         rd.mark_ready("recorder", {**ready, "realtime": report.to_json()})
-        start = rd.wait_start(stop)
+        start = rd.wait_start(stop, timeout_s=float(conf.get("startup_timeout_s", 120.0)), poll_s=START_POLL_S)
         if not start:
             return 0
         clock = wallclock.Clock(start["t0_ns"], setup.speed, spin_ns, should_stop=stop)
@@ -248,6 +264,7 @@ def _run_recorder(rd: RunDir, conf: dict, setup, stop, spin_ns: int, bus_open) -
             "delay": setup.cfg.delay,
             "speed": setup.speed,
             "runtime": "processes",
+            "emulated_cpu": wallclock.emulated_cpu(),
             "run_dir": str(rd.path),
             "bus": conf["bus"],
             "nodes": {node: {"pid": pid, "comm": wallclock.PROCESS_TITLES.get(node)}

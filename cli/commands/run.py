@@ -48,6 +48,9 @@ def add_arguments(p) -> None:
     p.add_argument("--watchdog", metavar="PERIODS[:ACTION]",
                    help="actuator watchdog: no valid control frame for PERIODS sample periods -> ACTION, hold "
                         "(default) or safe=VALUE, e.g. 3 or 3:safe=0; on by default (3:hold) with --restart")
+    p.add_argument("--share-bus", action="store_true",
+                   help="start even when another canloop run is on the bus (its frames are heard, or its run "
+                        "directory is up); by default such a run is refused")
     p.add_argument("--live", type=port_number, nargs="?", const=8765, default=None, metavar="PORT",
                    help="serve the running loop over Foxglove's WebSocket protocol on PORT (default 8765; 0: any "
                         "free port): the recording's channels, live; ws://127.0.0.1:PORT in Foxglove")
@@ -84,7 +87,7 @@ def run(args) -> int:
     from canloop.sim.delays import parse_delay
     from canloop.errors import InputError
     from canloop.sim.experiment import ExperimentConfig
-    from canloop.realtime.launcher import Launcher, default_run_dir, live_runs, runs_root
+    from canloop.realtime.launcher import Launcher, default_run_dir, runs_root
     from canloop.sim.setup import LoopSetup
     from canloop.realtime.clock import parse_cpu_list
 
@@ -108,12 +111,15 @@ def run(args) -> int:
     record = Path(args.record) if args.record else run_dir / "canloop.mcap"
     if args.record:
         check_record_path(record)
+    run_bus = bus.per_run(f"{run_dir.resolve()}:{os.getpid()}:{time.time_ns()}")
+    if run_bus is bus and not args.share_bus:  # a bus runs can share (SocketCAN, a chosen group or port); last
+        refuse_busy_bus(bus, runs_root())      # check: it listens on the bus for half a second
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         raise InputError(f"run directory {run_dir}: cannot be created ({err.strerror})") from None
     record = record.resolve()
-    bus = bus.per_run(f"{run_dir.resolve()}:{os.getpid()}:{time.time_ns()}")
+    bus = run_bus
 
     live = None
     if args.live is not None or args.live_host is not None:
@@ -130,9 +136,6 @@ def run(args) -> int:
                      f"at speed {args.speed:g} ({cfg.duration_s / args.speed:.1f} s of wall time) on "
                      f"{bus.interface}:{bus.channel}")
         launcher.log(f"bus {bus.spec()} ({bus.source['channel']}); watch it: canloop dump --bus '{bus.spec()}'")
-    for other in [d for d, spec in live_runs(runs_root()) if spec == bus.spec()]:
-        launcher.log(f"warning: run {other} is up on the same bus ({bus.spec()}); the two loops will hear each "
-                     "other's frames (their E2E and sequence checks reject most, not all): use --bus ...,port=N")
     result = launcher.run()
     for line in result.failures:
         launcher.log(line)
@@ -172,7 +175,11 @@ def report(result, setup, bus) -> dict:
         "ise_simulated": float(simulate(setup.cfg).ise),
         "ise_simulated_coverage": ise_coverage(range(setup.n), setup.h, setup.cfg.ise_window_s),
         "replay": None,
+        "emulated_cpu": False,
     }
+    from canloop.realtime.clock import emulated_cpu
+
+    doc["emulated_cpu"] = emulated_cpu()
     if result.record.exists() and result.record.stat().st_size:
         from canloop.analysis.replay import summarize
         from canloop.errors import InputError
@@ -190,6 +197,27 @@ def report(result, setup, bus) -> dict:
     else:
         doc["failures"].append(f"no recording at {result.record}")
     return doc
+
+
+def refuse_busy_bus(bus, root) -> None:
+    """InputError (one line, exit 2) when another canloop run is on ``bus``: its run directory under ``root`` is
+    up, or its Measurement/Control frames are heard within :data:`canloop.busconf.busio.BUSY_LISTEN_S` (which also
+    finds runs of other checkouts, users or hosts sharing the bus). Two loops on one bus hear each other's frames;
+    their E2E and sequence checks reject most, not all."""
+    from canloop.busconf.busio import BUSY_LISTEN_S, loop_frames_heard
+    from canloop.errors import InputError
+    from canloop.realtime.launcher import live_runs
+
+    others = [d for d, spec in live_runs(root) if spec == bus.spec()]
+    if others:
+        raise InputError(f"bus {bus.spec()} is busy: run {others[0]} is up on it; stop it (scripts/down.sh), "
+                         "choose another bus (--bus), or pass --share-bus to run beside it")
+    heard = loop_frames_heard(bus)
+    if heard:
+        frames = ", ".join(f"{n} {name}" for name, n in sorted(heard.items()))
+        raise InputError(f"bus {bus.spec()} is busy: another canloop run's frames are on it ({frames} in "
+                         f"{BUSY_LISTEN_S:g} s); stop that run, choose another bus (--bus), or pass --share-bus "
+                         "to run beside it")
 
 
 def _realtime(run_dir) -> dict:
@@ -232,6 +260,10 @@ def human(doc: dict) -> str:
                      f"{fr['rejected']} rejected; overruns {rep['overruns']}")
         lines.append(f"sampling    jitter {_stats(rep['sampling_jitter_ms'], speed)}")
         lines.append(f"actuation   error {_stats(rep['actuation_error_ms'], speed)} (overruns included)")
+    if doc.get("emulated_cpu"):
+        from canloop.realtime.clock import EMULATED_TIMING_NOTE
+
+        lines.append(f"note        {EMULATED_TIMING_NOTE}")
     rt = doc.get("realtime") or {}
     if rt:
         sched = ", ".join(f"{name} {info['scheduler']}" + (f" {info['priority']}" if info.get("priority") else "")
