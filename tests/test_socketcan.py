@@ -232,18 +232,20 @@ def test_candump_captures_the_loop_frame_for_frame_as_recorded(vcan_run):
     data_frames = [f for f in recorded if not f["is_error"]]
     assert len(data_frames) >= 2 * 122 + 80
     key = lambda f: (f["id"], f["is_extended"], base64.b64decode(f["data"]))  # noqa: E731
-    # what the recorder heard: the same frames as candump, in the same order, with the same kernel timestamp
-    # (candump prints it truncated to the microsecond, the recording keeps a float); candump ran before and after
-    # the recorder, so the recording is a stretch of candump's log. The recorder's own heartbeats (recorded as
-    # sent, at its clock) are among candump's frames too.
-    heard = [f for f in data_frames if f["direction"] == "rx"]
-    own = [f for f in data_frames if f["direction"] == "tx"]
-    theirs = [(d["id"], d["extended"], d["data"]) for d in classic]
-    start = theirs.index(key(heard[0]))
-    stretch = [d for d in classic[start:] if (d["id"], d["extended"], d["data"]) not in {key(f) for f in own}]
-    assert [(d["id"], d["extended"], d["data"]) for d in stretch[:len(heard)]] == [key(f) for f in heard]
+    # what the recorder heard: the same frames as candump with the same kernel timestamps (candump prints them
+    # truncated to the microsecond, the recording keeps a float), in timestamp order; candump ran before and after
+    # the recorder, so the recording is a stretch of candump's log. (Not in candump's printing order: on two CPUs
+    # vcan delivers frames to the sockets in an order that can differ from their timestamps' by a few ms, and
+    # both readers saw the same inversion; the recording keeps the timestamps' order.) The recorder's own
+    # heartbeats (recorded as sent, at its clock) are among candump's frames too.
+    heard = sorted((f for f in data_frames if f["direction"] == "rx"), key=lambda f: f["bus_timestamp_s"])
+    own = {key(f) for f in data_frames if f["direction"] == "tx"}
+    theirs = sorted((d for d in classic if (d["id"], d["extended"], d["data"]) not in own), key=lambda d: d["t"])
+    start = [(d["id"], d["extended"], d["data"]) for d in theirs].index(key(heard[0]))
+    stretch = theirs[start:start + len(heard)]
+    assert [(d["id"], d["extended"], d["data"]) for d in stretch] == [key(f) for f in heard]
     assert max(abs(d["t"] - f["bus_timestamp_s"]) for d, f in zip(stretch, heard)) < 2e-6
-    assert all(key(f) in set(theirs) for f in own)
+    assert own <= {(d["id"], d["extended"], d["data"]) for d in classic}
     # and each frame is recorded at that instant (in experiment time: t0 + (timestamp - t0) x speed), so the
     # recording's order is the bus's even when the recorder reads late
     t0 = vcan_run["recording"].metadata["clock"]["t0_wall_ns"] / 1e9
