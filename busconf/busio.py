@@ -373,18 +373,19 @@ def format_candump_line(msg: Any, channel: str) -> str:
 
 
 #: the frames that say a canloop loop is running on a bus (sent every sampling period by the sensor and the
-#: controller)
-LOOP_MESSAGES = ("Measurement", "Control")
-#: how long ``canloop run`` listens before it starts: a run at real time (or faster) sends a Measurement frame at
-#: least every h = 0.33 s
-BUSY_LISTEN_S = 0.5
+#: controller, every second of experiment time by each node's heartbeat)
+LOOP_MESSAGES = ("Measurement", "Control", "SensorHeartbeat", "ControllerHeartbeat", "ActuatorHeartbeat")
+#: how long ``canloop run`` listens before it starts (it stops at the first frame): a run at a third of real time
+#: or faster sends a Measurement frame at least every second (h / speed); a slower one may go unheard (its run
+#: directory, when under the same runs folder, is still found)
+BUSY_LISTEN_S = 1.0
 
 
 def loop_frames_heard(config: BusConfig, window_s: float = BUSY_LISTEN_S,
                       messages: tuple[str, ...] = LOOP_MESSAGES) -> dict[str, int]:
-    """Listen on the bus for ``window_s`` seconds for another loop's frames: {message name: frames heard}
-    (empty when the bus is quiet). Only valid frames of ``messages`` count (the E2E check passes), so
-    background traffic and intruder junk do not make a bus busy."""
+    """Listen on the bus up to ``window_s`` seconds for another loop's frames: {message name: frames heard},
+    returned at the first one (empty when the bus is quiet). Only valid frames of ``messages`` count (the E2E
+    check passes), so background traffic and intruder junk do not make a bus busy."""
     from canloop.busconf.codec import FrameCodec, FrameRejected
 
     codec = FrameCodec()
@@ -397,7 +398,7 @@ def loop_frames_heard(config: BusConfig, window_s: float = BUSY_LISTEN_S,
     bus = open_bus(config, can_filters=filters, error_frames=False, receive_buffer_bytes=0)
     try:
         deadline = time.monotonic() + window_s
-        while (left := deadline - time.monotonic()) > 0:
+        while not heard and (left := deadline - time.monotonic()) > 0:
             msg = bus.recv(left)
             if msg is None:
                 continue

@@ -208,11 +208,20 @@ def test_restart_brings_a_killed_controller_back_from_its_last_estimate(tmp_path
 
     report = summarize(rec)
     assert report["faults"]["restarts"] == 1
-    # the bus shows the outage too: the controller's heartbeat stops at the kill and comes back with the restart
-    (loss,) = report["heartbeats"]["lost"]
-    assert loss["node"] == "Controller" and loss["until_s"] is not None
-    assert loss["last_s"] <= restarts[0]["t_s"] <= loss["until_s"] + 0.5
-    assert report["heartbeats"]["nodes"]["Controller"]["last_state"] == "Stopped"
+    # the bus shows the outage too: the controller's heartbeat stops at the kill and comes back with the restart;
+    # reported as a loss when the silence outlasts the heartbeat timeout (3 periods, at least 0.5 s of wall time).
+    # A controller starts in about half a second of wall time (no scipy.signal at start-up), so at speed 4 the
+    # silence can be shorter than the timeout: then no loss may be reported, and a beat is still missing
+    beats = report["heartbeats"]
+    silence_s = beats["nodes"]["Controller"]["max_gap_s"]
+    assert silence_s >= 2 * beats["period_s"]
+    if silence_s > beats["timeout_s"]:
+        (loss,) = beats["lost"]
+        assert loss["node"] == "Controller" and loss["until_s"] is not None
+        assert loss["last_s"] <= restarts[0]["t_s"] <= loss["until_s"] + 0.5
+    else:
+        assert beats["lost"] == []
+    assert beats["nodes"]["Controller"]["last_state"] == "Stopped"
 
 
 def test_ctrl_c_on_up_sh_stops_everything_and_closes_the_recording(tmp_path):

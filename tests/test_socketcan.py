@@ -151,18 +151,24 @@ def vcan_run(tmp_path_factory):
             raw.send(can.Message(arbitration_id=0x80, is_extended_id=False, is_error_frame=True, dlc=8,
                                  data=bytes(8)))
             raw.send(can.Message(arbitration_id=0x123, is_extended_id=False, is_fd=True, data=bytes(range(12))))
-        time.sleep(3 * 0.33 / SPEED)  # loop frames on the bus
-        # the second run: the command line in this process (a new interpreter takes long in the guest)
+        while time.monotonic_ns() < t0_ns + 3 * 0.33 / SPEED * 1e9:  # loop frames on the bus
+            time.sleep(0.05)
+        # the second run: the command line in this process (a new interpreter takes long in the guest), with
+        # another runs folder (so the bus, not the run directory, must give it away) and a run directory that
+        # cannot be created (were it not refused, it would stop there instead of starting a second loop)
         other = base / "other-runs"
+        other.mkdir()
+        (other / "a-file").write_text("")
         stderr = io.StringIO()
         os.environ["CANLOOP_RUNS_DIR"] = str(other)
         try:
             with redirect_stderr(stderr):
-                second["rc"] = app.main(["run", "--duration", "4", "--speed", "20", "--run-dir", str(other / "x")])
+                second["rc"] = app.main(["run", "--duration", "4", "--speed", "20", "--run-dir",
+                                         str(other / "a-file" / "x")])
         finally:
             del os.environ["CANLOOP_RUNS_DIR"]
         second["stderr"] = stderr.getvalue()
-        second["created"] = other.exists()
+        second["created"] = sorted(p.name for p in other.iterdir()) != ["a-file"]
         second["main_still_running"] = proc.poll() is None
         out, err = proc.communicate(timeout=STARTUP_S + 10 * DURATION_S / SPEED + 300)
         for thread in threads:

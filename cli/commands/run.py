@@ -113,7 +113,7 @@ def run(args) -> int:
         check_record_path(record)
     run_bus = bus.per_run(f"{run_dir.resolve()}:{os.getpid()}:{time.time_ns()}")
     if run_bus is bus and not args.share_bus:  # a bus runs can share (SocketCAN, a chosen group or port); last
-        refuse_busy_bus(bus, runs_root())      # check: it listens on the bus for half a second
+        refuse_busy_bus(bus, runs_root())      # check: it listens on the bus up to a second
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
     except OSError as err:
@@ -215,9 +215,9 @@ def refuse_busy_bus(bus, root) -> None:
     heard = loop_frames_heard(bus)
     if heard:
         frames = ", ".join(f"{n} {name}" for name, n in sorted(heard.items()))
-        raise InputError(f"bus {bus.spec()} is busy: another canloop run's frames are on it ({frames} in "
-                         f"{BUSY_LISTEN_S:g} s); stop that run, choose another bus (--bus), or pass --share-bus "
-                         "to run beside it")
+        raise InputError(f"bus {bus.spec()} is busy: another canloop run's frames are on it ({frames} heard "
+                         f"within {BUSY_LISTEN_S:g} s); stop that run, choose another bus (--bus), or pass "
+                         "--share-bus to run beside it")
 
 
 def _realtime(run_dir) -> dict:
