@@ -151,18 +151,24 @@ def vcan_run(tmp_path_factory):
             raw.send(can.Message(arbitration_id=0x80, is_extended_id=False, is_error_frame=True, dlc=8,
                                  data=bytes(8)))
             raw.send(can.Message(arbitration_id=0x123, is_extended_id=False, is_fd=True, data=bytes(range(12))))
-        time.sleep(3 * 0.33 / SPEED)  # loop frames on the bus
-        # the second run: the command line in this process (a new interpreter takes long in the guest)
+        while time.monotonic_ns() < t0_ns + 3 * 0.33 / SPEED * 1e9:  # loop frames on the bus
+            time.sleep(0.05)
+        # the second run: the command line in this process (a new interpreter takes long in the guest), with
+        # another runs folder (so the bus, not the run directory, must give it away) and a run directory that
+        # cannot be created (were it not refused, it would stop there instead of starting a second loop)
         other = base / "other-runs"
+        other.mkdir()
+        (other / "a-file").write_text("")
         stderr = io.StringIO()
         os.environ["CANLOOP_RUNS_DIR"] = str(other)
         try:
             with redirect_stderr(stderr):
-                second["rc"] = app.main(["run", "--duration", "4", "--speed", "20", "--run-dir", str(other / "x")])
+                second["rc"] = app.main(["run", "--duration", "4", "--speed", "20", "--run-dir",
+                                         str(other / "a-file" / "x")])
         finally:
             del os.environ["CANLOOP_RUNS_DIR"]
         second["stderr"] = stderr.getvalue()
-        second["created"] = other.exists()
+        second["created"] = sorted(p.name for p in other.iterdir()) != ["a-file"]
         second["main_still_running"] = proc.poll() is None
         out, err = proc.communicate(timeout=STARTUP_S + 10 * DURATION_S / SPEED + 300)
         for thread in threads:
@@ -232,18 +238,20 @@ def test_candump_captures_the_loop_frame_for_frame_as_recorded(vcan_run):
     data_frames = [f for f in recorded if not f["is_error"]]
     assert len(data_frames) >= 2 * 122 + 80
     key = lambda f: (f["id"], f["is_extended"], base64.b64decode(f["data"]))  # noqa: E731
-    # what the recorder heard: the same frames as candump, in the same order, with the same kernel timestamp
-    # (candump prints it truncated to the microsecond, the recording keeps a float); candump ran before and after
-    # the recorder, so the recording is a stretch of candump's log. The recorder's own heartbeats (recorded as
-    # sent, at its clock) are among candump's frames too.
-    heard = [f for f in data_frames if f["direction"] == "rx"]
-    own = [f for f in data_frames if f["direction"] == "tx"]
-    theirs = [(d["id"], d["extended"], d["data"]) for d in classic]
-    start = theirs.index(key(heard[0]))
-    stretch = [d for d in classic[start:] if (d["id"], d["extended"], d["data"]) not in {key(f) for f in own}]
-    assert [(d["id"], d["extended"], d["data"]) for d in stretch[:len(heard)]] == [key(f) for f in heard]
+    # what the recorder heard: the same frames as candump with the same kernel timestamps (candump prints them
+    # truncated to the microsecond, the recording keeps a float), in timestamp order; candump ran before and after
+    # the recorder, so the recording is a stretch of candump's log. (Not in candump's printing order: on two CPUs
+    # vcan delivers frames to the sockets in an order that can differ from their timestamps' by a few ms, and
+    # both readers saw the same inversion; the recording keeps the timestamps' order.) The recorder's own
+    # heartbeats (recorded as sent, at its clock) are among candump's frames too.
+    heard = sorted((f for f in data_frames if f["direction"] == "rx"), key=lambda f: f["bus_timestamp_s"])
+    own = {key(f) for f in data_frames if f["direction"] == "tx"}
+    theirs = sorted((d for d in classic if (d["id"], d["extended"], d["data"]) not in own), key=lambda d: d["t"])
+    start = [(d["id"], d["extended"], d["data"]) for d in theirs].index(key(heard[0]))
+    stretch = theirs[start:start + len(heard)]
+    assert [(d["id"], d["extended"], d["data"]) for d in stretch] == [key(f) for f in heard]
     assert max(abs(d["t"] - f["bus_timestamp_s"]) for d, f in zip(stretch, heard)) < 2e-6
-    assert all(key(f) in set(theirs) for f in own)
+    assert own <= {(d["id"], d["extended"], d["data"]) for d in classic}
     # and each frame is recorded at that instant (in experiment time: t0 + (timestamp - t0) x speed), so the
     # recording's order is the bus's even when the recorder reads late
     t0 = vcan_run["recording"].metadata["clock"]["t0_wall_ns"] / 1e9
