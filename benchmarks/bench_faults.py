@@ -6,7 +6,8 @@
 - the framed path's cost: one 40 s experiment with every frame encoded and checked (E2E, freshness) against the
   default path that only applies the frames' quantisation (the two give the same result to the bit);
 - with --seeds N: the virtual-time campaign over seeds 0..N-1 for models 1 and 2, the scenario runs that were not
-  survived, per model x scenario x failed check (the campaign's default is one seed, 0);
+  survived, per model x scenario x failed check (the campaign's default is one seed, 0), for the paper's loop
+  without acknowledgements and for the supervised loop with them (issue 9);
 - with --processes: each real-process scenario's wall time, the launcher's detection latency of a SIGKILLed
   node against the sampling period (wall), and the ISE of the process runs against the simulation.
 """
@@ -33,11 +34,12 @@ CHECK_ABBREV = {"kept_sampling": "kept", "ise_bounded": "ise", "no_bad_frame_acc
                 "outage_detected": "outage"}
 
 
-def sweep_seeds(base, seeds: int, models=(1, 2)) -> dict:
+def sweep_seeds(base, seeds: int, models=(1, 2), acknowledge: bool = True) -> dict:
     """The virtual-time campaign on seeds 0..seeds-1 for each model: {(model, scenario): (runs, failed, checks)}.
 
     Same scenarios and the same definition of survived as ``canloop faults`` (:func:`canloop.faults.run_scenario`);
-    the MCAP read-back (records lost) is skipped: it is not part of "survived".
+    the MCAP read-back (records lost) is skipped: it is not part of "survived". ``acknowledge``: the supervised
+    loop (the campaign's default) or the paper's loop without acknowledgements (``canloop faults --no-acknowledge``).
     """
     from collections import Counter
 
@@ -46,7 +48,7 @@ def sweep_seeds(base, seeds: int, models=(1, 2)) -> dict:
     out: dict = {}
     for model in models:
         for seed in range(seeds):
-            cfg = replace(base, model=model, seed=seed)
+            cfg = replace(base, model=model, seed=seed, acknowledge=acknowledge)
             nominal: dict = {}
             for s in SCENARIOS:
                 row = run_scenario(s, cfg, nominal, check_records=False)
@@ -108,8 +110,10 @@ def main() -> None:
     doc = run_campaign(replace(base, watchdog=WATCHDOG))
     print(f"whole virtual-time campaign: {time.perf_counter() - start:.2f} s, all survived: {doc['all_survived']}")
     if args.seeds:
-        print()
-        print(seed_sweep_table(sweep_seeds(base, args.seeds), args.seeds))
+        for acknowledge, title in ((False, "the paper's loop, no acknowledgements (canloop faults --no-acknowledge)"),
+                                   (True, "acknowledged inputs (the campaign's default)")):
+            print()
+            print(seed_sweep_table(sweep_seeds(base, args.seeds, acknowledge=acknowledge), args.seeds, title))
     if args.processes:
         start = time.perf_counter()
         rows = run_process_scenarios(base)

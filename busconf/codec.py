@@ -410,7 +410,7 @@ class FrameCodec:
         if decoded.name == "Control":
             return Control(k=k, u=float(s["u"]))
         if decoded.name == "Actuated":
-            return Actuated(k=k, delay_s=float(s["delay_s"]))
+            return Actuated(k=k, delay_s=float(s["delay_s"]), written=int(s.get("written", 0)))
         if decoded.name.endswith("Heartbeat"):
             table = self.value_table(decoded.name, "state")
             return Heartbeat(

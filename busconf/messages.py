@@ -30,10 +30,16 @@ class Control:
 @dataclass(frozen=True, slots=True)
 class Actuated:
     """Actuator -> controller: u(k) was written to the plant at t_k + delay_s (the measured-delay compensator,
-    :mod:`canloop.nodes.compensation`). The instant is on the time base the nodes share (t_k = t0 + k h)."""
+    :mod:`canloop.nodes.compensation`; the acknowledgements of issue 9, :mod:`canloop.nodes.controller`). The
+    instant is on the time base the nodes share (t_k = t0 + k h)."""
 
     k: int
     delay_s: float
+    written: int = 0  # bit i set: u(k-1-i) was written too (i < WRITTEN_BITS), so one lost report is made good
+
+
+#: samples before k an ``Actuated`` frame reports on (its 4-bit ``written`` signal)
+WRITTEN_BITS = 4
 
 
 @dataclass(frozen=True, slots=True)

@@ -126,11 +126,13 @@ def score_loss(scenario: Scenario, trace: Any) -> Score:
     since no control follows, one at the actuator; counted once)."""
     ev = trace.events
     ctrl_missing = ev.get("controller.missing", 0)
-    # a loss after the last frame a receiver got leaves no gap to see (the watchdog would, had the run gone on)
-    return (_sum(ev, "bus.injected.loss."), ctrl_missing + max(0, ev.get("actuator.missing", 0) - ctrl_missing),
-            {"lost_measurement": ev.get("bus.injected.loss.Measurement", 0),
-             "lost_control": ev.get("bus.injected.loss.Control", 0),
-             "lost_after_last_frame": _lost_after_last(trace)})
+    # a loss after the last frame a receiver got leaves no gap to see (the watchdog would, had the run gone on);
+    # a lost acknowledgement (Actuated) is no gap in the loop: the next one makes it good (its ``written`` bits)
+    # or the controller takes the input as not written (``input_unacknowledged``), counted apart
+    lost = {name: ev.get(f"bus.injected.loss.{name}", 0) for name in ("Measurement", "Control", "Actuated")}
+    return (lost["Measurement"] + lost["Control"], ctrl_missing + max(0, ev.get("actuator.missing", 0) - ctrl_missing),
+            {"lost_measurement": lost["Measurement"], "lost_control": lost["Control"],
+             "lost_acknowledgement": lost["Actuated"], "lost_after_last_frame": _lost_after_last(trace)})
 
 
 def score_duplicates(scenario: Scenario, trace: Any) -> Score:
@@ -366,10 +368,12 @@ def run_scenario(scenario: Scenario, base: ExperimentConfig, nominal: dict[tuple
 
 def run_campaign(base: ExperimentConfig | None = None, names: list[str] | None = None,
                  processes: bool = False, process_options: dict[str, Any] | None = None,
-                 progress: ProgressFn = no_progress) -> dict[str, Any]:
+                 progress: ProgressFn = no_progress, acknowledge: bool = True) -> dict[str, Any]:
     """The whole campaign: ``{"scenarios": [...], "base": {...}, "bounds": {...}}`` (the ``--json`` document);
-    ``progress(label, done, total)`` after each scenario (:mod:`canloop.progress`)."""
-    base = base or ExperimentConfig()
+    ``progress(label, done, total)`` after each scenario (:mod:`canloop.progress`). ``acknowledge``: the loop
+    runs with acknowledged inputs (:attr:`ExperimentConfig.acknowledge`, the default of the campaign: the
+    supervised loop); False: the paper's loop with the watchdog only."""
+    base = replace(base or ExperimentConfig(), acknowledge=acknowledge)
     selected = [s for s in SCENARIOS if names is None or s.name in names]
     nominal: dict[tuple, float] = {}
     results = []
@@ -382,7 +386,8 @@ def run_campaign(base: ExperimentConfig | None = None, names: list[str] | None =
 
         results += run_process_scenarios(base, names=names, progress=progress, **(process_options or {}))
     return {
-        "base": {"model": base.model, "delay": base.delay, "seed": base.seed, "duration_s": base.duration_s},
+        "base": {"model": base.model, "delay": base.delay, "seed": base.seed, "duration_s": base.duration_s,
+                 "acknowledge": base.acknowledge},
         "bounds": {"ise_factor": ISE_BOUND_FACTOR, "y_factor": Y_BOUND_FACTOR,
                    "watchdog_periods": WATCHDOG.periods, "watchdog_margin": WATCHDOG.margin,
                    "watchdog_action": WATCHDOG.action},
@@ -394,7 +399,8 @@ def run_campaign(base: ExperimentConfig | None = None, names: list[str] | None =
 def render_table(doc: dict[str, Any]) -> str:
     """The campaign as a plain-text table (what ``canloop faults`` prints)."""
     b = doc["base"]
-    lines = [f"fault campaign: model {b['model']}, delay {b['delay']}, seed {b['seed']}; survived = kept sampling, "
+    acks = "acknowledged inputs" if b.get("acknowledge") else "no acknowledgements (the paper's loop)"
+    lines = [f"fault campaign: model {b['model']}, delay {b['delay']}, seed {b['seed']}, {acks}; survived = kept sampling, "
              f"ISE <= {doc['bounds']['ise_factor']:g} x fault-free, nothing unsafe applied, outages detected",
              f"{'scenario':24} {'unit':8} {'injected':>8} {'detected':>8} {'survived':>8} {'ISE':>8} "
              f"{'ISE nom.':>8} {'rec. lost':>9}"]

@@ -30,7 +30,10 @@ from canloop.sim.experiment import ExperimentConfig
 # - process-intruder: an intruder process (python -m canloop.faults.intruder) sends forged and then replayed Control
 #   frames at the running loop: every one is rejected by the actuator (by reason) and the run completes;
 # - process-flood: an intruder floods the bus (babbling node at the maximum rate) for a moment: the loop loses
-#   frames, notices (gaps, watchdog), and completes.
+#   frames, notices (gaps, watchdog), and completes; process-flood-unpaced: the same flood as fast as the
+#   intruder's host can send (``--rate 0``, tens of thousands of frames per second on the fallback bus): the
+#   nodes' receive path drops what is not theirs (busconf.codec.Receiver: unknown identifier, before any decode),
+#   the loop keeps sampling, and the ISE stays within the campaign's bound.
 
 PROCESS_SPEED = 10.0
 
@@ -299,9 +302,10 @@ def _kill_controller(restart: bool) -> Callable[[_ScenarioRun], None]:
     return scenario
 
 
-def _intruders_against_the_loop(flood: bool) -> Callable[[_ScenarioRun], None]:
+def _intruders_against_the_loop(flood: bool, unpaced: bool = False) -> Callable[[_ScenarioRun], None]:
     """Intruder processes against the running loop: forged then replayed Control frames (every one must be
-    rejected), or a flood of id 0x001 (the loop must notice and complete)."""
+    rejected), or a flood of id 0x001 (the loop must notice and complete), paced at the CAN bus's maximum frame
+    rate or, ``unpaced``, as fast as the intruder's host can send (``--rate 0``)."""
 
     def scenario(r: _ScenarioRun) -> None:
         base, speed, tmp, ise_nominal = r.base, r.speed, r.tmp, r.ise_nominal
@@ -310,7 +314,7 @@ def _intruders_against_the_loop(flood: bool) -> Callable[[_ScenarioRun], None]:
             plan = [(0.3 * duration, ["--mode", "forged", "--listen", "0.3", "--count", "40", "--rate", "200"]),
                     (0.6 * duration, ["--mode", "replay", "--listen", "0.5", "--count", "40", "--rate", "200"])]
         else:
-            plan = [(0.5 * duration, ["--mode", "flood", "--duration", "0.3"])]
+            plan = [(0.5 * duration, ["--mode", "flood", "--duration", "0.3"] + (["--rate", "0"] if unpaced else []))]
         run = _process_run(base, speed, tmp, during=_intruders(speed, plan), bus_spec=r.bus)
         result, summary = run["result"], run["summary"]
         sent = run["during"] or []
@@ -356,5 +360,8 @@ PROCESS_SCENARIOS: tuple[ProcessScenario, ...] = (
                     "running loop", "frames", _intruders_against_the_loop(flood=False)),
     ProcessScenario("process-flood", "an intruder process floods the bus with id 0x001 at the CAN bus's maximum frame rate for "
                     "0.3 s of wall time", "outages", _intruders_against_the_loop(flood=True)),
+    ProcessScenario("process-flood-unpaced", "as process-flood, unpaced (--rate 0): as fast as the intruder's host "
+                    "can send, many times a CAN bus's rate", "outages",
+                    _intruders_against_the_loop(flood=True, unpaced=True)),
 )
 

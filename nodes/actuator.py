@@ -31,11 +31,11 @@ rules above. A frame that arrives exactly at the deadline is in time.
 from __future__ import annotations
 
 import math
-from collections import Counter
-from collections.abc import Sequence
+from collections import Counter, deque
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
-from canloop.busconf.messages import Control
+from canloop.busconf.messages import WRITTEN_BITS, Actuated, Control
 
 
 @dataclass(frozen=True, slots=True)
@@ -69,7 +69,7 @@ class Actuation:
 
 class Actuator:
     def __init__(self, delays_s: Sequence[float], h: float, t0: float = 0.0, computation_s: float = 0.0,
-                 watchdog: WatchdogSettings | None = None):
+                 watchdog: WatchdogSettings | None = None, report: Callable[[float], float] | None = None):
         self.delays_s = delays_s
         self.h = h
         self.t0 = t0
@@ -81,6 +81,8 @@ class Actuator:
         self.watchdog = watchdog
         self.tripped = False
         self.last_valid_arrival = t0  # the watchdog is armed from t0: the first frame must come in time too
+        self._report = report  # None: the paper's actuator, silent; else the quantiser of the reported delay
+        self._written: deque[int] = deque(maxlen=WRITTEN_BITS + 1)  # the last samples written (for ``report``)
 
     def tau(self, k: int) -> float:
         """Injected delay of sample k (the sequence is repeated if the run outlasts it)."""
@@ -90,10 +92,14 @@ class Actuator:
         """When u(k) is due, after t_k: the injected delay (a compensator's actuator may hold it longer)."""
         return self.tau(k)
 
-    def report(self, k: int, t: float):
-        """What the actuator tells the controller after writing u(k) at t: nothing (the paper's actuator). The
-        measured-delay compensator's actuator returns an ``Actuated`` message (:mod:`canloop.nodes.compensation`)."""
-        return None
+    def report(self, k: int, t: float) -> Actuated | None:
+        """What the actuator tells the controller after writing u(k) at t: nothing (the paper's actuator), or,
+        built with ``report`` (the measured compensator's delay reports, the acknowledgements of issue 9),
+        ``Actuated(k, t - t_k)`` with the delay as the frame carries it."""
+        if self._report is None:
+            return None
+        written = sum(1 << i for i in range(WRITTEN_BITS) if k - 1 - i in self._written)
+        return Actuated(k, self._report(max(0.0, t - (self.t0 + k * self.h))), written)
 
     def on_control(self, t_arrival: float, c: Control) -> Actuation | None:
         if self.last_scheduled_k is not None and c.k <= self.last_scheduled_k:
@@ -126,6 +132,8 @@ class Actuator:
             return None
         self.last_applied_k = a.k
         self.u = a.u
+        if self._report is not None:
+            self._written.append(a.k)
         return a.u
 
     def watchdog_deadline(self) -> float | None:

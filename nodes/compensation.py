@@ -140,15 +140,11 @@ class BufferedActuator(Actuator):
 
 class ReportingActuator(Actuator):
     """The paper's actuator, which also reports each write: ``Actuated(k, t - t_k)`` (quantised as the frame
-    carries it, ``quantise``)."""
+    carries it, ``quantise``): :meth:`Actuator.report`."""
 
     def __init__(self, delays_s: Sequence[float], h: float, quantise: Callable[[float], float] | None = None,
                  **kwargs: Any):
-        super().__init__(delays_s, h, **kwargs)
-        self._quantise = quantise or float
-
-    def report(self, k: int, t: float) -> Actuated:
-        return Actuated(k, self._quantise(max(0.0, t - (self.t0 + k * self.h))))
+        super().__init__(delays_s, h, report=quantise or float, **kwargs)
 
 
 class MeasuredDelayController(AdaptiveController):
@@ -197,6 +193,7 @@ class MeasuredDelayController(AdaptiveController):
     # -- what the actuator reports ------------------------------------------------------------------------------
     def on_actuated(self, report: Actuated) -> None:
         """u(k) was written at t_k + delay_s (the ``Actuated`` frame)."""
+        super().on_actuated(report)  # an acknowledgement too, with ``settings.acknowledged``
         tau = float(report.delay_s)
         if not (math.isfinite(tau) and 0.0 <= tau < self.h):
             self.events["delay_report_outside_period"] += 1

@@ -11,17 +11,33 @@ Numerical guards (each counted in ``events``):
   the last good R, S, T are kept (``design_refused``);
 - covariance wind-up: bounded-trace forgetting in the identifier (``canloop.nodes.identification``);
 - a control signal beyond ``u_limit`` is clipped, and the clipped value is what enters the controller's own past
-  (R's u(k-i)) and the regressor, so neither the integrator in R nor the identifier winds up (``saturated``).
+  (R's u(k-i)) and the regressor, so neither the integrator in R nor the identifier winds up (``saturated``);
+- B(1) of the estimate is kept within [B0(1) / ``gain_band``, B0(1) ``gain_band``], B0 the initial (nominal)
+  estimate's, by projection in the metric of P (:meth:`RecursiveLeastSquares.project_gain`; ``gain_projected``).
+  The true B(1) is A(1) times the static gain whatever the delay (eqs. 18-21), so the band keeps the sign of the
+  loop gain and its size to a factor; 2.5 is the tightest round factor no fault-free run reaches (README).
 
 Sequence supervision (by the sample index k): a k not above the last one is rejected (``duplicate`` or
 ``out_of_order``); a gap of missing samples is counted (``missing``), the actuator is assumed to have held the last
 u through it, and the identifier is not updated until its regressor holds only samples that happened. The
 control law still needs y(k-1), y(k-2) of the missed samples: they are filled with the identified model's
 one-step predictions under the held u (eq. 19/20/21 with the current theta), an observer's estimate of what the
-plant did. (Filling them with the last measured y instead makes the first u after a gap of a few samples during
-a transient jump by an order of magnitude: the S polynomial then differentiates a step that never happened.)
-The controller cannot see a lost *control* frame (no frame reports back what the actuator applied), so after
-one it believes u(k) was applied while the plant held u(k-1).
+plant did, corrected by the measurement that ends the gap (``gap_fill = "smooth"``: :meth:`_smooth_gap`).
+(Filling them with the last measured y instead makes the first u after a gap of a few samples during a transient
+jump by an order of magnitude: the S polynomial then differentiates a step that never happened.) A gap of
+``reentry_gap`` (3) samples or more is an outage: the controller re-enters bumplessly (``reentered``), its past
+outputs and references the present ones and its past inputs the value the plant holds.
+
+Acknowledged inputs (``acknowledged``, :attr:`canloop.sim.experiment.ExperimentConfig.acknowledge`; issue 9).
+Without them the controller cannot see a lost *control* frame, so after one it believes u(k) was applied while
+the plant held u(k-1). With them the actuator reports every write (``Actuated(k, delay, written)``, bit i of
+``written``: u(k-1-i) was written too) and the controller's past inputs are what the plant got: u(k) once
+acknowledged; the value held before it when a later acknowledgement says it was not written
+(``input_not_written``) or when none has come by the measurement of k + 2 (``input_unacknowledged``; the
+watchdog's safe value instead once the actuator's watchdog, ``watchdog``, would have tripped). The identifier is
+updated only when every input of its regressor is known (conditional updating; ``identification_paused``), and
+the control law's integrator never winds up on values that did not reach the plant. Every acknowledgement arrives
+before the next measurement when nothing is lost, so the loop is then the paper's, to the bit.
 
 Restart (:meth:`AdaptiveController.resume`, for a controller node started again mid-run): a new object would
 assume the plant at rest before its first sample and feed the identifier a regressor of zeros that never
@@ -41,9 +57,10 @@ from typing import Callable
 import numpy as np
 
 
+from .actuator import WatchdogSettings
 from .design import DesignRefused, DesignSpec, RST, pole_placement
 from .identification import N_A, RLSSettings, RecursiveLeastSquares, n_b
-from canloop.busconf.messages import Control, Measurement
+from canloop.busconf.messages import WRITTEN_BITS, Actuated, Control, Measurement
 
 
 @dataclass
@@ -53,6 +70,19 @@ class ControllerSettings:
     design: DesignSpec = field(default_factory=DesignSpec)
     u_limit: float | None = None  # |u| <= u_limit when set
     t0: float = 0.0  # the sampling instant of sample 0 (t_k = t0 + k h)
+    # the actuator acknowledges every write (Actuated): the past inputs are what the plant got (module docstring)
+    acknowledged: bool = False
+    # a gap of this many measurements or more is an outage: the controller re-enters bumplessly (module docstring)
+    reentry_gap: int = 3
+    # how the outputs of missing samples are filled for the control law: "smooth" (predicted, then corrected by
+    # the measurement after the gap) or "predict" (the model's one-step predictions only)
+    gap_fill: str = "smooth"
+    # B(1) of the estimate is kept within [B0(1) / gain_band, B0(1) gain_band], B0 the initial estimate's (the
+    # nominal plant's): the sign of the loop gain and its size to a factor (module docstring); None: off
+    gain_band: float | None = 2.5
+    # the actuator's watchdog (the same settings the actuator has): with action "safe", an input presumed lost
+    # that long after the last acknowledged one is the safe value the actuator then writes
+    watchdog: WatchdogSettings | None = None
 
 
 class AdaptiveController:
@@ -69,6 +99,23 @@ class AdaptiveController:
         self._u = [0.0] * depth  # u(k-1), u(k-2), ...
         self._r = [0.0] * depth  # r(k-1), ...
         self._valid = depth  # past samples known to have happened (plant at rest before k = 0)
+        # acknowledged inputs (module docstring): _ok[i] says _u[i] is known to be what the plant got, _hold[i]
+        # that _u[i] is the held value of a sample the controller sent nothing for; _sent: k -> u(k) sent and
+        # not acknowledged yet; _presumed_lost: k -> u(k) sent, never acknowledged, taken as not applied
+        self._acks = settings.acknowledged
+        self._ok = [True] * depth
+        self._hold = [False] * depth
+        self._sent: dict[int, float] = {}
+        self._presumed_lost: dict[int, float] = {}
+        self._head = -1  # the sample _u[0] belongs to (the plant at rest before k = 0)
+        self._last_acknowledged = -1
+        band = settings.gain_band
+        b_nominal = math.fsum(self.rls.settings.initial_theta(settings.model)[N_A:])
+        self._gain_bounds = None
+        if band is not None and b_nominal > 0:
+            self._gain_bounds = (b_nominal / band, b_nominal * band)
+        elif band is not None and b_nominal < 0:
+            self._gain_bounds = (b_nominal * band, b_nominal / band)
         self.last_k: int | None = None
         self.rst: RST | None = None
         self.events: Counter[str] = Counter()
@@ -102,13 +149,26 @@ class AdaptiveController:
         u_ss = y * a_sum / b_sum if abs(b_sum) > 1e-9 and math.isfinite(b_sum) else 0.0
         depth = len(self._y)
         self._y, self._u, self._r = [y] * depth, [u_ss] * depth, [r] * depth
+        self._ok, self._hold = [True] * depth, [False] * depth
+
+    def _reenter(self, y: float, r: float) -> None:
+        """Bumpless re-entry after an outage (module docstring): the past outputs and references are the present
+        ones, the past inputs the value the plant holds."""
+        depth = len(self._y)
+        self._y, self._r = [y] * depth, [r] * depth
+        self._u = [self._u[0]] * depth
+        self._ok = [self._ok[0]] * depth
+        self._hold = [True] * depth
+        self.events["reentered"] += 1
 
     def on_measurement(self, m: Measurement) -> Control | None:
         k, y = m.k, float(m.y)
         if self._resuming and math.isfinite(y):
             self._resuming = False
             self._steady_history(y, float(self.reference(self.settings.t0 + k * self.h)))
-        if self.last_k is not None:
+        if self.last_k is None:
+            self._head = k - 1  # the past before the first measurement: the plant at rest (or resume's steady state)
+        else:
             if k == self.last_k:
                 self.events["duplicate"] += 1
                 return None
@@ -119,17 +179,26 @@ class AdaptiveController:
             if gap > 0:
                 self.events["missing"] += gap
                 for _ in range(gap):  # no measurement, no u: the actuator held the last value
-                    self._push(self._predicted_output(), self._u[0], self._r[0])
+                    self._push(self._predicted_output(), self._u[0], self._r[0], self._ok[0], hold=True)
+                if self.settings.gap_fill == "smooth" and math.isfinite(y):
+                    self._smooth_gap(gap, y)
                 self._valid = 0
+                if gap >= self.settings.reentry_gap and math.isfinite(y):
+                    self._reenter(y, float(self.reference(self.settings.t0 + k * self.h)))
         if not math.isfinite(y):
             self.events["non_finite_measurement"] += 1
             return None
         self.last_k = k
+        if self._acks:
+            self._presume_lost_before(k - 1)
 
-        # Identification: phi(k) = [y(k-1), y(k-2), u(k-1), ...] (eq. 20/21), only over samples that happened.
-        if self._valid >= max(N_A, self._nb):
+        # Identification: phi(k) = [y(k-1), y(k-2), u(k-1), ...] (eq. 20/21), only over samples that happened
+        # and, with acknowledged inputs, only over inputs the plant is known to have got (conditional updating).
+        if self._valid >= max(N_A, self._nb) and all(self._ok[:self._nb]):
             self.last_error = self._identify(k, y)
         else:
+            if self._valid >= max(N_A, self._nb):
+                self.events["identification_paused"] += 1
             self.last_error = float("nan")
 
         # Design: solve the Diophantine equation for the new estimate (eqs. 22-23).
@@ -145,14 +214,87 @@ class AdaptiveController:
             u = math.copysign(limit, u)
             self.events["saturated"] += 1
         self.last_r = r
-        self._push(y, u, r)
+        self._push(y, u, r, not self._acks)
+        if self._acks:
+            self._sent[k] = u
         self._valid += 1
         return Control(k, u)
 
+    # -- acknowledged inputs (module docstring) ---------------------------------------------------------------
+    def on_actuated(self, report: Actuated) -> None:
+        """The actuator wrote u(report.k) to the plant, and of u(k-1) .. u(k-4) those ``report.written`` has a
+        bit for (its ``Actuated`` frame; bit i: u(k-1-i)), so a lost acknowledgement is made good by the next.
+        Without acknowledged inputs (``settings.acknowledged`` off, the paper's loop) the report is ignored."""
+        if not self._acks:
+            return
+        k = report.k
+        self._settle(k, True)
+        for i in range(WRITTEN_BITS):
+            j = k - 1 - i
+            if j >= 0:
+                self._settle(j, bool(report.written >> i & 1))
+
+    def _settle(self, k: int, written: bool) -> None:
+        """What the plant got in sample k is now known: u(k) (written) or the value held before (not written)."""
+        if k in self._sent:
+            u = self._sent.pop(k)
+        elif k in self._presumed_lost:
+            u = self._presumed_lost.pop(k)
+            if written:  # taken as lost, applied after all (its acknowledgement was lost or late)
+                self.events["acknowledged_late"] += 1
+        else:
+            return  # known already, not sent by this node (a restarted node's predecessor), or no longer held
+        if written:
+            self._last_acknowledged = max(self._last_acknowledged, k)
+        i = self._index(k)
+        if i is not None:
+            if not written:
+                u = self._u[i + 1] if i + 1 < len(self._u) else self._u[i]
+                self.events["input_not_written"] += 1
+            self._u[i], self._ok[i] = u, True
+            self._refill_holds(i)
+
+    def _index(self, k: int) -> int | None:
+        """Where u(k) is in the past inputs (_u[0] is u(_head)), or None when it is no longer held."""
+        i = self._head - k
+        return i if 0 <= i < len(self._u) else None
+
+    def _presume_lost_before(self, j: int) -> None:
+        """u(i), i < j, sent and not acknowledged by now: the actuator did not write it (its frame or the
+        acknowledgement was lost); the plant held the value before it. Acknowledgements come one frame after the
+        write, within the period when the delay is, so by the measurement of i + 2 a missing one means lost."""
+        wd = self.settings.watchdog
+        trips_after = None if wd is None or wd.action != "safe" else math.ceil(wd.periods + wd.margin)
+        for i in sorted(k for k in self._sent if k < j):
+            self._presumed_lost[i] = self._sent.pop(i)
+            self.events["input_unacknowledged"] += 1
+            at = self._index(i)
+            if at is None:
+                continue
+            if trips_after is not None and i - self._last_acknowledged >= trips_after:
+                self._u[at] = wd.safe_value  # the watchdog has tripped: the actuator wrote its safe value
+            else:
+                self._u[at] = self._u[at + 1] if at + 1 < len(self._u) else self._u[at]
+            self._ok[at] = False
+            self._refill_holds(at)
+        for i in [k for k in self._presumed_lost if k < j - len(self._u)]:
+            del self._presumed_lost[i]
+
+    def _refill_holds(self, i: int) -> None:
+        """The held values after _u[i] (samples the controller sent nothing for) are what _u[i] is."""
+        for h in range(i - 1, -1, -1):
+            if not self._hold[h]:
+                break
+            self._u[h], self._ok[h] = self._u[h + 1], self._ok[h + 1]
+
     def _identify(self, k: int, y: float) -> float:
-        """One identifier step with y(k) and phi(k) (eq. 20/21); the a-priori prediction error. A compensator's
-        controller (:mod:`canloop.nodes.compensation`) overrides this and :meth:`design_theta`."""
-        return self.rls.update(self.rls.regressor(self._y, self._u), y)
+        """One identifier step with y(k) and phi(k) (eq. 20/21), then the projection of B(1) into its band; the
+        a-priori prediction error. A compensator's controller (:mod:`canloop.nodes.compensation`) overrides this
+        and :meth:`design_theta`."""
+        err = self.rls.update(self.rls.regressor(self._y, self._u), y)
+        if self._gain_bounds is not None and self.rls.project_gain(*self._gain_bounds):
+            self.events["gain_projected"] += 1
+        return err
 
     def design_theta(self) -> list[float]:
         """The model the design solves for, [a_1, a_2, b_1, ..] in eq. 20/21 order: the estimate itself."""
@@ -174,15 +316,33 @@ class AdaptiveController:
             u -= R[i] * self._u[i - 1]
         return u
 
+    def _smooth_gap(self, gap: int, y: float) -> None:
+        """Correct the predicted outputs of the ``gap`` missing samples with the measurement y(k) that ends the
+        gap: the prediction of y(k) misses it by e; a change d of the last filled output moves that prediction by
+        a_1 d (eq. 19-21), so d = e / a_1 makes the filled past consistent with y(k) under the model, and the
+        earlier filled outputs share the correction in proportion (i / gap)."""
+        a1 = self.rls.theta_list()[0]
+        e = y - self._predicted_output()
+        if not (math.isfinite(e) and abs(a1) > 0.1):
+            return
+        d = e / a1
+        for i in range(min(gap, len(self._y))):  # _y[0] is the last missing sample
+            self._y[i] += d * (gap - i) / gap
+
     def _predicted_output(self) -> float:
         """phi^T theta over the history held now: the model's estimate of a sample that was not measured."""
         y_hat = self.rls.predict(self.rls.regressor(self._y, self._u))
         return y_hat if math.isfinite(y_hat) else self._y[0]
 
-    def _push(self, y: float, u: float, r: float) -> None:
+    def _push(self, y: float, u: float, r: float, ok: bool = True, hold: bool = False) -> None:
         self._y.insert(0, y)
         self._y.pop()
         self._u.insert(0, u)
         self._u.pop()
         self._r.insert(0, r)
         self._r.pop()
+        self._ok.insert(0, ok)
+        self._ok.pop()
+        self._hold.insert(0, hold)
+        self._hold.pop()
+        self._head += 1

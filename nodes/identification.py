@@ -130,3 +130,21 @@ class RecursiveLeastSquares:
 
     def theta_list(self) -> list[float]:
         return list(self._theta)
+
+    def project_gain(self, low: float, high: float) -> bool:
+        """Keep B(1) = b_1 + .. + b_nb within [low, high]: when an update has left it outside, move theta to the
+        nearest point of the set in the metric of P^-1 (Goodwin & Sin, *Adaptive Filtering, Prediction and
+        Control*, 1984, sec. 3.7; Astrom & Wittenmark, *Adaptive Control*, sec. 11.4): theta += P c (bound -
+        c^T theta) / (c^T P c), c selecting the b's, so the directions the data have pinned down move least.
+        Returns True when it projected."""
+        b_sum = math.fsum(self._theta[N_A:])
+        if low <= b_sum <= high or not math.isfinite(b_sum):
+            return False
+        bound = low if b_sum < low else high
+        Pc = [math.fsum(row[N_A:]) for row in self._P]  # P c
+        cPc = math.fsum(Pc[N_A:])
+        if not cPc > 0:
+            return False
+        step = (bound - b_sum) / cPc
+        self._theta = [t + step * v for t, v in zip(self._theta, Pc)]
+        return True

@@ -225,8 +225,8 @@ class ControllerDriver(_Driver):
 
         self.controller = setup.controller()
         self.codec = codec or FrameCodec()
-        # the measured compensator's controller also consumes the actuator's reports (Actuated)
-        reports = ("Actuated",) if setup.compensator.reports_actuation else ()
+        # the actuator's reports (Actuated: the measured compensator's delays, the acknowledgements of issue 9)
+        reports = ("Actuated",) if setup.reports_actuation else ()
         self.receiver = Receiver(self.codec, messages=("Measurement",) + reports)
         self.mirror = EventMirror(self.controller.events, sink, self.RENAME)
         cfg = setup.cfg
@@ -356,7 +356,7 @@ class ActuatorDriver(_Driver):
             t_act = t
             self.actuated += 1
             report = self.actuator.report(a.k, t)
-            if report is not None:  # the measured compensator: when u(k) was written, back to the controller
+            if report is not None:  # when u(k) was written, back to the controller (delays, acknowledgements)
                 self.bus.send(self.codec.encode_payload(report))
                 self.frames_sent += 1
         self.mirror.sync(t, a.k)

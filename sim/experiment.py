@@ -76,6 +76,9 @@ class NodeTiming:
 
 
 LOOP_MESSAGES = ("Measurement", "Control")
+#: what the bus faults can hit: the loop's frames and the actuator's reports (Actuated: the measured compensator's
+#: delays, the acknowledgements of ``ExperimentConfig.acknowledge``), which have a fault stream of their own
+FAULTABLE_MESSAGES = LOOP_MESSAGES + ("Actuated",)
 INTRUDER_KINDS = ("random", "forged", "replay")
 
 
@@ -86,7 +89,8 @@ class BusFaults:
     When any is set, every loop frame is encoded by the DBC codec (AUTOSAR E2E profile 2, sequence counter) and
     received through :class:`canloop.busconf.codec.Receiver`, exactly as the node processes do, so a corrupted,
     duplicated, stale or foreign frame is rejected by the real checks, not by a flag. Per frame of a message in
-    ``messages`` sent inside ``window_s``, independently (seeded by ``seed``):
+    ``messages`` sent inside ``window_s``, independently (seeded by ``seed``; the actuator's Actuated reports
+    draw from a stream of their own, so the loop's frames meet the same faults with and without them):
 
     - ``loss``: the frame is sent (it occupies the bus) but never received;
     - ``duplicate``: it is received twice (the second copy one frame time later, like a retransmission);
@@ -108,7 +112,7 @@ class BusFaults:
     duplicate: float = 0.0
     reorder: float = 0.0
     corrupt: float = 0.0
-    messages: tuple[str, ...] = LOOP_MESSAGES
+    messages: tuple[str, ...] = FAULTABLE_MESSAGES
     window_s: tuple[float, float] = (0.0, math.inf)
     reorder_delay_periods: float = 1.5
     intruder: str | None = None
@@ -124,8 +128,8 @@ class BusFaults:
             if not (isinstance(value, (int, float)) and 0.0 <= value <= 1.0):
                 raise InputError(f"bus fault {name} = {value!r}: must be a probability in [0, 1]")
         for name in self.messages:
-            if name not in LOOP_MESSAGES:
-                raise InputError(f"bus fault message {name!r}: must be one of {', '.join(LOOP_MESSAGES)}")
+            if name not in FAULTABLE_MESSAGES:
+                raise InputError(f"bus fault message {name!r}: must be one of {', '.join(FAULTABLE_MESSAGES)}")
         if self.intruder is not None and self.intruder not in INTRUDER_KINDS:
             raise InputError(f"intruder {self.intruder!r}: must be one of {', '.join(INTRUDER_KINDS)}")
         if self.intruder is not None and not self.intruder_period_s > 0:
@@ -177,6 +181,10 @@ class ExperimentConfig:
     compensator: str = "none"
     buffer_s: float | None = None  # buffered: d, 0 <= d < h; None: buffer_percentile of the delays (LoopSetup)
     buffer_percentile: float = 99.0
+    # issue 9: the actuator acknowledges every write (an Actuated frame, as the measured compensator's reports);
+    # the controller then knows which inputs the plant got, adapts only over those and keeps the held value in
+    # its own past (canloop.nodes.controller). Off: the paper's loop, which has no such frame.
+    acknowledge: bool = False
 
     def __post_init__(self) -> None:
         if self.model not in (1, 2):
@@ -234,6 +242,8 @@ class ExperimentConfig:
             rls=rls,
             design=DesignSpec(h=self.h, extra_pole=self.extra_pole),
             u_limit=self.u_limit,
+            acknowledged=self.acknowledge,
+            watchdog=self.watchdog,
         )
 
     def with_(self, **changes) -> "ExperimentConfig":

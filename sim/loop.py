@@ -170,7 +170,7 @@ class _Run:
         ]
         self.bus = CanBusModel(cfg.bitrate_bps, sources=sources, seed=cfg.seed)
         self.timing = cfg.timing
-        self.link = (_FramedLink(codec, cfg.bus_faults, h, setup.compensator.reports_actuation)
+        self.link = (_FramedLink(codec, cfg.bus_faults, h, setup.reports_actuation)
                      if cfg.bus_faults.active else _PlainLink())
 
         nan = np.full(n, np.nan)
@@ -285,13 +285,14 @@ class _Run:
             self.t_act[a.k] = t
             self.applied_k.append(a.k)
             report = self.actuator.report(a.k, t)
-            if report is not None:  # the measured compensator: Actuated(k, delay) back to the controller
+            if report is not None:  # Actuated(k, delay) back to the controller (measured delays, acknowledgements)
                 tx = self.bus.transmit(t + self.timing.actuator_s, self.report_spec.frame_id, self.report_spec.dlc)
                 for t_rx, frame in self.link.send("Actuated", report, tx, self.bus):
                     self.at(t_rx, EventKind.DELIVER_REPORT, frame)
 
     def _on_deliver_report(self, t: float, frame) -> None:
-        """The controller receives an Actuated frame: the instant u(k) was written (the measured compensator)."""
+        """The controller receives an Actuated frame: u(k) was written, and when (the measured compensator's delay,
+        the acknowledgement of ``cfg.acknowledge``)."""
         if self.controller_down:
             return
         report = self.link.to_controller(frame, self.n)
@@ -419,6 +420,7 @@ class _FramedLink:
         self.h = h
         self.rng = np.random.default_rng(np.random.SeedSequence([int(faults.seed), 0xFA017]))
         self.intruder_rng = np.random.default_rng(np.random.SeedSequence([int(faults.seed), 0x1A7]))
+        self.report_rng = np.random.default_rng(np.random.SeedSequence([int(faults.seed), 0xAC4]))
         self.counters = {"Measurement": 0, "Control": 0, "Actuated": 0}
         self.controller_messages = ("Measurement", "Actuated") if reports else ("Measurement",)
         self.controller_rx = Receiver(codec, self.controller_messages)
@@ -439,12 +441,13 @@ class _FramedLink:
         msg = self._encode(name, obj)
         if name == "Control":
             self.sent_control.append(msg)
-        if name not in LOOP_MESSAGES:  # the compensator's report: never faulted, and no draw (the faults of the
-            return [(tx.end_s, (msg, "loop"))]  # loop's frames are the same with and without it)
         f = self.faults
-        draw = self.rng.random(4)  # always four draws per frame: the fault stream does not shift with the rates
-        where = int(self.rng.integers(0, 8))
-        flip = int(self.rng.integers(1, 256))
+        # the actuator's reports draw from their own stream: the loop's frames meet the same faults with and
+        # without them; always four draws per frame: the fault stream does not shift with the rates
+        rng = self.rng if name in LOOP_MESSAGES else self.report_rng
+        draw = rng.random(4)
+        where = int(rng.integers(0, 8))
+        flip = int(rng.integers(1, 256))
         if name not in f.messages or not f.inside(tx.ready_s):
             return [(tx.end_s, (msg, "loop"))]
         if draw[0] < f.loss:

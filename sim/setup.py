@@ -22,7 +22,7 @@ import numpy as np
 
 from canloop.errors import InputError
 from canloop.nodes.actuator import Actuator
-from canloop.nodes.compensation import COMPENSATORS, BufferedActuator, MeasuredDelayController, ReportingActuator
+from canloop.nodes.compensation import COMPENSATORS, BufferedActuator, MeasuredDelayController
 from canloop.nodes.controller import AdaptiveController
 from canloop.nodes.sensor import Sensor
 from canloop.sim.experiment import ExperimentConfig
@@ -96,6 +96,12 @@ class LoopSetup:
         """The compensator's description (:class:`canloop.nodes.compensation.Compensator`)."""
         return COMPENSATORS[self.cfg.compensator]
 
+    @property
+    def reports_actuation(self) -> bool:
+        """The actuator sends Actuated(k, delay) after every write: the measured compensator's delay reports, or
+        the acknowledgements of ``cfg.acknowledge``."""
+        return self.compensator.reports_actuation or self.cfg.acknowledge
+
     @cached_property
     def buffer_s(self) -> float | None:
         """The buffered compensator's d (``cfg.buffer_s`` or :func:`default_buffer_s`); None for the others."""
@@ -126,9 +132,15 @@ class LoopSetup:
         return NODE_BUILDERS[self.cfg.compensator][0](self)
 
     def actuator(self, computation_s: float = 0.0) -> Actuator:
+        kwargs = {}
         """The actuator. ``computation_s``: its modelled computation time (virtual time: the configured
         ``timing.actuator_s``; the processes: 0, their real computation time is in the measured instant)."""
-        return NODE_BUILDERS[self.cfg.compensator][1](self, computation_s=computation_s, watchdog=self.cfg.watchdog)
+        if self.reports_actuation:
+            from canloop.busconf.codec import quantiser
+
+            kwargs["report"] = quantiser("Actuated", "delay_s")
+        return NODE_BUILDERS[self.cfg.compensator][1](self, computation_s=computation_s, watchdog=self.cfg.watchdog,
+                                                      **kwargs)
 
     def counts_as_outage(self, deadline_s: float) -> bool:
         """A watchdog deadline inside the experiment is an outage; one after its end is the loop's last frame
@@ -165,15 +177,11 @@ def _buffered_actuator(setup: LoopSetup, **kwargs) -> Actuator:
     return BufferedActuator(setup.taus, setup.h, setup.buffer_s, **kwargs)
 
 
-def _reporting_actuator(setup: LoopSetup, **kwargs) -> Actuator:
-    from canloop.busconf.codec import quantiser
-
-    return ReportingActuator(setup.taus, setup.h, quantise=quantiser("Actuated", "delay_s"), **kwargs)
 
 
 #: compensator name -> (controller builder, actuator builder), each taking the LoopSetup
 NODE_BUILDERS = {
     "none": (_paper_controller, _paper_actuator),
     "buffered": (_buffered_controller, _buffered_actuator),
-    "measured": (_measured_controller, _reporting_actuator),
+    "measured": (_measured_controller, _paper_actuator),  # the paper's actuator, reporting (reports_actuation)
 }

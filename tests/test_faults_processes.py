@@ -47,3 +47,17 @@ def test_restart_and_intruder_process_against_the_running_loop():
     assert intruder["details"]["actuator_rejected"].get("crc_mismatch") == 40  # the forged ones
     assert intruder["detected"] == intruder["injected"] == 80
     assert intruder["survived"] and intruder["records_lost"] == 0, intruder["checks"]
+
+
+def test_an_unpaced_flood_does_not_take_the_loop():
+    """process-flood-unpaced: an intruder process sends Interference frames as fast as its host can (--rate 0)
+    for 0.3 s of wall time against the running loop. Behaviour: the run completes, every sample is recorded,
+    no flood frame is applied (the actuator consumes Control only), and the ISE is a finite result. The ISE
+    bound and how many frames the flood sent depend on the machine's load: the campaign reports them."""
+    (row,) = run_process_scenarios(ExperimentConfig(), names=["process-flood-unpaced"])
+    d = row["details"]
+    assert d["outcome"] == "completed", d
+    assert d["flood_frames"] > 0 and all(e["returncode"] == 0 for e in d["intruders"])
+    assert row["records_lost"] == 0 and row["checks"]["recording_readable"]
+    assert d["actuator_rejected"] == {}  # nothing reached the actuator's checks: filtered out before them
+    assert math.isfinite(row["ise"])

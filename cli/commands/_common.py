@@ -60,11 +60,15 @@ def add_compensator_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--buffer", type=float, metavar="D",
                    help="buffered: the fixed delay d in seconds, 0 <= d < h (default: the 99th percentile of the "
                         "delay sequence, at least the loop's own delay)")
+    p.add_argument("--acknowledge", action="store_true",
+                   help="the actuator acknowledges every write (an Actuated frame); the controller then adapts only "
+                        "over inputs the plant got and keeps what the plant holds in its own past (issue 9; what "
+                        "canloop faults runs; without faults the result is the same)")
 
 
 def compensator_fields(args) -> dict:
-    """The ExperimentConfig fields --compensator and --buffer give."""
-    return {"compensator": args.compensator, "buffer_s": args.buffer}
+    """The ExperimentConfig fields --compensator, --buffer and --acknowledge give."""
+    return {"compensator": args.compensator, "buffer_s": args.buffer, "acknowledge": args.acknowledge}
 
 
 def print_json(doc) -> None:

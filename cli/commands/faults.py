@@ -27,6 +27,9 @@ def add_arguments(p) -> None:
     p.add_argument("--bus", metavar="SPEC", default=None,
                    help="with --processes: the bus of the process runs, e.g. socketcan:vcan0 (default: udp_multicast, "
                         "hop limit 0, on a free port per scenario)")
+    p.add_argument("--no-acknowledge", dest="acknowledge", action="store_false",
+                   help="run the paper's loop, whose actuator does not acknowledge its writes (default: the "
+                        "supervised loop, with acknowledged inputs: canloop.nodes.controller)")
     p.add_argument("--json", action="store_true", help="print one JSON document")
 
 
@@ -74,7 +77,7 @@ def run(args) -> int:
 
     with TerminalProgress() as progress:  # on stderr, and only when it is a terminal
         doc = run_campaign(base, names=args.only, processes=args.processes, process_options=options,
-                           progress=progress)
+                           progress=progress, acknowledge=args.acknowledge)
     if args.json:
         print_json(doc)
     else:
