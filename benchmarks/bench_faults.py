@@ -43,12 +43,13 @@ def sweep_seeds(base, seeds: int, models=(1, 2), acknowledge: bool = True) -> di
     """
     from collections import Counter
 
-    from canloop.faults.campaign import SCENARIOS, run_scenario
+    from canloop.faults.campaign import MEASUREMENT_TIMEOUT_S, SCENARIOS, run_scenario
 
     out: dict = {}
     for model in models:
         for seed in range(seeds):
-            cfg = replace(base, model=model, seed=seed, acknowledge=acknowledge)
+            cfg = replace(base, model=model, seed=seed, acknowledge=acknowledge,
+                          measurement_timeout_s=MEASUREMENT_TIMEOUT_S if acknowledge else None)
             nominal: dict = {}
             for s in SCENARIOS:
                 row = run_scenario(s, cfg, nominal, check_records=False)
@@ -111,7 +112,7 @@ def main() -> None:
     print(f"whole virtual-time campaign: {time.perf_counter() - start:.2f} s, all survived: {doc['all_survived']}")
     if args.seeds:
         for acknowledge, title in ((False, "the paper's loop, no acknowledgements (canloop faults --no-acknowledge)"),
-                                   (True, "acknowledged inputs (the campaign's default)")):
+                                   (True, "supervised: acknowledged inputs and the measurement timeout (the campaign's default)")):
             print()
             print(seed_sweep_table(sweep_seeds(base, args.seeds, acknowledge=acknowledge), args.seeds, title))
     if args.processes:

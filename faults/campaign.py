@@ -68,6 +68,10 @@ Y_BOUND_FACTOR = 5.0
 BABBLER_ID = 0x001  # the DBC's Interference message: above every loop frame in arbitration
 FAULT_WINDOW_S = (16.0, 18.0)  # a 2 s outage just after the first reference edge, inside the ISE window
 WATCHDOG = WatchdogSettings(periods=3, action="hold")
+# The supervised loop's measurement timeout (experiment seconds): a measurement comes 0.45 ms after t_k on the
+# idle 500 kbit/s bus; 20 ms (6 % of h) leaves room for contention and the processes' scheduling, and is short
+# against the delays the predicted u(k) must still meet (means of 0.12-0.25 s). Chosen before it was measured.
+MEASUREMENT_TIMEOUT_S = 0.02
 # Long enough that unbounded forgetting would have grown P by 0.99^-1212 = 2e5 (the bounded-trace guard's job).
 NO_EXCITATION_S = 400.0
 
@@ -125,12 +129,16 @@ def score_loss(scenario: Scenario, trace: Any) -> Score:
     """Lost frames against the gaps the receivers counted (a lost measurement is one gap at the controller and,
     since no control follows, one at the actuator; counted once)."""
     ev = trace.events
+    # the controller notices a lost measurement as a gap before the next one, or (with a measurement timeout) at
+    # its deadline, when it sends u(k) from the predicted y(k): then the actuator sees no gap for that sample
     ctrl_missing = ev.get("controller.missing", 0)
+    ctrl_predicted = ev.get("controller.measurement_predicted", 0)
     # a loss after the last frame a receiver got leaves no gap to see (the watchdog would, had the run gone on);
     # a lost acknowledgement (Actuated) is no gap in the loop: the next one makes it good (its ``written`` bits)
     # or the controller takes the input as not written (``input_unacknowledged``), counted apart
     lost = {name: ev.get(f"bus.injected.loss.{name}", 0) for name in ("Measurement", "Control", "Actuated")}
-    return (lost["Measurement"] + lost["Control"], ctrl_missing + max(0, ev.get("actuator.missing", 0) - ctrl_missing),
+    return (lost["Measurement"] + lost["Control"],
+            ctrl_missing + ctrl_predicted + max(0, ev.get("actuator.missing", 0) - ctrl_missing),
             {"lost_measurement": lost["Measurement"], "lost_control": lost["Control"],
              "lost_acknowledgement": lost["Actuated"], "lost_after_last_frame": _lost_after_last(trace)})
 
@@ -371,9 +379,11 @@ def run_campaign(base: ExperimentConfig | None = None, names: list[str] | None =
                  progress: ProgressFn = no_progress, acknowledge: bool = True) -> dict[str, Any]:
     """The whole campaign: ``{"scenarios": [...], "base": {...}, "bounds": {...}}`` (the ``--json`` document);
     ``progress(label, done, total)`` after each scenario (:mod:`canloop.progress`). ``acknowledge``: the loop
-    runs with acknowledged inputs (:attr:`ExperimentConfig.acknowledge`, the default of the campaign: the
-    supervised loop); False: the paper's loop with the watchdog only."""
-    base = replace(base or ExperimentConfig(), acknowledge=acknowledge)
+    runs supervised (the campaign's default): acknowledged inputs (:attr:`ExperimentConfig.acknowledge`) and the
+    controller's measurement timeout (:data:`MEASUREMENT_TIMEOUT_S`); False: the paper's loop with the watchdog
+    and the guards that are always on."""
+    base = replace(base or ExperimentConfig(), acknowledge=acknowledge,
+                   measurement_timeout_s=MEASUREMENT_TIMEOUT_S if acknowledge else None)
     selected = [s for s in SCENARIOS if names is None or s.name in names]
     nominal: dict[tuple, float] = {}
     results = []
@@ -387,7 +397,7 @@ def run_campaign(base: ExperimentConfig | None = None, names: list[str] | None =
         results += run_process_scenarios(base, names=names, progress=progress, **(process_options or {}))
     return {
         "base": {"model": base.model, "delay": base.delay, "seed": base.seed, "duration_s": base.duration_s,
-                 "acknowledge": base.acknowledge},
+                 "acknowledge": base.acknowledge, "measurement_timeout_s": base.measurement_timeout_s},
         "bounds": {"ise_factor": ISE_BOUND_FACTOR, "y_factor": Y_BOUND_FACTOR,
                    "watchdog_periods": WATCHDOG.periods, "watchdog_margin": WATCHDOG.margin,
                    "watchdog_action": WATCHDOG.action},
@@ -399,7 +409,8 @@ def run_campaign(base: ExperimentConfig | None = None, names: list[str] | None =
 def render_table(doc: dict[str, Any]) -> str:
     """The campaign as a plain-text table (what ``canloop faults`` prints)."""
     b = doc["base"]
-    acks = "acknowledged inputs" if b.get("acknowledge") else "no acknowledgements (the paper's loop)"
+    acks = (f"supervised (acknowledged inputs, measurement timeout {b['measurement_timeout_s'] * 1e3:g} ms)"
+            if b.get("acknowledge") else "no acknowledgements (the paper's loop)")
     lines = [f"fault campaign: model {b['model']}, delay {b['delay']}, seed {b['seed']}, {acks}; survived = kept sampling, "
              f"ISE <= {doc['bounds']['ise_factor']:g} x fault-free, nothing unsafe applied, outages detected",
              f"{'scenario':24} {'unit':8} {'injected':>8} {'detected':>8} {'survived':>8} {'ISE':>8} "

@@ -77,6 +77,9 @@ class ControllerSettings:
     # how the outputs of missing samples are filled for the control law: "smooth" (predicted, then corrected by
     # the measurement after the gap) or "predict" (the model's one-step predictions only)
     gap_fill: str = "smooth"
+    # when the measurement of sample k has not come this long after t_k, u(k) is computed from the predicted y(k)
+    # (on_timeout); None: the controller waits (the paper's)
+    measurement_timeout_s: float | None = None
     # B(1) of the estimate is kept within [B0(1) / gain_band, B0(1) gain_band], B0 the initial estimate's (the
     # nominal plant's): the sign of the loop gain and its size to a factor (module docstring); None: off
     gain_band: float | None = 2.5
@@ -109,6 +112,7 @@ class AdaptiveController:
         self._presumed_lost: dict[int, float] = {}
         self._head = -1  # the sample _u[0] belongs to (the plant at rest before k = 0)
         self._last_acknowledged = -1
+        self._predicted_run = 0  # samples in a row whose u came from a predicted y (on_timeout)
         band = settings.gain_band
         b_nominal = math.fsum(self.rls.settings.initial_theta(settings.model)[N_A:])
         self._gain_bounds = None
@@ -161,8 +165,33 @@ class AdaptiveController:
         self._hold = [True] * depth
         self.events["reentered"] += 1
 
+    def on_timeout(self, k: int) -> Control | None:
+        """No measurement of sample k came by its deadline (``measurement_timeout_s`` after t_k): u(k) from the
+        model's one-step prediction of y(k), so the plant is not left on u(k-1) for a whole period (module
+        docstring). Not at the start, not after a restart, and not for more than ``reentry_gap - 1`` samples in a
+        row (beyond that it is an outage: re-entry). The identifier is not fed the prediction."""
+        if (self.last_k is None or k != self.last_k + 1 or self._resuming
+                or self._predicted_run >= self.settings.reentry_gap - 1):
+            return None
+        y_hat = self._predicted_output()
+        if not math.isfinite(y_hat):
+            return None
+        self.events["measurement_predicted"] += 1
+        self._valid = 0
+        run = self._predicted_run + 1
+        c = self.on_measurement(Measurement(k, y_hat))
+        self._predicted_run = run
+        return c
+
     def on_measurement(self, m: Measurement) -> Control | None:
         k, y = m.k, float(m.y)
+        if self._predicted_run and self.last_k is not None and k > self.last_k:
+            if self.settings.gap_fill == "smooth" and math.isfinite(y):
+                self._smooth_gap(self._predicted_run + k - self.last_k - 1, y) if k == self.last_k + 1 else None
+            self._predicted_run = 0
+        elif self._predicted_run and self.last_k is not None and k == self.last_k:
+            self.events["late_after_prediction"] += 1
+            return None
         if self._resuming and math.isfinite(y):
             self._resuming = False
             self._steady_history(y, float(self.reference(self.settings.t0 + k * self.h)))

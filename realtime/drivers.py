@@ -233,6 +233,7 @@ class ControllerDriver(_Driver):
         self._window = cfg.ise_window_s
         self.ise = 0.0
         self.last_k: int | None = None
+        self._timed_out: int | None = None  # the sample whose measurement timeout was handled
         # called with (k, theta) after every control frame; the process runtime saves the estimate there so that a
         # restarted controller resumes from it (canloop.realtime.node_main)
         self.checkpoint: Callable[[int, list[float]], None] | None = None
@@ -258,20 +259,41 @@ class ControllerDriver(_Driver):
             return
         if not isinstance(m, Measurement):
             return
-        c = self.controller.on_measurement(m)
+        self._control(self.controller.on_measurement(m), m.k, t_rx, rx_ns, m.y)
+
+    def timeout_due(self) -> float | None:
+        """The experiment instant at which the next sample's measurement is late (``measurement_timeout_s``
+        after its t_k), or None: no timeout configured, nothing measured yet, or this sample's timeout handled."""
+        timeout = self.controller.settings.measurement_timeout_s
+        last = self.controller.last_k
+        if timeout is None or last is None or self._timed_out == last + 1 or last + 1 >= self.setup.n:
+            return None
+        return (last + 1) * self.setup.h + timeout
+
+    def on_timeout(self) -> None:
+        """Measurement k has not come by its deadline: u(k) from the predicted y(k) (AdaptiveController.on_timeout),
+        as the simulation does."""
+        k = self.controller.last_k + 1
+        self._timed_out = k
+        t = self.clock.now()
+        self._control(self.controller.on_timeout(k), k, t, time.perf_counter_ns(), None)
+
+    def _control(self, c: Control | None, k: int, t_rx: float, rx_ns: int, y: float | None) -> None:
+        """Send what the controller computed for sample k, then record it (y: the measurement, None when u came
+        from a predicted y, which the controller's running ISE leaves out)."""
         if c is not None:
             self.bus.send(self.codec.encode_payload(Control(c.k, c.u)))
             self.work_ns.append(time.perf_counter_ns() - rx_ns)
             self.frames_sent += 1
-        self.mirror.sync(t_rx, m.k)
+        self.mirror.sync(t_rx, k)
         if c is None:
             return
         self.last_k = c.k
         h = self.setup.h
         t_k = c.k * h
         r = float(self.controller.reference(t_k))
-        if self._window[0] - 1e-9 <= t_k <= self._window[1] + 1e-9:
-            self.ise += h * (r - m.y) ** 2
+        if y is not None and self._window[0] - 1e-9 <= t_k <= self._window[1] + 1e-9:
+            self.ise += h * (r - y) ** 2
         theta = [float(v) for v in self.controller.theta]
         self.sink.sample({"k": c.k, "t_sample_s": t_k, "r": r, "u": c.u, "theta": theta, "ise": self.ise,
                           "node": self.name})
@@ -288,7 +310,12 @@ class ControllerDriver(_Driver):
                 break
             if self.clock.now() > end_s:
                 break
-            msg = self.bus.recv(POLL_WALL_S)
+            due = self.timeout_due()
+            wait = POLL_WALL_S if due is None else min(POLL_WALL_S, self.clock.wall_seconds_until(due))
+            if wait <= 0:
+                self.on_timeout()
+                continue
+            msg = self.bus.recv(wait)
             if msg is None:
                 self.idle()
             else:

@@ -185,6 +185,9 @@ class ExperimentConfig:
     # the controller then knows which inputs the plant got, adapts only over those and keeps the held value in
     # its own past (canloop.nodes.controller). Off: the paper's loop, which has no such frame.
     acknowledge: bool = False
+    # issue 9: the controller computes u(k) from the predicted y(k) when Measurement k has not come this long after
+    # t_k (experiment seconds; canloop.nodes.controller, AdaptiveController.on_timeout). None: it waits (the paper's)
+    measurement_timeout_s: float | None = None
 
     def __post_init__(self) -> None:
         if self.model not in (1, 2):
@@ -214,6 +217,10 @@ class ExperimentConfig:
                     and 0.0 <= self.buffer_s < self.h):
                 raise InputError(f"buffer {self.buffer_s!r} s: the fixed actuation instant t_k + d must lie within "
                                  f"the sampling period, 0 <= d < h = {self.h:g} s")
+        if self.measurement_timeout_s is not None and not (
+                isinstance(self.measurement_timeout_s, (int, float)) and 0.0 < self.measurement_timeout_s < self.h):
+            raise InputError(f"measurement timeout {self.measurement_timeout_s!r} s: must be within the sampling "
+                             f"period, 0 < timeout < h = {self.h:g} s")
         if not (math.isfinite(self.buffer_percentile) and 0.0 < self.buffer_percentile <= 100.0):
             raise InputError(f"buffer percentile {self.buffer_percentile!r}: must be in (0, 100]")
 
@@ -244,6 +251,7 @@ class ExperimentConfig:
             u_limit=self.u_limit,
             acknowledged=self.acknowledge,
             watchdog=self.watchdog,
+            measurement_timeout_s=self.measurement_timeout_s,
         )
 
     def with_(self, **changes) -> "ExperimentConfig":

@@ -129,6 +129,7 @@ class EventKind(IntEnum):
     INTRUDE = 6
     RESTART = 7
     DELIVER_REPORT = 8  # the measured compensator's Actuated frame; last, so it moves nothing else
+    MEAS_TIMEOUT = 9  # the controller's deadline for a measurement (ControllerSettings.measurement_timeout_s)
 
 
 def simulate(cfg: ExperimentConfig, integrator=PlantIntegrator) -> Trace:
@@ -196,6 +197,7 @@ class _Run:
             EventKind.INTRUDE: self._on_intrude,
             EventKind.RESTART: self._on_restart,
             EventKind.DELIVER_REPORT: self._on_deliver_report,
+            EventKind.MEAS_TIMEOUT: self._on_meas_timeout,
         }
 
     def at(self, t: float, kind: EventKind, payload=None) -> None:
@@ -237,6 +239,17 @@ class _Run:
                 self.at(t_rx, EventKind.DELIVER_MEAS, frame)
         if k + 1 < self.n:
             self.at(self.sensor.instant(k + 1), EventKind.SAMPLE, k + 1)
+        timeout = self.controller.settings.measurement_timeout_s
+        if timeout is not None:
+            self.at(t + timeout, EventKind.MEAS_TIMEOUT, k)
+
+    def _on_meas_timeout(self, t: float, k: int) -> None:
+        """The controller's deadline for Measurement k: if it has not come, u(k) from the predicted y(k)."""
+        if self.controller_down or np.isfinite(self.t_mrx[k]):
+            return
+        c = self.controller.on_timeout(k)
+        if c is not None:
+            self._control(t, k, c)
 
     def _on_deliver_meas(self, t: float, frame) -> None:
         """The controller receives a Measurement: identification, design, and its Control frame on the bus."""
@@ -247,12 +260,15 @@ class _Run:
         if m is None:
             return
         self.t_mrx[m.k] = t
-        c = self.controller.on_measurement(m)
-        self.theta[m.k] = self.controller.theta
-        self.pe[m.k] = self.controller.last_error
+        self._control(t, m.k, self.controller.on_measurement(m))
+
+    def _control(self, t: float, k: int, c) -> None:
+        """What the controller computed at t for sample k: its Control frame on the bus."""
+        self.theta[k] = self.controller.theta
+        self.pe[k] = self.controller.last_error
         if c is None:
             return
-        self.u_k[m.k] = c.u
+        self.u_k[c.k] = c.u
         try:
             c = Control(c.k, self.quantise_u(c.u))
         except ValueError:

@@ -157,7 +157,7 @@ def test_encode_refuses_what_a_receiver_would_reject(codec):
 
 # The DBC's messages by identifier and their E2E data IDs, read from the DBC text here (not through the codec), and
 # each message's layout as busconf/canloop.dbc declares it: the oracle the fuzzed decoder is held to.
-_DBC_IDS = {0x001: "Interference", 0x100: "Control", 0x110: "Measurement", 0x701: "SensorHeartbeat",
+_DBC_IDS = {0x001: "Interference", 0x100: "Control", 0x110: "Measurement", 0x120: "Actuated", 0x701: "SensorHeartbeat",
             0x702: "ControllerHeartbeat", 0x703: "ActuatorHeartbeat", 0x704: "MonitorHeartbeat"}
 _DATA_IDS = {int(frame_id): [int(v, 16) for v in ids.split()] for frame_id, ids in
              re.findall(r'BA_ "E2EDataIDs" BO_ (\d+) "([^"]+)";', DBC_PATH.read_text())}
@@ -176,7 +176,10 @@ def expected_decode(can_id: int, extended: bool, data: bytes):
         return {"seq": int.from_bytes(data[0:4], "little"), "fill": int.from_bytes(data[4:8], "little")}
     if data[0] != crc8_autosar(data[1:] + bytes([_DATA_IDS[can_id][data[1] & 0x0F]])):
         return "crc_mismatch"
-    if data[1] & 0xF0:  # bits 12-15 are reserved
+    if name == "Actuated":  # written bits 12-15, k bytes 2-3, delay_s bytes 4-7 (unsigned, 1 us per bit)
+        return {"written": data[1] >> 4, "k": int.from_bytes(data[2:4], "little"),
+                "delay_s": int.from_bytes(data[4:8], "little") * 1e-06}
+    if data[1] & 0xF0:  # bits 12-15 are reserved (Actuated's written bits)
         return "malformed"
     if name in ("Control", "Measurement"):  # k bytes 2-3, u/y float32 bytes 4-7
         value = struct.unpack("<f", data[4:8])[0]

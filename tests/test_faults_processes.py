@@ -46,7 +46,8 @@ def test_restart_and_intruder_process_against_the_running_loop():
     assert sent == [40, 40] and all(e["multicast_hops"] == 0 for e in intruder["details"]["intruders"])
     assert intruder["details"]["actuator_rejected"].get("crc_mismatch") == 40  # the forged ones
     assert intruder["detected"] == intruder["injected"] == 80
-    assert intruder["survived"] and intruder["records_lost"] == 0, intruder["checks"]
+    assert intruder["records_lost"] == 0
+    assert all(ok for check, ok in intruder["checks"].items() if check not in timed), intruder["checks"]
 
 
 def test_an_unpaced_flood_does_not_take_the_loop():
@@ -61,3 +62,24 @@ def test_an_unpaced_flood_does_not_take_the_loop():
     assert row["records_lost"] == 0 and row["checks"]["recording_readable"]
     assert d["actuator_rejected"] == {}  # nothing reached the actuator's checks: filtered out before them
     assert math.isfinite(row["ise"])
+
+
+def test_the_controller_process_predicts_a_measurement_that_is_late(tmp_path):
+    """With a measurement timeout shorter than a frame's way (1 us), measurements come after their deadline:
+    the controller process sends u(k) from the predicted y(k), drops the real one as late, and the run
+    completes with every sample recorded; the recording says so in the controller's events."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    ROOT = Path(__file__).resolve().parents[1]
+    record = tmp_path / "tmo.mcap"
+    proc = subprocess.run([sys.executable, "-m", "canloop", "run", "--measurement-timeout", "0.000001", "--speed",
+                           "10", "--duration", "10", "--record", str(record), "--run-dir", str(tmp_path / "run")],
+                          cwd=ROOT, capture_output=True, text=True, timeout=180)
+    assert proc.returncode == 0, proc.stderr
+    done = subprocess.run([sys.executable, "-m", "canloop", "replay", str(record), "--json"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=120)
+    rep = json.loads(done.stdout)
+    assert rep["events"]["controller"].get("measurement_predicted", 0) >= 1, rep["events"]

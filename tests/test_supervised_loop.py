@@ -170,3 +170,37 @@ def test_the_campaign_runs_the_supervised_loop_unless_told_not_to():
     assert run_campaign(ExperimentConfig(), names=["loss-10pct"], acknowledge=False)["base"]["acknowledge"] is False
     assert simulate(ExperimentConfig(reference=Reference(), acknowledge=True)).events.get(
         "controller.input_unacknowledged") is None
+
+
+def test_a_late_measurement_is_predicted_and_the_real_one_then_dropped():
+    c = _controller(measurement_timeout_s=0.02)
+    for k in range(4):
+        c.on_measurement(Measurement(k, 0.1 * k))
+    updates = c.rls.updates
+    predicted = c.on_timeout(4)
+    assert predicted is not None and predicted.k == 4
+    assert c.events["measurement_predicted"] == 1 and c.rls.updates == updates  # the identifier is not fed it
+    assert c.on_measurement(Measurement(4, 0.4)) is None  # the real one, too late: u(4) is out already
+    assert c.events["late_after_prediction"] == 1
+    assert c.on_measurement(Measurement(5, 0.5)).k == 5
+    assert c.on_timeout(5) is None  # not for a sample already measured
+    # at most reentry_gap - 1 samples in a row: beyond that it is an outage (re-entry)
+    assert c.on_timeout(6) is not None and c.on_timeout(7) is not None and c.on_timeout(8) is None
+
+
+def test_the_measurement_lost_at_a_reference_edge_is_predicted_and_the_run_survived():
+    """Model 2, seed 26, 10 % loss: Measurement 46 (the edge at 15.18 s) is lost. Waiting, the controller left
+    the plant on u(45) for a period and the ISE was 2.1 x the fault-free run's; with the timeout it sends u(46)
+    from the predicted y(46), and the supervised campaign survives it (the paper's loop does not)."""
+    base = ExperimentConfig(model=2, seed=26)
+    doc = run_campaign(base, names=["loss-10pct"])
+    (row,) = doc["scenarios"]
+    assert doc["base"]["measurement_timeout_s"] == 0.02
+    assert row["survived"], row["checks"]
+    assert row["details"]["events"]["controller.measurement_predicted"] >= 1
+    (paper,) = run_campaign(base, names=["loss-10pct"], acknowledge=False)["scenarios"]
+    assert not paper["survived"] and not paper["checks"]["ise_bounded"]
+    tr = simulate(replace(base, measurement_timeout_s=0.02))
+    assert "controller.measurement_predicted" not in tr.events  # every measurement came in time
+    with pytest.raises(Exception, match="within the sampling period"):
+        ExperimentConfig(measurement_timeout_s=0.5)

@@ -64,11 +64,15 @@ def add_compensator_arguments(p: argparse.ArgumentParser) -> None:
                    help="the actuator acknowledges every write (an Actuated frame); the controller then adapts only "
                         "over inputs the plant got and keeps what the plant holds in its own past (issue 9; what "
                         "canloop faults runs; without faults the result is the same)")
+    p.add_argument("--measurement-timeout", type=positive_float, metavar="S", default=None,
+                   help="when Measurement k has not come S seconds (experiment time) after t_k, the controller "
+                        "sends u(k) from the predicted y(k) (issue 9; canloop faults uses 0.02)")
 
 
 def compensator_fields(args) -> dict:
-    """The ExperimentConfig fields --compensator, --buffer and --acknowledge give."""
-    return {"compensator": args.compensator, "buffer_s": args.buffer, "acknowledge": args.acknowledge}
+    """The ExperimentConfig fields --compensator, --buffer, --acknowledge and --measurement-timeout give."""
+    return {"compensator": args.compensator, "buffer_s": args.buffer, "acknowledge": args.acknowledge,
+            "measurement_timeout_s": args.measurement_timeout}
 
 
 def print_json(doc) -> None:
