@@ -1,0 +1,139 @@
+"""The recorder's records, end to end: a scripted recorder session (frames heard on a bus, node records over the
+record channel, out of order) and a virtual-time recording write the messages pinned here, to the byte.
+
+The digests were taken before the record interface became one Protocol and the recorder a ``can.Listener``
+under a ``can.Notifier`` (issue 15): the same frames and records must give the same recording content.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import queue
+import threading
+import time
+
+import can
+import pytest
+
+from canloop.recording.mcapfile import raw_messages
+
+T0_WALL_NS = 1_700_000_000_123_456_789
+NOW_S = 10.0  # the experiment time the scripted session is at
+
+
+class QueuedBus(can.BusABC):
+    """A bus that hands over the frames queued in it (an exception object in the queue is raised by ``recv``,
+    as a malformed datagram is on the fallback bus) and keeps what is sent."""
+
+    def __init__(self, frames=()):
+        super().__init__(channel="queued")
+        self.queue: queue.Queue = queue.Queue()
+        for frame in frames:
+            self.queue.put(frame)
+        self.sent: list[can.Message] = []
+
+    def _recv_internal(self, timeout):
+        try:
+            item = self.queue.get(timeout=timeout) if timeout else self.queue.get_nowait()
+        except queue.Empty:
+            return None, False
+        if isinstance(item, Exception):
+            raise item
+        return item, False
+
+    def send(self, msg, timeout=None):
+        self.sent.append(msg)
+
+
+class StillClock:
+    """Experiment time standing at :data:`NOW_S` (the recorder reads ``now`` and ``speed``)."""
+
+    speed = 2.0
+
+    def now(self) -> float:
+        return NOW_S
+
+
+def heard_frames() -> list:
+    """Frames as the recorder's bus hands them over: bus timestamps near NOW_S (trusted), one a timestamp of
+    another clock (seconds since boot: replaced by the receive instant), one a malformed datagram."""
+    stamp = lambda t_s: (T0_WALL_NS + t_s / StillClock.speed * 1e9) / 1e9  # noqa: E731
+    return [
+        can.Message(arbitration_id=0x110, data=bytes([1, 2, 3, 4, 5, 6, 7, 8]), timestamp=stamp(9.25), channel="vcan0"),
+        can.Message(arbitration_id=0x100, data=bytes(8), timestamp=stamp(9.5)),
+        ValueError("a datagram that is not a CAN frame"),
+        can.Message(arbitration_id=0x1ABCDEF0, is_extended_id=True, data=b"\xde\xad", timestamp=stamp(9.75)),
+        can.Message(arbitration_id=0x701, data=b"\x05", timestamp=12345.678),
+        can.Message(arbitration_id=0x080, is_error_frame=True, dlc=8, data=bytes(8), timestamp=stamp(9.9)),
+    ]
+
+
+NODE_RECORDS = [
+    {"type": "sample", "sample": {"k": 29, "t_sample_s": 9.57, "u": 0.5, "r": 1.0, "theta": [1.5, -0.25],
+                                  "ise": 0.125, "node": "controller"}},
+    {"type": "sample", "sample": {"k": 29, "t_sample_s": 9.57, "tau_injected_s": 0.1, "t_actuation_s": 9.6705,
+                                  "overrun": False, "node": "actuator"}},
+    {"type": "sample", "sample": {"k": 29, "t_sample_s": 9.5700125, "y": 0.75, "node": "sensor"}},
+    {"type": "event", "node": "actuator", "kind": "overrun", "t_s": 9.8, "detail": {"k": 29, "late_by_s": 0.01}},
+    {"type": "event", "node": "controller", "kind": "rejected", "t_s": None, "detail": {"reason": "crc"}},
+    {"type": "nonsense"},
+    {"type": "sample", "sample": {"k": 30, "t_sample_s": 9.9, "u": -0.5, "node": "controller"}},  # no sensor part
+]
+
+
+def scripted_session(path) -> dict:
+    """A recorder session as the recorder process runs one, on a queued bus and a still clock; its counts."""
+    from canloop.realtime.recorder import BusListener, RecordAssembler
+    from canloop.recording.mcapfile import Recorder
+
+    bus = QueuedBus(heard_frames())
+    recorder = Recorder(path, {"seed": 3, "bus": {"interface": "virtual", "channel": "queued"}}, t0_ns=T0_WALL_NS,
+                        default_channel="queued")
+    assembler = RecordAssembler(recorder, T0_WALL_NS, StillClock.speed)
+    assembler.event("recorder", "start", NOW_S - 1.0, {"pid": 1})
+    listener = BusListener(bus, assembler, StillClock(), T0_WALL_NS).start()
+    deadline = time.monotonic() + 30.0
+    while not bus.queue.empty() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    time.sleep(0.1)  # the frame taken last is recorded
+    listener.stop()
+    for record in NODE_RECORDS:
+        assembler.handle(json.dumps(record).encode())
+    tx = can.Message(arbitration_id=0x704, data=b"\x01\x00", timestamp=0.0)
+    assembler.frame(tx, NOW_S, node="recorder", direction="tx")
+    assembler.event("recorder", "stop", NOW_S, {**assembler.counts, "bus_errors": listener.errors})
+    assembler.close()
+    bus.shutdown()
+    return {**assembler.counts, "bus_errors": listener.errors}
+
+
+def digest(path) -> tuple[int, str]:
+    """How many messages a recording holds and a SHA-256 of all of them (topic, schema, log time, bytes)."""
+    h = hashlib.sha256()
+    messages = raw_messages(path)
+    for topic, schema, schema_data, log_time_ns, data in messages:
+        h.update(f"{topic}\0{schema}\0{log_time_ns}\0".encode() + hashlib.sha256(schema_data).digest() + data)
+    return len(messages), h.hexdigest()
+
+
+def test_a_recorder_session_writes_the_pinned_messages(tmp_path):
+    path = tmp_path / "session.mcap"
+    counts = scripted_session(path)
+    assert counts == {"samples": 4, "events": 4, "frames": 6, "bad_records": 1, "bus_errors": 1}
+    from canloop.recording.mcapfile import read_recording
+
+    rec = read_recording(path)
+    assert [f["t_s"] for f in rec.frames] == pytest.approx([9.25, 9.5, 9.75, 9.9, NOW_S, NOW_S], abs=1e-6)
+    assert [(f["id"], f["direction"]) for f in rec.frames[-2:]] == [(0x701, "rx"), (0x704, "tx")]
+    assert {s["k"]: s["t_sample_s"] for s in rec.samples} == {29: 9.5700125, 30: 9.9}
+    assert digest(path) == (14, "3971755a0727cfaa721259a0fdc30a2c50ea369b9560e7889286afe55d68c40c")
+
+
+def test_a_virtual_time_recording_writes_the_pinned_messages(tmp_path):
+    from canloop.recording.mcapfile import record_trace
+    from canloop.sim.experiment import ExperimentConfig
+    from canloop.sim.loop import simulate
+
+    path = record_trace(simulate(ExperimentConfig(delay="rd100", duration_s=3.0, seed=5)), tmp_path / "vt.mcap")
+    assert digest(path) == (20, "f02e5d6ed01d74b5eed977423b459379cd5ee60dadf443b94098ee0e7ece0352")
