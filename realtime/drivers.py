@@ -12,7 +12,8 @@ the same objects :func:`canloop.sim.loop.simulate` drives in virtual time, built
    at the due instant (absolute sleep with a busy-wait tail) ``Actuator.apply`` and write u to the plant.
 
 A driver only needs a python-can bus (``send``/``recv``), a plant port (``read(k, t) -> (y, y_true)``,
-``write(k, t, u)``), a record sink (``sample(dict)``, ``event(kind, t_s, detail)``), a
+``write(k, t, u)``), a record sink (:class:`canloop.recording.sink.RecordSink`: the driver records its samples
+and its events under its node's name, ``event(name, kind, t_s, detail)``), a
 :class:`~canloop.realtime.clock.Clock` and a stop flag. The node processes give it a udp_multicast or SocketCAN bus and
 loopback sockets (:mod:`canloop.realtime.node_main`); the in-process runtime gives it python-can's virtual
 bus, a shared in-memory plant and threads (:mod:`canloop.realtime.inprocess`).
@@ -46,6 +47,7 @@ from collections import Counter
 from typing import Any, Callable, Protocol
 
 
+from canloop.recording.sink import RecordSink
 from canloop.sim.setup import LoopSetup
 from canloop.nodes.actuator import Actuation
 from canloop.nodes.heartbeat import HeartbeatProducer
@@ -73,27 +75,14 @@ class PlantPort(Protocol):
     def write(self, k: int, t: float, u: float) -> None: ...
 
 
-class RecordSink(Protocol):
-    def sample(self, sample: dict[str, Any]) -> None: ...
-
-    def event(self, kind: str, t_s: float, detail: dict[str, Any] | None = None) -> None: ...
-
-
-class NullSink:
-    def sample(self, sample: dict[str, Any]) -> None:
-        pass
-
-    def event(self, kind: str, t_s: float, detail: dict[str, Any] | None = None) -> None:
-        pass
-
-
 class EventMirror:
-    """Turns a node object's ``events`` Counter into recorded events (one per increment, with sample k)."""
+    """Turns a node object's ``events`` Counter into recorded events of ``node`` (one per increment, with sample k)."""
 
-    def __init__(self, counter: Counter, sink: RecordSink, rename: dict[str, str] | None = None,
+    def __init__(self, counter: Counter, sink: RecordSink, node: str, rename: dict[str, str] | None = None,
                  skip: tuple[str, ...] = ()):
         self.counter = counter
         self.sink = sink
+        self.node = node
         self.rename = rename or {}
         self.skip = skip
         self.seen: Counter = Counter(counter)
@@ -105,7 +94,7 @@ class EventMirror:
                 detail: dict[str, Any] = {"count": new}
                 if k is not None:
                     detail["k"] = k
-                self.sink.event(self.rename.get(kind, kind), t_s, detail)
+                self.sink.event(self.node, self.rename.get(kind, kind), t_s, detail)
             self.seen[kind] = count
 
 
@@ -149,13 +138,13 @@ class _Driver:
         try:
             self.bus.send(self.codec.encode_payload(hb))
         except Exception as err:  # a full socket buffer must not stop the loop; the silence is what supervision sees
-            self.sink.event("heartbeat_send_failed", now, {"why": f"{type(err).__name__}: {err}"})
+            self.sink.event(self.name, "heartbeat_send_failed", now, {"why": f"{type(err).__name__}: {err}"})
             return
         self.heartbeats_sent += 1
 
     def reject(self, err: Any, msg: Any, t: float) -> None:
         self.rejected[err.reason] += 1
-        self.sink.event("rejected", t, {"reason": err.reason, "id": _frame_id(msg), "why": str(err)})
+        self.sink.event(self.name, "rejected", t, {"reason": err.reason, "id": _frame_id(msg), "why": str(err)})
 
     def summary(self) -> dict[str, Any]:
         work = sorted(self.work_ns)
@@ -228,7 +217,7 @@ class ControllerDriver(_Driver):
         # the measured compensator's controller also consumes the actuator's reports (Actuated)
         reports = ("Actuated",) if setup.compensator.reports_actuation else ()
         self.receiver = Receiver(self.codec, messages=("Measurement",) + reports)
-        self.mirror = EventMirror(self.controller.events, sink, self.RENAME)
+        self.mirror = EventMirror(self.controller.events, sink, self.name, self.RENAME)
         cfg = setup.cfg
         self._window = cfg.ise_window_s
         self.ise = 0.0
@@ -318,7 +307,7 @@ class ActuatorDriver(_Driver):
         self.codec = codec or FrameCodec()
         self.receiver = Receiver(self.codec, messages=("Control",))
         # overruns are recorded with their own detail (how late), the rest mirrored from the Actuator's counter
-        self.mirror = EventMirror(self.actuator.events, sink, self.RENAME, skip=("overrun",))
+        self.mirror = EventMirror(self.actuator.events, sink, self.name, self.RENAME, skip=("overrun",))
         self.pending: list[tuple[float, int, Actuation]] = []
         self.recorded: set[int] = set()
         self.actuated = 0
@@ -340,7 +329,7 @@ class ActuatorDriver(_Driver):
         if a is None:
             return
         if a.overrun:
-            self.sink.event("overrun", t_rx, {"k": a.k, "late_by_s": t_rx - a.t_due, "t_due_s": a.t_due})
+            self.sink.event(self.name, "overrun", t_rx, {"k": a.k, "late_by_s": t_rx - a.t_due, "t_due_s": a.t_due})
         heapq.heappush(self.pending, (a.t_apply, a.k, a))
 
     def actuate_due(self) -> None:
@@ -396,8 +385,9 @@ class ActuatorDriver(_Driver):
         t = self.clock.sleep_until(self.actuator.watchdog_deadline())
         safe = self.actuator.on_watchdog(t)
         if self.actuator.tripped:
-            self.sink.event("watchdog_trip", t, {"action": self.actuator.watchdog.action, "safe_value": safe,
-                                                 "last_k": self.actuator.last_scheduled_k})
+            self.sink.event(self.name, "watchdog_trip", t, {"action": self.actuator.watchdog.action,
+                                                            "safe_value": safe,
+                                                            "last_k": self.actuator.last_scheduled_k})
             self.mirror.seen["watchdog_trip"] = self.actuator.events["watchdog_trip"]
         if safe is not None:
             self.plant.write(-1, t, safe)

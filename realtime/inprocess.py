@@ -2,11 +2,13 @@
 
 The sensor, controller and actuator drivers of :mod:`canloop.realtime.drivers` run in three threads on their own
 ``virtual`` buses of one private channel, the plant is a :class:`~canloop.realtime.plant_process.PlantState` behind a
-lock (the same class the plant process serves), and the records go through the same
-:class:`~canloop.realtime.recorder.RecordAssembler` into an MCAP file (:class:`canloop.recording.mcapfile.Recorder`)
-or into memory. Only the transport differs from the five-process run, so this is what the tests use to check
-the loop's behaviour without starting processes. The GIL serialises the threads, so timing is coarser than
-with processes: use a moderate speed factor.
+lock (the same class the plant process serves), the drivers record straight into the same
+:class:`~canloop.realtime.recorder.RecordAssembler` (a :class:`~canloop.recording.sink.RecordSink`), which the
+recorder's :class:`~canloop.realtime.recorder.FrameListener` under a ``can.Notifier`` feeds with the frames of a
+fourth bus, into an MCAP file (:class:`canloop.recording.mcapfile.Recorder`) or into memory. Only the
+transport differs from the five-process run, so this is what the tests use to check the loop's behaviour
+without starting processes. The GIL serialises the threads, so timing is coarser than with processes: use a
+moderate speed factor.
 """
 
 from __future__ import annotations
@@ -55,11 +57,13 @@ def run_inprocess(cfg: Any, speed: float = 10.0, record: str | Path | None = Non
                   timeout_s: float | None = None) -> InprocessRun:
     """Run one experiment (an :class:`~canloop.sim.experiment.ExperimentConfig`) in threads at ``speed``."""
 
+    import can
+
     from canloop.busconf.config import load_bus_config
     from canloop.busconf.busio import open_bus
-    from canloop.realtime.drivers import ActuatorDriver, ControllerDriver, SensorDriver
+    from canloop.realtime.drivers import POLL_WALL_S, ActuatorDriver, ControllerDriver, SensorDriver
     from canloop.sim.setup import LoopSetup
-    from canloop.realtime.recorder import AssemblerSink, BusListener, MemoryBackend, RecordAssembler
+    from canloop.realtime.recorder import FrameListener, MemoryBackend, RecordAssembler
     from canloop.realtime.plant_process import PlantState
 
     setup = LoopSetup(cfg, speed)
@@ -73,12 +77,11 @@ def run_inprocess(cfg: Any, speed: float = 10.0, record: str | Path | None = Non
     # the node objects are built (and their first-call imports done) before t0 is chosen, so that a slow start-up
     # on a loaded machine cannot eat into the lead and make the loop start late
     placeholder = wallclock.Clock(time.monotonic_ns(), speed, spin_ns, should_stop=should_stop)
-    assembler = RecordAssembler(MemoryBackend(), 0, speed)  # replaced below, once t0 is known
-    sinks = {name: AssemblerSink(assembler, name) for name in ("sensor", "controller", "actuator")}
+    assembler = RecordAssembler(MemoryBackend())  # its backend is chosen below, once t0 is known
     drivers = {
-        "sensor": SensorDriver(setup, placeholder, buses["sensor"], plant, sinks["sensor"], should_stop),
-        "controller": ControllerDriver(setup, placeholder, buses["controller"], sinks["controller"], should_stop),
-        "actuator": ActuatorDriver(setup, placeholder, buses["actuator"], plant, sinks["actuator"], should_stop),
+        "sensor": SensorDriver(setup, placeholder, buses["sensor"], plant, assembler, should_stop),
+        "controller": ControllerDriver(setup, placeholder, buses["controller"], assembler, should_stop),
+        "actuator": ActuatorDriver(setup, placeholder, buses["actuator"], plant, assembler, should_stop),
     }
     t0_ns = time.monotonic_ns() + int(start_lead_s * 1e9)
     t0_wall_ns = time.time_ns() + (t0_ns - time.monotonic_ns())
@@ -86,17 +89,13 @@ def run_inprocess(cfg: Any, speed: float = 10.0, record: str | Path | None = Non
     if record is not None:
         from canloop.recording.mcapfile import Recorder
 
-        backend: Any = Recorder(record, {"config": setup.cfg.to_json(), "seed": cfg.seed, "model": cfg.model,
-                                         "delay": cfg.delay, "speed": speed, "runtime": "inprocess",
-                                         "bus": {"interface": "virtual", "channel": channel, "options": {}}},
-                                t0_ns=t0_wall_ns, default_channel=channel)
-    else:
-        backend = MemoryBackend()
-    assembler = RecordAssembler(backend, t0_wall_ns, speed)
+        assembler.backend = Recorder(record, {"config": setup.cfg.to_json(), "seed": cfg.seed, "model": cfg.model,
+                                              "delay": cfg.delay, "speed": speed, "runtime": "inprocess",
+                                              "bus": {"interface": "virtual", "channel": channel, "options": {}}},
+                                     t0_ns=t0_wall_ns, default_channel=channel)
+    backend = assembler.backend
     for driver in drivers.values():
         driver.clock = clock
-    for sink in sinks.values():
-        sink.assembler = assembler
     errors: dict[str, str] = {}
 
     def body(name: str) -> None:
@@ -106,7 +105,8 @@ def run_inprocess(cfg: Any, speed: float = 10.0, record: str | Path | None = Non
             errors[name] = f"{type(err).__name__}: {err}"
             stop_event.set()
 
-    listener = BusListener(buses["recorder"], assembler, clock, t0_wall_ns).start()
+    frames = FrameListener(buses["recorder"], assembler, clock, t0_wall_ns)
+    notifier = can.Notifier(buses["recorder"], [frames], timeout=POLL_WALL_S)
     threads = [threading.Thread(target=body, args=(name,), name=f"canloop-{name}", daemon=True) for name in drivers]
     started = time.monotonic()
     for thread in threads:
@@ -119,7 +119,7 @@ def run_inprocess(cfg: Any, speed: float = 10.0, record: str | Path | None = Non
         stop_event.set()
         for thread in threads:
             thread.join(2.0)
-    listener.stop()
+    notifier.stop()  # its thread ends, then the listener records what is still queued on the bus
     summaries = {name: driver.summary() for name, driver in drivers.items()}
     for name, summary in summaries.items():
         assembler.event(name, "stop", clock.now(), summary)

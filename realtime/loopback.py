@@ -12,11 +12,14 @@ leaving the host and never visible to ``candump``/``canloop dump``), one listeni
 
               Binary (``struct``, little-endian), a few microseconds per message.
 
-``recorder``  nodes send their decoded signals and events to the recorder as JSON objects
-              (``{"type": "sample", "sample": {...}}``, ``{"type": "event", ...}``); frames do not travel here:
-              the recorder hears the CAN bus itself. A node never blocks on this channel: a record that does
-              not fit the socket buffer (a stalled recorder) is dropped and counted, and the node reports the
-              count in its ``stop`` event.
+``recorder``  nodes send their decoded signals and events to the recorder: each call of
+              :class:`canloop.recording.sink.RecordSink` as one JSON object (``{"type": "sample", "sample":
+              {...}}``, ``{"type": "event", "node", "kind", "t_s", "detail"}``, ``{"type": "frame", "node",
+              "t_s", "direction", "frame": {...}}``, the frame's fields as the recording stores them), which
+              the recorder's :meth:`~canloop.realtime.recorder.RecordAssembler.handle` turns back into that
+              call. The nodes send no frames here: the recorder hears the CAN bus itself. A node never blocks
+              on this channel: a record that does not fit the socket buffer (a stalled recorder) is dropped and
+              counted, and the node reports the count in its ``stop`` event.
 
 Addresses: a socket file ``<run dir>/<name>.sock`` when the path fits ``sun_path`` (108 bytes), else the Linux
 abstract namespace (``\\0canloop-<hash of the run dir>-<name>``), which leaves no file behind.
@@ -162,10 +165,10 @@ class PlantClient:
 
 
 class RecordClient:
-    """A node's end of the record side channel. Never blocks, never raises: drops (and counts) instead."""
+    """A node's end of the record side channel, a :class:`~canloop.recording.sink.RecordSink`. Never blocks,
+    never raises: drops (and counts) instead."""
 
-    def __init__(self, addr: str, node: str, timeout_s: float = 30.0, should_stop=None):
-        self.node = node
+    def __init__(self, addr: str, timeout_s: float = 30.0, should_stop=None):
         self.dropped = 0
         self.sent = 0
         try:
@@ -190,11 +193,17 @@ class RecordClient:
             self.sock = None
             self.dropped += 1
 
-    def sample(self, sample: dict[str, Any]) -> None:
-        self._send({"type": "sample", "sample": _finite(sample)})
+    def sample(self, part: dict[str, Any]) -> None:
+        self._send({"type": "sample", "sample": _finite(part)})
 
-    def event(self, kind: str, t_s: float, detail: dict[str, Any] | None = None) -> None:
-        self._send({"type": "event", "node": self.node, "kind": kind, "t_s": t_s, "detail": _finite(detail or {})})
+    def event(self, node: str, kind: str, t_s: float | None, detail: dict[str, Any] | None = None) -> None:
+        self._send({"type": "event", "node": node, "kind": kind, "t_s": t_s, "detail": _finite(detail or {})})
+
+    def frame(self, msg: Any, t_s: float, node: str = "recorder", direction: str = "rx") -> None:
+        from canloop.recording.mcapfile import frame_fields
+
+        fields = {**frame_fields(msg, msg.channel or ""), "timestamp": msg.timestamp}
+        self._send({"type": "frame", "node": node, "t_s": t_s, "direction": direction, "frame": fields})
 
     def close(self) -> None:
         if self.sock is not None:

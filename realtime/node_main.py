@@ -92,14 +92,14 @@ def run_node(name: str, run_dir: str) -> int:
             state = PlantState(setup.cfg.plant, setup.cfg.effects, setup.n)
             state.read(0, 0.0)  # warm-up on a throwaway copy of the state
             state = PlantState(setup.cfg.plant, setup.cfg.effects, setup.n)
-            sink = loopback.RecordClient(loopback.address(run_dir, "recorder"), name, connect_s, stop)
+            sink = loopback.RecordClient(loopback.address(run_dir, "recorder"), connect_s, stop)
             driver = None
         elif name == "recorder":
             return _run_recorder(rd, conf, setup, stop, spin_ns, bus_open)
         else:
             bus = bus_open()
             resources.append(bus)
-            sink = loopback.RecordClient(loopback.address(run_dir, "recorder"), name, connect_s, stop)
+            sink = loopback.RecordClient(loopback.address(run_dir, "recorder"), connect_s, stop)
             plant = None
             if name in ("sensor", "actuator"):
                 plant = loopback.PlantClient(loopback.address(run_dir, "plant"), connect_s, stop)
@@ -115,7 +115,7 @@ def run_node(name: str, run_dir: str) -> int:
         clock = wallclock.Clock(start["t0_ns"], setup.speed, spin_ns, should_stop=stop)
         if driver is not None:
             driver.clock = clock
-        sink.event("start", clock.now(), {"pid": os.getpid(), "realtime": report.to_json()})
+        sink.event(name, "start", clock.now(), {"pid": os.getpid(), "realtime": report.to_json()})
         if name == "controller":
             experiment = setup.cfg.digest()
             driver.checkpoint = lambda k, theta: _save_estimate(rd, k, theta, experiment)
@@ -125,8 +125,10 @@ def run_node(name: str, run_dir: str) -> int:
         if name == "plant":
             from canloop.realtime.plant_process import serve
 
-            serve(state, server, stop, on_event=lambda kind, t, detail: sink.event(kind, clock.now() if t is None
-                                                                                      else t, detail))
+            def on_event(kind: str, t: float | None, detail: dict) -> None:
+                sink.event(name, kind, clock.now() if t is None else t, detail)
+
+            serve(state, server, stop, on_event=on_event)
             wallclock.relax()
             summary = state.summary()
         else:
@@ -137,7 +139,7 @@ def run_node(name: str, run_dir: str) -> int:
         summary["records_dropped"] = sink.dropped
         summary["records_sent"] = sink.sent
         summary["stopped_by"] = "signal" if stop else "done"
-        sink.event("stop", clock.now(), summary)
+        sink.event(name, "stop", clock.now(), summary)
         sink.close()
         return 0
     finally:
@@ -205,7 +207,7 @@ def _resume_after_restart(name: str, driver: Any, rd: RunDir, clock: Any, sink: 
         driver.prime((k_next - 1) % 65536)  # the frame carries k modulo 2^16
     elif name == "actuator":
         driver.receiver.guard.prime("Control", (k_next - 1) % 65536)
-    sink.event("restart", clock.now(), detail)
+    sink.event(name, "restart", clock.now(), detail)
 
 
 def _build_driver(name, setup, bus, plant, sink, stop, spin_ns):
@@ -230,12 +232,16 @@ def _build_driver(name, setup, bus, plant, sink, stop, spin_ns):
 
 def _run_recorder(rd: RunDir, conf: dict, setup, stop, spin_ns: int, bus_open) -> int:
     from canloop.realtime import loopback
-    from canloop.realtime.recorder import BusListener, MonitorHeartbeat, RecordAssembler
+    import can
+
+    from canloop.realtime.drivers import POLL_WALL_S
+    from canloop.realtime.recorder import FrameListener, MonitorHeartbeat, RecordAssembler
     from canloop.recording.mcapfile import Recorder
 
     bus = bus_open()
     server = loopback.MessageServer(loopback.address(rd.path, "recorder"))
     live = None
+    notifier: can.Notifier | None = None
     try:
         ready: dict[str, Any] = {"pid": os.getpid(), "bus": _bus_facts(bus)}
         if conf.get("live"):
@@ -279,10 +285,11 @@ def _run_recorder(rd: RunDir, conf: dict, setup, stop, spin_ns: int, bus_open) -
             metadata["live"] = {"url": live.url}
         recorder = Recorder(conf["record"], metadata, t0_ns=t0_wall_ns, default_channel=conf["bus"].get("channel"),
                             live=live)
-        assembler = RecordAssembler(recorder, t0_wall_ns, setup.speed)
+        assembler = RecordAssembler(recorder)
         assembler.event("recorder", "start", clock.now(), {"pid": os.getpid(), "realtime": report.to_json()})
         cpu_start = time.process_time()
-        listener = BusListener(bus, assembler, clock, t0_wall_ns).start()
+        frames = FrameListener(bus, assembler, clock, t0_wall_ns)
+        notifier = can.Notifier(bus, [frames], timeout=POLL_WALL_S)
         heartbeat = MonitorHeartbeat(bus, assembler, clock)
         while not stop:
             for _conn, data in server.poll(0.05):
@@ -297,12 +304,14 @@ def _run_recorder(rd: RunDir, conf: dict, setup, stop, spin_ns: int, bus_open) -
             for _conn, data in batch:
                 assembler.handle(data)
         heartbeat.send(final=True)
-        listener.stop()
-        assembler.event("recorder", "stop", clock.now(), {**assembler.counts, "bus_errors": listener.errors,
+        notifier.stop()  # its thread ends, then the listener records what is still queued on the bus
+        assembler.event("recorder", "stop", clock.now(), {**assembler.counts, "bus_errors": frames.errors,
                                                          "cpu_loop_s": time.process_time() - cpu_start})
         assembler.close()
         return 0
     finally:
+        if notifier is not None and not notifier.stopped:
+            notifier.stop()
         if live is not None:
             live.close()
         server.close()

@@ -1,10 +1,14 @@
 """The recorder: every frame it hears on the CAN bus and every record the nodes send, into one MCAP file.
 
-Frames come from the bus itself (the recorder is the DBC's passive ``Monitor`` node), stamped with their receive
-time: python-can's timestamp (the kernel's receive time on SocketCAN and udp_multicast, a wall clock) mapped to
-experiment time. Signals and events come over the loopback record channel (:mod:`.loopback`), already in
-experiment time. Written with :class:`canloop.recording.mcapfile.Recorder` (small zstd chunks, so a recorder killed with
-SIGKILL leaves a file whose complete chunks are readable).
+Frames come from the bus itself (the recorder is the DBC's passive ``Monitor`` node): :class:`FrameListener`, a
+``can.Listener`` under a ``can.Notifier`` (python-can's pattern: the Notifier's thread reads the bus and hands
+every frame to its listeners), stamps each with its receive time, python-can's timestamp (the kernel's receive
+time on SocketCAN and udp_multicast, a wall clock) mapped to experiment time (:func:`frame_time`). A receive
+error (a malformed datagram on the fallback bus) is counted and the reading goes on; when the Notifier stops,
+the listener records what is still queued on the bus. Signals and events come over the loopback record channel
+(:mod:`.loopback`), already in experiment time. Everything goes through one
+:class:`canloop.recording.sink.RecordSink` interface into :class:`canloop.recording.mcapfile.Recorder` (small
+zstd chunks, so a recorder killed with SIGKILL leaves a file whose complete chunks are readable).
 
 Sampling instants: only the sensor knows the actual sampling instant of sample k (the frames carry k, not a
 time); :class:`RecordAssembler` holds the controller's and actuator's parts of sample k until the sensor's part
@@ -20,45 +24,46 @@ import time
 from collections import defaultdict
 from typing import Any
 
+import can
+
+from canloop.recording.sink import RecordSink
+
 
 class MemoryBackend:
-    """A stand-in for :class:`canloop.recording.mcapfile.Recorder` that keeps what it is given (in-process runs)."""
+    """A :class:`~canloop.recording.sink.RecordSink` that keeps what it is given (in-process runs): the samples
+    merged by k, the events (``t_s`` experiment seconds) and the frames as ``(msg, node, t_s)``."""
 
     def __init__(self) -> None:
         self.samples: dict[int, dict[str, Any]] = {}
         self.events: list[dict[str, Any]] = []
-        self.frames: list[tuple[Any, str, int]] = []
+        self.frames: list[tuple[Any, str, float]] = []
 
-    def record_sample(self, sample: dict[str, Any]) -> None:
-        merged = self.samples.setdefault(int(sample["k"]), {})
-        for key, value in sample.items():
+    def sample(self, part: dict[str, Any]) -> None:
+        merged = self.samples.setdefault(int(part["k"]), {})
+        for key, value in part.items():
             if value is not None and key != "node":
                 merged[key] = value
 
-    def record_event(self, node: str, kind: str, detail: dict[str, Any] | None = None, t_ns: int | None = None):
-        self.events.append({"node": node, "kind": kind, "detail": dict(detail or {}), "t_ns": t_ns})
+    def event(self, node: str, kind: str, t_s: float | None, detail: dict[str, Any] | None = None) -> None:
+        self.events.append({"node": node, "kind": kind, "detail": dict(detail or {}), "t_s": t_s})
 
-    def record_frame(self, msg: Any, node: str, t_ns: int, direction: str = "rx") -> None:
-        self.frames.append((msg, node, t_ns))
+    def frame(self, msg: Any, t_s: float, node: str = "recorder", direction: str = "rx") -> None:
+        self.frames.append((msg, node, t_s))
 
     def close(self) -> None:
         pass
 
 
 class RecordAssembler:
-    """Routes node records to a Recorder (or :class:`MemoryBackend`) in experiment time; thread-safe."""
+    """A :class:`~canloop.recording.sink.RecordSink` in front of another (a Recorder or a :class:`MemoryBackend`)
+    that writes each part of sample k with the sensor's sampling instant (module docstring); thread-safe."""
 
-    def __init__(self, backend: Any, t0_ns: int, speed: float = 1.0):
+    def __init__(self, backend: RecordSink):
         self.backend = backend
-        self.t0_ns = int(t0_ns)  # the recording's clock reading of experiment time 0
-        self.speed = float(speed)
         self._lock = threading.Lock()
         self._t_sample: dict[int, float] = {}
         self._waiting: dict[int, list[dict[str, Any]]] = defaultdict(list)
         self.counts = {"samples": 0, "events": 0, "frames": 0, "bad_records": 0}
-
-    def t_ns(self, t_s: float) -> int:
-        return self.t0_ns + round(t_s * 1e9)
 
     def sample(self, part: dict[str, Any]) -> None:
         with self._lock:
@@ -74,26 +79,32 @@ class RecordAssembler:
                 self._waiting[k].append(part)
 
     def _write_sample(self, part: dict[str, Any]) -> None:
-        self.backend.record_sample(part)
+        self.backend.sample(part)
         self.counts["samples"] += 1
 
     def event(self, node: str, kind: str, t_s: float | None, detail: dict[str, Any] | None = None) -> None:
         with self._lock:
-            self.backend.record_event(node, kind, detail or {}, None if t_s is None else self.t_ns(t_s))
+            self.backend.event(node, kind, t_s, detail or {})
             self.counts["events"] += 1
 
     def frame(self, msg: Any, t_s: float, node: str = "recorder", direction: str = "rx") -> None:
-        self.backend.record_frame(msg, node, self.t_ns(t_s), direction)
+        self.backend.frame(msg, t_s, node, direction)
         self.counts["frames"] += 1
 
     def handle(self, data: bytes) -> None:
-        """One message of the record channel (JSON, see :mod:`.loopback`)."""
+        """One message of the record channel (JSON, see :mod:`.loopback`): the RecordSink call it carries."""
+        from canloop.recording.mcapfile import frame_message
+
         try:
             obj = json.loads(data)
             if obj["type"] == "sample":
                 self.sample(obj["sample"])
             elif obj["type"] == "event":
                 self.event(obj["node"], obj["kind"], obj.get("t_s"), obj.get("detail"))
+            elif obj["type"] == "frame":
+                fields = obj["frame"]
+                msg = frame_message(fields, fields.get("timestamp") or 0.0, obj["direction"] == "rx")
+                self.frame(msg, float(obj["t_s"]), obj["node"], obj["direction"])
             else:
                 raise ValueError(obj["type"])
         except (ValueError, KeyError, TypeError):
@@ -112,21 +123,6 @@ class RecordAssembler:
         self.backend.close()
 
 
-class AssemblerSink:
-    """A node's :class:`~canloop.realtime.drivers.RecordSink` writing straight into an assembler (in-process runs)."""
-
-    def __init__(self, assembler: RecordAssembler, node: str):
-        self.assembler = assembler
-        self.node = node
-        self.dropped = 0
-
-    def sample(self, sample: dict[str, Any]) -> None:
-        self.assembler.sample(sample)
-
-    def event(self, kind: str, t_s: float, detail: dict[str, Any] | None = None) -> None:
-        self.assembler.event(self.node, kind, t_s, detail)
-
-
 #: wall seconds a received frame's bus timestamp may be older than its reading and still be trusted
 BACKLOG_TRUSTED_S = 60.0
 
@@ -135,13 +131,13 @@ class MonitorHeartbeat:
     """The recorder's own heartbeat (the DBC's Monitor node, 0x704), sent from its main loop on the bus it
     records and recorded as a ``tx`` frame (the bus does not hand a sender its own frames back)."""
 
-    def __init__(self, bus: Any, assembler: RecordAssembler, clock: Any) -> None:
+    def __init__(self, bus: Any, sink: RecordSink, clock: Any) -> None:
         from canloop.busconf.codec import FrameCodec
         from canloop.nodes.heartbeat import HeartbeatProducer
         from canloop.realtime.drivers import heartbeat_period_s
 
         self.bus = bus
-        self.assembler = assembler
+        self.sink = sink
         self.clock = clock
         self.codec = FrameCodec()
         self.producer = HeartbeatProducer("Monitor", heartbeat_period_s("Monitor"))
@@ -160,7 +156,7 @@ class MonitorHeartbeat:
         except Exception:  # a full socket buffer: the silence is what supervision sees
             self.errors += 1
             return
-        self.assembler.frame(msg, now, node="recorder", direction="tx")
+        self.sink.frame(msg, now, node="recorder", direction="tx")
 
 
 def frame_time(msg: Any, clock: Any, t0_wall_ns: int) -> float:
@@ -179,38 +175,34 @@ def frame_time(msg: Any, clock: Any, t0_wall_ns: int) -> float:
     return now
 
 
-class BusListener:
-    """A thread that records every frame heard on ``bus`` until :meth:`stop`."""
+class FrameListener(can.Listener):
+    """The recorder's ``can.Listener``: every frame a ``can.Notifier`` hands it goes to ``sink`` at its
+    :func:`frame_time`; a receive error is counted (``errors``) and the Notifier reads on; :meth:`stop` (which
+    the Notifier calls once its thread has ended) records what is still queued on ``bus``, for up to
+    ``drain_s`` wall seconds::
 
-    def __init__(self, bus: Any, assembler: RecordAssembler, clock: Any, t0_wall_ns: int, poll_s: float = 0.05):
+        frames = FrameListener(bus, assembler, clock, t0_wall_ns)
+        notifier = can.Notifier(bus, [frames], timeout=POLL_WALL_S)
+        ...
+        notifier.stop()
+    """
+
+    def __init__(self, bus: Any, sink: RecordSink, clock: Any, t0_wall_ns: int, drain_s: float = 0.2):
         self.bus = bus
-        self.assembler = assembler
+        self.sink = sink
         self.clock = clock
         self.t0_wall_ns = t0_wall_ns
-        self.poll_s = poll_s
-        self._stop = threading.Event()
+        self.drain_s = drain_s
         self.errors = 0
-        self.thread = threading.Thread(target=self._run, name="recorder-bus", daemon=True)
 
-    def start(self) -> "BusListener":
-        self.thread.start()
-        return self
+    def on_message_received(self, msg: can.Message) -> None:
+        self.sink.frame(msg, frame_time(msg, self.clock, self.t0_wall_ns))
 
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            try:
-                msg = self.bus.recv(self.poll_s)
-            except Exception:  # a malformed datagram on the fallback bus must not stop the recording
-                self.errors += 1
-                continue
-            if msg is not None:
-                self.assembler.frame(msg, frame_time(msg, self.clock, self.t0_wall_ns))
+    def on_error(self, exc: Exception) -> None:
+        self.errors += 1  # a malformed datagram on the fallback bus must not stop the recording
 
-    def stop(self, drain_s: float = 0.2) -> None:
-        """Record what is still queued on the bus (up to ``drain_s``), then stop."""
-        deadline = time.monotonic() + drain_s
-        self._stop.set()
-        self.thread.join()
+    def stop(self) -> None:
+        deadline = time.monotonic() + self.drain_s
         while time.monotonic() < deadline:
             try:
                 msg = self.bus.recv(0)
@@ -218,4 +210,4 @@ class BusListener:
                 break
             if msg is None:
                 break
-            self.assembler.frame(msg, frame_time(msg, self.clock, self.t0_wall_ns))
+            self.on_message_received(msg)

@@ -105,7 +105,7 @@ EVENT_KINDS = (
     "stop",
 )
 
-# Fields of record_sample's dict and the channel each goes to (k and t_sample_s go to both).
+# Fields of Recorder.sample's dict and the channel each goes to (k and t_sample_s go to both).
 SAMPLE_FIELDS = ("r", "y", "u", "theta", "ise")
 ACTUATION_FIELDS = ("tau_injected_s", "t_actuation_s", "overrun")
 _KEY_FIELDS = ("k", "t_sample_s")
@@ -224,6 +224,37 @@ SCHEMAS: dict[str, dict[str, Any]] = {
 }
 
 
+def frame_fields(msg: Any, channel: str) -> dict[str, Any]:
+    """A frame's own fields (``can.Message``) as a recording stores them on ``/can/frames`` and the record channel
+    carries them: id, flags, dlc, the data as base64, the bus channel; read back by :func:`frame_message`."""
+    return {
+        "id": int(msg.arbitration_id),
+        "is_extended": bool(msg.is_extended_id),
+        "is_rtr": bool(msg.is_remote_frame),
+        "is_error": bool(msg.is_error_frame),
+        "dlc": int(msg.dlc),
+        "data": base64.b64encode(bytes(msg.data or b"")).decode("ascii"),
+        "channel": str(channel),
+    }
+
+
+def frame_message(fields: dict[str, Any], timestamp: float, is_rx: bool = True) -> Any:
+    """The ``can.Message`` of :func:`frame_fields`' fields, with ``timestamp`` (seconds)."""
+    import can
+
+    return can.Message(
+        timestamp=timestamp,
+        arbitration_id=fields["id"],
+        is_extended_id=fields["is_extended"],
+        is_remote_frame=fields.get("is_rtr", False),
+        is_error_frame=fields.get("is_error", False),
+        dlc=fields["dlc"],
+        data=base64.b64decode(fields["data"]),
+        channel=fields.get("channel") or None,
+        is_rx=is_rx,
+    )
+
+
 def _stamp(log_time_ns: int) -> dict[str, int]:
     sec, nsec = divmod(int(log_time_ns), 1_000_000_000)
     return {"sec": sec, "nsec": nsec}
@@ -236,7 +267,7 @@ def _float_or_none(value: Any, name: str) -> float | None:
     try:
         number = float(value)
     except (TypeError, ValueError):
-        raise ValueError(f"record_sample: {name} must be a number or None, got {value!r}") from None
+        raise ValueError(f"sample: {name} must be a number or None, got {value!r}") from None
     return number if math.isfinite(number) else None
 
 
@@ -271,11 +302,12 @@ def package_versions() -> dict[str, str]:
 class Recorder:
     """Write one experiment to an MCAP file.
 
-    ``Recorder(path, metadata)`` opens the file and writes the metadata records at once; then
-    :meth:`record_frame`, :meth:`record_sample`, :meth:`record_event` (thread-safe: the real recorder process
-    hears frames on a python-can Notifier thread and node records on another) and finally :meth:`close`
-    (also on ``with`` exit). A chunk is written and flushed to the OS whenever it spans ``chunk_span_s`` of
-    log time or of wall time, or reaches ``chunk_bytes``, so SIGKILL loses at most the last chunk.
+    ``Recorder(path, metadata)`` opens the file and writes the metadata records at once; then the calls of
+    :class:`canloop.recording.sink.RecordSink`, :meth:`frame`, :meth:`sample`, :meth:`event` (thread-safe: the
+    real recorder process hears frames on a python-can Notifier thread and node records on another), each
+    stamped ``log_time = t0_ns + round(t_s * 1e9)``, and finally :meth:`close` (also on ``with`` exit). A chunk
+    is written and flushed to the OS whenever it spans ``chunk_span_s`` of log time or of wall time, or reaches
+    ``chunk_bytes``, so SIGKILL loses at most the last chunk.
 
     ``t0_ns`` is the clock reading of experiment time 0 (see the module docstring); ``default_channel`` names
     the bus for frames whose ``msg.channel`` is unset (defaults to ``metadata["bus"]["channel"]`` if given).
@@ -388,26 +420,17 @@ class Recorder:
 
     # -- API
 
-    def record_frame(self, msg: Any, node: str, t_ns: int, direction: str = "rx") -> None:
-        """Record one control-network frame (a ``can.Message``) seen by ``node`` at clock reading ``t_ns``."""
+    def frame(self, msg: Any, t_s: float, node: str = "recorder", direction: str = "rx") -> None:
+        """Record one control-network frame (a ``can.Message``) that ``node`` heard or sent at ``t_s``."""
         if direction not in ("rx", "tx"):
             raise ValueError(f"direction must be 'rx' or 'tx', got {direction!r}")
-        t_ns = int(t_ns)
-        if t_ns < 0:
-            raise ValueError(f"record_frame: t_ns must be >= 0, got {t_ns}")
+        t_ns = self._log_time(t_s)
         channel = msg.channel if msg.channel is not None else self.default_channel
-        data = bytes(msg.data or b"")
         with self._lock:
             self._frame_seq += 1
             payload = {
                 "header": {"seq": self._frame_seq, "stamp": _stamp(t_ns), "frame_id": str(channel)},
-                "id": int(msg.arbitration_id),
-                "is_extended": bool(msg.is_extended_id),
-                "is_rtr": bool(msg.is_remote_frame),
-                "is_error": bool(msg.is_error_frame),
-                "dlc": int(msg.dlc),
-                "data": base64.b64encode(data).decode("ascii"),
-                "channel": str(channel),
+                **frame_fields(msg, channel),
                 "node": str(node),
                 "direction": direction,
                 "t_s": (t_ns - self.t0_ns) / 1e9,
@@ -415,16 +438,16 @@ class Recorder:
             }
             self._write(FRAMES_TOPIC, "canloop.CanFrame", t_ns, payload, seq=self._frame_seq)
 
-    def record_sample(self, sample: dict[str, Any]) -> None:
+    def sample(self, sample: dict[str, Any]) -> None:
         """Record (part of) sample k: a dict with ``k``, ``t_sample_s`` and any of ``r, y, u, theta, ise``
         (to ``/loop/sample``) and ``tau_injected_s, t_actuation_s, overrun`` (to ``/loop/actuation``); optional
         ``node`` (who recorded it). Missing fields and non-finite numbers are null; an unknown key is a ValueError (a typo would
         otherwise vanish silently)."""
         unknown = set(sample) - _ALL_SAMPLE_KEYS
         if unknown:
-            raise ValueError(f"record_sample: unknown field(s) {sorted(unknown)}; accepted: {sorted(_ALL_SAMPLE_KEYS)}")
+            raise ValueError(f"sample: unknown field(s) {sorted(unknown)}; accepted: {sorted(_ALL_SAMPLE_KEYS)}")
         if "k" not in sample or "t_sample_s" not in sample:
-            raise ValueError("record_sample: 'k' and 't_sample_s' are required")
+            raise ValueError("sample: 'k' and 't_sample_s' are required")
         k = int(sample["k"])
         t_sample_s = float(sample["t_sample_s"])
         node = str(sample.get("node", ""))
@@ -459,19 +482,17 @@ class Recorder:
                 }
                 self._write(ACTUATION_TOPIC, "canloop.LoopActuation", log_time, payload, seq=k)
 
-    def record_event(
-        self, node: str, kind: str, detail: dict[str, Any] | None = None, t_ns: int | None = None
-    ) -> None:
+    def event(self, node: str, kind: str, t_s: float | None, detail: dict[str, Any] | None = None) -> None:
         """Record a node event on ``/nodes/<node>/events``. ``detail`` is any JSON object (``k`` in it, if
-        any, is also stored as the event's ``k``). ``t_ns`` defaults to the latest log time recorded so far,
+        any, is also stored as the event's ``k``). ``t_s`` None: at the latest log time recorded so far,
         which keeps virtual-time runs deterministic; pass it whenever the event's instant is known."""
         if not _NODE_NAME.match(str(node)):
-            raise ValueError(f"record_event: node name {node!r} must match {_NODE_NAME.pattern}")
+            raise ValueError(f"event: node name {node!r} must match {_NODE_NAME.pattern}")
         if not _EVENT_KIND.match(str(kind)):
-            raise ValueError(f"record_event: kind {kind!r} must be lowercase words joined by '_'")
+            raise ValueError(f"event: kind {kind!r} must be lowercase words joined by '_'")
         detail = dict(detail or {})
         with self._lock:
-            log_time = self._last_log_time_ns if t_ns is None else int(t_ns)
+            log_time = self._last_log_time_ns if t_s is None else self._log_time(t_s)
             k = detail.get("k")
             payload = {
                 "stamp": _stamp(log_time),
@@ -541,23 +562,9 @@ class Recording:
     def can_messages(self) -> list[Any]:
         """The frames as ``can.Message`` objects, timestamped with their recorded instant (``log_time``) in
         seconds of the recording's clock."""
-        import can
-
         messages = []
         for frame in self.frames:
-            messages.append(
-                can.Message(
-                    timestamp=frame["log_time_ns"] / 1e9,
-                    arbitration_id=frame["id"],
-                    is_extended_id=frame["is_extended"],
-                    is_remote_frame=frame.get("is_rtr", False),
-                    is_error_frame=frame.get("is_error", False),
-                    dlc=frame["dlc"],
-                    data=base64.b64decode(frame["data"]),
-                    channel=frame.get("channel") or None,
-                    is_rx=frame.get("direction", "rx") == "rx",
-                )
-            )
+            messages.append(frame_message(frame, frame["log_time_ns"] / 1e9, frame.get("direction", "rx") == "rx"))
         return messages
 
 
@@ -747,7 +754,7 @@ def record_trace(trace: Any, path: str | os.PathLike[str], metadata: dict[str, A
                 return value if math.isfinite(value) else None
 
             t_k = float(trace.t[k])
-            rec.record_sample({
+            rec.sample({
                 "k": k, "t_sample_s": t_k, "r": number(trace.r), "y": number(trace.y), "u": number(trace.u),
                 "theta": [float(v) for v in trace.theta[k]], "tau_injected_s": number(trace.tau_injected),
                 "t_actuation_s": number(trace.t_act),

@@ -3,7 +3,32 @@
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
+from pathlib import Path
 from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+#: the command line as a user types it, through this interpreter (so the test's venv and canloop are the ones run)
+CANLOOP = [sys.executable, "-m", "canloop"]
+
+
+def canloop(*args: Any, timeout: float | None = 120, **options: Any) -> subprocess.CompletedProcess:
+    """``python -m canloop ARGS`` run to its end, from the repository (``cwd`` otherwise), its stdout and stderr
+    captured as text; ``options`` go to :func:`subprocess.run` (``env``, ``cwd``, ``stderr``, ...)."""
+    options.setdefault("cwd", ROOT)
+    if "stdout" not in options and "stderr" not in options:
+        options["capture_output"] = True
+    return subprocess.run([*CANLOOP, *map(str, args)], text=True, timeout=timeout, **options)
+
+
+def start_canloop(*args: Any, **options: Any) -> subprocess.Popen:
+    """``python -m canloop ARGS`` started, from the repository (``cwd`` otherwise), stdout and stderr pipes of text
+    unless ``options`` (to :class:`subprocess.Popen`) say otherwise."""
+    options.setdefault("cwd", ROOT)
+    options.setdefault("stdout", subprocess.PIPE)
+    options.setdefault("stderr", subprocess.PIPE)
+    return subprocess.Popen([*CANLOOP, *map(str, args)], text=True, **options)
 
 
 class VirtualClock:
@@ -46,7 +71,8 @@ class ActuatorNode:
     actuations it schedules are carried out at their instants."""
 
     def __init__(self, delay: str = "const:0.01", codec: Any = None) -> None:
-        from canloop.realtime.drivers import ActuatorDriver, LoopSetup, NullSink
+        from canloop.realtime.drivers import ActuatorDriver, LoopSetup
+        from canloop.recording.sink import NullSink
         from canloop.sim.experiment import ExperimentConfig
 
         self.clock, self.plant = VirtualClock(), PlantInput()

@@ -14,8 +14,8 @@ def _recording(tmp_path, bus: dict):
     path = tmp_path / "r.mcap"
     with Recorder(path, {"bus": bus}, t0_ns=10**18) as rec:
         # the channel python-can stamps on a udp_multicast frame is its group, which is no interface name
-        rec.record_frame(can.Message(arbitration_id=0x110, is_extended_id=False, data=bytes(8),
-                                     channel=bus["channel"]), "recorder", 10**18 + 5)
+        rec.frame(can.Message(arbitration_id=0x110, is_extended_id=False, data=bytes(8), channel=bus["channel"]),
+                  5e-9)
     return read_recording(path)
 
 

@@ -36,13 +36,13 @@ def write_trace(path, trace, setup, *, dy=None, dt_act=None, dtheta=None, config
             theta = [float(v) for v in trace.theta[k]]
             if k in dtheta:
                 theta[0] += dtheta[k]
-            rec.record_sample({"k": k, "t_sample_s": t_k, "y": float(trace.y[k]) + dy.get(k, 0.0), "node": "sensor"})
-            rec.record_sample({"k": k, "t_sample_s": t_k, "r": float(trace.r[k]), "u": float(trace.u[k]),
-                               "theta": theta, "node": "controller"})
-            rec.record_sample({"k": k, "t_sample_s": t_k, "tau_injected_s": float(trace.tau_injected[k]),
-                               "t_actuation_s": float(trace.t_act[k]) + dt_act.get(k, 0.0),
-                               "overrun": bool(trace.t_act[k] - t_k > trace.tau_injected[k] + 1e-12),
-                               "node": "actuator"})
+            rec.sample({"k": k, "t_sample_s": t_k, "y": float(trace.y[k]) + dy.get(k, 0.0), "node": "sensor"})
+            rec.sample({"k": k, "t_sample_s": t_k, "r": float(trace.r[k]), "u": float(trace.u[k]),
+                        "theta": theta, "node": "controller"})
+            rec.sample({"k": k, "t_sample_s": t_k, "tau_injected_s": float(trace.tau_injected[k]),
+                        "t_actuation_s": float(trace.t_act[k]) + dt_act.get(k, 0.0),
+                        "overrun": bool(trace.t_act[k] - t_k > trace.tau_injected[k] + 1e-12),
+                        "node": "actuator"})
     return path
 
 
@@ -91,10 +91,10 @@ def test_a_recording_made_through_the_real_record_channel_differs_nowhere(tmp_pa
 
     path = tmp_path / "channel.mcap"
     server = MessageServer(str(tmp_path / "record.sock"))
-    clients = {node: RecordClient(server.addr, node, timeout_s=5.0) for node in ("sensor", "controller", "actuator")}
+    clients = {node: RecordClient(server.addr, timeout_s=5.0) for node in ("sensor", "controller", "actuator")}
     recorder = Recorder(path, {"config": CFG.to_json(), "seed": CFG.seed, "speed": 1.0, "runtime": "processes"},
                         t0_ns=1_700_000_000_000_000_000)
-    assembler = RecordAssembler(recorder, 1_700_000_000_000_000_000, 1.0)
+    assembler = RecordAssembler(recorder)
     try:
         for k in range(trace.t.size):
             t_k = float(trace.t[k])
@@ -212,8 +212,8 @@ def test_an_old_recording_without_a_version_is_read_as_before_and_says_so(tmp_pa
     path = tmp_path / "legacy.mcap"
     with Recorder(path, {"config": legacy, "seed": 7}, t0_ns=0) as rec:
         for k in range(trace.t.size):
-            rec.record_sample({"k": k, "t_sample_s": float(trace.t[k]), "y": float(trace.y[k]),
-                               "r": float(trace.r[k]), "u": float(trace.u[k]), "node": "controller"})
+            rec.sample({"k": k, "t_sample_s": float(trace.t[k]), "y": float(trace.y[k]),
+                        "r": float(trace.r[k]), "u": float(trace.u[k]), "node": "controller"})
     doc = compare_recording(read_recording(path))
     assert doc["summary"]["y"]["max_abs"] == 0.0  # the same experiment as CFG
     assert "before version 1" in doc["config_note"] and "12 fields" in doc["config_note"]

@@ -331,10 +331,10 @@ def _write_mcap(path, case):
 
     with Recorder(path, {"run": {"seed": 1}}) as rec:
         for k in range(case.t.size):
-            rec.record_sample({"k": k, "t_sample_s": float(case.t[k]), "y": float(case.y[k]),
-                               "u": float(case.u[k]), "r": float(case.r[k]) if case.r is not None else None})
-            rec.record_sample({"k": k, "t_sample_s": float(case.t[k]),
-                               "t_actuation_s": float(case.t_act[k]) if np.isfinite(case.t_act[k]) else None})
+            rec.sample({"k": k, "t_sample_s": float(case.t[k]), "y": float(case.y[k]),
+                        "u": float(case.u[k]), "r": float(case.r[k]) if case.r is not None else None})
+            rec.sample({"k": k, "t_sample_s": float(case.t[k]),
+                        "t_actuation_s": float(case.t_act[k]) if np.isfinite(case.t_act[k]) else None})
 
 
 def test_mcap_recording_with_injected_delay(tmp_path, capsys):

@@ -238,7 +238,7 @@ def test_assembler_writes_every_part_with_the_sensors_sampling_instant():
     from canloop.realtime.recorder import MemoryBackend, RecordAssembler
 
     backend = MemoryBackend()
-    asm = RecordAssembler(backend, t0_ns=10**18)
+    asm = RecordAssembler(backend)
     # the controller's part arrives before the sensor's (two connections, either order)
     asm.sample({"k": 4, "t_sample_s": 1.32, "u": 0.5, "node": "controller"})
     assert 4 not in backend.samples  # held until the measured instant is known
@@ -330,17 +330,6 @@ class RecordingPlant:
         self.writes.append((k, t, u))
 
 
-class ListSink:
-    def __init__(self):
-        self.samples, self.events = [], []
-
-    def sample(self, sample):
-        self.samples.append(sample)
-
-    def event(self, kind, t_s, detail=None):
-        self.events.append((kind, t_s, detail or {}))
-
-
 def test_actuator_driver_trips_its_watchdog_and_recovers():
     import time
 
@@ -348,6 +337,7 @@ def test_actuator_driver_trips_its_watchdog_and_recovers():
     from canloop.nodes.actuator import WatchdogSettings
     from canloop.busconf.messages import Control
     from canloop.realtime.drivers import ActuatorDriver
+    from canloop.realtime.recorder import MemoryBackend
     from canloop.sim.setup import LoopSetup
 
     cfg = ExperimentConfig(delay="const:0.1", duration_s=4.0,
@@ -357,21 +347,21 @@ def test_actuator_driver_trips_its_watchdog_and_recovers():
     h = cfg.h
     # control frames for k = 0..3 (2 ms after each sampling instant), then an outage, then k = 9..12 again
     schedule = [(k * h + 0.002, codec.encode_payload(Control(k, 0.1 * (k + 1)))) for k in (0, 1, 2, 3, 9, 10, 11, 12)]
-    plant, sink = RecordingPlant(), ListSink()
+    plant, sink = RecordingPlant(), MemoryBackend()
     clock = wallclock.Clock(time.monotonic_ns(), 20.0)
     bus = ScheduledBus(clock, schedule)
     driver = ActuatorDriver(setup, clock, bus, plant, sink, lambda: False, codec)
     clock.t0_ns = time.monotonic_ns() + 50_000_000  # t = 0 in 50 ms of wall time, once everything is built
     driver.run()
-    trips = [e for e in sink.events if e[0] == "watchdog_trip"]
-    assert len(trips) == 1
+    trips = [e["t_s"] for e in sink.events if e["kind"] == "watchdog_trip"]
+    assert len(trips) == 1 and {e["node"] for e in sink.events} == {"actuator"}
     # deadline = last valid arrival (k = 3) + (2 + 0.5) h; the trip is at it (never before), and before the
     # stream returns (how soon after the deadline is timing, measured by benchmarks/bench_timing.py)
     deadline = bus.delivered[3] + 2.5 * h
-    assert deadline - 1e-8 <= trips[0][1] < bus.delivered[4]
+    assert deadline - 1e-8 <= trips[0] < bus.delivered[4]
     safe_writes = [w for w in plant.writes if w[2] == -0.25]
-    assert len(safe_writes) == 1 and safe_writes[0][1] == pytest.approx(trips[0][1], abs=1e-6)
-    assert any(e[0] == "watchdog_recover" for e in sink.events)
+    assert len(safe_writes) == 1 and safe_writes[0][1] == pytest.approx(trips[0], abs=1e-6)
+    assert any(e["kind"] == "watchdog_recover" for e in sink.events)
     applied = [w[0] for w in plant.writes if w[0] >= 0]
     assert applied == [0, 1, 2, 3, 9, 10, 11, 12]  # after recovery the stream is applied again
     for k, t, _u in plant.writes:

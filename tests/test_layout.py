@@ -69,11 +69,11 @@ def test_the_plotted_paths_find_numbers_in_a_process_recording(tmp_path):
     number in some message of its topic, as Foxglove needs to draw it."""
     path = tmp_path / "parts.mcap"
     with Recorder(path, {}, t0_ns=10**18) as rec:
-        rec.record_sample({"k": 0, "t_sample_s": 0.0, "y": 0.5, "node": "sensor"})
-        rec.record_sample({"k": 0, "t_sample_s": 0.0, "r": 1.0, "u": 2.0, "theta": [1, 2, 3, 4, 5],
-                           "node": "controller"})
-        rec.record_sample({"k": 0, "t_sample_s": 0.0, "tau_injected_s": 0.1, "t_actuation_s": 0.11,
-                           "node": "actuator"})
+        rec.sample({"k": 0, "t_sample_s": 0.0, "y": 0.5, "node": "sensor"})
+        rec.sample({"k": 0, "t_sample_s": 0.0, "r": 1.0, "u": 2.0, "theta": [1, 2, 3, 4, 5],
+                    "node": "controller"})
+        rec.sample({"k": 0, "t_sample_s": 0.0, "tau_injected_s": 0.1, "t_actuation_s": 0.11,
+                    "node": "actuator"})
     import mcap.reader
 
     with open(path, "rb") as fh:

@@ -146,15 +146,14 @@ def small_recording(tmp_path_factory):
                   t0_ns=t0) as rec:
         for k in range(12):
             t_k = k * 0.33
-            rec.record_frame(codec.encode_payload(Measurement(k, 0.1 * k)), "recorder", t0 + round(t_k * 1e9) + 100)
-            rec.record_frame(codec.encode_payload(Control(k, -0.2 * k)), "recorder", t0 + round(t_k * 1e9) + 900_000)
-            rec.record_sample({"k": k, "t_sample_s": t_k, "r": 1.0, "y": 0.1 * k, "u": -0.2 * k,
-                               "theta": [1.7, -0.85, 0.02, 0.11, 0.018], "tau_injected_s": 0.1, "t_actuation_s": t_k + 0.1})
+            rec.frame(codec.encode_payload(Measurement(k, 0.1 * k)), t_k + 100e-9)
+            rec.frame(codec.encode_payload(Control(k, -0.2 * k)), t_k + 900e-6)
+            rec.sample({"k": k, "t_sample_s": t_k, "r": 1.0, "y": 0.1 * k, "u": -0.2 * k,
+                        "theta": [1.7, -0.85, 0.02, 0.11, 0.018], "tau_injected_s": 0.1, "t_actuation_s": t_k + 0.1})
             if k % 3 == 0:
-                rec.record_frame(codec.encode_payload(Heartbeat("Sensor", "Operational", k // 3)), "recorder",
-                                 t0 + round(t_k * 1e9) + 2_000_000)
-        rec.record_event("actuator", "overrun", {"k": 4, "late_by_s": 0.01}, t_ns=t0 + 1_400_000_000)
-        rec.record_event("controller", "rejected", {"reason": "stale"}, t_ns=t0 + 2_000_000_000)
+                rec.frame(codec.encode_payload(Heartbeat("Sensor", "Operational", k // 3)), t_k + 2e-3)
+        rec.event("actuator", "overrun", 1.4, {"k": 4, "late_by_s": 0.01})
+        rec.event("controller", "rejected", 2.0, {"reason": "stale"})
     return path
 
 

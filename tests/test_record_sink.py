@@ -84,28 +84,30 @@ NODE_RECORDS = [
 
 def scripted_session(path) -> dict:
     """A recorder session as the recorder process runs one, on a queued bus and a still clock; its counts."""
-    from canloop.realtime.recorder import BusListener, RecordAssembler
+    from canloop.realtime.drivers import POLL_WALL_S
+    from canloop.realtime.recorder import FrameListener, RecordAssembler
     from canloop.recording.mcapfile import Recorder
 
     bus = QueuedBus(heard_frames())
     recorder = Recorder(path, {"seed": 3, "bus": {"interface": "virtual", "channel": "queued"}}, t0_ns=T0_WALL_NS,
                         default_channel="queued")
-    assembler = RecordAssembler(recorder, T0_WALL_NS, StillClock.speed)
+    assembler = RecordAssembler(recorder)
     assembler.event("recorder", "start", NOW_S - 1.0, {"pid": 1})
-    listener = BusListener(bus, assembler, StillClock(), T0_WALL_NS).start()
+    frames = FrameListener(bus, assembler, StillClock(), T0_WALL_NS)
+    notifier = can.Notifier(bus, [frames], timeout=POLL_WALL_S)
     deadline = time.monotonic() + 30.0
     while not bus.queue.empty() and time.monotonic() < deadline:
         time.sleep(0.01)
     time.sleep(0.1)  # the frame taken last is recorded
-    listener.stop()
+    notifier.stop()
     for record in NODE_RECORDS:
         assembler.handle(json.dumps(record).encode())
     tx = can.Message(arbitration_id=0x704, data=b"\x01\x00", timestamp=0.0)
     assembler.frame(tx, NOW_S, node="recorder", direction="tx")
-    assembler.event("recorder", "stop", NOW_S, {**assembler.counts, "bus_errors": listener.errors})
+    assembler.event("recorder", "stop", NOW_S, {**assembler.counts, "bus_errors": frames.errors})
     assembler.close()
     bus.shutdown()
-    return {**assembler.counts, "bus_errors": listener.errors}
+    return {**assembler.counts, "bus_errors": frames.errors}
 
 
 def digest(path) -> tuple[int, str]:
@@ -137,3 +139,81 @@ def test_a_virtual_time_recording_writes_the_pinned_messages(tmp_path):
 
     path = record_trace(simulate(ExperimentConfig(delay="rd100", duration_s=3.0, seed=5)), tmp_path / "vt.mcap")
     assert digest(path) == (20, "f02e5d6ed01d74b5eed977423b459379cd5ee60dadf443b94098ee0e7ece0352")
+
+
+# --- one interface ---------------------------------------------------------------------------------------------
+
+
+def backends():
+    from canloop.realtime.loopback import RecordClient
+    from canloop.realtime.recorder import MemoryBackend, RecordAssembler
+    from canloop.recording.mcapfile import Recorder
+    from canloop.recording.sink import NullSink
+
+    return [Recorder, MemoryBackend, RecordAssembler, RecordClient, NullSink]
+
+
+@pytest.mark.parametrize("backend", backends(), ids=lambda cls: cls.__name__)
+def test_every_record_backend_has_the_protocols_methods_with_its_parameters(backend):
+    import inspect
+
+    from canloop.recording.sink import RecordSink
+
+    for name in ("sample", "event", "frame", "close"):
+        expected = [(p.name, p.default) for p in inspect.signature(getattr(RecordSink, name)).parameters.values()]
+        found = [(p.name, p.default) for p in inspect.signature(getattr(backend, name)).parameters.values()]
+        # the parameter names may differ only where the call is positional (sample's one argument)
+        if name == "sample":
+            expected, found = [d for _, d in expected], [d for _, d in found]
+        assert found == expected, f"{backend.__name__}.{name}"
+
+
+def test_the_record_channel_carries_each_call_as_it_was_made(tmp_path):
+    """A RecordClient's calls, through the AF_UNIX record channel and the recorder's handle(), reach the backend
+    as the same calls made directly on it."""
+    from canloop.realtime.loopback import MessageServer, RecordClient
+    from canloop.realtime.recorder import MemoryBackend, RecordAssembler
+
+    frame = can.Message(arbitration_id=0x1ABCDEF0, is_extended_id=True, data=b"\x01\x02\x03", timestamp=1234.5,
+                        channel="vcan0", is_rx=False)
+    calls = [
+        ("sample", ({"k": 3, "t_sample_s": 0.99, "y": 0.5, "node": "sensor"},)),
+        ("event", ("plant", "read_before_input", 1.25, {"k": 3, "lag_s": 0.001})),
+        ("event", ("controller", "rejected", None, {"reason": "crc"})),
+        ("frame", (frame, 1.5, "actuator", "tx")),
+    ]
+    direct = MemoryBackend()
+    for name, args in calls:
+        getattr(direct, name)(*args)
+
+    server = MessageServer(str(tmp_path / "record.sock"))
+    client = RecordClient(server.addr, timeout_s=5.0)
+    through = MemoryBackend()
+    assembler = RecordAssembler(through)
+    try:
+        for name, args in calls:
+            getattr(client, name)(*args)
+        client.close()
+        deadline = time.monotonic() + 30.0
+        while sum(assembler.counts.values()) < len(calls) and time.monotonic() < deadline:
+            for _conn, data in server.poll(0.1):
+                assembler.handle(data)
+    finally:
+        server.close()
+    assert assembler.counts == {"samples": 1, "events": 2, "frames": 1, "bad_records": 0}
+    assert through.samples == direct.samples and through.events == direct.events
+    (msg, node, t_s), = through.frames
+    assert (node, t_s) == ("actuator", 1.5)
+    assert msg.equals(frame, timestamp_delta=0.0)  # id, flags, dlc, data, channel, timestamp, direction
+
+
+def test_the_frame_listener_records_what_is_still_queued_when_it_stops():
+    from canloop.realtime.recorder import FrameListener, MemoryBackend
+
+    queued = [can.Message(arbitration_id=0x110 + i, data=bytes([i])) for i in range(3)]
+    bus = QueuedBus(queued)
+    sink = MemoryBackend()
+    FrameListener(bus, sink, StillClock(), T0_WALL_NS).stop()  # what the Notifier calls once its thread ended
+    bus.shutdown()
+    assert [(msg.arbitration_id, t_s) for msg, _node, t_s in sink.frames] == [(0x110, NOW_S), (0x111, NOW_S),
+                                                                              (0x112, NOW_S)]

@@ -47,17 +47,17 @@ def _write_known(path: Path) -> dict:
     with Recorder(path, metadata, t0_ns=T0_NS) as rec:
         for t_ns, ident, ext, data, node, direction in FRAMES:
             msg = can.Message(arbitration_id=ident, is_extended_id=ext, data=data, timestamp=12.5)
-            rec.record_frame(msg, node, T0_NS + t_ns, direction=direction)
+            rec.frame(msg, t_ns / 1e9, node, direction=direction)
         # sample 0 in one call, sample 1 in three parts as three nodes would record it
-        rec.record_sample({"k": 0, "t_sample_s": 0.0, "r": 1.0, "y": 0.0, "u": 0.25, "theta": [1.5, -0.75, 0.1],
-                           "ise": 0.33, "tau_injected_s": 0.1, "t_actuation_s": 0.1003})
-        rec.record_sample({"k": 1, "t_sample_s": 0.3301, "y": 0.125, "node": "sensor"})
-        rec.record_sample({"k": 1, "t_sample_s": 0.3301, "r": 1.0, "u": -2.5, "theta": [1.0], "node": "controller"})
-        rec.record_sample({"k": 1, "t_sample_s": 0.3301, "tau_injected_s": 0.2, "t_actuation_s": 0.5301,
-                           "overrun": True, "node": "actuator"})
-        rec.record_sample({"k": 2, "t_sample_s": 0.66, "r": 1.0, "y": float("nan"), "u": None})
-        rec.record_event("actuator", "overrun", {"k": 1, "late_by_s": 0.002}, t_ns=T0_NS + 530_100_000)
-        rec.record_event("controller", "rejected", {"reason": "crc", "id": 0x110}, t_ns=T0_NS + 700_000_000)
+        rec.sample({"k": 0, "t_sample_s": 0.0, "r": 1.0, "y": 0.0, "u": 0.25, "theta": [1.5, -0.75, 0.1],
+                    "ise": 0.33, "tau_injected_s": 0.1, "t_actuation_s": 0.1003})
+        rec.sample({"k": 1, "t_sample_s": 0.3301, "y": 0.125, "node": "sensor"})
+        rec.sample({"k": 1, "t_sample_s": 0.3301, "r": 1.0, "u": -2.5, "theta": [1.0], "node": "controller"})
+        rec.sample({"k": 1, "t_sample_s": 0.3301, "tau_injected_s": 0.2, "t_actuation_s": 0.5301,
+                    "overrun": True, "node": "actuator"})
+        rec.sample({"k": 2, "t_sample_s": 0.66, "r": 1.0, "y": float("nan"), "u": None})
+        rec.event("actuator", "overrun", 0.5301, {"k": 1, "late_by_s": 0.002})
+        rec.event("controller", "rejected", 0.7, {"reason": "crc", "id": 0x110})
         rec.record_metadata("nodes", {"sensor": {"pid": 101}})
         rec.record_metadata("nodes", {"actuator": {"pid": 103}})
     return metadata
@@ -146,8 +146,8 @@ def test_sample_log_time_is_the_sampling_instant_and_actuation_the_actuation_ins
 
     path = tmp_path / "times.mcap"
     with Recorder(path, {}, t0_ns=5_000_000_000) as rec:
-        rec.record_sample({"k": 3, "t_sample_s": 0.99, "y": 1.0, "tau_injected_s": 0.1, "t_actuation_s": 1.0905})
-        rec.record_sample({"k": 4, "t_sample_s": 1.32, "tau_injected_s": 0.1})  # never actuated
+        rec.sample({"k": 3, "t_sample_s": 0.99, "y": 1.0, "tau_injected_s": 0.1, "t_actuation_s": 1.0905})
+        rec.sample({"k": 4, "t_sample_s": 1.32, "tau_injected_s": 0.1})  # never actuated
     with open(path, "rb") as stream:
         times = {(c.topic, json.loads(m.data)["k"]): m.log_time for _, c, m in make_reader(stream).iter_messages()}
     assert times[(SAMPLE_TOPIC, 3)] == 5_990_000_000
@@ -155,14 +155,14 @@ def test_sample_log_time_is_the_sampling_instant_and_actuation_the_actuation_ins
     assert times[(ACTUATION_TOPIC, 4)] == 6_320_000_000
 
 
-def test_record_sample_refuses_unknown_fields_and_missing_keys(tmp_path):
+def test_sample_refuses_unknown_fields_and_missing_keys(tmp_path):
     with Recorder(tmp_path / "x.mcap", {}) as rec:
         with pytest.raises(ValueError, match="unknown field"):
-            rec.record_sample({"k": 0, "t_sample_s": 0.0, "yy": 1.0})
+            rec.sample({"k": 0, "t_sample_s": 0.0, "yy": 1.0})
         with pytest.raises(ValueError, match="required"):
-            rec.record_sample({"k": 0, "y": 1.0})
+            rec.sample({"k": 0, "y": 1.0})
         with pytest.raises(ValueError, match="kind"):
-            rec.record_event("sensor", "Bad Kind")
+            rec.event("sensor", "Bad Kind", None)
 
 
 def _chunk_offsets(path: Path) -> list[tuple[int, int]]:
@@ -178,7 +178,7 @@ def test_truncated_file_recovers_every_complete_chunk(tmp_path):
     full = tmp_path / "full.mcap"
     with Recorder(full, {"seed": 1}) as rec:
         for k in range(12):
-            rec.record_sample({"k": k, "t_sample_s": 0.33 * k, "r": 1.0, "y": k / 10})
+            rec.sample({"k": k, "t_sample_s": 0.33 * k, "r": 1.0, "y": k / 10})
             if k % 3 == 2:
                 rec.flush()  # chunks of samples {0,1,2}, {3,4,5}, ...
     chunks = _chunk_offsets(full)
@@ -208,7 +208,7 @@ def test_corrupted_chunk_stops_the_reader_there(tmp_path):
     path = tmp_path / "c.mcap"
     with Recorder(path, {}) as rec:
         for k in range(6):
-            rec.record_sample({"k": k, "t_sample_s": 0.1 * k, "y": 1.0})
+            rec.sample({"k": k, "t_sample_s": 0.1 * k, "y": 1.0})
             if k % 3 == 2:
                 rec.flush()
     (c0, _), (c1, c1_end) = _chunk_offsets(path)
@@ -227,7 +227,7 @@ _KILLED_WRITER = textwrap.dedent(
     rec = Recorder(sys.argv[1], {"seed": 3}, chunk_span_s=0.05)
     k = 0
     while True:
-        rec.record_sample({"k": k, "t_sample_s": k * 0.001, "r": 1.0, "y": k * 0.5, "u": -k * 1.0})
+        rec.sample({"k": k, "t_sample_s": k * 0.001, "r": 1.0, "y": k * 0.5, "u": -k * 1.0})
         print(k, flush=True)
         k += 1
         time.sleep(0.0005)
@@ -288,7 +288,7 @@ def test_magic_only_file_is_an_empty_truncated_recording(tmp_path):
 def test_non_finite_theta_entries_become_null(tmp_path):
     path = tmp_path / "nan.mcap"
     with Recorder(path, {}) as rec:
-        rec.record_sample({"k": 0, "t_sample_s": 0.0, "theta": [1.0, math.inf, -2.0]})
+        rec.sample({"k": 0, "t_sample_s": 0.0, "theta": [1.0, math.inf, -2.0]})
     assert read_recording(path).samples[0]["theta"] == [1.0, None, -2.0]
 
 

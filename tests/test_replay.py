@@ -47,7 +47,7 @@ def synthetic(tmp_path) -> Path:
                 "bus": {"interface": "virtual", "channel": "vcan0"}}
     with Recorder(path, metadata, t0_ns=T0_NS) as rec:
         def frame(msg: can.Message, t_s: float) -> None:
-            rec.record_frame(msg, "recorder", T0_NS + round(t_s * 1e9))
+            rec.frame(msg, t_s)
 
         for k in range(8):
             t = t_sample(k)
@@ -56,26 +56,26 @@ def synthetic(tmp_path) -> Path:
                 frame(measurement, t + 0.0002)
                 if k == 3:
                     frame(measurement, t + 0.0003)  # the same frame again
-            rec.record_sample({"k": k, "t_sample_s": t, "y": Y[k], "node": "sensor"})
+            rec.sample({"k": k, "t_sample_s": t, "y": Y[k], "node": "sensor"})
             if k != 5:
                 part = {"k": k, "t_sample_s": t, "r": 1.0, "u": 2.0 - Y[k], "theta": [1.7, -0.85, 0.02, 0.11, 0.02]}
                 if k == 7:
                     part["ise"] = 0.123
-                rec.record_sample({**part, "node": "controller"})
+                rec.sample({**part, "node": "controller"})
                 if k != 6:
                     frame(codec.encode("Control", {"k": k, "u": 2.0 - Y[k]}), t + 0.0015)
             if k in TAU:
-                rec.record_sample({"k": k, "t_sample_s": t, "tau_injected_s": TAU[k],
-                                   "t_actuation_s": t + TAU[k] + ERR[k], "overrun": k == 4, "node": "actuator"})
+                rec.sample({"k": k, "t_sample_s": t, "tau_injected_s": TAU[k],
+                            "t_actuation_s": t + TAU[k] + ERR[k], "overrun": k == 4, "node": "actuator"})
         forged = can.Message(arbitration_id=0x100, is_extended_id=False, data=bytes(range(8)))
         frame(forged, 3.2)
-        rec.record_event("controller", "rejected", {"reason": "duplicate", "k": 3}, t_ns=T0_NS + 1_510_300_000)
-        rec.record_event("actuator", "rejected", {"reason": "crc_mismatch"}, t_ns=T0_NS + 3_200_100_000)
-        rec.record_event("actuator", "overrun", {"k": 4}, t_ns=T0_NS + 2_300_000_000)
-        rec.record_event("actuator", "overrun", {}, t_ns=T0_NS + 2_400_000_000)
-        rec.record_event("actuator", "watchdog_trip", {"periods": 3}, t_ns=T0_NS + 3_300_000_000)
-        rec.record_event("actuator", "late_frame", {"k": 6}, t_ns=T0_NS + 3_400_000_000)
-        rec.record_event("sensor", "restart", {"pid": 4242}, t_ns=T0_NS + 3_450_000_000)
+        rec.event("controller", "rejected", 1.5103, {"reason": "duplicate", "k": 3})
+        rec.event("actuator", "rejected", 3.2001, {"reason": "crc_mismatch"})
+        rec.event("actuator", "overrun", 2.3, {"k": 4})
+        rec.event("actuator", "overrun", 2.4, {})
+        rec.event("actuator", "watchdog_trip", 3.3, {"periods": 3})
+        rec.event("actuator", "late_frame", 3.4, {"k": 6})
+        rec.event("sensor", "restart", 3.45, {"pid": 4242})
     return path
 
 
@@ -196,8 +196,7 @@ def test_to_bus_replays_in_order_at_the_recorded_spacing(tmp_path, capsys):
     offsets_s = [0.0, 0.05, 0.10, 0.20, 0.30]
     with Recorder(path, {}, t0_ns=T0_NS) as rec:
         for i, offset in enumerate(offsets_s):
-            rec.record_frame(can.Message(arbitration_id=0x110 + i, is_extended_id=False, data=bytes([i] * 8)),
-                             "recorder", T0_NS + round((2.0 + offset) * 1e9))
+            rec.frame(can.Message(arbitration_id=0x110 + i, is_extended_id=False, data=bytes([i] * 8)), 2.0 + offset)
     for speed in (1.0, 2.0):
         receiver = can.Bus(interface="virtual", channel="replay-test", receive_own_messages=False)
         try:
@@ -335,7 +334,7 @@ def test_recording_whose_config_metadata_is_damaged_is_refused_in_one_line(tmp_p
     path = tmp_path / "damaged.mcap"
     config = {"model": 2, "delay": "rd100", "h": H, "ise_window_s": [1.0, 3.0], key: value}
     with Recorder(path, {"seed": 0, "config": config}, t0_ns=T0_NS) as rec:
-        rec.record_sample({"k": 0, "t_sample_s": 0.0, "r": 1.0, "y": 0.0, "u": 0.0, "node": "controller"})
+        rec.sample({"k": 0, "t_sample_s": 0.0, "r": 1.0, "y": 0.0, "u": 0.0, "node": "controller"})
     code, out, err = _run(["replay", str(path), "--json"], capsys)
     assert code == 2 and out == ""
     assert len(err.strip().splitlines()) == 1 and key in err and "damaged.mcap" in err
