@@ -1,4 +1,13 @@
-"""Shared test helpers: reading back the figures canloop draws; SocketCAN tests that skip in the test guest fail.
+"""Shared test fixtures: reading back the figures canloop draws; a test that leaves a python-can bus open fails;
+SocketCAN tests that skip in the test guest fail. (Helpers to import, e.g. the ``python -m canloop`` runners,
+are in ``harness.py``.)
+
+Every ``can.BusABC`` constructed while a test runs (its function-scoped fixtures included) must be shut down
+by the time the test and those fixtures are done (:func:`buses_shut_down`, autouse): one left open is shut
+down and the test errors at teardown, naming the bus and where it was opened. python-can's own suite does the
+same for its virtual channels (its test/conftest.py asserts ``can.interfaces.virtual.channels`` is empty after
+each test); this checks every interface, and holds each bus so that a bus dropped for the garbage collector
+to shut down (python-can then only logs "was not properly shut down") fails too.
 
 In the test guest of scripts/vcan-vm.sh (``CANLOOP_IN_VCANVM`` set) vcan0, candump and cantools are there by
 construction, so a SocketCAN test that skips has not run: it is reported as a failure there, with its reason, so
@@ -9,10 +18,14 @@ from __future__ import annotations
 
 import os
 import re
+import sys
 from pathlib import Path
 
+import can
 import numpy as np
 import pytest
+
+pytest_plugins = ["pytester"]  # tests/test_conftest.py runs leaky tests in a pytest of their own
 
 
 class SavedFigures:
@@ -65,6 +78,46 @@ def saved_figures(monkeypatch) -> SavedFigures:
 
     monkeypatch.setattr(Figure, "savefig", savefig)
     return saved
+
+
+def _opened_at() -> str:
+    """Where a test opened the bus being constructed: the innermost frame in a test file (``file:line``), with
+    the innermost frame of canloop's own code in between when there is one."""
+    here = Path(__file__).resolve()
+    tests, can_dir = here.parent, Path(can.__file__).resolve().parent
+    frame, inner = sys._getframe(2), None
+    while frame is not None:
+        path = Path(frame.f_code.co_filename)
+        if path.parent == tests and path != here:
+            return f"{path.name}:{frame.f_lineno}" + (f" (via {inner})" if inner else "")
+        if inner is None and can_dir not in path.parents and path != here:
+            inner = f"{path.name}:{frame.f_lineno}"
+        frame = frame.f_back
+    return inner or "?"
+
+
+@pytest.fixture(autouse=True)
+def buses_shut_down(monkeypatch):
+    """Errors the test if a ``can.BusABC`` constructed during it is not shut down at its end (module docstring)."""
+    opened: list[tuple[can.BusABC, str]] = []
+    init = can.BusABC.__init__
+
+    def tracked_init(bus, *args, **kwargs):
+        init(bus, *args, **kwargs)
+        opened.append((bus, _opened_at()))
+
+    monkeypatch.setattr(can.BusABC, "__init__", tracked_init)
+    yield
+    left_open = [(bus, where) for bus, where in opened if not bus._is_shutdown]
+    for bus, _ in left_open:
+        try:
+            bus.shutdown()
+        except Exception:  # the leak is reported below; a bus that cannot even shut down adds nothing to it
+            pass
+    opened.clear()
+    if left_open:
+        named = ", ".join(f"{type(bus).__name__} {bus.channel_info!r} opened at {where}" for bus, where in left_open)
+        pytest.fail(f"left {len(left_open)} python-can bus(es) open: {named}", pytrace=False)
 
 
 @pytest.hookimpl(hookwrapper=True)

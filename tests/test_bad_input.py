@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from harness import CANLOOP
 
 from canloop.cli.app import COMMANDS, main
 
@@ -249,7 +250,7 @@ def test_bad_dbc_is_an_input_error_naming_the_file(dbc_text, needle, tmp_path):
 ])
 def test_installed_command_from_outside(argv):
     exe = Path(sys.executable).with_name("canloop")
-    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "canloop"]
+    cmd = [str(exe)] if exe.exists() else CANLOOP
     env = {k: v for k, v in os.environ.items() if not k.startswith("CAN_")}
     proc = subprocess.run(cmd + argv, capture_output=True, text=True, cwd=ROOT, env=env, timeout=60)
     assert proc.returncode == 2 and proc.stdout == ""

@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import pytest
+from harness import canloop
 
 from canloop.busconf.config import (
     BUS_TOML_PATH,
@@ -183,17 +182,12 @@ def test_bad_environment_values(no_vcan):
         load_bus_config(bitrate=0, environ={}, net_dir=no_vcan)
 
 
-def _canloop(*args, env=None):
-    return subprocess.run([sys.executable, "-m", "canloop", *args], capture_output=True, text=True, timeout=60,
-                          env=env)
-
-
 def test_cli_bus_json_and_bad_input():
     import os
 
     env = {k: v for k, v in os.environ.items() if not k.startswith("CAN_")}
     env["CAN_CHANNEL"] = "vbus7"
-    done = _canloop("bus", "--json", "--bus", "virtual", env=env)
+    done = canloop("bus", "--json", "--bus", "virtual", env=env, timeout=60)
     assert done.returncode == 0, done.stderr
     doc = json.loads(done.stdout)
     assert {"interface", "channel", "options", "bitrate", "source"} <= doc.keys()
@@ -201,6 +195,6 @@ def test_cli_bus_json_and_bad_input():
     assert doc["source"] == {"interface": "--bus 'virtual'", "channel": "environment CAN_CHANNEL",
                              "bitrate": f"{BUS_TOML_PATH} [bus] bitrate"}
     del env["CAN_CHANNEL"]
-    bad = _canloop("bus", "--bus", "udp_multicast,hop_limit=1", env=env)
+    bad = canloop("bus", "--bus", "udp_multicast,hop_limit=1", env=env, timeout=60)
     assert bad.returncode == 2 and bad.stdout == ""
     assert bad.stderr.count("\n") == 1 and "hop_limit" in bad.stderr and "Traceback" not in bad.stderr

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import can
 import pytest
+from harness import start_canloop
 
 from canloop.busconf.codec import DBC_PATH, FrameCodec
 from canloop.busconf.config import BusConfig, load_bus_config
@@ -297,9 +298,7 @@ def test_lines_parse_back_with_python_cans_reader(tmp_path):
 def test_canloop_dump_pipes_into_cantools_decode():
     """`canloop dump --count 3` on udp_multicast, frames from this process, output into `cantools decode`."""
     sender = open_bus(_udp())
-    dump = subprocess.Popen([sys.executable, "-m", "canloop", "dump", "--bus", f"udp_multicast,port={PORT}",
-                             "--count", "3", "--duration", "30"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
+    dump = start_canloop("dump", "--bus", f"udp_multicast,port={PORT}", "--count", "3", "--duration", "30")
     try:
         assert "listening" in dump.stderr.readline()  # the bus is open: nothing sent from now on is missed
         codec = FrameCodec()

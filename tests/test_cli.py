@@ -1,9 +1,7 @@
 """Every command's --help works (argparse %-formats help strings: a stray % breaks it) and exits 0."""
 
-import subprocess
-import sys
-
 import pytest
+from harness import canloop
 
 from canloop.cli.app import COMMANDS, main
 
@@ -19,6 +17,6 @@ def test_help(command, capsys):
 
 
 def test_unknown_command_is_one_line_exit_2():
-    proc = subprocess.run([sys.executable, "-m", "canloop", "frobnicate"], capture_output=True, text=True)
+    proc = canloop("frobnicate")
     assert proc.returncode == 2
     assert proc.stderr.count("\n") == 1 and "invalid choice" in proc.stderr

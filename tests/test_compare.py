@@ -8,8 +8,6 @@ samples, and nothing else.
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -20,7 +18,7 @@ from canloop.sim.experiment import ExperimentConfig
 from canloop.sim.setup import LoopSetup
 from canloop.recording.mcapfile import Recorder, read_recording
 from canloop.sim.loop import simulate
-from harness import plant_output_at
+from harness import canloop, plant_output_at
 
 CFG = ExperimentConfig(model=2, delay="rd75", seed=7)
 
@@ -162,26 +160,23 @@ def test_a_recording_without_config_is_refused_by_name(tmp_path, trace):
 
 def test_command_line_json_and_text(tmp_path, trace):
     path = write_trace(tmp_path / "cli.mcap", trace, LoopSetup(CFG), dy={20: 0.01})
-    done = subprocess.run([sys.executable, "-m", "canloop", "compare", str(path), "--json"], capture_output=True,
-                          text=True)
+    done = canloop("compare", path, "--json")
     assert done.returncode == 1  # like diff and cmp: a difference beyond tolerance is exit 1
     doc = json.loads(done.stdout)
     assert doc["within_tolerance"] is False
     assert doc["summary"]["y"]["first_divergence_k"] == 20
     assert len(doc["per_sample"]) == CFG.n_samples
-    text = subprocess.run([sys.executable, "-m", "canloop", "compare", str(path), "--top", "3"],
-                          capture_output=True, text=True).stdout
+    text = canloop("compare", path, "--top", "3").stdout
     assert "BEYOND tolerance (exit 1)" in text and "ISE" in text and "the 3 samples where y differs most" in text
     rows = [line for line in text.splitlines() if line.strip().startswith("20 ")]
     assert rows and "+1.00e-02" in rows[0]
-    bad = subprocess.run([sys.executable, "-m", "canloop", "compare", str(tmp_path / "missing.mcap")],
-                         capture_output=True, text=True)
+    bad = canloop("compare", tmp_path / "missing.mcap")
     assert bad.returncode == 2 and "missing.mcap" in bad.stderr and "Traceback" not in bad.stderr
 
 
 def test_command_line_exits_0_when_everything_is_within_tolerance(tmp_path, trace):
     path = write_trace(tmp_path / "same.mcap", trace, LoopSetup(CFG))
-    done = subprocess.run([sys.executable, "-m", "canloop", "compare", str(path)], capture_output=True, text=True)
+    done = canloop("compare", path)
     assert done.returncode == 0 and "within tolerance (exit 0)" in done.stdout
 
 

@@ -16,8 +16,6 @@ import random
 import re
 import signal
 import struct
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -26,8 +24,8 @@ import pytest
 
 websockets_sync = pytest.importorskip("websockets.sync.client")
 from websockets.exceptions import ConnectionClosed  # noqa: E402
+from harness import canloop, start_canloop  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
 SUBPROTOCOL = "foxglove.sdk.v1"
 
 
@@ -158,8 +156,7 @@ def small_recording(tmp_path_factory):
 
 
 def test_replay_live_serves_exactly_the_recordings_messages_to_an_independent_client(small_recording):
-    proc = subprocess.Popen([sys.executable, "-m", "canloop", "replay", str(small_recording), "--live", "0",
-                             "--speed", "20"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = start_canloop("replay", small_recording, "--live", "0", "--speed", "20")
     client = None
     try:
         seen: list[str] = []
@@ -196,9 +193,8 @@ def test_a_live_run_with_a_hung_node_serves_what_the_recording_holds_and_both_no
     run_dir = tmp_path / "runs" / "live"
     bus = f"udp_multicast,port={random.randint(44000, 60000)}"
     env = {**os.environ, "CANLOOP_RUNS_DIR": str(run_dir.parent)}
-    proc = subprocess.Popen([sys.executable, "-m", "canloop", "run", "--run-dir", str(run_dir), "--bus", bus,
-                             "--speed", "10", "--duration", "20", "--live", "0", "--json"],
-                            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = start_canloop("run", "--run-dir", run_dir, "--bus", bus, "--speed", "10", "--duration", "20", "--live", "0",
+                         "--json", env=env)
     seen: list[str] = []
     url = _url_from(proc.stderr, r"live view: (ws://127\.0\.0\.1:\d+)", 120, seen)
     client = FoxgloveClient(url)
@@ -249,6 +245,5 @@ def test_a_live_run_with_a_hung_node_serves_what_the_recording_holds_and_both_no
     assert last_measured - 1.0 <= loss["last_s"] <= last_measured + 0.5
     assert {node: info["last_state"] for node, info in report["heartbeats"]["nodes"].items()} == {
         "Sensor": "Operational", "Controller": "Stopped", "Actuator": "Stopped", "Monitor": "Stopped"}
-    text = subprocess.run([sys.executable, "-m", "canloop", "replay", str(record)], capture_output=True, text=True,
-                          timeout=60).stdout
+    text = canloop("replay", record, timeout=60).stdout
     assert f"lost: Sensor silent from t = {loss['last_s']:.2f} s (Operational) to the end of the recording" in text

@@ -11,11 +11,11 @@ import os
 import random
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
+from harness import CANLOOP, canloop, start_canloop
 
 from canloop.realtime.clock import PROCESS_TITLES
 from canloop.recording.mcapfile import read_recording
@@ -66,9 +66,13 @@ def start(argv: list[str], run_dir: Path) -> subprocess.Popen:
     return subprocess.Popen(argv, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
+def start_run(run_dir: Path, *flags: str) -> subprocess.Popen:
+    """``canloop run --run-dir RUN_DIR FLAGS`` started, its runs folder the run directory's parent."""
+    return start([*CANLOOP, "run", "--run-dir", str(run_dir), *flags], run_dir)
+
+
 def canloop_run(run_dir: Path, *flags: str) -> subprocess.Popen:
-    return start([sys.executable, "-m", "canloop", "run", "--run-dir", str(run_dir), "--bus", _bus(), *flags],
-                 run_dir)
+    return start_run(run_dir, "--bus", _bus(), *flags)
 
 
 def assert_no_orphans(run_dir: Path) -> None:
@@ -277,8 +281,7 @@ def test_nodes_never_outlive_a_killed_launcher(tmp_path):
 ])
 def test_bad_input_is_one_line_and_starts_nothing(tmp_path, flags, expected):
     run_dir = tmp_path / "runs" / "bad"
-    proc = subprocess.run([sys.executable, "-m", "canloop", "run", "--run-dir", str(run_dir), *flags], cwd=tmp_path,
-                          capture_output=True, text=True, timeout=60)
+    proc = canloop("run", "--run-dir", run_dir, *flags, cwd=tmp_path, timeout=60)
     assert proc.returncode == 2
     assert expected in proc.stderr and "Traceback" not in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1
@@ -326,15 +329,12 @@ def test_a_run_on_a_busy_bus_is_refused_in_one_line_unless_shared(tmp_path):
     shared_dir = tmp_path / "runs" / "shared"
     other = _LoopFrames(bus)
     try:
-        proc = subprocess.run([sys.executable, "-m", "canloop", "run", "--run-dir", str(refused_dir), "--bus", bus,
-                               "--duration", "2", "--speed", "10"], cwd=ROOT, capture_output=True, text=True,
-                              timeout=60)
+        proc = canloop("run", "--run-dir", refused_dir, "--bus", bus, "--duration", "2", "--speed", "10", timeout=60)
         assert proc.returncode == 2, proc.stderr
         (line,) = proc.stderr.strip().splitlines()
         assert f"bus {spec} is busy" in line and "Measurement" in line and "--share-bus" in line, line
         assert not refused_dir.exists()
-        shared = start([sys.executable, "-m", "canloop", "run", "--run-dir", str(shared_dir), "--bus", bus,
-                        "--duration", "2", "--speed", "10", "--share-bus"], shared_dir)
+        shared = start_run(shared_dir, "--bus", bus, "--duration", "2", "--speed", "10", "--share-bus")
         first = shared.stderr.readline()
         assert first.startswith(f"canloop: run {shared_dir}"), first  # past the check: it starts
     finally:
@@ -357,9 +357,8 @@ def test_a_run_whose_run_directory_is_up_on_the_bus_is_refused(tmp_path):
 
     (up / "config.json").write_text(json.dumps({"bus_spec": load_bus_config(bus, environ={}).spec()}))
     (up / "canloop.pid").write_text(f"{os.getpid()} {os.getpgid(0)}\n")
-    proc = subprocess.run([sys.executable, "-m", "canloop", "run", "--bus", bus, "--duration", "2"], cwd=ROOT,
-                          env={**os.environ, "CANLOOP_RUNS_DIR": str(runs)}, capture_output=True, text=True,
-                          timeout=60)
+    proc = canloop("run", "--bus", bus, "--duration", "2", env={**os.environ, "CANLOOP_RUNS_DIR": str(runs)},
+                   timeout=60)
     assert proc.returncode == 2
     (line,) = proc.stderr.strip().splitlines()
     assert f"run {up} is up on it" in line and "--share-bus" in line
@@ -383,8 +382,7 @@ def test_diagnose_finds_the_injected_delay_in_a_process_recording(tmp_path, dela
     injected = parse_delay(delay).values(122, seed=2)
     tolerance_s = 0.12 * 0.33  # the diagnosis's stated tolerance for the mean (analysis/diagnose_cases.py)
     for extra in ([], ["--ignore-t-act"]):
-        done = subprocess.run([sys.executable, "-m", "canloop", "diagnose", str(run_dir / "canloop.mcap"), "--json",
-                               "--no-control-gain", *extra], capture_output=True, text=True, timeout=120)
+        done = canloop("diagnose", run_dir / "canloop.mcap", "--json", "--no-control-gain", *extra)
         assert done.returncode == 0, done.stderr
         rep = json.loads(done.stdout)
         assert rep["cause"] == "fractional_delay", (extra, rep["ranking"][:3])
@@ -403,10 +401,8 @@ def test_two_runs_started_at_once_on_the_default_bus_never_hear_each_other(tmp_p
         env.pop(key, None)
     procs = []
     for name in ("first", "second"):
-        procs.append(subprocess.Popen(
-            [sys.executable, "-m", "canloop", "run", "--run-dir", str(tmp_path / name), "--speed", "10",
-             "--duration", "12", "--json"], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-            text=True))
+        procs.append(start_canloop("run", "--run-dir", tmp_path / name, "--speed", "10", "--duration", "12", "--json",
+                                   env=env))
     import json
 
     docs = []

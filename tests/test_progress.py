@@ -5,13 +5,10 @@ from __future__ import annotations
 import io
 import os
 import pty
-import subprocess
-import sys
-from pathlib import Path
+
+from harness import start_canloop
 
 from canloop.progress import TerminalProgress
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 class FakeTerminal(io.StringIO):
@@ -35,12 +32,11 @@ def test_a_terminal_gets_one_line_redrawn_and_erased_a_pipe_gets_nothing():
 
 
 def test_faults_shows_progress_on_a_terminal_only(tmp_path):
-    argv = [sys.executable, "-m", "canloop", "faults", "--only", "loss-10pct", "--only", "duplicates-20pct",
-            "--only", "saturation"]
     # on a pseudo-terminal: the progress lines are on stderr, the results on stdout as without one (the piped case,
     # nothing at all on stderr, is the TerminalProgress test above)
     master, slave = pty.openpty()
-    proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=slave, text=True)
+    proc = start_canloop("faults", "--only", "loss-10pct", "--only", "duplicates-20pct", "--only", "saturation",
+                         stderr=slave)
     os.close(slave)
     out, _ = proc.communicate(timeout=300)
     chunks = []

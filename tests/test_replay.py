@@ -13,6 +13,7 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
+from harness import canloop
 
 from canloop.cli import app as cli
 from canloop.busconf.codec import DBC_PATH, FrameCodec
@@ -237,8 +238,7 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(tmp_path, capsys, conte
 def test_bad_input_through_the_installed_command_has_no_traceback(tmp_path):
     path = tmp_path / "empty.mcap"
     path.write_bytes(b"")
-    done = subprocess.run([sys.executable, "-m", "canloop", "replay", str(path), "--json"], capture_output=True,
-                          text=True, timeout=60)
+    done = canloop("replay", path, "--json", timeout=60)
     assert done.returncode == 2
     assert done.stdout == ""
     assert done.stderr.strip().splitlines() == [f"canloop replay: error: {path}: file is empty (expected an MCAP "

@@ -7,11 +7,10 @@ from __future__ import annotations
 import contextlib
 import io
 import json
-import subprocess
-import sys
 from types import SimpleNamespace
 
 import pytest
+from harness import canloop
 
 from canloop.cli.app import main
 
@@ -55,8 +54,7 @@ def test_sim_of_a_full_run_is_complete_and_unlabelled():
 
 
 def test_continuous_ise_of_a_short_run_is_the_covered_part_not_a_traceback():
-    done = subprocess.run([sys.executable, "-m", "canloop", "sim", "--duration", "20", "--ise", "continuous"],
-                          capture_output=True, text=True, timeout=120)
+    done = canloop("sim", "--duration", "20", "--ise", "continuous")
     assert done.returncode == 0 and "Traceback" not in done.stderr and "PARTIAL" in done.stdout
 
 

@@ -33,6 +33,7 @@ from pathlib import Path
 
 import can
 import pytest
+from harness import canloop
 
 from canloop.recording.mcapfile import read_recording
 
@@ -312,9 +313,8 @@ def test_replay_to_vcan0_puts_the_recording_back_at_its_recorded_timing(vcan_run
     dump_log = tmp_path / "replayed.log"
     dump = _candump(dump_log)
     try:
-        proc = subprocess.run([sys.executable, "-m", "canloop", "replay", str(rec.path), "--to-bus", "socketcan,vcan0",
-                               "--speed", str(REPLAY_SPEED), "--json"], cwd=ROOT, capture_output=True, text=True,
-                              timeout=STARTUP_S + 10 * DURATION_S / SPEED + 300)
+        proc = canloop("replay", rec.path, "--to-bus", "socketcan,vcan0", "--speed", REPLAY_SPEED, "--json",
+                       timeout=STARTUP_S + 10 * DURATION_S / SPEED + 300)
         time.sleep(0.3)
     finally:
         _stop(dump)

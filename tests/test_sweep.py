@@ -10,6 +10,7 @@ import math
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from harness import canloop, start_canloop
 from scipy import integrate, stats
 
 from canloop import __version__
@@ -304,15 +305,13 @@ def test_a_second_sweep_into_the_same_file_is_refused_while_the_first_runs(tmp_p
 
 def test_ctrl_c_keeps_the_finished_rows_and_the_same_command_finishes(tmp_path):
     import signal
-    import subprocess
-    import sys
     import time
 
     spec = _write(tmp_path, '[sweep]\nseeds = 40\n[base]\nduration_s = 20.0\n[axes]\nmodel = [1, 2]\n'
                             '[delays]\nspecs = ["rd100", "invgam"]\n')
     out = tmp_path / "s.parquet"
-    cmd = [sys.executable, "-m", "canloop", "sweep", str(spec), "--out", str(out), "--workers", "1", "--json"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    args = ("sweep", spec, "--out", out, "--workers", "1", "--json")
+    proc = start_canloop(*args)
     parts = tmp_path / "s.parquet.parts"
     deadline = time.monotonic() + 60
     while not list(parts.glob("part-*.parquet")):
@@ -324,7 +323,7 @@ def test_ctrl_c_keeps_the_finished_rows_and_the_same_command_finishes(tmp_path):
     assert not out.exists() and not (tmp_path / "s.parquet.lock").exists()
     kept = SweepFile(out).done_ids()
     assert 0 < len(kept) < 2 * (1 + 2 * 40)
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    done = canloop(*args)
     doc = json.loads(done.stdout)
     assert (doc["reused"], doc["computed"]) == (len(kept), doc["rows"] - len(kept))
     ids = pq.read_table(out).column("row_id").to_pylist()
