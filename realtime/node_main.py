@@ -231,9 +231,9 @@ def _build_driver(name, setup, bus, plant, sink, stop, spin_ns):
 
 
 def _run_recorder(rd: RunDir, conf: dict, setup, stop, spin_ns: int, bus_open) -> int:
-    from canloop.realtime import loopback
     import can
 
+    from canloop.realtime import loopback
     from canloop.realtime.drivers import POLL_WALL_S
     from canloop.realtime.recorder import FrameListener, MonitorHeartbeat, RecordAssembler
     from canloop.recording.mcapfile import Recorder

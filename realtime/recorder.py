@@ -107,7 +107,7 @@ class RecordAssembler:
                 self.frame(msg, float(obj["t_s"]), obj["node"], obj["direction"])
             else:
                 raise ValueError(obj["type"])
-        except (ValueError, KeyError, TypeError):
+        except (ValueError, KeyError, TypeError, AttributeError):
             self.counts["bad_records"] += 1
 
     def flush_waiting(self) -> None:
@@ -177,9 +177,9 @@ def frame_time(msg: Any, clock: Any, t0_wall_ns: int) -> float:
 
 class FrameListener(can.Listener):
     """The recorder's ``can.Listener``: every frame a ``can.Notifier`` hands it goes to ``sink`` at its
-    :func:`frame_time`; a receive error is counted (``errors``) and the Notifier reads on; :meth:`stop` (which
-    the Notifier calls once its thread has ended) records what is still queued on ``bus``, for up to
-    ``drain_s`` wall seconds::
+    :func:`frame_time`; a receive error (or a frame the sink refuses) is counted (``errors``) and the Notifier
+    reads on; :meth:`stop` (which the Notifier calls once its thread has ended) records what is still queued on
+    ``bus``, for up to ``drain_s`` wall seconds::
 
         frames = FrameListener(bus, assembler, clock, t0_wall_ns)
         notifier = can.Notifier(bus, [frames], timeout=POLL_WALL_S)

@@ -1,4 +1,4 @@
-"""Shared test fixtures: reading back the figures canloop draws; a test that leaves a python-can bus open fails;
+"""Shared test fixtures: reading back the figures canloop draws; a test that leaves a python-can bus open errors;
 SocketCAN tests that skip in the test guest fail. (Helpers to import, e.g. the ``python -m canloop`` runners,
 are in ``harness.py``.)
 

@@ -217,3 +217,24 @@ def test_the_frame_listener_records_what_is_still_queued_when_it_stops():
     bus.shutdown()
     assert [(msg.arbitration_id, t_s) for msg, _node, t_s in sink.frames] == [(0x110, NOW_S), (0x111, NOW_S),
                                                                               (0x112, NOW_S)]
+
+
+@pytest.mark.parametrize("record", [
+    {"type": "frame", "node": "actuator", "t_s": 1.0, "direction": "tx", "frame": ["not", "an", "object"]},
+    {"type": "frame", "node": "actuator", "t_s": 1.0, "direction": "tx",
+     "frame": {"id": 0x110, "is_extended": False, "dlc": 1, "data": "not base64!"}},
+    {"type": "frame", "node": "actuator", "direction": "tx",
+     "frame": {"id": 0x110, "is_extended": False, "dlc": 1, "data": "AQ=="}},
+    {"type": "event", "node": "sensor"},
+    {"type": "sample", "sample": [1, 2]},
+    ["type", "sample"],
+], ids=["frame-not-an-object", "frame-bad-data", "frame-no-time", "event-no-kind", "sample-not-an-object",
+        "not-an-object"])
+def test_a_malformed_record_is_counted_and_writes_nothing(record):
+    from canloop.realtime.recorder import MemoryBackend, RecordAssembler
+
+    backend = MemoryBackend()
+    assembler = RecordAssembler(backend)
+    assembler.handle(json.dumps(record).encode())
+    assert assembler.counts == {"samples": 0, "events": 0, "frames": 0, "bad_records": 1}
+    assert (backend.samples, backend.events, backend.frames) == ({}, [], [])
