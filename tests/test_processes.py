@@ -376,7 +376,8 @@ def test_diagnose_finds_the_injected_delay_in_a_process_recording(tmp_path, dela
     from canloop.sim.delays import parse_delay
 
     run_dir = tmp_path / "runs" / f"diag-{delay}"
-    proc = canloop_run(run_dir, "--speed", "20", "--delay", delay, "--seed", "2")
+    # speed 5: at 20 a 7 ms hiccup of a loaded machine is a 0.14 s sampling gap, which diagnose refuses
+    proc = canloop_run(run_dir, "--speed", "5", "--delay", delay, "--seed", "2")
     out, err = proc.communicate(timeout=120)
     assert proc.returncode == 0, err
     injected = parse_delay(delay).values(122, seed=2)
