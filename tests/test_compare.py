@@ -8,8 +8,6 @@ samples, and nothing else.
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -20,7 +18,7 @@ from canloop.sim.experiment import ExperimentConfig
 from canloop.sim.setup import LoopSetup
 from canloop.recording.mcapfile import Recorder, read_recording
 from canloop.sim.loop import simulate
-from harness import plant_output_at
+from harness import canloop, plant_output_at
 
 CFG = ExperimentConfig(model=2, delay="rd75", seed=7)
 
@@ -36,13 +34,13 @@ def write_trace(path, trace, setup, *, dy=None, dt_act=None, dtheta=None, config
             theta = [float(v) for v in trace.theta[k]]
             if k in dtheta:
                 theta[0] += dtheta[k]
-            rec.record_sample({"k": k, "t_sample_s": t_k, "y": float(trace.y[k]) + dy.get(k, 0.0), "node": "sensor"})
-            rec.record_sample({"k": k, "t_sample_s": t_k, "r": float(trace.r[k]), "u": float(trace.u[k]),
-                               "theta": theta, "node": "controller"})
-            rec.record_sample({"k": k, "t_sample_s": t_k, "tau_injected_s": float(trace.tau_injected[k]),
-                               "t_actuation_s": float(trace.t_act[k]) + dt_act.get(k, 0.0),
-                               "overrun": bool(trace.t_act[k] - t_k > trace.tau_injected[k] + 1e-12),
-                               "node": "actuator"})
+            rec.sample({"k": k, "t_sample_s": t_k, "y": float(trace.y[k]) + dy.get(k, 0.0), "node": "sensor"})
+            rec.sample({"k": k, "t_sample_s": t_k, "r": float(trace.r[k]), "u": float(trace.u[k]),
+                        "theta": theta, "node": "controller"})
+            rec.sample({"k": k, "t_sample_s": t_k, "tau_injected_s": float(trace.tau_injected[k]),
+                        "t_actuation_s": float(trace.t_act[k]) + dt_act.get(k, 0.0),
+                        "overrun": bool(trace.t_act[k] - t_k > trace.tau_injected[k] + 1e-12),
+                        "node": "actuator"})
     return path
 
 
@@ -91,10 +89,10 @@ def test_a_recording_made_through_the_real_record_channel_differs_nowhere(tmp_pa
 
     path = tmp_path / "channel.mcap"
     server = MessageServer(str(tmp_path / "record.sock"))
-    clients = {node: RecordClient(server.addr, node, timeout_s=5.0) for node in ("sensor", "controller", "actuator")}
+    clients = {node: RecordClient(server.addr, timeout_s=5.0) for node in ("sensor", "controller", "actuator")}
     recorder = Recorder(path, {"config": CFG.to_json(), "seed": CFG.seed, "speed": 1.0, "runtime": "processes"},
                         t0_ns=1_700_000_000_000_000_000)
-    assembler = RecordAssembler(recorder, 1_700_000_000_000_000_000, 1.0)
+    assembler = RecordAssembler(recorder)
     try:
         for k in range(trace.t.size):
             t_k = float(trace.t[k])
@@ -162,26 +160,23 @@ def test_a_recording_without_config_is_refused_by_name(tmp_path, trace):
 
 def test_command_line_json_and_text(tmp_path, trace):
     path = write_trace(tmp_path / "cli.mcap", trace, LoopSetup(CFG), dy={20: 0.01})
-    done = subprocess.run([sys.executable, "-m", "canloop", "compare", str(path), "--json"], capture_output=True,
-                          text=True)
+    done = canloop("compare", path, "--json")
     assert done.returncode == 1  # like diff and cmp: a difference beyond tolerance is exit 1
     doc = json.loads(done.stdout)
     assert doc["within_tolerance"] is False
     assert doc["summary"]["y"]["first_divergence_k"] == 20
     assert len(doc["per_sample"]) == CFG.n_samples
-    text = subprocess.run([sys.executable, "-m", "canloop", "compare", str(path), "--top", "3"],
-                          capture_output=True, text=True).stdout
+    text = canloop("compare", path, "--top", "3").stdout
     assert "BEYOND tolerance (exit 1)" in text and "ISE" in text and "the 3 samples where y differs most" in text
     rows = [line for line in text.splitlines() if line.strip().startswith("20 ")]
     assert rows and "+1.00e-02" in rows[0]
-    bad = subprocess.run([sys.executable, "-m", "canloop", "compare", str(tmp_path / "missing.mcap")],
-                         capture_output=True, text=True)
+    bad = canloop("compare", tmp_path / "missing.mcap")
     assert bad.returncode == 2 and "missing.mcap" in bad.stderr and "Traceback" not in bad.stderr
 
 
 def test_command_line_exits_0_when_everything_is_within_tolerance(tmp_path, trace):
     path = write_trace(tmp_path / "same.mcap", trace, LoopSetup(CFG))
-    done = subprocess.run([sys.executable, "-m", "canloop", "compare", str(path)], capture_output=True, text=True)
+    done = canloop("compare", path)
     assert done.returncode == 0 and "within tolerance (exit 0)" in done.stdout
 
 
@@ -212,8 +207,8 @@ def test_an_old_recording_without_a_version_is_read_as_before_and_says_so(tmp_pa
     path = tmp_path / "legacy.mcap"
     with Recorder(path, {"config": legacy, "seed": 7}, t0_ns=0) as rec:
         for k in range(trace.t.size):
-            rec.record_sample({"k": k, "t_sample_s": float(trace.t[k]), "y": float(trace.y[k]),
-                               "r": float(trace.r[k]), "u": float(trace.u[k]), "node": "controller"})
+            rec.sample({"k": k, "t_sample_s": float(trace.t[k]), "y": float(trace.y[k]),
+                        "r": float(trace.r[k]), "u": float(trace.u[k]), "node": "controller"})
     doc = compare_recording(read_recording(path))
     assert doc["summary"]["y"]["max_abs"] == 0.0  # the same experiment as CFG
     assert "before version 1" in doc["config_note"] and "12 fields" in doc["config_note"]
