@@ -69,17 +69,13 @@ def test_the_controller_process_predicts_a_measurement_that_is_late(tmp_path):
     the controller process sends u(k) from the predicted y(k), drops the real one as late, and the run
     completes with every sample recorded; the recording says so in the controller's events."""
     import json
-    import subprocess
-    import sys
-    from pathlib import Path
 
-    ROOT = Path(__file__).resolve().parents[1]
+    from harness import canloop
+
     record = tmp_path / "tmo.mcap"
-    proc = subprocess.run([sys.executable, "-m", "canloop", "run", "--measurement-timeout", "0.000001", "--speed",
-                           "10", "--duration", "10", "--record", str(record), "--run-dir", str(tmp_path / "run")],
-                          cwd=ROOT, capture_output=True, text=True, timeout=180)
+    proc = canloop("run", "--measurement-timeout", "0.000001", "--speed", "10", "--duration", "10", "--record",
+                   record, "--run-dir", tmp_path / "run", timeout=180)
     assert proc.returncode == 0, proc.stderr
-    done = subprocess.run([sys.executable, "-m", "canloop", "replay", str(record), "--json"], cwd=ROOT,
-                          capture_output=True, text=True, timeout=120)
+    done = canloop("replay", record, "--json")
     rep = json.loads(done.stdout)
     assert rep["events"]["controller"].get("measurement_predicted", 0) >= 1, rep["events"]
