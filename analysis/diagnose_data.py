@@ -119,8 +119,22 @@ def read_mcap(path: Path) -> MeasuredRecord:
 
     rec = read_recording(path)
     truncated = not rec.recovered.get("complete", True)
-    samples = [s for s in rec.samples if s.get("y") is not None and s.get("u") is not None]
+    samples = [s for s in rec.samples if s.get("y") is not None]
+    while samples and samples[-1].get("u") is None:  # the run ended before its controller answered them
+        samples.pop()
     notes = []
+    # a sample the controller computed no u for (its Measurement frame lost on the bus): the actuator received
+    # nothing and held the last u, so that is u(k), never applied (t_act empty)
+    uncontrolled = [s["k"] for s in samples if s.get("u") is None]
+    held = 0.0
+    for i, s in enumerate(samples):
+        if s.get("u") is None:
+            samples[i] = {**s, "u": held, "t_actuation_s": None}
+        held = samples[i]["u"]
+    if uncontrolled:
+        notes.append(f"{len(uncontrolled)} samples without a control value (k = "
+                     f"{', '.join(map(str, uncontrolled[:5]))}{', ...' if len(uncontrolled) > 5 else ''}: the "
+                     "controller computed none, its measurement lost): read as the last u held, never applied")
     if truncated:
         acted = [i for i, s in enumerate(samples) if s.get("t_actuation_s") is not None]
         dropped = len(samples) - (acted[-1] + 1) if acted else 0

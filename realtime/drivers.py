@@ -21,6 +21,11 @@ Frames are encoded and checked by :mod:`canloop.busconf.codec` (DBC layout, AUTO
 guard); a rejected frame is an event with its reason, never applied. Timing is in experiment seconds
 throughout (``--speed S``: the clock runs S times faster).
 
+Frame loss (``cfg.bus_faults.loss``, ``--loss``): the receiving driver drops, on arrival, the frames the
+simulation's bus drops (:attr:`~canloop.sim.setup.LoopSetup.lost_frames`, one schedule drawn from the seed), so
+the emulation loses the same frames as the simulation of the same configuration; each is an ``injected_loss``
+event. The other bus faults are the virtual-time campaign's (:func:`not_emulated`).
+
 The actuator's watchdog (``cfg.watchdog``, :class:`~canloop.nodes.actuator.WatchdogSettings`) is checked at its
 deadline like any other timed action, with the simulation's rule (no trip after the experiment's end).
 
@@ -65,6 +70,22 @@ def heartbeat_period_s(node: str = "Sensor") -> float:
     if not period:
         raise ValueError(f"the DBC gives {node}Heartbeat no GenMsgCycleTime")
     return period
+
+
+def not_emulated(cfg) -> list[str]:
+    """What of an :class:`~canloop.sim.experiment.ExperimentConfig` the wall-clock runtimes do not reproduce
+    (empty: all of it). Of the bus faults they emulate frame loss (:meth:`_Driver.injected_loss`); duplicates,
+    reordering, corruption and intruders are the virtual-time campaign's (the process campaign starts real
+    intruder processes instead); the plant effect ``packet_loss_rate`` is the virtual-time shorthand for lost
+    Control frames (``bus_faults.loss`` with ``messages=("Control",)`` is the one the processes apply)."""
+    faults = cfg.bus_faults
+    gaps = [f"bus_faults.{name} = {getattr(faults, name)!r}" for name in ("duplicate", "reorder", "corrupt")
+            if getattr(faults, name)]
+    if faults.intruder is not None:
+        gaps.append(f"bus_faults.intruder = {faults.intruder!r}")
+    if cfg.effects.packet_loss_rate:
+        gaps.append(f"effects.packet_loss_rate = {cfg.effects.packet_loss_rate!r} (use bus_faults.loss)")
+    return gaps
 
 
 class PlantPort(Protocol):
@@ -126,6 +147,7 @@ class _Driver:
         self.frames_sent = 0
         self.frames_received = 0
         self.rejected: Counter[str] = Counter()
+        self.injected: Counter[str] = Counter()  # frames dropped by the injected loss (--loss), by message
         self.work_ns: list[int] = []  # per sample: wall ns from the triggering instant to the output sent
         self.resumed = False  # set by the process runtime when this node is a restart (its heartbeat index moves on)
         self.heartbeat: HeartbeatProducer | None = None
@@ -153,6 +175,31 @@ class _Driver:
             return
         self.heartbeats_sent += 1
 
+    def injected_loss(self, msg: Any, t: float) -> bool:
+        """True when ``msg`` is a frame the bus fault ``--loss`` drops (:attr:`LoopSetup.lost_frames`: the frames
+        the simulation's bus drops): it was sent and is on the bus (the recorder hears it), and this node drops
+        it on arrival, before its receive path sees it, as a frame the simulation never delivers. The wrapped
+        sequence index is read as the sample nearest the clock (frames arrive within periods of their instant)."""
+        lost = self.setup.lost_frames
+        if not lost:
+            return False
+        from canloop.busconf.codec import FrameRejected
+
+        try:
+            decoded = self.codec.decode(msg)
+        except FrameRejected:
+            return False  # the receive path rejects it, with its reason
+        schedule = lost.get(decoded.name)
+        if schedule is None or decoded.seq is None or decoded.name not in self.receiver.messages:
+            return False
+        modulus = self.codec.spec(decoded.name).seq_modulus
+        k = decoded.seq + modulus * round((t / self.setup.h - decoded.seq) / modulus)
+        if not (0 <= k < schedule.size and schedule[k]):
+            return False
+        self.injected[decoded.name] += 1
+        self.sink.event("injected_loss", t, {"message": decoded.name, "k": k})
+        return True
+
     def reject(self, err: Any, msg: Any, t: float) -> None:
         self.rejected[err.reason] += 1
         self.sink.event("rejected", t, {"reason": err.reason, "id": _frame_id(msg), "why": str(err)})
@@ -164,7 +211,8 @@ class _Driver:
             stats = {"median": work[len(work) // 2] / 1e3, "p99": work[min(len(work) - 1, int(0.99 * len(work)))] / 1e3,
                      "max": work[-1] / 1e3, "n": len(work)}
         return {"frames_sent": self.frames_sent, "frames_received": self.frames_received,
-                "heartbeats_sent": self.heartbeats_sent, "rejected": dict(self.rejected), "work_us": stats}
+                "heartbeats_sent": self.heartbeats_sent, "rejected": dict(self.rejected),
+                "injected_loss": dict(self.injected), "work_us": stats}
 
 
 class SensorDriver(_Driver):
@@ -247,6 +295,8 @@ class ControllerDriver(_Driver):
         t_rx = self.clock.now()
         rx_ns = time.perf_counter_ns()
         self.frames_received += 1
+        if self.injected_loss(msg, t_rx):
+            return
         try:
             m = self.receiver.receive(msg)
         except FrameRejected as err:
@@ -328,6 +378,8 @@ class ActuatorDriver(_Driver):
 
         t_rx = self.clock.now()
         self.frames_received += 1
+        if self.injected_loss(msg, t_rx):
+            return
         try:
             c = self.receiver.receive(msg)
         except FrameRejected as err:

@@ -160,8 +160,14 @@ class Launcher:
         log: Callable[[str], None] | None = None,
         live: dict[str, Any] | None = None,
     ):
+        from canloop.errors import InputError
         from canloop.realtime import clock as wallclock
+        from canloop.realtime.drivers import not_emulated
 
+        gaps = not_emulated(setup.cfg)
+        if gaps:
+            raise InputError(f"the node processes do not emulate {', '.join(gaps)}; the virtual-time simulation "
+                             "does (canloop sim, canloop faults)")
         self.setup = setup
         self.bus = bus
         self.rd = RunDir(run_dir)

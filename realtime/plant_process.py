@@ -21,8 +21,9 @@ answered from the state before that write when it lies in between (exact), other
 (``read_reordered``).
 
 The true-plant effects of :mod:`canloop.plant.effects` (gain, saturation, deadzone, sensor bias, noise,
-quantisation, a load step) are applied here exactly as :func:`canloop.sim.loop.simulate` applies them; packet loss is
-a bus fault, not a plant effect, and is not emulated here.
+quantisation, a load step) are applied here exactly as :func:`canloop.sim.loop.simulate` applies them (``canloop run
+--gain-ratio``, ``--sensor-bias``, ``--actuator-limit``, ``--noise``); frame loss is a bus fault, not a plant
+effect: the receiving nodes drop the lost frames (``--loss``, :mod:`canloop.realtime.drivers`).
 """
 
 from __future__ import annotations

@@ -146,6 +146,40 @@ class BusFaults:
     def inside(self, t: float) -> bool:
         return self.window_s[0] <= t <= self.window_s[1]
 
+    def frame_draws(self):
+        """The fault draws of the loop's frames, one tuple (four uniforms: loss, duplicate, reorder, corrupt; the
+        corrupted byte; its XOR mask) per loop frame in the order the frames are sent, whatever the rates (so
+        the fault stream does not shift with them)."""
+        rng = np.random.default_rng(np.random.SeedSequence([int(self.seed), 0xFA017]))
+        while True:
+            yield rng.random(4), int(rng.integers(0, 8)), int(rng.integers(1, 256))
+
+    @property
+    def loss_only(self) -> bool:
+        """Frame loss and nothing else: what the node processes emulate (:meth:`loss_schedule`)."""
+        return not (self.duplicate or self.reorder or self.corrupt or self.intruder)
+
+    def loss_schedule(self, n: int, h: float) -> dict[str, np.ndarray]:
+        """Which frames of samples 0..n-1 the loss drops, per loop message (a boolean array over k): the draws
+        of :meth:`frame_draws` in the loop's order of frames, Measurement(k) then Control(k), a lost
+        Measurement sending no Control (its controller never computed one). Exactly the frames the virtual-time
+        bus drops when loss is the only fault; a frame counts as inside ``window_s`` when its sampling instant
+        k h is (the simulation asks at the instant the frame is ready, a fraction of a millisecond later). The
+        node processes drop these frames on arrival (:mod:`canloop.realtime.drivers`), so emulation and
+        simulation lose the same frames."""
+        if not self.loss_only:
+            raise ValueError("loss_schedule: only frame loss is emulated by a schedule (no duplicate, reorder, "
+                             "corrupt or intruder)")
+        lost = {name: np.zeros(n, bool) for name in LOOP_MESSAGES}
+        draws = self.frame_draws()
+        for k in range(n):
+            for name in LOOP_MESSAGES:
+                draw = next(draws)[0]
+                if name in self.messages and self.inside(k * h) and draw[0] < self.loss:
+                    lost[name][k] = True
+                    break  # a lost Measurement: no Control frame for this sample
+        return lost
+
 
 @dataclass(frozen=True)
 class ExperimentConfig:

@@ -417,7 +417,7 @@ class _FramedLink:
         self.codec = codec
         self.faults = faults
         self.h = h
-        self.rng = np.random.default_rng(np.random.SeedSequence([int(faults.seed), 0xFA017]))
+        self.draws = faults.frame_draws()
         self.intruder_rng = np.random.default_rng(np.random.SeedSequence([int(faults.seed), 0x1A7]))
         self.counters = {"Measurement": 0, "Control": 0, "Actuated": 0}
         self.controller_messages = ("Measurement", "Actuated") if reports else ("Measurement",)
@@ -442,9 +442,7 @@ class _FramedLink:
         if name not in LOOP_MESSAGES:  # the compensator's report: never faulted, and no draw (the faults of the
             return [(tx.end_s, (msg, "loop"))]  # loop's frames are the same with and without it)
         f = self.faults
-        draw = self.rng.random(4)  # always four draws per frame: the fault stream does not shift with the rates
-        where = int(self.rng.integers(0, 8))
-        flip = int(self.rng.integers(1, 256))
+        draw, where, flip = next(self.draws)
         if name not in f.messages or not f.inside(tx.ready_s):
             return [(tx.end_s, (msg, "loop"))]
         if draw[0] < f.loss:

@@ -103,6 +103,13 @@ class LoopSetup:
             return None
         return self.cfg.buffer_s if self.cfg.buffer_s is not None else default_buffer_s(self.cfg)
 
+    @cached_property
+    def lost_frames(self) -> dict[str, np.ndarray]:
+        """The loop frames the bus fault ``cfg.bus_faults.loss`` drops, per message a boolean array over k
+        (:meth:`~canloop.sim.experiment.BusFaults.loss_schedule`); empty without loss."""
+        faults = self.cfg.bus_faults
+        return faults.loss_schedule(self.n, self.h) if faults.loss else {}
+
     @property
     def n(self) -> int:
         return self.cfg.n_samples

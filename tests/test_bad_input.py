@@ -117,6 +117,13 @@ CASES = [
     (["replay", "{d}/good.mcap", "--candump", "{d}/no/such/dir/out.log"], ["out.log"]),
     (["compare", "{d}/garbage.mcap"], ["garbage.mcap"]),
     (["compare", "{d}/missing.mcap"], ["missing.mcap"]),
+    # injected conditions (issue 12): the same options, the same errors, in sim and run
+    *[(cmd + [flag, value], [flag, repr(value)]) for cmd in (["sim"], ["run", "--run-dir", "{d}/never"])
+      for flag, value in (("--gain-ratio", "0"), ("--gain-ratio", "x"), ("--sensor-bias", "inf"),
+                          ("--actuator-limit", "-1"), ("--noise", "-0.1"), ("--loss", "1.5"), ("--loss", "nan"),
+                          ("--loss-messages", "Heartbeat"))],
+    (["sim", "--loss-messages", "Control"], ["--loss-messages", "--loss"]),
+    (["run", "--loss-messages", "Control", "--run-dir", "{d}/never"], ["--loss-messages", "--loss"]),
     # faults
     (["faults", "--only", "nope"], ["nope"]),
     (["faults", "--delay", "nope"], ["nope"]),

@@ -35,6 +35,30 @@ def positive_int(text: str) -> int:
     return v
 
 
+def finite_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"{text!r} must be a finite number")
+    return v
+
+
+def nonnegative_float(text: str) -> float:
+    v = finite_float(text)
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be >= 0")
+    return v
+
+
+def probability(text: str) -> float:
+    v = finite_float(text)
+    if not 0.0 <= v <= 1.0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be a probability in [0, 1]")
+    return v
+
+
 def model_number(text: str) -> int:
     if text not in ("1", "2"):
         raise argparse.ArgumentTypeError(f"{text!r}: the model is 1 (eq. 20) or 2 (eq. 21)")
@@ -65,6 +89,62 @@ def add_compensator_arguments(p: argparse.ArgumentParser) -> None:
 def compensator_fields(args) -> dict:
     """The ExperimentConfig fields --compensator and --buffer give."""
     return {"compensator": args.compensator, "buffer_s": args.buffer}
+
+
+def message_list(text: str) -> tuple[str, ...]:
+    from canloop.sim.experiment import LOOP_MESSAGES
+
+    names = tuple(n.strip() for n in text.split(",") if n.strip())
+    bad = [n for n in names if n not in LOOP_MESSAGES]
+    if not names or bad:
+        raise argparse.ArgumentTypeError(f"{text!r}: give loop messages separated by commas, of "
+                                         f"{', '.join(LOOP_MESSAGES)}")
+    return names
+
+
+def add_condition_arguments(p: argparse.ArgumentParser) -> None:
+    """Conditions injected into the loop (issue 12), the same in ``canloop sim`` and ``canloop run``: effects of
+    the true plant the nominal model does not hold (:class:`canloop.plant.effects.PlantEffects`, applied by the
+    simulation and by the plant process) and frame loss (:class:`canloop.sim.experiment.BusFaults`, applied by
+    the simulation's bus and by the receiving node processes). All off by default; stored in the configuration,
+    so the run directory and the recording carry them."""
+    g = p.add_argument_group("injected conditions (all off by default; the recording's configuration holds them)")
+    g.add_argument("--gain-ratio", type=positive_float, metavar="R",
+                   help="the true plant's gain is R times the nominal one (eq. 1)")
+    g.add_argument("--sensor-bias", type=finite_float, metavar="B", help="the sensor reads the plant output + B")
+    g.add_argument("--actuator-limit", type=positive_float, metavar="U",
+                   help="the actuator clips |u| to U, unknown to the controller (unlike --u-limit)")
+    g.add_argument("--noise", type=nonnegative_float, metavar="STD",
+                   help="white measurement noise of standard deviation STD (seeded by --seed)")
+    g.add_argument("--loss", type=probability, metavar="P",
+                   help="each loop frame is lost with probability P: sent on the bus, never received (the fault "
+                        "campaign's frame loss, seeded by --seed)")
+    g.add_argument("--loss-messages", type=message_list, metavar="NAMES",
+                   help="the frames --loss applies to: Measurement, Control or both separated by a comma "
+                        "(default both)")
+
+
+def condition_fields(args) -> dict:
+    """The ExperimentConfig fields the injected-condition options give (``effects``, ``bus_faults``)."""
+    from canloop.errors import InputError
+    from canloop.plant.effects import PlantEffects
+    from canloop.sim.experiment import BusFaults
+
+    if args.loss_messages is not None and args.loss is None:
+        raise InputError("--loss-messages: it says which frames --loss drops; give --loss P too")
+    effects = PlantEffects(
+        gain_ratio=1.0 if args.gain_ratio is None else args.gain_ratio,
+        saturation_limit=args.actuator_limit,
+        sensor_bias=args.sensor_bias or 0.0,
+        noise_std=args.noise or 0.0,
+        seed=args.seed,
+    )
+    faults = BusFaults(loss=args.loss or 0.0, seed=args.seed,
+                       **({} if args.loss_messages is None else {"messages": args.loss_messages}))
+    # without a condition, the defaults themselves: the configuration (and its digest) of a nominal run does not
+    # change with the seed
+    return {"effects": PlantEffects() if effects.nominal else effects,
+            "bus_faults": faults if args.loss else BusFaults()}
 
 
 def print_json(doc) -> None:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from ._common import (
     add_compensator_arguments,
+    add_condition_arguments,
+    condition_fields,
     check_live_port,
     check_record_path,
     compensator_fields,
@@ -42,6 +44,7 @@ def add_arguments(p) -> None:
                    help="busy-wait tail before each deadline, microseconds (default 200)")
     p.add_argument("--u-limit", type=positive_float, metavar="U",
                    help="clip |u| to U in the controller, with anti-windup (default: no limit, as in the paper)")
+    add_condition_arguments(p)
     p.add_argument("--restart", type=nonnegative_int, nargs="?", const=3, default=0, metavar="N",
                    help="restart a sensor, controller or actuator that dies, up to N times each (N default 3); "
                         "the controller resumes from its last estimate. Without it a dead node stops the run")
@@ -94,7 +97,8 @@ def run(args) -> int:
     parse_delay(args.delay)  # a bad spec fails here, before anything is started
     watchdog = parse_watchdog(args.watchdog) if args.watchdog else (parse_watchdog("3") if args.restart else None)
     cfg = ExperimentConfig(model=args.model, delay=args.delay, seed=args.seed, duration_s=args.duration,
-                           watchdog=watchdog, u_limit=args.u_limit, **compensator_fields(args))
+                           watchdog=watchdog, u_limit=args.u_limit, **compensator_fields(args),
+                           **condition_fields(args))
     setup = LoopSetup(cfg, args.speed)
     if args.affinity not in ("none", "auto"):
         try:

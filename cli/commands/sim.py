@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from ._common import (
     add_compensator_arguments,
+    add_condition_arguments,
+    condition_fields,
     add_reading_arguments,
     compensator_fields,
     check_record_path,
@@ -26,6 +28,7 @@ def add_arguments(p) -> None:
     add_compensator_arguments(p)
     p.add_argument("--u-limit", type=positive_float, metavar="U",
                    help="clip |u| to U in the controller, with anti-windup (default: no limit, as in the paper)")
+    add_condition_arguments(p)
     p.add_argument("--record", metavar="FILE.mcap",
                    help="also write the run as an MCAP recording (readable by canloop replay, compare, diagnose)")
     p.add_argument("--json", action="store_true", help="print one JSON document")
@@ -49,6 +52,7 @@ def run(args) -> int:
         reference=Reference.parse(args.reference),
         u_limit=args.u_limit,
         **compensator_fields(args),
+        **condition_fields(args),
     )
     from canloop.sim.setup import LoopSetup
 

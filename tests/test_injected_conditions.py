@@ -1,0 +1,103 @@
+"""Injected conditions (issue 12): the options of ``canloop sim`` and ``canloop run`` that put a plant effect or
+frame loss into the loop, stored in the configuration, applied the same way by the simulation and by the
+wall-clock drivers (the node processes' code, run here in one process)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from canloop.cli.app import main
+from canloop.errors import InputError
+from canloop.sim.experiment import BusFaults, ExperimentConfig
+from canloop.sim.loop import simulate
+from canloop.sim.setup import LoopSetup
+
+
+def _lost_in_trace(tr) -> dict[str, np.ndarray]:
+    """Which frames a simulated run lost, read from what it produced: no u(k) (the controller never had y(k)),
+    or a u(k) that was never applied."""
+    return {"Measurement": ~np.isfinite(tr.u), "Control": np.isfinite(tr.u) & ~np.isfinite(tr.t_act)}
+
+
+@pytest.mark.parametrize("messages", [("Measurement", "Control"), ("Control",), ("Measurement",)])
+def test_the_loss_schedule_is_the_frames_the_simulated_bus_drops(messages):
+    cfg = ExperimentConfig(delay="rd100", seed=3, bus_faults=BusFaults(loss=0.2, messages=messages, seed=3))
+    schedule = LoopSetup(cfg).lost_frames
+    lost = _lost_in_trace(simulate(cfg))
+    for name in ("Measurement", "Control"):
+        assert np.array_equal(schedule[name], lost[name]), name
+        assert schedule[name].any() == (name in messages)
+
+
+def test_a_lost_measurement_sends_no_control_frame_and_draws_none():
+    """Every sample's Control frame is lost when its Measurement is not: the schedule then holds no sample with
+    both lost, and the draws that would have been a lost Measurement's Control are the next frame's."""
+    both = LoopSetup(ExperimentConfig(seed=5, bus_faults=BusFaults(loss=0.3, seed=5))).lost_frames
+    assert not np.any(both["Measurement"] & both["Control"])
+    assert both["Measurement"].sum() > 20 and both["Control"].sum() > 10
+
+
+def test_the_drivers_lose_the_frames_the_simulation_loses():
+    """The wall-clock drivers (the node processes' code) drop on arrival exactly the scheduled frames: the same
+    samples go without a control value and the same updates are never applied as in the simulation."""
+    from canloop.realtime.inprocess import run_inprocess
+
+    cfg = ExperimentConfig(delay="rd100", seed=3, duration_s=20.0, bus_faults=BusFaults(loss=0.2, seed=3))
+    run = run_inprocess(cfg, speed=5.0)
+    assert not run.errors
+    ks = sorted(run.samples)
+    assert ks == list(range(cfg.n_samples))
+    u = np.array([np.nan if run.samples[k].get("u") is None else run.samples[k]["u"] for k in ks])
+    t_act = np.array([np.nan if run.samples[k].get("t_actuation_s") is None else run.samples[k]["t_actuation_s"]
+                      for k in ks])
+    schedule = LoopSetup(cfg).lost_frames
+    assert np.array_equal(~np.isfinite(u), schedule["Measurement"])
+    assert np.array_equal(np.isfinite(u) & ~np.isfinite(t_act), schedule["Control"])
+    assert run.summaries["controller"]["injected_loss"] == {"Measurement": int(schedule["Measurement"].sum())}
+    assert run.summaries["actuator"]["injected_loss"] == {"Control": int(schedule["Control"].sum())}
+    events = [e for e in run.events if e.get("kind") == "injected_loss"]
+    assert len(events) == int(schedule["Measurement"].sum() + schedule["Control"].sum())
+
+
+def test_sim_options_are_stored_in_the_recordings_configuration(tmp_path, capsys):
+    from canloop.recording.mcapfile import read_recording
+
+    path = tmp_path / "fx.mcap"
+    code = main(["sim", "--delay", "ref", "--seed", "4", "--gain-ratio", "1.25", "--sensor-bias", "-0.05",
+                 "--actuator-limit", "1.5", "--noise", "0.01", "--loss", "0.1", "--loss-messages", "Control",
+                 "--record", str(path), "--json"])
+    assert code == 0
+    doc = json.loads(capsys.readouterr().out)
+    cfg = ExperimentConfig.from_json(read_recording(path).metadata["config"])
+    fx, bf = cfg.effects, cfg.bus_faults
+    assert (fx.gain_ratio, fx.sensor_bias, fx.saturation_limit, fx.noise_std, fx.seed) == (1.25, -0.05, 1.5, 0.01, 4)
+    assert (bf.loss, bf.messages, bf.seed) == (0.1, ("Control",), 4)
+    assert doc["events"]["bus.injected.loss.Control"] == int(LoopSetup(cfg).lost_frames["Control"].sum()) > 0
+    # and the run is what the library gives for that configuration
+    assert doc["ise"] == simulate(cfg).ise
+
+
+def test_without_a_condition_the_configuration_is_the_default_whatever_the_seed(tmp_path, capsys):
+    from canloop.recording.mcapfile import read_recording
+
+    path = tmp_path / "plain.mcap"
+    assert main(["sim", "--delay", "ref", "--seed", "7", "--duration", "5", "--record", str(path), "--json"]) == 0
+    capsys.readouterr()
+    cfg = ExperimentConfig.from_json(read_recording(path).metadata["config"])
+    assert cfg == ExperimentConfig(delay="ref", seed=7, duration_s=5.0)
+
+
+def test_the_processes_refuse_a_fault_they_do_not_emulate(tmp_path):
+    from canloop.busconf.config import load_bus_config
+    from canloop.realtime.launcher import Launcher
+
+    bus = load_bus_config("udp_multicast", environ={})
+    for faults, needle in ((BusFaults(duplicate=0.1), "bus_faults.duplicate"),
+                           (BusFaults(intruder="random", intruder_period_s=0.1), "bus_faults.intruder")):
+        setup = LoopSetup(ExperimentConfig(bus_faults=faults), 10.0)
+        with pytest.raises(InputError, match=needle):
+            Launcher(setup, bus, tmp_path / "run", tmp_path / "run" / "canloop.mcap")
+    assert not (tmp_path / "run").exists()
