@@ -434,7 +434,7 @@ class _FramedLink:
         self.codec = codec
         self.faults = faults
         self.h = h
-        self.rng = np.random.default_rng(np.random.SeedSequence([int(faults.seed), 0xFA017]))
+        self.draws = faults.frame_draws()
         self.intruder_rng = np.random.default_rng(np.random.SeedSequence([int(faults.seed), 0x1A7]))
         self.report_rng = np.random.default_rng(np.random.SeedSequence([int(faults.seed), 0xAC4]))
         self.counters = {"Measurement": 0, "Control": 0, "Actuated": 0}
@@ -458,12 +458,11 @@ class _FramedLink:
         if name == "Control":
             self.sent_control.append(msg)
         f = self.faults
-        # the actuator's reports draw from their own stream: the loop's frames meet the same faults with and
-        # without them; always four draws per frame: the fault stream does not shift with the rates
-        rng = self.rng if name in LOOP_MESSAGES else self.report_rng
-        draw = rng.random(4)
-        where = int(rng.integers(0, 8))
-        flip = int(rng.integers(1, 256))
+        if name in LOOP_MESSAGES:  # always one draw per frame: the fault stream does not shift with the rates
+            draw, where, flip = next(self.draws)
+        else:  # the actuator's reports draw from their own stream: the loop's frames meet the same faults with and
+            rng = self.report_rng  # without them
+            draw, where, flip = rng.random(4), int(rng.integers(0, 8)), int(rng.integers(1, 256))
         if name not in f.messages or not f.inside(tx.ready_s):
             return [(tx.end_s, (msg, "loop"))]
         if draw[0] < f.loss:
