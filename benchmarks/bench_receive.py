@@ -10,9 +10,10 @@ a port of its own):
 
 - the flood rate one sending process reaches here (frames/s, wall);
 - the actuator's receive path per foreign frame, in CPU time of the receiving thread: draining N flood frames
-  through ``bus.recv`` with the actuator's filters (python-can reads, unpacks and drops each one), and, for
-  comparison, the same frames delivered without filters to ``Receiver.receive`` (decode refused at the unknown
-  identifier);
+  through ``bus.recv`` with the actuator's filters, dropped from the datagram's bytes before python-can unpacks
+  them (:func:`canloop.busconf.busio.passes_filters`, what the nodes do), then with python-can unpacking each
+  and applying the filters itself (before issue 9), and the same frames delivered without filters to
+  ``Receiver.receive`` (decode refused at the unknown identifier);
 - that a node keeps up: the share of a 0.33 s sampling period one second of such a flood costs it.
 """
 
@@ -39,7 +40,12 @@ def main() -> None:
     flood = can.Message(arbitration_id=0x001, is_extended_id=False, data=bytes(8))
     n = args.frames
 
-    for filtered in (True, False):
+    from canloop.busconf import busio
+
+    early = busio.passes_filters
+    for filtered, early_drop in ((True, True), (True, False), (False, False)):
+        # early_drop False: python-can unpacks every datagram and applies the filters itself (before issue 9)
+        busio.passes_filters = early if early_drop else (lambda datagram, filters: True)
         filters = codec.receive_filters("Actuator") if filtered else None
         rx = open_bus(bus_cfg, can_filters=filters, error_frames=False)
         tx = open_bus(bus_cfg)
@@ -66,7 +72,8 @@ def main() -> None:
             tx.shutdown()
         sent = max(1, n // BURST) * BURST
         per_frame_us = cpu / sent * 1e6
-        how = ("with the actuator's receive filters (python-can drops each after reading it)" if filtered
+        how = ("with the actuator's receive filters, dropped from the datagram's bytes before unpacking" if early_drop
+               else "with the actuator's receive filters, python-can unpacking each and dropping it" if filtered
                else "without filters (each reaches Receiver.receive, which drops it at the identifier)")
         print(f"{how}: {sent} frames sent at {sent / sent_s:,.0f} frames/s from one process; {got} reached the "
               f"node's code ({refused} dropped there); receive path {per_frame_us:.1f} us CPU per foreign frame: "

@@ -86,6 +86,7 @@ def _udp_bus_class() -> type:
             self._error_frames = bool(error_frames)
             self.own_frames_dropped = 0
             self.foreign_datagrams_dropped = 0
+            self.filtered_before_unpacking = 0  # this host's datagrams not passing the bus's filters
             self.error_frames_dropped = 0
             self.fd_frames_dropped = 0
             _confine_receive_side(self)
@@ -208,7 +209,7 @@ def _confine_receive_side(bus: Any) -> None:
     old, mc._socket = mc._socket, sock
     old.close()
 
-    state = {"local": _local_addresses(), "refreshed": time.monotonic()}
+    state = {"local": _local_addresses(), "refreshed": time.monotonic(), "seen_local": set()}
     recv = mc.recv
     bus_ref = weakref.ref(bus)  # no reference cycle bus -> socket wrapper -> bus
 
@@ -217,10 +218,17 @@ def _confine_receive_side(bus: Any) -> None:
         if not result:
             return result
         sender = result[1][0] if isinstance(result[1], tuple) else str(result[1])
-        if is_local_sender(sender, state["local"]):
+        # a sender already found local (the address parse costs more than the rest of the receive path)
+        if sender in state["seen_local"] or is_local_sender(sender, state["local"]):
+            state["seen_local"].add(sender)
+            owner = bus_ref()
+            if owner is not None and owner.filters and not passes_filters(result[0], owner.filters):
+                owner.filtered_before_unpacking += 1
+                return None  # not this node's: dropped before python-can unpacks it (BusABC.recv waits on)
             return result
         if time.monotonic() - state["refreshed"] > 1.0:  # the host's addresses may have changed (DHCP, SLAAC)
             state["local"], state["refreshed"] = _local_addresses(), time.monotonic()
+            state["seen_local"] = set()  # an address that was this host's may not be any more
             if is_local_sender(sender, state["local"]):
                 return result
         owner = bus_ref()
@@ -229,6 +237,47 @@ def _confine_receive_side(bus: Any) -> None:
         return None  # BusABC.recv keeps waiting for the rest of its timeout
 
     mc.recv = recv_from_this_host
+
+
+# python-can's udp_multicast datagram (can.interfaces.udp_multicast.utils.pack_message, msgpack): a map whose first
+# entries are "timestamp" (a float64) and "arbitration_id", then "is_extended_id"; the byte offsets of this layout
+_ID_KEY = b"\xae" + b"arbitration_id"
+_EXT_KEY = b"\xae" + b"is_extended_id"
+_ID_AT = 1 + 10 + 9  # fixmap header, "timestamp" key, float64 value
+
+
+def frame_identity(datagram: bytes) -> tuple[int, bool] | None:
+    """(arbitration id, extended) of a udp_multicast datagram, read from its bytes without unpacking it, or None
+    when the datagram is not laid out as python-can packs it (then the caller unpacks it as usual)."""
+    if len(datagram) < _ID_AT + 15 + 1 + 15 + 1 or datagram[_ID_AT:_ID_AT + 15] != _ID_KEY:
+        return None
+    at = _ID_AT + 15
+    tag = datagram[at]
+    if tag < 0x80:  # positive fixint
+        frame_id, at = tag, at + 1
+    elif tag in (0xCC, 0xCD, 0xCE):  # uint8, uint16, uint32
+        width = {0xCC: 1, 0xCD: 2, 0xCE: 4}[tag]
+        frame_id, at = int.from_bytes(datagram[at + 1:at + 1 + width], "big"), at + 1 + width
+    else:
+        return None
+    if datagram[at:at + 15] != _EXT_KEY or len(datagram) <= at + 15 or datagram[at + 15] not in (0xC2, 0xC3):
+        return None
+    return frame_id, datagram[at + 15] == 0xC3
+
+
+def passes_filters(datagram: bytes, filters: list[dict[str, Any]]) -> bool:
+    """Whether a datagram's frame passes python-can ``can_filters`` (the rule of ``BusABC._matches_filters``),
+    judged from its bytes; True when they cannot be read (python-can then unpacks and filters it)."""
+    identity = frame_identity(bytes(datagram[:_ID_AT + 40]))
+    if identity is None:
+        return True
+    frame_id, extended = identity
+    for f in filters:
+        if "extended" in f and f["extended"] != extended:
+            continue
+        if (frame_id ^ f["can_id"]) & f["can_mask"] == 0:
+            return True
+    return False
 
 
 def _socket_of(bus: Any) -> socket.socket:

@@ -189,7 +189,7 @@ class _Driver:
         if not (0 <= k < schedule.size and schedule[k]):
             return False
         self.injected[decoded.name] += 1
-        self.sink.event("injected_loss", t, {"message": decoded.name, "k": k})
+        self.sink.event(self.name, "injected_loss", t, {"message": decoded.name, "k": k})
         return True
 
     def reject(self, err: Any, msg: Any, t: float) -> None:
