@@ -186,8 +186,8 @@ class AdaptiveController:
     def on_measurement(self, m: Measurement) -> Control | None:
         k, y = m.k, float(m.y)
         if self._predicted_run and self.last_k is not None and k > self.last_k:
-            if self.settings.gap_fill == "smooth" and math.isfinite(y):
-                self._smooth_gap(self._predicted_run + k - self.last_k - 1, y) if k == self.last_k + 1 else None
+            if k == self.last_k + 1 and self.settings.gap_fill == "smooth" and math.isfinite(y):
+                self._smooth_gap(self._predicted_run, y)  # the predicted outputs, corrected by this measurement
             self._predicted_run = 0
         elif self._predicted_run and self.last_k is not None and k == self.last_k:
             self.events["late_after_prediction"] += 1
