@@ -39,6 +39,8 @@ HELP = "find where the nominal model is wrong in measured data (CSV or MCAP), na
 
 BIC_MARGIN = 10.0
 MIXING_MARGIN = 1.0  # log-likelihood advantage a continuous delay distribution needs over "0 or a full period"
+# a delay whose standard deviation is at most this fraction of h is named constant_delay (measured or estimated)
+STEADY_DELAY_STD = 0.01
 FOLDS = 5
 # cross-validation folds are blocks of 5 samples taken in turn: every fold spans the record (an effect that shows
 # in one part of it, a load step, a limit reached once, is seen by every fit), and neighbouring samples, whose
@@ -162,13 +164,21 @@ def _diagnose(record, plant, h_override, control_gain):
             notes.append(f"nominal model sampled at --h {h_override:g} s (t is spaced {record.h:.6g} s)")
         h = float(h_override)
     n = record.n
-    t_grid = record.t[0] + np.arange(n) * h
+    grid = getattr(record, "grid", None)
+    t_grid = grid if grid is not None and h == record.h else record.t[0] + np.arange(n) * h
     jitter = float(np.max(np.abs(record.t - t_grid)))
     t_act = None
     if record.t_act is not None:
         t_act = t_grid + (record.t_act - record.t)  # the measured delays, on the grid
-    nominal_plant = NominalPlant(plant, h, n)
-    ctx = dc.Context(nominal_plant, t_grid, record.y, record.u, t_act, nominal_plant.simulate(record.u))
+    # every model reads y at the instant it was taken (a node process samples late under load)
+    nominal_plant = NominalPlant(plant, h, n, jitter=record.t - t_grid)
+    if jitter > STEADY_DELAY_STD * h:
+        notes.append(f"sampling jitter up to {jitter * 1e3:.3g} ms ({100 * jitter / h:.2g} % of h): each y is "
+                     "modelled at the instant it was read" + ("" if nominal_plant.jitter is not None else
+                                                              " only where t_act is measured (this plant's C B != 0)"))
+    ctx = dc.Context(nominal_plant, t_grid, record.y, record.u, t_act, nominal_plant.simulate(record.u),
+                     jitter=nominal_plant.jitter if nominal_plant.jitter is not None or t_act is None
+                     else record.t - t_grid)
     y = record.y
 
     nominal = dc.evaluate(ctx, dc.Model())
@@ -186,7 +196,7 @@ def _diagnose(record, plant, h_override, control_gain):
     if t_act is not None:
         tau = (t_act - t_grid)[np.isfinite(t_act)]
         lost = int(np.sum(~np.isfinite(t_act)))
-        kind = "fractional_delay" if tau.size > 1 and np.std(tau) > 0.01 * h else "constant_delay"
+        kind = "fractional_delay" if tau.size > 1 and np.std(tau) > STEADY_DELAY_STD * h else "constant_delay"
         other = "constant_delay" if kind == "fractional_delay" else "fractional_delay"
         excluded[other] = (f"excluded by the measured t_act (delay std {np.std(tau) * 1e3:.3g} ms "
                            f"{'>' if kind == 'fractional_delay' else '<='} 1 % of h)")
@@ -218,15 +228,19 @@ def _diagnose(record, plant, h_override, control_gain):
             }
         return heldout_cache[key]
 
-    def fit_set(causes, start=None):
-        """The model of a set of causes, fitted from each cause's own fit and from ``start`` (the better kept:
-        coordinate descent can stop in a poor local optimum)."""
+    def fit_set(causes, start=None, given=None):
+        """The model of a set of causes, fitted from each cause's own fit, from ``start`` and from ``given`` (a
+        model of some of them: the others searched given it), the best kept: coordinate descent can stop in a
+        poor local optimum (a cause's own fit can hold another's effect: a delay fitted alone takes up a
+        saturation's, and started there the pair does not find the loop's own small delay beside the limit)."""
         key = frozenset(causes)
         if key not in fits_by_set:
             own = dc.Model({c: singles[c].model.params[c] for c in causes})
             evs = [dc.fit_model(ctx, list(causes), start=own)]
             if start is not None and set(start.causes) == set(causes):
                 evs.append(dc.fit_model(ctx, list(causes), start=start))
+            if given is not None and given.causes and set(given.causes) < set(causes):
+                evs.append(dc.fit_model(ctx, list(causes), start=given))
             fits_by_set[key] = max(evs, key=lambda ev: ev.loglik)
         return fits_by_set[key]
 
@@ -247,34 +261,44 @@ def _diagnose(record, plant, h_override, control_gain):
         est = dc.estimates(ctx, ev)[c]
         iv = dc.intervals(ctx, ev)[c]
         ranking.append({"cause": c, "delta_bic": delta_bic(ev, nominal), "structural": False, "estimate": est,
-                        "interval": iv, "uncertainty": dc.half_widths(iv), "fit_pct": nrmse_fit_pct(y, ev.yhat)})
+                        "interval": iv, "uncertainty": dc.half_widths(iv), "fit_pct": nrmse_fit_pct(y, ev.yhat),
+                        "at_sigma_bound": c == "fractional_delay" and t_act is None and dc.at_sigma_bound(ev)})
     if quant0 is not None:
         ranking.append({"cause": "quantization", "delta_bic": None,
                         "structural": quant0["share"] >= dc.QUANTIZATION_SHARE, "estimate": {"step": quant0["step"]},
                         "interval": {"step": quant0["interval"]},
                         "uncertainty": dc.half_widths({"step": quant0["interval"]}),
                         "fit_pct": nrmse_fit_pct(y, dc.quantize(nominal.yhat, quant0["step"], quant0["offset"]))})
-    ranking.sort(key=lambda r: (not r["structural"], -(r["delta_bic"] if r["delta_bic"] is not None else -math.inf)))
+    # a fractional delay whose delays would be 0 or a full period is no candidate alone: after the others
+    ranking.sort(key=lambda r: (not r["structural"], bool(r.get("at_sigma_bound")),
+                                -(r["delta_bic"] if r["delta_bic"] is not None else -math.inf)))
     dbic0 = {r["cause"]: r["delta_bic"] for r in ranking if r["delta_bic"] is not None}
     exclusive = dc.EXCLUSIVE if t_act is not None else dc.EXCLUSIVE_BLIND
     mixing = None
 
+    def timing_verdict(rest: list[str]) -> dict:
+        """Without t_act, which of a fractional delay and lost updates explains the record beside the causes
+        ``rest``: the per-sample delay distribution (decoded from the residual of ``rest``) decides.
+        ``supports``: the one chosen (absent when the record has too few visible changes to tell)."""
+        pair = ("fractional_delay", "packet_loss")
+        verdict = {"alongside": list(rest), **dc.mixing_comparison(ctx, fit_set(rest) if rest else None)}
+        if "loglik_beta" not in verdict:
+            return verdict
+        lossy = verdict["loglik_beta"] - verdict["loglik_two_point"] < MIXING_MARGIN
+        return {**verdict, "supports": pair[1] if lossy else pair[0]}
+
     def decide_mixing(pool, score, base):
-        """Without t_act, a fractional delay and packet loss the two best supported candidates: the per-sample
-        delay distribution (decoded from the residual of the causes named so far) decides which of the two stays
-        a candidate."""
+        """Without t_act, a fractional delay and packet loss the two best supported candidates: the loser of
+        :func:`timing_verdict` is judged after the other."""
         nonlocal mixing
         pair = ("fractional_delay", "packet_loss")
         top2 = sorted(pool, key=lambda c: -score[c])[:2]
         if t_act is not None or set(top2) != set(pair) or not all(score[c] > BIC_MARGIN for c in pair):
             return None
-        mixing = dc.mixing_comparison(ctx, base)
-        mixing["alongside"] = list(base.causes)
-        if "loglik_beta" not in mixing:
+        mixing = timing_verdict(list(base.causes))
+        if "supports" not in mixing:
             return None
-        lossy = mixing["loglik_beta"] - mixing["loglik_two_point"] < MIXING_MARGIN
-        mixing["supports"] = "packet_loss" if lossy else "fractional_delay"
-        return "fractional_delay" if lossy else "packet_loss"
+        return pair[0] if mixing["supports"] == pair[1] else pair[1]
 
     # -- greedy forward selection: statistically detectable, then practically significant -----------------------
     def forward(named, current):
@@ -288,12 +312,18 @@ def _diagnose(record, plant, h_override, control_gain):
             if not pool or len(named) >= MAX_CAUSES:
                 return named, current, minor
             if named:
-                fits = {c: fit_set(named + [c], start=current.model.with_(c, **singles[c].model.params[c]))
-                        for c in pool}
+                fits = {c: fit_set(named + [c], start=current.model.with_(c, **singles[c].model.params[c]),
+                                   given=current.model) for c in pool}
                 score = {c: delta_bic(fits[c], current) for c in pool}
             else:
                 fits = singles
                 score = {c: dbic0[c] for c in pool}
+            if "fractional_delay" in pool and dc.at_sigma_bound(fits["fractional_delay"]):
+                # its delays would be 0 or a full period: no delay varying inside the period beside the causes
+                # named so far (beside another one that takes up the misfit it may be one)
+                pool.remove("fractional_delay")
+                if not pool:
+                    return named, current, minor
             loser = decide_mixing(pool, score, current)
             if loser is not None:
                 # the supported one is judged first; the other only if that one turns out negligible
@@ -320,7 +350,8 @@ def _diagnose(record, plant, h_override, control_gain):
                     # supported than it: a varying delay's likelihood can absorb their deviation after the input's
                     # changes, and its ISE change would then be the other effect's
                     if not any(ex <= frozenset(base + [c]) for ex in exclusive):
-                        with_c = fit_set(base + [c], start=fit_set(base).model.with_(c, **singles[c].model.params[c]))
+                        with_c = fit_set(base + [c], start=fit_set(base).model.with_(c, **singles[c].model.params[c]),
+                                         given=fit_set(base).model)
                         d = delta_bic(with_c, fit_set(base))
                     if d > BIC_MARGIN and not any(ex <= frozenset(base + [c]) for ex in exclusive):
                         ctl = control_of(c, with_c)
@@ -330,7 +361,7 @@ def _diagnose(record, plant, h_override, control_gain):
                 else:
                     ctl = control_of(c, with_c)
                     ise = ctl.get("ise_reduction_pct") if ctl and ctl.get("available") else None
-                if ise is not None and abs(ise) >= ISE_CHANGE_MIN:
+                if controls(ise, gain_fit):
                     pick = c
                     break
                 minor[c] = _minor_entry(ctx, with_c, c, base, d, gain_fit, ise)
@@ -348,7 +379,8 @@ def _diagnose(record, plant, h_override, control_gain):
         refined, refined_fit = _refine(ctx, named, current, exclusive,
                                        plausible=sorted((c for c in candidates if (dbic0.get(c) or -math.inf)
                                                          > BIC_MARGIN), key=lambda c: -dbic0[c]),
-                                       fit_set=fit_set, heldout=heldout, control_of=control_of, delta_bic=delta_bic)
+                                       fit_set=fit_set, heldout=heldout, control_of=control_of, delta_bic=delta_bic,
+                                       timing_verdict=timing_verdict)
         if frozenset(refined) in visited:  # unchanged, or back to a set already selected: stop there
             break
         named, current = refined, refined_fit
@@ -357,10 +389,43 @@ def _diagnose(record, plant, h_override, control_gain):
         if a in minor and b in minor and (minor[a]["delta_bic"] or 0) < (minor[b]["delta_bic"] or 0):
             del minor[a]
 
+    steady_iv = None
+    if t_act is None and "fractional_delay" in named:
+        # a delay that hardly varies is the constant delay it then is: the rule of the measured t_act (above).
+        # Its mean is still known only as well as the varying delay's evidence says (the delays at the few input
+        # changes that show it): the interval keeps that one
+        std = dc.estimates(ctx, current)["fractional_delay"]["std_s"]
+        if std <= STEADY_DELAY_STD * h:
+            steady_iv = dc.intervals(ctx, current)["fractional_delay"]["mean_s"]
+            steady = [("constant_delay" if c == "fractional_delay" else c) for c in named]
+            start = current.model.without("fractional_delay").with_("constant_delay", delay_s=current.model.delay_s)
+            named, current = steady, fit_set(steady, start=start)
+            minor.pop("constant_delay", None)
+            notes.append(f"the delay's standard deviation, {std * 1e3:.3g} ms, is at most {100 * STEADY_DELAY_STD:g} % "
+                         "of h: named constant_delay (as when t_act is measured)")
+
     # -- the extended model, its causes in order of their gain --------------------------------------------------
     final = current
-    est_all = dc.estimates(ctx, final)
-    iv_all = dc.intervals(ctx, final)
+    # the estimates come from the model that also holds the effects detectable beside the named ones (minor):
+    # leaving a detectable effect out biases the others' estimates (a saturation limit read low by the 8 % a
+    # loop's own delay takes off each input step), while naming follows practical significance alone
+    nuisance: list[str] = []
+    for c in minor:
+        if not any(ex <= frozenset(named + nuisance + [c]) for ex in exclusive):
+            nuisance.append(c)
+    estimator = final
+    if nuisance:
+        start = final.model
+        for c in nuisance:
+            start = start.with_(c, **singles[c].model.params[c])
+        estimator = fit_set(named + nuisance, start=start)
+    est_all = dc.estimates(ctx, estimator)
+    iv_all = dc.intervals(ctx, estimator)
+    if steady_iv is not None and "constant_delay" in iv_all:
+        lo, hi = iv_all["constant_delay"]["delay_s"]
+        iv_all["constant_delay"]["delay_s"] = [min(lo, steady_iv[0]), max(hi, steady_iv[1])]
+    for c in nuisance:
+        minor[c].update(estimate=est_all[c], interval=iv_all[c], uncertainty=dc.half_widths(iv_all[c]))
     full = heldout(named)
     causes = []
     for c in named:
@@ -445,7 +510,8 @@ def _diagnose(record, plant, h_override, control_gain):
         "nominal": {"model": nominal_model_text(), "fit_pct": fit_nom, "residual": evidence},
         "extended": {"cause": cause, "causes": names, "model": model_text or nominal_model_text(),
                      "fit_pct": nrmse_fit_pct(y, yhat_ext), "heldout_fit_pct": full["fit_pct"],
-                     "uses_t_act": uses_t_act, "notes": dc.notes(ctx, final)},
+                     "uses_t_act": uses_t_act, "notes": dc.notes(ctx, final),
+                     "estimated_with": nuisance},
         "gain": gain,
         "ranking": ranking,
         "excluded": excluded,
@@ -465,21 +531,33 @@ def _diagnose(record, plant, h_override, control_gain):
     return _clean(report), arrays
 
 
+def controls(ise, gain_fit) -> bool:
+    """A delay that matters for its control gain: the ISE changes by at least ISE_CHANGE_MIN %, and the delay
+    does not predict held-out data visibly worse than the model without it (by FIT_GAIN_MIN points or more): a
+    delay model that does is not an explanation of the record, whatever its ISE (a varying delay at its largest
+    variance, 0 or a full period, taking up misfit the data hold elsewhere)."""
+    return ise is not None and abs(ise) >= ISE_CHANGE_MIN and gain_fit > -FIT_GAIN_MIN
+
+
 def _minor_entry(ctx, ev, cause, alongside, dbic, gain_fit, ise) -> dict:
     from . import diagnose_causes as dc
 
     iv = dc.intervals(ctx, ev)[cause]
     why = f"held-out fit gain {gain_fit:+.3g} points < {FIT_GAIN_MIN:g}"
     if cause in dc.DELAY_CAUSES:
-        why += (f"; ISE change {ise:+.3g} % (|change| < {ISE_CHANGE_MIN:g} %)" if ise is not None
-                else "; control gain not computed (--no-control-gain): judged on the fit alone")
+        if ise is not None and abs(ise) >= ISE_CHANGE_MIN:
+            why += (f"; ISE change {ise:+.3g} %, but it predicts held-out data worse than the model without it "
+                    f"(by {-gain_fit:.3g} >= {FIT_GAIN_MIN:g} points)")
+        else:
+            why += (f"; ISE change {ise:+.3g} % (|change| < {ISE_CHANGE_MIN:g} %)" if ise is not None
+                    else "; control gain not computed (--no-control-gain): judged on the fit alone")
     where = f" alongside {' and '.join(alongside)}" if alongside else ""
     return {"cause": cause, "estimate": dc.estimates(ctx, ev)[cause], "interval": iv, "uncertainty": dc.half_widths(iv),
             "delta_bic": dbic, "alongside": list(alongside), "gain": gain_fit, "ise_change_pct": ise,
             "why": f"detectable{where} (delta BIC {dbic:.1f} > {BIC_MARGIN:g}) but negligible: {why}"}
 
 
-def _refine(ctx, named, current, exclusive, plausible, fit_set, heldout, control_of, delta_bic):
+def _refine(ctx, named, current, exclusive, plausible, fit_set, heldout, control_of, delta_bic, timing_verdict):
     """After the forward selection: drop a named cause the others make redundant (its removal costs no more than
     the BIC margin, or less than the significance thresholds), and swap a named cause for a plausible one
     (detectable alone; ``plausible`` is in the order of their support alone) when the model with it has the lower
@@ -495,7 +573,7 @@ def _refine(ctx, named, current, exclusive, plausible, fit_set, heldout, control
         g = heldout(full)["fit_pct"] - heldout(rest)["fit_pct"]
         ctl = control_of(c, fit_set(full)) if c in dc.DELAY_CAUSES else None
         ise = ctl.get("ise_reduction_pct") if ctl and ctl.get("available") else None
-        return g >= FIT_GAIN_MIN or (ise is not None and abs(ise) >= ISE_CHANGE_MIN)
+        return g >= FIT_GAIN_MIN or controls(ise, g)
 
     named = list(named)
     for _ in range(2):
@@ -515,20 +593,19 @@ def _refine(ctx, named, current, exclusive, plausible, fit_set, heldout, control
                 if alt in named or any(ex <= frozenset(trial) for ex in exclusive):
                     continue
                 if {alt, c} == {"fractional_delay", "packet_loss"}:
-                    # the per-sample delay distribution decides between these two, read alongside the rest, when
-                    # they are the two best supported alone (as in the forward selection)
+                    # timing_verdict decides between these two, read alongside the rest, when they are the two
+                    # best supported alone (as in the forward selection)
                     if set(plausible[:2]) != {alt, c}:
                         continue
-                    mix = dc.mixing_comparison(ctx, fit_set(rest) if rest else None)
-                    lossy = ("loglik_beta" in mix
-                             and mix["loglik_beta"] - mix["loglik_two_point"] < MIXING_MARGIN)
-                    if "loglik_beta" in mix and (alt == "packet_loss") == lossy:
+                    if timing_verdict(rest).get("supports") == alt:
                         ev = fit_set(trial, start=current.model.without(c))
-                        if matters(alt, trial, rest):
+                        if not (alt == "fractional_delay" and dc.at_sigma_bound(ev)) and matters(alt, trial, rest):
                             best = (trial, ev, alt, rest)
                             break
                     continue
                 ev = fit_set(trial, start=current.model.without(c))
+                if alt == "fractional_delay" and dc.at_sigma_bound(ev):
+                    continue  # as in the forward selection
                 # better supported, and not worse on held-out data by a significant amount (a likelihood that
                 # absorbs misfit as variance, the fractional delay's, must not trade away a cause that predicts)
                 if (bic(ev) < bic(current) and heldout(trial)["fit_pct"] > heldout(named)["fit_pct"] - FIT_GAIN_MIN
@@ -657,6 +734,9 @@ def render(rep: dict) -> str:
     for r in rep["minor"]:
         lines.append(f"  minor: {r['cause']:13s} {_fmt_est(r['estimate'], r['interval'])}: {r['why']}")
     lines.append(f"Extended model: {rep['extended']['model']}")
+    if rep["extended"].get("estimated_with"):
+        lines.append(f"  estimates from the model that also holds the minor {' and '.join(rep['extended']['estimated_with'])}"
+                     " (detectable: leaving it out would bias them)")
     for note in rep["extended"]["notes"]:
         lines.append(f"  {note}")
     lines.append("")
@@ -666,6 +746,8 @@ def render(rep: dict) -> str:
     for r in rep["ranking"]:
         dbic = r["delta_bic"]
         tag = "structural" if r["structural"] else (f"{dbic:9.1f}" if dbic is not None else "      n/a")
+        if r.get("at_sigma_bound"):
+            tag += " (std at its bound sqrt(mean (h - mean)): delays of 0 or h, no candidate alone)"
         hold = f", held-out fit {r['heldout_fit_pct']:.1f} %" if r.get("heldout_fit_pct") is not None else ""
         lines.append(f"  {r['cause']:20s} {tag:>10s}  fit {r['fit_pct']:.1f} %{hold}  "
                      f"({_fmt_est(r['estimate'], r['interval'])})")

@@ -102,6 +102,9 @@ class Context:
     u: np.ndarray
     t_act: np.ndarray | None  # measured actuation instants on the grid's time base (NaN: never applied)
     base0: np.ndarray  # nominal simulation from rest
+    # with t_act: each sample's jitter, the recorded sampling instant minus its grid instant (t_act is then
+    # t + delay, the delay measured from the recorded instant)
+    jitter: np.ndarray | None = None
     _cache: dict = field(default_factory=dict, repr=False)
 
     @property
@@ -115,6 +118,11 @@ class Context:
     @property
     def measured_timing(self) -> bool:
         return self.t_act is not None
+
+    @property
+    def t_read(self) -> np.ndarray:
+        """The instants the outputs were read at (the grid, moved by the sampling jitter when it is known)."""
+        return self.t if self.jitter is None else self.t + self.jitter
 
 
 def _m(ctx: Context, mask) -> int:
@@ -227,16 +235,20 @@ def _event_matrix(ctx: Context, hold_lost: bool, delays: bool):
     """Step-response matrix of the measured actuation events: y = S @ diff(w[idx]). With the loss cause, a lost
     update is held over (no event); without it, it is taken as applied (at t_k + the median measured delay when
     the model holds the delays, else at t_k). With a delay cause, applied updates switch at t_act; without
-    one, at t_k."""
+    one, at t_k. Outputs and events at the recorded instants (``ctx.jitter``)."""
     ok = np.isfinite(ctx.t_act)
     tau = ctx.t_act - ctx.t
     med = float(np.median(tau[ok])) if ok.any() else 0.0
     te = np.where(ok, ctx.t_act, ctx.t + med) if delays else ctx.t.copy()
     keep = ok if hold_lost else np.ones(ctx.n, bool)
+    # on the recorded instants: y(k) was read at t_k + jitter_k and u(j) applied at t_act_j + jitter_j (a node
+    # process sampling late moves both its reading and the delay's origin)
+    jit = ctx.jitter if ctx.jitter is not None else np.zeros(ctx.n)
+    te = te + jit
     k_idx = np.flatnonzero(keep)
     order = np.argsort(te[k_idx], kind="stable")
     idx = k_idx[order]
-    S = ctx.plant.step(ctx.t[:, None] - te[idx][None, :])
+    S = ctx.plant.step((ctx.t + jit)[:, None] - te[idx][None, :])
     return S, idx
 
 
@@ -249,7 +261,7 @@ def design(ctx: Context, model: Model, sim: np.ndarray):
         names.append(("gain_mismatch", "gain_ratio"))
         base = np.zeros(ctx.n)
     if "load_disturbance" in model:
-        cols.append(ctx.plant.step(ctx.t - model.get("load_disturbance", "time_s")))
+        cols.append(ctx.plant.step(ctx.t_read - model.get("load_disturbance", "time_s")))
         names.append(("load_disturbance", "magnitude"))
     if "sensor_bias" in model:
         cols.append(np.ones(ctx.n))
@@ -419,13 +431,15 @@ def _search_load(ctx: Context, model: Model, mask) -> tuple[Model, dict]:
     base, cols, _ = design(ctx, probe, sim)
     proj = Projector(ctx.y, cols, mask)
 
+    t_read = ctx.t_read
+
     def many(Ts):
         Ts = np.asarray(Ts, float)
-        return proj.rss_extra_column(base, ctx.plant.step(t[:, None] - Ts[None, :]))
+        return proj.rss_extra_column(base, ctx.plant.step(t_read[:, None] - Ts[None, :]))
 
     grid = np.arange(load_start(ctx), t[-1] - 3 * h, h / 2)
     if "load_steps" not in ctx._cache:
-        ctx._cache["load_steps"] = ctx.plant.step(t[:, None] - grid[None, :])
+        ctx._cache["load_steps"] = ctx.plant.step(t_read[:, None] - grid[None, :])
     steps = ctx._cache["load_steps"]
     T, rmin, _ = scalar_search(lambda T: float(many([T])[0]), grid,
                                fun_many=lambda Ts: proj.rss_extra_column(base, steps))
@@ -469,7 +483,7 @@ def _loss_setup(ctx: Context, model: Model, mask, lookahead: int):
     return ev0, w, p_imp, float(np.sum(p_imp[1:lookahead + 1] ** 2))
 
 
-def _decode_pass(ctx: Context, w, p_imp, energy, r0, sigma2, rate, use, lookahead: int):
+def _decode_pass(ctx: Context, w, p_imp, energy, r0, sigma2, rate, use, lookahead: int, reconsider: bool = True):
     """One greedy pass: update k is declared lost when the residual it explains (over the next ``lookahead``
     samples, masked) exceeds the Bernoulli prior's cost 2 sigma^2 log((1 - p) / p)."""
     n = ctx.n
@@ -494,6 +508,81 @@ def _decode_pass(ctx: Context, w, p_imp, energy, r0, sigma2, rate, use, lookahea
             lost[k] = True
             wk[k] = wk[k - 1]
             r[k + 1:] -= delta * p_imp[1:n - k]
+    if not reconsider:
+        return lost, opportunities
+    return _reconsider(w, p_imp, energy, r, lost, sigma2, cost, use)
+
+
+def _reconsider(w, p_imp, energy, r, lost, sigma2, cost, use, sweeps: int = 4, block_size: int = 5):
+    """Iterated conditional modes after the greedy pass, by blocks: the lost/applied decisions of each run of
+    ``block_size`` consecutive candidate updates (visible, or decided lost) are taken again together, every
+    assignment of them tried with all the other decisions held, on the whole residual rather than a look-ahead
+    window, until a sweep changes none. The greedy pass decides update k before it has seen what the later ones
+    explain: in closed loop, where the input changes at every sample, losses at k + 1 and k + 2 show partly as
+    losses at k and k + 3, and no change of one decision alone undoes that. An assignment is kept only when it
+    lowers the objective (residual sum of squares / 2 sigma^2 + the Bernoulli prior's log((1 - p) / p) per
+    loss), so the pass's result can only improve. Returns (lost, the visible updates: opportunities)."""
+    n = w.size
+    lost, r = lost.copy(), r.copy()
+    # the output's change for an input change dw held over sample i is dw p_imp[t - i]; cut where the pulse's
+    # response has died away (1e-8 of its energy)
+    tail = np.cumsum(p_imp[::-1] ** 2)[::-1]
+    span = int(np.searchsorted(-tail, -1e-8 * tail[0])) + 1 if tail[0] > 0 else n
+    toeplitz: dict[int, np.ndarray] = {}
+
+    def response(rows: int, cols: int) -> np.ndarray:
+        """The output's change at sample b0 + t for an input change at b0 + i: [t, i] = p_imp[t - i]."""
+        if cols not in toeplitz:
+            lags = np.arange(cols + span)[:, None] - np.arange(cols)[None, :]
+            toeplitz[cols] = np.where((lags >= 0) & (lags < span), p_imp[np.clip(lags, 0, span - 1)], 0.0)
+        return toeplitz[cols][:rows]
+    wk = hold(w, lost)
+    bits = (np.arange(1 << block_size)[:, None] >> np.arange(block_size)[None, :]) & 1  # assignment x position
+
+    def visible(k) -> bool:
+        dw = w[k] - wk[k - 1]
+        return dw != 0.0 and dw * dw * energy > 9 * sigma2
+
+    def best_assignment(block):
+        """The best lost/applied assignment of the block's decisions, and its change of the objective."""
+        b0 = block[0]
+        stop = block[-1] + 1
+        while stop < n and lost[stop]:
+            stop += 1
+        codes = bits[:1 << len(block), :len(block)].astype(bool)  # True: lost
+        before = np.flatnonzero(~lost[:b0])
+        # applied[i, a]: update b0 + i applied under assignment a; the input then holds the last one applied
+        applied = np.repeat(~lost[b0:stop, None], codes.shape[0], axis=1)
+        applied[np.asarray(block) - b0, :] = ~codes.T
+        idx = np.where(applied, np.arange(b0, stop)[:, None], before[-1] if before.size else -1)
+        src = np.maximum.accumulate(idx, axis=0)
+        held = np.where(src >= 0, w[np.maximum(src, 0)], 0.0)
+        dW = held - wk[b0:stop, None]
+        i1 = min(n, stop + span)
+        dY = response(i1 - b0, stop - b0) @ dW
+        seg, um = r[b0:i1, None], use[b0:i1, None]
+        drop = np.sum(np.where(um, 2 * seg * dY - dY * dY, 0.0), axis=0)
+        extra = codes.sum(axis=1) - lost[block].sum()
+        change = (-drop + cost * extra) / (2 * sigma2)
+        a = int(np.argmin(change))
+        return change[a], codes[a], dY[:, a], held[:, a], (b0, stop, i1)
+
+    for _ in range(sweeps):
+        changed = False
+        seen = [k for k in range(1, n - 1) if lost[k] or visible(k)]
+        for start in range(len(seen)):
+            block = seen[start:start + block_size]
+            change, code, dy, held, (b0, stop, i1) = best_assignment(block)
+            if change < -1e-9:
+                lost[block] = code
+                wk[b0:stop] = held
+                r[b0:i1] -= dy
+                changed = True
+        if not changed:
+            break
+    opportunities = np.zeros(n, bool)
+    for k in range(1, n - 1):
+        opportunities[k] = visible(k)
     return lost, opportunities
 
 
@@ -507,8 +596,10 @@ def _search_loss(ctx: Context, model: Model, mask, lookahead: int = 6, iteration
     rate = 0.2
     use = np.ones(n, bool) if mask is None else mask
     best = model
-    for _ in range(iterations):
-        lost, opportunities = _decode_pass(ctx, w, p_imp, energy, r0, sigma2, rate, use, lookahead)
+    for i in range(iterations):
+        # the last pass's decisions reconsidered by blocks (the passes before it settle the rate and the noise)
+        lost, opportunities = _decode_pass(ctx, w, p_imp, energy, r0, sigma2, rate, use, lookahead,
+                                           reconsider=i == iterations - 1)
         n_opp = int(opportunities[use].sum())
         n_lost = int((lost & opportunities)[use].sum())
         est = n_lost / max(n_opp, 1)
@@ -735,13 +826,21 @@ def intervals(ctx: Context, ev: Evaluation) -> dict[str, dict[str, list[float]]]
         elif c == "packet_loss":
             n_lost, n_opp = int(model.get(c, "n_lost", 0)), int(model.get(c, "n_opp", 0))
             out[c] = {"rate": list(wilson(n_lost, n_opp))}
-    if len(model.causes) > 1:
-        # several causes: their parameters trade with each other (a gain and a limit, a bias and a load), which a
-        # profile with the others held does not see; widen each interval to the joint linearised one
-        for (c, key), (value, se, dof) in joint_standard_errors(ctx, ev).items():
-            half = float(stats.t.ppf(0.5 + LEVEL / 2, max(dof, 1))) * se
-            lo, hi = out[c][key]
-            out[c][key] = [min(lo, value - half), max(hi, value + half)]
+    # several causes: their parameters trade with each other (a gain and a limit, a bias and a load), which a
+    # profile with the others held does not see; widen each interval to the joint linearised one. And with any
+    # number of causes, to the one whose covariance allows for a residual that is not white (a misfit the model
+    # leaves, the timing jitter of a real loop): Newey and West's. Not the varying delay's mean: its interval
+    # comes from the variance-components model, which holds the residual's structure after the input's changes
+    # that the sandwich would count a second time
+    joint = joint_standard_errors(ctx, ev)
+    for (c, key), (value, se, se_hac, dof) in joint.items():
+        if c != "fractional_delay":
+            se = max(se, se_hac)
+        elif len(model.causes) == 1:
+            continue
+        half = float(stats.t.ppf(0.5 + LEVEL / 2, max(dof, 1))) * se
+        lo, hi = out[c][key]
+        out[c][key] = [min(lo, value - half), max(hi, value + half)]
     return out
 
 
@@ -751,9 +850,10 @@ _NONLINEAR = (("constant_delay", "delay_s"), ("fractional_delay", "delay_s"), ("
               ("deadzone", "width"), ("load_disturbance", "time_s"))
 
 
-def joint_standard_errors(ctx: Context, ev: Evaluation) -> dict[tuple[str, str], tuple[float, float, int]]:
-    """(cause, key) -> (estimate, standard error, degrees of freedom) from the Gauss-Newton covariance
-    s^2 (G^T G)^-1 of all the model's parameters at once: G holds the output's derivative with respect to each
+def joint_standard_errors(ctx: Context, ev: Evaluation) -> dict[tuple[str, str], tuple[float, float, float, int]]:
+    """(cause, key) -> (estimate, standard error, its heteroscedasticity and autocorrelation consistent version,
+    degrees of freedom) from the Gauss-Newton covariance s^2 (G^T G)^-1 of all the model's parameters at once
+    and from Newey and West's (1987) sandwich around it: G holds the output's derivative with respect to each
     nonlinear parameter (central differences, the linear coefficients held) and the linear columns (effects and
     initial state). Blind-timing latents (lost updates) and measured timings are not parameters here."""
     model, mask = ev.model, ev.mask
@@ -782,8 +882,22 @@ def joint_standard_errors(ctx: Context, ev: Evaluation) -> dict[tuple[str, str],
     G = np.column_stack(cols + lin_cols)[sel]
     dof = G.shape[0] - G.shape[1]
     s2 = ev.lf.rss / max(dof, 1)
-    cov = s2 * np.linalg.pinv(G.T @ G)
-    return {(c, key): (value, math.sqrt(max(cov[i, i], 0.0)), dof) for i, (c, key, value) in enumerate(keys)}
+    inv = np.linalg.pinv(G.T @ G)
+    cov = s2 * inv
+    # Newey-West: the sandwich inv (sum over lags l <= L of w_l sum_t g_t e_t g_(t-l)^T e_(t-l), both ways) inv,
+    # Bartlett weights w_l = 1 - l / (L + 1), their rule of thumb L = floor(4 (m / 100)^(2/9)), scaled by
+    # m / dof like s^2
+    e = (ctx.y - ev.yhat)[sel]
+    score = G * e[:, None]
+    m = score.shape[0]
+    lags = int(math.floor(4 * (m / 100) ** (2 / 9)))
+    meat = score.T @ score
+    for lag in range(1, min(lags, m - 1) + 1):
+        gamma = score[lag:].T @ score[:-lag]
+        meat += (1 - lag / (lags + 1)) * (gamma + gamma.T)
+    cov_hac = inv @ meat @ inv * (m / max(dof, 1))
+    return {(c, key): (value, math.sqrt(max(cov[i, i], 0.0)), math.sqrt(max(cov_hac[i, i], 0.0)), dof)
+            for i, (c, key, value) in enumerate(keys)}
 
 
 def half_widths(iv: dict[str, list[float]]) -> dict[str, float]:
@@ -885,8 +999,9 @@ def _spectrum(Jw: np.ndarray, ew: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def random_effects_loglik(e: np.ndarray, J: np.ndarray, window: int = 400, sigma_max: float = math.inf):
     """max over (sigma_v, sigma <= sigma_max) of log N(e; 0, sigma_v^2 I + sigma^2 J J^T); returns (loglik, sigma,
-    sigma_v, profile) where profile is an array of (sigma, log likelihood maximised over sigma_v) rows. Long
-    records are cut into windows (the coupling across a window edge is one plant settling time, ignored).
+    sigma_v, profile, loglik at sigma_max) where profile is an array of (sigma, log likelihood maximised over
+    sigma_v) rows. Long records are cut into windows (the coupling across a window edge is one plant settling
+    time, ignored).
 
     With J J^T = Q diag(s) Q^T and lambda = sigma^2 / sigma_v^2, the likelihood is a function of lambda alone once
     sigma_v^2 is profiled out: sigma_v^2 = sum (Q^T e)^2 / (1 + lambda s) / m."""
@@ -926,7 +1041,31 @@ def random_effects_loglik(e: np.ndarray, J: np.ndarray, window: int = 400, sigma
         best_lam = math.exp(lam)
     ll, sv2 = ll_lambda(best_lam)
     profile = np.column_stack([sig_f, ll_f])[allowed]
-    return ll, math.sqrt(best_lam * sv2), math.sqrt(sv2), profile
+    # the log likelihood at sigma = sigma_max exactly (sigma grows with lambda): between the last allowed grid
+    # point and the first one beyond, by bisection in log lambda
+    ll_bound = -math.inf
+    beyond = np.flatnonzero(~allowed)
+    if math.isfinite(sigma_max) and beyond.size:
+        j = int(beyond[0])
+        lo, hi = math.log(fine[j - 1]) if fine[j - 1] > 0 else math.log(fine[j]) - 20, math.log(fine[j])
+        for _ in range(30):
+            mid = 0.5 * (lo + hi)
+            sv2_mid = ll_lambda(math.exp(mid))[1]
+            lo, hi = (mid, hi) if math.sqrt(math.exp(mid) * sv2_mid) <= sigma_max else (lo, mid)
+        ll_bound = ll_lambda(math.exp(lo))[0]
+    return ll, math.sqrt(best_lam * sv2), math.sqrt(sv2), profile, ll_bound
+
+
+def at_sigma_bound(ev: Evaluation) -> bool:
+    """True when a fitted fractional delay's standard deviation cannot be told from the largest one a delay in
+    [0, h] with its mean can have (:func:`sigma_bound`, reached only by the two-point distribution on 0 and h):
+    the bound lies inside the 95 % profile interval (log likelihood there within chi2_1(0.95) / 2 of the
+    maximum). Such a fit does not show a delay varying inside the period: the updates applied at once or a full
+    period late are lost updates, or the variance components took up misfit another cause leaves after the
+    input's changes."""
+    if ev.re is None or len(ev.re) < 5:
+        return False
+    return bool(ev.re[4] >= ev.re[0] - CHI2_1 / 2)
 
 
 def sigma_bound(mean_s: float, h: float) -> float:

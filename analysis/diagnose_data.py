@@ -36,6 +36,9 @@ class MeasuredRecord:
     kind: str  # "csv" | "mcap"
     truncated: bool = False  # a recording cut short (no MCAP footer): what it holds
     notes: list[str] = field(default_factory=list)
+    # the sampling schedule k h when the record names its samples (a canloop recording): t is then the instant
+    # each reading was actually taken, off its slot by the sensor's scheduling jitter
+    grid: np.ndarray | None = None
 
     @property
     def n(self) -> int:
@@ -163,13 +166,21 @@ def read_mcap(path: Path) -> MeasuredRecord:
     if not np.any(np.isfinite(t_act)):
         t_act = None
     ks = [s["k"] for s in samples]
-    record = _checked(str(path), "mcap", t, col("y"), col("u"), r, t_act, lambda i: f"sample k={ks[i]}")
+    h = (rec.metadata.get("config") or {}).get("h")
+    grid = None
+    if isinstance(h, (int, float)) and h > 0 and all(isinstance(k, int) for k in ks):
+        grid = np.asarray(ks, float) * float(h)
+    record = _checked(str(path), "mcap", t, col("y"), col("u"), r, t_act, lambda i: f"sample k={ks[i]}", grid)
     record.truncated = truncated
     record.notes = notes
     return record
 
 
-def _checked(source, kind, t, y, u, r, t_act, where) -> MeasuredRecord:
+def _checked(source, kind, t, y, u, r, t_act, where, grid=None) -> MeasuredRecord:
+    """The record, or InputError at its first defect. With ``grid`` (the sampling schedule of named samples)
+    the slots must be one period apart (no sample missing), the instants increasing, however far off their
+    slots (the diagnosis reports the jitter); without, the instants must be spaced by the median period to
+    within 25 %."""
     n = t.size
     if n < MIN_SAMPLES:
         raise InputError(f"{source}: {n} samples; diagnose needs at least {MIN_SAMPLES} to tell causes apart")
@@ -185,7 +196,16 @@ def _checked(source, kind, t, y, u, r, t_act, where) -> MeasuredRecord:
         raise InputError(f"{source} {where(k)}: t = {t[k]!r} is {what} (previous t = {t[k - 1]!r}); t must be "
                          "strictly increasing")
     h = float(np.median(dt))
-    irregular = np.flatnonzero(np.abs(dt - h) > 0.25 * h)
+    if grid is not None:
+        h = float(np.median(np.diff(grid)))
+        skipped = np.flatnonzero(np.abs(np.diff(grid) - h) > 1e-6 * h)
+        if skipped.size:
+            k = int(skipped[0]) + 1
+            raise InputError(f"{source} {where(k)}: the samples before it are missing (slot {grid[k - 1] / h:.0f} "
+                             f"then {grid[k] / h:.0f}); diagnose needs every sample of the record")
+        irregular = np.zeros(0, int)  # a named reading however late is still its slot's (t increases: above)
+    else:
+        irregular = np.flatnonzero(np.abs(dt - h) > 0.25 * h)
     if irregular.size:
         k = int(irregular[0]) + 1
         raise InputError(f"{source} {where(k)}: sampling gap {dt[k - 1]:.6g} s against the median period "
@@ -195,7 +215,7 @@ def _checked(source, kind, t, y, u, r, t_act, where) -> MeasuredRecord:
         if early.size:
             k = int(early[0])
             raise InputError(f"{source} {where(k)}: t_act = {t_act[k]!r} is before its sampling instant t = {t[k]!r}")
-    return MeasuredRecord(source, t, y, u, r, t_act, h, kind)
+    return MeasuredRecord(source, t, y, u, r, t_act, h, kind, grid=grid)
 
 
 def read_measured(path: str | os.PathLike[str]) -> MeasuredRecord:

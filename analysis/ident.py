@@ -20,6 +20,7 @@ output-error fit stays consistent with the controller in the loop (it would not 
 from __future__ import annotations
 
 import contextlib
+import copy
 import math
 from dataclasses import dataclass, field
 
@@ -81,9 +82,19 @@ def single_threaded_blas():
 
 
 class NominalPlant:
-    """The nominal plant sampled with period h on n samples: ARX forms, free response, step/impulse responses."""
+    """The nominal plant sampled with period h on n samples: ARX forms, free response, step/impulse responses.
 
-    def __init__(self, plant: ContinuousPlant, h: float, n: int):
+    ``jitter`` (seconds per sample, optional): sample k was read at t_k + jitter_k, as a node process that
+    sampled late recorded it, instead of at t_k, and its update is applied that much later too (the loop acts on
+    a reading once it is taken: the delay runs from the reading). The simulations then add, to first order,
+    jitter_k dy/dt(t_k) for the reading and - sum_j jitter_j (w_j - w_(j-1)) g(t - t_j - tau) for the late
+    steps, both by the same filters with C A for C (the output's rate, continuous across the input's steps for a
+    plant whose relative degree is at least 2, C B = 0); the error left is of the order jitter^2 / 2 times the
+    second derivative, under 0.2 % of an input step for a reading 30 ms late on eq. 1's plant. The free response
+    is taken at the read instants exactly. Without modes (a defective A) or with C B != 0 the jitter is not
+    modelled (``jitter`` None)."""
+
+    def __init__(self, plant: ContinuousPlant, h: float, n: int, jitter: np.ndarray | None = None):
         self.plant, self.h, self.n = plant, float(h), int(n)
         A, B, C = plant.state_space
         self.A, self.B, self.C = A, B, C
@@ -104,6 +115,29 @@ class NominalPlant:
         if self._modal:
             self._lam = lam
             self._coef = (C @ V) * (np.linalg.solve(V, B))
+        self.jitter = None
+        self._rate: NominalPlant | None = None
+        if (jitter is not None and np.max(np.abs(jitter)) > 1e-9 * self.h and self._modal
+                and abs(float(C @ B)) <= 1e-12 * max(float(np.abs(C) @ np.abs(B)), 1e-300)):
+            self.jitter = np.asarray(jitter, float)
+            rate = copy.copy(self)
+            rate.jitter, rate._rate, rate._b_cache = None, None, {}
+            rate._coef = (C @ A @ V) * (np.linalg.solve(V, B))  # its step response is g(t) = C e^{At} B
+            self._rate = rate
+            t_read = np.arange(n) * self.h + self.jitter
+            modes = np.exp(np.outer(t_read, lam))  # n x order
+            self.free = np.real((modes * (C @ V)[None, :]) @ np.linalg.inv(V))
+
+    def _jittered(self, w: np.ndarray) -> np.ndarray:
+        """The input whose steps are those of w times the jitter of the sample each belongs to."""
+        j = self.jitter if w.ndim == 1 else self.jitter[:, None]
+        return np.cumsum(np.diff(w, axis=0, prepend=np.zeros((1,) + w.shape[1:])) * j, axis=0)
+
+    def _read(self, y: np.ndarray, rate: np.ndarray, rate_late: np.ndarray) -> np.ndarray:
+        """Outputs at the read instants, each input step late by its sample's jitter, from the outputs at the
+        slots, their rates and the rates for the jittered steps (first order in the jitter)."""
+        j = self.jitter if y.ndim == 1 else self.jitter[:, None]
+        return y + j * rate - rate_late
 
     # -- on the grid ---------------------------------------------------------------------------------------------
     def b(self, tau: float) -> np.ndarray:
@@ -138,12 +172,18 @@ class NominalPlant:
     def simulate(self, w: np.ndarray, tau: float = 0.0) -> np.ndarray:
         """Output at t_0..t_{n-1} from rest, plant input w(k) held from t_k + tau (w = 0 before t_0 + tau)."""
         b = self.b(tau)
-        return signal.lfilter(np.concatenate([[0.0], b]), np.concatenate([[1.0], -self.a]), w)
+        y = signal.lfilter(np.concatenate([[0.0], b]), np.concatenate([[1.0], -self.a]), w)
+        if self._rate is None:
+            return y
+        return self._read(y, self._rate.simulate(w, tau), self._rate.simulate(self._jittered(w), tau))
 
     def simulate_many(self, W: np.ndarray, tau: float = 0.0) -> np.ndarray:
         """:meth:`simulate` of each column of W (n x G) in one call, all with the same delay tau."""
         b = self.b(tau)
-        return signal.lfilter(np.concatenate([[0.0], b]), np.concatenate([[1.0], -self.a]), W, axis=0)
+        Y = signal.lfilter(np.concatenate([[0.0], b]), np.concatenate([[1.0], -self.a]), W, axis=0)
+        if self._rate is None:
+            return Y
+        return self._read(Y, self._rate.simulate_many(W, tau), self._rate.simulate_many(self._jittered(W), tau))
 
     def simulate_delays(self, w: np.ndarray, taus: np.ndarray) -> np.ndarray:
         """:meth:`simulate` of one input for many delays, n x len(taus): the denominator A(q^-1) does not depend on
@@ -159,7 +199,10 @@ class NominalPlant:
         Z = np.zeros((n, nb))
         for k in range(nb):  # column k: z delayed by k + 1 samples (b_1 multiplies w(k - 1))
             Z[k + 1:, k] = z[:n - k - 1]
-        return Z @ B
+        Y = Z @ B
+        if self._rate is None:
+            return Y
+        return self._read(Y, self._rate.simulate_delays(w, taus), self._rate.simulate_delays(self._jittered(w), taus))
 
     def pulse_response(self, length: int) -> np.ndarray:
         """Output at t_0.. for a unit input held on [t_0, t_1) only."""

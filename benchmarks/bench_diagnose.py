@@ -144,6 +144,13 @@ def report_pairs(results: list[dict]) -> None:
     print(f"both named, nothing else: {len(both)}/{len(results)} = {100 * len(both) / len(results):.1f} %; both and a "
           f"third: {len(superset)}; one of the two: {len(one)}; neither: "
           f"{len(results) - len(both) - len(superset) - len(one)}; first named is one of the two: {first_ok}")
+    pair = {"fractional_delay", "packet_loss"}
+    limit = [r for r in results if set(r["causes"]) == pair and r not in both
+             and ((len(r["named"]) == 1 and set(r["named"]) < pair) or set(r["named"]) == {"packet_loss",
+                                                                                            "constant_delay"})]
+    print(f"  a varying delay with lost updates, blind (the stated limit: one of the two, or the losses with the "
+          f"delay's mean as constant_delay): {len(limit)} of {sum(set(r['causes']) == pair for r in results)}; "
+          f"exactly or by that limit: {len(both) + len(limit)}/{len(results)}")
     loops = {lp: [r for r in results if r["loop"] == lp] for lp in ("closed", "open")}
     print("  by loop: " + ", ".join(f"{lp} {sum(set(r['named']) == set(r['causes']) for r in rs)}/{len(rs)}"
                                     for lp, rs in loops.items()))

@@ -114,9 +114,10 @@ def test_two_causes_both_named_with_their_estimates(tmp_path, capsys, causes, lo
 def test_random_pairs_blind(tmp_path, capsys):
     """Ten pairs drawn at random (PAIRS, random sizes, closed or open loop): at least eight named exactly (the
     benchmark names 85-90 % of pairs exactly), and every estimate of a pair named exactly within tolerance.
-    Blind, a fractional delay with lost updates is named as the one of the two its per-sample delays support
-    (the README's stated limit), which counts as exact here; its estimate then holds both (a lost update reads
-    as a delay of a full period) and is not checked."""
+    Blind, a fractional delay with lost updates cannot be held at once (the README's stated limit): named as
+    the one of the two the record supports, which counts as exact here, its estimate then holds both (a lost
+    update reads as a delay of a full period) and is not checked; named as the lost updates with the delay's
+    mean (constant_delay), it counts as exact when the rate and that mean are within tolerance."""
     exact = 0
     for seed in range(31200, 31210):
         case = draw_pair_case(seed)
@@ -124,6 +125,14 @@ def test_random_pairs_blind(tmp_path, capsys):
         named = {r["cause"]: r for r in rep["causes"]}
         expected = set(case.causes)
         if expected == {"fractional_delay", "packet_loss"} and len(named) == 1 and set(named) < expected:
+            exact += 1
+            continue
+        if expected == {"fractional_delay", "packet_loss"} and set(named) == {"packet_loss", "constant_delay"}:
+            fd, pl = case.truths["fractional_delay"], case.truths["packet_loss"]
+            assert abs(named["constant_delay"]["estimate"]["delay_s"] - fd["mean_s"]) <= tolerance(
+                "fractional_delay", "mean_s", fd, H), (seed, named, fd)
+            assert abs(named["packet_loss"]["estimate"]["rate"] - pl["rate"]) <= tolerance(
+                "packet_loss", "rate", pl, H), (seed, named, pl)
             exact += 1
             continue
         if set(named) != expected:

@@ -147,6 +147,23 @@ def condition_fields(args) -> dict:
             "bus_faults": faults if args.loss else BusFaults()}
 
 
+def condition_text(cfg) -> str:
+    """The injected conditions of a configuration in words, ``""`` when there are none."""
+    fx, bf = cfg.effects, cfg.bus_faults
+    parts = []
+    if fx.gain_ratio != 1.0:
+        parts.append(f"plant gain x {fx.gain_ratio:g}")
+    if fx.sensor_bias:
+        parts.append(f"sensor bias {fx.sensor_bias:+g}")
+    if fx.saturation_limit is not None:
+        parts.append(f"actuator limit +-{fx.saturation_limit:g}")
+    if fx.noise_std:
+        parts.append(f"measurement noise std {fx.noise_std:g}")
+    if bf.loss:
+        parts.append(f"frame loss {bf.loss:g} ({', '.join(bf.messages)})")
+    return "; injected: " + ", ".join(parts) if parts else ""
+
+
 def print_json(doc) -> None:
     json.dump(doc, sys.stdout, indent=2, allow_nan=True, default=float)
     sys.stdout.write("\n")

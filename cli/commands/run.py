@@ -6,6 +6,7 @@ from ._common import (
     add_compensator_arguments,
     add_condition_arguments,
     condition_fields,
+    condition_text,
     check_live_port,
     check_record_path,
     compensator_fields,
@@ -138,7 +139,7 @@ def run(args) -> int:
     if not args.json:
         launcher.log(f"run {run_dir}: {cfg.loop_name}, delay {cfg.delay}, seed {cfg.seed}, {cfg.duration_s:g} s "
                      f"at speed {args.speed:g} ({cfg.duration_s / args.speed:.1f} s of wall time) on "
-                     f"{bus.interface}:{bus.channel}")
+                     f"{bus.interface}:{bus.channel}{condition_text(cfg)}")
         launcher.log(f"bus {bus.spec()} ({bus.source['channel']}); watch it: canloop dump --bus '{bus.spec()}'")
     result = launcher.run()
     for line in result.failures:

@@ -6,6 +6,7 @@ from ._common import (
     add_compensator_arguments,
     add_condition_arguments,
     condition_fields,
+    condition_text,
     add_reading_arguments,
     compensator_fields,
     check_record_path,
@@ -80,7 +81,8 @@ def run(args) -> int:
     names = ("a1", "a2", "b1", "b2", "b3")  # eq. 20 / eq. 21 order
     theta = ", ".join(f"{name} {v:.4f}" for name, v in zip(names, doc["theta"]))
     buffer = f" (d = {setup.buffer_s * 1e3:.1f} ms)" if setup.buffer_s is not None else ""
-    print(f"{cfg.loop_name}{buffer}, delay {cfg.delay}, seed {cfg.seed}, {doc['samples']} samples of h = {cfg.h} s")
+    print(f"{cfg.loop_name}{buffer}, delay {cfg.delay}, seed {cfg.seed}, {doc['samples']} samples of h = {cfg.h} s"
+          f"{condition_text(cfg)}")
     window = f"{cfg.ise_window_s[0]:g}-{cfg.ise_window_s[1]:g} s"
     if doc["diverged"]:
         print(f"ISE ({cfg.ise_definition}, {window}): none, the loop DIVERGED (max |y| {doc['y_max_abs']:.3g}, "
