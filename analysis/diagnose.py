@@ -27,10 +27,17 @@ eqs. 12-19) and measured the gain (ISE, Table 1). Here, for any record:
    least 10 % of the residual variance); detectable but negligible, it is reported under ``minor``. Causes are
    added greedily, best supported first, up to ``MAX_CAUSES``; then one made redundant by the others is dropped
    and one is swapped for a better supported one (:func:`_refine`). ``causes`` lists them in order of their gain
-   (the held-out fit the model loses without each); ``cause`` is the first.
+   (the held-out fit the model loses without each); ``cause`` is the first. A delay named for its ISE change
+   must not predict held-out data worse than the model without it by ``FIT_GAIN_MIN`` points (:func:`controls`).
+   A fractional delay fitted at its largest standard deviation (:func:`.diagnose_causes.at_sigma_bound`: delays
+   of 0 or h) is no candidate beside the causes named so far; one varying by at most ``STEADY_DELAY_STD`` h is
+   named ``constant_delay`` (with t_act by its measured spread, without by its estimate).
+5. The estimates and their intervals come from the model that also holds the minor effects (``estimated_with``):
+   a detectable effect left out biases the others.
 
 When t_act is present it is used: the delays and lost updates are then measured, not inferred, and the delay /
-loss explanations simulate the plant with the actual actuation instants.
+loss explanations simulate the plant with the actual actuation instants. A canloop recording's samples are read
+at their recorded instants (the sampling jitter of a node process, :class:`.ident.NominalPlant`).
 """
 
 from __future__ import annotations

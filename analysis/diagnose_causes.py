@@ -17,7 +17,9 @@ fractional delay, plus the Bernoulli prior of the decoded losses), so that model
 BIC. Every estimate carries a 95 % interval (:func:`intervals`): the profile likelihood (a drop of
 chi2_1(0.95) / 2 = 1.92 in log likelihood) for a nonlinear parameter, Student's t for a linear one, Wilson's
 interval for a rate, the t and chi-square intervals of a sample for delays read from t_act. A profile is taken
-with the other causes' parameters held at their estimates (conditional, not re-maximised).
+with the other causes' parameters held at their estimates (conditional, not re-maximised); every interval is
+widened to the joint linearised one, with several causes, and to its Newey-West version for a residual that is
+not white (:func:`joint_standard_errors`; not the varying delay's mean, whose model holds that structure).
 
 Quantization is not a model extension: it is established by the data's structure (:func:`quantization_finding`).
 
@@ -45,7 +47,8 @@ moments; the standard deviation is the one of tau_k restricted to the samples wh
 
 Packet loss without t_act: a lost update k keeps u(k-1) on [t_k, t_{k+1}), an input pulse (u(k-1) - u(k))
 of one period; decoded sample by sample (a lost/applied decision with a six-sample look-ahead and the Bernoulli
-prior cost 2 sigma^2 log((1-p)/p)), alternated with re-estimating p and sigma. A loss is only visible where
+prior cost 2 sigma^2 log((1-p)/p)), alternated with re-estimating p and sigma, the last pass's decisions then
+taken again by blocks of neighbours on the whole residual (:func:`_reconsider`). A loss is only visible where
 |u(k) - u(k-1)| is large against the noise; the rate is counted over those samples.
 """
 

@@ -2,7 +2,9 @@
 
 A :class:`MeasuredRecord` holds, per sample k, the sampling instant t_k, the measured output y(k), the control
 value u(k) the controller computed at t_k, optionally the reference r(k) and the actual actuation instant
-t_act(k) (NaN where u(k) was never applied). Everything a user can get wrong raises
+t_act(k) (NaN where u(k) was never applied). A canloop recording names its samples: its ``grid`` is then k h, and
+t the instant each reading was actually taken (however late); a sample whose controller computed no u (its
+Measurement frame lost) is read as the last u held, never applied, and said so in ``notes``. Everything a user can get wrong raises
 :class:`canloop.errors.InputError` with one line naming the file, the line or sample, and what is accepted.
 """
 

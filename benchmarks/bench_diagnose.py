@@ -187,6 +187,10 @@ def report_minor(results: list[dict]) -> None:
         gains = [m["gain"] for r in rs for m in r["minor_reports"] if m["cause"] in expect[eff]]
         if gains:
             line += f" (held-out fit gain max {max(gains):.3f} points)"
+        ises = [abs(m["ise_change_pct"]) for r in rs for m in r["minor_reports"]
+                if m["cause"] in expect[eff] and m.get("ise_change_pct") is not None]
+        if ises:
+            line += f"; |ISE change| max {max(ises):.3f} %"
         if eff == "computation_delay" and reported:
             errs = []
             for r in reported:

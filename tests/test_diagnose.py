@@ -371,3 +371,73 @@ def test_truncated_mcap_is_diagnosed_from_what_it_holds(tmp_path, capsys):
     tiny.write_bytes(data[: len(data) // 20])
     code, _, err = run_cli(capsys, tiny)
     assert code == 2 and "truncated" in err and len(err.strip().splitlines()) == 1
+
+
+def _late_readings(jitter_s: float, gain: float = 1.0, seed: int = 7):
+    """A 60 s open-loop record made outside canloop (scipy's integrator, tests/harness.py) as a node process on a
+    loaded machine makes one: every tenth sample read jitter_s late and its u applied that much later too (the
+    loop acts on a reading once taken), noise std 0.005; returned as a record that names its samples (k h)."""
+    from harness import plant_output_at
+
+    from canloop.analysis.diagnose_data import MeasuredRecord
+
+    n, rng = 182, np.random.default_rng(seed)
+    u = np.repeat(rng.uniform(-1.0, 1.0, n // 6 + 1), 6)[:n]
+    grid = np.arange(n) * H
+    late = np.where(np.arange(n) % 10 == 3, jitter_s, 0.0)
+    t = grid + late
+    y = plant_output_at(t, t, u, num=(1.5 * gain,)) + 0.005 * rng.standard_normal(n)
+    return MeasuredRecord("late.mcap", t, y, u, None, None, H, "mcap", grid=grid)
+
+
+@pytest.mark.parametrize("gain", [1.0, 1.3])
+def test_readings_taken_late_are_modelled_at_their_instants(gain):
+    """Readings up to a third of a period late (and their updates as late) explain nothing: no cause, or the
+    true gain; the nominal model fits the record to within its noise. The same data laid on the slots (what a
+    record that does not name its samples is read as) carry a misfit of several times the noise."""
+    from canloop.analysis.diagnose import diagnose
+    from canloop.analysis.diagnose_data import MeasuredRecord
+    from canloop.plant import paper_plant
+
+    record = _late_readings(0.11, gain)
+    rep, _ = diagnose(record, paper_plant(), control_gain=False)
+    if gain == 1.0:
+        assert rep["cause"] == "none", rep["causes"]
+        assert rep["nominal"]["residual"]["rms"] < 0.0065  # the noise's 0.005, and the model's first-order rest
+    else:
+        assert rep["cause"] == "gain_mismatch" and abs(rep["estimate"]["gain_ratio"] - gain) < 0.01, rep["causes"]
+        lo, hi = rep["interval"]["gain_ratio"]
+        assert lo <= gain <= hi
+    assert any("jitter" in note for note in rep["notes"])
+    slots = MeasuredRecord("slots.csv", record.grid, record.y, record.u, None, None, H, "csv")
+    unaware, _ = diagnose(slots, paper_plant(), control_gain=False)
+    if gain == 1.0:
+        assert unaware["nominal"]["residual"]["rms"] > 2 * 0.0065
+
+
+def test_a_sample_without_a_control_value_is_read_as_the_last_u_held(tmp_path, capsys):
+    """Lost Measurement frames (canloop sim --loss): the controller computed no u for those samples. The record
+    reads them as the last u held, never applied, and says how many; the record then says what the plant got,
+    so nothing is hidden (cause none), and the ranking's measured loss is exactly their share."""
+    from canloop.analysis.diagnose_data import read_measured
+    from canloop.cli.app import main
+    from canloop.sim.experiment import BusFaults, ExperimentConfig
+    from canloop.sim.setup import LoopSetup
+
+    path = tmp_path / "lossy.mcap"
+    assert main(["sim", "--delay", "ref", "--seed", "3", "--loss", "0.15", "--loss-messages", "Measurement",
+                 "--record", str(path)]) == 0
+    capsys.readouterr()
+    lost = LoopSetup(ExperimentConfig(delay="ref", seed=3, bus_faults=BusFaults(
+        loss=0.15, messages=("Measurement",), seed=3))).lost_frames["Measurement"]
+    ks = np.flatnonzero(lost)
+    assert 0 < ks.size and ks[-1] < lost.size - 1
+    record = read_measured(path)
+    assert record.n == lost.size
+    assert np.all(~np.isfinite(record.t_act[ks]))
+    assert np.array_equal(record.u[ks], record.u[ks - 1]) or ks[0] == 0
+    assert any(f"{ks.size} samples without a control value" in note for note in record.notes)
+    rep = diagnose_json(capsys, path)
+    assert rep["cause"] == "none", rep["causes"]
+    loss = next(r for r in rep["ranking"] if r["cause"] == "packet_loss")
+    assert loss["estimate"]["rate"] == pytest.approx(ks.size / lost.size)
