@@ -157,8 +157,9 @@ def test_encode_refuses_what_a_receiver_would_reject(codec):
 
 # The DBC's messages by identifier and their E2E data IDs, read from the DBC text here (not through the codec), and
 # each message's layout as busconf/canloop.dbc declares it: the oracle the fuzzed decoder is held to.
-_DBC_IDS = {0x001: "Interference", 0x100: "Control", 0x110: "Measurement", 0x701: "SensorHeartbeat",
-            0x702: "ControllerHeartbeat", 0x703: "ActuatorHeartbeat", 0x704: "MonitorHeartbeat"}
+_DBC_IDS = {0x001: "Interference", 0x100: "Control", 0x110: "Measurement", 0x120: "Actuated",
+            0x701: "SensorHeartbeat", 0x702: "ControllerHeartbeat", 0x703: "ActuatorHeartbeat",
+            0x704: "MonitorHeartbeat"}
 _DATA_IDS = {int(frame_id): [int(v, 16) for v in ids.split()] for frame_id, ids in
              re.findall(r'BA_ "E2EDataIDs" BO_ (\d+) "([^"]+)";', DBC_PATH.read_text())}
 _HEARTBEAT_STATES = (0, 4, 5, 127)  # BootUp, Stopped, Operational, PreOperational
@@ -183,6 +184,8 @@ def expected_decode(can_id: int, extended: bool, data: bytes):
         if not math.isfinite(value):
             return "malformed"
         return {"k": int.from_bytes(data[2:4], "little"), "u" if name == "Control" else "y": value}
+    if name == "Actuated":  # k bytes 2-3, delay_s unsigned bytes 4-7 in microseconds
+        return {"k": int.from_bytes(data[2:4], "little"), "delay_s": int.from_bytes(data[4:8], "little") * 1e-6}
     # heartbeats: state byte 2 (value table), count bytes 3-4, rejected bytes 5-6, byte 7 reserved
     if data[7] or data[2] not in _HEARTBEAT_STATES:
         return "malformed"
