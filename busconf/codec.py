@@ -65,7 +65,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
-from canloop.busconf.messages import Actuated, Control, Heartbeat, Measurement
+from canloop.busconf.messages import Actuated, Control, Heartbeat, Measurement, Substitute
 from canloop.errors import InputError
 
 DBC_PATH = Path(__file__).with_name("canloop.dbc")
@@ -400,6 +400,7 @@ class FrameCodec:
         """The node dataclass for a decoded frame (``seq`` = unwrapped sequence index, default the raw one).
 
         Measurement -> ``Measurement(k, y)``, Control -> ``Control(k, u)``, Actuated -> ``Actuated(k, delay_s)``,
+        Substitute -> ``Substitute(k, u)``,
         heartbeats -> :class:`Heartbeat`;
         any other message is returned as the :class:`Decoded` itself.
         """
@@ -409,6 +410,8 @@ class FrameCodec:
             return Measurement(k=k, y=float(s["y"]))
         if decoded.name == "Control":
             return Control(k=k, u=float(s["u"]))
+        if decoded.name == "Substitute":
+            return Substitute(k=k, u=float(s["u"]))
         if decoded.name == "Actuated":
             return Actuated(k=k, delay_s=float(s["delay_s"]), written=int(s.get("written", 0)))
         if decoded.name.endswith("Heartbeat"):

@@ -38,6 +38,16 @@ class Actuated:
     written: int = 0  # bit i set: u(k-1-i) was written too (i < WRITTEN_BITS), so one lost report is made good
 
 
+@dataclass(frozen=True, slots=True)
+class Substitute:
+    """Controller -> actuator, after Control(k, u): the value to write if the control stream stops (the watchdog's
+    ``substitute`` action, :class:`canloop.nodes.actuator.WatchdogSettings`): u = r(k) A(1) / B(1) under the
+    controller's estimate, the input that holds the output at the reference (issue 9)."""
+
+    k: int
+    u: float
+
+
 #: samples before k an ``Actuated`` frame reports on (its 4-bit ``written`` signal)
 WRITTEN_BITS = 4
 

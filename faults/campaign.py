@@ -67,7 +67,12 @@ ISE_BOUND_FACTOR = 2.0
 Y_BOUND_FACTOR = 5.0
 BABBLER_ID = 0x001  # the DBC's Interference message: above every loop frame in arbitration
 FAULT_WINDOW_S = (16.0, 18.0)  # a 2 s outage just after the first reference edge, inside the ISE window
-WATCHDOG = WatchdogSettings(periods=3, action="hold")
+WATCHDOG = WatchdogSettings(periods=3, action="hold")  # the paper's loop (``--no-acknowledge``)
+# The supervised loop's watchdog: on a trip it writes the controller's last substitution value (the input that holds
+# y at r under the estimate) instead of holding u(k) of a transient (issue 9, README).
+SUPERVISED_WATCHDOG = WatchdogSettings(periods=3, action="substitute")
+# what a silent controller no longer sends: its control values and their substitutes
+CONTROLLER_OUTPUT = ("Control", "Substitute")
 # The supervised loop's measurement timeout (experiment seconds): a measurement comes 0.45 ms after t_k on the
 # idle 500 kbit/s bus; 20 ms (6 % of h) leaves room for contention and the processes' scheduling, and is short
 # against the delays the predicted u(k) must still meet (means of 0.12-0.25 s). Chosen before it was measured.
@@ -111,7 +116,7 @@ def _babbler(cfg: ExperimentConfig) -> ExperimentConfig:
 
 
 def _safe_silence(cfg: ExperimentConfig) -> ExperimentConfig:
-    cfg = _faults(loss=1.0, messages=("Control",), window_s=FAULT_WINDOW_S)(cfg)
+    cfg = _faults(loss=1.0, messages=CONTROLLER_OUTPUT, window_s=FAULT_WINDOW_S)(cfg)
     return replace(cfg, watchdog=WatchdogSettings(periods=WATCHDOG.periods, action="safe", safe_value=0.0))
 
 
@@ -200,8 +205,9 @@ SCENARIOS: tuple[Scenario, ...] = (
              _faults(corrupt=0.1), score_corrupt),
     Scenario("burst-loss-2s", "every loop frame lost for 2 s (16-18 s)", "outages",
              _faults(loss=1.0, window_s=FAULT_WINDOW_S), score_outage, outages=1),
-    Scenario("controller-silent-2s", "no control frame for 2 s (16-18 s); watchdog holds the last u", "outages",
-             _faults(loss=1.0, messages=("Control",), window_s=FAULT_WINDOW_S), score_outage, outages=1),
+    Scenario("controller-silent-2s", "no frame from the controller to the actuator for 2 s (16-18 s); the watchdog "
+             "holds the last u (the supervised loop: writes the controller's last substitution value)", "outages",
+             _faults(loss=1.0, messages=CONTROLLER_OUTPUT, window_s=FAULT_WINDOW_S), score_outage, outages=1),
     Scenario("controller-silent-safe", "as controller-silent-2s, watchdog writes the safe value u = 0", "outages",
              _safe_silence, score_outage, outages=1),
     Scenario("controller-restart", "the controller node dies at 16 s, a new one starts at 17 s and resumes from "
@@ -374,16 +380,24 @@ def run_scenario(scenario: Scenario, base: ExperimentConfig, nominal: dict[tuple
     )
 
 
+def campaign_loop(base: ExperimentConfig, supervised: bool = True) -> ExperimentConfig:
+    """The loop the campaign runs: supervised (its default): acknowledged inputs
+    (:attr:`ExperimentConfig.acknowledge`), the controller's measurement timeout (:data:`MEASUREMENT_TIMEOUT_S`) and
+    the watchdog writing the controller's substitution value (:data:`SUPERVISED_WATCHDOG`); or the paper's loop
+    with the watchdog holding the last value (:data:`WATCHDOG`) and the guards that are always on. A scenario
+    that sets its own watchdog action (``controller-silent-safe``) keeps it."""
+    return replace(base, acknowledge=supervised, measurement_timeout_s=MEASUREMENT_TIMEOUT_S if supervised else None,
+                   watchdog=SUPERVISED_WATCHDOG if supervised else WATCHDOG)
+
+
 def run_campaign(base: ExperimentConfig | None = None, names: list[str] | None = None,
                  processes: bool = False, process_options: dict[str, Any] | None = None,
                  progress: ProgressFn = no_progress, acknowledge: bool = True) -> dict[str, Any]:
     """The whole campaign: ``{"scenarios": [...], "base": {...}, "bounds": {...}}`` (the ``--json`` document);
     ``progress(label, done, total)`` after each scenario (:mod:`canloop.progress`). ``acknowledge``: the loop
-    runs supervised (the campaign's default): acknowledged inputs (:attr:`ExperimentConfig.acknowledge`) and the
-    controller's measurement timeout (:data:`MEASUREMENT_TIMEOUT_S`); False: the paper's loop with the watchdog
+    runs supervised (the campaign's default, :func:`campaign_loop`); False: the paper's loop with the watchdog
     and the guards that are always on."""
-    base = replace(base or ExperimentConfig(), acknowledge=acknowledge,
-                   measurement_timeout_s=MEASUREMENT_TIMEOUT_S if acknowledge else None)
+    base = campaign_loop(base or ExperimentConfig(), acknowledge)
     selected = [s for s in SCENARIOS if names is None or s.name in names]
     nominal: dict[tuple, float] = {}
     results = []
@@ -399,8 +413,8 @@ def run_campaign(base: ExperimentConfig | None = None, names: list[str] | None =
         "base": {"model": base.model, "delay": base.delay, "seed": base.seed, "duration_s": base.duration_s,
                  "acknowledge": base.acknowledge, "measurement_timeout_s": base.measurement_timeout_s},
         "bounds": {"ise_factor": ISE_BOUND_FACTOR, "y_factor": Y_BOUND_FACTOR,
-                   "watchdog_periods": WATCHDOG.periods, "watchdog_margin": WATCHDOG.margin,
-                   "watchdog_action": WATCHDOG.action},
+                   "watchdog_periods": base.watchdog.periods, "watchdog_margin": base.watchdog.margin,
+                   "watchdog_action": base.watchdog.action},
         "scenarios": results,
         "all_survived": all(r["survived"] for r in results),
     }

@@ -22,7 +22,9 @@ bus is gone. Frames come about h apart, so the deadline is (last valid arrival, 
 consumer time is set above the producer's period. At ``watchdog_deadline()`` the runtime calls
 ``on_watchdog(t)``: the actuator trips (``tripped`` is set, ``watchdog_trip`` counted once per outage) and
 takes the configured safe action: ``hold`` keeps the last written value (nothing new is written), ``safe``
-writes ``safe_value`` (returned to the runtime to apply at once). While tripped, actuations of frames accepted
+writes ``safe_value`` (returned to the runtime to apply at once), ``substitute`` writes the last substitution value
+the controller sent (``Substitute(k, u)``, :meth:`on_substitute`: the input that holds the output at the
+reference under its estimate), or holds like ``hold`` when none has come. While tripped, actuations of frames accepted
 before the trip are dropped (``watchdog_dropped``): after a trip the plant sees only the safe action until a new
 frame comes. The next valid frame recovers (``watchdog_recover``, ``tripped`` cleared) and is applied by the
 rules above. A frame that arrives exactly at the deadline is in time.
@@ -35,7 +37,11 @@ from collections import Counter, deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
-from canloop.busconf.messages import WRITTEN_BITS, Actuated, Control
+from canloop.busconf.messages import WRITTEN_BITS, Actuated, Control, Substitute
+
+
+#: what the watchdog writes when it trips (:class:`WatchdogSettings`)
+WATCHDOG_ACTIONS = ("hold", "safe", "substitute")
 
 
 @dataclass(frozen=True, slots=True)
@@ -43,15 +49,15 @@ class WatchdogSettings:
     """The actuator's supervision of the control stream (rules in the module docstring)."""
 
     periods: int = 3  # trip after this many consecutive control frames missed
-    action: str = "hold"  # "hold": keep the last value; "safe": write safe_value
+    action: str = "hold"  # "hold": keep the last value; "safe": write safe_value; "substitute": the controller's
     safe_value: float = 0.0
     margin: float = 0.5  # periods of arrival jitter tolerated beyond ``periods``
 
     def __post_init__(self) -> None:
         if not (isinstance(self.periods, int) and self.periods >= 1):
             raise ValueError(f"watchdog periods {self.periods!r}: must be an integer >= 1")
-        if self.action not in ("hold", "safe"):
-            raise ValueError(f"watchdog action {self.action!r}: must be hold or safe")
+        if self.action not in WATCHDOG_ACTIONS:
+            raise ValueError(f"watchdog action {self.action!r}: must be one of {', '.join(WATCHDOG_ACTIONS)}")
         if not (math.isfinite(self.margin) and 0.0 <= self.margin < 1.0):
             raise ValueError(f"watchdog margin {self.margin!r}: must be in [0, 1) periods")
         if not math.isfinite(self.safe_value):
@@ -83,6 +89,7 @@ class Actuator:
         self.last_valid_arrival = t0  # the watchdog is armed from t0: the first frame must come in time too
         self._report = report  # None: the paper's actuator, silent; else the quantiser of the reported delay
         self._written: deque[int] = deque(maxlen=WRITTEN_BITS + 1)  # the last samples written (for ``report``)
+        self.substitute: Substitute | None = None  # the newest substitution value received (``substitute`` action)
 
     def tau(self, k: int) -> float:
         """Injected delay of sample k (the sequence is repeated if the run outlasts it)."""
@@ -122,6 +129,12 @@ class Actuator:
             self.events["late"] += 1
         return Actuation(c.k, c.u, t_due, max(t_due, t_ready), overrun)
 
+    def on_substitute(self, s: Substitute) -> None:
+        """The controller's substitution value after Control(s.k): kept (the newest) for the watchdog's
+        ``substitute`` action; nothing is written now."""
+        if self.substitute is None or s.k > self.substitute.k:
+            self.substitute = s
+
     def apply(self, a: Actuation) -> float | None:
         """The value to write to the plant at a.t_apply, or None when a newer sample was already written."""
         if self.tripped:
@@ -143,7 +156,8 @@ class Actuator:
         return self.last_valid_arrival + (self.watchdog.periods + self.watchdog.margin) * self.h
 
     def on_watchdog(self, t: float) -> float | None:
-        """Check the watchdog at t; on a trip, the safe value to write at once (``safe``), else None."""
+        """Check the watchdog at t; on a trip, the value to write at once (``safe``: the safe value;
+        ``substitute``: the newest substitution value, when one has come), else None."""
         deadline = self.watchdog_deadline()
         if deadline is None or t < deadline:
             return None
@@ -151,5 +165,26 @@ class Actuator:
         self.events["watchdog_trip"] += 1
         if self.watchdog.action == "safe":
             self.u = self.watchdog.safe_value
+            return self.u
+        if self.watchdog.action == "substitute" and self.substitute is not None:
+            self.u = self.substitute.u
+            self.events["substituted"] += 1
+            return self.u
+        return None
+        trip = self.last_valid_arrival + (self.watchdog.periods + self.watchdog.margin) * self.h
+        if t < trip:  # a frame missed, no outage yet: the substitute, written once per gap
+            self._substituted_after = self.last_valid_arrival
+            self.u = self.substitute.u
+            self.events["substituted"] += 1
+            return self.u
+        self.tripped = True
+        self.events["watchdog_trip"] += 1
+        if self.watchdog.action == "safe":
+            self.u = self.watchdog.safe_value
+            return self.u
+        if self.watchdog.action == "substitute" and self.substitute is not None and early is not None:
+            self._substituted_after = self.last_valid_arrival
+            self.u = self.substitute.u
+            self.events["substituted"] += 1
             return self.u
         return None

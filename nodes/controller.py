@@ -39,12 +39,29 @@ updated only when every input of its regressor is known (conditional updating; `
 the control law's integrator never winds up on values that did not reach the plant. Every acknowledgement arrives
 before the next measurement when nothing is lost, so the loop is then the paper's, to the bit.
 
+Off control (with acknowledged inputs and the actuator's ``watchdog`` known): once the inputs have gone
+unacknowledged for as long as the actuator's watchdog takes to trip, the plant is on the watchdog's value, not on
+this node's (``off_control``). While it is, the past references the control law keeps are the measured outputs, as
+if the reference had followed the plant; when the inputs are written again the return is a reference step from
+y to r, which the design answers with its reference response (eq. 22/23: T = t0 Ao, the closed loop's Am),
+instead of the regulator's response to an initial state, which for model 1's biased estimate was the slow,
+ringing one that cost the runs issue 9 measured (README). Without a fault it never acts.
+
+Substitution value (:meth:`AdaptiveController.substitution`, watchdog action ``substitute``): after every Control
+frame the controller sends ``Substitute(k, r(k) A(1) / B(1))``, the input that holds the output at the reference
+under its estimate; the actuator writes the newest one if the control stream stops (AUTOSAR COM's substitution
+value on a reception timeout, computed by the controller), where ``hold`` keeps a u(k) of a transient.
+
 Restart (:meth:`AdaptiveController.resume`, for a controller node started again mid-run): a new object would
 assume the plant at rest before its first sample and feed the identifier a regressor of zeros that never
 happened. ``resume(theta)`` instead marks the past unknown: the identifier waits for a regressor of measured
 samples, and on the first measurement the control law's past is the steady state of the current output
-(y(k-i) = y(k), u(k-i) = y(k) A(1)/B(1), r(k-i) = r(k)), so the first u does not jump. ``theta`` is the estimate
-to resume from (the last recorded one), or None to re-initialise from the initial estimate.
+(y(k-i) = y(k), r(k-i) = r(k), and u(k-i) what the plant holds: the watchdog's safe value or the substitute the
+resumed estimate gives, else y(k) A(1)/B(1)), so the first u does not jump. When the watchdog writes a value the
+node knows (``safe``, ``substitute``) it first observes N_A measurements without controlling
+(``restart_observed``), so that its past outputs are measured ones: a plant still moving from the outage otherwise
+reads as a step (model 1, seed 26: u = +10 in the first sample). ``theta`` is the estimate to resume from (the
+last recorded one), or None to re-initialise from the initial estimate.
 """
 
 from __future__ import annotations
@@ -60,7 +77,7 @@ import numpy as np
 from .actuator import WatchdogSettings
 from .design import DesignRefused, DesignSpec, RST, pole_placement
 from .identification import N_A, RLSSettings, RecursiveLeastSquares, n_b
-from canloop.busconf.messages import WRITTEN_BITS, Actuated, Control, Measurement
+from canloop.busconf.messages import WRITTEN_BITS, Actuated, Control, Measurement, Substitute
 
 
 @dataclass
@@ -84,7 +101,9 @@ class ControllerSettings:
     # nominal plant's): the sign of the loop gain and its size to a factor (module docstring); None: off
     gain_band: float | None = 2.5
     # the actuator's watchdog (the same settings the actuator has): with action "safe", an input presumed lost
-    # that long after the last acknowledged one is the safe value the actuator then writes
+    # that long after the last acknowledged one is the safe value the actuator then writes; with "substitute" the
+    # controller sends a substitution value after every Control frame (:meth:`AdaptiveController.substitution`),
+    # and an input presumed lost that long after is the one sent with the last acknowledged input
     watchdog: WatchdogSettings | None = None
 
 
@@ -112,6 +131,10 @@ class AdaptiveController:
         self._presumed_lost: dict[int, float] = {}
         self._head = -1  # the sample _u[0] belongs to (the plant at rest before k = 0)
         self._last_acknowledged = -1
+        # the first input presumed lost after the actuator's watchdog would have tripped (None: in control); while
+        # set, the past references are the measured outputs (module docstring: the return is a reference step)
+        self._tripped_at: int | None = None
+        self._substitutes: dict[int, float] = {}  # k -> the substitution value sent after Control(k)
         self._predicted_run = 0  # samples in a row whose u came from a predicted y (on_timeout)
         band = settings.gain_band
         b_nominal = math.fsum(self.rls.settings.initial_theta(settings.model)[N_A:])
@@ -125,6 +148,7 @@ class AdaptiveController:
         self.events: Counter[str] = Counter()
         self.last_error = float("nan")
         self._resuming = False
+        self._listen = 0  # measurements a restarted node observes before it controls (resume)
         try:
             self.rst = pole_placement(self.rls.theta, settings.design)
         except DesignRefused:
@@ -144,13 +168,29 @@ class AdaptiveController:
                 self.events["design_refused"] += 1
         self._valid = 0
         self._resuming = True
+        wd = self.settings.watchdog
+        # the actuator's watchdog writes a value this node knows: observe the plant's motion first (module docstring)
+        self._listen = N_A if wd is not None and wd.action in ("safe", "substitute") else 0
         self.events["resumed"] += 1
 
-    def _steady_history(self, y: float, r: float) -> None:
-        """Fill the past with the steady state of output y: u = y A(1) / B(1) under the current estimate."""
+    def _held_after_restart(self, y: float, r: float) -> float:
+        """What the plant holds when this restarted node starts: the watchdog's safe value, the substitution value
+        (the same rule as :meth:`substitution`, under the estimate resumed from), or, when the watchdog holds a
+        value this node cannot know, the steady state of output y, u = y A(1) / B(1)."""
+        wd = self.settings.watchdog
+        if wd is not None and wd.action == "safe":
+            return wd.safe_value
         theta = self.design_theta()
         a_sum, b_sum = 1.0 - theta[0] - theta[1], sum(theta[N_A:])
-        u_ss = y * a_sum / b_sum if abs(b_sum) > 1e-9 and math.isfinite(b_sum) else 0.0
+        if not (abs(b_sum) > 1e-9 and math.isfinite(b_sum)):
+            return 0.0
+        u = (r if wd is not None and wd.action == "substitute" else y) * a_sum / b_sum
+        limit = self.settings.u_limit
+        return math.copysign(limit, u) if limit is not None and abs(u) > limit else u
+
+    def _steady_history(self, y: float, r: float) -> None:
+        """Fill the past with the steady state of output y and the input the plant holds (_held_after_restart)."""
+        u_ss = self._held_after_restart(y, r)
         depth = len(self._y)
         self._y, self._u, self._r = [y] * depth, [u_ss] * depth, [r] * depth
         self._ok, self._hold = [True] * depth, [False] * depth
@@ -181,6 +221,7 @@ class AdaptiveController:
         run = self._predicted_run + 1
         c = self.on_measurement(Measurement(k, y_hat))
         self._predicted_run = run
+        self._valid = 0  # the predicted y(k) is no measurement: no regressor holds it (conditional updating)
         return c
 
     def on_measurement(self, m: Measurement) -> Control | None:
@@ -220,6 +261,12 @@ class AdaptiveController:
         self.last_k = k
         if self._acks:
             self._presume_lost_before(k - 1)
+        if self._listen:  # a restarted node observes N_A samples before it controls (module docstring)
+            self._listen -= 1
+            self.events["restart_observed"] += 1
+            self._push(y, self._u[0], float(self.reference(self.settings.t0 + k * self.h)), False, hold=True)
+            self._valid += 1
+            return None
 
         # Identification: phi(k) = [y(k-1), y(k-2), u(k-1), ...] (eq. 20/21), only over samples that happened
         # and, with acknowledged inputs, only over inputs the plant is known to have got (conditional updating).
@@ -243,11 +290,38 @@ class AdaptiveController:
             u = math.copysign(limit, u)
             self.events["saturated"] += 1
         self.last_r = r
-        self._push(y, u, r, not self._acks)
+        # off control (the watchdog wrote what the plant holds), the reference is taken to have followed the output,
+        # so that the return is the designed reference response from y to r (module docstring)
+        self._push(y, u, y if self._tripped_at is not None else r, not self._acks)
         if self._acks:
             self._sent[k] = u
         self._valid += 1
         return Control(k, u)
+
+    def substitution(self, c: Control) -> Substitute | None:
+        """The substitution value to send after ``c`` when the actuator's watchdog action is ``substitute``, else
+        None: u = r(k) A(1) / B(1) under the estimate u(k) was designed for, the input that holds the output at
+        the reference (the static gain of eq. 18-21; B(1) is kept away from 0 by the gain band), clipped to
+        ``u_limit``. The actuator writes it if the control stream stops; unlike the last u(k), which in a
+        transient can push the output away from the reference for the whole outage (issue 9, README)."""
+        wd = self.settings.watchdog
+        if wd is None or wd.action != "substitute" or c is None:
+            return None
+        theta = self.design_theta()
+        a_sum, b_sum = 1.0 - theta[0] - theta[1], math.fsum(theta[N_A:])
+        if not (math.isfinite(a_sum) and math.isfinite(b_sum) and abs(b_sum) > 1e-9):
+            return None
+        u = self.last_r * a_sum / b_sum
+        limit = self.settings.u_limit
+        if limit is not None and abs(u) > limit:
+            u = math.copysign(limit, u)
+        if not math.isfinite(u):
+            return None
+        self._substitutes[c.k] = u
+        keep = min(c.k - len(self._u), self._last_acknowledged)  # the last acknowledged one's for the inference
+        for old in [k for k in self._substitutes if k < keep]:
+            del self._substitutes[old]
+        return Substitute(c.k, u)
 
     # -- acknowledged inputs (module docstring) ---------------------------------------------------------------
     def on_actuated(self, report: Actuated) -> None:
@@ -275,6 +349,8 @@ class AdaptiveController:
             return  # known already, not sent by this node (a restarted node's predecessor), or no longer held
         if written:
             self._last_acknowledged = max(self._last_acknowledged, k)
+            if self._tripped_at is not None and k > self._tripped_at:
+                self._tripped_at = None  # an input written after the trip: back in control
         i = self._index(k)
         if i is not None:
             if not written:
@@ -293,15 +369,22 @@ class AdaptiveController:
         acknowledgement was lost); the plant held the value before it. Acknowledgements come one frame after the
         write, within the period when the delay is, so by the measurement of i + 2 a missing one means lost."""
         wd = self.settings.watchdog
-        trips_after = None if wd is None or wd.action != "safe" else math.ceil(wd.periods + wd.margin)
+        trips_after = None if wd is None else math.ceil(wd.periods + wd.margin)
         for i in sorted(k for k in self._sent if k < j):
             self._presumed_lost[i] = self._sent.pop(i)
             self.events["input_unacknowledged"] += 1
+            tripped = trips_after is not None and i - self._last_acknowledged >= trips_after
+            if tripped and self._tripped_at is None:
+                self._tripped_at = i  # the actuator's watchdog has taken over: the plant is off this node's control
+                self.events["off_control"] += 1
             at = self._index(i)
             if at is None:
                 continue
-            if trips_after is not None and i - self._last_acknowledged >= trips_after:
+            if tripped and wd.action == "safe":
                 self._u[at] = wd.safe_value  # the watchdog has tripped: the actuator wrote its safe value
+            elif tripped and self._last_acknowledged in self._substitutes:
+                # the watchdog has tripped and written the substitute the last acknowledged input came with
+                self._u[at] = self._substitutes[self._last_acknowledged]
             else:
                 self._u[at] = self._u[at + 1] if at + 1 < len(self._u) else self._u[at]
             self._ok[at] = False

@@ -6,7 +6,8 @@ the same objects :func:`canloop.sim.loop.simulate` drives in virtual time, built
 
 1. sensor, at t_k = k h on the absolute schedule (:meth:`canloop.realtime.clock.Clock.sleep_until`): read y(t_k) from
    the plant's analogue input, ``Sensor.measure``, send the Measurement frame;
-2. controller, on each Measurement frame: ``AdaptiveController.on_measurement``, send the Control frame;
+2. controller, on each Measurement frame: ``AdaptiveController.on_measurement``, send the Control frame (and,
+   when the actuator's watchdog action is ``substitute``, the Substitute frame right behind it);
 3. actuator, on each Control frame: ``Actuator.on_control`` (due at t_k + tau_k, tau_k of the injected sequence
    ``parse_delay(delay).values(n, seed, h)``, or at once when the frame comes after that instant: an overrun);
    at the due instant (absolute sleep with a busy-wait tail) ``Actuator.apply`` and write u to the plant.
@@ -56,7 +57,7 @@ from canloop.recording.sink import RecordSink
 from canloop.sim.setup import LoopSetup
 from canloop.nodes.actuator import Actuation
 from canloop.nodes.heartbeat import HeartbeatProducer
-from canloop.busconf.messages import Actuated, Control, Measurement
+from canloop.busconf.messages import Actuated, Control, Measurement, Substitute
 
 #: wall seconds a receiving loop waits at most before it looks at its stop flag and the clock again
 POLL_WALL_S = 0.05
@@ -87,9 +88,12 @@ def not_emulated(cfg) -> list[str]:
         gaps.append(f"bus_faults.intruder = {faults.intruder!r}")
     if cfg.effects.packet_loss_rate:
         gaps.append(f"effects.packet_loss_rate = {cfg.effects.packet_loss_rate!r} (use bus_faults.loss)")
-    if faults.loss and (cfg.acknowledge or cfg.measurement_timeout_s is not None or cfg.compensator == "measured"):
-        # the loss schedule is the loop's two frames per sample: no Actuated frame, no predicted Control
-        gaps.append("bus_faults.loss with acknowledgements, a measurement timeout or the measured compensator")
+    substitutes = cfg.watchdog is not None and cfg.watchdog.action == "substitute"
+    if faults.loss and (cfg.acknowledge or cfg.measurement_timeout_s is not None or cfg.compensator == "measured"
+                        or substitutes):
+        # the loss schedule is the loop's two frames per sample: no Actuated or Substitute frame, no predicted Control
+        gaps.append("bus_faults.loss with acknowledgements, a measurement timeout, the measured compensator or "
+                    "the watchdog's substitute action")
     return gaps
 
 
@@ -327,6 +331,10 @@ class ControllerDriver(_Driver):
             self.bus.send(self.codec.encode_payload(Control(c.k, c.u)))
             self.work_ns.append(time.perf_counter_ns() - rx_ns)
             self.frames_sent += 1
+            sub = self.controller.substitution(c)
+            if sub is not None:  # right behind Control (the watchdog action "substitute")
+                self.bus.send(self.codec.encode_payload(sub))
+                self.frames_sent += 1
         self.mirror.sync(t_rx, k)
         if c is None:
             return
@@ -385,7 +393,8 @@ class ActuatorDriver(_Driver):
         self.plant = plant
         self.actuator = setup.actuator()
         self.codec = codec or FrameCodec()
-        self.receiver = Receiver(self.codec, messages=("Control",))
+        # Substitute: the controller's substitution value, for the watchdog action "substitute"
+        self.receiver = Receiver(self.codec, messages=("Control", "Substitute"))
         # overruns are recorded with their own detail (how late), the rest mirrored from the Actuator's counter
         self.mirror = EventMirror(self.actuator.events, sink, self.name, self.RENAME, skip=("overrun",))
         self.pending: list[tuple[float, int, Actuation]] = []
@@ -403,6 +412,9 @@ class ActuatorDriver(_Driver):
             c = self.receiver.receive(msg)
         except FrameRejected as err:
             self.reject(err, msg, t_rx)
+            return
+        if isinstance(c, Substitute):
+            self.actuator.on_substitute(c)
             return
         if not isinstance(c, Control):
             return

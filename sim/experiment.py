@@ -76,9 +76,10 @@ class NodeTiming:
 
 
 LOOP_MESSAGES = ("Measurement", "Control")
-#: what the bus faults can hit: the loop's frames and the actuator's reports (Actuated: the measured compensator's
-#: delays, the acknowledgements of ``ExperimentConfig.acknowledge``), which have a fault stream of their own
-FAULTABLE_MESSAGES = LOOP_MESSAGES + ("Actuated",)
+#: what the bus faults can hit: the loop's frames, the actuator's reports (Actuated: the measured compensator's
+#: delays, the acknowledgements of ``ExperimentConfig.acknowledge``) and the controller's substitution values
+#: (the watchdog action ``substitute``), which have fault streams of their own
+FAULTABLE_MESSAGES = LOOP_MESSAGES + ("Actuated", "Substitute")
 INTRUDER_KINDS = ("random", "forged", "replay")
 
 

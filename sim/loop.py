@@ -36,7 +36,7 @@ import numpy as np
 from canloop.sim.experiment import LOOP_MESSAGES, ExperimentConfig, diverged, ise_continuous, ise_coverage, ise_sampled
 from canloop.sim.setup import LoopSetup
 from canloop.nodes.actuator import Actuation
-from canloop.busconf.messages import Control, Measurement
+from canloop.busconf.messages import Control, Measurement, Substitute
 from canloop.plant.integrator import PlantIntegrator
 
 from canloop.busconf.codec import default_codec
@@ -130,6 +130,7 @@ class EventKind(IntEnum):
     RESTART = 7
     DELIVER_REPORT = 8  # the measured compensator's Actuated frame; last, so it moves nothing else
     MEAS_TIMEOUT = 9  # the controller's deadline for a measurement (ControllerSettings.measurement_timeout_s)
+    DELIVER_SUBSTITUTE = 10  # the controller's substitution value (watchdog action "substitute"); moves nothing
 
 
 def simulate(cfg: ExperimentConfig, integrator=PlantIntegrator) -> Trace:
@@ -158,7 +159,9 @@ class _Run:
         codec = default_codec()  # frame layouts and quantisation from busconf/canloop.dbc
         self.meas_spec, self.ctrl_spec = codec.spec("Measurement"), codec.spec("Control")
         self.report_spec = codec.spec("Actuated")
+        self.substitute_spec = codec.spec("Substitute")
         self.quantise_u = codec.quantiser("Control", "u")
+        self.quantise_substitute = codec.quantiser("Substitute", "u")
 
         self.plant = integrator(cfg.plant, record=True)
         self.setup = setup = LoopSetup(cfg)  # the nodes, built as the processes build them
@@ -198,6 +201,7 @@ class _Run:
             EventKind.RESTART: self._on_restart,
             EventKind.DELIVER_REPORT: self._on_deliver_report,
             EventKind.MEAS_TIMEOUT: self._on_meas_timeout,
+            EventKind.DELIVER_SUBSTITUTE: self._on_deliver_substitute,
         }
 
     def at(self, t: float, kind: EventKind, payload=None) -> None:
@@ -278,6 +282,22 @@ class _Run:
         if not self.lost[c.k]:
             for t_rx, frame in self.link.send("Control", c, tx, self.bus):
                 self.at(t_rx, EventKind.DELIVER_CTRL, frame)
+        sub = self.controller.substitution(c)
+        if sub is not None:  # after Control, on the bus right behind it (watchdog action "substitute")
+            try:
+                sub = Substitute(sub.k, self.quantise_substitute(sub.u))
+            except ValueError:
+                self.unencodable += 1
+                return
+            tx = self.bus.transmit(tx.end_s, self.substitute_spec.frame_id, self.substitute_spec.dlc)
+            for t_rx, frame in self.link.send("Substitute", sub, tx, self.bus):
+                self.at(t_rx, EventKind.DELIVER_SUBSTITUTE, frame)
+
+    def _on_deliver_substitute(self, t: float, frame) -> None:
+        """The actuator receives the controller's substitution value: kept for the watchdog (nothing written)."""
+        sub = self.link.to_actuator(frame, self.n)
+        if isinstance(sub, Substitute):
+            self.actuator.on_substitute(sub)
 
     def _on_deliver_ctrl(self, t: float, frame) -> None:
         """The actuator receives a Control frame: u(k) is due at t_k + tau_k (or at once: an overrun)."""
@@ -436,12 +456,14 @@ class _FramedLink:
         self.h = h
         self.draws = faults.frame_draws()
         self.intruder_rng = np.random.default_rng(np.random.SeedSequence([int(faults.seed), 0x1A7]))
-        self.report_rng = np.random.default_rng(np.random.SeedSequence([int(faults.seed), 0xAC4]))
-        self.counters = {"Measurement": 0, "Control": 0, "Actuated": 0}
+        # the actuator's reports and the controller's substitution values draw from streams of their own
+        self.side_rngs = {"Actuated": np.random.default_rng(np.random.SeedSequence([int(faults.seed), 0xAC4])),
+                          "Substitute": np.random.default_rng(np.random.SeedSequence([int(faults.seed), 0x5B5]))}
+        self.counters = {"Measurement": 0, "Control": 0, "Actuated": 0, "Substitute": 0}
         self.controller_messages = ("Measurement", "Actuated") if reports else ("Measurement",)
         self.controller_rx = Receiver(codec, self.controller_messages)
         self.retired_rx: list = []  # receivers of controller nodes that were restarted
-        self.actuator_rx = Receiver(codec, ("Control",))
+        self.actuator_rx = Receiver(codec, ("Control", "Substitute"))
         self.sent_control: list = []  # valid Control frames as sent (what an intruder can record and replay)
         self.injected: Counter[str] = Counter()
         self.accepted: Counter[str] = Counter()
@@ -460,8 +482,8 @@ class _FramedLink:
         f = self.faults
         if name in LOOP_MESSAGES:  # always one draw per frame: the fault stream does not shift with the rates
             draw, where, flip = next(self.draws)
-        else:  # the actuator's reports draw from their own stream: the loop's frames meet the same faults with and
-            rng = self.report_rng  # without them
+        else:  # the reports and substitutes draw from their own streams: the loop's frames meet the same faults with
+            rng = self.side_rngs[name]  # and without them
             draw, where, flip = rng.random(4), int(rng.integers(0, 8)), int(rng.integers(1, 256))
         if name not in f.messages or not f.inside(tx.ready_s):
             return [(tx.end_s, (msg, "loop"))]

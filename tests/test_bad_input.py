@@ -125,6 +125,10 @@ CASES = [
                           ("--loss-messages", "Heartbeat"))],
     (["sim", "--loss-messages", "Control"], ["--loss-messages", "--loss"]),
     (["run", "--loss-messages", "Control", "--run-dir", "{d}/never"], ["--loss-messages", "--loss"]),
+    # the watchdog's actions (issue 9: substitute)
+    (["run", "--watchdog", "3:substitue", "--run-dir", "{d}/never"], ["--watchdog", "substitute"]),
+    (["run", "--watchdog", "x:hold", "--run-dir", "{d}/never"], ["--watchdog"]),
+    (["run", "--watchdog", "3:safe", "--run-dir", "{d}/never"], ["--watchdog", "safe=VALUE"]),
     # faults
     (["faults", "--only", "nope"], ["nope"]),
     (["faults", "--delay", "nope"], ["nope"]),

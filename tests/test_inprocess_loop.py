@@ -367,3 +367,34 @@ def test_actuator_driver_trips_its_watchdog_and_recovers():
     for k, t, _u in plant.writes:
         if k >= 0:
             assert t >= k * h + 0.1 - 1e-8  # at t_k + tau_k (const 0.1 s), never before
+
+
+def test_actuator_driver_writes_the_controllers_substitute_when_it_trips():
+    """The process actuator keeps the newest Substitute frame and writes it at the trip (the simulation's rule)."""
+    import time
+
+    from canloop.busconf.codec import FrameCodec
+    from canloop.busconf.messages import Control, Substitute
+    from canloop.nodes.actuator import WatchdogSettings
+    from canloop.realtime.drivers import ActuatorDriver
+    from canloop.realtime.recorder import MemoryBackend
+    from canloop.sim.setup import LoopSetup
+
+    cfg = ExperimentConfig(delay="const:0.1", duration_s=4.0, watchdog=WatchdogSettings(periods=2, action="substitute"))
+    setup = LoopSetup(cfg, speed=20.0)
+    codec = FrameCodec()
+    h = cfg.h
+    schedule = []
+    for k in (0, 1, 2, 3, 9, 10, 11, 12):
+        schedule.append((k * h + 0.002, codec.encode_payload(Control(k, 0.1 * (k + 1)), counter=k % 16)))
+        schedule.append((k * h + 0.0025, codec.encode_payload(Substitute(k, -0.5 - 0.125 * k), counter=k % 16)))
+    plant, sink = RecordingPlant(), MemoryBackend()
+    clock = wallclock.Clock(time.monotonic_ns(), 20.0)
+    driver = ActuatorDriver(setup, clock, ScheduledBus(clock, schedule), plant, sink, lambda: False, codec)
+    clock.t0_ns = time.monotonic_ns() + 50_000_000
+    driver.run()
+    trips = [e for e in sink.events if e["kind"] == "watchdog_trip"]
+    assert len(trips) == 1 and trips[0]["detail"]["action"] == "substitute"
+    at_trip = [w for w in plant.writes if w[0] == -1]
+    assert [w[2] for w in at_trip] == [-0.5 - 0.125 * 3]  # the substitute that came with k = 3, the last before
+    assert [w[0] for w in plant.writes if w[0] >= 0] == [0, 1, 2, 3, 9, 10, 11, 12]

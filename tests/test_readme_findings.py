@@ -39,6 +39,12 @@ test_process_flood_at_the_bus_rate_costs_no_frame      the fault table's process
                                                        it"); not its ISE (see the test's docstring)
 =====================================================  ===========================================================
 
+The fault campaign's seed table ("Across seeds the campaign is survived, on every seed"): the runs model 1 lost
+before the last part of issue 9 are pinned as survived in
+tests/test_outage_recovery.py::test_the_runs_model_1_lost_are_survived, and the paper's loop without faults to the
+bit in tests/test_outage_recovery.py::test_the_fault_free_supervised_loop_is_the_papers_to_the_bit (the whole
+table is a benchmark: benchmarks/bench_faults.py --seeds 30).
+
 The restarted controller's estimate continuity in the real processes is checked in
 tests/test_processes.py::test_restart_brings_a_killed_controller_back_from_its_last_estimate (it reuses that run).
 

@@ -51,7 +51,9 @@ def add_arguments(p) -> None:
                         "the controller resumes from its last estimate. Without it a dead node stops the run")
     p.add_argument("--watchdog", metavar="PERIODS[:ACTION]",
                    help="actuator watchdog: no valid control frame for PERIODS sample periods -> ACTION, hold "
-                        "(default) or safe=VALUE, e.g. 3 or 3:safe=0; on by default (3:hold) with --restart")
+                        "(default), safe=VALUE, or substitute (the controller's last substitution value, the "
+                        "input that holds y at r), e.g. 3, 3:safe=0 or 3:substitute; on by default (3:hold) with "
+                        "--restart")
     p.add_argument("--share-bus", action="store_true",
                    help="start even when another canloop run is on the bus (its frames are heard, or its run "
                         "directory is up); by default such a run is refused")
@@ -65,7 +67,7 @@ def add_arguments(p) -> None:
 
 
 def parse_watchdog(text: str):
-    """``PERIODS[:hold|:safe=VALUE]`` -> WatchdogSettings (InputError naming the flag when malformed)."""
+    """``PERIODS[:hold|:safe=VALUE|:substitute]`` -> WatchdogSettings (InputError naming the flag when malformed)."""
     from canloop.errors import InputError
     from canloop.nodes.actuator import WatchdogSettings
 
@@ -74,12 +76,15 @@ def parse_watchdog(text: str):
         periods = int(periods_s)
         if action_s in ("", "hold"):
             return WatchdogSettings(periods=periods)
+        if action_s == "substitute":
+            return WatchdogSettings(periods=periods, action="substitute")
         kind, _, value = action_s.partition("=")
         if kind != "safe" or not value:
             raise ValueError(f"action {action_s!r}")
         return WatchdogSettings(periods=periods, action="safe", safe_value=float(value))
     except ValueError as err:
-        raise InputError(f"--watchdog {text!r}: {err}; accepted: PERIODS[:hold|:safe=VALUE], e.g. 3:safe=0") from None
+        raise InputError(f"--watchdog {text!r}: {err}; accepted: PERIODS[:hold|:safe=VALUE|:substitute], "
+                         "e.g. 3:safe=0") from None
 
 
 def run(args) -> int:
