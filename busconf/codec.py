@@ -400,7 +400,7 @@ class FrameCodec:
         """The node dataclass for a decoded frame (``seq`` = unwrapped sequence index, default the raw one).
 
         Measurement -> ``Measurement(k, y)``, Control -> ``Control(k, u)``, Actuated -> ``Actuated(k, delay_s)``,
-        Substitute -> ``Substitute(k, u)``,
+        Substitute -> ``Substitute(k, u, u_next)``,
         heartbeats -> :class:`Heartbeat`;
         any other message is returned as the :class:`Decoded` itself.
         """
@@ -411,7 +411,7 @@ class FrameCodec:
         if decoded.name == "Control":
             return Control(k=k, u=float(s["u"]))
         if decoded.name == "Substitute":
-            return Substitute(k=k, u=float(s["u"]))
+            return Substitute(k=k, u=float(s["u"]), u_next=float(s["u_next"]))
         if decoded.name == "Actuated":
             return Actuated(k=k, delay_s=float(s["delay_s"]), written=int(s.get("written", 0)))
         if decoded.name.endswith("Heartbeat"):

@@ -42,10 +42,18 @@ class Actuated:
 class Substitute:
     """Controller -> actuator, after Control(k, u): the value to write if the control stream stops (the watchdog's
     ``substitute`` action, :class:`canloop.nodes.actuator.WatchdogSettings`): u = r(k) A(1) / B(1) under the
-    controller's estimate, the input that holds the output at the reference (issue 9)."""
+    controller's estimate, the input that holds the output at the reference (issue 9); ``u_next`` = u(k+1|k), the
+    controller's control law on its model's prediction of y(k+1), which the actuator writes if Control(k+1) is
+    missed."""
 
     k: int
     u: float
+    u_next: float
+
+
+#: |u| and |u_next| a ``Substitute`` frame carries (its 16-bit signals at 0.001 per bit, the DBC's range); the
+#: controller clips to it: a fallback value beyond it is no fallback
+SUBSTITUTE_LIMIT = 32.767
 
 
 #: samples before k an ``Actuated`` frame reports on (its 4-bit ``written`` signal)

@@ -23,8 +23,11 @@ consumer time is set above the producer's period. At ``watchdog_deadline()`` the
 ``on_watchdog(t)``: the actuator trips (``tripped`` is set, ``watchdog_trip`` counted once per outage) and
 takes the configured safe action: ``hold`` keeps the last written value (nothing new is written), ``safe``
 writes ``safe_value`` (returned to the runtime to apply at once), ``substitute`` writes the last substitution value
-the controller sent (``Substitute(k, u)``, :meth:`on_substitute`: the input that holds the output at the
-reference under its estimate), or holds like ``hold`` when none has come. While tripped, actuations of frames accepted
+the controller sent (``Substitute(k, u, u_next)``, :meth:`on_substitute`: u, the input that holds the output at
+the reference under its estimate), or holds like ``hold`` when none has come. With ``substitute`` a missed control
+frame is bridged before any trip: when Control(k+1) has not come by u(k+1)'s due instant (and not before
+(1 + margin) h after the last valid frame), the actuator writes u_next = u(k+1|k) of the Substitute that came with
+Control(k) (:meth:`bridge_deadline`; ``bridged``), once; the trip follows at its own deadline. While tripped, actuations of frames accepted
 before the trip are dropped (``watchdog_dropped``): after a trip the plant sees only the safe action until a new
 frame comes. The next valid frame recovers (``watchdog_recover``, ``tripped`` cleared) and is applied by the
 rules above. A frame that arrives exactly at the deadline is in time.
@@ -90,6 +93,7 @@ class Actuator:
         self._report = report  # None: the paper's actuator, silent; else the quantiser of the reported delay
         self._written: deque[int] = deque(maxlen=WRITTEN_BITS + 1)  # the last samples written (for ``report``)
         self.substitute: Substitute | None = None  # the newest substitution value received (``substitute`` action)
+        self._bridged: int | None = None  # the sample whose missed control frame u(k|k-1) stood in for
 
     def tau(self, k: int) -> float:
         """Injected delay of sample k (the sequence is repeated if the run outlasts it)."""
@@ -150,40 +154,43 @@ class Actuator:
         return a.u
 
     def watchdog_deadline(self) -> float | None:
-        """When the watchdog trips unless a valid frame arrives first; None when off or already tripped."""
+        """When the watchdog acts unless a valid frame arrives first: it trips, or, with action ``substitute``,
+        bridges a missed control frame first (:meth:`bridge_deadline`); None when off or already tripped."""
         if self.watchdog is None or self.tripped:
             return None
-        return self.last_valid_arrival + (self.watchdog.periods + self.watchdog.margin) * self.h
+        trip = self.last_valid_arrival + (self.watchdog.periods + self.watchdog.margin) * self.h
+        bridge = self.bridge_deadline()
+        return trip if bridge is None else min(trip, bridge)
+
+    def bridge_deadline(self) -> float | None:
+        """With action ``substitute`` and the Substitute that came with the last scheduled sample k: when Control(k+1)
+        counts as missed and u(k+1|k) is written in its place (packetized predictive control, one step): at u(k+1)'s
+        due instant, but not before (1 + margin) h after the last valid frame (frames come h apart; a frame on time
+        is never bridged). None when there is nothing to bridge, or it is bridged already."""
+        s, k = self.substitute, self.last_scheduled_k
+        if (self.watchdog is None or self.watchdog.action != "substitute" or s is None or k is None or s.k != k
+                or self._bridged == k + 1):
+            return None
+        due = self.t0 + (k + 1) * self.h + self.due_delay(k + 1)
+        return max(due, self.last_valid_arrival + (1.0 + self.watchdog.margin) * self.h)
 
     def on_watchdog(self, t: float) -> float | None:
-        """Check the watchdog at t; on a trip, the value to write at once (``safe``: the safe value;
-        ``substitute``: the newest substitution value, when one has come), else None."""
+        """Check the watchdog at t: the value to write at once, else None. Before the trip (action ``substitute``,
+        Control(k+1) missed) u(k+1|k); at the trip (``tripped`` set) the safe value or the newest substitute."""
         deadline = self.watchdog_deadline()
         if deadline is None or t < deadline:
             return None
+        if t < self.last_valid_arrival + (self.watchdog.periods + self.watchdog.margin) * self.h:
+            self._bridged = self.last_scheduled_k + 1  # a frame missed, no outage yet
+            self.u = self.substitute.u_next
+            self.events["bridged"] += 1
+            return self.u
         self.tripped = True
         self.events["watchdog_trip"] += 1
         if self.watchdog.action == "safe":
             self.u = self.watchdog.safe_value
             return self.u
         if self.watchdog.action == "substitute" and self.substitute is not None:
-            self.u = self.substitute.u
-            self.events["substituted"] += 1
-            return self.u
-        return None
-        trip = self.last_valid_arrival + (self.watchdog.periods + self.watchdog.margin) * self.h
-        if t < trip:  # a frame missed, no outage yet: the substitute, written once per gap
-            self._substituted_after = self.last_valid_arrival
-            self.u = self.substitute.u
-            self.events["substituted"] += 1
-            return self.u
-        self.tripped = True
-        self.events["watchdog_trip"] += 1
-        if self.watchdog.action == "safe":
-            self.u = self.watchdog.safe_value
-            return self.u
-        if self.watchdog.action == "substitute" and self.substitute is not None and early is not None:
-            self._substituted_after = self.last_valid_arrival
             self.u = self.substitute.u
             self.events["substituted"] += 1
             return self.u

@@ -48,9 +48,12 @@ instead of the regulator's response to an initial state, which for model 1's bia
 ringing one that cost the runs issue 9 measured (README). Without a fault it never acts.
 
 Substitution value (:meth:`AdaptiveController.substitution`, watchdog action ``substitute``): after every Control
-frame the controller sends ``Substitute(k, r(k) A(1) / B(1))``, the input that holds the output at the reference
-under its estimate; the actuator writes the newest one if the control stream stops (AUTOSAR COM's substitution
-value on a reception timeout, computed by the controller), where ``hold`` keeps a u(k) of a transient.
+frame the controller sends ``Substitute(k, u, u_next)``: u = r(k) A(1) / B(1), the input that holds the output at
+the reference under its estimate, which the actuator writes when its watchdog trips (AUTOSAR COM's substitution
+value on a reception timeout, computed by the controller), where ``hold`` keeps a u(k) of a transient; and
+u_next = u(k+1|k), the control law on the model's prediction of y(k+1), which the actuator writes in place of a
+missed Control(k+1) (packetized predictive control, one step). An input the controller presumes lost after a
+written one is then taken to be that u(k+1|k).
 
 Restart (:meth:`AdaptiveController.resume`, for a controller node started again mid-run): a new object would
 assume the plant at rest before its first sample and feed the identifier a regressor of zeros that never
@@ -77,7 +80,7 @@ import numpy as np
 from .actuator import WatchdogSettings
 from .design import DesignRefused, DesignSpec, RST, pole_placement
 from .identification import N_A, RLSSettings, RecursiveLeastSquares, n_b
-from canloop.busconf.messages import WRITTEN_BITS, Actuated, Control, Measurement, Substitute
+from canloop.busconf.messages import SUBSTITUTE_LIMIT, WRITTEN_BITS, Actuated, Control, Measurement, Substitute
 
 
 @dataclass
@@ -134,7 +137,7 @@ class AdaptiveController:
         # the first input presumed lost after the actuator's watchdog would have tripped (None: in control); while
         # set, the past references are the measured outputs (module docstring: the return is a reference step)
         self._tripped_at: int | None = None
-        self._substitutes: dict[int, float] = {}  # k -> the substitution value sent after Control(k)
+        self._substitutes: dict[int, tuple[float, float]] = {}  # k -> (u, u_next) of the Substitute sent after Control(k)
         self._predicted_run = 0  # samples in a row whose u came from a predicted y (on_timeout)
         band = settings.gain_band
         b_nominal = math.fsum(self.rls.settings.initial_theta(settings.model)[N_A:])
@@ -299,11 +302,11 @@ class AdaptiveController:
         return Control(k, u)
 
     def substitution(self, c: Control) -> Substitute | None:
-        """The substitution value to send after ``c`` when the actuator's watchdog action is ``substitute``, else
-        None: u = r(k) A(1) / B(1) under the estimate u(k) was designed for, the input that holds the output at
-        the reference (the static gain of eq. 18-21; B(1) is kept away from 0 by the gain band), clipped to
-        ``u_limit``. The actuator writes it if the control stream stops; unlike the last u(k), which in a
-        transient can push the output away from the reference for the whole outage (issue 9, README)."""
+        """What to send after ``c`` when the actuator's watchdog action is ``substitute``, else None (module
+        docstring): ``u`` = r(k) A(1) / B(1) under the estimate u(k) was designed for, the input that holds the output
+        at the reference (the static gain of eq. 18-21; B(1) is kept away from 0 by the gain band), written at the
+        watchdog's trip; ``u_next`` = u(k+1|k), the control law (eq. 22/23) on the model's one-step prediction of
+        y(k+1) (eq. 19-21), written if Control(k+1) is missed. Both clipped to ``u_limit`` and the frame's range."""
         wd = self.settings.watchdog
         if wd is None or wd.action != "substitute" or c is None:
             return None
@@ -311,17 +314,20 @@ class AdaptiveController:
         a_sum, b_sum = 1.0 - theta[0] - theta[1], math.fsum(theta[N_A:])
         if not (math.isfinite(a_sum) and math.isfinite(b_sum) and abs(b_sum) > 1e-9):
             return None
-        u = self.last_r * a_sum / b_sum
-        limit = self.settings.u_limit
-        if limit is not None and abs(u) > limit:
-            u = math.copysign(limit, u)
-        if not math.isfinite(u):
+        u = self._clip_fallback(self.last_r * a_sum / b_sum)
+        r_next = float(self.reference(self.settings.t0 + (c.k + 1) * self.h))
+        u_next = self._clip_fallback(self._control_law(self._predicted_output(), r_next))
+        if not (math.isfinite(u) and math.isfinite(u_next)):
             return None
-        self._substitutes[c.k] = u
+        self._substitutes[c.k] = (u, u_next)
         keep = min(c.k - len(self._u), self._last_acknowledged)  # the last acknowledged one's for the inference
         for old in [k for k in self._substitutes if k < keep]:
             del self._substitutes[old]
-        return Substitute(c.k, u)
+        return Substitute(c.k, u, u_next)
+
+    def _clip_fallback(self, u: float) -> float:
+        limit = min(SUBSTITUTE_LIMIT, self.settings.u_limit or math.inf)
+        return math.copysign(limit, u) if abs(u) > limit else u
 
     # -- acknowledged inputs (module docstring) ---------------------------------------------------------------
     def on_actuated(self, report: Actuated) -> None:
@@ -384,7 +390,11 @@ class AdaptiveController:
                 self._u[at] = wd.safe_value  # the watchdog has tripped: the actuator wrote its safe value
             elif tripped and self._last_acknowledged in self._substitutes:
                 # the watchdog has tripped and written the substitute the last acknowledged input came with
-                self._u[at] = self._substitutes[self._last_acknowledged]
+                self._u[at] = self._substitutes[self._last_acknowledged][0]
+            elif i - 1 in self._substitutes and self._last_acknowledged >= i - 1 and i - 1 not in self._presumed_lost:
+                # Control(i) missed after a written u(i-1): the actuator bridged it with u(i|i-1) (if its
+                # Substitute came; unknown, so never identified on)
+                self._u[at] = self._substitutes[i - 1][1]
             else:
                 self._u[at] = self._u[at + 1] if at + 1 < len(self._u) else self._u[at]
             self._ok[at] = False

@@ -477,8 +477,12 @@ class ActuatorDriver(_Driver):
         if queued:
             return
         t = self.clock.sleep_until(self.actuator.watchdog_deadline())
+        was_bridged = self.actuator.events["bridged"]
         safe = self.actuator.on_watchdog(t)
-        if self.actuator.tripped:
+        if self.actuator.events["bridged"] != was_bridged:  # a missed control frame bridged; the trip may follow
+            self.sink.event(self.name, "bridged", t, {"u": safe, "k": self.actuator.last_scheduled_k + 1})
+            self.mirror.seen["bridged"] = self.actuator.events["bridged"]
+        elif self.actuator.tripped:
             self.sink.event(self.name, "watchdog_trip", t, {"action": self.actuator.watchdog.action,
                                                             "safe_value": safe,
                                                             "last_k": self.actuator.last_scheduled_k})

@@ -162,6 +162,7 @@ class _Run:
         self.substitute_spec = codec.spec("Substitute")
         self.quantise_u = codec.quantiser("Control", "u")
         self.quantise_substitute = codec.quantiser("Substitute", "u")
+        self.quantise_next = codec.quantiser("Substitute", "u_next")
 
         self.plant = integrator(cfg.plant, record=True)
         self.setup = setup = LoopSetup(cfg)  # the nodes, built as the processes build them
@@ -285,7 +286,7 @@ class _Run:
         sub = self.controller.substitution(c)
         if sub is not None:  # after Control, on the bus right behind it (watchdog action "substitute")
             try:
-                sub = Substitute(sub.k, self.quantise_substitute(sub.u))
+                sub = Substitute(sub.k, self.quantise_substitute(sub.u), self.quantise_next(sub.u_next))
             except ValueError:
                 self.unencodable += 1
                 return
@@ -348,7 +349,10 @@ class _Run:
         if not self.setup.counts_as_outage(t):
             return  # the run is over: the loop's last frame is not an outage
         safe = self.actuator.on_watchdog(t)
-        self.watchdog_log.append((t, "trip"))
+        if self.actuator.tripped:
+            self.watchdog_log.append((t, "trip"))
+        else:  # a missed control frame bridged (action "substitute"): the trip may follow
+            self.at(self.actuator.watchdog_deadline(), EventKind.WATCHDOG)
         if safe is not None:
             self.plant.apply_at(t, self.fx.actuate(safe) + self.fx.load(t))
 

@@ -370,7 +370,8 @@ def test_actuator_driver_trips_its_watchdog_and_recovers():
 
 
 def test_actuator_driver_writes_the_controllers_substitute_when_it_trips():
-    """The process actuator keeps the newest Substitute frame and writes it at the trip (the simulation's rule)."""
+    """The process actuator keeps the newest Substitute frame, bridges the first missed control frame with its u_next
+    and writes its u at the trip (the simulation's rule)."""
     import time
 
     from canloop.busconf.codec import FrameCodec
@@ -387,7 +388,8 @@ def test_actuator_driver_writes_the_controllers_substitute_when_it_trips():
     schedule = []
     for k in (0, 1, 2, 3, 9, 10, 11, 12):
         schedule.append((k * h + 0.002, codec.encode_payload(Control(k, 0.1 * (k + 1)), counter=k % 16)))
-        schedule.append((k * h + 0.0025, codec.encode_payload(Substitute(k, -0.5 - 0.125 * k), counter=k % 16)))
+        schedule.append((k * h + 0.0025, codec.encode_payload(Substitute(k, -0.5 - 0.125 * k, 0.25 + 0.125 * k),
+                                                              counter=k % 16)))
     plant, sink = RecordingPlant(), MemoryBackend()
     clock = wallclock.Clock(time.monotonic_ns(), 20.0)
     driver = ActuatorDriver(setup, clock, ScheduledBus(clock, schedule), plant, sink, lambda: False, codec)
@@ -395,6 +397,8 @@ def test_actuator_driver_writes_the_controllers_substitute_when_it_trips():
     driver.run()
     trips = [e for e in sink.events if e["kind"] == "watchdog_trip"]
     assert len(trips) == 1 and trips[0]["detail"]["action"] == "substitute"
-    at_trip = [w for w in plant.writes if w[0] == -1]
-    assert [w[2] for w in at_trip] == [-0.5 - 0.125 * 3]  # the substitute that came with k = 3, the last before
+    bridged = [e for e in sink.events if e["kind"] == "bridged"]
+    assert len(bridged) == 1 and bridged[0]["detail"]["k"] == 4 and bridged[0]["t_s"] < trips[0]["t_s"]
+    # Control(4) missed: u(4|3) stands in for it; then the trip writes the substitute of k = 3, the last before
+    assert [w[2] for w in plant.writes if w[0] == -1] == [0.25 + 0.125 * 3, -0.5 - 0.125 * 3]
     assert [w[0] for w in plant.writes if w[0] >= 0] == [0, 1, 2, 3, 9, 10, 11, 12]

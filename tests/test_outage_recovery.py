@@ -10,7 +10,7 @@ from dataclasses import replace
 import pytest
 
 from canloop.busconf.codec import FrameCodec, Receiver
-from canloop.busconf.messages import Actuated, Control, Measurement, Substitute
+from canloop.busconf.messages import SUBSTITUTE_LIMIT, Actuated, Control, Measurement, Substitute
 from canloop.faults.campaign import SCENARIOS, SUPERVISED_WATCHDOG, WATCHDOG, campaign_loop, run_scenario
 from canloop.nodes.actuator import Actuator, WatchdogSettings
 from canloop.nodes.controller import AdaptiveController
@@ -49,6 +49,10 @@ def test_the_substitution_value_holds_the_output_at_the_reference_under_the_esti
     assert abs(sub.u) > 0.5  # r = 1 and the initial estimate's static gain 1
     clipped = _controller(u_limit=0.5)
     assert clipped.substitution(clipped.on_measurement(Measurement(0, 0.0))).u == math.copysign(0.5, sub.u)
+    # u_next is what the controller itself would send for k + 1 on its model's prediction of y(k + 1)
+    twin = _controller()
+    twin.on_measurement(Measurement(0, 0.0))
+    assert sub.u_next == pytest.approx(twin.on_timeout(1).u)
     for action in ("hold", "safe"):  # only the substitute action sends one
         other = _controller(action=action)
         assert other.substitution(other.on_measurement(Measurement(0, 0.0))) is None
@@ -56,8 +60,12 @@ def test_the_substitution_value_holds_the_output_at_the_reference_under_the_esti
 
 def test_the_substitute_frame_is_protected_and_only_the_actuator_hears_it():
     codec = FrameCodec()
-    msg = codec.encode_payload(Substitute(7, -1.0312), counter=5)
-    assert Receiver(codec, ("Control", "Substitute")).receive(msg) == Substitute(7, pytest.approx(-1.0312))
+    msg = codec.encode_payload(Substitute(7, -1.0312, 0.25), counter=5)
+    got = Receiver(codec, ("Control", "Substitute")).receive(msg)
+    assert (got.k, got.u, got.u_next) == (7, pytest.approx(-1.031), pytest.approx(0.25))  # 0.001 per bit
+    assert codec.quantiser("Substitute", "u")(SUBSTITUTE_LIMIT) == pytest.approx(SUBSTITUTE_LIMIT)
+    with pytest.raises(ValueError):
+        codec.quantiser("Substitute", "u_next")(SUBSTITUTE_LIMIT + 0.01)  # the controller clips to the range
     corrupted = msg.data[:]
     corrupted[6] ^= 0x10
     with pytest.raises(Exception, match="crc"):
@@ -75,11 +83,34 @@ def test_the_actuator_writes_the_newest_substitute_when_it_trips_and_holds_witho
     act = Actuator([0.1] * 50, H, watchdog=wd)
     a = act.on_control(0.01, Control(0, 0.7))
     act.apply(a)
-    act.on_substitute(Substitute(0, 0.95))
-    act.on_substitute(Substitute(2, 1.05))
-    act.on_substitute(Substitute(1, 9.0))  # older than the newest: not kept
+    act.on_substitute(Substitute(0, 0.95, 0.5))
+    act.on_substitute(Substitute(2, 1.05, 0.5))
+    act.on_substitute(Substitute(1, 9.0, 0.5))  # older than the newest: not kept
     written = act.on_watchdog(act.watchdog_deadline())
     assert written == 1.05 and act.u == 1.05 and act.events["substituted"] == 1
+
+
+def test_a_missed_control_frame_is_bridged_with_the_predicted_input_then_the_trip_substitutes():
+    wd = WatchdogSettings(periods=3, action="substitute")
+    delays = [0.05] * 50
+    act = Actuator(delays, H, watchdog=wd)
+    act.apply(act.on_control(0.002, Control(0, 0.7)))
+    act.on_substitute(Substitute(0, 0.9, 1.3))
+    # Control(1) is due at t_1 + 0.05 but counts as missed only 1.5 h after the last frame
+    assert act.watchdog_deadline() == pytest.approx(0.002 + 1.5 * H)
+    assert act.on_watchdog(0.002 + 1.4 * H) is None
+    assert act.on_watchdog(0.002 + 1.5 * H) == 1.3 and not act.tripped and act.events["bridged"] == 1
+    assert act.watchdog_deadline() == pytest.approx(0.002 + 3.5 * H)  # one step only: then the trip
+    assert act.on_watchdog(0.002 + 3.5 * H) == 0.9 and act.tripped and act.events["substituted"] == 1
+    late = Actuator([0.5 * H] + [0.9 * H] * 49, H, watchdog=wd)  # a long delay: at u(1)'s due instant
+    late.apply(late.on_control(0.002, Control(0, 0.7)))
+    late.on_substitute(Substitute(0, 0.9, 1.3))
+    assert late.watchdog_deadline() == pytest.approx(H + 0.9 * H)
+    on_time = Actuator(delays, H, watchdog=wd)  # Control(1) comes: nothing is bridged
+    on_time.apply(on_time.on_control(0.002, Control(0, 0.7)))
+    on_time.on_substitute(Substitute(0, 0.9, 1.3))
+    on_time.on_control(H + 0.002, Control(1, 0.8))
+    assert on_time.watchdog_deadline() == pytest.approx(H + 0.002 + 3.5 * H)  # only the trip, from Control(1) on
 
 
 def test_a_silent_controller_leaves_the_plant_on_its_substitute_not_on_a_transient():
