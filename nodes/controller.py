@@ -183,13 +183,20 @@ class AdaptiveController:
         wd = self.settings.watchdog
         if wd is not None and wd.action == "safe":
             return wd.safe_value
+        if wd is not None and wd.action == "substitute":
+            u = self._static_input(r)
+            return 0.0 if u is None else self._clip_fallback(u)
+        u = self._static_input(y)
+        return 0.0 if u is None else u
+
+    def _static_input(self, level: float) -> float | None:
+        """The input that holds the output at ``level`` under the estimate: level A(1) / B(1) (the static gain of
+        eq. 18-21); None when B(1) is (nearly) zero or the estimate is not finite."""
         theta = self.design_theta()
-        a_sum, b_sum = 1.0 - theta[0] - theta[1], sum(theta[N_A:])
-        if not (abs(b_sum) > 1e-9 and math.isfinite(b_sum)):
-            return 0.0
-        u = (r if wd is not None and wd.action == "substitute" else y) * a_sum / b_sum
-        limit = self.settings.u_limit
-        return math.copysign(limit, u) if limit is not None and abs(u) > limit else u
+        a_sum, b_sum = 1.0 - theta[0] - theta[1], math.fsum(theta[N_A:])
+        if not (math.isfinite(a_sum) and math.isfinite(b_sum) and abs(b_sum) > 1e-9):
+            return None
+        return level * a_sum / b_sum
 
     def _steady_history(self, y: float, r: float) -> None:
         """Fill the past with the steady state of output y and the input the plant holds (_held_after_restart)."""
@@ -310,11 +317,10 @@ class AdaptiveController:
         wd = self.settings.watchdog
         if wd is None or wd.action != "substitute" or c is None:
             return None
-        theta = self.design_theta()
-        a_sum, b_sum = 1.0 - theta[0] - theta[1], math.fsum(theta[N_A:])
-        if not (math.isfinite(a_sum) and math.isfinite(b_sum) and abs(b_sum) > 1e-9):
+        u = self._static_input(self.last_r)
+        if u is None:
             return None
-        u = self._clip_fallback(self.last_r * a_sum / b_sum)
+        u = self._clip_fallback(u)
         r_next = float(self.reference(self.settings.t0 + (c.k + 1) * self.h))
         u_next = self._clip_fallback(self._control_law(self._predicted_output(), r_next))
         if not (math.isfinite(u) and math.isfinite(u_next)):
