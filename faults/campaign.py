@@ -423,8 +423,9 @@ def run_campaign(base: ExperimentConfig | None = None, names: list[str] | None =
 def render_table(doc: dict[str, Any]) -> str:
     """The campaign as a plain-text table (what ``canloop faults`` prints)."""
     b = doc["base"]
-    acks = (f"supervised (acknowledged inputs, measurement timeout {b['measurement_timeout_s'] * 1e3:g} ms)"
-            if b.get("acknowledge") else "no acknowledgements (the paper's loop)")
+    action = doc["bounds"].get("watchdog_action", "hold")
+    acks = (f"supervised (acknowledged inputs, measurement timeout {b['measurement_timeout_s'] * 1e3:g} ms, "
+            f"watchdog {action})" if b.get("acknowledge") else f"no acknowledgements (the paper's loop, watchdog {action})")
     lines = [f"fault campaign: model {b['model']}, delay {b['delay']}, seed {b['seed']}, {acks}; survived = kept sampling, "
              f"ISE <= {doc['bounds']['ise_factor']:g} x fault-free, nothing unsafe applied, outages detected",
              f"{'scenario':24} {'unit':8} {'injected':>8} {'detected':>8} {'survived':>8} {'ISE':>8} "
