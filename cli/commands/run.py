@@ -5,12 +5,13 @@ from __future__ import annotations
 from ._common import (
     add_compensator_arguments,
     add_condition_arguments,
+    add_experiment_arguments,
+    add_u_limit_argument,
     condition_fields,
     condition_text,
     check_live_port,
     check_record_path,
     compensator_fields,
-    model_number,
     nonnegative_int,
     port_number,
     positive_float,
@@ -24,11 +25,7 @@ HELP = ("run the loop as real processes (plant, sensor, controller, actuator, re
 def add_arguments(p) -> None:
     from canloop.busconf.config import add_bus_arguments
 
-    p.add_argument("--model", type=model_number, default=2, help="1: eq. 20 regressor, 2: eq. 21 (default 2)")
-    p.add_argument("--delay", default="rd100", help="ref, rd75, rd100, norm, gam, invgam, const:S, file:PATH[#COL] "
-                   "(default rd100)")
-    p.add_argument("--seed", type=nonnegative_int, default=0, help="seed of the delay sequence (default 0)")
-    p.add_argument("--duration", type=positive_float, default=40.0, help="experiment seconds (default 40)")
+    add_experiment_arguments(p)
     add_compensator_arguments(p)
     p.add_argument("--speed", type=positive_float, default=1.0,
                    help="run S times faster than real time: sampling period h/S of wall time (default 1)")
@@ -43,8 +40,7 @@ def add_arguments(p) -> None:
                         "the others), none, or a CPU list such as 1 or 0-1 for every node")
     p.add_argument("--spin-us", type=positive_float, default=None, metavar="US",
                    help="busy-wait tail before each deadline, microseconds (default 200)")
-    p.add_argument("--u-limit", type=positive_float, metavar="U",
-                   help="clip |u| to U in the controller, with anti-windup (default: no limit, as in the paper)")
+    add_u_limit_argument(p)
     add_condition_arguments(p)
     p.add_argument("--restart", type=nonnegative_int, nargs="?", const=3, default=0, metavar="N",
                    help="restart a sensor, controller or actuator that dies, up to N times each (N default 3); "

@@ -5,15 +5,14 @@ from __future__ import annotations
 from ._common import (
     add_compensator_arguments,
     add_condition_arguments,
+    add_experiment_arguments,
+    add_u_limit_argument,
     condition_fields,
     condition_text,
     add_reading_arguments,
     compensator_fields,
     check_record_path,
-    model_number,
-    nonnegative_int,
     plots_dir,
-    positive_float,
     print_json,
 )
 
@@ -21,14 +20,10 @@ HELP = "run one experiment (section 4) in the deterministic virtual-time simulat
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--model", type=model_number, default=2, help="1: eq. 20 regressor, 2: eq. 21 (default 2)")
-    p.add_argument("--delay", default="rd100", help="ref, rd75, rd100, norm, gam, invgam, const:S, file:PATH[#COL]")
-    p.add_argument("--seed", type=nonnegative_int, default=0)
-    p.add_argument("--duration", type=positive_float, default=40.0, help="seconds (default 40)")
+    add_experiment_arguments(p)
     add_reading_arguments(p)
     add_compensator_arguments(p)
-    p.add_argument("--u-limit", type=positive_float, metavar="U",
-                   help="clip |u| to U in the controller, with anti-windup (default: no limit, as in the paper)")
+    add_u_limit_argument(p)
     add_condition_arguments(p)
     p.add_argument("--record", metavar="FILE.mcap",
                    help="also write the run as an MCAP recording (readable by canloop replay, compare, diagnose)")
