@@ -486,6 +486,37 @@ def _loss_setup(ctx: Context, model: Model, mask, lookahead: int):
     return ev0, w, p_imp, float(np.sum(p_imp[1:lookahead + 1] ** 2))
 
 
+def _residual_given_losses(ctx: Context, model: Model, w: np.ndarray, ev: Evaluation, lookahead: int):
+    """The decoder's starting residual and pulse response with the linear parameters (initial state, gain, bias,
+    load magnitude) of ``ev``, a fit that holds the decoded losses: y minus the model's output without losses,
+    and the gain's input pulse. The fit without any loss (:func:`_loss_setup`) takes its initial state and gain
+    from a misfit that lost updates make large (in closed loop the controller's input departs far from what the
+    plant got), and decoded against that residual the losses stay hidden."""
+    rest = model.without("packet_loss")
+    timing = Timing(ctx, rest)
+    base, cols, _ = design(ctx, rest, timing.simulate(w))
+    r0 = ctx.y - (base + np.column_stack(cols) @ ev.lf.coef)
+    pulse = np.zeros(ctx.n)
+    pulse[0] = 1.0
+    p_imp = (ev.coef("gain_mismatch", "gain_ratio") if "gain_mismatch" in rest else 1.0) * timing.simulate(pulse)
+    return r0, p_imp, float(np.sum(p_imp[1:lookahead + 1] ** 2))
+
+
+def equation_error_variance(ctx: Context, ev: Evaluation, mask=None) -> float:
+    """An upper bound on the measurement noise's variance that a model's misfit does not inflate by its
+    accumulation: the mean square of the ARX one-step prediction error around the model (eqs. 20-21, measured
+    past outputs), divided by the noise's gain through it, 1 + sum a_i^2 (white noise v(k) enters that error as
+    v(k) - sum a_i v(k - i)). The output error's mean square (the model simulated from the record's start) holds
+    every earlier misfit the plant still rings with; the one-step error holds each misfit once."""
+    from .ident import one_step_prediction
+
+    a = np.asarray(ctx.plant.a, float)
+    e1 = (ctx.y - one_step_prediction(a, ctx.y, ev.yhat))[ctx.plant.order:]
+    if mask is not None:
+        e1 = e1[mask[ctx.plant.order:]]
+    return float(np.mean(e1 ** 2)) / (1.0 + float(np.sum(a ** 2))) if e1.size else math.inf
+
+
 def _decode_pass(ctx: Context, w, p_imp, energy, r0, sigma2, rate, use, lookahead: int, reconsider: bool = True):
     """One greedy pass: update k is declared lost when the residual it explains (over the next ``lookahead``
     samples, masked) exceeds the Bernoulli prior's cost 2 sigma^2 log((1 - p) / p)."""
@@ -591,14 +622,18 @@ def _reconsider(w, p_imp, energy, r, lost, sigma2, cost, use, sweeps: int = 4, b
 
 def _search_loss(ctx: Context, model: Model, mask, lookahead: int = 6, iterations: int = 3) -> Model:
     """Greedy lost/applied decisions, sample by sample (see the module docstring), given the other causes,
-    alternated with re-estimating the rate and the noise variance."""
+    alternated with re-estimating the rate, the noise variance and the other causes' linear parameters (the
+    residual the next pass decodes is the one given the losses decoded so far: :func:`_residual_given_losses`).
+    The first pass's noise variance is the smaller of the output error's and the equation error's bound
+    (:func:`equation_error_variance`): the output error's is the misfit of every loss not yet decoded, and with
+    it as the noise no loss stands out of it. Of the passes, the one of the highest likelihood is kept."""
     n = ctx.n
     ev0, w, p_imp, energy = _loss_setup(ctx, model, mask, lookahead)
     r0 = ctx.y - ev0.yhat
-    sigma2 = max(ev0.lf.rss / _m(ctx, mask), 1e-12)
+    sigma2 = max(min(ev0.lf.rss / _m(ctx, mask), equation_error_variance(ctx, ev0, mask)), 1e-12)
     rate = 0.2
     use = np.ones(n, bool) if mask is None else mask
-    best = model
+    best, best_ll = model, -math.inf
     for i in range(iterations):
         # the last pass's decisions reconsidered by blocks (the passes before it settle the rate and the noise)
         lost, opportunities = _decode_pass(ctx, w, p_imp, energy, r0, sigma2, rate, use, lookahead,
@@ -606,24 +641,37 @@ def _search_loss(ctx: Context, model: Model, mask, lookahead: int = 6, iteration
         n_opp = int(opportunities[use].sum())
         n_lost = int((lost & opportunities)[use].sum())
         est = n_lost / max(n_opp, 1)
-        best = model.with_("packet_loss", lost=lost, rate=float(est), n_lost=n_lost, n_opp=n_opp, prior_rate=rate,
-                           sigma2=sigma2)
-        ev = evaluate(ctx, best, mask, re=False)
+        trial = model.with_("packet_loss", lost=lost, rate=float(est), n_lost=n_lost, n_opp=n_opp,
+                            prior_rate=rate, sigma2=sigma2)
+        ev = evaluate(ctx, trial, mask, re=False)
         sigma2 = max(ev.lf.rss / _m(ctx, mask), 1e-12)
+        if ev.loglik > best_ll:
+            best, best_ll = trial.with_("packet_loss", sigma2=sigma2), ev.loglik
         rate = min(max(n_lost / max(n_opp, 1), 0.5 / max(n_opp, 1)), 0.6)
-    return best.with_("packet_loss", sigma2=sigma2)
+        r0, p_imp, energy = _residual_given_losses(ctx, model, w, ev, lookahead)
+    return best
 
 
 def decode_with(ctx: Context, model: Model, lookahead: int = 6) -> Model:
     """The lost updates of the whole record decoded with the model's rate and noise variance held (fitted
     elsewhere): for held-out prediction, where which updates were lost is a latent fact of the record to be read
-    from its data (as a measured t_act gives it), and the rate a parameter that has to generalise."""
+    from its data (as a measured t_act gives it), and the rate a parameter that has to generalise. Decoded twice,
+    the second time against the residual given the first pass's losses (:func:`_residual_given_losses`)."""
     ev0, w, p_imp, energy = _loss_setup(ctx, model, None, lookahead)
     n_opp = max(int(model.get("packet_loss", "n_opp", 0)), 1)
     rate = min(max(float(model.get("packet_loss", "rate", 0.0)), 0.5 / n_opp), 0.6)
     sigma2 = float(model.get("packet_loss", "sigma2", max(ev0.lf.rss / ctx.n, 1e-12)))
-    lost, _ = _decode_pass(ctx, w, p_imp, energy, ctx.y - ev0.yhat, sigma2, rate, np.ones(ctx.n, bool), lookahead)
-    return model.with_("packet_loss", lost=lost)
+    r0 = ctx.y - ev0.yhat
+    prior = math.log((1 - rate) / rate)
+    best, best_cost = None, math.inf
+    for _ in range(2):
+        lost, _ = _decode_pass(ctx, w, p_imp, energy, r0, sigma2, rate, np.ones(ctx.n, bool), lookahead)
+        ev = evaluate(ctx, model.with_("packet_loss", lost=lost), None, re=False)
+        cost = ev.lf.rss / (2 * sigma2) + prior * int(lost.sum())  # the decoder's objective
+        if cost < best_cost:
+            best, best_cost = lost, cost
+        r0, p_imp, energy = _residual_given_losses(ctx, model, w, ev, lookahead)
+    return model.with_("packet_loss", lost=best)
 
 
 def search(ctx: Context, model: Model, cause: str, mask=None, heldout: bool = False) -> Model:
