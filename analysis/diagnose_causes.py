@@ -517,15 +517,27 @@ def equation_error_variance(ctx: Context, ev: Evaluation, mask=None) -> float:
     return float(np.mean(e1 ** 2)) / (1.0 + float(np.sum(a ** 2))) if e1.size else math.inf
 
 
+BEAM = 32
+
+
 def _decode_pass(ctx: Context, w, p_imp, energy, r0, sigma2, rate, use, lookahead: int, reconsider: bool = True):
     """One greedy pass: update k is declared lost when the residual it explains (over the next ``lookahead``
     samples, masked) exceeds the Bernoulli prior's cost 2 sigma^2 log((1 - p) / p)."""
     n = ctx.n
+    cost = 2 * sigma2 * math.log((1 - rate) / rate)
+    if BEAM:
+        lost, r = _decode_beam(ctx, w, p_imp, energy, r0, sigma2, rate, use)
+        if not reconsider:
+            wk = hold(w, lost)
+            dw = np.concatenate([[0.0], wk[:-1]]) - w
+            opportunities = (dw != 0.0) & (dw * dw * energy > 9 * sigma2)
+            opportunities[0] = opportunities[-1] = False
+            return lost, opportunities
+        return _reconsider(w, p_imp, energy, r, lost, sigma2, cost, use)
     r = r0.copy()
     wk = w.copy()
     lost = np.zeros(n, bool)
     opportunities = np.zeros(n, bool)
-    cost = 2 * sigma2 * math.log((1 - rate) / rate)
     for k in range(1, n - 1):
         delta = wk[k - 1] - w[k]
         if delta == 0.0:
@@ -545,6 +557,58 @@ def _decode_pass(ctx: Context, w, p_imp, energy, r0, sigma2, rate, use, lookahea
     if not reconsider:
         return lost, opportunities
     return _reconsider(w, p_imp, energy, r, lost, sigma2, cost, use)
+
+
+def _decode_beam(ctx: Context, w, p_imp, energy, r0, sigma2, rate, use, beam: int = BEAM):
+    """The lost/applied decisions by a beam search over the record (the M-algorithm of sequence detection on
+    channels with memory): the ``beam`` best decision sequences so far are kept, each with its own residual; at
+    update k every sequence in which the change k shows (as in :func:`_decode_pass`) branches into "applied" and
+    "lost", and sample k + 1, the first the decision moves, is added to each one's objective (residual sum of
+    squares / 2 sigma^2 + log((1 - p) / p) per loss) before the best ``beam`` are kept. A loss moves the output
+    most three to five samples later, and a run of losses shows only together: the greedy pass must decide each
+    update alone from a look-ahead that takes the later updates as applied. With ``beam`` = 2^5, every
+    assignment of the last five decisions is kept until the samples that show them are in (the five of the
+    block decoder, :func:`_reconsider`). Returns (lost, the residual given them)."""
+    n = ctx.n
+    prior = math.log((1 - rate) / rate)
+    scale = 1.0 / (2 * sigma2)
+    R = np.empty((2 * beam, n))  # each sequence's residual
+    R[0] = r0
+    held = np.empty(2 * beam)  # the input each sequence holds after its last applied update
+    held[0] = w[0]
+    cost = np.zeros(2 * beam)
+    m = 1
+    trail = {}  # update k -> (each sequence's parent among the ones before, whether it declared k lost)
+    for k in range(1, n - 1):
+        delta = held[:m] - w[k]
+        b = np.flatnonzero((delta != 0.0) & (delta * delta * energy > 9 * sigma2))
+        nb = b.size
+        if nb:
+            R[m:m + nb] = R[b]
+            R[m:m + nb, k + 1:] -= delta[b, None] * p_imp[None, 1:n - k]
+            held[m:m + nb] = held[b]
+            cost[m:m + nb] = cost[b] + prior
+        held[:m] = w[k]
+        if nb:
+            parent = np.concatenate([np.arange(m), b])
+            is_lost = np.arange(m + nb) >= m
+            m += nb
+        if use[k + 1]:
+            cost[:m] += scale * R[:m, k + 1] ** 2
+        if nb and m > beam:
+            keep = np.argpartition(cost[:m], beam - 1)[:beam]
+            R[:beam], held[:beam], cost[:beam] = R[keep], held[keep], cost[keep]
+            parent, is_lost, m = parent[keep], is_lost[keep], beam
+        if nb:
+            trail[k] = (parent, is_lost)
+    j = int(np.argmin(cost[:m]))
+    r = R[j].copy()
+    lost = np.zeros(n, bool)
+    for k in sorted(trail, reverse=True):
+        parent, is_lost = trail[k]
+        lost[k] = is_lost[j]
+        j = int(parent[j])
+    return lost, r
 
 
 def _reconsider(w, p_imp, energy, r, lost, sigma2, cost, use, sweeps: int = 4, block_size: int = 5):
@@ -620,36 +684,42 @@ def _reconsider(w, p_imp, energy, r, lost, sigma2, cost, use, sweeps: int = 4, b
     return lost, opportunities
 
 
-def _search_loss(ctx: Context, model: Model, mask, lookahead: int = 6, iterations: int = 3) -> Model:
-    """Greedy lost/applied decisions, sample by sample (see the module docstring), given the other causes,
-    alternated with re-estimating the rate, the noise variance and the other causes' linear parameters (the
-    residual the next pass decodes is the one given the losses decoded so far: :func:`_residual_given_losses`).
-    The first pass's noise variance is the smaller of the output error's and the equation error's bound
-    (:func:`equation_error_variance`): the output error's is the misfit of every loss not yet decoded, and with
-    it as the noise no loss stands out of it. Of the passes, the one of the highest likelihood is kept."""
+def _search_loss(ctx: Context, model: Model, mask, lookahead: int = 6, passes: int = 8, tol: float = 0.05) -> Model:
+    """The lost/applied decisions (:func:`_decode_beam`) given the other causes, alternated with re-estimating
+    the rate, the noise variance and the other causes' linear parameters (the residual the next pass decodes is
+    the one given the losses decoded so far: :func:`_residual_given_losses`) while a pass raises the likelihood
+    by ``tol`` (the coordinate descent's of :func:`fit_model`; ``passes`` at most), then the best pass once more
+    with the block decoder (:func:`_reconsider`). The first pass's noise variance is the smaller of the output
+    error's and the equation error's bound (:func:`equation_error_variance`): the output error's is the misfit of
+    every loss not yet decoded, and with it as the noise no loss stands out of it."""
     n = ctx.n
     ev0, w, p_imp, energy = _loss_setup(ctx, model, mask, lookahead)
     r0 = ctx.y - ev0.yhat
     sigma2 = max(min(ev0.lf.rss / _m(ctx, mask), equation_error_variance(ctx, ev0, mask)), 1e-12)
     rate = 0.2
     use = np.ones(n, bool) if mask is None else mask
-    best, best_ll = model, -math.inf
-    for i in range(iterations):
-        # the last pass's decisions reconsidered by blocks (the passes before it settle the rate and the noise)
+
+    def decoded(state, reconsider):
+        r0, p_imp, energy, sigma2, rate = state
         lost, opportunities = _decode_pass(ctx, w, p_imp, energy, r0, sigma2, rate, use, lookahead,
-                                           reconsider=i == iterations - 1)
+                                           reconsider=reconsider)
         n_opp = int(opportunities[use].sum())
         n_lost = int((lost & opportunities)[use].sum())
-        est = n_lost / max(n_opp, 1)
-        trial = model.with_("packet_loss", lost=lost, rate=float(est), n_lost=n_lost, n_opp=n_opp,
-                            prior_rate=rate, sigma2=sigma2)
-        ev = evaluate(ctx, trial, mask, re=False)
-        sigma2 = max(ev.lf.rss / _m(ctx, mask), 1e-12)
-        if ev.loglik > best_ll:
-            best, best_ll = trial.with_("packet_loss", sigma2=sigma2), ev.loglik
+        trial = model.with_("packet_loss", lost=lost, rate=float(n_lost / max(n_opp, 1)), n_lost=n_lost,
+                            n_opp=n_opp, prior_rate=rate, sigma2=sigma2)
+        return trial, evaluate(ctx, trial, mask, re=False), n_lost, n_opp
+
+    state = (r0, p_imp, energy, sigma2, rate)
+    best_state, best_ll = state, -math.inf
+    for _ in range(passes):
+        trial, ev, n_lost, n_opp = decoded(state, False)
+        if ev.loglik < best_ll + tol:
+            break
+        best_state, best_ll = state, ev.loglik
         rate = min(max(n_lost / max(n_opp, 1), 0.5 / max(n_opp, 1)), 0.6)
-        r0, p_imp, energy = _residual_given_losses(ctx, model, w, ev, lookahead)
-    return best
+        state = (*_residual_given_losses(ctx, model, w, ev, lookahead), max(ev.lf.rss / _m(ctx, mask), 1e-12), rate)
+    trial, ev, _, _ = decoded(best_state, True)
+    return trial.with_("packet_loss", sigma2=max(ev.lf.rss / _m(ctx, mask), 1e-12))
 
 
 def decode_with(ctx: Context, model: Model, lookahead: int = 6) -> Model:
