@@ -281,3 +281,97 @@ def draw_minor_case(seed: int, loop: str | None = None, effect: str | None = Non
         size["delay_s"] = float(np.mean((t_act - t)[np.isfinite(t_act)]))
     return Case("none", loop, {}, effects, delay, seed, t, y, u, r, t_act, {"noise_std": noise}, (), {},
                 {"effect": effect, **size})
+
+
+# -- the rig's own faults (issue 12): conditions injected into a run of the node processes ---------------------------
+
+# (id, canloop run flags, the injected cause or None, its known value or None: read from the record itself).
+# Every condition runs with the reference delay unless it sets one. The controller's own clip (--u-limit) hides
+# nothing: u is recorded clipped, so the plant gets what the record says, and no saturation may be named.
+RIG_CONDITIONS = (
+    ("gain", ["--gain-ratio", "1.3"], "gain_mismatch", {"gain_ratio": 1.3}),
+    ("bias", ["--sensor-bias", "0.2"], "sensor_bias", {"bias": 0.2}),
+    ("actuator-limit", ["--actuator-limit", "1.2"], "actuator_saturation", {"limit": 1.2}),
+    ("frame-loss", ["--loss", "0.2", "--loss-messages", "Control"], "packet_loss", None),
+    ("constant-delay", ["--delay", "const:0.1"], "delay", None),
+    ("u-limit", ["--u-limit", "1.2"], None, None),
+)
+
+
+def rig_flags(flags: list[str]) -> list[str]:
+    """A condition's canloop run flags, with the reference delay unless it sets a delay."""
+    return [*(["--delay", "ref"] if "--delay" not in flags else []), *flags]
+
+
+@dataclass
+class RigVerdict:
+    """How a diagnosis of a rig recording compares with what was injected (:func:`judge_rig`)."""
+
+    expect: str | None  # the cause that must be named (None: none but the loop's own delay)
+    named_right: bool  # expect named (for None: no saturation named)
+    others_ok: bool  # anything else named is a delay whose mean is the recorded delays' (within 0.12 h)
+    covered: dict  # key -> the 95 % interval covers the truth
+    within: dict  # key -> the estimate within diagnose_cases.tolerance of the truth
+    truth: dict
+    named: dict  # cause -> its entry of the report's causes
+
+
+def rig_truth(rec, injected: str | None, truth: dict | None) -> tuple[dict | None, np.ndarray]:
+    """The truth of a rig recording for its injected cause, and the recorded actuation delays: for frame loss
+    the share of updates its frames lost (the schedule drawn from the seed), for a delay the recorded delays'
+    mean, else the injected value."""
+    from canloop.sim.experiment import ExperimentConfig
+    from canloop.sim.setup import LoopSetup
+
+    cfg = ExperimentConfig.from_json(rec.metadata["config"])
+    tau = np.array([s["t_actuation_s"] - s["t_sample_s"] for s in rec.samples
+                    if s.get("t_actuation_s") is not None])
+    if injected == "packet_loss":
+        truth = {"rate": float(LoopSetup(cfg).lost_frames["Control"].sum()) / cfg.n_samples}
+    elif injected == "delay":
+        truth = {"delay_s": float(tau.mean()), "mean_s": float(tau.mean())}
+    return truth, tau
+
+
+def judge_rig(rec, rep: dict, injected: str | None, truth: dict | None, blind: bool) -> RigVerdict:
+    """The rule the rig test asserts and the rig benchmark counts: the injected cause named, its 95 % interval
+    covering the truth, and nothing else named but the loop's own delay. Blind, frame loss may come back as the
+    README's stated limit (a varying delay, the loop's own, with lost updates: ``fractional_delay``, its mean
+    covering the delays with a lost update counted as a full period), and a delay under either name near the
+    1 % of h boundary; measured, a delay varying by at most 1 % of h is ``constant_delay``."""
+    from canloop.sim.experiment import ExperimentConfig
+
+    cfg = ExperimentConfig.from_json(rec.metadata["config"])
+    h = cfg.h
+    truth, tau = rig_truth(rec, injected, truth)
+    named = {c["cause"]: c for c in rep["causes"]}
+    expect = injected
+    if injected == "packet_loss" and blind and "packet_loss" not in named:
+        expect = "fractional_delay"
+        effective = [s["t_actuation_s"] - s["t_sample_s"] if s.get("t_actuation_s") is not None else h
+                     for s in rec.samples if s.get("u") is not None]
+        truth = {"mean_s": float(np.mean(effective))}
+    if injected == "delay":
+        if blind:
+            expect = next((c for c in named if c in ("constant_delay", "fractional_delay")), "constant_delay")
+        else:
+            expect = "constant_delay" if np.std(tau) <= 0.01 * h else "fractional_delay"
+    covered, within = {}, {}
+    if expect is not None:
+        named_right = expect in named
+        if named_right:
+            found = named[expect]
+            for key, (lo, hi) in found["interval"].items():
+                if key in truth:
+                    covered[key] = bool(lo <= truth[key] <= hi)
+                    within[key] = bool(abs(found["estimate"][key] - truth[key]) <= tolerance(expect, key, truth, h))
+    else:
+        named_right = "actuator_saturation" not in named
+    others_ok = True
+    for cause, found in named.items():
+        if cause == expect:
+            continue
+        mean = found["estimate"].get("delay_s", found["estimate"].get("mean_s"))
+        if cause not in ("constant_delay", "fractional_delay") or abs(mean - tau.mean()) > 0.12 * h:
+            others_ok = False
+    return RigVerdict(expect, named_right, others_ok, covered, within, truth, named)

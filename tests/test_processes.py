@@ -18,6 +18,7 @@ import pytest
 from harness import CANLOOP, canloop, start_canloop
 
 from canloop.realtime.clock import PROCESS_TITLES
+from canloop.analysis import diagnose_cases
 from canloop.recording.mcapfile import read_recording
 
 pytestmark = pytest.mark.processes
@@ -442,49 +443,35 @@ def test_two_runs_started_at_once_on_the_default_bus_never_hear_each_other(tmp_p
 # and blind (--ignore-t-act). RIG_SPEED: the loop's own computation delay (about 2.5 ms of wall time) is RIG_SPEED
 # times longer in experiment time, so a record also holds that delay; it is a real effect of the record, and a
 # delay cause named beside the injected one must be it (its mean within 0.12 h of the recorded delays' mean).
-RIG_CONDITIONS = [
-    pytest.param(["--gain-ratio", "1.3"], "gain_mismatch", {"gain_ratio": 1.3}, id="gain"),
-    pytest.param(["--sensor-bias", "0.2"], "sensor_bias", {"bias": 0.2}, id="bias"),
-    pytest.param(["--actuator-limit", "1.2"], "actuator_saturation", {"limit": 1.2}, id="actuator-limit"),
-    pytest.param(["--loss", "0.2", "--loss-messages", "Control"], "packet_loss", None, id="frame-loss"),
-    pytest.param(["--delay", "const:0.1"], "delay", None, id="constant-delay"),
-    # the controller's own clip: u is recorded clipped, so the plant gets what the record says: nothing hidden
-    pytest.param(["--u-limit", "1.2"], None, None, id="u-limit"),
-]
+RIG_CONDITIONS = [pytest.param(flags, injected, truth, id=name)
+                  for name, flags, injected, truth in diagnose_cases.RIG_CONDITIONS]
 
 
 # Not in the default run (`scripts/test.sh -m rig` runs them): each asserts that every 95 % interval of a real
 # process run covers the truth, which a run whose timing differs from the last fails now and then by design (in a
 # run under load here, 2 of 6 failed, and passed again when run alone); coverage over many runs is a benchmark's
-# figure, not written yet.
+# figure (benchmarks/bench_rig_diagnose.py --runs N, the same rule: diagnose_cases.judge_rig).
 @pytest.mark.rig
 @pytest.mark.parametrize("flags, injected, truth", RIG_CONDITIONS)
 def test_the_rigs_injected_condition_is_diagnosed_from_its_recording(tmp_path, flags, injected, truth):
     import json
 
-    import numpy as np
-
     from canloop.sim.experiment import ExperimentConfig
     from canloop.sim.setup import LoopSetup
 
     run_dir = tmp_path / "runs" / "rig"
-    proc = canloop_run(run_dir, "--speed", f"{RIG_SPEED:g}", *(["--delay", "ref"] if "--delay" not in flags else []),
-                       *flags)
+    proc = canloop_run(run_dir, "--speed", f"{RIG_SPEED:g}", *diagnose_cases.rig_flags(flags))
     _out, err = proc.communicate(timeout=300)
     assert proc.returncode == 0, err
     rec = read_recording(run_dir / "canloop.mcap")
     cfg = ExperimentConfig.from_json(rec.metadata["config"])  # the recording carries the condition
-    h, n = cfg.h, cfg.n_samples
-    samples = [s for s in rec.samples if s.get("t_actuation_s") is not None]
-    tau = np.array([s["t_actuation_s"] - s["t_sample_s"] for s in samples])
+    n = cfg.n_samples
+    applied = [s for s in rec.samples if s.get("t_actuation_s") is not None]
     if injected == "packet_loss":
         assert cfg.bus_faults.loss == 0.2 and cfg.bus_faults.messages == ("Control",)
-        # the truth of this record: the share of updates its frames lost (the schedule drawn from the seed)
-        truth = {"rate": float(LoopSetup(cfg).lost_frames["Control"].sum()) / n}
-        assert n - len(samples) == round(truth["rate"] * n)  # and those, exactly, were never applied
-    elif injected == "delay":
-        truth = {"delay_s": float(tau.mean()), "mean_s": float(tau.mean())}
-    else:
+        lost = int(LoopSetup(cfg).lost_frames["Control"].sum())
+        assert n - len(applied) == lost  # the updates the schedule drawn from the seed lost, exactly, never applied
+    elif injected != "delay":
         fx = cfg.effects
         assert (fx.gain_ratio, fx.sensor_bias, fx.saturation_limit) == (
             1.3 if "--gain-ratio" in flags else 1.0, 0.2 if "--sensor-bias" in flags else 0.0,
@@ -493,46 +480,14 @@ def test_the_rigs_injected_condition_is_diagnosed_from_its_recording(tmp_path, f
         done = canloop("diagnose", run_dir / "canloop.mcap", "--json", *extra, timeout=300)
         assert done.returncode == 0, done.stderr
         rep = json.loads(done.stdout)
-        named = {c["cause"]: c for c in rep["causes"]}
-        expect = injected
-        if injected == "packet_loss" and extra and "packet_loss" not in named:
-            # blind, the record is a varying delay (the loop's own) with lost updates, which the diagnosis does
-            # not hold at once (the README's stated limit): named fractional_delay, its estimate holds both, a
-            # lost update a delay of a full period
-            expect = "fractional_delay"
-            effective = [s["t_actuation_s"] - s["t_sample_s"] if s.get("t_actuation_s") is not None else h
-                         for s in rec.samples if s.get("u") is not None]
-            truth = {"mean_s": float(np.mean(effective))}
-        if injected == "delay":
-            # measured, the rule is the tool's: a delay varying by at most 1 % of h is constant; blind, either
-            # name may come back near that boundary, and the mean must be right
-            if extra:
-                expect = next((c for c in named if c in ("constant_delay", "fractional_delay")), "constant_delay")
-            else:
-                expect = "constant_delay" if np.std(tau) <= 0.01 * h else "fractional_delay"
-        if expect is not None:
-            assert expect in named, (extra, rep["causes"], rep["ranking"][:3])
-            found = named[expect]
-            for key, (lo, hi) in found["interval"].items():
-                if key not in truth:
-                    continue
-                if injected == "delay" and extra:
-                    # the recorded delays vary (late actuations on a loaded machine): a constant delay fitted to
-                    # the output is not their mean to within its interval; the benchmark's tolerance is the test
-                    from canloop.analysis.diagnose_cases import tolerance
-
-                    assert abs(found["estimate"][key] - truth[key]) <= tolerance(expect, key, truth, h), (
-                        expect, key, truth[key], found)
-                else:
-                    assert lo <= truth[key] <= hi, (extra, expect, key, truth[key], found)
+        v = diagnose_cases.judge_rig(rec, rep, injected, truth, blind=bool(extra))
+        assert v.named_right, (extra, v.expect, rep["causes"], rep["ranking"][:3])
+        if injected == "delay" and extra:
+            # the recorded delays vary (late actuations on a loaded machine): a constant delay fitted to the
+            # output is not their mean to within its interval; the benchmark's tolerance is the test
+            assert all(v.within.values()), (v.expect, v.truth, v.named[v.expect])
         else:
-            assert "actuator_saturation" not in named, (extra, rep["causes"])
-        for cause, found in named.items():
-            if cause == expect:
-                continue
-            # anything else named is the loop's own delay
-            assert cause in ("constant_delay", "fractional_delay"), (extra, cause, rep["causes"])
-            mean = found["estimate"].get("delay_s", found["estimate"].get("mean_s"))
-            assert abs(mean - tau.mean()) <= 0.12 * h, (extra, cause, mean, tau.mean())
-        if not extra and any(c in named for c in ("constant_delay", "fractional_delay", "packet_loss")):
+            assert all(v.covered.values()), (extra, v.expect, v.truth, v.named.get(v.expect))
+        assert v.others_ok, (extra, rep["causes"])  # anything else named is the loop's own delay
+        if not extra and any(c in v.named for c in ("constant_delay", "fractional_delay", "packet_loss")):
             assert rep["extended"]["uses_t_act"]
