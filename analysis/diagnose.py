@@ -624,6 +624,20 @@ def _refine(ctx, named, current, exclusive, plausible, fit_set, heldout, control
             trial, ev, alt, rest = best
             if matters(alt, trial, rest):
                 named, current, changed = trial, ev, True
+        elif (frozenset({"fractional_delay", "packet_loss"}) in exclusive and "fractional_delay" in named
+              and {"constant_delay", "packet_loss"} <= set(plausible) and len(named) + 1 <= MAX_CAUSES):
+            # blind, a varying delay holds no lost updates beside it; the one other explanation of inputs that
+            # switch late by varying amounts, a constant delay with lost updates (delays of d or d + h), is one
+            # swap away only as a pair: judged by the rule of a swap, each of the two mattering
+            rest = [d for d in named if d != "fractional_delay"]
+            trial = rest + ["constant_delay", "packet_loss"]
+            start = current.model.without("fractional_delay").with_("constant_delay",
+                                                                     delay_s=current.model.delay_s)
+            ev = fit_set(trial, start=start)
+            if (bic(ev) < bic(current) and heldout(trial)["fit_pct"] > heldout(named)["fit_pct"] - FIT_GAIN_MIN
+                    and all(matters(c, trial, [d for d in trial if d != c])
+                            for c in ("constant_delay", "packet_loss"))):
+                named, current, changed = trial, ev, True
         if not changed:
             break
     return named, current
