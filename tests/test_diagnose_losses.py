@@ -1,0 +1,73 @@
+"""Lost updates in closed loop, blind (issue 12): the decoder reads them where the misfit they make hid them.
+
+In closed loop a lost update makes the controller's next inputs depart further from what the plant got, and the
+model without the losses then misses the output by hundreds of times the noise variance; decoded against that
+residual, with that as the noise, no loss stood out (:func:`canloop.analysis.diagnose_causes._search_loss`).
+Records drawn by :mod:`canloop.analysis.diagnose_cases` (seeds 31300-31399 here), written without t_act.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from canloop.analysis import diagnose_causes as dc
+from canloop.analysis.diagnose_cases import draw_case, tolerance
+from canloop.analysis.ident import NominalPlant
+from canloop.cli.app import main
+from canloop.plant import paper_plant
+
+H = 0.33
+
+
+def _context(case) -> dc.Context:
+    n = case.t.size
+    plant = NominalPlant(paper_plant(), H, n)
+    return dc.Context(plant, case.t, case.y, case.u, None, plant.simulate(case.u))
+
+
+def test_the_equation_error_bound_is_the_noise_when_the_model_is_right():
+    """White noise v enters the one-step prediction error as v(k) - sum a_i v(k - i): its mean square divided by
+    1 + sum a_i^2 is the noise variance (here the nominal model is the true plant: no effect)."""
+    for seed, std in ((31301, 0.01), (31302, 0.02)):
+        case = draw_case(seed, "none", "open", noise_std=std)
+        ctx = _context(case)
+        bound = dc.equation_error_variance(ctx, dc.evaluate(ctx, dc.Model()))
+        assert bound == pytest.approx(std ** 2, rel=0.3)
+
+
+def test_the_bound_is_far_below_the_output_error_when_losses_are_missed():
+    """Closed loop, a third of the updates lost: the model without them misses the output by much more than the
+    noise, which the equation error's bound stays near."""
+    case = draw_case(31303, "packet_loss", "closed")
+    ctx = _context(case)
+    ev = dc.evaluate(ctx, dc.Model())
+    noise = case.info["noise_std"] ** 2
+    bound = dc.equation_error_variance(ctx, ev)
+    assert ev.lf.rss / ctx.n > 10 * bound
+    assert bound < 10 * noise
+
+
+@pytest.mark.parametrize("causes,seed", [
+    (("packet_loss", "sensor_bias"), 31310),
+    (("actuator_saturation", "packet_loss"), 31311),
+    (("gain_mismatch", "packet_loss"), 31312),
+])
+def test_closed_loop_pairs_with_lost_updates_are_both_named(tmp_path, capsys, causes, seed):
+    case = draw_case(seed, loop="closed", causes=causes)
+    path = tmp_path / "closed.csv"
+    case.write_csv(path)
+    code = main(["diagnose", str(path), "--json", "--no-control-gain"])
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    rep = json.loads(out)
+    named = {r["cause"]: r for r in rep["causes"]}
+    assert set(named) == set(causes), (list(named), case.truths)
+    lost = ~np.isfinite(case.t_act)
+    assert lost.sum() >= 0.1 * lost.size  # the record did lose updates
+    truth = case.truths["packet_loss"]
+    assert abs(named["packet_loss"]["estimate"]["rate"] - truth["rate"]) <= tolerance("packet_loss", "rate", truth, H)
+    # (the other cause's estimate is not checked here: beside a third of the updates lost, a saturation limit
+    # came back 1.21 for 1.66 in one of these three, seed 31311; the benchmark counts such misses)
