@@ -45,11 +45,12 @@ the product of the one-step conditionals (the regressors are predetermined), and
 controller in the loop. What the data cannot tell is the *shape* of the delay distribution beyond its first two
 moments; the standard deviation is the one of tau_k restricted to the samples where the input changed.
 
-Packet loss without t_act: a lost update k keeps u(k-1) on [t_k, t_{k+1}), an input pulse (u(k-1) - u(k))
-of one period; decoded sample by sample (a lost/applied decision with a six-sample look-ahead and the Bernoulli
-prior cost 2 sigma^2 log((1-p)/p)), alternated with re-estimating p and sigma, the last pass's decisions then
-taken again by blocks of neighbours on the whole residual (:func:`_reconsider`). A loss is only visible where
-|u(k) - u(k-1)| is large against the noise; the rate is counted over those samples.
+Packet loss without t_act: a lost update k keeps the last applied input on [t_k, t_{k+1}), an input pulse of one
+period; decoded by a beam search over the lost/applied sequences (:func:`_decode_beam`, the objective the residual
+sum of squares / 2 sigma^2 plus the Bernoulli prior's log((1-p)/p) per loss), alternated with re-estimating p,
+sigma and the other causes' linear parameters, the best pass's decisions then taken again by blocks of neighbours
+on the whole residual (:func:`_reconsider`). A loss is only visible where the input's change is large against the
+noise; the rate is counted over those samples.
 """
 
 
@@ -520,43 +521,19 @@ def equation_error_variance(ctx: Context, ev: Evaluation, mask=None) -> float:
 BEAM = 32
 
 
-def _decode_pass(ctx: Context, w, p_imp, energy, r0, sigma2, rate, use, lookahead: int, reconsider: bool = True):
-    """One greedy pass: update k is declared lost when the residual it explains (over the next ``lookahead``
-    samples, masked) exceeds the Bernoulli prior's cost 2 sigma^2 log((1 - p) / p)."""
-    n = ctx.n
-    cost = 2 * sigma2 * math.log((1 - rate) / rate)
-    if BEAM:
-        lost, r = _decode_beam(ctx, w, p_imp, energy, r0, sigma2, rate, use)
-        if not reconsider:
-            wk = hold(w, lost)
-            dw = np.concatenate([[0.0], wk[:-1]]) - w
-            opportunities = (dw != 0.0) & (dw * dw * energy > 9 * sigma2)
-            opportunities[0] = opportunities[-1] = False
-            return lost, opportunities
-        return _reconsider(w, p_imp, energy, r, lost, sigma2, cost, use)
-    r = r0.copy()
-    wk = w.copy()
-    lost = np.zeros(n, bool)
-    opportunities = np.zeros(n, bool)
-    for k in range(1, n - 1):
-        delta = wk[k - 1] - w[k]
-        if delta == 0.0:
-            continue
-        if delta * delta * energy <= 9 * sigma2:
-            continue  # a loss is only visible, and only decided, where the change stands out of the noise
-        opportunities[k] = True
-        i1 = min(n, k + 1 + lookahead)
-        eff = delta * p_imp[1:i1 - k]
-        seg = r[k + 1:i1]
-        um = use[k + 1:i1]
-        gain = float(np.sum((2 * seg * eff - eff * eff)[um]))
-        if gain > cost:
-            lost[k] = True
-            wk[k] = wk[k - 1]
-            r[k + 1:] -= delta * p_imp[1:n - k]
-    if not reconsider:
-        return lost, opportunities
-    return _reconsider(w, p_imp, energy, r, lost, sigma2, cost, use)
+def _decode_pass(ctx: Context, w, p_imp, energy, r0, sigma2, rate, use, reconsider: bool = True):
+    """One pass of the decoder: the beam search (:func:`_decode_beam`), then, with ``reconsider``, the block
+    decoder (:func:`_reconsider`). An update is a candidate where its change stands out of the noise: the change
+    squared times the pulse response's energy over the look-ahead (``energy``) above 9 sigma^2. Returns (lost,
+    the visible updates: opportunities)."""
+    lost, r = _decode_beam(ctx, w, p_imp, energy, r0, sigma2, rate, use)
+    if reconsider:
+        return _reconsider(w, p_imp, energy, r, lost, sigma2, 2 * sigma2 * math.log((1 - rate) / rate), use)
+    wk = hold(w, lost)
+    dw = np.concatenate([[0.0], wk[:-1]]) - w
+    opportunities = (dw != 0.0) & (dw * dw * energy > 9 * sigma2)
+    opportunities[0] = opportunities[-1] = False
+    return lost, opportunities
 
 
 def _decode_beam(ctx: Context, w, p_imp, energy, r0, sigma2, rate, use, beam: int = BEAM):
@@ -701,8 +678,7 @@ def _search_loss(ctx: Context, model: Model, mask, lookahead: int = 6, passes: i
 
     def decoded(state, reconsider):
         r0, p_imp, energy, sigma2, rate = state
-        lost, opportunities = _decode_pass(ctx, w, p_imp, energy, r0, sigma2, rate, use, lookahead,
-                                           reconsider=reconsider)
+        lost, opportunities = _decode_pass(ctx, w, p_imp, energy, r0, sigma2, rate, use, reconsider=reconsider)
         n_opp = int(opportunities[use].sum())
         n_lost = int((lost & opportunities)[use].sum())
         trial = model.with_("packet_loss", lost=lost, rate=float(n_lost / max(n_opp, 1)), n_lost=n_lost,
@@ -735,7 +711,7 @@ def decode_with(ctx: Context, model: Model, lookahead: int = 6) -> Model:
     prior = math.log((1 - rate) / rate)
     best, best_cost = None, math.inf
     for _ in range(2):
-        lost, _ = _decode_pass(ctx, w, p_imp, energy, r0, sigma2, rate, np.ones(ctx.n, bool), lookahead)
+        lost, _ = _decode_pass(ctx, w, p_imp, energy, r0, sigma2, rate, np.ones(ctx.n, bool))
         ev = evaluate(ctx, model.with_("packet_loss", lost=lost), None, re=False)
         cost = ev.lf.rss / (2 * sigma2) + prior * int(lost.sum())  # the decoder's objective
         if cost < best_cost:
