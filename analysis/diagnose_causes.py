@@ -45,11 +45,12 @@ the product of the one-step conditionals (the regressors are predetermined), and
 controller in the loop. What the data cannot tell is the *shape* of the delay distribution beyond its first two
 moments; the standard deviation is the one of tau_k restricted to the samples where the input changed.
 
-Packet loss without t_act: a lost update k keeps u(k-1) on [t_k, t_{k+1}), an input pulse (u(k-1) - u(k))
-of one period; decoded sample by sample (a lost/applied decision with a six-sample look-ahead and the Bernoulli
-prior cost 2 sigma^2 log((1-p)/p)), alternated with re-estimating p and sigma, the last pass's decisions then
-taken again by blocks of neighbours on the whole residual (:func:`_reconsider`). A loss is only visible where
-|u(k) - u(k-1)| is large against the noise; the rate is counted over those samples.
+Packet loss without t_act: a lost update k keeps the last applied input on [t_k, t_{k+1}), an input pulse of one
+period; decoded by a beam search over the lost/applied sequences (:func:`_decode_beam`, the objective the residual
+sum of squares / 2 sigma^2 plus the Bernoulli prior's log((1-p)/p) per loss), alternated with re-estimating p,
+sigma and the other causes' linear parameters, the best pass's decisions then taken again by blocks of neighbours
+on the whole residual (:func:`_reconsider`). A loss is only visible where the input's change is large against the
+noise; the rate is counted over those samples.
 """
 
 
@@ -486,34 +487,105 @@ def _loss_setup(ctx: Context, model: Model, mask, lookahead: int):
     return ev0, w, p_imp, float(np.sum(p_imp[1:lookahead + 1] ** 2))
 
 
-def _decode_pass(ctx: Context, w, p_imp, energy, r0, sigma2, rate, use, lookahead: int, reconsider: bool = True):
-    """One greedy pass: update k is declared lost when the residual it explains (over the next ``lookahead``
-    samples, masked) exceeds the Bernoulli prior's cost 2 sigma^2 log((1 - p) / p)."""
+def _residual_given_losses(ctx: Context, model: Model, w: np.ndarray, ev: Evaluation, lookahead: int):
+    """The decoder's starting residual and pulse response with the linear parameters (initial state, gain, bias,
+    load magnitude) of ``ev``, a fit that holds the decoded losses: y minus the model's output without losses,
+    and the gain's input pulse. The fit without any loss (:func:`_loss_setup`) takes its initial state and gain
+    from a misfit that lost updates make large (in closed loop the controller's input departs far from what the
+    plant got), and decoded against that residual the losses stay hidden."""
+    rest = model.without("packet_loss")
+    timing = Timing(ctx, rest)
+    base, cols, _ = design(ctx, rest, timing.simulate(w))
+    r0 = ctx.y - (base + np.column_stack(cols) @ ev.lf.coef)
+    pulse = np.zeros(ctx.n)
+    pulse[0] = 1.0
+    p_imp = (ev.coef("gain_mismatch", "gain_ratio") if "gain_mismatch" in rest else 1.0) * timing.simulate(pulse)
+    return r0, p_imp, float(np.sum(p_imp[1:lookahead + 1] ** 2))
+
+
+def equation_error_variance(ctx: Context, ev: Evaluation, mask=None) -> float:
+    """An upper bound on the measurement noise's variance that a model's misfit does not inflate by its
+    accumulation: the mean square of the ARX one-step prediction error around the model (eqs. 20-21, measured
+    past outputs), divided by the noise's gain through it, 1 + sum a_i^2 (white noise v(k) enters that error as
+    v(k) - sum a_i v(k - i)). The output error's mean square (the model simulated from the record's start) holds
+    every earlier misfit the plant still rings with; the one-step error holds each misfit once."""
+    from .ident import one_step_prediction
+
+    a = np.asarray(ctx.plant.a, float)
+    e1 = (ctx.y - one_step_prediction(a, ctx.y, ev.yhat))[ctx.plant.order:]
+    if mask is not None:
+        e1 = e1[mask[ctx.plant.order:]]
+    return float(np.mean(e1 ** 2)) / (1.0 + float(np.sum(a ** 2))) if e1.size else math.inf
+
+
+BEAM = 32
+
+
+def _decode_pass(ctx: Context, w, p_imp, energy, r0, sigma2, rate, use, reconsider: bool = True):
+    """One pass of the decoder: the beam search (:func:`_decode_beam`), then, with ``reconsider``, the block
+    decoder (:func:`_reconsider`). An update is a candidate where its change stands out of the noise: the change
+    squared times the pulse response's energy over the look-ahead (``energy``) above 9 sigma^2. Returns (lost,
+    the visible updates: opportunities)."""
+    lost, r = _decode_beam(ctx, w, p_imp, energy, r0, sigma2, rate, use)
+    if reconsider:
+        return _reconsider(w, p_imp, energy, r, lost, sigma2, 2 * sigma2 * math.log((1 - rate) / rate), use)
+    wk = hold(w, lost)
+    dw = np.concatenate([[0.0], wk[:-1]]) - w
+    opportunities = (dw != 0.0) & (dw * dw * energy > 9 * sigma2)
+    opportunities[0] = opportunities[-1] = False
+    return lost, opportunities
+
+
+def _decode_beam(ctx: Context, w, p_imp, energy, r0, sigma2, rate, use, beam: int = BEAM):
+    """The lost/applied decisions by a beam search over the record (the M-algorithm of sequence detection on
+    channels with memory): the ``beam`` best decision sequences so far are kept, each with its own residual; at
+    update k every sequence in which the change k shows (as in :func:`_decode_pass`) branches into "applied" and
+    "lost", and sample k + 1, the first the decision moves, is added to each one's objective (residual sum of
+    squares / 2 sigma^2 + log((1 - p) / p) per loss) before the best ``beam`` are kept. A loss moves the output
+    most three to five samples later, and a run of losses shows only together: the greedy pass must decide each
+    update alone from a look-ahead that takes the later updates as applied. With ``beam`` = 2^5, every
+    assignment of the last five decisions is kept until the samples that show them are in (the five of the
+    block decoder, :func:`_reconsider`). Returns (lost, the residual given them)."""
     n = ctx.n
-    r = r0.copy()
-    wk = w.copy()
-    lost = np.zeros(n, bool)
-    opportunities = np.zeros(n, bool)
-    cost = 2 * sigma2 * math.log((1 - rate) / rate)
+    prior = math.log((1 - rate) / rate)
+    scale = 1.0 / (2 * sigma2)
+    R = np.empty((2 * beam, n))  # each sequence's residual
+    R[0] = r0
+    held = np.empty(2 * beam)  # the input each sequence holds after its last applied update
+    held[0] = w[0]
+    cost = np.zeros(2 * beam)
+    m = 1
+    trail = {}  # update k -> (each sequence's parent among the ones before, whether it declared k lost)
     for k in range(1, n - 1):
-        delta = wk[k - 1] - w[k]
-        if delta == 0.0:
-            continue
-        if delta * delta * energy <= 9 * sigma2:
-            continue  # a loss is only visible, and only decided, where the change stands out of the noise
-        opportunities[k] = True
-        i1 = min(n, k + 1 + lookahead)
-        eff = delta * p_imp[1:i1 - k]
-        seg = r[k + 1:i1]
-        um = use[k + 1:i1]
-        gain = float(np.sum((2 * seg * eff - eff * eff)[um]))
-        if gain > cost:
-            lost[k] = True
-            wk[k] = wk[k - 1]
-            r[k + 1:] -= delta * p_imp[1:n - k]
-    if not reconsider:
-        return lost, opportunities
-    return _reconsider(w, p_imp, energy, r, lost, sigma2, cost, use)
+        delta = held[:m] - w[k]
+        b = np.flatnonzero((delta != 0.0) & (delta * delta * energy > 9 * sigma2))
+        nb = b.size
+        if nb:
+            R[m:m + nb] = R[b]
+            R[m:m + nb, k + 1:] -= delta[b, None] * p_imp[None, 1:n - k]
+            held[m:m + nb] = held[b]
+            cost[m:m + nb] = cost[b] + prior
+        held[:m] = w[k]
+        if nb:
+            parent = np.concatenate([np.arange(m), b])
+            is_lost = np.arange(m + nb) >= m
+            m += nb
+        if use[k + 1]:
+            cost[:m] += scale * R[:m, k + 1] ** 2
+        if nb and m > beam:
+            keep = np.argpartition(cost[:m], beam - 1)[:beam]
+            R[:beam], held[:beam], cost[:beam] = R[keep], held[keep], cost[keep]
+            parent, is_lost, m = parent[keep], is_lost[keep], beam
+        if nb:
+            trail[k] = (parent, is_lost)
+    j = int(np.argmin(cost[:m]))
+    r = R[j].copy()
+    lost = np.zeros(n, bool)
+    for k in sorted(trail, reverse=True):
+        parent, is_lost = trail[k]
+        lost[k] = is_lost[j]
+        j = int(parent[j])
+    return lost, r
 
 
 def _reconsider(w, p_imp, energy, r, lost, sigma2, cost, use, sweeps: int = 4, block_size: int = 5):
@@ -589,41 +661,63 @@ def _reconsider(w, p_imp, energy, r, lost, sigma2, cost, use, sweeps: int = 4, b
     return lost, opportunities
 
 
-def _search_loss(ctx: Context, model: Model, mask, lookahead: int = 6, iterations: int = 3) -> Model:
-    """Greedy lost/applied decisions, sample by sample (see the module docstring), given the other causes,
-    alternated with re-estimating the rate and the noise variance."""
+def _search_loss(ctx: Context, model: Model, mask, lookahead: int = 6, passes: int = 8, tol: float = 0.05) -> Model:
+    """The lost/applied decisions (:func:`_decode_beam`) given the other causes, alternated with re-estimating
+    the rate, the noise variance and the other causes' linear parameters (the residual the next pass decodes is
+    the one given the losses decoded so far: :func:`_residual_given_losses`) while a pass raises the likelihood
+    by ``tol`` (the coordinate descent's of :func:`fit_model`; ``passes`` at most), then the best pass once more
+    with the block decoder (:func:`_reconsider`). The first pass's noise variance is the smaller of the output
+    error's and the equation error's bound (:func:`equation_error_variance`): the output error's is the misfit of
+    every loss not yet decoded, and with it as the noise no loss stands out of it."""
     n = ctx.n
     ev0, w, p_imp, energy = _loss_setup(ctx, model, mask, lookahead)
     r0 = ctx.y - ev0.yhat
-    sigma2 = max(ev0.lf.rss / _m(ctx, mask), 1e-12)
+    sigma2 = max(min(ev0.lf.rss / _m(ctx, mask), equation_error_variance(ctx, ev0, mask)), 1e-12)
     rate = 0.2
     use = np.ones(n, bool) if mask is None else mask
-    best = model
-    for i in range(iterations):
-        # the last pass's decisions reconsidered by blocks (the passes before it settle the rate and the noise)
-        lost, opportunities = _decode_pass(ctx, w, p_imp, energy, r0, sigma2, rate, use, lookahead,
-                                           reconsider=i == iterations - 1)
+
+    def decoded(state, reconsider):
+        r0, p_imp, energy, sigma2, rate = state
+        lost, opportunities = _decode_pass(ctx, w, p_imp, energy, r0, sigma2, rate, use, reconsider=reconsider)
         n_opp = int(opportunities[use].sum())
         n_lost = int((lost & opportunities)[use].sum())
-        est = n_lost / max(n_opp, 1)
-        best = model.with_("packet_loss", lost=lost, rate=float(est), n_lost=n_lost, n_opp=n_opp, prior_rate=rate,
-                           sigma2=sigma2)
-        ev = evaluate(ctx, best, mask, re=False)
-        sigma2 = max(ev.lf.rss / _m(ctx, mask), 1e-12)
+        trial = model.with_("packet_loss", lost=lost, rate=float(n_lost / max(n_opp, 1)), n_lost=n_lost,
+                            n_opp=n_opp, prior_rate=rate, sigma2=sigma2)
+        return trial, evaluate(ctx, trial, mask, re=False), n_lost, n_opp
+
+    state = (r0, p_imp, energy, sigma2, rate)
+    best_state, best_ll = state, -math.inf
+    for _ in range(passes):
+        trial, ev, n_lost, n_opp = decoded(state, False)
+        if ev.loglik < best_ll + tol:
+            break
+        best_state, best_ll = state, ev.loglik
         rate = min(max(n_lost / max(n_opp, 1), 0.5 / max(n_opp, 1)), 0.6)
-    return best.with_("packet_loss", sigma2=sigma2)
+        state = (*_residual_given_losses(ctx, model, w, ev, lookahead), max(ev.lf.rss / _m(ctx, mask), 1e-12), rate)
+    trial, ev, _, _ = decoded(best_state, True)
+    return trial.with_("packet_loss", sigma2=max(ev.lf.rss / _m(ctx, mask), 1e-12))
 
 
 def decode_with(ctx: Context, model: Model, lookahead: int = 6) -> Model:
     """The lost updates of the whole record decoded with the model's rate and noise variance held (fitted
     elsewhere): for held-out prediction, where which updates were lost is a latent fact of the record to be read
-    from its data (as a measured t_act gives it), and the rate a parameter that has to generalise."""
+    from its data (as a measured t_act gives it), and the rate a parameter that has to generalise. Decoded twice,
+    the second time against the residual given the first pass's losses (:func:`_residual_given_losses`)."""
     ev0, w, p_imp, energy = _loss_setup(ctx, model, None, lookahead)
     n_opp = max(int(model.get("packet_loss", "n_opp", 0)), 1)
     rate = min(max(float(model.get("packet_loss", "rate", 0.0)), 0.5 / n_opp), 0.6)
     sigma2 = float(model.get("packet_loss", "sigma2", max(ev0.lf.rss / ctx.n, 1e-12)))
-    lost, _ = _decode_pass(ctx, w, p_imp, energy, ctx.y - ev0.yhat, sigma2, rate, np.ones(ctx.n, bool), lookahead)
-    return model.with_("packet_loss", lost=lost)
+    r0 = ctx.y - ev0.yhat
+    prior = math.log((1 - rate) / rate)
+    best, best_cost = None, math.inf
+    for _ in range(2):
+        lost, _ = _decode_pass(ctx, w, p_imp, energy, r0, sigma2, rate, np.ones(ctx.n, bool))
+        ev = evaluate(ctx, model.with_("packet_loss", lost=lost), None, re=False)
+        cost = ev.lf.rss / (2 * sigma2) + prior * int(lost.sum())  # the decoder's objective
+        if cost < best_cost:
+            best, best_cost = lost, cost
+        r0, p_imp, energy = _residual_given_losses(ctx, model, w, ev, lookahead)
+    return model.with_("packet_loss", lost=best)
 
 
 def search(ctx: Context, model: Model, cause: str, mask=None, heldout: bool = False) -> Model:
