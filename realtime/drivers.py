@@ -305,6 +305,11 @@ class ControllerDriver(_Driver):
             return
         if not isinstance(m, Measurement):
             return
+        due = self.timeout_due()
+        if due is not None and m.k == self.controller.last_k + 1 and t_rx > due:
+            # read after its deadline (the frame came late, or the wait for it overshot): the timeout comes first,
+            # as in the simulation, whose timeout event precedes a later delivery; the measurement is then late
+            self.on_timeout()
         self._control(self.controller.on_measurement(m), m.k, t_rx, rx_ns, m.y)
 
     def timeout_due(self) -> float | None:

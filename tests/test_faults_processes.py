@@ -78,4 +78,9 @@ def test_the_controller_process_predicts_a_measurement_that_is_late(tmp_path):
     assert proc.returncode == 0, proc.stderr
     done = canloop("replay", record, "--json")
     rep = json.loads(done.stdout)
-    assert rep["events"]["controller"].get("measurement_predicted", 0) >= 1, rep["events"]
+    events = rep["events"]["controller"]
+    # every measurement comes after its deadline, so u(k) is predicted for two samples in three (at most
+    # reentry_gap - 1 in a row) and each predicted sample's real measurement is dropped as late; how late the
+    # process read the frame does not matter (a frame read after its deadline is late, as in the simulation)
+    assert events.get("measurement_predicted", 0) >= 10, rep["events"]
+    assert events["late_after_prediction"] == events["measurement_predicted"], rep["events"]

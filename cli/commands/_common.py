@@ -65,15 +65,17 @@ def model_number(text: str) -> int:
     return int(text)
 
 
-def add_experiment_arguments(p: argparse.ArgumentParser) -> None:
-    """The experiment's own options, the same in ``canloop sim`` and ``canloop run`` (the fields of
-    :class:`canloop.sim.experiment.ExperimentConfig` they give: model, delay, seed, duration_s)."""
+def add_experiment_arguments(p: argparse.ArgumentParser, duration: bool = True) -> None:
+    """The experiment's own options, the same in ``canloop sim``, ``canloop run`` and ``canloop faults`` (the fields
+    of :class:`canloop.sim.experiment.ExperimentConfig` they give: model, delay, seed, and duration_s unless the
+    command fixes it)."""
     p.add_argument("--model", type=model_number, default=2, help="1: eq. 20 regressor, 2: eq. 21 (default 2)")
     p.add_argument("--delay", default="rd100", help="ref, rd75, rd100, norm, gam, invgam, const:S, file:PATH[#COL] "
                    "(default rd100)")
     p.add_argument("--seed", type=nonnegative_int, default=0,
                    help="seed of the delay sequence and of the injected noise and frame loss (default 0)")
-    p.add_argument("--duration", type=positive_float, default=40.0, help="experiment seconds (default 40)")
+    if duration:
+        p.add_argument("--duration", type=positive_float, default=40.0, help="experiment seconds (default 40)")
 
 
 def add_u_limit_argument(p: argparse.ArgumentParser) -> None:

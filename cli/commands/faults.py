@@ -8,15 +8,13 @@ seconds each.
 
 from __future__ import annotations
 
-from ._common import model_number, nonnegative_int, print_json
+from ._common import add_experiment_arguments, print_json
 
 HELP = "fault campaign: frame loss, duplicates, reordering, corruption, babbling node, intruders, watchdog"
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--model", type=model_number, default=2, help="1: eq. 20 regressor, 2: eq. 21 (default 2)")
-    p.add_argument("--delay", default="rd100", help="delay sequence of every scenario (default rd100)")
-    p.add_argument("--seed", type=nonnegative_int, default=0)
+    add_experiment_arguments(p, duration=False)  # every scenario's model, delay sequence and seed
     p.add_argument("--only", metavar="NAME", action="append",
                    help="run only this scenario (repeatable; see --list)")
     p.add_argument("--list", action="store_true", help="list the scenarios and exit")
