@@ -119,7 +119,8 @@ def main() -> None:
     print(f"whole virtual-time campaign: {time.perf_counter() - start:.2f} s, all survived: {doc['all_survived']}")
     if args.seeds:
         for acknowledge, title in ((False, "the paper's loop, no acknowledgements (canloop faults --no-acknowledge)"),
-                                   (True, "supervised: acknowledged inputs, the measurement timeout and the watchdog writing the substitute (the campaign's default)")):
+                                   (True, "supervised: acknowledged inputs, the measurement timeout and the "
+                                          "watchdog writing the substitute (the campaign's default)")):
             print()
             result = sweep_seeds(base, args.seeds, acknowledge=acknowledge, first=args.first_seed)
             print(seed_sweep_table(result, args.seeds, title, first=args.first_seed))

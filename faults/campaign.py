@@ -425,7 +425,8 @@ def render_table(doc: dict[str, Any]) -> str:
     b = doc["base"]
     action = doc["bounds"].get("watchdog_action", "hold")
     acks = (f"supervised (acknowledged inputs, measurement timeout {b['measurement_timeout_s'] * 1e3:g} ms, "
-            f"watchdog {action})" if b.get("acknowledge") else f"no acknowledgements (the paper's loop, watchdog {action})")
+            f"watchdog {action})" if b.get("acknowledge")
+            else f"no acknowledgements (the paper's loop, watchdog {action})")
     lines = [f"fault campaign: model {b['model']}, delay {b['delay']}, seed {b['seed']}, {acks}; survived = kept sampling, "
              f"ISE <= {doc['bounds']['ise_factor']:g} x fault-free, nothing unsafe applied, outages detected",
              f"{'scenario':24} {'unit':8} {'injected':>8} {'detected':>8} {'survived':>8} {'ISE':>8} "

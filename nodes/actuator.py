@@ -27,7 +27,8 @@ the controller sent (``Substitute(k, u, u_next)``, :meth:`on_substitute`: u, the
 the reference under its estimate), or holds like ``hold`` when none has come. With ``substitute`` a missed control
 frame is bridged before any trip: when Control(k+1) has not come by u(k+1)'s due instant (and not before
 (1 + margin) h after the last valid frame), the actuator writes u_next = u(k+1|k) of the Substitute that came with
-Control(k) (:meth:`bridge_deadline`; ``bridged``), once; the trip follows at its own deadline. While tripped, actuations of frames accepted
+Control(k) (:meth:`bridge_deadline`; ``bridged``), once; the trip follows at its own deadline. While tripped,
+actuations of frames accepted
 before the trip are dropped (``watchdog_dropped``): after a trip the plant sees only the safe action until a new
 frame comes. The next valid frame recovers (``watchdog_recover``, ``tripped`` cleared) and is applied by the
 rules above. A frame that arrives exactly at the deadline is in time.

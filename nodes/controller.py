@@ -137,7 +137,7 @@ class AdaptiveController:
         # the first input presumed lost after the actuator's watchdog would have tripped (None: in control); while
         # set, the past references are the measured outputs (module docstring: the return is a reference step)
         self._tripped_at: int | None = None
-        self._substitutes: dict[int, tuple[float, float]] = {}  # k -> (u, u_next) of the Substitute sent after Control(k)
+        self._substitutes: dict[int, tuple[float, float]] = {}  # k -> (u, u_next) of the Substitute after Control(k)
         self._predicted_run = 0  # samples in a row whose u came from a predicted y (on_timeout)
         band = settings.gain_band
         b_nominal = math.fsum(self.rls.settings.initial_theta(settings.model)[N_A:])
