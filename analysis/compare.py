@@ -61,7 +61,7 @@ def compare_recording(recording: Any, tolerances: dict[str, float] | None = None
     import numpy as np
 
     from canloop.errors import InputError
-    from canloop.sim.experiment import ExperimentConfig, legacy_note
+    from canloop.config.experiment import ExperimentConfig, legacy_note
     from canloop.sim.loop import simulate
 
     tol = {**TOLERANCES, **(tolerances or {})}
@@ -100,7 +100,7 @@ def compare_recording(recording: Any, tolerances: dict[str, float] | None = None
     }
     due = trace.tau_injected  # when u(k) was due after t_k: tau_k, or max(d, tau_k) under the buffer
     if cfg.compensator == "buffered":
-        from canloop.sim.setup import LoopSetup
+        from canloop.config.setup import LoopSetup
 
         due = np.maximum(LoopSetup(cfg).buffer_s, due)
     overrun_sim = np.isfinite(trace.t_act) & (trace.t_act - trace.t > due + 1e-12)
@@ -153,7 +153,7 @@ def compare_recording(recording: Any, tolerances: dict[str, float] | None = None
                               cfg.ise_window_s, cfg.h) if scored else None)
     # the simulation's ISE by the same definition and from the same signal (the measured y the frames carried)
     ise_sim = recomputed_ise(list(trace.t), list(trace.r), list(trace.y), cfg.ise_window_s, cfg.h)
-    from canloop.sim.experiment import ise_coverage
+    from canloop.config.experiment import ise_coverage
 
     ise_emu_coverage = ise_coverage([int(s["k"]) for s in recording.samples
                                      if s.get("t_sample_s") is not None and s.get("y") is not None], cfg.h,
@@ -216,7 +216,7 @@ def _loop_name(cfg: dict[str, Any]) -> str:
 
 
 def human(doc: dict[str, Any], top: int = 10, show_all: bool = False) -> str:
-    from canloop.sim.experiment import ise_partial_note
+    from canloop.config.experiment import ise_partial_note
 
     cfg = doc["config"]
     lines = [

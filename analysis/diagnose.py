@@ -658,7 +658,7 @@ def control_gain_ise(plant, h, cause, estimate, t_act, t_grid, seeds: int = 5) -
     import numpy as np
 
     try:
-        from canloop.sim.experiment import ExperimentConfig
+        from canloop.config.experiment import ExperimentConfig
         from canloop.sim.loop import simulate
     except ImportError as err:  # pragma: no cover - the core sim is part of canloop
         return {"available": False, "reason": f"canloop.sim.loop not importable ({err})"}

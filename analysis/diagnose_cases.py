@@ -84,7 +84,7 @@ class Case:
 
 def open_loop(effects: PlantEffects, delay: str, seed: int, duration_s: float = 60.0, h: float = 0.33):
     """A random staircase u (levels in [-2, 2], held 1-4 s) through the plant with the effects."""
-    from canloop.sim.delays import parse_delay
+    from canloop.config.delays import parse_delay
 
     n = int(math.floor(duration_s / h + 1e-9)) + 1
     rng = np.random.default_rng([seed, 0x0BE11])
@@ -130,7 +130,7 @@ def open_loop(effects: PlantEffects, delay: str, seed: int, duration_s: float = 
 
 
 def closed_loop(effects: PlantEffects, delay: str, seed: int, duration_s: float = 60.0):
-    from canloop.sim.experiment import ExperimentConfig
+    from canloop.config.experiment import ExperimentConfig
     from canloop.sim.loop import simulate
 
     tr = simulate(ExperimentConfig(model=1, delay=delay, seed=seed, duration_s=duration_s, effects=effects))
@@ -320,8 +320,8 @@ def rig_truth(rec, injected: str | None, truth: dict | None) -> tuple[dict | Non
     """The truth of a rig recording for its injected cause, and the recorded actuation delays: for frame loss
     the share of updates its frames lost (the schedule drawn from the seed), for a delay the recorded delays'
     mean, else the injected value."""
-    from canloop.sim.experiment import ExperimentConfig
-    from canloop.sim.setup import LoopSetup
+    from canloop.config.experiment import ExperimentConfig
+    from canloop.config.setup import LoopSetup
 
     cfg = ExperimentConfig.from_json(rec.metadata["config"])
     tau = np.array([s["t_actuation_s"] - s["t_sample_s"] for s in rec.samples
@@ -339,7 +339,7 @@ def judge_rig(rec, rep: dict, injected: str | None, truth: dict | None, blind: b
     README's stated limit (a varying delay, the loop's own, with lost updates: ``fractional_delay``, its mean
     covering the delays with a lost update counted as a full period), and a delay under either name near the
     1 % of h boundary; measured, a delay varying by at most 1 % of h is ``constant_delay``."""
-    from canloop.sim.experiment import ExperimentConfig
+    from canloop.config.experiment import ExperimentConfig
 
     cfg = ExperimentConfig.from_json(rec.metadata["config"])
     h = cfg.h

@@ -11,7 +11,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from canloop import paper  # noqa: E402
-from canloop.sim.delays import parse_delay  # noqa: E402
+from canloop.config.delays import parse_delay  # noqa: E402
 
 
 def _save(fig, path: Path) -> Path:

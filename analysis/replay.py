@@ -3,9 +3,9 @@
 From a recording written by :class:`canloop.recording.mcapfile.Recorder` (complete, or cut short by a killed recorder):
 
 - ``ise``: the paper's performance index (section 5: ISE between t = 13 s and 38 s), recomputed from the recorded
-  r(k), y(k) by the experiment's sampled definition (:func:`canloop.sim.experiment.ise_sampled`), with ``h`` and
+  r(k), y(k) by the experiment's sampled definition (:func:`canloop.config.experiment.ise_sampled`), with ``h`` and
   ``ise_window_s`` from the recording's ``config`` metadata (named as in
-  :class:`canloop.sim.experiment.ExperimentConfig`; the paper's values when absent, and ``h_source`` /
+  :class:`canloop.config.experiment.ExperimentConfig`; the paper's values when absent, and ``h_source`` /
   ``ise_window_source`` say which), next to ``ise_recorded``, the running ISE the nodes recorded last.
 - injected against actual sampling-to-actuation delay (tau_k of the sequence against t_act,k - t_k), as
   ``delay_injected_ms`` and ``delay_actual_ms`` {mean, std} (std: population, ddof = 0);
@@ -92,14 +92,14 @@ def _port(text: str) -> int:
 
 def recomputed_ise(t_s: list[float], r: list[float], y: list[float], window_s: tuple[float, float],
                    h_s: float) -> float:
-    """The ISE of the recorded samples by the experiment's own definition (:func:`canloop.sim.experiment.ise_sampled`:
+    """The ISE of the recorded samples by the experiment's own definition (:func:`canloop.config.experiment.ise_sampled`:
     h * sum of (r(k) - y(k))^2 over the sampling instants in the window), so replay and simulation agree by
     construction. A recording holds only sampled y: when the experiment was scored with the continuous ISE,
     ``ise_recorded`` carries the nodes' own running value next to this one.
     """
     import numpy as np
 
-    from canloop.sim.experiment import ise_sampled
+    from canloop.config.experiment import ise_sampled
 
     error = np.asarray(r, dtype=float) - np.asarray(y, dtype=float)
     return ise_sampled(np.asarray(t_s, dtype=float), error, h_s, window_s)
@@ -278,8 +278,8 @@ def _buffer_s(metadata: dict) -> float | None:
     config = metadata.get("config")
     if not isinstance(config, dict) or config.get("compensator") != "buffered":
         return None
-    from canloop.sim.experiment import ExperimentConfig
-    from canloop.sim.setup import LoopSetup
+    from canloop.config.experiment import ExperimentConfig
+    from canloop.config.setup import LoopSetup
 
     return LoopSetup(ExperimentConfig.from_json(config, "recording metadata config")).buffer_s
 
@@ -300,7 +300,7 @@ def summarize(recording: Any) -> dict[str, Any]:
     ise = (recomputed_ise([s["t_sample_s"] for s in scored], [s["r"] for s in scored], [s["y"] for s in scored],
                           window, h_s) if scored else None)
     running = [s["ise"] for s in samples if s["ise"] is not None]
-    from canloop.sim.experiment import ise_coverage
+    from canloop.config.experiment import ise_coverage
 
     coverage = ise_coverage([s["k"] for s in scored], h_s, window)
     if coverage["covered_s"] is None:
@@ -584,7 +584,7 @@ def _human(report: dict[str, Any]) -> str:
     status = "complete" if rec["complete"] else f"TRUNCATED at byte {rec['truncated_at_bytes']} of {rec['bytes']}"
     ise = "-" if report["ise"] is None else f"{report['ise']:.4f}"
     ise_rec = "-" if report["ise_recorded"] is None else f"{report['ise_recorded']:.4f}"
-    from canloop.sim.experiment import ise_partial_note
+    from canloop.config.experiment import ise_partial_note
 
     partial = ise_partial_note(report["ise_coverage"], tuple(report["ise_window_s"]))
     frames = report["frames"]

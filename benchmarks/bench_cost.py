@@ -18,7 +18,7 @@ import time
 def main() -> None:
     from canloop.nodes.design import DesignSpec, pole_placement
     from canloop.sim.cost import analytic_cost, delay_distribution
-    from canloop.sim.experiment import ExperimentConfig
+    from canloop.config.experiment import ExperimentConfig
     from canloop.sim.loop import simulate
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])

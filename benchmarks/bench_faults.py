@@ -97,7 +97,7 @@ def main() -> None:
                         help="the first seed of the sweep (default 0; the remedy of issue 9 was developed on 0-29)")
     args = parser.parse_args()
 
-    from canloop.sim.experiment import BusFaults, ExperimentConfig
+    from canloop.config.experiment import BusFaults, ExperimentConfig
     from canloop.faults.campaign import SCENARIOS, run_campaign, run_scenario
     from canloop.faults.processes import run_process_scenarios
     from canloop.sim.loop import simulate

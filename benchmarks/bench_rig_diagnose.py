@@ -67,8 +67,8 @@ def main() -> None:
         raise SystemExit("--runs: give at least 1")
     from canloop.analysis.diagnose_cases import RIG_CONDITIONS, judge_rig, rig_flags
     from canloop.recording.mcapfile import read_recording
-    from canloop.sim.experiment import ExperimentConfig
-    from canloop.sim.setup import LoopSetup
+    from canloop.config.experiment import ExperimentConfig
+    from canloop.config.setup import LoopSetup
 
     root = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="canloop_rig_"))
     print(f"rig runs at speed {args.speed:g}, 40 s each, {args.runs} per condition (seeds {args.seed}-"

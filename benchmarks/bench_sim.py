@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 from scipy import integrate
 
-from canloop.sim.experiment import ExperimentConfig
+from canloop.config.experiment import ExperimentConfig
 from canloop.sim.loop import simulate
 
 

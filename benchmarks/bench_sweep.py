@@ -44,7 +44,7 @@ def timed_command(args: list[str]) -> tuple[float, str]:
 
 def table_configs() -> list:
     from canloop import paper
-    from canloop.sim.experiment import ExperimentConfig
+    from canloop.config.experiment import ExperimentConfig
 
     return [ExperimentConfig(model=m, delay=d, seed=s) for d in paper.DELAY_NAMES for m in (1, 2)
             for s in range(1 if d == "ref" else 30)]

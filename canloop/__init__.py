@@ -14,8 +14,9 @@ rank  package (folder)       what it holds
 1     ``canloop.busconf``    the bus: DBC, bus configuration, messages, codec, CAN timing, opening buses
 1     ``canloop.recording``  the recording format (MCAP): writer, reader, schemas
 2     ``canloop.nodes``      the node logic: sensor, identification, design, controller, actuator
-3     ``canloop.sim``        the virtual-time runtime: experiment configuration, delay sequences, event loop,
-                             tables
+3     ``canloop.config``     the configuration: the loop and its file, the experiment, delay sequences, and
+                             the nodes every runtime builds from them (``LoopSetup``)
+4     ``canloop.sim``        the virtual-time runtime: event loop, tables, sweeps, cost
 4     ``canloop.realtime``   the real-process runtime: clock, drivers, plant process, recorder, launcher
 5     ``canloop.analysis``   replay, compare, diagnose, figures
 6     ``canloop.faults``     the fault campaign and the intruder

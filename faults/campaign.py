@@ -2,7 +2,7 @@
 
 Every scenario is one run of the loop with one fault, scored against the same run without it (same model, delay
 sequence and seed: ``ise_nominal``). The virtual-time scenarios (:data:`SCENARIOS`, milliseconds each) use the
-fault hooks of :func:`canloop.sim.loop.simulate` (:class:`canloop.sim.experiment.BusFaults`, a babbling
+fault hooks of :func:`canloop.sim.loop.simulate` (:class:`canloop.config.experiment.BusFaults`, a babbling
 :class:`canloop.busconf.canbus.PeriodicSource`, the actuator's :class:`canloop.nodes.actuator.WatchdogSettings`); the
 process scenarios (:func:`process_scenarios`, seconds each: node SIGKILL, ``--restart``, an intruder process)
 need the real-process runtime.
@@ -33,7 +33,7 @@ Columns
     4. every outage detected (for ``outages`` scenarios: at least one watchdog trip per outage, each within
        (periods + margin) periods of the last valid frame, and a recovery afterwards);
 ``ise``, ``ise_nominal``
-    the run's ISE and the fault-free run's (the experiment's definition, :mod:`canloop.sim.experiment`);
+    the run's ISE and the fault-free run's (the experiment's definition, :mod:`canloop.config.experiment`);
 ``records_lost``
     samples of the run missing from its recording: the run is written to MCAP and read back
     (:func:`canloop.recording.mcapfile.record_trace`, :func:`canloop.recording.mcapfile.read_recording`); a sample whose
@@ -60,7 +60,7 @@ import numpy as np
 
 from canloop.busconf.canbus import PeriodicSource
 from canloop.progress import ProgressFn, no_progress
-from canloop.sim.experiment import BusFaults, ExperimentConfig
+from canloop.config.experiment import BusFaults, ExperimentConfig
 from canloop.nodes.actuator import WatchdogSettings
 
 ISE_BOUND_FACTOR = 2.0
@@ -121,7 +121,7 @@ def _safe_silence(cfg: ExperimentConfig) -> ExperimentConfig:
 
 
 def _no_excitation(cfg: ExperimentConfig) -> ExperimentConfig:
-    from canloop.sim.experiment import Reference
+    from canloop.config.experiment import Reference
 
     return replace(cfg, duration_s=NO_EXCITATION_S, reference=Reference("step", amplitude=0.0))
 

@@ -13,7 +13,7 @@ from typing import Any, Callable
 
 from canloop.faults.campaign import ISE_BOUND_FACTOR, WATCHDOG
 from canloop.progress import ProgressFn, no_progress
-from canloop.sim.experiment import ExperimentConfig
+from canloop.config.experiment import ExperimentConfig
 
 
 # The loop as five OS processes (canloop.realtime.launcher.Launcher, what `canloop run` and scripts/up.sh start) on
@@ -105,7 +105,7 @@ def _process_run(base: ExperimentConfig, speed: float, directory: Path, restart:
 
     from canloop.busconf.config import load_bus_config
     from canloop.realtime.launcher import Launcher
-    from canloop.sim.setup import LoopSetup
+    from canloop.config.setup import LoopSetup
 
     bus = load_bus_config(bus_spec or f"udp_multicast,port={_free_port()}", environ={})
     setup = LoopSetup(base, speed)

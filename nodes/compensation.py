@@ -1,5 +1,5 @@
 """Compensators of the varying sampling-to-actuation delay beside the paper's two models (the registry
-:data:`COMPENSATORS`; :class:`canloop.sim.setup.LoopSetup` builds their nodes for both runtimes).
+:data:`COMPENSATORS`; :class:`canloop.config.setup.LoopSetup` builds their nodes for both runtimes).
 
 ``none``: the paper's loop, model 1 (eq. 20) or model 2 (eq. 21); the actuator applies u(k) at t_k + tau_k.
 
@@ -90,24 +90,25 @@ COMPENSATORS = {c.name: c for c in (
 
 
 def measured_regressor(y_past: Sequence[float], u_past: Sequence[float], tau_past: Sequence[float], h: float,
-                       degree: int = BASIS_DEGREE) -> list[float]:
-    """phi(k) of the delay-dependent model (module docstring) from y_past = [y(k-1), y(k-2)], u_past = [u(k-1),
-    u(k-2), u(k-3)] and tau_past = [tau_(k-1), tau_(k-2)]: y(k) = phi(k)^T theta."""
-    phi = [float(v) for v in y_past[:N_A]] + [float(v) for v in u_past[:N_A]]
-    for m in range(N_A):
+                       degree: int = BASIS_DEGREE, n_a: int = N_A) -> list[float]:
+    """phi(k) of the delay-dependent model (module docstring) from y_past = [y(k-1) .. y(k-n)], u_past = [u(k-1)
+    .. u(k-n-1)] and tau_past = [tau_(k-1) .. tau_(k-n)]: y(k) = phi(k)^T theta (n = ``n_a``)."""
+    phi = [float(v) for v in y_past[:n_a]] + [float(v) for v in u_past[:n_a]]
+    for m in range(n_a):
         du = float(u_past[m + 1]) - float(u_past[m])  # u(k-m-2) - u(k-m-1)
         phi += [v * du for v in basis(float(tau_past[m]) / h, degree)]
     return phi
 
 
-def expected_model(theta: Sequence[float], moments: Sequence[float], degree: int = BASIS_DEGREE) -> list[float]:
-    """[a_1, a_2, b_1, b_2, b_3] (eq. 21 order) of the delay-dependent estimate ``theta`` with the numerator
+def expected_model(theta: Sequence[float], moments: Sequence[float], degree: int = BASIS_DEGREE,
+                   n_a: int = N_A) -> list[float]:
+    """[a_1..a_n, b_1..b_(n+1)] (eq. 21 order) of the delay-dependent estimate ``theta`` with the numerator
     E[B(tau)]: b_i = b0_i - E[d_i] + E[d_(i-1)], E[d_m] = sum_j p_(m,j) E[s^j], ``moments`` = E[s^j]
     (:func:`canloop.plant.delay_dependence.numerator`)."""
     th = [float(v) for v in theta]
-    d = [sum(p * m for p, m in zip(th[2 * N_A + i * degree: 2 * N_A + (i + 1) * degree], moments))
-         for i in range(N_A)]
-    return th[:N_A] + numerator(th[N_A: 2 * N_A], d)
+    d = [sum(p * m for p, m in zip(th[2 * n_a + i * degree: 2 * n_a + (i + 1) * degree], moments))
+         for i in range(n_a)]
+    return th[:n_a] + numerator(th[n_a: 2 * n_a], d)
 
 
 def delay_moments(delays_s: Sequence[float], h: float, forgetting: float, degree: int = BASIS_DEGREE) -> list[float]:
@@ -166,7 +167,8 @@ class MeasuredDelayController(AdaptiveController):
         super().__init__(replace(settings, rls=replace(settings.rls, theta0=None)), reference)
         self.settings = settings
         self.degree = int(degree)
-        n_params = 2 * N_A + N_A * self.degree
+        n_a = self.n_a
+        n_params = 2 * n_a + n_a * self.degree
         nominal = [float(v) for v in nominal]
         if len(nominal) != n_params:
             raise ValueError(f"nominal parameters: {len(nominal)} values, the model has {n_params}")
@@ -174,7 +176,7 @@ class MeasuredDelayController(AdaptiveController):
         if given is not None and len(given) == n_params:
             theta0 = [float(v) for v in given]
         elif given is not None:
-            theta0 = [float(v) for v in given[: 2 * N_A]] + nominal[2 * N_A:]
+            theta0 = [float(v) for v in given[: 2 * n_a]] + nominal[2 * n_a:]
         else:
             theta0 = nominal
         self.rls.theta = theta0
@@ -186,7 +188,7 @@ class MeasuredDelayController(AdaptiveController):
         self._sums = [0.0] * self.degree
         self._pending: tuple[int, float, list[float], list[float]] | None = None
         try:
-            self.rst = pole_placement(self.design_theta(), settings.design)
+            self.rst = pole_placement(self.design_theta(), settings.design, n_a)
         except DesignRefused:
             self.rst = None
 
@@ -224,7 +226,7 @@ class MeasuredDelayController(AdaptiveController):
             self._weight = lam * self._weight + 1.0
             self._sums = [lam * v + b for v, b in zip(self._sums, basis(tau / self.h, self.degree))]
         self._folded = max(self._folded, upto)
-        for j in [j for j in self.delays if j < upto - 4]:  # the identifier needs only the last few
+        for j in [j for j in self.delays if j < upto - max(4, self.n_a + 2)]:  # the identifier needs the last n + 1
             del self.delays[j]
 
     # -- the hooks of AdaptiveController ------------------------------------------------------------------------
@@ -235,19 +237,20 @@ class MeasuredDelayController(AdaptiveController):
 
     def _identify(self, k: int, y: float) -> float:
         """Identify y(k-1) (one sample behind: the module docstring), keep sample k's regressor for the next."""
-        previous, self._pending = self._pending, (k, y, self._y[:N_A], self._u[:N_A + 1])
+        n_a = self.n_a
+        previous, self._pending = self._pending, (k, y, self._y[:n_a], self._u[:n_a + 1])
         if previous is None or previous[0] != k - 1:
             return float("nan")
         j, y_j, ys, us = previous
-        tau1, tau2 = self._delay(j - 1), self._delay(j - 2)
-        if tau1 is None or tau2 is None:
+        taus = [self._delay(j - 1 - m) for m in range(n_a)]
+        if any(tau is None for tau in taus):
             self.events["identification_skipped"] += 1
             return float("nan")
-        return self.rls.update(measured_regressor(ys, us, (tau1, tau2), self.h, self.degree), y_j)
+        return self.rls.update(measured_regressor(ys, us, taus, self.h, self.degree, n_a), y_j)
 
     def design_theta(self) -> list[float]:
         """The model of E[B(tau)] the design solves for (:func:`expected_model`)."""
-        return expected_model(self.rls.theta_list(), self.delay_moments, self.degree)
+        return expected_model(self.rls.theta_list(), self.delay_moments, self.degree, self.n_a)
 
     def resume(self, theta=None) -> None:
         self._pending = None
@@ -256,6 +259,6 @@ class MeasuredDelayController(AdaptiveController):
     def _predicted_output(self) -> float:
         """Eq. 21 with the design's model (the expected numerator) over the history held now."""
         th = self.design_theta()
-        phi = self._y[:N_A] + self._u[:len(th) - N_A]
+        phi = self._y[:self.n_a] + self._u[:len(th) - self.n_a]
         y_hat = math.fsum(p * t for p, t in zip(phi, th))
         return y_hat if math.isfinite(y_hat) else self._y[0]

@@ -28,7 +28,7 @@ jump by an order of magnitude: the S polynomial then differentiates a step that 
 ``reentry_gap`` (3) samples or more is an outage: the controller re-enters bumplessly (``reentered``), its past
 outputs and references the present ones and its past inputs the value the plant holds.
 
-Acknowledged inputs (``acknowledged``, :attr:`canloop.sim.experiment.ExperimentConfig.acknowledge`; issue 9).
+Acknowledged inputs (``acknowledged``, :attr:`canloop.config.experiment.ExperimentConfig.acknowledge`; issue 9).
 Without them the controller cannot see a lost *control* frame, so after one it believes u(k) was applied while
 the plant held u(k-1). With them the actuator reports every write (``Actuated(k, delay, written)``, bit i of
 ``written``: u(k-1-i) was written too) and the controller's past inputs are what the plant got: u(k) once
@@ -61,7 +61,7 @@ happened. ``resume(theta)`` instead marks the past unknown: the identifier waits
 samples, and on the first measurement the control law's past is the steady state of the current output
 (y(k-i) = y(k), r(k-i) = r(k), and u(k-i) what the plant holds: the watchdog's safe value or the substitute the
 resumed estimate gives, else y(k) A(1)/B(1)), so the first u does not jump. When the watchdog writes a value the
-node knows (``safe``, ``substitute``) it first observes N_A measurements without controlling
+node knows (``safe``, ``substitute``) it first observes n measurements (the plant's order) without controlling
 (``restart_observed``), so that its past outputs are measured ones: a plant still moving from the outage otherwise
 reads as a step (model 1, seed 26: u = +10 in the first sample). ``theta`` is the estimate to resume from (the
 last recorded one), or None to re-initialise from the initial estimate.
@@ -86,6 +86,7 @@ from canloop.busconf.messages import SUBSTITUTE_LIMIT, WRITTEN_BITS, Actuated, C
 @dataclass
 class ControllerSettings:
     model: int = 2
+    order: int = N_A  # n, the plant's order: model 1 identifies n + n coefficients, model 2 n + n + 1
     rls: RLSSettings = field(default_factory=RLSSettings)
     design: DesignSpec = field(default_factory=DesignSpec)
     u_limit: float | None = None  # |u| <= u_limit when set
@@ -116,10 +117,11 @@ class AdaptiveController:
         self.model = settings.model
         self.h = settings.design.h
         self.reference = reference
-        self.rls = RecursiveLeastSquares(settings.model, settings.rls)
-        nb = n_b(settings.model)
+        self.n_a = n_a = int(settings.order)
+        self.rls = RecursiveLeastSquares(settings.model, settings.rls, order=n_a)
+        nb = n_b(settings.model, n_a)
         self._nb = nb
-        depth = max(N_A, nb) + 3
+        depth = max(n_a, nb) + 3
         self._y = [0.0] * depth  # y(k-1), y(k-2), ...
         self._u = [0.0] * depth  # u(k-1), u(k-2), ...
         self._r = [0.0] * depth  # r(k-1), ...
@@ -140,7 +142,7 @@ class AdaptiveController:
         self._substitutes: dict[int, tuple[float, float]] = {}  # k -> (u, u_next) of the Substitute after Control(k)
         self._predicted_run = 0  # samples in a row whose u came from a predicted y (on_timeout)
         band = settings.gain_band
-        b_nominal = math.fsum(self.rls.settings.initial_theta(settings.model)[N_A:])
+        b_nominal = math.fsum(self.rls.settings.initial_theta(settings.model, n_a)[n_a:])
         self._gain_bounds = None
         if band is not None and b_nominal > 0:
             self._gain_bounds = (b_nominal / band, b_nominal * band)
@@ -153,7 +155,7 @@ class AdaptiveController:
         self._resuming = False
         self._listen = 0  # measurements a restarted node observes before it controls (resume)
         try:
-            self.rst = pole_placement(self.rls.theta, settings.design)
+            self.rst = pole_placement(self.rls.theta, settings.design, n_a)
         except DesignRefused:
             self.rst = None
 
@@ -166,14 +168,14 @@ class AdaptiveController:
         if theta is not None:
             self.rls.theta = [float(v) for v in theta]
             try:
-                self.rst = pole_placement(self.design_theta(), self.settings.design)
+                self.rst = pole_placement(self.design_theta(), self.settings.design, self.n_a)
             except DesignRefused:
                 self.events["design_refused"] += 1
         self._valid = 0
         self._resuming = True
         wd = self.settings.watchdog
         # the actuator's watchdog writes a value this node knows: observe the plant's motion first (module docstring)
-        self._listen = N_A if wd is not None and wd.action in ("safe", "substitute") else 0
+        self._listen = self.n_a if wd is not None and wd.action in ("safe", "substitute") else 0
         self.events["resumed"] += 1
 
     def _held_after_restart(self, y: float, r: float) -> float:
@@ -193,7 +195,11 @@ class AdaptiveController:
         """The input that holds the output at ``level`` under the estimate: level A(1) / B(1) (the static gain of
         eq. 18-21); None when B(1) is (nearly) zero or the estimate is not finite."""
         theta = self.design_theta()
-        a_sum, b_sum = 1.0 - theta[0] - theta[1], math.fsum(theta[N_A:])
+        n_a = self.n_a
+        a_sum = 1.0
+        for a in theta[:n_a]:  # A(1) = 1 - a_1 - ... - a_n, in the order the paper's n = 2 wrote it
+            a_sum -= a
+        b_sum = math.fsum(theta[n_a:])
         if not (math.isfinite(a_sum) and math.isfinite(b_sum) and abs(b_sum) > 1e-9):
             return None
         return level * a_sum / b_sum
@@ -271,7 +277,7 @@ class AdaptiveController:
         self.last_k = k
         if self._acks:
             self._presume_lost_before(k - 1)
-        if self._listen:  # a restarted node observes N_A samples before it controls (module docstring)
+        if self._listen:  # a restarted node observes n samples before it controls (module docstring)
             self._listen -= 1
             self.events["restart_observed"] += 1
             self._push(y, self._u[0], float(self.reference(self.settings.t0 + k * self.h)), False, hold=True)
@@ -280,16 +286,16 @@ class AdaptiveController:
 
         # Identification: phi(k) = [y(k-1), y(k-2), u(k-1), ...] (eq. 20/21), only over samples that happened
         # and, with acknowledged inputs, only over inputs the plant is known to have got (conditional updating).
-        if self._valid >= max(N_A, self._nb) and all(self._ok[:self._nb]):
+        if self._valid >= max(self.n_a, self._nb) and all(self._ok[:self._nb]):
             self.last_error = self._identify(k, y)
         else:
-            if self._valid >= max(N_A, self._nb):
+            if self._valid >= max(self.n_a, self._nb):
                 self.events["identification_paused"] += 1
             self.last_error = float("nan")
 
         # Design: solve the Diophantine equation for the new estimate (eqs. 22-23).
         try:
-            self.rst = pole_placement(self.design_theta(), self.settings.design)
+            self.rst = pole_placement(self.design_theta(), self.settings.design, self.n_a)
         except DesignRefused:
             self.events["design_refused"] += 1
 
@@ -425,7 +431,7 @@ class AdaptiveController:
         return err
 
     def design_theta(self) -> list[float]:
-        """The model the design solves for, [a_1, a_2, b_1, ..] in eq. 20/21 order: the estimate itself."""
+        """The model the design solves for, [a_1..a_n, b_1, ..] in eq. 20/21 order: the estimate itself."""
         return self.rls.theta_list()
 
     def _control_law(self, y: float, r: float) -> float:

@@ -1,22 +1,29 @@
-"""Pole placement with integral action by the Diophantine equation (section 3.2, eqs. 22-23).
+"""Pole placement with integral action by the Diophantine equation (section 3.2, eqs. 22-23), for any order.
 
 Polynomials are coefficient arrays in q^-1, constant term first: ``[p_0, p_1, ...]`` = p_0 + p_1 q^-1 + ...
 
-With A = 1 - a_1 q^-1 - a_2 q^-2 and B = b_1 q^-1 + ... + b_nb q^-nb (the identified model), the controller
+With A = 1 - a_1 q^-1 - ... - a_n q^-n and B = b_1 q^-1 + ... + b_nb q^-nb (the identified model), the controller
 R u = T r - S y solves
 
-    A R + B S = Am Ao (1 - p_x q^-1)^(nb - 2)                                    (the Diophantine equation)
-    R = (1 - q^-1) R'   (integral action),   T = Am(1) / B(1) * Ao (1 - p_x q^-1)^(nb - 2)
+    A R + B S = Am Ao                                                            (the Diophantine equation)
+    R = (1 - q^-1) R'   (integral action),   T = Am(1) / B(1) * Ao
 
-deg R' = nb - 1, deg S = 2. For model 1 (nb = 2) this is eq. 22: R = (1 - q^-1)(1 + r_11 q^-1), so
-u(k) = -(r_11 - 1) u(k-1) + r_11 u(k-2) - s_0 y(k) - s_1 y(k-1) - s_2 y(k-2) + P_s/(b_11 + b_12) Ao r(k).
-For model 2 (nb = 3) eq. 23: R = (1 - q^-1)(1 + r_22 q^-1 + r_32 q^-2). Its Diophantine has degree 5 while
-Am Ao has degree 4; the paper does not say where the fifth closed-loop pole goes. We put it at p_x = 0 (the
-origin) by default, and treat it as part of the observer (it appears in T too, so the reference response is
-B Am(1) / (B(1) Am) for both models); `canloop table --sensitivity` shows the alternative p_x = e^{-w_o h}.
+deg R' = nb - 1, deg S = n, so Am Ao has degree n + nb. For the paper's plant (n = 2) and model 1 (nb = 2) this
+is eq. 22: R = (1 - q^-1)(1 + r_11 q^-1), so u(k) = -(r_11 - 1) u(k-1) + r_11 u(k-2) - s_0 y(k) - s_1 y(k-1)
+- s_2 y(k-2) + P_s/(b_11 + b_12) Ao r(k). For model 2 (nb = 3) eq. 23: R = (1 - q^-1)(1 + r_22 q^-1 + r_32 q^-2).
 
-Am is the discretisation (poles e^{s h}) of s^2 + 2 z_m w_m s + w_m^2 with w_m = 1.8 rad/s, z_m = 0.7; Ao the same
-with w_o = 3.6 rad/s, z_o = 0.7 (section 3.2).
+Where the poles go (:meth:`DesignSpec.closed_loop`):
+
+- Am, the dominant closed-loop pair: the discretisation (poles e^{s h}) of s^2 + 2 z_m w_m s + w_m^2, w_m = 1.8
+  rad/s, z_m = 0.7 (section 3.2); or the continuous-time poles ``am_poles``.
+- Ao, the observer: the pair of w_o = 3.6 rad/s, z_o = 0.7 (section 3.2), or the poles ``ao_poles``; then every
+  further pole the degree n + nb needs at p_x (``extra_pole``). For the paper's plant model 1 needs none and model
+  2 one: its Diophantine has degree 5 while Am Ao has degree 4, and the paper does not say where the fifth
+  closed-loop pole goes. We put it at p_x = 0 (the origin) by default and treat it as part of the observer (it
+  appears in T too, so the reference response is B Am(1) / (B(1) Am) for both models); `canloop table
+  --sensitivity` shows the alternative p_x = e^{-w_o h}. When the degree leaves room for one observer pole only
+  (a first-order plant's model 2), it is the real pole e^{-w_o h}, the observer's bandwidth; when it leaves none
+  (a first-order plant's model 1, degree 2), Ao = 1.
 """
 
 from __future__ import annotations
@@ -40,6 +47,36 @@ def discrete_second_order(w_rad_s: float, zeta: float, h: float) -> np.ndarray:
     return np.real(np.poly(np.exp(r * h)))
 
 
+def discrete_poles(poles_s, h: float) -> np.ndarray:
+    """The monic polynomial in q^-1 whose roots are e^{s h} for the continuous-time poles ``poles_s`` (complex
+    ones in conjugate pairs), real coefficients."""
+    out = np.array([1.0])
+    for s in poles_s:
+        out = np.convolve(out, [1.0, -np.exp(complex(s) * h)])
+    return np.real(out)
+
+
+@dataclass(frozen=True)
+class DesignChoice:
+    """The loop's design choices, without h (a loop file's ``[design]``): the dominant pair (w_m, z_m) and the
+    observer pair (w_o, z_o) of section 3.2, or explicit continuous-time poles as (re, im) pairs, Am's and the
+    observer's; the poles beyond them go to ``extra_pole`` (:class:`DesignSpec`)."""
+
+    wm_rad_s: float = paper.WM_RAD_S
+    zeta_m: float = paper.ZM
+    wo_rad_s: float = paper.WO_RAD_S
+    zeta_o: float = paper.ZO
+    am_poles: tuple[tuple[float, float], ...] | None = None
+    ao_poles: tuple[tuple[float, float], ...] | None = None
+
+    def spec(self, h: float, extra_pole: float = 0.0) -> "DesignSpec":
+        def poles(pairs):
+            return None if pairs is None else tuple(complex(re, im) for re, im in pairs)
+
+        return DesignSpec(h=h, wm=self.wm_rad_s, zm=self.zeta_m, wo=self.wo_rad_s, zo=self.zeta_o,
+                          extra_pole=extra_pole, am_poles=poles(self.am_poles), ao_poles=poles(self.ao_poles))
+
+
 @dataclass(frozen=True)
 class DesignSpec:
     h: float = paper.H_S
@@ -47,11 +84,16 @@ class DesignSpec:
     zm: float = paper.ZM
     wo: float = paper.WO_RAD_S
     zo: float = paper.ZO
-    extra_pole: float = 0.0  # p_x: where model 2's fifth closed-loop pole goes
+    extra_pole: float = 0.0  # p_x: where the closed-loop poles beyond Am and Ao go (model 2's fifth for n = 2)
     max_condition: float = 1e9  # Sylvester matrix condition number beyond which A and B share a factor
+    # explicit continuous-time poles (complex in conjugate pairs) in place of (wm, zm) and (wo, zo): None, the pairs
+    am_poles: tuple[complex, ...] | None = None
+    ao_poles: tuple[complex, ...] | None = None
 
     @cached_property
     def Am(self) -> np.ndarray:
+        if self.am_poles is not None:
+            return discrete_poles(self.am_poles, self.h)
         return discrete_second_order(self.wm, self.zm, self.h)
 
     @cached_property
@@ -61,31 +103,42 @@ class DesignSpec:
 
     @cached_property
     def Ao(self) -> np.ndarray:
+        """The observer's own poles: ``ao_poles`` or the pair (wo, zo) (before any p_x: :meth:`observer`)."""
+        if self.ao_poles is not None:
+            return discrete_poles(self.ao_poles, self.h)
         return discrete_second_order(self.wo, self.zo, self.h)
 
     @cached_property
-    def _by_nb(self) -> dict:
-        """nb -> (observer, closed loop, observer as floats, closed loop as floats), filled on first use: a dict
-        in the instance, cheaper per sample than an lru_cache that hashes the whole spec at every call."""
+    def _by_degree(self) -> dict:
+        """(n_a, nb) -> (observer, closed loop, observer as floats, closed loop as floats), filled on first use: a
+        dict in the instance, cheaper per sample than an lru_cache that hashes the whole spec at every call."""
         return {}
 
-    def _polynomials(self, nb: int) -> tuple:
-        got = self._by_nb.get(nb)
+    def _polynomials(self, nb: int, n_a: int = 2) -> tuple:
+        got = self._by_degree.get((n_a, nb))
         if got is None:
+            room = n_a + nb - (len(self.Am) - 1)  # the observer's degree: what the Diophantine needs beyond Am
             Ao = self.Ao
-            for _ in range(nb - 2):
+            if room < len(Ao) - 1:
+                if self.ao_poles is not None or room < 0:
+                    raise DesignRefused(
+                        f"the closed loop of a plant of order {n_a} with {nb} numerator coefficients has degree "
+                        f"{n_a + nb}: Am ({len(self.Am) - 1} poles) and the observer ({len(Ao) - 1}) do not fit")
+                # the default pair does not fit: one real pole at the observer's bandwidth, or none
+                Ao = np.array([1.0, -math.exp(-self.wo * self.h)]) if room == 1 else np.array([1.0])
+            for _ in range(room - (len(Ao) - 1)):
                 Ao = np.convolve(Ao, [1.0, -self.extra_pole])
             Ac = np.convolve(self.Am, Ao)
-            got = self._by_nb[nb] = (Ao, Ac, [float(v) for v in Ao], [float(v) for v in Ac])
+            got = self._by_degree[(n_a, nb)] = (Ao, Ac, [float(v) for v in Ao], [float(v) for v in Ac])
         return got
 
-    def observer(self, nb: int) -> np.ndarray:
-        """Ao, times (1 - p_x q^-1) for each closed-loop pole beyond deg Am + deg Ao (one for model 2)."""
-        return self._polynomials(nb)[0]
+    def observer(self, nb: int, n_a: int = 2) -> np.ndarray:
+        """Ao, times (1 - p_x q^-1) for each closed-loop pole beyond deg Am + deg Ao (one for model 2 of n = 2)."""
+        return self._polynomials(nb, n_a)[0]
 
-    def closed_loop(self, nb: int) -> np.ndarray:
-        """Am Ao (1 - p_x q^-1)^(nb - 2): the right-hand side of the Diophantine equation."""
-        return self._polynomials(nb)[1]
+    def closed_loop(self, nb: int, n_a: int = 2) -> np.ndarray:
+        """Am Ao (1 - p_x q^-1)^(n_a + nb - 4): the right-hand side of the Diophantine equation."""
+        return self._polynomials(nb, n_a)[1]
 
 
 @dataclass(frozen=True)
@@ -164,14 +217,15 @@ def diophantine(A, B, Ac, max_condition: float = 1e12) -> tuple[tuple[float, ...
 
 
 def pole_placement(theta, spec: DesignSpec, n_a: int = 2) -> RST:
-    """The RST controller of eq. 22 (model 1) or eq. 23 (model 2) for the estimate theta (eq. 20/21 order)."""
+    """The RST controller of eq. 22 (model 1) or eq. 23 (model 2) for the estimate theta = [a_1..a_n, b_1..b_nb]
+    (eq. 20/21 order), n = ``n_a``."""
     th = [float(v) for v in theta]
     b = th[n_a:]
     b_sum = math.fsum(b)
     if not all(map(math.isfinite, th)) or abs(b_sum) < 1e-6 * max(1.0, sum(map(abs, b))) or abs(b_sum) < 1e-9:
         raise DesignRefused(f"B(1) = {b_sum:.3g} is (nearly) zero: no static gain to design for")
     A = [1.0] + [-v for v in th[:n_a]]
-    _, _, observer, closed_loop = spec._polynomials(len(b))
+    _, _, observer, closed_loop = spec._polynomials(len(b), n_a)
     R, S, cond = diophantine(A, [0.0] + b, closed_loop, spec.max_condition)
     gain = spec.Am_sum / b_sum
     return RST(R, S, tuple(gain * v for v in observer), cond)

@@ -1,11 +1,13 @@
-"""Recursive least squares with forgetting for the ARX models 1 and 2 (section 3.1, eqs. 19-21).
+"""Recursive least squares with forgetting for the ARX models 1 and 2 (section 3.1, eqs. 19-21), for a plant of
+any order n (:class:`ModelStructure`).
 
-Both models share A(q^-1) = 1 - a_1 q^-1 - a_2 q^-2 and differ in the numerator:
+Both models share A(q^-1) = 1 - a_1 q^-1 - ... - a_n q^-n and differ in the numerator:
 
-- model 1, regressor of eq. 20: phi(k) = [y(k-1), y(k-2), u(k-1), u(k-2)],        theta = [a_1, a_2, b_1, b_2]
-- model 2, regressor of eq. 21: phi(k) = [y(k-1), y(k-2), u(k-1), u(k-2), u(k-3)], theta = [a_1, a_2, b_1, b_2, b_3]
+- model 1, eq. 20 for n = 2: phi(k) = [y(k-1) .. y(k-n), u(k-1) .. u(k-n)],     theta = [a_1..a_n, b_1..b_n]
+- model 2, eq. 21 for n = 2: phi(k) = [y(k-1) .. y(k-n), u(k-1) .. u(k-n-1)],   theta = [a_1..a_n, b_1..b_(n+1)]
 
-so that y(k) = phi(k)^T theta. Eq. 11 prints model 1 with a first-order denominator (1 - a_11 q^-1); we read that
+so that y(k) = phi(k)^T theta. Model 2's extra coefficient is the fractional dead time's: eq. 18's numerator
+C adj(qI - Phi) (Gamma_2 + Gamma_3 q^-1) has degree n in q^-1 after the one-sample shift, one more than eq. 10's. Eq. 11 prints model 1 with a first-order denominator (1 - a_11 q^-1); we read that
 as a misprint: the plant is second order, eq. 10 gives a second-order denominator, eq. 20 regresses on y(k-2),
 and the control law of eq. 22 has s_2 y(k-2), which only a second-order A produces. Model 1 is therefore eq. 19's
 denominator with eq. 11's two-term numerator.
@@ -25,14 +27,31 @@ import numpy as np
 
 from canloop import paper
 
+#: the paper's plant order (eq. 1); the default of every ``order`` argument
 N_A = 2
 
 
-def n_b(model: int) -> int:
-    """Number of numerator coefficients: 2 for model 1 (eq. 20), 3 for model 2 (eq. 21)."""
+def n_b(model: int, order: int = N_A) -> int:
+    """Number of numerator coefficients: n for model 1 (eq. 20: 2), n + 1 for model 2 (eq. 21: 3)."""
     if model not in (1, 2):
         raise ValueError(f"model must be 1 or 2, not {model!r}")
-    return 2 if model == 1 else 3
+    return order if model == 1 else order + 1
+
+
+@dataclass(frozen=True)
+class ModelStructure:
+    """The ARX structure of a model for a plant of order n: n_a = n denominator coefficients, n_b numerator ones."""
+
+    n_a: int
+    n_b: int
+
+    @classmethod
+    def of(cls, model: int, order: int = N_A) -> "ModelStructure":
+        return cls(order, n_b(model, order))
+
+    @property
+    def n_params(self) -> int:
+        return self.n_a + self.n_b
 
 
 @dataclass
@@ -44,20 +63,25 @@ class RLSSettings:
     theta0: tuple[float, ...] | None = None
     trace_max: float = 1e4
 
-    def initial_theta(self, model: int) -> np.ndarray:
-        nb = n_b(model)
+    def initial_theta(self, model: int, order: int = N_A) -> np.ndarray:
+        """theta(0) for ``model`` on a plant of order ``order``: ``theta0``, or a model-1 estimate given to model 2
+        (b_(n+1) = 0), or a model-2 estimate given to model 1 (b_(n+1) dropped)."""
+        nb = n_b(model, order)
         if self.theta0 is None:
+            if order != N_A:
+                raise ValueError(f"theta0: no default for a plant of order {order} (the default is the paper's plant)")
             from canloop.plant.model import discrete_parameters, paper_plant
 
             return discrete_parameters(paper_plant(), paper.H_S, 0.0, nb)
         th = np.asarray(self.theta0, float)
-        if th.size == N_A + nb:
+        if th.size == order + nb:
             return th.copy()
-        if th.size == N_A + 2 and nb == 3:  # a model-1 estimate given to model 2: b_3 = 0
+        if th.size == 2 * order and nb == order + 1:  # a model-1 estimate given to model 2: b_(n+1) = 0
             return np.concatenate([th, [0.0]])
-        if th.size == N_A + 3 and nb == 2:  # a model-2 estimate given to model 1: b_3 dropped
-            return th[: N_A + 2].copy()
-        raise ValueError(f"theta0 has {th.size} values; model {model} needs {N_A + nb}")
+        if th.size == 2 * order + 1 and nb == order:  # a model-2 estimate given to model 1: b_(n+1) dropped
+            return th[: 2 * order].copy()
+        raise ValueError(f"theta0 has {th.size} values; model {model} of a plant of order {order} needs "
+                         f"{order + nb}")
 
 
 @dataclass
@@ -66,9 +90,11 @@ class RecursiveLeastSquares:
 
     model: int
     settings: RLSSettings = field(default_factory=RLSSettings)
+    order: int = N_A  # n, the plant's order: n_a = n
 
     def __post_init__(self) -> None:
-        self.theta = self.settings.initial_theta(self.model)
+        self.n_a = int(self.order)
+        self.theta = self.settings.initial_theta(self.model, self.n_a)
         self.P = np.eye(self.theta.size) * self.settings.p0
         self.updates = 0
         self.windup_clamps = 0
@@ -78,9 +104,9 @@ class RecursiveLeastSquares:
         return len(self._theta)
 
     def regressor(self, y_past: list[float], u_past: list[float]) -> list[float]:
-        """phi(k) of eq. 20/21 from y_past = [y(k-1), y(k-2)] and u_past = [u(k-1), u(k-2), ...]."""
-        nb = self.n_params - N_A
-        return list(y_past[:N_A]) + list(u_past[:nb])
+        """phi(k) of eq. 20/21 from y_past = [y(k-1) .. y(k-n)] and u_past = [u(k-1), u(k-2), ...]."""
+        nb = self.n_params - self.n_a
+        return list(y_past[:self.n_a]) + list(u_past[:nb])
 
     def predict(self, phi) -> float:
         return math.fsum(float(p) * t for p, t in zip(phi, self._theta))
@@ -137,12 +163,13 @@ class RecursiveLeastSquares:
         Control*, 1984, sec. 3.7; Astrom & Wittenmark, *Adaptive Control*, sec. 11.4): theta += P c (bound -
         c^T theta) / (c^T P c), c selecting the b's, so the directions the data have pinned down move least.
         Returns True when it projected."""
-        b_sum = math.fsum(self._theta[N_A:])
+        n_a = self.n_a
+        b_sum = math.fsum(self._theta[n_a:])
         if low <= b_sum <= high or not math.isfinite(b_sum):
             return False
         bound = low if b_sum < low else high
-        Pc = [math.fsum(row[N_A:]) for row in self._P]  # P c
-        cPc = math.fsum(Pc[N_A:])
+        Pc = [math.fsum(row[n_a:]) for row in self._P]  # P c
+        cPc = math.fsum(Pc[n_a:])
         if not cPc > 0:
             return False
         step = (bound - b_sum) / cPc

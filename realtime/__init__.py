@@ -3,6 +3,7 @@ wall clock (:mod:`.drivers`), the plant process, the side channels (:mod:`.loopb
 process's main (:mod:`.node_main`), the launcher and the run directory, and the whole loop in one process
 (:mod:`.inprocess`).
 
-May import: the root, plant, busconf, recording, nodes, sim (the experiment configuration and delay sequences).
+May import: the root, plant, busconf, recording, nodes, config (the experiment configuration, the delay sequences
+and the nodes it builds), never sim, the other runtime.
 Imported by: analysis (compare), faults, cli.
 """

@@ -2,7 +2,7 @@
 
 The node logic (:mod:`canloop.nodes.sensor`, :mod:`~canloop.nodes.controller`, :mod:`~canloop.nodes.actuator`) is
 the same objects :func:`canloop.sim.loop.simulate` drives in virtual time, built the same way from the same
-:class:`~canloop.sim.experiment.ExperimentConfig` (:class:`canloop.sim.setup.LoopSetup`), called in the same order for each sample:
+:class:`~canloop.config.experiment.ExperimentConfig` (:class:`canloop.config.setup.LoopSetup`), called in the same order for each sample:
 
 1. sensor, at t_k = k h on the absolute schedule (:meth:`canloop.realtime.clock.Clock.sleep_until`): read y(t_k) from
    the plant's analogue input, ``Sensor.measure``, send the Measurement frame;
@@ -24,7 +24,7 @@ guard); a rejected frame is an event with its reason, never applied. Timing is i
 throughout (``--speed S``: the clock runs S times faster).
 
 Frame loss (``cfg.bus_faults.loss``, ``--loss``): the receiving driver drops, on arrival, the frames the
-simulation's bus drops (:attr:`~canloop.sim.setup.LoopSetup.lost_frames`, one schedule drawn from the seed), so
+simulation's bus drops (:attr:`~canloop.config.setup.LoopSetup.lost_frames`, one schedule drawn from the seed), so
 the emulation loses the same frames as the simulation of the same configuration; each is an ``injected_loss``
 event. The other bus faults are the virtual-time campaign's (:func:`not_emulated`).
 
@@ -54,7 +54,7 @@ from typing import Any, Callable, Protocol
 
 
 from canloop.recording.sink import RecordSink
-from canloop.sim.setup import LoopSetup
+from canloop.config.setup import LoopSetup
 from canloop.nodes.actuator import Actuation
 from canloop.nodes.heartbeat import HeartbeatProducer
 from canloop.busconf.messages import Actuated, Control, Measurement, Substitute
@@ -76,7 +76,7 @@ def heartbeat_period_s(node: str = "Sensor") -> float:
 
 
 def not_emulated(cfg) -> list[str]:
-    """What of an :class:`~canloop.sim.experiment.ExperimentConfig` the wall-clock runtimes do not reproduce
+    """What of an :class:`~canloop.config.experiment.ExperimentConfig` the wall-clock runtimes do not reproduce
     (empty: all of it). Of the bus faults they emulate frame loss (:meth:`_Driver.injected_loss`); duplicates,
     reordering, corruption and intruders are the virtual-time campaign's (the process campaign starts real
     intruder processes instead); the plant effect ``packet_loss_rate`` is the virtual-time shorthand for lost

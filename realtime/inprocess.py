@@ -55,14 +55,14 @@ class InprocessRun:
 def run_inprocess(cfg: Any, speed: float = 10.0, record: str | Path | None = None, *,
                   spin_ns: int = wallclock.DEFAULT_SPIN_NS, start_lead_s: float = 1.0,
                   timeout_s: float | None = None) -> InprocessRun:
-    """Run one experiment (an :class:`~canloop.sim.experiment.ExperimentConfig`) in threads at ``speed``."""
+    """Run one experiment (an :class:`~canloop.config.experiment.ExperimentConfig`) in threads at ``speed``."""
 
     import can
 
     from canloop.busconf.config import load_bus_config
     from canloop.busconf.busio import open_bus
     from canloop.realtime.drivers import POLL_WALL_S, ActuatorDriver, ControllerDriver, SensorDriver
-    from canloop.sim.setup import LoopSetup
+    from canloop.config.setup import LoopSetup
     from canloop.realtime.recorder import FrameListener, MemoryBackend, RecordAssembler
     from canloop.realtime.plant_process import PlantState
 

@@ -59,8 +59,8 @@ def run_node(name: str, run_dir: str) -> int:
         print(f"{name}: launcher {launcher_pid} is gone before start-up; exiting", file=sys.stderr)
         return 1
 
-    from canloop.sim.setup import LoopSetup
-    from canloop.sim.experiment import ExperimentConfig
+    from canloop.config.setup import LoopSetup
+    from canloop.config.experiment import ExperimentConfig
     from canloop.realtime import loopback
 
     setup = LoopSetup(ExperimentConfig.from_json(conf["experiment"], f"{rd.config_path}: experiment"), float(conf["speed"]))

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from canloop import paper
-from canloop.sim.experiment import ExperimentConfig
+from canloop.config.experiment import ExperimentConfig
 from canloop.sim.tables import mean_ci, run_many_with
 
 #: the loops of the comparison: name -> the configuration changes that make it
@@ -51,10 +51,10 @@ def _distribution(spec: str, h: float):
 
 def run_with_cost(cfg: ExperimentConfig, cost: bool = True) -> LoopRun:
     """One adaptive run, and (``cost``) the analytic E[ISE] of the controller its final estimate designs."""
-    from canloop.nodes.design import DesignRefused, DesignSpec, pole_placement
+    from canloop.nodes.design import DesignRefused, pole_placement
     from canloop.sim.cost import analytic_cost, held_distribution
     from canloop.sim.loop import simulate
-    from canloop.sim.setup import LoopSetup, natural_delay_s
+    from canloop.config.setup import LoopSetup, natural_delay_s
 
     tr = simulate(cfg)
     summary = tr.summary()
@@ -66,7 +66,7 @@ def run_with_cost(cfg: ExperimentConfig, cost: bool = True) -> LoopRun:
         floor = setup.buffer_s if setup.buffer_s is not None else natural_delay_s(cfg)
         delays = held_distribution(_distribution(cfg.delay, cfg.h), floor)
         try:
-            rst = pole_placement(tr.design_theta, DesignSpec(h=cfg.h, extra_pole=cfg.extra_pole))
+            rst = pole_placement(tr.design_theta, cfg.design_spec(), cfg.plant.order)
         except DesignRefused:
             rst = None
         if rst is not None:

@@ -36,7 +36,7 @@ import numpy as np
 from canloop.errors import InputError
 from canloop.nodes.design import RST
 from canloop.plant.model import ContinuousPlant, fractional_delay_matrices, zoh
-from canloop.sim.experiment import ExperimentConfig
+from canloop.config.experiment import ExperimentConfig
 
 #: draws and bins of a delay spec's distribution (a histogram with bins of h/GRID_BINS; the draw's
 #: sampling error per bin is below 0.3 % of its probability at 200 000 draws for bins holding 1 %)
@@ -73,7 +73,7 @@ def delay_distribution(spec: str, h: float, bins: int = GRID_BINS, draws: int = 
     """The distribution of a delay spec (``rd100``, ``const:0.1``, ``file:...``, ...) on a grid of ``bins`` cells
     of [0, h): drawn from the spec's own generator, so it is the distribution the simulation draws from. A
     constant is one point. Mass outside [0, h) is an InputError (this model holds delays shorter than h)."""
-    from canloop.sim.delays import parse_delay
+    from canloop.config.delays import parse_delay
 
     values = np.asarray(parse_delay(spec).values(draws, seed, h), float)
     if values.size == 0 or not np.all(np.isfinite(values)):

@@ -19,7 +19,7 @@ from collections.abc import Iterator, Sequence
 
 from canloop import __version__
 from canloop.errors import InputError
-from canloop.sim.experiment import ExperimentConfig
+from canloop.config.experiment import ExperimentConfig
 
 CONNECT_TIMEOUT_S = 5.0
 WORKER_WAIT_S = 30.0
@@ -133,7 +133,7 @@ def _quiet_dask() -> None:
 
 
 # imported once by the fork server, so each worker process starts with the simulation loaded
-FORKSERVER_PRELOAD = ("distributed", "numpy", "scipy", "canloop.sim.sweep", "canloop.sim.loop", "canloop.sim.delays")
+FORKSERVER_PRELOAD = ("distributed", "numpy", "scipy", "canloop.sim.sweep", "canloop.sim.loop", "canloop.config.delays")
 
 
 def _local_cluster(workers: int) -> DaskEngine:

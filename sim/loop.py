@@ -12,7 +12,7 @@ Each sample reads top to bottom in time order (the same order the real processes
 The plant's own effects (saturation, gain, load, sensor bias, packet loss ...: :mod:`canloop.plant.effects`) are
 applied on the true-plant side. Same seed, same result, to the bit.
 
-Faults (issue 5, all off by default; :class:`canloop.sim.experiment.BusFaults`): with any bus fault or intruder
+Faults (issue 5, all off by default; :class:`canloop.config.experiment.BusFaults`): with any bus fault or intruder
 configured, every loop frame is really encoded (DBC layout, AUTOSAR E2E profile 2, sequence counter) and each
 receiver runs the real :class:`canloop.busconf.codec.Receiver` (decode, E2E check, freshness), so a lost,
 duplicated, reordered or corrupted frame, and an intruder's, meets the checks the node processes use. The
@@ -33,8 +33,8 @@ from enum import IntEnum
 
 import numpy as np
 
-from canloop.sim.experiment import LOOP_MESSAGES, ExperimentConfig, diverged, ise_continuous, ise_coverage, ise_sampled
-from canloop.sim.setup import LoopSetup
+from canloop.config.experiment import LOOP_MESSAGES, ExperimentConfig, diverged, ise_continuous, ise_coverage, ise_sampled
+from canloop.config.setup import LoopSetup
 from canloop.nodes.actuator import Actuation
 from canloop.busconf.messages import Control, Measurement, Substitute
 from canloop.plant.integrator import PlantIntegrator
@@ -441,7 +441,7 @@ class _PlainLink:
 
 
 class _FramedLink:
-    """The loop's frames as bytes, with the faults of :class:`canloop.sim.experiment.BusFaults` (see its docstring).
+    """The loop's frames as bytes, with the faults of :class:`canloop.config.experiment.BusFaults` (see its docstring).
 
     ``send`` encodes a node's frame (the sender's own alive counter), decides its faults and returns what the
     receiver gets, as (arrival instant, (can.Message, origin)); ``receive`` runs the receiver's
@@ -539,7 +539,7 @@ class _FramedLink:
         return times
 
     def intrude(self, t: float, bus) -> list:
-        """One intruder frame with Control's identifier (kinds in :class:`canloop.sim.experiment.BusFaults`)."""
+        """One intruder frame with Control's identifier (kinds in :class:`canloop.config.experiment.BusFaults`)."""
         from canloop.busconf.forgery import next_forgery, random_control
 
         kind = self.faults.intruder

@@ -18,7 +18,7 @@ A sweep file::
     [delays]                        # the delay axis: named sequences and families by statistics
     specs = ["rd100", "invgam", "const:0.1", "file:trace.csv"]
     [[delays.grid]]
-    family = "normal"               # uniform, normal, gamma, invgamma (canloop.sim.distributions)
+    family = "normal"               # uniform, normal, gamma, invgamma (canloop.config.distributions)
     mean_s = {start = 0.0, stop = 0.3, num = 10}     # or a list; every mean in [0, h)
     std_s = [0.0, 0.02, 0.04]
     unreachable = "skip"            # or "error" (default): a (mean, std) the family cannot have
@@ -50,9 +50,9 @@ import numpy as np
 
 from canloop import __version__, settings_json
 from canloop.errors import InputError
-from canloop.sim.delays import parse_delay
-from canloop.sim.distributions import FAMILIES, Unreachable, family_spec
-from canloop.sim.experiment import ExperimentConfig, Reference
+from canloop.config.delays import parse_delay
+from canloop.config.distributions import FAMILIES, Unreachable, family_spec
+from canloop.config.experiment import ExperimentConfig, Reference
 
 ROW_SALT = f"canloop {__version__}"
 SWEEP_KEYS = {"seeds", "ref"}

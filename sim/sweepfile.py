@@ -25,7 +25,7 @@ from pathlib import Path
 
 from canloop import __version__
 from canloop.errors import InputError
-from canloop.sim.experiment import ExperimentConfig
+from canloop.config.experiment import ExperimentConfig
 
 FORMAT_VERSION = 1
 META_KEY = b"canloop.sweep"

@@ -16,7 +16,7 @@ from scipy import stats
 
 from canloop import paper
 from canloop.progress import ProgressFn, no_progress
-from canloop.sim.experiment import ExperimentConfig, NodeTiming, Reference, improvement_pct
+from canloop.config.experiment import ExperimentConfig, NodeTiming, Reference, improvement_pct
 from canloop.nodes.identification import RLSSettings
 from canloop.plant.model import discrete_parameters
 

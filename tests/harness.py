@@ -73,7 +73,7 @@ class ActuatorNode:
     def __init__(self, delay: str = "const:0.01", codec: Any = None) -> None:
         from canloop.realtime.drivers import ActuatorDriver, LoopSetup
         from canloop.recording.sink import NullSink
-        from canloop.sim.experiment import ExperimentConfig
+        from canloop.config.experiment import ExperimentConfig
 
         self.clock, self.plant = VirtualClock(), PlantInput()
         self.driver = ActuatorDriver(LoopSetup(ExperimentConfig(delay=delay)), self.clock, None, self.plant,

@@ -20,7 +20,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _good_recording(path: Path) -> Path:
-    from canloop.sim.experiment import ExperimentConfig
+    from canloop.config.experiment import ExperimentConfig
     from canloop.recording.mcapfile import record_trace
     from canloop.sim.loop import simulate
 

@@ -14,8 +14,8 @@ import pytest
 
 from canloop.analysis.compare import compare_recording
 from canloop.errors import InputError
-from canloop.sim.experiment import ExperimentConfig
-from canloop.sim.setup import LoopSetup
+from canloop.config.experiment import ExperimentConfig
+from canloop.config.setup import LoopSetup
 from canloop.recording.mcapfile import Recorder, read_recording
 from canloop.sim.loop import simulate
 from harness import canloop, plant_output_at
@@ -186,7 +186,7 @@ def test_a_non_default_configuration_is_recorded_whole_and_re_simulated_as_itsel
     simulation is that simulation, to the bit."""
     from canloop.plant.effects import PlantEffects
     from canloop.recording.mcapfile import record_trace
-    from canloop.sim.experiment import BusFaults
+    from canloop.config.experiment import BusFaults
 
     cfg = ExperimentConfig(seed=3, effects=PlantEffects(gain_ratio=1.5), bus_faults=BusFaults(loss=0.1, seed=3))
     trace = simulate(cfg)

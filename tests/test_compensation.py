@@ -20,9 +20,9 @@ from canloop.plant.delay_dependence import (
     numerator,
 )
 from canloop.plant.model import discrete_parameters, fractional_delay_matrices, paper_plant, zoh
-from canloop.sim.experiment import ExperimentConfig
+from canloop.config.experiment import ExperimentConfig
 from canloop.sim.loop import simulate
-from canloop.sim.setup import LoopSetup, default_buffer_s, natural_delay_s
+from canloop.config.setup import LoopSetup, default_buffer_s, natural_delay_s
 
 H = 0.33
 PLANT = paper_plant()
@@ -178,7 +178,7 @@ def test_measured_from_a_wrong_start_learns_the_delay_dependence_in_closed_loop(
 
 
 def test_a_lost_control_frame_is_never_fed_to_the_measured_identifier():
-    from canloop.sim.experiment import BusFaults
+    from canloop.config.experiment import BusFaults
 
     cfg = ExperimentConfig(delay="invgam", compensator="measured",
                            bus_faults=BusFaults(loss=1.0, messages=("Control",), window_s=(20.0, 20.5)))

@@ -18,7 +18,7 @@ from canloop.nodes.identification import n_b
 from canloop.plant.model import discrete_parameters
 from canloop.sim.cost import (DelayDistribution, analytic_cost, closed_loop, delay_distribution,
                               frozen_loop_outputs, rst_from_json)
-from canloop.sim.experiment import ExperimentConfig, ise_sampled
+from canloop.config.experiment import ExperimentConfig, ise_sampled
 
 CFG = ExperimentConfig()
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from canloop import paper
-from canloop.sim.delays import parse_delay
+from canloop.config.delays import parse_delay
 from canloop.errors import InputError
 
 H = paper.H_S

@@ -421,8 +421,8 @@ def test_a_sample_without_a_control_value_is_read_as_the_last_u_held(tmp_path, c
     so nothing is hidden (cause none), and the ranking's measured loss is exactly their share."""
     from canloop.analysis.diagnose_data import read_measured
     from canloop.cli.app import main
-    from canloop.sim.experiment import BusFaults, ExperimentConfig
-    from canloop.sim.setup import LoopSetup
+    from canloop.config.experiment import BusFaults, ExperimentConfig
+    from canloop.config.setup import LoopSetup
 
     path = tmp_path / "lossy.mcap"
     assert main(["sim", "--delay", "ref", "--seed", "3", "--loss", "0.15", "--loss-messages", "Measurement",

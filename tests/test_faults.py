@@ -13,7 +13,7 @@ import pytest
 
 from canloop.busconf.canbus import PeriodicSource, frame_time_s
 from canloop.cli.app import main
-from canloop.sim.experiment import BusFaults, ExperimentConfig
+from canloop.config.experiment import BusFaults, ExperimentConfig
 from canloop.nodes.actuator import Actuator, WatchdogSettings
 from canloop.busconf.messages import Control
 from canloop.plant.integrator import PlantIntegrator

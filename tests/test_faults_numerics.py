@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from canloop.sim.experiment import BusFaults, ExperimentConfig, Reference
+from canloop.config.experiment import BusFaults, ExperimentConfig, Reference
 from canloop.nodes.actuator import WatchdogSettings
 from canloop.nodes.design import DesignRefused, DesignSpec, pole_placement
 from canloop.nodes.identification import RecursiveLeastSquares, RLSSettings

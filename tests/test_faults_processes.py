@@ -7,7 +7,7 @@ import math
 
 import pytest
 
-from canloop.sim.experiment import ExperimentConfig
+from canloop.config.experiment import ExperimentConfig
 from canloop.faults.processes import _free_port, run_process_scenarios
 
 pytestmark = pytest.mark.processes

@@ -193,7 +193,7 @@ def _write(text: str | bytes, suffix: str) -> Path:
 @given(st.one_of(csv_text, st.lists(st.floats(0, 2), min_size=1, max_size=20).map(
     lambda v: "\n".join(map(repr, v)))))
 def test_delay_file_reader(text):
-    from canloop.sim.delays import parse_delay
+    from canloop.config.delays import parse_delay
 
     path = _write(text, ".csv")
     try:
@@ -246,7 +246,7 @@ def test_diagnose_csv_reader(text):
 
 @pytest.fixture(scope="module")
 def recording_bytes(tmp_path_factory) -> bytes:
-    from canloop.sim.experiment import ExperimentConfig
+    from canloop.config.experiment import ExperimentConfig
     from canloop.recording.mcapfile import record_trace
     from canloop.sim.loop import simulate
 

@@ -11,9 +11,9 @@ import pytest
 
 from canloop.cli.app import main
 from canloop.errors import InputError
-from canloop.sim.experiment import BusFaults, ExperimentConfig
+from canloop.config.experiment import BusFaults, ExperimentConfig
 from canloop.sim.loop import simulate
-from canloop.sim.setup import LoopSetup
+from canloop.config.setup import LoopSetup
 
 
 def _lost_in_trace(tr) -> dict[str, np.ndarray]:

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from canloop.realtime import clock as wallclock
-from canloop.sim.experiment import ExperimentConfig, ise_sampled
+from canloop.config.experiment import ExperimentConfig, ise_sampled
 from canloop.plant.integrator import PlantIntegrator
 from canloop.plant.model import paper_plant
 from canloop.realtime.plant_process import PlantState
@@ -110,7 +110,7 @@ def test_the_controller_is_the_same_object_as_the_simulations_whatever_the_timin
     theta to the bit. (How close the emulation's ISE comes to the simulation's depends on the machine's load:
     `canloop compare` and benchmarks/bench_timing.py report it.)"""
     from canloop.busconf.messages import Measurement
-    from canloop.sim.setup import LoopSetup
+    from canloop.config.setup import LoopSetup
 
     cfg, _, rec, trace = inprocess_run
     controller = LoopSetup(cfg).controller()
@@ -338,7 +338,7 @@ def test_actuator_driver_trips_its_watchdog_and_recovers():
     from canloop.busconf.messages import Control
     from canloop.realtime.drivers import ActuatorDriver
     from canloop.realtime.recorder import MemoryBackend
-    from canloop.sim.setup import LoopSetup
+    from canloop.config.setup import LoopSetup
 
     cfg = ExperimentConfig(delay="const:0.1", duration_s=4.0,
                            watchdog=WatchdogSettings(periods=2, action="safe", safe_value=-0.25))
@@ -379,7 +379,7 @@ def test_actuator_driver_writes_the_controllers_substitute_when_it_trips():
     from canloop.nodes.actuator import WatchdogSettings
     from canloop.realtime.drivers import ActuatorDriver
     from canloop.realtime.recorder import MemoryBackend
-    from canloop.sim.setup import LoopSetup
+    from canloop.config.setup import LoopSetup
 
     cfg = ExperimentConfig(delay="const:0.1", duration_s=4.0, watchdog=WatchdogSettings(periods=2, action="substitute"))
     setup = LoopSetup(cfg, speed=20.0)

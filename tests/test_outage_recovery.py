@@ -15,7 +15,7 @@ from canloop.faults.campaign import SCENARIOS, SUPERVISED_WATCHDOG, WATCHDOG, ca
 from canloop.nodes.actuator import Actuator, WatchdogSettings
 from canloop.nodes.controller import AdaptiveController
 from canloop.nodes.identification import N_A
-from canloop.sim.experiment import ExperimentConfig
+from canloop.config.experiment import ExperimentConfig
 from canloop.sim.loop import simulate
 
 SCENARIO = {s.name: s for s in SCENARIOS}

@@ -201,8 +201,8 @@ def test_restart_brings_a_killed_controller_back_from_its_last_estimate(tmp_path
     # before it updates), and that is not the nominal model a re-initialised controller would start from
     import numpy as np
 
-    from canloop.sim.experiment import ExperimentConfig
-    from canloop.sim.setup import LoopSetup
+    from canloop.config.experiment import ExperimentConfig
+    from canloop.config.setup import LoopSetup
 
     by_k = {s["k"]: s for s in rec.samples}
     saved = by_k[restarts[0]["detail"]["estimate_k"]]["theta"]
@@ -456,8 +456,8 @@ RIG_CONDITIONS = [pytest.param(flags, injected, truth, id=name)
 def test_the_rigs_injected_condition_is_diagnosed_from_its_recording(tmp_path, flags, injected, truth):
     import json
 
-    from canloop.sim.experiment import ExperimentConfig
-    from canloop.sim.setup import LoopSetup
+    from canloop.config.experiment import ExperimentConfig
+    from canloop.config.setup import LoopSetup
 
     run_dir = tmp_path / "runs" / "rig"
     proc = canloop_run(run_dir, "--speed", f"{RIG_SPEED:g}", *diagnose_cases.rig_flags(flags))

@@ -65,7 +65,7 @@ import pytest
 from scipy import signal
 
 from canloop import paper
-from canloop.sim.experiment import ExperimentConfig, Reference, improvement_pct
+from canloop.config.experiment import ExperimentConfig, Reference, improvement_pct
 from canloop.sim.loop import simulate
 from canloop.sim.tables import improvement_ci, mean_ci, paper_table, run_many
 

@@ -134,7 +134,7 @@ def test_a_recorder_session_writes_the_pinned_messages(tmp_path):
 
 def test_a_virtual_time_recording_writes_the_pinned_messages(tmp_path):
     from canloop.recording.mcapfile import record_trace
-    from canloop.sim.experiment import ExperimentConfig
+    from canloop.config.experiment import ExperimentConfig
     from canloop.sim.loop import simulate
 
     path = record_trace(simulate(ExperimentConfig(delay="rd100", duration_s=3.0, seed=5)), tmp_path / "vt.mcap")

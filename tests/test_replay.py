@@ -302,7 +302,7 @@ def test_human_output_names_the_figures(synthetic, capsys):
 
 def test_replay_of_a_simulated_run_agrees_with_the_simulation(tmp_path, capsys):
     """The virtual-time simulation scores its own run; replay, from the recording alone, must agree."""
-    from canloop.sim.experiment import ExperimentConfig
+    from canloop.config.experiment import ExperimentConfig
     from canloop.recording.mcapfile import record_trace
     from canloop.sim.loop import simulate
 

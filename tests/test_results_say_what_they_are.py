@@ -15,7 +15,7 @@ from harness import canloop
 from canloop.cli.app import main
 
 from canloop.recording.mcapfile import record_trace
-from canloop.sim.experiment import ExperimentConfig, ise_coverage
+from canloop.config.experiment import ExperimentConfig, ise_coverage
 from canloop.sim.loop import simulate
 
 

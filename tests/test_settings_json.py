@@ -16,7 +16,7 @@ from canloop.nodes.actuator import WatchdogSettings
 from canloop.nodes.identification import RLSSettings
 from canloop.plant.effects import PlantEffects
 from canloop.plant.model import ContinuousPlant
-from canloop.sim.experiment import CONFIG_VERSION, BusFaults, ExperimentConfig, NodeTiming, Reference, legacy_note
+from canloop.config.experiment import CONFIG_VERSION, BusFaults, ExperimentConfig, NodeTiming, Reference, legacy_note
 
 finite = st.floats(-1e6, 1e6, allow_nan=False, allow_infinity=False)
 positive = st.floats(1e-3, 1e3, allow_nan=False, allow_infinity=False)

@@ -7,7 +7,7 @@ import pytest
 
 from canloop import paper
 from canloop.cli.app import main
-from canloop.sim.experiment import ExperimentConfig, NodeTiming
+from canloop.config.experiment import ExperimentConfig, NodeTiming
 from canloop.plant.effects import PlantEffects
 from canloop.sim.loop import simulate
 
@@ -65,7 +65,7 @@ def test_saturation_keeps_u_bounded_and_loop_finite():
 
 
 def test_long_run_without_excitation_stays_finite():
-    from canloop.sim.experiment import Reference
+    from canloop.config.experiment import Reference
 
     cfg = ExperimentConfig(model=2, delay="ref", duration_s=2000.0, reference=Reference("step", amplitude=0.0))
     tr = simulate(cfg)
@@ -214,7 +214,7 @@ def test_cli_sim_plot_shows_the_run(tmp_path, capsys, saved_figures):
 
 
 def test_cli_table_plots_are_the_papers_figures_of_the_runs(tmp_path, capsys, saved_figures):
-    from canloop.sim.delays import parse_delay
+    from canloop.config.delays import parse_delay
 
     assert main(["table", "--seeds", "1", "--workers", "1", "--plots", str(tmp_path / "table"), "--json"]) == 0
     doc = json.loads(capsys.readouterr().out)

@@ -16,7 +16,7 @@ from canloop.faults.campaign import SCENARIOS, run_campaign, run_scenario
 from canloop.nodes.actuator import Actuator
 from canloop.nodes.controller import AdaptiveController, ControllerSettings
 from canloop.nodes.identification import RecursiveLeastSquares
-from canloop.sim.experiment import BusFaults, ExperimentConfig, Reference
+from canloop.config.experiment import BusFaults, ExperimentConfig, Reference
 from canloop.sim.loop import simulate
 
 SCENARIO = {s.name: s for s in SCENARIOS}

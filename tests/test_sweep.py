@@ -16,10 +16,10 @@ from scipy import integrate, stats
 from canloop import __version__
 from canloop.cli.app import main
 from canloop.errors import InputError
-from canloop.sim.delays import parse_delay
-from canloop.sim.distributions import FAMILIES, Unreachable
+from canloop.config.delays import parse_delay
+from canloop.config.distributions import FAMILIES, Unreachable
 from canloop.sim.engine import Engine
-from canloop.sim.experiment import ExperimentConfig, Reference
+from canloop.config.experiment import ExperimentConfig, Reference
 from canloop.sim.sweep import MEASURED_COLUMNS, execute, spec_from_document
 from canloop.sim.sweepfile import SweepFile, read_config
 

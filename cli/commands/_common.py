@@ -67,7 +67,7 @@ def model_number(text: str) -> int:
 
 def add_experiment_arguments(p: argparse.ArgumentParser, duration: bool = True) -> None:
     """The experiment's own options, the same in ``canloop sim``, ``canloop run`` and ``canloop faults`` (the fields
-    of :class:`canloop.sim.experiment.ExperimentConfig` they give: model, delay, seed, and duration_s unless the
+    of :class:`canloop.config.experiment.ExperimentConfig` they give: model, delay, seed, and duration_s unless the
     command fixes it)."""
     p.add_argument("--model", type=model_number, default=2, help="1: eq. 20 regressor, 2: eq. 21 (default 2)")
     p.add_argument("--delay", default="rd100", help="ref, rd75, rd100, norm, gam, invgam, const:S, file:PATH[#COL] "
@@ -85,7 +85,7 @@ def add_u_limit_argument(p: argparse.ArgumentParser) -> None:
 
 
 def add_reading_arguments(p: argparse.ArgumentParser) -> None:
-    """The paper's unstated experiment readings a user may change (see canloop.sim.experiment)."""
+    """The paper's unstated experiment readings a user may change (see canloop.config.experiment)."""
     p.add_argument("--ise", choices=("sampled", "continuous"), default="sampled", help="ISE definition")
     p.add_argument(
         "--reference",
@@ -119,7 +119,7 @@ def compensator_fields(args) -> dict:
 
 
 def message_list(text: str) -> tuple[str, ...]:
-    from canloop.sim.experiment import LOOP_MESSAGES
+    from canloop.config.experiment import LOOP_MESSAGES
 
     names = tuple(n.strip() for n in text.split(",") if n.strip())
     bad = [n for n in names if n not in LOOP_MESSAGES]
@@ -132,7 +132,7 @@ def message_list(text: str) -> tuple[str, ...]:
 def add_condition_arguments(p: argparse.ArgumentParser) -> None:
     """Conditions injected into the loop (issue 12), the same in ``canloop sim`` and ``canloop run``: effects of
     the true plant the nominal model does not hold (:class:`canloop.plant.effects.PlantEffects`, applied by the
-    simulation and by the plant process) and frame loss (:class:`canloop.sim.experiment.BusFaults`, applied by
+    simulation and by the plant process) and frame loss (:class:`canloop.config.experiment.BusFaults`, applied by
     the simulation's bus and by the receiving node processes). All off by default; stored in the configuration,
     so the run directory and the recording carry them."""
     g = p.add_argument_group("injected conditions (all off by default; the recording's configuration holds them)")
@@ -155,7 +155,7 @@ def condition_fields(args) -> dict:
     """The ExperimentConfig fields the injected-condition options give (``effects``, ``bus_faults``)."""
     from canloop.errors import InputError
     from canloop.plant.effects import PlantEffects
-    from canloop.sim.experiment import BusFaults
+    from canloop.config.experiment import BusFaults
 
     if args.loss_messages is not None and args.loss is None:
         raise InputError("--loss-messages: it says which frames --loss drops; give --loss P too")

@@ -30,14 +30,14 @@ def _controller(source: str):
 
     from canloop.errors import InputError
     from canloop.sim.cost import rst_from_json
-    from canloop.sim.experiment import ExperimentConfig
+    from canloop.config.experiment import ExperimentConfig
 
     path = Path(source)
     if not path.is_file():
         raise InputError(f"--controller {source}: no such file (a .mcap recording or a JSON controller file)")
     head = path.read_bytes()[:8]
     if head.startswith(b"\x89MCAP"):
-        from canloop.nodes.design import DesignRefused, DesignSpec, pole_placement
+        from canloop.nodes.design import DesignRefused, pole_placement
         from canloop.recording.mcapfile import read_recording
 
         rec = read_recording(path)
@@ -55,9 +55,9 @@ def _controller(source: str):
             delays = [round(float(s["actuation_delay_s"]), 6) for s in sorted(rec.samples, key=lambda s: s["k"])
                       if s.get("actuation_delay_s") is not None and int(s["k"]) <= last - 2
                       and 0 <= float(s["actuation_delay_s"]) < cfg.h]
-            theta = expected_model(theta, delay_moments(delays, cfg.h, cfg.rls.forgetting))
+            theta = expected_model(theta, delay_moments(delays, cfg.h, cfg.rls.forgetting), n_a=cfg.plant.order)
         try:
-            rst = pole_placement(theta, DesignSpec(h=cfg.h, extra_pole=cfg.extra_pole))
+            rst = pole_placement(theta, cfg.design_spec(), cfg.plant.order)
         except DesignRefused as err:
             raise InputError(f"--controller {source}: its final estimate admits no design ({err})") from None
         return rst, cfg, f"the final estimate of {path} (sample {len(thetas) - 1})"
@@ -81,7 +81,7 @@ def run(args) -> int:
     delays = delay_distribution(args.delay, cfg.h)
     if cfg.compensator == "buffered":  # the plant sees max(d, tau): the actuator held u(k) to t_k + d
         from canloop.sim.cost import held_distribution
-        from canloop.sim.setup import LoopSetup
+        from canloop.config.setup import LoopSetup
 
         d = LoopSetup(cfg).buffer_s
         delays = held_distribution(delays, d)

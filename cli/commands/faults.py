@@ -34,9 +34,9 @@ def add_arguments(p) -> None:
 def run(args) -> int:
     import math
 
-    from canloop.sim.delays import parse_delay
+    from canloop.config.delays import parse_delay
     from canloop.errors import InputError
-    from canloop.sim.experiment import ExperimentConfig
+    from canloop.config.experiment import ExperimentConfig
     from canloop.faults.campaign import SCENARIOS, render_table, run_campaign
     from canloop.faults.processes import PROCESS_SCENARIOS
 

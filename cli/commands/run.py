@@ -89,11 +89,11 @@ def run(args) -> int:
     from pathlib import Path
 
     from canloop.busconf.config import config_from_args
-    from canloop.sim.delays import parse_delay
+    from canloop.config.delays import parse_delay
     from canloop.errors import InputError
-    from canloop.sim.experiment import ExperimentConfig
+    from canloop.config.experiment import ExperimentConfig
     from canloop.realtime.launcher import Launcher, default_run_dir, runs_root
-    from canloop.sim.setup import LoopSetup
+    from canloop.config.setup import LoopSetup
     from canloop.realtime.clock import parse_cpu_list
 
     parse_delay(args.delay)  # a bad spec fails here, before anything is started
@@ -159,7 +159,7 @@ def run(args) -> int:
 def report(result, setup, bus) -> dict:
     """The run's summary: outcome, nodes (exit status, CPU), and what the recording says (canloop replay's
     figures) next to the virtual-time simulation of the same model, delay and seed."""
-    from canloop.sim.experiment import ise_coverage
+    from canloop.config.experiment import ise_coverage
     from canloop.sim.loop import simulate
 
     doc = {
@@ -247,7 +247,7 @@ def human(doc: dict) -> str:
     ise = "-" if doc["ise"] is None else f"{doc['ise']:.4f}"
     startup = "" if doc.get("startup_s") is None else f", of which {doc['startup_s']:.1f} s start-up until t = 0"
     lines.append(f"outcome     {doc['outcome']} ({doc['wall_s']:.1f} s of wall time{startup})")
-    from canloop.sim.experiment import ise_partial_note
+    from canloop.config.experiment import ise_partial_note
 
     partial = ""
     if doc["ise_coverage"] is not None:

@@ -17,7 +17,7 @@ def add_arguments(p) -> None:
 def run(args) -> int:
 
     from canloop import paper
-    from canloop.sim.delays import parse_delay
+    from canloop.config.delays import parse_delay
 
     out = plots_dir(args.plots)
     rows = []

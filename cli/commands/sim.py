@@ -34,8 +34,8 @@ def add_arguments(p) -> None:
 def run(args) -> int:
     from pathlib import Path
 
-    from canloop.sim.delays import parse_delay
-    from canloop.sim.experiment import DIVERGED_FACTOR, ExperimentConfig, Reference, ise_partial_note
+    from canloop.config.delays import parse_delay
+    from canloop.config.experiment import DIVERGED_FACTOR, ExperimentConfig, Reference, ise_partial_note
     from canloop.sim.loop import simulate
 
     parse_delay(args.delay)  # a bad spec fails here, before anything is written
@@ -50,7 +50,7 @@ def run(args) -> int:
         **compensator_fields(args),
         **condition_fields(args),
     )
-    from canloop.sim.setup import LoopSetup
+    from canloop.config.setup import LoopSetup
 
     setup = LoopSetup(cfg)  # a buffer beyond the period, a sequence the compensator cannot hold: fails here
     record = None if args.record is None else Path(args.record)

@@ -29,7 +29,7 @@ def _fmt_ci(lo_hi) -> str:
 
 def run(args) -> int:
     from canloop.progress import TerminalProgress
-    from canloop.sim.experiment import ExperimentConfig, Reference
+    from canloop.config.experiment import ExperimentConfig, Reference
     from canloop.sim.tables import paper_table, sensitivity_table
 
     base = ExperimentConfig(ise_definition=args.ise, reference=Reference.parse(args.reference))

@@ -25,7 +25,7 @@ from canloop.errors import InputError
 from canloop.nodes.actuator import WatchdogSettings
 from canloop.nodes.compensation import COMPENSATORS
 from canloop.nodes.controller import ControllerSettings
-from canloop.nodes.design import DesignSpec
+from canloop.nodes.design import DesignChoice
 from canloop.nodes.identification import RLSSettings
 from canloop.plant.effects import PlantEffects
 from canloop.plant.model import ContinuousPlant, paper_plant
@@ -200,6 +200,7 @@ class ExperimentConfig:
     ise_window_s: tuple[float, float] = paper.ISE_WINDOW_S
     rls: RLSSettings = field(default_factory=RLSSettings)
     extra_pole: float = 0.0
+    design: DesignChoice = field(default_factory=DesignChoice)  # the closed-loop and observer poles (section 3.2)
     u_limit: float | None = None
     timing: NodeTiming = field(default_factory=NodeTiming)
     bitrate_bps: int = 500_000
@@ -277,17 +278,22 @@ class ExperimentConfig:
             from canloop.nodes.identification import n_b
             from canloop.plant.model import discrete_parameters
 
-            theta0 = discrete_parameters(self.plant, self.h, 0.0, n_b(self.model))
+            theta0 = discrete_parameters(self.plant, self.h, 0.0, n_b(self.model, self.plant.order))
             rls = replace(rls, theta0=tuple(float(v) for v in theta0))
         return ControllerSettings(
             model=self.model,
+            order=self.plant.order,
             rls=rls,
-            design=DesignSpec(h=self.h, extra_pole=self.extra_pole),
+            design=self.design_spec(),
             u_limit=self.u_limit,
             acknowledged=self.acknowledge,
             watchdog=self.watchdog,
             measurement_timeout_s=self.measurement_timeout_s,
         )
+
+    def design_spec(self):
+        """The pole placement's specification for this loop (:class:`canloop.nodes.design.DesignSpec`)."""
+        return self.design.spec(self.h, self.extra_pole)
 
     def with_(self, **changes) -> "ExperimentConfig":
         return replace(self, **changes)

@@ -2,7 +2,7 @@
 
 The virtual-time runtime (:func:`canloop.sim.loop.simulate`) and the real-process runtime
 (:mod:`canloop.realtime.drivers`) build their sensor, controller and actuator here, from the same
-:class:`~canloop.sim.experiment.ExperimentConfig`, and share the rules that depend on the experiment's length
+:class:`~canloop.config.experiment.ExperimentConfig`, and share the rules that depend on the experiment's length
 (:meth:`LoopSetup.counts_as_outage`).
 
 The compensator (``cfg.compensator``, :data:`canloop.nodes.compensation.COMPENSATORS`) decides which controller and
@@ -25,7 +25,7 @@ from canloop.nodes.actuator import Actuator
 from canloop.nodes.compensation import COMPENSATORS, BufferedActuator, MeasuredDelayController
 from canloop.nodes.controller import AdaptiveController
 from canloop.nodes.sensor import Sensor
-from canloop.sim.experiment import ExperimentConfig
+from canloop.config.experiment import ExperimentConfig
 
 #: draws of a delay spec's generator for the buffer's percentile (independent of the run's seed)
 BUFFER_DRAWS = 200_000
@@ -36,7 +36,7 @@ BUFFER_MARGIN_S = 1e-4
 @functools.lru_cache(maxsize=64)
 def delay_percentile(spec: str, h: float, percentile: float) -> float:
     """The percentile of a delay spec's distribution, from BUFFER_DRAWS draws of its own generator (seed 0)."""
-    from canloop.sim.delays import parse_delay
+    from canloop.config.delays import parse_delay
 
     draws = parse_delay(spec).values(BUFFER_DRAWS, 0, h)
     return float(np.percentile(draws, percentile, method="higher"))
@@ -72,7 +72,7 @@ class LoopSetup:
     speed: float = 1.0
 
     def __post_init__(self) -> None:
-        from canloop.sim.delays import parse_delay
+        from canloop.config.delays import parse_delay
 
         if not (math.isfinite(self.speed) and self.speed > 0):
             raise ValueError(f"speed must be a finite number > 0, got {self.speed!r}")
@@ -112,7 +112,7 @@ class LoopSetup:
     @cached_property
     def lost_frames(self) -> dict[str, np.ndarray]:
         """The loop frames the bus fault ``cfg.bus_faults.loss`` drops, per message a boolean array over k
-        (:meth:`~canloop.sim.experiment.BusFaults.loss_schedule`); empty without loss."""
+        (:meth:`~canloop.config.experiment.BusFaults.loss_schedule`); empty without loss."""
         faults = self.cfg.bus_faults
         return faults.loss_schedule(self.n, self.h) if faults.loss else {}
 
@@ -166,7 +166,7 @@ def _buffered_controller(setup: LoopSetup) -> AdaptiveController:
         from canloop.nodes.identification import n_b
         from canloop.plant.model import discrete_parameters
 
-        theta0 = discrete_parameters(cfg.plant, cfg.h, setup.buffer_s, n_b(cfg.model))
+        theta0 = discrete_parameters(cfg.plant, cfg.h, setup.buffer_s, n_b(cfg.model, cfg.plant.order))
         settings = replace(settings, rls=replace(settings.rls, theta0=tuple(float(v) for v in theta0)))
     return AdaptiveController(settings, cfg.reference)
 

@@ -1,7 +1,7 @@
 """Delay families by their statistics: a distribution truncated to [0, h) whose mean and std are given.
 
 The paper gives its delay sequences only as Table 1's mean and std and the shape of figures 2-4
-(:mod:`canloop.sim.delays`). A sweep asks the same question for any (mean, std): each family here is solved for
+(:mod:`canloop.config.delays`). A sweep asks the same question for any (mean, std): each family here is solved for
 the parameters whose *truncated* distribution on [0, h) has exactly that mean and std (as ``gam`` and ``invgam``
 are solved for Table 1), or says that the family cannot reach it.
 
@@ -20,7 +20,7 @@ numbers per (family, seed), so two cells of a map with the same seed see the sam
 different quantile functions (common random numbers: the difference between neighbouring cells is the
 distribution's, not the draw's). Reproducible to the bit: numpy PCG64 seeded from (seed, family name).
 
-Spec strings (:func:`canloop.sim.delays.parse_delay`): ``FAMILY:MEAN,STD`` in seconds, e.g. ``normal:0.165,0.04``.
+Spec strings (:func:`canloop.config.delays.parse_delay`): ``FAMILY:MEAN,STD`` in seconds, e.g. ``normal:0.165,0.04``.
 """
 
 from __future__ import annotations

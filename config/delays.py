@@ -20,7 +20,7 @@ Shapes (figures 2-4) and statistics (Table 1, defined in :mod:`canloop.paper`):
 - ``file:PATH`` or ``file:PATH#COLUMN``: a measured trace, one value per line, or a CSV column (by header name);
   seconds. A trace shorter than the run is repeated from its start (said in ``describe``).
 - ``FAMILY:MEAN,STD`` (``uniform``, ``normal``, ``gamma``, ``invgamma``; seconds): a family of
-  :mod:`canloop.sim.distributions` truncated to [0, h) with exactly that mean and std (the sweeps' delay axis);
+  :mod:`canloop.config.distributions` truncated to [0, h) with exactly that mean and std (the sweeps' delay axis);
   a mean outside [0, h) or a std the family cannot reach with that mean is an :class:`InputError`.
 
 The paper's distribution parameters are not published beyond Table 1, so the moments of Table 1 are the spec.
@@ -38,7 +38,7 @@ import numpy as np
 
 from canloop import paper
 from canloop.errors import InputError
-from canloop.sim.distributions import FAMILIES, check_statistics, family_spec, seeded_rng, solve_truncated_gamma
+from canloop.config.distributions import FAMILIES, check_statistics, family_spec, seeded_rng, solve_truncated_gamma
 
 SPEC_HELP = ("ref, rd75, rd100, norm, gam, invgam, const:SECONDS, file:PATH[#COLUMN] or FAMILY:MEAN,STD "
              f"(seconds; FAMILY one of {', '.join(FAMILIES)})")
@@ -62,7 +62,7 @@ def _truncated(draw, n: int, low: float, high: float) -> np.ndarray:
 
 def _truncated_gamma_parameters(mean_s: float, std_s: float, upper_s: float) -> tuple[float, float]:
     """Gamma (shape, scale) whose truncation to [0, upper) has the given mean and std (Table 1's, for ``gam``
-    and ``invgam``): :func:`canloop.sim.distributions.solve_truncated_gamma`, the sweep families' solver."""
+    and ``invgam``): :func:`canloop.config.distributions.solve_truncated_gamma`, the sweep families' solver."""
     return solve_truncated_gamma(float(mean_s), float(std_s), float(upper_s))[0]
 
 

@@ -1,0 +1,12 @@
+"""The configuration of an experiment, grouped, and what every runtime derives from it.
+
+- :mod:`.loop`: the loop (plant of any order, h, design, identification, reference, ISE window, duration) and
+  the loop file (TOML) that every command reads with ``--loop``;
+- :mod:`.experiment`: :class:`~.experiment.ExperimentConfig`, one experiment: the loop, the model, the delays,
+  the bus, the faults, the supervision and the compensation, with its one serialisation;
+- :mod:`.delays`, :mod:`.distributions`: the delay sequences of section 4 and the delay families;
+- :mod:`.setup`: :class:`~.setup.LoopSetup`, the nodes every runtime builds from a configuration.
+
+May import: the root, plant, busconf, nodes. Imported by: the two runtimes (sim, realtime), which take their
+configuration from here and not from each other, and everything above them.
+"""
