@@ -39,6 +39,8 @@ QUANTITIES = ("y", "u", "delay", "theta", "tau_injected")
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("file", metavar="FILE.mcap", help="a recording made by scripts/up.sh / canloop run")
+    parser.add_argument("--loop", metavar="FILE.toml", default=None,
+                        help="check that the recording was made with this loop file (default: its own loop)")
     parser.add_argument("--json", action="store_true", help="print one JSON document (every sample) on stdout")
     parser.add_argument("--top", type=int, default=10, metavar="N",
                         help="show the N samples where y differs most (default 10)")
@@ -273,6 +275,7 @@ def run(args: argparse.Namespace) -> int:
     import sys
 
     from canloop.errors import InputError
+    from canloop.config.loop import check_recording
     from canloop.recording.mcapfile import read_recording
 
     if args.top < 1:
@@ -283,7 +286,9 @@ def run(args: argparse.Namespace) -> int:
         if not (math.isfinite(value) and value >= 0):
             raise InputError(f"--tol-{name} {value}: must be a finite number >= 0")
         tolerances[name] = value
-    doc = compare_recording(read_recording(args.file), tolerances)
+    recording = read_recording(args.file)
+    check_recording(recording.metadata, args.loop, args.file)  # the recording's own loop is what it simulates
+    doc = compare_recording(recording, tolerances)
     if args.json:
         json.dump(doc, sys.stdout, indent=2, allow_nan=True, default=float)
         sys.stdout.write("\n")

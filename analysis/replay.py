@@ -55,6 +55,8 @@ _IFACE_NAME = re.compile(r"^[A-Za-z][A-Za-z0-9_.\-]{0,14}$")  # a Linux interfac
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("file", metavar="FILE.mcap", help="recording made by scripts/up.sh or canloop sim --record")
+    parser.add_argument("--loop", metavar="FILE.toml", default=None,
+                        help="check that the recording was made with this loop file (default: its own loop)")
     parser.add_argument("--json", action="store_true", help="print one JSON document on stdout")
     parser.add_argument("--plots", metavar="DIR", help="write PNG figures into DIR (created if missing)")
     parser.add_argument("--candump", metavar="OUT.log", help="export the frames as a candump -L log")
@@ -624,6 +626,7 @@ def _human(report: dict[str, Any]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    from canloop.config.loop import check_recording
     from canloop.recording.mcapfile import read_recording
 
     if not args.speed > 0 or not math.isfinite(args.speed):
@@ -642,6 +645,7 @@ def run(args: argparse.Namespace) -> int:
     if not has_data and "timebase" not in recording.metadata:  # every canloop Recorder writes timebase first
         raise InputError(f"{args.file}: an MCAP file, but not a canloop recording (no /can/frames, /loop/sample "
                          "or canloop metadata in it)")
+    check_recording(recording.metadata, args.loop, args.file)
     report = summarize(recording)
     live = _open_live(args) if (args.live is not None or args.live_host is not None) else None  # fails first
     if candump_path is not None:

@@ -5,6 +5,7 @@ A sweep file::
     [sweep]
     seeds = 30                      # seeds 0..29 (or a list of seeds)
     ref = true                      # one `ref` row per combination of the axes (the improvement's ISE_ref)
+    loop = "loops/dc_motor.toml"    # the loop every experiment starts from (default: the paper's; --loop)
 
     [base]                          # fields every experiment shares (ExperimentConfig's JSON, as to_json writes)
     duration_s = 40.0
@@ -14,6 +15,7 @@ A sweep file::
     reference = ["square", "step:2"]    # shorthand strings where a field has one (AXIS_SHORTHANDS)
     "rls.p0" = [10.0, 100.0]
     "rls.theta0" = ["none", [1.0, -0.25, 0.1, 0.1, 0.1]]   # "none": None (TOML has no null)
+    loop = ["loops/paper.toml", "loops/third_order_lag.toml"]  # loop files: each sets the loop's fields
 
     [delays]                        # the delay axis: named sequences and families by statistics
     specs = ["rd100", "invgam", "const:0.1", "file:trace.csv"]
@@ -25,7 +27,9 @@ A sweep file::
 
 The experiments are the product axes x delays x seeds, in that order (the file's order of the axes). A row is
 identified by :meth:`ExperimentConfig.digest` of its whole configuration salted with canloop's version (and, for
-a trace file, its content), so a row is computed once whatever the sweep that asks for it. Every mistake in the
+a trace file, its content), so a row is computed once whatever the sweep that asks for it. Loop files
+(:mod:`canloop.config.loop`) are found relative to the sweep file's folder, then to the working directory; a
+``loop`` axis's label column holds each loop's name. Every mistake in the
 file is one :class:`InputError` naming the file and the key.
 
 The rows (:func:`run_experiment`) are computed by one function wherever they run: in this process, on a local
@@ -55,7 +59,9 @@ from canloop.config.distributions import FAMILIES, Unreachable, family_spec
 from canloop.config.experiment import ExperimentConfig, Reference
 
 ROW_SALT = f"canloop {__version__}"
-SWEEP_KEYS = {"seeds", "ref"}
+SWEEP_KEYS = {"seeds", "ref", "loop"}
+#: the axis whose values are loop files (each sets every field of the loop: canloop.config.loop.Loop)
+LOOP_AXIS = "loop"
 GRID_KEYS = {"family", "mean_s", "std_s", "unreachable"}
 TOP_KEYS = {"sweep", "base", "axes", "delays"}
 # fields a sweep sets in its own tables, not in [axes]
@@ -146,8 +152,12 @@ def _trace_salt(seq) -> str:
 
 def _label(value):
     """A label column's value: a scalar as it is, anything else (a tuple, settings) as canonical JSON."""
+    from canloop.config.loop import Loop
+
     if isinstance(value, Reference):
         return value.spec
+    if isinstance(value, Loop):
+        return value.name
     if value is None or isinstance(value, (bool, int, float, str)):
         return value
     return settings_json.canonical(value)
@@ -188,7 +198,10 @@ def check_path(path: str, where: str) -> None:
 
 
 def set_field(cfg, path: str, value):
-    """cfg with the field at ``path`` (dotted) replaced by value; nested settings are replaced, not mutated."""
+    """cfg with the field at ``path`` (dotted) replaced by value; nested settings are replaced, not mutated. The
+    ``loop`` axis's value (a :class:`canloop.config.loop.Loop`) replaces every field of the loop."""
+    if path == LOOP_AXIS:
+        return replace(cfg, **value.fields())
     name, _, rest = path.partition(".")
     if not rest:
         return replace(cfg, **{name: value})
@@ -333,7 +346,11 @@ def spec_from_document(doc: dict, source: str = "sweep") -> SweepSpec:
     for path, raw in _flatten_axes(base_table):
         if path in AXIS_SHORTHANDS and isinstance(raw, str):
             base_table = _set_json(base_table, path, AXIS_SHORTHANDS[path](raw))
-    default_doc = ExperimentConfig().to_json()
+    loop = sweep.get("loop")
+    if loop is not None and not isinstance(loop, str):
+        raise InputError(f"{source}: sweep.loop = {loop!r}: the path of a loop file")
+    default_doc = (ExperimentConfig() if loop is None else
+                   _read_loop(loop, source, f"{source}: sweep.loop").experiment()).to_json()
     merged = _deep_merge(default_doc, base_table)
     base = ExperimentConfig.from_json(merged, where=f"{source}: base")
     base_doc = base.to_json()
@@ -343,6 +360,17 @@ def spec_from_document(doc: dict, source: str = "sweep") -> SweepSpec:
         where = f"{source}: axes.{path}"
         if path in NOT_AXES:
             raise InputError(f"{where}: set in {NOT_AXES[path]}, not in [axes]")
+        if path == LOOP_AXIS:
+            if not isinstance(raw, list) or not raw or not all(isinstance(v, str) for v in raw):
+                raise InputError(f"{where} = {raw!r}: a list of loop files, e.g. loop = [\"loops/paper.toml\"]")
+            loops = tuple(_read_loop(v, source, f"{where}[{i}]") for i, v in enumerate(raw))
+            names = [lp.name for lp in loops]
+            for i, name in enumerate(names):
+                if name in names[:i]:
+                    raise InputError(f"{where}[{i}]: a loop named {name!r} is already on the axis (give it another "
+                                     "name in its file)")
+            axes.append(Axis(path, loops))
+            continue
         check_path(path, where)
         if not isinstance(raw, list):
             raise InputError(f"{where} = {raw!r}: an axis is a list of values, e.g. {path} = [1, 2]")
@@ -358,6 +386,17 @@ def spec_from_document(doc: dict, source: str = "sweep") -> SweepSpec:
     spec = SweepSpec(source, base, tuple(axes), tuple(delays), seeds, ref, tuple(skipped))
     _check_combinations(spec)
     return spec
+
+
+def _read_loop(path: str, source: str, where: str):
+    """A loop file named in a sweep file: relative to the sweep file's folder, else to the working directory."""
+    from canloop.config.loop import read_loop
+
+    candidate = Path(source).parent / path
+    try:
+        return read_loop(candidate if candidate.is_file() else Path(path))
+    except InputError as err:
+        raise InputError(f"{where}: {err}") from None
 
 
 def _deep_merge(doc: dict, over: dict) -> dict:
@@ -393,6 +432,8 @@ def _sampling_periods(base: ExperimentConfig, axes: list[Axis]) -> list[float]:
     for axis in axes:
         if axis.path == "h":
             return [float(v) for v in axis.values]
+        if axis.path == LOOP_AXIS:
+            return sorted({float(loop.h) for loop in axis.values})
     return [base.h]
 
 

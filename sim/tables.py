@@ -31,17 +31,18 @@ class RunResult:
     b_sum: float
 
 
-def _run_result(row: dict) -> RunResult:
+def _run_result(row: dict, order: int) -> RunResult:
+    """A sweep row as a table's result; ``order``: the plant's n (theta = [a_1..a_n, b_1..], eq. 20/21 order)."""
     theta = row["theta"]
     return RunResult(ise=row["ise"], tau_mean_s=row["tau_mean_s"], tau_std_s=row["tau_std_s"], theta=tuple(theta),
-                     pe_rms=row["pe_rms"], b_sum=float(np.sum(theta[2:])))
+                     pe_rms=row["pe_rms"], b_sum=float(np.sum(theta[order:])))
 
 
 def run_one(cfg: ExperimentConfig) -> RunResult:
     """One experiment, as a sweep computes its row (:func:`canloop.sim.sweep.run_experiment`)."""
     from canloop.sim.sweep import run_experiment
 
-    return _run_result(run_experiment(cfg))
+    return _run_result(run_experiment(cfg), cfg.plant.order)
 
 
 def run_many(configs: list[ExperimentConfig], workers: int | None = None, scheduler: str | None = None,
@@ -57,7 +58,8 @@ def run_many(configs: list[ExperimentConfig], workers: int | None = None, schedu
         done[0] += n
         progress(label, done[0], total)
 
-    return [_run_result(row) for row in run_configs(configs, workers=workers, scheduler=scheduler, progress=step)]
+    rows = run_configs(configs, workers=workers, scheduler=scheduler, progress=step)
+    return [_run_result(row, cfg.plant.order) for row, cfg in zip(rows, configs)]
 
 
 def run_many_with(function, configs: list, workers: int | None = None) -> list:
@@ -115,8 +117,9 @@ def paper_table(seeds: int = 30, base: ExperimentConfig | None = None, delays=pa
     for key, res in zip(keys, results):
         by.setdefault(key, []).append(res)
     ise_ref = float(np.mean([r.ise for r in by[("ref", 1)]])) if ("ref", 1) in by else float("nan")
-    exact_a = discrete_parameters(base.plant, base.h, 0.0, 2)[:2]
-    exact_bsum = float(discrete_parameters(base.plant, base.h, 0.0, 2)[2:].sum())
+    n = base.plant.order
+    exact_a = discrete_parameters(base.plant, base.h, 0.0, n)[:n]
+    exact_bsum = float(discrete_parameters(base.plant, base.h, 0.0, n)[n:].sum())
     rows = []
     for d in delays:
         r1, r2 = by[(d, 1)], by[(d, 2)]
@@ -129,7 +132,7 @@ def paper_table(seeds: int = 30, base: ExperimentConfig | None = None, delays=pa
             th = np.array([r.theta for r in rs])
             ident[f"model{model}"] = {
                 "prediction_error_rms": _interval(mean_ci([r.pe_rms for r in rs])),
-                "a_bias": [float(v) for v in th[:, :2].mean(axis=0) - exact_a],
+                "a_bias": [float(v) for v in th[:, :n].mean(axis=0) - exact_a],
                 "b_sum_bias": float(np.mean([r.b_sum for r in rs]) - exact_bsum),
                 "theta_mean": [float(v) for v in th.mean(axis=0)],
             }

@@ -75,7 +75,39 @@ def add_experiment_arguments(p: argparse.ArgumentParser, duration: bool = True) 
     p.add_argument("--seed", type=nonnegative_int, default=0,
                    help="seed of the delay sequence and of the injected noise and frame loss (default 0)")
     if duration:
-        p.add_argument("--duration", type=positive_float, default=40.0, help="experiment seconds (default 40)")
+        p.add_argument("--duration", type=positive_float, default=None,
+                       help="experiment seconds (default: the loop's; 40 for the paper's)")
+    add_loop_argument(p)
+
+
+def add_loop_argument(p: argparse.ArgumentParser) -> None:
+    """--loop FILE.toml: the loop (plant of any order, h, design, identification, reference, ISE window, duration;
+    :mod:`canloop.config.loop`)."""
+    p.add_argument("--loop", metavar="FILE.toml", default=None,
+                   help="the loop file: plant, h, design, identification, reference, ISE window, duration "
+                        "(default: the paper's loop, loops/paper.toml)")
+
+
+def loop_experiment_fields(args) -> dict:
+    """The ExperimentConfig fields of ``--loop`` (the paper's loop without it), with the options that override
+    the loop's own values where given: --duration, --ise, --reference, --u-limit."""
+    from dataclasses import replace
+
+    from canloop.config.loop import loop_fields
+
+    fields = loop_fields(getattr(args, "loop", None))
+    if getattr(args, "duration", None) is not None:
+        fields["duration_s"] = args.duration
+    if getattr(args, "ise", None) is not None:
+        fields["ise_definition"] = args.ise
+    if getattr(args, "reference", None) is not None:
+        from canloop.config.experiment import Reference
+
+        given = Reference.parse(args.reference)  # kind and amplitude; the edges are the loop's
+        fields["reference"] = replace(fields["reference"], kind=given.kind, amplitude=given.amplitude)
+    if getattr(args, "u_limit", None) is not None:
+        fields["u_limit"] = args.u_limit
+    return fields
 
 
 def add_u_limit_argument(p: argparse.ArgumentParser) -> None:
@@ -86,11 +118,13 @@ def add_u_limit_argument(p: argparse.ArgumentParser) -> None:
 
 def add_reading_arguments(p: argparse.ArgumentParser) -> None:
     """The paper's unstated experiment readings a user may change (see canloop.config.experiment)."""
-    p.add_argument("--ise", choices=("sampled", "continuous"), default="sampled", help="ISE definition")
+    p.add_argument("--ise", choices=("sampled", "continuous"), default=None,
+                   help="ISE definition (default: the loop's, sampled for the paper's)")
     p.add_argument(
         "--reference",
-        default="square",
-        help="square[:A] (default: +A, -A on [15 s, 25 s), +A) or step[:A] (0, A on [15 s, 25 s), 0)",
+        default=None,
+        help="square[:A] (+A, -A between the loop's edges, 15 s and 25 s for the paper's, +A; the paper's loop: "
+             "square:1) or step[:A] (0, A between the edges, 0)",
     )
 
 

@@ -20,18 +20,25 @@ def add_arguments(p) -> None:
                         "(default 0)")
     p.add_argument("--measurement-noise", type=float, default=0.0, metavar="V",
                    help="variance of white measurement noise, for the stationary variance (default 0)")
+    p.add_argument("--loop", metavar="FILE.toml", default=None,
+                   help="the loop (plant, h, ISE window, reference) the controller runs in (default: the paper's; "
+                        "a recording's own loop, which --loop must match)")
     p.add_argument("--json", action="store_true", help="print one JSON document")
 
 
-def _controller(source: str):
-    """(RST, ExperimentConfig) from a recording or a controller file."""
+def _controller(source: str, loop: str | None = None):
+    """(RST, ExperimentConfig) from a recording (its own loop, which ``loop`` must match) or a controller file (in
+    the loop of ``loop``, the paper's without it)."""
     import json
     from pathlib import Path
 
     from canloop.errors import InputError
     from canloop.sim.cost import rst_from_json
     from canloop.config.experiment import ExperimentConfig
+    from canloop.config.loop import check_recording_loop, loop_fields
 
+    if loop is not None:
+        loop_fields(loop)  # a bad loop file fails first
     path = Path(source)
     if not path.is_file():
         raise InputError(f"--controller {source}: no such file (a .mcap recording or a JSON controller file)")
@@ -43,7 +50,8 @@ def _controller(source: str):
         rec = read_recording(path)
         config = rec.metadata.get("config")
         cfg = ExperimentConfig.from_json(config, f"{path}: metadata config") if isinstance(config, dict) \
-            else ExperimentConfig()
+            else ExperimentConfig(**loop_fields(loop))
+        cfg = check_recording_loop(cfg, loop, str(path))
         thetas = [s["theta"] for s in rec.samples if s.get("theta")]
         if not thetas:
             raise InputError(f"--controller {source}: the recording holds no estimate (theta) to design from")
@@ -65,7 +73,7 @@ def _controller(source: str):
         doc = json.loads(path.read_text())
     except (UnicodeDecodeError, ValueError) as err:
         raise InputError(f"--controller {source}: neither an MCAP recording nor JSON ({err})") from None
-    return rst_from_json(doc, f"--controller {source}"), ExperimentConfig(), str(path)
+    return rst_from_json(doc, f"--controller {source}"), ExperimentConfig(**loop_fields(loop)), str(path)
 
 
 def run(args) -> int:
@@ -77,7 +85,7 @@ def run(args) -> int:
     for flag, value in (("--process-noise", args.process_noise), ("--measurement-noise", args.measurement_noise)):
         if not (math.isfinite(value) and value >= 0):
             raise InputError(f"{flag} {value!r}: must be a finite number >= 0")
-    rst, cfg, origin = _controller(args.controller)
+    rst, cfg, origin = _controller(args.controller, args.loop)
     delays = delay_distribution(args.delay, cfg.h)
     if cfg.compensator == "buffered":  # the plant sees max(d, tau): the actuator held u(k) to t_k + d
         from canloop.sim.cost import held_distribution

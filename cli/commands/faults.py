@@ -8,7 +8,7 @@ seconds each.
 
 from __future__ import annotations
 
-from ._common import add_experiment_arguments, print_json
+from ._common import add_experiment_arguments, loop_experiment_fields, print_json
 
 HELP = "fault campaign: frame loss, duplicates, reordering, corruption, babbling node, intruders, watchdog"
 
@@ -56,7 +56,7 @@ def run(args) -> int:
     if args.speed is not None and not (math.isfinite(args.speed) and args.speed > 0):
         raise InputError(f"--speed {args.speed!r}: must be a finite number > 0")
     parse_delay(args.delay)
-    base = ExperimentConfig(model=args.model, delay=args.delay, seed=args.seed)
+    base = ExperimentConfig(model=args.model, delay=args.delay, seed=args.seed, **loop_experiment_fields(args))
     options = {} if args.speed is None else {"speed": args.speed}
     if args.bus is not None:
         from canloop.busconf.config import load_bus_config

@@ -12,6 +12,7 @@ from ._common import (
     check_live_port,
     check_record_path,
     compensator_fields,
+    loop_experiment_fields,
     nonnegative_int,
     port_number,
     positive_float,
@@ -98,9 +99,8 @@ def run(args) -> int:
 
     parse_delay(args.delay)  # a bad spec fails here, before anything is started
     watchdog = parse_watchdog(args.watchdog) if args.watchdog else (parse_watchdog("3") if args.restart else None)
-    cfg = ExperimentConfig(model=args.model, delay=args.delay, seed=args.seed, duration_s=args.duration,
-                           watchdog=watchdog, u_limit=args.u_limit, **compensator_fields(args),
-                           **condition_fields(args))
+    cfg = ExperimentConfig(model=args.model, delay=args.delay, seed=args.seed, watchdog=watchdog,
+                           **loop_experiment_fields(args), **compensator_fields(args), **condition_fields(args))
     setup = LoopSetup(cfg, args.speed)
     if args.affinity not in ("none", "auto"):
         try:

@@ -11,6 +11,7 @@ from ._common import (
     condition_text,
     add_reading_arguments,
     compensator_fields,
+    loop_experiment_fields,
     check_record_path,
     plots_dir,
     print_json,
@@ -35,7 +36,7 @@ def run(args) -> int:
     from pathlib import Path
 
     from canloop.config.delays import parse_delay
-    from canloop.config.experiment import DIVERGED_FACTOR, ExperimentConfig, Reference, ise_partial_note
+    from canloop.config.experiment import DIVERGED_FACTOR, ExperimentConfig, ise_partial_note
     from canloop.sim.loop import simulate
 
     parse_delay(args.delay)  # a bad spec fails here, before anything is written
@@ -43,10 +44,7 @@ def run(args) -> int:
         model=args.model,
         delay=args.delay,
         seed=args.seed,
-        duration_s=args.duration,
-        ise_definition=args.ise,
-        reference=Reference.parse(args.reference),
-        u_limit=args.u_limit,
+        **loop_experiment_fields(args),
         **compensator_fields(args),
         **condition_fields(args),
     )
@@ -73,7 +71,8 @@ def run(args) -> int:
     if args.json:
         print_json(doc)
         return 0
-    names = ("a1", "a2", "b1", "b2", "b3")  # eq. 20 / eq. 21 order
+    n = cfg.plant.order  # eq. 20 / eq. 21 order: a_1..a_n, b_1..b_nb
+    names = [f"a{i}" for i in range(1, n + 1)] + [f"b{j}" for j in range(1, len(doc["theta"]) - n + 1)]
     theta = ", ".join(f"{name} {v:.4f}" for name, v in zip(names, doc["theta"]))
     buffer = f" (d = {setup.buffer_s * 1e3:.1f} ms)" if setup.buffer_s is not None else ""
     print(f"{cfg.loop_name}{buffer}, delay {cfg.delay}, seed {cfg.seed}, {doc['samples']} samples of h = {cfg.h} s"
@@ -88,7 +87,7 @@ def run(args) -> int:
     print(f"actual sampling-to-actuation delay: mean {doc['delay_mean_ms']:.1f} ms, std {doc['delay_std_s']:.3f} s")
     if cfg.compensator == "measured":
         theta = ", ".join(f"{v:.4f}" for v in doc["theta"])
-        print(f"final theta [a1, a2, b0_1, b0_2, p_1j, p_2j] (canloop.nodes.compensation): [{theta}]")
+        print(f"final theta [a_1..a_n, b0_1..b0_n, p_mj] (canloop.nodes.compensation): [{theta}]")
         print("designed for E[B(tau)] (eq. 21 order): [" + ", ".join(f"{v:.4f}" for v in doc["design_theta"]) + "]")
     else:
         print(f"final theta (eq. {20 if cfg.model == 1 else 21}): {theta}")

@@ -22,6 +22,8 @@ def add_arguments(p) -> None:
                    help="an axis over an ExperimentConfig field (over the file's), e.g. model=1,2 or rls.p0=[1.0,100.0]")
     p.add_argument("--delays", metavar="SPEC,SPEC", help="the delay specs (over the file's), e.g. rd100,normal:0.1,0.02")
     p.add_argument("--seeds", type=positive_int, help="seeds 0..N-1 (over the file's)")
+    p.add_argument("--loop", metavar="FILE.toml", help="the loop every experiment starts from (over the file's "
+                   "sweep.loop; default: the paper's loop)")
     p.add_argument("--summary", action="store_true", help="print the improvement and ISE per cell as a table")
     p.add_argument("--plots", metavar="DIR", help="write the improvement heatmaps and ISE-against-mean figures")
     p.add_argument("--json", action="store_true", help="print one JSON document")
@@ -62,6 +64,10 @@ def _overrides(args) -> dict:
         out.setdefault("delays", {})["specs"] = specs
     if args.seeds is not None:
         out.setdefault("sweep", {})["seeds"] = args.seeds
+    if args.loop is not None:
+        import os
+
+        out.setdefault("sweep", {})["loop"] = os.path.abspath(args.loop)  # the command line's: from the cwd
     return out
 
 

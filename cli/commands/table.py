@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
-from ._common import add_reading_arguments, plots_dir, positive_int, print_json
+from ._common import add_loop_argument, add_reading_arguments, loop_experiment_fields, plots_dir, positive_int, print_json
 
 HELP = "reproduce the paper's tables (delay statistics; ISE and improvement) over N seeds, with 95-percent intervals"
 
 
 def add_arguments(p) -> None:
     p.add_argument("--seeds", type=positive_int, default=30, help="seeds per delay sequence (default 30)")
+    add_loop_argument(p)
     add_reading_arguments(p)
     p.add_argument("--sensitivity", action="store_true", help="also vary the paper's unstated choices one at a time")
     p.add_argument("--sensitivity-seeds", type=positive_int, default=10, help="seeds per run in --sensitivity")
@@ -29,10 +30,10 @@ def _fmt_ci(lo_hi) -> str:
 
 def run(args) -> int:
     from canloop.progress import TerminalProgress
-    from canloop.config.experiment import ExperimentConfig, Reference
+    from canloop.config.experiment import ExperimentConfig
     from canloop.sim.tables import paper_table, sensitivity_table
 
-    base = ExperimentConfig(ise_definition=args.ise, reference=Reference.parse(args.reference))
+    base = ExperimentConfig(**loop_experiment_fields(args))
     out = plots_dir(args.plots)  # after the inputs are checked: a mistake leaves no empty folder behind
     with TerminalProgress() as progress:  # on stderr, and only when it is a terminal
         doc = paper_table(args.seeds, base, workers=args.workers, scheduler=args.scheduler, progress=progress)
