@@ -77,6 +77,10 @@ def run(args) -> int:
     buffer = f" (d = {setup.buffer_s * 1e3:.1f} ms)" if setup.buffer_s is not None else ""
     print(f"{cfg.loop_name}{buffer}, delay {cfg.delay}, seed {cfg.seed}, {doc['samples']} samples of h = {cfg.h} s"
           f"{condition_text(cfg)}")
+    if args.loop:
+        plant = cfg.plant
+        print(f"loop {args.loop}: G(s) = ({' '.join(f'{v:g}' for v in plant.num)}) / "
+              f"({' '.join(f'{v:g}' for v in plant.den)}), order {plant.order}")
     window = f"{cfg.ise_window_s[0]:g}-{cfg.ise_window_s[1]:g} s"
     if doc["diverged"]:
         print(f"ISE ({cfg.ise_definition}, {window}): none, the loop DIVERGED (max |y| {doc['y_max_abs']:.3g}, "
