@@ -1,8 +1,15 @@
 """The recorder's records, end to end: a scripted recorder session (frames heard on a bus, node records over the
-record channel, out of order) and a virtual-time recording write the messages pinned here, to the byte.
+record channel, out of order) and a virtual-time recording write the messages pinned here.
 
-The digests were taken before the record interface became one Protocol and the recorder a ``can.Listener``
-under a ``can.Notifier`` (issue 15): the same frames and records must give the same recording content.
+The session's messages are pinned to the byte: they hold only the literal frames and records below and Python's
+own arithmetic on them, nothing numpy or scipy computed, so their bytes are the same wherever the tests run. The
+virtual-time recording holds a simulation's floats, whose last bits move with the numpy and scipy that pip
+resolves (its SHA-256 was f02e5d6... where it was pinned and is 907bc2d... with numpy 2.4.6 and scipy 1.17.1, from
+the same code), so it is pinned by what it means: topics, schemas, field names, counts, log times, and every
+value to 1e-9.
+
+The pins were taken before the record interface became one Protocol and the recorder a ``can.Listener`` under a
+``can.Notifier`` (issue 15): the same frames and records must give the same recording content.
 """
 
 from __future__ import annotations
@@ -132,13 +139,90 @@ def test_a_recorder_session_writes_the_pinned_messages(tmp_path):
     assert digest(path) == (14, "3971755a0727cfaa721259a0fdc30a2c50ea369b9560e7889286afe55d68c40c")
 
 
+#: The virtual-time recording of ExperimentConfig(delay="rd100", duration_s=3.0, seed=5) (model 2, the paper's
+#: loop): per sample k, y(k), u(k), theta(k) (eq. 21 order) and the injected delay tau_k (rd100's draw), to 12
+#: significant digits. theta(0) is the nominal plant's exact model at tau = 0 (eq. 10, b_3 = 0).
+VIRTUAL_TIME_SAMPLES = [
+    (0, 0.0, 1.56642714723, (1.69934626142, -0.847893704088, 0.0763264947200, 0.0722209479455, 0.0),
+     0.276680238192),
+    (1, 0.00330935185775, 1.45447867201, (1.69934626142, -0.847893704088, 0.00240793447773, 0.0722209479455, 0.0),
+     0.120885537065),
+    (2, 0.155656784773, 1.07891041126, (1.69939098089, -0.847893704088, 0.00248612960590, 0.0933881685970, 0.0),
+     0.0731613017022),
+    (3, 0.461162090302, 0.385857856723,
+     (1.70311740243, -0.847812889885, 0.00246031646977, 0.0935441026125, 0.0382520708768), 0.0711182294951),
+    (4, 0.780152022839, 1.11253344982,
+     (1.63477381438, -0.880924916665, 0.00277121024157, 0.0936519826536, 0.0435422595984), 0.194679603093),
+    (5, 1.00404095650, 0.911218562334,
+     (1.64982075044, -0.805632910110, 0.00613088026650, 0.0903673007751, 0.0389470759486), 0.241855782427),
+    (6, 1.19082617760, 0.420632132733,
+     (1.63130027912, -0.739526331176, 0.00255703625366, 0.0978296745306, 0.0332001364672), 0.199906133907),
+    (7, 1.30932593346, 0.689636705279,
+     (1.66149106372, -0.783814932852, 0.00346429688150, 0.0984054149671, 0.0280327809506), 0.290531781842),
+    (8, 1.29092872143, 1.19663282829,
+     (1.68703156526, -0.819180562482, 0.00201548095598, 0.101238769139, 0.0238185271727), 0.325868375248),
+    (9, 1.17101204395, 1.47814053580,
+     (1.70531953893, -0.842600822846, 0.000706803199512, 0.101311235063, 0.0229874056521), 0.254612397612),
+]
+
+#: Each channel of a virtual-time recording: its topic, schema name and the schema's fields with their JSON types.
+VIRTUAL_TIME_CHANNELS = {
+    "/loop/sample": ("canloop.LoopSample", {
+        "stamp": "object", "k": "integer", "t_sample_s": "number", "r": ["number", "null"],
+        "y": ["number", "null"], "u": ["number", "null"], "theta": ["array", "null"], "ise": ["number", "null"],
+        "node": "string"}),
+    "/loop/actuation": ("canloop.LoopActuation", {
+        "stamp": "object", "k": "integer", "t_sample_s": "number", "tau_injected_s": ["number", "null"],
+        "t_actuation_s": ["number", "null"], "actuation_delay_s": ["number", "null"],
+        "actuation_error_s": ["number", "null"], "overrun": ["boolean", "null"], "node": "string"}),
+}
+
+
 def test_a_virtual_time_recording_writes_the_pinned_messages(tmp_path):
-    from canloop.recording.mcapfile import record_trace
+    from canloop.recording.mcapfile import read_recording, record_trace
     from canloop.config.experiment import ExperimentConfig
     from canloop.sim.loop import simulate
 
-    path = record_trace(simulate(ExperimentConfig(delay="rd100", duration_s=3.0, seed=5)), tmp_path / "vt.mcap")
-    assert digest(path) == (20, "f02e5d6ed01d74b5eed977423b459379cd5ee60dadf443b94098ee0e7ece0352")
+    config = ExperimentConfig(delay="rd100", duration_s=3.0, seed=5)
+    path = record_trace(simulate(config), tmp_path / "vt.mcap")
+    messages = raw_messages(path)
+    # ten samples, each a controller record at t_k and an actuator record at its actuation instant, in time order
+    assert [topic for topic, *_ in messages] == ["/loop/sample", "/loop/actuation"] * 10
+    for topic, schema_name, schema_data, _log_time_ns, _data in messages:
+        name, fields = VIRTUAL_TIME_CHANNELS[topic]
+        schema = json.loads(schema_data)
+        assert (schema_name, schema["title"]) == (name, name)
+        assert {key: spec["type"] for key, spec in schema["properties"].items()} == fields
+        assert schema["required"] == ["stamp", "k", "t_sample_s"]
+    payloads = [(topic, log_time_ns, json.loads(data)) for topic, _, _, log_time_ns, data in messages]
+    for topic, log_time_ns, payload in payloads:
+        assert list(payload) == list(VIRTUAL_TIME_CHANNELS[topic][1]), topic  # every field, in schema order
+        assert payload["stamp"] == {"sec": log_time_ns // 10**9, "nsec": log_time_ns % 10**9}
+        assert payload["node"] == ""
+    samples = [p for topic, _, p in payloads if topic == "/loop/sample"]
+    actuations = [p for topic, _, p in payloads if topic == "/loop/actuation"]
+    sample_times = [t for topic, t, _ in payloads if topic == "/loop/sample"]
+    actuation_times = [t for topic, t, _ in payloads if topic == "/loop/actuation"]
+    for (k, y, u, theta, tau), sample, actuation, t_sample_ns, t_actuation_ns in zip(
+            VIRTUAL_TIME_SAMPLES, samples, actuations, sample_times, actuation_times, strict=True):
+        t_k = k * config.h
+        assert (sample["k"], actuation["k"]) == (k, k)
+        assert sample["t_sample_s"] == pytest.approx(t_k, abs=1e-12) == actuation["t_sample_s"]
+        assert abs(t_sample_ns - t_k * 1e9) <= 1.0
+        assert (sample["r"], sample["ise"]) == (1.0, None)
+        assert (sample["y"], sample["u"]) == (pytest.approx(y, abs=1e-9), pytest.approx(u, abs=1e-9)), k
+        assert sample["theta"] == pytest.approx(list(theta), abs=1e-9), k
+        assert actuation["tau_injected_s"] == pytest.approx(tau, abs=1e-9), k
+        # the virtual-time actuator applies u(k) exactly tau_k after t_k, never late
+        assert actuation["t_actuation_s"] == pytest.approx(t_k + tau, abs=1e-9)
+        assert actuation["actuation_delay_s"] == pytest.approx(tau, abs=1e-9)
+        assert actuation["actuation_error_s"] == pytest.approx(0.0, abs=1e-12)
+        assert actuation["overrun"] is None
+        assert abs(t_actuation_ns - actuation["t_actuation_s"] * 1e9) <= 1.0
+    # the recording carries the loop it was made with (the configuration, its design included)
+    metadata = read_recording(path).metadata
+    assert ExperimentConfig.from_json(metadata["config"]) == config
+    assert (metadata["seed"], metadata["runtime"]) == (5, "virtual-time")
 
 
 # --- one interface ---------------------------------------------------------------------------------------------
