@@ -47,6 +47,7 @@ def stats(values) -> dict:
 
 def one_run(speed: float, args, workdir: Path) -> dict:
     from canloop.analysis.compare import compare_recording
+    from canloop.config.experiment import ExperimentConfig
     from canloop.recording.mcapfile import read_recording
 
     run_dir = workdir / f"speed{speed:g}"
@@ -61,7 +62,7 @@ def one_run(speed: float, args, workdir: Path) -> dict:
     rec = read_recording(doc["recording"])
     h = doc["config"]["h"]
     samples = rec.samples
-    n = doc["config"]["n_samples"]
+    n = ExperimentConfig.from_json(doc["config"], "canloop run --json: config").n_samples
 
     late = np.array([s["t_sample_s"] - s["k"] * h for s in samples if s["t_sample_s"] is not None])
     jitter_ms = np.abs(late - np.median(late)) * 1e3 / speed
