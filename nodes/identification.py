@@ -3,11 +3,13 @@ any order n (:class:`ModelStructure`).
 
 Both models share A(q^-1) = 1 - a_1 q^-1 - ... - a_n q^-n and differ in the numerator:
 
-- model 1, eq. 20 for n = 2: phi(k) = [y(k-1) .. y(k-n), u(k-1) .. u(k-n)],     theta = [a_1..a_n, b_1..b_n]
-- model 2, eq. 21 for n = 2: phi(k) = [y(k-1) .. y(k-n), u(k-1) .. u(k-n-1)],   theta = [a_1..a_n, b_1..b_(n+1)]
+- model 1 (eq. 20 for n = 2): phi(k) = [y(k-1) .. y(k-n), u(k-1) .. u(k-n)], theta = [a_1..a_n, b_1..b_n]
+- model 2 (eq. 21 for n = 2): phi(k) = [y(k-1) .. y(k-n), u(k-1) .. u(k-n-1)], theta = [a_1..a_n, b_1..b_(n+1)]
 
 so that y(k) = phi(k)^T theta. Model 2's extra coefficient is the fractional dead time's: eq. 18's numerator
-C adj(qI - Phi) (Gamma_2 + Gamma_3 q^-1) has degree n in q^-1 after the one-sample shift, one more than eq. 10's. Eq. 11 prints model 1 with a first-order denominator (1 - a_11 q^-1); we read that
+C adj(qI - Phi) (Gamma_2 + Gamma_3 q^-1) has degree n in q^-1 after the one-sample shift, one more than eq. 10's.
+
+Eq. 11 prints model 1 with a first-order denominator (1 - a_11 q^-1); we read that
 as a misprint: the plant is second order, eq. 10 gives a second-order denominator, eq. 20 regresses on y(k-2),
 and the control law of eq. 22 has s_2 y(k-2), which only a second-order A produces. Model 1 is therefore eq. 19's
 denominator with eq. 11's two-term numerator.

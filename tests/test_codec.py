@@ -157,7 +157,7 @@ def test_encode_refuses_what_a_receiver_would_reject(codec):
 
 # The DBC's messages by identifier and their E2E data IDs, read from the DBC text here (not through the codec), and
 # each message's layout as busconf/canloop.dbc declares it: the oracle the fuzzed decoder is held to.
-_DBC_IDS = {0x001: "Interference", 0x100: "Control", 0x110: "Measurement", 0x120: "Actuated",
+_DBC_IDS = {0x001: "Interference", 0x100: "Control", 0x110: "Measurement", 0x118: "Substitute", 0x120: "Actuated",
             0x701: "SensorHeartbeat", 0x702: "ControllerHeartbeat", 0x703: "ActuatorHeartbeat",
             0x704: "MonitorHeartbeat"}
 _DATA_IDS = {int(frame_id): [int(v, 16) for v in ids.split()] for frame_id, ids in
@@ -187,6 +187,10 @@ def expected_decode(can_id: int, extended: bool, data: bytes):
         if not math.isfinite(value):
             return "malformed"
         return {"k": int.from_bytes(data[2:4], "little"), "u" if name == "Control" else "y": value}
+    if name == "Substitute":  # k bytes 2-3, u and u_next signed 16 bits at 0.001, bytes 4-5 and 6-7
+        return {"k": int.from_bytes(data[2:4], "little"),
+                "u": int.from_bytes(data[4:6], "little", signed=True) * 0.001,
+                "u_next": int.from_bytes(data[6:8], "little", signed=True) * 0.001}
     # heartbeats: state byte 2 (value table), count bytes 3-4, rejected bytes 5-6, byte 7 reserved
     if data[7] or data[2] not in _HEARTBEAT_STATES:
         return "malformed"

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from ._common import add_loop_argument, add_reading_arguments, loop_experiment_fields, plots_dir, positive_int, print_json
+from ._common import (add_loop_argument, add_reading_arguments, loop_experiment_fields, plots_dir, positive_int,
+                      print_json)
 
 HELP = "reproduce the paper's tables (delay statistics; ISE and improvement) over N seeds, with 95-percent intervals"
 
