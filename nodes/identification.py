@@ -1,5 +1,5 @@
 """Recursive least squares with forgetting for the ARX models 1 and 2 (section 3.1, eqs. 19-21), for a plant of
-any order n (:class:`ModelStructure`).
+any order n (``order``: n_a = n, n_b of :func:`n_b`).
 
 Both models share A(q^-1) = 1 - a_1 q^-1 - ... - a_n q^-n and differ in the numerator:
 
@@ -38,22 +38,6 @@ def n_b(model: int, order: int = N_A) -> int:
     if model not in (1, 2):
         raise ValueError(f"model must be 1 or 2, not {model!r}")
     return order if model == 1 else order + 1
-
-
-@dataclass(frozen=True)
-class ModelStructure:
-    """The ARX structure of a model for a plant of order n: n_a = n denominator coefficients, n_b numerator ones."""
-
-    n_a: int
-    n_b: int
-
-    @classmethod
-    def of(cls, model: int, order: int = N_A) -> "ModelStructure":
-        return cls(order, n_b(model, order))
-
-    @property
-    def n_params(self) -> int:
-        return self.n_a + self.n_b
 
 
 @dataclass
