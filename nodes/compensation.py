@@ -162,9 +162,14 @@ class MeasuredDelayController(AdaptiveController):
                  degree: int = BASIS_DEGREE):
         if settings.model != 2:
             raise ValueError("the measured-delay controller has model 2's structure (eq. 21, 23); model must be 2")
-        # the base class builds model 2's identifier from theta0, which here may hold this model's parameters:
-        # it starts from the nominal plant, and theta(0) is set below
-        super().__init__(replace(settings, rls=replace(settings.rls, theta0=None)), reference)
+        # the base class builds model 2's identifier (and the B(1) band) from theta0, which here may hold this
+        # model's parameters: then it starts from the nominal plant's delay-free model [a, b0] (b_(n+1) = 0), and
+        # theta(0) is set below
+        n = settings.order
+        given = settings.rls.theta0
+        base_theta0 = given if given is not None and len(given) in (2 * n, 2 * n + 1) else \
+            tuple(float(v) for v in nominal[: 2 * n])
+        super().__init__(replace(settings, rls=replace(settings.rls, theta0=base_theta0)), reference)
         self.settings = settings
         self.degree = int(degree)
         n_a = self.n_a

@@ -193,3 +193,21 @@ def test_a_loop_is_what_the_experiment_runs():
     loop = Loop.of(cfg, "mine")
     assert loop.experiment(model=1, delay="gam") == cfg
     assert loop.differences(ExperimentConfig()) == ["plant", "h"]
+
+
+@pytest.mark.parametrize("name", ["first_order_lag", "third_order_lag"])
+@pytest.mark.parametrize("compensator", ["buffered", "measured"])
+def test_the_compensators_run_a_loop_of_any_order(name, compensator):
+    """The buffered compensator's model is the nominal plant at tau = d; the measured one's is the delay-dependent
+    model of eq. 14 for n states (2n + n P parameters)."""
+    from canloop.sim.loop import simulate
+
+    loop = read_loop(ROOT / "loops" / f"{name}.toml")
+    trace = simulate(loop.experiment(model=2, delay="rd75", compensator=compensator))
+    summary = trace.summary()
+    n = loop.order
+    assert not summary["diverged"] and math.isfinite(summary["ise"])
+    from canloop.plant.delay_dependence import BASIS_DEGREE
+
+    assert len(summary["theta"]) == (2 * n + 1 if compensator == "buffered" else 2 * n + n * BASIS_DEGREE)
+    assert len(summary["design_theta"]) == 2 * n + 1
