@@ -67,7 +67,8 @@ SIGNIFICANCE_RULE = ("named when delta BIC > margin (detectable) and the held-ou
 
 def add_arguments(parser) -> None:
     parser.add_argument("data", help="CSV with header t,y,u[,r,t_act] (any order) or an MCAP recording")
-    parser.add_argument("--plant", metavar="NUM/DEN", help="nominal plant in s, e.g. '1.5/1,0.5,1.5' (default eq. 1)")
+    parser.add_argument("--plant", metavar="NUM/DEN", help="nominal plant in s, any order, e.g. '1.5/1,0.5,1.5' (default eq. 1); a leading minus: "
+                        "--plant=-1,1.5/1,1,1.5")
     parser.add_argument("--h", type=float, metavar="S", help="sampling period of the nominal model (default: from t)")
     parser.add_argument("--json", action="store_true", help="one JSON document on stdout")
     parser.add_argument("--plots", metavar="DIR", help="write PNG figures (outputs, residual diagnostics) to DIR")
@@ -690,6 +691,8 @@ def control_gain_ise(plant, h, cause, estimate, t_act, t_grid, seeds: int = 5) -
             for seed in range(seeds):
                 tr = simulate(ExperimentConfig(model=model, delay=spec, seed=seed, h=h, plant=plant))
                 ises[model].append(float(tr.ise))
+    except ValueError as err:  # a plant the loop's controller cannot be built for (its order): said, not raised
+        return {"available": False, "reason": f"the loop does not simulate with this plant ({err})"}
     finally:
         if tmp:
             os.unlink(tmp)

@@ -420,12 +420,12 @@ def load_start(ctx: Context) -> float:
     """The earliest load-step time searched. A step is told from a sensor bias by the level before it, and that
     level is not known while the fitted initial state's free response has not decayed: the search starts two
     time constants of the plant's slowest mode after the record's start (the free response down to e^-2, 14 %),
-    and at least 5 samples in (three, and the two initial-state coefficients)."""
+    and at least 3 + n samples in (three, and the n initial-state coefficients of a plant of order n)."""
     lam = np.linalg.eigvals(ctx.plant.A)
     slowest = float(np.min(np.abs(lam.real))) if lam.size else 0.0
     settle = 2.0 / slowest if slowest > 0 else 0.0
     h = ctx.plant.h
-    return float(ctx.t[0] + min(max(5 * h, settle), 0.25 * (ctx.t[-1] - ctx.t[0])))
+    return float(ctx.t[0] + min(max((3 + ctx.plant.order) * h, settle), 0.25 * (ctx.t[-1] - ctx.t[0])))
 
 
 def _search_load(ctx: Context, model: Model, mask) -> tuple[Model, dict]:
@@ -600,9 +600,9 @@ def _reconsider(w, p_imp, energy, r, lost, sigma2, cost, use, sweeps: int = 4, b
     n = w.size
     lost, r = lost.copy(), r.copy()
     # the output's change for an input change dw held over sample i is dw p_imp[t - i]; cut where the pulse's
-    # response has died away (1e-8 of its energy)
+    # response has died away (1e-8 of its energy), or at the record's end (an integrating plant's never does)
     tail = np.cumsum(p_imp[::-1] ** 2)[::-1]
-    span = int(np.searchsorted(-tail, -1e-8 * tail[0])) + 1 if tail[0] > 0 else n
+    span = min(int(np.searchsorted(-tail, -1e-8 * tail[0])) + 1, n) if tail[0] > 0 else n
     toeplitz: dict[int, np.ndarray] = {}
 
     def response(rows: int, cols: int) -> np.ndarray:

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import signal
 
-from canloop.plant import ContinuousPlant, discrete_parameters, zoh
+from canloop.plant import ContinuousPlant, zoh
 
 
 # -- BLAS threads ------------------------------------------------------------------------------------------------
@@ -91,8 +91,12 @@ class NominalPlant:
     steps, both by the same filters with C A for C (the output's rate, continuous across the input's steps for a
     plant whose relative degree is at least 2, C B = 0); the error left is of the order jitter^2 / 2 times the
     second derivative, under 0.2 % of an input step for a reading 30 ms late on eq. 1's plant. The free response
-    is taken at the read instants exactly. Without modes (a defective A) or with C B != 0 the jitter is not
-    modelled (``jitter`` None)."""
+    is taken at the read instants exactly. With C B != 0 the jitter is not modelled (``jitter`` None).
+
+    Any strictly proper plant of any order n >= 1: with a diagonalisable A (distinct poles, an integrator among
+    them) the responses are in closed form from the modes; with a defective or nearly defective A (repeated
+    poles: (s + 1)^3, a double integrator) the eigenvectors do not form a basis, and the responses come from
+    Van Loan's augmented matrix exponential at each distinct instant (:meth:`_exact`), exact and slower."""
 
     def __init__(self, plant: ContinuousPlant, h: float, n: int, jitter: np.ndarray | None = None):
         self.plant, self.h, self.n = plant, float(h), int(n)
@@ -117,16 +121,21 @@ class NominalPlant:
             self._coef = (C @ V) * (np.linalg.solve(V, B))
         self.jitter = None
         self._rate: NominalPlant | None = None
-        if (jitter is not None and np.max(np.abs(jitter)) > 1e-9 * self.h and self._modal
+        if (jitter is not None and np.max(np.abs(jitter)) > 1e-9 * self.h
                 and abs(float(C @ B)) <= 1e-12 * max(float(np.abs(C) @ np.abs(B)), 1e-300)):
             self.jitter = np.asarray(jitter, float)
             rate = copy.copy(self)
             rate.jitter, rate._rate, rate._b_cache = None, None, {}
-            rate._coef = (C @ A @ V) * (np.linalg.solve(V, B))  # its step response is g(t) = C e^{At} B
-            self._rate = rate
+            # the rate's step response is C A int_0^t e^{As} ds B = C e^{At} B - C B = g(t)
+            rate.C = C @ A
             t_read = np.arange(n) * self.h + self.jitter
-            modes = np.exp(np.outer(t_read, lam))  # n x order
-            self.free = np.real((modes * (C @ V)[None, :]) @ np.linalg.inv(V))
+            if self._modal:
+                rate._coef = (C @ A @ V) * (np.linalg.solve(V, B))
+                modes = np.exp(np.outer(t_read, lam))  # n x order
+                self.free = np.real((modes * (C @ V)[None, :]) @ np.linalg.inv(V))
+            else:
+                self.free = np.einsum("j,kjm->km", C, self._transition(t_read))
+            self._rate = rate
 
     def _jittered(self, w: np.ndarray) -> np.ndarray:
         """The input whose steps are those of w times the jitter of the sample each belongs to."""
@@ -147,20 +156,16 @@ class NominalPlant:
         b = self._b_cache.get(key)
         if b is None:
             d = int(math.floor(key / self.h + 1e-12))
-            if self._modal:
-                b = self._b_modal(key, d)
-            else:
-                theta = discrete_parameters(self.plant, self.h, key, self.order + d + 1)
-                b = theta[self.order:]
+            b = self._b_from_step(key, d)
             if len(self._b_cache) > 4096:
                 self._b_cache.clear()
             self._b_cache[key] = b
         return b
 
-    def _b_modal(self, tau: float, d: int) -> np.ndarray:
-        """The numerator of eqs. 14-19 without a matrix exponential: B(q^-1) = A(q^-1) P(q^-1), P the sampled
+    def _b_from_step(self, tau: float, d: int) -> np.ndarray:
+        """The numerator of eqs. 14-19 from the step response: B(q^-1) = A(q^-1) P(q^-1), P the sampled
         response to a unit input held on [tau, h + tau), p_k = S(k h - tau) - S(k h - h - tau) (S the step
-        response, in closed form from the modes). B has exactly order + d + 1 terms (Gamma_2 gives q^-(d+1) ..
+        response, :meth:`step`: without a matrix exponential when A has modes). B has exactly order + d + 1 terms (Gamma_2 gives q^-(d+1) ..
         q^-(d+n), Gamma_3 one more), so the product truncated there is exact; same numbers as
         :func:`canloop.plant.discrete_parameters` to rounding."""
         n_b = self.order + d + 1
@@ -228,8 +233,7 @@ class NominalPlant:
                     acc += c * np.expm1(lam * tp) / lam
             out[pos] = acc.real
         else:
-            for i, ti in zip(np.flatnonzero(pos), tp):
-                out[i] = self.C @ zoh(self.A, self.B, float(ti))[1]
+            out[pos] = self._exact(tp)[0]
         return out
 
     def impulse(self, t: np.ndarray) -> np.ndarray:
@@ -243,9 +247,31 @@ class NominalPlant:
                 acc += c * np.exp(lam * t[pos])
             out[pos] = acc.real
         else:
-            eps = 1e-4
-            out = (self.step(t + eps) - self.step(t - eps)) / (2 * eps)
+            out[pos] = self._exact(t[pos])[1]
         return out
+
+    def _transition(self, t: np.ndarray) -> np.ndarray:
+        """e^{A t_i} for each instant of the 1-D array t (len(t) x n x n), by the matrix exponential."""
+        from scipy import linalg
+
+        return linalg.expm(np.asarray(t, float)[:, None, None] * self.A[None, :, :])
+
+    def _exact(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(S(t), g(t)) = (C int_0^t e^{As} ds B, C e^{At} B) at the instants t >= 0 (any shape), for any A:
+        Van Loan's augmented matrix exponential (:func:`canloop.plant.zoh`), one per distinct instant."""
+        from scipy import linalg
+
+        t = np.asarray(t, float)
+        distinct, inverse = np.unique(t.ravel(), return_inverse=True)
+        n = self.order
+        M = np.zeros((n + 1, n + 1))
+        M[:n, :n], M[:n, n] = self.A, self.B
+        S, g = np.empty(distinct.size), np.empty(distinct.size)
+        for i0 in range(0, distinct.size, 4096):  # blocks keep the stack of exponentials small
+            E = linalg.expm(distinct[i0:i0 + 4096, None, None] * M[None, :, :])
+            S[i0:i0 + 4096] = E[:, :n, n] @ self.C
+            g[i0:i0 + 4096] = (E[:, :n, :n] @ self.B) @ self.C
+        return S[inverse].reshape(t.shape), g[inverse].reshape(t.shape)
 
     def simulate_events(self, t_out: np.ndarray, t_ev: np.ndarray, w_ev: np.ndarray) -> np.ndarray:
         """Output at t_out from rest, the input switching to w_ev[j] at t_ev[j] (any instants, any order).

@@ -103,6 +103,19 @@ def finite(values) -> bool:
     return all(math.isfinite(v) for v in values)
 
 
+def staircase(rng, n: int):
+    """n samples of random steps: levels uniform in [-1, 1], each held 4-10 samples, drawn from ``rng``."""
+    import numpy as np
+
+    u = np.empty(n)
+    k = 0
+    while k < n:
+        span = int(rng.integers(4, 11))
+        u[k:k + span] = rng.uniform(-1.0, 1.0)
+        k += span
+    return u
+
+
 def plant_output_at(t_read, t_write, u_write, num=(1.5,), den=(1.0, 0.5, 1.5), rtol=1e-10, atol=1e-12):
     """y(t_read) of the plant G(s) = num/den (eq. 1 by default) at rest at t = 0, whose input is 0 until the first
     write and u_write[i] from t_write[i] on: integrated by scipy's DOP853 between input changes (independently of

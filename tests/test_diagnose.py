@@ -76,15 +76,10 @@ def _scipy_open_loop_record(path, gain=1.0, delay_s=0.0, bias=0.0, seed=5):
     """A 60 s open-loop record made outside canloop: seeded random steps of u held 4-10 samples, the plant
     1.5 gain / (s^2 + 0.5 s + 1.5) integrated by scipy (tests/harness.py) with u(k) applied from t_k + delay_s,
     read at t_k, plus bias and white noise of std 0.005."""
-    from harness import plant_output_at
+    from harness import plant_output_at, staircase
 
     n, rng = 182, np.random.default_rng(seed)
-    u = np.empty(n)
-    k = 0
-    while k < n:
-        span = int(rng.integers(4, 11))
-        u[k:k + span] = rng.uniform(-1.0, 1.0)
-        k += span
+    u = staircase(rng, n)
     t = np.arange(n) * H
     y = plant_output_at(t, t + delay_s, u, num=(1.5 * gain,)) + bias + 0.005 * rng.standard_normal(n)
     path.write_text("t,y,u\n" + "".join(f"{float(a)!r},{float(b)!r},{float(c)!r}\n" for a, b, c in zip(t, y, u)))
