@@ -1,7 +1,7 @@
 """Analysis of what a loop did: replay of a recording (:mod:`.replay`), emulation against simulation
-(:mod:`.compare`), the diagnosis of what the nominal model gets wrong (:mod:`.diagnose` and its parts), the
-identification maths it shares (:mod:`.ident`), and the paper's figures (:mod:`.figures`).
+(:mod:`.compare`), the paper's figures (:mod:`.figures`) and a sweep's summary and figures (:mod:`.sweep_summary`,
+:mod:`.sweep_plots`). The diagnosis of measured data has a room of its own, :mod:`canloop.diagnosis`.
 
-May import: the root, plant, busconf, recording, nodes, sim, realtime (compare's drivers). Imported by: faults,
-cli.
+May import: the root, plant, busconf, recording, nodes, sim, realtime (compare's drivers). Not diagnosis (same
+rank). Imported by: faults, cli.
 """

@@ -391,15 +391,6 @@ def summarize(recording: Any) -> dict[str, Any]:
 # --- outputs -------------------------------------------------------------------------------------------------
 
 
-def _atomic_target(path: Path) -> Path:
-    """Check that ``path`` can be written (its folder exists, it is not a folder) before any work is done."""
-    if path.is_dir():
-        raise InputError(f"{path}: is a directory; give a file name for the output")
-    if not path.parent.is_dir():
-        raise InputError(f"{path}: folder {path.parent} does not exist")
-    return path
-
-
 def _write_atomically(path: Path, write: Callable[[Any], None], mode: str = "w") -> None:
     """Write to a temporary file beside ``path`` and rename it into place: a failure leaves nothing behind; the
     file gets the ordinary mode, 0666 minus the umask (:func:`canloop.files.write_atomically`)."""
@@ -630,7 +621,9 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--speed {args.speed}: must be a positive number")
     if args.live is not None and args.to_bus:
         raise InputError("--live and --to-bus: choose one way to replay the recording")
-    candump_path = _atomic_target(Path(args.candump)) if args.candump else None
+    from canloop.files import writable_target
+
+    candump_path = writable_target(args.candump) if args.candump else None
     if args.plots and Path(args.plots).exists() and not Path(args.plots).is_dir():
         raise InputError(f"--plots {args.plots}: exists and is not a directory")
     if args.candump_channel is not None and not _IFACE_NAME.match(args.candump_channel):

@@ -2,12 +2,12 @@
 
 Four sets, all blind (no t_act), measurement noise std in [0.005, 0.02] unless said, h = 0.33 s:
 
-- ``--cases``: one cause drawn at random (or none), a random size from ``diagnose_cases.RANGES``, closed or open
+- ``--cases``: one cause drawn at random (or none), a random size from ``canloop.diagnosis.cases.RANGES``, closed or open
   loop at random, 60 s. Confusion matrix (true cause x named cause), false alarms, estimate errors against
-  ``diagnose_cases.tolerance``, 95 % interval coverage, the named cause's held-out gain.
-- ``--pairs``: two causes (``diagnose_cases.PAIRS``, drawn at random) of random sizes, 60 s: both named, each
+  ``canloop.diagnosis.cases.tolerance``, 95 % interval coverage, the named cause's held-out gain.
+- ``--pairs``: two causes (``canloop.diagnosis.cases.PAIRS``, drawn at random) of random sizes, 60 s: both named, each
   estimate within tolerance, coverage, what was named instead.
-- ``--minor``: no cause, one negligible effect (``diagnose_cases.MINOR_RANGES``: a computation delay of 1-3 ms,
+- ``--minor``: no cause, one negligible effect (``canloop.diagnosis.cases.MINOR_RANGES``: a computation delay of 1-3 ms,
   a gain 1 +- 0.2-0.5 %, a bias of 0.001-0.003, a quantizer finer than the noise) with noise std 0.0005-0.002 so
   that it is detectable: the right answer is ``none``; how often the effect is reported under ``minor``.
 - ``--short``: a fractional delay in 40 s of closed loop (two large reference changes): the blind mean within
@@ -34,13 +34,13 @@ H = 0.33
 
 
 def _record(case, name: str):
-    from canloop.analysis.diagnose_data import MeasuredRecord
+    from canloop.diagnosis.data import MeasuredRecord
 
     return MeasuredRecord(name, case.t, case.y, case.u, case.r, None, float(np.median(np.diff(case.t))), "csv")
 
 
 def _draw(kind: str, seed: int):
-    from canloop.analysis import diagnose_cases as cases
+    from canloop.diagnosis import cases
 
     if kind == "single":
         return cases.draw_case(seed)
@@ -52,8 +52,8 @@ def _draw(kind: str, seed: int):
 
 
 def one(job: tuple[str, int]) -> dict:
-    from canloop.analysis.diagnose import diagnose
-    from canloop.analysis.diagnose_cases import tolerance
+    from canloop.diagnosis.diagnose import diagnose
+    from canloop.diagnosis.cases import tolerance
     from canloop.plant import paper_plant
 
     kind, seed = job
@@ -100,7 +100,7 @@ def _estimates_table(results: list[dict], title: str) -> None:
 
 
 def report_singles(results: list[dict]) -> None:
-    from canloop.analysis.diagnose_cases import CAUSES_ALL
+    from canloop.diagnosis.cases import CAUSES_ALL
 
     names = list(CAUSES_ALL)
     idx = {c: i for i, c in enumerate(names)}
@@ -283,8 +283,8 @@ def main() -> None:
 
 def quiet_times(seeds: list[int]) -> None:
     """Single-process figures: the pool is closed, one diagnosis at a time (others may still share the host)."""
-    from canloop.analysis.diagnose import diagnose
-    from canloop.analysis.diagnose_cases import draw_case
+    from canloop.diagnosis.diagnose import diagnose
+    from canloop.diagnosis.cases import draw_case
     from canloop.plant import paper_plant
 
     records = [_record(draw_case(s), f"case{s}") for s in seeds]

@@ -1,6 +1,6 @@
 """The rig's own faults, diagnosed from its recordings (prints figures, asserts nothing; issue 12).
 
-Each condition (``diagnose_cases.RIG_CONDITIONS``) is injected into ``--runs`` runs of the node processes
+Each condition (``canloop.diagnosis.cases.RIG_CONDITIONS``) is injected into ``--runs`` runs of the node processes
 (`canloop run`, what scripts/up.sh starts; run i with ``--seed SEED + i``) and each recording is diagnosed from
 the MCAP alone, with the recorded actuation instants and blind (--ignore-t-act): every named cause with its
 estimate and 95 % interval. The injected value is in the condition's name; beside it, what the record holds where
@@ -10,7 +10,7 @@ experiment time) and the machine's scheduling lateness: a delay named beside the
 
 At the end, per condition and with and without t_act, how many runs named the right cause, named nothing else
 but the loop's own delay, and had every 95 % interval cover the truth (and every estimate within
-``diagnose_cases.tolerance``), by the rule the rig test asserts for one run (``diagnose_cases.judge_rig``).
+``canloop.diagnosis.cases.tolerance``), by the rule the rig test asserts for one run (``canloop.diagnosis.cases.judge_rig``).
 
     .venv/bin/python benchmarks/bench_rig_diagnose.py [--runs 1] [--seed 0] [--speed 5] [--out DIR]
 """
@@ -65,7 +65,7 @@ def main() -> None:
     args = ap.parse_args()
     if args.runs < 1:
         raise SystemExit("--runs: give at least 1")
-    from canloop.analysis.diagnose_cases import RIG_CONDITIONS, judge_rig, rig_flags
+    from canloop.diagnosis.cases import RIG_CONDITIONS, judge_rig, rig_flags
     from canloop.recording.mcapfile import read_recording
     from canloop.sim.experiment import ExperimentConfig
     from canloop.sim.setup import LoopSetup
@@ -98,7 +98,7 @@ def main() -> None:
                       + (f", truth {', '.join(f'{k} {x:.4g}' for k, x in v.truth.items() if k in v.covered)}"
                          if v.covered else "") + "]")
     print(f"\n== per condition, of {args.runs} run(s): the right cause named; nothing else named but the loop's own "
-          "delay; every 95 % interval covering the truth; every estimate within diagnose_cases.tolerance")
+          "delay; every 95 % interval covering the truth; every estimate within canloop.diagnosis.cases.tolerance")
     for name, flags, injected, _ in RIG_CONDITIONS:
         cells = []
         for blind in (False, True):

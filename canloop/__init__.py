@@ -17,7 +17,8 @@ rank  package (folder)       what it holds
 3     ``canloop.sim``        the virtual-time runtime: experiment configuration, delay sequences, event loop,
                              tables
 4     ``canloop.realtime``   the real-process runtime: clock, drivers, plant process, recorder, launcher
-5     ``canloop.analysis``   replay, compare, diagnose, figures
+5     ``canloop.analysis``   replay, compare, figures, a sweep's summary
+5     ``canloop.diagnosis``  diagnose: the nominal model's errors in measured data, their causes, the gain
 6     ``canloop.faults``     the fault campaign and the intruder
 7     ``canloop.cli``        the command line, a thin shell over the rest
 ====  =====================  ==========================================================================

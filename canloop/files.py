@@ -4,7 +4,7 @@ whole or not at all, and a failure leaves nothing behind) and with the permissio
 Every file canloop writes (the run directory's JSON files and logs, the MCAP recording, exported candump logs,
 figures) has mode 0666 minus the process's umask: 0644 under the usual umask 022, as a shell redirection or
 ``open()`` would create it. ``tempfile.mkstemp`` creates its file 0600 whatever the umask; :func:`write_atomically`
-gives the temporary file the ordinary mode before renaming it. Standard library only.
+gives the temporary file the ordinary mode before renaming it. Standard library only (and :mod:`canloop.errors`).
 """
 
 from __future__ import annotations
@@ -49,3 +49,16 @@ def write_atomically(path: str | os.PathLike[str], write: Callable[[IO[Any]], No
         except FileNotFoundError:
             pass
         raise
+
+
+def writable_target(path: str | os.PathLike[str]) -> Path:
+    """``path`` as a :class:`~pathlib.Path`, once it is known that it can be written (its folder exists, it is not
+    a folder): checked before any work is done, an :class:`~canloop.errors.InputError` naming it if not."""
+    from canloop.errors import InputError
+
+    path = Path(path)
+    if path.is_dir():
+        raise InputError(f"{path}: is a directory; give a file name for the output")
+    if not path.parent.is_dir():
+        raise InputError(f"{path}: folder {path.parent} does not exist")
+    return path

@@ -27,7 +27,7 @@ COMMANDS = {
     "run": "canloop.cli.commands.run",
     "node": "canloop.cli.commands.node",
     "compare": "canloop.analysis.compare",
-    "diagnose": "canloop.analysis.diagnose",
+    "diagnose": "canloop.diagnosis.diagnose",
     "faults": "canloop.cli.commands.faults",
     "cost": "canloop.cli.commands.cost",
 }

@@ -1,7 +1,7 @@
 """Effects of the real world that the nominal model of eq. 1 does not contain.
 
 The simulation applies them on the plant side of the loop (the "true" plant), the diagnosis tool
-(:mod:`canloop.analysis.diagnose`) must find them in measured data, and the fault campaign injects some of them.
+(:mod:`canloop.diagnosis`) must find them in measured data, and the fault campaign injects some of them.
 All default to "absent", so ``PlantEffects()`` is the nominal plant.
 
 Signal path, in order::

@@ -14,8 +14,9 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from canloop.analysis.diagnose_cases import draw_case, tolerance
-from canloop.analysis.ident import NominalPlant, Projector, fit_linear
+from canloop.diagnosis.cases import draw_case, tolerance
+from canloop.diagnosis.fitting import Projector, fit_linear
+from canloop.diagnosis.nominal import NominalPlant
 from canloop.cli.app import main
 from canloop.plant import ContinuousPlant, PlantIntegrator, discrete_parameters, paper_plant
 
@@ -261,7 +262,7 @@ def test_linear_fit_matches_lstsq_and_pinv():
 @pytest.mark.parametrize("changes", [8, 80])
 def test_delay_likelihood_spectrum_matches_full_eigendecomposition(changes):
     # few input changes: thin SVD of the non-zero columns; against eigh of J J^T and a dense log-density
-    from canloop.analysis.diagnose_causes import _spectrum
+    from canloop.diagnosis.variance_components import _spectrum
 
     rng = np.random.default_rng(4)
     n = 80
@@ -374,7 +375,7 @@ def _late_readings(jitter_s: float, gain: float = 1.0, seed: int = 7):
     loop acts on a reading once taken), noise std 0.005; returned as a record that names its samples (k h)."""
     from harness import plant_output_at
 
-    from canloop.analysis.diagnose_data import MeasuredRecord
+    from canloop.diagnosis.data import MeasuredRecord
 
     n, rng = 182, np.random.default_rng(seed)
     u = np.repeat(rng.uniform(-1.0, 1.0, n // 6 + 1), 6)[:n]
@@ -390,8 +391,8 @@ def test_readings_taken_late_are_modelled_at_their_instants(gain):
     """Readings up to a third of a period late (and their updates as late) explain nothing: no cause, or the
     true gain; the nominal model fits the record to within its noise. The same data laid on the slots (what a
     record that does not name its samples is read as) carry a misfit of several times the noise."""
-    from canloop.analysis.diagnose import diagnose
-    from canloop.analysis.diagnose_data import MeasuredRecord
+    from canloop.diagnosis.diagnose import diagnose
+    from canloop.diagnosis.data import MeasuredRecord
     from canloop.plant import paper_plant
 
     record = _late_readings(0.11, gain)
@@ -414,7 +415,7 @@ def test_a_sample_without_a_control_value_is_read_as_the_last_u_held(tmp_path, c
     """Lost Measurement frames (canloop sim --loss): the controller computed no u for those samples. The record
     reads them as the last u held, never applied, and says how many; the record then says what the plant got,
     so nothing is hidden (cause none), and the ranking's measured loss is exactly their share."""
-    from canloop.analysis.diagnose_data import read_measured
+    from canloop.diagnosis.data import read_measured
     from canloop.cli.app import main
     from canloop.sim.experiment import BusFaults, ExperimentConfig
     from canloop.sim.setup import LoopSetup

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from canloop.analysis.ident import NominalPlant
+from canloop.diagnosis.nominal import NominalPlant
 from canloop.cli.app import main
 from canloop.plant import ContinuousPlant, discrete_parameters
 
@@ -116,8 +116,8 @@ def test_readings_taken_late_on_a_plant_with_repeated_poles_are_modelled_at_thei
     modelled at their instants (the rate's response by the matrix exponential), nothing is left to explain."""
     from harness import plant_output_at, staircase
 
-    from canloop.analysis.diagnose import diagnose
-    from canloop.analysis.diagnose_data import MeasuredRecord
+    from canloop.diagnosis.diagnose import diagnose
+    from canloop.diagnosis.data import MeasuredRecord
 
     _, num, den = PLANTS["double_pole"]
     n = 182

@@ -2,8 +2,8 @@
 
 In closed loop a lost update makes the controller's next inputs depart further from what the plant got, and the
 model without the losses then misses the output by hundreds of times the noise variance; decoded against that
-residual, with that as the noise, no loss stood out (:func:`canloop.analysis.diagnose_causes._search_loss`).
-Records drawn by :mod:`canloop.analysis.diagnose_cases` (seeds 31300-31399 here), written without t_act.
+residual, with that as the noise, no loss stood out (:func:`canloop.diagnosis.losses.search_loss`).
+Records drawn by :mod:`canloop.diagnosis.cases` (seeds 31300-31399 here), written without t_act.
 """
 
 from __future__ import annotations
@@ -13,19 +13,20 @@ import json
 import numpy as np
 import pytest
 
-from canloop.analysis import diagnose_causes as dc
-from canloop.analysis.diagnose_cases import draw_case, tolerance
-from canloop.analysis.ident import NominalPlant
+from canloop.diagnosis.cases import draw_case, tolerance
+from canloop.diagnosis.losses import equation_error_variance
+from canloop.diagnosis.model import Context, Model, evaluate
+from canloop.diagnosis.nominal import NominalPlant
 from canloop.cli.app import main
 from canloop.plant import paper_plant
 
 H = 0.33
 
 
-def _context(case) -> dc.Context:
+def _context(case) -> Context:
     n = case.t.size
     plant = NominalPlant(paper_plant(), H, n)
-    return dc.Context(plant, case.t, case.y, case.u, None, plant.simulate(case.u))
+    return Context(plant, case.t, case.y, case.u, None, plant.simulate(case.u))
 
 
 def test_the_equation_error_bound_is_the_noise_when_the_model_is_right():
@@ -34,7 +35,7 @@ def test_the_equation_error_bound_is_the_noise_when_the_model_is_right():
     for seed, std in ((31301, 0.01), (31302, 0.02)):
         case = draw_case(seed, "none", "open", noise_std=std)
         ctx = _context(case)
-        bound = dc.equation_error_variance(ctx, dc.evaluate(ctx, dc.Model()))
+        bound = equation_error_variance(ctx, evaluate(ctx, Model()))
         assert bound == pytest.approx(std ** 2, rel=0.3)
 
 
@@ -43,9 +44,9 @@ def test_the_bound_is_far_below_the_output_error_when_losses_are_missed():
     noise, which the equation error's bound stays near."""
     case = draw_case(31303, "packet_loss", "closed")
     ctx = _context(case)
-    ev = dc.evaluate(ctx, dc.Model())
+    ev = evaluate(ctx, Model())
     noise = case.info["noise_std"] ** 2
-    bound = dc.equation_error_variance(ctx, ev)
+    bound = equation_error_variance(ctx, ev)
     assert ev.lf.rss / ctx.n > 10 * bound
     assert bound < 10 * noise
 

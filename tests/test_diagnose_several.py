@@ -1,9 +1,9 @@
 """canloop diagnose on what real records hold (issue 12): negligible effects are minor, not causes; two causes at
 once are both named; short records carry honest intervals; every estimate has one; the report is readable.
 
-Every record is drawn at random by :mod:`canloop.analysis.diagnose_cases` (seeds 31000-31999 here; the benchmark
+Every record is drawn at random by :mod:`canloop.diagnosis.cases` (seeds 31000-31999 here; the benchmark
 uses 1000-69999 and the calibration of the mixing margin 570000-570015), written as a CSV without the truth or
-t_act, and diagnosed blind through the command line. Tolerances are ``diagnose_cases.tolerance``.
+t_act, and diagnosed blind through the command line. Tolerances are ``canloop.diagnosis.cases.tolerance``.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from html.parser import HTMLParser
 import numpy as np
 import pytest
 
-from canloop.analysis.diagnose_cases import draw_case, draw_minor_case, draw_pair_case, tolerance
+from canloop.diagnosis.cases import draw_case, draw_minor_case, draw_pair_case, tolerance
 from canloop.cli.app import main
 
 H = 0.33
@@ -195,9 +195,9 @@ def test_every_estimate_has_an_interval(tmp_path, capsys):
 def test_residual_figures_label_every_axis_and_lags_are_integers(tmp_path):
     import matplotlib.pyplot as plt
 
-    from canloop.analysis.diagnose import diagnose
-    from canloop.analysis.diagnose_data import read_measured
-    from canloop.analysis.diagnose_plots import figures
+    from canloop.diagnosis.diagnose import diagnose
+    from canloop.diagnosis.data import read_measured
+    from canloop.diagnosis.plots import figures
     from canloop.plant import paper_plant
 
     case = draw_case(31501, "constant_delay", "closed")

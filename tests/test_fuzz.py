@@ -227,7 +227,7 @@ def measured_csv(draw):
 @FILES
 @given(st.one_of(measured_csv(), csv_text))
 def test_diagnose_csv_reader(text):
-    from canloop.analysis import diagnose_data
+    from canloop.diagnosis import data as diagnose_data
     path = _write(text, ".csv")
     try:
         record = diagnose_data.read_measured(path)

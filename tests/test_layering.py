@@ -20,6 +20,7 @@ ROOMS = {
     "canloop.sim": ("sim", 3),
     "canloop.realtime": ("realtime", 4),
     "canloop.analysis": ("analysis", 5),
+    "canloop.diagnosis": ("diagnosis", 5),
     "canloop.faults": ("faults", 6),
     "canloop.cli": ("cli", 7),
 }

@@ -18,7 +18,7 @@ import pytest
 from harness import CANLOOP, canloop, start_canloop
 
 from canloop.realtime.clock import PROCESS_TITLES
-from canloop.analysis import diagnose_cases
+from canloop.diagnosis import cases as diagnose_cases
 from canloop.recording.mcapfile import read_recording
 
 pytestmark = pytest.mark.processes
@@ -388,7 +388,7 @@ def test_diagnose_finds_the_injected_delay_in_a_process_recording(tmp_path, dela
     assert proc.returncode == 0, err
     acted = [s for s in read_recording(run_dir / "canloop.mcap").samples if s.get("t_actuation_s") is not None]
     recorded = np.mean([s["t_actuation_s"] - s["t_sample_s"] for s in acted])
-    tolerance_s = 0.12 * 0.33  # the diagnosis's stated tolerance for the mean (analysis/diagnose_cases.py)
+    tolerance_s = 0.12 * 0.33  # the diagnosis's stated tolerance for the mean (diagnosis/cases.py)
     for extra in ([], ["--ignore-t-act"]) if delay != "rd100" else ([],):
         done = canloop("diagnose", run_dir / "canloop.mcap", "--json", "--no-control-gain", *extra, timeout=300)
         assert done.returncode == 0, done.stderr

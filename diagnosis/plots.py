@@ -7,7 +7,7 @@
   99 % bounds.
 
 Every panel has both axes labelled with their units. :func:`figures` builds them (matplotlib, Agg); the callers
-write them as PNG files (:func:`write_plots`) or embed them in the HTML report (:mod:`.diagnose_report`).
+write them as PNG files (:func:`write_plots`) or embed them in the HTML report (:mod:`.report`).
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """``canloop diagnose --html FILE``: the diagnosis as one self-contained HTML page.
 
-One file a browser opens without a network or a second file: the figures of :mod:`.diagnose_plots` embedded as
+One file a browser opens without a network or a second file: the figures of :mod:`.plots` embedded as
 PNG data URIs, the named causes in order of their gain with their estimates and 95 % intervals, the minor
 effects and why they are not named, the ranking of every cause alone, the held-out gain (over the nominal model
 and over each single-cause model) and the control gain, the selection rule with its thresholds, and the notes.
@@ -53,7 +53,7 @@ def _png(fig) -> str:
 
 
 def render_html(report: dict, arrays: dict) -> str:
-    from .diagnose_plots import figures
+    from .plots import figures
 
     inp = report["input"]
     sig = report["selection"]["significance"]
@@ -137,12 +137,12 @@ def render_html(report: dict, arrays: dict) -> str:
 
 
 def write_html(path: Path, report: dict, arrays: dict) -> str:
-    from .replay import _write_atomically
+    from canloop.files import write_atomically
 
     import os
 
     text = render_html(report, arrays)
-    _write_atomically(path, lambda stream: stream.write(text))
+    write_atomically(path, lambda stream: stream.write(text))
     mask = os.umask(0)
     os.umask(mask)
     os.chmod(path, 0o666 & ~mask)  # a page to open and share, not a private temporary file

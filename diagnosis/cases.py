@@ -20,7 +20,7 @@ import numpy as np
 from canloop.plant import PlantIntegrator, paper_plant
 from canloop.plant.effects import PlantEffects
 
-from .diagnose_causes import CAUSES
+from .causes import CAUSES
 
 CAUSES_ALL = ("none", *CAUSES)  # what a hidden-effect case can be: one of the diagnosis's causes, or none
 
@@ -77,7 +77,7 @@ class Case:
     minor: dict | None = None  # a "none" case with a negligible effect: {"effect": ..., **its size}
 
     def write_csv(self, path, with_t_act: bool = False) -> None:
-        from .diagnose_data import write_csv
+        from .data import write_csv
 
         write_csv(path, self.t, self.y, self.u, self.r, self.t_act if with_t_act else None)
 
@@ -311,7 +311,7 @@ class RigVerdict:
     named_right: bool  # expect named (for None: no saturation named)
     others_ok: bool  # anything else named is a delay whose mean is the recorded delays' (within 0.12 h)
     covered: dict  # key -> the 95 % interval covers the truth
-    within: dict  # key -> the estimate within diagnose_cases.tolerance of the truth
+    within: dict  # key -> the estimate within tolerance of the truth
     truth: dict
     named: dict  # cause -> its entry of the report's causes
 

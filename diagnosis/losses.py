@@ -1,0 +1,265 @@
+"""Lost updates without t_act: the decoder.
+
+A lost update k keeps the last applied input on [t_k, t_{k+1}), an input pulse of one period; decoded by a beam
+search over the lost/applied sequences (:func:`_decode_beam`, the objective the residual sum of squares
+/ 2 sigma^2 plus the Bernoulli prior's log((1-p)/p) per loss), alternated with re-estimating p, sigma and the
+other causes' linear parameters (:func:`search_loss`), the best pass's decisions then taken again by blocks of
+neighbours on the whole residual (:func:`_reconsider`). A loss is only visible where the input's change is large
+against the noise; the rate is counted over those samples. For held-out prediction the losses of the whole
+record are decoded with the rate and noise variance held (:func:`decode_with`).
+
+Contract: :func:`search_loss` returns the model with ``packet_loss`` holding ``lost`` (one bool per sample), its
+``rate`` over the visible updates, ``n_lost``, ``n_opp``, the prior rate and the noise variance.
+
+May import: numpy, :mod:`.model`, :mod:`.fitting`. Imported by: :mod:`.searches`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .fitting import one_step_prediction
+from .model import Context, Evaluation, Model, sample_count, design, evaluate, hold, plant_input, Timing
+
+
+def _loss_setup(ctx: Context, model: Model, mask, lookahead: int):
+    rest = model.without("packet_loss")
+    ev0 = evaluate(ctx, rest, mask, re=False)
+    w = plant_input(ctx, rest)
+    du_scale = ev0.coef("gain_mismatch", "gain_ratio") if "gain_mismatch" in rest else 1.0
+    pulse = np.zeros(ctx.n)
+    pulse[0] = 1.0
+    p_imp = du_scale * Timing(ctx, rest).simulate(pulse)
+    return ev0, w, p_imp, float(np.sum(p_imp[1:lookahead + 1] ** 2))
+
+
+def _residual_given_losses(ctx: Context, model: Model, w: np.ndarray, ev: Evaluation, lookahead: int):
+    """The decoder's starting residual and pulse response with the linear parameters (initial state, gain, bias,
+    load magnitude) of ``ev``, a fit that holds the decoded losses: y minus the model's output without losses,
+    and the gain's input pulse. The fit without any loss (:func:`_loss_setup`) takes its initial state and gain
+    from a misfit that lost updates make large (in closed loop the controller's input departs far from what the
+    plant got), and decoded against that residual the losses stay hidden."""
+    rest = model.without("packet_loss")
+    timing = Timing(ctx, rest)
+    base, cols, _ = design(ctx, rest, timing.simulate(w))
+    r0 = ctx.y - (base + np.column_stack(cols) @ ev.lf.coef)
+    pulse = np.zeros(ctx.n)
+    pulse[0] = 1.0
+    p_imp = (ev.coef("gain_mismatch", "gain_ratio") if "gain_mismatch" in rest else 1.0) * timing.simulate(pulse)
+    return r0, p_imp, float(np.sum(p_imp[1:lookahead + 1] ** 2))
+
+
+def equation_error_variance(ctx: Context, ev: Evaluation, mask=None) -> float:
+    """An upper bound on the measurement noise's variance that a model's misfit does not inflate by its
+    accumulation: the mean square of the ARX one-step prediction error around the model (eqs. 20-21, measured
+    past outputs), divided by the noise's gain through it, 1 + sum a_i^2 (white noise v(k) enters that error as
+    v(k) - sum a_i v(k - i)). The output error's mean square (the model simulated from the record's start) holds
+    every earlier misfit the plant still rings with; the one-step error holds each misfit once."""
+    a = np.asarray(ctx.plant.a, float)
+    e1 = (ctx.y - one_step_prediction(a, ctx.y, ev.yhat))[ctx.plant.order:]
+    if mask is not None:
+        e1 = e1[mask[ctx.plant.order:]]
+    return float(np.mean(e1 ** 2)) / (1.0 + float(np.sum(a ** 2))) if e1.size else math.inf
+
+BEAM = 32
+
+
+def _decode_pass(ctx: Context, w, p_imp, energy, r0, sigma2, rate, use, reconsider: bool = True):
+    """One pass of the decoder: the beam search (:func:`_decode_beam`), then, with ``reconsider``, the block
+    decoder (:func:`_reconsider`). An update is a candidate where its change stands out of the noise: the change
+    squared times the pulse response's energy over the look-ahead (``energy``) above 9 sigma^2. Returns (lost,
+    the visible updates: opportunities)."""
+    lost, r = _decode_beam(ctx, w, p_imp, energy, r0, sigma2, rate, use)
+    if reconsider:
+        return _reconsider(w, p_imp, energy, r, lost, sigma2, 2 * sigma2 * math.log((1 - rate) / rate), use)
+    wk = hold(w, lost)
+    dw = np.concatenate([[0.0], wk[:-1]]) - w
+    opportunities = (dw != 0.0) & (dw * dw * energy > 9 * sigma2)
+    opportunities[0] = opportunities[-1] = False
+    return lost, opportunities
+
+
+def _decode_beam(ctx: Context, w, p_imp, energy, r0, sigma2, rate, use, beam: int = BEAM):
+    """The lost/applied decisions by a beam search over the record (the M-algorithm of sequence detection on
+    channels with memory): the ``beam`` best decision sequences so far are kept, each with its own residual; at
+    update k every sequence in which the change k shows (as in :func:`_decode_pass`) branches into "applied" and
+    "lost", and sample k + 1, the first the decision moves, is added to each one's objective (residual sum of
+    squares / 2 sigma^2 + log((1 - p) / p) per loss) before the best ``beam`` are kept. A loss moves the output
+    most three to five samples later, and a run of losses shows only together: the greedy pass must decide each
+    update alone from a look-ahead that takes the later updates as applied. With ``beam`` = 2^5, every
+    assignment of the last five decisions is kept until the samples that show them are in (the five of the
+    block decoder, :func:`_reconsider`). Returns (lost, the residual given them)."""
+    n = ctx.n
+    prior = math.log((1 - rate) / rate)
+    scale = 1.0 / (2 * sigma2)
+    R = np.empty((2 * beam, n))  # each sequence's residual
+    R[0] = r0
+    held = np.empty(2 * beam)  # the input each sequence holds after its last applied update
+    held[0] = w[0]
+    cost = np.zeros(2 * beam)
+    m = 1
+    trail = {}  # update k -> (each sequence's parent among the ones before, whether it declared k lost)
+    for k in range(1, n - 1):
+        delta = held[:m] - w[k]
+        b = np.flatnonzero((delta != 0.0) & (delta * delta * energy > 9 * sigma2))
+        nb = b.size
+        if nb:
+            R[m:m + nb] = R[b]
+            R[m:m + nb, k + 1:] -= delta[b, None] * p_imp[None, 1:n - k]
+            held[m:m + nb] = held[b]
+            cost[m:m + nb] = cost[b] + prior
+        held[:m] = w[k]
+        if nb:
+            parent = np.concatenate([np.arange(m), b])
+            is_lost = np.arange(m + nb) >= m
+            m += nb
+        if use[k + 1]:
+            cost[:m] += scale * R[:m, k + 1] ** 2
+        if nb and m > beam:
+            keep = np.argpartition(cost[:m], beam - 1)[:beam]
+            R[:beam], held[:beam], cost[:beam] = R[keep], held[keep], cost[keep]
+            parent, is_lost, m = parent[keep], is_lost[keep], beam
+        if nb:
+            trail[k] = (parent, is_lost)
+    j = int(np.argmin(cost[:m]))
+    r = R[j].copy()
+    lost = np.zeros(n, bool)
+    for k in sorted(trail, reverse=True):
+        parent, is_lost = trail[k]
+        lost[k] = is_lost[j]
+        j = int(parent[j])
+    return lost, r
+
+
+def _reconsider(w, p_imp, energy, r, lost, sigma2, cost, use, sweeps: int = 4, block_size: int = 5):
+    """Iterated conditional modes after the greedy pass, by blocks: the lost/applied decisions of each run of
+    ``block_size`` consecutive candidate updates (visible, or decided lost) are taken again together, every
+    assignment of them tried with all the other decisions held, on the whole residual rather than a look-ahead
+    window, until a sweep changes none. The greedy pass decides update k before it has seen what the later ones
+    explain: in closed loop, where the input changes at every sample, losses at k + 1 and k + 2 show partly as
+    losses at k and k + 3, and no change of one decision alone undoes that. An assignment is kept only when it
+    lowers the objective (residual sum of squares / 2 sigma^2 + the Bernoulli prior's log((1 - p) / p) per
+    loss), so the pass's result can only improve. Returns (lost, the visible updates: opportunities)."""
+    n = w.size
+    lost, r = lost.copy(), r.copy()
+    # the output's change for an input change dw held over sample i is dw p_imp[t - i]; cut where the pulse's
+    # response has died away (1e-8 of its energy), or at the record's end (an integrating plant's never does)
+    tail = np.cumsum(p_imp[::-1] ** 2)[::-1]
+    span = min(int(np.searchsorted(-tail, -1e-8 * tail[0])) + 1, n) if tail[0] > 0 else n
+    toeplitz: dict[int, np.ndarray] = {}
+
+    def response(rows: int, cols: int) -> np.ndarray:
+        """The output's change at sample b0 + t for an input change at b0 + i: [t, i] = p_imp[t - i]."""
+        if cols not in toeplitz:
+            lags = np.arange(cols + span)[:, None] - np.arange(cols)[None, :]
+            toeplitz[cols] = np.where((lags >= 0) & (lags < span), p_imp[np.clip(lags, 0, span - 1)], 0.0)
+        return toeplitz[cols][:rows]
+    wk = hold(w, lost)
+    bits = (np.arange(1 << block_size)[:, None] >> np.arange(block_size)[None, :]) & 1  # assignment x position
+
+    def visible(k) -> bool:
+        dw = w[k] - wk[k - 1]
+        return dw != 0.0 and dw * dw * energy > 9 * sigma2
+
+    def best_assignment(block):
+        """The best lost/applied assignment of the block's decisions, and its change of the objective."""
+        b0 = block[0]
+        stop = block[-1] + 1
+        while stop < n and lost[stop]:
+            stop += 1
+        codes = bits[:1 << len(block), :len(block)].astype(bool)  # True: lost
+        before = np.flatnonzero(~lost[:b0])
+        # applied[i, a]: update b0 + i applied under assignment a; the input then holds the last one applied
+        applied = np.repeat(~lost[b0:stop, None], codes.shape[0], axis=1)
+        applied[np.asarray(block) - b0, :] = ~codes.T
+        idx = np.where(applied, np.arange(b0, stop)[:, None], before[-1] if before.size else -1)
+        src = np.maximum.accumulate(idx, axis=0)
+        held = np.where(src >= 0, w[np.maximum(src, 0)], 0.0)
+        dW = held - wk[b0:stop, None]
+        i1 = min(n, stop + span)
+        dY = response(i1 - b0, stop - b0) @ dW
+        seg, um = r[b0:i1, None], use[b0:i1, None]
+        drop = np.sum(np.where(um, 2 * seg * dY - dY * dY, 0.0), axis=0)
+        extra = codes.sum(axis=1) - lost[block].sum()
+        change = (-drop + cost * extra) / (2 * sigma2)
+        a = int(np.argmin(change))
+        return change[a], codes[a], dY[:, a], held[:, a], (b0, stop, i1)
+
+    for _ in range(sweeps):
+        changed = False
+        seen = [k for k in range(1, n - 1) if lost[k] or visible(k)]
+        for start in range(len(seen)):
+            block = seen[start:start + block_size]
+            change, code, dy, held, (b0, stop, i1) = best_assignment(block)
+            if change < -1e-9:
+                lost[block] = code
+                wk[b0:stop] = held
+                r[b0:i1] -= dy
+                changed = True
+        if not changed:
+            break
+    opportunities = np.zeros(n, bool)
+    for k in range(1, n - 1):
+        opportunities[k] = visible(k)
+    return lost, opportunities
+
+
+def search_loss(ctx: Context, model: Model, mask, lookahead: int = 6, passes: int = 8, tol: float = 0.05) -> Model:
+    """The lost/applied decisions (:func:`_decode_beam`) given the other causes, alternated with re-estimating
+    the rate, the noise variance and the other causes' linear parameters (the residual the next pass decodes is
+    the one given the losses decoded so far: :func:`_residual_given_losses`) while a pass raises the likelihood
+    by ``tol`` (the coordinate descent's of :func:`fit_model`; ``passes`` at most), then the best pass once more
+    with the block decoder (:func:`_reconsider`). The first pass's noise variance is the smaller of the output
+    error's and the equation error's bound (:func:`equation_error_variance`): the output error's is the misfit of
+    every loss not yet decoded, and with it as the noise no loss stands out of it."""
+    n = ctx.n
+    ev0, w, p_imp, energy = _loss_setup(ctx, model, mask, lookahead)
+    r0 = ctx.y - ev0.yhat
+    sigma2 = max(min(ev0.lf.rss / sample_count(ctx, mask), equation_error_variance(ctx, ev0, mask)), 1e-12)
+    rate = 0.2
+    use = np.ones(n, bool) if mask is None else mask
+
+    def decoded(state, reconsider):
+        r0, p_imp, energy, sigma2, rate = state
+        lost, opportunities = _decode_pass(ctx, w, p_imp, energy, r0, sigma2, rate, use, reconsider=reconsider)
+        n_opp = int(opportunities[use].sum())
+        n_lost = int((lost & opportunities)[use].sum())
+        trial = model.with_("packet_loss", lost=lost, rate=float(n_lost / max(n_opp, 1)), n_lost=n_lost,
+                            n_opp=n_opp, prior_rate=rate, sigma2=sigma2)
+        return trial, evaluate(ctx, trial, mask, re=False), n_lost, n_opp
+
+    state = (r0, p_imp, energy, sigma2, rate)
+    best_state, best_ll = state, -math.inf
+    for _ in range(passes):
+        trial, ev, n_lost, n_opp = decoded(state, False)
+        if ev.loglik < best_ll + tol:
+            break
+        best_state, best_ll = state, ev.loglik
+        rate = min(max(n_lost / max(n_opp, 1), 0.5 / max(n_opp, 1)), 0.6)
+        state = (*_residual_given_losses(ctx, model, w, ev, lookahead), max(ev.lf.rss / sample_count(ctx, mask), 1e-12), rate)
+    trial, ev, _, _ = decoded(best_state, True)
+    return trial.with_("packet_loss", sigma2=max(ev.lf.rss / sample_count(ctx, mask), 1e-12))
+
+
+def decode_with(ctx: Context, model: Model, lookahead: int = 6) -> Model:
+    """The lost updates of the whole record decoded with the model's rate and noise variance held (fitted
+    elsewhere): for held-out prediction, where which updates were lost is a latent fact of the record to be read
+    from its data (as a measured t_act gives it), and the rate a parameter that has to generalise. Decoded twice,
+    the second time against the residual given the first pass's losses (:func:`_residual_given_losses`)."""
+    ev0, w, p_imp, energy = _loss_setup(ctx, model, None, lookahead)
+    n_opp = max(int(model.get("packet_loss", "n_opp", 0)), 1)
+    rate = min(max(float(model.get("packet_loss", "rate", 0.0)), 0.5 / n_opp), 0.6)
+    sigma2 = float(model.get("packet_loss", "sigma2", max(ev0.lf.rss / ctx.n, 1e-12)))
+    r0 = ctx.y - ev0.yhat
+    prior = math.log((1 - rate) / rate)
+    best, best_cost = None, math.inf
+    for _ in range(2):
+        lost, _ = _decode_pass(ctx, w, p_imp, energy, r0, sigma2, rate, np.ones(ctx.n, bool))
+        ev = evaluate(ctx, model.with_("packet_loss", lost=lost), None, re=False)
+        cost = ev.lf.rss / (2 * sigma2) + prior * int(lost.sum())  # the decoder's objective
+        if cost < best_cost:
+            best, best_cost = lost, cost
+        r0, p_imp, energy = _residual_given_losses(ctx, model, w, ev, lookahead)
+    return model.with_("packet_loss", lost=best)

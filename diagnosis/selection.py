@@ -1,0 +1,371 @@
+"""Which causes a record holds: each alone, then a greedy forward selection refined by drops and swaps.
+
+Contract: a :class:`Selection` is made on a record's :class:`~.model.Context` with its candidate causes; it keeps
+every fit it makes (a model per set of causes, its held-out prediction, its control gain), so that a set is
+fitted once and the report reads the same fits the choice was made on. :meth:`Selection.rank_alone` ranks each
+cause alone against the nominal model (``ranking``); :meth:`Selection.select` returns the named causes, their
+fitted model and the causes detectable but negligible beside them (minor). The rule (the thresholds below and
+the module docstring of :mod:`.diagnose`): detectable when delta BIC > ``BIC_MARGIN``, named when it also matters
+(:func:`controls`, ``FIT_GAIN_MIN``).
+
+May import: numpy, the diagnosis's model, searches, intervals, delay evidence, quantization and control gain.
+Imported by: :mod:`.diagnose`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .causes import DELAY_CAUSES, EXCLUSIVE, EXCLUSIVE_BLIND
+from .control_gain import control_gain_ise
+from .fitting import nrmse_fit_pct, one_step_prediction
+from .intervals import estimates, half_widths, intervals
+from .model import Model
+from .quantization import QUANTIZATION_SHARE, quantization_finding, quantize
+from .searches import fit_model, heldout_prediction
+from .timing_evidence import mixing_comparison
+from .variance_components import at_sigma_bound
+
+BIC_MARGIN = 10.0
+MIXING_MARGIN = 1.0  # log-likelihood advantage a continuous delay distribution needs over "0 or a full period"
+# a delay whose standard deviation is at most this fraction of h is named constant_delay (measured or estimated)
+STEADY_DELAY_STD = 0.01
+FOLDS = 5
+# cross-validation folds are blocks of 5 samples taken in turn: every fold spans the record (an effect that shows
+# in one part of it, a load step, a limit reached once, is seen by every fit), and neighbouring samples, whose
+# errors a wrong model correlates, are held out together
+FOLD_BLOCK = 5
+MAX_CAUSES = 3
+# practical significance (README, "Diagnosing measured data"): a detectable cause is named only when modelling it
+# removes model error worth at least 1 % of the output's variation on held-out data, or, for a delay, changes
+# the loop's ISE by at least 1 %
+FIT_GAIN_MIN = 1.0  # NRMSE fit points, held out
+ISE_CHANGE_MIN = 1.0  # percent of the ISE, model 2 against model 1 on the diagnosed delay
+SIGNIFICANCE_RULE = ("named when delta BIC > margin (detectable) and the held-out simulation fit gains at least "
+                     "fit_gain_min_points, or, for a delay cause, the ISE changes by at least ise_change_min_pct; "
+                     "quantization when q^2/12 is at least quantization_share_min of the residual variance; "
+                     "detectable but below: minor")
+PAIR = ("fractional_delay", "packet_loss")  # without t_act, told apart by the per-sample delays' distribution
+
+
+class Selection:
+    """The fits of one record's diagnosis and the choice made on them (see the module docstring)."""
+
+    def __init__(self, ctx, plant, nominal, candidates, control_gain: bool):
+        self.ctx, self.plant, self.control_gain = ctx, plant, control_gain
+        self.h, self.t_act, self.t_grid = ctx.plant.h, ctx.t_act, ctx.t
+        self.y, self.n = ctx.y, ctx.n
+        self.log_n = math.log(ctx.n)
+        self.candidates = candidates
+        self.nominal = nominal  # the nominal model evaluated (every delta BIC's reference)
+        self.singles = {c: fit_model(ctx, (c,)) for c in candidates}
+        self.fits_by_set = {frozenset(): nominal, **{frozenset([c]): ev for c, ev in self.singles.items()}}
+        self.fold = (np.arange(self.n) // FOLD_BLOCK) % FOLDS
+        self.heldout_cache: dict = {}
+        self.control_cache: dict = {}
+        self.exclusive = EXCLUSIVE if self.t_act is not None else EXCLUSIVE_BLIND
+        self.mixing = None
+        self.ranking: list[dict] = []
+        self.dbic0: dict = {}
+
+    def delta_bic(self, ev, ref) -> float:
+        return 2 * (ev.loglik - ref.loglik) - (ev.n_params - ref.n_params) * self.log_n
+
+    # -- held-out gain: 5-fold cross-validation over blocks of FOLD_BLOCK samples taken in turn ------------------
+    def heldout(self, causes) -> dict:
+        key = frozenset(causes)
+        if key not in self.heldout_cache:
+            ctx, y = self.ctx, self.y
+            start = self.fits_by_set[key].model
+            pred = np.empty(self.n)
+            for f_i in range(FOLDS):
+                test = self.fold == f_i
+                pred[test] = heldout_prediction(ctx, tuple(key), ~test, start)[test]
+            pred1 = one_step_prediction(ctx.plant.a, y, pred)
+            skip = ctx.plant.order
+            self.heldout_cache[key] = {
+                "fit_pct": nrmse_fit_pct(y, pred),
+                "rms": float(np.sqrt(np.mean((y - pred) ** 2))),
+                "one_step_rms": float(np.sqrt(np.mean((y - pred1)[skip:] ** 2))),
+                "yhat": pred,
+            }
+        return self.heldout_cache[key]
+
+    def fit_set(self, causes, start=None, given=None):
+        """The model of a set of causes, fitted from each cause's own fit, from ``start`` and from ``given`` (a
+        model of some of them: the others searched given it), the best kept: coordinate descent can stop in a
+        poor local optimum (a cause's own fit can hold another's effect: a delay fitted alone takes up a
+        saturation's, and started there the pair does not find the loop's own small delay beside the limit)."""
+        key = frozenset(causes)
+        if key not in self.fits_by_set:
+            ctx = self.ctx
+            own = Model({c: self.singles[c].model.params[c] for c in causes})
+            evs = [fit_model(ctx, list(causes), start=own)]
+            if start is not None and set(start.causes) == set(causes):
+                evs.append(fit_model(ctx, list(causes), start=start))
+            if given is not None and given.causes and set(given.causes) < set(causes):
+                evs.append(fit_model(ctx, list(causes), start=given))
+            self.fits_by_set[key] = max(evs, key=lambda ev: ev.loglik)
+        return self.fits_by_set[key]
+
+    def control_of(self, cause, ev) -> dict | None:
+        if cause not in DELAY_CAUSES or not self.control_gain:
+            return None
+        key = frozenset(ev.causes)
+        if key not in self.control_cache:
+            self.control_cache[key] = control_gain_ise(self.plant, self.h, cause, estimates(self.ctx, ev)[cause],
+                                                       self.t_act, self.t_grid)
+        return self.control_cache[key]
+
+    def ise_of(self, cause, ev) -> float | None:
+        ctl = self.control_of(cause, ev)
+        return ctl.get("ise_reduction_pct") if ctl and ctl.get("available") else None
+
+    def allowed(self, causes) -> bool:
+        """No two causes one record cannot hold together."""
+        return not any(ex <= frozenset(causes) for ex in self.exclusive)
+
+    # -- stage 1: each cause alone against the nominal model -----------------------------------------------------
+    def rank_alone(self) -> list[dict]:
+        ctx, y, nominal, t_act = self.ctx, self.y, self.nominal, self.t_act
+        quant0 = quantization_finding(ctx, nominal.lf.rss / self.n)
+        ranking = []
+        for c, ev in self.singles.items():
+            est = estimates(ctx, ev)[c]
+            iv = intervals(ctx, ev)[c]
+            ranking.append({"cause": c, "delta_bic": self.delta_bic(ev, nominal), "structural": False,
+                            "estimate": est, "interval": iv, "uncertainty": half_widths(iv),
+                            "fit_pct": nrmse_fit_pct(y, ev.yhat),
+                            "at_sigma_bound": c == "fractional_delay" and t_act is None and at_sigma_bound(ev)})
+        if quant0 is not None:
+            ranking.append({"cause": "quantization", "delta_bic": None,
+                            "structural": quant0["share"] >= QUANTIZATION_SHARE, "estimate": {"step": quant0["step"]},
+                            "interval": {"step": quant0["interval"]},
+                            "uncertainty": half_widths({"step": quant0["interval"]}),
+                            "fit_pct": nrmse_fit_pct(y, quantize(nominal.yhat, quant0["step"], quant0["offset"]))})
+        # a fractional delay whose delays would be 0 or a full period is no candidate alone: after the others
+        ranking.sort(key=lambda r: (not r["structural"], bool(r.get("at_sigma_bound")),
+                                    -(r["delta_bic"] if r["delta_bic"] is not None else -math.inf)))
+        self.ranking = ranking
+        self.dbic0 = {r["cause"]: r["delta_bic"] for r in ranking if r["delta_bic"] is not None}
+        return ranking
+
+    def timing_verdict(self, rest: list[str]) -> dict:
+        """Without t_act, which of a fractional delay and lost updates explains the record beside the causes
+        ``rest``: the per-sample delay distribution (decoded from the residual of ``rest``) decides.
+        ``supports``: the one chosen (absent when the record has too few visible changes to tell)."""
+        verdict = {"alongside": list(rest), **mixing_comparison(self.ctx, self.fit_set(rest) if rest else None)}
+        if "loglik_beta" not in verdict:
+            return verdict
+        lossy = verdict["loglik_beta"] - verdict["loglik_two_point"] < MIXING_MARGIN
+        return {**verdict, "supports": PAIR[1] if lossy else PAIR[0]}
+
+    def decide_mixing(self, pool, score, base):
+        """Without t_act, a fractional delay and packet loss the two best supported candidates: the loser of
+        :meth:`timing_verdict` is judged after the other."""
+        top2 = sorted(pool, key=lambda c: -score[c])[:2]
+        if self.t_act is not None or set(top2) != set(PAIR) or not all(score[c] > BIC_MARGIN for c in PAIR):
+            return None
+        self.mixing = self.timing_verdict(list(base.causes))
+        if "supports" not in self.mixing:
+            return None
+        return PAIR[0] if self.mixing["supports"] == PAIR[1] else PAIR[1]
+
+    # -- greedy forward selection: statistically detectable, then practically significant -----------------------
+    def forward(self, named, current):
+        """Add causes while one is detectable and matters; returns the set, its fit, and the causes detectable
+        but negligible alongside it (minor)."""
+        named = list(named)
+        while True:
+            minor: dict[str, dict] = {}
+            pool = [c for c in self.candidates if c not in named and self.allowed(named + [c])]
+            if not pool or len(named) >= MAX_CAUSES:
+                return named, current, minor
+            if named:
+                fits = {c: self.fit_set(named + [c], start=current.model.with_(c, **self.singles[c].model.params[c]),
+                                        given=current.model) for c in pool}
+                score = {c: self.delta_bic(fits[c], current) for c in pool}
+            else:
+                fits = self.singles
+                score = {c: self.dbic0[c] for c in pool}
+            if "fractional_delay" in pool and at_sigma_bound(fits["fractional_delay"]):
+                # its delays would be 0 or a full period: no delay varying inside the period beside the causes
+                # named so far (beside another one that takes up the misfit it may be one)
+                pool.remove("fractional_delay")
+                if not pool:
+                    return named, current, minor
+            loser = self.decide_mixing(pool, score, current)
+            if loser is not None:
+                # the supported one is judged first; the other only if that one turns out negligible
+                winner = self.mixing["supports"]
+                score[winner], score[loser] = max(score[winner], score[loser]), min(score[winner], score[loser])
+                if not named:  # the ranking shows the supported one first
+                    ranking = self.ranking
+                    i, j = (next(i for i, r in enumerate(ranking) if r["cause"] == c) for c in (winner, loser))
+                    if i > j:
+                        ranking[i], ranking[j] = ranking[j], ranking[i]
+            pick = self._first_that_matters(named, pool, fits, score, minor)
+            if pick is None:
+                return named, current, minor
+            named.append(pick)
+            current = fits[pick]
+
+    def _first_that_matters(self, named, pool, fits, score, minor):
+        """The best supported cause of ``pool`` that is detectable beside ``named`` and matters; the detectable
+        ones before it that do not go to ``minor``."""
+        base = list(named)  # the named causes and the minor ones found so far at this stage
+        for c in sorted(pool, key=lambda c: -score[c]):
+            if score[c] <= BIC_MARGIN:
+                break
+            gain_fit = self.heldout(named + [c])["fit_pct"] - self.heldout(named)["fit_pct"]
+            if gain_fit >= FIT_GAIN_MIN:
+                return c
+            with_c, d = fits[c], score[c]
+            ise = None
+            if c in DELAY_CAUSES and len(base) > len(named):
+                # a delay named for its control gain must be detectable beyond the negligible effects better
+                # supported than it: a varying delay's likelihood can absorb their deviation after the input's
+                # changes, and its ISE change would then be the other effect's
+                if self.allowed(base + [c]):
+                    with_c = self.fit_set(base + [c],
+                                          start=self.fit_set(base).model.with_(c, **self.singles[c].model.params[c]),
+                                          given=self.fit_set(base).model)
+                    d = self.delta_bic(with_c, self.fit_set(base))
+                if d > BIC_MARGIN and self.allowed(base + [c]):
+                    ise = self.ise_of(c, with_c)
+                else:
+                    continue
+            else:
+                ise = self.ise_of(c, with_c)
+            if controls(ise, gain_fit):
+                return c
+            minor[c] = _minor_entry(self.ctx, with_c, c, base, d, gain_fit, ise)
+            base.append(c)
+        return None
+
+    def select(self):
+        """Forward selection and refinement in turn until the set repeats (4 rounds at most); returns (named
+        causes, their fitted model, the minor causes)."""
+        plausible = sorted((c for c in self.candidates if (self.dbic0.get(c) or -math.inf) > BIC_MARGIN),
+                           key=lambda c: -self.dbic0[c])
+        named, current = [], self.nominal
+        visited = set()
+        for _ in range(4):
+            named, current, minor = self.forward(named, current)
+            visited.add(frozenset(named))
+            refined, refined_fit = self.refine(named, current, plausible)
+            if frozenset(refined) in visited:  # unchanged, or back to a set already selected: stop there
+                break
+            named, current = refined, refined_fit
+        for a, b in (DELAY_CAUSES, DELAY_CAUSES[::-1]):  # nested: one delay is reported, the better supported
+            if a in minor and b in minor and (minor[a]["delta_bic"] or 0) < (minor[b]["delta_bic"] or 0):
+                del minor[a]
+        return named, current, minor
+
+    def _bic(self, ev) -> float:
+        return -2 * ev.loglik + ev.n_params * math.log(self.ctx.n)
+
+    def _matters(self, c, full, rest) -> bool:
+        g = self.heldout(full)["fit_pct"] - self.heldout(rest)["fit_pct"]
+        ise = self.ise_of(c, self.fit_set(full)) if c in DELAY_CAUSES else None
+        return g >= FIT_GAIN_MIN or controls(ise, g)
+
+    def _better(self, ev, current, trial, named) -> bool:
+        """Better supported, and not worse on held-out data by a significant amount (a likelihood that absorbs
+        misfit as variance, the fractional delay's, must not trade away a cause that predicts)."""
+        return (self._bic(ev) < self._bic(current)
+                and self.heldout(trial)["fit_pct"] > self.heldout(named)["fit_pct"] - FIT_GAIN_MIN)
+
+    def refine(self, named, current, plausible):
+        """After the forward selection: drop a named cause the others make redundant (its removal costs no more
+        than the BIC margin, or less than the significance thresholds), and swap a named cause for a plausible one
+        (detectable alone; ``plausible`` is in the order of their support alone) when the model with it has the
+        lower BIC and it matters. Twice at most."""
+        named = list(named)
+        for _ in range(2):
+            changed = False
+            if len(named) > 1:
+                for c in list(named):
+                    rest = [d for d in named if d != c]
+                    ev_rest = self.fit_set(rest, start=current.model.without(c))
+                    if self.delta_bic(current, ev_rest) <= BIC_MARGIN or not self._matters(c, named, rest):
+                        named, current, changed = rest, ev_rest, True
+                        break
+            best = self._best_swap(named, current, plausible)
+            if best is not None:
+                trial, ev, alt, rest = best
+                if self._matters(alt, trial, rest):
+                    named, current, changed = trial, ev, True
+            elif (frozenset(PAIR) in self.exclusive and "fractional_delay" in named
+                  and {"constant_delay", "packet_loss"} <= set(plausible) and len(named) + 1 <= MAX_CAUSES):
+                # blind, a varying delay holds no lost updates beside it; the one other explanation of inputs that
+                # switch late by varying amounts, a constant delay with lost updates (delays of d or d + h), is one
+                # swap away only as a pair: judged by the rule of a swap, each of the two mattering
+                rest = [d for d in named if d != "fractional_delay"]
+                trial = rest + ["constant_delay", "packet_loss"]
+                start = current.model.without("fractional_delay").with_("constant_delay",
+                                                                         delay_s=current.model.delay_s)
+                ev = self.fit_set(trial, start=start)
+                if (self._better(ev, current, trial, named)
+                        and all(self._matters(c, trial, [d for d in trial if d != c])
+                                for c in ("constant_delay", "packet_loss"))):
+                    named, current, changed = trial, ev, True
+            if not changed:
+                break
+        return named, current
+
+    def _best_swap(self, named, current, plausible):
+        """(trial set, its fit, the cause swapped in, the others) of the best swap of a named cause for a plausible
+        one, or None."""
+        best = None
+        for c in named:
+            rest = [d for d in named if d != c]
+            for alt in plausible:
+                trial = rest + [alt]
+                if alt in named or not self.allowed(trial):
+                    continue
+                if {alt, c} == set(PAIR):
+                    # timing_verdict decides between these two, read alongside the rest, when they are the two
+                    # best supported alone (as in the forward selection)
+                    if set(plausible[:2]) != {alt, c}:
+                        continue
+                    if self.timing_verdict(rest).get("supports") == alt:
+                        ev = self.fit_set(trial, start=current.model.without(c))
+                        if not (alt == "fractional_delay" and at_sigma_bound(ev)) and self._matters(alt, trial, rest):
+                            best = (trial, ev, alt, rest)
+                            break
+                    continue
+                ev = self.fit_set(trial, start=current.model.without(c))
+                if alt == "fractional_delay" and at_sigma_bound(ev):
+                    continue  # as in the forward selection
+                if self._better(ev, current, trial, named) and (best is None or self._bic(ev) < self._bic(best[1])):
+                    best = (trial, ev, alt, rest)
+            if best is not None and {best[2], c} == set(PAIR):
+                break
+        return best
+
+
+def controls(ise, gain_fit) -> bool:
+    """A delay that matters for its control gain: the ISE changes by at least ISE_CHANGE_MIN %, and the delay
+    does not predict held-out data visibly worse than the model without it (by FIT_GAIN_MIN points or more): a
+    delay model that does is not an explanation of the record, whatever its ISE (a varying delay at its largest
+    variance, 0 or a full period, taking up misfit the data hold elsewhere)."""
+    return ise is not None and abs(ise) >= ISE_CHANGE_MIN and gain_fit > -FIT_GAIN_MIN
+
+
+def _minor_entry(ctx, ev, cause, alongside, dbic, gain_fit, ise) -> dict:
+    iv = intervals(ctx, ev)[cause]
+    why = f"held-out fit gain {gain_fit:+.3g} points < {FIT_GAIN_MIN:g}"
+    if cause in DELAY_CAUSES:
+        if ise is not None and abs(ise) >= ISE_CHANGE_MIN:
+            why += (f"; ISE change {ise:+.3g} %, but it predicts held-out data worse than the model without it "
+                    f"(by {-gain_fit:.3g} >= {FIT_GAIN_MIN:g} points)")
+        else:
+            why += (f"; ISE change {ise:+.3g} % (|change| < {ISE_CHANGE_MIN:g} %)" if ise is not None
+                    else "; control gain not computed (--no-control-gain): judged on the fit alone")
+    where = f" alongside {' and '.join(alongside)}" if alongside else ""
+    return {"cause": cause, "estimate": estimates(ctx, ev)[cause], "interval": iv, "uncertainty": half_widths(iv),
+            "delta_bic": dbic, "alongside": list(alongside), "gain": gain_fit, "ise_change_pct": ise,
+            "why": f"detectable{where} (delta BIC {dbic:.1f} > {BIC_MARGIN:g}) but negligible: {why}"}
