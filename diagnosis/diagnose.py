@@ -7,7 +7,8 @@ eqs. 12-19) and measured the gain (ISE, Table 1). Here, for any record:
 1. Nominal simulation: the nominal plant (eq. 1 or ``--plant``) driven by the recorded u(k), held from t_k, the
    initial state fitted. Residual diagnostics (:mod:`.residuals`): NRMSE fit, autocorrelation,
    cross-correlation with u (Ljung's bound), residual after large input changes, and where in time it is wrong.
-2. Explanations (:mod:`.model`, :mod:`.searches`, :mod:`.losses`), model extensions with fitted parameters, composed along the signal path
+2. Explanations (:mod:`.model`, :mod:`.searches`, :mod:`.losses`), model extensions with fitted parameters,
+   composed along the signal path
    so that one extended model holds several causes. They are compared by BIC, -2 log L + k log N with the
    Gaussian output-error likelihood (the variance-components likelihood for the fractional delay), never by the
    in-sample fit: a cause is *detectable* when adding it lowers the BIC by more than ``BIC_MARGIN`` (10, "very
@@ -26,9 +27,11 @@ eqs. 12-19) and measured the gain (ISE, Table 1). Here, for any record:
    ``FIT_GAIN_MIN`` points or, for a delay, its ISE change at least ``ISE_CHANGE_MIN`` % (quantization: q^2/12 at
    least 10 % of the residual variance); detectable but negligible, it is reported under ``minor``. Causes are
    added greedily, best supported first, up to ``MAX_CAUSES``; then one made redundant by the others is dropped
-   and one is swapped for a better supported one (:meth:`.selection.Selection.refine`). ``causes`` lists them in order of their gain
+   and one is swapped for a better supported one (:meth:`.selection.Selection.refine`). ``causes`` lists them in
+   order of their gain
    (the held-out fit the model loses without each); ``cause`` is the first. A delay named for its ISE change
-   must not predict held-out data worse than the model without it by ``FIT_GAIN_MIN`` points (:func:`.selection.controls`).
+   must not predict held-out data worse than the model without it by ``FIT_GAIN_MIN`` points
+   (:func:`.selection.controls`).
    A fractional delay fitted at its largest standard deviation (:func:`.variance_components.at_sigma_bound`: delays
    of 0 or h) is no candidate beside the causes named so far; one varying by at most ``STEADY_DELAY_STD`` h is
    named ``constant_delay`` (with t_act by its measured spread, without by its estimate).
@@ -47,7 +50,8 @@ HELP = "find where the nominal model is wrong in measured data (CSV or MCAP), na
 
 def add_arguments(parser) -> None:
     parser.add_argument("data", help="CSV with header t,y,u[,r,t_act] (any order) or an MCAP recording")
-    parser.add_argument("--plant", metavar="NUM/DEN", help="nominal plant in s, any order, e.g. '1.5/1,0.5,1.5' (default eq. 1); a leading minus: "
+    parser.add_argument("--plant", metavar="NUM/DEN",
+                        help="nominal plant in s, any order, e.g. '1.5/1,0.5,1.5' (default eq. 1); a leading minus: "
                         "--plant=-1,1.5/1,1,1.5")
     parser.add_argument("--h", type=float, metavar="S", help="sampling period of the nominal model (default: from t)")
     parser.add_argument("--json", action="store_true", help="one JSON document on stdout")

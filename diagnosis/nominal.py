@@ -117,7 +117,8 @@ class NominalPlant:
     def _b_from_step(self, tau: float, d: int) -> np.ndarray:
         """The numerator of eqs. 14-19 from the step response: B(q^-1) = A(q^-1) P(q^-1), P the sampled
         response to a unit input held on [tau, h + tau), p_k = S(k h - tau) - S(k h - h - tau) (S the step
-        response, :meth:`step`: without a matrix exponential when A has modes). B has exactly order + d + 1 terms (Gamma_2 gives q^-(d+1) ..
+        response, :meth:`step`: without a matrix exponential when A has modes). B has exactly order + d + 1
+        terms (Gamma_2 gives q^-(d+1) ..
         q^-(d+n), Gamma_3 one more), so the product truncated there is exact; same numbers as
         :func:`canloop.plant.discrete_parameters` to rounding."""
         n_b = self.order + d + 1
