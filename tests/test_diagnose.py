@@ -14,8 +14,9 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from canloop.analysis.diagnose_cases import draw_case, tolerance
-from canloop.analysis.ident import NominalPlant, Projector, fit_linear
+from canloop.diagnosis.cases import draw_case, tolerance
+from canloop.diagnosis.fitting import Projector, fit_linear
+from canloop.diagnosis.nominal import NominalPlant
 from canloop.cli.app import main
 from canloop.plant import ContinuousPlant, PlantIntegrator, discrete_parameters, paper_plant
 
@@ -76,15 +77,10 @@ def _scipy_open_loop_record(path, gain=1.0, delay_s=0.0, bias=0.0, seed=5):
     """A 60 s open-loop record made outside canloop: seeded random steps of u held 4-10 samples, the plant
     1.5 gain / (s^2 + 0.5 s + 1.5) integrated by scipy (tests/harness.py) with u(k) applied from t_k + delay_s,
     read at t_k, plus bias and white noise of std 0.005."""
-    from harness import plant_output_at
+    from harness import plant_output_at, staircase
 
     n, rng = 182, np.random.default_rng(seed)
-    u = np.empty(n)
-    k = 0
-    while k < n:
-        span = int(rng.integers(4, 11))
-        u[k:k + span] = rng.uniform(-1.0, 1.0)
-        k += span
+    u = staircase(rng, n)
     t = np.arange(n) * H
     y = plant_output_at(t, t + delay_s, u, num=(1.5 * gain,)) + bias + 0.005 * rng.standard_normal(n)
     path.write_text("t,y,u\n" + "".join(f"{float(a)!r},{float(b)!r},{float(c)!r}\n" for a, b, c in zip(t, y, u)))
@@ -266,7 +262,7 @@ def test_linear_fit_matches_lstsq_and_pinv():
 @pytest.mark.parametrize("changes", [8, 80])
 def test_delay_likelihood_spectrum_matches_full_eigendecomposition(changes):
     # few input changes: thin SVD of the non-zero columns; against eigh of J J^T and a dense log-density
-    from canloop.analysis.diagnose_causes import _spectrum
+    from canloop.diagnosis.variance_components import _spectrum
 
     rng = np.random.default_rng(4)
     n = 80
@@ -379,7 +375,7 @@ def _late_readings(jitter_s: float, gain: float = 1.0, seed: int = 7):
     loop acts on a reading once taken), noise std 0.005; returned as a record that names its samples (k h)."""
     from harness import plant_output_at
 
-    from canloop.analysis.diagnose_data import MeasuredRecord
+    from canloop.diagnosis.data import MeasuredRecord
 
     n, rng = 182, np.random.default_rng(seed)
     u = np.repeat(rng.uniform(-1.0, 1.0, n // 6 + 1), 6)[:n]
@@ -395,8 +391,8 @@ def test_readings_taken_late_are_modelled_at_their_instants(gain):
     """Readings up to a third of a period late (and their updates as late) explain nothing: no cause, or the
     true gain; the nominal model fits the record to within its noise. The same data laid on the slots (what a
     record that does not name its samples is read as) carry a misfit of several times the noise."""
-    from canloop.analysis.diagnose import diagnose
-    from canloop.analysis.diagnose_data import MeasuredRecord
+    from canloop.diagnosis.diagnose import diagnose
+    from canloop.diagnosis.data import MeasuredRecord
     from canloop.plant import paper_plant
 
     record = _late_readings(0.11, gain)
@@ -419,7 +415,7 @@ def test_a_sample_without_a_control_value_is_read_as_the_last_u_held(tmp_path, c
     """Lost Measurement frames (canloop sim --loss): the controller computed no u for those samples. The record
     reads them as the last u held, never applied, and says how many; the record then says what the plant got,
     so nothing is hidden (cause none), and the ranking's measured loss is exactly their share."""
-    from canloop.analysis.diagnose_data import read_measured
+    from canloop.diagnosis.data import read_measured
     from canloop.cli.app import main
     from canloop.config.experiment import BusFaults, ExperimentConfig
     from canloop.config.setup import LoopSetup
