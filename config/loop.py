@@ -105,9 +105,15 @@ class Loop:
         """The loop an experiment runs (a recording's configuration carries it)."""
         return cls(**{f: getattr(cfg, f) for f in cls.CONFIG_FIELDS}, name=name or "recorded")
 
+    #: what makes two loops different loops: the plant, the period, the design and the identification (the
+    #: reference, the ISE window, the duration and the u limit are also the command's to override: --reference,
+    #: --ise, --duration, --u-limit)
+    IDENTITY_FIELDS = ("plant", "h", "design", "extra_pole", "rls")
+
     def differences(self, cfg: ExperimentConfig) -> list[str]:
-        """The loop fields on which ``cfg`` differs from this loop (empty: the same loop)."""
-        return [f for f in self.CONFIG_FIELDS if getattr(self, f) != getattr(cfg, f)]
+        """The fields on which the loop ``cfg`` runs differs from this one (:data:`IDENTITY_FIELDS`; empty: the
+        same loop)."""
+        return [f for f in self.IDENTITY_FIELDS if getattr(self, f) != getattr(cfg, f)]
 
     @property
     def order(self) -> int:

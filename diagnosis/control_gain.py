@@ -12,7 +12,7 @@ May import: numpy, :mod:`canloop.sim`. Imported by: the selection and :mod:`.dia
 from __future__ import annotations
 
 
-def control_gain_ise(plant, h, cause, estimate, t_act, t_grid, seeds: int = 5) -> dict:
+def control_gain_ise(plant, h, cause, estimate, t_act, t_grid, seeds: int = 5, loop: dict | None = None) -> dict:
     """ISE of the loop with the controller on model 1 and on model 2, on the nominal plant with the diagnosed
     delay (the measured sequence when t_act is present, else the Beta distribution on [0, h) with the estimated
     mean and standard deviation)."""
@@ -53,7 +53,8 @@ def control_gain_ise(plant, h, cause, estimate, t_act, t_grid, seeds: int = 5) -
         ises = {1: [], 2: []}
         for model in (1, 2):
             for seed in range(seeds):
-                tr = simulate(ExperimentConfig(model=model, delay=spec, seed=seed, h=h, plant=plant))
+                tr = simulate(ExperimentConfig(**{**(loop or {}), "model": model, "delay": spec, "seed": seed,
+                                                  "h": h, "plant": plant}))
                 ises[model].append(float(tr.ise))
     except ValueError as err:  # a plant the loop's controller cannot be built for (its order): said, not raised
         return {"available": False, "reason": f"the loop does not simulate with this plant ({err})"}

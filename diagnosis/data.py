@@ -41,6 +41,7 @@ class MeasuredRecord:
     # the sampling schedule k h when the record names its samples (a canloop recording): t is then the instant
     # each reading was actually taken, off its slot by the sensor's scheduling jitter
     grid: np.ndarray | None = None
+    config: dict | None = None  # a canloop recording's configuration (ExperimentConfig.to_json): its loop
 
     @property
     def n(self) -> int:
@@ -175,6 +176,8 @@ def read_mcap(path: Path) -> MeasuredRecord:
     record = _checked(str(path), "mcap", t, col("y"), col("u"), r, t_act, lambda i: f"sample k={ks[i]}", grid)
     record.truncated = truncated
     record.notes = notes
+    config = rec.metadata.get("config")
+    record.config = config if isinstance(config, dict) and "plant" in config else None
     return record
 
 

@@ -53,6 +53,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--plant", metavar="NUM/DEN",
                         help="nominal plant in s, any order, e.g. '1.5/1,0.5,1.5' (default eq. 1); a leading minus: "
                         "--plant=-1,1.5/1,1,1.5")
+    parser.add_argument("--loop", metavar="FILE.toml",
+                        help="the loop the data were made with: its plant is the nominal model and its design the "
+                        "control gain's (default: a recording's own loop, else the paper's or --plant)")
     parser.add_argument("--h", type=float, metavar="S", help="sampling period of the nominal model (default: from t)")
     parser.add_argument("--json", action="store_true", help="one JSON document on stdout")
     parser.add_argument("--plots", metavar="DIR", help="write PNG figures (outputs, residual diagnostics) to DIR")
@@ -72,7 +75,15 @@ def run(args) -> int:
 
     if args.h is not None and not (math.isfinite(args.h) and args.h > 0):
         raise InputError(f"--h {args.h!r}: must be a number of seconds > 0")
+    if args.plant and args.loop:
+        raise InputError("--plant and --loop: give one (a loop file holds its plant)")
     plant = ContinuousPlant.parse(args.plant) if args.plant else paper_plant()
+    loop = None
+    if args.loop:
+        from canloop.config.loop import read_loop
+
+        given = read_loop(args.loop)
+        plant, loop = given.plant, _loop_fields(given)
     html_path = None
     if args.html:
         from canloop.files import writable_target
@@ -81,7 +92,15 @@ def run(args) -> int:
     record = read_measured(args.data)
     if args.ignore_t_act:
         record.t_act = None
-    report, arrays = diagnose(record, plant, args.h, control_gain=not args.no_control_gain)
+    if record.config is not None:  # a canloop recording carries its loop: the nominal model is its plant
+        from canloop.config.experiment import ExperimentConfig
+        from canloop.config.loop import Loop, check_recording
+
+        check_recording({"config": record.config}, args.loop, args.data)
+        if not args.plant:
+            recorded = Loop.of(ExperimentConfig.from_json(record.config, f"{args.data}: metadata config"))
+            plant, loop = recorded.plant, _loop_fields(recorded)
+    report, arrays = diagnose(record, plant, args.h, control_gain=not args.no_control_gain, loop=loop)
     if args.plots:
         from .plots import write_plots
 
@@ -122,18 +141,26 @@ def _clean(value):
     return value
 
 
-def diagnose(record, plant, h_override=None, control_gain: bool = True):
-    """The whole diagnosis of a :class:`~.data.MeasuredRecord`; returns (report dict, arrays).
+def _loop_fields(loop) -> dict:
+    """What the control gain takes of a loop: every field but the plant (the nominal model's) and h (the
+    record's)."""
+    return {k: v for k, v in loop.fields().items() if k not in ("plant", "h")}
+
+
+def diagnose(record, plant, h_override=None, control_gain: bool = True, loop: dict | None = None):
+    """The whole diagnosis of a :class:`~.data.MeasuredRecord`; returns (report dict, arrays). ``loop``: the
+    ExperimentConfig fields of the loop the record was made with (:meth:`canloop.config.loop.Loop.fields`; its
+    plant is ``plant``), which the control gain simulates; None: the paper's design and experiment.
 
     Runs with one BLAS thread (:func:`.blas.single_threaded_blas`): its matrices are small, and BLAS threads
     competing for busy cores made it several times slower."""
     from .blas import single_threaded_blas
 
     with single_threaded_blas():
-        return _diagnose(record, plant, h_override, control_gain)
+        return _diagnose(record, plant, h_override, control_gain, loop)
 
 
-def _diagnose(record, plant, h_override, control_gain):
+def _diagnose(record, plant, h_override, control_gain, loop=None):
     import math
     import time
 
@@ -151,7 +178,7 @@ def _diagnose(record, plant, h_override, control_gain):
     evidence = residual_evidence(t_grid, e_nom, record.u)
     fit_nom = nrmse_fit_pct(y, nominal.yhat)
     candidates, excluded = _candidates(t_act, t_grid, h)
-    sel = Selection(ctx, plant, nominal, candidates, control_gain)
+    sel = Selection(ctx, plant, nominal, candidates, control_gain, loop)
     ranking = sel.rank_alone()
     named, current, minor = sel.select()
     named, current, steady_iv = _steady_delay(sel, named, current, minor, notes)
@@ -349,7 +376,7 @@ def _gain(sel, named, final, full, est_all, notes) -> dict:
     delay_named = [c for c in named if c in DELAY_CAUSES]
     if delay_named and sel.control_gain:
         gain["control"] = sel.control_of(delay_named[0], final) if len(named) == 1 else control_gain_ise(
-            sel.plant, sel.h, delay_named[0], est_all[delay_named[0]], sel.t_act, sel.t_grid)
+            sel.plant, sel.h, delay_named[0], est_all[delay_named[0]], sel.t_act, sel.t_grid, loop=sel.loop)
     elif delay_named:
         notes.append("control gain not computed (--no-control-gain)")
     return gain

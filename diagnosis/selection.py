@@ -53,8 +53,9 @@ PAIR = ("fractional_delay", "packet_loss")  # without t_act, told apart by the p
 class Selection:
     """The fits of one record's diagnosis and the choice made on them (see the module docstring)."""
 
-    def __init__(self, ctx, plant, nominal, candidates, control_gain: bool):
+    def __init__(self, ctx, plant, nominal, candidates, control_gain: bool, loop: dict | None = None):
         self.ctx, self.plant, self.control_gain = ctx, plant, control_gain
+        self.loop = loop  # the loop's other fields (design, identification, reference, ...) for the control gain
         self.h, self.t_act, self.t_grid = ctx.plant.h, ctx.t_act, ctx.t
         self.y, self.n = ctx.y, ctx.n
         self.log_n = math.log(ctx.n)
@@ -116,7 +117,7 @@ class Selection:
         key = frozenset(ev.causes)
         if key not in self.control_cache:
             self.control_cache[key] = control_gain_ise(self.plant, self.h, cause, estimates(self.ctx, ev)[cause],
-                                                       self.t_act, self.t_grid)
+                                                       self.t_act, self.t_grid, loop=self.loop)
         return self.control_cache[key]
 
     def ise_of(self, cause, ev) -> float | None:

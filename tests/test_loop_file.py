@@ -211,3 +211,23 @@ def test_the_compensators_run_a_loop_of_any_order(name, compensator):
 
     assert len(summary["theta"]) == (2 * n + 1 if compensator == "buffered" else 2 * n + n * BASIS_DEGREE)
     assert len(summary["design_theta"]) == 2 * n + 1
+
+
+@pytest.mark.parametrize("path", LOOPS, ids=[p.stem for p in LOOPS])
+def test_diagnose_reads_the_loop_of_a_recording_of_every_shipped_loop(path, tmp_path):
+    """Every loop the file format accepts works in diagnose (repeated and integrating poles included): the
+    recording's own plant is the nominal model, so a run without an injected effect names no cause."""
+    rec = tmp_path / "r.mcap"
+    made = _canloop("sim", "--loop", path, "--delay", "ref", "--duration", "30", "--record", rec)
+    assert made.returncode == 0, made.stderr
+    out = _canloop("diagnose", rec, "--json", "--no-control-gain")
+    assert out.returncode == 0, out.stderr
+    doc = json.loads(out.stdout)
+    loop = read_loop(path)
+    assert doc["input"]["plant"] == {"num": list(loop.plant.num), "den": list(loop.plant.den)}
+    assert doc["cause"] == "none", doc["cause"]
+    same = _canloop("diagnose", rec, "--loop", path, "--json", "--no-control-gain")
+    assert same.returncode == 0 and json.loads(same.stdout)["cause"] == "none"
+    if path.stem != "paper":
+        other = _canloop("diagnose", rec, "--loop", ROOT / "loops" / "paper.toml")
+        assert other.returncode == 2 and "another loop" in other.stderr and other.stderr.count("\n") == 1
