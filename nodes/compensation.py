@@ -59,8 +59,9 @@ from canloop.plant.delay_dependence import BASIS_DEGREE, basis, numerator
 
 from .actuator import Actuation, Actuator
 from .controller import AdaptiveController, ControllerSettings
-from .design import DesignRefused, pole_placement
-from .identification import N_A
+from .estimator import Estimator
+from .history import LoopHistory
+from .identification import N_A, RLSSettings
 
 
 @dataclass(frozen=True)
@@ -148,62 +149,39 @@ class ReportingActuator(Actuator):
         super().__init__(delays_s, h, report=quantise or float, **kwargs)
 
 
-class MeasuredDelayController(AdaptiveController):
-    """The adaptive controller of the ``measured`` compensator (module docstring): model 2's control law and
-    design (eq. 23), an identifier on the delay-dependent model, the delays from ``on_actuated``.
+class MeasuredDelayEstimator(Estimator):
+    """The estimator of the ``measured`` compensator (module docstring): an RLS on the delay-dependent model, one
+    sample behind the measurements, fed the delays the actuator reports (:meth:`on_delay`, folded into the delay
+    distribution's moments by :meth:`fold`); its design model is E[B(tau)] (:func:`expected_model`).
 
-    ``nominal``: the nominal plant's parameters of this model (:func:`canloop.plant.delay_dependence.
-    measured_parameters`), theta(0) unless ``settings.rls.theta0`` holds all of them; a theta0 of model 1 or 2
-    (4 or 5 values, the delay-free plant) gives a_1, a_2, b0_1, b0_2 and the p's are the nominal ones (the
-    designer knows the plant, hence how its numerator depends on the delay, not the delays).
+    ``theta0``: theta(0), all of this model's parameters; ``h``: the sampling period (s = tau / h).
     """
 
-    def __init__(self, settings: ControllerSettings, reference: Callable[[float], float], nominal: Sequence[float],
-                 degree: int = BASIS_DEGREE):
-        if settings.model != 2:
-            raise ValueError("the measured-delay controller has model 2's structure (eq. 21, 23); model must be 2")
-        # the base class builds model 2's identifier from theta0, which here may hold this model's parameters:
-        # it starts from the nominal plant, and theta(0) is set below
-        super().__init__(replace(settings, rls=replace(settings.rls, theta0=None)), reference)
-        self.settings = settings
+    def __init__(self, settings: RLSSettings, theta0: Sequence[float], h: float, order: int = N_A,
+                 degree: int = BASIS_DEGREE, events=None):
+        # model 2's identifier from the nominal plant (what the base class builds), then this model's theta(0), P(0)
+        super().__init__(2, replace(settings, theta0=None), order, None, events)
+        self.h = float(h)
         self.degree = int(degree)
-        n_a = self.n_a
-        n_params = 2 * n_a + n_a * self.degree
-        nominal = [float(v) for v in nominal]
-        if len(nominal) != n_params:
-            raise ValueError(f"nominal parameters: {len(nominal)} values, the model has {n_params}")
-        given = settings.rls.theta0
-        if given is not None and len(given) == n_params:
-            theta0 = [float(v) for v in given]
-        elif given is not None:
-            theta0 = [float(v) for v in given[: 2 * n_a]] + nominal[2 * n_a:]
-        else:
-            theta0 = nominal
-        self.rls.theta = theta0
-        self.rls.P = np.eye(n_params) * settings.rls.p0
-        self.forgetting = settings.rls.forgetting
+        n_params = 2 * self.n_a + self.n_a * self.degree
+        self.rls.theta = [float(v) for v in theta0]
+        self.rls.P = np.eye(n_params) * settings.p0
+        self.forgetting = settings.forgetting
         self.delays: dict[int, float] = {}  # k -> tau_k reported (seconds), the last few samples
         self._folded = -1  # the delays of samples <= this one are in the moments
         self._weight = 0.0
         self._sums = [0.0] * self.degree
-        self._pending: tuple[int, float, list[float], list[float]] | None = None
-        try:
-            self.rst = pole_placement(self.design_theta(), settings.design, n_a)
-        except DesignRefused:
-            self.rst = None
+        self._pending: tuple[int, float, tuple[float, ...], tuple[float, ...]] | None = None
 
-    # -- what the actuator reports ------------------------------------------------------------------------------
-    def on_actuated(self, report: Actuated) -> None:
-        """u(k) was written at t_k + delay_s (the ``Actuated`` frame)."""
-        super().on_actuated(report)  # an acknowledgement too, with ``settings.acknowledged``
-        tau = float(report.delay_s)
+    def on_delay(self, k: int, tau: float) -> None:
+        """u(k) was written at t_k + tau (seconds), as the actuator reported."""
         if not (math.isfinite(tau) and 0.0 <= tau < self.h):
             self.events["delay_report_outside_period"] += 1
             return
-        if report.k in self.delays or report.k <= self._folded:
+        if k in self.delays or k <= self._folded:
             self.events["delay_report_late_or_repeated"] += 1
             return
-        self.delays[report.k] = tau
+        self.delays[k] = tau
 
     def _delay(self, k: int) -> float | None:
         """tau_k, 0 before the experiment (the plant was at rest: its input differences are 0 anyway)."""
@@ -216,7 +194,8 @@ class MeasuredDelayController(AdaptiveController):
             return [0.0] * self.degree
         return [v / self._weight for v in self._sums]
 
-    def _fold_delays(self, upto: int) -> None:
+    def fold(self, upto: int) -> None:
+        """Fold the delays of the samples up to ``upto`` into the moments (``delay_unreported`` for a missing one)."""
         lam = self.forgetting
         for j in range(self._folded + 1, upto + 1):
             tau = self.delays.get(j)
@@ -229,16 +208,14 @@ class MeasuredDelayController(AdaptiveController):
         for j in [j for j in self.delays if j < upto - max(4, self.n_a + 2)]:  # the identifier needs the last n + 1
             del self.delays[j]
 
-    # -- the hooks of AdaptiveController ------------------------------------------------------------------------
-    def on_measurement(self, m):
-        if self.last_k is None or m.k > self.last_k:
-            self._fold_delays(m.k - 2)
-        return super().on_measurement(m)
+    def restart(self) -> None:
+        """A restarted node identifies nothing from the sample kept before the restart."""
+        self._pending = None
 
-    def _identify(self, k: int, y: float) -> float:
+    def identify(self, k: int, y: float, history: LoopHistory) -> float:
         """Identify y(k-1) (one sample behind: the module docstring), keep sample k's regressor for the next."""
         n_a = self.n_a
-        previous, self._pending = self._pending, (k, y, self._y[:n_a], self._u[:n_a + 1])
+        previous, self._pending = self._pending, (k, y, history.y[:n_a], history.u[:n_a + 1])
         if previous is None or previous[0] != k - 1:
             return float("nan")
         j, y_j, ys, us = previous
@@ -248,17 +225,73 @@ class MeasuredDelayController(AdaptiveController):
             return float("nan")
         return self.rls.update(measured_regressor(ys, us, taus, self.h, self.degree, n_a), y_j)
 
-    def design_theta(self) -> list[float]:
+    def design_model(self) -> list[float]:
         """The model of E[B(tau)] the design solves for (:func:`expected_model`)."""
         return expected_model(self.rls.theta_list(), self.delay_moments, self.degree, self.n_a)
 
-    def resume(self, theta=None) -> None:
-        self._pending = None
-        super().resume(theta)
-
-    def _predicted_output(self) -> float:
+    def predict(self, history: LoopHistory) -> float:
         """Eq. 21 with the design's model (the expected numerator) over the history held now."""
-        th = self.design_theta()
-        phi = self._y[:self.n_a] + self._u[:len(th) - self.n_a]
+        th = self.design_model()
+        y_past = history.y
+        phi = y_past[:self.n_a] + history.u[:len(th) - self.n_a]
         y_hat = math.fsum(p * t for p, t in zip(phi, th))
-        return y_hat if math.isfinite(y_hat) else self._y[0]
+        return y_hat if math.isfinite(y_hat) else y_past[0]
+
+
+class MeasuredDelayController(AdaptiveController):
+    """The adaptive controller of the ``measured`` compensator (module docstring): model 2's control law and
+    design (eq. 23), its estimator a :class:`MeasuredDelayEstimator`, the delays from ``on_actuated``.
+
+    ``nominal``: the nominal plant's parameters of this model (:func:`canloop.plant.delay_dependence.
+    measured_parameters`), theta(0) unless ``settings.rls.theta0`` holds all of them; a theta0 of model 1 or 2
+    (4 or 5 values, the delay-free plant) gives a_1, a_2, b0_1, b0_2 and the p's are the nominal ones (the
+    designer knows the plant, hence how its numerator depends on the delay, not the delays).
+    """
+
+    def __init__(self, settings: ControllerSettings, reference: Callable[[float], float], nominal: Sequence[float],
+                 degree: int = BASIS_DEGREE):
+        if settings.model != 2:
+            raise ValueError("the measured-delay controller has model 2's structure (eq. 21, 23); model must be 2")
+        # the base class builds model 2's estimator from theta0, which here may hold this model's parameters:
+        # it starts from the nominal plant, and this model's estimator replaces it below
+        super().__init__(replace(settings, rls=replace(settings.rls, theta0=None)), reference)
+        self.settings = settings
+        n_a = self.n_a
+        n_params = 2 * n_a + n_a * int(degree)
+        nominal = [float(v) for v in nominal]
+        if len(nominal) != n_params:
+            raise ValueError(f"nominal parameters: {len(nominal)} values, the model has {n_params}")
+        given = settings.rls.theta0
+        if given is not None and len(given) == n_params:
+            theta0 = [float(v) for v in given]
+        elif given is not None:
+            theta0 = [float(v) for v in given[: 2 * n_a]] + nominal[2 * n_a:]
+        else:
+            theta0 = nominal
+        self.estimator = MeasuredDelayEstimator(settings.rls, theta0, self.h, n_a, degree, self.events)
+        self.designer.initial(self.design_theta())
+
+    @property
+    def degree(self) -> int:
+        return self.estimator.degree
+
+    @property
+    def delays(self) -> dict[int, float]:
+        """k -> tau_k reported (seconds), the last few samples."""
+        return self.estimator.delays
+
+    @property
+    def delay_moments(self) -> list[float]:
+        """E[s^j], j = 1 .. degree, s = tau / h, over the delays folded in so far (0 before the first)."""
+        return self.estimator.delay_moments
+
+    def on_actuated(self, report: Actuated) -> None:
+        """u(k) was written at t_k + delay_s (the ``Actuated`` frame): an acknowledgement too, with
+        ``settings.acknowledged``, and a delay for the estimator."""
+        super().on_actuated(report)
+        self.estimator.on_delay(report.k, float(report.delay_s))
+
+    def on_measurement(self, m):
+        if self.last_k is None or m.k > self.last_k:
+            self.estimator.fold(m.k - 2)
+        return super().on_measurement(m)

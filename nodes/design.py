@@ -24,12 +24,16 @@ Where the poles go (:meth:`DesignSpec.closed_loop`):
   --sensitivity` shows the alternative p_x = e^{-w_o h}. When the degree leaves room for one observer pole only
   (a first-order plant's model 2), it is the real pole e^{-w_o h}, the observer's bandwidth; when it leaves none
   (a first-order plant's model 1, degree 2), Ao = 1.
+
+:class:`Designer` is the controller's design part: pole placement on every new estimate, keeping the last good
+R, S, T when the design is refused (``design_refused`` in its ``events``).
 """
 
 from __future__ import annotations
 
 import functools
 import math
+from collections import Counter
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -229,3 +233,30 @@ def pole_placement(theta, spec: DesignSpec, n_a: int = 2) -> RST:
     R, S, cond = diophantine(A, [0.0] + b, closed_loop, spec.max_condition)
     gain = spec.Am_sum / b_sum
     return RST(R, S, tuple(gain * v for v in observer), cond)
+
+
+class Designer:
+    """The controller's design: R, S, T for each new model (:func:`pole_placement`), the last good ones kept when
+    the design is refused (a near-common factor of A and B, or B(1) near zero: ``design_refused``)."""
+
+    def __init__(self, spec: DesignSpec, n_a: int = 2, events: Counter | None = None):
+        self.spec = spec
+        self.n_a = int(n_a)
+        self.events: Counter[str] = Counter() if events is None else events
+        self.rst: RST | None = None
+
+    def initial(self, theta) -> RST | None:
+        """The design for the initial model, None (not counted) when it is refused."""
+        try:
+            self.rst = pole_placement(theta, self.spec, self.n_a)
+        except DesignRefused:
+            self.rst = None
+        return self.rst
+
+    def redesign(self, theta) -> RST | None:
+        """The design for the model ``theta``; when refused, the last good one (counted)."""
+        try:
+            self.rst = pole_placement(theta, self.spec, self.n_a)
+        except DesignRefused:
+            self.events["design_refused"] += 1
+        return self.rst

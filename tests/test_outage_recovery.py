@@ -140,8 +140,8 @@ def test_a_restarted_controller_observes_n_a_samples_then_controls_from_what_the
     theta = c.design_theta()
     substitute = c.last_r * (1.0 - theta[0] - theta[1]) / math.fsum(theta[N_A:])
     # the past inputs of the observed samples are the substitute the actuator writes; the outputs the measured ones
-    assert c._u[N_A] == pytest.approx(substitute)
-    assert c._y[:3] == [-2.9, -2.6, -2.3]
+    assert c.history.u[N_A] == pytest.approx(substitute)
+    assert c.history.y[:3] == (-2.9, -2.6, -2.3)
     hold = _controller(action="hold")
     hold.resume(theta=[1.75, -0.82, 0.0, 0.07])
     assert isinstance(hold.on_measurement(Measurement(50, -2.0)), Control)  # what the plant holds is unknown
@@ -157,11 +157,11 @@ def test_off_control_the_reference_history_follows_the_output():
         c.on_actuated(Actuated(k, 0.1, written=0b111 >> (3 - k)))
     for k in range(3, 10):  # no acknowledgement any more: the watchdog trips 4 samples after the last one
         c.on_measurement(Measurement(k, 0.5 + 0.01 * k))
-    assert c.events["off_control"] == 1 and c._tripped_at == 6
-    assert c._r[0] == pytest.approx(0.59) and c._r[1] == pytest.approx(0.58)  # the outputs, not r
+    assert c.events["off_control"] == 1 and c.ledger.tripped_at == 6
+    assert c.history.r[0] == pytest.approx(0.59) and c.history.r[1] == pytest.approx(0.58)  # the outputs, not r
     c.on_actuated(Actuated(9, 0.1, written=0))
     c.on_measurement(Measurement(10, 0.6))
-    assert c._tripped_at is None and c._r[0] == c.last_r  # back in control: the reference itself
+    assert c.ledger.tripped_at is None and c.history.r[0] == c.last_r  # back in control: the reference itself
 
 
 def test_the_fault_free_supervised_loop_is_the_papers_to_the_bit():

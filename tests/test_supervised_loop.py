@@ -70,7 +70,7 @@ def test_a_lost_control_frame_is_held_in_the_controllers_past_and_not_identified
             c.on_actuated(Actuated(k, 0.1, written=sum(1 << i for i in range(4) if k - 1 - i not in (3,)
                                                         and k - 1 - i >= 0)))
     # by the measurement of 5, the acknowledgement of 4 said u(3) was not written: the plant held u(2)
-    assert c._u[c._head - 3] == sent[2]
+    assert c.history.u[c.history.index(3)] == sent[2]
     assert c.events["input_not_written"] == 1
     paused = c.events["identification_paused"]
     c.on_measurement(Measurement(6, 0.6))  # phi(6) = [.., u(5), u(4), u(3)]: u(3) is known (held), so it identifies
@@ -84,7 +84,7 @@ def test_a_lost_acknowledgement_is_made_good_by_the_next():
     u.append(c.on_measurement(Measurement(1, 0.1)).u)  # its acknowledgement is lost
     u.append(c.on_measurement(Measurement(2, 0.2)).u)
     c.on_actuated(Actuated(2, 0.1, written=0b11))  # u(1) and u(0) were written
-    assert c._u[:3] == [u[2], u[1], u[0]] and all(c._ok[1:3])
+    assert c.history.u[:3] == (u[2], u[1], u[0]) and all(c.history.ok[1:3])
     assert c.events["input_not_written"] == 0
 
 
@@ -96,7 +96,7 @@ def test_an_input_never_acknowledged_is_taken_as_not_written_two_samples_on():
     c.on_measurement(Measurement(2, 0.2))
     c.on_measurement(Measurement(3, 0.3))  # now u(1) is two samples old: presumed not written, the plant held u(0)
     assert c.events["input_unacknowledged"] >= 1
-    assert c._u[c._head - 1] == u0 and not c._ok[c._head - 1]
+    assert c.history.u[c.history.index(1)] == u0 and not c.history.ok[c.history.index(1)]
 
 
 def test_the_projection_keeps_b1_in_its_band_and_moves_along_p():
@@ -115,8 +115,8 @@ def test_the_projection_keeps_b1_in_its_band_and_moves_along_p():
 def test_gain_band_is_centred_on_the_nominal_b1():
     c = _controller(model=1)
     b0 = sum(c.settings.rls.theta0[2:])
-    assert c._gain_bounds == pytest.approx((b0 / 2.5, b0 * 2.5))
-    assert _controller(gain_band=None)._gain_bounds is None
+    assert c.estimator.gain_bounds == pytest.approx((b0 / 2.5, b0 * 2.5))
+    assert _controller(gain_band=None).estimator.gain_bounds is None
 
 
 def test_an_outage_of_measurements_is_re_entered_without_a_kick():
