@@ -224,8 +224,8 @@ def test_resumed_controller_feeds_the_identifier_only_measured_samples():
     for k in range(100, 104):
         naive.on_measurement(Measurement(k, 0.7))
         resumed.on_measurement(Measurement(k, 0.7))
-    assert naive.rls.updates == 4  # fed regressors of zeros that never happened
-    assert resumed.rls.updates == 1  # only at k = 103, over y(100..102), u(100..102)
+    assert naive.estimator.rls.updates == 4  # fed regressors of zeros that never happened
+    assert resumed.estimator.rls.updates == 1  # only at k = 103, over y(100..102), u(100..102)
 
 
 def test_controller_restart_in_closed_loop():

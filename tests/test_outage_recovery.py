@@ -183,14 +183,14 @@ def test_a_predicted_output_never_enters_a_regressor():
     for k in range(6):
         c.on_measurement(Measurement(k, 0.1 * k))
         c.on_actuated(Actuated(k, 0.1, written=0b1111))
-    updates = c.rls.updates
+    updates = c.estimator.rls.updates
     assert c.on_timeout(6) is not None  # y(6) predicted
     for k in (7, 8):  # phi(7) and phi(8) hold y(6): no update
         c.on_measurement(Measurement(k, 0.1 * k))
         c.on_actuated(Actuated(k, 0.1, written=0b1111))
-    assert c.rls.updates == updates
+    assert c.estimator.rls.updates == updates
     c.on_measurement(Measurement(9, 0.9))  # phi(9) = [y(8), y(7), u(8), u(7)]: measured and acknowledged
-    assert c.rls.updates == updates + 1
+    assert c.estimator.rls.updates == updates + 1
 
 
 # --- the runs model 1 lost ------------------------------------------------------------------------------------------

@@ -176,10 +176,10 @@ def test_a_late_measurement_is_predicted_and_the_real_one_then_dropped():
     c = _controller(measurement_timeout_s=0.02)
     for k in range(4):
         c.on_measurement(Measurement(k, 0.1 * k))
-    updates = c.rls.updates
+    updates = c.estimator.rls.updates
     predicted = c.on_timeout(4)
     assert predicted is not None and predicted.k == 4
-    assert c.events["measurement_predicted"] == 1 and c.rls.updates == updates  # the identifier is not fed it
+    assert c.events["measurement_predicted"] == 1 and c.estimator.rls.updates == updates  # the identifier is not fed it
     assert c.on_measurement(Measurement(4, 0.4)) is None  # the real one, too late: u(4) is out already
     assert c.events["late_after_prediction"] == 1
     assert c.on_measurement(Measurement(5, 0.5)).k == 5
