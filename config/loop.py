@@ -310,17 +310,14 @@ def loop_fields(path: str | None) -> dict:
     return (read_loop(path) if path else paper_loop()).fields()
 
 
-def check_recording_loop(cfg: ExperimentConfig, path: str | None, where: str) -> ExperimentConfig:
-    """A recording's configuration and the command's ``--loop``: the recording's own loop when none is given; the
-    same loop, or one InputError naming the fields that differ."""
-    if not path:
-        return cfg
-    loop = read_loop(path)
-    diff = loop.differences(cfg)
+def check_recording_loop(cfg: ExperimentConfig, loop: Loop | None, path: str | None, where: str) -> None:
+    """A recording's configuration ``cfg`` against the command's ``--loop path`` (read as ``loop``; None: no
+    --loop, the recording's own loop): nothing when it is the same loop, else one InputError naming the fields
+    that differ."""
+    diff = [] if loop is None else loop.differences(cfg)
     if diff:
         raise InputError(f"{where} was made with another loop than --loop {path}: {', '.join(diff)} differ "
                          "(leave --loop out to use the recording's own)")
-    return cfg
 
 
 
@@ -335,4 +332,5 @@ def check_recording(metadata: dict, path: str | None, where: str) -> None:
         read_loop(path)  # a bad loop file says so first
         raise InputError(f"{where}: the recording carries no configuration, so it cannot be checked against "
                          f"--loop {path} (leave --loop out)")
-    check_recording_loop(ExperimentConfig.from_json(config, f"{where}: metadata config"), path, where)
+    check_recording_loop(ExperimentConfig.from_json(config, f"{where}: metadata config"), read_loop(path), path,
+                         where)

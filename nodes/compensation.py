@@ -254,15 +254,7 @@ class MeasuredDelayController(AdaptiveController):
                  degree: int = BASIS_DEGREE):
         if settings.model != 2:
             raise ValueError("the measured-delay controller has model 2's structure (eq. 21, 23); model must be 2")
-        # the base class builds model 2's estimator from theta0, which here may hold this model's parameters:
-        # then it starts from the nominal plant's delay-free model [a, b0], and this model's estimator replaces it
-        n = settings.order
-        given = settings.rls.theta0
-        base_theta0 = given if given is not None and len(given) in (2 * n, 2 * n + 1) else \
-            tuple(float(v) for v in nominal[: 2 * n])
-        super().__init__(replace(settings, rls=replace(settings.rls, theta0=base_theta0)), reference)
-        self.settings = settings
-        n_a = self.n_a
+        n_a = int(settings.order)
         n_params = 2 * n_a + n_a * int(degree)
         nominal = [float(v) for v in nominal]
         if len(nominal) != n_params:
@@ -274,8 +266,8 @@ class MeasuredDelayController(AdaptiveController):
             theta0 = [float(v) for v in given[: 2 * n_a]] + nominal[2 * n_a:]
         else:
             theta0 = nominal
-        self.estimator = MeasuredDelayEstimator(settings.rls, theta0, self.h, n_a, degree, self.events)
-        self.designer.initial(self.design_theta())
+        super().__init__(settings, reference,
+                         MeasuredDelayEstimator(settings.rls, theta0, settings.design.h, n_a, degree))
 
     @property
     def degree(self) -> int:

@@ -138,14 +138,17 @@ class AdaptiveController:
     (:class:`ControlLaw`), ``ledger`` (:class:`InputLedger`), ``restart`` (:class:`RestartState`) and
     ``prediction`` (:class:`PredictionRun`); all count into the one ``events``."""
 
-    def __init__(self, settings: ControllerSettings, reference: Callable[[float], float]):
+    def __init__(self, settings: ControllerSettings, reference: Callable[[float], float],
+                 estimator: Estimator | None = None):
+        """``estimator``: a compensator's own (:class:`canloop.nodes.compensation.MeasuredDelayEstimator`); None:
+        RLS on model 1 or 2 with the gain band (:class:`Estimator`). Its ``events`` are the controller's."""
         self.settings = settings
         self.model = settings.model
         self.h = settings.design.h
         self.reference = reference
         self.n_a = n_a = int(settings.order)
-        self.events: Counter[str] = Counter()
-        self.estimator = Estimator(settings.model, settings.rls, n_a, settings.gain_band, self.events)
+        self.estimator = estimator or Estimator(settings.model, settings.rls, n_a, settings.gain_band)
+        self.events: Counter[str] = self.estimator.events
         self.history = LoopHistory(max(n_a, self.estimator.n_b) + 3)
         self.designer = Designer(settings.design, n_a, self.events)
         self.law = ControlLaw(settings.u_limit, self.events)

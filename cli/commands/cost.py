@@ -35,10 +35,10 @@ def _controller(source: str, loop: str | None = None):
     from canloop.errors import InputError
     from canloop.sim.cost import rst_from_json
     from canloop.config.experiment import ExperimentConfig
-    from canloop.config.loop import check_recording_loop, loop_fields
+    from canloop.config.loop import check_recording_loop, paper_loop, read_loop
 
-    if loop is not None:
-        loop_fields(loop)  # a bad loop file fails first
+    given = read_loop(loop) if loop is not None else None  # a bad loop file fails first
+    fields = (given or paper_loop()).fields()
     path = Path(source)
     if not path.is_file():
         raise InputError(f"--controller {source}: no such file (a .mcap recording or a JSON controller file)")
@@ -49,9 +49,11 @@ def _controller(source: str, loop: str | None = None):
 
         rec = read_recording(path)
         config = rec.metadata.get("config")
-        cfg = ExperimentConfig.from_json(config, f"{path}: metadata config") if isinstance(config, dict) \
-            else ExperimentConfig(**loop_fields(loop))
-        cfg = check_recording_loop(cfg, loop, str(path))
+        if isinstance(config, dict):
+            cfg = ExperimentConfig.from_json(config, f"{path}: metadata config")
+            check_recording_loop(cfg, given, loop, str(path))
+        else:
+            cfg = ExperimentConfig(**fields)
         thetas = [s["theta"] for s in rec.samples if s.get("theta")]
         if not thetas:
             raise InputError(f"--controller {source}: the recording holds no estimate (theta) to design from")
@@ -73,7 +75,7 @@ def _controller(source: str, loop: str | None = None):
         doc = json.loads(path.read_text())
     except (UnicodeDecodeError, ValueError) as err:
         raise InputError(f"--controller {source}: neither an MCAP recording nor JSON ({err})") from None
-    return rst_from_json(doc, f"--controller {source}"), ExperimentConfig(**loop_fields(loop)), str(path)
+    return rst_from_json(doc, f"--controller {source}"), ExperimentConfig(**fields), str(path)
 
 
 def run(args) -> int:
