@@ -48,23 +48,27 @@ validation:
 nav:
   - Home: index.md
   - Getting started: getting-started.md
-  - "Tutorial: your own loop": tutorial.md
-  - Your own loop, the examples: loops.md
+  - Your own loop:
+      - "Tutorial: your own loop": tutorial.md
+      - The loop file and the examples: loops.md
   - The paper and its readings: paper.md
-  - Sweeps and maps: sweeps.md
-  - The batch engine: batch.md
+  - Sweeps and maps:
+      - Sweeps and maps: sweeps.md
+      - The batch engine: batch.md
   - Networks of loops: networks.md
   - The bus, SocketCAN and the guest: bus.md
   - Recording, replay and the live view: recording.md
   - The real processes: processes.md
-  - Cost, compensators and the optimum: cost.md
-  - Every method against the optimum: optimum.md
+  - Cost, compensators and the optimum:
+      - Cost and compensators: cost.md
+      - Every method against the optimum: optimum.md
   - Diagnosis: diagnosis.md
   - Faults and security: faults.md
   - Benchmarks: benchmarks.md
   - Architecture: architecture.md
-  - Development: development.md
-  - Packaging, the wheel and the examples: packaging.md
+  - Development:
+      - Development: development.md
+      - Packaging, the wheel and the examples: packaging.md
   - API reference:
       - The loop and its configuration: reference/config.md
       - The nodes: reference/nodes.md
