@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
 # Run canloop's tests: bootstraps .venv (with the test extra) on a fresh clone, then pytest on this host, then the
 # manual's build (mkdocs build --strict: a broken link or reference fails), then the SocketCAN tests in a guest with
-# vcan0 when this host has no vcan0 (scripts/vcan-vm.sh; QEMU, set up once).
-#   scripts/test.sh                  the whole suite: host, docs, then the guest part
+# vcan0 when this host has no vcan0 (scripts/vcan-vm.sh; QEMU, set up once). The guest runs beside the host's
+# pytest (most of the host's tests wait on real-time runs and subprocesses, not on the CPU), its output kept and
+# shown when the host part has finished.
+#   scripts/test.sh                  the whole suite: host and docs, the guest part beside them
 #   scripts/test.sh [pytest args]    pytest on this host only, e.g. scripts/test.sh -k plant -x
 # CANLOOP_GUEST=0 skips the guest part, CANLOOP_GUEST=1 runs it after a run with pytest arguments too.
 # CANLOOP_GUEST_TIMEOUT (s, default 900) bounds the guest part. A test that fails in the guest fails the run; a
@@ -11,12 +13,26 @@
 set -uo pipefail
 case "${1:-}" in
     -h|--help)
-        sed -n '2,10p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
+        sed -n '2,12p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
         exit 0
         ;;
 esac
 cd "$(dirname "$0")/.."
 source scripts/_venv.sh test
+
+guest="${CANLOOP_GUEST:-}"
+[ -z "$guest" ] && { [ "$#" -eq 0 ] && guest=1 || guest=0; }
+guest_pid=""
+if [ "$guest" = 1 ] && [ ! -e /sys/class/net/vcan0 ]; then
+    guest_log="$(mktemp)"
+    trap '[ -n "$guest_pid" ] && kill "$guest_pid" 2>/dev/null; rm -f "$guest_log"' EXIT
+    trap 'exit 130' INT
+    trap 'exit 143' TERM
+    g0=$(date +%s)
+    scripts/vcan-vm.sh --timeout "${CANLOOP_GUEST_TIMEOUT:-900}" >"$guest_log" 2>&1 &
+    guest_pid=$!
+fi
+
 python -m pytest -q "$@"
 host_rc=$?
 if [ "$#" -eq 0 ]; then
@@ -30,26 +46,25 @@ if [ "$#" -eq 0 ]; then
     rm -rf "$site"
 fi
 
-guest="${CANLOOP_GUEST:-}"
-[ -z "$guest" ] && { [ "$#" -eq 0 ] && guest=1 || guest=0; }
 if [ "$guest" != 1 ]; then
     [ "$#" -eq 0 ] && echo "canloop: SocketCAN guest part skipped (CANLOOP_GUEST=$guest)" >&2
     exit "$host_rc"
 fi
-if [ -e /sys/class/net/vcan0 ]; then
+if [ -z "$guest_pid" ]; then
     echo "canloop: vcan0 exists on this host: the SocketCAN tests ran above; no guest needed" >&2
     exit "$host_rc"
 fi
-echo "canloop: SocketCAN tests in a guest with vcan0 (scripts/vcan-vm.sh; emulated CPU: behaviour, not timing)" >&2
-t0=$(date +%s)
-scripts/vcan-vm.sh --timeout "${CANLOOP_GUEST_TIMEOUT:-900}"
+echo "canloop: SocketCAN tests in a guest with vcan0 (scripts/vcan-vm.sh; emulated CPU: behaviour, not timing), run beside the host's:" >&2
+wait "$guest_pid"
 guest_rc=$?
-t1=$(date +%s)
+guest_pid=""
+g1=$(date +%s)
+cat "$guest_log" >&2
 case "$guest_rc" in
-    0) echo "canloop: SocketCAN tests in the guest passed ($((t1 - t0)) s)" >&2 ;;
+    0) echo "canloop: SocketCAN tests in the guest passed ($((g1 - g0)) s from its start)" >&2 ;;
     77) echo "canloop: SocketCAN tests skipped: the guest cannot be had here (the reason is above)" >&2
         exit "$host_rc" ;;
-    *) echo "canloop: SocketCAN tests in the guest FAILED (exit status $guest_rc, $((t1 - t0)) s)" >&2 ;;
+    *) echo "canloop: SocketCAN tests in the guest FAILED (exit status $guest_rc, $((g1 - g0)) s from its start)" >&2 ;;
 esac
 [ "$host_rc" -ne 0 ] && exit "$host_rc"
 exit "$guest_rc"
