@@ -2,27 +2,43 @@
 
 The recording's ``config`` metadata names the model, the delay sequence, the seed and the experiment's settings;
 :func:`canloop.sim.loop.simulate` runs the same experiment in virtual time (the speed factor does not enter it: the
-simulation has no wall clock) and the two are compared sample by sample:
+simulation has no wall clock) twice, and the recording is compared with them sample by sample:
 
-- ``y``: the measured output at sample k (what the sensor sent);
-- ``u``: the controller's u(k);
-- ``delay``: the actual sampling-to-actuation delay t_act,k - t_k (emulation: measured from the sensor's actual
-  sampling instant; simulation: the injected tau_k, or the bus model's natural delay when the frame arrives
-  later, an overrun);
-- ``theta``: the identifier's estimate after sample k (largest absolute difference over its components);
-- ``tau_injected``: must be identical (the same sequence from the same seed): a difference means the recording
-  and the simulation do not describe the same experiment.
+- **the schedule** (the simulation at its own instants: t_k = k h, u(k) at t_k + tau_k, or at the bus model's
+  arrival when that is later, an overrun) judges the recording's **timing**, the wall clock's part:
 
-Where they differ and why: the loop is the same code, so differences start where the timing differs: samples
-whose injected delay is shorter than the emulation's natural delay (sensor, two frames, controller, actuator:
-an overrun in one and not the other), and the actuation error (the emulation applies u(k) a few microseconds
-after t_k + tau_k, times the speed factor in experiment time). An adaptive loop then carries a small
-difference forward through theta. ``first_divergence`` is the first sample where a quantity differs by more
-than its tolerance, and ``largest`` lists the samples where the outputs differ the most.
+  - ``sampling``: the actual sampling instant t_k against k h;
+  - ``delay``: the actual sampling-to-actuation delay t_act,k - t_k (emulation: measured from the sensor's actual
+    sampling instant; simulation: the injected tau_k, or the bus model's natural delay for an overrun). A sample
+    the clock made late is beyond tolerance here, and so is an overrun whose natural delay (the processes' sensor,
+    two frames, controller and actuator) is further than the tolerance from the bus model's, or that overran in the
+    emulation only by more than the tolerance past its tau_k;
+  - ``tau_injected``: must be identical (the same sequence from the same seed): a difference means the recording
+    and the simulation do not describe the same experiment;
 
-The ISE is compared over equal coverage: the simulation's over the samples the emulation scored (those whose r
-and y it recorded: a sample whose Measurement frame was lost has no r, its controller never evaluated it), with
-the simulation's over the whole window beside it.
+- **the replay** (:class:`canloop.sim.loop.ClockInstants`: the same simulation at the recording's own sampling and
+  actuation instants) judges its **signals**, the loop's part, free of the clock's:
+
+  - ``y``: the measured output at sample k (what the sensor sent);
+  - ``u``: the controller's u(k); a sample controlled in one runtime and not the other is beyond tolerance;
+  - ``theta``: the identifier's estimate after sample k (largest absolute difference over its components).
+
+Why two: the plant process integrates eq. 1 exactly between the instants the nodes stamped, so a recording's y
+is the plant's at its own instants. Against the schedule, a sub-tolerance slip of the clock moves y by
+1e-5..1e-4 and, through the adaptive controller's gain early in the run, u beyond its tolerance (a speed-2 run:
+an actuation 0.12 ms off at k = 3, then |dy| 1e-4 and |du| 1.65e-3 at k = 6, identifier and design included); and an
+overrun's actuation instant is decided by the processes' computation times, which the bus model only stands for.
+A tolerance on u derived from that gain would move with theta along the run; the replay removes the clock
+instead, so y, u and theta then differ only where the loop's code, the plant or an injected condition differ
+(the node processes and the replay agree to the bit where they are the same), while the clock is judged, with
+its own tolerances, on the instants themselves. What the slips moved is reported beside (``against_schedule``,
+not judged); the overruns whose instant the clock decided, and how far from the schedule, in ``replayed``.
+``first_divergence`` is the first sample where a quantity differs by more than its tolerance, and ``largest``
+lists the samples where the outputs differ the most.
+
+The ISE is compared over equal coverage: the simulation's (replayed) over the samples the emulation scored (those
+whose r and y it recorded: a sample whose Measurement frame was lost has no r, its controller never evaluated it),
+with the simulation's over the whole window beside it.
 
 A verdict needs data (:func:`data_coverage`): a recording with no sample, or without every sample of the ISE
 window (truncated, stopped early), gets no verdict: ``NO DATA`` or ``INSUFFICIENT DATA``, exit 1. One that holds
@@ -42,8 +58,10 @@ from typing import Any
 HELP = "emulation vs simulation, sample by sample: rerun a recording's experiment in virtual time and compare"
 
 #: default tolerances for "differs": y and u in their units, delay in seconds, theta in parameter units
-TOLERANCES = {"y": 1e-3, "u": 1e-3, "delay": 1e-3, "theta": 1e-3}
-QUANTITIES = ("y", "u", "delay", "theta", "tau_injected")
+TOLERANCES = {"y": 1e-3, "u": 1e-3, "delay": 1e-3, "sampling": 1e-3, "theta": 1e-3}
+QUANTITIES = ("y", "u", "theta", "sampling", "delay", "natural_delay", "tau_injected")
+#: the quantities in seconds (printed in ms)
+TIMES = ("sampling", "delay", "natural_delay", "tau_injected")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -56,7 +74,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--all", action="store_true", help="show every sample")
     for name, tol in TOLERANCES.items():
         parser.add_argument(f"--tol-{name}", type=float, default=tol, metavar="X",
-                            help=f"tolerance for {name} (default {tol:g}{' s' if name == 'delay' else ''})")
+                            help=f"tolerance for {name} (default {tol:g}{' s' if name in TIMES else ''})")
 
 
 def _num(value: Any) -> float:
@@ -114,27 +132,18 @@ def verdict(data: dict[str, Any], summary: dict[str, Any]) -> str:
     return "within" if all(summary[name]["samples_over_tolerance"] == 0 for name in QUANTITIES) else "beyond"
 
 
-def compare_recording(recording: Any, tolerances: dict[str, float] | None = None) -> dict[str, Any]:
-    """The comparison document for a :class:`canloop.recording.mcapfile.Recording` (the ``--json`` output)."""
+def _recorded(recording: Any, n: int, width: int) -> dict[str, Any]:
+    """The recording's samples as arrays over k (NaN where a record or a field is missing), and which node's part
+    of each sample is there: ``controlled`` (the controller's: it evaluated the sample) and ``actuator`` (the
+    actuator's: it recorded the sample's outcome, actuated or not)."""
     import numpy as np
 
-    from canloop.errors import InputError
-    from canloop.config.experiment import ExperimentConfig, config_field, legacy_note
-    from canloop.sim.loop import simulate
-
-    tol = {**TOLERANCES, **(tolerances or {})}
-    config = recording.metadata.get("config")
-    if not isinstance(config, dict) or "model" not in config or config_field(config, "delay") is None:
-        raise InputError(f"{recording.path}: the recording has no 'config' metadata with model and delay "
-                         "(made by canloop run / scripts/up.sh?), so there is nothing to simulate")
-    cfg = ExperimentConfig.from_json(config, f"{recording.path}: metadata config")
-    trace = simulate(cfg)
-    n = trace.t.size
     by_k = {int(s["k"]): s for s in recording.samples}
-
     emu = {name: np.full(n, np.nan) for name in ("y", "u", "delay", "tau_injected", "t_sample", "t_act")}
-    theta_emu = np.full(trace.theta.shape, np.nan)
-    overrun_emu = np.zeros(n, bool)
+    emu["theta"] = np.full((n, width), np.nan)
+    emu["overrun"] = np.zeros(n, bool)
+    emu["controlled"] = np.zeros(n, bool)
+    emu["actuator"] = np.zeros(n, bool)
     for k in range(n):
         s = by_k.get(k)
         if s is None:
@@ -145,44 +154,129 @@ def compare_recording(recording: Any, tolerances: dict[str, float] | None = None
         emu["t_sample"][k] = _num(s.get("t_sample_s"))
         emu["t_act"][k] = _num(s.get("t_actuation_s"))
         emu["delay"][k] = _num(s.get("actuation_delay_s"))
-        overrun_emu[k] = bool(s.get("overrun"))
+        emu["overrun"][k] = bool(s.get("overrun"))
+        emu["controlled"][k] = s.get("u") is not None
+        emu["actuator"][k] = s.get("tau_injected_s") is not None
         theta = s.get("theta")
-        if theta is not None and len(theta) == theta_emu.shape[1]:
-            theta_emu[k] = [_num(v) for v in theta]
+        if theta is not None and len(theta) == width:
+            emu["theta"][k] = [_num(v) for v in theta]
+    emu["by_k"] = by_k
+    return emu
 
-    sim = {
-        "y": trace.y,
-        "u": trace.u,
-        "delay": trace.t_act - trace.t,
-        "tau_injected": trace.tau_injected,
+
+def _quantity(d: Any, tolerance: float, mismatched: Any = None, over: Any = None) -> dict[str, Any]:
+    """One quantity's summary over the samples where both sides have it (``d`` finite), and ``mismatched``: the
+    samples one side has and the other not (a sample controlled or actuated in one runtime only), each beyond
+    tolerance whatever the tolerance. ``over``: which samples are beyond it (default: those whose |d| is)."""
+    import numpy as np
+
+    both = np.isfinite(d)
+    a = np.abs(d[both])
+    if over is None:
+        over = both & (np.abs(np.nan_to_num(d)) > tolerance)
+    if mismatched is not None:
+        over = over | mismatched
+    over_k = np.flatnonzero(over)
+    return {
+        "compared": int(both.sum()),
+        "max_abs": float(a.max()) if a.size else None,
+        "k_max": int(np.flatnonzero(both)[np.argmax(a)]) if a.size else None,
+        "rms": float(np.sqrt(np.mean(a ** 2))) if a.size else None,
+        "tolerance": tolerance,
+        "samples_over_tolerance": int(over_k.size),
+        "mismatched": [int(k) for k in np.flatnonzero(mismatched)] if mismatched is not None else [],
+        "first_divergence_k": int(over_k[0]) if over_k.size else None,
     }
-    due = trace.tau_injected  # when u(k) was due after t_k: tau_k, or max(d, tau_k) under the buffer
-    from canloop.config.setup import LoopSetup
 
+
+def _natural_quantity(excess: Any, delay: Any, h: float, tolerance: float) -> dict[str, Any]:
+    """The loop's own delay over the samples it decided (``excess`` finite: the emulation's natural delay minus the
+    bus model's). The bus model's computation times are fixed values standing for typical ones (TrueTime's kernel
+    blocks); the processes' vary sample to sample (Python's work on the node's CPU, longer on a loaded machine),
+    and each sample's own is replayed. So the natural delay is judged as the model states it: its median against
+    the bus model's, within the delay tolerance (a systematic difference, e.g. at speed 2 the processes' work is
+    twice as long in experiment time, is beyond it: every sample beyond tolerance is then counted); and each one
+    below the period h (u(k) before t_(k+1), the paper's premise tau < h; one later is beyond tolerance alone)."""
+    import numpy as np
+
+    own = np.isfinite(excess)
+    median = float(np.median(excess[own])) if own.any() else None
+    over = own & (np.nan_to_num(delay) >= h)
+    if median is not None and abs(median) > tolerance:
+        over |= own & (np.abs(np.nan_to_num(excess)) > tolerance)
+    return {**_quantity(excess, tolerance, over=over), "median": median,
+            "judged": "median against the tolerance; each against the period h"}
+
+
+def compare_recording(recording: Any, tolerances: dict[str, float] | None = None) -> dict[str, Any]:
+    """The comparison document for a :class:`canloop.recording.mcapfile.Recording` (the ``--json`` output).
+
+    Two simulations of the recording's experiment (module docstring): ``scheduled`` (the experiment as configured,
+    every instant the simulation's own), against which the recording's timing is judged (``sampling``, ``delay``,
+    ``tau_injected``), and ``replayed`` (:class:`canloop.sim.loop.ClockInstants`: the recorded sampling and
+    actuation instants), against which its signals are (``y``, ``u``, ``theta``)."""
+    import numpy as np
+
+    from canloop.errors import InputError
+    from canloop.config.experiment import ExperimentConfig, config_field, legacy_note
+    from canloop.config.setup import LoopSetup, natural_delay_s
+    from canloop.sim.loop import ClockInstants, simulate
+
+    tol = {**TOLERANCES, **(tolerances or {})}
+    config = recording.metadata.get("config")
+    if not isinstance(config, dict) or "model" not in config or config_field(config, "delay") is None:
+        raise InputError(f"{recording.path}: the recording has no 'config' metadata with model and delay "
+                         "(made by canloop run / scripts/up.sh?), so there is nothing to simulate")
+    cfg = ExperimentConfig.from_json(config, f"{recording.path}: metadata config")
+    trace = simulate(cfg)  # the schedule
+    n = trace.t.size
+    emu = _recorded(recording, n, trace.theta.shape[1])
+    by_k = emu["by_k"]
+    replay = simulate(cfg, instants=ClockInstants(emu["t_sample"], emu["t_act"]))
+
+    sim = {"y": replay.y, "u": replay.u, "theta": replay.theta,
+           "delay": trace.t_act - trace.t, "tau_injected": trace.tau_injected}
+    due = trace.tau_injected  # when u(k) was due after t_k: tau_k, or max(d, tau_k) under the buffer
     hold = LoopSetup(cfg).buffer_s
     if hold is not None:
         due = np.maximum(hold, due)
     overrun_sim = np.isfinite(trace.t_act) & (trace.t_act - trace.t > due + 1e-12)
-    diff = {name: emu[name] - sim[name] for name in ("y", "u", "delay", "tau_injected")}
-    diff["theta"] = np.nanmax(np.abs(theta_emu - trace.theta), axis=1, initial=-np.inf)
-    diff["theta"][~np.isfinite(diff["theta"])] = np.nan
-    tol["tau_injected"] = 1e-12
+    overrun_emu = emu["overrun"]
 
-    summary: dict[str, Any] = {}
-    for name in QUANTITIES:
-        d = diff[name]
-        both = np.isfinite(d)
-        a = np.abs(d[both])
-        over = np.flatnonzero(both & (np.abs(np.nan_to_num(d)) > tol[name]))
-        summary[name] = {
-            "compared": int(both.sum()),
-            "max_abs": float(a.max()) if a.size else None,
-            "k_max": int(np.flatnonzero(both)[np.argmax(a)]) if a.size else None,
-            "rms": float(np.sqrt(np.mean(a ** 2))) if a.size else None,
-            "tolerance": tol[name],
-            "samples_over_tolerance": int(over.size),
-            "first_divergence_k": int(over[0]) if over.size else None,
-        }
+    def theta_diff(theta_sim: Any) -> Any:
+        d = np.nanmax(np.abs(emu["theta"] - theta_sim), axis=1, initial=-np.inf)
+        d[~np.isfinite(d)] = np.nan
+        return d
+
+    diff = {name: emu[name] - sim[name] for name in ("y", "u", "delay", "tau_injected")}
+    diff["theta"] = theta_diff(replay.theta)
+    diff["sampling"] = emu["t_sample"] - trace.t
+    tol["tau_injected"] = 1e-12
+    # a sample evaluated by one controller and not the other (a frame lost in one runtime only), or actuated by
+    # one actuator and not the other, differs whatever its values
+    taken = np.isfinite(emu["y"])  # the sample was taken and its measurement recorded
+    mismatched = {
+        "u": taken & (emu["controlled"] != np.isfinite(replay.u)),
+        "delay": emu["actuator"] & (np.isfinite(emu["t_act"]) != np.isfinite(replay.t_act)),
+    }
+    # The loop's own delay: a sample that overran in the emulation where the schedule's instant was the loop's own
+    # delay too, or within the tolerance of it (tau_k not beyond the bus model's natural delay by more than the
+    # tolerance). Its instant is the processes' computation's (sensor, controller, actuator, two frames), not the
+    # clock's: replayed, and judged as the loop's own delay (:func:`_natural_quantity`). Every other instant is
+    # the clock's, judged against the schedule's sample by sample (``delay``).
+    d_model = np.where(overrun_sim, sim["delay"], natural_delay_s(cfg))
+    own = overrun_emu & np.isfinite(diff["delay"]) & (due <= d_model + tol["delay"])
+    tol["natural_delay"] = tol["delay"]
+    summary = {name: _quantity(diff[name], tol[name], mismatched.get(name))
+               for name in QUANTITIES if name not in ("delay", "natural_delay")}
+    summary["delay"] = _quantity(np.where(own, np.nan, diff["delay"]), tol["delay"], mismatched["delay"])
+    summary["natural_delay"] = _natural_quantity(np.where(own, emu["delay"] - d_model, np.nan), emu["delay"], cfg.h,
+                                                 tol["delay"])
+    summary = {name: summary[name] for name in QUANTITIES}
+
+    # what the clock's slips moved: the signals against the schedule's simulation (reported, not judged)
+    scheduled = {"y": emu["y"] - trace.y, "u": emu["u"] - trace.u, "theta": theta_diff(trace.theta)}
+    against_schedule = {name: _quantity(d, tol[name]) for name, d in scheduled.items()}
 
     samples = []
     for k in range(n):
@@ -190,18 +284,22 @@ def compare_recording(recording: Any, tolerances: dict[str, float] | None = None
             "k": k,
             "t_s": float(trace.t[k]),
             "t_sample_emulation_s": _finite_or_none(emu["t_sample"][k]),
+            "dt_sample_s": _finite_or_none(diff["sampling"][k]),
             "y_emulation": _finite_or_none(emu["y"][k]), "y_simulation": _finite_or_none(sim["y"][k]),
             "dy": _finite_or_none(diff["y"][k]),
+            "y_scheduled": _finite_or_none(trace.y[k]),
             "u_emulation": _finite_or_none(emu["u"][k]), "u_simulation": _finite_or_none(sim["u"][k]),
             "du": _finite_or_none(diff["u"][k]),
             "delay_emulation_s": _finite_or_none(emu["delay"][k]),
             "delay_simulation_s": _finite_or_none(sim["delay"][k]),
             "ddelay_s": _finite_or_none(diff["delay"][k]),
+            "t_actuation_simulation_s": _finite_or_none(replay.t_act[k]),
             "tau_injected_s": _finite_or_none(sim["tau_injected"][k]),
             "overrun_emulation": bool(overrun_emu[k]), "overrun_simulation": bool(overrun_sim[k]),
             "dtheta_max": _finite_or_none(diff["theta"][k]),
-            "theta_emulation": [_finite_or_none(v) for v in theta_emu[k]] if np.isfinite(theta_emu[k]).any() else None,
-            "theta_simulation": [float(v) for v in trace.theta[k]],
+            "theta_emulation": ([_finite_or_none(v) for v in emu["theta"][k]] if np.isfinite(emu["theta"][k]).any()
+                                else None),
+            "theta_simulation": [float(v) for v in sim["theta"][k]],
         })
 
     from canloop.analysis.replay import recomputed_ise
@@ -210,10 +308,10 @@ def compare_recording(recording: Any, tolerances: dict[str, float] | None = None
     # the emulation's ISE over the samples whose r and y it recorded; the simulation's over the same samples
     # (equal coverage: a sample the emulation cannot score, its Measurement lost so its controller never
     # evaluated r, or a record missing, is left out on both sides) and, beside it, over the whole window
-    scored = scored_ise(recording.samples, trace, cfg)
+    scored = scored_ise(recording.samples, replay, cfg)
     ise_emu, ise_sim_same, scored_k = scored["emulation"], scored["simulation"], scored["samples"]
     # the simulation's ISE by the same definition and from the same signal (the measured y the frames carried)
-    ise_sim = recomputed_ise(list(trace.t), list(trace.r), list(trace.y), cfg.ise_window_s, cfg.h)
+    ise_sim = recomputed_ise(list(replay.t), list(replay.r), list(replay.y), cfg.ise_window_s, cfg.h)
     ise_emu_coverage = ise_coverage(scored_k, cfg.h, cfg.ise_window_s)
     data = data_coverage(by_k, n, cfg.h, cfg.ise_window_s)
     natural = diff["delay"][~overrun_emu & ~overrun_sim & np.isfinite(diff["delay"])]
@@ -221,6 +319,11 @@ def compare_recording(recording: Any, tolerances: dict[str, float] | None = None
     sim_only = int(np.sum(overrun_sim & ~overrun_emu))
     over_emu_delay = emu["delay"][overrun_emu & np.isfinite(emu["delay"])]
     over_sim_delay = sim["delay"][overrun_sim & np.isfinite(sim["delay"])]
+    # the samples whose actuation instant the clock decided (the frame came after its instant: applied on arrival),
+    # and how far their delay was from the schedule's (the bus model's natural delay, or tau_k where it overran
+    # in the emulation only)
+    decided = overrun_emu & np.isfinite(diff["delay"])
+    natural_off = (emu["delay"] - d_model)[own]
     missing = [k for k in range(n) if k not in by_k]
     not_actuated = [k for k in range(n) if k in by_k and not math.isfinite(emu["t_act"][k])]
     return {
@@ -247,10 +350,23 @@ def compare_recording(recording: Any, tolerances: dict[str, float] | None = None
             "simulation_own": float(trace.ise),
             "definition": "sampled, from the measured y on both sides (h * sum (r - y)^2 over the window, as "
                           "canloop replay), over the samples the emulation scored (its r and y recorded) on both "
-                          "sides; simulation_whole_window: the simulation's over every sample of the window; "
-                          "simulation_own: the simulation's ISE by its configured definition",
+                          "sides, the simulation's at the recorded instants; simulation_whole_window: the "
+                          "simulation's over every sample of the window; simulation_own: the scheduled "
+                          "simulation's ISE by its configured definition",
         },
         "summary": summary,
+        "against_schedule": against_schedule,
+        "replayed": {
+            "sampling_instants": int(np.isfinite(emu["t_sample"]).sum()),
+            "actuation_instants": int(np.isfinite(emu["t_act"]).sum()),
+            "clock_decided": [int(k) for k in np.flatnonzero(decided)],
+            "loop_own_delay": [int(k) for k in np.flatnonzero(own)],
+            "natural_delay_model_ms": natural_delay_s(cfg) * 1e3,
+            "natural_delay_over_model_ms": {
+                "median": float(np.median(natural_off) * 1e3) if natural_off.size else None,
+                "max_abs": float(np.max(np.abs(natural_off)) * 1e3) if natural_off.size else None,
+            },
+        },
         "timing": {
             "actuation_error_when_on_time_ms": {
                 "median": float(np.median(np.abs(natural)) * 1e3) if natural.size else None,
@@ -334,13 +450,29 @@ def human(doc: dict[str, Any], top: int = 10, show_all: bool = False) -> str:
         f"simulation {_fmt(t['natural_delay_simulation_ms'], '.2f')} ms; actuation |error| on time: median "
         f"{_fmt(t['actuation_error_when_on_time_ms']['median'], '.3f')} ms, max "
         f"{_fmt(t['actuation_error_when_on_time_ms']['max'], '.3f')} ms (experiment time)")
+    rp, sched = doc["replayed"], doc["against_schedule"]
+    off = rp["natural_delay_over_model_ms"]
+    own = rp["loop_own_delay"]
+    listed = ", ".join(str(k) for k in own[:8]) + (" ..." if len(own) > 8 else "")
+    lines.append(
+        f"replayed    the simulation at the recorded instants ({rp['sampling_instants']} sampling, "
+        f"{rp['actuation_instants']} actuation): y, u, theta are judged against it; of the "
+        f"{len(rp['clock_decided'])} overruns, {len(own)} at the loop's own delay" + (f" (k = {listed})" if own else "")
+        + f": over the bus model's natural delay ({rp['natural_delay_model_ms']:.2f} ms) by median "
+          f"{_fmt(off['median'], '+.3f')}, max |{_fmt(off['max_abs'], '.3f')}| ms (natural_delay: its median is "
+          f"judged against the tolerance, each one against h)")
+    lines.append(
+        f"schedule    against the simulation at its own instants (what the clock's slips moved; not judged): max "
+        f"|dy| {_fmt(sched['y']['max_abs'], '.2e')}, |du| {_fmt(sched['u']['max_abs'], '.2e')}, |dtheta| "
+        f"{_fmt(sched['theta']['max_abs'], '.2e')}; beyond tolerance from k = "
+        f"{_fmt(min((sched[q]['first_divergence_k'] for q in sched if sched[q]['first_divergence_k'] is not None), default=None), 'd')}")
     lines.append("")
     lines.append(f"{'quantity':<16}{'compared':>9}{'max |diff|':>13}{'at k':>6}{'rms':>12}{'tolerance':>11}"
                  f"{'over':>6}{'first k':>9}")
     for name in QUANTITIES:
         s = doc["summary"][name]
         # the delays in ms, as every command prints them (the JSON keeps seconds)
-        scale, label = (1e3, f"{name} ms") if name in ("delay", "tau_injected") else (1.0, name)
+        scale, label = (1e3, f"{name} ms") if name in TIMES else (1.0, name)
         ms = {key: None if s[key] is None else s[key] * scale for key in ("max_abs", "rms", "tolerance")}
         lines.append(f"{label:<16}{s['compared']:>9}{_fmt(ms['max_abs'], '.3e'):>13}{_fmt(s['k_max'], 'd'):>6}"
                      f"{_fmt(ms['rms'], '.3e'):>12}{ms['tolerance']:>11.0e}{s['samples_over_tolerance']:>6}"

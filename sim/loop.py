@@ -133,9 +133,36 @@ class EventKind(IntEnum):
     DELIVER_SUBSTITUTE = 10  # the controller's substitution value (watchdog action "substitute"); moves nothing
 
 
-def simulate(cfg: ExperimentConfig, integrator=PlantIntegrator) -> Trace:
-    """One experiment. ``integrator`` builds the plant (``integrator(plant, record=True)``); the default is exact."""
-    return _Run(cfg, integrator).run()
+@dataclass(frozen=True)
+class ClockInstants:
+    """Instants a wall clock decided, for :func:`simulate` to take instead of its own (``canloop compare`` replays
+    a recording's clock with them): ``sample_s[k]`` the instant sample k was taken, ``actuation_s[k]`` the
+    instant u(k) was written; NaN (or a sample beyond the arrays) keeps the simulation's own instant (k h; t_k +
+    tau_k, or the bus model's arrival for an overrun). An actuation instant replaces the one the actuator's rules
+    give only for the value the simulation writes; whether a value is written (superseded, dropped) stays the
+    rules'. The watchdog's writes keep their own deadlines."""
+
+    sample_s: np.ndarray
+    actuation_s: np.ndarray
+
+    def sample(self, k: int, own_s: float) -> float:
+        return _instant(self.sample_s, k, own_s)
+
+    def actuation(self, k: int, own_s: float) -> float:
+        return _instant(self.actuation_s, k, own_s)
+
+
+def _instant(values: np.ndarray, k: int, own_s: float) -> float:
+    if 0 <= k < values.size and math.isfinite(values[k]):
+        return float(values[k])
+    return own_s
+
+
+def simulate(cfg: ExperimentConfig, integrator=PlantIntegrator, instants: ClockInstants | None = None) -> Trace:
+    """One experiment. ``integrator`` builds the plant (``integrator(plant, record=True)``); the default is exact.
+    ``instants``: sampling and actuation instants to take instead of the simulation's own (:class:`ClockInstants`:
+    a recording's clock, replayed); None, the default: the simulation's own, every one."""
+    return _Run(cfg, integrator, instants).run()
 
 
 class _Run:
@@ -147,8 +174,9 @@ class _Run:
     (controller: identify, design, Control frame on the bus) -> ``_on_deliver_ctrl`` (actuator: due at
     t_k + tau_k) -> ``_on_actuate`` (u(k) written to the plant)."""
 
-    def __init__(self, cfg: ExperimentConfig, integrator) -> None:
+    def __init__(self, cfg: ExperimentConfig, integrator, instants: ClockInstants | None = None) -> None:
         self.cfg = cfg
+        self.instants = instants
         h, n = cfg.h, cfg.n_samples
         self.n = n
         self.fx = fx = cfg.effects
@@ -208,7 +236,7 @@ class _Run:
 
     def run(self) -> Trace:
         cfg = self.cfg
-        self.at(0.0, EventKind.SAMPLE, 0)
+        self.at(0.0 if self.instants is None else self.instants.sample(0, 0.0), EventKind.SAMPLE, 0)
         if cfg.watchdog is not None:
             self.at(self.actuator.watchdog_deadline(), EventKind.WATCHDOG)
         for t_intrude in self.link.intruder_instants(cfg.duration_s):
@@ -237,10 +265,13 @@ class _Run:
             for t_rx, frame in self.link.send("Measurement", m, tx, self.bus):
                 self.at(t_rx, EventKind.DELIVER_MEAS, frame)
         if k + 1 < self.n:
-            self.at(self.sensor.instant(k + 1), EventKind.SAMPLE, k + 1)
+            t_next = self.sensor.instant(k + 1)
+            if self.instants is not None:
+                t_next = self.instants.sample(k + 1, t_next)
+            self.at(t_next, EventKind.SAMPLE, k + 1)
         timeout = self.control.controller.settings.measurement_timeout_s
-        if timeout is not None:
-            self.at(t + timeout, EventKind.MEAS_TIMEOUT, k)
+        if timeout is not None:  # from the scheduled instant t_k (the controller's deadline does not move with it)
+            self.at(self.sensor.instant(k) + timeout, EventKind.MEAS_TIMEOUT, k)
 
     def _on_meas_timeout(self, t: float, k: int) -> None:
         """The controller's deadline for Measurement k: if it has not come, u(k) from the predicted y(k)."""
@@ -298,7 +329,10 @@ class _Run:
         self.t_crx[c.k] = t
         step = self.actuation.control(t, c)
         if step.actuation is not None:
-            self.at(step.actuation.t_apply, EventKind.ACTUATE, step.actuation)
+            a = step.actuation
+            if self.instants is not None:
+                a = replace(a, t_apply=self.instants.actuation(a.k, a.t_apply))
+            self.at(a.t_apply, EventKind.ACTUATE, a)
         if step.recovered:
             self.watchdog_log.append((t, "recover"))
             self.at(self.actuator.watchdog_deadline(), EventKind.WATCHDOG)

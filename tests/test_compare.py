@@ -23,23 +23,26 @@ from harness import canloop, plant_output_at
 CFG = ExperimentConfig(model=2, delay="rd75", seed=7)
 
 
-def write_trace(path, trace, setup, *, dy=None, dt_act=None, dtheta=None, config=True):
-    """Record a simulation trace the way the node processes record a run (same fields, same channels)."""
+def write_trace(path, trace, setup, *, dy=None, dt_act=None, dtheta=None, config=True, t_sample=None):
+    """Record a simulation trace the way the node processes record a run (same fields, same channels);
+    ``t_sample``: the sampling instants to record (default the trace's t_k)."""
     dy, dt_act, dtheta = dy or {}, dt_act or {}, dtheta or {}
     meta = ({"config": setup.cfg.to_json(), "seed": setup.cfg.seed, "speed": setup.speed} if config
             else {"seed": 1})
     with Recorder(path, meta, t0_ns=1_700_000_000_000_000_000) as rec:
         for k in range(trace.t.size):
-            t_k = float(trace.t[k])
+            t_k = float(trace.t[k] if t_sample is None else t_sample[k])
             theta = [float(v) for v in trace.theta[k]]
             if k in dtheta:
                 theta[0] += dtheta[k]
             rec.sample({"k": k, "t_sample_s": t_k, "y": float(trace.y[k]) + dy.get(k, 0.0), "node": "sensor"})
-            rec.sample({"k": k, "t_sample_s": t_k, "r": float(trace.r[k]), "u": float(trace.u[k]),
-                        "theta": theta, "node": "controller"})
+            if np.isfinite(trace.u[k]):  # as the processes record: no controller part for a sample never controlled
+                rec.sample({"k": k, "t_sample_s": t_k, "r": float(trace.r[k]), "u": float(trace.u[k]),
+                            "theta": theta, "node": "controller"})
+            t_act = float(trace.t_act[k]) + dt_act.get(k, 0.0)
             rec.sample({"k": k, "t_sample_s": t_k, "tau_injected_s": float(trace.tau_injected[k]),
-                        "t_actuation_s": float(trace.t_act[k]) + dt_act.get(k, 0.0),
-                        "overrun": bool(trace.t_act[k] - t_k > trace.tau_injected[k] + 1e-12),
+                        "t_actuation_s": t_act if np.isfinite(t_act) else None,
+                        "overrun": bool(trace.t_act[k] - trace.t[k] > trace.tau_injected[k] + 1e-12),
                         "node": "actuator"})
     return path
 
@@ -53,31 +56,39 @@ def test_the_simulation_against_itself_differs_nowhere(tmp_path, trace):
     doc = compare_recording(read_recording(write_trace(tmp_path / "sim.mcap", trace, LoopSetup(CFG, 3.0))))
     assert doc["samples"] == doc["samples_recorded"] == CFG.n_samples
     assert doc["speed"] == 3.0
-    for name in ("y", "u", "delay", "theta", "tau_injected"):
-        s = doc["summary"][name]
-        assert s["compared"] == CFG.n_samples, name
+    summary = doc["summary"]
+    for name in ("y", "u", "theta", "sampling", "delay", "natural_delay", "tau_injected"):
+        s = summary[name]
+        assert s["compared"] == (CFG.n_samples if name not in ("delay", "natural_delay") else s["compared"]), name
         assert s["max_abs"] == 0.0, name
         assert s["first_divergence_k"] is None, name
+    # the samples that overran (the loop's own delay) are judged as such, the others by the schedule's instant
+    overran = sum(r["overrun_simulation"] for r in doc["per_sample"])
+    assert overran > 0 and summary["natural_delay"]["compared"] == overran
+    assert summary["delay"]["compared"] == CFG.n_samples - overran
     assert doc["ise"]["emulation"] == pytest.approx(doc["ise"]["simulation"], rel=1e-12)
     assert doc["timing"]["overruns_emulation"] == doc["timing"]["overruns_simulation"]
     assert doc["timing"]["overruns_emulation_only"] == 0
     assert_simulation_side_is_the_plant(doc)
 
 
-def assert_simulation_side_is_the_plant(doc):
+def assert_simulation_side_is_the_plant(doc, cfg=CFG):
     """Expectations from outside the code under test for what compare puts on the simulation side: its y is what
-    scipy's DOP853 integration of G(s) gives for its u (as the Control frame carries it, float32) written at its
-    actuation instants, sampled at t_k; the emulation's ISE is h * sum (r - y)^2 over the window, by hand."""
+    scipy's DOP853 integration of G(s) gives for its u (as the Control frame carries it, float32) written at the
+    replay's actuation instants, sampled at the recording's sampling instants; the emulation's ISE is
+    h * sum (r - y)^2 over the window, by hand."""
     rows = doc["per_sample"]
     t = np.array([r["t_s"] for r in rows])
+    t_read = np.array([r["t_s"] if r["t_sample_emulation_s"] is None else r["t_sample_emulation_s"] for r in rows])
     u = np.array([np.nan if r["u_simulation"] is None else r["u_simulation"] for r in rows], np.float32)
-    t_act = t + np.array([np.nan if r["delay_simulation_s"] is None else r["delay_simulation_s"] for r in rows])
+    t_act = np.array([np.nan if r["t_actuation_simulation_s"] is None else r["t_actuation_simulation_s"]
+                      for r in rows])
     y_sim = np.array([r["y_simulation"] for r in rows])
-    assert np.abs(plant_output_at(t, t_act, u) - y_sim).max() < 1e-6  # the recorded y is float32
-    window = (t >= CFG.ise_window_s[0] - 1e-9) & (t <= CFG.ise_window_s[1] + 1e-9)
-    r = np.array([CFG.reference(tk) for tk in t])
+    assert np.abs(plant_output_at(t_read, t_act, u) - y_sim).max() < 1e-6  # the recorded y is float32
+    window = (t >= cfg.ise_window_s[0] - 1e-9) & (t <= cfg.ise_window_s[1] + 1e-9)
+    r = np.array([cfg.reference(tk) for tk in t])
     y_emu = np.array([r_["y_emulation"] for r_ in rows])
-    assert doc["ise"]["emulation"] == pytest.approx(CFG.h * np.sum((r[window] - y_emu[window]) ** 2), rel=1e-9)
+    assert doc["ise"]["emulation"] == pytest.approx(cfg.h * np.sum((r[window] - y_emu[window]) ** 2), rel=1e-9)
 
 
 def test_a_recording_made_through_the_real_record_channel_differs_nowhere(tmp_path, trace):
@@ -125,18 +136,14 @@ def test_a_recording_made_through_the_real_record_channel_differs_nowhere(tmp_pa
 
 
 def test_known_perturbations_are_found_where_and_as_large_as_they_are(tmp_path, trace):
-    path = write_trace(tmp_path / "moved.mcap", trace, LoopSetup(CFG), dy={50: 0.1, 51: -0.002},
-                       dt_act={60: 0.002}, dtheta={70: 0.05})
+    path = write_trace(tmp_path / "moved.mcap", trace, LoopSetup(CFG), dy={50: 0.1, 51: -0.002}, dtheta={70: 0.05})
     doc = compare_recording(read_recording(path))
     y = doc["summary"]["y"]
     assert y["max_abs"] == pytest.approx(0.1, abs=1e-9) and y["k_max"] == 50
     assert y["first_divergence_k"] == 50 and y["samples_over_tolerance"] == 2
-    delay = doc["summary"]["delay"]
-    assert delay["max_abs"] == pytest.approx(0.002, abs=1e-9) and delay["k_max"] == 60
-    assert delay["samples_over_tolerance"] == 1
     theta = doc["summary"]["theta"]
     assert theta["max_abs"] == pytest.approx(0.05, abs=1e-12) and theta["k_max"] == 70
-    assert doc["summary"]["u"]["max_abs"] == 0.0
+    assert doc["summary"]["u"]["max_abs"] == 0.0 and doc["summary"]["delay"]["max_abs"] == 0.0
     row = doc["per_sample"][50]
     assert row["dy"] == pytest.approx(0.1, abs=1e-9)
     assert row["y_simulation"] == pytest.approx(float(trace.y[50]))
@@ -144,6 +151,157 @@ def test_known_perturbations_are_found_where_and_as_large_as_they_are(tmp_path, 
     e50, e51 = trace.r[50] - trace.y[50], trace.r[51] - trace.y[51]
     expected = CFG.h * ((e50 - 0.1) ** 2 - e50 ** 2 + (e51 + 0.002) ** 2 - e51 ** 2)
     assert doc["ise"]["difference"] == pytest.approx(expected, abs=1e-9)
+
+
+def _clock_run(cfg, tmp_path, name, *, sample_late_s=None, act_late_s=None):
+    """A recording of what the plant does when the clock took sample k ``sample_late_s[k]`` late and wrote u(k)
+    ``act_late_s[k]`` after the schedule's instant: the simulation at those instants (the plant integrated exactly
+    between them, as the plant process does), recorded as the processes record."""
+    from canloop.sim.loop import ClockInstants
+
+    scheduled = simulate(cfg)
+    n = scheduled.t.size
+    t_sample, t_act = np.full(n, np.nan), np.full(n, np.nan)
+    for k, late in (sample_late_s or {}).items():
+        t_sample[k] = scheduled.t[k] + late
+    for k, late in (act_late_s or {}).items():
+        t_act[k] = scheduled.t_act[k] + late
+    slipped = simulate(cfg, instants=ClockInstants(t_sample, t_act))
+    recorded_t = np.where(np.isfinite(t_sample), t_sample, scheduled.t)
+    return scheduled, slipped, write_trace(tmp_path / f"{name}.mcap", slipped, LoopSetup(cfg), t_sample=recorded_t)
+
+
+def test_clock_slips_within_tolerance_are_the_clocks_and_the_signals_compare_at_the_recorded_instants(tmp_path):
+    """An actuation 0.5 ms late at k = 3 and a sample taken 0.2 ms late at k = 5 (both within the 1 ms
+    tolerances): against the schedule they move u beyond its tolerance (the adaptive controller's gain in its
+    first samples), which is the clock's, not the loop's; at the recorded instants the signals agree exactly, and
+    the plant side is what scipy integrates for those instants."""
+    scheduled, slipped, path = _clock_run(CFG, tmp_path, "slipped", sample_late_s={5: 2e-4}, act_late_s={3: 5e-4})
+    doc = compare_recording(read_recording(path))
+    for name in ("y", "u", "theta"):
+        assert doc["summary"][name]["max_abs"] == 0.0, name
+    assert doc["summary"]["delay"]["k_max"] == 3
+    assert doc["summary"]["delay"]["max_abs"] == pytest.approx(5e-4, abs=1e-12)
+    assert doc["summary"]["sampling"]["k_max"] == 5
+    assert doc["summary"]["sampling"]["max_abs"] == pytest.approx(2e-4, abs=1e-12)
+    assert doc["verdict"] == "within" and doc["within_tolerance"]
+    sched = doc["against_schedule"]
+    assert sched["y"]["max_abs"] == pytest.approx(np.nanmax(np.abs(slipped.y - scheduled.y)), rel=1e-6)
+    assert sched["u"]["first_divergence_k"] is not None and sched["u"]["first_divergence_k"] > 3
+    assert_simulation_side_is_the_plant(doc)
+
+
+@pytest.mark.parametrize("where", ["actuation", "sampling"])
+def test_an_instant_the_clock_made_late_beyond_tolerance_is_beyond_it_though_the_signals_agree(tmp_path, where):
+    """The same run with the actuation (an on-time sample: tau_60 is well above the loop's own delay) or the
+    sampling instant 2 ms late: the replay agrees with the signals, and the verdict is still BEYOND, on the
+    instant, at that sample."""
+    late = {"actuation": {"act_late_s": {60: 2e-3}}, "sampling": {"sample_late_s": {60: 2e-3}}}[where]
+    scheduled, _slipped, path = _clock_run(CFG, tmp_path, where, **late)
+    assert scheduled.tau_injected[60] > 0.01  # 19.6 ms, ten times the loop's own delay: on time
+    doc = compare_recording(read_recording(path))
+    for name in ("y", "u", "theta"):
+        assert doc["summary"][name]["max_abs"] == 0.0, name
+    quantity = doc["summary"]["delay" if where == "actuation" else "sampling"]
+    assert quantity["first_divergence_k"] == 60 and quantity["samples_over_tolerance"] == 1
+    assert quantity["max_abs"] == pytest.approx(2e-3, abs=1e-12)
+    assert doc["verdict"] == "beyond"
+    assert canloop("compare", path).returncode == 1
+
+
+def test_a_wrong_plant_is_beyond_tolerance_at_the_recorded_instants(tmp_path):
+    """A recording of a plant with 10 % more gain, whose metadata says the nominal plant: the replay at its own
+    instants does not explain its y, from the first sample after the first actuation."""
+    from canloop.plant.effects import PlantEffects
+
+    other = simulate(CFG.with_(effects=PlantEffects(gain_ratio=1.1)))
+    path = write_trace(tmp_path / "plant.mcap", other, LoopSetup(CFG))
+    doc = compare_recording(read_recording(path))
+    assert doc["summary"]["y"]["first_divergence_k"] == 1
+    assert doc["verdict"] == "beyond"
+    assert canloop("compare", path).returncode == 1
+
+
+@pytest.mark.parametrize("controller_ms, within", [(1.5, True), (2.5, False)])
+def test_overruns_are_replayed_at_their_natural_delay_and_judged_by_the_bus_models(tmp_path, controller_ms, within):
+    """Under ``ref`` (tau = 0) every sample overruns: its instant is the loop's own delay, the nodes' computation's.
+    A recording whose controller took 1.5 ms (the bus model's 1 ms: 0.5 ms more natural delay) compares within
+    tolerance, its signals at the replayed instants exactly; one whose controller took 2.5 ms (1.5 ms more than
+    the bus model's, beyond the 1 ms delay tolerance) is BEYOND, on natural_delay, though its signals agree too."""
+    from dataclasses import replace
+
+    cfg = ExperimentConfig(model=2, delay="ref", seed=7)
+    slow = cfg.with_(timing=replace(cfg.timing, controller_s=controller_ms * 1e-3))
+    run = simulate(slow)
+    path = write_trace(tmp_path / "slow.mcap", run, LoopSetup(cfg))
+    doc = compare_recording(read_recording(path))
+    for name in ("y", "u", "theta"):
+        assert doc["summary"][name]["max_abs"] == 0.0, name
+    replayed = doc["replayed"]
+    assert len(replayed["clock_decided"]) == len(replayed["loop_own_delay"]) == cfg.n_samples
+    assert replayed["natural_delay_over_model_ms"]["median"] == pytest.approx(controller_ms - 1.0, abs=1e-6)
+    natural = doc["summary"]["natural_delay"]
+    assert natural["median"] == pytest.approx((controller_ms - 1.0) * 1e-3, abs=1e-9)
+    assert doc["within_tolerance"] is within
+    assert natural["samples_over_tolerance"] == (0 if within else cfg.n_samples)
+    assert doc["summary"]["delay"]["compared"] == 0  # no instant of the clock's to judge: all the loop's own
+    assert_simulation_side_is_the_plant(doc, cfg)
+
+
+def test_the_loop_own_delay_is_judged_by_its_median_and_each_below_the_period(tmp_path):
+    """Under ``ref``: ten samples whose natural delay is 2.5 ms over the bus model's (a slow controller sample on
+    a loaded machine), the rest as modelled: the median is the model's, each is replayed, within tolerance. One
+    actuation past the next sampling instant (u(k) after t_(k+1)) is beyond tolerance on its own."""
+    cfg = ExperimentConfig(model=2, delay="ref", seed=7)
+    slow = {k: 2.5e-3 for k in range(5, 105, 10)}
+    _, _, path = _clock_run(cfg, tmp_path, "tail", act_late_s=slow)
+    doc = compare_recording(read_recording(path))
+    natural = doc["summary"]["natural_delay"]
+    assert natural["median"] == pytest.approx(0.0, abs=1e-12)
+    assert natural["max_abs"] == pytest.approx(2.5e-3, abs=1e-12) and natural["samples_over_tolerance"] == 0
+    assert doc["within_tolerance"]
+    for name in ("y", "u", "theta"):
+        assert doc["summary"][name]["max_abs"] == 0.0, name
+    _, _, path = _clock_run(cfg, tmp_path, "past", act_late_s={**slow, 50: cfg.h})
+    doc = compare_recording(read_recording(path))
+    assert doc["summary"]["natural_delay"]["first_divergence_k"] == 50
+    assert doc["summary"]["natural_delay"]["samples_over_tolerance"] == 1 and doc["verdict"] == "beyond"
+
+
+def test_a_sample_controlled_or_actuated_in_one_runtime_only_is_a_difference(tmp_path):
+    """Under frame loss: a recording whose controller evaluated a sample whose Measurement the simulation lost,
+    or whose actuator wrote a u(k) whose Control frame the simulation lost, differs there whatever the values."""
+    from canloop.config.experiment import BusFaults
+
+    cfg = ExperimentConfig(delay="rd100", seed=11, bus_faults=BusFaults(loss=0.1, seed=11))
+    tr = simulate(cfg)
+    lost = LoopSetup(cfg).lost_frames
+    k_meas = int(np.flatnonzero(lost["Measurement"])[0])
+    k_ctrl = int(np.flatnonzero(lost["Control"])[0])
+    same = compare_recording(read_recording(write_trace(tmp_path / "same.mcap", tr, LoopSetup(cfg))))
+    assert same["within_tolerance"] and same["summary"]["u"]["mismatched"] == []
+    controlled = tr.u.copy()
+    controlled[k_meas] = 0.0
+    doc = compare_recording(read_recording(write_trace(tmp_path / "u.mcap", replace_u(tr, controlled),
+                                                       LoopSetup(cfg))))
+    assert doc["summary"]["u"]["mismatched"] == [k_meas] and doc["verdict"] == "beyond"
+    t_act = tr.t_act.copy()
+    t_act[k_ctrl] = tr.t[k_ctrl] + tr.tau_injected[k_ctrl]
+    doc = compare_recording(read_recording(write_trace(tmp_path / "act.mcap", replace_t_act(tr, t_act),
+                                                       LoopSetup(cfg))))
+    assert doc["summary"]["delay"]["mismatched"] == [k_ctrl] and doc["verdict"] == "beyond"
+
+
+def replace_u(tr, u):
+    from dataclasses import replace
+
+    return replace(tr, u=u)
+
+
+def replace_t_act(tr, t_act):
+    from dataclasses import replace
+
+    return replace(tr, t_act=t_act)
 
 
 def test_a_recording_of_another_sequence_is_flagged_by_tau(tmp_path):
