@@ -104,20 +104,67 @@ def test_the_processes_refuse_a_fault_they_do_not_emulate(tmp_path):
 
 
 # Issue 26: each injected condition, emulated by the node processes at speed 1, compares with the simulation of the
-# same configuration (canloop compare's default tolerances): its y within tolerance up to the first sample the wall
-# clock made late (none on a quiet machine), and the loss's samples exactly the simulation's. The delay is const:0.05: every actuation
-# instant fixed at t_k + 50 ms, well after the loop's own delay (about 2 ms), so the comparison is of the condition
-# and not of how the bus model's computation times (1.93 ms) stand for the processes' real ones (under ``ref`` every
-# actuation is at that natural delay, which differs by 0.1-0.3 ms sample to sample; canloop compare shows it).
-# 5 s (16 samples) each: the ISE window (13-38 s) is beyond it, so the verdict is on the samples alone.
-SAMPLING_SLIP_S = 1e-4
+# same configuration (canloop compare, its default tolerances) with exit 0. compare judges the signals (y, u, theta)
+# against the simulation at the recording's own sampling and actuation instants, every sample of the run, and the
+# instants against the schedule (canloop.analysis.compare). 5 s (16 samples) each under rd100 (on-time actuations
+# and the odd overrun; the ISE window, 13-38 s, is beyond the run, so the verdict is on the samples alone), and the
+# issue's own case, ``--delay ref --seed 11 --loss 0.1`` over the whole 40 s: every actuation at the loop's own
+# delay, 21 samples never actuated.
 CONDITIONS = {
-    "gain": ["--gain-ratio", "1.3"],
-    "bias": ["--sensor-bias", "0.2"],
-    "actuator_limit": ["--actuator-limit", "1.2"],
-    "noise": ["--noise", "0.01"],
-    "loss": ["--loss", "0.2"],
+    "gain": ["--delay", "rd100", "--duration", "5", "--gain-ratio", "1.3"],
+    "bias": ["--delay", "rd100", "--duration", "5", "--sensor-bias", "0.2"],
+    "actuator_limit": ["--delay", "rd100", "--duration", "5", "--actuator-limit", "1.2"],
+    "noise": ["--delay", "rd100", "--duration", "5", "--noise", "0.01"],
+    "loss": ["--delay", "rd100", "--duration", "5", "--loss", "0.2"],
+    "ref_loss_40s": ["--delay", "ref", "--loss", "0.1"],
 }
+#: what compare judges the clock by (its timing quantities); any other beyond tolerance is the loop's emulation
+TIMING = ("sampling", "delay", "natural_delay")
+
+
+def _late_instants(doc, cfg) -> set[int]:
+    """The samples whose instant the recording itself shows off its schedule by more than compare's tolerance,
+    read from the recorded instants and the configuration: a sampling instant off k h; the actuation of a sample
+    that was on time off t_k + tau_k; an overrun's where tau_k was beyond the bus model's natural delay by more than
+    the tolerance (the injected delay was not delivered)."""
+    from canloop.config.setup import natural_delay_s
+
+    tol_s, tol_d = doc["summary"]["sampling"]["tolerance"], doc["summary"]["delay"]["tolerance"]
+    late = set()
+    for r in doc["per_sample"]:
+        if r["t_sample_emulation_s"] is not None and abs(r["t_sample_emulation_s"] - r["t_s"]) > tol_s:
+            late.add(r["k"])
+        delay, tau = r["delay_emulation_s"], r["tau_injected_s"]
+        if delay is None:
+            continue
+        if (not r["overrun_emulation"] and abs(delay - tau) > tol_d) or (
+                r["overrun_emulation"] and tau > natural_delay_s(cfg) + tol_d and delay - tau > tol_d):
+            late.add(r["k"])
+    return late
+
+
+def _natural_delay_off(doc, cfg) -> bool:
+    """Whether the loop's own delay (the natural delay of the overruns whose tau_k was within the tolerance of the
+    bus model's natural delay) has its median further from the bus model's than the tolerance, or one past h."""
+    from canloop.config.setup import natural_delay_s
+
+    tol = doc["summary"]["delay"]["tolerance"]
+    natural = [r["delay_emulation_s"] for r in doc["per_sample"] if r["overrun_emulation"]
+               and r["delay_emulation_s"] is not None and r["tau_injected_s"] <= natural_delay_s(cfg) + tol]
+    return bool(natural) and (abs(np.median(natural) - natural_delay_s(cfg)) > tol or max(natural) >= cfg.h)
+
+
+def _flagged(doc) -> set[int]:
+    """The samples compare found beyond tolerance in sampling or delay (its per-sample figures, its tolerances)."""
+    own = set(doc["replayed"]["loop_own_delay"])
+    flagged = set()
+    for r in doc["per_sample"]:
+        if r["dt_sample_s"] is not None and abs(r["dt_sample_s"]) > doc["summary"]["sampling"]["tolerance"]:
+            flagged.add(r["k"])
+        if (r["ddelay_s"] is not None and r["k"] not in own
+                and abs(r["ddelay_s"]) > doc["summary"]["delay"]["tolerance"]):
+            flagged.add(r["k"])
+    return flagged
 
 
 @pytest.mark.processes
@@ -130,39 +177,38 @@ def test_a_process_run_at_speed_1_with_the_condition_compares_as_simulated(tmp_p
     from canloop.recording.mcapfile import read_recording
 
     run_dir = tmp_path / "run"
-    done = canloop("run", "--run-dir", run_dir, "--speed", "1", "--duration", "5", "--delay", "const:0.05",
-                   "--seed", "11", "--bus", f"udp_multicast,port={random.randint(44000, 60000)}", *flags,
-                   timeout=180)
+    done = canloop("run", "--run-dir", run_dir, "--speed", "1", "--seed", "11",
+                   "--bus", f"udp_multicast,port={random.randint(44000, 60000)}", *flags, timeout=240)
     assert done.returncode == 0, done.stderr
     rec = read_recording(run_dir / "canloop.mcap")
     cfg = ExperimentConfig.from_json(rec.metadata["config"])
-    assert cfg != ExperimentConfig(delay="const:0.05", seed=11, duration_s=5.0)  # the condition is in it
+    assert cfg != ExperimentConfig(delay=cfg.delay, seed=11, duration_s=cfg.duration_s)  # the condition is in it
     compared = canloop("compare", run_dir / "canloop.mcap", "--json", timeout=120)
     doc = json.loads(compared.stdout)
-    assert compared.returncode in (0, 1) and doc["samples_recorded"] == cfg.n_samples
-    # The condition is emulated as simulated: y agrees with the simulation up to the first sample whose actuation
-    # instant did not (a late actuation, an overrun: the wall clock's timing on a loaded machine, which the
-    # benchmarks measure and no test asserts).
-    # A sampling instant off by more than SAMPLING_SLIP_S counts as the clock's too: at the output's slope (under
-    # 2 per second in these runs) 0.1 ms moves y by under 2e-4, a fifth of compare's 1e-3 tolerance, so a y beyond
-    # tolerance without such a slip or a late actuation before it is the condition's emulation, not the clock.
-    late = [r["k"] for r in doc["per_sample"]
-            if (r["ddelay_s"] is not None and abs(r["ddelay_s"]) > doc["summary"]["delay"]["tolerance"])
-            or r["overrun_emulation"] != r["overrun_simulation"]
-            or (r["t_sample_emulation_s"] is not None and abs(r["t_sample_emulation_s"] - r["t_s"]) > SAMPLING_SLIP_S)]
-    first_late = late[0] if late else None
-    # y is where each condition shows (the gain and the limit in the plant's response, the bias and the noise in the
-    # measurement, the loss in the samples never controlled): a condition emulated wrong moves y at once, by far more
-    # than the tolerance. u and theta are not held here: the controller amplifies a y difference well below y's
-    # tolerance (a sampling instant a few tens of microseconds off) into u beyond u's (seen on a quiet machine:
-    # u from k = 5 with y within tolerance and no slip over 0.1 ms), which is the clock's, measured by the benchmarks.
-    first = doc["summary"]["y"]["first_divergence_k"]
-    assert first is None or (first_late is not None and first >= first_late), (first, first_late)
+    assert doc["samples_recorded"] == cfg.n_samples and doc["verdict"] in ("within", "beyond")
+    # The condition is emulated as simulated, every sample of the run: y, u and theta within tolerance of the
+    # simulation at the recorded instants (a condition emulated wrong moves y at once, by far more: a gain, a limit
+    # in the plant's response, a bias or the noise in the measurement, a lost frame in a sample never controlled).
+    for name in ("y", "u", "theta", "tau_injected"):
+        assert doc["summary"][name]["samples_over_tolerance"] == 0, (name, doc["summary"][name])
     if "--loss" in flags:  # the same frames lost: the same samples never controlled, the same never actuated
         lost = LoopSetup(cfg).lost_frames
-        assert lost["Measurement"].any() or lost["Control"].any()
-        u = np.array([r["u_emulation"] is None for r in doc["per_sample"]])
-        assert np.array_equal(u, lost["Measurement"])
+        assert lost["Measurement"].any() and lost["Control"].any()
+        assert np.array_equal([r["u_emulation"] is None for r in doc["per_sample"]], lost["Measurement"])
+        assert doc["samples_not_actuated"] == sorted(np.flatnonzero(lost["Measurement"] | lost["Control"]).tolist())
+    # The verdict is exit 0 but where the clock was late, which the recording shows by itself: a sampling or on-time
+    # actuation instant off its schedule by more than the tolerance, or the loop's own delay (the overruns'
+    # natural delay) with its median further from the bus model's than the tolerance. Then compare says BEYOND on
+    # that timing alone, at exactly those samples (a loaded machine's clock, measured by bench_timing; a
+    # signal beyond tolerance is never excused by it).
+    late, natural_off = _late_instants(doc, cfg), _natural_delay_off(doc, cfg)
+    assert _flagged(doc) == late
+    assert (doc["summary"]["natural_delay"]["samples_over_tolerance"] > 0) == natural_off
+    if late or natural_off:
+        print(f"the clock was late at k = {sorted(late)}; the loop's own delay off the bus model's: {natural_off}")
+        assert compared.returncode == 1 and doc["verdict"] == "beyond"
+    else:
+        assert compared.returncode == 0 and doc["verdict"] == "within", doc["summary"]
 
 
 def test_the_loss_schedule_is_drawn_when_a_driver_is_built_not_on_its_first_frame():
