@@ -65,6 +65,12 @@ from canloop.busconf.messages import Actuated, Control, Measurement, Substitute
 POLL_WALL_S = 0.05
 #: the actuator sends a due heartbeat only when its next deadline is at least this far away (wall seconds)
 HEARTBEAT_QUIET_WALL_S = 0.002
+#: the actuator leaves its receive wait this long (wall seconds) before an actuation's spin tail and sleeps the rest
+#: in :meth:`~canloop.realtime.clock.Clock.sleep_until`: the Python path from the wait to the sleep (cold after the
+#: 0.1-0.3 s between actuations: 0.1-0.2 ms) then runs before the deadline, not inside the spin tail (issue 26:
+#: the on-time actuations 0.1-0.15 ms late, far from any other node's work, were that path plus the wake-up
+#: exceeding the 0.2 ms tail). A frame that arrives in this last stretch is read after the actuation.
+ACTUATION_WAKE_AHEAD_WALL_S = 0.001
 
 
 def heartbeat_period_s(node: str = "Sensor") -> float:
@@ -409,6 +415,7 @@ class ActuatorDriver(_Driver):
         # overruns are recorded with their own detail (how late), the rest mirrored from the Actuator's counter
         self.mirror = EventMirror(self.actuator.events, sink, self.name, self.RENAME, skip=("overrun",))
         self.pending: list[tuple[float, int, Actuation]] = []
+        self.overruns: dict[int, tuple[float, dict[str, Any]]] = {}  # k -> (arrival, detail), recorded when written
         self.recorded: set[int] = set()
         self.actuated = 0
 
@@ -438,8 +445,8 @@ class ActuatorDriver(_Driver):
         self.mirror.sync(t_rx, c.k)  # includes watchdog_recover when this frame ended an outage
         if a is None:
             return
-        if a.overrun:
-            self.sink.event(self.name, "overrun", t_rx, {"k": a.k, "late_by_s": t_rx - a.t_due, "t_due_s": a.t_due})
+        if a.overrun:  # recorded once u(k) is written: the record's send is not on the late sample's path
+            self.overruns[a.k] = (t_rx, {"k": a.k, "late_by_s": t_rx - a.t_due, "t_due_s": a.t_due})
         heapq.heappush(self.pending, (a.t_apply, a.k, a))
 
     def actuate_due(self) -> None:
@@ -457,6 +464,9 @@ class ActuatorDriver(_Driver):
             if written.report is not None:  # when u(k) was written, back to the controller (delays, acks)
                 self.bus.send(self.codec.encode_payload(written.report))
                 self.frames_sent += 1
+        if a.k in self.overruns:
+            t_rx, detail = self.overruns.pop(a.k)
+            self.sink.event(self.name, "overrun", t_rx, detail)
         self.mirror.sync(t, a.k)
         self.recorded.add(a.k)
         self.sink.sample({
@@ -516,7 +526,8 @@ class ActuatorDriver(_Driver):
                 break
             due = self.next_deadline()
             if due is not None:
-                wait = self.clock.wall_seconds_until(due[0]) - spin_s
+                ahead = ACTUATION_WAKE_AHEAD_WALL_S if due[1] == "actuate" else 0.0
+                wait = self.clock.wall_seconds_until(due[0]) - spin_s - ahead
                 if wait <= 0:
                     if due[1] == "actuate":
                         self.actuate_due()

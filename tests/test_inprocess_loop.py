@@ -149,9 +149,12 @@ def test_compare_reports_the_inprocess_run_against_the_simulation(inprocess_run)
             t_k = np.array([r_["t_sample_emulation_s"] for r_ in rows], float)
             window = (t_k >= cfg.ise_window_s[0] - 1e-9) & (t_k <= cfg.ise_window_s[1] + 1e-9)
         assert doc["ise"][side] == pytest.approx(cfg.h * np.sum((r[window] - y[window]) ** 2), rel=1e-9), side
+    # (the simulation at the recording's own instants: sampled when the sensor sampled, written when u was written)
     u_sim = np.array([r_["u_simulation"] for r_ in rows], np.float32)
-    t_act_sim = t + np.array([r_["delay_simulation_s"] for r_ in rows])
-    assert np.abs(plant_output_at(t, t_act_sim, u_sim) - [r_["y_simulation"] for r_ in rows]).max() < 1e-6
+    t_read = np.array([r_["t_s"] if r_["t_sample_emulation_s"] is None else r_["t_sample_emulation_s"] for r_ in rows])
+    t_act_sim = np.array([np.nan if r_["t_actuation_simulation_s"] is None else r_["t_actuation_simulation_s"]
+                          for r_ in rows])
+    assert np.abs(plant_output_at(t_read, t_act_sim, u_sim) - [r_["y_simulation"] for r_ in rows]).max() < 1e-6
     assert doc["summary"]["u"]["max_abs"] == pytest.approx(
         max(abs(s["u"] - r_["u_simulation"]) for s, r_ in zip(rec.samples, rows) if s["u"] is not None))
 
@@ -402,3 +405,91 @@ def test_actuator_driver_writes_the_controllers_substitute_when_it_trips():
     # Control(4) missed: u(4|3) stands in for it; then the trip writes the substitute of k = 3, the last before
     assert [w[2] for w in plant.writes if w[0] == -1] == [0.25 + 0.125 * 3, -0.5 - 0.125 * 3]
     assert [w[0] for w in plant.writes if w[0] >= 0] == [0, 1, 2, 3, 9, 10, 11, 12]
+
+
+class _StepClock:
+    """Experiment time that moves only when the driver waits (a receive timeout) or sleeps: deterministic."""
+
+    spin_ns = 200_000
+
+    def __init__(self) -> None:
+        self.t = 0.0
+        self.sleeps: list[tuple[float, float]] = []  # (instant asked for, how far ahead it was asked)
+
+    def now(self) -> float:
+        return self.t
+
+    def wall_seconds_until(self, t: float) -> float:
+        return t - self.t
+
+    def sleep_until(self, t: float) -> float:
+        self.sleeps.append((t, t - self.t))
+        self.t = max(self.t, t)
+        return self.t
+
+
+class _StepBus:
+    def __init__(self, clock: _StepClock, frames: list) -> None:
+        self.clock, self.frames = clock, list(frames)
+
+    def send(self, msg, timeout=None) -> None:
+        pass
+
+    def recv(self, timeout=None):
+        if self.frames:
+            return self.frames.pop(0)
+        self.clock.t += timeout or 0.0
+        return None
+
+
+class _Sink:
+    def __init__(self) -> None:
+        self.records: list[tuple] = []
+
+    def sample(self, part) -> None:
+        self.records.append(("sample", part.get("k"), part.get("t_actuation_s")))
+
+    def event(self, node, kind, t_s, detail=None) -> None:
+        self.records.append(("event", kind, t_s, detail))
+
+
+def _actuator(delay: str, frames_at: list[float]):
+    from canloop.busconf.codec import FrameCodec
+    from canloop.busconf.messages import Control
+    from canloop.config.setup import LoopSetup
+    from canloop.realtime.drivers import ActuatorDriver
+
+    class Plant:  # logs its writes among the records, to see what came first
+        def write(self, k, t, u):
+            sink.records.append(("write", k, t))
+
+    setup = LoopSetup(ExperimentConfig(delay=delay, seed=3, duration_s=1.0), 1.0)
+    clock, sink, codec = _StepClock(), _Sink(), FrameCodec()
+    bus = _StepBus(clock, [codec.encode_payload(Control(k, 0.1 * (k + 1))) for k in range(len(frames_at))])
+    driver = ActuatorDriver(setup, clock, bus, Plant(), sink, lambda: driver.actuated >= len(frames_at))
+    return setup, clock, sink, driver
+
+
+def test_the_actuator_leaves_its_receive_wait_before_the_spin_tail_of_an_actuation():
+    """Issue 26: the on-time actuations 0.1-0.15 ms late were the Python path from the receive wait to the sleep
+    (cold after the 0.1-0.3 s between actuations) falling inside the 0.2 ms spin tail. The actuator now leaves the
+    wait ACTUATION_WAKE_AHEAD_WALL_S before the tail, and the sleep to the instant is asked that far ahead."""
+    from canloop.realtime.drivers import ACTUATION_WAKE_AHEAD_WALL_S
+
+    setup, clock, sink, driver = _actuator("const:0.05", [0.0])
+    driver.run()
+    (instant, ahead), = [s for s in clock.sleeps if s[0] == pytest.approx(setup.taus[0])]
+    assert ahead == pytest.approx(ACTUATION_WAKE_AHEAD_WALL_S + clock.spin_ns / 1e9, abs=1e-12)
+    assert ("sample", 0, pytest.approx(0.05)) in sink.records
+
+
+def test_an_overrun_is_recorded_after_its_write_with_its_arrival_instant():
+    """The overrun's event is recorded once u(k) is written (its record's send is not on the late sample's path),
+    stamped with the frame's arrival and how late it was, as before."""
+    setup, clock, sink, driver = _actuator("ref", [0.0])
+    clock.t = 0.002  # the frame arrives 2 ms after its instant t_0 + tau_0 = 0
+    driver.run()
+    kinds = [r[0] if r[0] == "write" else r[1] for r in sink.records if r[0] == "write" or r[1] == "overrun"]
+    assert kinds == ["write", "overrun"]
+    event = next(r for r in sink.records if r[0] == "event" and r[1] == "overrun")
+    assert event[2] == pytest.approx(0.002) and event[3]["late_by_s"] == pytest.approx(0.002)
