@@ -285,7 +285,11 @@ def test_the_wall_clock_loop_runs_the_compensator_and_compare_holds_it_to_the_si
     assert by_id == {0x100: n, 0x110: n, 0x120: actuated if cfg.compensator == "measured" else 0}
     doc = compare_recording(rec)
     assert doc["summary"]["tau_injected"]["max_abs"] == 0.0
-    assert all(doc["summary"][q]["compared"] >= n - 2 for q in ("y", "u", "delay", "theta"))
+    assert all(doc["summary"][q]["compared"] >= n - 2 for q in ("y", "u", "theta"))
+    assert doc["summary"]["delay"]["compared"] + doc["summary"]["natural_delay"]["compared"] >= n - 2
+    # at the recording's own instants the compensator's loop is the simulation's, every sample (compare replays
+    # them; the clock's own timing is judged apart)
+    assert all(doc["summary"][q]["samples_over_tolerance"] == 0 for q in ("y", "u", "theta")), doc["summary"]
     # the same objects in the same order: u agrees with the simulation sample by sample except where the wall
     # clock's timing made a difference (a sample or an actuation late by a loaded machine's scheduling, times
     # the speed factor), which the adaptive loop then carries
