@@ -361,6 +361,9 @@ def compare_recording(recording: Any, tolerances: dict[str, float] | None = None
             "actuation_instants": int(np.isfinite(emu["t_act"]).sum()),
             "clock_decided": [int(k) for k in np.flatnonzero(decided)],
             "loop_own_delay": [int(k) for k in np.flatnonzero(own)],
+            # each one further from the bus model's than the tolerance (reported; judged by the median and by h)
+            "loop_own_delay_beyond_tolerance": [int(k) for k in np.flatnonzero(
+                own & (np.abs(np.nan_to_num(emu["delay"] - d_model)) > tol["delay"]))],
             "natural_delay_model_ms": natural_delay_s(cfg) * 1e3,
             "natural_delay_over_model_ms": {
                 "median": float(np.median(natural_off) * 1e3) if natural_off.size else None,
@@ -459,7 +462,8 @@ def human(doc: dict[str, Any], top: int = 10, show_all: bool = False) -> str:
         f"{rp['actuation_instants']} actuation): y, u, theta are judged against it; of the "
         f"{len(rp['clock_decided'])} overruns, {len(own)} at the loop's own delay" + (f" (k = {listed})" if own else "")
         + f": over the bus model's natural delay ({rp['natural_delay_model_ms']:.2f} ms) by median "
-          f"{_fmt(off['median'], '+.3f')}, max |{_fmt(off['max_abs'], '.3f')}| ms (natural_delay: its median is "
+          f"{_fmt(off['median'], '+.3f')}, max |{_fmt(off['max_abs'], '.3f')}| ms, "
+          f"{len(rp['loop_own_delay_beyond_tolerance'])} by more than the tolerance (natural_delay: its median is "
           f"judged against the tolerance, each one against h)")
     lines.append(
         f"schedule    against the simulation at its own instants (what the clock's slips moved; not judged): max "

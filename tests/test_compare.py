@@ -259,6 +259,7 @@ def test_the_loop_own_delay_is_judged_by_its_median_and_each_below_the_period(tm
     natural = doc["summary"]["natural_delay"]
     assert natural["median"] == pytest.approx(0.0, abs=1e-12)
     assert natural["max_abs"] == pytest.approx(2.5e-3, abs=1e-12) and natural["samples_over_tolerance"] == 0
+    assert doc["replayed"]["loop_own_delay_beyond_tolerance"] == sorted(slow)  # reported, each of them
     assert doc["within_tolerance"]
     for name in ("y", "u", "theta"):
         assert doc["summary"][name]["max_abs"] == 0.0, name
