@@ -16,6 +16,7 @@ registry.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import replace
 from typing import TYPE_CHECKING, Any
@@ -239,14 +240,26 @@ class Lqg(_OwnModel):
 def lqg_design(cfg: "ExperimentConfig"):
     """The ``lqg`` compensator's design (:func:`canloop.nodes.lqg_design.design_lqg`, default weights and noises)
     for the delay distribution the plant sees: the sequence's on a grid (:func:`canloop.config.delays.
-    delay_distribution`), never below the loop's own delay (:func:`canloop.config.setup.natural_delay_s`)."""
+    delay_distribution`), never below the loop's own delay (:func:`canloop.config.setup.natural_delay_s`).
+    Designed once per plant, h, delay sequence and loop delay in a process (every seed of a sweep or table shares
+    it; its arrays are read-only)."""
+    from .setup import natural_delay_s
+
+    return _lqg_design(cfg.plant, float(cfg.h), cfg.delay, float(natural_delay_s(cfg)))
+
+
+@functools.lru_cache(maxsize=64)
+def _lqg_design(plant, h: float, delay: str, floor_s: float):
     from canloop.nodes.lqg_design import design_lqg
 
     from .delays import delay_distribution, held_distribution
-    from .setup import natural_delay_s
 
-    delays = held_distribution(delay_distribution(cfg.delay, cfg.h), natural_delay_s(cfg))
-    return design_lqg(cfg.plant, cfg.h, delays.values_s, delays.probabilities, reported=True)
+    delays = held_distribution(delay_distribution(delay, h), floor_s)
+    design = design_lqg(plant, h, delays.values_s, delays.probabilities, reported=True)
+    for value in vars(design).values():
+        if isinstance(value, np.ndarray):
+            value.flags.writeable = False
+    return design
 
 
 def _delays_within_the_period(setup: "LoopSetup", why: str) -> None:

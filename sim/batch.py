@@ -90,7 +90,17 @@ def covers(cfg: ExperimentConfig) -> bool:
 def run_block(configs: list[ExperimentConfig]) -> list[dict]:
     """The rows of ``configs``, in order: the batch engine's for those it covers (grouped by loop and model, each
     group in lockstep), the event engine's for the rest and for the rows a per-row check sent back. Each row's
-    ``engine`` says which; a batch row's ``wall_s`` and ``cpu_s`` are the block's batch part divided by its rows."""
+    ``engine`` says which; a batch row's ``wall_s`` and ``cpu_s`` are the block's batch part divided by its rows.
+    With one BLAS thread (:func:`canloop.blas.one_blas_thread`): the event engine's rows call scipy's ``expm``
+    (a plant without distinct modes, the LQG's Gamma(tau)), which OpenBLAS's spinning threads slow a hundredfold on
+    busy cores; the batch engine's own CPU per row was the same either way (1.92 and 1.93 ms, load 12-13)."""
+    from canloop.blas import one_blas_thread
+
+    with one_blas_thread():
+        return _run_block(configs)
+
+
+def _run_block(configs: list[ExperimentConfig]) -> list[dict]:
     from canloop.sim.sweep import run_experiment
 
     out: list[dict | None] = [None] * len(configs)

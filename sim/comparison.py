@@ -23,7 +23,7 @@ import numpy as np
 from canloop import paper
 from canloop.config.compensators import REGISTRY
 from canloop.config.experiment import ExperimentConfig
-from canloop.sim.tables import mean_ci, run_many_with
+from canloop.sim.tables import mean_ci
 
 #: the loops of the comparison: name -> the configuration changes that make it
 LOOPS = {entry.label(model): {"model": model, "compensator": name}
@@ -47,38 +47,57 @@ def _distribution(spec: str, h: float):
 
 
 def run_with_cost(cfg: ExperimentConfig, cost: bool = True) -> LoopRun:
-    """One adaptive run, and (``cost``) the analytic E[ISE] of the controller its final estimate designs."""
-    from canloop.nodes.design import DesignRefused, pole_placement
-    from canloop.sim.cost import analytic_cost, held_distribution
+    """One adaptive run on the event engine, and (``cost``) the analytic E[ISE] of the controller its final estimate
+    designs."""
     from canloop.sim.loop import simulate
-    from canloop.config.setup import LoopSetup, natural_delay_s
 
     tr = simulate(cfg)
-    summary = tr.summary()
+    return _loop_run(cfg, float(tr.ise), tr.y_true, tr.design_theta, tr.events, tr.tau_actual, cost)
+
+
+def _loop_run(cfg: ExperimentConfig, ise: float, y_true: np.ndarray, design_theta, events: dict, tau: np.ndarray,
+              cost: bool) -> LoopRun:
+    """A run's :class:`LoopRun` from what either engine gives of it: its ISE, y, the model its last design solved
+    for, its events and actual delays."""
+    from canloop.config.experiment import diverged
+    from canloop.config.setup import LoopSetup, natural_delay_s
+    from canloop.nodes.design import DesignRefused, pole_placement
+    from canloop.sim.cost import frozen_expected_ise, held_distribution
+
+    lost = diverged(y_true, cfg.reference)  # as Trace.summary says it
     expected = None
-    if cost and not summary["diverged"]:
+    if cost and not lost:
         # the delay the plant sees: the sequence's, never below the loop's own (computation and two frames: the
         # reference row's 1.9 ms), held to d under the buffer
-        setup = LoopSetup(cfg)
-        floor = setup.buffer_s if setup.buffer_s is not None else natural_delay_s(cfg)
+        hold = LoopSetup(cfg).buffer_s if cfg.compensation.entry.holds else None
+        floor = hold if hold is not None else natural_delay_s(cfg)
         delays = held_distribution(_distribution(cfg.delay, cfg.h), floor)
         try:
-            rst = pole_placement(tr.design_theta, cfg.design_spec(), cfg.plant.order)
+            rst = pole_placement(design_theta, cfg.design_spec(), cfg.plant.order)
         except DesignRefused:
             rst = None
         if rst is not None:
-            expected = analytic_cost(rst, delays, cfg)["expected_ise"]
-    tau = tr.tau_actual
-    return LoopRun(float(tr.ise), bool(summary["diverged"]), expected,
-                   int(tr.events.get("actuator.buffer_late", 0)), float(np.nanmean(tau)))
+            expected = frozen_expected_ise(rst, delays, cfg)
+    return LoopRun(ise, lost, expected, int(events.get("actuator.buffer_late", 0)), float(np.nanmean(tau)))
 
 
-def _run_costed(cfg: ExperimentConfig) -> LoopRun:
-    return run_with_cost(cfg, True)
+def run_block_with_cost(configs: list[ExperimentConfig], cost: bool = True) -> list[LoopRun]:
+    """:func:`run_with_cost` of each of ``configs``, in order: on the batch engine where it covers them
+    (:mod:`canloop.sim.batch`; the rows it sends back, and the others, on the event engine), with one BLAS thread
+    (:func:`canloop.blas.one_blas_thread`: the cost's and the LQG's small matrices)."""
+    from canloop.blas import one_blas_thread
+    from canloop.sim.batch import covers, simulate_batch
 
-
-def _run_uncosted(cfg: ExperimentConfig) -> LoopRun:
-    return run_with_cost(cfg, False)
+    out: list[LoopRun | None] = [None] * len(configs)
+    with one_blas_thread():
+        covered = [i for i, c in enumerate(configs) if covers(c)]
+        for i, tr in zip(covered, simulate_batch([configs[i] for i in covered])):
+            if tr is not None:  # its final estimate is the design's model (the compensators it covers)
+                out[i] = _loop_run(tr.config, tr.ise_sampled, tr.y_true, tr.theta, tr.events, tr.tau_actual, cost)
+        for i, cfg in enumerate(configs):
+            if out[i] is None:
+                out[i] = run_with_cost(cfg, cost)
+    return out  # type: ignore[return-value]
 
 
 def compensator_table(seeds: int = 30, base: ExperimentConfig | None = None, delays=paper.DELAY_NAMES,
@@ -92,7 +111,7 @@ def compensator_table(seeds: int = 30, base: ExperimentConfig | None = None, del
             for s in range(1 if d == "ref" else seeds):
                 configs.append(base.with_(delay=d, seed=s, **LOOPS[name]))
                 keys.append((d, name))
-    results = run_many_with(_run_costed if cost else _run_uncosted, configs, workers)
+    results = _runs(configs, cost, workers)
     by: dict[tuple[str, str], list[LoopRun]] = {}
     for key, res in zip(keys, results):
         by.setdefault(key, []).append(res)
@@ -118,6 +137,33 @@ def compensator_table(seeds: int = 30, base: ExperimentConfig | None = None, del
         rows.append(row)
     return {"seeds": seeds, "loops": list(loops), "cost": cost, "reference": base.reference.spec,
             "ise_definition": base.ise_definition, "rows": rows}
+
+
+def _runs(configs: list[ExperimentConfig], cost: bool, workers: int | None) -> list[LoopRun]:
+    """:func:`run_block_with_cost` over ``workers`` processes (default: all cores): the batch engine's rows split
+    in one block per process, the event engine's in one block per (delay, loop), so that a block shares its caches
+    (the LQG's design, the frozen costs)."""
+    import os
+    from concurrent.futures import ProcessPoolExecutor
+
+    from canloop.sim.batch import covers
+
+    workers = workers or os.cpu_count() or 1
+    if workers == 1 or len(configs) < 8:
+        return run_block_with_cost(configs, cost)
+    covered = [i for i, c in enumerate(configs) if covers(c)]
+    event: dict[tuple, list[int]] = {}
+    for i, c in enumerate(configs):
+        if not covers(c):
+            event.setdefault((c.delay, c.compensator, c.model), []).append(i)
+    blocks = [b for b in [covered[j::workers] for j in range(workers)] + list(event.values()) if b]
+    out: list[LoopRun | None] = [None] * len(configs)
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        for block, runs in zip(blocks, pool.map(functools.partial(run_block_with_cost, cost=cost),
+                                                [[configs[i] for i in b] for b in blocks])):
+            for i, run in zip(block, runs):
+                out[i] = run
+    return out  # type: ignore[return-value]
 
 
 def _interval(values) -> dict:

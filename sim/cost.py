@@ -29,13 +29,13 @@ The distribution of a delay spec is discretised on a grid by drawing from its ow
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from canloop.errors import InputError
 from canloop.nodes.design import RST
-from canloop.plant.model import ContinuousPlant, fractional_delay_matrices, process_noise_covariance, zoh
+from canloop.plant.model import ContinuousPlant, process_noise_covariance, zoh
 from canloop.config.experiment import ExperimentConfig
 # the distribution of a delay spec on a grid: in config, where the node builders read it too
 from canloop.config.delays import (DRAWS, GRID_BINS, DelayDistribution, delay_distribution,  # noqa: F401
@@ -60,6 +60,7 @@ class JumpLinearLoop:
     # the integral of the error z(k) = z_row z(k) at r = 0 (stationary_cost); None: the controller has no
     # integral action, so E[z^2] grows without bound
     z_row: np.ndarray | None = None
+    _moment_operator: np.ndarray | None = field(default=None, repr=False, compare=False)  # moment_operator's
 
 
 def closed_loop(plant: ContinuousPlant, h: float, rst: RST, delays: DelayDistribution) -> JumpLinearLoop:
@@ -84,29 +85,28 @@ def closed_loop(plant: ContinuousPlant, h: float, rst: RST, delays: DelayDistrib
         kz[ir + i - 1] += T[i]
     kr, kv = T[0], -S[0]
 
-    A_all, b_all = np.zeros((len(delays.values_s), n, n)), np.zeros((len(delays.values_s), n))
-    g_all = np.zeros_like(b_all)
-    for j, tau in enumerate(delays.values_s):
-        Phi, gammas, d = fractional_delay_matrices(plant, h, tau)
-        if d != 0:
+    for tau in delays.values_s:
+        if int(np.floor(tau / h + 1e-12)) != 0:  # as fractional_delay_matrices splits tau
             raise InputError(f"delay {tau!r} s: the analytic cost holds delays in [0, h = {h:g} s)")
-        G2, G3 = gammas
-        A, b, g = A_all[j], b_all[j], g_all[j]
-        A[:nx, :nx] = Phi  # x(k+1) = Phi x + Gamma_2 u(k) + Gamma_3 u(k-1): eq. 14
-        A[:nx, :] += np.outer(G2, kz)
-        A[:nx, iu] += G3
-        b[:nx], g[:nx] = G2 * kr, G2 * kv
-        A[iu, :], b[iu], g[iu] = kz, kr, kv  # u(k) enters the u history
-        for i in range(1, n_u):
-            A[iu + i, iu + i - 1] = 1.0
-        if n_y:
-            A[iy, :nx], g[iy] = C, 1.0  # y(k) = C x(k) + v(k) enters the y history
-            for i in range(1, n_y):
-                A[iy + i, iy + i - 1] = 1.0
-        if n_r:
-            b[ir] = 1.0
-            for i in range(1, n_r):
-                A[ir + i, ir + i - 1] = 1.0
+    # Phi, Gamma_2(tau_j), Gamma_3(tau_j) of eq. 14 at every delay value, computed once per (plant, h, values)
+    Phi, _, G2, G3 = jump_model(plant, h, delays.values_s)
+    M = len(delays.values_s)
+    A_all, b_all, g_all = np.zeros((M, n, n)), np.zeros((M, n)), np.zeros((M, n))
+    A_all[:, :nx, :nx] = Phi  # x(k+1) = Phi x + Gamma_2 u(k) + Gamma_3 u(k-1): eq. 14
+    A_all[:, :nx, :] += G2[:, :, None] * kz[None, None, :]
+    A_all[:, :nx, iu] += G3
+    b_all[:, :nx], g_all[:, :nx] = G2 * kr, G2 * kv
+    A_all[:, iu, :], b_all[:, iu], g_all[:, iu] = kz, kr, kv  # u(k) enters the u history
+    for i in range(1, n_u):
+        A_all[:, iu + i, iu + i - 1] = 1.0
+    if n_y:
+        A_all[:, iy, :nx], g_all[:, iy] = C, 1.0  # y(k) = C x(k) + v(k) enters the y history
+        for i in range(1, n_y):
+            A_all[:, iy + i, iy + i - 1] = 1.0
+    if n_r:
+        b_all[:, ir] = 1.0
+        for i in range(1, n_r):
+            A_all[:, ir + i, ir + i - 1] = 1.0
     c = np.zeros(n)
     c[:nx] = C
     return JumpLinearLoop(A_all, b_all, g_all, c, np.asarray(delays.probabilities, float),
@@ -184,26 +184,52 @@ def lqg_closed_loop(plant: ContinuousPlant, h: float, design: LQGDesign, delays:
                           process_noise_covariance(Ac, Bc, h), nx, ku, kv, z_row)
 
 
+def moment_operator(loop: JumpLinearLoop) -> np.ndarray:
+    """K = sum_i p_i A_i (x) A_i, (n^2, n^2): vec P(k+1) = K vec P(k) for the second moment's homogeneous part
+    (vec row by row: (A P A')[a, c] = sum_(b, d) A[a, b] P[b, d] A[c, d]). One matrix product over the delay
+    values, computed once per loop."""
+    if loop._moment_operator is None:
+        A, p = loop.A, loop.probabilities
+        M, n = A.shape[0], A.shape[1]
+        flat = A.reshape(M, n * n)
+        # [(a, b), (c, d)] = sum_i p_i A_i[a, b] A_i[c, d], then ordered [(a, c), (b, d)]
+        K = ((p[:, None] * flat).T @ flat).reshape(n, n, n, n).transpose(0, 2, 1, 3).reshape(n * n, n * n)
+        loop._moment_operator = np.ascontiguousarray(K)
+    return loop._moment_operator
+
+
 def spectral_radius(loop: JumpLinearLoop) -> float:
-    """Of sum_i p_i A_i (x) A_i: below 1 iff the loop is mean-square stable."""
+    """Of sum_i p_i A_i (x) A_i: below 1 iff the loop is mean-square stable.
+
+    Computed on the symmetric matrices, which K maps to themselves: K is the map P -> sum_i p_i A_i P A_i', a
+    positive map, whose spectral radius is an eigenvalue with a positive semidefinite eigenvector (the Perron-
+    Frobenius theorem for positive maps on matrices; Costa, Fragoso & Marques 2005, ch. 3). So the radius is that
+    of K restricted to the n (n + 1) / 2 dimensional space of symmetric matrices, a quarter of the eigenvalue
+    problem's size and about an eighth of its work."""
     n = loop.A.shape[1]
-    K = np.zeros((n * n, n * n))
-    for p, A in zip(loop.probabilities, loop.A):
-        K += p * np.kron(A, A)
-    return float(np.max(np.abs(np.linalg.eigvals(K))))
+    K = moment_operator(loop)
+    a, c = np.triu_indices(n)
+    upper, lower = a * n + c, c * n + a  # vec positions of P[a, c] (a <= c) and of its mirror P[c, a]
+    # a symmetric P = sum_(a <= c) s_ac (E_ac + E_ca) (E_aa once): its image's upper triangle
+    K_sym = K[np.ix_(upper, upper)] + np.where(a != c, 1.0, 0.0)[None, :] * K[np.ix_(upper, lower)]
+    return float(np.max(np.abs(np.linalg.eigvals(K_sym))))
 
 
 def expected_ise(loop: JumpLinearLoop, cfg: ExperimentConfig) -> float:
-    """E[ISE] of the loop from rest under cfg's reference, window, h and duration (no noise)."""
+    """E[ISE] of the loop from rest under cfg's reference, window, h and duration (no noise): the mean and second
+    moment's recursions of the module docstring, the second moment's homogeneous part as one product with
+    :func:`moment_operator`."""
     n = loop.A.shape[1]
     p, A, b = loop.probabilities, loop.A, loop.b
     EA = np.tensordot(p, A, axes=1)
     Eb = p @ b
-    At = A.transpose(0, 2, 1)
-    pb = p[:, None] * b  # sum_i p_i b_i (A_i m)' = pb' Am
-    Ebb = b.T @ pb
+    K = moment_operator(loop)
+    # sum_i p_i b_i (A_i m)' = X m with X[a, c, d] = sum_i p_i b_i[a] A_i[c, d]
+    X = ((p[:, None] * b).T @ A.reshape(A.shape[0], n * n)).reshape(n * n, n)
+    Ebb = (b.T @ (p[:, None] * b)).reshape(-1)
+    cc = np.outer(loop.c, loop.c).reshape(-1)  # c P c' = cc . vec P
     m = np.zeros(n)
-    P = np.zeros((n, n))
+    P = np.zeros(n * n)
     t = np.arange(cfg.n_samples) * cfg.h
     r_all = cfg.reference.values(t)
     lo, hi = cfg.ise_window_s
@@ -212,11 +238,11 @@ def expected_ise(loop: JumpLinearLoop, cfg: ExperimentConfig) -> float:
     for k in range(cfg.n_samples):
         r = float(r_all[k])
         if lo - 1e-9 <= t[k] <= hi + 1e-9:
-            total += r * r - 2.0 * r * float(c @ m) + float(c @ P @ c)
-        Am = A @ m  # (M, n)
-        P_next = np.tensordot(p, A @ P @ At, axes=1)
-        cross = (pb.T @ Am) * r
-        P_next += cross + cross.T + Ebb * (r * r)
+            total += r * r - 2.0 * r * float(c @ m) + float(cc @ P)
+        cross = (X @ m).reshape(n, n) * r
+        P_next = K @ P
+        P_next += (cross + cross.T).reshape(-1)
+        P_next += Ebb * (r * r)
         m = EA @ m + Eb * r
         P = P_next
     return float(cfg.h * total)
@@ -226,13 +252,10 @@ def stationary_moment(loop: JumpLinearLoop, process_noise: float, measurement_no
     """The stationary second moment P of the loop's state under white noise (r = 0); None when the loop is not
     mean-square stable."""
     n, nx = loop.A.shape[1], loop.nx
-    K = np.zeros((n * n, n * n))
-    W = np.zeros((n, n))
-    for p, A, g in zip(loop.probabilities, loop.A, loop.g):
-        K += p * np.kron(A, A)
-        W += p * measurement_noise * np.outer(g, g)
+    K = moment_operator(loop)
+    W = measurement_noise * np.einsum("i,ia,ic->ac", loop.probabilities, loop.g, loop.g)
     W[:nx, :nx] += process_noise * loop.process_cov
-    if np.max(np.abs(np.linalg.eigvals(K))) >= 1.0:
+    if spectral_radius(loop) >= 1.0:
         return None
     return np.linalg.solve(np.eye(n * n) - K, W.reshape(-1)).reshape(n, n)
 
@@ -294,6 +317,25 @@ def analytic_cost(rst: RST, delays: DelayDistribution, cfg: ExperimentConfig | N
 
 
 _NO_COST = {"J": None, "E_y2": None, "E_u2": None, "E_z2": None}
+
+
+def frozen_expected_ise(rst: RST, delays: DelayDistribution, cfg: ExperimentConfig) -> float | None:
+    """:func:`analytic_cost`'s ``expected_ise`` alone (None when the loop is not mean-square stable), computed once
+    per distinct controller, distribution and experiment (the seeds of a delay whose runs converge to one design,
+    the LQG's, share it)."""
+    key = (tuple(rst.R), tuple(rst.S), tuple(rst.T), tuple(delays.values_s), tuple(delays.probabilities),
+           cfg.plant, cfg.h, cfg.n_samples, cfg.reference, tuple(cfg.ise_window_s))  # all that the cost reads
+    if key not in _FROZEN_COSTS:
+        if len(_FROZEN_COSTS) >= FROZEN_COSTS_KEPT:
+            _FROZEN_COSTS.clear()
+        loop = closed_loop(cfg.plant, cfg.h, rst, delays)
+        _FROZEN_COSTS[key] = expected_ise(loop, cfg) if spectral_radius(loop) < 1.0 else None
+    return _FROZEN_COSTS[key]
+
+
+#: frozen_expected_ise's results kept in a process (a few hundred bytes each)
+FROZEN_COSTS_KEPT = 4096
+_FROZEN_COSTS: dict[tuple, float | None] = {}
 
 #: the LQG designs canloop cost computes (``--controller NAME``): name -> (what it is designed for, told the delays)
 LQG_DESIGNS = {
