@@ -122,9 +122,12 @@ class SweepSpec:
             for spec, seeds in delays + tuple((d, self.seeds) for d in self.delays):
                 seq = sequences[spec]
                 mean_s, std_s = seq.nominal_statistics(cfg.h)
+                template = _seed_template(replace(cfg, delay=spec, seed=_SEED_MARK))
                 for seed in seeds:
                     row_cfg = replace(cfg, delay=spec, seed=seed)
-                    config_json = settings_json.canonical(row_cfg.to_json())
+                    # = settings_json.canonical(row_cfg.to_json()): the text differs from the template in the seed
+                    config_json = (settings_json.canonical(row_cfg.to_json()) if template is None
+                                   else template.replace(_SEED_TEXT, f'"seed":{seed}'))
                     # = row_cfg.digest(salt), from the text the row keeps anyway
                     row_id = settings_json.digest_of_canonical(config_json, ROW_SALT + trace_salt[spec])
                     if row_id in seen:
@@ -142,6 +145,19 @@ class SweepSpec:
                     }
                     out.append(Experiment(row_id, row_cfg, row_labels, config_json))
         return out
+
+
+#: a seed no sweep asks for, written into a row's canonical JSON once per axis combination and delay; each row's
+#: text is that with its own seed (json writes an int as str(int)), 40 times cheaper than dumping every row
+_SEED_MARK = 7_340_288_591_403_375_629
+_SEED_TEXT = f'"seed":{_SEED_MARK}'
+
+
+def _seed_template(cfg: ExperimentConfig) -> str | None:
+    """The canonical JSON of ``cfg`` (seed :data:`_SEED_MARK`), or None when the mark's text is not there exactly
+    once (then every row is dumped)."""
+    text = settings_json.canonical(cfg.to_json())
+    return text if text.count(_SEED_TEXT) == 1 and text.count(str(_SEED_MARK)) == 1 else None
 
 
 def _trace_salt(seq) -> str:

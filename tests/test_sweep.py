@@ -164,6 +164,21 @@ def test_row_id_is_the_configuration_digest_salted_with_the_version():
     assert rows[0].config == ExperimentConfig(model=1, delay="ref", seed=0, duration_s=20.0)
 
 
+def test_each_rows_text_is_its_own_configurations_canonical_json():
+    """experiments() writes a row's text from one template per axis combination and delay, with the row's seed
+    put in: it must be the text dumping the row's configuration gives (seeds of several digits, a seed equal to
+    another field's value, the bus faults' and effects' own seeds set)."""
+    from canloop import settings_json
+
+    doc = {"sweep": {"seeds": [0, 7, 12, 100, 4_000_000_123]}, "axes": {"model": [1, 2], "effects.seed": [0, 7],
+           "bus_faults.seed": [3]}, "delays": {"specs": ["rd100", "normal:0.1,0.02"]}}
+    rows = spec_from_document(doc).experiments()
+    assert len(rows) == 2 * 2 * (1 + 2 * 5)
+    for r in rows:
+        assert r.config_json == settings_json.canonical(r.config.to_json())
+        assert r.row_id == r.config.digest(f"canloop {__version__}")
+
+
 def test_trace_file_content_is_part_of_the_row_identity(tmp_path):
     trace = tmp_path / "tau.txt"
     trace.write_text("0.1\n0.2\n")
