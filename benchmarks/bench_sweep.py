@@ -10,7 +10,10 @@ Prints, from one run (each figure with the machine's load average, as the cores 
    batch engine's over one block of 2000 rows as a worker computes it (`run_batch`), experiments per second and
    CPU per experiment of each; with --profile where the batch engine's time goes (cProfile, by function).
 
-Usage: .venv/bin/python benchmarks/bench_sweep.py [--profile] [--skip-sweep] [--spec sweeps/bench.toml] [--quick]
+Usage: .venv/bin/python benchmarks/bench_sweep.py [--profile] [--skip-sweep] [--compensators] [--spec sweeps/bench.toml]
+[--quick]
+
+--compensators: also `canloop table --compensators` (wall, and the CPU of the command and its processes).
 
 --quick: the table over 1 seed (in one process, without the analytic cost), a sweep of 4 experiments
 (:data:`QUICK_SPEC`), 4 experiments in one process (the suite's check that the benchmark runs, not its figures).
@@ -51,11 +54,22 @@ def load() -> str:
 
 
 def timed_command(args: list[str]) -> tuple[float, str]:
+    wall, _, out = timed_command_cpu(args)
+    return wall, out
+
+
+def timed_command_cpu(args: list[str]) -> tuple[float, float, str]:
+    """(wall s, CPU s of the command and the processes it waited for, stdout)."""
+    import resource
+
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     proc = subprocess.run([str(EXE if EXE.exists() else "canloop"), *args], capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if proc.returncode != 0:
         sys.exit(f"{' '.join(args)} failed: {proc.stderr.strip()}")
-    return time.perf_counter() - t0, proc.stdout
+    return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime), proc.stdout
 
 
 def table_configs(seeds: int = 30) -> list:
@@ -86,6 +100,8 @@ def main() -> int:
     ap.add_argument("--skip-sweep", action="store_true", help="only the table and the one-process figures")
     ap.add_argument("--spec", default=str(ROOT / "sweeps" / "bench.toml"))
     ap.add_argument("--quick", action="store_true", help="the smallest of each: the suite's check that this runs")
+    ap.add_argument("--compensators", action="store_true",
+                    help="also time canloop table --compensators (the analytic cost of every run; about 20 s of CPU)")
     args = ap.parse_args()
     seeds, n_profile = (1, 4) if args.quick else (30, 200)
     if args.quick:
@@ -94,11 +110,16 @@ def main() -> int:
     print(f"{os.cpu_count()} cores; {load()} at start")
 
     n_table = len(table_configs(seeds))
-    t_table, _ = timed_command(["table", "--seeds", str(seeds), "--json",
-                                *(["--workers", "1", "--no-cost"] if args.quick else [])])
+    t_table, cpu_table, _ = timed_command_cpu(["table", "--seeds", str(seeds), "--json",
+                                               *(["--workers", "1", "--no-cost"] if args.quick else [])])
     print(f"canloop table --seeds {seeds}: {n_table} experiments (the ref row has one seed) in {t_table:.2f} s = "
-          f"{n_table / t_table:.0f} experiments/s "
+          f"{n_table / t_table:.0f} experiments/s, {cpu_table:.2f} s CPU "
           f"(command line and cluster start-up included; {load()})")
+    if args.compensators:
+        t_comp, cpu_comp, _ = timed_command_cpu(["table", "--compensators", "--seeds", str(seeds),
+                                                 *(["--workers", "1"] if args.quick else [])])
+        print(f"canloop table --compensators --seeds {seeds}: {t_comp:.2f} s wall, {cpu_comp:.2f} s CPU of the "
+              f"command and its worker processes ({load()})")
     t_pool = previous_table_engine(seeds)
     print(f"the same {n_table} on the previous engine (a ProcessPoolExecutor over all cores, as canloop table ran "
           f"before the sweeps' engine; in this process, no command line): {t_pool:.2f} s = {n_table / t_pool:.0f} "
@@ -107,12 +128,12 @@ def main() -> int:
     if not args.skip_sweep:
         with tempfile.TemporaryDirectory() as tmp:
             out = Path(tmp) / "bench.parquet"
-            t_sweep, text = timed_command(["sweep", args.spec, "--out", str(out), "--json"])
+            t_sweep, cpu_sweep, text = timed_command_cpu(["sweep", args.spec, "--out", str(out), "--json"])
             doc = json.loads(text)
             n = doc["computed"]
             print(f"canloop sweep {Path(args.spec).name}: {n} experiments in {t_sweep:.2f} s = {n / t_sweep:.0f} "
                   f"experiments/s with start-up ({doc['wall_s']:.2f} s and {doc['experiments_per_s']:.0f}/s inside "
-                  f"the engine; {doc['engine']}; {load()})")
+                  f"the engine; {cpu_sweep:.2f} s CPU of the command and its processes; {doc['engine']}; {load()})")
             import pyarrow.parquet as pq
 
             cols = pq.read_table(out, columns=["wall_s", "cpu_s"])
@@ -151,13 +172,18 @@ def main() -> int:
           f"to the event engine): {batch_wall * 1e6:.0f} us wall, {batch_cpu * 1e6:.0f} us CPU per experiment = "
           f"{1 / batch_wall:.0f} experiments/s on one core at this load, {1 / batch_cpu:.0f}/s per idle core, "
           f"{event_cpu / batch_cpu:.0f} times the event engine's ({load()})")
-    t0 = time.perf_counter()
+    spec = load_spec(args.spec)
+    cpu0 = time.process_time()
+    listed = spec.experiments()
+    print(f"the sweep's rows and their identity (SweepSpec.experiments, the digest included): "
+          f"{(time.process_time() - cpu0) / len(listed) * 1e6:.0f} µs CPU per row")
+    cpu0 = time.process_time()
     for e in experiments[:2000]:
         e.config.digest("x")
-    print(f"row identity (ExperimentConfig.digest): {(time.perf_counter() - t0) / min(2000, len(experiments)) * 1e6:.0f} "
-          "µs per row")
+    print(f"one row's ExperimentConfig.digest alone (what every row cost before): "
+          f"{(time.process_time() - cpu0) / min(2000, len(experiments)) * 1e6:.0f} µs CPU per row")
     if args.profile:
-        prof = cProfile.Profile()
+        prof = cProfile.Profile(time.process_time)  # CPU, not wall: the cores are shared
         prof.enable()
         run_batch(block)
         prof.disable()

@@ -61,24 +61,33 @@ EVENT_ONLY_FIELDS = frozenset({
 
 
 def uncovered(cfg: ExperimentConfig) -> str | None:
-    """Why the batch engine does not run ``cfg`` (the event engine does), or None when it does."""
-    fx = cfg.effects
-    reasons = (
-        (not cfg.compensation.entry.batch_engine, f"compensator {cfg.compensator}"),
-        (cfg.bus_faults.active, "bus faults"),
-        (bool(cfg.interference), "interfering traffic"),
-        (cfg.watchdog is not None, "the watchdog"),
-        (bool(cfg.controller_restarts), "controller restarts"),
-        (cfg.acknowledge, "acknowledged inputs"),
-        (cfg.measurement_timeout_s is not None, "measurement timeout"),
-        (bool(fx.packet_loss_rate), "packet loss"),
-        (fx.load_step_time_s is not None and fx.load_step_time_s <= cfg.duration_s, "load step"),
-        (cfg.ise_definition != "sampled", "continuous ISE"),
-        (cfg.n_samples > 65536, "more samples than a frame's k counts"),
-    )
-    for hit, reason in reasons:
-        if hit:
-            return reason
+    """Why the batch engine does not run ``cfg`` (the event engine does), or None when it does. (Read through the
+    groups, not the flat shorthand properties, and stopping at the first reason: it is asked of every row, and the
+    shorthand's two lookups per name made it 17 % of a block's CPU.)"""
+    faults, supervision, loop = cfg.faults, cfg.supervision, cfg.loop
+    fx = faults.effects
+    if not cfg.compensation.entry.batch_engine:
+        return f"compensator {cfg.compensation.name}"
+    if faults.bus.active:
+        return "bus faults"
+    if cfg.bus.interference:
+        return "interfering traffic"
+    if supervision.watchdog is not None:
+        return "the watchdog"
+    if faults.controller_restarts:
+        return "controller restarts"
+    if supervision.acknowledge:
+        return "acknowledged inputs"
+    if supervision.measurement_timeout_s is not None:
+        return "measurement timeout"
+    if fx.packet_loss_rate:
+        return "packet loss"
+    if fx.load_step_time_s is not None and fx.load_step_time_s <= loop.duration_s:
+        return "load step"
+    if loop.ise_definition != "sampled":
+        return "continuous ISE"
+    if cfg.n_samples > 65536:
+        return "more samples than a frame's k counts"
     return None
 
 
@@ -107,7 +116,7 @@ def _run_block(configs: list[ExperimentConfig]) -> list[dict]:
     covered = [i for i, cfg in enumerate(configs) if covers(cfg)]
     t0_wall, t0_cpu = time.perf_counter(), time.thread_time()
     results = []
-    for part, traces in _chunks([configs[i] for i in covered]):  # each chunk's traces reduced to rows at once
+    for part, traces in _chunks([configs[i] for i in covered], checked=True):  # each chunk reduced to rows at once
         results += results_of_traces([(covered[j], trace) for j, trace in zip(part, traces) if trace is not None])
     wall = (time.perf_counter() - t0_wall) / max(1, len(results))
     cpu = (time.thread_time() - t0_cpu) / max(1, len(results))
@@ -121,8 +130,10 @@ def _run_block(configs: list[ExperimentConfig]) -> list[dict]:
 
 
 def _group_key(cfg: ExperimentConfig) -> tuple:
-    """Rows that can share one lockstep: the same plant, h, length, model and design (array shapes and constants)."""
-    return (cfg.plant, cfg.h, cfg.n_samples, cfg.model, cfg.design_spec())
+    """Rows that can share one lockstep: the same plant, h, length, model and design (array shapes and constants;
+    the design by what :meth:`ExperimentConfig.design_spec` makes it of)."""
+    loop = cfg.loop
+    return (loop.plant, loop.h, cfg.n_samples, cfg.model, loop.design, loop.extra_pole)
 
 
 class _Lockstep:
@@ -386,12 +397,13 @@ def simulate_batch(configs: list[ExperimentConfig]) -> list[BatchTrace | None]:
     return out
 
 
-def _chunks(configs: list[ExperimentConfig]):
+def _chunks(configs: list[ExperimentConfig], checked: bool = False):
     """(row indices, their traces) of each lockstep: rows grouped by :func:`_group_key`, each group in chunks of
-    at most :data:`BLOCK_ROWS` rows and :data:`MAX_ROW_SAMPLES` rows x samples."""
+    at most :data:`BLOCK_ROWS` rows and :data:`MAX_ROW_SAMPLES` rows x samples. ``checked``: every row is known
+    to be covered (:func:`covers`), else each is asked."""
     groups: dict[tuple, list[int]] = {}
     for i, cfg in enumerate(configs):
-        reason = uncovered(cfg)
+        reason = None if checked else uncovered(cfg)
         if reason is not None:
             raise ValueError(f"the batch engine does not cover this configuration: {reason}")
         groups.setdefault(_group_key(cfg), []).append(i)

@@ -69,7 +69,8 @@ def read_table(path: str | Path, where: str | None = None):
     path = Path(path)
     where = where or str(path)
     try:
-        table = pq.read_table(path)
+        with pq.ParquetFile(path) as file:  # not pq.read_table: its datasets module costs 0.5 s to import
+            table = file.read()
     except (OSError, pa.ArrowException) as err:
         raise InputError(f"{where}: cannot read it as Parquet ({str(err).splitlines()[0][:120]})") from None
     meta = (table.schema.metadata or {}).get(META_KEY)
