@@ -208,7 +208,11 @@ def _local_cluster(workers: int) -> DaskEngine:
     import dask
 
     _quiet_dask()
-    dask.config.set({"distributed.worker.multiprocessing-method": "forkserver"})
+    dask.config.set({"distributed.worker.multiprocessing-method": "forkserver",
+                     # no dashboard reads them: the workers' statistical profiler (a stack sample every 10 ms)
+                     # and the system monitor's disk counters only cost the cores the sweep runs on
+                     "distributed.worker.profile.enabled": False,
+                     "distributed.admin.system-monitor.disk": False})
     from distributed import Client, LocalCluster
     from distributed.utils import get_mp_context
 
