@@ -133,7 +133,8 @@ def main() -> int:
             n = doc["computed"]
             print(f"canloop sweep {Path(args.spec).name}: {n} experiments in {t_sweep:.2f} s = {n / t_sweep:.0f} "
                   f"experiments/s with start-up ({doc['wall_s']:.2f} s and {doc['experiments_per_s']:.0f}/s inside "
-                  f"the engine; {cpu_sweep:.2f} s CPU of the command and its processes; {doc['engine']}; {load()})")
+                  f"the engine; {cpu_sweep:.2f} s CPU of the command and the processes it waited for, the cluster's "
+                  f"workers not among them; {doc['engine']}; {load()})")
             import pyarrow.parquet as pq
 
             cols = pq.read_table(out, columns=["wall_s", "cpu_s"])

@@ -176,7 +176,8 @@ class _Lockstep:
             if setup.buffer_s is not None:  # an actuator holding u(k) to t_k + d
                 hold[i] = setup.buffer_s
             # what the controller's initial state depends on (ExperimentConfig.controller_settings, the buffer)
-            key = (cfg.compensator, cfg.model, cfg.plant, cfg.h, repr(cfg.rls), cfg.u_limit, setup.buffer_s)
+            loop = cfg.loop  # the groups, not the flat shorthand (two lookups a name, for every row)
+            key = (cfg.compensation.name, cfg.model, loop.plant, loop.h, repr(loop.rls), loop.u_limit, setup.buffer_s)
             if key not in init:
                 c = (LoopSetup(cfg) if isinstance(setup, _Setup) else setup).controller()
                 init[key] = (c.rls.theta_list(), c.rls.P, c.estimator.gain_bounds, c.rst, c.rls.settings)
@@ -188,8 +189,8 @@ class _Lockstep:
             has_rst0.append(rst is not None)
             rst0.append(rst)
             lam[i], trace_max[i] = rls.forgetting, rls.trace_max
-            if cfg.u_limit is not None:
-                u_limit[i] = cfg.u_limit
+            if loop.u_limit is not None:
+                u_limit[i] = loop.u_limit
         theta = np.array(theta0, float)
         P = np.array(P0, float)
         p = theta.shape[1]
@@ -205,13 +206,14 @@ class _Lockstep:
         # -- every instant, before the loop (no frame's timing depends on a value) ----------------------------
         codec = default_codec()
         meas, ctrl = codec.spec("Measurement"), codec.spec("Control")
-        bit_s = np.array([1.0 / cfg.bitrate_bps for cfg in cfgs])
+        buses = [cfg.bus for cfg in cfgs]
+        bit_s = np.array([1.0 / bus.bitrate_bps for bus in buses])
         dur_m = frame_bits(meas.dlc, False, "worst") * bit_s
         dur_c = frame_bits(ctrl.dlc, False, "worst") * bit_s
         ifs = IFS_BITS * bit_s
-        sensor_s = np.array([cfg.timing.sensor_s for cfg in cfgs])
-        controller_s = np.array([cfg.timing.controller_s for cfg in cfgs])
-        actuator_s = np.array([cfg.timing.actuator_s for cfg in cfgs])
+        sensor_s = np.array([bus.timing.sensor_s for bus in buses])
+        controller_s = np.array([bus.timing.controller_s for bus in buses])
+        actuator_s = np.array([bus.timing.actuator_s for bus in buses])
         t_mrx, t_crx = np.empty((N, n)), np.empty((N, n))
         idle = np.full(N, -np.inf)
         for k in range(n):
@@ -246,7 +248,7 @@ class _Lockstep:
         change[steps, rank, rows_j] = js
 
         # -- the plant side: effects and frame quantisation -----------------------------------------------------
-        fxs = [cfg.effects for cfg in cfgs]
+        fxs = [cfg.faults.effects for cfg in cfgs]
         noise = np.zeros((N, n))
         for i, fx in enumerate(fxs):
             if fx.noise_std:
@@ -261,7 +263,11 @@ class _Lockstep:
         actuating = bool(np.isfinite(sat).any() or np.isfinite(dead).any() or (gain != 1.0).any())
         y_range = _float_range(codec, "Measurement", "y")
         u_range = _float_range(codec, "Control", "u")
-        ref = np.stack([cfg.reference.values(t_s) for cfg in cfgs])
+        references: dict = {}  # each distinct reference evaluated once
+        for cfg in cfgs:
+            if cfg.loop.reference not in references:
+                references[cfg.loop.reference] = cfg.loop.reference.values(t_s)
+        ref = np.stack([references[cfg.loop.reference] for cfg in cfgs])
 
         plant = BatchIntegrator(first.plant, N)
         depth = max(n_a, nb) + 3
@@ -336,7 +342,7 @@ class _Lockstep:
                 if count:
                     events[name] = int(count)
             traces.append(BatchTrace(cfg, t_s, ref[i], y_true[i], u_k[i], taus[i], t_act[i], pe[i], theta_last[i],
-                                     events, ise_sampled(t_s, ref[i] - y_true[i], h, cfg.ise_window_s)))
+                                     events, ise_sampled(t_s, ref[i] - y_true[i], h, cfg.loop.ise_window_s)))
         return traces
 
 

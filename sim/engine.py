@@ -193,8 +193,8 @@ def _quiet_dask() -> None:
 
 
 # imported once by the fork server, so each worker process starts with the simulation loaded
-FORKSERVER_PRELOAD = ("distributed", "numpy", "scipy", "scipy.stats", "threadpoolctl", "canloop.sim.sweep", "canloop.sim.loop",
-                      "canloop.sim.batch", "canloop.config.delays")
+FORKSERVER_PRELOAD = ("distributed", "numpy", "scipy", "scipy.stats", "threadpoolctl", "canloop.sim.sweep",
+                      "canloop.sim.loop", "canloop.sim.batch", "canloop.config.delays")
 
 
 def _local_cluster(workers: int) -> DaskEngine:
