@@ -61,24 +61,33 @@ EVENT_ONLY_FIELDS = frozenset({
 
 
 def uncovered(cfg: ExperimentConfig) -> str | None:
-    """Why the batch engine does not run ``cfg`` (the event engine does), or None when it does."""
-    fx = cfg.effects
-    reasons = (
-        (not cfg.compensation.entry.batch_engine, f"compensator {cfg.compensator}"),
-        (cfg.bus_faults.active, "bus faults"),
-        (bool(cfg.interference), "interfering traffic"),
-        (cfg.watchdog is not None, "the watchdog"),
-        (bool(cfg.controller_restarts), "controller restarts"),
-        (cfg.acknowledge, "acknowledged inputs"),
-        (cfg.measurement_timeout_s is not None, "measurement timeout"),
-        (bool(fx.packet_loss_rate), "packet loss"),
-        (fx.load_step_time_s is not None and fx.load_step_time_s <= cfg.duration_s, "load step"),
-        (cfg.ise_definition != "sampled", "continuous ISE"),
-        (cfg.n_samples > 65536, "more samples than a frame's k counts"),
-    )
-    for hit, reason in reasons:
-        if hit:
-            return reason
+    """Why the batch engine does not run ``cfg`` (the event engine does), or None when it does. (Read through the
+    groups, not the flat shorthand properties, and stopping at the first reason: it is asked of every row, and the
+    shorthand's two lookups per name made it 17 % of a block's CPU.)"""
+    faults, supervision, loop = cfg.faults, cfg.supervision, cfg.loop
+    fx = faults.effects
+    if not cfg.compensation.entry.batch_engine:
+        return f"compensator {cfg.compensation.name}"
+    if faults.bus.active:
+        return "bus faults"
+    if cfg.bus.interference:
+        return "interfering traffic"
+    if supervision.watchdog is not None:
+        return "the watchdog"
+    if faults.controller_restarts:
+        return "controller restarts"
+    if supervision.acknowledge:
+        return "acknowledged inputs"
+    if supervision.measurement_timeout_s is not None:
+        return "measurement timeout"
+    if fx.packet_loss_rate:
+        return "packet loss"
+    if fx.load_step_time_s is not None and fx.load_step_time_s <= loop.duration_s:
+        return "load step"
+    if loop.ise_definition != "sampled":
+        return "continuous ISE"
+    if cfg.n_samples > 65536:
+        return "more samples than a frame's k counts"
     return None
 
 
@@ -90,14 +99,24 @@ def covers(cfg: ExperimentConfig) -> bool:
 def run_block(configs: list[ExperimentConfig]) -> list[dict]:
     """The rows of ``configs``, in order: the batch engine's for those it covers (grouped by loop and model, each
     group in lockstep), the event engine's for the rest and for the rows a per-row check sent back. Each row's
-    ``engine`` says which; a batch row's ``wall_s`` and ``cpu_s`` are the block's batch part divided by its rows."""
+    ``engine`` says which; a batch row's ``wall_s`` and ``cpu_s`` are the block's batch part divided by its rows.
+    With one BLAS thread (:func:`canloop.blas.one_blas_thread`): the event engine's rows call scipy's ``expm``
+    (a plant without distinct modes, the LQG's Gamma(tau)), which OpenBLAS's spinning threads slow a hundredfold on
+    busy cores; the batch engine's own CPU per row was the same either way (1.92 and 1.93 ms, load 12-13)."""
+    from canloop.blas import one_blas_thread
+
+    with one_blas_thread():
+        return _run_block(configs)
+
+
+def _run_block(configs: list[ExperimentConfig]) -> list[dict]:
     from canloop.sim.sweep import run_experiment
 
     out: list[dict | None] = [None] * len(configs)
     covered = [i for i, cfg in enumerate(configs) if covers(cfg)]
     t0_wall, t0_cpu = time.perf_counter(), time.thread_time()
     results = []
-    for part, traces in _chunks([configs[i] for i in covered]):  # each chunk's traces reduced to rows at once
+    for part, traces in _chunks([configs[i] for i in covered], checked=True):  # each chunk reduced to rows at once
         results += results_of_traces([(covered[j], trace) for j, trace in zip(part, traces) if trace is not None])
     wall = (time.perf_counter() - t0_wall) / max(1, len(results))
     cpu = (time.thread_time() - t0_cpu) / max(1, len(results))
@@ -111,8 +130,10 @@ def run_block(configs: list[ExperimentConfig]) -> list[dict]:
 
 
 def _group_key(cfg: ExperimentConfig) -> tuple:
-    """Rows that can share one lockstep: the same plant, h, length, model and design (array shapes and constants)."""
-    return (cfg.plant, cfg.h, cfg.n_samples, cfg.model, cfg.design_spec())
+    """Rows that can share one lockstep: the same plant, h, length, model and design (array shapes and constants;
+    the design by what :meth:`ExperimentConfig.design_spec` makes it of)."""
+    loop = cfg.loop
+    return (loop.plant, loop.h, cfg.n_samples, cfg.model, loop.design, loop.extra_pole)
 
 
 class _Lockstep:
@@ -155,7 +176,8 @@ class _Lockstep:
             if setup.buffer_s is not None:  # an actuator holding u(k) to t_k + d
                 hold[i] = setup.buffer_s
             # what the controller's initial state depends on (ExperimentConfig.controller_settings, the buffer)
-            key = (cfg.compensator, cfg.model, cfg.plant, cfg.h, repr(cfg.rls), cfg.u_limit, setup.buffer_s)
+            loop = cfg.loop  # the groups, not the flat shorthand (two lookups a name, for every row)
+            key = (cfg.compensation.name, cfg.model, loop.plant, loop.h, repr(loop.rls), loop.u_limit, setup.buffer_s)
             if key not in init:
                 c = (LoopSetup(cfg) if isinstance(setup, _Setup) else setup).controller()
                 init[key] = (c.rls.theta_list(), c.rls.P, c.estimator.gain_bounds, c.rst, c.rls.settings)
@@ -167,8 +189,8 @@ class _Lockstep:
             has_rst0.append(rst is not None)
             rst0.append(rst)
             lam[i], trace_max[i] = rls.forgetting, rls.trace_max
-            if cfg.u_limit is not None:
-                u_limit[i] = cfg.u_limit
+            if loop.u_limit is not None:
+                u_limit[i] = loop.u_limit
         theta = np.array(theta0, float)
         P = np.array(P0, float)
         p = theta.shape[1]
@@ -184,13 +206,14 @@ class _Lockstep:
         # -- every instant, before the loop (no frame's timing depends on a value) ----------------------------
         codec = default_codec()
         meas, ctrl = codec.spec("Measurement"), codec.spec("Control")
-        bit_s = np.array([1.0 / cfg.bitrate_bps for cfg in cfgs])
+        buses = [cfg.bus for cfg in cfgs]
+        bit_s = np.array([1.0 / bus.bitrate_bps for bus in buses])
         dur_m = frame_bits(meas.dlc, False, "worst") * bit_s
         dur_c = frame_bits(ctrl.dlc, False, "worst") * bit_s
         ifs = IFS_BITS * bit_s
-        sensor_s = np.array([cfg.timing.sensor_s for cfg in cfgs])
-        controller_s = np.array([cfg.timing.controller_s for cfg in cfgs])
-        actuator_s = np.array([cfg.timing.actuator_s for cfg in cfgs])
+        sensor_s = np.array([bus.timing.sensor_s for bus in buses])
+        controller_s = np.array([bus.timing.controller_s for bus in buses])
+        actuator_s = np.array([bus.timing.actuator_s for bus in buses])
         t_mrx, t_crx = np.empty((N, n)), np.empty((N, n))
         idle = np.full(N, -np.inf)
         for k in range(n):
@@ -225,7 +248,7 @@ class _Lockstep:
         change[steps, rank, rows_j] = js
 
         # -- the plant side: effects and frame quantisation -----------------------------------------------------
-        fxs = [cfg.effects for cfg in cfgs]
+        fxs = [cfg.faults.effects for cfg in cfgs]
         noise = np.zeros((N, n))
         for i, fx in enumerate(fxs):
             if fx.noise_std:
@@ -240,7 +263,11 @@ class _Lockstep:
         actuating = bool(np.isfinite(sat).any() or np.isfinite(dead).any() or (gain != 1.0).any())
         y_range = _float_range(codec, "Measurement", "y")
         u_range = _float_range(codec, "Control", "u")
-        ref = np.stack([cfg.reference.values(t_s) for cfg in cfgs])
+        references: dict = {}  # each distinct reference evaluated once
+        for cfg in cfgs:
+            if cfg.loop.reference not in references:
+                references[cfg.loop.reference] = cfg.loop.reference.values(t_s)
+        ref = np.stack([references[cfg.loop.reference] for cfg in cfgs])
 
         plant = BatchIntegrator(first.plant, N)
         depth = max(n_a, nb) + 3
@@ -315,7 +342,7 @@ class _Lockstep:
                 if count:
                     events[name] = int(count)
             traces.append(BatchTrace(cfg, t_s, ref[i], y_true[i], u_k[i], taus[i], t_act[i], pe[i], theta_last[i],
-                                     events, ise_sampled(t_s, ref[i] - y_true[i], h, cfg.ise_window_s)))
+                                     events, ise_sampled(t_s, ref[i] - y_true[i], h, cfg.loop.ise_window_s)))
         return traces
 
 
@@ -376,12 +403,13 @@ def simulate_batch(configs: list[ExperimentConfig]) -> list[BatchTrace | None]:
     return out
 
 
-def _chunks(configs: list[ExperimentConfig]):
+def _chunks(configs: list[ExperimentConfig], checked: bool = False):
     """(row indices, their traces) of each lockstep: rows grouped by :func:`_group_key`, each group in chunks of
-    at most :data:`BLOCK_ROWS` rows and :data:`MAX_ROW_SAMPLES` rows x samples."""
+    at most :data:`BLOCK_ROWS` rows and :data:`MAX_ROW_SAMPLES` rows x samples. ``checked``: every row is known
+    to be covered (:func:`covers`), else each is asked."""
     groups: dict[tuple, list[int]] = {}
     for i, cfg in enumerate(configs):
-        reason = uncovered(cfg)
+        reason = None if checked else uncovered(cfg)
         if reason is not None:
             raise ValueError(f"the batch engine does not cover this configuration: {reason}")
         groups.setdefault(_group_key(cfg), []).append(i)
