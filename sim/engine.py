@@ -123,6 +123,7 @@ class DaskEngine(Engine):
         journalled when it reaches this process, and the same command computes the rest."""
         try:
             if abort:
+                _silence_teardown()
                 with contextlib.suppress(Exception):
                     self.client.cancel(list(self._futures.values()), force=True)
                 if self.cluster is not None:
@@ -131,6 +132,17 @@ class DaskEngine(Engine):
         finally:
             if self.cluster is not None:
                 self.cluster.close()
+
+
+def _silence_teardown() -> None:
+    """No log lines while an interrupted sweep is torn down: the client's trackers of the cancelled tasks and the
+    scheduler log, at ERROR, the connections the killed workers close (a traceback each, where the user asked to
+    stop and is told once what was kept)."""
+    import logging
+
+    names = [n for n in list(logging.root.manager.loggerDict) if n.split(".")[0] in ("distributed", "tornado")]
+    for name in {"distributed", "tornado", *names}:  # distributed's logging config sets tornado.application's own
+        logging.getLogger(name).setLevel(logging.CRITICAL + 1)
 
 
 def _kill_workers(cluster) -> None:

@@ -21,6 +21,12 @@ import re
 import sys
 from pathlib import Path
 
+# One BLAS thread, as the command line runs (cli/app.py): canloop's matrices are a few rows square, and on two
+# busy cores OpenBLAS's idle threads spin against the working one (a 3 x 3 expm 12 ms instead of 20 us; see
+# canloop/blas.py). Set before numpy is imported; inherited by every process a test starts. A value the caller
+# set is kept.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 import can
 import numpy as np
 import pytest
