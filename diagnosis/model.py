@@ -99,12 +99,29 @@ class Model:
     def get(self, cause: str, key: str, default=None):
         return self.params.get(cause, {}).get(key, default)
 
+    def key(self, drop: str | None = None) -> tuple:
+        """A hashable value equal for two models of the same parameters (arrays by their bytes), ``drop``'s
+        left out: what a search's result depends on, for :func:`.searches.search`'s memo."""
+        return tuple(sorted((c, tuple(sorted((k, _value_key(v)) for k, v in p.items())))
+                            for c, p in self.params.items() if c != drop))
+
     @property
     def delay_s(self) -> float:
         for c in DELAY_CAUSES:
             if c in self.params:
                 return float(self.params[c].get("delay_s", 0.0))
         return 0.0
+
+
+def _value_key(v):
+    if isinstance(v, np.ndarray):
+        return (v.dtype.str, v.shape, v.tobytes())
+    return v
+
+
+def mask_key(mask) -> bytes | None:
+    """A hashable value of a sample mask (None: every sample)."""
+    return None if mask is None else np.asarray(mask, bool).tobytes()
 
 
 def hold(w: np.ndarray, lost: np.ndarray) -> np.ndarray:

@@ -24,7 +24,7 @@ import numpy as np
 from .causes import SIGNAL_PATH, TIMING_CAUSES
 from .fitting import Projector, fit_linear, profile_interval, scalar_search
 from .losses import decode_with, search_loss
-from .model import Context, Evaluation, Model, Timing, actuator_maps, design, evaluate, hold, plant_input
+from .model import Context, Evaluation, Model, Timing, actuator_maps, design, evaluate, hold, mask_key, plant_input
 
 
 class _Rss:
@@ -168,7 +168,20 @@ def _search_fractional(ctx: Context, model: Model, mask, heldout: bool) -> tuple
 
 def search(ctx: Context, model: Model, cause: str, mask=None, heldout: bool = False) -> Model:
     """The model with ``cause``'s parameters fitted, the other causes' held. ``heldout``: only the deterministic
-    part is needed (the fractional delay's mean by output error, not by the variance-components likelihood)."""
+    part is needed (the fractional delay's mean by output error, not by the variance-components likelihood).
+
+    Memoised on the record (``ctx._cache``): a search is a function of the model's parameters, the mask and
+    ``heldout``, and the coordinate descents of the selection's fits ask the same one again (a cycle that has
+    converged repeats the last; every fit of a set holding a cause starts from that cause's own fit). The decoder
+    of lost updates (blind) sets every parameter of ``packet_loss``, so its search is keyed without them."""
+    key = ("search", cause, model.key(drop=cause if cause == "packet_loss" and not ctx.measured_timing else None), mask_key(mask), heldout)
+    memo = ctx._cache.get(key)
+    if memo is None:
+        memo = ctx._cache[key] = _search(ctx, model, cause, mask, heldout)
+    return memo
+
+
+def _search(ctx: Context, model: Model, cause: str, mask, heldout: bool) -> Model:
     if cause in ("gain_mismatch", "sensor_bias"):
         return model.with_(cause)  # linear: fitted at every evaluation
     if ctx.measured_timing and cause in TIMING_CAUSES:
