@@ -151,10 +151,15 @@ class LoopExperiment:
         """The experiment with ``causes`` (cause -> estimate) injected: {"ise", "diverged", "complete"} (ise the
         mean over the seeds; None when a run diverged or the window is not covered), or {"error": why}."""
         n_seeds = n_seeds or self.seeds(causes)
-        key = (self.key(causes), n_seeds)
+        runs = 1 if self.seed_free(causes) else n_seeds  # the same run n times: run once, for any n
+        key = (self.key(causes), runs)
         if key not in self.cache:
-            self.cache[key] = self._simulate(causes, n_seeds)
-        return self.cache[key]
+            self.cache[key] = self._simulate(causes, runs)
+        out = self.cache[key]
+        if runs == 1 and n_seeds > 1 and "values" in out:
+            values = out["values"] * n_seeds
+            out = {**out, "values": values, "ise": float(np.mean(values))}  # as the mean of n runs
+        return out
 
     def _simulate(self, causes: dict, n_seeds: int) -> dict:
         from canloop.config.experiment import diverged, ise_coverage
@@ -162,8 +167,7 @@ class LoopExperiment:
         from canloop.sim.loop import simulate
 
         values, lost, complete = [], False, True
-        runs = 1 if self.seed_free(causes) else n_seeds  # the same run n times: run once
-        for j in range(runs):
+        for j in range(n_seeds):
             delay = self._delay(causes, seed=j)
             try:
                 spec = delay.__enter__() if isinstance(delay, _DelayFile) else (delay or "ref")
@@ -180,7 +184,6 @@ class LoopExperiment:
             cov = ise_coverage(np.flatnonzero(np.isfinite(tr.y)), cfg.h, cfg.ise_window_s)
             complete = complete and cov["complete"]
             values.append(float(tr.ise))
-        values = values * (n_seeds // runs) if runs == 1 else values
         if lost:
             return {"ise": None, "diverged": True, "complete": complete}
         return {"ise": float(np.mean(values)), "values": values, "diverged": False, "complete": complete}

@@ -94,42 +94,45 @@ def _decode_beam(ctx: Context, w, p_imp, energy, r0, sigma2, rate, use, beam: in
     n = ctx.n
     prior = math.log((1 - rate) / rate)
     scale = 1.0 / (2 * sigma2)
+    visible_min = 9 * sigma2  # delta^2 energy above it: a change that shows (only ever for delta != 0)
     R = np.empty((2 * beam, n))  # each sequence's residual
     R[0] = r0
     held = np.empty(2 * beam)  # the input each sequence holds after its last applied update
     held[0] = w[0]
     cost = np.zeros(2 * beam)
     m = 1
-    trail = {}  # update k -> (each sequence's parent among the ones before, whether it declared k lost)
+    # per update that branched: (k, the sequences before it, which of them branched, which were kept or None);
+    # sequence i < m0 after it declared k applied and came from sequence i, i >= m0 declared it lost and came
+    # from b[i - m0]
+    trail = []
     for k in range(1, n - 1):
         delta = held[:m] - w[k]
-        b = np.flatnonzero((delta != 0.0) & (delta * delta * energy > 9 * sigma2))
+        b = np.flatnonzero(delta * delta * energy > visible_min)
         nb = b.size
         if nb:
-            R[m:m + nb] = R[b]
-            R[m:m + nb, k + 1:] -= delta[b, None] * p_imp[None, 1:n - k]
-            held[m:m + nb] = held[b]
-            cost[m:m + nb] = cost[b] + prior
-        held[:m] = w[k]
-        if nb:
-            parent = np.concatenate([np.arange(m), b])
-            is_lost = np.arange(m + nb) >= m
-            m += nb
+            m1 = m + nb
+            R[m:m1, :k + 1] = R[b, :k + 1]
+            np.subtract(R[b, k + 1:], delta[b, None] * p_imp[None, 1:n - k], out=R[m:m1, k + 1:])
+            held[m:m1] = held[b]
+            cost[m:m1] = cost[b] + prior
+            m0, m = m, m1
+        held[:m0 if nb else m] = w[k]
         if use[k + 1]:
             cost[:m] += scale * R[:m, k + 1] ** 2
-        if nb and m > beam:
-            keep = np.argpartition(cost[:m], beam - 1)[:beam]
-            R[:beam], held[:beam], cost[:beam] = R[keep], held[keep], cost[keep]
-            parent, is_lost, m = parent[keep], is_lost[keep], beam
         if nb:
-            trail[k] = (parent, is_lost)
+            keep = None
+            if m > beam:
+                keep = np.argpartition(cost[:m], beam - 1)[:beam]
+                R[:beam], held[:beam], cost[:beam] = R[keep], held[keep], cost[keep]
+                m = beam
+            trail.append((k, m0, b, keep))
     j = int(np.argmin(cost[:m]))
     r = R[j].copy()
     lost = np.zeros(n, bool)
-    for k in sorted(trail, reverse=True):
-        parent, is_lost = trail[k]
-        lost[k] = is_lost[j]
-        j = int(parent[j])
+    for k, m0, b, keep in reversed(trail):
+        i = int(keep[j]) if keep is not None else j
+        lost[k] = i >= m0
+        j = int(b[i - m0]) if i >= m0 else i
     return lost, r
 
 
