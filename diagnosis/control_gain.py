@@ -40,6 +40,10 @@ import numpy as np
 STOCHASTIC_SEEDS = 5
 STOCHASTIC = frozenset({"packet_loss", "fractional_delay"})
 ISE_CHANGE_MIN_PCT = 1.0  # the naming rule's threshold (selection.ISE_CHANGE_MIN, which reads it from here)
+# the batch engine's lockstep costs about as much as 4-5 event-engine runs of a 40 s experiment whatever its rows
+# (measured on this machine: 1 row 76-89 ms, 5 rows 81-96 ms, 10 rows 150 ms, against 19 ms a run): fewer runs
+# than this are left to the event engine
+BATCH_MIN_ROWS = 6
 
 
 def _beta_delays(mean_s: float, std_s: float, h: float, n: int = 400, seed: int = 0) -> np.ndarray:
@@ -161,38 +165,83 @@ class LoopExperiment:
             out = {**out, "values": values, "ise": float(np.mean(values))}  # as the mean of n runs
         return out
 
+    def _run_config(self, causes: dict, j: int):
+        """Run ``j`` of the experiment with ``causes``: (its configuration, the delay file it reads or None; the
+        caller removes it once the run is done)."""
+        delay = self._delay(causes, seed=j)
+        spec = delay.__enter__() if isinstance(delay, _DelayFile) else (delay or "ref")
+        cfg = self.base.with_(delay=spec, seed=self.base.seed + j, effects=self._effects(causes, j))
+        return cfg, delay if isinstance(delay, _DelayFile) else None
+
     def _simulate(self, causes: dict, n_seeds: int) -> dict:
-        from canloop.config.experiment import diverged, ise_coverage
         from canloop.errors import InputError
         from canloop.sim.loop import simulate
 
-        values, lost, complete = [], False, True
+        runs = []
         for j in range(n_seeds):
-            delay = self._delay(causes, seed=j)
+            delay = None
             try:
-                spec = delay.__enter__() if isinstance(delay, _DelayFile) else (delay or "ref")
-                cfg = self.base.with_(delay=spec, seed=self.base.seed + j, effects=self._effects(causes, j))
+                cfg, delay = self._run_config(causes, j)
                 tr = simulate(cfg)
             except (ValueError, InputError) as err:  # a plant or loop the simulation cannot run: said, not raised
                 return {"error": f"the loop does not simulate with these values ({err})"}
             finally:
-                if isinstance(delay, _DelayFile) and delay.path:
+                if delay is not None and delay.path:
                     delay.__exit__()
-            if diverged(tr.y_true, cfg.reference) or not math.isfinite(tr.ise):
-                lost = True
+            runs.append((cfg, tr.y_true, np.flatnonzero(np.isfinite(tr.y)), tr.ise))
+            if _diverged(*runs[-1]):
                 break
-            cov = ise_coverage(np.flatnonzero(np.isfinite(tr.y)), cfg.h, cfg.ise_window_s)
-            complete = complete and cov["complete"]
-            values.append(float(tr.ise))
-        if lost:
-            return {"ise": None, "diverged": True, "complete": complete}
-        return {"ise": float(np.mean(values)), "values": values, "diverged": False, "complete": complete}
+        return _outcome(runs)
+
+    def prefetch(self, requests) -> None:
+        """Simulate at once, on the batch engine (:func:`canloop.sim.batch.simulate_batch`: every row in lockstep,
+        each step one numpy call over all rows), the runs of the experiments ``requests`` ((causes, n_seeds)
+        pairs) not simulated yet that it covers, when they are at least :data:`BATCH_MIN_ROWS` runs; the rest is
+        left to :meth:`ise` (the event engine, :func:`canloop.sim.loop.simulate`). The batch engine does not cover
+        lost updates or a load step (:func:`canloop.sim.batch.uncovered`). Its ISE is the event engine's to 1e-9
+        relative (tests/test_batch.py); a row it sends back is run on the event engine."""
+        from canloop.errors import InputError
+        from canloop.sim.batch import covers, simulate_batch
+        from canloop.sim.loop import simulate
+
+        todo, files = [], []
+        try:
+            for causes, n_seeds in requests:
+                runs = 1 if self.seed_free(causes) else (n_seeds or self.seeds(causes))
+                key = (self.key(causes), runs)
+                if key in self.cache or any(key == t[0] for t in todo):
+                    continue
+                try:
+                    made = [self._run_config(causes, j) for j in range(runs)]
+                except (ValueError, InputError):
+                    continue  # said by ise() when asked
+                files += [f for _, f in made if f is not None]
+                if all(covers(cfg) for cfg, _ in made):
+                    todo.append((key, [cfg for cfg, _ in made]))
+            rows = [cfg for _, cfgs in todo for cfg in cfgs]
+            if len(rows) < BATCH_MIN_ROWS:
+                return
+            traces = iter(simulate_batch(rows))
+            for key, cfgs in todo:
+                runs = []
+                for cfg in cfgs:
+                    tr = next(traces)
+                    if tr is None:  # sent back by a per-row check
+                        ev = simulate(cfg)
+                        runs.append((cfg, ev.y_true, np.flatnonzero(np.isfinite(ev.y)), ev.ise))
+                    else:
+                        runs.append((cfg, tr.y_true, np.arange(tr.t.size), tr.ise_sampled))
+                cut = next((i + 1 for i, run in enumerate(runs) if _diverged(*run)), len(runs))
+                self.cache[key] = _outcome(runs[:cut])  # as the event engine's loop stops at a diverged run
+        finally:
+            for f in files:
+                if f.path:
+                    f.__exit__()
 
     def change(self, cause: str, estimate: dict, beside: dict) -> dict:
         """The ISE change of ``cause`` at ``estimate`` beside the causes ``beside``: {"ise_with", "ise_without",
         "change_pct"} (change_pct inf when only the loop with it diverges), or {"error": why}."""
-        with_ = {**beside, cause: estimate}
-        n = max(self.seeds(with_), self.seeds(beside))
+        (with_, n), _ = self._change_runs(cause, estimate, beside)
         a, b = self.ise(with_, n), self.ise(beside, n)
         for r in (a, b):
             if "error" in r:
@@ -213,6 +262,23 @@ class LoopExperiment:
             out["seed_se_pct"] = float(np.std(diffs, ddof=1) / math.sqrt(n))
         return out
 
+    def _change_runs(self, cause: str, estimate: dict, beside: dict) -> list:
+        """The experiments :meth:`change` simulates: [(with the cause, n_seeds), (without it, n_seeds)]."""
+        with_ = {**beside, cause: estimate}
+        n = max(self.seeds(with_), self.seeds(beside))
+        return [(with_, n), (beside, n)]
+
+    def _range_runs(self, cause: str, estimate: dict, interval: dict, beside: dict) -> list:
+        """The experiments of :meth:`cause_report`: both directions at the estimate and at its interval's ends."""
+        out = []
+        for other in ({}, beside):
+            out += self._change_runs(cause, estimate, other)
+            for k, (lo, hi) in (interval or {}).items():
+                if k in estimate and all(map(math.isfinite, (lo, hi))):
+                    for v in (lo, hi):
+                        out += self._change_runs(cause, {**estimate, k: v}, other)
+        return out
+
     def rule_change(self, cause: str, estimate: dict, interval: dict, beside: dict) -> float | None:
         """The change the naming rule reads: for each direction (added to the nominal loop; removed from
         ``beside`` with it) the bound of its 95 % range nearest to no change (0 when the range holds no change:
@@ -220,6 +286,7 @@ class LoopExperiment:
         be computed. A change read only at the estimate would name an effect the record does not pin down (a
         limit above every input the record holds: its estimate at the largest input, its interval unbounded
         above, the loop's larger inputs clipped at the estimate)."""
+        self.prefetch(self._change_runs(cause, estimate, {}) + self._change_runs(cause, estimate, beside))
         at_estimate = [self.change(cause, estimate, other) for other in ({}, beside)]
         if any("error" in r for r in at_estimate):
             return None
@@ -238,6 +305,7 @@ class LoopExperiment:
         ``removing`` (from the explanation ``beside`` + the cause), ``change_pct`` the larger in magnitude (the
         rule's); or ``available`` False with the reason."""
         out: dict = {"available": True, "beside": sorted(beside)}
+        self.prefetch(self._range_runs(cause, estimate, interval, beside))
         for name, other in (("adding", {}), ("removing", beside)):
             r = self.change(cause, estimate, other)
             if "error" in r:
@@ -258,6 +326,26 @@ class LoopExperiment:
         out["change_pct"] = a if abs(a) >= abs(b) else b
         out["rule_pct"] = rule_value(out)
         return out
+
+
+def _diverged(cfg, y_true, sampled, ise) -> bool:
+    from canloop.config.experiment import diverged
+
+    return diverged(y_true, cfg.reference) or not math.isfinite(ise)
+
+
+def _outcome(runs) -> dict:
+    """{"ise", "values", "diverged", "complete"} of the runs (configuration, true output, the samples taken, ISE),
+    the last one diverged or none."""
+    from canloop.config.experiment import ise_coverage
+
+    complete = True
+    for cfg, y_true, sampled, ise in runs:
+        if _diverged(cfg, y_true, sampled, ise):
+            return {"ise": None, "diverged": True, "complete": complete}
+        complete = complete and ise_coverage(sampled, cfg.h, cfg.ise_window_s)["complete"]
+    values = [float(run[3]) for run in runs]
+    return {"ise": float(np.mean(values)), "values": values, "diverged": False, "complete": complete}
 
 
 def rule_value(report: dict) -> float:
