@@ -51,17 +51,22 @@ def docs_pointer() -> str:
     return where + ". Example files to edit: canloop examples DIR."
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The command line's parser; with ``only`` (a command's name) that command's alone: a command's module
+    imports what its arguments need, and a run of one command need not pay for the others' (nor for the
+    installed metadata the top-level help's epilog reads)."""
     parser = OneLineArgumentParser(
         prog="canloop",
         description="Distributed adaptive control over CAN: the seed paper's loop in virtual time and as real "
         "processes, with recording, replay and diagnosis.",
-        epilog=docs_pointer(),
+        epilog=None if only else docs_pointer(),
     )
     parser.add_argument("--version", action="version", version=f"canloop {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineArgumentParser)
     sub.required = True
     for name, module_name in COMMANDS.items():
+        if only is not None and name != only:
+            continue
         module = importlib.import_module(module_name)
         p = sub.add_parser(name, help=module.HELP, description=module.HELP)
         module.add_arguments(p)
@@ -70,7 +75,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    given = sys.argv[1:] if argv is None else argv
+    parser = build_parser(only=given[0] if given and given[0] in COMMANDS else None)
     args = parser.parse_args(argv)
     try:
         return int(args._run(args) or 0)
