@@ -388,7 +388,8 @@ def cli_times(first_seed: int, n: int) -> None:
     for kind, v in rows.items():
         w, c = np.array([x[0] for x in v]), np.array([x[1] for x in v])
         print(f"  {kind:7s} {len(v)} records: wall median {np.median(w):.2f} s, max {np.max(w):.2f} s; CPU median "
-              f"{np.median(c):.2f} s, max {np.max(c):.2f} s; under 1 s wall: {int(np.sum(w < 1.0))}/{len(v)}")
+              f"{np.median(c):.2f} s, max {np.max(c):.2f} s; under 1 s wall: {int(np.sum(w < 1.0))}/{len(v)}, CPU: "
+              f"{int(np.sum(c < 1.0))}/{len(v)}")
 
 
 def quiet_times(seeds: list[int], control_gain: bool = True) -> None:
