@@ -66,12 +66,19 @@ def equation_error_variance(ctx: Context, ev: Evaluation, mask=None) -> float:
 BEAM = 32
 
 
-def _decode_pass(ctx: Context, w, p_imp, energy, r0, sigma2, rate, use, reconsider: bool = True):
+def _decode_pass(ctx: Context, w, p_imp, energy, r0, sigma2, rate, use, reconsider: bool = True, beams=None):
     """One pass of the decoder: the beam search (:func:`_decode_beam`), then, with ``reconsider``, the block
     decoder (:func:`_reconsider`). An update is a candidate where its change stands out of the noise: the change
     squared times the pulse response's energy over the look-ahead (``energy``) above 9 sigma^2. Returns (lost,
-    the visible updates: opportunities)."""
-    lost, r = _decode_beam(ctx, w, p_imp, energy, r0, sigma2, rate, use)
+    the visible updates: opportunities). ``beams``: a dict of the beam searches run so far on these ``w`` and
+    ``use`` (keyed by the identity of ``r0`` and ``p_imp`` and the values of the rest; filled in)."""
+    key = (id(r0), id(p_imp), energy, sigma2, rate)
+    if beams is not None and key in beams:
+        lost, r = beams[key][2]
+    else:
+        lost, r = _decode_beam(ctx, w, p_imp, energy, r0, sigma2, rate, use)
+        if beams is not None:
+            beams[key] = (r0, p_imp, (lost, r))  # the arrays kept alive with it: their ids stay their own
     if reconsider:
         return _reconsider(w, p_imp, energy, r, lost, sigma2, 2 * sigma2 * math.log((1 - rate) / rate), use)
     wk = hold(w, lost)
@@ -224,9 +231,12 @@ def search_loss(ctx: Context, model: Model, mask, lookahead: int = 6, passes: in
     rate = 0.2
     use = np.ones(n, bool) if mask is None else mask
 
+    beams: dict = {}  # the best pass's beam search, run again with the block decoder: run once
+
     def decoded(state, reconsider):
         r0, p_imp, energy, sigma2, rate = state
-        lost, opportunities = _decode_pass(ctx, w, p_imp, energy, r0, sigma2, rate, use, reconsider=reconsider)
+        lost, opportunities = _decode_pass(ctx, w, p_imp, energy, r0, sigma2, rate, use, reconsider=reconsider,
+                                           beams=beams)
         n_opp = int(opportunities[use].sum())
         n_lost = int((lost & opportunities)[use].sum())
         trial = model.with_("packet_loss", lost=lost, rate=float(n_lost / max(n_opp, 1)), n_lost=n_lost,
