@@ -8,8 +8,8 @@ Why: on two cores with another process busy, OpenBLAS's idle threads spin agains
 ``scipy.linalg.expm`` measured 12-14 ms with the default two threads at a load of 5-8, against 19-23 us with one
 (benchmarks/bench_lqg.py says the same of the LQG's design).
 
-May import: the standard library, numpy, scipy and threadpoolctl. Imported by: canloop.sim.comparison and
-canloop.sim.batch.
+May import: the standard library, numpy, scipy and threadpoolctl. Imported by: canloop.sim.comparison,
+canloop.sim.batch, canloop.diagnosis.diagnose and the command line (cli/app.py).
 """
 
 from __future__ import annotations

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 from canloop import __version__
@@ -75,6 +76,10 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    # one BLAS thread unless the caller chose (set before numpy is imported, inherited by the node processes and
+    # the Dask workers): canloop's matrices are at most a few hundred rows square, and on busy cores OpenBLAS's
+    # idle threads spin against the working one (canloop/blas.py has the figures)
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     given = sys.argv[1:] if argv is None else argv
     parser = build_parser(only=given[0] if given and given[0] in COMMANDS else None)
     args = parser.parse_args(argv)

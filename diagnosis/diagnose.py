@@ -157,11 +157,12 @@ def diagnose(record, plant, h_override=None, control_gain: bool = True, loop: di
     ExperimentConfig fields of the loop the record was made with (:meth:`canloop.config.loop.Loop.fields`; its
     plant is ``plant``), which the control gain simulates; None: the paper's design and experiment.
 
-    Runs with one BLAS thread (:func:`.blas.single_threaded_blas`): its matrices are small, and BLAS threads
-    competing for busy cores made it several times slower."""
-    from .blas import single_threaded_blas
+    Runs with one BLAS thread (:func:`canloop.blas.one_blas_thread`): its matrices are at most a few hundred rows
+    square, and BLAS threads competing for busy cores made it several times slower (a 182 x 182 ``eigh`` 12 ms
+    with two threads against 2.7 ms with one, on two cores with another process running)."""
+    from canloop.blas import one_blas_thread
 
-    with single_threaded_blas():
+    with one_blas_thread():
         return _diagnose(record, plant, h_override, control_gain, loop)
 
 
