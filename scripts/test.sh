@@ -28,7 +28,6 @@ if [ "$guest" = 1 ] && [ ! -e /sys/class/net/vcan0 ]; then
     trap '[ -n "$guest_pid" ] && kill "$guest_pid" 2>/dev/null; rm -f "$guest_log"' EXIT
     trap 'exit 130' INT
     trap 'exit 143' TERM
-    g0=$(date +%s)
     scripts/vcan-vm.sh --timeout "${CANLOOP_GUEST_TIMEOUT:-900}" >"$guest_log" 2>&1 &
     guest_pid=$!
 fi
@@ -58,13 +57,12 @@ echo "canloop: SocketCAN tests in a guest with vcan0 (scripts/vcan-vm.sh; emulat
 wait "$guest_pid"
 guest_rc=$?
 guest_pid=""
-g1=$(date +%s)
 cat "$guest_log" >&2
 case "$guest_rc" in
-    0) echo "canloop: SocketCAN tests in the guest passed ($((g1 - g0)) s from its start)" >&2 ;;
+    0) echo "canloop: SocketCAN tests in the guest passed (its own time is on the vcan-vm line above)" >&2 ;;
     77) echo "canloop: SocketCAN tests skipped: the guest cannot be had here (the reason is above)" >&2
         exit "$host_rc" ;;
-    *) echo "canloop: SocketCAN tests in the guest FAILED (exit status $guest_rc, $((g1 - g0)) s from its start)" >&2 ;;
+    *) echo "canloop: SocketCAN tests in the guest FAILED (exit status $guest_rc)" >&2 ;;
 esac
 [ "$host_rc" -ne 0 ] && exit "$host_rc"
 exit "$guest_rc"
