@@ -68,14 +68,14 @@ def solve_truncated_gamma(mean_s: float, std_s: float, upper_s: float) -> tuple[
     passes h, so the untruncated moments would give statistics 3 % low). Returns the start and False when the
     root finder does not reach the moments (the family cannot have them).
     """
-    from scipy import optimize, stats
+    from scipy import optimize, special
 
-    def residual(log_params):
+    def residual(log_params):  # P(a, u / scale) by special.gammainc, which scipy.stats.gamma's cdf calls
         shape, scale = np.exp(log_params)
-        dist = stats.gamma(shape, scale=scale)
-        mass = dist.cdf(upper_s)
-        m1 = stats.gamma(shape + 1, scale=scale).cdf(upper_s) * shape * scale / mass
-        m2 = stats.gamma(shape + 2, scale=scale).cdf(upper_s) * shape * (shape + 1) * scale**2 / mass
+        x = upper_s / scale
+        mass = special.gammainc(shape, x)
+        m1 = special.gammainc(shape + 1, x) * shape * scale / mass
+        m2 = special.gammainc(shape + 2, x) * shape * (shape + 1) * scale**2 / mass
         return np.array([m1 / mean_s - 1.0, math.sqrt(max(m2 - m1 * m1, 0.0)) / std_s - 1.0])
 
     start = np.log([(mean_s / std_s) ** 2, std_s**2 / mean_s])

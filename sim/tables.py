@@ -12,7 +12,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import stats
+from scipy import special
 
 from canloop import paper
 from canloop.progress import ProgressFn, no_progress
@@ -75,12 +75,13 @@ def run_many_with(function, configs: list, workers: int | None = None) -> list:
 
 
 def mean_ci(values: list[float]) -> tuple[float, float, float]:
-    """Mean and its 95 % Student-t interval."""
+    """Mean and its 95 % Student-t interval (the quantile by ``scipy.special.stdtrit``, which
+    ``scipy.stats.t.ppf`` calls: the same number, without importing scipy.stats, most of a second)."""
     v = np.asarray(values, float)
     m = float(v.mean())
     if v.size < 2:
         return m, m, m
-    half = float(stats.t.ppf(0.975, v.size - 1) * v.std(ddof=1) / math.sqrt(v.size))
+    half = float(special.stdtrit(v.size - 1, 0.975) * v.std(ddof=1) / math.sqrt(v.size))
     return m, m - half, m + half
 
 
