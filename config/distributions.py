@@ -68,15 +68,11 @@ def solve_truncated_gamma(mean_s: float, std_s: float, upper_s: float) -> tuple[
     passes h, so the untruncated moments would give statistics 3 % low). Returns the start and False when the
     root finder does not reach the moments (the family cannot have them).
     """
-    from scipy import optimize, special
+    from scipy import optimize
 
-    def residual(log_params):  # P(a, u / scale) by special.gammainc, which scipy.stats.gamma's cdf calls
-        shape, scale = np.exp(log_params)
-        x = upper_s / scale
-        mass = special.gammainc(shape, x)
-        m1 = special.gammainc(shape + 1, x) * shape * scale / mass
-        m2 = special.gammainc(shape + 2, x) * shape * (shape + 1) * scale**2 / mass
-        return np.array([m1 / mean_s - 1.0, math.sqrt(max(m2 - m1 * m1, 0.0)) / std_s - 1.0])
+    def residual(log_params):
+        m1, sd = truncated_gamma_moments(*np.exp(log_params), upper_s)
+        return np.array([m1 / mean_s - 1.0, sd / std_s - 1.0])
 
     start = np.log([(mean_s / std_s) ** 2, std_s**2 / mean_s])
     with np.errstate(all="ignore"):
