@@ -52,7 +52,9 @@ bad input.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
+from collections.abc import Iterator
 from typing import Any
 
 HELP = "emulation vs simulation, sample by sample: rerun a recording's experiment in virtual time and compare"
@@ -68,6 +70,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("file", metavar="FILE.mcap", help="a recording made by scripts/up.sh / canloop run")
     parser.add_argument("--loop", metavar="FILE.toml", default=None,
                         help="check that the recording was made with this loop file (default: its own loop)")
+    parser.add_argument("--network-loop", metavar="LOOP", default=None,
+                        help="of a network recording (canloop network --record), compare this loop")
     parser.add_argument("--json", action="store_true", help="print one JSON document (every sample) on stdout")
     parser.add_argument("--top", type=int, default=10, metavar="N",
                         help="show the N samples where y differs most (default 10)")
@@ -215,19 +219,64 @@ def compare_recording(recording: Any, tolerances: dict[str, float] | None = None
     every instant the simulation's own), against which the recording's timing is judged (``sampling``, ``delay``,
     ``tau_injected``), and ``replayed`` (:class:`canloop.sim.loop.ClockInstants`: the recorded sampling and
     actuation instants), against which its signals are (``y``, ``u``, ``theta``)."""
-    import numpy as np
-
     from canloop.errors import InputError
-    from canloop.config.experiment import ExperimentConfig, config_field, legacy_note
-    from canloop.config.setup import LoopSetup, natural_delay_s
-    from canloop.sim.loop import ClockInstants, simulate
+    from canloop.config.experiment import ExperimentConfig, config_field
+    from canloop.recording.mcapfile import network_loop_hint
 
-    tol = {**TOLERANCES, **(tolerances or {})}
     config = recording.metadata.get("config")
+    hint = network_loop_hint(recording)
+    if hint is not None:
+        raise InputError(hint)
     if not isinstance(config, dict) or "model" not in config or config_field(config, "delay") is None:
         raise InputError(f"{recording.path}: the recording has no 'config' metadata with model and delay "
                          "(made by canloop run / scripts/up.sh?), so there is nothing to simulate")
     cfg = ExperimentConfig.from_json(config, f"{recording.path}: metadata config")
+    with recorded_delays(cfg, recording) as (cfg, delays_note):
+        doc = _compare(recording, cfg, config, {**TOLERANCES, **(tolerances or {})})
+    doc["delays_note"] = delays_note
+    doc["network_loop"] = recording.metadata.get("network_loop")
+    return doc
+
+
+@contextlib.contextmanager
+def recorded_delays(cfg: Any, recording: Any) -> Iterator[tuple[Any, str | None]]:
+    """``(cfg, None)``; or, when cfg's delay is a trace file that is not on this machine (a network loop's, written
+    to a temporary folder for its run, :func:`canloop.network.run.run_loop`; a recording brought from another
+    machine) and the recording holds every sample's injected tau_k, ``(cfg with that trace, a note saying so)``,
+    the trace in a temporary file for the context's duration. The values are the recorded floats (JSON keeps
+    them exactly), so the simulation is the one the recording was made with. An InputError when some tau_k is not
+    recorded."""
+    import tempfile
+    from pathlib import Path
+
+    from canloop.errors import InputError
+
+    spec = cfg.delay
+    path = spec[len("file:"):].partition("#")[0] if spec.startswith("file:") else ""
+    if not path or Path(path).is_file():
+        yield cfg, None
+        return
+    taus = {int(s["k"]): s.get("tau_injected_s") for s in recording.samples if s.get("k") is not None}
+    missing = [k for k in range(cfg.n_samples) if taus.get(k) is None]
+    if missing:
+        raise InputError(f"{recording.path}: delay {spec!r}: {path} is not on this machine, and the recording has "
+                         f"no tau_k at {len(missing)} of {cfg.n_samples} samples (first k = {missing[0]}) to stand "
+                         "for it")
+    with tempfile.TemporaryDirectory(prefix="canloop-compare-") as tmp:
+        trace = Path(tmp) / "tau_recorded.txt"
+        trace.write_text("".join(f"{float(taus[k])!r}\n" for k in range(cfg.n_samples)))
+        yield cfg.with_(delay=f"file:{trace}"), (f"delays: the recording's own tau_k ({path} is not on this "
+                                                 "machine)")
+
+
+def _compare(recording: Any, cfg: Any, config: dict[str, Any], tol: dict[str, float]) -> dict[str, Any]:
+    """:func:`compare_recording`'s document for the experiment ``cfg`` (read from the metadata ``config``)."""
+    import numpy as np
+
+    from canloop.config.experiment import legacy_note
+    from canloop.config.setup import LoopSetup, natural_delay_s
+    from canloop.sim.loop import ClockInstants, simulate
+
     trace = simulate(cfg)  # the schedule
     n = trace.t.size
     emu = _recorded(recording, n, trace.theta.shape[1])
@@ -436,10 +485,13 @@ def human(doc: dict[str, Any], top: int = 10, show_all: bool = False) -> str:
 
     cfg = doc["config"]
     lines = [
-        f"recording   {doc['file']}: {_loop_name(cfg)}, {config_field(cfg, 'delay')}, seed {cfg['seed']}, speed "
+        f"recording   {doc['file']}"
+        + (f" (loop {doc['network_loop']} of the network)" if doc.get("network_loop") else "")
+        + f": {_loop_name(cfg)}, {config_field(cfg, 'delay')}, seed {cfg['seed']}, speed "
         f"{_fmt(doc['speed'], 'g')}; {doc['samples_recorded']} of {doc['samples']} samples recorded"
         + (f", {len(doc['samples_not_actuated'])} never actuated" if doc["samples_not_actuated"] else ""),
         *([f"config      {doc['config_note']}"] if doc.get("config_note") else []),
+        *([f"delays      {doc['delays_note'].removeprefix('delays: ')}"] if doc.get("delays_note") else []),
         f"verdict     {verdict_line(doc)}",
         f"ISE         emulation {_fmt(doc['ise']['emulation'], '.4f')}, simulation "
         f"{_fmt(doc['ise']['simulation'], '.4f')} (difference {_fmt(doc['ise']['difference'], '+.4f')})"
@@ -521,7 +573,7 @@ def run(args: argparse.Namespace) -> int:
         if not (math.isfinite(value) and value >= 0):
             raise InputError(f"--tol-{name} {value}: must be a finite number >= 0")
         tolerances[name] = value
-    recording = read_recording(args.file)
+    recording = read_recording(args.file, loop=args.network_loop)
     check_recording(recording.metadata, args.loop, args.file)  # the recording's own loop is what it simulates
     doc = compare_recording(recording, tolerances)
     if args.json:

@@ -58,6 +58,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("file", metavar="FILE.mcap", help="recording made by scripts/up.sh or canloop sim --record")
     parser.add_argument("--loop", metavar="FILE.toml", default=None,
                         help="check that the recording was made with this loop file (default: its own loop)")
+    parser.add_argument("--network-loop", metavar="LOOP", default=None,
+                        help="of a network recording (canloop network --record), this loop's samples and frames")
     parser.add_argument("--json", action="store_true", help="print one JSON document on stdout")
     parser.add_argument("--plots", metavar="DIR", help="write PNG figures into DIR (created if missing)")
     parser.add_argument("--candump", metavar="OUT.log", help="export the frames as a candump -L log")
@@ -161,11 +163,29 @@ def _checked_timing(h_s: Any, window: Any, recording: Any) -> tuple[float, tuple
     return h, (start, end)
 
 
-def _frame_accounting(frames: list[dict[str, Any]]) -> dict[str, Any]:
+def network_frame_ids(metadata: dict[str, Any]) -> dict[int, tuple[str, str]]:
+    """``{identifier: (the template's message its payload is, its name on the network)}`` for the loops' frames of
+    a network recording (its ``network_frames`` metadata, :mod:`canloop.network.recording`): every loop's as
+    ``Measurement_LOOP`` / ``Control_LOOP``, or, read as one loop (``network_loop``), that loop's only, as
+    ``Measurement`` / ``Control``. Empty for a single loop's recording."""
+    known = metadata.get("network_frames")
+    ids = known.get("ids") if isinstance(known, dict) else None
+    if not isinstance(ids, dict):
+        return {}
+    chosen = metadata.get("network_loop")
+    return {int(ident): (role, role if chosen is not None else f"{role}_{loop}")
+            for loop, pair in ids.items() if chosen is None or loop == chosen
+            for role, ident in pair.items()}
+
+
+def _frame_accounting(frames: list[dict[str, Any]], network: dict[int, tuple[str, str]] | None = None,
+                      one_loop: bool = False) -> dict[str, Any]:
     """Frames by DBC message name, and what an observer of the recorded bus finds wrong with them: frames the
     codec refuses (E2E CRC, unknown id, ... and, through a :class:`SequenceGuard` per message in log order,
     duplicates and stale replays) counted by reason, and the gaps in each message's sequence index (frames the
-    recording never saw: lost on the bus, or by the recorder itself)."""
+    recording never saw: lost on the bus, or by the recorder itself). ``network`` (:func:`network_frame_ids`):
+    the loops' frames of a network recording, decoded as the template's messages they carry under their
+    network names; ``one_loop``: only those are counted (one loop of the network, its own frames)."""
     import base64
 
     import can
@@ -173,16 +193,23 @@ def _frame_accounting(frames: list[dict[str, Any]]) -> dict[str, Any]:
     from canloop.busconf.codec import FrameRejected, SequenceGuard, default_codec
 
     codec = default_codec()
+    network = network or {}
     names = {}
     for name in codec.messages:
         spec = codec.spec(name)
         names[(spec.frame_id, spec.is_extended)] = name
-    guard = SequenceGuard()
+    guards: dict[str, SequenceGuard] = {}
     by_message: dict[str, int] = {}
     invalid: dict[str, int] = {}
     for frame in frames:
         ident, extended = frame["id"], frame["is_extended"]
-        name = names.get((ident, extended)) or (f"0x{ident:08X}" if extended else f"0x{ident:03X}")
+        template, name = network.get(ident, (None, None)) if not extended else (None, None)
+        if one_loop and template is None:
+            continue
+        if template is not None:  # the payload is the template's message under the network's identifier
+            ident = codec.spec(template).frame_id
+        else:
+            name = names.get((ident, extended)) or (f"0x{ident:08X}" if extended else f"0x{ident:03X}")
         by_message[name] = by_message.get(name, 0) + 1
         msg = can.Message(arbitration_id=ident, is_extended_id=extended, dlc=frame["dlc"],
                           data=base64.b64decode(frame["data"]), is_remote_frame=frame.get("is_rtr", False),
@@ -190,15 +217,21 @@ def _frame_accounting(frames: list[dict[str, Any]]) -> dict[str, Any]:
         try:
             decoded = codec.decode(msg)
             if decoded.seq is not None:
+                guard = guards.setdefault(name if template is not None else "", SequenceGuard())
                 guard.check(decoded, modulus=codec.spec(decoded.name).seq_modulus or 1 << 16)
         except FrameRejected as rejected:
             invalid[rejected.reason] = invalid.get(rejected.reason, 0) + 1
+    lost: dict[str, int] = {}
+    for key, guard in guards.items():
+        for message, count in guard.lost.items():
+            lost[key if key and not one_loop else message] = lost.get(key if key and not one_loop else message,
+                                                                      0) + count
     return {
         "by_message": dict(sorted(by_message.items())),
         "invalid": dict(sorted(invalid.items())),
         # the loop's messages only: a heartbeat's index jumps by design when its node skipped a slot (counted by
         # heartbeat_report as ``skipped``), which is not a frame lost
-        "sequence_gaps": {name: int(count) for name, count in sorted(guard.lost.items())
+        "sequence_gaps": {name: int(count) for name, count in sorted(lost.items())
                           if not name.endswith("Heartbeat")},
     }
 
@@ -295,8 +328,10 @@ def _buffer_s(metadata: dict) -> float | None:
 
 
 def summarize(recording: Any) -> dict[str, Any]:
-    """The replay report of a :class:`canloop.recording.mcapfile.Recording` (the ``--json`` document)."""
+    """The replay report of a :class:`canloop.recording.mcapfile.Recording` (the ``--json`` document). Of one loop
+    of a network recording (read with ``loop=``), the frames are that loop's."""
     from canloop import paper
+    from canloop.recording.mcapfile import network_loops
 
     metadata = recording.metadata
     h_s, h_source = _config_value(metadata, "h", None)
@@ -343,7 +378,8 @@ def summarize(recording: Any) -> dict[str, Any]:
             elif s["u"] is not None and s["t_actuation_s"] is None:
                 lost_controls += 1
 
-    accounting = _frame_accounting(recording.frames)
+    network_loop = metadata.get("network_loop")
+    accounting = _frame_accounting(recording.frames, network_frame_ids(metadata), one_loop=network_loop is not None)
 
     counts: dict[str, int] = {}
     events_by_node: dict[str, dict[str, int]] = {}
@@ -362,6 +398,8 @@ def summarize(recording: Any) -> dict[str, Any]:
 
     return {
         "file": str(recording.path),
+        "network_loop": network_loop,
+        "network_loops": network_loops(metadata),
         "ise": ise,
         "ise_complete": coverage["complete"],
         "ise_coverage": coverage,
@@ -372,7 +410,7 @@ def summarize(recording: Any) -> dict[str, Any]:
         "h_source": h_source,
         "samples": len(samples),
         "frames": {
-            "total": len(recording.frames),
+            "total": sum(accounting["by_message"].values()),
             "lost": lost_measurements + lost_controls,
             "lost_measurement": lost_measurements,
             "lost_control": lost_controls,
@@ -597,8 +635,15 @@ def _human(report: dict[str, Any]) -> str:
     partial = ise_partial_note(report["ise_coverage"], tuple(report["ise_window_s"]))
     frames = report["frames"]
     faults = report["faults"]
+    network = ""
+    if report.get("network_loop"):
+        network = f" (loop {report['network_loop']} of the network)"
     lines = [
-        f"recording   {report['file']}: {status}; {rec['messages']} messages in {rec['chunks']} chunks recovered",
+        f"recording   {report['file']}{network}: {status}; {rec['messages']} messages in {rec['chunks']} chunks "
+        "recovered",
+        *([f"network     {len(report['network_loops'])} loops ({', '.join(report['network_loops'])}): "
+           "--network-loop LOOP for one loop's samples and frames"]
+          if report.get("network_loops") and not report.get("network_loop") else []),
         f"samples     {report['samples']} (h = {report['h_s'] * 1e3:.4g} ms, from the {report['h_source']})",
         f"ISE         {ise} over t = {report['ise_window_s'][0]:g}..{report['ise_window_s'][1]:g} s "
         f"(window from the {report['ise_window_source']}){partial}; running ISE recorded by the nodes: {ise_rec}",
@@ -648,7 +693,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--candump-channel {args.candump_channel!r}: not an interface name (letters, digits, "
                          "'_.-', at most 15 characters, starting with a letter)")
 
-    recording = read_recording(args.file)
+    recording = read_recording(args.file, loop=args.network_loop)
     has_data = recording.frames or recording.samples or recording.events
     if not has_data and "timebase" not in recording.metadata:  # every canloop Recorder writes timebase first
         raise InputError(f"{args.file}: an MCAP file, but not a canloop recording (no /can/frames, /loop/sample "

@@ -10,8 +10,10 @@
   single-loop recording (:func:`canloop.recording.mcapfile.loop_topics`). t_k is the sensor task's release in
   global time and the actuation instant is t_k + tau_k. ``read_recording(path, loop=LOOP)`` reads one loop's
   set as a recording's samples.
-- Metadata: ``network`` (name, file, seed, bit rate, stuffing) and, per loop, ``loop.LOOP`` (the configuration
-  its run used, :meth:`ExperimentConfig.to_json`).
+- Metadata: ``network`` (name, file, seed, bit rate, stuffing); per loop, ``loop.LOOP`` (the configuration
+  its run used, :meth:`ExperimentConfig.to_json`); and ``network_frames`` (the loops, each loop's Measurement and
+  Control identifiers under ``ids``, and the count of frames left out, ``unencodable``). ``canloop replay``,
+  ``compare`` and ``diagnose`` read one loop with ``--network-loop LOOP``.
 
 A Measurement or Control whose value the frame cannot carry (a loop that diverged past the DBC's range) is left
 out and counted in the metadata's ``unencodable``.
@@ -88,7 +90,10 @@ def record_network(net, doc: dict, path: Path) -> Path:
                                 "u": _number(trace.u[k]), "theta": [float(v) for v in trace.theta[k]],
                                 "tau_injected_s": _number(trace.tau_injected[k]),
                                 "t_actuation_s": _number(t_k + act)})
-            rec.record_metadata("network_frames", {"unencodable": unencodable, "loops": sorted(placements)})
+            ids = {p.name: {"Measurement": net.frames[p.measurement].can_id, "Control": net.frames[p.control].can_id}
+                   for p in net.loops}
+            rec.record_metadata("network_frames", {"unencodable": unencodable, "loops": sorted(placements),
+                                                   "ids": ids})
         tmp.replace(path)
     finally:
         if tmp.exists():

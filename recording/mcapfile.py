@@ -653,7 +653,9 @@ def _merge_sample(into: dict[str, Any], part: dict[str, Any], fields: tuple[str,
 def read_recording(path: str | os.PathLike[str], loop: str | None = None) -> Recording:
     """Read a canloop MCAP recording, complete or truncated (a recorder killed mid-run: no footer, a last chunk
     cut short). Raises :class:`InputError` naming the file when it is missing, empty, or not MCAP. ``loop``: the
-    loop of a network recording whose channels (:func:`loop_topics`) are read as the samples."""
+    loop of a network recording whose channels (:func:`loop_topics`) are read as the samples, and whose
+    configuration (its ``loop.LOOP`` metadata) becomes the recording's ``config`` (an InputError when the
+    recording has no such loop)."""
     sample_topic, actuation_topic = loop_topics(loop)
     path = Path(path)
     try:
@@ -723,6 +725,8 @@ def read_recording(path: str | os.PathLike[str], loop: str | None = None) -> Rec
     metadata: dict[str, Any] = dict(raw_metadata.pop("run", {}))
     metadata.update(raw_metadata)
     recording.metadata = metadata
+    if loop is not None:
+        _select_loop(recording, loop)
     recording.recovered = {
         "complete": recovered["complete"],
         "messages": messages,
@@ -731,6 +735,48 @@ def read_recording(path: str | os.PathLike[str], loop: str | None = None) -> Rec
         "bytes": len(data),
     }
     return recording
+
+
+def network_loops(metadata: dict[str, Any]) -> list[str]:
+    """The loops of a network recording (its ``loop.LOOP`` metadata, :mod:`canloop.network.recording`), sorted;
+    empty for a single loop's recording."""
+    return sorted(key[len("loop."):] for key, value in metadata.items()
+                  if key.startswith("loop.") and isinstance(value, dict))
+
+
+def network_loop_hint(recording: Recording) -> str | None:
+    """What to say when a reader of one loop is given a network recording without a loop: None for a single
+    loop's recording, or for one already read as one of its loops."""
+    loops = network_loops(recording.metadata)
+    if not loops or "network_loop" in recording.metadata:
+        return None
+    return (f"{recording.path}: a network recording of {len(loops)} loops ({', '.join(loops)}): choose one with "
+            f"--network-loop LOOP")
+
+
+def _select_loop(recording: Recording, loop: str) -> None:
+    """Make ``recording``, read with loop ``loop``'s channels, that loop's: its configuration (``loop.LOOP``) as
+    ``config`` and the name as ``network_loop`` in the metadata, and its samples' instants in the loop's own time
+    (t = 0 at its sensor's first release, which is ``network_loop_phase_s`` in the network's time). An
+    InputError when it has no such loop."""
+    loops = network_loops(recording.metadata)
+    if not loops:
+        raise InputError(f"{recording.path}: not a network recording (no loop.LOOP metadata), so there is no loop "
+                         f"{loop!r} to choose: leave --network-loop out")
+    if loop not in loops:
+        raise InputError(f"{recording.path}: no loop {loop!r} in this network recording (its loops: "
+                         f"{', '.join(loops)})")
+    recording.metadata["config"] = recording.metadata[f"loop.{loop}"]
+    recording.metadata["network_loop"] = loop
+    # the loop's own time: its run (canloop.network.run.run_loop) starts at its sensor's first release, t_0 in
+    # the network's time, where the recording stamps its samples
+    phase = recording.samples[0]["t_sample_s"] if recording.samples and recording.samples[0]["k"] == 0 else None
+    if phase:
+        for sample in recording.samples:
+            for key in ("t_sample_s", "t_actuation_s"):
+                if sample.get(key) is not None:
+                    sample[key] -= phase
+    recording.metadata["network_loop_phase_s"] = phase or 0.0
 
 
 def raw_messages(path: str | os.PathLike[str]) -> list[tuple[str, str, bytes, int, bytes]]:
