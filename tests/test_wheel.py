@@ -56,7 +56,8 @@ def installed(built, tmp_path_factory):
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV", "PYTHONHOME")}
     env["PATH"] = f"{bin_dir}{os.pathsep}{env.get('PATH', '')}"
     env["CANLOOP_RUNS_DIR"] = str(base / "work" / "runs")
-    _run([str(bin_dir / "python"), "-m", "pip", "install", "--quiet", str(built[0])], cwd=base, env=env,
+    # --no-compile: the commands below compile what they import; the rest of scipy, dask, ... is never run here
+    _run([str(bin_dir / "python"), "-m", "pip", "install", "--quiet", "--no-compile", str(built[0])], cwd=base, env=env,
          timeout=900)
     work = base / "work"
     work.mkdir()
