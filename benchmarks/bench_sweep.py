@@ -101,7 +101,7 @@ def main() -> int:
     ap.add_argument("--spec", default=str(ROOT / "sweeps" / "bench.toml"))
     ap.add_argument("--quick", action="store_true", help="the smallest of each: the suite's check that this runs")
     ap.add_argument("--compensators", action="store_true",
-                    help="also time canloop table --compensators (the analytic cost of every run; about 20 s of CPU)")
+                    help="also time canloop table --compensators (the analytic cost of every run; about 6 s of CPU)")
     args = ap.parse_args()
     seeds, n_profile = (1, 4) if args.quick else (30, 200)
     if args.quick:

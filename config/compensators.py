@@ -43,6 +43,8 @@ class CompensatorEntry:
     table_models: tuple[int, ...] = (2,)
     #: the batch engine (:mod:`canloop.sim.batch`) models its nodes; else its rows run on the event engine
     batch_engine = False
+    #: which of the batch engine's controllers runs its rows: ``rst`` (models 1 and 2), ``measured``, ``lqg``
+    batch_controller = "rst"
 
     @property
     def info(self) -> Compensator:
@@ -167,6 +169,8 @@ class Measured(_OwnModel):
     """``measured``: the actuator reports each write; the controller identifies the delay-dependent model."""
 
     name = "measured"
+    batch_engine = True
+    batch_controller = "measured"
     why_model_2 = "it has model 2's structure (eq. 21, its numerator a function of the measured delay)"
 
     def prepare(self, setup: "LoopSetup") -> None:
@@ -211,6 +215,8 @@ class Lqg(_OwnModel):
     :mod:`canloop.nodes.lqg_design`), the actuator reporting each delay (its filter uses the past ones)."""
 
     name = "lqg"
+    batch_engine = True
+    batch_controller = "lqg"
     why_model_2 = "the LQG identifies no model (it is designed for the nominal plant and the delay distribution)"
 
     def prepare(self, setup: "LoopSetup") -> None:

@@ -300,3 +300,55 @@ class MeasuredDelayController(AdaptiveController):
         if self.last_k is None or m.k > self.last_k:
             self.estimator.fold(m.k - 2)
         return super().on_measurement(m)
+
+
+# -- the same maths over a stack of N experiments (a leading batch dimension: canloop.sim.batch) ----------------
+
+def basis_batch(s: np.ndarray, degree: int = BASIS_DEGREE) -> list[np.ndarray]:
+    """:func:`canloop.plant.delay_dependence.basis` of N values s (N,): [s, s^2, .., s^degree], each power the
+    scalar function's product of the one before and s."""
+    out, v = [], 1.0
+    for _ in range(degree):
+        v = v * s
+        out.append(v)
+    return out
+
+
+def measured_regressor_batch(y_past: np.ndarray, u_past: np.ndarray, tau_past: np.ndarray, h: float,
+                             degree: int = BASIS_DEGREE, n_a: int = N_A) -> np.ndarray:
+    """:func:`measured_regressor` for N experiments: y_past (N, >= n), u_past (N, >= n + 1), tau_past (N, >= n),
+    newest first; phi (N, 2 n + n degree), each entry the scalar regressor's operations."""
+    cols = [y_past[:, i] for i in range(n_a)] + [u_past[:, i] for i in range(n_a)]
+    for m in range(n_a):
+        du = u_past[:, m + 1] - u_past[:, m]  # u(k-m-2) - u(k-m-1)
+        cols += [v * du for v in basis_batch(tau_past[:, m] / h, degree)]
+    return np.stack(cols, axis=1)
+
+
+def fold_delay_batch(weight: np.ndarray, sums: np.ndarray, tau: np.ndarray, h: float, forgetting: np.ndarray,
+                     degree: int = BASIS_DEGREE) -> None:
+    """:meth:`MeasuredDelayEstimator.fold` of one reported delay tau (N,) per experiment, in place on ``weight``
+    (N,) and ``sums`` (N, degree): the weight lambda w + 1, each sum lambda s_j + (tau / h)^j."""
+    weight[:] = forgetting * weight + 1.0
+    for j, b in enumerate(basis_batch(tau / h, degree)):
+        sums[:, j] = forgetting * sums[:, j] + b
+
+
+def expected_model_batch(theta: np.ndarray, weight: np.ndarray, sums: np.ndarray, degree: int = BASIS_DEGREE,
+                         n_a: int = N_A) -> np.ndarray:
+    """:meth:`MeasuredDelayEstimator.design_model` for N experiments: :func:`expected_model` of the estimates
+    ``theta`` (N, 2 n + n degree) with the moments E[s^j] = sums / weight (0 where no delay is folded in yet);
+    (N, 2 n + 1), eq. 21 order."""
+    folded = weight != 0.0
+    moments = np.where(folded[:, None], sums / np.where(folded, weight, 1.0)[:, None], 0.0)
+    d = []
+    for i in range(n_a):
+        p = theta[:, 2 * n_a + i * degree: 2 * n_a + (i + 1) * degree]
+        acc = p[:, 0] * moments[:, 0]  # Python's sum from 0: 0 + x is x
+        for j in range(1, degree):
+            acc = acc + p[:, j] * moments[:, j]
+        d.append(acc)
+    b = [theta[:, n_a + i] - d[i] for i in range(n_a)] + [np.zeros(theta.shape[0])]
+    for i in range(n_a):  # numerator(): b_i = b0_i - d_i + d_(i-1)
+        b[i + 1] = b[i + 1] + d[i]
+    return np.stack([theta[:, i] for i in range(n_a)] + b, axis=1)

@@ -171,3 +171,35 @@ class LQGController:
         # u = u_r r - Lx (x - x_r r) - Lu (u1 - u_r r) - Lz z = u1 at x = x_r y
         rest = d.u_ref * r - float(d.L[:nx] @ (self.x_filtered - d.x_ref * r)) - float(d.L[nx]) * (self.u1 - d.u_ref * r)
         self.z = (rest - self.u1) / float(d.L[nx + 1])
+
+
+# -- the same maths over a stack of N experiments (a leading batch dimension: canloop.sim.batch) ----------------
+
+def _dot(a: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """sum_i a[..., i] x[..., i] left to right (numpy's dot of one row may fuse or reorder: the results agree to
+    rounding, not always to the bit)."""
+    acc = a[..., 0] * x[..., 0]
+    for i in range(1, x.shape[-1]):
+        acc = acc + a[..., i] * x[..., i]
+    return acc
+
+
+def lqg_step_batch(Phi: np.ndarray, C: np.ndarray, K: np.ndarray, L: np.ndarray, M: np.ndarray, x_ref: np.ndarray,
+                   u_ref: np.ndarray, x_filtered: np.ndarray, u1: np.ndarray, u2: np.ndarray, z: np.ndarray,
+                   G2: np.ndarray | None, G3: np.ndarray | None, y: np.ndarray, r: np.ndarray):
+    """Steps 1-3 of :meth:`LQGController.on_measurement` (module docstring) for N experiments: the prediction
+    x^(k|k-1) = Phi x^(k-1|k-1) + Gamma_2 u(k-1) + Gamma_3 u(k-2) with each row's Gamma (N, n) of its reported
+    delay (``G2`` None: the first sample, the plant at rest, x^ = 0), the filter's update, and the control law
+    before the u limit. Phi (n, n) and C (n,) are the rows' common plant's; K (N, n), L (N, n + 2), M (N,),
+    x_ref (N, n), u_ref (N,) each row's design. Returns (x^(k|k), u, the innovation)."""
+    nx = Phi.shape[0]
+    if G2 is None:
+        x_pred = np.zeros_like(x_filtered)
+    else:
+        x_pred = np.stack([_dot(Phi[i][None, :], x_filtered) for i in range(nx)], axis=1)
+        x_pred = x_pred + G2 * u1[:, None] + G3 * u2[:, None]
+    err = y - _dot(C[None, :], x_pred)
+    x_hat = x_pred + K * err[:, None]
+    u = (u_ref * r - _dot(L[:, :nx], x_hat - x_ref * r[:, None]) - L[:, nx] * (u1 - u_ref * r)
+         - L[:, nx + 1] * z + M * (y - _dot(C[None, :], x_hat)))
+    return x_hat, u, err

@@ -1,13 +1,12 @@
 """The batch engine: N fault-free experiments in lockstep, one sample at a time, each step one numpy call over all N.
 
 What it covers (:func:`uncovered` says why not, for a configuration it leaves to the event engine,
-:func:`canloop.sim.loop.simulate`): the compensators ``none`` (models 1 and 2) and ``buffered``; any loop
-(plant of any order, design choices, RLS settings, h, duration), every delay sequence, family and trace, the
-references, ``u_limit``, the node computation times and the bit rate, and the plant effects gain, saturation,
-deadzone, sensor bias, noise and measurement quantisation; the sampled ISE. Not covered, run by the event engine:
-bus faults and intruders, interfering traffic, the watchdog, controller restarts, acknowledgements, measurement
-timeouts, the measured compensator (its reports share the bus with the loop's frames and arrive in an order the
-event heap decides), packet loss and the load step, the continuous ISE.
+:func:`canloop.sim.loop.simulate`): the compensators ``none`` (models 1 and 2), ``buffered``, ``measured`` and
+``lqg``; any loop (plant of any order, design choices, RLS settings, h, duration), every delay sequence, family and
+trace, the references, ``u_limit``, the node computation times and the bit rate, and the plant effects gain,
+saturation, deadzone, sensor bias, noise and measurement quantisation; the sampled ISE. Not covered, run by the
+event engine: bus faults and intruders, interfering traffic, the watchdog, controller restarts, acknowledgements,
+measurement timeouts, packet loss and the load step, the continuous ISE.
 
 What a sample is, row by row, exactly as the event engine does it (:mod:`canloop.sim.loop`'s module docstring):
 the plant is integrated through every input change before t_k (an actuation written at t_k itself comes after the
@@ -17,18 +16,27 @@ the end of the frame, identifies (eqs. 20-21), designs (eqs. 22-23), computes u(
 its Control frame (float32) goes on the bus after its computation time; the actuator writes u(k) at
 max(t_k + tau_k, arrival + its computation time) (an overrun when the frame came too late), or never when a newer
 sample was written first (superseded). The bus is free when each frame is ready unless the previous frame still
-holds it (start = max(ready, bus idle), as :meth:`canloop.busconf.canbus.CanBusModel.transmit`). Since no frame's
-timing depends on a value, every instant is computed before the loop; the loop computes the values.
+holds it (start = max(ready, bus idle), as :meth:`canloop.busconf.canbus.CanBusModel.transmit`). The measured and
+lqg actuators send ``Actuated(k, delay)`` when they write u(k), after their computation time: the bus takes it after
+Control k and before Measurement k + 1 when the write comes before t_(k+1), the order the event heap then keeps.
+Since no frame's timing depends on a value, every instant is computed before the loop; the loop computes the
+values.
 
 Per-row checks (a row that fails one is run again by the event engine, ``engine = "event"``): every reading and
 every u must be encodable in its frame (a diverging loop's are not: the event engine then drops the frame and
-the controller sees a gap), and Measurement k must reach the controller before t_(k+1) (else the event engine
-sends the next sample's frame first).
+the controller sees a gap), Measurement k must reach the controller before t_(k+1) (else the event engine
+sends the next sample's frame first), and, for the compensators whose actuator reports, u(k) must be written
+before t_(k+1) and its reported delay be within [0, h) (else the heap's order of the frames, or the node's
+handling of a report it does not take, is the event engine's).
 
 The maths is the nodes': :func:`canloop.nodes.identification.rls_update_batch`,
 :func:`~canloop.nodes.identification.project_gain_batch`, :func:`canloop.nodes.design.pole_placement_batch`,
-:func:`canloop.nodes.control_law.compute_batch` and :class:`canloop.plant.integrator.BatchIntegrator`, each the
-scalar function's operations in the scalar function's order over a leading batch dimension.
+:func:`canloop.nodes.control_law.compute_batch`, the measured compensator's
+:func:`canloop.nodes.compensation.measured_regressor_batch`, :func:`~canloop.nodes.compensation.fold_delay_batch`
+and :func:`~canloop.nodes.compensation.expected_model_batch`, the LQG's :func:`canloop.nodes.lqg.lqg_step_batch`,
+and :class:`canloop.plant.integrator.BatchIntegrator`, each the scalar function's operations in the scalar
+function's order over a leading batch dimension (the LQG's Gamma(tau) by :func:`canloop.plant.integrator.
+expm_stack` instead of scipy's expm, and its dot products as explicit sums: equal to rounding, not to the bit).
 """
 
 from __future__ import annotations
@@ -133,7 +141,9 @@ def _group_key(cfg: ExperimentConfig) -> tuple:
     """Rows that can share one lockstep: the same plant, h, length, model and design (array shapes and constants;
     the design by what :meth:`ExperimentConfig.design_spec` makes it of)."""
     loop = cfg.loop
-    return (loop.plant, loop.h, cfg.n_samples, cfg.model, loop.design, loop.extra_pole)
+    entry = cfg.compensation.entry
+    return (loop.plant, loop.h, cfg.n_samples, cfg.model, loop.design, loop.extra_pole, entry.batch_controller,
+            entry.info.reports_actuation)
 
 
 class _Lockstep:
@@ -150,70 +160,44 @@ class _Lockstep:
         from canloop.busconf.canbus import IFS_BITS, frame_bits
         from canloop.busconf.codec import default_codec
         from canloop.config.setup import LoopSetup
-        from canloop.nodes.control_law import compute_batch, limit_batch
-        from canloop.nodes.design import pole_placement_batch
-        from canloop.nodes.identification import project_gain_batch, rls_update_batch
         from canloop.plant.integrator import BatchIntegrator
         cfgs = self.configs
         N, first = len(cfgs), cfgs[0]
-        n, h, n_a = first.n_samples, first.h, first.plant.order
-        spec = first.design_spec()
+        n, h = first.n_samples, first.h
+        entry = first.compensation.entry
+        reports = entry.info.reports_actuation  # the same for every row of the group (_group_key)
         t_s = np.arange(n) * h
 
         # -- per row: the nodes as LoopSetup builds them (their initial state is read, not re-derived) -----------
         taus = np.empty((N, n))
         hold = np.full(N, np.nan)
-        init = {}
-        theta0, P0, low, high, has_rst0, rst0 = [], [], np.full(N, np.nan), np.full(N, np.nan), [], []
-        lam, trace_max, u_limit = np.empty(N), np.empty(N), np.full(N, np.inf)
         family_rows = _family_delays(cfgs, n, h, taus)
+        setups: list = []
         for i, cfg in enumerate(cfgs):
             if i in family_rows:  # drawn already, by family, all rows at once
-                setup = _Setup(buffer_s=None)
+                setup = _Setup(buffer_s=None, cfg=cfg)
             else:
                 setup = LoopSetup(cfg)
                 taus[i] = setup.taus
             if setup.buffer_s is not None:  # an actuator holding u(k) to t_k + d
                 hold[i] = setup.buffer_s
-            # what the controller's initial state depends on (ExperimentConfig.controller_settings, the buffer)
-            loop = cfg.loop  # the groups, not the flat shorthand (two lookups a name, for every row)
-            key = (cfg.compensation.name, cfg.model, loop.plant, loop.h, repr(loop.rls), loop.u_limit, setup.buffer_s)
-            if key not in init:
-                c = (LoopSetup(cfg) if isinstance(setup, _Setup) else setup).controller()
-                init[key] = (c.rls.theta_list(), c.rls.P, c.estimator.gain_bounds, c.rst, c.rls.settings)
-            th, P, bounds, rst, rls = init[key]
-            theta0.append(th)
-            P0.append(P)
-            if bounds is not None:
-                low[i], high[i] = bounds
-            has_rst0.append(rst is not None)
-            rst0.append(rst)
-            lam[i], trace_max[i] = rls.forgetting, rls.trace_max
-            if loop.u_limit is not None:
-                u_limit[i] = loop.u_limit
-        theta = np.array(theta0, float)
-        P = np.array(P0, float)
-        p = theta.shape[1]
-        nb = p - n_a
-        R = np.full((N, nb + 1), np.nan)
-        S = np.full((N, n_a + 1), np.nan)
-        T = np.full((N, len(spec.observer(nb, n_a))), np.nan)
-        has_design = np.array(has_rst0, bool)
-        for i, rst in enumerate(rst0):
-            if rst is not None:
-                R[i], S[i], T[i] = rst.R, rst.S, rst.T
+            setups.append(setup)
+        controller = _CONTROLLERS[entry.batch_controller](cfgs, setups)
 
         # -- every instant, before the loop (no frame's timing depends on a value) ----------------------------
         codec = default_codec()
-        meas, ctrl = codec.spec("Measurement"), codec.spec("Control")
+        meas, ctrl, report = codec.spec("Measurement"), codec.spec("Control"), codec.spec("Actuated")
         buses = [cfg.bus for cfg in cfgs]
         bit_s = np.array([1.0 / bus.bitrate_bps for bus in buses])
         dur_m = frame_bits(meas.dlc, False, "worst") * bit_s
         dur_c = frame_bits(ctrl.dlc, False, "worst") * bit_s
+        dur_r = frame_bits(report.dlc, False, "worst") * bit_s
         ifs = IFS_BITS * bit_s
         sensor_s = np.array([bus.timing.sensor_s for bus in buses])
         controller_s = np.array([bus.timing.controller_s for bus in buses])
         actuator_s = np.array([bus.timing.actuator_s for bus in buses])
+        due = np.where(np.isnan(hold)[:, None], taus, np.maximum(hold[:, None], taus))
+        t_due = t_s[None, :] + due
         t_mrx, t_crx = np.empty((N, n)), np.empty((N, n))
         idle = np.full(N, -np.inf)
         for k in range(n):
@@ -221,20 +205,31 @@ class _Lockstep:
             t_mrx[:, k], idle = end, end + ifs
             end = np.maximum(end + controller_s, idle) + dur_c
             t_crx[:, k], idle = end, end + ifs
+            if reports:  # Actuated(k) goes on the bus when u(k) is written, before sample k + 1 (checked below)
+                written = np.maximum(t_due[:, k], end + actuator_s)
+                end = np.maximum(written + actuator_s, idle) + dur_r
+                idle = end + ifs
         send_back = np.zeros(N, bool)
         send_back |= (t_mrx[:, :-1] >= t_s[None, 1:]).any(axis=1)  # the next sample's frame would go first
-        due = np.where(np.isnan(hold)[:, None], taus, np.maximum(hold[:, None], taus))
-        t_due = t_s[None, :] + due
         t_ready = t_crx + actuator_s[:, None]
         overrun = t_ready > t_due
         late = t_crx > t_s[None, :] + h
         t_apply = np.maximum(t_due, t_ready)
+        if reports:
+            # the event heap sends Actuated(k) at the write of u(k): before Measurement k + 1 only when the write
+            # comes before t_(k+1) (then no write is superseded, and every report reaches the controller before
+            # the next measurement); a row where one does not is sent back
+            send_back |= (t_apply[:, :-1] >= t_s[None, 1:]).any(axis=1)
         buffer_late = t_apply > t_s[None, :] + hold[:, None]  # BufferedActuator: written after t_k + d (NaN: none)
         later_min = np.minimum.accumulate(t_apply[:, ::-1], axis=1)[:, ::-1]  # min over samples >= j
         superseded = np.zeros((N, n), bool)
         superseded[:, :-1] = later_min[:, 1:] < t_apply[:, :-1]
         effective = ~superseded
         t_act = np.where(effective, t_apply, np.nan)
+        if reports:  # the delays the Actuated frames carry (Actuator.report), to the controller
+            reported, bad = _reported_delays(codec, t_apply - t_s[None, :], h)
+            send_back |= bad
+            send_back |= controller.take_reports(reported)
         # the input changes before each sample: slot s of step k holds the s-th sample j written in [t_(k-1), t_k)
         step_of = np.searchsorted(t_s, t_apply.ravel(), side="right").reshape(N, n)
         rows_j, js = np.nonzero(effective & (step_of < n))
@@ -270,14 +265,8 @@ class _Lockstep:
         ref = np.stack([references[cfg.loop.reference] for cfg in cfgs])
 
         plant = BatchIntegrator(first.plant, N)
-        depth = max(n_a, nb) + 3
-        y_hist, u_hist, r_hist = np.zeros((N, depth)), np.zeros((N, depth)), np.zeros((N, depth))
         y_true, u_k, pe = np.empty((N, n)), np.empty((N, n)), np.empty((N, n))
         plant_input = np.zeros((N, n))
-        theta_last = theta.copy()
-        saturated = np.zeros(N, np.int64)
-        refused = np.zeros(N, np.int64)
-        projected = np.zeros(N, np.int64)
         all_rows = np.arange(N)
         for k in range(n):
             for s in range(slots):  # the writes of u(j) before t_k, in time order (apply_at: integrate, then hold)
@@ -298,28 +287,8 @@ class _Lockstep:
                 y = y + 0.0
             y, bad = _carried(y, y_range)
             send_back |= bad
-            # the controller: identification (eqs. 20-21), the gain band, the design (eqs. 22-23), the law
-            phi = np.concatenate([y_hist[:, :n_a], u_hist[:, :nb]], axis=1)
-            pe[:, k], _ = rls_update_batch(theta, P, phi, y, lam, trace_max)
-            projected += project_gain_batch(theta, P, n_a, low, high)
-            R_new, S_new, T_new, ok = pole_placement_batch(theta, spec, n_a)
-            if ok.all():
-                R, S, T = R_new, S_new, T_new
-                has_design[:] = True
-            else:
-                refused += ~ok
-                R[ok], S[ok], T[ok] = R_new[ok], S_new[ok], T_new[ok]
-                has_design |= ok
-            r = ref[:, k]
-            u = compute_batch(R, S, T, has_design, y_hist, u_hist, r_hist, y, r)
-            u, clipped = limit_batch(u, u_limit)
-            saturated += clipped
-            for hist, value in ((y_hist, y), (u_hist, u), (r_hist, r)):
-                hist[:, 1:] = hist[:, :-1]
-                hist[:, 0] = value
+            u, pe[:, k] = controller.step(k, y, ref[:, k])
             u_k[:, k] = u
-            if k == n - 1:
-                theta_last = theta.copy()
             # the Control frame's u, and what the plant gets of it (PlantEffects.actuate)
             u, bad = _carried(u, u_range)
             send_back |= bad
@@ -329,21 +298,281 @@ class _Lockstep:
                 u = u * gain
             plant_input[:, k] = u + 0.0
 
+        theta_last, design_last = controller.theta(), controller.design_theta()
+        counts = controller.events()
         traces: list[BatchTrace | None] = []
         for i, cfg in enumerate(cfgs):
             if send_back[i]:
                 traces.append(None)
                 continue
             events = {}
-            for name, count in (("controller.saturated", saturated[i]), ("controller.design_refused", refused[i]),
-                                ("controller.gain_projected", projected[i]), ("actuator.overrun", overrun[i].sum()),
-                                ("actuator.late", late[i].sum()), ("actuator.superseded", superseded[i].sum()),
-                                ("actuator.buffer_late", buffer_late[i].sum())):
+            for name, count in [(name, c[i]) for name, c in counts] + [
+                    ("actuator.overrun", overrun[i].sum()), ("actuator.late", late[i].sum()),
+                    ("actuator.superseded", superseded[i].sum()), ("actuator.buffer_late", buffer_late[i].sum())]:
                 if count:
                     events[name] = int(count)
             traces.append(BatchTrace(cfg, t_s, ref[i], y_true[i], u_k[i], taus[i], t_act[i], pe[i], theta_last[i],
-                                     events, ise_sampled(t_s, ref[i] - y_true[i], h, cfg.loop.ise_window_s)))
+                                     events, ise_sampled(t_s, ref[i] - y_true[i], h, cfg.loop.ise_window_s),
+                                     design_last[i]))
         return traces
+
+
+class _History:
+    """The controller's past, newest first, as :class:`canloop.nodes.history.LoopHistory` holds it without gaps:
+    y(k-1), y(k-2), ..; u(k-1), ..; r(k-1), .. (zeros before the first sample: the plant at rest)."""
+
+    def __init__(self, N: int, depth: int) -> None:
+        self.y, self.u, self.r = np.zeros((N, depth)), np.zeros((N, depth)), np.zeros((N, depth))
+
+    def push(self, y: np.ndarray, u: np.ndarray, r: np.ndarray) -> None:
+        for hist, value in ((self.y, y), (self.u, u), (self.r, r)):
+            hist[:, 1:] = hist[:, :-1]
+            hist[:, 0] = value
+
+
+class _RstControllers:
+    """N :class:`canloop.nodes.controller.AdaptiveController` s of models 1 and 2 (compensators ``none`` and
+    ``buffered``): identification (eqs. 20-21), the gain band, the design (eqs. 22-23), the control law."""
+
+    def __init__(self, cfgs: list[ExperimentConfig], setups: list) -> None:
+        N, first = len(cfgs), cfgs[0]
+        self.n_a = n_a = first.plant.order
+        self.spec = spec = first.design_spec()
+        init = {}
+        theta0, P0, has_rst0, rst0 = [], [], [], []
+        self.low, self.high = np.full(N, np.nan), np.full(N, np.nan)
+        self.lam, self.trace_max, self.u_limit = np.empty(N), np.empty(N), np.full(N, np.inf)
+        for i, (cfg, setup) in enumerate(zip(cfgs, setups)):
+            # what the controller's initial state depends on (ExperimentConfig.controller_settings, the buffer)
+            loop = cfg.loop  # the groups, not the flat shorthand (two lookups a name, for every row)
+            key = self._init_key(cfg, setup)
+            if key not in init:
+                init[key] = self._initial(setup.controller())
+            th, P, bounds, rst, rls = init[key]
+            theta0.append(th)
+            P0.append(P)
+            if bounds is not None:
+                self.low[i], self.high[i] = bounds
+            has_rst0.append(rst is not None)
+            rst0.append(rst)
+            self.lam[i], self.trace_max[i] = rls.forgetting, rls.trace_max
+            if loop.u_limit is not None:
+                self.u_limit[i] = loop.u_limit
+        self.theta_ = np.array(theta0, float)
+        self.P = np.array(P0, float)
+        nb = self._design_size() - n_a
+        self.R = np.full((N, nb + 1), np.nan)
+        self.S = np.full((N, n_a + 1), np.nan)
+        self.T = np.full((N, len(spec.observer(nb, n_a))), np.nan)
+        self.has_design = np.array(has_rst0, bool)
+        for i, rst in enumerate(rst0):
+            if rst is not None:
+                self.R[i], self.S[i], self.T[i] = rst.R, rst.S, rst.T
+        self.history = _History(N, max(n_a, nb) + 3)
+        self.saturated = np.zeros(N, np.int64)
+        self.refused = np.zeros(N, np.int64)
+        self.projected = np.zeros(N, np.int64)
+        self.theta_last = self.theta_.copy()
+
+    def _init_key(self, cfg: ExperimentConfig, setup) -> tuple:
+        loop = cfg.loop
+        return (cfg.compensation.name, cfg.model, loop.plant, loop.h, repr(loop.rls), loop.u_limit, setup.buffer_s)
+
+    def _initial(self, c) -> tuple:
+        return c.rls.theta_list(), c.rls.P, c.estimator.gain_bounds, c.rst, c.rls.settings
+
+    def _design_size(self) -> int:
+        return self.theta_.shape[1]
+
+    def take_reports(self, reported: np.ndarray) -> np.ndarray:
+        """The delays the actuator reported (N, n); the rows whose reports this controller cannot take."""
+        return np.zeros(reported.shape[0], bool)
+
+    def identify(self, k: int, y: np.ndarray) -> np.ndarray:
+        from canloop.nodes.identification import project_gain_batch, rls_update_batch
+
+        h, n_a = self.history, self.n_a
+        phi = np.concatenate([h.y[:, :n_a], h.u[:, :self.theta_.shape[1] - n_a]], axis=1)
+        pe, _ = rls_update_batch(self.theta_, self.P, phi, y, self.lam, self.trace_max)
+        self.projected += project_gain_batch(self.theta_, self.P, n_a, self.low, self.high)
+        return pe
+
+    def design_model(self) -> np.ndarray:
+        return self.theta_
+
+    def step(self, k: int, y: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Sample k: the controller's u(k) (after u_limit) and its prediction error, from the measurement y."""
+        from canloop.nodes.control_law import compute_batch, limit_batch
+        from canloop.nodes.design import pole_placement_batch
+
+        pe = self.identify(k, y)
+        R_new, S_new, T_new, ok = pole_placement_batch(self.design_model(), self.spec, self.n_a)
+        if ok.all():
+            self.R, self.S, self.T = R_new, S_new, T_new
+            self.has_design[:] = True
+        else:
+            self.refused += ~ok
+            self.R[ok], self.S[ok], self.T[ok] = R_new[ok], S_new[ok], T_new[ok]
+            self.has_design |= ok
+        h = self.history
+        u = compute_batch(self.R, self.S, self.T, self.has_design, h.y, h.u, h.r, y, r)
+        u, clipped = limit_batch(u, self.u_limit)
+        self.saturated += clipped
+        h.push(y, u, r)
+        return u, pe
+
+    def theta(self) -> np.ndarray:
+        return self.theta_
+
+    def design_theta(self) -> np.ndarray:
+        return self.design_model()
+
+    def events(self) -> list[tuple[str, np.ndarray]]:
+        return [("controller.saturated", self.saturated), ("controller.design_refused", self.refused),
+                ("controller.gain_projected", self.projected)]
+
+
+class _MeasuredControllers(_RstControllers):
+    """N :class:`canloop.nodes.compensation.MeasuredDelayController` s: the RLS on the delay-dependent model one
+    sample behind, fed the reported delays (folded into the moments at Measurement k up to k - 2), model 2's
+    design for E[B(tau)] (eq. 23) and control law. Every report has reached the controller before the next
+    measurement (the rows where one would not are sent back), so no delay is unreported."""
+
+    def __init__(self, cfgs: list[ExperimentConfig], setups: list) -> None:
+        from canloop.plant.delay_dependence import BASIS_DEGREE
+
+        self.degree = BASIS_DEGREE
+        super().__init__(cfgs, setups)
+        self.weight = np.zeros(len(cfgs))
+        self.sums = np.zeros((len(cfgs), self.degree))
+        self.h = cfgs[0].h
+
+    def _initial(self, c) -> tuple:
+        if c.degree != self.degree:
+            raise NotImplementedError("the batch engine's measured compensator has the basis degree of "
+                                      "canloop.plant.delay_dependence")
+        return c.rls.theta_list(), c.rls.P, None, c.rst, c.rls.settings
+
+    def _design_size(self) -> int:
+        return 2 * self.n_a + 1  # model 2's [a_1..a_n, b_1..b_(n+1)], the design's model
+
+    def take_reports(self, reported: np.ndarray) -> np.ndarray:
+        self.reported = reported
+        return np.zeros(reported.shape[0], bool)
+
+    def identify(self, k: int, y: np.ndarray) -> np.ndarray:
+        from canloop.nodes.compensation import fold_delay_batch, measured_regressor_batch
+        from canloop.nodes.identification import rls_update_batch
+
+        n_a, h = self.n_a, self.history
+        if k >= 2:  # MeasuredDelayController.on_measurement: fold(k - 2)
+            fold_delay_batch(self.weight, self.sums, self.reported[:, k - 2], self.h, self.lam, self.degree)
+        if k == 0:  # nothing kept from a sample before: the identifier runs one sample behind
+            return np.full(y.shape, np.nan)
+        # y(k-1) with the regressor kept at sample k-1: y(k-2) .., u(k-2) .., tau_(k-2) .. (0 before the start)
+        tau_past = np.stack([self.reported[:, k - 2 - m] if k - 2 - m >= 0 else np.zeros(y.shape)
+                             for m in range(n_a)], axis=1)
+        phi = measured_regressor_batch(h.y[:, 1:], h.u[:, 1:], tau_past, self.h, self.degree, n_a)
+        pe, _ = rls_update_batch(self.theta_, self.P, phi, h.y[:, 0], self.lam, self.trace_max)
+        return pe
+
+    def design_model(self) -> np.ndarray:
+        from canloop.nodes.compensation import expected_model_batch
+
+        return expected_model_batch(self.theta_, self.weight, self.sums, self.degree, self.n_a)
+
+    def events(self) -> list[tuple[str, np.ndarray]]:
+        return [("controller.saturated", self.saturated), ("controller.design_refused", self.refused)]
+
+
+class _LqgControllers:
+    """N :class:`canloop.nodes.lqg.LQGController` s (:func:`canloop.nodes.lqg.lqg_step_batch`), each with its
+    own design (its delay's) and the Gamma(tau) of each reported delay; every report has reached the controller
+    before the next measurement (the rows where one would not are sent back)."""
+
+    def __init__(self, cfgs: list[ExperimentConfig], setups: list) -> None:
+        N, first = len(cfgs), cfgs[0]
+        designs, thetas = [], []
+        for cfg, setup in zip(cfgs, setups):
+            c = setup.controller()
+            designs.append(c.design)
+            thetas.append(c.design_theta())
+            if not c.design.reported:
+                raise NotImplementedError("the batch engine's lqg is the reported-delay design")
+        self.plant, self.h = first.plant, first.h
+        self.Phi, self.C = designs[0].Phi, designs[0].C  # the rows' common plant and h (_group_key)
+        self.K = np.stack([d.K for d in designs])
+        self.L = np.stack([d.L for d in designs])
+        self.M = np.array([d.M for d in designs], float)
+        self.x_ref = np.stack([d.x_ref for d in designs])
+        self.u_ref = np.array([d.u_ref for d in designs], float)
+        self.theta_ = np.array(thetas, float)
+        self.u_limit = np.array([np.inf if cfg.loop.u_limit is None else cfg.loop.u_limit for cfg in cfgs])
+        self.x = np.zeros((N, self.Phi.shape[0]))
+        self.u1, self.u2, self.z = np.zeros(N), np.zeros(N), np.zeros(N)
+        self.saturated = np.zeros(N, np.int64)
+
+    def take_reports(self, reported: np.ndarray) -> np.ndarray:
+        """Gamma_2, Gamma_3 of every reported delay (:func:`canloop.plant.model.fractional_delay_matrices`, by
+        :func:`canloop.plant.integrator.expm_stack`); a row with a delay the node would not take (one of a period or
+        more, after the frame's rounding) is sent back."""
+        from canloop.plant.integrator import expm_stack
+
+        N, n = reported.shape
+        whole = np.floor(reported / self.h + 1e-12)  # fractional_delay_matrices' d: 0 for a delay within the period
+        bad = (whole != 0).any(axis=1)
+        tau = np.where(whole == 0, reported, 0.0).ravel()
+        A, B, _ = self.plant.state_space
+        nx = A.shape[0]
+        Mx = np.zeros((nx + 1, nx + 1))
+        Mx[:nx, :nx], Mx[:nx, nx] = A, B
+        E_rest = expm_stack(Mx[None, :, :] * (self.h - tau)[:, None, None])  # eq. 16: zoh(A, B, h - tau)
+        E_tau = expm_stack(Mx[None, :, :] * tau[:, None, None])
+        G2 = E_rest[:, :nx, nx]
+        G3 = (E_rest[:, :nx, :nx] @ E_tau[:, :nx, nx, None])[:, :, 0]  # eq. 17
+        self.G2, self.G3 = G2.reshape(N, n, nx), G3.reshape(N, n, nx)
+        return bad
+
+    def step(self, k: int, y: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        from canloop.nodes.control_law import limit_batch
+        from canloop.nodes.lqg import lqg_step_batch
+
+        G2 = None if k == 0 else self.G2[:, k - 1]
+        G3 = None if k == 0 else self.G3[:, k - 1]
+        x_hat, u, err = lqg_step_batch(self.Phi, self.C, self.K, self.L, self.M, self.x_ref, self.u_ref, self.x,
+                                       self.u1, self.u2, self.z, G2, G3, y, r)
+        u, clipped = limit_batch(u, self.u_limit)
+        self.saturated += clipped
+        self.z = self.z + self.h * (r - y)
+        self.x, self.u2, self.u1 = x_hat, self.u1, u
+        return u, err
+
+    def theta(self) -> np.ndarray:
+        return self.theta_
+
+    def design_theta(self) -> np.ndarray:
+        return self.theta_
+
+    def events(self) -> list[tuple[str, np.ndarray]]:
+        return [("controller.saturated", self.saturated)]
+
+
+#: the batch controllers, by :attr:`canloop.config.compensators.CompensatorEntry.batch_controller`
+_CONTROLLERS = {"rst": _RstControllers, "measured": _MeasuredControllers, "lqg": _LqgControllers}
+
+
+def _reported_delays(codec, delays_s: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
+    """The delays the Actuated frames carry (:meth:`canloop.nodes.actuator.Actuator.report`: max(0, t - t_k)
+    rounded as cantools rounds the ``delay_s`` signal, :meth:`canloop.busconf.codec.FrameCodec.quantiser`), and the
+    rows with a report the controllers would not take (a delay not within [0, h) after the rounding)."""
+    sig = codec._compiled("Actuated").message.get_signal_by_name("delay_s")
+    if sig.is_float:
+        raise NotImplementedError("Actuated.delay_s: the batch engine carries an integer signal")
+    values = np.maximum(0.0, delays_s)
+    raw = np.round((values - sig.offset) / sig.scale)  # round half to even, as Python's round
+    carried = raw * sig.scale + sig.offset
+    bad = ~((carried >= 0.0) & (carried < h) & (carried <= sig.maximum)).all(axis=1)
+    return carried, bad
 
 
 @dataclass
@@ -361,6 +590,7 @@ class BatchTrace:
     theta: np.ndarray  # the estimate after the last sample
     events: dict
     ise_sampled: float
+    design_theta: np.ndarray | None = None  # the model the last design solved for (eq. 20/21 order)
 
     @property
     def tau_actual(self) -> np.ndarray:
@@ -425,6 +655,12 @@ class _Setup:
     """What the lockstep reads of a LoopSetup, for a row whose delays were drawn by :func:`_family_delays`."""
 
     buffer_s: float | None
+    cfg: ExperimentConfig
+
+    def controller(self):
+        from canloop.config.setup import LoopSetup
+
+        return LoopSetup(self.cfg).controller()
 
 
 def _family_delays(cfgs: list[ExperimentConfig], n: int, h: float, taus: np.ndarray) -> set[int]:
@@ -437,7 +673,9 @@ def _family_delays(cfgs: list[ExperimentConfig], n: int, h: float, taus: np.ndar
 
     by_spec: dict[str, list[int]] = {}
     for i, cfg in enumerate(cfgs):
-        if not cfg.compensation.entry.holds:  # a held actuator's d depends on the delays: its LoopSetup draws them
+        entry = cfg.compensation.entry
+        # a held actuator's d depends on the delays, a measured or lqg node checks them: its LoopSetup draws them
+        if not entry.holds and not entry.info.reports_actuation:
             seq = parse_delay(cfg.delay, h=None)
             if seq.kind == "family":
                 by_spec.setdefault(cfg.delay, []).append(i)

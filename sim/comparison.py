@@ -92,8 +92,9 @@ def run_block_with_cost(configs: list[ExperimentConfig], cost: bool = True) -> l
     with one_blas_thread():
         covered = [i for i, c in enumerate(configs) if covers(c)]
         for i, tr in zip(covered, simulate_batch([configs[i] for i in covered])):
-            if tr is not None:  # its final estimate is the design's model (the compensators it covers)
-                out[i] = _loop_run(tr.config, tr.ise_sampled, tr.y_true, tr.theta, tr.events, tr.tau_actual, cost)
+            if tr is not None:  # the model its last design solved for (the estimate, or E[B(tau)] when measured)
+                out[i] = _loop_run(tr.config, tr.ise_sampled, tr.y_true, tr.design_theta, tr.events, tr.tau_actual,
+                                     cost)
         for i, cfg in enumerate(configs):
             if out[i] is None:
                 out[i] = run_with_cost(cfg, cost)

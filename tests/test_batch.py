@@ -1,12 +1,12 @@
 """The batch engine (canloop.sim.batch) against the event engine (canloop.sim.loop.simulate), the reference.
 
 The verification sweep: 2000 rows drawn (seeded) over every axis the batch engine covers: the shipped loops (orders
-1 to 3, modal and non-modal plants), models 1 and 2, the compensators none and buffered, the paper's delay
-sequences, families, constants (below and above h), a trace file with delays beyond a period (superseded
-writes), the references, RLS and design settings, u_limit, node timings and bit rates (overruns), plant effects
-and two durations. Every row's ISE, final theta and y sequence must match the event engine's within 1e-9
-relative (the issue's bound; on this machine they are equal to the bit, see docs/batch.md), and its flags
-(diverged, overruns, every event count) must be identical.
+1 to 3, modal and non-modal plants), models 1 and 2, the compensators none, buffered, measured and lqg, the
+paper's delay sequences, families, constants (below and above h), a trace file with delays beyond a period
+(superseded writes), the references, RLS and design settings, u_limit, node timings and bit rates (overruns),
+plant effects and two durations. Every row's ISE, final theta, design model and y sequence must match the event
+engine's within 1e-9 relative (the issue's bound; on this machine they are equal to the bit but the lqg's u, see
+docs/batch.md), and its flags (diverged, overruns, every event count) must be identical.
 """
 
 from __future__ import annotations
@@ -57,10 +57,11 @@ def _verification_configs(n_rows: int, trace_path: Path) -> list[ExperimentConfi
     weights /= weights.sum()
     for i in range(n_rows):
         loop = loops[rng.choice(len(loops), p=weights)]
-        compensator = "buffered" if rng.random() < 0.2 else "none"
-        delay = str(rng.choice(delays_in_period if compensator == "buffered" else delays_any))
+        compensator = str(rng.choice(["none", "buffered", "measured", "lqg"], p=[0.6, 0.2, 0.1, 0.1]))
+        delay = str(rng.choice(delays_any if compensator == "none" else delays_in_period))
+        model = 2 if compensator in ("measured", "lqg") else int(rng.integers(1, 3))  # their own models: model 2's
         cfg = loop.experiment(
-            model=int(rng.integers(1, 3)), delay=delay, seed=int(rng.integers(0, 1000)), compensator=compensator,
+            model=model, delay=delay, seed=int(rng.integers(0, 1000)), compensator=compensator,
             reference=references[rng.integers(len(references))],
             rls=rls[rng.integers(len(rls))],
             extra_pole=float(rng.choice([0.0, 0.3])),
@@ -97,6 +98,7 @@ def test_the_verification_sweep_matches_the_event_engine(trace_file):
     sent_back = [cfg for cfg, tr in zip(configs, traces) if tr is None]
     compared = 0
     superseded = overruns = saturated = non_modal = 0
+    by_compensator: dict[str, int] = {}
     for cfg, tr in zip(configs, traces):
         if tr is None:
             continue
@@ -106,6 +108,7 @@ def test_the_verification_sweep_matches_the_event_engine(trace_file):
         assert _rel(tr.theta, ev.theta[-1]) <= RTOL, where
         assert _rel(tr.y_true, ev.y_true) <= RTOL, where
         assert _rel(tr.u, ev.u) <= RTOL, where
+        assert _rel(tr.design_theta, ev.design_theta) <= RTOL, where
         assert np.array_equal(tr.tau_injected, ev.tau_injected), where  # the same draws, to the bit
         assert np.array_equal(np.isnan(tr.t_act), np.isnan(ev.t_act)), where
         assert tr.events == ev.events, where
@@ -115,15 +118,22 @@ def test_the_verification_sweep_matches_the_event_engine(trace_file):
         assert (b["diverged"], b["overruns"], json.loads(b["events"])) == (
             e["diverged"], e["overruns"], json.loads(e["events"])), where
         compared += 1
+        by_compensator[cfg.compensator] = by_compensator.get(cfg.compensator, 0) + 1
         superseded += tr.events.get("actuator.superseded", 0) > 0
         overruns += tr.events.get("actuator.overrun", 0) > 0
         saturated += tr.events.get("controller.saturated", 0) > 0
         non_modal += cfg.plant.den[-1] == 0.0 or cfg.plant.order == 3
     # the sweep reaches what it is meant to: superseded writes, overruns, saturation; few rows sent back
     assert superseded and overruns and saturated and non_modal
+    assert min(by_compensator.get(name, 0) for name in ("none", "buffered", "measured", "lqg")) >= 100
     assert len(sent_back) < 0.05 * len(configs)
-    for cfg in sent_back:  # sent back because a value left what its frame carries: the event engine drops it
-        assert "bus.unencodable" in simulate(cfg).events
+    for cfg in sent_back:
+        ev = simulate(cfg)
+        # sent back because a value left what its frame carries (the event engine drops it), or, for the
+        # compensators whose actuator reports, because a write came at or after the next sample (superseded: NaN)
+        late_write = not np.all(ev.t_act[:-1] < ev.t[1:])
+        assert "bus.unencodable" in ev.events or (cfg.compensation.entry.info.reports_actuation and late_write), (
+            f"{cfg.plant} {cfg.compensator} {cfg.delay} seed {cfg.seed}")
     assert compared + len(sent_back) == len(configs)
 
 
@@ -160,7 +170,6 @@ def test_every_configuration_field_is_modelled_or_left_to_the_event_engine():
     ({"watchdog": WatchdogSettings()}, "the watchdog"),
     ({"controller_restarts": ((10.0, 11.0),)}, "controller restarts"),
     ({"acknowledge": True}, "acknowledged inputs"),
-    ({"compensator": "measured"}, "compensator measured"),
     ({"effects": PlantEffects(packet_loss_rate=0.05)}, "packet loss"),
     ({"effects": PlantEffects(load_step_time_s=20.0, load_step_magnitude=0.5)}, "load step"),
     ({"ise_definition": "continuous"}, "continuous ISE"),
@@ -236,3 +245,74 @@ def test_control_law_of_a_batch_is_the_scalar_law_to_the_bit():
                       arr(history.r), arr(y), arr(r))
     u, clipped = limit_batch(u, arr(0.5))
     assert u[0] == u_scalar and clipped[0] == (law.events["saturated"] == 1)
+
+
+def test_the_measured_compensators_maths_of_a_batch_of_one_is_the_scalar_maths_to_the_bit():
+    from canloop.nodes.compensation import (delay_moments, expected_model, expected_model_batch, fold_delay_batch,
+                                            measured_regressor, measured_regressor_batch)
+
+    rng = np.random.default_rng(11)
+    h, lam = 0.2, 0.99
+    for n_a in (1, 2, 3):
+        p = 2 * n_a + 3 * n_a
+        weight, sums, delays = np.zeros(1), np.zeros((1, 3)), []
+        for _ in range(50):
+            y_past, u_past = rng.normal(size=n_a), rng.normal(size=n_a + 1)
+            tau_past = rng.uniform(0, h, size=n_a)
+            phi = measured_regressor(list(y_past), list(u_past), list(tau_past), h, 3, n_a)
+            phi_b = measured_regressor_batch(y_past[None], u_past[None], tau_past[None], h, 3, n_a)
+            assert phi_b.shape == (1, p) and phi_b[0].tolist() == phi
+            tau = float(rng.uniform(0, h))
+            delays.append(tau)
+            fold_delay_batch(weight, sums, np.array([tau]), h, np.array([lam]), 3)
+            theta = rng.normal(size=p)
+            model = expected_model(list(theta), delay_moments(delays, h, lam), 3, n_a)
+            assert expected_model_batch(theta[None], weight, sums, 3, n_a)[0].tolist() == model
+        # no delay folded in yet: E[s^j] = 0, B = B0 with b_(n+1) = 0
+        theta = rng.normal(size=p)
+        assert (expected_model_batch(theta[None], np.zeros(1), np.zeros((1, 3)), 3, n_a)[0].tolist()
+                == expected_model(list(theta), [0.0] * 3, 3, n_a))
+
+
+def test_the_lqg_step_of_a_batch_of_one_is_the_scalar_controllers_to_rounding():
+    from canloop.busconf.messages import Actuated, Measurement
+    from canloop.config.setup import LoopSetup
+    from canloop.nodes.lqg import lqg_step_batch
+
+    cfg = ExperimentConfig(compensator="lqg", delay="rd75", seed=3)
+    node = LoopSetup(cfg).controller()
+    d = node.design
+    rng = np.random.default_rng(4)
+    x, u1, u2, z = np.zeros((1, d.nx)), np.zeros(1), np.zeros(1), np.zeros(1)
+    for k in range(40):
+        y, r = float(rng.normal()), 1.0
+        G = None
+        if k:  # the delay of sample k - 1, reported as the node would hear it
+            tau = float(rng.uniform(0, cfg.h))
+            node.on_actuated(Actuated(k - 1, tau, 0))
+            G = node.delays[k - 1]
+        c = node.on_measurement(Measurement(k, y))
+        x_hat, u, err = lqg_step_batch(d.Phi, d.C, d.K[None], d.L[None], np.array([d.M]), d.x_ref[None],
+                                       np.array([d.u_ref]), x, u1, u2, z, None if G is None else G[0][None],
+                                       None if G is None else G[1][None], np.array([y]), np.array([r]))
+        # numpy's dot of one row and the explicit left-to-right sums agree to rounding (module docstring)
+        assert np.allclose(x_hat[0], node.x_filtered, rtol=1e-13, atol=1e-15)
+        assert u[0] == pytest.approx(c.u, rel=1e-13, abs=1e-15) and err[0] == pytest.approx(node.last_error,
+                                                                                           rel=1e-9, abs=1e-14)
+        x, u2, u1, z = x_hat, u1, np.array([c.u]), z + cfg.h * (r - y)
+
+
+def test_the_reported_delays_are_rounded_as_the_actuated_frame_carries_them():
+    from canloop.busconf.codec import default_codec, quantiser
+    from canloop.sim.batch import _reported_delays
+
+    rng = np.random.default_rng(8)
+    h = 0.2
+    delays = np.concatenate([rng.uniform(0, h, 20000), rng.integers(0, 200000, 2000) * 1e-6 + 0.5e-6,
+                             [0.0, -1e-9, h - 1e-7, h - 4e-7, 2.5e-6, 3.5e-6]])
+    quantise = quantiser("Actuated", "delay_s")
+    carried, bad = _reported_delays(default_codec(), delays[None, :], h)
+    scalar = [quantise(max(0.0, float(v))) for v in delays]
+    assert carried[0].tolist() == scalar and not bad[0] and all(0.0 <= v < h for v in scalar)
+    late = np.array([[0.05, h + 1e-3], [0.05, 0.1]])  # a delay of a period or more: the nodes do not take it
+    assert _reported_delays(default_codec(), late, h)[1].tolist() == [True, False]
