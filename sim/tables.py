@@ -93,7 +93,9 @@ def improvement_ci(ise1: list[float], ise2: list[float], ise_ref: float, n_boot:
         return point, point, point
     rng = np.random.default_rng(12345)
     idx = rng.integers(0, a.size, (n_boot, a.size))
-    boot = [improvement_pct(float(a[i].mean()), float(b[i].mean()), ise_ref) for i in idx]
+    # every resample's mean at once: numpy reduces each row of the stack as it reduces that row alone (the same
+    # pairwise sum), so the numbers are the ones a mean per resample gave, in a tenth of the time
+    boot = [improvement_pct(float(ma), float(mb), ise_ref) for ma, mb in zip(a[idx].mean(axis=1), b[idx].mean(axis=1))]
     lo, hi = np.nanpercentile(boot, [2.5, 97.5])
     return point, float(lo), float(hi)
 

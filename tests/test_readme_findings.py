@@ -398,3 +398,16 @@ def test_process_flood_at_the_bus_rate_costs_no_frame():
     assert d["frames"]["lost"] == 0 and d["sequence_gaps"] == 0, d
     # the flood's frames are valid Interference frames: traffic for nobody in the loop, neither applied nor rejected
     assert d["frames"]["rejected"] == 0 and d["actuator_rejected"] == {}
+
+
+def test_the_bootstrap_interval_is_the_one_of_a_mean_per_resample_to_the_bit():
+    # the interval as improvement_ci computed it before its means were taken all at once (one mean per resample,
+    # the same fixed resampling seed): the published intervals must not move by a bit
+    rng = np.random.default_rng(3)
+    for n in (2, 10, 30):
+        a, b = rng.gamma(4.0, 2.0, n), rng.gamma(4.0, 1.7, n)
+        idx = np.random.default_rng(12345).integers(0, n, (2000, n))
+        boot = [improvement_pct(float(a[i].mean()), float(b[i].mean()), 5.0) for i in idx]
+        lo, hi = np.nanpercentile(boot, [2.5, 97.5])
+        assert improvement_ci(list(a), list(b), 5.0) == (improvement_pct(float(a.mean()), float(b.mean()), 5.0),
+                                                         float(lo), float(hi))
