@@ -130,8 +130,9 @@ def test_the_verification_sweep_matches_the_event_engine(trace_file):
     for cfg in sent_back:
         ev = simulate(cfg)
         # sent back because a value left what its frame carries (the event engine drops it), or, for the
-        # compensators whose actuator reports, because a write came at or after the next sample (superseded: NaN)
-        late_write = not np.all(ev.t_act[:-1] < ev.t[1:])
+        # compensators whose actuator reports, because a write came at or after the next sample (superseded: NaN),
+        # or the last one a period or more (to the frame's microsecond) after its sample
+        late_write = not (np.all(ev.t_act[:-1] < ev.t[1:]) and ev.t_act[-1] - ev.t[-1] < cfg.h - 1e-6)
         assert "bus.unencodable" in ev.events or (cfg.compensation.entry.info.reports_actuation and late_write), (
             f"{cfg.plant} {cfg.compensator} {cfg.delay} seed {cfg.seed}")
     assert compared + len(sent_back) == len(configs)
@@ -188,6 +189,20 @@ def test_a_diverging_row_is_sent_back_to_the_event_engine():
     assert covers(cfg) and simulate_batch([cfg]) == [None]
     row = run_block([cfg])[0]
     assert row["engine"] == "event" and "bus.unencodable" in json.loads(row["events"])
+
+
+def test_a_reporting_row_whose_write_comes_after_the_next_sample_is_sent_back():
+    # the controller's 0.34 s (beyond h = 0.33 s) puts every write after t_(k+1): the event heap then sends
+    # Measurement k + 1 before Actuated(k), an order the batch engine does not model (the lqg refuses such a loop:
+    # its design holds the loop's own delay within the period)
+    late = ExperimentConfig(model=2, compensator="measured", delay="rd75", seed=2,
+                            timing=NodeTiming(controller_s=0.34), duration_s=10.0)
+    on_time = replace(late, timing=NodeTiming(controller_s=0.01))
+    assert covers(late) and simulate_batch([late]) == [None]
+    assert simulate_batch([on_time])[0] is not None
+    rows = run_block([late, on_time])
+    assert [row["engine"] for row in rows] == ["event", "batch"]
+    assert rows[0]["ise"] == run_experiment(late)["ise"]
 
 
 # -- the node maths with a batch of one: the scalar functions' bits ----------------------------------------------
