@@ -49,36 +49,45 @@ def _distribution(spec: str, h: float):
 def run_with_cost(cfg: ExperimentConfig, cost: bool = True) -> LoopRun:
     """One adaptive run on the event engine, and (``cost``) the analytic E[ISE] of the controller its final estimate
     designs."""
+    return _with_costs([_event_run(cfg)], cost)[0]
+
+
+def _event_run(cfg: ExperimentConfig) -> tuple:
     from canloop.sim.loop import simulate
 
     tr = simulate(cfg)
-    return _loop_run(cfg, float(tr.ise), tr.y_true, tr.design_theta, tr.events, tr.tau_actual, cost)
+    return cfg, float(tr.ise), tr.y_true, tr.design_theta, tr.events, tr.tau_actual
 
 
-def _loop_run(cfg: ExperimentConfig, ise: float, y_true: np.ndarray, design_theta, events: dict, tau: np.ndarray,
-              cost: bool) -> LoopRun:
-    """A run's :class:`LoopRun` from what either engine gives of it: its ISE, y, the model its last design solved
-    for, its events and actual delays."""
+def _with_costs(runs: list[tuple], cost: bool) -> list[LoopRun]:
+    """The :class:`LoopRun` of each run, (cfg, ISE, y, the model its last design solved for, events, actual
+    delays) from either engine, with (``cost``) the analytic E[ISE] of each converged controller, frozen: those of
+    all the runs together (:func:`canloop.sim.cost.frozen_expected_ises`)."""
     from canloop.config.experiment import diverged
     from canloop.config.setup import LoopSetup, natural_delay_s
     from canloop.nodes.design import DesignRefused, pole_placement
-    from canloop.sim.cost import frozen_expected_ise, held_distribution
+    from canloop.sim.cost import frozen_expected_ises, held_distribution
 
-    lost = diverged(y_true, cfg.reference)  # as Trace.summary says it
-    expected = None
-    if cost and not lost:
+    lost = [diverged(y_true, cfg.reference) for cfg, _, y_true, *_ in runs]  # as Trace.summary says it
+    requests, asked = [], []
+    for i, (cfg, _, _, design_theta, _, _) in enumerate(runs):
+        if not cost or lost[i]:
+            continue
+        try:
+            rst = pole_placement(design_theta, cfg.design_spec(), cfg.plant.order)
+        except DesignRefused:
+            continue
         # the delay the plant sees: the sequence's, never below the loop's own (computation and two frames: the
         # reference row's 1.9 ms), held to d under the buffer
         hold = LoopSetup(cfg).buffer_s if cfg.compensation.entry.holds else None
         floor = hold if hold is not None else natural_delay_s(cfg)
-        delays = held_distribution(_distribution(cfg.delay, cfg.h), floor)
-        try:
-            rst = pole_placement(design_theta, cfg.design_spec(), cfg.plant.order)
-        except DesignRefused:
-            rst = None
-        if rst is not None:
-            expected = frozen_expected_ise(rst, delays, cfg)
-    return LoopRun(ise, lost, expected, int(events.get("actuator.buffer_late", 0)), float(np.nanmean(tau)))
+        requests.append((rst, held_distribution(_distribution(cfg.delay, cfg.h), floor), cfg))
+        asked.append(i)
+    expected: list[float | None] = [None] * len(runs)
+    for i, value in zip(asked, frozen_expected_ises(requests)):
+        expected[i] = value
+    return [LoopRun(ise, lost[i], expected[i], int(events.get("actuator.buffer_late", 0)), float(np.nanmean(tau)))
+            for i, (_, ise, _, _, events, tau) in enumerate(runs)]
 
 
 def run_block_with_cost(configs: list[ExperimentConfig], cost: bool = True) -> list[LoopRun]:
@@ -88,17 +97,16 @@ def run_block_with_cost(configs: list[ExperimentConfig], cost: bool = True) -> l
     from canloop.blas import one_blas_thread
     from canloop.sim.batch import covers, simulate_batch
 
-    out: list[LoopRun | None] = [None] * len(configs)
+    runs: list[tuple | None] = [None] * len(configs)
     with one_blas_thread():
         covered = [i for i, c in enumerate(configs) if covers(c)]
         for i, tr in zip(covered, simulate_batch([configs[i] for i in covered])):
             if tr is not None:  # the model its last design solved for (the estimate, or E[B(tau)] when measured)
-                out[i] = _loop_run(tr.config, tr.ise_sampled, tr.y_true, tr.design_theta, tr.events, tr.tau_actual,
-                                     cost)
+                runs[i] = (tr.config, tr.ise_sampled, tr.y_true, tr.design_theta, tr.events, tr.tau_actual)
         for i, cfg in enumerate(configs):
-            if out[i] is None:
-                out[i] = run_with_cost(cfg, cost)
-    return out  # type: ignore[return-value]
+            if runs[i] is None:
+                runs[i] = _event_run(cfg)
+        return _with_costs(runs, cost)  # type: ignore[arg-type]
 
 
 def compensator_table(seeds: int = 30, base: ExperimentConfig | None = None, delays=paper.DELAY_NAMES,

@@ -218,34 +218,52 @@ def spectral_radius(loop: JumpLinearLoop) -> float:
 def expected_ise(loop: JumpLinearLoop, cfg: ExperimentConfig) -> float:
     """E[ISE] of the loop from rest under cfg's reference, window, h and duration (no noise): the mean and second
     moment's recursions of the module docstring, the second moment's homogeneous part as one product with
-    :func:`moment_operator`."""
-    n = loop.A.shape[1]
-    p, A, b = loop.probabilities, loop.A, loop.b
-    EA = np.tensordot(p, A, axes=1)
-    Eb = p @ b
-    K = moment_operator(loop)
+    :func:`moment_operator` (:func:`expected_ises` of one loop)."""
+    return expected_ises([loop], cfg)[0]
+
+
+def expected_ises(loops: list[JumpLinearLoop], cfg: ExperimentConfig) -> list[float]:
+    """:func:`expected_ise` of each of ``loops`` under one experiment ``cfg``: the loops of one state size
+    propagated together, each step one stacked product per moment (a table's hundreds of frozen controllers cost
+    about a third of one at a time)."""
+    out: list[float] = [math.nan] * len(loops)
+    by_size: dict[int, list[int]] = {}
+    for i, loop in enumerate(loops):
+        by_size.setdefault(loop.A.shape[1], []).append(i)
+    for rows in by_size.values():
+        for i, value in zip(rows, _expected_ises_of_one_size([loops[i] for i in rows], cfg)):
+            out[i] = float(value)
+    return out
+
+
+def _expected_ises_of_one_size(loops: list[JumpLinearLoop], cfg: ExperimentConfig) -> np.ndarray:
+    N, n = len(loops), loops[0].A.shape[1]
+    EA = np.stack([np.tensordot(loop.probabilities, loop.A, axes=1) for loop in loops])
+    Eb = np.stack([loop.probabilities @ loop.b for loop in loops])
+    K = np.stack([moment_operator(loop) for loop in loops])
     # sum_i p_i b_i (A_i m)' = X m with X[a, c, d] = sum_i p_i b_i[a] A_i[c, d]
-    X = ((p[:, None] * b).T @ A.reshape(A.shape[0], n * n)).reshape(n * n, n)
-    Ebb = (b.T @ (p[:, None] * b)).reshape(-1)
-    cc = np.outer(loop.c, loop.c).reshape(-1)  # c P c' = cc . vec P
-    m = np.zeros(n)
-    P = np.zeros(n * n)
+    X = np.stack([((loop.probabilities[:, None] * loop.b).T @ loop.A.reshape(loop.A.shape[0], n * n))
+                  .reshape(n * n, n) for loop in loops])
+    Ebb = np.stack([(loop.b.T @ (loop.probabilities[:, None] * loop.b)).reshape(-1) for loop in loops])
+    c = np.stack([loop.c for loop in loops])
+    cc = np.stack([np.outer(loop.c, loop.c).reshape(-1) for loop in loops])  # c P c' = cc . vec P
+    m = np.zeros((N, n))
+    P = np.zeros((N, n * n))
     t = np.arange(cfg.n_samples) * cfg.h
     r_all = cfg.reference.values(t)
     lo, hi = cfg.ise_window_s
-    total = 0.0
-    c = loop.c
+    total = np.zeros(N)
     for k in range(cfg.n_samples):
         r = float(r_all[k])
         if lo - 1e-9 <= t[k] <= hi + 1e-9:
-            total += r * r - 2.0 * r * float(c @ m) + float(cc @ P)
-        cross = (X @ m).reshape(n, n) * r
-        P_next = K @ P
-        P_next += (cross + cross.T).reshape(-1)
+            total += r * r - 2.0 * r * np.einsum("ia,ia->i", c, m) + np.einsum("ia,ia->i", cc, P)
+        cross = np.einsum("iab,ib->ia", X, m).reshape(N, n, n) * r
+        P_next = np.einsum("iab,ib->ia", K, P)
+        P_next += (cross + cross.transpose(0, 2, 1)).reshape(N, n * n)
         P_next += Ebb * (r * r)
-        m = EA @ m + Eb * r
+        m = np.einsum("iab,ib->ia", EA, m) + Eb * r
         P = P_next
-    return float(cfg.h * total)
+    return cfg.h * total
 
 
 def stationary_moment(loop: JumpLinearLoop, process_noise: float, measurement_noise: float) -> np.ndarray | None:
@@ -322,15 +340,33 @@ _NO_COST = {"J": None, "E_y2": None, "E_u2": None, "E_z2": None}
 def frozen_expected_ise(rst: RST, delays: DelayDistribution, cfg: ExperimentConfig) -> float | None:
     """:func:`analytic_cost`'s ``expected_ise`` alone (None when the loop is not mean-square stable), computed once
     per distinct controller, distribution and experiment (the seeds of a delay whose runs converge to one design,
-    the LQG's, share it)."""
-    key = (tuple(rst.R), tuple(rst.S), tuple(rst.T), tuple(delays.values_s), tuple(delays.probabilities),
-           cfg.plant, cfg.h, cfg.n_samples, cfg.reference, tuple(cfg.ise_window_s))  # all that the cost reads
-    if key not in _FROZEN_COSTS:
-        if len(_FROZEN_COSTS) >= FROZEN_COSTS_KEPT:
-            _FROZEN_COSTS.clear()
+    the LQG's, share it): :func:`frozen_expected_ises` of one."""
+    return frozen_expected_ises([(rst, delays, cfg)])[0]
+
+
+def frozen_expected_ises(requests: list[tuple[RST, DelayDistribution, ExperimentConfig]]) -> list[float | None]:
+    """:func:`frozen_expected_ise` of each (rst, delays, cfg): the distinct ones not computed yet in this process,
+    those of one experiment together (:func:`expected_ises`)."""
+    keys = [(tuple(rst.R), tuple(rst.S), tuple(rst.T), tuple(delays.values_s), tuple(delays.probabilities),
+             cfg.plant, cfg.h, cfg.n_samples, cfg.reference, tuple(cfg.ise_window_s))  # all that the cost reads
+            for rst, delays, cfg in requests]
+    if len(_FROZEN_COSTS) + len(keys) > FROZEN_COSTS_KEPT:
+        _FROZEN_COSTS.clear()
+    todo: dict[tuple, tuple[list, ExperimentConfig]] = {}  # the experiment's part of the key -> (keys, its cfg)
+    loops: dict[tuple, JumpLinearLoop] = {}
+    for key, (rst, delays, cfg) in zip(keys, requests):
+        if key in _FROZEN_COSTS or key in loops:
+            continue
         loop = closed_loop(cfg.plant, cfg.h, rst, delays)
-        _FROZEN_COSTS[key] = expected_ise(loop, cfg) if spectral_radius(loop) < 1.0 else None
-    return _FROZEN_COSTS[key]
+        if spectral_radius(loop) < 1.0:
+            loops[key] = loop
+            todo.setdefault(key[6:], ([], cfg))[0].append(key)
+        else:
+            _FROZEN_COSTS[key] = None
+    for group, cfg in todo.values():
+        for key, value in zip(group, expected_ises([loops[key] for key in group], cfg)):
+            _FROZEN_COSTS[key] = value
+    return [_FROZEN_COSTS[key] for key in keys]
 
 
 #: frozen_expected_ise's results kept in a process (a few hundred bytes each)
