@@ -250,11 +250,38 @@ def _loop_ise(sel, causes, minor, est_all, nuisance) -> None:
 def _alternative(sel, named, final):
     """Without t_act, the other explanation of inputs that switch late by varying amounts, when the record does
     not tell the two apart: a varying delay against a constant delay with lost updates (delays of d or d + h). Its
-    fit when, by the rule's own thresholds, it is neither detectably worse (its BIC at most ``BIC_MARGIN`` above
-    the named set's) nor visibly different on held-out data (within ``FIT_GAIN_MIN`` points), else None:
-    {causes, delta_bic (its BIC - the named set's), heldout_fit_pct, estimates, intervals, why}."""
+    fit when :func:`.selection.undecided` says the record cannot choose between them (by the rule's own
+    thresholds, alike on both counts; or its two criteria, the BIC and the held-out fit, pointing opposite ways, so
+    that neither would be swapped for the other, the varying delay having the lower BIC), else None: {causes, delta_bic (its BIC - the named set's),
+    heldout_fit_pct, estimates, intervals, why}."""
     from .intervals import estimates, intervals
-    from .selection import BIC_MARGIN, FIT_GAIN_MIN, MAX_CAUSES
+    from .selection import BIC_MARGIN, FIT_GAIN_MIN, undecided
+
+    fit = _alternative_fit(sel, named, final)
+    if fit is None:
+        return None
+    alt, ev, d, held, held_named = fit
+    how = undecided(d, held, held_named, "fractional_delay" in alt)
+    if how is None:
+        return None
+    if how == "alike":
+        why = (f"the record does not tell them apart: BIC {d:+.1f} against the named causes (not detectably worse, "
+               f"margin {BIC_MARGIN:g}), held-out fit {held - held_named:+.2f} points (within {FIT_GAIN_MIN:g})")
+    else:
+        better, worse = ("lower", "worse") if d < 0 else ("higher", "better")
+        why = (f"the record does not decide between them: a {better} BIC ({d:+.1f}) but a held-out fit "
+               f"{abs(held - held_named):.2f} points {worse} than the named causes' (the swap rule's thresholds, "
+               f"{FIT_GAIN_MIN:g} point), so neither is better on both counts")
+    return {"causes": alt, "delta_bic": d, "heldout_fit_pct": held,
+            "estimates": estimates(sel.ctx, ev), "intervals": intervals(sel.ctx, ev),
+            "why": why + "; without t_act a varying delay and a constant delay with lost updates both make the input "
+                         "switch late"}
+
+
+def _alternative_fit(sel, named, final):
+    """The other explanation of late switching fitted beside the named set (:func:`_alternative`): (its causes,
+    its fit, its BIC - the named set's, its held-out fit, the named set's), or None when there is none to fit."""
+    from .selection import MAX_CAUSES
 
     if sel.t_act is not None:
         return None
@@ -269,16 +296,7 @@ def _alternative(sel, named, final):
     if len(alt) > MAX_CAUSES or not sel.allowed(alt) or not all(c in sel.candidates for c in alt):
         return None
     ev = sel.fit_set(alt, start=start if start is not None and set(start.causes) == set(alt) else None)
-    d = sel.bic(ev) - sel.bic(final)
-    held, held_named = sel.heldout(alt)["fit_pct"], sel.heldout(named)["fit_pct"]
-    if d > BIC_MARGIN or abs(held - held_named) >= FIT_GAIN_MIN:
-        return None
-    return {"causes": alt, "delta_bic": d, "heldout_fit_pct": held,
-            "estimates": estimates(sel.ctx, ev), "intervals": intervals(sel.ctx, ev),
-            "why": f"the record does not tell them apart: BIC {d:+.1f} against the named causes (not detectably worse, "
-                   f"margin {BIC_MARGIN:g}), held-out fit {held - held_named:+.2f} points (within {FIT_GAIN_MIN:g}); "
-                   "without t_act a varying delay and a constant delay with lost updates both make the input switch "
-                   "late"}
+    return alt, ev, sel.bic(ev) - sel.bic(final), sel.heldout(alt)["fit_pct"], sel.heldout(named)["fit_pct"]
 
 
 def _on_the_grid(record, plant, h_override, notes):

@@ -1,8 +1,9 @@
 """``canloop diagnose --html FILE``: the diagnosis as one self-contained HTML page.
 
 One file a browser opens without a network or a second file: the figures of :mod:`.plots` embedded as
-PNG data URIs, the named causes in order of their gain with their estimates and 95 % intervals, the minor
-effects and why they are not named, the ranking of every cause alone, the held-out gain (over the nominal model
+PNG data URIs, the named causes in order of their gain with their estimates and 95 % intervals, the other
+explanation the record cannot tell from them (``alternative``), the minor effects and why they are not named, the
+ranking of every cause alone, the held-out gain (over the nominal model
 and over each single-cause model) and the control gain, the selection rule with its thresholds, and the notes.
 Written to a temporary file beside the target and renamed into place, so a failure leaves nothing behind.
 """
@@ -80,6 +81,14 @@ def render_html(report: dict, arrays: dict) -> str:
                        f"<td class=num>{_num(r['gain'], '+.2f')}</td></tr>")
         out.append("</table>")
         out.append(f"<p>Extended model: {_e(report['extended']['model'])}</p>")
+    alt = report.get("alternative")
+    if alt:
+        out.append(f"<h2>As well explained by: {_e(' + '.join(alt['causes']))}</h2><p>{_e(alt['why'])}.</p>"
+                   "<table><tr><th>cause</th><th>estimate [95 % interval]</th></tr>")
+        for c in alt["causes"]:
+            out.append(f"<tr><td>{_e(c)}</td><td>{_estimate_cells(alt['estimates'][c], alt['intervals'][c])}</td></tr>")
+        out.append(f"</table><p>Held-out simulation fit {_num(alt['heldout_fit_pct'], '.2f')} %, BIC "
+                   f"{_num(alt['delta_bic'], '+.1f')} against the named causes.</p>")
     if report["minor"]:
         out.append("<h2>Minor: detectable, not named</h2><table><tr><th>effect</th><th>estimate [95 % interval]"
                    "</th><th>delta BIC</th><th>held-out gain (points)</th><th>ISE change (%)</th><th>why not named"

@@ -354,6 +354,26 @@ class Selection:
         return best
 
 
+def undecided(delta_bic: float, heldout_alt_pct: float, heldout_named_pct: float,
+              alternative_varies: bool) -> str | None:
+    """Whether a record cannot choose between the named set and the other explanation of late switching, blind
+    (``delta_bic``: the alternative's BIC minus the named set's; the held-out fits of each; ``alternative_varies``:
+    the alternative is the one with the varying delay). "alike" when, by the rule's own thresholds, the alternative
+    is neither detectably worse (delta BIC <= BIC_MARGIN) nor visibly different on held-out data (within
+    FIT_GAIN_MIN points). "opposite" when neither is better than the other by the swap rule
+    (:meth:`Selection._better`: a lower BIC and a held-out fit not FIT_GAIN_MIN points worse), the two criteria
+    pointing opposite ways, except where the alternative's only advantage is a better held-out fit than a varying
+    delay's: that prediction uses the varying delay's mean alone and so disfavours it by construction, and is no
+    evidence against it. None when one of them is better. No threshold of its own."""
+    if delta_bic <= BIC_MARGIN and abs(heldout_alt_pct - heldout_named_pct) < FIT_GAIN_MIN:
+        return "alike"
+    alt_better = delta_bic < 0 and heldout_alt_pct > heldout_named_pct - FIT_GAIN_MIN
+    named_better = delta_bic > 0 and heldout_named_pct > heldout_alt_pct - FIT_GAIN_MIN
+    if alt_better or named_better or (delta_bic > 0 and not alternative_varies):
+        return None
+    return "opposite"
+
+
 def controls(ise, gain_fit) -> bool:
     """A cause that matters for the loop: its ISE change is at least ISE_CHANGE_MIN % in magnitude, and it does
     not predict held-out data visibly worse than the model without it (by FIT_GAIN_MIN points or more): a model

@@ -252,3 +252,45 @@ def test_html_to_a_missing_folder_is_one_line_exit_2(tmp_path, capsys):
     code = main(["diagnose", str(blind(tmp_path, case)), "--html", str(tmp_path / "no" / "r.html")])
     _, err = capsys.readouterr()
     assert code == 2 and "does not exist" in err and len(err.strip().splitlines()) == 1
+
+
+# --- two explanations of late switching: reported both when the record cannot choose -------------------------
+@pytest.mark.parametrize("delta_bic,held_alt,held_named,varies,expected", [
+    (5.0, 90.0, 90.5, True, "alike"),         # not detectably worse, within a point held out
+    (10.0, 90.0, 90.99, False, "alike"),      # both at the rule's thresholds
+    (10.01, 90.0, 90.0, True, None),          # detectably worse, and no better held out: the named set is better
+    (-457.4, 91.7, 93.5, True, "opposite"),   # a varying delay: a lower BIC, 1.8 points worse held out
+    (-20.0, 92.0, 93.0, True, "opposite"),    # exactly a point worse held out: the swap rule no longer prefers it
+    (30.0, 95.0, 92.0, True, "opposite"),     # a varying delay predicting better held out, its BIC higher
+    (263.9, 91.1, 76.9, False, None),         # better held out than a varying delay, and only that: no evidence
+    (452.0, 73.0, 98.9, True, None),          # worse on both counts
+    (-20.0, 93.0, 93.5, True, "alike"),       # better by the swap rule, yet not visibly different: the first rule
+    (-20.0, 95.0, 93.5, False, None),         # better on both counts
+])
+def test_the_record_cannot_choose_when_the_criteria_disagree(delta_bic, held_alt, held_named, varies, expected):
+    """selection.undecided, by hand from its rules: the rule's thresholds (BIC margin 10, 1 fit point); the swap
+    rule read both ways (lower BIC and held out not a point worse); a held-out advantage over a varying delay,
+    alone, no evidence."""
+    from canloop.diagnosis.selection import undecided
+
+    assert undecided(delta_bic, held_alt, held_named, varies) == expected
+
+
+def test_a_varying_delay_the_record_cannot_rule_out_is_reported_beside_the_losses(tmp_path, capsys):
+    """A closed-loop varying delay with lost updates, blind (seed 31501): named as lost updates with a constant
+    delay (the held-out fit's choice), while the varying delay has the lower BIC. Both are reported: the varying
+    delay as the ``alternative`` in --json, the text ("as well explained by") and the HTML page."""
+    case = draw_case(31501, loop="closed", causes=("fractional_delay", "packet_loss"))
+    path = blind(tmp_path, case)
+    rep = diagnose_json(capsys, path)
+    assert {r["cause"] for r in rep["causes"]} == {"packet_loss", "constant_delay"}
+    alt = rep["alternative"]
+    assert alt["causes"] == ["fractional_delay"]
+    assert alt["delta_bic"] < 0  # better supported by the likelihood ...
+    assert alt["heldout_fit_pct"] <= rep["gain"]["prediction"]["extended"]["fit_pct"] - 1  # ... worse held out
+    lo, hi = alt["intervals"]["fractional_delay"]["mean_s"]
+    assert lo <= alt["estimates"]["fractional_delay"]["mean_s"] <= hi
+    assert main(["diagnose", str(path), "--html", str(tmp_path / "r.html")]) == 0
+    text = capsys.readouterr().out
+    assert "as well explained by: fractional_delay" in text and "does not decide between them" in text
+    assert "As well explained by: fractional_delay" in (tmp_path / "r.html").read_text()
