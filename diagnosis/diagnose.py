@@ -252,8 +252,8 @@ def _alternative(sel, named, final):
     not tell the two apart: a varying delay against a constant delay with lost updates (delays of d or d + h). Its
     fit when :func:`.selection.undecided` says the record cannot choose between them (by the rule's own
     thresholds, alike on both counts; or its two criteria, the BIC and the held-out fit, pointing opposite ways, so
-    that neither would be swapped for the other, the varying delay having the lower BIC), else None: {causes, delta_bic (its BIC - the named set's),
-    heldout_fit_pct, estimates, intervals, why}."""
+    that neither would be swapped for the other, the varying delay having the lower BIC), else None: {causes,
+    delta_bic (its BIC - the named set's), heldout_fit_pct, estimates, intervals, why}."""
     from .intervals import estimates, intervals
     from .selection import BIC_MARGIN, FIT_GAIN_MIN, undecided
 

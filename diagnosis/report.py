@@ -3,8 +3,8 @@
 One file a browser opens without a network or a second file: the figures of :mod:`.plots` embedded as
 PNG data URIs, the named causes in order of their gain with their estimates and 95 % intervals, the other
 explanation the record cannot tell from them (``alternative``), the minor effects and why they are not named, the
-ranking of every cause alone, the held-out gain (over the nominal model
-and over each single-cause model) and the control gain, the selection rule with its thresholds, and the notes.
+ranking of every cause alone, the held-out gain (over the nominal model and over each single-cause model) and the
+control gain, the selection rule with its thresholds, and the notes.
 Written to a temporary file beside the target and renamed into place, so a failure leaves nothing behind.
 """
 
