@@ -8,9 +8,7 @@ each visible update's likelihood over delays on a grid of [0, h] (tau = h: lost 
 Contract: :func:`mixing_comparison` returns ``samples`` (the visible updates) and, with at least 5 of them,
 ``loglik_two_point``, ``loglik_beta`` and ``beta_shape``; the selection's margin decides between them.
 
-May import: numpy, scipy.special, :mod:`.model`. Imported by: the selection. Not scipy.optimize: importing it costs
-about 0.2 s of CPU, a fifth of a diagnosis's start-up, for one small Nelder-Mead search (:func:`nelder_mead`, scipy's
-own steps, the same result to the bit).
+May import: numpy, scipy, :mod:`.model`. Imported by: the selection.
 """
 
 from __future__ import annotations
@@ -62,6 +60,8 @@ def mixing_comparison(ctx: Context, base: Evaluation | None = None) -> dict:
     updates, packet_loss) or a continuous one on [0, h] (a Beta distribution: fractional_delay). Log marginal
     likelihood sum_k log sum_g pi_g L_k(tau_g) of each, maximised over its parameters; the delays decoded from
     the residual of ``base`` (the other causes)."""
+    from scipy import optimize
+
     grid, logL = delay_evidence(ctx, base)
     if logL.shape[0] < 5:
         return {"samples": int(logL.shape[0])}
@@ -84,64 +84,7 @@ def mixing_comparison(ctx: Context, base: Evaluation | None = None) -> dict:
         a, b = np.exp(x)
         return np.diff(special.betainc(a, b, edges))  # the Beta distribution's cdf
 
-    x_best, f_best = nelder_mead(lambda x: -ll(beta_pi(x)), [0.0, 0.0], xatol=1e-3, fatol=1e-3, maxiter=200)
-    return {"samples": int(logL.shape[0]), "loglik_two_point": ll_loss, "loglik_beta": float(-f_best),
-            "beta_shape": [float(v) for v in np.exp(x_best)]}
-
-
-def nelder_mead(func, x0, xatol: float, fatol: float, maxiter: int) -> tuple[np.ndarray, float]:
-    """The minimum (x, f(x)) Nelder and Mead's simplex search finds from ``x0``: the steps, constants and stopping
-    rule of ``scipy.optimize.minimize(func, x0, method="Nelder-Mead", options={"xatol", "fatol", "maxiter"})``
-    without bounds or adaptive constants (scipy 1.17's ``_minimize_neldermead``, in the same order of operations,
-    so the same result to the bit: tests/test_diagnose_losses.py compares them). Written out because importing
-    scipy.optimize costs more than the search (module docstring)."""
-    rho, chi, psi, sigma = 1.0, 2.0, 0.5, 0.5  # reflection, expansion, contraction, shrink
-    x0 = np.asarray(np.atleast_1d(x0).flatten(), dtype=float)
-    n = len(x0)
-    sim = np.empty((n + 1, n))
-    sim[0] = x0
-    for k in range(n):  # scipy's initial simplex: 5 % along each axis, 0.00025 where x0 is 0
-        y = np.array(x0, copy=True)
-        y[k] = (1 + 0.05) * y[k] if y[k] != 0 else 0.00025
-        sim[k + 1] = y
-    fsim = np.array([float(func(np.copy(sim[k]))) for k in range(n + 1)])
-    for _ in range(2):  # scipy sorts twice before its first step (the order of ties can differ once)
-        ind = np.argsort(fsim)
-        sim, fsim = np.take(sim, ind, 0), np.take(fsim, ind, 0)
-    iterations = 1
-    while iterations < maxiter:
-        if np.max(np.ravel(np.abs(sim[1:] - sim[0]))) <= xatol and np.max(np.abs(fsim[0] - fsim[1:])) <= fatol:
-            break
-        xbar = np.add.reduce(sim[:-1], 0) / n
-        xr = (1 + rho) * xbar - rho * sim[-1]
-        fxr = float(func(np.copy(xr)))
-        if fxr < fsim[0]:
-            xe = (1 + rho * chi) * xbar - rho * chi * sim[-1]
-            fxe = float(func(np.copy(xe)))
-            sim[-1], fsim[-1] = (xe, fxe) if fxe < fxr else (xr, fxr)
-        elif fxr < fsim[-2]:
-            sim[-1], fsim[-1] = xr, fxr
-        else:
-            shrink = False
-            if fxr < fsim[-1]:  # outside contraction
-                xc = (1 + psi * rho) * xbar - psi * rho * sim[-1]
-                fxc = float(func(np.copy(xc)))
-                if fxc <= fxr:
-                    sim[-1], fsim[-1] = xc, fxc
-                else:
-                    shrink = True
-            else:  # inside contraction
-                xcc = (1 - psi) * xbar + psi * sim[-1]
-                fxcc = float(func(np.copy(xcc)))
-                if fxcc < fsim[-1]:
-                    sim[-1], fsim[-1] = xcc, fxcc
-                else:
-                    shrink = True
-            if shrink:
-                for j in range(1, n + 1):
-                    sim[j] = sim[0] + sigma * (sim[j] - sim[0])
-                    fsim[j] = float(func(np.copy(sim[j])))
-        iterations += 1
-        ind = np.argsort(fsim)
-        sim, fsim = np.take(sim, ind, 0), np.take(fsim, ind, 0)
-    return sim[0], float(fsim[0])
+    best = optimize.minimize(lambda x: -ll(beta_pi(x)), x0=[0.0, 0.0], method="Nelder-Mead",
+                             options={"xatol": 1e-3, "fatol": 1e-3, "maxiter": 200})
+    return {"samples": int(logL.shape[0]), "loglik_two_point": ll_loss, "loglik_beta": float(-best.fun),
+            "beta_shape": [float(v) for v in np.exp(best.x)]}

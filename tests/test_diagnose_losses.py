@@ -72,34 +72,3 @@ def test_closed_loop_pairs_with_lost_updates_are_both_named(tmp_path, capsys, ca
     assert abs(named["packet_loss"]["estimate"]["rate"] - truth["rate"]) <= tolerance("packet_loss", "rate", truth, H)
     # (the other cause's estimate is not checked here: beside a third of the updates lost, a saturation limit
     # came back 1.21 for 1.66 in one of these three, seed 31311; the benchmark counts such misses)
-
-
-@pytest.mark.parametrize("kind", ["bowl", "rosenbrock", "ties", "beta"])
-def test_the_nelder_mead_search_is_scipys_to_the_bit(kind):
-    """timing_evidence.nelder_mead is scipy.optimize.minimize's Nelder-Mead, written out to spare the import: the
-    same minimum and value to the bit, on a quadratic bowl, Rosenbrock's valley, a function with plateaus (ties
-    in the sort) and a Beta-mixture log likelihood of the kind mixing_comparison maximises."""
-    from scipy import optimize, special
-
-    from canloop.diagnosis.timing_evidence import nelder_mead
-
-    rng = np.random.default_rng(31400)
-    for trial in range(20):
-        n = 2 if kind == "beta" else int(rng.integers(1, 4))
-        a, c = rng.normal(size=(n, n)), 3 * rng.normal(size=n)
-        L = rng.random((30, 9))
-        edges = np.linspace(0.0, 1.0, 10)
-        funcs = {
-            "bowl": lambda x: float((x - c) @ a.T @ a @ (x - c)),
-            "rosenbrock": lambda x: float(np.sum((1 - x) ** 2) + 10 * np.sum((x[1:] - x[:-1] ** 2) ** 2)),
-            "ties": lambda x: float(np.round(np.sum(np.abs(x - c)), 1)),
-            "beta": lambda x: -float(np.sum(np.log(np.maximum(L @ np.diff(special.betainc(*np.exp(x), edges)),
-                                                              1e-300)))),
-        }
-        f = funcs[kind]
-        x0 = [0.0] * n if trial % 2 else list(rng.normal(size=n))
-        for tol, maxiter in ((1e-3, 200), (1e-9, 40)):
-            ref = optimize.minimize(f, x0=x0, method="Nelder-Mead",
-                                    options={"xatol": tol, "fatol": tol, "maxiter": maxiter})
-            x, fx = nelder_mead(f, x0, xatol=tol, fatol=tol, maxiter=maxiter)
-            assert np.array_equal(x, ref.x) and fx == ref.fun, (trial, tol)
