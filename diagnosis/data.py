@@ -117,13 +117,17 @@ def read_csv(path: Path) -> MeasuredRecord:
     return _checked(str(path), "csv", arr["t"], arr["y"], arr["u"], r, t_act, lambda k: f"line {rows_nonempty[1 + k][0]}")
 
 
-def read_mcap(path: Path) -> MeasuredRecord:
+def read_mcap(path: Path, loop: str | None = None) -> MeasuredRecord:
     """A canloop recording, complete or truncated (a recorder killed mid-run): a truncated one is diagnosed from
     the samples it holds, and says so; its trailing samples whose actuation record did not make it into the file
-    are dropped (they would read as lost updates)."""
-    from canloop.recording.mcapfile import read_recording
+    are dropped (they would read as lost updates). ``loop``: that loop of a network recording (its samples in its
+    own time, its configuration; :func:`canloop.recording.mcapfile.read_recording`)."""
+    from canloop.recording.mcapfile import network_loop_hint, read_recording
 
-    rec = read_recording(path)
+    rec = read_recording(path, loop=loop)
+    hint = network_loop_hint(rec)
+    if hint is not None:
+        raise InputError(hint)
     truncated = not rec.recovered.get("complete", True)
     samples = [s for s in rec.samples if s.get("y") is not None]
     while samples and samples[-1].get("u") is None:  # the run ended before its controller answered them
@@ -225,8 +229,8 @@ def _checked(source, kind, t, y, u, r, t_act, where, grid=None) -> MeasuredRecor
     return MeasuredRecord(source, t, y, u, r, t_act, h, kind, grid=grid)
 
 
-def read_measured(path: str | os.PathLike[str]) -> MeasuredRecord:
-    """CSV or MCAP (by the MCAP magic bytes, else as CSV)."""
+def read_measured(path: str | os.PathLike[str], loop: str | None = None) -> MeasuredRecord:
+    """CSV or MCAP (by the MCAP magic bytes, else as CSV); ``loop``: one loop of a network recording (MCAP only)."""
     p = Path(path)
     try:
         with p.open("rb") as f:
@@ -234,9 +238,11 @@ def read_measured(path: str | os.PathLike[str]) -> MeasuredRecord:
     except OSError as err:
         raise _unreadable(p, err) from None
     if head == MCAP_MAGIC:
-        return read_mcap(p)
+        return read_mcap(p, loop)
     if p.suffix.lower() == ".mcap":
         raise InputError(f"{p}: not an MCAP file (it does not start with the MCAP magic bytes)")
+    if loop is not None:
+        raise InputError(f"{p}: --network-loop {loop}: a CSV holds one loop; it is for a network recording (MCAP)")
     return read_csv(p)
 
 

@@ -59,6 +59,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--loop", metavar="FILE.toml",
                         help="the loop the data were made with: its plant is the nominal model and its design the "
                         "control gain's (default: a recording's own loop, else the paper's or --plant)")
+    parser.add_argument("--network-loop", metavar="LOOP",
+                        help="of a network recording (canloop network --record), diagnose this loop")
     parser.add_argument("--h", type=float, metavar="S", help="sampling period of the nominal model (default: from t)")
     parser.add_argument("--json", action="store_true", help="one JSON document on stdout")
     parser.add_argument("--plots", metavar="DIR", help="write PNG figures (outputs, residual diagnostics) to DIR")
@@ -94,7 +96,7 @@ def run(args) -> int:
         from canloop.files import writable_target
 
         html_path = writable_target(args.html)
-    record = read_measured(args.data)
+    record = read_measured(args.data, args.network_loop)
     if args.ignore_t_act:
         record.t_act = None
     if record.config is not None:  # a canloop recording carries its loop: the nominal model is its plant

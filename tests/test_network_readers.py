@@ -1,4 +1,5 @@
-"""The readers of one loop of a network recording (``--network-loop LOOP`` of ``canloop replay`` and ``compare``):
+"""The readers of one loop of a network recording (``--network-loop LOOP`` of ``canloop replay``, ``compare`` and
+``diagnose``):
 the loop's samples in its own time, its configuration, its frames decoded under the network's identifiers, and
 the comparison with its own simulation; a recording whose delay trace file is not on this machine compared with
 the tau_k it recorded; and bad input (one line, exit 2)."""
@@ -87,6 +88,26 @@ def test_compare_of_each_loop_agrees_with_its_own_simulation(eight, capsys):
         assert cmp["ise"]["simulation"] == pytest.approx(_measured_ise(trace), rel=1e-12)
 
 
+def test_diagnose_of_one_loop_names_its_emergent_delay(tmp_path, capsys):
+    """servo_270ms of the rate-monotonic three servos: its delay, emergent from the schedule and the bus, varies
+    (mean 161 ms, std 37 ms at h = 270 ms): diagnose reads it from the loop's t_act and names a fractional delay,
+    whose ISE change is the loop's own ISE against its nominal loop's."""
+    net_file = ROOT / "networks" / "threeservos_rm.toml"
+    path = tmp_path / "three.mcap"
+    assert main(["network", str(net_file), "--record", str(path)]) == 0
+    doc = run_network(read_network(net_file))
+    lp = next(lp for lp in doc["loops"] if lp["name"] == "servo_270ms")
+    capsys.readouterr()
+    report = _json(capsys, "diagnose", str(path), "--network-loop", "servo_270ms")
+    assert report["cause"] == "fractional_delay"
+    low, high = report["interval"]["mean_s"]
+    assert low <= lp["delay_mean_s"] <= high
+    adding = report["causes"][0]["loop_ise"]["adding"]
+    assert adding["ise_with"] == pytest.approx(lp["ise"], rel=1e-6)
+    assert main(["diagnose", str(path)]) == 2
+    assert "--network-loop LOOP" in capsys.readouterr().err
+
+
 def test_a_network_loop_compared_in_the_networks_time_would_differ(eight):
     """The check above can fail: without the shift to the loop's own time, loop_3's samples are 1.4 ms off k h."""
     from canloop.recording.mcapfile import read_recording
@@ -122,12 +143,17 @@ def test_a_recording_whose_delay_file_is_gone_is_compared_with_its_recorded_dela
     (["replay", "{net}", "--network-loop", "nope"], "no loop 'nope'"),
     (["compare", "{single}", "--network-loop", "loop_1"], "not a network recording"),
     (["replay", "{single}", "--network-loop", "loop_1"], "not a network recording"),
+    (["diagnose", "{net}", "--network-loop", "nope"], "no loop 'nope'"),
+    (["diagnose", "{single}", "--network-loop", "loop_1"], "not a network recording"),
+    (["diagnose", "{csv}", "--network-loop", "loop_1"], "a CSV holds one loop"),
 ])
 def test_bad_input_is_one_line_and_exit_2(eight, tmp_path, capsys, argv, words):
     single = tmp_path / "single.mcap"
     assert main(["sim", "--record", str(single)]) == 0
     capsys.readouterr()
-    argv = [a.format(net=eight[0], single=single) for a in argv]
+    csv = tmp_path / "data.csv"
+    csv.write_text("t,y,u\n" + "".join(f"{0.33 * k},{0.0},{1.0}\n" for k in range(60)))
+    argv = [a.format(net=eight[0], single=single, csv=csv) for a in argv]
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and words in err, err
