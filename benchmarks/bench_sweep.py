@@ -115,6 +115,15 @@ def main() -> int:
     print(f"canloop table --seeds {seeds}: {n_table} experiments (the ref row has one seed) in {t_table:.2f} s = "
           f"{n_table / t_table:.0f} experiments/s, {cpu_table:.2f} s CPU "
           f"(command line and cluster start-up included; {load()})")
+    from canloop.sim.tables import paper_table
+
+    first = time.process_time()
+    paper_table(seeds, workers=1)
+    again = time.process_time()
+    paper_table(seeds, workers=1)
+    done = time.process_time()
+    print(f"  its computation in one process: {done - again:.2f} s CPU with the imports done (the first call, the "
+          f"lazy imports of the simulation and the statistics included: {again - first:.2f} s; {load()})")
     if args.compensators:
         t_comp, cpu_comp, _ = timed_command_cpu(["table", "--compensators", "--seeds", str(seeds),
                                                  *(["--workers", "1"] if args.quick else [])])
