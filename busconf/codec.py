@@ -48,6 +48,17 @@ Mapping to the nodes' dataclasses (canloop.busconf.messages)
     ``to_payload(decoded, seq=k_full)`` builds the dataclass back. :class:`Receiver` chains decode, guard and
     ``to_payload`` and counts every rejection by reason.
 
+Plain packing (the node processes' hot path, issue 26)
+    cantools encodes and decodes through its generic signal machinery and the E2E CRC through crccheck's
+    pure-Python loop: 30 us a frame hot, about 100 us in a node process between samples (cold caches). For a
+    message whose cantools encoding is plain bit packing (every signal Intel order, no value table, physical =
+    raw, integers and IEEE floats: Measurement and Control), :class:`_PlainLayout` packs and unpacks the same
+    bits from the same DBC signal definitions (start bit, length, signedness, float) with one integer, and the
+    CRC-8/AUTOSAR comes from a 256-entry table built once from crccheck's own ``Crc8Autosar`` (its public
+    ``process``/``value``/``final``) and checked against it on its check string. Same bytes, same decoded values,
+    same rejections (``tests/test_codec.py`` holds the two paths equal on random frames); the other messages go
+    through cantools as before.
+
 Quantisation without bytes
     :meth:`FrameCodec.quantiser` returns the function that rounds a physical value exactly as the frame does
     (IEEE single precision for ``y`` and ``u``, integer raw values with the DBC's scale/offset otherwise), so the
@@ -131,16 +142,129 @@ class MessageSpec:
 class _Compiled:
     """Per-message data prepared once at load: cantools message, masks, float signals, value tables."""
 
-    __slots__ = ("spec", "message", "reserved_mask", "float_signals", "choices", "ranges")
+    __slots__ = ("spec", "message", "reserved_mask", "float_signals", "choices", "ranges", "plain")
 
     def __init__(self, spec: MessageSpec, message: Any, reserved_mask: int, float_signals: tuple[str, ...],
-                 choices: dict[str, frozenset[int]], ranges: dict[str, tuple[float | None, float | None]]) -> None:
+                 choices: dict[str, frozenset[int]], ranges: dict[str, tuple[float | None, float | None]],
+                 plain: "_PlainLayout | None" = None) -> None:
         self.spec = spec
         self.message = message
         self.reserved_mask = reserved_mask
         self.float_signals = float_signals
         self.choices = choices
         self.ranges = ranges
+        self.plain = plain
+
+
+@lru_cache(maxsize=None)
+def _crc8_autosar_table() -> tuple[tuple[int, ...], int, int] | None:
+    """(table, initial register, final xor) of CRC-8/AUTOSAR as crccheck's ``Crc8Autosar`` computes it, read through
+    its public API (the register after one byte from 0 is table[byte]; init and xor from a fresh instance), or None
+    when the table does not reproduce crccheck's CRC of its check string (a reflected variant: cantools' path)."""
+    from crccheck.crc import Crc8Autosar
+
+    table = tuple(Crc8Autosar(0).process([i]).value() for i in range(256))
+    fresh = Crc8Autosar()
+    init, xor = fresh.value(), fresh.final() ^ fresh.value()
+    check = b"123456789\x00\xff\x5a"
+    if _crc8(check, table, init, xor) != Crc8Autosar.calc(check):
+        return None
+    return table, init, xor
+
+
+def _crc8(data: bytes, table: tuple[int, ...], init: int, xor: int) -> int:
+    crc = init
+    for byte in data:
+        crc = table[crc ^ byte]
+    return crc ^ xor
+
+
+class _PlainLayout:
+    """One message's bits as cantools lays them out, for a message whose encoding is plain bit packing (module
+    docstring: Intel order, no value table, no scaling, no multiplexing), read from its cantools signals. The
+    range checks are cantools' strict ones (a signal's DBC minimum and maximum, with its 1e-6 allowance)."""
+
+    __slots__ = ("name", "length", "signals", "floats", "ints", "data_ids", "crc")
+
+    def __init__(self, message: Any, data_ids: tuple[int, ...] | None, crc: tuple[tuple[int, ...], int, int]) -> None:
+        self.name = message.name
+        self.length = message.length
+        self.data_ids = data_ids
+        self.crc = crc
+        floats, ints = [], []
+        for sig in message.signals:
+            lo = None if sig.minimum is None else sig.minimum - 1e-6
+            hi = None if sig.maximum is None else sig.maximum + 1e-6
+            if sig.is_float:
+                floats.append((sig.name, sig.start, struct.Struct("<f" if sig.length == 32 else "<d"),
+                               struct.Struct("<I" if sig.length == 32 else "<Q"), lo, hi))
+            else:
+                ints.append((sig.name, sig.start, (1 << sig.length) - 1, sig.length if sig.is_signed else 0, lo, hi))
+        self.floats, self.ints = tuple(floats), tuple(ints)
+        self.signals = frozenset(s.name for s in message.signals)
+
+    @classmethod
+    def of(cls, message: Any, data_ids: tuple[int, ...] | None) -> "_PlainLayout | None":
+        """The layout, or None when cantools' encoding of ``message`` is more than plain bit packing."""
+        if message.is_container or message.length > 8:
+            return None
+        for sig in message.signals:
+            if (sig.byte_order != "little_endian" or sig.choices or sig.scale != 1 or sig.offset != 0
+                    or (sig.is_float and sig.length not in (32, 64)) or sig.is_multiplexer
+                    or sig.multiplexer_ids is not None):
+                return None
+        crc = _crc8_autosar_table()
+        if data_ids is not None and crc is None:
+            return None
+        return cls(message, data_ids, crc)
+
+    def pack(self, values: Mapping[str, Any]) -> bytes:
+        """The payload of ``values`` (every signal, crc 0 and the counter among them), CRC applied; ValueError as
+        cantools' strict encode raises it (a value out of its range, an integer that does not fit)."""
+        word = 0
+        for name, start, fmt, bits, lo, hi in self.floats:
+            v = values[name]
+            if (lo is not None and v < lo) or (hi is not None and v > hi):
+                raise ValueError(f"{self.name}.{name} = {v!r} outside its DBC range")
+            try:
+                word |= bits.unpack(fmt.pack(v))[0] << start
+            except (OverflowError, struct.error) as err:
+                raise ValueError(f"{self.name}.{name} = {v!r}: {err}") from None
+        for name, start, mask, signed, lo, hi in self.ints:
+            v = values[name]
+            if type(v) is not int:
+                if not isinstance(v, (int, float)) or isinstance(v, bool):
+                    raise ValueError(f"{self.name}.{name} = {v!r} is not a number")
+                v = round(v)  # cantools' raw value of an unscaled integer signal
+            if (lo is not None and v < lo) or (hi is not None and v > hi):
+                raise ValueError(f"{self.name}.{name} = {v!r} outside its DBC range")
+            if (v & ~mask if not signed else (v + (1 << (signed - 1))) & ~mask):
+                raise ValueError(f"{self.name}.{name} = {v!r} does not fit {mask.bit_length()} bits")
+            word |= (v & mask) << start
+        data = bytearray(word.to_bytes(self.length, "little"))
+        if self.data_ids is not None:
+            table, init, xor = self.crc
+            data[0] = _crc8(bytes(data[1:]) + bytes((self.data_ids[data[1] & 0x0F],)), table, init, xor)
+        return bytes(data)
+
+    def crc_ok(self, data: bytes) -> bool:
+        """E2E profile 2's check (cantools' ``check_profile2_crc``): byte 0 against the CRC of bytes 1.. and the
+        data ID of the counter in byte 1."""
+        table, init, xor = self.crc
+        return data[0] == _crc8(data[1:] + bytes((self.data_ids[data[1] & 0x0F],)), table, init, xor)
+
+    def unpack(self, data: bytes) -> dict[str, float | int]:
+        """The signals of payload ``data`` as cantools decodes them (scaling on, no value tables)."""
+        word = int.from_bytes(data, "little")
+        values: dict[str, float | int] = {}
+        for name, start, mask, signed, _lo, _hi in self.ints:
+            v = (word >> start) & mask
+            if signed and v >> (signed - 1):
+                v -= 1 << signed
+            values[name] = v
+        for name, start, fmt, bits, _lo, _hi in self.floats:
+            values[name] = fmt.unpack(bits.pack((word >> start) & ((1 << (8 * bits.size)) - 1)))[0]
+        return values
 
 
 def _attribute(owner: Any, name: str) -> Any:
@@ -236,6 +360,7 @@ class FrameCodec:
                 tuple(s.name for s in message.signals if s.is_float),
                 {s.name: frozenset(int(v) for v in s.choices) for s in message.signals if s.choices},
                 {s.name: (s.minimum, s.maximum) for s in message.signals},
+                _PlainLayout.of(message, data_ids),
             )
             self._by_name[message.name] = compiled
             self._by_id[(message.frame_id, message.is_extended_frame)] = compiled
@@ -322,14 +447,21 @@ class FrameCodec:
         for sig in comp.float_signals:
             if not math.isfinite(values[sig]):
                 raise ValueError(f"{name}.{sig} = {values[sig]!r} is not finite")
-        try:
-            data = comp.message.encode(values, scaling=True, padding=False, strict=True)
-        except Exception as err:  # cantools EncodeError / struct.error / OverflowError
-            raise ValueError(f"{name}: cannot encode {values}: {err}") from None
-        if spec.e2e_data_ids is not None:
-            from cantools.autosar.end_to_end import apply_profile2_crc
+        plain = comp.plain
+        if plain is not None:  # the same bytes as cantools' path below (module docstring: plain packing)
+            try:
+                data = plain.pack(values)
+            except ValueError as err:
+                raise ValueError(f"{name}: cannot encode {values}: {err}") from None
+        else:
+            try:
+                data = comp.message.encode(values, scaling=True, padding=False, strict=True)
+            except Exception as err:  # cantools EncodeError / struct.error / OverflowError
+                raise ValueError(f"{name}: cannot encode {values}: {err}") from None
+            if spec.e2e_data_ids is not None:
+                from cantools.autosar.end_to_end import apply_profile2_crc
 
-            data = apply_profile2_crc(data, comp.message)
+                data = apply_profile2_crc(data, comp.message)
         return can.Message(
             timestamp=timestamp,
             arbitration_id=spec.frame_id,
@@ -368,18 +500,26 @@ class FrameCodec:
         if len(data) != spec.dlc or msg.dlc != spec.dlc:
             raise FrameRejected("bad_dlc", f"{spec.name}: dlc {msg.dlc}, {len(data)} data bytes, DBC says {spec.dlc}")
         counter = None
+        plain = comp.plain
         if spec.e2e_data_ids is not None:
-            from cantools.autosar.end_to_end import check_profile2_crc
+            if plain is not None:
+                crc_ok = plain.crc_ok(data)
+            else:
+                from cantools.autosar.end_to_end import check_profile2_crc
 
-            if not check_profile2_crc(data, comp.message):
+                crc_ok = check_profile2_crc(data, comp.message)
+            if not crc_ok:
                 raise FrameRejected("crc_mismatch", f"{spec.name}: E2E CRC/data-ID check failed")
             counter = data[1] & 0x0F
         if int.from_bytes(data, "little") & comp.reserved_mask:
             raise FrameRejected("malformed", f"{spec.name}: reserved bits set")
-        try:
-            values = comp.message.decode(data, decode_choices=False, scaling=True)
-        except Exception as err:
-            raise FrameRejected("malformed", f"{spec.name}: {err}") from None
+        if plain is not None:  # the values cantools' decode gives (module docstring: plain packing)
+            values = plain.unpack(data)
+        else:
+            try:
+                values = comp.message.decode(data, decode_choices=False, scaling=True)
+            except Exception as err:
+                raise FrameRejected("malformed", f"{spec.name}: {err}") from None
         for sig in comp.float_signals:
             if not math.isfinite(values[sig]):
                 raise FrameRejected("malformed", f"{spec.name}.{sig} is {values[sig]}")

@@ -354,3 +354,71 @@ def test_bad_dbc_is_one_input_error(tmp_path):
         FrameCodec(garbage)
     with pytest.raises(InputError, match="not found"):
         FrameCodec(tmp_path / "missing.dbc")
+
+
+# -- the plain-packing path (issue 26) against cantools' own -------------------------------------------------------
+
+def _cantools_only() -> FrameCodec:
+    """A codec that encodes and decodes every message through cantools and crccheck (the plain layouts off)."""
+    codec = FrameCodec()
+    for comp in codec._by_name.values():
+        comp.plain = None
+    return codec
+
+
+def test_the_plain_layout_covers_the_loops_frames_and_only_plain_ones():
+    plain = {name for name, comp in FrameCodec()._by_name.items() if comp.plain is not None}
+    # Measurement and Control are the loop's critical path; scaled (Actuated, Substitute) and value-table
+    # (heartbeats' state) messages stay with cantools
+    assert {"Measurement", "Control"} <= plain
+    assert not plain & {"Actuated", "Substitute", "SensorHeartbeat", "ControllerHeartbeat"}
+
+
+_floats = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.floats(width=32),
+                    st.sampled_from([0.0, -0.0, 5e-324, -1.4e-45, 3.4028234663852886e38, 3.4028235677973366e38,
+                                     -3.4028236e38, 1e39]))
+
+
+@settings(max_examples=400, deadline=None)
+@given(message=st.sampled_from(["Measurement", "Control"]), k=st.integers(-5, 200_000),
+       value=_floats, counter=st.integers(0, 40))
+def test_plain_encode_gives_cantools_bytes_or_its_error(message, k, value, counter):
+    field = "y" if message == "Measurement" else "u"
+    results = []
+    for codec in (FrameCodec(), _cantools_only()):
+        try:
+            results.append(bytes(codec.encode(message, {"k": k, field: value}, counter=counter).data))
+        except ValueError:
+            results.append("ValueError")
+    assert results[0] == results[1]
+
+
+@settings(max_examples=400, deadline=None)
+@given(message=st.sampled_from(["Measurement", "Control", "Interference"]), payload=st.binary(min_size=8, max_size=8),
+       fix_crc=st.booleans())
+def test_plain_decode_gives_cantools_values_or_its_rejection(message, payload, fix_crc):
+    ref = _cantools_only()
+    spec = ref.spec(message)
+    data = bytearray(payload)
+    if fix_crc and spec.e2e_data_ids is not None:  # a valid CRC, so the checks after it are reached too
+        from cantools.autosar.end_to_end import apply_profile2_crc
+
+        data = apply_profile2_crc(bytes(data), ref._by_name[message].message)
+    msg = can.Message(arbitration_id=spec.frame_id, is_extended_id=spec.is_extended, dlc=8, data=bytes(data))
+    results = []
+    for codec in (FrameCodec(), ref):
+        try:
+            d = codec.decode(msg)
+            results.append((d.name, {n: (type(v), v if v == v else "nan") for n, v in d.signals.items()},
+                            d.counter, d.seq))
+        except FrameRejected as err:
+            results.append(err.reason)
+    assert results[0] == results[1]
+
+
+def test_plain_crc_table_matches_the_independent_crc():
+    from canloop.busconf.codec import _crc8, _crc8_autosar_table
+
+    table, init, xor = _crc8_autosar_table()
+    for data in (b"123456789", b"", b"\x00" * 8, bytes(range(256))):
+        assert _crc8(data, table, init, xor) == crc8_autosar(data)
