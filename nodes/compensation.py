@@ -221,6 +221,9 @@ class MeasuredDelayEstimator(Estimator):
         """A restarted node identifies nothing from the sample kept before the restart."""
         self._pending = None
 
+    def prepare(self, history: LoopHistory) -> None:
+        """Nothing: this estimator's regressor (the measured delays') is not the history's."""
+
     def identify(self, k: int, y: float, history: LoopHistory) -> float:
         """Identify y(k-1) (one sample behind: the module docstring), keep sample k's regressor for the next."""
         n_a = self.n_a

@@ -295,6 +295,12 @@ class AdaptiveController:
         history.count()
         return Control(k, u)
 
+    def prepare_next(self) -> None:
+        """Compute ahead what the next measurement's identification needs that is already known (the RLS gain for
+        the regressor the history holds: :meth:`Estimator.prepare`). The node processes call it after the Control
+        frame is sent, so that this work is off the next sample's critical path; it changes no result."""
+        self.estimator.prepare(self.history)
+
     def substitution(self, c: Control) -> Substitute | None:
         """What to send after ``c`` when the actuator's watchdog action is ``substitute``, else None (module
         docstring): ``u`` = r(k) A(1) / B(1) under the estimate u(k) was designed for, the input that holds the output

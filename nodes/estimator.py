@@ -76,6 +76,11 @@ class Estimator:
             self.events["gain_projected"] += 1
         return err
 
+    def prepare(self, history: LoopHistory) -> None:
+        """What the next :meth:`identify` needs and the history already fixes (:meth:`RecursiveLeastSquares.prepare`
+        for the regressor the history holds now); changes no result."""
+        self.rls.prepare(self.rls.regressor(history.y, history.u))
+
     def design_model(self) -> list[float]:
         """The model the design solves for, [a_1..a_n, b_1, ..] in eq. 20/21 order: the estimate itself."""
         return self.rls.theta_list()

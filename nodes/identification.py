@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from operator import mul
+from operator import is_, mul
 
 import numpy as np
 
@@ -84,6 +84,7 @@ class RecursiveLeastSquares:
         self.P = np.eye(self.theta.size) * self.settings.p0
         self.updates = 0
         self.windup_clamps = 0
+        self._prepared: tuple | None = None  # (P, phi, gain) of :meth:`prepare`
 
     @property
     def n_params(self) -> int:
@@ -101,28 +102,55 @@ class RecursiveLeastSquares:
         """One RLS step; returns the a-priori prediction error y(k) - phi^T theta(k-1).
 
         K = P phi / (lambda + phi^T P phi), theta += K e, P = (P - K phi^T P) / lambda. Written on plain floats:
-        for 4 or 5 parameters, numpy's per-call overhead costs more than the arithmetic.
+        for 4 or 5 parameters, numpy's per-call overhead costs more than the arithmetic. K and the next P do not
+        depend on y(k): when :meth:`prepare` computed them for this phi and this P, they are taken from there
+        (the same expressions on the same floats: the same bits), and only the error and theta are computed here.
         """
         phi = [float(v) for v in phi]
         y = float(y)
         if not (all(map(math.isfinite, phi)) and math.isfinite(y)):
             return float("nan")
+        prepared, self._prepared = self._prepared, None
+        if (prepared is not None and prepared[0] is self._P and len(prepared[1]) == len(phi)
+                and all(map(is_, prepared[1], phi))):
+            K, P_next, clamped = prepared[2]
+        else:
+            K, P_next, clamped = self._gain(phi)
+        theta = self._theta
+        err = y - sum(map(mul, phi, theta))
+        self._theta = [t + g * err for t, g in zip(theta, K)]
+        if clamped:
+            self.windup_clamps += 1
+        self._P = P_next
+        self.updates += 1
+        return err
+
+    def _gain(self, phi: list[float]) -> tuple[list[float], list[list[float]], bool]:
+        """The part of one step that y(k) does not enter: the gain K, the next P, and whether the bounded-trace
+        forgetting held P at its bound."""
         lam = self.settings.forgetting
         P = self._P
         Pphi = [sum(map(mul, row, phi)) for row in P]
         denom = lam + sum(map(mul, phi, Pphi))
-        theta = self._theta
-        err = y - sum(map(mul, phi, theta))
         K = [v / denom for v in Pphi]
-        self._theta = [t + g * err for t, g in zip(theta, K)]
         P = [[p - g * q for p, q in zip(row, Pphi)] for row, g in zip(P, K)]
         scale = 0.5 / lam  # the symmetrisation's 1/2 and the forgetting in one multiplication
-        if sum(row[i] for i, row in enumerate(P)) / lam > self.settings.trace_max:
+        clamped = sum(row[i] for i, row in enumerate(P)) / lam > self.settings.trace_max
+        if clamped:
             scale = 0.5  # bounded-trace forgetting: no 1/lambda while the trace is at its bound
-            self.windup_clamps += 1
-        self._P = [[scale * (a + b) for a, b in zip(row, col)] for row, col in zip(P, zip(*P))]
-        self.updates += 1
-        return err
+        return K, [[scale * (a + b) for a, b in zip(row, col)] for row, col in zip(P, zip(*P))], clamped
+
+    def prepare(self, phi) -> None:
+        """Compute now the part of the next :meth:`update` that does not depend on its y: K and the next P for the
+        regressor ``phi`` (the node processes call it after a Control frame is sent, so that the next sample's
+        identification, on its critical path, is left with the error and theta). Used by the next update only
+        when it gets the very same phi values (the same float objects) and P has not changed since; else that
+        update computes them itself. Never changes a result."""
+        phi = [float(v) for v in phi]
+        if not all(map(math.isfinite, phi)):
+            self._prepared = None
+            return
+        self._prepared = (self._P, phi, self._gain(phi))
 
     @property
     def theta(self) -> np.ndarray:

@@ -43,7 +43,10 @@ WINDOW_TOLERANCE_S = 1e-9
 
 
 def inside_window(t, window: tuple[float, float]):
-    """Whether sampling instants ``t`` (a float or an array) lie in the ISE window, ends included."""
+    """Whether sampling instants ``t`` (a float or an array) lie in the ISE window, ends included. A float is
+    compared as a float (the same comparisons without numpy's per-call cost on the controller's path)."""
+    if type(t) is float:
+        return window[0] - WINDOW_TOLERANCE_S <= t <= window[1] + WINDOW_TOLERANCE_S
     return (np.asarray(t) >= window[0] - WINDOW_TOLERANCE_S) & (np.asarray(t) <= window[1] + WINDOW_TOLERANCE_S)
 
 

@@ -57,3 +57,49 @@ def test_non_finite_data_leave_the_estimate_alone():
 def test_theta0_size_is_checked():
     with pytest.raises(ValueError):
         RLSSettings(theta0=(1.0, 2.0, 3.0)).initial_theta(2)
+
+
+def _run_controller(prepare: bool, cfg_kwargs: dict, ys, skip=()):
+    """u(k) and theta(k) of a controller fed measurements ys (samples in ``skip`` missing), with or without the
+    node processes' prepare_next after each Control."""
+    from canloop.busconf.messages import Measurement
+    from canloop.config.experiment import ExperimentConfig
+    from canloop.config.setup import LoopSetup
+
+    ctl = LoopSetup(ExperimentConfig(**cfg_kwargs)).controller()
+    calls = {"gain": 0}
+    gain = ctl.rls._gain
+
+    def counted(phi):
+        calls["gain"] += 1
+        return gain(phi)
+
+    ctl.rls._gain = counted
+    out = []
+    for k, y in enumerate(ys):
+        if k in skip:
+            continue
+        c = ctl.on_measurement(Measurement(k, y))
+        out.append((k, None if c is None else c.u.hex(), [v.hex() for v in ctl.theta_list()]
+                    if hasattr(ctl, "theta_list") else [float(v).hex() for v in ctl.theta]))
+        if prepare:
+            ctl.prepare_next()
+    return out, calls["gain"], ctl.rls.updates
+
+
+@pytest.mark.parametrize("cfg_kwargs", [dict(model=2, delay="rd100", seed=3), dict(model=1, delay="ref", seed=5),
+                                        dict(model=2, delay="rd75", seed=8)])
+def test_the_prepared_gain_changes_no_bit_and_is_used(cfg_kwargs):
+    """The node processes compute the next RLS gain after a Control frame is sent (issue 26): u and theta equal to
+    the last bit to the controller that computes it inside the update, and the update then computes no gain of its
+    own (one per sample, the prepared one, not two) unless the history changed under it (the gap)."""
+    rng = np.random.default_rng(1)
+    ys = list(np.cumsum(rng.normal(0, 0.05, 60)))
+    plain, plain_gains, updates = _run_controller(False, cfg_kwargs, ys, skip=(30, 31))
+    prepared, prepared_gains, updates_p = _run_controller(True, cfg_kwargs, ys, skip=(30, 31))
+    assert prepared == plain
+    assert updates_p == updates > 40
+    assert plain_gains == updates  # without prepare: every update computes its gain
+    # with it: one gain per prepare (one per Control sent), none inside the updates that found theirs prepared
+    controls = sum(1 for _k, u, _th in prepared if u is not None)
+    assert prepared_gains < updates + controls - 30
