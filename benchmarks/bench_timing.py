@@ -16,7 +16,9 @@ milliseconds of WALL time, median (p50) / p99 / max:
   (frame after its instant: applied at once), with the natural delay they show;
 - both again for the first 10 samples (k < 10) apart from the rest: what start-up leaves in the loop;
 - ``canloop compare``'s verdict and exit status, max |dy| and the first sample beyond tolerance;
-- frames lost and recorded, CPU per process, the per-sample work of each loop node, the ISE against the
+- frames lost and recorded, CPU per process, the per-sample work of each loop node (wall, and the node thread's
+  CPU on the sample's critical path: from the receive call that got its frame, or its wake-up, to its output
+  sent, which the machine's load does not inflate), the ISE against the
   simulation's (over equal coverage).
 
 Before the runs, the machine's floor (``--probe S`` seconds on each CPU, 10 by default): a process pinned to the
@@ -153,6 +155,7 @@ def analyse(doc: dict, speed: float, load_before: str) -> dict:
         "natural_delay_ms": stats(natural_ms),
         "cpu_loop_s": {name: d.get("cpu_loop_s") for name, d in stops.items()},
         "work_us": {name: d.get("work_us") for name, d in stops.items() if d.get("work_us")},
+        "work_cpu_us": {name: d.get("work_cpu_us") for name, d in stops.items() if d.get("work_cpu_us")},
         "records_dropped": sum(d.get("records_dropped") or 0 for d in stops.values()),
         "wall_loop_s": cfg.duration_s / speed,
         "compare_exit": compared.returncode,
@@ -200,8 +203,10 @@ def print_runs(results: list[dict]) -> None:
                 f"{r['load_after']} after")
         cpu = ", ".join(f"{name} {v:.2f}" for name, v in sorted(r["cpu_loop_s"].items()) if v is not None)
         work = ", ".join(f"{name} {w['median']:.0f}/{w['p99']:.0f}" for name, w in sorted(r["work_us"].items()))
-        print(f"      CPU in the loop (s): {cpu}; work per sample median/p99 (us): {work}; records dropped "
-              f"{r['records_dropped']}")
+        work_cpu = ", ".join(f"{name} {w['median']:.0f}/{w['p99']:.0f}"
+                             for name, w in sorted(r.get("work_cpu_us", {}).items()))
+        print(f"      CPU in the loop (s): {cpu}; work per sample median/p99 (us): wall {work}; its thread CPU "
+              f"{work_cpu or '-'}; records dropped {r['records_dropped']}")
 
 
 def main() -> None:

@@ -26,6 +26,7 @@ Process preparation (:func:`prepare_process`)
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
 import errno
@@ -61,6 +62,10 @@ PROCESS_TITLES = {
 #: answers them, above the controller, whose latency only shortens the slack before t_k + tau_k. The recorder
 #: stays SCHED_OTHER: it must never take the CPU from the loop.
 FIFO_PRIORITY = {"sensor": 80, "actuator": 80, "plant": 70, "controller": 60}
+#: the SCHED_FIFO priority a loop node drops to for what it does after its sample's output (:func:`below_the_loop`):
+#: below every loop node's, so that the nodes its output wakes run first, and above SCHED_OTHER (the recorder, the
+#: machine's other work)
+BOOKKEEPING_PRIORITY = 50
 
 
 class _Timespec(ctypes.Structure):
@@ -341,6 +346,8 @@ def prepare_process(name: str, rt: str = "auto", affinity: str = "none", loop_cp
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
             report.scheduler, report.priority = "SCHED_FIFO", priority
+            global _fifo_priority
+            _fifo_priority = priority
         except PermissionError:
             report.notes.append(
                 "SCHED_FIFO not permitted (needs root, CAP_SYS_NICE or an rtprio limit in "
@@ -385,12 +392,39 @@ def lock_memory(report: RealtimeReport) -> None:
 
 
 _initial_affinity: list[int] | None = None
+_fifo_priority: int | None = None  # this process's SCHED_FIFO priority from prepare_process (None: not SCHED_FIFO)
+
+
+@contextlib.contextmanager
+def below_the_loop():
+    """Run the body at :data:`BOOKKEEPING_PRIORITY` when this process runs SCHED_FIFO (:func:`prepare_process`),
+    then at its own priority again; a no-op otherwise (SCHED_OTHER: the scheduler decides, as before). For work
+    after a sample's output that the nodes it wakes must not wait for (the sensor's record and heartbeat behind
+    its Measurement frame): they run as soon as the body lowers the priority, the body when they are done. Two
+    ``sched_setscheduler`` calls, a few microseconds."""
+    global _fifo_priority
+    own = _fifo_priority
+    try:
+        if own is not None:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(BOOKKEEPING_PRIORITY))
+    except OSError:
+        own = None  # refused: the body runs at the node's own priority, as before
+    try:
+        yield
+    finally:
+        if own is not None:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(own))
+            except OSError:  # cannot happen once permitted; the node then stays below the loop, and stops trying
+                _fifo_priority = None
 
 
 def relax() -> None:
     """Back to SCHED_OTHER on every CPU: a node that has finished its part of the loop calls this before it
     tears down, so that its exit (interpreter finalisation, tens of milliseconds) never delays a node that is
     still working on the same CPU. The cyclic collector is on again."""
+    global _fifo_priority
+    _fifo_priority = None
     gc.enable()
     try:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))

@@ -35,7 +35,8 @@ deadline like any other timed action, with the simulation's rule (no trip after 
 
 Heartbeats (:mod:`canloop.nodes.heartbeat`): every driver sends its node's heartbeat every period of experiment
 time (the DBC's ``GenMsgCycleTime``, 1 s) when its sample work is done: the sensor right after its Measurement
-frame, the controller after its Control frame (or when no frame came for a poll interval), the actuator when no
+frame (below the loop's priorities: :func:`canloop.realtime.clock.below_the_loop`), the controller after its
+Control frame (or when no frame came for a poll interval), the actuator when no
 actuation or watchdog deadline is within :data:`HEARTBEAT_QUIET_WALL_S`; ``BootUp`` first, ``Stopped`` last when
 the driver ends cleanly. A heartbeat therefore never sits between a sampling instant and its control frame or its
 actuation.
@@ -55,6 +56,7 @@ from collections import Counter
 from typing import Any, Callable, Protocol
 
 
+from canloop.realtime import clock as wallclock
 from canloop.recording.sink import RecordSink
 from canloop.config.setup import LoopSetup
 from canloop.nodes.actuator import Actuation
@@ -122,8 +124,13 @@ class EventMirror:
         self.rename = rename or {}
         self.skip = skip
         self.seen: Counter = Counter(counter)
+        self._seen_total = self.counter.total()
 
     def sync(self, t_s: float, k: int | None) -> None:
+        total = self.counter.total()
+        if total == self._seen_total:  # counts only grow: nothing new (the usual case, on the actuator's path)
+            return
+        self._seen_total = total
         for kind, count in self.counter.items():
             new = count - self.seen[kind]
             if new > 0 and kind not in self.skip:
@@ -153,6 +160,11 @@ class _Driver:
         self.rejected: Counter[str] = Counter()
         self.injected: Counter[str] = Counter()  # frames dropped by the injected loss (--loss), by message
         self.work_ns: list[int] = []  # per sample: wall ns from the triggering instant to the output sent
+        # per sample: this thread's CPU ns on the sample's critical path (:meth:`summary`'s ``work_cpu_us``),
+        # from the receive call that got the sample's frame (the sensor: its wake-up) to the output sent
+        self.work_cpu_ns: list[int] = []
+        self._recv_cpu_ns: int | None = None  # thread CPU when the run loop's pending receive call began
+        self._frame_cpu0 = 0  # the controller's and actuator's: the start of the frame in hand's critical path
         self.resumed = False  # set by the process runtime when this node is a restart (its heartbeat index moves on)
         self.heartbeat: HeartbeatProducer | None = None
         self.heartbeats_sent = 0
@@ -211,15 +223,33 @@ class _Driver:
         self.rejected[err.reason] += 1
         self.sink.event(self.name, "rejected", t, {"reason": err.reason, "id": _frame_id(msg), "why": str(err)})
 
+    def _receive(self, timeout_s: float) -> Any:
+        """``bus.recv``, with this thread's CPU noted at its start (the receive path is on the sample's critical
+        path: ``work_cpu_us``)."""
+        self._recv_cpu_ns = time.thread_time_ns()
+        return self.bus.recv(timeout_s)
+
+    def _receive_cpu_start(self) -> int:
+        """The thread CPU reading when the receive call that got the frame in hand began (now when a frame was
+        handed over otherwise), and forget it."""
+        start, self._recv_cpu_ns = self._recv_cpu_ns, None
+        return time.thread_time_ns() if start is None else start
+
     def summary(self) -> dict[str, Any]:
-        work = sorted(self.work_ns)
-        stats = None
-        if work:
-            stats = {"median": work[len(work) // 2] / 1e3, "p99": work[min(len(work) - 1, int(0.99 * len(work)))] / 1e3,
-                     "max": work[-1] / 1e3, "n": len(work)}
+        """The counters, and per sample ``work_us`` (wall) and ``work_cpu_us`` (this thread's CPU: what the
+        node's own code costs whatever the machine's load), median / p99 / max in microseconds."""
+
+        def stats(values: list[int]) -> dict[str, Any] | None:
+            v = sorted(values)
+            if not v:
+                return None
+            return {"median": v[len(v) // 2] / 1e3, "p99": v[min(len(v) - 1, int(0.99 * len(v)))] / 1e3,
+                    "max": v[-1] / 1e3, "n": len(v)}
+
         return {"frames_sent": self.frames_sent, "frames_received": self.frames_received,
                 "heartbeats_sent": self.heartbeats_sent, "rejected": dict(self.rejected),
-                "injected_loss": dict(self.injected), "work_us": stats}
+                "injected_loss": dict(self.injected), "work_us": stats(self.work_ns),
+                "work_cpu_us": stats(self.work_cpu_ns)}
 
 
 class SensorDriver(_Driver):
@@ -251,7 +281,7 @@ class SensorDriver(_Driver):
             t_k = self.clock.sleep_until(self.sensor.instant(k))
             if self.should_stop():
                 break
-            woke = time.perf_counter_ns()
+            woke, woke_cpu = time.perf_counter_ns(), time.thread_time_ns()
             y, _y_true = self.plant.read(k, t_k)
             m = self.sensor.sample(k, y)
             if m is None:  # a reading the frame cannot carry: nothing is sent, as in the simulation
@@ -259,10 +289,17 @@ class SensorDriver(_Driver):
             else:
                 self.bus.send(self.codec.encode_payload(m))
                 self.work_ns.append(time.perf_counter_ns() - woke)
+                self.work_cpu_ns.append(time.thread_time_ns() - woke_cpu)
                 self.frames_sent += 1
                 self.samples += 1
-                self.sink.sample({"k": k, "t_sample_s": t_k, "y": m.y, "node": self.name})
-            self.send_heartbeat()  # after the sample's frame: off its critical path
+            # the record and a due heartbeat below the loop's priorities: at the sensor's own (SCHED_FIFO 80, above
+            # the controller's 60) they delayed the controller's receive of the frame just sent, the loop's own
+            # delay (issue 26: 60-115 us per sample, 200-300 us more when a heartbeat was due, of 1.7-1.9 ms at
+            # speed 2); below it, the controller and the actuator take the CPU first and they run after them
+            with wallclock.below_the_loop():
+                if m is not None:
+                    self.sink.sample({"k": k, "t_sample_s": t_k, "y": m.y, "node": self.name})
+                self.send_heartbeat()
             k = self.next_k = k + 1
         self.send_heartbeat(final=True)
 
@@ -315,6 +352,7 @@ class ControllerDriver(_Driver):
 
         t_rx = self.clock.now()
         rx_ns = time.perf_counter_ns()
+        self._frame_cpu0 = self._receive_cpu_start()
         self.frames_received += 1
         if self.injected_loss(msg, t_rx):
             return
@@ -344,6 +382,7 @@ class ControllerDriver(_Driver):
             return
         step = self.control.timeout(due[0])
         if step is not None:
+            self._frame_cpu0 = time.thread_time_ns()
             self._control(step, self.clock.now(), time.perf_counter_ns())
 
     def _control(self, step, t_rx: float, rx_ns: int) -> None:
@@ -352,6 +391,7 @@ class ControllerDriver(_Driver):
         if c is not None:
             self.bus.send(self.codec.encode_payload(c))
             self.work_ns.append(time.perf_counter_ns() - rx_ns)
+            self.work_cpu_ns.append(time.thread_time_ns() - self._frame_cpu0)
             self.frames_sent += 1
             if step.substitute is not None:  # right behind Control (the watchdog action "substitute")
                 self.bus.send(self.codec.encode_payload(step.substitute))
@@ -366,6 +406,9 @@ class ControllerDriver(_Driver):
                           "node": self.name})
         if self.checkpoint is not None:  # after the frame is sent: off the sample's critical path
             self.checkpoint(c.k, theta)
+        prepare_next = getattr(self.controller, "prepare_next", None)
+        if prepare_next is not None:  # the next sample's RLS gain, now rather than on its critical path
+            prepare_next()
 
     def idle(self) -> None:
         """Called when no frame came for a poll interval (issue 5's supervision hooks in here)."""
@@ -382,7 +425,7 @@ class ControllerDriver(_Driver):
             if wait <= 0:
                 self.on_timeout()
                 continue
-            msg = self.bus.recv(wait)
+            msg = self._receive(wait)
             if msg is None:
                 self.idle()
             else:
@@ -418,6 +461,7 @@ class ActuatorDriver(_Driver):
         self.overruns: dict[int, tuple[float, dict[str, Any]]] = {}  # k -> (arrival, detail), recorded when written
         self.recorded: set[int] = set()
         self.actuated = 0
+        self.frame_cpu_ns: dict[int, int] = {}  # k -> CPU of receiving and handling Control(k) (work_cpu_us)
 
     @property
     def actuator(self):
@@ -428,6 +472,7 @@ class ActuatorDriver(_Driver):
         from canloop.busconf.codec import FrameRejected
 
         t_rx = self.clock.now()
+        cpu0 = self._receive_cpu_start()
         self.frames_received += 1
         if self.injected_loss(msg, t_rx):
             return
@@ -448,17 +493,20 @@ class ActuatorDriver(_Driver):
         if a.overrun:  # recorded once u(k) is written: the record's send is not on the late sample's path
             self.overruns[a.k] = (t_rx, {"k": a.k, "late_by_s": t_rx - a.t_due, "t_due_s": a.t_due})
         heapq.heappush(self.pending, (a.t_apply, a.k, a))
+        self.frame_cpu_ns[a.k] = time.thread_time_ns() - cpu0
 
     def actuate_due(self) -> None:
         """Apply the next pending actuation at its instant (the caller made sure it is within the spin tail)."""
         _, _, a = heapq.heappop(self.pending)
         t = self.clock.sleep_until(a.t_apply)
-        woke = time.perf_counter_ns()
+        woke, woke_cpu = time.perf_counter_ns(), time.thread_time_ns()
         written = self.actuation.write(a, t)
         t_act = None
+        frame_cpu = self.frame_cpu_ns.pop(a.k, 0)
         if written.u is not None:
             self.plant.write(a.k, t, written.u)
             self.work_ns.append(time.perf_counter_ns() - woke)
+            self.work_cpu_ns.append(frame_cpu + time.thread_time_ns() - woke_cpu)
             t_act = t
             self.actuated += 1
             if written.report is not None:  # when u(k) was written, back to the controller (delays, acks)
@@ -534,9 +582,9 @@ class ActuatorDriver(_Driver):
                     else:
                         self.check_watchdog()
                     continue
-                msg = self.bus.recv(min(wait, POLL_WALL_S))
+                msg = self._receive(min(wait, POLL_WALL_S))
             else:
-                msg = self.bus.recv(POLL_WALL_S)
+                msg = self._receive(POLL_WALL_S)
                 if msg is None:
                     self.idle()
             if msg is not None:

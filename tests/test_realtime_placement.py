@@ -69,3 +69,22 @@ def test_a_loop_node_runs_with_the_collector_off_and_the_recorder_with_it_on():
     import json
 
     assert json.loads(done.stdout) == [True, False, False, True, False, True]
+
+
+def test_bookkeeping_runs_below_every_loop_priority_and_the_node_returns_to_its_own():
+    """The sensor's record and heartbeat after its frame (issue 26) run at BOOKKEEPING_PRIORITY, below every loop
+    node's SCHED_FIFO priority, then the node is back at its own; without SCHED_FIFO it is a no-op. In a child
+    process (its scheduling class is its own)."""
+    code = ("import os; from canloop.realtime import clock; "
+            "r = clock.prepare_process('sensor', 'auto', 'none'); "
+            "assert r.scheduler == 'SCHED_FIFO', 'not permitted'\n"
+            "with clock.below_the_loop(): inside = os.sched_getparam(0).sched_priority\n"
+            "print(inside, os.sched_getparam(0).sched_priority, os.sched_getscheduler(0) == os.SCHED_FIFO)")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    if "not permitted" in done.stderr:
+        pytest.skip("SCHED_FIFO is not permitted here")
+    inside, after, fifo = done.stdout.split()
+    assert int(inside) == clock.BOOKKEEPING_PRIORITY < min(clock.FIFO_PRIORITY.values())
+    assert int(after) == clock.FIFO_PRIORITY["sensor"] and fifo == "True"
+    with clock.below_the_loop():  # this test process is not SCHED_FIFO: nothing changes
+        assert os.sched_getscheduler(0) == os.SCHED_OTHER
