@@ -29,7 +29,10 @@ vcan0 in the test guest of scripts/vcan-vm.sh, tests/test_socketcan.py):
 * **Direction**: python-can's SocketCAN marks every frame created on this host (all of vcan0's) ``is_rx`` False
   (MSG_DONTROUTE); canloop's buses mark what they receive ``is_rx`` True on both.
 * **Receive filters**: ``can_filters`` are applied by the kernel on SocketCAN (a filtered-out frame never wakes
-  the reader), by python-can after each datagram on udp_multicast; the same filters pass the same frames.
+  the reader), and on udp_multicast by a classic BPF socket filter (:func:`kernel_filter_program`, read from the
+  datagram's bytes as :func:`frame_identity` reads them) and by python-can after each datagram; the same filters
+  pass the same frames. The kernel filter matters to the loop (issue 26): without it, the actuator (SCHED_FIFO 80)
+  was woken by every Measurement frame and ran its receive path before the controller got the frame.
   The loop's nodes open the bus with :meth:`canloop.busconf.codec.FrameCodec.receive_filters` (the frames the DBC
   names them a receiver of); the recorder and ``canloop dump`` take everything.
 * **Error frames**: python-can's SocketCAN subscribes every socket to all error classes (CAN_RAW_ERR_FILTER); on
@@ -265,6 +268,109 @@ def frame_identity(datagram: bytes) -> tuple[int, bool] | None:
     return frame_id, datagram[at + 15] == 0xC3
 
 
+#: classic BPF (linux/filter.h): the instruction classes and modes the kernel filter uses
+_BPF_LD, _BPF_LDX, _BPF_ST, _BPF_ALU, _BPF_JMP, _BPF_RET = 0x00, 0x01, 0x02, 0x04, 0x05, 0x06
+_BPF_W, _BPF_H, _BPF_B, _BPF_IMM, _BPF_ABS, _BPF_MEM, _BPF_K = 0x00, 0x08, 0x10, 0x00, 0x20, 0x60, 0x00
+_BPF_AND, _BPF_XOR, _BPF_JA, _BPF_JEQ, _BPF_JGE = 0x50, 0xA0, 0x00, 0x10, 0x30
+_UDP_HEADER = 8  # a UDP socket's filter sees the datagram from its UDP header on
+_KEEP, _DROP = 0xFFFFFFFF, 0
+SO_ATTACH_FILTER = getattr(socket, "SO_ATTACH_FILTER", 26)
+
+
+def kernel_filter_program(filters: list[dict[str, Any]]) -> list[tuple[int, int, int, int]]:
+    """A classic BPF program (``(code, jt, jf, k)`` instructions) that keeps a udp_multicast datagram when its
+    frame passes python-can ``can_filters`` (:func:`passes_filters`'s rule, on :func:`frame_identity`'s layout:
+    the identifier's msgpack tag after the "arbitration_id" key, then the "is_extended_id" key and its boolean)
+    and drops it otherwise. A datagram it cannot read that way is kept (python-can then unpacks and filters it),
+    so a layout it does not know costs only the wake-up it would have saved."""
+    prog: list[tuple[int, int, int, int]] = []
+
+    def ins(code: int, k: int = 0, jt: int = 0, jf: int = 0) -> None:
+        prog.append((code, jt, jf, k))
+
+    def keep_unless_byte(at: int, value: int) -> None:  # A = datagram[at]; keep the datagram when it is not value
+        ins(_BPF_LD | _BPF_B | _BPF_ABS, _UDP_HEADER + at)
+        ins(_BPF_JMP | _BPF_JEQ | _BPF_K, value, 1, 0)
+        ins(_BPF_RET | _BPF_K, _KEEP)
+
+    keep_unless_byte(_ID_AT, _ID_KEY[0])
+    for i in range(1, len(_ID_KEY), 4):  # the key's text, a word (or what is left of it) at a time
+        chunk = _ID_KEY[i:i + 4]
+        ins({4: _BPF_W, 2: _BPF_H, 1: _BPF_B}.get(len(chunk), _BPF_H) | _BPF_LD | _BPF_ABS, _UDP_HEADER + _ID_AT + i)
+        if len(chunk) == 3:  # a half word, then the last byte
+            ins(_BPF_JMP | _BPF_JEQ | _BPF_K, int.from_bytes(chunk[:2], "big"), 1, 0)
+            ins(_BPF_RET | _BPF_K, _KEEP)
+            keep_unless_byte(_ID_AT + i + 2, chunk[2])
+            continue
+        ins(_BPF_JMP | _BPF_JEQ | _BPF_K, int.from_bytes(chunk, "big"), 1, 0)
+        ins(_BPF_RET | _BPF_K, _KEEP)
+    tag_at = _ID_AT + len(_ID_KEY)
+    # one branch per identifier width (positive fixint, uint8, uint16, uint32), each complete to its return, so
+    # that every jump is short
+    widths = ((None, 0), (0xCC, 1), (0xCD, 2), (0xCE, 4))
+    branches = []
+    for tag, width in widths:
+        prog_saved, prog[:] = list(prog), []
+        if tag is None:
+            ins(_BPF_LD | _BPF_B | _BPF_ABS, _UDP_HEADER + tag_at)  # the fixint is the identifier
+        else:
+            ins({1: _BPF_B, 2: _BPF_H, 4: _BPF_W}[width] | _BPF_LD | _BPF_ABS, _UDP_HEADER + tag_at + 1)
+        ins(_BPF_ST, 0)  # M[0] = identifier
+        ext_at = tag_at + 1 + width
+        keep_unless_byte(ext_at, _EXT_KEY[0])
+        ins(_BPF_LD | _BPF_B | _BPF_ABS, _UDP_HEADER + ext_at + len(_EXT_KEY))
+        ins(_BPF_JMP | _BPF_JEQ | _BPF_K, 0xC3, 4, 0)  # true: to A = 1
+        ins(_BPF_JMP | _BPF_JEQ | _BPF_K, 0xC2, 1, 0)  # false: to A = 0
+        ins(_BPF_RET | _BPF_K, _KEEP)  # neither: not python-can's layout
+        ins(_BPF_LD | _BPF_IMM, 0)  # A = 0
+        ins(_BPF_JMP | _BPF_JA, 1)  # over A = 1
+        ins(_BPF_LD | _BPF_IMM, 1)  # A = 1
+        ins(_BPF_ST, 1)  # M[1] = extended
+        for f in filters:
+            if "extended" in f:
+                ins(_BPF_LD | _BPF_MEM, 1)
+                ins(_BPF_JMP | _BPF_JEQ | _BPF_K, int(bool(f["extended"])), 0, 5)  # other format: next filter
+            ins(_BPF_LD | _BPF_MEM, 0)
+            ins(_BPF_ALU | _BPF_XOR | _BPF_K, int(f["can_id"]) & 0xFFFFFFFF)
+            ins(_BPF_ALU | _BPF_AND | _BPF_K, int(f["can_mask"]) & 0xFFFFFFFF)
+            ins(_BPF_JMP | _BPF_JEQ | _BPF_K, 0, 0, 1)
+            ins(_BPF_RET | _BPF_K, _KEEP)
+        ins(_BPF_RET | _BPF_K, _DROP)  # no filter passes it
+        body, prog[:] = list(prog), prog_saved
+        branches.append((tag, body))
+    # dispatch on the tag: A = tag; fixint (< 0x80) first, then the three uint tags, else keep
+    fix_body = branches[0][1]
+    ins(_BPF_LD | _BPF_B | _BPF_ABS, _UDP_HEADER + tag_at)
+    ins(_BPF_JMP | _BPF_JGE | _BPF_K, 0x80, len(fix_body), 0)
+    prog.extend(fix_body)
+    for n, (tag, body) in enumerate(branches[1:]):
+        ins(_BPF_JMP | _BPF_JEQ | _BPF_K, tag, 0, len(body))
+        prog.extend(body)
+    ins(_BPF_RET | _BPF_K, _KEEP)
+    for code, jt, jf, _k in prog:
+        if jt > 255 or jf > 255:
+            raise ValueError("kernel filter program: a jump too long (too many filters)")
+    return prog
+
+
+def attach_kernel_filter(bus: Any, filters: list[dict[str, Any]]) -> bool:
+    """Attach :func:`kernel_filter_program` to a udp_multicast bus's socket (SO_ATTACH_FILTER); False when the
+    kernel refuses it (python-can's own filtering then does the work alone)."""
+    import ctypes
+    import struct
+
+    prog = kernel_filter_program(filters)
+    code = b"".join(struct.pack("HBBI", c, jt, jf, k) for c, jt, jf, k in prog)
+    buffer = ctypes.create_string_buffer(code, len(code))
+    fprog = struct.pack("HL", len(prog), ctypes.addressof(buffer))
+    try:
+        bus._multicast._socket.setsockopt(socket.SOL_SOCKET, SO_ATTACH_FILTER, fprog)
+    except OSError:
+        return False
+    bus.kernel_filter = prog
+    return True
+
+
 def passes_filters(datagram: bytes, filters: list[dict[str, Any]]) -> bool:
     """Whether a datagram's frame passes python-can ``can_filters`` (the rule of ``BusABC._matches_filters``),
     judged from its bytes; True when they cannot be read (python-can then unpacks and filters it)."""
@@ -346,6 +452,8 @@ def open_bus(
             raise RuntimeError(f"{where}: socket multicast hop limit reads {hops}, not 0; bus closed")
         if receive_buffer_bytes:
             _enlarge_receive_buffer(bus, receive_buffer_bytes)
+        if can_filters:  # in the kernel too, as on SocketCAN (module docstring)
+            attach_kernel_filter(bus, can_filters)
     elif config.interface == "virtual":
         bus = can.Bus(interface="virtual", channel=config.channel, receive_own_messages=False,
                       can_filters=can_filters, **options)

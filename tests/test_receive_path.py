@@ -3,6 +3,9 @@ the same rule python-can applies after unpacking (``BusABC._matches_filters``)."
 
 from __future__ import annotations
 
+import random
+import socket
+
 import can
 from can.interfaces.udp_multicast.utils import pack_message
 from hypothesis import given, settings
@@ -43,7 +46,13 @@ def test_a_node_drops_a_flood_before_unpacking_and_still_gets_its_own_frames():
     codec = FrameCodec()
     cfg = load_bus_config(f"udp_multicast:ff15::6361:6e6c:b:3,port={_free_port()}")
     rx = open_bus(cfg, can_filters=codec.receive_filters("Actuator"), error_frames=False)
-    tx = open_bus(cfg)
+    _flood_then_control(rx, open_bus(cfg), codec)
+    # the kernel filter (issue 26) dropped the flood: the node's Python never saw it
+    assert rx.kernel_filter is not None and rx.filtered_before_unpacking == 0
+
+
+def _flood_then_control(rx, tx, codec) -> None:
+    """50 frames the actuator does not consume, then a Control frame: rx gets the Control frame; both closed."""
     try:
         for _ in range(50):
             tx.send(can.Message(arbitration_id=0x001, data=bytes(8), is_extended_id=False))
@@ -51,7 +60,51 @@ def test_a_node_drops_a_flood_before_unpacking_and_still_gets_its_own_frames():
         tx.send(control)
         got = rx.recv(5.0)
         assert got is not None and got.arbitration_id == control.arbitration_id
-        assert rx.filtered_before_unpacking == 50
     finally:
         rx.shutdown()
         tx.shutdown()
+
+
+def test_without_the_kernel_filter_python_drops_the_flood_before_unpacking():
+    codec = FrameCodec()
+    cfg = load_bus_config(f"udp_multicast:ff15::6361:6e6c:b:3,port={_free_port()}")
+    rx = open_bus(cfg, can_filters=codec.receive_filters("Actuator"), error_frames=False)
+    rx._multicast._socket.setsockopt(socket.SOL_SOCKET, 27, 0)  # SO_DETACH_FILTER
+    _flood_then_control(rx, open_bus(cfg), codec)
+    assert rx.filtered_before_unpacking == 50
+
+
+def test_the_kernel_filter_keeps_what_python_can_keeps():
+    """Frames of every identifier width msgpack gives (fixint, uint8, uint16, uint32), both formats, through
+    real sockets with the kernel filter of random can_filters: received exactly when python-can's rule passes
+    them (a virtual bus with the same filters is the oracle), none dropped by Python after the kernel."""
+    rng = random.Random(26)
+    ids = [0, 1, 0x7F, 0x80, 0xFF, 0x100, 0x110, 0x7FF, 0x800, 0xFFFF, 0x10000, 0x1FFFFFFF]
+    ids += [rng.randrange(0x800) for _ in range(40)] + [rng.randrange(0x20000000) for _ in range(20)]
+    frames = [(i, ext) for i in ids for ext in (False, True) if ext or i <= 0x7FF]
+    filter_sets = [FrameCodec().receive_filters("Controller"),
+                   [{"can_id": 0x100, "can_mask": 0x700}, {"can_id": 0x1234, "can_mask": 0xFFFF, "extended": True}],
+                   [{"can_id": rng.randrange(0x800), "can_mask": rng.randrange(0x800), "extended": False}
+                    for _ in range(3)]]
+    for filters in filter_sets:
+        cfg = load_bus_config(f"udp_multicast:ff15::6361:6e6c:b:4,port={_free_port()}")
+        rx = open_bus(cfg, can_filters=filters, error_frames=False)
+        tx = open_bus(cfg)
+        oracle = can.Bus(interface="virtual", channel="kernel-filter-oracle", can_filters=filters)
+        try:
+            assert rx.kernel_filter is not None
+            sent = [can.Message(arbitration_id=i, is_extended_id=ext, data=bytes([n % 256]) * 8)
+                    for n, (i, ext) in enumerate(frames)]
+            for msg in sent:
+                tx.send(msg)
+            got = []
+            while (msg := rx.recv(0.5)) is not None:
+                got.append((msg.arbitration_id, msg.is_extended_id, bytes(msg.data)))
+            want = [(m.arbitration_id, m.is_extended_id, bytes(m.data)) for m in sent if oracle._matches_filters(m)]
+            assert got == want and want
+            assert rx.filtered_before_unpacking == 0
+        finally:
+            oracle.shutdown()
+            rx.shutdown()
+            tx.shutdown()
+
