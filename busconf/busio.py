@@ -92,6 +92,7 @@ def _udp_bus_class() -> type:
             self.filtered_before_unpacking = 0  # this host's datagrams not passing the bus's filters
             self.error_frames_dropped = 0
             self.fd_frames_dropped = 0
+            self.kernel_filter: list[tuple[int, int, int, int]] | None = None  # attach_kernel_filter's program
             _confine_receive_side(self)
 
         def send(self, msg, timeout=None):  # type: ignore[override]
@@ -225,7 +226,9 @@ def _confine_receive_side(bus: Any) -> None:
         if sender in state["seen_local"] or is_local_sender(sender, state["local"]):
             state["seen_local"].add(sender)
             owner = bus_ref()
-            if owner is not None and owner.filters and not passes_filters(result[0], owner.filters):
+            # with the kernel filter attached the bytes were judged already (attach_kernel_filter)
+            if (owner is not None and owner.filters and getattr(owner, "kernel_filter", None) is None
+                    and not passes_filters(result[0], owner.filters)):
                 owner.filtered_before_unpacking += 1
                 return None  # not this node's: dropped before python-can unpacks it (BusABC.recv waits on)
             return result

@@ -70,6 +70,7 @@ def test_without_the_kernel_filter_python_drops_the_flood_before_unpacking():
     cfg = load_bus_config(f"udp_multicast:ff15::6361:6e6c:b:3,port={_free_port()}")
     rx = open_bus(cfg, can_filters=codec.receive_filters("Actuator"), error_frames=False)
     rx._multicast._socket.setsockopt(socket.SOL_SOCKET, 27, 0)  # SO_DETACH_FILTER
+    rx.kernel_filter = None
     _flood_then_control(rx, open_bus(cfg), codec)
     assert rx.filtered_before_unpacking == 50
 
