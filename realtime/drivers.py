@@ -487,16 +487,25 @@ class ActuatorDriver(_Driver):
         if not isinstance(c, Control):
             return
         a = self.actuation.control(t_rx, c).actuation
-        self.mirror.sync(t_rx, c.k)  # includes watchdog_recover when this frame ended an outage
         if a is None:
+            self.mirror.sync(t_rx, c.k)
             return
-        if a.overrun:  # recorded once u(k) is written: the record's send is not on the late sample's path
-            self.overruns[a.k] = (t_rx, {"k": a.k, "late_by_s": t_rx - a.t_due, "t_due_s": a.t_due})
         heapq.heappush(self.pending, (a.t_apply, a.k, a))
         self.frame_cpu_ns[a.k] = time.thread_time_ns() - cpu0
+        if a.overrun:  # recorded once u(k) is written: the record's send is not on the late sample's path
+            self.overruns[a.k] = (t_rx, {"k": a.k, "late_by_s": t_rx - a.t_due, "t_due_s": a.t_due})
+            if self.pending[0][2] is a:
+                # due already and nothing due before it: written now, not after a turn of the run loop (the
+                # loop's own delay, issue 26); this frame's events (a sequence gap, watchdog_recover) are
+                # recorded right after the write, at their instant t_rx
+                self.actuate_due(frame_events=(t_rx, c.k))
+                return
+        self.mirror.sync(t_rx, c.k)  # includes watchdog_recover when this frame ended an outage
 
-    def actuate_due(self) -> None:
-        """Apply the next pending actuation at its instant (the caller made sure it is within the spin tail)."""
+    def actuate_due(self, frame_events: tuple[float, int] | None = None) -> None:
+        """Apply the next pending actuation at its instant (the caller made sure it is within the spin tail).
+        ``frame_events``: (t_rx, k) of the frame whose counted events are recorded after the write (an overrun
+        written from :meth:`handle_frame`)."""
         _, _, a = heapq.heappop(self.pending)
         t = self.clock.sleep_until(a.t_apply)
         woke, woke_cpu = time.perf_counter_ns(), time.thread_time_ns()
@@ -512,6 +521,8 @@ class ActuatorDriver(_Driver):
             if written.report is not None:  # when u(k) was written, back to the controller (delays, acks)
                 self.bus.send(self.codec.encode_payload(written.report))
                 self.frames_sent += 1
+        if frame_events is not None:
+            self.mirror.sync(*frame_events)
         if a.k in self.overruns:
             t_rx, detail = self.overruns.pop(a.k)
             self.sink.event(self.name, "overrun", t_rx, detail)

@@ -493,3 +493,24 @@ def test_an_overrun_is_recorded_after_its_write_with_its_arrival_instant():
     assert kinds == ["write", "overrun"]
     event = next(r for r in sink.records if r[0] == "event" and r[1] == "overrun")
     assert event[2] == pytest.approx(0.002) and event[3]["late_by_s"] == pytest.approx(0.002)
+
+
+def test_an_overrun_is_written_by_the_frame_itself_and_its_gap_recorded_after_at_its_arrival():
+    """An overrun (its frame after t_k + tau_k) is written while the frame is handled, not after a turn of the run
+    loop (issue 26: the loop's own delay); the events its frame counted (here a sequence gap: Control 2 after
+    Control 0) are recorded after the write, stamped with the frame's arrival as before."""
+    from canloop.busconf.codec import FrameCodec
+    from canloop.busconf.messages import Control
+
+    setup, clock, sink, driver = _actuator("ref", [0.0])
+    codec = FrameCodec()
+    clock.t = 0.002
+    driver.handle_frame(codec.encode_payload(Control(0, 0.1)))  # 2 ms after t_0 + tau_0: an overrun
+    assert ("write", 0, pytest.approx(0.002)) in sink.records and not driver.pending
+    clock.t = 2 * setup.h + 0.003
+    driver.handle_frame(codec.encode_payload(Control(2, 0.3)))  # another overrun, after a gap of one sample
+    writes = [r for r in sink.records if r[0] == "write"]
+    assert writes[-1] == ("write", 2, pytest.approx(2 * setup.h + 0.003))
+    gap = [r for r in sink.records if r[0] == "event" and r[1] == "sequence_gap"]
+    assert len(gap) == 1 and gap[0][2] == pytest.approx(2 * setup.h + 0.003) and gap[0][3] == {"count": 1, "k": 2}
+    assert sink.records.index(gap[0]) > sink.records.index(writes[-1])
