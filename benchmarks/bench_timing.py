@@ -16,6 +16,8 @@ milliseconds of WALL time, median (p50) / p99 / max:
   (frame after its instant: applied at once), with the natural delay they show;
 - both again for the first 10 samples (k < 10) apart from the rest: what start-up leaves in the loop;
 - ``canloop compare``'s verdict and exit status, max |dy| and the first sample beyond tolerance;
+- the loop's delay up to each sample's Control frame (the recorder's receive instant of Control(k) minus t_k): on
+  every sample, where the natural delay is seen only on the overruns;
 - frames lost and recorded, CPU per process, the per-sample work of each loop node (wall, and the node thread's
   CPU on the sample's critical path: from the receive call that got its frame, or its wake-up, to its output
   sent, which the machine's load does not inflate), the ISE against the
@@ -131,6 +133,7 @@ def analyse(doc: dict, speed: float, load_before: str) -> dict:
     overruns = [s for s in samples if s.get("t_actuation_s") is not None and s.get("overrun")]
     act = {s["k"]: abs(s["t_actuation_s"] - (s["k"] * h + s["tau_injected_s"])) * 1e3 / speed for s in on_time}
     natural_ms = [(s["t_actuation_s"] - s["t_sample_s"]) * 1e3 / speed for s in overruns]
+    to_control_ms = control_on_the_bus_ms(rec, {s["k"]: s["t_sample_s"] for s in sampled}, speed, h)
     stops = {e["node"]: e["detail"] for e in rec.events if e["kind"] == "stop"}
     compared = subprocess.run([sys.executable, "-m", "canloop", "compare", doc["recording"], "--json"],
                               capture_output=True, text=True, cwd=ROOT)
@@ -153,6 +156,7 @@ def analyse(doc: dict, speed: float, load_before: str) -> dict:
         "worst_actuation": max(act.items(), key=lambda kv: kv[1]) if act else None,
         "overruns": len(overruns),
         "natural_delay_ms": stats(natural_ms),
+        "control_on_bus_ms": stats(to_control_ms),
         "cpu_loop_s": {name: d.get("cpu_loop_s") for name, d in stops.items()},
         "work_us": {name: d.get("work_us") for name, d in stops.items() if d.get("work_us")},
         "work_cpu_us": {name: d.get("work_cpu_us") for name, d in stops.items() if d.get("work_cpu_us")},
@@ -171,6 +175,30 @@ def analyse(doc: dict, speed: float, load_before: str) -> dict:
         "load_after": load(),
         "recording": doc["recording"],
     }
+
+
+def control_on_the_bus_ms(rec, t_sample: dict[int, float], speed: float, h: float) -> list[float]:
+    """Per sample, the loop's delay up to its Control frame, in wall ms: the instant the recorder heard Control(k)
+    (its kernel receive stamp, on another CPU) minus the sensor's sampling instant t_k. Every sample has one, not
+    only the overruns whose natural delay compare judges: the figure to watch for the loop's own delay."""
+    from canloop.busconf.codec import FrameRejected, default_codec
+    from canloop.recording.mcapfile import frame_message
+
+    codec = default_codec()
+    control_id = codec.spec("Control").frame_id
+    out = []
+    for frame in rec.frames:
+        if frame.get("id") != control_id:
+            continue
+        try:
+            decoded = codec.decode(frame_message(frame, frame["t_s"]))
+        except FrameRejected:
+            continue
+        modulus = codec.spec("Control").seq_modulus  # the frame carries k modulo 2^16: the sample nearest its instant
+        k = decoded.seq + modulus * round((frame["t_s"] / h - decoded.seq) / modulus)
+        if decoded.name == "Control" and k in t_sample:
+            out.append((frame["t_s"] - t_sample[k]) * 1e3 / speed)
+    return out
 
 
 def fmt(s: dict, digits: int = 4) -> str:
@@ -199,7 +227,8 @@ def print_runs(results: list[dict]) -> None:
               f"({c.get('verdict')}; max |dy| {c.get('max_dy') or 0:.2e}; first sample beyond tolerance "
               f"{c.get('first_k')}; over tolerance {c.get('over') or '-'}); ISE {ise}; worst actuation error "
               + (f"{worst[1]:.4f} ms at k = {worst[0]}" if worst else "-")
-              + f"; natural delay {fmt(r['natural_delay_ms'], 2)} ms; {r['load_before']} before, "
+              + f"; natural delay {fmt(r['natural_delay_ms'], 2)} ms; Control(k) on the bus after t_k "
+                f"{fmt(r['control_on_bus_ms'], 2)} ms; {r['load_before']} before, "
                 f"{r['load_after']} after")
         cpu = ", ".join(f"{name} {v:.2f}" for name, v in sorted(r["cpu_loop_s"].items()) if v is not None)
         work = ", ".join(f"{name} {w['median']:.0f}/{w['p99']:.0f}" for name, w in sorted(r["work_us"].items()))
