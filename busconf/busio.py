@@ -358,7 +358,8 @@ def kernel_filter_program(filters: list[dict[str, Any]]) -> list[tuple[int, int,
 
 def attach_kernel_filter(bus: Any, filters: list[dict[str, Any]]) -> bool:
     """Attach :func:`kernel_filter_program` to a udp_multicast bus's socket (SO_ATTACH_FILTER); False when the
-    kernel refuses it (python-can's own filtering then does the work alone)."""
+    kernel refuses it, or the bus has no socket where python-can keeps it (python-can's own filtering then does
+    the work alone)."""
     import ctypes
     import struct
 
@@ -366,8 +367,11 @@ def attach_kernel_filter(bus: Any, filters: list[dict[str, Any]]) -> bool:
     code = b"".join(struct.pack("HBBI", c, jt, jf, k) for c, jt, jf, k in prog)
     buffer = ctypes.create_string_buffer(code, len(code))
     fprog = struct.pack("HL", len(prog), ctypes.addressof(buffer))
+    sock = getattr(getattr(bus, "_multicast", None), "_socket", None)  # python-can's own; absent in another version
+    if sock is None:
+        return False
     try:
-        bus._multicast._socket.setsockopt(socket.SOL_SOCKET, SO_ATTACH_FILTER, fprog)
+        sock.setsockopt(socket.SOL_SOCKET, SO_ATTACH_FILTER, fprog)
     except OSError:
         return False
     bus.kernel_filter = prog

@@ -109,3 +109,15 @@ def test_the_kernel_filter_keeps_what_python_can_keeps():
             rx.shutdown()
             tx.shutdown()
 
+
+
+def test_a_bus_without_python_cans_socket_is_left_to_python_can():
+    """Another python-can that keeps its socket elsewhere: the kernel filter is not attached, nothing raises."""
+    from types import SimpleNamespace
+
+    from canloop.busconf.busio import attach_kernel_filter
+
+    filters = [{"can_id": 0x100, "can_mask": 0x7FF, "extended": False}]
+    for bus in (SimpleNamespace(), SimpleNamespace(_multicast=SimpleNamespace())):
+        assert attach_kernel_filter(bus, filters) is False
+        assert not hasattr(bus, "kernel_filter")
