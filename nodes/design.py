@@ -282,20 +282,32 @@ def pole_placement_batch(theta: np.ndarray, spec: DesignSpec, n_a: int = 2):
     nb = b.shape[1]
     _, _, observer, closed_loop = spec._polynomials(nb, n_a)
     b_sum = _fsum_rows(b)
-    finite = np.isfinite(theta).all(axis=1)
+    finite = finite_rows(theta)
     abs_b = ordered_abs_sum(b)
     ok = finite & ~((np.abs(b_sum) < 1e-6 * np.maximum(1.0, abs_b)) | (np.abs(b_sum) < 1e-9))
     ok &= np.isfinite(b_sum)
-    A = np.concatenate([np.ones((N, 1)), -theta[:, :n_a]], axis=1)
-    zero = np.zeros((N, 1))
-    ai = np.concatenate([A, zero], axis=1) - np.concatenate([zero, A], axis=1)  # A (1 - q^-1)
     n_r, n_s = nb - 1, n_a + 1
     n = n_r + n_s
     len_ai, len_b = n_a + 2, nb + 1
     ac = [float(v) for v in closed_loop[: n + 1]] + [0.0] * max(0, n + 1 - len(closed_loop))
-    values = np.concatenate([ai, zero, b, zero], axis=1)
+    # values = [A (1 - q^-1), 0, b, 0] per row, written in place: A = [1, -a_1, .., -a_n], and A (1 - q^-1) is
+    # [A, 0] - [0, A] term by term (1 - 0, A_j - A_(j-1), 0 - A_n: the same subtractions)
+    values = np.empty((N, len_ai + 1 + len_b))
+    A = np.empty((N, n_a + 1))
+    A[:, 0] = 1.0
+    np.negative(theta[:, :n_a], out=A[:, 1:])
+    values[:, 0] = 1.0 - 0.0
+    np.subtract(A[:, 1:], A[:, :-1], out=values[:, 1:n_a + 1])
+    np.subtract(0.0, A[:, n_a], out=values[:, n_a + 1])
+    values[:, len_ai] = 0.0
+    values[:, len_ai + 1:len_ai + 1 + nb] = b
+    values[:, -1] = 0.0
+    ai = values[:, :len_ai]
     M = values[:, _sylvester_pattern(len_ai, len_b, n_r, n_s)]
-    rhs = np.stack([ac[j] - (ai[:, j] if j < len_ai else np.zeros(N)) for j in range(1, n + 1)], axis=1)
+    # rhs_j = ac_j - ai_j (ac_j - 0.0 = ac_j where ai has no term)
+    rhs = np.empty((N, n))
+    np.subtract(np.array(ac[1:len_ai]), ai[:, 1:len_ai], out=rhs[:, :len_ai - 1])
+    rhs[:, len_ai - 1:] = np.array(ac[len_ai:n + 1]) - 0.0
     if not ok.all():
         M[~ok] = np.eye(n)  # refused already: a harmless system in their place (a singular one stops the stack)
     det = np.linalg.det(M)
@@ -313,9 +325,16 @@ def pole_placement_batch(theta: np.ndarray, spec: DesignSpec, n_a: int = 2):
         idx = np.flatnonzero(unclear)
         ok[idx[~good]] = False
         M[idx[~good]] = np.eye(n)
-    x = np.linalg.solve(M, rhs[:, :, None])[:, :, 0]
-    Rp = np.concatenate([np.ones((N, 1)), x[:, :n_r]], axis=1)
-    R = np.concatenate([Rp, zero], axis=1) - np.concatenate([zero, Rp], axis=1)  # (1 - q^-1) R'
+    x = _solve(M, rhs)  # numpy's stacked LAPACK gesv, the kernel diophantine calls (one right-hand side)
+    # R = (1 - q^-1) R', R' = [1, x_1 .. x_(nb-1)]: [R', 0] - [0, R'] term by term, in place
+    R = np.empty((N, n_r + 2))
+    R[:, 0] = 1.0 - 0.0
+    if n_r:
+        R[:, 1] = x[:, 0] - 1.0
+        np.subtract(x[:, 1:n_r], x[:, :n_r - 1], out=R[:, 2:n_r + 1])
+        np.subtract(0.0, x[:, n_r - 1], out=R[:, n_r + 1])
+    else:
+        R[:, 1] = 0.0 - 1.0
     S = x[:, n_r:]
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         gain = spec.Am_sum / b_sum
@@ -331,6 +350,12 @@ def ordered_abs_sum(b: np.ndarray) -> np.ndarray:
     for j in range(1, b.shape[1]):
         acc = acc + np.abs(b[:, j])
     return acc
+
+
+def finite_rows(a: np.ndarray) -> np.ndarray:
+    from .identification import finite_rows
+
+    return finite_rows(a)
 
 
 def _fsum_rows(b: np.ndarray) -> np.ndarray:

@@ -203,6 +203,15 @@ def ordered_sum(terms) -> np.ndarray:
     return acc
 
 
+def finite_rows(a: np.ndarray) -> np.ndarray:
+    """``np.isfinite(a).all(axis=1)`` for a (N, p), column by column: the same booleans, without numpy's
+    reduction over a short inner axis (which cost twice as much at N = 2000, p = 5)."""
+    fin = np.isfinite(a[:, 0])
+    for j in range(1, a.shape[1]):
+        fin &= np.isfinite(a[:, j])
+    return fin
+
+
 def compensated_sum(values: np.ndarray) -> np.ndarray:
     """The sum over the last axis with Neumaier's compensation: ``math.fsum``'s correctly rounded sum for every
     case but ties of the last bit (what :meth:`RecursiveLeastSquares.project_gain` sums with ``fsum``)."""
@@ -223,7 +232,7 @@ def rls_update_batch(theta: np.ndarray, P: np.ndarray, phi: np.ndarray, y: np.nd
     left to right), so one row gives the scalar update's bits. Rows whose phi or y is not finite are left as they
     are (error NaN). Returns (a-priori errors, rows whose forgetting was suspended by the trace bound)."""
     p = theta.shape[1]
-    ok = np.isfinite(phi).all(axis=1) & np.isfinite(y)
+    ok = finite_rows(phi) & np.isfinite(y)
     lam = forgetting
     Pphi = ordered_sum(P[:, :, j] * phi[:, j, None] for j in range(p))
     denom = lam + ordered_sum(phi[:, j] * Pphi[:, j] for j in range(p))
@@ -233,10 +242,12 @@ def rls_update_batch(theta: np.ndarray, P: np.ndarray, phi: np.ndarray, y: np.nd
     Pn = P - K[:, :, None] * Pphi[:, None, :]
     clamped = ordered_sum(Pn[:, i, i] for i in range(p)) / lam > trace_max
     scale = np.where(clamped, 0.5, 0.5 / lam)
-    Pn = scale[:, None, None] * (Pn + np.swapaxes(Pn, 1, 2))
-    if ok.all():
-        theta[:], P[:] = new_theta, Pn
+    Pn += np.swapaxes(Pn, 1, 2)  # Pn + Pn^T (numpy buffers the overlapping operand: the same values)
+    if ok.all():  # written into theta and P directly: the same products, no temporaries
+        theta[:] = new_theta
+        np.multiply(scale[:, None, None], Pn, out=P)
         return err, clamped
+    Pn *= scale[:, None, None]
     theta[ok] = new_theta[ok]
     P[ok] = Pn[ok]
     err = np.where(ok, err, np.nan)

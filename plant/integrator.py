@@ -150,6 +150,8 @@ class BatchIntegrator:
                 self._ratio = np.where(self._real_first, self._li / self._lr, self._lr / self._li)
                 self._denom = np.where(self._real_first, self._lr + self._li * self._ratio,
                                        self._lr * self._ratio + self._li)
+            # True / False when every mode takes the same branch, None when they differ
+            self._branch = bool(self._real_first[0]) if np.unique(self._real_first).size == 1 else None
             self._zr = np.zeros((n_rows, lam.size))
             self._zi = np.zeros((n_rows, lam.size))
         else:
@@ -158,32 +160,49 @@ class BatchIntegrator:
     def advance_to(self, t: np.ndarray, rows: np.ndarray | None = None) -> None:
         dt = t - self.t
         move = dt > 0 if rows is None else rows & (dt > 0)
-        if not move.any():
+        every = bool(move.all())  # then no row is gathered or scattered: the same values, fewer copies
+        if not every and not move.any():
             return
-        d, u = dt[move], self.u[move]
+        d, u = (dt, self.u) if every else (dt[move], self.u[move])
         if self._modal:
             e = np.exp((self._lr[None, :] * d[:, None]) + 1j * (self._li[None, :] * d[:, None]))
             er, ei = e.real, e.imag
-            zr, zi = self._zr[move], self._zi[move]
+            zr, zi = (self._zr, self._zi) if every else (self._zr[move], self._zi[move])
             # z = e z + (e - 1) / lam * beta * u, as PlantIntegrator.advance_to evaluates it
             ar, ai = er - 1.0, ei
             ratio, denom = self._ratio, self._denom
-            qr = np.where(self._real_first, (ar + ai * ratio) / denom, (ar * ratio + ai) / denom)
-            qi = np.where(self._real_first, (ai - ar * ratio) / denom, (ai * ratio - ar) / denom)
+            if self._branch is True:  # every mode takes the same branch of Smith's quotient: only it is computed
+                qr, qi = (ar + ai * ratio) / denom, (ai - ar * ratio) / denom
+            elif self._branch is False:
+                qr, qi = (ar * ratio + ai) / denom, (ai * ratio - ar) / denom
+            else:
+                qr = np.where(self._real_first, (ar + ai * ratio) / denom, (ar * ratio + ai) / denom)
+                qi = np.where(self._real_first, (ai - ar * ratio) / denom, (ai * ratio - ar) / denom)
             pr = qr * self._br - qi * self._bi
             pi = qr * self._bi + qi * self._br
             uu = u[:, None]
-            self._zr[move] = (er * zr - ei * zi) + (pr * uu - pi * 0.0)
-            self._zi[move] = (er * zi + ei * zr) + (pr * 0.0 + pi * uu)
+            new_r = (er * zr - ei * zi) + (pr * uu - pi * 0.0)
+            new_i = (er * zi + ei * zr) + (pr * 0.0 + pi * uu)
+            if every:
+                self._zr, self._zi = new_r, new_i
+            else:
+                self._zr[move], self._zi[move] = new_r, new_i
         else:
             n = self._A.shape[0]
             M = np.zeros((n + 1, n + 1))
             M[:n, :n] = self._A
             M[:n, n] = self._B
             E = expm_stack(M[None, :, :] * d[:, None, None])
-            x = self._x[move]
-            self._x[move] = (E[:, :n, :n] @ x[:, :, None])[:, :, 0] + E[:, :n, n] * u[:, None]
-        self.t[move] = t[move]
+            x = self._x if every else self._x[move]
+            new_x = (E[:, :n, :n] @ x[:, :, None])[:, :, 0] + E[:, :n, n] * u[:, None]
+            if every:
+                self._x = new_x
+            else:
+                self._x[move] = new_x
+        if every:
+            self.t = t.copy()
+        else:
+            self.t[move] = t[move]
 
     def set_input(self, u: np.ndarray, rows: np.ndarray) -> None:
         self.u[rows] = u[rows]

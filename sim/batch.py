@@ -299,18 +299,18 @@ class _Lockstep:
             plant_input[:, k] = u + 0.0
 
         theta_last, design_last = controller.theta(), controller.design_theta()
-        counts = controller.events()
+        # every row's counts at once (integer sums); the sampled ISE row by row, as ise_sampled sums one row (a sum
+        # along the rows of a stack adds in another order: other bits)
+        counts = [(name, c.tolist()) for name, c in controller.events()] + [
+            (name, flags.sum(axis=1).tolist()) for name, flags in (
+                ("actuator.overrun", overrun), ("actuator.late", late), ("actuator.superseded", superseded),
+                ("actuator.buffer_late", buffer_late))]
         traces: list[BatchTrace | None] = []
         for i, cfg in enumerate(cfgs):
             if send_back[i]:
                 traces.append(None)
                 continue
-            events = {}
-            for name, count in [(name, c[i]) for name, c in counts] + [
-                    ("actuator.overrun", overrun[i].sum()), ("actuator.late", late[i].sum()),
-                    ("actuator.superseded", superseded[i].sum()), ("actuator.buffer_late", buffer_late[i].sum())]:
-                if count:
-                    events[name] = int(count)
+            events = {name: int(c[i]) for name, c in counts if c[i]}
             traces.append(BatchTrace(cfg, t_s, ref[i], y_true[i], u_k[i], taus[i], t_act[i], pe[i], theta_last[i],
                                      events, ise_sampled(t_s, ref[i] - y_true[i], h, cfg.loop.ise_window_s),
                                      design_last[i]))
