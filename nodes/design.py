@@ -264,7 +264,7 @@ class Designer:
 
 # -- the same maths over a stack of N experiments (a leading batch dimension) ------------------------------------
 
-def pole_placement_batch(theta: np.ndarray, spec: DesignSpec, n_a: int = 2):
+def pole_placement_batch(theta: np.ndarray, spec: DesignSpec, n_a: int = 2, b_sum: np.ndarray | None = None):
     """:func:`pole_placement` for N estimates at once, theta (N, n_a + nb): the Sylvester matrices built from the
     same index pattern, the N systems solved by one call of numpy's LAPACK solve on the stack (the kernel
     :func:`diophantine` calls, so a row gives the scalar design's bits), the same refusals.
@@ -275,13 +275,16 @@ def pole_placement_batch(theta: np.ndarray, spec: DesignSpec, n_a: int = 2):
     The condition number: the scalar path takes the singular values of every matrix (3.7 us each); here a bound
     decides most rows (cond_2 <= ||M||_F^n / |det M|, det from the LU of the solve's own factorisation,
     computed once more), and only rows the bound cannot clear get their singular values, so every row's
-    decision is the scalar one's."""
+    decision is the scalar one's.
+
+    ``b_sum``: B(1) of each row as :func:`_fsum_rows` gives it, when the caller has it already (the gain band's
+    projection sums the same b of the same theta)."""
     theta = np.asarray(theta, float)
     N = theta.shape[0]
     b = theta[:, n_a:]
     nb = b.shape[1]
     _, _, observer, closed_loop = spec._polynomials(nb, n_a)
-    b_sum = _fsum_rows(b)
+    b_sum = _fsum_rows(b) if b_sum is None else b_sum
     finite = finite_rows(theta)
     abs_b = ordered_abs_sum(b)
     ok = finite & ~((np.abs(b_sum) < 1e-6 * np.maximum(1.0, abs_b)) | (np.abs(b_sum) < 1e-9))

@@ -254,12 +254,16 @@ def rls_update_batch(theta: np.ndarray, P: np.ndarray, phi: np.ndarray, y: np.nd
     return err, clamped & ok
 
 
-def project_gain_batch(theta: np.ndarray, P: np.ndarray, n_a: int, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+def project_gain_batch(theta: np.ndarray, P: np.ndarray, n_a: int, low: np.ndarray, high: np.ndarray,
+                       sums: list | None = None) -> np.ndarray:
     """:meth:`RecursiveLeastSquares.project_gain` for N experiments, in place on ``theta``; ``low``/``high`` (N,)
-    (NaN: no band). Returns the rows it projected."""
+    (NaN: no band). Returns the rows it projected. ``sums``: a list that gets the rows' B(1) (the compensated sum
+    of b) when no row was projected, so that the design does not sum the same b again."""
     b_sum = compensated_sum(theta[:, n_a:])
     outside = np.isfinite(b_sum) & ((b_sum < low) | (b_sum > high))
     if not outside.any():
+        if sums is not None:
+            sums.append(b_sum)
         return outside
     bound = np.where(b_sum < low, low, high)
     Pc = compensated_sum(P[:, :, n_a:])

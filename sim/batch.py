@@ -321,13 +321,23 @@ class _History:
     """The controller's past, newest first, as :class:`canloop.nodes.history.LoopHistory` holds it without gaps:
     y(k-1), y(k-2), ..; u(k-1), ..; r(k-1), .. (zeros before the first sample: the plant at rest)."""
 
-    def __init__(self, N: int, depth: int) -> None:
-        self.y, self.u, self.r = np.zeros((N, depth)), np.zeros((N, depth)), np.zeros((N, depth))
+    def __init__(self, N: int, depth: int, n: int) -> None:
+        # each past is a reversed view of a buffer of every sample (a push writes one column; nothing is shifted):
+        # column depth + k holds sample k, so after k pushes the view starts at column depth + k - 1
+        self._depth, self._k = depth, 0
+        self._bufs = [np.zeros((N, depth + n + 1)) for _ in range(3)]
+        self._view()
+
+    def _view(self) -> None:
+        start = self._depth + self._k
+        self.y, self.u, self.r = (buf[:, start:start - self._depth:-1] for buf in self._bufs)
 
     def push(self, y: np.ndarray, u: np.ndarray, r: np.ndarray) -> None:
-        for hist, value in ((self.y, y), (self.u, u), (self.r, r)):
-            hist[:, 1:] = hist[:, :-1]
-            hist[:, 0] = value
+        col = self._depth + self._k + 1
+        for buf, value in zip(self._bufs, (y, u, r)):
+            buf[:, col] = value
+        self._k += 1
+        self._view()
 
 
 class _RstControllers:
@@ -368,7 +378,7 @@ class _RstControllers:
         for i, rst in enumerate(rst0):
             if rst is not None:
                 self.R[i], self.S[i], self.T[i] = rst.R, rst.S, rst.T
-        self.history = _History(N, max(n_a, nb) + 3)
+        self.history = _History(N, max(n_a, nb) + 3, first.n_samples)
         self.saturated = np.zeros(N, np.int64)
         self.refused = np.zeros(N, np.int64)
         self.projected = np.zeros(N, np.int64)
@@ -394,7 +404,9 @@ class _RstControllers:
         h, n_a = self.history, self.n_a
         phi = np.concatenate([h.y[:, :n_a], h.u[:, :self.theta_.shape[1] - n_a]], axis=1)
         pe, _ = rls_update_batch(self.theta_, self.P, phi, y, self.lam, self.trace_max)
-        self.projected += project_gain_batch(self.theta_, self.P, n_a, self.low, self.high)
+        sums: list = []
+        self.projected += project_gain_batch(self.theta_, self.P, n_a, self.low, self.high, sums)
+        self.b_sum = sums[0] if sums else None  # theta's B(1), when no row was projected (the design's too)
         return pe
 
     def design_model(self) -> np.ndarray:
@@ -405,8 +417,9 @@ class _RstControllers:
         from canloop.nodes.control_law import compute_batch, limit_batch
         from canloop.nodes.design import pole_placement_batch
 
+        self.b_sum = None
         pe = self.identify(k, y)
-        R_new, S_new, T_new, ok = pole_placement_batch(self.design_model(), self.spec, self.n_a)
+        R_new, S_new, T_new, ok = pole_placement_batch(self.design_model(), self.spec, self.n_a, self.b_sum)
         if ok.all():
             self.R, self.S, self.T = R_new, S_new, T_new
             self.has_design[:] = True
@@ -664,22 +677,31 @@ class _Setup:
 
 
 def _family_delays(cfgs: list[ExperimentConfig], n: int, h: float, taus: np.ndarray) -> set[int]:
-    """The delays of the rows of compensator ``none`` whose delay is a family (``normal:MEAN,STD``, ...), into
-    ``taus``: each row's own uniforms (its seeded stream, as :meth:`DelaySequence.values` draws them), then each
-    family's quantiles for all its rows at once (scipy's ppf is elementwise: the same bits, one call instead of
-    one per row, which cost 1.6 ms a row). Returns the rows done; LoopSetup draws the others."""
+    """The delays of the rows of compensator ``none`` (an actuator that neither holds nor reports) into
+    ``taus``, each spec parsed once: a family's (``normal:MEAN,STD``, ...) as each row's own uniforms (its seeded
+    stream, as :meth:`DelaySequence.values` draws them), then each family's quantiles for all its rows at once
+    (scipy's ppf is elementwise: the same bits, one call instead of one per row, which cost 1.6 ms a row); the
+    other specs but traces by :meth:`DelaySequence.values` itself, what :class:`canloop.config.setup.LoopSetup`
+    calls (whose compensator ``none`` prepares nothing else). Returns the rows done; LoopSetup draws the others
+    (a trace file is read by it, row by row, as before)."""
     from canloop.config.delays import parse_delay
     from canloop.config.distributions import FAMILIES, seeded_rng
 
     by_spec: dict[str, list[int]] = {}
+    done: set[int] = set()
+    parsed: dict[str, object] = {}
     for i, cfg in enumerate(cfgs):
         entry = cfg.compensation.entry
         # a held actuator's d depends on the delays, a measured or lqg node checks them: its LoopSetup draws them
         if not entry.holds and not entry.info.reports_actuation:
-            seq = parse_delay(cfg.delay, h=None)
+            if cfg.delay not in parsed:
+                parsed[cfg.delay] = parse_delay(cfg.delay, h=None)
+            seq = parsed[cfg.delay]
             if seq.kind == "family":
                 by_spec.setdefault(cfg.delay, []).append(i)
-    done: set[int] = set()
+            elif seq.kind != "file":  # LoopSetup's own draw (DelaySequence.values), without the rest of LoopSetup
+                taus[i] = seq.values(n, cfg.seed, h)
+                done.add(i)
     for spec, rows in by_spec.items():
         seq = parse_delay(spec, h=None)
         uniforms = np.stack([seeded_rng(seq.name, cfgs[i].seed).random(n) for i in rows])

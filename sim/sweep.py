@@ -603,12 +603,18 @@ def results_of(cfgs: list[ExperimentConfig], t, y_true, u_k, tau_actual, tau_inj
     with np.errstate(invalid="ignore"):
         y_absmax = np.where(y_finite, np.nanmax(np.where(np.isnan(y_true), -np.inf, np.abs(y_true)), axis=1), math.inf)
     u_whole = np.isfinite(u_k).all(axis=1)
+    # |u|'s maxima of the rows without a gap at once (a maximum is the same whatever the order it is taken in)
+    u_abs = np.abs(u_k)
+    u_absmax = u_abs.max(axis=1) if u_k.shape[1] else np.zeros(N)
+    before_max: dict[tuple, np.ndarray | None] = {}
     out = []
     windows: dict[tuple, tuple] = {}
     for i, cfg in enumerate(cfgs):
         lo, hi = cfg.ise_window_s
         if (lo, hi) not in windows:
             windows[(lo, hi)] = ((t >= lo) & (t <= hi), t < lo)
+            before = windows[(lo, hi)][1]
+            before_max[(lo, hi)] = u_abs[:, before].max(axis=1) if before.any() else None
         inside, before = windows[(lo, hi)]
         tau = tau_actual[i]
         if not tau_whole[i]:
@@ -617,9 +623,16 @@ def results_of(cfgs: list[ExperimentConfig], t, y_true, u_k, tau_actual, tau_inj
             tau_std[i] = float(np.std(tau[ok])) if ok.any() else math.nan
         pe = prediction_error[i][inside]
         pe = pe[np.isfinite(pe)]
-        u_row = u_k[i]
-        u = u_row if u_whole[i] else u_row[np.isfinite(u_row)]
-        u_before = u_row[before & np.isfinite(u_row)]
+        if u_whole[i]:
+            u_max = float(u_absmax[i]) if u_k.shape[1] else 0.0
+            row_before = before_max[(lo, hi)]
+            u_before_max = 0.0 if row_before is None else float(row_before[i])
+        else:
+            u_row = u_k[i]
+            u = u_row[np.isfinite(u_row)]
+            u_before = u_row[before & np.isfinite(u_row)]
+            u_max = float(np.max(np.abs(u))) if u.size else 0.0
+            u_before_max = float(np.max(np.abs(u_before))) if u_before.size else 0.0
         amplitude = abs(cfg.reference.amplitude) or 1.0
         y_max = float(y_absmax[i])
         out.append({
@@ -631,8 +644,8 @@ def results_of(cfgs: list[ExperimentConfig], t, y_true, u_k, tau_actual, tau_inj
             "tau_injected_std_s": float(tau_injected_std[i]),
             "overruns": int(events[i].get("actuator.overrun", 0)),
             "y_absmax": y_max,
-            "u_absmax": float(np.max(np.abs(u))) if u.size else 0.0,
-            "u_absmax_before_window": float(np.max(np.abs(u_before))) if u_before.size else 0.0,
+            "u_absmax": u_max,
+            "u_absmax_before_window": u_before_max,
             "diverged": bool(not math.isfinite(ise[i]) or not y_max <= DIVERGENCE_FACTOR * amplitude),
             "pe_rms": float(np.sqrt(np.mean(pe**2))) if pe.size else math.nan,
             "theta": [float(v) for v in theta_last[i]],
