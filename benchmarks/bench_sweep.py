@@ -7,8 +7,9 @@ Prints, from one run (each figure with the machine's load average, as the cores 
 2. `canloop sweep sweeps/bench.toml` (10 000 experiments of 40 s) into a fresh file, start-up included, and the
    same command again on the finished file (what a resumed sweep costs when nothing is missing);
 3. one process, one core: the event engine's time per experiment (`run_experiment`, 200 of the sweep's) and the
-   batch engine's over one block of 2000 rows as a worker computes it (`run_batch`), experiments per second and
-   CPU per experiment of each; with --profile where the batch engine's time goes (cProfile, by function).
+   batch engine's over one block of 2000 rows as a worker computes it (`run_batch`, the median of three runs of
+   the block after a warm-up with a row of each of its groups), experiments per second and CPU per experiment of
+   each; with --profile where the batch engine's time goes (cProfile, by function).
 
 Usage: .venv/bin/python benchmarks/bench_sweep.py [--profile] [--skip-sweep] [--compensators] [--spec sweeps/bench.toml]
 [--quick]
@@ -172,16 +173,20 @@ def main() -> int:
           f"{1 / event_cpu:.0f}/s per idle core ({load()})")
     # the batch engine, one block as a worker computes it (a task's rows are consecutive rows of the sweep)
     block = [e.config for e in experiments[:MAX_BLOCK_ROWS]]
-    run_batch(block[:50])
-    cpu0, t0 = time.process_time(), time.perf_counter()
-    rows = run_batch(block)
-    batch_wall = (time.perf_counter() - t0) / len(block)
-    batch_cpu = (time.process_time() - cpu0) / len(block)
+    run_batch(block[:: max(1, len(block) // 50)])  # the lazy imports and caches, with a row of every group
+    walls, cpus = [], []
+    for _ in range(3):  # the median of three blocks: the cores are shared
+        cpu0, t0 = time.process_time(), time.perf_counter()
+        rows = run_batch(block)
+        walls.append((time.perf_counter() - t0) / len(block))
+        cpus.append((time.process_time() - cpu0) / len(block))
+    batch_wall, batch_cpu = statistics.median(walls), statistics.median(cpus)
     engines = {name: sum(r["engine"] == name for r in rows) for name in ("batch", "event")}
     print(f"batch engine, one process, a block of {len(block)} rows ({engines['batch']} batch, {engines['event']} sent "
           f"to the event engine): {batch_wall * 1e6:.0f} us wall, {batch_cpu * 1e6:.0f} us CPU per experiment = "
           f"{1 / batch_wall:.0f} experiments/s on one core at this load, {1 / batch_cpu:.0f}/s per idle core, "
-          f"{event_cpu / batch_cpu:.0f} times the event engine's ({load()})")
+          f"{event_cpu / batch_cpu:.0f} times the event engine's; the median of three blocks, their CPU "
+          f"{', '.join(f'{c * 1e6:.0f}' for c in cpus)} us per experiment; {load()})")
     spec = load_spec(args.spec)
     cpu0 = time.process_time()
     listed = spec.experiments()

@@ -50,8 +50,8 @@ from canloop.config.experiment import ExperimentConfig, ise_sampled
 
 #: rows of one lockstep at most (a block's rows of one group are run in chunks of this size, or fewer)
 BLOCK_ROWS = 2000
-#: rows x samples of one lockstep at most: its state and sequences take about 240 bytes per row and sample (a
-#: block of 2000 rows of 122 samples: 59 MiB), so a chunk holds at most about 120 MiB whatever the experiments'
+#: rows x samples of one lockstep at most: its state and sequences take about 264 bytes per row and sample (a
+#: block of 2000 rows of 122 samples: 61 MiB), so a chunk holds at most about 130 MiB whatever the experiments'
 #: length, and a worker (180 MiB with canloop loaded) stays far below 1 GiB (docs/batch.md)
 MAX_ROW_SAMPLES = 500_000
 
