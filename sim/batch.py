@@ -46,7 +46,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from canloop.config.experiment import ExperimentConfig, ise_sampled
+from canloop.config.experiment import ExperimentConfig
 
 #: rows of one lockstep at most (a block's rows of one group are run in chunks of this size, or fewer)
 BLOCK_ROWS = 2000
@@ -160,6 +160,7 @@ class _Lockstep:
         from canloop.busconf.canbus import IFS_BITS, frame_bits
         from canloop.busconf.codec import default_codec
         from canloop.config.setup import LoopSetup
+        from canloop.nodes.steps import inside_window
         from canloop.plant.integrator import BatchIntegrator
         cfgs = self.configs
         N, first = len(cfgs), cfgs[0]
@@ -299,12 +300,20 @@ class _Lockstep:
             plant_input[:, k] = u + 0.0
 
         theta_last, design_last = controller.theta(), controller.design_theta()
-        # every row's counts at once (integer sums); the sampled ISE row by row, as ise_sampled sums one row (a sum
-        # along the rows of a stack adds in another order: other bits)
+        # every row's counts at once (integer sums)
         counts = [(name, c.tolist()) for name, c in controller.events()] + [
             (name, flags.sum(axis=1).tolist()) for name, flags in (
                 ("actuator.overrun", overrun), ("actuator.late", late), ("actuator.superseded", superseded),
                 ("actuator.buffer_late", buffer_late))]
+        # the sampled ISE (ise_sampled): e(k)^2 of every row and each window's samples at once (elementwise), then
+        # each row's sum alone, as ise_sampled sums its one row (a sum along the rows of a stack adds in another
+        # order: other bits)
+        squared: dict[tuple, np.ndarray] = {}
+        e2 = (ref - y_true) ** 2
+        for cfg in cfgs:
+            window = cfg.loop.ise_window_s
+            if window not in squared:
+                squared[window] = e2[:, inside_window(t_s, window)]
         traces: list[BatchTrace | None] = []
         for i, cfg in enumerate(cfgs):
             if send_back[i]:
@@ -312,7 +321,7 @@ class _Lockstep:
                 continue
             events = {name: int(c[i]) for name, c in counts if c[i]}
             traces.append(BatchTrace(cfg, t_s, ref[i], y_true[i], u_k[i], taus[i], t_act[i], pe[i], theta_last[i],
-                                     events, ise_sampled(t_s, ref[i] - y_true[i], h, cfg.loop.ise_window_s),
+                                     events, float(h * np.add.reduce(squared[cfg.loop.ise_window_s][i])),
                                      design_last[i]))
         return traces
 
