@@ -185,7 +185,7 @@ def _linalg_kernels():
 
         svd, solve1 = _umath_linalg.svd, _umath_linalg.solve1
     except (ImportError, AttributeError):  # pragma: no cover - another numpy's layout
-        return (lambda M: np.linalg.svd(M, compute_uv=False)), np.linalg.solve
+        return (lambda M: np.linalg.svd(M, compute_uv=False)), (lambda M, b: np.linalg.solve(M, b[..., None])[..., 0])
     return (lambda M: svd(M, signature="d->d")), (lambda M, b: solve1(M, b, signature="dd->d"))
 
 
