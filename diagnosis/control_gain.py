@@ -280,12 +280,14 @@ class LoopExperiment:
         return out
 
     def rule_change(self, cause: str, estimate: dict, interval: dict, beside: dict) -> float | None:
-        """The change the naming rule reads: for each direction (added to the nominal loop; removed from
-        ``beside`` with it) the bound of its 95 % range nearest to no change (0 when the range holds no change:
-        the record does not establish that it matters), the larger in magnitude of the two; None when it cannot
-        be computed. A change read only at the estimate would name an effect the record does not pin down (a
-        limit above every input the record holds: its estimate at the largest input, its interval unbounded
-        above, the loop's larger inputs clipped at the estimate)."""
+        """The change the naming rule reads (:func:`rule_value`): for each direction (added to the nominal loop;
+        removed from ``beside`` with it) the bound of its 95 % range nearest to no change (0 when the range
+        holds no change: the record does not establish that it matters), the larger in magnitude of the two, and
+        0 when the two are of opposite signs (the record does not say which way it moves the loop); None when it
+        cannot be computed. A change
+        read only at the estimate would name an effect the record does not pin down (a limit above every input
+        the record holds: its estimate at the largest input, its interval unbounded above, the loop's larger
+        inputs clipped at the estimate)."""
         self.prefetch(self._change_runs(cause, estimate, {}) + self._change_runs(cause, estimate, beside))
         at_estimate = [self.change(cause, estimate, other) for other in ({}, beside)]
         if any("error" in r for r in at_estimate):
@@ -294,6 +296,10 @@ class LoopExperiment:
             # the range holds the estimate's change, so its bound nearest 0 is no larger: the interval's ends
             # cannot make it matter (their simulations are skipped)
             return max((r["change_pct"] for r in at_estimate), key=abs)
+        if at_estimate[0]["change_pct"] * at_estimate[1]["change_pct"] < 0:
+            # the ranges hold the estimate's changes, of opposite signs: each holds no change or they lie on
+            # opposite sides of it, and the rule reads 0 whatever their ends (their simulations are skipped)
+            return 0.0
         rep = self.cause_report(cause, estimate, interval, beside)
         if not rep["available"]:
             return None
@@ -350,11 +356,19 @@ def _outcome(runs) -> dict:
 
 def rule_value(report: dict) -> float:
     """Of a :meth:`LoopExperiment.cause_report`: each direction's 95 % range's bound nearest to 0 (0 when the
-    range holds 0), the larger in magnitude of the two directions."""
+    range holds 0), the larger in magnitude of the two directions; 0 when the two are of opposite signs.
+
+    Two directions that each establish a change, one a rise and the other a fall of the ISE (a limit that
+    raises the nominal loop's ISE and lowers that of the loop with lost updates the record is explained by),
+    contradict each other: the record then does not say which way the cause moves the loop, so it does not say
+    what the cause does to it. A direction whose range holds no change does not contradict the other (a
+    coarse quantizer beside a varying delay, whose removal moves the ISE within the delay's draws)."""
     vals = []
     for name in ("adding", "removing"):
         lo, hi = report[name]["interval_pct"]
         vals.append(0.0 if lo <= 0.0 <= hi else (lo if lo > 0 else hi))
+    if vals[0] * vals[1] < 0:
+        return 0.0
     return max(vals, key=abs)
 
 

@@ -45,8 +45,9 @@ FIT_GAIN_MIN = 1.0  # NRMSE fit points, held out
 ISE_CHANGE_MIN = ISE_CHANGE_MIN_PCT  # percent of the ISE, the record's experiment with the cause against without it
 SIGNIFICANCE_RULE = ("named when delta BIC > margin (detectable) and the held-out simulation fit gains at least "
                      "fit_gain_min_points, or the record's closed-loop experiment simulated with the cause at its "
-                     "estimate changes the ISE by at least ise_change_min_pct against without it (added to the "
-                     "nominal loop or removed from the explanation, the larger); quantization (on a lattice) when "
+                     "estimate changes the ISE by at least ise_change_min_pct against without it (each direction, added "
+                     "to the nominal loop and removed from the explanation, at the bound of its 95 % range nearest "
+                     "no change, the larger; 0 when the two are of opposite signs); quantization (on a lattice) when "
                      "q^2/12 is at least quantization_share_min of the residual variance or by the ISE rule; "
                      "detectable but below: minor")
 PAIR = ("fractional_delay", "packet_loss")  # without t_act, told apart by the per-sample delays' distribution
@@ -114,6 +115,23 @@ class Selection:
             if given is not None and given.causes and set(given.causes) < set(causes):
                 evs.append(fit_model(ctx, list(causes), start=given))
             self.fits_by_set[key] = max(evs, key=lambda ev: ev.loglik)
+        return self.fits_by_set[key]
+
+    def refit_without(self, rest, current, cause):
+        """The model of ``rest`` (``current``'s causes but ``cause``) at its best: the one fitted before, or the
+        one fitted from ``current``'s estimates of ``rest``, whichever has the higher likelihood (kept for the set
+        from then on). A cause's delta BIC beside the others is measured against the others at their best: the
+        others' fit made before it was added can sit in a poorer local optimum than the one the fit with it
+        finds, and the difference, which is the others' and not its own, would then count as its support (every
+        candidate added to a saturation with lost updates gaining the same 572 in BIC, a load step, a deadzone and
+        a constant delay alike)."""
+        key = frozenset(rest)
+        if key not in self.fits_by_set:
+            return self.fit_set(rest, start=current.model.without(cause))
+        ev = fit_model(self.ctx, list(rest), start=current.model.without(cause))
+        if ev.loglik > self.fits_by_set[key].loglik:
+            self.fits_by_set[key] = ev
+            self.heldout_cache.pop(key, None)  # its held-out prediction starts from the set's fit
         return self.fits_by_set[key]
 
     def ise_of(self, cause, ev) -> float | None:
@@ -296,7 +314,7 @@ class Selection:
             if len(named) > 1:
                 for c in list(named):
                     rest = [d for d in named if d != c]
-                    ev_rest = self.fit_set(rest, start=current.model.without(c))
+                    ev_rest = self.refit_without(rest, current, c)
                     if self.delta_bic(current, ev_rest) <= BIC_MARGIN or not self._matters(c, named, rest):
                         named, current, changed = rest, ev_rest, True
                         break
@@ -390,6 +408,8 @@ def _minor_entry(ctx, ev, cause, alongside, dbic, gain_fit, ise) -> dict:
                 f"(by {-gain_fit:.3g} >= {FIT_GAIN_MIN:g} points)")
     else:
         why += (f"; ISE change {ise:+.3g} %: below {ISE_CHANGE_MIN:g} % in magnitude within its 95 % range"
+                + (" (or the two directions, added to the nominal loop and removed from the explanation, are of "
+                   "opposite signs)" if ise == 0.0 else "")
                 if ise is not None else "; ISE change not computed: judged on the fit alone")
     where = f" alongside {' and '.join(alongside)}" if alongside else ""
     return {"cause": cause, "estimate": estimates(ctx, ev)[cause], "interval": iv, "uncertainty": half_widths(iv),

@@ -74,10 +74,17 @@ def test_a_gain_mismatch_changes_the_ise_as_the_simulation_says():
 def test_the_rule_reads_the_bound_of_the_range_nearest_no_change():
     rep = {"adding": {"interval_pct": [0.0, 3.1]}, "removing": {"interval_pct": [-0.2, 3.2]}}
     assert rule_value(rep) == 0.0  # both ranges hold no change: the record does not establish that it matters
-    rep = {"adding": {"interval_pct": [2.5, 9.0]}, "removing": {"interval_pct": [-4.0, -1.5]}}
-    assert rule_value(rep) == 2.5
-    rep = {"adding": {"interval_pct": [0.4, 9.0]}, "removing": {"interval_pct": [-4.0, -1.5]}}
+    rep = {"adding": {"interval_pct": [2.5, 9.0]}, "removing": {"interval_pct": [1.5, 4.0]}}
+    assert rule_value(rep) == 2.5  # both establish a rise: the larger of the bounds nearest no change
+    rep = {"adding": {"interval_pct": [-9.0, -0.4]}, "removing": {"interval_pct": [-4.0, -1.5]}}
     assert rule_value(rep) == -1.5
+    rep = {"adding": {"interval_pct": [0.0, 0.0]}, "removing": {"interval_pct": [8.0, 8.9]}}
+    assert rule_value(rep) == 8.0  # a direction holding no change does not contradict the other
+    # a rise one way and a fall the other: the record does not say which way it moves the loop
+    rep = {"adding": {"interval_pct": [2.5, 9.0]}, "removing": {"interval_pct": [-4.0, -1.5]}}
+    assert rule_value(rep) == 0.0
+    rep = {"adding": {"interval_pct": [0.4, 9.0]}, "removing": {"interval_pct": [-4.0, -1.5]}}
+    assert rule_value(rep) == 0.0
 
 
 def test_a_record_too_short_for_the_ise_window_says_so_for_each_cause_and_reports_the_rest(tmp_path, capsys):
