@@ -222,10 +222,9 @@ def _frame_accounting(frames: list[dict[str, Any]], network: dict[int, tuple[str
         except FrameRejected as rejected:
             invalid[rejected.reason] = invalid.get(rejected.reason, 0) + 1
     lost: dict[str, int] = {}
-    for key, guard in guards.items():
+    for key, guard in guards.items():  # key: a loop frame's network name, "" for the rest (the codec's names)
         for message, count in guard.lost.items():
-            lost[key if key and not one_loop else message] = lost.get(key if key and not one_loop else message,
-                                                                      0) + count
+            lost[key or message] = lost.get(key or message, 0) + count
     return {
         "by_message": dict(sorted(by_message.items())),
         "invalid": dict(sorted(invalid.items())),
