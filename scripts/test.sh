@@ -7,13 +7,16 @@
 #   scripts/test.sh                  the whole suite: host and docs, the guest part beside them
 #   scripts/test.sh [pytest args]    pytest on this host only, e.g. scripts/test.sh -k plant -x
 # CANLOOP_GUEST=0 skips the guest part, CANLOOP_GUEST=1 runs it after a run with pytest arguments too.
+# The whole suite runs on CANLOOP_TEST_WORKERS pytest-xdist workers (default 2; 0: in this process, one test at a
+# time), whole files to a worker (most tests wait on real-time runs and subprocesses; a file's fixtures are built
+# once). A run with pytest arguments runs in this process unless they ask for workers (-n).
 # CANLOOP_GUEST_TIMEOUT (s, default 900) bounds the guest part. A test that fails in the guest fails the run; a
 # guest that cannot be had here (no root to install it, no package archive, not x86_64 Linux) is skipped with
 # the reason.
 set -uo pipefail
 case "${1:-}" in
     -h|--help)
-        sed -n '2,12p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
+        sed -n '2,15p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
         exit 0
         ;;
 esac
@@ -32,7 +35,11 @@ if [ "$guest" = 1 ] && [ ! -e /sys/class/net/vcan0 ]; then
     guest_pid=$!
 fi
 
-python -m pytest -q "$@"
+workers=()
+if [ "$#" -eq 0 ] && [ "${CANLOOP_TEST_WORKERS:-2}" != 0 ]; then
+    workers=(-n "${CANLOOP_TEST_WORKERS:-2}" --dist loadfile)
+fi
+python -m pytest -q "${workers[@]}" "$@"
 host_rc=$?
 if [ "$#" -eq 0 ]; then
     site="$(mktemp -d)"
