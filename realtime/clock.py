@@ -134,9 +134,11 @@ class Clock:
         """Wall seconds from now until experiment time ``t`` (negative once it has passed)."""
         return (self.monotonic_ns(t) - time.monotonic_ns()) / 1e9
 
-    def sleep_until(self, t: float) -> float:
-        """Sleep until experiment time ``t`` (absolute deadline, busy-wait tail); returns the time on waking."""
-        return self.experiment_time(sleep_until_ns(self.monotonic_ns(t), self.spin_ns, self.should_stop))
+    def sleep_until(self, t: float, spin_ns: int | None = None) -> float:
+        """Sleep until experiment time ``t`` (absolute deadline, busy-wait tail of ``spin_ns``, the clock's own
+        when None; 0: none); returns the time on waking."""
+        spin = self.spin_ns if spin_ns is None else spin_ns
+        return self.experiment_time(sleep_until_ns(self.monotonic_ns(t), spin, self.should_stop))
 
 
 # --- process preparation ----------------------------------------------------------------------------------

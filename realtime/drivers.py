@@ -57,6 +57,7 @@ from typing import Any, Callable, Protocol
 
 
 from canloop.realtime import clock as wallclock
+from canloop.realtime.warmup import REHEARSAL_LEAD_WALL_S
 from canloop.recording.sink import RecordSink
 from canloop.config.setup import LoopSetup
 from canloop.nodes.actuator import Actuation
@@ -171,6 +172,9 @@ class _Driver:
         # drawn here, before t = 0: drawn lazily, on the first frame, it made sample 0's control frame 2-10 ms
         # late under --loss (issue 26), which the adaptive loop then carried through theta from k = 1
         self.lost = setup.lost_frames
+        # the last sample again on a throwaway twin before the next (canloop.realtime.warmup.Rehearsal), set by the
+        # process runtime for the controller and the actuator; None: no rehearsal
+        self.rehearsal = None
 
     def _rejected_total(self) -> int:
         receiver = getattr(self, "receiver", None)
@@ -223,6 +227,18 @@ class _Driver:
         self.rejected[err.reason] += 1
         self.sink.event(self.name, "rejected", t, {"reason": err.reason, "id": _frame_id(msg), "why": str(err)})
 
+    def rehearsal_wait(self, k_next: int) -> float | None:
+        """Wall seconds until this node rehearses before sample ``k_next``'s instant (<= 0: now), or None when
+        there is nothing to rehearse or the instant is too near for it (less than half the lead ahead)."""
+        r = self.rehearsal
+        if r is None or not r.frames or r.failed is not None:
+            return None
+        ahead = self.clock.wall_seconds_until(k_next * self.setup.h)
+        if ahead < 0.5 * REHEARSAL_LEAD_WALL_S:
+            r.frames.clear()  # too late for this sample: the next rehearsal starts from the next frames
+            return None
+        return ahead - REHEARSAL_LEAD_WALL_S
+
     def _receive(self, timeout_s: float) -> Any:
         """``bus.recv``, with this thread's CPU noted at its start (the receive path is on the sample's critical
         path: ``work_cpu_us``)."""
@@ -249,7 +265,8 @@ class _Driver:
         return {"frames_sent": self.frames_sent, "frames_received": self.frames_received,
                 "heartbeats_sent": self.heartbeats_sent, "rejected": dict(self.rejected),
                 "injected_loss": dict(self.injected), "work_us": stats(self.work_ns),
-                "work_cpu_us": stats(self.work_cpu_ns)}
+                "work_cpu_us": stats(self.work_cpu_ns),
+                "rehearsal": None if self.rehearsal is None else self.rehearsal.report()}
 
 
 class SensorDriver(_Driver):
@@ -278,12 +295,18 @@ class SensorDriver(_Driver):
         k = self.next_k = self.first_sample()
         n = self.setup.n
         while k < n and not self.should_stop():
+            if self.rehearsal_wait(k) is not None:
+                # no busy-wait tail: only the sampling instant below is kept to the microsecond
+                self.clock.sleep_until(self.sensor.instant(k) - REHEARSAL_LEAD_WALL_S * self.clock.speed, 0)
+                self.rehearsal.rehearse()
             t_k = self.clock.sleep_until(self.sensor.instant(k))
             if self.should_stop():
                 break
             woke, woke_cpu = time.perf_counter_ns(), time.thread_time_ns()
             y, _y_true = self.plant.read(k, t_k)
             m = self.sensor.sample(k, y)
+            if self.rehearsal is not None:
+                self.rehearsal.note(t_k, (k, y))
             if m is None:  # a reading the frame cannot carry: nothing is sent, as in the simulation
                 self.sink.event(self.name, "unencodable", t_k, {"k": k, "y": y})
             else:
@@ -354,6 +377,8 @@ class ControllerDriver(_Driver):
         rx_ns = time.perf_counter_ns()
         self._frame_cpu0 = self._receive_cpu_start()
         self.frames_received += 1
+        if self.rehearsal is not None:
+            self.rehearsal.note(t_rx, msg)
         if self.injected_loss(msg, t_rx):
             return
         try:
@@ -425,6 +450,12 @@ class ControllerDriver(_Driver):
             if wait <= 0:
                 self.on_timeout()
                 continue
+            rehearse = self.rehearsal_wait(0 if self.last_k is None else self.last_k + 1)
+            if rehearse is not None and rehearse <= 0:
+                self.rehearsal.rehearse()
+                continue
+            if rehearse is not None:
+                wait = min(wait, rehearse)
             msg = self._receive(wait)
             if msg is None:
                 self.idle()
@@ -474,6 +505,8 @@ class ActuatorDriver(_Driver):
         t_rx = self.clock.now()
         cpu0 = self._receive_cpu_start()
         self.frames_received += 1
+        if self.rehearsal is not None:
+            self.rehearsal.note(t_rx, msg)
         if self.injected_loss(msg, t_rx):
             return
         try:
@@ -584,6 +617,13 @@ class ActuatorDriver(_Driver):
             if self.done() or (not self.pending and self.clock.now() > end_s):
                 break
             due = self.next_deadline()
+            rehearse = None
+            if not self.pending:  # never between a Control frame and its actuation
+                last = self.actuator.last_scheduled_k
+                rehearse = self.rehearsal_wait(0 if last is None else last + 1)
+                if rehearse is not None and rehearse <= 0:
+                    self.rehearsal.rehearse()
+                    continue
             if due is not None:
                 ahead = ACTUATION_WAKE_AHEAD_WALL_S if due[1] == "actuate" else 0.0
                 wait = self.clock.wall_seconds_until(due[0]) - spin_s - ahead
@@ -593,9 +633,9 @@ class ActuatorDriver(_Driver):
                     else:
                         self.check_watchdog()
                     continue
-                msg = self._receive(min(wait, POLL_WALL_S))
+                msg = self._receive(min(wait, POLL_WALL_S, POLL_WALL_S if rehearse is None else rehearse))
             else:
-                msg = self._receive(POLL_WALL_S)
+                msg = self._receive(POLL_WALL_S if rehearse is None else min(POLL_WALL_S, rehearse))
                 if msg is None:
                     self.idle()
             if msg is not None:

@@ -214,7 +214,7 @@ def _resume_after_restart(name: str, driver: Any, rd: RunDir, clock: Any, sink: 
 def _build_driver(name, setup, bus, plant, sink, stop, spin_ns):
     from canloop.busconf.codec import FrameCodec
     from canloop.realtime.drivers import ActuatorDriver, ControllerDriver, SensorDriver
-    from canloop.realtime.warmup import warm_up
+    from canloop.realtime.warmup import Rehearsal, warm_up
 
     clock = wallclock.Clock(time.monotonic_ns(), setup.speed, spin_ns, should_stop=stop)  # replaced at start
     # the node's real code path on throwaway objects (imports, first calls, the first design, the loss schedule),
@@ -222,10 +222,15 @@ def _build_driver(name, setup, bus, plant, sink, stop, spin_ns):
     warm_up(name, setup, spin_ns)
     codec = FrameCodec()
     if name == "sensor":
-        return SensorDriver(setup, clock, bus, plant, sink, stop, codec)
-    if name == "controller":
-        return ControllerDriver(setup, clock, bus, sink, stop, codec)
-    return ActuatorDriver(setup, clock, bus, plant, sink, stop, codec)
+        driver = SensorDriver(setup, clock, bus, plant, sink, stop, codec)
+    elif name == "controller":
+        driver = ControllerDriver(setup, clock, bus, sink, stop, codec)
+    else:
+        driver = ActuatorDriver(setup, clock, bus, plant, sink, stop, codec)
+    if os.environ.get("CANLOOP_REHEARSAL", "1") != "0":
+        # the last sample again on a throwaway twin before each sample (canloop.realtime.warmup.Rehearsal)
+        driver.rehearsal = Rehearsal(name, setup)
+    return driver
 
 
 def _run_recorder(rd: RunDir, conf: dict, setup, stop, spin_ns: int, bus_open) -> int:

@@ -70,6 +70,8 @@ class NullSink:
 class WarmClock:
     """Experiment time that moves only when a driver sleeps (it jumps to the deadline)."""
 
+    speed = 1.0
+
     def __init__(self, t: float = 0.0, spin_ns: int = 0) -> None:
         self.t = t
         self.spin_ns = spin_ns
@@ -77,7 +79,7 @@ class WarmClock:
     def now(self) -> float:
         return self.t
 
-    def sleep_until(self, t: float) -> float:
+    def sleep_until(self, t: float, spin_ns: int | None = None) -> float:
         self.t = max(self.t, t)
         return self.t
 
@@ -123,3 +125,74 @@ def warm_up(name: str, setup: Any, spin_ns: int) -> dict[str, Any]:
             driver.send_heartbeat()
         return {"node": name, "samples": n, "actuated": driver.actuated}
     raise ValueError(f"warm_up: no driver for node {name!r}")
+
+
+# -- the rehearsal before each sample -------------------------------------------------------------------------
+
+#: wall seconds before the next sampling instant at which a node rehearses (:class:`Rehearsal`): the rehearsal's
+#: own CPU, cold, is at most about 1 ms (a controller's sample, measured by ``bench_timing.py``'s ``work_cpu_us``),
+#: so it ends before the sampling instant, and the frame of the sample comes within a millisecond or two after it
+REHEARSAL_LEAD_WALL_S = 0.002
+
+
+class Rehearsal:
+    """A node's last sample, run again on a throwaway twin just before the next one, so that the real sample's
+    code and data paths are in the CPU's caches when its frame comes (the sensor: when its instant comes).
+
+    Why (issue 26): between two samples (0.1-0.3 s of wall time) the caches go cold, and every part of a node's
+    critical path costs 3-7 times its hot figure (``docs/benchmarks.md``, "The critical path"). The twin is a
+    driver of the node's kind on a :class:`NullBus`, :class:`NullSink` and :class:`NullPlant` (a
+    :class:`WarmClock` set to each frame's instant), fed the very frames the node handled, in order, one sample
+    later: it follows the node's own state one sample behind, so it takes the same code paths (the same
+    supervision branches, a design of the same conditioning) and touches objects of the same shapes, and nothing
+    it does reaches the bus, the plant or the recording. It never changes what the node computes: the node's
+    objects are not touched. A twin that raises is dropped (``failed``) and the node goes on without it.
+    """
+
+    def __init__(self, name: str, setup: Any, spin_ns: int = 0) -> None:
+        from canloop.realtime.drivers import ActuatorDriver, ControllerDriver, SensorDriver
+
+        self.name = name
+        self.clock, self.bus, sink = WarmClock(float("-inf"), 0), NullBus(), NullSink()
+        stop = lambda: False  # noqa: E731
+        if name == "sensor":  # noted: (k, y) of each sample; rehearsed: the sample's quantisation and encode
+            self.twin = SensorDriver(setup, self.clock, self.bus, NullPlant(), sink, stop)
+        elif name == "controller":
+            self.twin = ControllerDriver(setup, self.clock, self.bus, sink, stop)
+        elif name == "actuator":
+            self.twin = ActuatorDriver(setup, self.clock, self.bus, NullPlant(), sink, stop)
+        else:
+            raise ValueError(f"Rehearsal: no twin for node {name!r}")
+        self.frames: list[tuple[float, Any]] = []  # (t_rx, frame) handled by the node since the last rehearsal
+        self.rehearsals = 0
+        self.failed: str | None = None
+
+    def note(self, t_rx: float, msg: Any) -> None:
+        """The node handled ``msg`` at experiment time ``t_rx`` (the sensor: sampled (k, y) at t_k)."""
+        self.frames.append((t_rx, msg))
+
+    def rehearse(self) -> None:
+        """Feed the twin the frames noted since the last rehearsal, at their instants, as the node handled them."""
+        frames, self.frames = self.frames, []
+        if self.failed is not None or not frames:
+            return
+        twin = self.twin
+        try:
+            for t_rx, msg in frames:
+                self.clock.sleep_until(t_rx)
+                if self.name == "sensor":
+                    m = twin.sensor.sample(*msg)
+                    if m is not None:
+                        twin.bus.send(twin.codec.encode_payload(m))
+                    continue
+                twin.handle_frame(msg)
+                if self.name == "actuator":
+                    while twin.pending:
+                        twin.actuate_due()
+        except Exception as err:  # never the node's business: it runs on without the twin
+            self.failed = f"{type(err).__name__}: {err}"
+            return
+        self.rehearsals += 1
+
+    def report(self) -> dict[str, Any]:
+        return {"rehearsals": self.rehearsals, "failed": self.failed}
