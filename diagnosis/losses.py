@@ -102,7 +102,9 @@ def _decode_beam(ctx: Context, w, p_imp, energy, r0, sigma2, rate, use, beam: in
     prior = math.log((1 - rate) / rate)
     scale = 1.0 / (2 * sigma2)
     visible_min = 9 * sigma2  # delta^2 energy above it: a change that shows (only ever for delta != 0)
-    R = np.empty((2 * beam, n))  # each sequence's residual
+    # each sequence's residual from sample k + 1 on (the samples before are never read again: the chosen
+    # sequence's whole residual is made once at the end)
+    R = np.empty((2 * beam, n))
     R[0] = r0
     held = np.empty(2 * beam)  # the input each sequence holds after its last applied update
     held[0] = w[0]
@@ -114,32 +116,42 @@ def _decode_beam(ctx: Context, w, p_imp, energy, r0, sigma2, rate, use, beam: in
     trail = []
     for k in range(1, n - 1):
         delta = held[:m] - w[k]
-        b = np.flatnonzero(delta * delta * energy > visible_min)
+        b = (delta * delta * energy > visible_min).nonzero()[0]
         nb = b.size
         if nb:
             m1 = m + nb
-            R[m:m1, :k + 1] = R[b, :k + 1]
             np.subtract(R[b, k + 1:], delta[b, None] * p_imp[None, 1:n - k], out=R[m:m1, k + 1:])
             held[m:m1] = held[b]
             cost[m:m1] = cost[b] + prior
             m0, m = m, m1
-        held[:m0 if nb else m] = w[k]
+            held[:m0] = w[k]
+        else:
+            held[:m] = w[k]
         if use[k + 1]:
             cost[:m] += scale * R[:m, k + 1] ** 2
         if nb:
             keep = None
             if m > beam:
                 keep = np.argpartition(cost[:m], beam - 1)[:beam]
-                R[:beam], held[:beam], cost[:beam] = R[keep], held[keep], cost[keep]
+                R[:beam, k + 1:] = R[keep, k + 1:]
+                held[:beam], cost[:beam] = held[keep], cost[keep]
                 m = beam
             trail.append((k, m0, b, keep))
     j = int(np.argmin(cost[:m]))
-    r = R[j].copy()
     lost = np.zeros(n, bool)
     for k, m0, b, keep in reversed(trail):
         i = int(keep[j]) if keep is not None else j
         lost[k] = i >= m0
         j = int(b[i - m0]) if i >= m0 else i
+    # the chosen sequence's residual: its losses' pulses taken off r0 in turn, as the search took them off (the
+    # same operations on the same numbers: the same bits as the row the search kept)
+    r = r0.copy()
+    last = w[0]  # the input held: the last applied update's
+    for k in range(1, n - 1):
+        if lost[k]:
+            np.subtract(r[k + 1:], (last - w[k]) * p_imp[1:n - k], out=r[k + 1:])
+        else:
+            last = w[k]
     return lost, r
 
 
@@ -151,7 +163,13 @@ def _reconsider(w, p_imp, energy, r, lost, sigma2, cost, use, sweeps: int = 4, b
     explain: in closed loop, where the input changes at every sample, losses at k + 1 and k + 2 show partly as
     losses at k and k + 3, and no change of one decision alone undoes that. An assignment is kept only when it
     lowers the objective (residual sum of squares / 2 sigma^2 + the Bernoulli prior's log((1 - p) / p) per
-    loss), so the pass's result can only improve. Returns (lost, the visible updates: opportunities)."""
+    loss), so the pass's result can only improve. Returns (lost, the visible updates: opportunities).
+
+    A block whose assignment stood (no better one) is not tried again while nothing it reads has changed: the
+    decisions from the last applied update before it to the first applied one after it, the held input and the
+    residual from its first sample to where its pulse responses end. A sweep then tries again only the blocks
+    near a change, and the last sweep (the one that changes nothing) costs almost nothing; what is decided is the
+    same, to the bit (the skipped tries would read the same numbers and keep the same assignment)."""
     n = w.size
     lost, r = lost.copy(), r.copy()
     # the output's change for an input change dw held over sample i is dw p_imp[t - i]; cut where the pulse's
@@ -174,7 +192,8 @@ def _reconsider(w, p_imp, energy, r, lost, sigma2, cost, use, sweeps: int = 4, b
         return dw != 0.0 and dw * dw * energy > 9 * sigma2
 
     def best_assignment(block):
-        """The best lost/applied assignment of the block's decisions, and its change of the objective."""
+        """The best lost/applied assignment of the block's decisions, its change of the objective, what applying
+        it changes, and the samples [lo, hi) the answer was read from."""
         b0 = block[0]
         stop = block[-1] + 1
         while stop < n and lost[stop]:
@@ -195,19 +214,35 @@ def _reconsider(w, p_imp, energy, r, lost, sigma2, cost, use, sweeps: int = 4, b
         extra = codes.sum(axis=1) - lost[block].sum()
         change = (-drop + cost * extra) / (2 * sigma2)
         a = int(np.argmin(change))
-        return change[a], codes[a], dY[:, a], held[:, a], (b0, stop, i1)
+        read = (int(before[-1]) if before.size else 0, max(i1, stop + 1))
+        return change[a], codes[a], dY[:, a], held[:, a], (b0, stop, i1), read
+
+    applied: list[tuple[int, int]] = []  # the samples [b0, i1) each applied assignment changed, in turn
+    stood: dict[tuple[int, ...], tuple[int, int, int]] = {}  # block -> (len(applied) then, the samples it read)
+
+    def still_stands(key) -> bool:
+        if key not in stood:
+            return False
+        since, lo, hi = stood[key]
+        return all(c1 <= lo or c0 >= hi for c0, c1 in applied[since:])
 
     for _ in range(sweeps):
         changed = False
         seen = [k for k in range(1, n - 1) if lost[k] or visible(k)]
         for start in range(len(seen)):
             block = seen[start:start + block_size]
-            change, code, dy, held, (b0, stop, i1) = best_assignment(block)
+            key = tuple(block)
+            if still_stands(key):
+                continue
+            change, code, dy, held, (b0, stop, i1), read = best_assignment(block)
             if change < -1e-9:
                 lost[block] = code
                 wk[b0:stop] = held
                 r[b0:i1] -= dy
+                applied.append((b0, i1))
                 changed = True
+            else:
+                stood[key] = (len(applied), *read)
         if not changed:
             break
     opportunities = np.zeros(n, bool)
