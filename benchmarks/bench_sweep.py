@@ -73,6 +73,56 @@ def timed_command_cpu(args: list[str]) -> tuple[float, float, str]:
     return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime), proc.stdout
 
 
+#: the phases of `canloop table`'s start-up in the order the command pays them (statements run in a new interpreter)
+TABLE_PHASES = [
+    ("numpy", "import numpy"),
+    ("scipy (linalg, special; its array-API layer loads numpy.testing and numpy.f2py)",
+     "import scipy.linalg, scipy.special"),
+    ("canloop's modules", "import canloop.cli.app, canloop.cli.commands.table, canloop.sim.tables, "
+                          "canloop.sim.batch"),
+    ("cantools, can and the DBC", "from canloop.busconf.codec import default_codec; default_codec()"),
+    ("scipy.optimize (the gamma sequences' solver)", "import scipy.optimize"),
+]
+
+_PHASES_CHILD = """
+import contextlib, io, json, os, sys, time
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as canloop's main() sets it
+marks = [("the interpreter", time.process_time())]
+phases, argv = json.loads(sys.argv[1]), json.loads(sys.argv[2])
+for label, statement in phases:
+    exec(statement)
+    marks.append((label, time.process_time()))
+from canloop.cli.app import main
+with contextlib.redirect_stdout(io.StringIO()):
+    main(argv)
+marks.append(("the command's run", time.process_time()))
+print(json.dumps(marks))
+"""
+
+
+def startup_phases(phases: list[tuple[str, str]], argv: list[str], cached_bytecode: bool = False) -> str:
+    """One line: the CPU of each start-up phase of `canloop ARGV` in a new interpreter (``phases``: (label,
+    statements) pairs run in turn before the command), then of the command's run. With ``cached_bytecode`` the
+    child reads canloop's compiled modules from a cache written by a first run (as a pip-installed wheel has them;
+    this machine's editable install under PYTHONDONTWRITEBYTECODE=1 compiles canloop's sources at every start)."""
+    env = dict(os.environ)
+    with tempfile.TemporaryDirectory() as cache:
+        runs = 1
+        if cached_bytecode:
+            env.pop("PYTHONDONTWRITEBYTECODE", None)
+            env["PYTHONPYCACHEPREFIX"] = cache
+            runs = 2  # the first writes the cache
+        for _ in range(runs):
+            out = subprocess.run([sys.executable, "-c", _PHASES_CHILD, json.dumps(phases), json.dumps(argv)],
+                                 capture_output=True, text=True, env=env, check=True, cwd=ROOT)
+    marks = json.loads(out.stdout.splitlines()[-1])
+    parts, before = [], 0.0
+    for label, cpu in marks:
+        parts.append(f"{label} {cpu - before:.3f}")
+        before = cpu
+    return f"{'; '.join(parts)}; total {marks[-1][1]:.3f} s CPU"
+
+
 def table_configs(seeds: int = 30) -> list:
     from canloop import paper
     from canloop.config.experiment import ExperimentConfig
@@ -125,6 +175,10 @@ def main() -> int:
     done = time.process_time()
     print(f"  its computation in one process: {done - again:.2f} s CPU with the imports done (the first call, the "
           f"lazy imports of the simulation and the statistics included: {again - first:.2f} s; {load()})")
+    table_argv = ["table", "--seeds", str(seeds), "--json", *(["--workers", "1", "--no-cost"] if args.quick else [])]
+    print(f"  its start-up by phase, in a new process (s): {startup_phases(TABLE_PHASES, table_argv)} ({load()})")
+    print(f"  the same with canloop's bytecode cached (as a wheel install has it): "
+          f"{startup_phases(TABLE_PHASES, table_argv, cached_bytecode=True)} ({load()})")
     if args.compensators:
         t_comp, cpu_comp, _ = timed_command_cpu(["table", "--compensators", "--seeds", str(seeds),
                                                  *(["--workers", "1"] if args.quick else [])])

@@ -186,6 +186,11 @@ def _reconsider(w, p_imp, energy, r, lost, sigma2, cost, use, sweeps: int = 4, b
         return toeplitz[cols][:rows]
     wk = hold(w, lost)
     bits = (np.arange(1 << block_size)[:, None] >> np.arange(block_size)[None, :]) & 1  # assignment x position
+    # per block length: every assignment (True: lost), its transpose negated (applied) and its count of losses
+    assignments = {}
+    for size in range(1, block_size + 1):
+        codes = bits[:1 << size, :size].astype(bool)
+        assignments[size] = (codes, ~codes.T, codes.sum(axis=1))
 
     def visible(k) -> bool:
         dw = w[k] - wk[k - 1]
@@ -198,12 +203,14 @@ def _reconsider(w, p_imp, energy, r, lost, sigma2, cost, use, sweeps: int = 4, b
         stop = block[-1] + 1
         while stop < n and lost[stop]:
             stop += 1
-        codes = bits[:1 << len(block), :len(block)].astype(bool)  # True: lost
-        before = np.flatnonzero(~lost[:b0])
+        codes, applied_codes, n_lost = assignments[len(block)]
+        last = b0 - 1  # the last update applied before the block (-1: none)
+        while last >= 0 and lost[last]:
+            last -= 1
         # applied[i, a]: update b0 + i applied under assignment a; the input then holds the last one applied
         applied = np.repeat(~lost[b0:stop, None], codes.shape[0], axis=1)
-        applied[np.asarray(block) - b0, :] = ~codes.T
-        idx = np.where(applied, np.arange(b0, stop)[:, None], before[-1] if before.size else -1)
+        applied[np.asarray(block) - b0, :] = applied_codes
+        idx = np.where(applied, np.arange(b0, stop)[:, None], last)
         src = np.maximum.accumulate(idx, axis=0)
         held = np.where(src >= 0, w[np.maximum(src, 0)], 0.0)
         dW = held - wk[b0:stop, None]
@@ -211,20 +218,20 @@ def _reconsider(w, p_imp, energy, r, lost, sigma2, cost, use, sweeps: int = 4, b
         dY = response(i1 - b0, stop - b0) @ dW
         seg, um = r[b0:i1, None], use[b0:i1, None]
         drop = np.sum(np.where(um, 2 * seg * dY - dY * dY, 0.0), axis=0)
-        extra = codes.sum(axis=1) - lost[block].sum()
+        extra = n_lost - lost[block].sum()
         change = (-drop + cost * extra) / (2 * sigma2)
         a = int(np.argmin(change))
-        read = (int(before[-1]) if before.size else 0, max(i1, stop + 1))
+        read = (max(last, 0), max(i1, stop + 1))
         return change[a], codes[a], dY[:, a], held[:, a], (b0, stop, i1), read
 
-    applied: list[tuple[int, int]] = []  # the samples [b0, i1) each applied assignment changed, in turn
-    stood: dict[tuple[int, ...], tuple[int, int, int]] = {}  # block -> (len(applied) then, the samples it read)
+    taken: list[tuple[int, int]] = []  # the samples [b0, i1) each assignment taken changed, in turn
+    stood: dict[tuple[int, ...], tuple[int, int, int]] = {}  # block -> (len(taken) then, the samples it read)
 
     def still_stands(key) -> bool:
         if key not in stood:
             return False
         since, lo, hi = stood[key]
-        return all(c1 <= lo or c0 >= hi for c0, c1 in applied[since:])
+        return all(c1 <= lo or c0 >= hi for c0, c1 in taken[since:])
 
     for _ in range(sweeps):
         changed = False
@@ -239,10 +246,10 @@ def _reconsider(w, p_imp, energy, r, lost, sigma2, cost, use, sweeps: int = 4, b
                 lost[block] = code
                 wk[b0:stop] = held
                 r[b0:i1] -= dy
-                applied.append((b0, i1))
+                taken.append((b0, i1))
                 changed = True
             else:
-                stood[key] = (len(applied), *read)
+                stood[key] = (len(taken), *read)
         if not changed:
             break
     opportunities = np.zeros(n, bool)

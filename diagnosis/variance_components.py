@@ -105,6 +105,11 @@ def random_effects_loglik(e: np.ndarray, J: np.ndarray, window: int = 400, sigma
         ll, sv2 = ll_lambdas(np.array([lam]))
         return float(ll[0]), float(sv2[0])
 
+    def sv2_lambda(lam: float) -> float:
+        """sigma_v^2 of ``ll_lambda`` alone (the same operations: the same bits), for the bisection below."""
+        d = 1.0 + np.array([lam])[:, None] * s_all[None, :]
+        return float((np.sum(e2 / d, axis=1) / m)[0])
+
     # the profile over sigma: on a fine lambda grid, sigma(lambda) = sqrt(lambda sv2(lambda)) with its log
     # likelihood; the maximum among the sigmas a delay can have (<= sigma_max), refined between grid neighbours
     fine = np.concatenate([[0.0], np.logspace(-4, 6, 300)]) / max(s_mean, 1e-300)
@@ -129,7 +134,7 @@ def random_effects_loglik(e: np.ndarray, J: np.ndarray, window: int = 400, sigma
         lo, hi = math.log(fine[j - 1]) if fine[j - 1] > 0 else math.log(fine[j]) - 20, math.log(fine[j])
         for _ in range(30):
             mid = 0.5 * (lo + hi)
-            sv2_mid = ll_lambda(math.exp(mid))[1]
+            sv2_mid = sv2_lambda(math.exp(mid))
             lo, hi = (mid, hi) if math.sqrt(math.exp(mid) * sv2_mid) <= sigma_max else (lo, mid)
         ll_bound = ll_lambda(math.exp(lo))[0]
     return ll, math.sqrt(best_lam * sv2), math.sqrt(sv2), profile, ll_bound
