@@ -25,7 +25,9 @@ Every diagnosis runs as the command line's does, with every cause's ISE change (
 the time). Then the wall and CPU time per diagnosis (on a machine others share, the CPU time is the figure that
 does not depend on them), with the worker pool closed the quiet single-process time of ``--quiet`` single-cause
 cases, and ``--cli`` (10) 40 s single and pair records timed through ``canloop diagnose FILE.csv --json`` as a
-user runs it, a new process each (start-up included).
+user runs it, a new process each (start-up included), beside the same records' CPU in this process (imports done),
+and the start-up by phase (numpy, scipy, canloop's modules, cantools and the DBC, the run) as run here and with
+canloop's bytecode cached.
 
     .venv/bin/python benchmarks/bench_diagnose.py [--cases 200] [--pairs 100] [--minor 40] [--short 30]
         [--loops first_order_lag,third_order_lag] [--loop-cases 20] [--cli 10]
@@ -367,16 +369,23 @@ def cli_times(first_seed: int, n: int) -> None:
     import tempfile
     from pathlib import Path
 
+    from bench_sweep import startup_phases  # benchmarks/ is this script's folder: sys.path[0]
     from canloop.diagnosis import cases
+    from canloop.diagnosis.data import read_measured
+    from canloop.diagnosis.diagnose import diagnose
+    from canloop.plant import paper_plant
 
     exe = Path(sys.executable).with_name("canloop")
     with tempfile.TemporaryDirectory() as tmp:
         rows = {"single": [], "pair": []}
+        inside = {"single": [], "pair": []}  # the same records' diagnosis in this process, its imports done
+        paths = {"single": [], "pair": []}
         for i in range(n):
             for kind, case in (("single", cases.draw_case(first_seed + i, duration_s=40.0)),
                                ("pair", cases.draw_pair_case(first_seed + 500 + i, duration_s=40.0))):
                 path = os.path.join(tmp, f"{kind}{i}.csv")
                 case.write_csv(path)
+                paths[kind].append(path)
                 before = resource.getrusage(resource.RUSAGE_CHILDREN)
                 t0 = time.perf_counter()
                 subprocess.run([str(exe), "diagnose", path, "--json"], check=True, stdout=subprocess.DEVNULL)
@@ -384,12 +393,28 @@ def cli_times(first_seed: int, n: int) -> None:
                 after = resource.getrusage(resource.RUSAGE_CHILDREN)
                 cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
                 rows[kind].append((wall, cpu))
+                if not inside["single"]:
+                    diagnose(read_measured(path), paper_plant())  # this process's lazy imports, paid once
+                c0 = time.process_time()
+                diagnose(read_measured(path), paper_plant())
+                inside[kind].append(time.process_time() - c0)
+        phases = [("numpy", "import numpy"), ("scipy (linalg, special)", "import scipy.linalg, scipy.special"),
+                  ("canloop's modules", "import canloop.cli.app, canloop.diagnosis.diagnose, "
+                                        "canloop.diagnosis.selection, canloop.sim.loop, canloop.sim.batch"),
+                  ("cantools, can and the DBC", "from canloop.busconf.codec import default_codec; default_codec()")]
+        first = ["diagnose", paths["single"][0], "--json"]
+        by_phase = startup_phases(phases, first)
+        by_phase_cached = startup_phases(phases, first, cached_bytecode=True)
     print(f"\n`canloop diagnose` on 40 s records, a new process each (start-up included), one at a time:")
     for kind, v in rows.items():
         w, c = np.array([x[0] for x in v]), np.array([x[1] for x in v])
         print(f"  {kind:7s} {len(v)} records: wall median {np.median(w):.2f} s, max {np.max(w):.2f} s; CPU median "
               f"{np.median(c):.2f} s, max {np.max(c):.2f} s; under 1 s wall: {int(np.sum(w < 1.0))}/{len(v)}, CPU: "
-              f"{int(np.sum(c < 1.0))}/{len(v)}")
+              f"{int(np.sum(c < 1.0))}/{len(v)}; the same records in this process (imports done): CPU median "
+              f"{np.median(inside[kind]):.2f} s, the command's start-up and first call about "
+              f"{np.median(c - np.array(inside[kind])):.2f} s")
+    print(f"  start-up by phase, the first single record in a new process (s): {by_phase}")
+    print(f"  the same with canloop's bytecode cached (as a wheel install has it): {by_phase_cached}")
 
 
 def quiet_times(seeds: list[int], control_gain: bool = True) -> None:
