@@ -411,8 +411,8 @@ def cli_times(first_seed: int, n: int) -> None:
         print(f"  {kind:7s} {len(v)} records: wall median {np.median(w):.2f} s, max {np.max(w):.2f} s; CPU median "
               f"{np.median(c):.2f} s, max {np.max(c):.2f} s; under 1 s wall: {int(np.sum(w < 1.0))}/{len(v)}, CPU: "
               f"{int(np.sum(c < 1.0))}/{len(v)}; the same records in this process (imports done): CPU median "
-              f"{np.median(inside[kind]):.2f} s, the command's start-up and first call about "
-              f"{np.median(c - np.array(inside[kind])):.2f} s")
+              f"{np.median(inside[kind]):.2f} s; the command's CPU minus this process's, median "
+              f"{np.median(c - np.array(inside[kind])):.2f} s (its start-up and first call, within the load's noise)")
     print(f"  start-up by phase, the first single record in a new process (s): {by_phase}")
     print(f"  the same with canloop's bytecode cached (as a wheel install has it): {by_phase_cached}")
 
