@@ -52,3 +52,20 @@ def test_a_small_table_runs_in_this_process_without_dask_or_plotting():
                      "    assert main(['table', '--seeds', '2', '--json']) == 0")
     assert {"cantools", "scipy.optimize", "canloop.sim.batch"} <= loaded  # what the run does use, loaded by it
     assert not {"dask", "distributed", "matplotlib", "pyarrow", "control"} & loaded
+
+
+def test_each_nodes_warm_up_pays_the_codecs_imports_before_t0():
+    """The codec imports cantools when it is first made, not when it is imported; a node process makes it in its
+    warm-up (canloop.realtime.warmup), before t = 0, so that no real sample pays for the import. Each node kind in
+    a new interpreter: cantools not loaded by the imports, loaded by the warm-up, with the E2E check's module
+    (the heartbeat's encode goes through cantools)."""
+    for node in ("sensor", "controller", "actuator"):
+        loaded = _loaded(
+            "import sys\n"
+            "from canloop.config.experiment import ExperimentConfig\n"
+            "from canloop.config.setup import LoopSetup\n"
+            "from canloop.realtime.warmup import warm_up\n"
+            "setup = LoopSetup(ExperimentConfig(duration_s=3.0))\n"
+            "assert 'cantools' not in sys.modules\n"
+            f"warm_up({node!r}, setup, 0)")
+        assert {"cantools", "cantools.autosar.end_to_end"} <= loaded, node
