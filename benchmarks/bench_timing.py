@@ -160,6 +160,7 @@ def analyse(doc: dict, speed: float, load_before: str) -> dict:
         "cpu_loop_s": {name: d.get("cpu_loop_s") for name, d in stops.items()},
         "work_us": {name: d.get("work_us") for name, d in stops.items() if d.get("work_us")},
         "work_cpu_us": {name: d.get("work_cpu_us") for name, d in stops.items() if d.get("work_cpu_us")},
+        "rehearsal": {name: d.get("rehearsal") for name, d in stops.items() if d.get("rehearsal")},
         "records_dropped": sum(d.get("records_dropped") or 0 for d in stops.values()),
         "wall_loop_s": cfg.duration_s / speed,
         "compare_exit": compared.returncode,
@@ -234,8 +235,10 @@ def print_runs(results: list[dict]) -> None:
         work = ", ".join(f"{name} {w['median']:.0f}/{w['p99']:.0f}" for name, w in sorted(r["work_us"].items()))
         work_cpu = ", ".join(f"{name} {w['median']:.0f}/{w['p99']:.0f}"
                              for name, w in sorted(r.get("work_cpu_us", {}).items()))
+        rehearsed = ", ".join(f"{name} {v['rehearsals']}" + (f" (failed: {v['failed']})" if v["failed"] else "")
+                              for name, v in sorted(r.get("rehearsal", {}).items()))
         print(f"      CPU in the loop (s): {cpu}; work per sample median/p99 (us): wall {work}; its thread CPU "
-              f"{work_cpu or '-'}; records dropped {r['records_dropped']}")
+              f"{work_cpu or '-'}; records dropped {r['records_dropped']}; rehearsals {rehearsed or 'off'}")
 
 
 def main() -> None:
