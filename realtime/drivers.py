@@ -57,7 +57,7 @@ from typing import Any, Callable, Protocol
 
 
 from canloop.realtime import clock as wallclock
-from canloop.realtime.warmup import REHEARSAL_LEAD_WALL_S
+from canloop.realtime.warmup import REHEARSAL_LEAD_WALL_S, REHEARSAL_MIN_PERIOD_WALL_S
 from canloop.recording.sink import RecordSink
 from canloop.config.setup import LoopSetup
 from canloop.nodes.actuator import Actuation
@@ -229,9 +229,13 @@ class _Driver:
 
     def rehearsal_wait(self, k_next: int) -> float | None:
         """Wall seconds until this node rehearses before sample ``k_next``'s instant (<= 0: now), or None when
-        there is nothing to rehearse or the instant is too near for it (less than half the lead ahead)."""
+        there is nothing to rehearse, the instant is too near for it (less than half the lead ahead) or the period
+        too short to need one (:data:`~canloop.realtime.warmup.REHEARSAL_MIN_PERIOD_WALL_S`)."""
         r = self.rehearsal
         if r is None or not r.frames or r.failed is not None:
+            return None
+        if self.setup.h / self.clock.speed < REHEARSAL_MIN_PERIOD_WALL_S:
+            r.frames.clear()
             return None
         ahead = self.clock.wall_seconds_until(k_next * self.setup.h)
         if ahead < 0.5 * REHEARSAL_LEAD_WALL_S:

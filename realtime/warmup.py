@@ -133,6 +133,9 @@ def warm_up(name: str, setup: Any, spin_ns: int) -> dict[str, Any]:
 #: own CPU, cold, is at most about 1 ms (a controller's sample, measured by ``bench_timing.py``'s ``work_cpu_us``),
 #: so it ends before the sampling instant, and the frame of the sample comes within a millisecond or two after it
 REHEARSAL_LEAD_WALL_S = 0.002
+#: no rehearsal when the period is shorter than this in wall time (``--speed`` above about 16 for the paper's h):
+#: samples that close keep the caches warm by themselves, and a rehearsal's CPU would be a twentieth of the period
+REHEARSAL_MIN_PERIOD_WALL_S = 10 * REHEARSAL_LEAD_WALL_S
 
 
 class Rehearsal:

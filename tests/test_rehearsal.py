@@ -13,7 +13,8 @@ from canloop.busconf.messages import Control, Measurement
 from canloop.config.experiment import ExperimentConfig
 from canloop.config.setup import LoopSetup
 from canloop.realtime.drivers import ActuatorDriver, ControllerDriver
-from canloop.realtime.warmup import REHEARSAL_LEAD_WALL_S, NullBus, NullPlant, NullSink, Rehearsal, WarmClock
+from canloop.realtime.warmup import (REHEARSAL_LEAD_WALL_S, REHEARSAL_MIN_PERIOD_WALL_S, NullBus, NullPlant, NullSink,
+                                     Rehearsal, WarmClock)
 
 
 class Bus(NullBus):
@@ -147,6 +148,11 @@ def test_the_rehearsal_comes_its_lead_before_the_instant_and_never_too_near_it()
     clock.t = 0.05
     assert driver.rehearsal_wait(1) == pytest.approx(setup.h - 0.05 - REHEARSAL_LEAD_WALL_S)
     clock.t = setup.h - 0.4 * REHEARSAL_LEAD_WALL_S  # too near sample 1's instant: skipped, frames forgotten
+    assert driver.rehearsal_wait(1) is None and driver.rehearsal.frames == []
+    fast = WallClock(0.0)
+    fast.speed = setup.h / (0.9 * REHEARSAL_MIN_PERIOD_WALL_S)  # a period shorter than a rehearsal is worth
+    driver.clock = fast
+    driver.rehearsal.note(0.0, FrameCodec().encode_payload(Measurement(0, 0.1)))
     assert driver.rehearsal_wait(1) is None and driver.rehearsal.frames == []
     with pytest.raises(ValueError, match="plant"):
         Rehearsal("plant", setup)
