@@ -107,6 +107,12 @@ class SweepSpec:
     def axis_columns(self) -> tuple[str, ...]:
         return tuple(a.path for a in self.axes)
 
+    def size(self) -> int:
+        """The number of rows :meth:`experiments` lists at most (a configuration asked twice is one row), without
+        listing them."""
+        combos = math.prod(len(a.values) for a in self.axes)
+        return combos * ((1 if self.ref else 0) + len(self.delays) * len(self.seeds))
+
     def experiments(self) -> list[Experiment]:
         """Every row, in the sweep's order (axes, then delays, then seeds); a configuration asked twice once."""
         out: list[Experiment] = []
