@@ -12,7 +12,13 @@ Prints, from one run (each figure with the machine's load average, as the cores 
    each; with --profile where the batch engine's time goes (cProfile, by function).
 
 Usage: .venv/bin/python benchmarks/bench_sweep.py [--profile] [--skip-sweep] [--compensators] [--spec sweeps/bench.toml]
-[--quick]
+[--quick] [--phases]
+
+--phases: also where `canloop sweep`'s wall time goes, from one more run of the command in a child process with its
+steps timed (:func:`phases_child`): the spec's reading and its rows, the local cluster's start, the rows this
+process computed meanwhile, each task's compute on its worker, the journal's Parquet writes and the final file,
+and the CPU of each process (this one's main thread and its other threads, the scheduler's and the client's event
+loop among them; each worker; the fork server).
 
 --compensators: also `canloop table --compensators` (wall, and the CPU of the command and its processes).
 
@@ -95,12 +101,142 @@ def previous_table_engine(seeds: int = 30) -> float:
     return time.perf_counter() - t0
 
 
+def phases_child(argv: list[str]) -> int:
+    """`canloop sweep ARGV` in this process with its steps timed; prints one JSON document of the phases (what
+    --phases reads). Timing wrappers only: the command runs as the user's."""
+    import threading
+
+    from canloop.cli import app
+    from canloop.sim import engine as en
+    from canloop.sim import sweep as sw
+    from canloop.sim import sweepfile as sf
+
+    t0 = time.perf_counter()
+    doc: dict = {"steps": [], "journal": [0, 0.0, 0.0], "tasks": []}
+
+    def timed(owner, name):
+        inner = getattr(owner, name)
+
+        def wrapper(*a, **k):
+            start, cpu = time.perf_counter(), time.thread_time()
+            try:
+                return inner(*a, **k)
+            finally:
+                doc["steps"].append((name, start - t0, time.perf_counter() - start, time.thread_time() - cpu))
+        setattr(owner, name, wrapper)
+
+    timed(sw, "load_spec")
+    timed(sw.SweepSpec, "experiments")
+    timed(sf.SweepFile, "finish")
+    timed(en.LocalDaskEngine, "_start")
+    start_cluster = en.LocalDaskEngine._start
+
+    def started(self):
+        start_cluster(self)
+        if self.client is not None:  # every task from the first on (the plugin records a task as it finishes)
+            from distributed import get_task_stream
+
+            doc["stream"] = get_task_stream(self.client)
+            doc["stream"].__enter__()
+    en.LocalDaskEngine._start = started
+    append = sf.SweepFile.append
+
+    def journal(self, rows):
+        start, cpu = time.perf_counter(), time.thread_time()
+        append(self, rows)
+        doc["journal"] = [doc["journal"][0] + 1, doc["journal"][1] + time.perf_counter() - start,
+                          doc["journal"][2] + time.thread_time() - cpu]
+    sf.SweepFile.append = journal
+    run = en.LocalDaskEngine.run
+
+    def running(self, configs):
+        start, first, n = time.perf_counter(), None, 0
+        epoch = time.time() - (time.perf_counter() - t0)  # the task stream's clock, as seconds since t0
+        for item in run(self, configs):
+            first = first or time.perf_counter() - t0
+            n += 1
+            yield item
+        doc.update(run_start=start - t0, first_row=first, all_rows=time.perf_counter() - t0, rows=n,
+                   rows_here=self.rows_here)
+        if "stream" in doc:
+            stream = doc.pop("stream")
+            stream.__exit__(None, None, None)
+            for rec in stream.data:
+                for ss in rec["startstops"]:
+                    if ss["action"] == "compute":
+                        doc["tasks"].append((rec["worker"], ss["start"] - epoch, ss["stop"] - epoch))
+    en.LocalDaskEngine.run = running
+    close = en.DaskEngine.close
+
+    def closing(self, abort=False):
+        threads = {}
+        for th in threading.enumerate():
+            try:
+                threads[th.name] = time.clock_gettime(time.pthread_getcpuclockid(th.ident))
+            except (OSError, ValueError):
+                pass
+        doc["threads_cpu_s"] = threads
+        doc["workers_cpu_s"] = sorted(sum(t[:2]) for t in self.client.run(lambda: tuple(os.times())).values())
+        import multiprocessing.forkserver as fs
+
+        pid = getattr(fs._forkserver, "_forkserver_pid", None)
+        if pid:
+            with open(f"/proc/{pid}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+            doc["forkserver_cpu_s"] = (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        close(self, abort)
+    en.DaskEngine.close = closing
+    code = app.main(["sweep", *argv])
+    doc["end"] = time.perf_counter() - t0
+    doc["process_cpu_s"] = time.process_time()
+    print(json.dumps(doc), file=sys.stderr)
+    return code
+
+
+def print_phases(spec: str) -> None:
+    """One more `canloop sweep SPEC` into a fresh file, its steps timed in a child process (:func:`phases_child`)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        before = load()
+        t0 = time.perf_counter()
+        proc = subprocess.run([sys.executable, __file__, "--phases-child", spec, "--out", str(Path(tmp) / "p.parquet"),
+                               "--json"], capture_output=True, text=True)
+        wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        sys.exit(f"the timed sweep failed: {proc.stderr.strip()[-2000:]}")
+    doc = json.loads(proc.stderr.strip().splitlines()[-1])
+    print(f"where the sweep's time goes (one more run, its steps timed in the command's process; {wall:.2f} s from "
+          f"the child's start, the interpreter's own start-up before the first step; {before} at start, {load()} at "
+          f"the end); seconds since the command's first step:")
+    for name, at, dur, cpu in doc["steps"]:
+        what = {"load_spec": "reading the sweep file (its imports included)",
+                "experiments": "listing the rows and their identities",
+                "_start": "the local cluster's start (a background thread; the fork server started after the spec)",
+                "finish": "the final Parquet file (the journal's parts read, every row written once)"}[name]
+        print(f"  {at:6.2f} s  +{dur:5.2f} s  ({cpu:4.2f} s CPU of its thread)  {what}")
+    print(f"  {doc['run_start']:6.2f} s  the rows start; {doc['rows_here']} of {doc['rows']} computed in this process "
+          f"while the cluster started; the first row at {doc['first_row']:.2f} s, the last at {doc['all_rows']:.2f} s")
+    n, wall_j, cpu_j = doc["journal"]
+    print(f"  the journal: {n} Parquet parts, {wall_j:.2f} s wall, {cpu_j:.2f} s CPU in all")
+    for worker, start, stop in sorted(doc["tasks"], key=lambda t: t[1]):
+        print(f"  task on worker {worker.rsplit(':', 1)[-1]}: {start:6.2f}-{stop:6.2f} s ({stop - start:.2f} s)")
+    print(f"  {doc['end']:6.2f} s  the command returns")
+    threads = doc["threads_cpu_s"]
+    main_cpu = threads.pop("MainThread", 0.0)
+    print(f"  CPU: this process {doc['process_cpu_s']:.2f} s (its main thread {main_cpu:.2f} s, the other threads "
+          f"{sum(threads.values()):.2f} s: the scheduler's and the client's event loop, the cluster's start); the "
+          f"workers {', '.join(f'{c:.2f}' for c in doc['workers_cpu_s'])} s; the fork server "
+          f"{doc.get('forkserver_cpu_s', float('nan')):.2f} s")
+
+
 def main() -> int:
+    if sys.argv[1:2] == ["--phases-child"]:
+        return phases_child(sys.argv[2:])
     ap = argparse.ArgumentParser()
     ap.add_argument("--profile", action="store_true", help="also print where one process's time goes")
     ap.add_argument("--skip-sweep", action="store_true", help="only the table and the one-process figures")
     ap.add_argument("--spec", default=str(ROOT / "sweeps" / "bench.toml"))
     ap.add_argument("--quick", action="store_true", help="the smallest of each: the suite's check that this runs")
+    ap.add_argument("--phases", action="store_true", help="also where the sweep command's time goes (one more run)")
     ap.add_argument("--compensators", action="store_true",
                     help="also time canloop table --compensators (the analytic cost of every run; about 6 s of CPU)")
     args = ap.parse_args()
@@ -155,6 +291,8 @@ def main() -> int:
                   f"ms median); on {os.cpu_count()} idle cores that is {os.cpu_count() / mean_cpu:.0f} experiments/s")
             t_again, text = timed_command(["sweep", args.spec, "--out", str(out), "--json"])
             print(f"the same sweep again (all {json.loads(text)['reused']} rows in the file): {t_again:.2f} s")
+        if args.phases:
+            print_phases(args.spec)
 
     from canloop.sim.engine import MAX_BLOCK_ROWS
     from canloop.sim.sweep import load_spec, run_batch, run_experiment
