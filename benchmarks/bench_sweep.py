@@ -15,10 +15,10 @@ Usage: .venv/bin/python benchmarks/bench_sweep.py [--profile] [--skip-sweep] [--
 [--quick] [--phases]
 
 --phases: also where `canloop sweep`'s wall time goes, from one more run of the command in a child process with its
-steps timed (:func:`phases_child`): the spec's reading and its rows, the local cluster's start, the rows this
-process computed meanwhile, each task's compute on its worker, the journal's Parquet writes and the final file,
-and the CPU of each process (this one's main thread and its other threads, the scheduler's and the client's event
-loop among them; each worker; the fork server).
+steps timed (:func:`phases_child`): the spec's reading and its rows, the local cluster's start, each task's
+compute on its worker, the journal's Parquet writes and the final file, and the CPU of each process (this one's
+main thread and its other threads, the scheduler's and the client's event loop among them; each worker; the fork
+server).
 
 --compensators: also `canloop table --compensators` (wall, and the CPU of the command and its processes).
 
@@ -128,17 +128,18 @@ def phases_child(argv: list[str]) -> int:
     timed(sw, "load_spec")
     timed(sw.SweepSpec, "experiments")
     timed(sf.SweepFile, "finish")
-    timed(en.LocalDaskEngine, "_start")
-    start_cluster = en.LocalDaskEngine._start
+    local_cluster = en._local_cluster
 
-    def started(self):
-        start_cluster(self)
-        if self.client is not None:  # every task from the first on (the plugin records a task as it finishes)
-            from distributed import get_task_stream
+    def cluster(workers):
+        start, cpu = time.perf_counter(), time.thread_time()
+        engine = local_cluster(workers)
+        doc["steps"].append(("_local_cluster", start - t0, time.perf_counter() - start, time.thread_time() - cpu))
+        from distributed import get_task_stream
 
-            doc["stream"] = get_task_stream(self.client)
-            doc["stream"].__enter__()
-    en.LocalDaskEngine._start = started
+        doc["stream"] = get_task_stream(engine.client)  # every task (the plugin records a task as it finishes)
+        doc["stream"].__enter__()
+        return engine
+    en._local_cluster = cluster
     append = sf.SweepFile.append
 
     def journal(self, rows):
@@ -147,7 +148,7 @@ def phases_child(argv: list[str]) -> int:
         doc["journal"] = [doc["journal"][0] + 1, doc["journal"][1] + time.perf_counter() - start,
                           doc["journal"][2] + time.thread_time() - cpu]
     sf.SweepFile.append = journal
-    run = en.LocalDaskEngine.run
+    run = en.DaskEngine.run
 
     def running(self, configs):
         start, first, n = time.perf_counter(), None, 0
@@ -156,8 +157,7 @@ def phases_child(argv: list[str]) -> int:
             first = first or time.perf_counter() - t0
             n += 1
             yield item
-        doc.update(run_start=start - t0, first_row=first, all_rows=time.perf_counter() - t0, rows=n,
-                   rows_here=self.rows_here)
+        doc.update(run_start=start - t0, first_row=first, all_rows=time.perf_counter() - t0, rows=n)
         if "stream" in doc:
             stream = doc.pop("stream")
             stream.__exit__(None, None, None)
@@ -165,7 +165,7 @@ def phases_child(argv: list[str]) -> int:
                 for ss in rec["startstops"]:
                     if ss["action"] == "compute":
                         doc["tasks"].append((rec["worker"], ss["start"] - epoch, ss["stop"] - epoch))
-    en.LocalDaskEngine.run = running
+    en.DaskEngine.run = running
     close = en.DaskEngine.close
 
     def closing(self, abort=False):
@@ -210,11 +210,11 @@ def print_phases(spec: str) -> None:
     for name, at, dur, cpu in doc["steps"]:
         what = {"load_spec": "reading the sweep file (its imports included)",
                 "experiments": "listing the rows and their identities",
-                "_start": "the local cluster's start (a background thread; the fork server started after the spec)",
+                "_local_cluster": "the local cluster's start (its fork server started after the spec was read)",
                 "finish": "the final Parquet file (the journal's parts read, every row written once)"}[name]
         print(f"  {at:6.2f} s  +{dur:5.2f} s  ({cpu:4.2f} s CPU of its thread)  {what}")
-    print(f"  {doc['run_start']:6.2f} s  the rows start; {doc['rows_here']} of {doc['rows']} computed in this process "
-          f"while the cluster started; the first row at {doc['first_row']:.2f} s, the last at {doc['all_rows']:.2f} s")
+    print(f"  {doc['run_start']:6.2f} s  the {doc['rows']} rows start; the first arrives at {doc['first_row']:.2f} s, "
+          f"the last at {doc['all_rows']:.2f} s")
     n, wall_j, cpu_j = doc["journal"]
     print(f"  the journal: {n} Parquet parts, {wall_j:.2f} s wall, {cpu_j:.2f} s CPU in all")
     for worker, start, stop in sorted(doc["tasks"], key=lambda t: t[1]):
@@ -223,7 +223,7 @@ def print_phases(spec: str) -> None:
     threads = doc["threads_cpu_s"]
     main_cpu = threads.pop("MainThread", 0.0)
     print(f"  CPU: this process {doc['process_cpu_s']:.2f} s (its main thread {main_cpu:.2f} s, the other threads "
-          f"{sum(threads.values()):.2f} s: the scheduler's and the client's event loop, the cluster's start); the "
+          f"{sum(threads.values()):.2f} s: the scheduler's and the client's event loop); the "
           f"workers {', '.join(f'{c:.2f}' for c in doc['workers_cpu_s'])} s; the fork server "
           f"{doc.get('forkserver_cpu_s', float('nan')):.2f} s")
 

@@ -49,6 +49,18 @@ def _worker_version() -> str:
     return canloop.__version__
 
 
+def rows_pickled(configs: list[ExperimentConfig]) -> bytes:
+    """A Dask task: the rows of :func:`canloop.sim.sweep.run_batch`, pickled here. One bytes object is one frame
+    for Dask to send; a list of dicts is serialised by the worker's event loop while its next task holds the
+    interpreter, which delayed each block's arrival by 100-400 ms against 5-90 ms (measured on two busy cores).
+    Pickle gives the same floats back to the bit."""
+    import pickle
+
+    from canloop.sim.sweep import run_batch
+
+    return pickle.dumps(run_batch(configs), protocol=pickle.HIGHEST_PROTOCOL)
+
+
 class Engine:
     """Runs batches; ``workers`` says how many run at once."""
 
@@ -92,34 +104,28 @@ class DaskEngine(Engine):
         return max(1, sum(w.get("nthreads", 1) for w in info.get("workers", {}).values()))
 
     def run(self, configs: Sequence[ExperimentConfig]) -> Iterator[tuple[int, dict]]:
-        if not configs:
-            return
-        yield from self._gather(*self._submit(configs))
+        import pickle
 
-    def _submit(self, configs: Sequence[ExperimentConfig]):
-        """The tasks of ``configs`` submitted: (distributed's as_completed over them, each task's first row)."""
         from distributed import as_completed
 
-        from canloop.sim.sweep import run_batch
-
+        if not configs:
+            return
         size = batch_size(len(configs), self.workers)
+        starts = list(range(0, len(configs), size))
         tag = os.urandom(6).hex()
         start_of = {}
         pending = as_completed(with_results=True)
-        for start in range(0, len(configs), size):
-            future = self.client.submit(run_batch, list(configs[start:start + size]), pure=False,
+        for start in starts:
+            future = self.client.submit(rows_pickled, list(configs[start:start + size]), pure=False,
                                         key=f"canloop-batch-{tag}-{start}")
             start_of[future.key] = start
             self._futures[future.key] = future
             pending.add(future)
-        return pending, start_of
-
-    def _gather(self, pending, start_of) -> Iterator[tuple[int, dict]]:
-        for future, rows in pending:
+        for future, packed in pending:
             start = start_of.pop(future.key)
             self._futures.pop(future.key, None)
             future.release()
-            for j, row in enumerate(rows):
+            for j, row in enumerate(pickle.loads(packed)):
                 yield start + j, row
 
     def close(self, abort: bool = False) -> None:
@@ -138,98 +144,6 @@ class DaskEngine(Engine):
         finally:
             if self.cluster is not None:
                 self.cluster.close()
-
-
-class LocalDaskEngine(DaskEngine):
-    """A local cluster started in a background thread while this process computes the batch engine's rows itself,
-    in blocks of :data:`INLINE_BLOCK_ROWS` from the end of the list; once the cluster is up, the rows not yet
-    taken go to it (submitted by the starting thread, so the workers start while this process finishes its
-    block). A cluster takes 1-4 s to start on two cores (the fork server's imports, then the workers'); on a
-    sweep of the batch engine's rows those seconds would otherwise be lost. Rows are computed by the same
-    :func:`canloop.sim.sweep.run_batch` either way, so the split does not change a bit of them."""
-
-    def __init__(self, workers: int) -> None:
-        import threading
-
-        super().__init__(client=None, name=f"local Dask cluster ({workers} workers)")
-        self._requested = workers
-        self._lock = threading.Lock()
-        self._ready = threading.Event()
-        self._error: BaseException | None = None
-        self._handover = None  # set by run(): what the starting thread submits once the cluster is up
-        self._stopping = False
-        self.rows_here = 0  # rows this process computed while the cluster started
-        start_fork_server()  # its imports start now, beside this process's
-        self._thread = threading.Thread(target=self._start, name="canloop-local-cluster", daemon=True)
-        self._thread.start()
-
-    def _start(self) -> None:
-        try:
-            client, cluster = _start_local_cluster(self._requested)
-            with self._lock:
-                self.client, self.cluster = client, cluster
-                if self._handover is not None and not self._stopping:
-                    self._handover()
-        except BaseException as err:  # noqa: BLE001 - given to the main thread, which raises it
-            self._error = err
-        finally:
-            self._ready.set()
-
-    def _wait_ready(self) -> None:
-        self._ready.wait()
-        if self._error is not None:
-            raise self._error
-
-    def run(self, configs: Sequence[ExperimentConfig]) -> Iterator[tuple[int, dict]]:
-        from canloop.sim.batch import covers
-        from canloop.sim.sweep import run_batch
-
-        if not configs:
-            return
-        covered = [i for i, cfg in enumerate(configs) if covers(cfg)]
-        uncovered = sorted(set(range(len(configs))) - set(covered))
-        state = {"low": len(covered), "handed": None}  # covered[low:]: this process's rows
-
-        def handover() -> None:  # under the lock: in the starting thread, or here when the cluster is up already
-            rest = sorted(covered[:state["low"]] + uncovered)
-            state["low"] = 0
-            state["handed"] = (rest, self._submit([configs[i] for i in rest]) if rest else None)
-
-        with self._lock:
-            if self.client is not None:
-                handover()
-            else:
-                self._handover = handover
-        while True:
-            with self._lock:
-                if state["handed"] is not None or self._error is not None or state["low"] == 0:
-                    self._handover = None  # from here on, this thread hands over what is left
-                    break
-                high = state["low"]
-                state["low"] = max(0, high - INLINE_BLOCK_ROWS)
-                block = covered[state["low"]:high]
-            rows = run_batch([configs[i] for i in block])
-            self.rows_here += len(rows)
-            yield from zip(block, rows)
-        if self._error is not None:
-            raise self._error
-        rest, submitted = state["handed"] or (uncovered, None)  # None: every covered row was done here
-        if rest and submitted is None:
-            self._wait_ready()
-            submitted = self._submit([configs[i] for i in rest])
-        if submitted is not None:
-            for j, row in self._gather(*submitted):
-                yield rest[j], row
-
-    def close(self, abort: bool = False) -> None:
-        """As :meth:`DaskEngine.close`, once the cluster's start has finished (an interrupt during the start waits
-        for it, then kills the workers it started)."""
-        with self._lock:
-            self._stopping = True
-        self._thread.join()
-        if self.client is None:
-            return
-        super().close(abort)
 
 
 def _silence_teardown() -> None:
@@ -287,18 +201,8 @@ def open_engine(scheduler: str | None = None, workers: int | None = None, n_expe
         workers = workers or os.cpu_count() or 1
         if workers == 1 or (n_experiments is not None and n_experiments < 8) or small:
             return Engine()
-        return LocalDaskEngine(workers)
+        return _local_cluster(workers)
     return _connect(scheduler)
-
-
-def start_fork_server_for(n_experiments: int, n_samples: int, workers: int | None = None) -> None:
-    """:func:`start_fork_server` when :func:`open_engine` will start a local cluster for ``n_experiments`` of
-    ``n_samples`` samples each (its rule, with every row costed as the batch engine's: a sweep this says no to
-    may still get a cluster, started then)."""
-    processes = workers or os.cpu_count() or 1
-    cpu_s = n_experiments * BATCH_CPU_S * n_samples / 122
-    if processes > 1 and n_experiments >= 8 and (workers is not None or cpu_s >= LOCAL_CLUSTER_WORTH_S):
-        start_fork_server()
 
 
 def _quiet_dask() -> None:
@@ -319,20 +223,31 @@ FORKSERVER_PRELOAD = ("distributed", "numpy", "scipy", "scipy.stats", "threadpoo
 
 def start_fork_server() -> None:
     """Start the fork server the local cluster's workers are forked from (it imports :data:`FORKSERVER_PRELOAD`
-    once), unless it runs already. Called early, its imports overlap this process's own work."""
+    once), unless it runs already."""
     import multiprocessing
     import multiprocessing.forkserver
 
     # before Dask's first use of the context (distributed.utils.get_mp_context), which sets a preload list of
-    # its own: once the server runs, the list it started with holds
+    # its own: the list the server started with is the one that holds
     multiprocessing.get_context("forkserver").set_forkserver_preload(list(FORKSERVER_PRELOAD))
     multiprocessing.forkserver.ensure_running()
 
 
-def _start_local_cluster(workers: int):
-    """(client, cluster) of a local cluster of one single-threaded worker process per core, started by a fork
-    server that has imported canloop once (Dask's default, spawn, imports everything again in every worker: about
-    1 s more to start and 2 s more to close on this machine)."""
+def start_fork_server_for(n_experiments: int, n_samples: int, workers: int | None = None) -> None:
+    """:func:`start_fork_server` now when :func:`open_engine` will start a local cluster for ``n_experiments``
+    of ``n_samples`` samples each, so that the server's imports (about 1.5 s of CPU) run beside this process's
+    work until then (listing the rows, importing distributed). Its rule, with every row costed as the batch
+    engine's (a lower bound: a sweep this says no to may still get a cluster, its server started then)."""
+    processes = workers or os.cpu_count() or 1
+    cpu_s = n_experiments * BATCH_CPU_S * n_samples / 122
+    if processes > 1 and n_experiments >= 8 and (workers is not None or cpu_s >= LOCAL_CLUSTER_WORTH_S):
+        start_fork_server()
+
+
+def _local_cluster(workers: int) -> DaskEngine:
+    """One single-threaded worker process per core, started by a fork server that has imported canloop once
+    (Dask's default, spawn, imports everything again in every worker: about 1 s more to start and 2 s more to
+    close on this machine)."""
     import logging
     import warnings
 
@@ -346,7 +261,7 @@ def _start_local_cluster(workers: int):
                      "distributed.admin.system-monitor.disk": False})
     from distributed import Client, LocalCluster
 
-    start_fork_server()
+    start_fork_server()  # or already started (start_fork_server_for)
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -354,7 +269,7 @@ def _start_local_cluster(workers: int):
                                dashboard_address=None, worker_dashboard_address=None,
                                silence_logs=logging.ERROR, scheduler_port=0)
         client = Client(cluster)
-    return client, cluster
+    return DaskEngine(client, cluster, name=f"local Dask cluster ({workers} workers)")
 
 
 def _connect(address: str) -> DaskEngine:

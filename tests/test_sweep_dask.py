@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from canloop.sim.engine import Engine, LocalDaskEngine, open_engine
+from canloop.sim.engine import Engine, open_engine
 from canloop.sim.sweep import MEASURED_COLUMNS, execute, spec_from_document
 from canloop.sim.sweepfile import SweepFile
 
@@ -113,32 +113,3 @@ def test_remote_cluster_matches_local_run_and_survives_a_killed_worker(cluster, 
     assert run.computed == len(ids)
     assert remote.column("row_id").to_pylist() == ids  # no duplicate, no hole, the sweep's order
     assert _values(remote) == _values(local)  # the same numbers to the bit as in this process
-
-
-def test_the_local_cluster_takes_over_from_this_process_with_the_same_rows():
-    """The default local cluster starts in the background while this process computes the batch engine's rows,
-    from the end of the list; once it is up it takes the rest, and the event engine's rows always. Every row comes
-    once and equal to the inline engine's to the bit, whichever process computed it; a second run on the cluster,
-    up by then, is all the cluster's."""
-    spec = spec_from_document({"sweep": {"seeds": 300}, "axes": {"model": [1, 2]},
-                               "delays": {"specs": ["rd100", "normal:0.1,0.03"]}}, "takeover")
-    event = spec_from_document({"sweep": {"seeds": 3}, "base": {"acknowledge": True}, "axes": {"model": [1, 2]},
-                                "delays": {"specs": ["rd100"]}}, "takeover-event")
-    configs = [e.config for e in spec.experiments()]
-    configs = configs[:600] + [e.config for e in event.experiments()] + configs[600:]
-    expected = dict(Engine().run(configs))
-    engine = open_engine(workers=2)
-    assert isinstance(engine, LocalDaskEngine)
-    with engine:
-        first = list(engine.run(configs))  # called at once: the cluster cannot be up yet
-        here = engine.rows_here
-        again = list(engine.run(configs[:100] + configs[-100:]))
-    assert sorted(i for i, _ in first) == list(range(len(configs)))
-    assert 0 < here <= len(configs) - 8  # this process took at least one block, the event rows went to the workers
-    assert {r["engine"] for _, r in first} == {"batch", "event"}
-    measured = set(MEASURED_COLUMNS)
-    drop = lambda row: {k: v for k, v in row.items() if k not in measured}  # noqa: E731
-    assert [drop(r) for _, r in sorted(first, key=lambda ir: ir[0])] == [drop(expected[i]) for i in range(len(configs))]
-    assert engine.rows_here == here and len(again) == 200
-    assert [drop(r) for _, r in sorted(again, key=lambda ir: ir[0])] == \
-        [drop(expected[i]) for i in list(range(100)) + list(range(len(configs) - 100, len(configs)))]
