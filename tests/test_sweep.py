@@ -155,6 +155,16 @@ def test_axes_shorthands_and_nested_fields():
                               "delay_family": "gam", "delay_mean_s": 0.059, "delay_std_s": 0.06, "seed": 4}
 
 
+def test_size_counts_the_rows_without_listing_them():
+    """SweepSpec.size (what canloop sweep reads to start the cluster's fork server early) against hand counts: the
+    product of the axes times (the ref row + delays x seeds)."""
+    spec = spec_from_document({"sweep": {"seeds": 3}, "axes": {"model": [1, 2], "rls.p0": [10.0, 100.0, 1000.0]},
+                               "delays": {"specs": ["rd100", "const:0.1"]}})
+    assert spec.size() == 2 * 3 * (1 + 2 * 3) == len(spec.experiments())
+    no_ref = spec_from_document({"sweep": {"seeds": [4, 9], "ref": False}, "delays": {"specs": ["rd75"]}})
+    assert no_ref.size() == 2 == len(no_ref.experiments())
+
+
 def test_row_id_is_the_configuration_digest_salted_with_the_version():
     rows = spec_from_document(SMALL).experiments()
     # ref (one seed) + rd100 and two normal cells x 3 seeds, for each model
