@@ -52,8 +52,8 @@ def _worker_version() -> str:
 def rows_pickled(configs: list[ExperimentConfig]) -> bytes:
     """A Dask task: the rows of :func:`canloop.sim.sweep.run_batch`, pickled here. One bytes object is one frame
     for Dask to send; a list of dicts is serialised by the worker's event loop while its next task holds the
-    interpreter, which delayed each block's arrival by 100-400 ms against 5-90 ms (measured on two busy cores).
-    Pickle gives the same floats back to the bit."""
+    interpreter: a block of 1000 rows reached the client 52-432 ms after its compute (median 192 ms), pickled
+    2-169 ms (median 49 ms; two busy cores, docs/benchmarks.md). Pickle gives the same floats back to the bit."""
     import pickle
 
     from canloop.sim.sweep import run_batch

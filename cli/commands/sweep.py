@@ -131,7 +131,7 @@ def run(args) -> int:
     sweep_file = SweepFile(args.out)
     sweep_file.check()
     if args.scheduler is None and not sweep_file.path.exists():  # a new sweep's local cluster: its fork
-        # server's imports (2 s of CPU) run beside this process's listing of the rows and the cluster's start
+        # server's imports (about 1.5 s of CPU) run beside this process's listing of the rows and its own imports
         from canloop.sim.engine import start_fork_server_for
 
         start_fork_server_for(spec.size(), spec.base.n_samples, args.workers)
