@@ -49,6 +49,18 @@ def _worker_version() -> str:
     return canloop.__version__
 
 
+def rows_pickled(configs: list[ExperimentConfig]) -> bytes:
+    """A Dask task: the rows of :func:`canloop.sim.sweep.run_batch`, pickled here. One bytes object is one frame
+    for Dask to send; a list of dicts is serialised by the worker's event loop while its next task holds the
+    interpreter: a block of 1000 rows reached the client 52-432 ms after its compute (median 192 ms), pickled
+    2-169 ms (median 49 ms; two busy cores, docs/benchmarks.md). Pickle gives the same floats back to the bit."""
+    import pickle
+
+    from canloop.sim.sweep import run_batch
+
+    return pickle.dumps(run_batch(configs), protocol=pickle.HIGHEST_PROTOCOL)
+
+
 class Engine:
     """Runs batches; ``workers`` says how many run at once."""
 
@@ -92,9 +104,9 @@ class DaskEngine(Engine):
         return max(1, sum(w.get("nthreads", 1) for w in info.get("workers", {}).values()))
 
     def run(self, configs: Sequence[ExperimentConfig]) -> Iterator[tuple[int, dict]]:
-        from distributed import as_completed
+        import pickle
 
-        from canloop.sim.sweep import run_batch
+        from distributed import as_completed
 
         if not configs:
             return
@@ -104,16 +116,16 @@ class DaskEngine(Engine):
         start_of = {}
         pending = as_completed(with_results=True)
         for start in starts:
-            future = self.client.submit(run_batch, list(configs[start:start + size]), pure=False,
+            future = self.client.submit(rows_pickled, list(configs[start:start + size]), pure=False,
                                         key=f"canloop-batch-{tag}-{start}")
             start_of[future.key] = start
             self._futures[future.key] = future
             pending.add(future)
-        for future, rows in pending:
+        for future, packed in pending:
             start = start_of.pop(future.key)
             self._futures.pop(future.key, None)
             future.release()
-            for j, row in enumerate(rows):
+            for j, row in enumerate(pickle.loads(packed)):
                 yield start + j, row
 
     def close(self, abort: bool = False) -> None:
@@ -209,12 +221,34 @@ FORKSERVER_PRELOAD = ("distributed", "numpy", "scipy", "scipy.stats", "threadpoo
                       "canloop.sim.loop", "canloop.sim.batch", "canloop.config.delays")
 
 
+def start_fork_server() -> None:
+    """Start the fork server the local cluster's workers are forked from (it imports :data:`FORKSERVER_PRELOAD`
+    once), unless it runs already."""
+    import multiprocessing
+    import multiprocessing.forkserver
+
+    # before Dask's first use of the context (distributed.utils.get_mp_context), which sets a preload list of
+    # its own: the list the server started with is the one that holds
+    multiprocessing.get_context("forkserver").set_forkserver_preload(list(FORKSERVER_PRELOAD))
+    multiprocessing.forkserver.ensure_running()
+
+
+def start_fork_server_for(n_experiments: int, n_samples: int, workers: int | None = None) -> None:
+    """:func:`start_fork_server` now when :func:`open_engine` will start a local cluster for ``n_experiments``
+    of ``n_samples`` samples each, so that the server's imports (about 1.5 s of CPU) run beside this process's
+    work until then (listing the rows, importing distributed). Its rule, with every row costed as the batch
+    engine's (a lower bound: a sweep this says no to may still get a cluster, its server started then)."""
+    processes = workers or os.cpu_count() or 1
+    cpu_s = n_experiments * BATCH_CPU_S * n_samples / 122
+    if processes > 1 and n_experiments >= 8 and (workers is not None or cpu_s >= LOCAL_CLUSTER_WORTH_S):
+        start_fork_server()
+
+
 def _local_cluster(workers: int) -> DaskEngine:
     """One single-threaded worker process per core, started by a fork server that has imported canloop once
     (Dask's default, spawn, imports everything again in every worker: about 1 s more to start and 2 s more to
     close on this machine)."""
     import logging
-    import multiprocessing
     import warnings
 
     import dask
@@ -226,10 +260,8 @@ def _local_cluster(workers: int) -> DaskEngine:
                      "distributed.worker.profile.enabled": False,
                      "distributed.admin.system-monitor.disk": False})
     from distributed import Client, LocalCluster
-    from distributed.utils import get_mp_context
 
-    get_mp_context()  # Dask sets its own preload list on first use; ours replaces it
-    multiprocessing.get_context("forkserver").set_forkserver_preload(list(FORKSERVER_PRELOAD))
+    start_fork_server()  # or already started (start_fork_server_for)
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
