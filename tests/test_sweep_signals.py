@@ -61,3 +61,41 @@ def test_a_signal_stops_the_sweep_on_the_default_cluster_and_keeps_the_rows(tmp_
         doc = json.loads(done.stdout)
         assert (doc["reused"], doc["computed"], doc["rows"]) == (len(kept), total - len(kept), total)
         assert len(set(pq.read_table(out).column("row_id").to_pylist())) == total
+
+
+@pytest.mark.parametrize("signum, code, word", [(signal.SIGINT, 130, "interrupted"),
+                                                (signal.SIGTERM, 143, "terminated")])
+def test_a_signal_before_the_rows_stops_the_sweep_with_nothing_written(tmp_path, signum, code, word):
+    """A signal while the spec is still being read (a named pipe no one has written yet: the command blocks in
+    its read) stops the command with its exit status and nothing written, with SIGINT ignored on entry as a
+    shell's background job has it: the handlers cover the command from its first step, not the run alone."""
+    import os
+
+    fifo = tmp_path / "spec.toml"
+    os.mkfifo(fifo)
+    out = tmp_path / "s.parquet"
+    proc = start_canloop("sweep", fifo, "--out", out, preexec_fn=_ignore_sigint)
+    writer = None
+    try:
+        for _ in range(600):  # the command has opened the pipe for reading once a writer's open succeeds
+            try:
+                writer = os.open(fifo, os.O_WRONLY | os.O_NONBLOCK)
+                break
+            except OSError:
+                if proc.poll() is not None:
+                    break
+                time.sleep(0.1)
+        assert writer is not None, proc.communicate(timeout=5)
+        time.sleep(0.2)  # the open has returned in the command: it waits in its read of the spec
+        proc.send_signal(signum)
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        if writer is not None:
+            os.close(writer)
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == code, stderr
+    assert "Traceback" not in stderr
+    assert f"canloop sweep: {word} before any row was computed; nothing was written" in stderr
+    assert not out.exists() and not SweepFile(out).journal.exists()

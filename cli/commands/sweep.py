@@ -114,13 +114,31 @@ def _stopped_by_signals():
 
 
 def run(args) -> int:
+    # from the first step: a signal while the spec is read, the rows are listed or the cluster starts stops the
+    # command too (a shell's background job inherits SIGINT ignored, and the handlers were the run's alone)
+    with _stopped_by_signals():
+        try:
+            network = args.spec is not None and _is_network_sweep(args.spec)
+            if not network:
+                return _run(args)
+        except KeyboardInterrupt as stop:  # before the rows were computed: the run's own stop is handled in _run
+            return _stopped(stop, " before any row was computed; nothing was written")
+    return _network_sweep(args)
+
+
+def _stopped(stop: KeyboardInterrupt, detail: str) -> int:
+    """The line and the exit status of a sweep stopped by SIGINT (130) or SIGTERM (143)."""
+    what = "terminated" if isinstance(stop, Terminated) else "interrupted"
+    sys.stderr.write(f"canloop sweep: {what}{detail}\n")
+    return 143 if isinstance(stop, Terminated) else 130
+
+
+def _run(args) -> int:
     from canloop.errors import InputError
     from canloop.sim.engine import open_engine
     from canloop.sim.sweep import execute, load_spec, spec_from_document
     from canloop.sim.sweepfile import SweepFile
 
-    if args.spec is not None and _is_network_sweep(args.spec):
-        return _network_sweep(args)
     overrides = _overrides(args)
     if args.spec is not None:
         spec = load_spec(args.spec, overrides)
@@ -155,12 +173,18 @@ def run(args) -> int:
         except KeyboardInterrupt as stop:
             if progress:
                 progress.close()
-            what = "terminated" if isinstance(stop, Terminated) else "interrupted"
-            sys.stderr.write(f"canloop sweep: {what}; the finished rows are kept in {sweep_file.journal}; "
-                             "run the same command again to compute only the rest\n")
-            return 143 if isinstance(stop, Terminated) else 130
+            return _stopped(stop, f"; the finished rows are kept in {sweep_file.journal}; run the same command "
+                                  "again to compute only the rest")
         if progress:
             progress.close()
+    try:
+        return _report(args, spec, sweep_file, table, done)
+    except KeyboardInterrupt as stop:
+        return _stopped(stop, f" after the sweep: every row is in {sweep_file.path}")
+
+
+def _report(args, spec, sweep_file, table, done) -> int:
+    """What a finished sweep prints (and its --summary, --plots, --json)."""
     doc = {
         "spec": spec.source, "out": str(sweep_file.path), "rows": done.rows, "computed": done.computed,
         "reused": done.reused, "wall_s": done.wall_s, "engine": done.engine,
