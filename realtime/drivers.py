@@ -173,7 +173,7 @@ class _Driver:
         # late under --loss (issue 26), which the adaptive loop then carried through theta from k = 1
         self.lost = setup.lost_frames
         # the last sample again on a throwaway twin before the next (canloop.realtime.warmup.Rehearsal), set by the
-        # process runtime for the controller and the actuator; None: no rehearsal
+        # process runtime for the sensor, the controller and the actuator; None: no rehearsal
         self.rehearsal = None
 
     def _rejected_total(self) -> int:
@@ -622,12 +622,15 @@ class ActuatorDriver(_Driver):
                 break
             due = self.next_deadline()
             rehearse = None
-            if not self.pending:  # never between a Control frame and its actuation
+            # never between a Control frame and its actuation, nor just before the watchdog's deadline
+            if not self.pending and (due is None or
+                                     self.clock.wall_seconds_until(due[0]) > 2 * REHEARSAL_LEAD_WALL_S):
                 last = self.actuator.last_scheduled_k
                 rehearse = self.rehearsal_wait(0 if last is None else last + 1)
                 if rehearse is not None and rehearse <= 0:
                     self.rehearsal.rehearse()
                     continue
+            cap = POLL_WALL_S if rehearse is None else min(POLL_WALL_S, rehearse)
             if due is not None:
                 ahead = ACTUATION_WAKE_AHEAD_WALL_S if due[1] == "actuate" else 0.0
                 wait = self.clock.wall_seconds_until(due[0]) - spin_s - ahead
@@ -637,9 +640,9 @@ class ActuatorDriver(_Driver):
                     else:
                         self.check_watchdog()
                     continue
-                msg = self._receive(min(wait, POLL_WALL_S, POLL_WALL_S if rehearse is None else rehearse))
+                msg = self._receive(min(wait, cap))
             else:
-                msg = self._receive(POLL_WALL_S if rehearse is None else min(POLL_WALL_S, rehearse))
+                msg = self._receive(cap)
                 if msg is None:
                     self.idle()
             if msg is not None:
