@@ -57,7 +57,8 @@ from typing import Any, Callable, Protocol
 
 
 from canloop.realtime import clock as wallclock
-from canloop.realtime.warmup import REHEARSAL_LEAD_WALL_S, REHEARSAL_MIN_PERIOD_WALL_S
+from canloop.realtime.warmup import (REHEARSAL_LEAD_WALL_S, REHEARSAL_MIN_PERIOD_WALL_S,
+                                     REHEARSAL_RECEIVE_SLACK_WALL_S)
 from canloop.recording.sink import RecordSink
 from canloop.config.setup import LoopSetup
 from canloop.nodes.actuator import Actuation
@@ -227,10 +228,11 @@ class _Driver:
         self.rejected[err.reason] += 1
         self.sink.event(self.name, "rejected", t, {"reason": err.reason, "id": _frame_id(msg), "why": str(err)})
 
-    def rehearsal_wait(self, k_next: int) -> float | None:
+    def rehearsal_wait(self, k_next: int, slack_s: float = REHEARSAL_RECEIVE_SLACK_WALL_S) -> float | None:
         """Wall seconds until this node rehearses before sample ``k_next``'s instant (<= 0: now), or None when
         there is nothing to rehearse, the instant is too near for it (less than half the lead ahead) or the period
-        too short to need one (:data:`~canloop.realtime.warmup.REHEARSAL_MIN_PERIOD_WALL_S`)."""
+        too short to need one (:data:`~canloop.realtime.warmup.REHEARSAL_MIN_PERIOD_WALL_S`). ``slack_s``: how much
+        earlier to aim, for a wait that may overshoot (a bus receive's timeout; the sensor's clock sleep: 0)."""
         r = self.rehearsal
         if r is None or not r.frames or r.failed is not None:
             return None
@@ -240,8 +242,16 @@ class _Driver:
         ahead = self.clock.wall_seconds_until(k_next * self.setup.h)
         if ahead < 0.5 * REHEARSAL_LEAD_WALL_S:
             r.frames.clear()  # too late for this sample: the next rehearsal starts from the next frames
+            r.skipped += 1
             return None
-        return ahead - REHEARSAL_LEAD_WALL_S
+        return ahead - REHEARSAL_LEAD_WALL_S - slack_s
+
+    def _rehearsal_imminent(self, k_next: int) -> bool:
+        """True when the rehearsal before sample ``k_next`` is due within :data:`HEARTBEAT_QUIET_WALL_S`: a due
+        heartbeat waits until after it (its cold encode and send, up to a millisecond, would otherwise take the
+        rehearsal's time before the instant)."""
+        wait = self.rehearsal_wait(k_next)
+        return wait is not None and wait < HEARTBEAT_QUIET_WALL_S
 
     def _receive(self, timeout_s: float) -> Any:
         """``bus.recv``, with this thread's CPU noted at its start (the receive path is on the sample's critical
@@ -299,7 +309,7 @@ class SensorDriver(_Driver):
         k = self.next_k = self.first_sample()
         n = self.setup.n
         while k < n and not self.should_stop():
-            if self.rehearsal_wait(k) is not None:
+            if self.rehearsal_wait(k, 0.0) is not None:
                 # no busy-wait tail: only the sampling instant below is kept to the microsecond
                 self.clock.sleep_until(self.sensor.instant(k) - REHEARSAL_LEAD_WALL_S * self.clock.speed, 0)
                 self.rehearsal.rehearse()
@@ -465,7 +475,8 @@ class ControllerDriver(_Driver):
                 self.idle()
             else:
                 self.handle_frame(msg)
-            self.send_heartbeat()  # after the control frame (or a quiet poll interval)
+            if not self._rehearsal_imminent(0 if self.last_k is None else self.last_k + 1):
+                self.send_heartbeat()  # after the control frame (or a quiet poll interval)
         self.send_heartbeat(final=True)
 
     def summary(self) -> dict[str, Any]:
@@ -654,6 +665,9 @@ class ActuatorDriver(_Driver):
     def _heartbeat_when_quiet(self, spin_s: float) -> None:
         """Send a due heartbeat unless an actuation or the watchdog's deadline is imminent."""
         if self.heartbeat is not None and self.clock.now() < (self.heartbeat.next_due_s() or 0.0):
+            return
+        last = self.actuator.last_scheduled_k
+        if not self.pending and self._rehearsal_imminent(0 if last is None else last + 1):
             return
         due = self.next_deadline()
         if due is not None and self.clock.wall_seconds_until(due[0]) - spin_s < HEARTBEAT_QUIET_WALL_S:

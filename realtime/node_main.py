@@ -124,14 +124,19 @@ def run_node(name: str, run_dir: str) -> int:
             _resume_after_restart(name, driver, rd, clock, sink)
         cpu_start = time.process_time()
         if name == "plant":
-            from canloop.realtime.plant_process import serve
+            from canloop.realtime.plant_process import PlantRehearsal, serve
 
             def on_event(kind: str, t: float | None, detail: dict) -> None:
                 sink.event(name, kind, clock.now() if t is None else t, detail)
 
-            serve(state, server, stop, on_event=on_event)
+            rehearsal = None
+            if os.environ.get("CANLOOP_REHEARSAL", "1") != "0":  # the plant's side of the rehearsal
+                rehearsal = PlantRehearsal(setup.cfg.plant, setup.cfg.effects, setup.n, setup.h, clock)
+            serve(state, server, stop, on_event=on_event, rehearsal=rehearsal)
             wallclock.relax()
             summary = state.summary()
+            if rehearsal is not None:
+                summary["rehearsal"] = rehearsal.report()
         else:
             driver.run()
             wallclock.relax()

@@ -112,14 +112,79 @@ class PlantState:
         }
 
 
-def serve(state: PlantState, server, should_stop, on_event=None, poll_s: float = 0.05) -> None:
+class PlantRehearsal:
+    """The plant's side of the rehearsal before each sample (:class:`canloop.realtime.warmup.Rehearsal`): a twin
+    :class:`PlantState`, fed the very requests the plant handled, one sample behind, answers them again just before
+    the next sampling instant (its replies encoded, not sent), so that the sensor's read finds the plant's read path
+    in the caches. The plant's own state is never touched; a twin that raises is dropped (``failed``)."""
+
+    def __init__(self, plant: ContinuousPlant, effects: PlantEffects | None, n_samples: int, h: float, clock):
+        self.twin = PlantState(plant, effects, n_samples)
+        self.h = float(h)
+        self.clock = clock
+        self.requests: list[tuple[float, bool, int, float]] = []  # (t, is_read, k, u) handled since the last one
+        self.next_k = 0  # the sample whose read comes next
+        self.rehearsals = 0
+        self.failed: str | None = None
+
+    def note(self, t: float, is_read: bool, k: int, u: float) -> None:
+        self.requests.append((t, is_read, k, u))
+        if is_read:
+            self.next_k = max(self.next_k, k + 1)
+
+    def wait_s(self) -> float | None:
+        """Wall seconds until the rehearsal before the next read (<= 0: now), None when there is none to make
+        (the rules of :meth:`canloop.realtime.drivers._Driver.rehearsal_wait`)."""
+        from canloop.realtime.warmup import (REHEARSAL_LEAD_WALL_S, REHEARSAL_MIN_PERIOD_WALL_S,
+                                             REHEARSAL_RECEIVE_SLACK_WALL_S)
+
+        if not self.requests or self.failed is not None:
+            return None
+        ahead = self.clock.wall_seconds_until(self.next_k * self.h)
+        if self.h / self.clock.speed < REHEARSAL_MIN_PERIOD_WALL_S or ahead < 0.5 * REHEARSAL_LEAD_WALL_S:
+            self.requests.clear()
+            return None
+        return ahead - REHEARSAL_LEAD_WALL_S - REHEARSAL_RECEIVE_SLACK_WALL_S  # its wait is a poll: the same slack
+
+    def rehearse(self) -> None:
+        from canloop.realtime.loopback import encode_plant_reply
+
+        requests, self.requests = self.requests, []
+        if self.failed is not None or not requests:
+            return
+        try:
+            for t, is_read, k, u in requests:
+                if is_read:
+                    encode_plant_reply(*self.twin.read(k, t))
+                else:
+                    self.twin.write(k, t, u)
+        except Exception as err:  # never the plant's business: it runs on without the twin
+            self.failed = f"{type(err).__name__}: {err}"
+            return
+        self.rehearsals += 1
+
+    def report(self) -> dict:
+        return {"rehearsals": self.rehearsals, "failed": self.failed}
+
+
+def serve(state: PlantState, server, should_stop, on_event=None, poll_s: float = 0.05,
+          rehearsal: PlantRehearsal | None = None) -> None:
     """The plant process's loop: answer reads and take writes from :class:`MessageServer` ``server`` until
-    ``should_stop()``. Messages that arrived together are handled in the order of their instants."""
+    ``should_stop()``. Messages that arrived together are handled in the order of their instants. With a
+    ``rehearsal``, the requests are run again on its twin before each sampling instant."""
     from canloop.realtime.loopback import decode_plant_request, encode_plant_reply
 
     while not should_stop():
+        wait = poll_s
+        if rehearsal is not None:
+            due = rehearsal.wait_s()
+            if due is not None and due <= 0:
+                rehearsal.rehearse()
+                continue
+            if due is not None:
+                wait = min(wait, due)
         batch = []
-        for conn, data in server.poll(poll_s):
+        for conn, data in server.poll(wait):
             try:
                 op, k, t, u = decode_plant_request(data)
             except ValueError as err:
@@ -129,6 +194,8 @@ def serve(state: PlantState, server, should_stop, on_event=None, poll_s: float =
             batch.append((t, op == "R", k, u, conn))
         batch.sort(key=lambda item: (item[0], item[1]))  # at equal instants the write goes first
         for t, is_read, k, u, conn in batch:
+            if rehearsal is not None:
+                rehearsal.note(t, is_read, k, u)
             if is_read:
                 y, y_true = state.read(k, t)
                 try:

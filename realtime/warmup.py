@@ -133,6 +133,10 @@ def warm_up(name: str, setup: Any, spin_ns: int) -> dict[str, Any]:
 #: own CPU, cold, is at most about 1 ms (a controller's sample, measured by ``bench_timing.py``'s ``work_cpu_us``),
 #: so it ends before the sampling instant, and the frame of the sample comes within a millisecond or two after it
 REHEARSAL_LEAD_WALL_S = 0.002
+#: the controller and the actuator wait for their rehearsal in a bus receive, which returns up to about 1.3 ms
+#: after its timeout (python-can's udp_multicast selector takes whole milliseconds; measured in the node
+#: processes): they aim this much earlier, so that they wake between the lead and 1.5 ms more before the instant
+REHEARSAL_RECEIVE_SLACK_WALL_S = 0.0015
 #: no rehearsal when the period is shorter than this in wall time (``--speed`` above about 16 for the paper's h):
 #: samples that close keep the caches warm by themselves, and a rehearsal's CPU would be a twentieth of the period
 REHEARSAL_MIN_PERIOD_WALL_S = 10 * REHEARSAL_LEAD_WALL_S
@@ -168,6 +172,7 @@ class Rehearsal:
             raise ValueError(f"Rehearsal: no twin for node {name!r}")
         self.frames: list[tuple[float, Any]] = []  # (t_rx, frame) handled by the node since the last rehearsal
         self.rehearsals = 0
+        self.skipped = 0  # samples whose rehearsal would have come too near their instant
         self.failed: str | None = None
 
     def note(self, t_rx: float, msg: Any) -> None:
@@ -198,4 +203,4 @@ class Rehearsal:
         self.rehearsals += 1
 
     def report(self) -> dict[str, Any]:
-        return {"rehearsals": self.rehearsals, "failed": self.failed}
+        return {"rehearsals": self.rehearsals, "skipped": self.skipped, "failed": self.failed}

@@ -13,8 +13,9 @@ from canloop.busconf.messages import Control, Measurement
 from canloop.config.experiment import ExperimentConfig
 from canloop.config.setup import LoopSetup
 from canloop.realtime.drivers import ActuatorDriver, ControllerDriver
-from canloop.realtime.warmup import (REHEARSAL_LEAD_WALL_S, REHEARSAL_MIN_PERIOD_WALL_S, NullBus, NullPlant, NullSink,
-                                     Rehearsal, WarmClock)
+from canloop.realtime.warmup import (REHEARSAL_LEAD_WALL_S, REHEARSAL_MIN_PERIOD_WALL_S,
+                                     REHEARSAL_RECEIVE_SLACK_WALL_S, NullBus, NullPlant, NullSink, Rehearsal,
+                                     WarmClock)
 
 
 class Bus(NullBus):
@@ -146,7 +147,10 @@ def test_the_rehearsal_comes_its_lead_before_the_instant_and_never_too_near_it()
     assert driver.rehearsal_wait(1) is None  # nothing handled yet: nothing to rehearse
     driver.rehearsal.note(0.0, FrameCodec().encode_payload(Measurement(0, 0.1)))
     clock.t = 0.05
-    assert driver.rehearsal_wait(1) == pytest.approx(setup.h - 0.05 - REHEARSAL_LEAD_WALL_S)
+    # a bus receive waits for it, which may overshoot: aimed the receive's slack earlier; the sensor's clock: exact
+    assert driver.rehearsal_wait(1) == pytest.approx(setup.h - 0.05 - REHEARSAL_LEAD_WALL_S
+                                                     - REHEARSAL_RECEIVE_SLACK_WALL_S)
+    assert driver.rehearsal_wait(1, 0.0) == pytest.approx(setup.h - 0.05 - REHEARSAL_LEAD_WALL_S)
     clock.t = setup.h - 0.4 * REHEARSAL_LEAD_WALL_S  # too near sample 1's instant: skipped, frames forgotten
     assert driver.rehearsal_wait(1) is None and driver.rehearsal.frames == []
     fast = WallClock(0.0)
@@ -156,3 +160,41 @@ def test_the_rehearsal_comes_its_lead_before_the_instant_and_never_too_near_it()
     assert driver.rehearsal_wait(1) is None and driver.rehearsal.frames == []
     with pytest.raises(ValueError, match="plant"):
         Rehearsal("plant", setup)
+
+
+def test_the_plants_twin_answers_its_requests_again_and_the_plant_is_untouched():
+    """The plant process's side (canloop.realtime.plant_process.PlantRehearsal): the same requests answered with
+    and without it, and the twin, fed them one sample behind, ends where the plant is."""
+    from canloop.realtime.plant_process import PlantRehearsal, PlantState
+
+    setup = _setup()
+    cfg = setup.cfg
+
+    def run(rehearse: bool):
+        state = PlantState(cfg.plant, cfg.effects, setup.n)
+        rehearsal = PlantRehearsal(cfg.plant, cfg.effects, setup.n, setup.h, WallClock(0.0)) if rehearse else None
+        replies = []
+        for k in range(setup.n):
+            if rehearsal is not None:
+                rehearsal.rehearse()
+            t = k * setup.h
+            replies.append(state.read(k, t))
+            state.write(k, t + 0.3 * setup.h, 0.5 * math.sin(0.4 * k))
+            if rehearsal is not None:
+                rehearsal.note(t, True, k, 0.0)
+                rehearsal.note(t + 0.3 * setup.h, False, k, 0.5 * math.sin(0.4 * k))
+        return replies, state, rehearsal
+
+    plain, plain_state, _ = run(False)
+    replies, state, rehearsal = run(True)
+    assert replies == plain and state.summary() == plain_state.summary()
+    assert rehearsal.rehearsals == setup.n - 1 and rehearsal.next_k == setup.n
+    rehearsal.rehearse()
+    assert rehearsal.twin.summary() == state.summary() and rehearsal.twin.main.output() == state.main.output()
+    fresh = PlantRehearsal(cfg.plant, cfg.effects, setup.n, setup.h, WallClock(0.0))
+    assert fresh.wait_s() is None  # nothing handled yet
+    fresh.note(0.0, True, 0, 0.0)
+    fresh.clock.t = 0.05
+    assert fresh.wait_s() == pytest.approx(setup.h - 0.05 - REHEARSAL_LEAD_WALL_S - REHEARSAL_RECEIVE_SLACK_WALL_S)
+    fresh.clock.t = setup.h - 0.4 * REHEARSAL_LEAD_WALL_S
+    assert fresh.wait_s() is None and fresh.requests == []
