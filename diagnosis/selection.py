@@ -269,12 +269,22 @@ class Selection:
         return None
 
     def select(self):
-        """Forward selection and refinement in turn until the set repeats (4 rounds at most); returns (named
-        causes, their fitted model, the minor causes)."""
+        """Forward selection and refinement in turn until the set repeats (4 rounds at most), then once more
+        without the first cause chosen (:meth:`_restart`); returns (named causes, their fitted model, the minor
+        causes)."""
+        named, current, minor = self._select_from([], self.nominal)
+        if len(named) > 1:
+            named, current, minor = self._restart(named, current, minor)
+        for a, b in (DELAY_CAUSES, DELAY_CAUSES[::-1]):  # nested: one delay is reported, the better supported
+            if a in minor and b in minor and (minor[a]["delta_bic"] or 0) < (minor[b]["delta_bic"] or 0):
+                del minor[a]
+        return named, current, minor
+
+    def _select_from(self, named, current):
         plausible = sorted((c for c in self.candidates if (self.dbic0.get(c) or -math.inf) > BIC_MARGIN),
                            key=lambda c: -self.dbic0[c])
-        named, current = [], self.nominal
         visited = set()
+        minor: dict = {}
         for _ in range(4):
             named, current, minor = self.forward(named, current)
             visited.add(frozenset(named))
@@ -282,9 +292,28 @@ class Selection:
             if frozenset(refined) in visited:  # unchanged, or back to a set already selected: stop there
                 break
             named, current = refined, refined_fit
-        for a, b in (DELAY_CAUSES, DELAY_CAUSES[::-1]):  # nested: one delay is reported, the better supported
-            if a in minor and b in minor and (minor[a]["delta_bic"] or 0) < (minor[b]["delta_bic"] or 0):
-                del minor[a]
+        return named, current, minor
+
+    def _restart(self, named, current, minor):
+        """The selection made again without the first cause the forward selection chose (then with it allowed
+        back, from the set found), the better of the two kept by the swap rule (:meth:`_better`: the lower BIC,
+        and a held-out fit not ``FIT_GAIN_MIN`` points worse). The greedy's first step is the one most exposed
+        to taking up other causes' effects: a cause fitted alone to a record of two holds what it can of both (a
+        saturation's limit read low takes up a deadzone and a load step), the others are then judged beside it,
+        and a drop or a swap of one cause at a time does not reach the pair that is there. No threshold of its
+        own."""
+        first = named[0]
+        kept = (self.candidates, list(self.ranking), self.mixing)
+        self.candidates = [c for c in kept[0] if c != first]
+        try:
+            alt, alt_fit, alt_minor = self._select_from([], self.nominal)
+        finally:
+            self.candidates = kept[0]
+        if alt:
+            alt, alt_fit, alt_minor = self._select_from(alt, alt_fit)  # the first cause may come back beside them
+        if alt and frozenset(alt) != frozenset(named) and self._better(alt_fit, current, alt, named):
+            return alt, alt_fit, alt_minor
+        self.ranking[:], self.mixing = kept[1], kept[2]
         return named, current, minor
 
     def bic(self, ev) -> float:

@@ -146,6 +146,20 @@ def test_random_pairs_blind(tmp_path, capsys):
     assert exact >= 8
 
 
+def test_a_limit_fitted_first_does_not_stand_in_for_a_deadzone_and_a_load_step(tmp_path, capsys):
+    """Closed loop, a deadzone of width 0.40 and a load step of -0.65 at 16.7 s (the benchmark's pair record 20055,
+    development seed 0). Alone, a saturation fits it best (delta BIC 564 against the deadzone's 203): chosen
+    first, lost updates and a bias were added beside it and no drop or swap of one cause reached the pair (BIC
+    -282 against the pair's -1022). The selection made again without the first cause finds the pair, and the
+    swap rule keeps it (:meth:`canloop.diagnosis.selection.Selection._restart`)."""
+    case = draw_pair_case(20055)
+    assert case.loop == "closed" and set(case.causes) == {"deadzone", "load_disturbance"}
+    rep = diagnose_json(capsys, blind(tmp_path, case), "--no-control-gain")
+    named = [r["cause"] for r in rep["causes"]]
+    assert set(named) == {"deadzone", "load_disturbance"}, named
+    assert_estimates(rep, case)
+
+
 def test_two_causes_with_t_act(tmp_path, capsys):
     """With the actuation instants both timing effects are measured: lost updates and a constant delay."""
     case = draw_case(31106, loop="open", causes=("constant_delay", "packet_loss"))
