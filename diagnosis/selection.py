@@ -1,4 +1,5 @@
-"""Which causes a record holds: each alone, then a greedy forward selection refined by drops and swaps.
+"""Which causes a record holds: each alone, then a greedy forward selection refined by drops and swaps, made
+again without its first choice.
 
 Contract: a :class:`Selection` is made on a record's :class:`~.model.Context` with its candidate causes; it keeps
 every fit it makes (a model per set of causes, its held-out prediction, its control gain), so that a set is
