@@ -58,7 +58,7 @@ from typing import Any, Callable, Protocol
 
 from canloop.realtime import clock as wallclock
 from canloop.realtime.warmup import (REHEARSAL_LEAD_WALL_S, REHEARSAL_MIN_PERIOD_WALL_S,
-                                     REHEARSAL_RECEIVE_SLACK_WALL_S)
+                                     REHEARSAL_RECEIVE_SLACK_WALL_S, rehearsal_wait_s)
 from canloop.recording.sink import RecordSink
 from canloop.config.setup import LoopSetup
 from canloop.nodes.actuator import Actuation
@@ -236,15 +236,12 @@ class _Driver:
         r = self.rehearsal
         if r is None or not r.frames or r.failed is not None:
             return None
-        if self.setup.h / self.clock.speed < REHEARSAL_MIN_PERIOD_WALL_S:
+        period = self.setup.h / self.clock.speed
+        wait = rehearsal_wait_s(self.clock.wall_seconds_until(k_next * self.setup.h), period, slack_s)
+        if wait is None:  # skipped: the next rehearsal starts from the next frames
             r.frames.clear()
-            return None
-        ahead = self.clock.wall_seconds_until(k_next * self.setup.h)
-        if ahead < 0.5 * REHEARSAL_LEAD_WALL_S:
-            r.frames.clear()  # too late for this sample: the next rehearsal starts from the next frames
-            r.skipped += 1
-            return None
-        return ahead - REHEARSAL_LEAD_WALL_S - slack_s
+            r.skipped += period >= REHEARSAL_MIN_PERIOD_WALL_S  # counted: too late for this sample
+        return wait
 
     def _rehearsal_imminent(self, k_next: int) -> bool:
         """True when the rehearsal before sample ``k_next`` is due within :data:`HEARTBEAT_QUIET_WALL_S`: a due

@@ -130,7 +130,9 @@ def run_node(name: str, run_dir: str) -> int:
                 sink.event(name, kind, clock.now() if t is None else t, detail)
 
             rehearsal = None
-            if os.environ.get("CANLOOP_REHEARSAL", "1") != "0":  # the plant's side of the rehearsal
+            from canloop.realtime.warmup import rehearsal_on
+
+            if rehearsal_on():  # the plant's side of the rehearsal
                 rehearsal = PlantRehearsal(setup.cfg.plant, setup.cfg.effects, setup.n, setup.h, clock)
             serve(state, server, stop, on_event=on_event, rehearsal=rehearsal)
             wallclock.relax()
@@ -219,7 +221,7 @@ def _resume_after_restart(name: str, driver: Any, rd: RunDir, clock: Any, sink: 
 def _build_driver(name, setup, bus, plant, sink, stop, spin_ns):
     from canloop.busconf.codec import FrameCodec
     from canloop.realtime.drivers import ActuatorDriver, ControllerDriver, SensorDriver
-    from canloop.realtime.warmup import Rehearsal, warm_up
+    from canloop.realtime.warmup import Rehearsal, rehearsal_on, warm_up
 
     clock = wallclock.Clock(time.monotonic_ns(), setup.speed, spin_ns, should_stop=stop)  # replaced at start
     # the node's real code path on throwaway objects (imports, first calls, the first design, the loss schedule),
@@ -232,7 +234,7 @@ def _build_driver(name, setup, bus, plant, sink, stop, spin_ns):
         driver = ControllerDriver(setup, clock, bus, sink, stop, codec)
     else:
         driver = ActuatorDriver(setup, clock, bus, plant, sink, stop, codec)
-    if os.environ.get("CANLOOP_REHEARSAL", "1") != "0":
+    if rehearsal_on():
         # the last sample again on a throwaway twin before each sample (canloop.realtime.warmup.Rehearsal)
         driver.rehearsal = Rehearsal(name, setup)
     return driver

@@ -36,6 +36,7 @@ import numpy as np
 from canloop.plant.effects import PlantEffects
 from canloop.plant.integrator import PlantIntegrator
 from canloop.plant.model import ContinuousPlant
+from canloop.realtime.warmup import REHEARSAL_RECEIVE_SLACK_WALL_S, rehearsal_wait_s
 
 
 class PlantState:
@@ -135,16 +136,14 @@ class PlantRehearsal:
     def wait_s(self) -> float | None:
         """Wall seconds until the rehearsal before the next read (<= 0: now), None when there is none to make
         (the rules of :meth:`canloop.realtime.drivers._Driver.rehearsal_wait`)."""
-        from canloop.realtime.warmup import (REHEARSAL_LEAD_WALL_S, REHEARSAL_MIN_PERIOD_WALL_S,
-                                             REHEARSAL_RECEIVE_SLACK_WALL_S)
-
         if not self.requests or self.failed is not None:
             return None
-        ahead = self.clock.wall_seconds_until(self.next_k * self.h)
-        if self.h / self.clock.speed < REHEARSAL_MIN_PERIOD_WALL_S or ahead < 0.5 * REHEARSAL_LEAD_WALL_S:
+        # its wait is a poll, which overshoots as a receive does: the same slack
+        wait = rehearsal_wait_s(self.clock.wall_seconds_until(self.next_k * self.h), self.h / self.clock.speed,
+                                REHEARSAL_RECEIVE_SLACK_WALL_S)
+        if wait is None:
             self.requests.clear()
-            return None
-        return ahead - REHEARSAL_LEAD_WALL_S - REHEARSAL_RECEIVE_SLACK_WALL_S  # its wait is a poll: the same slack
+        return wait
 
     def rehearse(self) -> None:
         from canloop.realtime.loopback import encode_plant_reply

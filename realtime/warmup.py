@@ -142,6 +142,23 @@ REHEARSAL_RECEIVE_SLACK_WALL_S = 0.0015
 REHEARSAL_MIN_PERIOD_WALL_S = 10 * REHEARSAL_LEAD_WALL_S
 
 
+def rehearsal_on() -> bool:
+    """Whether the node processes rehearse (``CANLOOP_REHEARSAL=0`` turns it off, for comparisons)."""
+    import os
+
+    return os.environ.get("CANLOOP_REHEARSAL", "1") != "0"
+
+
+def rehearsal_wait_s(ahead_s: float, period_wall_s: float, slack_s: float) -> float | None:
+    """The one timing rule of every process's rehearsal: wall seconds until it (<= 0: now) for an instant
+    ``ahead_s`` away, aimed ``slack_s`` earlier for a wait that may overshoot (a receive's or a poll's timeout);
+    None when it is skipped: the instant less than half the lead away, or the period shorter than
+    :data:`REHEARSAL_MIN_PERIOD_WALL_S`."""
+    if period_wall_s < REHEARSAL_MIN_PERIOD_WALL_S or ahead_s < 0.5 * REHEARSAL_LEAD_WALL_S:
+        return None
+    return ahead_s - REHEARSAL_LEAD_WALL_S - slack_s
+
+
 class Rehearsal:
     """A node's last sample, run again on a throwaway twin just before the next one, so that the real sample's
     code and data paths are in the CPU's caches when its frame comes (the sensor: when its instant comes).
