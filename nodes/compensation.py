@@ -66,6 +66,7 @@ from .controller import AdaptiveController, ControllerSettings
 from .estimator import Estimator
 from .history import LoopHistory
 from .identification import N_A, RLSSettings
+from .lanes import dot, select
 
 
 @dataclass(frozen=True)
@@ -100,11 +101,12 @@ COMPENSATORS = {c.name: c for c in (
 def measured_regressor(y_past: Sequence[float], u_past: Sequence[float], tau_past: Sequence[float], h: float,
                        degree: int = BASIS_DEGREE, n_a: int = N_A) -> list[float]:
     """phi(k) of the delay-dependent model (module docstring) from y_past = [y(k-1) .. y(k-n)], u_past = [u(k-1)
-    .. u(k-n-1)] and tau_past = [tau_(k-1) .. tau_(k-n)]: y(k) = phi(k)^T theta (n = ``n_a``)."""
-    phi = [float(v) for v in y_past[:n_a]] + [float(v) for v in u_past[:n_a]]
+    .. u(k-n-1)] and tau_past = [tau_(k-1) .. tau_(k-n)]: y(k) = phi(k)^T theta (n = ``n_a``). On lanes
+    (:mod:`canloop.nodes.lanes`): each past value a float, or an array of N experiments'."""
+    phi = list(y_past[:n_a]) + list(u_past[:n_a])
     for m in range(n_a):
-        du = float(u_past[m + 1]) - float(u_past[m])  # u(k-m-2) - u(k-m-1)
-        phi += [v * du for v in basis(float(tau_past[m]) / h, degree)]
+        du = u_past[m + 1] - u_past[m]  # u(k-m-2) - u(k-m-1)
+        phi += [v * du for v in basis(tau_past[m] / h, degree)]
     return phi
 
 
@@ -112,11 +114,22 @@ def expected_model(theta: Sequence[float], moments: Sequence[float], degree: int
                    n_a: int = N_A) -> list[float]:
     """[a_1..a_n, b_1..b_(n+1)] (eq. 21 order) of the delay-dependent estimate ``theta`` with the numerator
     E[B(tau)]: b_i = b0_i - E[d_i] + E[d_(i-1)], E[d_m] = sum_j p_(m,j) E[s^j], ``moments`` = E[s^j]
-    (:func:`canloop.plant.delay_dependence.numerator`)."""
-    th = [float(v) for v in theta]
-    d = [sum(p * m for p, m in zip(th[2 * n_a + i * degree: 2 * n_a + (i + 1) * degree], moments))
-         for i in range(n_a)]
+    (:func:`canloop.plant.delay_dependence.numerator`). On lanes."""
+    th = list(theta)
+    d = [dot(th[2 * n_a + i * degree: 2 * n_a + (i + 1) * degree], moments) for i in range(n_a)]
     return th[:n_a] + numerator(th[n_a: 2 * n_a], d)
+
+
+def fold_delay(weight, sums, tau, h: float, forgetting, degree: int = BASIS_DEGREE):
+    """One reported delay tau folded into the exponentially forgotten moments' weight and sums, on lanes: the
+    weight lambda w + 1, each sum lambda s_j + (tau / h)^j. Returns (weight, sums)."""
+    return forgetting * weight + 1.0, [forgetting * v + b for v, b in zip(sums, basis(tau / h, degree))]
+
+
+def moments_of(weight, sums) -> list:
+    """E[s^j] = sums / weight, 0 where no delay is folded in yet (weight 0), on lanes."""
+    folded = weight != 0.0
+    return [select(folded, v / select(folded, weight, 1.0), 0.0) for v in sums]
 
 
 def delay_moments(delays_s: Sequence[float], h: float, forgetting: float, degree: int = BASIS_DEGREE) -> list[float]:
@@ -124,9 +137,8 @@ def delay_moments(delays_s: Sequence[float], h: float, forgetting: float, degree
     weighs 1, the one before lambda, ...): what the controller holds after folding them in."""
     weight, sums = 0.0, [0.0] * degree
     for tau in delays_s:
-        weight = forgetting * weight + 1.0
-        sums = [forgetting * v + b for v, b in zip(sums, basis(float(tau) / h, degree))]
-    return [v / weight for v in sums] if weight else [0.0] * degree
+        weight, sums = fold_delay(weight, sums, float(tau), h, forgetting, degree)
+    return moments_of(weight, sums)
 
 
 class BufferedActuator(Actuator):
@@ -199,9 +211,7 @@ class MeasuredDelayEstimator(Estimator):
     @property
     def delay_moments(self) -> list[float]:
         """E[s^j], j = 1 .. degree, s = tau / h, over the delays folded in so far (0 before the first)."""
-        if self._weight == 0.0:
-            return [0.0] * self.degree
-        return [v / self._weight for v in self._sums]
+        return moments_of(self._weight, self._sums)
 
     def fold(self, upto: int) -> None:
         """Fold the delays of the samples up to ``upto`` into the moments (``delay_unreported`` for a missing one)."""
@@ -211,8 +221,7 @@ class MeasuredDelayEstimator(Estimator):
             if tau is None:
                 self.events["delay_unreported"] += 1
                 continue
-            self._weight = lam * self._weight + 1.0
-            self._sums = [lam * v + b for v, b in zip(self._sums, basis(tau / self.h, self.degree))]
+            self._weight, self._sums = fold_delay(self._weight, self._sums, tau, self.h, lam, self.degree)
         self._folded = max(self._folded, upto)
         for j in [j for j in self.delays if j < upto - max(4, self.n_a + 2)]:  # the identifier needs the last n + 1
             del self.delays[j]
@@ -303,55 +312,3 @@ class MeasuredDelayController(AdaptiveController):
         if self.last_k is None or m.k > self.last_k:
             self.estimator.fold(m.k - 2)
         return super().on_measurement(m)
-
-
-# -- the same maths over a stack of N experiments (a leading batch dimension: canloop.sim.batch) ----------------
-
-def basis_batch(s: np.ndarray, degree: int = BASIS_DEGREE) -> list[np.ndarray]:
-    """:func:`canloop.plant.delay_dependence.basis` of N values s (N,): [s, s^2, .., s^degree], each power the
-    scalar function's product of the one before and s."""
-    out, v = [], 1.0
-    for _ in range(degree):
-        v = v * s
-        out.append(v)
-    return out
-
-
-def measured_regressor_batch(y_past: np.ndarray, u_past: np.ndarray, tau_past: np.ndarray, h: float,
-                             degree: int = BASIS_DEGREE, n_a: int = N_A) -> np.ndarray:
-    """:func:`measured_regressor` for N experiments: y_past (N, >= n), u_past (N, >= n + 1), tau_past (N, >= n),
-    newest first; phi (N, 2 n + n degree), each entry the scalar regressor's operations."""
-    cols = [y_past[:, i] for i in range(n_a)] + [u_past[:, i] for i in range(n_a)]
-    for m in range(n_a):
-        du = u_past[:, m + 1] - u_past[:, m]  # u(k-m-2) - u(k-m-1)
-        cols += [v * du for v in basis_batch(tau_past[:, m] / h, degree)]
-    return np.stack(cols, axis=1)
-
-
-def fold_delay_batch(weight: np.ndarray, sums: np.ndarray, tau: np.ndarray, h: float, forgetting: np.ndarray,
-                     degree: int = BASIS_DEGREE) -> None:
-    """:meth:`MeasuredDelayEstimator.fold` of one reported delay tau (N,) per experiment, in place on ``weight``
-    (N,) and ``sums`` (N, degree): the weight lambda w + 1, each sum lambda s_j + (tau / h)^j."""
-    weight[:] = forgetting * weight + 1.0
-    for j, b in enumerate(basis_batch(tau / h, degree)):
-        sums[:, j] = forgetting * sums[:, j] + b
-
-
-def expected_model_batch(theta: np.ndarray, weight: np.ndarray, sums: np.ndarray, degree: int = BASIS_DEGREE,
-                         n_a: int = N_A) -> np.ndarray:
-    """:meth:`MeasuredDelayEstimator.design_model` for N experiments: :func:`expected_model` of the estimates
-    ``theta`` (N, 2 n + n degree) with the moments E[s^j] = sums / weight (0 where no delay is folded in yet);
-    (N, 2 n + 1), eq. 21 order."""
-    folded = weight != 0.0
-    moments = np.where(folded[:, None], sums / np.where(folded, weight, 1.0)[:, None], 0.0)
-    d = []
-    for i in range(n_a):
-        p = theta[:, 2 * n_a + i * degree: 2 * n_a + (i + 1) * degree]
-        acc = p[:, 0] * moments[:, 0]  # Python's sum from 0: 0 + x is x
-        for j in range(1, degree):
-            acc = acc + p[:, j] * moments[:, j]
-        d.append(acc)
-    b = [theta[:, n_a + i] - d[i] for i in range(n_a)] + [np.zeros(theta.shape[0])]
-    for i in range(n_a):  # numerator(): b_i = b0_i - d_i + d_(i-1)
-        b[i + 1] = b[i + 1] + d[i]
-    return np.stack([theta[:, i] for i in range(n_a)] + b, axis=1)

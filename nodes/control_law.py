@@ -20,6 +20,7 @@ from canloop.busconf.messages import SUBSTITUTE_LIMIT
 
 from .design import RST
 from .history import LoopHistory
+from .lanes import copysign, select
 
 
 class ControlLaw:
@@ -32,26 +33,16 @@ class ControlLaw:
     @staticmethod
     def compute(rst: RST | None, history: LoopHistory, y: float, r: float) -> float:
         """R u(k) = T r(k) - S y(k): eq. 22 (model 1) or eq. 23 (model 2) with R monic; u(k-1) without a design."""
-        u_past = history.u
         if rst is None:
-            return u_past[0]
-        r_past, y_past = history.r, history.y
-        u = 0.0
-        T, S, R = rst.T, rst.S, rst.R
-        u += T[0] * r - S[0] * y
-        for i in range(1, len(T)):
-            u += T[i] * r_past[i - 1]
-        for i in range(1, len(S)):
-            u -= S[i] * y_past[i - 1]
-        for i in range(1, len(R)):
-            u -= R[i] * u_past[i - 1]
-        return u
+            return history.u[0]
+        return rst_law(rst.R, rst.S, rst.T, history.y, history.u, history.r, y, r)
 
     def limit(self, u: float) -> float:
         """u clipped to ``u_limit`` (counted as ``saturated``)."""
-        limit = self.u_limit
-        if limit is not None and abs(u) > limit:
-            u = math.copysign(limit, u)
+        if self.u_limit is None:
+            return u
+        u, saturated = clip(u, self.u_limit)
+        if saturated:
             self.events["saturated"] += 1
         return u
 
@@ -61,23 +52,36 @@ class ControlLaw:
         return math.copysign(limit, u) if abs(u) > limit else u
 
 
-# -- the same maths over a stack of N experiments (a leading batch dimension) ------------------------------------
+# -- the maths, on lanes: one experiment's floats or N experiments' arrays (canloop.nodes.lanes) ---------------
+
+def rst_law(R, S, T, y_past, u_past, r_past, y, r):
+    """u(k) = T r(k) - S y(k) - (R - 1) u(k) (eq. 22 or 23, R monic) on lanes: the coefficients R, S, T and the
+    pasts y_past, u_past, r_past (y(k-1), u(k-1), r(k-1) first) sequences of lanes, y and r lanes. The terms are
+    added in the order T, S, R (the controller's runs are pinned to the bit)."""
+    u = 0.0 + (T[0] * r - S[0] * y)
+    for i in range(1, len(T)):
+        u = u + T[i] * r_past[i - 1]
+    for i in range(1, len(S)):
+        u = u - S[i] * y_past[i - 1]
+    for i in range(1, len(R)):
+        u = u - R[i] * u_past[i - 1]
+    return u
+
+
+def clip(u, u_limit):
+    """u clipped to |u| <= ``u_limit`` on lanes (inf: no limit); returns (u, where it was clipped)."""
+    saturated = abs(u) > u_limit
+    return select(saturated, copysign(u_limit, u), u), saturated
+
 
 def compute_batch(R, S, T, has_design, y_past, u_past, r_past, y, r):
     """:meth:`ControlLaw.compute` for N experiments: R (N, nR), S (N, nS), T (N, nT) the designs in use,
     ``has_design`` (N,) False where there is none yet (u(k-1) then), y_past/u_past/r_past (N, depth) newest first,
-    y, r (N,). The terms are added in the scalar law's order (T, S, R), so a row gives its bits."""
-    u = 0.0 + (T[:, 0] * r - S[:, 0] * y)
-    for i in range(1, T.shape[1]):
-        u = u + T[:, i] * r_past[:, i - 1]
-    for i in range(1, S.shape[1]):
-        u = u - S[:, i] * y_past[:, i - 1]
-    for i in range(1, R.shape[1]):
-        u = u - R[:, i] * u_past[:, i - 1]
+    y, r (N,): :func:`rst_law` on their columns."""
+    u = rst_law(R.T, S.T, T.T, y_past.T, u_past.T, r_past.T, y, r)
     return np.where(has_design, u, u_past[:, 0])
 
 
 def limit_batch(u, u_limit):
     """:meth:`ControlLaw.limit` for N values, ``u_limit`` (N,) with inf where there is none: (u, saturated)."""
-    saturated = np.abs(u) > u_limit
-    return np.where(saturated, np.copysign(u_limit, u), u), saturated
+    return clip(u, u_limit)

@@ -41,6 +41,8 @@ import numpy as np
 
 from canloop import paper
 
+from .lanes import all_finite, compensated_total, is_finite, maximum, stack, total, unstack
+
 
 def discrete_second_order(w_rad_s: float, zeta: float, h: float) -> np.ndarray:
     """[1, c_1, c_2]: the monic polynomial in q^-1 whose roots are e^{s h}, s^2 + 2 zeta w s + w^2 = 0."""
@@ -192,32 +194,53 @@ def _linalg_kernels():
 _singular_values, _solve = _linalg_kernels()
 
 
-def diophantine(A, B, Ac, max_condition: float = 1e12) -> tuple[tuple[float, ...], tuple[float, ...], float]:
-    """Solve A (1 - q^-1) R' + B S = Ac for monic R' (deg nb - 1) and S (deg na), B[0] = 0.
-
-    Returns (R = (1 - q^-1) R', S, cond) where cond is the Sylvester matrix's 2-norm condition number; raises
-    DesignRefused when it exceeds max_condition (a near-common factor of A (1 - q^-1) and B).
-    """
-    a = [float(v) for v in A]
-    b = [float(v) for v in B]
-    ai = [x - y for x, y in zip(a + [0.0], [0.0] + a)]  # A (1 - q^-1)
-    nb, na = len(b) - 1, len(a) - 1
+def _system(A, B, Ac):
+    """The Sylvester system of A (1 - q^-1) R' + B S = Ac on lanes (:mod:`canloop.nodes.lanes`): A, B
+    coefficient lanes (B[0] = 0), Ac floats. Returns (M, rhs, n_r): M (n, n) and rhs (n,) for one experiment's
+    floats, (N, n, n) and (N, n) for lanes of N; n_r = nb - 1 unknowns r'_1.. before s_0..s_na."""
+    ai = [x - y for x, y in zip(list(A) + [0.0], [0.0] + list(A))]  # A (1 - q^-1)
+    nb, na = len(B) - 1, len(A) - 1
     n_r, n_s = nb - 1, na + 1  # unknowns r'_1..r'_{nb-1}, s_0..s_na
     n = n_r + n_s  # = na + nb, the degree of the closed-loop polynomial
     ac = [float(v) for v in Ac[: n + 1]] + [0.0] * max(0, n + 1 - len(Ac))
     # Row j - 1 holds the coefficient of q^-j. Column i of the R' block is A(1 - q^-1) shifted by i (i >= 1),
     # column i of the S block is B shifted by i (i >= 0): the Sylvester matrix, gathered from the coefficients
     # through an index pattern that depends only on the degrees.
-    Mn = np.array(ai + b + [0.0])[_sylvester_pattern(len(ai), len(b), n_r, n_s)]
-    rhs = [ac[j] - (ai[j] if j < len(ai) else 0.0) for j in range(1, n + 1)]
+    values, pattern = stack(ai + list(B) + [0.0]), _sylvester_pattern(len(ai), len(B), n_r, n_s)
+    M = values[pattern] if values.ndim == 1 else values[:, pattern]
+    rhs = stack([ac[j] - (ai[j] if j < len(ai) else 0.0) for j in range(1, n + 1)])
+    return M, rhs, n_r
+
+
+def _polynomials_of(x, n_r: int):
+    """(R = (1 - q^-1) R', S) from the Sylvester solution x = [r'_1.., s_0..] on lanes, R' = [1, r'_1 ..]."""
+    Rp = [1.0] + x[:n_r]
+    return [p - q for p, q in zip(Rp + [0.0], [0.0] + Rp)], x[n_r:]
+
+
+def static_gain(theta, n_a: int):
+    """B(1) = b_1 + .. + b_nb of theta = [a_1..a_n, b_1..b_nb] (:func:`canloop.nodes.lanes.compensated_total`) and
+    whether there is a static gain to design for (theta finite, B(1) not nearly zero), on lanes."""
+    b = theta[n_a:]
+    b_sum = compensated_total(b)
+    ok = (all_finite(theta) & is_finite(b_sum) & (abs(b_sum) >= 1e-6 * maximum(1.0, total(map(abs, b))))
+          & (abs(b_sum) >= 1e-9))
+    return b_sum, ok
+
+
+def diophantine(A, B, Ac, max_condition: float = 1e12) -> tuple[tuple[float, ...], tuple[float, ...], float]:
+    """Solve A (1 - q^-1) R' + B S = Ac for monic R' (deg nb - 1) and S (deg na), B[0] = 0.
+
+    Returns (R = (1 - q^-1) R', S, cond) where cond is the Sylvester matrix's 2-norm condition number; raises
+    DesignRefused when it exceeds max_condition (a near-common factor of A (1 - q^-1) and B).
+    """
+    Mn, rhs, n_r = _system([float(v) for v in A], [float(v) for v in B], Ac)
     sv = _singular_values(Mn)
     cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else math.inf
     if not math.isfinite(cond) or cond > max_condition:
         raise DesignRefused(f"Sylvester matrix condition {cond:.3g}: A and B (nearly) share a factor")
-    x = _solve(Mn, np.array(rhs)).tolist()
-    Rp = [1.0] + x[:n_r]
-    R = tuple(p - q for p, q in zip(Rp + [0.0], [0.0] + Rp))  # (1 - q^-1) R'
-    return R, tuple(x[n_r:]), cond
+    R, S = _polynomials_of(_solve(Mn, rhs).tolist(), n_r)
+    return tuple(R), tuple(S), cond
 
 
 def pole_placement(theta, spec: DesignSpec, n_a: int = 2) -> RST:
@@ -225,8 +248,8 @@ def pole_placement(theta, spec: DesignSpec, n_a: int = 2) -> RST:
     (eq. 20/21 order), n = ``n_a``."""
     th = [float(v) for v in theta]
     b = th[n_a:]
-    b_sum = math.fsum(b)
-    if not all(map(math.isfinite, th)) or abs(b_sum) < 1e-6 * max(1.0, sum(map(abs, b))) or abs(b_sum) < 1e-9:
+    b_sum, ok = static_gain(th, n_a)
+    if not ok:
         raise DesignRefused(f"B(1) = {b_sum:.3g} is (nearly) zero: no static gain to design for")
     A = [1.0] + [-v for v in th[:n_a]]
     _, _, observer, closed_loop = spec._polynomials(len(b), n_a)
@@ -265,52 +288,31 @@ class Designer:
 # -- the same maths over a stack of N experiments (a leading batch dimension) ------------------------------------
 
 def pole_placement_batch(theta: np.ndarray, spec: DesignSpec, n_a: int = 2, b_sum: np.ndarray | None = None):
-    """:func:`pole_placement` for N estimates at once, theta (N, n_a + nb): the Sylvester matrices built from the
-    same index pattern, the N systems solved by one call of numpy's LAPACK solve on the stack (the kernel
-    :func:`diophantine` calls, so a row gives the scalar design's bits), the same refusals.
+    """:func:`pole_placement` for N estimates at once, theta (N, n_a + nb): the same lane functions
+    (:func:`static_gain`, the Sylvester system, R from its solution, T) on lanes of N, the N systems solved by one
+    call of numpy's LAPACK solve on the stack (the kernel :func:`diophantine` calls, so a row gives the scalar
+    design's bits), the same refusals.
 
     Returns (R (N, nb + 1), S (N, n_a + 1), T (N, len Ao), ok (N,)): rows where ``ok`` is False are refused (their
     R, S, T are NaN; the caller keeps the last good ones, as :class:`Designer` does).
 
     The condition number: the scalar path takes the singular values of every matrix (3.7 us each); here a bound
-    decides most rows (cond_2 <= ||M||_F^n / |det M|, det from the LU of the solve's own factorisation,
-    computed once more), and only rows the bound cannot clear get their singular values, so every row's
-    decision is the scalar one's.
+    decides most rows (cond_2 <= ||M||_F^n / |det M|, det from LU), and only rows the bound cannot clear get their
+    singular values, so every row's decision is the scalar one's.
 
-    ``b_sum``: B(1) of each row as :func:`_fsum_rows` gives it, when the caller has it already (the gain band's
+    ``b_sum``: B(1) of each row as :func:`static_gain` gives it, when the caller has it already (the gain band's
     projection sums the same b of the same theta)."""
     theta = np.asarray(theta, float)
-    N = theta.shape[0]
-    b = theta[:, n_a:]
-    nb = b.shape[1]
+    th = unstack(theta)
+    nb = theta.shape[1] - n_a
     _, _, observer, closed_loop = spec._polynomials(nb, n_a)
-    b_sum = _fsum_rows(b) if b_sum is None else b_sum
-    finite = finite_rows(theta)
-    abs_b = ordered_abs_sum(b)
-    ok = finite & ~((np.abs(b_sum) < 1e-6 * np.maximum(1.0, abs_b)) | (np.abs(b_sum) < 1e-9))
-    ok &= np.isfinite(b_sum)
-    n_r, n_s = nb - 1, n_a + 1
-    n = n_r + n_s
-    len_ai, len_b = n_a + 2, nb + 1
-    ac = [float(v) for v in closed_loop[: n + 1]] + [0.0] * max(0, n + 1 - len(closed_loop))
-    # values = [A (1 - q^-1), 0, b, 0] per row, written in place: A = [1, -a_1, .., -a_n], and A (1 - q^-1) is
-    # [A, 0] - [0, A] term by term (1 - 0, A_j - A_(j-1), 0 - A_n: the same subtractions)
-    values = np.empty((N, len_ai + 1 + len_b))
-    A = np.empty((N, n_a + 1))
-    A[:, 0] = 1.0
-    np.negative(theta[:, :n_a], out=A[:, 1:])
-    values[:, 0] = 1.0 - 0.0
-    np.subtract(A[:, 1:], A[:, :-1], out=values[:, 1:n_a + 1])
-    np.subtract(0.0, A[:, n_a], out=values[:, n_a + 1])
-    values[:, len_ai] = 0.0
-    values[:, len_ai + 1:len_ai + 1 + nb] = b
-    values[:, -1] = 0.0
-    ai = values[:, :len_ai]
-    M = values[:, _sylvester_pattern(len_ai, len_b, n_r, n_s)]
-    # rhs_j = ac_j - ai_j (ac_j - 0.0 = ac_j where ai has no term)
-    rhs = np.empty((N, n))
-    np.subtract(np.array(ac[1:len_ai]), ai[:, 1:len_ai], out=rhs[:, :len_ai - 1])
-    rhs[:, len_ai - 1:] = np.array(ac[len_ai:n + 1]) - 0.0
+    with np.errstate(invalid="ignore", over="ignore"):
+        b_sum_own, ok = static_gain(th, n_a)
+    b_sum = b_sum_own if b_sum is None else b_sum
+    ok = np.array(ok, bool)
+    A = [1.0] + [-v for v in th[:n_a]]
+    M, rhs, n_r = _system(A, [0.0] + th[n_a:], closed_loop)
+    n = M.shape[-1]
     if not ok.all():
         M[~ok] = np.eye(n)  # refused already: a harmless system in their place (a singular one stops the stack)
     det = np.linalg.det(M)
@@ -329,39 +331,11 @@ def pole_placement_batch(theta: np.ndarray, spec: DesignSpec, n_a: int = 2, b_su
         ok[idx[~good]] = False
         M[idx[~good]] = np.eye(n)
     x = _solve(M, rhs)  # numpy's stacked LAPACK gesv, the kernel diophantine calls (one right-hand side)
-    # R = (1 - q^-1) R', R' = [1, x_1 .. x_(nb-1)]: [R', 0] - [0, R'] term by term, in place
-    R = np.empty((N, n_r + 2))
-    R[:, 0] = 1.0 - 0.0
-    if n_r:
-        R[:, 1] = x[:, 0] - 1.0
-        np.subtract(x[:, 1:n_r], x[:, :n_r - 1], out=R[:, 2:n_r + 1])
-        np.subtract(0.0, x[:, n_r - 1], out=R[:, n_r + 1])
-    else:
-        R[:, 1] = 0.0 - 1.0
-    S = x[:, n_r:]
+    R, S = _polynomials_of(unstack(x), n_r)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         gain = spec.Am_sum / b_sum
-        T = gain[:, None] * np.asarray(observer, float)[None, :]
+        T = [gain * v for v in observer]
+    R, S, T = stack(R), stack(S), stack(T)
     if not ok.all():
         R[~ok], S[~ok], T[~ok] = np.nan, np.nan, np.nan
     return R, S, T, ok
-
-
-def ordered_abs_sum(b: np.ndarray) -> np.ndarray:
-    """sum(map(abs, b)) per row, left to right (Python's ``sum`` order)."""
-    acc = np.abs(b[:, 0])
-    for j in range(1, b.shape[1]):
-        acc = acc + np.abs(b[:, j])
-    return acc
-
-
-def finite_rows(a: np.ndarray) -> np.ndarray:
-    from .identification import finite_rows
-
-    return finite_rows(a)
-
-
-def _fsum_rows(b: np.ndarray) -> np.ndarray:
-    from .identification import compensated_sum
-
-    return compensated_sum(b)

@@ -23,11 +23,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from operator import is_, mul
+from operator import is_
 
 import numpy as np
 
 from canloop import paper
+
+from .lanes import all_finite, any_lane, compensated_total, dot, is_finite, select, total
 
 #: the paper's plant order (eq. 1); the default of every ``order`` argument
 N_A = 2
@@ -99,12 +101,13 @@ class RecursiveLeastSquares:
         return math.fsum(float(p) * t for p, t in zip(phi, self._theta))
 
     def update(self, phi, y: float) -> float:
-        """One RLS step; returns the a-priori prediction error y(k) - phi^T theta(k-1).
+        """One RLS step (:func:`rls_gain`, :func:`rls_correct`); returns the a-priori prediction error
+        y(k) - phi^T theta(k-1).
 
-        K = P phi / (lambda + phi^T P phi), theta += K e, P = (P - K phi^T P) / lambda. Written on plain floats:
-        for 4 or 5 parameters, numpy's per-call overhead costs more than the arithmetic. K and the next P do not
-        depend on y(k): when :meth:`prepare` computed them for this phi and this P, they are taken from there
-        (the same expressions on the same floats: the same bits), and only the error and theta are computed here.
+        On plain floats (lanes of one experiment: :mod:`canloop.nodes.lanes`): for 4 or 5 parameters, numpy's
+        per-call overhead costs more than the arithmetic. K and the next P do not depend on y(k): when
+        :meth:`prepare` computed them for this phi and this P, they are taken from there (the same expressions on
+        the same floats: the same bits), and only the error and theta are computed here.
         """
         phi = [float(v) for v in phi]
         y = float(y)
@@ -116,9 +119,7 @@ class RecursiveLeastSquares:
             K, P_next, clamped = prepared[2]
         else:
             K, P_next, clamped = self._gain(phi)
-        theta = self._theta
-        err = y - sum(map(mul, phi, theta))
-        self._theta = [t + g * err for t, g in zip(theta, K)]
+        self._theta, err = rls_correct(self._theta, K, phi, y)
         if clamped:
             self.windup_clamps += 1
         self._P = P_next
@@ -126,19 +127,7 @@ class RecursiveLeastSquares:
         return err
 
     def _gain(self, phi: list[float]) -> tuple[list[float], list[list[float]], bool]:
-        """The part of one step that y(k) does not enter: the gain K, the next P, and whether the bounded-trace
-        forgetting held P at its bound."""
-        lam = self.settings.forgetting
-        P = self._P
-        Pphi = [sum(map(mul, row, phi)) for row in P]
-        denom = lam + sum(map(mul, phi, Pphi))
-        K = [v / denom for v in Pphi]
-        P = [[p - g * q for p, q in zip(row, Pphi)] for row, g in zip(P, K)]
-        scale = 0.5 / lam  # the symmetrisation's 1/2 and the forgetting in one multiplication
-        clamped = sum(row[i] for i, row in enumerate(P)) / lam > self.settings.trace_max
-        if clamped:
-            scale = 0.5  # bounded-trace forgetting: no 1/lambda while the trace is at its bound
-        return K, [[scale * (a + b) for a, b in zip(row, col)] for row, col in zip(P, zip(*P))], clamped
+        return rls_gain(self._P, phi, self.settings.forgetting, self.settings.trace_max)
 
     def prepare(self, phi) -> None:
         """Compute now the part of the next :meth:`update` that does not depend on its y: K and the next P for the
@@ -172,103 +161,85 @@ class RecursiveLeastSquares:
         return list(self._theta)
 
     def project_gain(self, low: float, high: float) -> bool:
-        """Keep B(1) = b_1 + .. + b_nb within [low, high]: when an update has left it outside, move theta to the
-        nearest point of the set in the metric of P^-1 (Goodwin & Sin, *Adaptive Filtering, Prediction and
-        Control*, 1984, sec. 3.7; Astrom & Wittenmark, *Adaptive Control*, sec. 11.4): theta += P c (bound -
-        c^T theta) / (c^T P c), c selecting the b's, so the directions the data have pinned down move least.
-        Returns True when it projected."""
-        n_a = self.n_a
-        b_sum = math.fsum(self._theta[n_a:])
-        if low <= b_sum <= high or not math.isfinite(b_sum):
-            return False
-        bound = low if b_sum < low else high
-        Pc = [math.fsum(row[n_a:]) for row in self._P]  # P c
-        cPc = math.fsum(Pc[n_a:])
-        if not cPc > 0:
-            return False
-        step = (bound - b_sum) / cPc
-        self._theta = [t + step * v for t, v in zip(self._theta, Pc)]
-        return True
+        """Keep B(1) within [low, high] (:func:`gain_band`). Returns True when it projected."""
+        theta, moved, _ = gain_band(self._theta, self._P, self.n_a, low, high)
+        if moved:
+            self._theta = theta
+        return moved
 
 
-# -- the same maths over a stack of N experiments (a leading batch dimension) ------------------------------------
+# -- the maths, on lanes: one experiment's floats or N experiments' arrays (canloop.nodes.lanes) ---------------
 
-def ordered_sum(terms) -> np.ndarray:
-    """terms[0] + terms[1] + ... elementwise, left to right: the order of Python's ``sum`` over one experiment's
-    floats (``0 + x`` is x exactly), so a batch of one gives the scalar path's bits."""
-    terms = list(terms)
-    acc = terms[0]
-    for t in terms[1:]:
-        acc = acc + t
-    return acc
+def rls_gain(P, phi, forgetting, trace_max):
+    """The part of an RLS step (eq. 19's estimator for the regressors of eqs. 20-21) that y(k) does not enter:
+    K = P phi / (lambda + phi^T P phi) and the next P = (P - K phi^T P) / lambda, symmetrised ((P + P^T) / 2),
+    with bounded-trace forgetting (no 1/lambda while trace(P - K phi^T P) / lambda exceeds ``trace_max``).
 
-
-def finite_rows(a: np.ndarray) -> np.ndarray:
-    """``np.isfinite(a).all(axis=1)`` for a (N, p), column by column: the same booleans, without numpy's
-    reduction over a short inner axis (which cost twice as much at N = 2000, p = 5)."""
-    fin = np.isfinite(a[:, 0])
-    for j in range(1, a.shape[1]):
-        fin &= np.isfinite(a[:, j])
-    return fin
-
-
-def compensated_sum(values: np.ndarray) -> np.ndarray:
-    """The sum over the last axis with Neumaier's compensation: ``math.fsum``'s correctly rounded sum for every
-    case but ties of the last bit (what :meth:`RecursiveLeastSquares.project_gain` sums with ``fsum``)."""
-    s = values[..., 0].copy()
-    c = np.zeros_like(s)
-    for j in range(1, values.shape[-1]):
-        v = values[..., j]
-        t = s + v
-        c += np.where(np.abs(s) >= np.abs(v), (s - t) + v, (v - t) + s)
-        s = t
-    return s + c
+    On lanes: P a p x p nested sequence, phi p values, ``forgetting`` and ``trace_max`` one value each.
+    Returns (K (p), the next P (p x p, exactly symmetric), whether the trace bound held P)."""
+    Pphi = [dot(row, phi) for row in P]
+    denom = forgetting + dot(phi, Pphi)
+    K = [v / denom for v in Pphi]
+    P = [[p - g * q for p, q in zip(row, Pphi)] for row, g in zip(P, K)]
+    clamped = total(row[i] for i, row in enumerate(P)) / forgetting > trace_max
+    scale = select(clamped, 0.5, 0.5 / forgetting)  # the symmetrisation's 1/2 and the forgetting in one product
+    n = len(P)
+    sym = [[None] * n for _ in range(n)]
+    for i in range(n):
+        for j in range(i, n):  # a + b == b + a exactly: the lower triangle is the upper one's values
+            sym[i][j] = sym[j][i] = scale * (P[i][j] + P[j][i])
+    return K, sym, clamped
 
 
-def rls_update_batch(theta: np.ndarray, P: np.ndarray, phi: np.ndarray, y: np.ndarray, forgetting: np.ndarray,
-                     trace_max: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """:meth:`RecursiveLeastSquares.update` for N experiments at once, in place on ``theta`` (N, p) and ``P``
-    (N, p, p), with phi (N, p), y, forgetting, trace_max (N,): the same operations in the same order (each sum
-    left to right), so one row gives the scalar update's bits. Rows whose phi or y is not finite are left as they
-    are (error NaN). Returns (a-priori errors, rows whose forgetting was suspended by the trace bound)."""
-    p = theta.shape[1]
-    ok = finite_rows(phi) & np.isfinite(y)
-    lam = forgetting
-    Pphi = ordered_sum(P[:, :, j] * phi[:, j, None] for j in range(p))
-    denom = lam + ordered_sum(phi[:, j] * Pphi[:, j] for j in range(p))
-    err = y - ordered_sum(phi[:, j] * theta[:, j] for j in range(p))
-    K = Pphi / denom[:, None]
-    new_theta = theta + K * err[:, None]
-    Pn = P - K[:, :, None] * Pphi[:, None, :]
-    clamped = ordered_sum(Pn[:, i, i] for i in range(p)) / lam > trace_max
-    scale = np.where(clamped, 0.5, 0.5 / lam)
-    Pn += np.swapaxes(Pn, 1, 2)  # Pn + Pn^T (numpy buffers the overlapping operand: the same values)
-    if ok.all():  # written into theta and P directly: the same products, no temporaries
-        theta[:] = new_theta
-        np.multiply(scale[:, None, None], Pn, out=P)
-        return err, clamped
-    Pn *= scale[:, None, None]
-    theta[ok] = new_theta[ok]
-    P[ok] = Pn[ok]
-    err = np.where(ok, err, np.nan)
-    return err, clamped & ok
+def rls_correct(theta, K, phi, y):
+    """theta(k) = theta(k-1) + K e with e = y(k) - phi^T theta(k-1), on lanes; returns (theta(k), e)."""
+    err = y - dot(phi, theta)
+    return [t + g * err for t, g in zip(theta, K)], err
 
 
-def project_gain_batch(theta: np.ndarray, P: np.ndarray, n_a: int, low: np.ndarray, high: np.ndarray,
-                       sums: list | None = None) -> np.ndarray:
-    """:meth:`RecursiveLeastSquares.project_gain` for N experiments, in place on ``theta``; ``low``/``high`` (N,)
-    (NaN: no band). Returns the rows it projected. ``sums``: a list that gets the rows' B(1) (the compensated sum
-    of b) when no row was projected, so that the design does not sum the same b again."""
-    b_sum = compensated_sum(theta[:, n_a:])
-    outside = np.isfinite(b_sum) & ((b_sum < low) | (b_sum > high))
-    if not outside.any():
-        if sums is not None:
-            sums.append(b_sum)
-        return outside
-    bound = np.where(b_sum < low, low, high)
-    Pc = compensated_sum(P[:, :, n_a:])
-    cPc = compensated_sum(Pc[:, n_a:])
+def gain_band(theta, P, n_a: int, low, high):
+    """Keep B(1) = b_1 + .. + b_nb within [low, high]: where an update has left it outside, move theta to the
+    nearest point of the set in the metric of P^-1 (Goodwin & Sin, *Adaptive Filtering, Prediction and Control*,
+    1984, sec. 3.7; Astrom & Wittenmark, *Adaptive Control*, sec. 11.4): theta += P c (bound - c^T theta) /
+    (c^T P c), c selecting the b's, so the directions the data have pinned down move least. Each sum is
+    :func:`canloop.nodes.lanes.compensated_total` (B(1) near zero is a difference of nearly equal terms).
+
+    On lanes (a NaN bound: no band). Returns (theta, which lanes moved, B(1) before the projection)."""
+    b_sum = compensated_total(theta[n_a:])
+    outside = is_finite(b_sum) & ((b_sum < low) | (b_sum > high))
+    if not any_lane(outside):
+        return theta, outside, b_sum
+    bound = select(b_sum < low, low, high)
+    Pc = [compensated_total(row[n_a:]) for row in P]  # P c
+    cPc = compensated_total(Pc[n_a:])
     move = outside & (cPc > 0)
-    step = np.where(move, (bound - b_sum) / np.where(move, cPc, 1.0), 0.0)
-    theta[move] = theta[move] + step[move, None] * Pc[move]
-    return move
+    step = select(move, (bound - b_sum) / select(move, cPc, 1.0), 0.0)
+    return [select(move, t + step * v, t) for t, v in zip(theta, Pc)], move, b_sum
+
+
+def rls_update_batch(theta: np.ndarray, P: np.ndarray, phi, y: np.ndarray, forgetting: np.ndarray,
+                     trace_max: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:meth:`RecursiveLeastSquares.update` for N experiments at once: :func:`rls_gain` and :func:`rls_correct`
+    on lanes of N, in place on ``theta`` (p, N) and ``P`` (p, p, N) (lane-major: each lane contiguous), with phi p
+    lanes (N,), y, forgetting, trace_max (N,). Rows whose phi or y is not finite are left as they are (error
+    NaN). Returns (a-priori errors, rows whose forgetting was suspended by the trace bound)."""
+    ok = all_finite(phi) & np.isfinite(y)
+    K, P_next, clamped = rls_gain(P, phi, forgetting, trace_max)
+    new_theta, err = rls_correct(theta, K, phi, y)
+    if ok.all():
+        theta[...] = new_theta
+        P[...] = P_next
+        return err, clamped
+    np.copyto(theta, np.array(new_theta), where=ok)
+    np.copyto(P, np.array(P_next), where=ok)
+    return np.where(ok, err, np.nan), clamped & ok
+
+
+def project_gain_batch(theta: np.ndarray, P: np.ndarray, n_a: int, low: np.ndarray, high: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`gain_band` for N experiments, in place on ``theta`` (p, N) with P (p, p, N); ``low``/``high`` (N,)
+    (NaN: no band). Returns (the rows it projected, every row's B(1) before the projection)."""
+    new_theta, moved, b_sum = gain_band(theta, P, n_a, low, high)
+    if moved.any():
+        theta[...] = new_theta
+    return moved, b_sum

@@ -65,10 +65,11 @@ def delay_free_parameters(plant: ContinuousPlant, h: float) -> tuple[np.ndarray,
 
 
 def basis(s: float, degree: int = BASIS_DEGREE) -> list[float]:
-    """[s, s^2, .., s^degree] for s = tau / h (no constant: d_m(0) = 0)."""
+    """[s, s^2, .., s^degree] for s = tau / h (no constant: d_m(0) = 0); each power the product of the one before
+    and s, so ``s`` may be a float or an array of N (lanes: :mod:`canloop.nodes.lanes`)."""
     out, v = [], 1.0
     for _ in range(degree):
-        v *= s
+        v = v * s
         out.append(v)
     return out
 
@@ -119,9 +120,10 @@ def measured_parameters(plant: ContinuousPlant, h: float, degree: int = BASIS_DE
 
 def numerator(b0, d) -> list[float]:
     """[b_1 .. b_(n+1)], the coefficients of u(k-1) .. u(k-n-1) for a constant delay whose d_m are ``d``
-    (or for the expected model, with d_m replaced by E[d_m]): b_i = b0_i - d_i + d_(i-1)."""
+    (or for the expected model, with d_m replaced by E[d_m]): b_i = b0_i - d_i + d_(i-1). Element by element, so
+    each b0_i and d_i may be a float or an array of N (lanes)."""
     n = len(b0)
-    b = [float(b0[i]) - float(d[i]) for i in range(n)] + [0.0]
+    b = [b0[i] - d[i] for i in range(n)] + [0.0]
     for i in range(n):
-        b[i + 1] += float(d[i])
+        b[i + 1] = b[i + 1] + d[i]
     return b

@@ -29,14 +29,17 @@ sends the next sample's frame first), and, for the compensators whose actuator r
 before t_(k+1) and its reported delay be within [0, h) (else the heap's order of the frames, or the node's
 handling of a report it does not take, is the event engine's).
 
-The maths is the nodes': :func:`canloop.nodes.identification.rls_update_batch`,
-:func:`~canloop.nodes.identification.project_gain_batch`, :func:`canloop.nodes.design.pole_placement_batch`,
-:func:`canloop.nodes.control_law.compute_batch`, the measured compensator's
-:func:`canloop.nodes.compensation.measured_regressor_batch`, :func:`~canloop.nodes.compensation.fold_delay_batch`
-and :func:`~canloop.nodes.compensation.expected_model_batch`, the LQG's :func:`canloop.nodes.lqg.lqg_step_batch`,
-and :class:`canloop.plant.integrator.BatchIntegrator`, each the scalar function's operations in the scalar
-function's order over a leading batch dimension (the LQG's Gamma(tau) by :func:`canloop.plant.integrator.
-expm_stack` instead of scipy's expm, and its dot products as explicit sums: equal to rounding, not to the bit).
+The maths is the nodes', the very functions the node objects call, written on lanes
+(:mod:`canloop.nodes.lanes`: one experiment's floats there, N experiments' arrays here): the RLS step and the gain
+band (:func:`canloop.nodes.identification.rls_gain`, :func:`~canloop.nodes.identification.rls_correct`,
+:func:`~canloop.nodes.identification.gain_band`), the design's static gain, Sylvester system and polynomials
+(:mod:`canloop.nodes.design`; the N systems solved by one stacked LAPACK call, the kernel the node's design
+calls), the control law and its limit (:func:`canloop.nodes.control_law.rst_law`,
+:func:`~canloop.nodes.control_law.clip`), the measured compensator's regressor, moments and expected model
+(:mod:`canloop.nodes.compensation`). The LQG's step (:func:`canloop.nodes.lqg.lqg_step_batch`) and the plant
+(:class:`canloop.plant.integrator.BatchIntegrator`) are second implementations of the scalar operations over a
+leading batch dimension (the LQG's Gamma(tau) by :func:`canloop.plant.integrator.expm_stack` instead of scipy's
+expm, and its dot products as explicit sums: equal to rounding, not to the bit).
 """
 
 from __future__ import annotations
@@ -377,8 +380,9 @@ class _RstControllers:
             self.lam[i], self.trace_max[i] = rls.forgetting, rls.trace_max
             if loop.u_limit is not None:
                 self.u_limit[i] = loop.u_limit
-        self.theta_ = np.array(theta0, float)
-        self.P = np.array(P0, float)
+        # lane-major (canloop.nodes.lanes): theta (p, N) and P (p, p, N), each lane one contiguous row
+        self.theta_lanes = np.ascontiguousarray(np.array(theta0, float).T)
+        self.P_lanes = np.ascontiguousarray(np.array(P0, float).transpose(1, 2, 0))
         nb = self._design_size() - n_a
         self.R = np.full((N, nb + 1), np.nan)
         self.S = np.full((N, n_a + 1), np.nan)
@@ -391,7 +395,11 @@ class _RstControllers:
         self.saturated = np.zeros(N, np.int64)
         self.refused = np.zeros(N, np.int64)
         self.projected = np.zeros(N, np.int64)
-        self.theta_last = self.theta_.copy()
+
+    @property
+    def theta_(self) -> np.ndarray:
+        """The estimates (N, p): a view of the lanes."""
+        return self.theta_lanes.T
 
     def _init_key(self, cfg: ExperimentConfig, setup) -> tuple:
         loop = cfg.loop
@@ -411,11 +419,11 @@ class _RstControllers:
         from canloop.nodes.identification import project_gain_batch, rls_update_batch
 
         h, n_a = self.history, self.n_a
-        phi = np.concatenate([h.y[:, :n_a], h.u[:, :self.theta_.shape[1] - n_a]], axis=1)
-        pe, _ = rls_update_batch(self.theta_, self.P, phi, y, self.lam, self.trace_max)
-        sums: list = []
-        self.projected += project_gain_batch(self.theta_, self.P, n_a, self.low, self.high, sums)
-        self.b_sum = sums[0] if sums else None  # theta's B(1), when no row was projected (the design's too)
+        phi = [h.y[:, i] for i in range(n_a)] + [h.u[:, j] for j in range(self.theta_lanes.shape[0] - n_a)]
+        pe, _ = rls_update_batch(self.theta_lanes, self.P_lanes, phi, y, self.lam, self.trace_max)
+        moved, b_sum = project_gain_batch(self.theta_lanes, self.P_lanes, n_a, self.low, self.high)
+        self.projected += moved
+        self.b_sum = None if moved.any() else b_sum  # theta's B(1), when no row was projected (the design's too)
         return pe
 
     def design_model(self) -> np.ndarray:
@@ -466,7 +474,7 @@ class _MeasuredControllers(_RstControllers):
         self.degree = BASIS_DEGREE
         super().__init__(cfgs, setups)
         self.weight = np.zeros(len(cfgs))
-        self.sums = np.zeros((len(cfgs), self.degree))
+        self.sums = [np.zeros(len(cfgs)) for _ in range(self.degree)]  # lanes of E[s^j]'s sums
         self.h = cfgs[0].h
 
     def _initial(self, c) -> tuple:
@@ -483,25 +491,26 @@ class _MeasuredControllers(_RstControllers):
         return np.zeros(reported.shape[0], bool)
 
     def identify(self, k: int, y: np.ndarray) -> np.ndarray:
-        from canloop.nodes.compensation import fold_delay_batch, measured_regressor_batch
+        from canloop.nodes.compensation import fold_delay, measured_regressor
         from canloop.nodes.identification import rls_update_batch
 
         n_a, h = self.n_a, self.history
         if k >= 2:  # MeasuredDelayController.on_measurement: fold(k - 2)
-            fold_delay_batch(self.weight, self.sums, self.reported[:, k - 2], self.h, self.lam, self.degree)
+            self.weight, self.sums = fold_delay(self.weight, self.sums, self.reported[:, k - 2], self.h, self.lam,
+                                                self.degree)
         if k == 0:  # nothing kept from a sample before: the identifier runs one sample behind
             return np.full(y.shape, np.nan)
         # y(k-1) with the regressor kept at sample k-1: y(k-2) .., u(k-2) .., tau_(k-2) .. (0 before the start)
-        tau_past = np.stack([self.reported[:, k - 2 - m] if k - 2 - m >= 0 else np.zeros(y.shape)
-                             for m in range(n_a)], axis=1)
-        phi = measured_regressor_batch(h.y[:, 1:], h.u[:, 1:], tau_past, self.h, self.degree, n_a)
-        pe, _ = rls_update_batch(self.theta_, self.P, phi, h.y[:, 0], self.lam, self.trace_max)
+        tau_past = [self.reported[:, k - 2 - m] if k - 2 - m >= 0 else np.zeros(y.shape) for m in range(n_a)]
+        phi = measured_regressor(h.y[:, 1:].T, h.u[:, 1:].T, tau_past, self.h, self.degree, n_a)
+        pe, _ = rls_update_batch(self.theta_lanes, self.P_lanes, phi, h.y[:, 0], self.lam, self.trace_max)
         return pe
 
     def design_model(self) -> np.ndarray:
-        from canloop.nodes.compensation import expected_model_batch
+        from canloop.nodes.compensation import expected_model, moments_of
+        from canloop.nodes.lanes import stack
 
-        return expected_model_batch(self.theta_, self.weight, self.sums, self.degree, self.n_a)
+        return stack(expected_model(self.theta_lanes, moments_of(self.weight, self.sums), self.degree, self.n_a))
 
     def events(self) -> list[tuple[str, np.ndarray]]:
         return [("controller.saturated", self.saturated), ("controller.design_refused", self.refused)]

@@ -205,36 +205,48 @@ def test_a_reporting_row_whose_write_comes_after_the_next_sample_is_sent_back():
     assert rows[0]["ise"] == run_experiment(late)["ise"]
 
 
-# -- the node maths with a batch of one: the scalar functions' bits ----------------------------------------------
+# -- the node maths on lanes of N: each row the scalar functions' bits ---------------------------------------------
 
-def test_rls_update_of_a_batch_of_one_is_the_scalar_update_to_the_bit():
+def test_rls_update_on_lanes_is_each_experiments_scalar_update_to_the_bit():
+    """N experiments' RLS steps and gain bands in one call of each: every row equals its own scalar
+    RecursiveLeastSquares to the bit, a non-finite row is left as it was, the trace bound and the band included."""
     rng = np.random.default_rng(5)
+    N = 7
     for model in (1, 2):
-        rls = RecursiveLeastSquares(model, RLSSettings(trace_max=50.0))
-        theta, P = rls.theta[None, :].copy(), rls.P[None, :, :].copy()
-        for _ in range(200):
-            phi = rng.normal(size=theta.shape[1])
-            y = float(rng.normal())
-            err = rls.update(phi, y)
-            err_b, _ = rls_update_batch(theta, P, phi[None, :], np.array([y]), np.array([0.99]), np.array([50.0]))
-            assert err_b[0] == err
-            assert np.array_equal(theta[0], rls.theta) and np.array_equal(P[0], rls.P)
-            low, high = 0.05, 0.2
-            moved = rls.project_gain(low, high)
-            assert project_gain_batch(theta, P, 2, np.array([low]), np.array([high]))[0] == moved
-            assert np.allclose(theta[0], rls.theta, rtol=1e-15, atol=0)  # fsum against a compensated sum
-            theta[0] = rls.theta
+        scalars = [RecursiveLeastSquares(model, RLSSettings(trace_max=50.0)) for _ in range(N)]
+        theta = np.ascontiguousarray(np.array([s.theta for s in scalars]).T)
+        P = np.ascontiguousarray(np.array([s.P for s in scalars]).transpose(1, 2, 0))
+        clamps = np.zeros(N, int)
+        for step in range(200):
+            phi = rng.normal(size=(theta.shape[0], N)) * (1 + 20 * (step % 50 < 5))  # bursts that hit the bound
+            y = rng.normal(size=N)
+            if step == 17:
+                phi[1, 3] = np.nan  # refused by row 3's scalar RLS: its estimate stays
+            errs = [s.update(phi[:, i], y[i]) for i, s in enumerate(scalars)]
+            err_b, clamped = rls_update_batch(theta, P, list(phi), y, np.full(N, 0.99), np.full(N, 50.0))
+            clamps += clamped
+            assert np.array_equal(err_b, np.array(errs), equal_nan=True)
+            low, high = np.full(N, 0.05), np.full(N, 0.2)
+            low[0] = high[0] = np.nan  # row 0 has no band
+            moved = [s.project_gain(low[i], high[i]) if i else False for i, s in enumerate(scalars)]
+            moved_b, _ = project_gain_batch(theta, P, 2, low, high)
+            assert moved_b.tolist() == moved
+            for i, s in enumerate(scalars):
+                assert theta[:, i].tolist() == s.theta_list() and np.array_equal(P[:, :, i], s.P)
+        assert clamps.tolist() == [s.windup_clamps for s in scalars] and clamps.sum() > 0
+        assert any(s.updates < 200 for s in scalars)
 
 
-def test_pole_placement_of_a_batch_is_the_scalar_design_to_the_bit():
+def test_pole_placement_on_lanes_is_the_scalar_design_to_the_bit():
     rng = np.random.default_rng(9)
     spec = DesignSpec()
     for nb in (2, 3):
         thetas = np.concatenate([rng.normal([1.5, -0.6], 0.2, size=(300, 2)), rng.normal(0.1, 0.1, size=(300, nb))],
                                 axis=1)
         thetas[0, 2:] = 0.0  # B(1) = 0: refused
+        thetas[1, 0] = np.inf  # not finite: refused
         R, S, T, ok = pole_placement_batch(thetas, spec, 2)
-        assert not ok[0]
+        assert not ok[0] and not ok[1]
         for i, th in enumerate(thetas):
             try:
                 rst = pole_placement(th, spec, 2)
@@ -244,49 +256,63 @@ def test_pole_placement_of_a_batch_is_the_scalar_design_to_the_bit():
             assert ok[i] and tuple(R[i]) == rst.R and tuple(S[i]) == rst.S and tuple(T[i]) == rst.T
 
 
-def test_control_law_of_a_batch_is_the_scalar_law_to_the_bit():
+def test_control_law_on_lanes_is_the_scalar_law_to_the_bit():
     from canloop.nodes.design import pole_placement
 
-    rst = pole_placement([1.6, -0.7, 0.1, 0.05, 0.01], DesignSpec(), 2)
-    history = LoopHistory(6)
     rng = np.random.default_rng(2)
-    for _ in range(6):
-        history.push(float(rng.normal()), float(rng.normal()), 1.0)
-    y, r = 0.3, -1.0
-    law = ControlLaw(u_limit=0.5)
-    u_scalar = law.limit(law.compute(rst, history, y, r))
-    arr = lambda v: np.array([v], float)  # noqa: E731
-    u = compute_batch(arr(rst.R), arr(rst.S), arr(rst.T), np.array([True]), arr(history.y), arr(history.u),
-                      arr(history.r), arr(y), arr(r))
-    u, clipped = limit_batch(u, arr(0.5))
-    assert u[0] == u_scalar and clipped[0] == (law.events["saturated"] == 1)
+    N = 6
+    rsts = [pole_placement([1.6, -0.7, 0.1 + 0.02 * i, 0.05, 0.01], DesignSpec(), 2) for i in range(N)]
+    histories = [LoopHistory(6) for _ in range(N)]
+    for history in histories:
+        for _ in range(6):
+            history.push(float(rng.normal()), float(rng.normal()), 1.0)
+    y, r = rng.normal(size=N), np.full(N, -1.0)
+    limits = np.array([0.5, 1e6] * (N // 2))  # the odd rows never clip
+    laws = [ControlLaw(u_limit=float(limit)) for limit in limits]
+    expected = [law.limit(law.compute(rst, hist, y[i], r[i])) for i, (law, rst, hist) in
+                enumerate(zip(laws, rsts, histories))]
+    rows = lambda name: np.array([getattr(x, name) for x in rsts])  # noqa: E731
+    past = lambda name: np.array([getattr(hist, name) for hist in histories])  # noqa: E731
+    u = compute_batch(rows("R"), rows("S"), rows("T"), np.ones(N, bool), past("y"), past("u"), past("r"), y, r)
+    u, clipped = limit_batch(u, limits)
+    assert u.tolist() == expected
+    assert clipped.tolist() == [law.events["saturated"] == 1 for law in laws] and 0 < clipped.sum() < N
+    # without a design: the last input
+    assert compute_batch(rows("R"), rows("S"), rows("T"), np.zeros(N, bool), past("y"), past("u"), past("r"), y,
+                         r).tolist() == [hist.u[0] for hist in histories]
 
 
-def test_the_measured_compensators_maths_of_a_batch_of_one_is_the_scalar_maths_to_the_bit():
-    from canloop.nodes.compensation import (delay_moments, expected_model, expected_model_batch, fold_delay_batch,
-                                            measured_regressor, measured_regressor_batch)
+def test_the_measured_compensators_maths_on_lanes_is_the_scalar_maths_to_the_bit():
+    from canloop.nodes.compensation import delay_moments, expected_model, fold_delay, measured_regressor, moments_of
 
     rng = np.random.default_rng(11)
-    h, lam = 0.2, 0.99
+    h, lam, N = 0.2, 0.99, 5
     for n_a in (1, 2, 3):
         p = 2 * n_a + 3 * n_a
-        weight, sums, delays = np.zeros(1), np.zeros((1, 3)), []
+        weight, sums, delays = np.zeros(N), [np.zeros(N) for _ in range(3)], [[] for _ in range(N)]
         for _ in range(50):
-            y_past, u_past = rng.normal(size=n_a), rng.normal(size=n_a + 1)
-            tau_past = rng.uniform(0, h, size=n_a)
-            phi = measured_regressor(list(y_past), list(u_past), list(tau_past), h, 3, n_a)
-            phi_b = measured_regressor_batch(y_past[None], u_past[None], tau_past[None], h, 3, n_a)
-            assert phi_b.shape == (1, p) and phi_b[0].tolist() == phi
-            tau = float(rng.uniform(0, h))
-            delays.append(tau)
-            fold_delay_batch(weight, sums, np.array([tau]), h, np.array([lam]), 3)
-            theta = rng.normal(size=p)
-            model = expected_model(list(theta), delay_moments(delays, h, lam), 3, n_a)
-            assert expected_model_batch(theta[None], weight, sums, 3, n_a)[0].tolist() == model
+            y_past, u_past = rng.normal(size=(n_a, N)), rng.normal(size=(n_a + 1, N))
+            tau_past = rng.uniform(0, h, size=(n_a, N))
+            phi_b = measured_regressor(y_past, u_past, tau_past, h, 3, n_a)
+            assert len(phi_b) == p
+            for i in range(N):
+                phi = measured_regressor(y_past[:, i].tolist(), u_past[:, i].tolist(), tau_past[:, i].tolist(), h, 3,
+                                         n_a)
+                assert [v[i] for v in phi_b] == phi
+            tau = rng.uniform(0, h, size=N)
+            for i in range(N):
+                delays[i].append(float(tau[i]))
+            weight, sums = fold_delay(weight, sums, tau, h, np.full(N, lam), 3)
+            theta = rng.normal(size=(p, N))
+            model_b = expected_model(theta, moments_of(weight, sums), 3, n_a)
+            for i in range(N):
+                model = expected_model(theta[:, i].tolist(), delay_moments(delays[i], h, lam), 3, n_a)
+                assert [v[i] for v in model_b] == model
         # no delay folded in yet: E[s^j] = 0, B = B0 with b_(n+1) = 0
-        theta = rng.normal(size=p)
-        assert (expected_model_batch(theta[None], np.zeros(1), np.zeros((1, 3)), 3, n_a)[0].tolist()
-                == expected_model(list(theta), [0.0] * 3, 3, n_a))
+        theta = rng.normal(size=(p, N))
+        model_b = expected_model(theta, moments_of(np.zeros(N), [np.zeros(N)] * 3), 3, n_a)
+        assert [v[0] for v in model_b] == expected_model(theta[:, 0].tolist(), [0.0] * 3, 3, n_a)
+        assert model_b[-1].tolist() == [0.0] * N
 
 
 def test_the_lqg_step_of_a_batch_of_one_is_the_scalar_controllers_to_rounding():
