@@ -59,6 +59,7 @@ from typing import Any
 import numpy as np
 
 from canloop.busconf.messages import Actuated, Control
+from canloop.lanes import dot, select
 from canloop.plant.delay_dependence import BASIS_DEGREE, basis, numerator
 
 from .actuator import Actuation, Actuator
@@ -66,7 +67,6 @@ from .controller import AdaptiveController, ControllerSettings
 from .estimator import Estimator
 from .history import LoopHistory
 from .identification import N_A, RLSSettings
-from .lanes import dot, select
 
 
 @dataclass(frozen=True)
@@ -102,7 +102,7 @@ def measured_regressor(y_past: Sequence[float], u_past: Sequence[float], tau_pas
                        degree: int = BASIS_DEGREE, n_a: int = N_A) -> list[float]:
     """phi(k) of the delay-dependent model (module docstring) from y_past = [y(k-1) .. y(k-n)], u_past = [u(k-1)
     .. u(k-n-1)] and tau_past = [tau_(k-1) .. tau_(k-n)]: y(k) = phi(k)^T theta (n = ``n_a``). On lanes
-    (:mod:`canloop.nodes.lanes`): each past value a float, or an array of N experiments'."""
+    (:mod:`canloop.lanes`): each past value a float, or an array of N experiments'."""
     phi = list(y_past[:n_a]) + list(u_past[:n_a])
     for m in range(n_a):
         du = u_past[m + 1] - u_past[m]  # u(k-m-2) - u(k-m-1)

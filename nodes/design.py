@@ -40,8 +40,8 @@ from functools import cached_property
 import numpy as np
 
 from canloop import paper
+from canloop.lanes import all_finite, compensated_total, is_finite, maximum, stack, total, unstack
 
-from .lanes import all_finite, compensated_total, is_finite, maximum, stack, total, unstack
 
 
 def discrete_second_order(w_rad_s: float, zeta: float, h: float) -> np.ndarray:
@@ -195,7 +195,7 @@ _singular_values, _solve = _linalg_kernels()
 
 
 def _system(A, B, Ac):
-    """The Sylvester system of A (1 - q^-1) R' + B S = Ac on lanes (:mod:`canloop.nodes.lanes`): A, B
+    """The Sylvester system of A (1 - q^-1) R' + B S = Ac on lanes (:mod:`canloop.lanes`): A, B
     coefficient lanes (B[0] = 0), Ac floats. Returns (M, rhs, n_r): M (n, n) and rhs (n,) for one experiment's
     floats, (N, n, n) and (N, n) for lanes of N; n_r = nb - 1 unknowns r'_1.. before s_0..s_na."""
     ai = [x - y for x, y in zip(list(A) + [0.0], [0.0] + list(A))]  # A (1 - q^-1)
@@ -219,7 +219,7 @@ def _polynomials_of(x, n_r: int):
 
 
 def static_gain(theta, n_a: int):
-    """B(1) = b_1 + .. + b_nb of theta = [a_1..a_n, b_1..b_nb] (:func:`canloop.nodes.lanes.compensated_total`) and
+    """B(1) = b_1 + .. + b_nb of theta = [a_1..a_n, b_1..b_nb] (:func:`canloop.lanes.compensated_total`) and
     whether there is a static gain to design for (theta finite, B(1) not nearly zero), on lanes."""
     b = theta[n_a:]
     b_sum = compensated_total(b)

@@ -28,8 +28,8 @@ from operator import is_
 import numpy as np
 
 from canloop import paper
+from canloop.lanes import all_finite, any_lane, compensated_total, dot, is_finite, select, total
 
-from .lanes import all_finite, any_lane, compensated_total, dot, is_finite, select, total
 
 #: the paper's plant order (eq. 1); the default of every ``order`` argument
 N_A = 2
@@ -104,7 +104,7 @@ class RecursiveLeastSquares:
         """One RLS step (:func:`rls_gain`, :func:`rls_correct`); returns the a-priori prediction error
         y(k) - phi^T theta(k-1).
 
-        On plain floats (lanes of one experiment: :mod:`canloop.nodes.lanes`): for 4 or 5 parameters, numpy's
+        On plain floats (lanes of one experiment: :mod:`canloop.lanes`): for 4 or 5 parameters, numpy's
         per-call overhead costs more than the arithmetic. K and the next P do not depend on y(k): when
         :meth:`prepare` computed them for this phi and this P, they are taken from there (the same expressions on
         the same floats: the same bits), and only the error and theta are computed here.
@@ -168,7 +168,7 @@ class RecursiveLeastSquares:
         return moved
 
 
-# -- the maths, on lanes: one experiment's floats or N experiments' arrays (canloop.nodes.lanes) ---------------
+# -- the maths, on lanes: one experiment's floats or N experiments' arrays (canloop.lanes) ---------------
 
 def rls_gain(P, phi, forgetting, trace_max):
     """The part of an RLS step (eq. 19's estimator for the regressors of eqs. 20-21) that y(k) does not enter:
@@ -202,7 +202,7 @@ def gain_band(theta, P, n_a: int, low, high):
     nearest point of the set in the metric of P^-1 (Goodwin & Sin, *Adaptive Filtering, Prediction and Control*,
     1984, sec. 3.7; Astrom & Wittenmark, *Adaptive Control*, sec. 11.4): theta += P c (bound - c^T theta) /
     (c^T P c), c selecting the b's, so the directions the data have pinned down move least. Each sum is
-    :func:`canloop.nodes.lanes.compensated_total` (B(1) near zero is a difference of nearly equal terms).
+    :func:`canloop.lanes.compensated_total` (B(1) near zero is a difference of nearly equal terms).
 
     On lanes (a NaN bound: no band). Returns (theta, which lanes moved, B(1) before the projection)."""
     b_sum = compensated_total(theta[n_a:])

@@ -32,6 +32,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from canloop.busconf.messages import Actuated, Control, Measurement
+from canloop.lanes import dot
 from canloop.plant.model import ContinuousPlant, fractional_delay_matrices
 
 from .control_law import ControlLaw
@@ -57,9 +58,15 @@ class LQGController:
         self.last_error = float("nan")
         self.last_r = 0.0
         # k -> (Gamma_2, Gamma_3) of the delay reported for sample k, the last few samples
-        self.delays: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self.delays: dict[int, tuple[list[float], list[float]]] = {}
         nx = design.nx
-        self.x_filtered = np.zeros(nx)  # x^(k|k) of the last sample (the plant at rest before the first)
+        # the design on lanes of one experiment (canloop.lanes): plain floats
+        self._Phi, self._C = design.Phi.tolist(), design.C.tolist()
+        self._K, self._L, self._x_ref = design.K.tolist(), design.L.tolist(), design.x_ref.tolist()
+        self._M, self._u_ref = float(design.M), float(design.u_ref)
+        self._EG = (design.EG2.tolist(), design.EG3.tolist())
+        self._G1 = (design.G2[0] + design.G3[0]).tolist()  # Gamma_1 = Gamma_2 + Gamma_3 of a held input
+        self.x_filtered = [0.0] * nx  # x^(k|k) of the last sample (the plant at rest before the first)
         self.u1 = 0.0  # u(k-1) of the last sample: the u the last sample sent
         self.u2 = 0.0  # the one before
         self.z = 0.0  # z(k+1) after the last sample
@@ -88,7 +95,7 @@ class LQGController:
         # Gamma(tau) now, while the node waits for the next measurement: three matrix exponentials that would
         # otherwise sit between Measurement k+1 and Control k+1
         _, gammas, _ = fractional_delay_matrices(self.plant, self.h, tau)
-        self.delays[report.k] = (gammas[0], gammas[1])
+        self.delays[report.k] = (gammas[0].tolist(), gammas[1].tolist())
         for j in [j for j in self.delays if j < report.k - 4]:
             del self.delays[j]
 
@@ -120,14 +127,11 @@ class LQGController:
             self._start_steady(y, r)
             x_pred = self.x_filtered
         elif self.last_k is None:
-            x_pred = np.zeros(d.nx)  # the plant at rest before the first sample
+            x_pred = [0.0] * d.nx  # the plant at rest before the first sample
         else:
             x_pred = self._predict(k)
-        self.last_error = y - float(d.C @ x_pred)
-        x_hat = x_pred + d.K * self.last_error
-        L, nx = d.L, d.nx
-        u = (d.u_ref * r - float(L[:nx] @ (x_hat - d.x_ref * r)) - float(L[nx]) * (self.u1 - d.u_ref * r)
-             - float(L[nx + 1]) * self.z + d.M * (y - float(d.C @ x_hat)))
+        x_hat, u, self.last_error = lqg_update(self._C, self._K, self._L, self._M, self._x_ref, self._u_ref, x_pred,
+                                               self.u1, self.z, y, r)
         u = self.law.limit(u)
         self.z += self.h * (r - y)
         self.x_filtered, self.u2, self.u1 = x_hat, self.u1, u
@@ -135,71 +139,76 @@ class LQGController:
         return Control(k, u)
 
     # -- the filter's steps ---------------------------------------------------------------------------------
-    def _gamma(self, j: int) -> tuple[np.ndarray, np.ndarray]:
+    def _gamma(self, j: int) -> tuple[list[float], list[float]]:
         """(Gamma_2, Gamma_3) for sample j: of its reported delay, or the design's mean (module docstring)."""
         gammas = self.delays.get(j) if self.design.reported else None
         if gammas is None:
             if self.design.reported:
                 self.events["delay_unreported"] += 1
-            return self.design.EG2, self.design.EG3
+            return self._EG
         return gammas
 
-    def _predict(self, k: int) -> np.ndarray:
+    def _predict(self, k: int) -> list[float]:
         """x^(k|k-1) from the last sample's x^(j|j), through any samples missed since (the input held)."""
-        d = self.design
         j = self.last_k
         G2, G3 = self._gamma(j)
-        x = d.Phi @ self.x_filtered + G2 * self.u1 + G3 * self.u2
+        x = lqg_predict(self._Phi, self.x_filtered, G2, G3, self.u1, self.u2)
         gap = k - j - 1
         if gap > 0:
             self.events["missing"] += gap
-            G1 = d.G2[0] + d.G3[0]
             for i in range(gap):  # no measurement, no u: the actuator held u1
                 r = float(self.reference(self.settings.t0 + (j + 1 + i) * self.h))
-                self.z += self.h * (r - float(d.C @ x))
-                x = d.Phi @ x + G1 * self.u1
+                self.z += self.h * (r - dot(self._C, x))
+                x = [dot(row, x) + g * self.u1 for row, g in zip(self._Phi, self._G1)]
             self.u2 = self.u1
         return x
 
     def _start_steady(self, y: float, r: float) -> None:
         """The restarted node's past: the steady state of output y, and z so that the first u is its input."""
-        d = self.design
-        nx = d.nx
+        nx, L = self.design.nx, self._L
         self._resuming = False
-        self.x_filtered = d.x_ref * y
-        self.u1 = self.u2 = d.u_ref * y
+        self.x_filtered = [v * y for v in self._x_ref]
+        self.u1 = self.u2 = self._u_ref * y
         # u = u_r r - Lx (x - x_r r) - Lu (u1 - u_r r) - Lz z = u1 at x = x_r y
-        rest = d.u_ref * r - float(d.L[:nx] @ (self.x_filtered - d.x_ref * r)) - float(d.L[nx]) * (self.u1 - d.u_ref * r)
-        self.z = (rest - self.u1) / float(d.L[nx + 1])
+        rest = (self._u_ref * r - dot(L[:nx], [x - v * r for x, v in zip(self.x_filtered, self._x_ref)])
+                - L[nx] * (self.u1 - self._u_ref * r))
+        self.z = (rest - self.u1) / L[nx + 1]
 
 
-# -- the same maths over a stack of N experiments (a leading batch dimension: canloop.sim.batch) ----------------
+# -- the maths, on lanes: one experiment's floats or N experiments' arrays (canloop.lanes) ---------------
 
-def _dot(a: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """sum_i a[..., i] x[..., i] left to right (numpy's dot of one row may fuse or reorder: the results agree to
-    rounding, not always to the bit)."""
-    acc = a[..., 0] * x[..., 0]
-    for i in range(1, x.shape[-1]):
-        acc = acc + a[..., i] * x[..., i]
-    return acc
+def lqg_predict(Phi, x, G2, G3, u1, u2):
+    """Step 1: x^(k|k-1) = Phi x^(k-1|k-1) + Gamma_2 u(k-1) + Gamma_3 u(k-2) on lanes: Phi (n x n floats, the
+    plant's), x, G2, G3 n lanes each, u1, u2 lanes."""
+    return [dot(row, x) + g2 * u1 + g3 * u2 for row, g2, g3 in zip(Phi, G2, G3)]
 
 
-def lqg_step_batch(Phi: np.ndarray, C: np.ndarray, K: np.ndarray, L: np.ndarray, M: np.ndarray, x_ref: np.ndarray,
-                   u_ref: np.ndarray, x_filtered: np.ndarray, u1: np.ndarray, u2: np.ndarray, z: np.ndarray,
-                   G2: np.ndarray | None, G3: np.ndarray | None, y: np.ndarray, r: np.ndarray):
-    """Steps 1-3 of :meth:`LQGController.on_measurement` (module docstring) for N experiments: the prediction
-    x^(k|k-1) = Phi x^(k-1|k-1) + Gamma_2 u(k-1) + Gamma_3 u(k-2) with each row's Gamma (N, n) of its reported
-    delay (``G2`` None: the first sample, the plant at rest, x^ = 0), the filter's update, and the control law
-    before the u limit. Phi (n, n) and C (n,) are the rows' common plant's; K (N, n), L (N, n + 2), M (N,),
-    x_ref (N, n), u_ref (N,) each row's design. Returns (x^(k|k), u, the innovation)."""
-    nx = Phi.shape[0]
-    if G2 is None:
-        x_pred = np.zeros_like(x_filtered)
-    else:
-        x_pred = np.stack([_dot(Phi[i][None, :], x_filtered) for i in range(nx)], axis=1)
-        x_pred = x_pred + G2 * u1[:, None] + G3 * u2[:, None]
-    err = y - _dot(C[None, :], x_pred)
-    x_hat = x_pred + K * err[:, None]
-    u = (u_ref * r - _dot(L[:, :nx], x_hat - x_ref * r[:, None]) - L[:, nx] * (u1 - u_ref * r)
-         - L[:, nx + 1] * z + M * (y - _dot(C[None, :], x_hat)))
+def lqg_update(C, K, L, M, x_ref, u_ref, x_pred, u1, z, y, r):
+    """Steps 2-3 on lanes: the filter's update x^(k|k) = x^(k|k-1) + K (y - C x^(k|k-1)) and the control law
+    u = u_r r - L [x^ - x_r r; u(k-1) - u_r r; z] + M (y - C x^) before the u limit. C (n floats, the plant's);
+    K, x_ref n lanes, L n + 2 lanes, M, u_ref lanes (each design's); x_pred n lanes; u1, z, y, r lanes. Returns
+    (x^(k|k), u, the innovation)."""
+    err = y - dot(C, x_pred)
+    x_hat = [x + g * err for x, g in zip(x_pred, K)]
+    nx = len(x_hat)
+    u = (u_ref * r - dot(L[:nx], [x - v * r for x, v in zip(x_hat, x_ref)]) - L[nx] * (u1 - u_ref * r)
+         - L[nx + 1] * z + M * (y - dot(C, x_hat)))
     return x_hat, u, err
+
+
+def delay_gammas(plant: ContinuousPlant, h: float, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Gamma_2(tau) and Gamma_3(tau) (eqs. 16-17) of m delays within the period (m,), each (m, n), for the batch
+    engine: Van Loan's augmented exponentials of A, B over h - tau and tau by
+    :func:`canloop.plant.integrator.expm_stack`. Equal to what the node computes per report
+    (:func:`canloop.plant.model.fractional_delay_matrices`, scipy's expm: 3 times faster for one delay, 10 times
+    slower a delay on a stack) to rounding, not to the bit."""
+    from canloop.plant.integrator import augmented, expm_stack
+
+    A, B, _ = plant.state_space
+    nx = A.shape[0]
+    Mx = augmented(A, B)
+    E_rest = expm_stack(Mx[None, :, :] * (h - tau)[:, None, None])  # eq. 16: zoh(A, B, h - tau)
+    E_tau = expm_stack(Mx[None, :, :] * tau[:, None, None])
+    G2 = E_rest[:, :nx, nx]
+    G3 = (E_rest[:, :nx, :nx] @ E_tau[:, :nx, nx, None])[:, :, 0]  # eq. 17
+    return G2, G3

@@ -66,7 +66,7 @@ def delay_free_parameters(plant: ContinuousPlant, h: float) -> tuple[np.ndarray,
 
 def basis(s: float, degree: int = BASIS_DEGREE) -> list[float]:
     """[s, s^2, .., s^degree] for s = tau / h (no constant: d_m(0) = 0); each power the product of the one before
-    and s, so ``s`` may be a float or an array of N (lanes: :mod:`canloop.nodes.lanes`)."""
+    and s, so ``s`` may be a float or an array of N (lanes: :mod:`canloop.lanes`)."""
     out, v = [], 1.0
     for _ in range(degree):
         v = v * s

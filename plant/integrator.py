@@ -3,7 +3,9 @@
 Between two input changes the input is constant, so x(t + dt) = e^{A dt} x(t) + int_0^dt e^{As} ds B u exactly
 (the ZOH identity of eqs. 8-9 with h replaced by dt). The integrator works in modal coordinates when A is
 diagonalisable (cost: one complex exponential per mode and step, so that a 40 s experiment takes well under
-a millisecond of integration), and falls back to the augmented matrix exponential when it is not.
+a millisecond of integration), and falls back to the augmented matrix exponential when it is not
+(:func:`held_input_step`, on lanes: the one experiment's and the batch's N the same operations; the exponential by
+scipy's expm for one experiment, by :func:`expm_stack` for N).
 """
 
 from __future__ import annotations
@@ -12,7 +14,9 @@ import cmath
 
 import numpy as np
 
-from .model import ContinuousPlant, zoh
+from canloop.lanes import dot
+
+from .model import ContinuousPlant
 
 
 class PlantIntegrator:
@@ -43,7 +47,9 @@ class PlantIntegrator:
             self._V = V
             self._z = [complex(v) for v in Vinv @ x0]
         else:
-            self._x = x0.copy()
+            self._M = augmented(A, B)
+            self._Cl = [float(v) for v in C]
+            self._x = [float(v) for v in x0]  # lanes of one experiment (canloop.lanes)
         # With record=True, every input change is kept as (t, x(t), u) so that the continuous output can be
         # evaluated afterwards at any instants (``outputs``), e.g. for the continuous-time ISE.
         # (modal coordinates z when the integrator is modal, else x: no conversion on the hot path)
@@ -55,13 +61,13 @@ class PlantIntegrator:
     def x(self) -> np.ndarray:
         if self._modal:
             return np.real(self._V @ np.asarray(self._z))
-        return self._x.copy()
+        return np.array(self._x)
 
     def output(self) -> float:
         """y(t) = C x(t)."""
         if self._modal:
             return sum(c * z for c, z in zip(self._cV, self._z)).real
-        return float(self._C @ self._x)
+        return dot(self._Cl, self._x)
 
     def advance_to(self, t: float) -> None:
         """Integrate exactly from self.t to t with the held input."""
@@ -78,8 +84,7 @@ class PlantIntegrator:
                 e = cmath.exp(lam * dt)
                 z[i] = e * z[i] + (e - 1.0) / lam * self._beta[i] * u
         else:
-            Phi, Gamma = zoh(self._A, self._B, dt)
-            self._x = Phi @ self._x + Gamma * u
+            self._x = held_input_step(_expm(self._M * dt).tolist(), self._x, u)
         self.t = t
 
     def set_input(self, u: float) -> None:
@@ -88,7 +93,7 @@ class PlantIntegrator:
             self.segments.append((self.t, self._state(), self.u))
 
     def _state(self):
-        return tuple(self._z) if self._modal else self._x.copy()
+        return tuple(self._z) if self._modal else tuple(self._x)
 
     def outputs(self, times: np.ndarray) -> np.ndarray:
         """y at the given instants (sorted, within the recorded history), exactly, from the recorded segments."""
@@ -108,10 +113,11 @@ class PlantIntegrator:
             E = np.exp(np.outer(dt, lam))
             Z = E * Z0 + (E - 1.0) / lam * np.asarray(self._beta) * U[:, None]
             return np.real(Z @ np.asarray(self._cV))
+        if not times.size:
+            return np.empty(0)
         out = np.empty(times.size)
         for i, (d, x0, u) in enumerate(zip(dt, X0, U)):
-            Phi, Gamma = zoh(self._A, self._B, d)
-            out[i] = self._C @ (Phi @ x0 + Gamma * u)
+            out[i] = dot(self._Cl, held_input_step(_expm(self._M * d).tolist(), list(x0), u))
         return out
 
     def apply_at(self, t: float, u: float) -> None:
@@ -155,6 +161,7 @@ class BatchIntegrator:
             self._zr = np.zeros((n_rows, lam.size))
             self._zi = np.zeros((n_rows, lam.size))
         else:
+            self._M, self._Cl = reference._M, reference._Cl
             self._x = np.zeros((n_rows, self._A.shape[0]))
 
     def advance_to(self, t: np.ndarray, rows: np.ndarray | None = None) -> None:
@@ -188,13 +195,9 @@ class BatchIntegrator:
             else:
                 self._zr[move], self._zi[move] = new_r, new_i
         else:
-            n = self._A.shape[0]
-            M = np.zeros((n + 1, n + 1))
-            M[:n, :n] = self._A
-            M[:n, n] = self._B
-            E = expm_stack(M[None, :, :] * d[:, None, None])
+            E = expm_stack(self._M[None, :, :] * d[:, None, None]).transpose(1, 2, 0)  # lanes of the moving rows
             x = self._x if every else self._x[move]
-            new_x = (E[:, :n, :n] @ x[:, :, None])[:, :, 0] + E[:, :n, n] * u[:, None]
+            new_x = np.stack(held_input_step(E, list(x.T), u), axis=1)
             if every:
                 self._x = new_x
             else:
@@ -214,7 +217,31 @@ class BatchIntegrator:
             for i in range(1, self._cr.size):
                 acc = acc + (self._cr[i] * self._zr[:, i] - self._ci[i] * self._zi[:, i])
             return acc
-        return self._x @ self._C
+        return dot(self._Cl, list(self._x.T))
+
+
+def augmented(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """Van Loan's augmented matrix [[A, B], [0, 0]] ((n + 1) x (n + 1)): e^(M dt) = [[e^(A dt), Gamma(dt)], [0, 1]]
+    with Gamma(dt) = int_0^dt e^(As) ds B (the ZOH of eqs. 8-9 over dt)."""
+    n = A.shape[0]
+    M = np.zeros((n + 1, n + 1))
+    M[:n, :n], M[:n, n] = A, np.asarray(B, float).reshape(-1)
+    return M
+
+
+def _expm(M: np.ndarray) -> np.ndarray:
+    """e^M of one matrix: scipy's expm (Pade of an order chosen for M's norm: 15-30 us for a 4 x 4, where
+    :func:`expm_stack` of one matrix takes 90 us; on a stack of N the other way round)."""
+    from scipy import linalg  # here, not at the top: the sensor, actuator and recorder processes never need it
+
+    return linalg.expm(M)
+
+
+def held_input_step(E, x, u):
+    """x(t + dt) = e^(A dt) x(t) + Gamma(dt) u, the input held over dt, from E = e^(M dt) of :func:`augmented`, on
+    lanes (:mod:`canloop.lanes`): E (n + 1) x (n + 1) nested lanes, x n lanes, u a lane."""
+    n = len(x)
+    return [dot(E[i][:n], x) + E[i][n] * u for i in range(n)]
 
 
 #: Taylor terms of :func:`expm_stack` (after scaling to a 1-norm of at most 1/2: truncation below 1e-22)
@@ -224,9 +251,11 @@ EXPM_TERMS = 18
 def expm_stack(X: np.ndarray) -> np.ndarray:
     """e^X for a stack of small matrices X (m, k, k): scaling and squaring around a Taylor polynomial in Horner
     form, each matrix scaled by its own power of two (its result does not depend on the others in the stack).
-    Van Loan's augmented exponential of :func:`canloop.plant.model.zoh` for N rows at once: scipy's expm (Pade,
-    the scalar path's) costs about 40 us a matrix on a stack, this about 1 us; both are exact to rounding
-    (relative 1e-16), they differ in the last bits."""
+    Van Loan's augmented exponential (:func:`augmented`) of the non-modal plant's step and of the LQG's Gamma(tau)
+    for N rows at once (a matrix's bits do not depend on the stack): about 2-4 us a matrix on a stack, where
+    scipy's expm (Pade, the one experiment's :func:`_expm`) costs about 40 us a matrix on a stack but 15-30 us for
+    one matrix alone, against this one's 90 us. Both are exact to rounding (relative 1e-16); they differ in the
+    last bits."""
     m, k, _ = X.shape
     norm = np.abs(X).sum(axis=1).max(axis=1)  # the 1-norm of each matrix
     with np.errstate(divide="ignore"):

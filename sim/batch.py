@@ -30,7 +30,7 @@ before t_(k+1) and its reported delay be within [0, h) (else the heap's order of
 handling of a report it does not take, is the event engine's).
 
 The maths is the nodes', the very functions the node objects call, written on lanes
-(:mod:`canloop.nodes.lanes`: one experiment's floats there, N experiments' arrays here): the RLS step and the gain
+(:mod:`canloop.lanes`: one experiment's floats there, N experiments' arrays here): the RLS step and the gain
 band (:func:`canloop.nodes.identification.rls_gain`, :func:`~canloop.nodes.identification.rls_correct`,
 :func:`~canloop.nodes.identification.gain_band`), the design's static gain, Sylvester system and polynomials
 (:mod:`canloop.nodes.design`; the N systems solved by one stacked LAPACK call, the kernel the node's design
@@ -380,7 +380,7 @@ class _RstControllers:
             self.lam[i], self.trace_max[i] = rls.forgetting, rls.trace_max
             if loop.u_limit is not None:
                 self.u_limit[i] = loop.u_limit
-        # lane-major (canloop.nodes.lanes): theta (p, N) and P (p, p, N), each lane one contiguous row
+        # lane-major (canloop.lanes): theta (p, N) and P (p, p, N), each lane one contiguous row
         self.theta_lanes = np.ascontiguousarray(np.array(theta0, float).T)
         self.P_lanes = np.ascontiguousarray(np.array(P0, float).transpose(1, 2, 0))
         nb = self._design_size() - n_a
@@ -508,7 +508,7 @@ class _MeasuredControllers(_RstControllers):
 
     def design_model(self) -> np.ndarray:
         from canloop.nodes.compensation import expected_model, moments_of
-        from canloop.nodes.lanes import stack
+        from canloop.lanes import stack
 
         return stack(expected_model(self.theta_lanes, moments_of(self.weight, self.sums), self.degree, self.n_a))
 
@@ -531,15 +531,16 @@ class _LqgControllers:
             if not c.design.reported:
                 raise NotImplementedError("the batch engine's lqg is the reported-delay design")
         self.plant, self.h = first.plant, first.h
-        self.Phi, self.C = designs[0].Phi, designs[0].C  # the rows' common plant and h (_group_key)
-        self.K = np.stack([d.K for d in designs])
-        self.L = np.stack([d.L for d in designs])
+        # on lanes (canloop.lanes): the common plant's Phi and C floats, each row's design lanes of N
+        self.Phi, self.C = designs[0].Phi.tolist(), designs[0].C.tolist()  # the rows' common plant and h (_group_key)
+        self.K = list(np.ascontiguousarray(np.stack([d.K for d in designs]).T))
+        self.L = list(np.ascontiguousarray(np.stack([d.L for d in designs]).T))
         self.M = np.array([d.M for d in designs], float)
-        self.x_ref = np.stack([d.x_ref for d in designs])
+        self.x_ref = list(np.ascontiguousarray(np.stack([d.x_ref for d in designs]).T))
         self.u_ref = np.array([d.u_ref for d in designs], float)
         self.theta_ = np.array(thetas, float)
         self.u_limit = np.array([np.inf if cfg.loop.u_limit is None else cfg.loop.u_limit for cfg in cfgs])
-        self.x = np.zeros((N, self.Phi.shape[0]))
+        self.x = [np.zeros(N) for _ in self.Phi]  # x^(k|k), n lanes
         self.u1, self.u2, self.z = np.zeros(N), np.zeros(N), np.zeros(N)
         self.saturated = np.zeros(N, np.int64)
 
@@ -547,31 +548,29 @@ class _LqgControllers:
         """Gamma_2, Gamma_3 of every reported delay (:func:`canloop.plant.model.fractional_delay_matrices`, by
         :func:`canloop.plant.integrator.expm_stack`); a row with a delay the node would not take (one of a period or
         more, after the frame's rounding) is sent back."""
-        from canloop.plant.integrator import expm_stack
+        from canloop.nodes.lqg import delay_gammas
 
         N, n = reported.shape
         whole = np.floor(reported / self.h + 1e-12)  # fractional_delay_matrices' d: 0 for a delay within the period
         bad = (whole != 0).any(axis=1)
         tau = np.where(whole == 0, reported, 0.0).ravel()
-        A, B, _ = self.plant.state_space
-        nx = A.shape[0]
-        Mx = np.zeros((nx + 1, nx + 1))
-        Mx[:nx, :nx], Mx[:nx, nx] = A, B
-        E_rest = expm_stack(Mx[None, :, :] * (self.h - tau)[:, None, None])  # eq. 16: zoh(A, B, h - tau)
-        E_tau = expm_stack(Mx[None, :, :] * tau[:, None, None])
-        G2 = E_rest[:, :nx, nx]
-        G3 = (E_rest[:, :nx, :nx] @ E_tau[:, :nx, nx, None])[:, :, 0]  # eq. 17
-        self.G2, self.G3 = G2.reshape(N, n, nx), G3.reshape(N, n, nx)
+        G2, G3 = delay_gammas(self.plant, self.h, tau)
+        nx = G2.shape[1]
+        # lanes by sample: self.G2[j] is Gamma_2 of every row's delay j, n lanes of N
+        self.G2 = np.ascontiguousarray(G2.reshape(N, n, nx).transpose(1, 2, 0))
+        self.G3 = np.ascontiguousarray(G3.reshape(N, n, nx).transpose(1, 2, 0))
         return bad
 
     def step(self, k: int, y: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         from canloop.nodes.control_law import limit_batch
-        from canloop.nodes.lqg import lqg_step_batch
+        from canloop.nodes.lqg import lqg_predict, lqg_update
 
-        G2 = None if k == 0 else self.G2[:, k - 1]
-        G3 = None if k == 0 else self.G3[:, k - 1]
-        x_hat, u, err = lqg_step_batch(self.Phi, self.C, self.K, self.L, self.M, self.x_ref, self.u_ref, self.x,
-                                       self.u1, self.u2, self.z, G2, G3, y, r)
+        if k == 0:
+            x_pred = [0.0] * len(self.x)  # the plant at rest before the first sample
+        else:
+            x_pred = lqg_predict(self.Phi, self.x, self.G2[k - 1], self.G3[k - 1], self.u1, self.u2)
+        x_hat, u, err = lqg_update(self.C, self.K, self.L, self.M, self.x_ref, self.u_ref, x_pred, self.u1, self.z,
+                                   y, r)
         u, clipped = limit_batch(u, self.u_limit)
         self.saturated += clipped
         self.z = self.z + self.h * (r - y)

@@ -4,9 +4,10 @@ The verification sweep: 2000 rows drawn (seeded) over every axis the batch engin
 1 to 3, modal and non-modal plants), models 1 and 2, the compensators none, buffered, measured and lqg, the
 paper's delay sequences, families, constants (below and above h), a trace file with delays beyond a period
 (superseded writes), the references, RLS and design settings, u_limit, node timings and bit rates (overruns),
-plant effects and two durations. Every row's ISE, final theta, design model and y sequence must match the event
-engine's within 1e-9 relative (the issue's bound; on this machine they are equal to the bit but the lqg's u, see
-docs/batch.md), and its flags (diverged, overruns, every event count) must be identical.
+plant effects and two durations. Every row's ISE, final theta, design model, u and y sequence must equal the event
+engine's to the bit (both engines call the same lane functions: canloop.lanes, docs/batch.md), but where a matrix
+exponential enters (a non-modal plant's step, the lqg's Gamma(tau): scipy's expm for one matrix, expm_stack for a
+stack), within the issue's 1e-9 relative; and its flags (diverged, overruns, every event count) must be identical.
 """
 
 from __future__ import annotations
@@ -33,7 +34,6 @@ from canloop.sim.sweep import result_of, run_experiment
 
 ROOT = Path(__file__).resolve().parents[1]
 LOOPS = sorted((ROOT / "loops").glob("*.toml"))
-RTOL = 1e-9  # the issue's bound
 
 
 def _verification_configs(n_rows: int, trace_path: Path) -> list[ExperimentConfig]:
@@ -83,12 +83,22 @@ def trace_file(tmp_path_factory) -> Path:
     return path
 
 
-def _rel(a, b) -> float:
+def _same(a, b) -> bool:
+    """Equal to the bit (NaN where the other is NaN)."""
+    return np.array_equal(np.asarray(a, float), np.asarray(b, float), equal_nan=True)
+
+
+def _close(a, b) -> bool:
+    """Within the issue's 1e-9 relative (NaN where the other is NaN)."""
     a, b = np.asarray(a, float), np.asarray(b, float)
     both_nan = np.isnan(a) & np.isnan(b)
-    scale = np.maximum(np.abs(b), 1e-300)
-    diff = np.where(both_nan, 0.0, np.abs(a - b) / scale)
-    return float(np.max(diff)) if diff.size else 0.0
+    diff = np.where(both_nan, 0.0, np.abs(a - b) / np.maximum(np.abs(b), 1e-300))
+    return float(np.max(diff, initial=0.0)) <= 1e-9
+
+
+def _modal(cfg) -> bool:
+    """Whether the plant integrates in modal coordinates (distinct, nonzero poles): no matrix exponential."""
+    return not (cfg.plant.den[-1] == 0.0 or cfg.plant.order == 3)
 
 
 def test_the_verification_sweep_matches_the_event_engine(trace_file):
@@ -96,7 +106,7 @@ def test_the_verification_sweep_matches_the_event_engine(trace_file):
     assert all(covers(cfg) for cfg in configs)
     traces = simulate_batch(configs)
     sent_back = [cfg for cfg, tr in zip(configs, traces) if tr is None]
-    compared = 0
+    compared = exact = 0
     superseded = overruns = saturated = non_modal = 0
     by_compensator: dict[str, int] = {}
     for cfg, tr in zip(configs, traces):
@@ -104,11 +114,16 @@ def test_the_verification_sweep_matches_the_event_engine(trace_file):
             continue
         ev = simulate(cfg)
         where = f"{cfg.plant} model {cfg.model} {cfg.compensator} {cfg.delay} seed {cfg.seed}"
-        assert _rel(tr.ise_sampled, ev.ise) <= RTOL, where
-        assert _rel(tr.theta, ev.theta[-1]) <= RTOL, where
-        assert _rel(tr.y_true, ev.y_true) <= RTOL, where
-        assert _rel(tr.u, ev.u) <= RTOL, where
-        assert _rel(tr.design_theta, ev.design_theta) <= RTOL, where
+        # the same lane functions on both sides: equal to the bit, but where a matrix exponential enters (a
+        # non-modal plant's step, the lqg's Gamma(tau): scipy's expm for one matrix, expm_stack for a stack), to
+        # the issue's bound (docs/batch.md says by how much)
+        same = _same if _modal(cfg) and cfg.compensator != "lqg" else _close
+        exact += same is _same
+        assert same(tr.ise_sampled, ev.ise), where
+        assert same(tr.theta, ev.theta[-1]), where
+        assert same(tr.y_true, ev.y_true), where
+        assert same(tr.u, ev.u), where
+        assert same(tr.design_theta, ev.design_theta), where
         assert np.array_equal(tr.tau_injected, ev.tau_injected), where  # the same draws, to the bit
         assert np.array_equal(np.isnan(tr.t_act), np.isnan(ev.t_act)), where
         assert tr.events == ev.events, where
@@ -122,9 +137,10 @@ def test_the_verification_sweep_matches_the_event_engine(trace_file):
         superseded += tr.events.get("actuator.superseded", 0) > 0
         overruns += tr.events.get("actuator.overrun", 0) > 0
         saturated += tr.events.get("controller.saturated", 0) > 0
-        non_modal += cfg.plant.den[-1] == 0.0 or cfg.plant.order == 3
+        non_modal += not _modal(cfg)
     # the sweep reaches what it is meant to: superseded writes, overruns, saturation; few rows sent back
     assert superseded and overruns and saturated and non_modal
+    assert exact > 0.85 * compared  # most rows are held to the bit
     assert min(by_compensator.get(name, 0) for name in ("none", "buffered", "measured", "lqg")) >= 100
     assert len(sent_back) < 0.05 * len(configs)
     for cfg in sent_back:
@@ -315,32 +331,44 @@ def test_the_measured_compensators_maths_on_lanes_is_the_scalar_maths_to_the_bit
         assert model_b[-1].tolist() == [0.0] * N
 
 
-def test_the_lqg_step_of_a_batch_of_one_is_the_scalar_controllers_to_rounding():
+def test_the_lqg_step_on_lanes_is_each_scalar_controllers_to_the_bit():
+    """N LQG controllers of different delay distributions, each fed its own measurements and reported delays, against
+    lqg_predict and lqg_update on lanes of N with the nodes' Gammas: every x^, u and innovation equal to the bit; the
+    batch engine's Gammas (delay_gammas, all N delays at once) equal the nodes' to rounding."""
     from canloop.busconf.messages import Actuated, Measurement
     from canloop.config.setup import LoopSetup
-    from canloop.nodes.lqg import lqg_step_batch
+    from canloop.nodes.lqg import delay_gammas, lqg_predict, lqg_update
 
-    cfg = ExperimentConfig(compensator="lqg", delay="rd75", seed=3)
-    node = LoopSetup(cfg).controller()
-    d = node.design
+    cfgs = [ExperimentConfig(compensator="lqg", delay=delay, seed=3) for delay in ("rd75", "rd100", "gam", "invgam")]
+    nodes = [LoopSetup(cfg).controller() for cfg in cfgs]
+    designs = [node.design for node in nodes]
+    N, h, d0 = len(nodes), cfgs[0].h, designs[0]
+    lanes = lambda name: list(np.ascontiguousarray(np.stack([getattr(d, name) for d in designs]).T))  # noqa: E731
+    K, L, x_ref = lanes("K"), lanes("L"), lanes("x_ref")
+    M, u_ref = np.array([d.M for d in designs]), np.array([d.u_ref for d in designs])
+    Phi, C = d0.Phi.tolist(), d0.C.tolist()
     rng = np.random.default_rng(4)
-    x, u1, u2, z = np.zeros((1, d.nx)), np.zeros(1), np.zeros(1), np.zeros(1)
+    x, u1, u2, z = [np.zeros(N) for _ in Phi], np.zeros(N), np.zeros(N), np.zeros(N)
     for k in range(40):
-        y, r = float(rng.normal()), 1.0
-        G = None
-        if k:  # the delay of sample k - 1, reported as the node would hear it
-            tau = float(rng.uniform(0, cfg.h))
-            node.on_actuated(Actuated(k - 1, tau, 0))
-            G = node.delays[k - 1]
-        c = node.on_measurement(Measurement(k, y))
-        x_hat, u, err = lqg_step_batch(d.Phi, d.C, d.K[None], d.L[None], np.array([d.M]), d.x_ref[None],
-                                       np.array([d.u_ref]), x, u1, u2, z, None if G is None else G[0][None],
-                                       None if G is None else G[1][None], np.array([y]), np.array([r]))
-        # numpy's dot of one row and the explicit left-to-right sums agree to rounding (module docstring)
-        assert np.allclose(x_hat[0], node.x_filtered, rtol=1e-13, atol=1e-15)
-        assert u[0] == pytest.approx(c.u, rel=1e-13, abs=1e-15) and err[0] == pytest.approx(node.last_error,
-                                                                                           rel=1e-9, abs=1e-14)
-        x, u2, u1, z = x_hat, u1, np.array([c.u]), z + cfg.h * (r - y)
+        y, r = rng.normal(size=N), np.ones(N)
+        if k == 0:
+            x_pred = [0.0] * len(Phi)
+        else:  # the delays of sample k - 1, reported as each node would hear them
+            tau = rng.uniform(0, h, size=N)
+            for node, t in zip(nodes, tau):
+                node.on_actuated(Actuated(k - 1, float(t), 0))
+            # the Gammas the nodes computed (scipy's expm per report); the batch engine's, by expm_stack, to rounding
+            G2 = np.array([node.delays[k - 1][0] for node in nodes])
+            G3 = np.array([node.delays[k - 1][1] for node in nodes])
+            G2_b, G3_b = delay_gammas(cfgs[0].plant, h, tau)
+            np.testing.assert_allclose(G2_b, G2, rtol=1e-12, atol=1e-15)
+            np.testing.assert_allclose(G3_b, G3, rtol=1e-12, atol=1e-15)
+            x_pred = lqg_predict(Phi, x, list(G2.T), list(G3.T), u1, u2)
+        controls = [node.on_measurement(Measurement(k, float(v))) for node, v in zip(nodes, y)]
+        x_hat, u, err = lqg_update(C, K, L, M, x_ref, u_ref, x_pred, u1, z, y, r)
+        for i, (node, c) in enumerate(zip(nodes, controls)):
+            assert [v[i] for v in x_hat] == node.x_filtered and u[i] == c.u and err[i] == node.last_error
+        x, u2, u1, z = x_hat, u1, np.array([c.u for c in controls]), z + h * (r - y)
 
 
 def test_the_reported_delays_are_rounded_as_the_actuated_frame_carries_them():
