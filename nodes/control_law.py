@@ -52,7 +52,7 @@ class ControlLaw:
         return math.copysign(limit, u) if abs(u) > limit else u
 
 
-# -- the maths, on lanes: one experiment's floats or N experiments' arrays (canloop.lanes) ---------------
+# -- the maths, on lanes: one experiment's floats or N experiments' arrays (canloop.lanes) -----------------------------
 
 def rst_law(R, S, T, y_past, u_past, r_past, y, r):
     """u(k) = T r(k) - S y(k) - (R - 1) u(k) (eq. 22 or 23, R monic) on lanes: the coefficients R, S, T and the

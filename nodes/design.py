@@ -285,7 +285,7 @@ class Designer:
         return self.rst
 
 
-# -- the same maths over a stack of N experiments (a leading batch dimension) ------------------------------------
+# -- the same lane functions over a stack of N experiments (canloop.lanes), the N systems in one LAPACK call -----------
 
 def pole_placement_batch(theta: np.ndarray, spec: DesignSpec, n_a: int = 2, b_sum: np.ndarray | None = None):
     """:func:`pole_placement` for N estimates at once, theta (N, n_a + nb): the same lane functions

@@ -168,7 +168,7 @@ class RecursiveLeastSquares:
         return moved
 
 
-# -- the maths, on lanes: one experiment's floats or N experiments' arrays (canloop.lanes) ---------------
+# -- the maths, on lanes: one experiment's floats or N experiments' arrays (canloop.lanes) -----------------------------
 
 def rls_gain(P, phi, forgetting, trace_max):
     """The part of an RLS step (eq. 19's estimator for the regressors of eqs. 20-21) that y(k) does not enter:

@@ -175,7 +175,7 @@ class LQGController:
         self.z = (rest - self.u1) / L[nx + 1]
 
 
-# -- the maths, on lanes: one experiment's floats or N experiments' arrays (canloop.lanes) ---------------
+# -- the maths, on lanes: one experiment's floats or N experiments' arrays (canloop.lanes) -----------------------------
 
 def lqg_predict(Phi, x, G2, G3, u1, u2):
     """Step 1: x^(k|k-1) = Phi x^(k-1|k-1) + Gamma_2 u(k-1) + Gamma_3 u(k-2) on lanes: Phi (n x n floats, the
