@@ -38,7 +38,8 @@ import numpy as np
 
 from canloop import paper
 from canloop.errors import InputError
-from canloop.config.distributions import FAMILIES, check_statistics, family_spec, seeded_rng, solve_truncated_gamma
+from canloop.config.distributions import (FAMILIES, check_statistics, family_spec, seeded_rng, seeded_rngs,
+                                          solve_truncated_gamma)
 
 SPEC_HELP = ("ref, rd75, rd100, norm, gam, invgam, const:SECONDS, file:PATH[#COLUMN] or FAMILY:MEAN,STD "
              f"(seconds; FAMILY one of {', '.join(FAMILIES)})")
@@ -85,7 +86,26 @@ class DelaySequence:
         if self.kind == "file":
             reps = math.ceil(n / len(self.trace))
             return np.tile(np.asarray(self.trace), reps)[:n]
-        rng = _rng(self.name, seed)
+        return self._draw(_rng(self.name, seed), n, h)
+
+    def values_of_seeds(self, n: int, seeds, h: float = paper.H_S) -> np.ndarray:
+        """(len(seeds), n): row i is :meth:`values` (n, seeds[i], h), to the bit, for many seeds at once (a
+        sweep's block): each seed's stream from :func:`canloop.config.distributions.seeded_rngs`, a family's
+        quantiles of every row's uniforms in one call (its quantile functions are elementwise: the same bits), a
+        sequence without a draw (ref, const, file) computed once."""
+        seeds = list(seeds)
+        if self.kind in ("ref", "const", "file"):
+            return np.tile(self.values(n, 0, h), (len(seeds), 1))
+        rngs = seeded_rngs(self.name, seeds)
+        if not rngs:
+            return np.empty((0, n))
+        if self.kind == "family":
+            uniforms = np.stack([rng.random(n) for rng in rngs])
+            return FAMILIES[self.name].draw(uniforms, self.mean_s, self.std_s, h)
+        return np.stack([self._draw(rng, n, h) for rng in rngs])
+
+    def _draw(self, rng: np.random.Generator, n: int, h: float) -> np.ndarray:
+        """tau_0 .. tau_{n-1} of a random sequence (a family's or a named one) from its seeded stream ``rng``."""
         if self.kind == "family":
             return FAMILIES[self.name].draw(rng.random(n), self.mean_s, self.std_s, h)
         scale = h / paper.H_S

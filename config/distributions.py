@@ -43,6 +43,74 @@ def seeded_rng(name: str, seed: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([int(seed), zlib.crc32(name.encode())]))
 
 
+def seeded_rngs(name: str, seeds) -> list[np.random.Generator]:
+    """:func:`seeded_rng` of each seed, the same streams to the bit, for many seeds at once (a sweep's block).
+
+    numpy's SeedSequence hashes each entropy in Python-level steps (15 us a seed, 10 times the draw of a 40 s
+    run); here the hashing of every seed's entropy ``[seed, crc32(name)]`` is done by numpy's uint32 arithmetic
+    over all seeds at once, as :class:`numpy.random.SeedSequence` does it for one (its ``mix_entropy`` and
+    ``generate_state``: Melissa O'Neill's seed_seq, pool of 4 words), and each PCG64 is seeded from its 4 words by
+    numpy itself (1.3 us). A seed of 2**32 or more (more than one entropy word) takes numpy's SeedSequence.
+    tests/test_delays.py holds every stream equal to :func:`seeded_rng`'s."""
+    seeds = [int(seed) for seed in seeds]
+    small = np.array([0 <= seed < 2**32 for seed in seeds], bool)
+    words = _seed_words(np.array([seed if ok else 0 for seed, ok in zip(seeds, small)], np.uint32),
+                        zlib.crc32(name.encode()))
+    return [np.random.Generator(np.random.PCG64(_Words(words[i]))) if small[i] else seeded_rng(name, seed)
+            for i, seed in enumerate(seeds)]
+
+
+_U32 = 0xFFFFFFFF
+
+
+def _seed_words(seeds: np.ndarray, word: int) -> np.ndarray:
+    """``SeedSequence([seed, word]).generate_state(4, np.uint64)`` of each seed (one uint32 word each), (N, 4)."""
+    init_a, mult_a, init_b, mult_b = 0x43B0D7E5, 0x931E8875, 0x8B51F9DD, 0x58F38DED
+    mix_l, mix_r = np.uint32(0xCA01F9DD), np.uint32(0x4973F715)
+    const = [init_a]  # the hash constant runs the same for every seed: a Python int, kept to 32 bits
+
+    def hashmix(value: np.ndarray) -> np.ndarray:
+        value = value ^ np.uint32(const[0])
+        const[0] = (const[0] * mult_a) & _U32
+        value = value * np.uint32(const[0])
+        return value ^ (value >> np.uint32(16))
+
+    def mix(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        result = mix_l * x - mix_r * y
+        return result ^ (result >> np.uint32(16))
+
+    zero = np.zeros_like(seeds)
+    entropy = [seeds, np.full_like(seeds, word)]
+    pool = [hashmix(entropy[i] if i < len(entropy) else zero) for i in range(4)]  # mix_entropy
+    for src in range(4):
+        for dst in range(4):
+            if src != dst:
+                pool[dst] = mix(pool[dst], hashmix(pool[src]))
+    state = np.empty((seeds.size, 8), np.uint32)  # generate_state(4, uint64): 8 words, cycling over the pool
+    hash_b = init_b
+    for i in range(8):
+        value = pool[i % 4] ^ np.uint32(hash_b)
+        hash_b = (hash_b * mult_b) & _U32
+        value = value * np.uint32(hash_b)
+        state[:, i] = value ^ (value >> np.uint32(16))
+    return state.astype("<u4").view("<u8").astype(np.uint64)
+
+
+class _Words(np.random.bit_generator.ISeedSequence):
+    """A seed sequence whose state is already generated (a row of :func:`_seed_words`): what PCG64 asks of it,
+    ``generate_state(4, np.uint64)``, and nothing else."""
+
+    __slots__ = ("words",)
+
+    def __init__(self, words: np.ndarray) -> None:
+        self.words = words
+
+    def generate_state(self, n_words, dtype=np.uint32):
+        if n_words != self.words.size or (dtype is not np.uint64 and np.dtype(dtype) != np.uint64):
+            raise ValueError("this seed sequence holds 4 words of 64 bits (PCG64's state)")
+        return self.words
+
+
 class Unreachable(InputError):
     """The family cannot have this (mean, std) on [0, h)."""
 

@@ -104,6 +104,31 @@ def covers(cfg: ExperimentConfig) -> bool:
     return uncovered(cfg) is None
 
 
+def _uncovered_each(cfgs: list[ExperimentConfig]) -> list[str | None]:
+    """:func:`uncovered` of each row, asked once per distinct set of the groups it reads (the loop, the
+    compensation, the bus, the faults, the supervision: not the model, the delay or the seed). Told apart by
+    identity: a sweep's rows are built from one another and share these objects, so a block of thousands of rows
+    asks a handful of times; rows with equal but distinct objects are asked again, to the same answer."""
+    memo: dict[tuple, str | None] = {}
+    out = []
+    for cfg in cfgs:
+        key = (id(cfg.loop), id(cfg.compensation), id(cfg.bus), id(cfg.faults), id(cfg.supervision))
+        if key not in memo:
+            memo[key] = uncovered(cfg)
+        out.append(memo[key])
+    return out
+
+
+def _distinct(parts: list) -> tuple[list, np.ndarray]:
+    """The distinct objects of ``parts`` by identity, in their first order, and each one's index into them: what
+    the lockstep computes once per distinct group of its rows' configurations (the rows of a sweep share their
+    groups' objects) and spreads to the rows by the index."""
+    first: dict[int, int] = {}
+    index = np.array([first.setdefault(id(part), len(first)) for part in parts], np.intp)
+    uniques = list({id(part): part for part in parts}.values())
+    return uniques, index
+
+
 def run_block(configs: list[ExperimentConfig]) -> list[dict]:
     """The rows of ``configs``, in order: the batch engine's for those it covers (grouped by loop and model, each
     group in lockstep), the event engine's for the rest and for the rows a per-row check sent back. Each row's
@@ -121,11 +146,11 @@ def _run_block(configs: list[ExperimentConfig]) -> list[dict]:
     from canloop.sim.sweep import run_experiment
 
     out: list[dict | None] = [None] * len(configs)
-    covered = [i for i, cfg in enumerate(configs) if covers(cfg)]
+    covered = [i for i, reason in enumerate(_uncovered_each(configs)) if reason is None]
     t0_wall, t0_cpu = time.perf_counter(), time.thread_time()
     results = []
-    for part, traces in _chunks([configs[i] for i in covered], checked=True):  # each chunk reduced to rows at once
-        results += results_of_traces([(covered[j], trace) for j, trace in zip(part, traces) if trace is not None])
+    for part, outcome in _chunks([configs[i] for i in covered], checked=True):  # each chunk reduced to rows at once
+        results += [(covered[part[j]], result) for j, result in outcome.results()]
     wall = (time.perf_counter() - t0_wall) / max(1, len(results))
     cpu = (time.thread_time() - t0_cpu) / max(1, len(results))
     for i, result in results:
@@ -152,11 +177,11 @@ class _Lockstep:
     def __init__(self, configs: list[ExperimentConfig]) -> None:
         self.configs = configs
 
-    def run(self) -> list[BatchTrace | None]:
+    def run(self) -> _Outcome:
         with np.errstate(all="ignore"):  # a diverging row's infinities are found and sent back, not warned about
             return self._run()
 
-    def _run(self) -> list[BatchTrace | None]:
+    def _run(self) -> _Outcome:
         from canloop.busconf.canbus import IFS_BITS, frame_bits
         from canloop.busconf.codec import default_codec
         from canloop.config.setup import LoopSetup
@@ -188,15 +213,15 @@ class _Lockstep:
         # -- every instant, before the loop (no frame's timing depends on a value) ----------------------------
         codec = default_codec()
         meas, ctrl, report = codec.spec("Measurement"), codec.spec("Control"), codec.spec("Actuated")
-        buses = [cfg.bus for cfg in cfgs]
-        bit_s = np.array([1.0 / bus.bitrate_bps for bus in buses])
+        buses, bus_of = _distinct([cfg.bus for cfg in cfgs])  # each bus's numbers once, spread to its rows
+        bit_s = np.array([1.0 / bus.bitrate_bps for bus in buses])[bus_of]
         dur_m = frame_bits(meas.dlc, False, "worst") * bit_s
         dur_c = frame_bits(ctrl.dlc, False, "worst") * bit_s
         dur_r = frame_bits(report.dlc, False, "worst") * bit_s
         ifs = IFS_BITS * bit_s
-        sensor_s = np.array([bus.timing.sensor_s for bus in buses])
-        controller_s = np.array([bus.timing.controller_s for bus in buses])
-        actuator_s = np.array([bus.timing.actuator_s for bus in buses])
+        sensor_s = np.array([bus.timing.sensor_s for bus in buses])[bus_of]
+        controller_s = np.array([bus.timing.controller_s for bus in buses])[bus_of]
+        actuator_s = np.array([bus.timing.actuator_s for bus in buses])[bus_of]
         due = np.where(np.isnan(hold)[:, None], taus, np.maximum(hold[:, None], taus))
         t_due = t_s[None, :] + due
         t_mrx, t_crx = np.empty((N, n)), np.empty((N, n))
@@ -244,26 +269,21 @@ class _Lockstep:
         change[steps, rank, rows_j] = js
 
         # -- the plant side: effects and frame quantisation -----------------------------------------------------
-        fxs = [cfg.faults.effects for cfg in cfgs]
-        noise = np.zeros((N, n))
-        for i, fx in enumerate(fxs):
-            if fx.noise_std:
-                noise[i] = fx.rng().standard_normal(n)
-        bias = np.array([fx.sensor_bias for fx in fxs])
-        noise_std = np.array([fx.noise_std for fx in fxs])
-        qstep = np.array([fx.quantization_step or 0.0 for fx in fxs])
-        sat = np.array([np.inf if fx.saturation_limit is None else fx.saturation_limit for fx in fxs])
-        dead = np.array([np.nan if fx.deadzone_width is None else fx.deadzone_width for fx in fxs])
-        gain = np.array([fx.gain_ratio for fx in fxs])
+        # each distinct PlantEffects once (its noise is seeded by its own seed), spread to its rows
+        fxs, fx_of = _distinct([cfg.faults.effects for cfg in cfgs])
+        noise = np.array([fx.rng().standard_normal(n) if fx.noise_std else np.zeros(n) for fx in fxs])[fx_of]
+        bias = np.array([fx.sensor_bias for fx in fxs])[fx_of]
+        noise_std = np.array([fx.noise_std for fx in fxs])[fx_of]
+        qstep = np.array([fx.quantization_step or 0.0 for fx in fxs])[fx_of]
+        sat = np.array([np.inf if fx.saturation_limit is None else fx.saturation_limit for fx in fxs])[fx_of]
+        dead = np.array([np.nan if fx.deadzone_width is None else fx.deadzone_width for fx in fxs])[fx_of]
+        gain = np.array([fx.gain_ratio for fx in fxs])[fx_of]
         sensing = bool(bias.any() or noise_std.any() or qstep.any())
         actuating = bool(np.isfinite(sat).any() or np.isfinite(dead).any() or (gain != 1.0).any())
         y_range = _float_range(codec, "Measurement", "y")
         u_range = _float_range(codec, "Control", "u")
-        references: dict = {}  # each distinct reference evaluated once
-        for cfg in cfgs:
-            if cfg.loop.reference not in references:
-                references[cfg.loop.reference] = cfg.loop.reference.values(t_s)
-        ref = np.stack([references[cfg.loop.reference] for cfg in cfgs])
+        references, reference_of = _distinct([cfg.loop.reference for cfg in cfgs])  # each evaluated once
+        ref = np.stack([reference.values(t_s) for reference in references])[reference_of]
 
         plant = BatchIntegrator(first.plant, N)
         y_true, u_k, pe = np.empty((N, n)), np.empty((N, n)), np.empty((N, n))
@@ -305,25 +325,78 @@ class _Lockstep:
             (name, flags.sum(axis=1).tolist()) for name, flags in (
                 ("actuator.overrun", overrun), ("actuator.late", late), ("actuator.superseded", superseded),
                 ("actuator.buffer_late", buffer_late))]
-        # the sampled ISE (ise_sampled): e(k)^2 of every row and each window's samples at once (elementwise), then
-        # each row's sum alone, as ise_sampled sums its one row (a sum along the rows of a stack adds in another
-        # order: other bits)
-        squared: dict[tuple, np.ndarray] = {}
+        # the sampled ISE (ise_sampled): e(k)^2 of every row at once (elementwise), then each window's samples
+        # summed along the rows of a C-contiguous stack, which numpy sums with the pairwise summation of the row
+        # alone, as ise_sampled sums its one row (the same bits; e2[:, window] as numpy's indexing lays it out is
+        # not C-contiguous, and numpy then adds down the columns: other bits)
         e2 = (ref - y_true) ** 2
-        for cfg in cfgs:
-            window = cfg.loop.ise_window_s
-            if window not in squared:
-                squared[window] = e2[:, inside_window(t_s, window)]
-        traces: list[BatchTrace | None] = []
+        ise = np.empty(N)
+        by_window: dict[tuple, list[int]] = {}
         for i, cfg in enumerate(cfgs):
-            if send_back[i]:
-                traces.append(None)
+            by_window.setdefault(cfg.loop.ise_window_s, []).append(i)
+        for window, rows in by_window.items():
+            squared = np.ascontiguousarray(e2[rows][:, inside_window(t_s, window)])
+            ise[rows] = h * np.add.reduce(squared, axis=1)
+        return _Outcome(cfgs, t_s, ref, y_true, u_k, taus, t_act, pe, theta_last, design_last, counts, ise,
+                        send_back)
+
+
+@dataclass
+class _Outcome:
+    """What one lockstep computed, every row's sequences as (N, n) arrays (``send_back``: the rows a per-row check
+    sends to the event engine): read as traces (:meth:`traces`) or reduced to a sweep's rows at once
+    (:meth:`results`)."""
+
+    cfgs: list[ExperimentConfig]
+    t: np.ndarray
+    r: np.ndarray
+    y_true: np.ndarray
+    u: np.ndarray
+    tau_injected: np.ndarray
+    t_act: np.ndarray
+    prediction_error: np.ndarray
+    theta: np.ndarray
+    design_theta: np.ndarray
+    counts: list[tuple[str, list[int]]]  # each event's count of every row
+    ise_sampled: np.ndarray
+    send_back: np.ndarray
+
+    def traces(self) -> list[BatchTrace | None]:
+        """Each row's :class:`BatchTrace`, None for a row sent back."""
+        out: list[BatchTrace | None] = []
+        for i, cfg in enumerate(self.cfgs):
+            if self.send_back[i]:
+                out.append(None)
                 continue
-            events = {name: int(c[i]) for name, c in counts if c[i]}
-            traces.append(BatchTrace(cfg, t_s, ref[i], y_true[i], u_k[i], taus[i], t_act[i], pe[i], theta_last[i],
-                                     events, float(h * np.add.reduce(squared[cfg.loop.ise_window_s][i])),
-                                     design_last[i]))
-        return traces
+            events = {name: int(c[i]) for name, c in self.counts if c[i]}
+            out.append(BatchTrace(cfg, self.t, self.r[i], self.y_true[i], self.u[i], self.tau_injected[i],
+                                  self.t_act[i], self.prediction_error[i], self.theta[i], events,
+                                  float(self.ise_sampled[i]), self.design_theta[i]))
+        return out
+
+    def results(self) -> list[tuple[int, dict]]:
+        """(row, its results) of every row not sent back (:func:`canloop.sim.sweep.results_of`, what
+        :meth:`BatchTrace.result` gives for one row), all rows at once; rows of equal event counts share one
+        events dict (so results_of writes its JSON once)."""
+        from canloop.sim.sweep import results_of
+
+        keep = np.flatnonzero(~self.send_back)
+        if not keep.size:
+            return []
+        names = [name for name, _ in self.counts]
+        per_row = list(zip(*(c for _, c in self.counts)))
+        shared: dict[tuple, dict] = {}
+        events = []
+        for i in keep.tolist():
+            key = per_row[i]
+            if key not in shared:
+                shared[key] = {name: c for name, c in zip(names, key) if c}
+            events.append(shared[key])
+        ise = self.ise_sampled[keep]
+        rows = results_of([self.cfgs[i] for i in keep.tolist()], self.t, self.y_true[keep], self.u[keep],
+                          self.t_act[keep] - self.t[None, :], self.tau_injected[keep], self.prediction_error[keep],
+                          self.theta[keep], events, ise, ise)
+        return list(zip(keep.tolist(), rows))
 
 
 class _History:
@@ -626,45 +699,31 @@ class BatchTrace:
                          self.prediction_error, self.theta, self.events, self.ise_sampled, self.ise_sampled)
 
 
-def results_of_traces(traces: list[tuple[int, BatchTrace]]) -> list[tuple[int, dict]]:
-    """(index, the row's results) of each (index, trace), the rows of the same sampling instants reduced together
-    (:func:`canloop.sim.sweep.results_of`)."""
-    from canloop.sim.sweep import results_of
-
-    by_instants: dict[tuple, list[tuple[int, BatchTrace]]] = {}
-    for item in traces:
-        by_instants.setdefault((item[1].t.size, float(item[1].t[-1])), []).append(item)
-    out = []
-    for items in by_instants.values():
-        trs = [tr for _, tr in items]
-        stack = lambda name: np.stack([getattr(tr, name) for tr in trs])  # noqa: E731
-        rows = results_of([tr.config for tr in trs], trs[0].t, stack("y_true"), stack("u"), stack("tau_actual"),
-                          stack("tau_injected"), stack("prediction_error"), [tr.theta for tr in trs],
-                          [tr.events for tr in trs], [tr.ise_sampled for tr in trs], [tr.ise_sampled for tr in trs])
-        out += [(i, row) for (i, _), row in zip(items, rows)]
-    return out
-
-
 def simulate_batch(configs: list[ExperimentConfig]) -> list[BatchTrace | None]:
     """The batch engine's runs of ``configs`` (each covered: :func:`covers`), in order; None for a row a
     per-row check sends back to the event engine (module docstring)."""
     out: list[BatchTrace | None] = [None] * len(configs)
-    for part, traces in _chunks(configs):
-        for i, trace in zip(part, traces):
+    for part, outcome in _chunks(configs):
+        for i, trace in zip(part, outcome.traces()):
             out[i] = trace
     return out
 
 
 def _chunks(configs: list[ExperimentConfig], checked: bool = False):
-    """(row indices, their traces) of each lockstep: rows grouped by :func:`_group_key`, each group in chunks of
-    at most :data:`BLOCK_ROWS` rows and :data:`MAX_ROW_SAMPLES` rows x samples. ``checked``: every row is known
-    to be covered (:func:`covers`), else each is asked."""
+    """(row indices, their :class:`_Outcome`) of each lockstep: rows grouped by :func:`_group_key`, each group in
+    chunks of at most :data:`BLOCK_ROWS` rows and :data:`MAX_ROW_SAMPLES` rows x samples. ``checked``: every row
+    is known to be covered (:func:`covers`), else each is asked."""
+    if not checked:
+        for reason in _uncovered_each(configs):
+            if reason is not None:
+                raise ValueError(f"the batch engine does not cover this configuration: {reason}")
     groups: dict[tuple, list[int]] = {}
+    keys: dict[tuple, tuple] = {}  # _group_key once per distinct (loop, compensation, model): what it reads
     for i, cfg in enumerate(configs):
-        reason = None if checked else uncovered(cfg)
-        if reason is not None:
-            raise ValueError(f"the batch engine does not cover this configuration: {reason}")
-        groups.setdefault(_group_key(cfg), []).append(i)
+        parts = (id(cfg.loop), id(cfg.compensation), cfg.model)
+        if parts not in keys:
+            keys[parts] = _group_key(cfg)
+        groups.setdefault(keys[parts], []).append(i)
     for rows in groups.values():
         chunk = max(1, min(BLOCK_ROWS, MAX_ROW_SAMPLES // configs[rows[0]].n_samples))
         for start in range(0, len(rows), chunk):
@@ -686,35 +745,24 @@ class _Setup:
 
 
 def _family_delays(cfgs: list[ExperimentConfig], n: int, h: float, taus: np.ndarray) -> set[int]:
-    """The delays of the rows of compensator ``none`` (an actuator that neither holds nor reports) into
-    ``taus``, each spec parsed once: a family's (``normal:MEAN,STD``, ...) as each row's own uniforms (its seeded
-    stream, as :meth:`DelaySequence.values` draws them), then each family's quantiles for all its rows at once
-    (scipy's ppf is elementwise: the same bits, one call instead of one per row, which cost 1.6 ms a row); the
-    other specs but traces by :meth:`DelaySequence.values` itself, what :class:`canloop.config.setup.LoopSetup`
-    calls (whose compensator ``none`` prepares nothing else). Returns the rows done; LoopSetup draws the others
-    (a trace file is read by it, row by row, as before)."""
+    """The delays of the rows of compensator ``none`` (an actuator that neither holds nor reports) into ``taus``,
+    each spec parsed once and its rows drawn at once (:meth:`canloop.config.delays.DelaySequence.values_of_seeds`:
+    each row's own seeded stream, the same bits as :class:`canloop.config.setup.LoopSetup`'s draw by
+    :meth:`~canloop.config.delays.DelaySequence.values`, whose compensator ``none`` prepares nothing else; a
+    family's quantiles in one call, which cost 1.6 ms a row one row at a time, and the streams' seeding for all
+    rows at once, 15 us a row one at a time). Returns the rows done; LoopSetup draws the others (a held
+    actuator's d depends on the delays, a measured or lqg node checks them)."""
     from canloop.config.delays import parse_delay
-    from canloop.config.distributions import FAMILIES, seeded_rng
 
+    compensations, compensation_of = _distinct([cfg.compensation for cfg in cfgs])
+    own = [not c.entry.holds and not c.entry.info.reports_actuation for c in compensations]
     by_spec: dict[str, list[int]] = {}
+    for i, (cfg, j) in enumerate(zip(cfgs, compensation_of.tolist())):
+        if own[j]:
+            by_spec.setdefault(cfg.delays.spec, []).append(i)
     done: set[int] = set()
-    parsed: dict[str, object] = {}
-    for i, cfg in enumerate(cfgs):
-        entry = cfg.compensation.entry
-        # a held actuator's d depends on the delays, a measured or lqg node checks them: its LoopSetup draws them
-        if not entry.holds and not entry.info.reports_actuation:
-            if cfg.delay not in parsed:
-                parsed[cfg.delay] = parse_delay(cfg.delay, h=None)
-            seq = parsed[cfg.delay]
-            if seq.kind == "family":
-                by_spec.setdefault(cfg.delay, []).append(i)
-            elif seq.kind != "file":  # LoopSetup's own draw (DelaySequence.values), without the rest of LoopSetup
-                taus[i] = seq.values(n, cfg.seed, h)
-                done.add(i)
     for spec, rows in by_spec.items():
-        seq = parse_delay(spec, h=None)
-        uniforms = np.stack([seeded_rng(seq.name, cfgs[i].seed).random(n) for i in rows])
-        taus[rows] = FAMILIES[seq.name].draw(uniforms, seq.mean_s, seq.std_s, h)
+        taus[rows] = parse_delay(spec, h=None).values_of_seeds(n, [cfgs[i].seed for i in rows], h)
         done.update(rows)
     return done
 

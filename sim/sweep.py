@@ -591,12 +591,19 @@ def result_of(cfg: ExperimentConfig, t, y_true, u_k, tau_actual, tau_injected, p
 
 
 def results_of(cfgs: list[ExperimentConfig], t, y_true, u_k, tau_actual, tau_injected, prediction_error, theta_last,
-               events: list[dict], ise: list[float], ise_sampled: list[float]) -> list[dict]:
+               events: list[dict], ise, ise_sampled) -> list[dict]:
     """:func:`result_of` for N runs of the same sampling instants ``t`` (n,), the sequences (N, n) (``theta_last``:
-    N estimates, of any sizes): one function for
-    both engines' rows. Each statistic is numpy's reduction along a row (the same bits as on that row alone); a row
-    with a gap (a superseded write's NaN delay, a missing sample) takes its own reduction over what it has."""
+    N estimates, of any sizes, or an (N, p) array), ``ise`` and ``ise_sampled`` N numbers: one function for both
+    engines' rows, every column computed for all rows at once.
+
+    Each statistic is numpy's reduction along a row of a C-contiguous stack, which numpy sums with the pairwise
+    summation of the row alone (the same bits as on that row alone: tests/test_sweep.py holds the two equal); a
+    row with a gap (a superseded write's NaN delay, a missing sample, a NaN prediction error) takes its own
+    reduction over what it has. Rows passing the same ``events`` dict (the batch engine's rows of equal counts)
+    share its JSON text."""
     N = len(cfgs)
+    y_true, u_k, tau_actual, tau_injected, prediction_error = (
+        np.ascontiguousarray(a, dtype=float) for a in (y_true, u_k, tau_actual, tau_injected, prediction_error))
     tau_injected_mean = tau_injected.mean(axis=1)
     tau_injected_std = tau_injected.std(axis=1)
     tau_whole = np.isfinite(tau_actual).all(axis=1)
@@ -605,59 +612,64 @@ def results_of(cfgs: list[ExperimentConfig], t, y_true, u_k, tau_actual, tau_inj
     if tau_whole.any():
         tau_mean[tau_whole] = tau_actual[tau_whole].mean(axis=1)
         tau_std[tau_whole] = tau_actual[tau_whole].std(axis=1)
+    for i in np.flatnonzero(~tau_whole):
+        tau = tau_actual[i][np.isfinite(tau_actual[i])]
+        tau_mean[i] = float(np.mean(tau)) if tau.size else math.nan
+        tau_std[i] = float(np.std(tau)) if tau.size else math.nan
     y_finite = np.isfinite(y_true).any(axis=1)
     with np.errstate(invalid="ignore"):
         y_absmax = np.where(y_finite, np.nanmax(np.where(np.isnan(y_true), -np.inf, np.abs(y_true)), axis=1), math.inf)
+    # |u|'s maxima (a maximum is the same whatever the order it is taken in); a row with a gap over what it has
     u_whole = np.isfinite(u_k).all(axis=1)
-    # |u|'s maxima of the rows without a gap at once (a maximum is the same whatever the order it is taken in)
     u_abs = np.abs(u_k)
     u_absmax = u_abs.max(axis=1) if u_k.shape[1] else np.zeros(N)
-    before_max: dict[tuple, np.ndarray | None] = {}
-    out = []
-    windows: dict[tuple, tuple] = {}
-    for i, cfg in enumerate(cfgs):
-        lo, hi = cfg.ise_window_s
-        if (lo, hi) not in windows:
-            windows[(lo, hi)] = ((t >= lo) & (t <= hi), t < lo)
-            before = windows[(lo, hi)][1]
-            before_max[(lo, hi)] = u_abs[:, before].max(axis=1) if before.any() else None
-        inside, before = windows[(lo, hi)]
-        tau = tau_actual[i]
-        if not tau_whole[i]:
-            ok = np.isfinite(tau)
-            tau_mean[i] = float(np.mean(tau[ok])) if ok.any() else math.nan
-            tau_std[i] = float(np.std(tau[ok])) if ok.any() else math.nan
-        pe = prediction_error[i][inside]
-        pe = pe[np.isfinite(pe)]
-        if u_whole[i]:
-            u_max = float(u_absmax[i]) if u_k.shape[1] else 0.0
-            row_before = before_max[(lo, hi)]
-            u_before_max = 0.0 if row_before is None else float(row_before[i])
-        else:
+    u_before_max = np.zeros(N)
+    pe_rms = np.full(N, math.nan)
+    loops = [cfg.loop for cfg in cfgs]
+    amplitude = np.array([abs(loop.reference.amplitude) or 1.0 for loop in loops])
+    by_window: dict[tuple, list[int]] = {}
+    for i, loop in enumerate(loops):
+        by_window.setdefault(loop.ise_window_s, []).append(i)
+    for (lo, hi), rows in by_window.items():
+        inside, before = (t >= lo) & (t <= hi), t < lo
+        rows = np.asarray(rows)
+        if inside.any():
+            pe = np.ascontiguousarray(prediction_error[rows][:, inside])
+            pe_whole = np.isfinite(pe).all(axis=1)
+            if pe_whole.any():
+                pe_rms[rows[pe_whole]] = np.sqrt(np.mean(pe[pe_whole] ** 2, axis=1))
+            for j in np.flatnonzero(~pe_whole):
+                row = pe[j][np.isfinite(pe[j])]
+                pe_rms[rows[j]] = float(np.sqrt(np.mean(row**2))) if row.size else math.nan
+        if before.any():
+            u_before_max[rows] = u_abs[rows][:, before].max(axis=1)
+        for i in rows[~u_whole[rows]]:
             u_row = u_k[i]
             u = u_row[np.isfinite(u_row)]
             u_before = u_row[before & np.isfinite(u_row)]
-            u_max = float(np.max(np.abs(u))) if u.size else 0.0
-            u_before_max = float(np.max(np.abs(u_before))) if u_before.size else 0.0
-        amplitude = abs(cfg.reference.amplitude) or 1.0
-        y_max = float(y_absmax[i])
-        out.append({
-            "ise": float(ise[i]),
-            "ise_sampled": float(ise_sampled[i]),
-            "tau_mean_s": float(tau_mean[i]),
-            "tau_std_s": float(tau_std[i]),
-            "tau_injected_mean_s": float(tau_injected_mean[i]),
-            "tau_injected_std_s": float(tau_injected_std[i]),
-            "overruns": int(events[i].get("actuator.overrun", 0)),
-            "y_absmax": y_max,
-            "u_absmax": u_max,
-            "u_absmax_before_window": u_before_max,
-            "diverged": bool(not math.isfinite(ise[i]) or not y_max <= DIVERGENCE_FACTOR * amplitude),
-            "pe_rms": float(np.sqrt(np.mean(pe**2))) if pe.size else math.nan,
-            "theta": [float(v) for v in theta_last[i]],
-            "events": json.dumps(dict(sorted(events[i].items())), separators=(",", ":")),
-        })
-    return out
+            u_absmax[i] = float(np.max(np.abs(u))) if u.size else 0.0
+            u_before_max[i] = float(np.max(np.abs(u_before))) if u_before.size else 0.0
+    ise = np.asarray(ise, float)
+    diverged = ~np.isfinite(ise) | ~(y_absmax <= DIVERGENCE_FACTOR * amplitude)
+    if isinstance(theta_last, np.ndarray) and theta_last.ndim == 2:
+        thetas = theta_last.astype(float, copy=False).tolist()
+    else:
+        thetas = [np.asarray(theta, float).tolist() for theta in theta_last]
+    texts: dict[int, str] = {}  # id of an events dict -> its JSON (the list keeps every dict alive)
+    for counts in events:
+        if id(counts) not in texts:
+            texts[id(counts)] = json.dumps(dict(sorted(counts.items())), separators=(",", ":"))
+    columns = (ise.tolist(), np.asarray(ise_sampled, float).tolist(), tau_mean.tolist(), tau_std.tolist(),
+               tau_injected_mean.tolist(), tau_injected_std.tolist(),
+               [int(counts.get("actuator.overrun", 0)) for counts in events], y_absmax.tolist(), u_absmax.tolist(),
+               u_before_max.tolist(), diverged.tolist(), pe_rms.tolist(), thetas,
+               [texts[id(counts)] for counts in events])
+    return [dict(zip(_RESULT_KEYS, values)) for values in zip(*columns)]
+
+
+#: what :func:`results_of` gives of :data:`RESULT_COLUMNS`, in its order
+_RESULT_KEYS = ("ise", "ise_sampled", "tau_mean_s", "tau_std_s", "tau_injected_mean_s", "tau_injected_std_s",
+                "overruns", "y_absmax", "u_absmax", "u_absmax_before_window", "diverged", "pe_rms", "theta", "events")
 
 
 def run_batch(configs: list[ExperimentConfig]) -> list[dict]:

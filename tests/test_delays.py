@@ -1,10 +1,13 @@
 """Delay sequences: Table 1's statistics, the shapes of figures 2-4, determinism, and the spec errors."""
 
+import zlib
+
 import numpy as np
 import pytest
 
 from canloop import paper
 from canloop.config.delays import parse_delay
+from canloop.config.distributions import seeded_rngs
 from canloop.errors import InputError
 
 H = paper.H_S
@@ -42,6 +45,32 @@ def test_seeded_and_reproducible_to_the_bit():
     c = parse_delay("invgam").values(500, seed=4)
     assert a.tobytes() == b.tobytes()
     assert not np.array_equal(a, c)
+
+
+def test_the_seeds_of_a_block_seeded_at_once_give_numpys_own_streams():
+    # seeded_rngs hashes every seed's entropy at once; numpy's SeedSequence, one seed at a time, is the reference
+    # (the seeds at the edges of one entropy word, and beyond it, where numpy's own SeedSequence is taken)
+    seeds = [0, 1, 2, 249, 12345, 2**31, 2**32 - 1, 2**32, 2**40 + 7] + list(range(1000, 1300))
+    for name in ["rd75", "rd100", "norm", "gam", "invgam", "uniform", "normal", "gamma", "invgamma"]:
+        for seed, rng in zip(seeds, seeded_rngs(name, seeds)):
+            reference = np.random.default_rng(np.random.SeedSequence([seed, zlib.crc32(name.encode())]))
+            assert rng.random(8).tobytes() == reference.random(8).tobytes(), (name, seed)
+            assert rng.normal(size=3).tobytes() == reference.normal(size=3).tobytes(), (name, seed)
+    assert seeded_rngs("rd100", []) == []
+
+
+def test_many_seeds_at_once_are_each_seeds_sequence_to_the_bit(tmp_path):
+    trace = tmp_path / "trace.txt"
+    trace.write_text("0.1\n0.45\n0.05\n")
+    seeds = [0, 7, 3, 250, 2**32 + 1]
+    for spec in ["ref", "rd75", "rd100", "norm", "gam", "invgam", "const:0.1", f"file:{trace}",
+                 "uniform:0.15,0.05", "normal:0.1,0.03", "gamma:0.2,0.05", "invgamma:0.2,0.05", "normal:0.1,0.0"]:
+        seq = parse_delay(spec)
+        together = seq.values_of_seeds(61, seeds, H)
+        assert together.shape == (len(seeds), 61)
+        for seed, row in zip(seeds, together):
+            assert row.tobytes() == seq.values(61, seed, H).tobytes(), (spec, seed)
+        assert seq.values_of_seeds(61, [], H).shape == (0, 61)
 
 
 

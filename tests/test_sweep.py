@@ -20,7 +20,7 @@ from canloop.config.delays import parse_delay
 from canloop.config.distributions import FAMILIES, Unreachable
 from canloop.sim.engine import Engine
 from canloop.config.experiment import ExperimentConfig, Reference
-from canloop.sim.sweep import MEASURED_COLUMNS, execute, spec_from_document
+from canloop.sim.sweep import MEASURED_COLUMNS, execute, result_of, results_of, spec_from_document
 from canloop.sim.sweepfile import SweepFile, read_config
 
 H = 0.33
@@ -187,6 +187,65 @@ def test_each_rows_text_is_its_own_configurations_canonical_json():
     for r in rows:
         assert r.config_json == settings_json.canonical(r.config.to_json())
         assert r.row_id == r.config.digest(f"canloop {__version__}")
+
+
+def test_a_rows_results_are_the_same_in_a_stack_and_alone_and_as_numpy_reduces_its_row():
+    """results_of reduces N rows at once (the batch engine's blocks); every column of every row must be the value
+    numpy gives for that row alone (the event engine's rows: result_of), to the bit: rows with gaps (a superseded
+    write's NaN delay, a NaN u, NaN prediction errors inside the ISE window, a row without any), a diverging
+    row, two ISE windows and two amplitudes, estimates of two sizes, shared and own events dicts."""
+    rng = np.random.default_rng(17)
+    N, n = 41, 122
+    t = np.arange(n) * H
+    y = rng.normal(0.0, 1.0, (N, n)) * 10.0 ** rng.integers(-3, 2, (N, 1))
+    u = rng.normal(0.0, 3.0, (N, n))
+    tau = rng.uniform(0.0, H, (N, n))
+    tau_in = rng.uniform(0.0, H, (N, n))
+    pe = rng.normal(0.0, 0.1, (N, n))
+    tau[3, [5, 17]] = np.nan
+    tau[4, :] = np.nan
+    u[5, 40] = np.nan
+    u[6, :] = np.nan
+    pe[7, 60:63] = np.nan
+    pe[8, :] = np.nan
+    y[9, 70:] = np.inf
+    y[10, 80:] = np.nan
+    y[11, :] = np.nan
+    loops = [ExperimentConfig(), ExperimentConfig(ise_window_s=(2.0, 30.0), reference=Reference.parse("step:2"))]
+    cfgs = [loops[i % 3 == 0] for i in range(N)]
+    thetas = [rng.normal(size=5 if i % 2 else 4) for i in range(N)]
+    shared = {"actuator.overrun": 2, "controller.saturated": 1}
+    events = [shared if i % 4 else {"actuator.late": i} for i in range(N)]
+    ise = rng.uniform(0.0, 10.0, N)
+    ise[9] = np.inf
+    together = results_of(cfgs, t, y, u, tau, tau_in, pe, thetas, events, list(ise), list(ise))
+    for i, cfg in enumerate(cfgs):
+        alone = result_of(cfg, t, y[i], u[i], tau[i], tau_in[i], pe[i], thetas[i], events[i], ise[i], ise[i])
+        assert list(together[i]) == list(alone)
+        for key, value in alone.items():
+            assert np.asarray(together[i][key]).tobytes() == np.asarray(value).tobytes(), (i, key)
+        # what numpy gives for the row alone, one reduction each
+        lo, hi = cfg.ise_window_s
+        ok_tau, ok_u = np.isfinite(tau[i]), np.isfinite(u[i])
+        window_pe = pe[i][(t >= lo) & (t <= hi)]
+        window_pe = window_pe[np.isfinite(window_pe)]
+        before = u[i][(t < lo) & ok_u]
+        expected = {
+            "tau_mean_s": np.mean(tau[i][ok_tau]) if ok_tau.any() else math.nan,
+            "tau_std_s": np.std(tau[i][ok_tau]) if ok_tau.any() else math.nan,
+            "tau_injected_mean_s": np.mean(tau_in[i]), "tau_injected_std_s": np.std(tau_in[i]),
+            "u_absmax": np.max(np.abs(u[i][ok_u])) if ok_u.any() else 0.0,
+            "u_absmax_before_window": np.max(np.abs(before)) if before.size else 0.0,
+            "pe_rms": np.sqrt(np.mean(window_pe**2)) if window_pe.size else math.nan,
+        }
+        for key, value in expected.items():
+            assert np.float64(together[i][key]).tobytes() == np.float64(value).tobytes(), (i, key)
+        assert together[i]["theta"] == thetas[i].tolist()
+        assert together[i]["events"] == json.dumps(dict(sorted(events[i].items())), separators=(",", ":"))
+        y_max = np.nanmax(np.abs(y[i])) if i != 11 else math.inf
+        assert together[i]["y_absmax"] == y_max, i
+        assert together[i]["diverged"] == (i == 9 or not y_max <= 5.0 * abs(cfg.reference.amplitude)), i
+    assert together[9]["diverged"] and together[11]["diverged"] and not together[10]["diverged"]
 
 
 def test_trace_file_content_is_part_of_the_row_identity(tmp_path):
