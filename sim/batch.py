@@ -430,14 +430,17 @@ class _RstControllers:
         N, first = len(cfgs), cfgs[0]
         self.n_a = n_a = first.plant.order
         self.spec = spec = first.design_spec()
-        init = {}
+        init, keys = {}, {}
         theta0, P0, has_rst0, rst0 = [], [], [], []
         self.low, self.high = np.full(N, np.nan), np.full(N, np.nan)
         self.lam, self.trace_max, self.u_limit = np.empty(N), np.empty(N), np.full(N, np.inf)
         for i, (cfg, setup) in enumerate(zip(cfgs, setups)):
             # what the controller's initial state depends on (ExperimentConfig.controller_settings, the buffer)
             loop = cfg.loop  # the groups, not the flat shorthand (two lookups a name, for every row)
-            key = self._init_key(cfg, setup)
+            parts = (id(cfg.compensation), cfg.model, id(loop), setup.buffer_s)  # what _init_key reads (the rows
+            if parts not in keys:  # of a sweep share the groups' objects: its hashes and reprs once per distinct)
+                keys[parts] = self._init_key(cfg, setup)
+            key = keys[parts]
             if key not in init:
                 init[key] = self._initial(setup.controller())
             th, P, bounds, rst, rls = init[key]
@@ -717,18 +720,51 @@ def _chunks(configs: list[ExperimentConfig], checked: bool = False):
         for reason in _uncovered_each(configs):
             if reason is not None:
                 raise ValueError(f"the batch engine does not cover this configuration: {reason}")
+    for rows in _groups(configs, [None] * len(configs)):
+        chunk = max(1, min(BLOCK_ROWS, MAX_ROW_SAMPLES // configs[rows[0]].n_samples))
+        for part in _near_equal(rows, chunk):
+            yield part, _Lockstep([configs[i] for i in part]).run()
+
+
+def _groups(configs: list[ExperimentConfig], reasons: list[str | None]) -> list[list[int]]:
+    """The row indices of each lockstep group (:func:`_group_key`), in their first row's order; the rows with a
+    reason (:func:`uncovered`) together, as one more group (the event engine's)."""
     groups: dict[tuple, list[int]] = {}
     keys: dict[tuple, tuple] = {}  # _group_key once per distinct (loop, compensation, model): what it reads
-    for i, cfg in enumerate(configs):
+    for i, (cfg, reason) in enumerate(zip(configs, reasons)):
+        if reason is not None:
+            groups.setdefault(("event engine",), []).append(i)
+            continue
         parts = (id(cfg.loop), id(cfg.compensation), cfg.model)
         if parts not in keys:
             keys[parts] = _group_key(cfg)
         groups.setdefault(keys[parts], []).append(i)
-    for rows in groups.values():
-        chunk = max(1, min(BLOCK_ROWS, MAX_ROW_SAMPLES // configs[rows[0]].n_samples))
-        for start in range(0, len(rows), chunk):
-            part = rows[start:start + chunk]
-            yield part, _Lockstep([configs[i] for i in part]).run()
+    return list(groups.values())
+
+
+def _near_equal(rows: list[int], size: int) -> list[list[int]]:
+    """``rows`` in the fewest parts of at most ``size`` rows, of sizes that differ by one at most (no short last
+    part: a lockstep costs about 50 ms whatever its rows, 122 samples of numpy calls)."""
+    count = -(-len(rows) // size)
+    base, extra = divmod(len(rows), max(1, count))
+    out, start = [], 0
+    for p in range(count):
+        end = start + base + (p < extra)
+        out.append(rows[start:end])
+        start = end
+    return out
+
+
+def lockstep_blocks(configs: list[ExperimentConfig], size: int) -> list[list[int]]:
+    """The row indices of ``configs`` as blocks of at most ``size`` rows (each one task of a sweep,
+    :func:`canloop.sim.sweep.run_batch`), each block's rows of one lockstep group (:func:`_group_key`; the event
+    engine's rows apart) and a group's blocks of near-equal size. A lockstep costs about 50 ms whatever its rows
+    (the numpy calls of 122 samples; 2000 rows take 420 ms), so a block cut across two groups, or a group's last
+    few rows in a block of their own, pays it again for a few rows. Groups in their first row's order."""
+    blocks: list[list[int]] = []
+    for rows in _groups(configs, _uncovered_each(configs)):
+        blocks += _near_equal(rows, size)
+    return blocks
 
 
 @dataclass

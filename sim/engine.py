@@ -39,8 +39,9 @@ def batch_size(n: int, workers: int) -> int:
     return max(1, min(MAX_BLOCK_ROWS, math.ceil(n / (4 * max(1, workers)))))
 
 
-#: rows per block in this process (Engine): a sweep interrupted here keeps every block finished before
-INLINE_BLOCK_ROWS = 500
+#: rows per block in this process (Engine): a sweep interrupted here keeps every block finished before (a block of
+#: 2000 rows is about 0.4 s of CPU; 500 rows paid a lockstep's 50 ms, whatever its rows, four times as often)
+INLINE_BLOCK_ROWS = MAX_BLOCK_ROWS
 
 
 def _worker_version() -> str:
@@ -68,15 +69,16 @@ class Engine:
     workers = 1
 
     def run(self, configs: Sequence[ExperimentConfig]) -> Iterator[tuple[int, dict]]:
-        """The batch engine's rows in blocks of :data:`INLINE_BLOCK_ROWS`, then the event engine's one at a time
-        (each yielded as it finishes, so an interrupted sweep keeps all but the row it was computing)."""
-        from canloop.sim.batch import covers
+        """The batch engine's rows in blocks of at most :data:`INLINE_BLOCK_ROWS`, each of one lockstep
+        (:func:`canloop.sim.batch.lockstep_blocks`), then the event engine's one at a time (each yielded as it
+        finishes, so an interrupted sweep keeps all but the row it was computing)."""
+        from canloop.sim.batch import covers, lockstep_blocks
         from canloop.sim.sweep import run_batch
 
         covered = [i for i, cfg in enumerate(configs) if covers(cfg)]
-        for start in range(0, len(covered), INLINE_BLOCK_ROWS):
-            block = covered[start:start + INLINE_BLOCK_ROWS]
-            yield from zip(block, run_batch([configs[i] for i in block]))
+        for block in lockstep_blocks([configs[i] for i in covered], INLINE_BLOCK_ROWS):
+            rows = [covered[j] for j in block]
+            yield from zip(rows, run_batch([configs[i] for i in rows]))
         for i in sorted(set(range(len(configs))) - set(covered)):
             yield i, run_batch([configs[i]])[0]
 
@@ -108,25 +110,26 @@ class DaskEngine(Engine):
 
         from distributed import as_completed
 
+        from canloop.sim.batch import lockstep_blocks
+
         if not configs:
             return
-        size = batch_size(len(configs), self.workers)
-        starts = list(range(0, len(configs), size))
+        # each task's rows one lockstep of the batch engine (or the event engine's rows), near-equal blocks
+        blocks = lockstep_blocks(list(configs), batch_size(len(configs), self.workers))
         tag = os.urandom(6).hex()
-        start_of = {}
+        rows_of = {}
         pending = as_completed(with_results=True)
-        for start in starts:
-            future = self.client.submit(rows_pickled, list(configs[start:start + size]), pure=False,
-                                        key=f"canloop-batch-{tag}-{start}")
-            start_of[future.key] = start
+        for b, rows in enumerate(blocks):
+            future = self.client.submit(rows_pickled, [configs[i] for i in rows], pure=False,
+                                        key=f"canloop-batch-{tag}-{b}")
+            rows_of[future.key] = rows
             self._futures[future.key] = future
             pending.add(future)
         for future, packed in pending:
-            start = start_of.pop(future.key)
+            rows = rows_of.pop(future.key)
             self._futures.pop(future.key, None)
             future.release()
-            for j, row in enumerate(pickle.loads(packed)):
-                yield start + j, row
+            yield from zip(rows, pickle.loads(packed))
 
     def close(self, abort: bool = False) -> None:
         """Close the client (and the local cluster). ``abort`` (an interrupt): this sweep's tasks are cancelled

@@ -148,6 +148,29 @@ def test_a_row_is_the_same_alone_and_in_a_block():
         assert row["engine"] == "batch"
 
 
+def test_a_sweeps_blocks_hold_one_lockstep_each_and_every_row_once():
+    from canloop.sim.batch import _group_key, lockstep_blocks
+
+    # two models (two locksteps), rows of the event engine among them, and a group of 7 rows cut by 3
+    configs = [ExperimentConfig(model=m, delay=d, seed=s) for m in (1, 2) for d in ("rd100", "invgam") for s in range(5)]
+    configs[3] = replace(configs[3], acknowledge=True)
+    configs[14] = replace(configs[14], acknowledge=True)
+    configs += [ExperimentConfig(model=1, seed=s, duration_s=20.0) for s in range(7)]
+    blocks = lockstep_blocks(configs, 3)
+    assert sorted(i for block in blocks for i in block) == list(range(len(configs)))
+    for block in blocks:
+        kinds = {"event" if not covers(configs[i]) else _group_key(configs[i]) for i in block}
+        assert len(kinds) == 1 and 1 <= len(block) <= 3
+    sizes = sorted(len(block) for block in blocks if configs[block[0]].duration_s == 20.0)
+    assert sizes == [2, 2, 3]  # 7 rows in three near-equal blocks, not 3 + 3 + 1
+    # a block is what run_block computes: the rows are the same however they are cut
+    together = run_block(configs)
+    for block in blocks:
+        for i, row in zip(block, run_block([configs[i] for i in block])):
+            assert {k: v for k, v in row.items() if k not in ("wall_s", "cpu_s")} == {
+                k: v for k, v in together[i].items() if k not in ("wall_s", "cpu_s")}
+
+
 def test_every_configuration_field_is_modelled_or_left_to_the_event_engine():
     import dataclasses
 
