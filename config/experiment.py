@@ -452,6 +452,15 @@ class ExperimentConfig:
     def with_(self, **changes) -> "ExperimentConfig":
         return replace(self, **changes)
 
+    def reseeded(self, seed: int) -> "ExperimentConfig":
+        """This configuration with another seed: ``replace(self, seed=seed)``, equal to it field by field, without
+        building and checking the groups again (the seed changes no check; the groups are this one's objects). A
+        sweep's rows are the seeds of each configuration: 2 us a row instead of 12."""
+        other = object.__new__(ExperimentConfig)
+        other.__dict__.update(self.__dict__)
+        object.__setattr__(other, "seed", seed)
+        return other
+
     # -- the one serialisation (canloop.settings_json) ------------------------------------------------------
     def to_json(self) -> dict:
         """Every field, nested settings included, as strict JSON, with ``version`` (:data:`CONFIG_VERSION`).

@@ -128,28 +128,23 @@ class SweepSpec:
             for spec, seeds in delays + tuple((d, self.seeds) for d in self.delays):
                 seq = sequences[spec]
                 mean_s, std_s = seq.nominal_statistics(cfg.h)
-                template = _seed_template(replace(cfg, delay=spec, seed=_SEED_MARK))
+                spec_cfg = replace(cfg, delay=spec)  # each seed's row is this one reseeded (its groups shared)
+                template = _seed_template(spec_cfg.reseeded(_SEED_MARK))
+                spec_labels = {"model": spec_cfg.model, "reference": spec_cfg.loop.reference.spec, **labels,
+                               "delay": spec, "delay_family": seq.name, "delay_mean_s": mean_s,
+                               "delay_std_s": std_s}
+                salt = ROW_SALT + trace_salt[spec]
                 for seed in seeds:
-                    row_cfg = replace(cfg, delay=spec, seed=seed)
+                    row_cfg = spec_cfg.reseeded(seed)
                     # = settings_json.canonical(row_cfg.to_json()): the text differs from the template in the seed
                     config_json = (settings_json.canonical(row_cfg.to_json()) if template is None
                                    else template.replace(_SEED_TEXT, f'"seed":{seed}'))
                     # = row_cfg.digest(salt), from the text the row keeps anyway
-                    row_id = settings_json.digest_of_canonical(config_json, ROW_SALT + trace_salt[spec])
+                    row_id = settings_json.digest_of_canonical(config_json, salt)
                     if row_id in seen:
                         continue
                     seen.add(row_id)
-                    row_labels = {
-                        "model": row_cfg.model,
-                        "reference": row_cfg.reference.spec,
-                        **labels,
-                        "delay": spec,
-                        "delay_family": seq.name,
-                        "delay_mean_s": mean_s,
-                        "delay_std_s": std_s,
-                        "seed": seed,
-                    }
-                    out.append(Experiment(row_id, row_cfg, row_labels, config_json))
+                    out.append(Experiment(row_id, row_cfg, {**spec_labels, "seed": seed}, config_json))
         return out
 
 

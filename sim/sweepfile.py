@@ -184,8 +184,11 @@ class SweepFile:
         wanted_set = set(order)
         others = [i for r, i in first.items() if r not in wanted_set]
         parts = self._part_paths()
-        if parts or len(first) != len(ids) or wanted + others != list(range(len(ids))):
-            merged = table.take(pa.array(wanted + others, pa.int64()))
+        in_order = len(first) == len(ids) and wanted + others == list(range(len(ids)))
+        if parts or not in_order:
+            # (the rows already in order, as one process's journal of a sweep in order has them, are not copied:
+            # a take of 10 000 rows of their configurations' text costs 70 ms)
+            merged = table if in_order else table.take(pa.array(wanted + others, pa.int64()))
             merged = merged.replace_schema_metadata(_table([{"row_id": ""}]).schema.metadata)
             _write_atomic(merged, self.path)
             for part in parts:

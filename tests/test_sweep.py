@@ -189,6 +189,22 @@ def test_each_rows_text_is_its_own_configurations_canonical_json():
         assert r.row_id == r.config.digest(f"canloop {__version__}")
 
 
+def test_a_reseeded_configuration_is_the_configuration_replaced_with_that_seed():
+    from dataclasses import replace
+
+    from canloop.config.experiment import BusFaults
+
+    cfg = ExperimentConfig(model=1, delay="normal:0.1,0.02", compensator="buffered", buffer_s=0.2, seed=3,
+                           bus_faults=BusFaults(loss=0.1, seed=5))
+    for seed in (0, 3, 4_000_000_123):
+        again = cfg.reseeded(seed)
+        assert again == replace(cfg, seed=seed) and repr(again) == repr(replace(cfg, seed=seed))
+        assert again.seed == seed and cfg.seed == 3  # the original is left as it was
+        assert again.to_json() == replace(cfg, seed=seed).to_json()
+        assert again.digest("salt") == replace(cfg, seed=seed).digest("salt")
+    assert cfg.reseeded(9).loop is cfg.loop  # the groups shared, not rebuilt
+
+
 def test_a_rows_results_are_the_same_in_a_stack_and_alone_and_as_numpy_reduces_its_row():
     """results_of reduces N rows at once (the batch engine's blocks); every column of every row must be the value
     numpy gives for that row alone (the event engine's rows: result_of), to the bit: rows with gaps (a superseded
