@@ -257,16 +257,22 @@ class _Lockstep:
             send_back |= bad
             send_back |= controller.take_reports(reported)
         # the input changes before each sample: slot s of step k holds the s-th sample j written in [t_(k-1), t_k)
-        step_of = np.searchsorted(t_s, t_apply.ravel(), side="right").reshape(N, n)
-        rows_j, js = np.nonzero(effective & (step_of < n))
-        steps = step_of[rows_j, js]
-        new_group = np.ones(rows_j.size, bool)
-        new_group[1:] = (rows_j[1:] != rows_j[:-1]) | (steps[1:] != steps[:-1])
-        starts = np.flatnonzero(new_group)
-        rank = np.arange(rows_j.size) - np.repeat(starts, np.diff(np.append(starts, rows_j.size)))
-        slots = int(rank.max()) + 1 if rank.size else 0
-        change = np.full((n, slots, N), -1, np.intp)
-        change[steps, rank, rows_j] = js
+        if (t_apply[:, :-1] < t_s[None, 1:]).all() and (t_apply >= t_s[None, :]).all():
+            # every row's u(j) written within [t_j, t_(j+1)) (so none superseded): step k's one write is u(k - 1),
+            # what the general case below finds, without its sorting and scattering (5 us a row)
+            slots = int(n > 1)
+            change = np.broadcast_to((np.arange(n) - 1)[:, None, None], (n, 1, N))
+        else:
+            step_of = np.searchsorted(t_s, t_apply.ravel(), side="right").reshape(N, n)
+            rows_j, js = np.nonzero(effective & (step_of < n))
+            steps = step_of[rows_j, js]
+            new_group = np.ones(rows_j.size, bool)
+            new_group[1:] = (rows_j[1:] != rows_j[:-1]) | (steps[1:] != steps[:-1])
+            starts = np.flatnonzero(new_group)
+            rank = np.arange(rows_j.size) - np.repeat(starts, np.diff(np.append(starts, rows_j.size)))
+            slots = int(rank.max()) + 1 if rank.size else 0
+            change = np.full((n, slots, N), -1, np.intp)
+            change[steps, rank, rows_j] = js
 
         # -- the plant side: effects and frame quantisation -----------------------------------------------------
         # each distinct PlantEffects once (its noise is seeded by its own seed), spread to its rows
