@@ -736,15 +736,16 @@ def _groups(configs: list[ExperimentConfig], reasons: list[str | None]) -> list[
     """The row indices of each lockstep group (:func:`_group_key`), in their first row's order; the rows with a
     reason (:func:`uncovered`) together, as one more group (the event engine's)."""
     groups: dict[tuple, list[int]] = {}
-    keys: dict[tuple, tuple] = {}  # _group_key once per distinct (loop, compensation, model): what it reads
+    of_parts: dict[tuple, list[int]] = {}  # _group_key (and its hash) once per distinct (loop, compensation, model)
     for i, (cfg, reason) in enumerate(zip(configs, reasons)):
         if reason is not None:
             groups.setdefault(("event engine",), []).append(i)
             continue
         parts = (id(cfg.loop), id(cfg.compensation), cfg.model)
-        if parts not in keys:
-            keys[parts] = _group_key(cfg)
-        groups.setdefault(keys[parts], []).append(i)
+        rows = of_parts.get(parts)
+        if rows is None:
+            rows = of_parts[parts] = groups.setdefault(_group_key(cfg), [])
+        rows.append(i)
     return list(groups.values())
 
 
