@@ -120,9 +120,14 @@ def _decode_beam(ctx: Context, w, p_imp, energy, r0, sigma2, rate, use, beam: in
         nb = b.size
         if nb:
             m1 = m + nb
-            np.subtract(R[b, k + 1:], delta[b, None] * p_imp[None, 1:n - k], out=R[m:m1, k + 1:])
-            held[m:m1] = held[b]
-            cost[m:m1] = cost[b] + prior
+            if nb == m:  # every sequence branches (in closed loop, mostly): its rows as they are, not gathered
+                np.subtract(R[:m, k + 1:], delta[:, None] * p_imp[None, 1:n - k], out=R[m:m1, k + 1:])
+                held[m:m1] = held[:m]
+                np.add(cost[:m], prior, out=cost[m:m1])
+            else:
+                np.subtract(R[b, k + 1:], delta[b, None] * p_imp[None, 1:n - k], out=R[m:m1, k + 1:])
+                held[m:m1] = held[b]
+                np.add(cost[b], prior, out=cost[m:m1])
             m0, m = m, m1
             held[:m0] = w[k]
         else:
@@ -132,7 +137,7 @@ def _decode_beam(ctx: Context, w, p_imp, energy, r0, sigma2, rate, use, beam: in
         if nb:
             keep = None
             if m > beam:
-                keep = np.argpartition(cost[:m], beam - 1)[:beam]
+                keep = cost[:m].argpartition(beam - 1)[:beam]
                 R[:beam, k + 1:] = R[keep, k + 1:]
                 held[:beam], cost[:beam] = held[keep], cost[keep]
                 m = beam
@@ -192,35 +197,57 @@ def _reconsider(w, p_imp, energy, r, lost, sigma2, cost, use, sweeps: int = 4, b
         codes = bits[:1 << size, :size].astype(bool)
         assignments[size] = (codes, ~codes.T, codes.sum(axis=1))
 
-    def visible(k) -> bool:
-        dw = w[k] - wk[k - 1]
-        return dw != 0.0 and dw * dw * energy > 9 * sigma2
+    def visible_all() -> np.ndarray:
+        """Whether each update k in 1 .. n - 2 shows (its change from the input held before it, squared times the
+        pulse response's energy, above 9 sigma^2), all at once."""
+        dw = w[1:n - 1] - wk[:n - 2]
+        return (dw != 0.0) & (dw * dw * energy > 9 * sigma2)
+
+    # whether use holds every sample of [i0, i1): the count of samples it leaves out, cumulated
+    left_out = np.concatenate([[0], np.cumsum(~use)]).tolist()
+
+    sources: dict[tuple, np.ndarray] = {}
+
+    def held_rows(block, b0, stop) -> np.ndarray:
+        """[i, a]: which input sample b0 + i holds under assignment a, as a row of ``inputs`` (0: the one held
+        before the block, j: update b0 + j - 1's), the last update applied up to it; the same for every block of
+        the same shape (its decisions' places, the losses decided among [b0, stop))."""
+        key = (tuple(k - b0 for k in block), tuple(lost_list[b0:stop]))
+        rows = sources.get(key)
+        if rows is None:
+            codes, applied_codes, _ = assignments[len(block)]
+            applied = np.repeat(~np.array(key[1], bool)[:, None], codes.shape[0], axis=1)
+            applied[list(key[0]), :] = applied_codes
+            rows = sources[key] = np.maximum.accumulate(
+                np.where(applied, np.arange(1, stop - b0 + 1)[:, None], 0), axis=0)
+        return rows
 
     def best_assignment(block):
         """The best lost/applied assignment of the block's decisions, its change of the objective, what applying
         it changes, and the samples [lo, hi) the answer was read from."""
         b0 = block[0]
         stop = block[-1] + 1
-        while stop < n and lost[stop]:
+        while stop < n and lost_list[stop]:
             stop += 1
-        codes, applied_codes, n_lost = assignments[len(block)]
+        codes, _, n_lost = assignments[len(block)]
         last = b0 - 1  # the last update applied before the block (-1: none)
-        while last >= 0 and lost[last]:
+        while last >= 0 and lost_list[last]:
             last -= 1
-        # applied[i, a]: update b0 + i applied under assignment a; the input then holds the last one applied
-        applied = np.repeat(~lost[b0:stop, None], codes.shape[0], axis=1)
-        applied[np.asarray(block) - b0, :] = applied_codes
-        idx = np.where(applied, np.arange(b0, stop)[:, None], last)
-        src = np.maximum.accumulate(idx, axis=0)
-        held = np.where(src >= 0, w[np.maximum(src, 0)], 0.0)
+        inputs = np.empty(stop - b0 + 1)  # the input held before the block, then each update's
+        inputs[0] = w[last] if last >= 0 else 0.0
+        inputs[1:] = w[b0:stop]
+        held = inputs[held_rows(block, b0, stop)]
         dW = held - wk[b0:stop, None]
         i1 = min(n, stop + span)
         dY = response(i1 - b0, stop - b0) @ dW
-        seg, um = r[b0:i1, None], use[b0:i1, None]
-        drop = np.sum(np.where(um, 2 * seg * dY - dY * dY, 0.0), axis=0)
-        extra = n_lost - lost[block].sum()
+        seg = r[b0:i1, None]
+        gain = 2 * seg * dY - dY * dY
+        if left_out[i1] != left_out[b0]:  # samples the objective leaves out (a fold held out) count 0
+            gain = np.where(use[b0:i1, None], gain, 0.0)
+        drop = gain.sum(axis=0)
+        extra = n_lost - sum(lost_list[k] for k in block)
         change = (-drop + cost * extra) / (2 * sigma2)
-        a = int(np.argmin(change))
+        a = int(change.argmin())
         read = (max(last, 0), max(i1, stop + 1))
         return change[a], codes[a], dY[:, a], held[:, a], (b0, stop, i1), read
 
@@ -235,7 +262,8 @@ def _reconsider(w, p_imp, energy, r, lost, sigma2, cost, use, sweeps: int = 4, b
 
     for _ in range(sweeps):
         changed = False
-        seen = [k for k in range(1, n - 1) if lost[k] or visible(k)]
+        lost_list = lost.tolist()
+        seen = (np.flatnonzero(lost[1:n - 1] | visible_all()) + 1).tolist()
         for start in range(len(seen)):
             block = seen[start:start + block_size]
             key = tuple(block)
@@ -244,6 +272,7 @@ def _reconsider(w, p_imp, energy, r, lost, sigma2, cost, use, sweeps: int = 4, b
             change, code, dy, held, (b0, stop, i1), read = best_assignment(block)
             if change < -1e-9:
                 lost[block] = code
+                lost_list = lost.tolist()
                 wk[b0:stop] = held
                 r[b0:i1] -= dy
                 taken.append((b0, i1))
@@ -253,8 +282,7 @@ def _reconsider(w, p_imp, energy, r, lost, sigma2, cost, use, sweeps: int = 4, b
         if not changed:
             break
     opportunities = np.zeros(n, bool)
-    for k in range(1, n - 1):
-        opportunities[k] = visible(k)
+    opportunities[1:n - 1] = visible_all()
     return lost, opportunities
 
 
