@@ -305,6 +305,14 @@ class LoopExperiment:
             return None
         return rule_value(rep)
 
+    def cause_reports(self, requests) -> list[dict]:
+        """:meth:`cause_report` of each (cause, estimate, interval, beside) of ``requests``, their experiments
+        simulated first in one call of :meth:`prefetch` (the batch engine's rows of all of them in one lockstep,
+        rather than one per cause, each too few rows for it)."""
+        requests = list(requests)
+        self.prefetch([run for req in requests for run in self._range_runs(*req)])
+        return [self.cause_report(*req) for req in requests]
+
     def cause_report(self, cause: str, estimate: dict, interval: dict, beside: dict) -> dict:
         """Both directions of a cause's ISE change, each with the range its estimate's 95 % interval gives (each
         parameter at its interval's ends, the others at their estimates): ``adding`` (to the nominal loop),

@@ -237,14 +237,19 @@ def _loop_ise(sel, causes, minor, est_all, nuisance) -> None:
     exp = sel.experiment
     full = {r["cause"]: r["estimate"] for r in causes}
     full.update({c: est_all[c] for c in nuisance if c in est_all})
-    for entry in list(causes) + list(minor.values()):
-        c = entry["cause"]
-        if exp is None:
+    entries = list(causes) + list(minor.values())
+    if exp is None:
+        for entry in entries:
             entry["loop_ise"] = {"available": False, "reason": "not computed (--no-control-gain)"}
-            continue
+        return
+    requests = []
+    for entry in entries:
+        c = entry["cause"]
         beside = {d: e for d, e in full.items()
                   if d != c and not any({c, d} <= ex for ex in EXCLUSIVE)}
-        entry["loop_ise"] = rep = exp.cause_report(c, entry["estimate"], entry.get("interval") or {}, beside)
+        requests.append((c, entry["estimate"], entry.get("interval") or {}, beside))
+    for entry, rep in zip(entries, exp.cause_reports(requests)):
+        entry["loop_ise"] = rep
         entry["ise_change_pct"] = rep.get("change_pct") if rep["available"] else None
         entry["ise_rule_pct"] = rep.get("rule_pct") if rep["available"] else None
 
