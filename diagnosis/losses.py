@@ -210,13 +210,16 @@ def _reconsider(w, p_imp, energy, r, lost, sigma2, cost, use, sweeps: int = 4, b
 
     def held_rows(block, b0, stop) -> np.ndarray:
         """[i, a]: which input sample b0 + i holds under assignment a, as a row of ``inputs`` (0: the one held
-        before the block, j: update b0 + j - 1's), the last update applied up to it; the same for every block of
-        the same shape (its decisions' places, the losses decided among [b0, stop))."""
-        key = (tuple(k - b0 for k in block), tuple(lost_list[b0:stop]))
+        before the block, j: update b0 + j - 1's), the last update applied up to it. The same for every block of
+        the same shape, its decisions' places and ``stop``: the updates between them are applied (every lost one
+        is a candidate, and only candidates change), those after the last up to ``stop`` lost (``stop``'s
+        definition)."""
+        key = (tuple(k - b0 for k in block), stop - b0)
         rows = sources.get(key)
         if rows is None:
             codes, applied_codes, _ = assignments[len(block)]
-            applied = np.repeat(~np.array(key[1], bool)[:, None], codes.shape[0], axis=1)
+            applied = np.zeros((key[1], codes.shape[0]), bool)
+            applied[:key[0][-1]] = True
             applied[list(key[0]), :] = applied_codes
             rows = sources[key] = np.maximum.accumulate(
                 np.where(applied, np.arange(1, stop - b0 + 1)[:, None], 0), axis=0)
