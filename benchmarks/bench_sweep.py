@@ -326,25 +326,32 @@ def main() -> int:
           f"experiments/s ({load()})")
 
     if not args.skip_sweep:
-        with tempfile.TemporaryDirectory() as tmp:
-            out = Path(tmp) / "bench.parquet"
-            t_sweep, cpu_sweep, text = timed_command_cpu(["sweep", args.spec, "--out", str(out), "--json"])
-            doc = json.loads(text)
-            n = doc["computed"]
-            print(f"canloop sweep {Path(args.spec).name}: {n} experiments in {t_sweep:.2f} s = {n / t_sweep:.0f} "
-                  f"experiments/s with start-up ({doc['wall_s']:.2f} s and {doc['experiments_per_s']:.0f}/s inside "
-                  f"the engine; {cpu_sweep:.2f} s CPU of the command and the processes it waited for, the cluster's "
-                  f"workers not among them; {doc['engine']}; {load()})")
-            import pyarrow.parquet as pq
+        cores = os.cpu_count() or 1
+        # the default (this process or a local cluster, by sim/engine.py: local_cluster_pays), then a cluster of
+        # every core asked for (--workers): the engine's throughput on the cores
+        for label, extra in (("default", []), (f"--workers {cores}", ["--workers", str(cores)])):
+            with tempfile.TemporaryDirectory() as tmp:
+                out = Path(tmp) / "bench.parquet"
+                t_sweep, cpu_sweep, text = timed_command_cpu(["sweep", args.spec, "--out", str(out), "--json",
+                                                              *extra])
+                doc = json.loads(text)
+                n = doc["computed"]
+                print(f"canloop sweep {Path(args.spec).name} ({label}): {n} experiments in {t_sweep:.2f} s = "
+                      f"{n / t_sweep:.0f} experiments/s with start-up ({doc['wall_s']:.2f} s and "
+                      f"{doc['experiments_per_s']:.0f}/s inside the engine; {cpu_sweep:.2f} s CPU of the command and "
+                      f"the processes it waited for, a cluster's workers not among them; {doc['engine']}; {load()})")
+                import pyarrow.parquet as pq
 
-            cols = pq.read_table(out, columns=["wall_s", "cpu_s"])
-            cpu = cols.column("cpu_s").to_pylist()
-            wall = cols.column("wall_s").to_pylist()
-            mean_cpu = sum(cpu) / len(cpu)
-            print(f"  in the workers: {1000 * mean_cpu:.2f} ms CPU per experiment (wall {1000 * statistics.median(wall):.2f} "
-                  f"ms median); on {os.cpu_count()} idle cores that is {os.cpu_count() / mean_cpu:.0f} experiments/s")
-            t_again, text = timed_command(["sweep", args.spec, "--out", str(out), "--json"])
-            print(f"the same sweep again (all {json.loads(text)['reused']} rows in the file): {t_again:.2f} s")
+                cols = pq.read_table(out, columns=["wall_s", "cpu_s"])
+                cpu = cols.column("cpu_s").to_pylist()
+                wall = cols.column("wall_s").to_pylist()
+                mean_cpu = sum(cpu) / len(cpu)
+                print(f"  in its process(es): {1000 * mean_cpu:.2f} ms CPU per experiment (wall "
+                      f"{1000 * statistics.median(wall):.2f} ms median); on {cores} idle cores that is "
+                      f"{cores / mean_cpu:.0f} experiments/s")
+                if not extra:
+                    t_again, text = timed_command(["sweep", args.spec, "--out", str(out), "--json"])
+                    print(f"the same sweep again (all {json.loads(text)['reused']} rows in the file): {t_again:.2f} s")
         if args.phases:
             print_phases(args.spec)
 

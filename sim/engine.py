@@ -177,10 +177,14 @@ def _accepts_n_workers(client) -> bool:
     return "n_workers" in inspect.signature(client.scheduler_info).parameters
 
 
-#: CPU per experiment of 122 samples, measured (docs/batch.md): the batch engine's in a block, the event engine's
-BATCH_CPU_S, EVENT_CPU_S = 0.0005, 0.010
-#: work below which a local cluster costs more than it saves (its start and close take about 2 s)
-LOCAL_CLUSTER_WORTH_S = 2.0
+#: CPU per experiment of 122 samples, measured on two quiet cores (docs/benchmarks.md, seventh pass): the batch
+#: engine's in a block of 2000 rows (229 us; 270 us in a cluster's workers), the event engine's (13-19 ms)
+BATCH_CPU_S, EVENT_CPU_S = 0.00025, 0.015
+#: what a local cluster costs in wall time besides its rows: its start (the fork server's imports, the workers'
+#: start), the rows' trips to and from the workers and its close. Measured on two quiet cores: bench.toml's 10 004
+#: rows took 5.05 s on the cluster and 4.59 s in one process (medians of five alternations), whose rows take 2.29 s
+#: of CPU there and 2.7 s in the workers: 5.05 - (4.59 - 2.29) - 2.7 / 2 = 1.4 s
+LOCAL_CLUSTER_COST_S = 1.4
 
 
 def estimated_cpu_s(configs: Sequence[ExperimentConfig]) -> float:
@@ -191,16 +195,24 @@ def estimated_cpu_s(configs: Sequence[ExperimentConfig]) -> float:
     return sum((BATCH_CPU_S if covers(cfg) else EVENT_CPU_S) * cfg.n_samples / 122 for cfg in configs)
 
 
+def local_cluster_pays(cpu_s: float, workers: int) -> bool:
+    """Whether rows of ``cpu_s`` seconds of CPU finish sooner on a local cluster of ``workers`` processes than in
+    this one: cpu_s / workers + :data:`LOCAL_CLUSTER_COST_S` < cpu_s, i.e. cpu_s > C w / (w - 1) (2.8 s on two
+    cores, 1.6 s on eight)."""
+    return workers > 1 and cpu_s > LOCAL_CLUSTER_COST_S * workers / (workers - 1)
+
+
 def open_engine(scheduler: str | None = None, workers: int | None = None, n_experiments: int | None = None,
                 configs: Sequence[ExperimentConfig] | None = None) -> Engine:
     """The engine for ``scheduler`` (None: a local cluster of ``workers`` processes, default all cores; "inline":
     this process). A local sweep of fewer than 8 experiments, or one worker, runs in this process; so does one
-    whose ``configs`` (when given, and ``workers`` not) take less CPU than a cluster's start and close
-    (:data:`LOCAL_CLUSTER_WORTH_S`, :func:`estimated_cpu_s`)."""
+    whose ``configs`` (when given, and ``workers`` not) would not finish sooner on a cluster of every core
+    (:func:`local_cluster_pays`, :func:`estimated_cpu_s`)."""
     if scheduler == "inline":
         return Engine()
     if scheduler is None:
-        small = workers is None and configs is not None and estimated_cpu_s(configs) < LOCAL_CLUSTER_WORTH_S
+        small = (workers is None and configs is not None
+                 and not local_cluster_pays(estimated_cpu_s(configs), os.cpu_count() or 1))
         workers = workers or os.cpu_count() or 1
         if workers == 1 or (n_experiments is not None and n_experiments < 8) or small:
             return Engine()
@@ -243,7 +255,7 @@ def start_fork_server_for(n_experiments: int, n_samples: int, workers: int | Non
     engine's (a lower bound: a sweep this says no to may still get a cluster, its server started then)."""
     processes = workers or os.cpu_count() or 1
     cpu_s = n_experiments * BATCH_CPU_S * n_samples / 122
-    if processes > 1 and n_experiments >= 8 and (workers is not None or cpu_s >= LOCAL_CLUSTER_WORTH_S):
+    if processes > 1 and n_experiments >= 8 and (workers is not None or local_cluster_pays(cpu_s, processes)):
         start_fork_server()
 
 

@@ -165,6 +165,26 @@ def test_size_counts_the_rows_without_listing_them():
     assert no_ref.size() == 2 == len(no_ref.experiments())
 
 
+def test_a_local_cluster_runs_only_where_it_finishes_sooner(monkeypatch):
+    """The rule of sim/engine.py: rows of W s of CPU go to a local cluster of w processes when W / w plus the
+    cluster's own cost C is less than W; else they run in this process (the same rows, the same bits)."""
+    from canloop.sim import engine
+
+    C = engine.LOCAL_CLUSTER_COST_S
+    for w in (2, 4, 8):
+        bound = C * w / (w - 1)
+        assert not engine.local_cluster_pays(0.99 * bound, w) and engine.local_cluster_pays(1.01 * bound, w)
+        # just past the bound the cluster's wall (W / w + C) is below this process's (W)
+        assert 1.01 * bound / w + C < 1.01 * bound
+    assert not engine.local_cluster_pays(1e6, 1)
+    # a sweep of bench.toml's size on two cores runs in this process; the same on eight cores on a cluster
+    configs = [ExperimentConfig(seed=s) for s in range(10_000)]
+    cpu_s = engine.estimated_cpu_s(configs)
+    assert engine.local_cluster_pays(cpu_s, 8) and not engine.local_cluster_pays(cpu_s, 2)
+    monkeypatch.setattr(engine.os, "cpu_count", lambda: 2)
+    assert type(engine.open_engine(configs=configs, n_experiments=len(configs))) is Engine
+
+
 def test_row_id_is_the_configuration_digest_salted_with_the_version():
     rows = spec_from_document(SMALL).experiments()
     # ref (one seed) + rd100 and two normal cells x 3 seeds, for each model
