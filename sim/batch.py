@@ -36,10 +36,12 @@ band (:func:`canloop.nodes.identification.rls_gain`, :func:`~canloop.nodes.ident
 (:mod:`canloop.nodes.design`; the N systems solved by one stacked LAPACK call, the kernel the node's design
 calls), the control law and its limit (:func:`canloop.nodes.control_law.rst_law`,
 :func:`~canloop.nodes.control_law.clip`), the measured compensator's regressor, moments and expected model
-(:mod:`canloop.nodes.compensation`). The LQG's step (:func:`canloop.nodes.lqg.lqg_step_batch`) and the plant
-(:class:`canloop.plant.integrator.BatchIntegrator`) are second implementations of the scalar operations over a
-leading batch dimension (the LQG's Gamma(tau) by :func:`canloop.plant.integrator.expm_stack` instead of scipy's
-expm, and its dot products as explicit sums: equal to rounding, not to the bit).
+(:mod:`canloop.nodes.compensation`), the LQG's filter and law (:func:`canloop.nodes.lqg.lqg_predict`,
+:func:`~canloop.nodes.lqg.lqg_update`), a non-modal plant's step (:func:`canloop.plant.integrator.held_input_step`).
+Two parts are second implementations: the modal plant's step (:class:`canloop.plant.integrator.BatchIntegrator`,
+on real and imaginary parts with CPython's complex formulas: the same bits), and the matrix exponentials (of a
+non-modal plant's steps and the LQG's Gamma(tau): :func:`canloop.plant.integrator.expm_stack` on the stack where
+the node objects call scipy's expm, equal to rounding, not to the bit; docs/batch.md).
 """
 
 from __future__ import annotations
@@ -599,9 +601,9 @@ class _MeasuredControllers(_RstControllers):
 
 
 class _LqgControllers:
-    """N :class:`canloop.nodes.lqg.LQGController` s (:func:`canloop.nodes.lqg.lqg_step_batch`), each with its
-    own design (its delay's) and the Gamma(tau) of each reported delay; every report has reached the controller
-    before the next measurement (the rows where one would not are sent back)."""
+    """N :class:`canloop.nodes.lqg.LQGController` s (:func:`canloop.nodes.lqg.lqg_predict`, ``lqg_update``), each
+    with its own design (its delay's) and the Gamma(tau) of each reported delay; every report has reached the
+    controller before the next measurement (the rows where one would not are sent back)."""
 
     def __init__(self, cfgs: list[ExperimentConfig], setups: list) -> None:
         N, first = len(cfgs), cfgs[0]
