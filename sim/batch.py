@@ -124,6 +124,11 @@ def _uncovered_each(cfgs: list[ExperimentConfig]) -> list[str | None]:
     return out
 
 
+def covers_each(cfgs: list[ExperimentConfig]) -> list[bool]:
+    """:func:`covers` of each row, asked once per distinct set of the groups it reads (:func:`_uncovered_each`)."""
+    return [reason is None for reason in _uncovered_each(cfgs)]
+
+
 def _distinct(parts: list) -> tuple[list, np.ndarray]:
     """The distinct objects of ``parts`` by identity, in their first order, and each one's index into them: what
     the lockstep computes once per distinct group of its rows' configurations (the rows of a sweep share their

@@ -72,10 +72,10 @@ class Engine:
         """The batch engine's rows in blocks of at most :data:`INLINE_BLOCK_ROWS`, each of one lockstep
         (:func:`canloop.sim.batch.lockstep_blocks`), then the event engine's one at a time (each yielded as it
         finishes, so an interrupted sweep keeps all but the row it was computing)."""
-        from canloop.sim.batch import covers, lockstep_blocks
+        from canloop.sim.batch import covers_each, lockstep_blocks
         from canloop.sim.sweep import run_batch
 
-        covered = [i for i, cfg in enumerate(configs) if covers(cfg)]
+        covered = [i for i, batch in enumerate(covers_each(list(configs))) if batch]
         for block in lockstep_blocks([configs[i] for i in covered], INLINE_BLOCK_ROWS):
             rows = [covered[j] for j in block]
             yield from zip(rows, run_batch([configs[i] for i in rows]))
@@ -190,9 +190,10 @@ LOCAL_CLUSTER_COST_S = 1.4
 def estimated_cpu_s(configs: Sequence[ExperimentConfig]) -> float:
     """The CPU seconds ``configs`` take, from the measured costs per sample of each engine (``BATCH_CPU_S``,
     ``EVENT_CPU_S``)."""
-    from canloop.sim.batch import covers
+    from canloop.sim.batch import covers_each
 
-    return sum((BATCH_CPU_S if covers(cfg) else EVENT_CPU_S) * cfg.n_samples / 122 for cfg in configs)
+    return sum((BATCH_CPU_S if batch else EVENT_CPU_S) * cfg.n_samples / 122
+               for cfg, batch in zip(configs, covers_each(list(configs))))
 
 
 def local_cluster_pays(cpu_s: float, workers: int) -> bool:
