@@ -30,6 +30,7 @@ import math
 import numpy as np
 
 from canloop.plant import ContinuousPlant, zoh
+from canloop.plant.model import van_loan_matrix
 
 
 class NominalPlant:
@@ -249,8 +250,7 @@ class NominalPlant:
         t = np.asarray(t, float)
         distinct, inverse = np.unique(t.ravel(), return_inverse=True)
         n = self.order
-        M = np.zeros((n + 1, n + 1))
-        M[:n, :n], M[:n, n] = self.A, self.B
+        M = van_loan_matrix(self.A, self.B)
         S, g = np.empty(distinct.size), np.empty(distinct.size)
         for i0 in range(0, distinct.size, 4096):  # blocks keep the stack of exponentials small
             E = linalg.expm(distinct[i0:i0 + 4096, None, None] * M[None, :, :])

@@ -202,11 +202,12 @@ def delay_gammas(plant: ContinuousPlant, h: float, tau: np.ndarray) -> tuple[np.
     :func:`canloop.plant.integrator.expm_stack`. Equal to what the node computes per report
     (:func:`canloop.plant.model.fractional_delay_matrices`, scipy's expm: 3 times faster for one delay, 10 times
     slower a delay on a stack) to rounding, not to the bit."""
-    from canloop.plant.integrator import augmented, expm_stack
+    from canloop.plant.integrator import expm_stack
+    from canloop.plant.model import van_loan_matrix
 
     A, B, _ = plant.state_space
     nx = A.shape[0]
-    Mx = augmented(A, B)
+    Mx = van_loan_matrix(A, B)
     E_rest = expm_stack(Mx[None, :, :] * (h - tau)[:, None, None])  # eq. 16: zoh(A, B, h - tau)
     E_tau = expm_stack(Mx[None, :, :] * tau[:, None, None])
     G2 = E_rest[:, :nx, nx]

@@ -16,7 +16,7 @@ import numpy as np
 
 from canloop.lanes import dot
 
-from .model import ContinuousPlant
+from .model import ContinuousPlant, van_loan_matrix
 
 
 class PlantIntegrator:
@@ -47,7 +47,7 @@ class PlantIntegrator:
             self._V = V
             self._z = [complex(v) for v in Vinv @ x0]
         else:
-            self._M = augmented(A, B)
+            self._M = van_loan_matrix(A, B)
             self._Cl = [float(v) for v in C]
             self._x = [float(v) for v in x0]  # lanes of one experiment (canloop.lanes)
         # With record=True, every input change is kept as (t, x(t), u) so that the continuous output can be
@@ -220,15 +220,6 @@ class BatchIntegrator:
         return dot(self._Cl, list(self._x.T))
 
 
-def augmented(A: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """Van Loan's augmented matrix [[A, B], [0, 0]] ((n + 1) x (n + 1)): e^(M dt) = [[e^(A dt), Gamma(dt)], [0, 1]]
-    with Gamma(dt) = int_0^dt e^(As) ds B (the ZOH of eqs. 8-9 over dt)."""
-    n = A.shape[0]
-    M = np.zeros((n + 1, n + 1))
-    M[:n, :n], M[:n, n] = A, np.asarray(B, float).reshape(-1)
-    return M
-
-
 def _expm(M: np.ndarray) -> np.ndarray:
     """e^M of one matrix: scipy's expm (Pade of an order chosen for M's norm: 15-30 us for a 4 x 4, where
     :func:`expm_stack` of one matrix takes 90 us; on a stack of N the other way round)."""
@@ -238,7 +229,7 @@ def _expm(M: np.ndarray) -> np.ndarray:
 
 
 def held_input_step(E, x, u):
-    """x(t + dt) = e^(A dt) x(t) + Gamma(dt) u, the input held over dt, from E = e^(M dt) of :func:`augmented`, on
+    """x(t + dt) = e^(A dt) x(t) + Gamma(dt) u, the input held over dt, from E = e^(M dt) of :func:`canloop.plant.model.van_loan_matrix`, on
     lanes (:mod:`canloop.lanes`): E (n + 1) x (n + 1) nested lanes, x n lanes, u a lane."""
     n = len(x)
     return [dot(E[i][:n], x) + E[i][n] * u for i in range(n)]
@@ -251,11 +242,11 @@ EXPM_TERMS = 18
 def expm_stack(X: np.ndarray) -> np.ndarray:
     """e^X for a stack of small matrices X (m, k, k): scaling and squaring around a Taylor polynomial in Horner
     form, each matrix scaled by its own power of two (its result does not depend on the others in the stack).
-    Van Loan's augmented exponential (:func:`augmented`) of the non-modal plant's step and of the LQG's Gamma(tau)
-    for N rows at once (a matrix's bits do not depend on the stack): about 2-4 us a matrix on a stack, where
-    scipy's expm (Pade, the one experiment's :func:`_expm`) costs about 40 us a matrix on a stack but 15-30 us for
-    one matrix alone, against this one's 90 us. Both are exact to rounding (relative 1e-16); they differ in the
-    last bits."""
+    Van Loan's augmented exponential (:func:`canloop.plant.model.van_loan_matrix`) of the non-modal plant's step
+    and of the LQG's Gamma(tau) for N rows at once (a matrix's bits do not depend on the stack): about 2-4 us a
+    matrix on a stack, where scipy's expm (Pade, the one experiment's :func:`_expm`) costs about 40 us a matrix on
+    a stack but 15-30 us for one matrix alone, against this one's 90 us. Both are exact to rounding (relative
+    1e-16); they differ in the last bits."""
     m, k, _ = X.shape
     norm = np.abs(X).sum(axis=1).max(axis=1)  # the 1-norm of each matrix
     with np.errstate(divide="ignore"):

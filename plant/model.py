@@ -92,11 +92,17 @@ def zoh(A: np.ndarray, B: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]
     from scipy import linalg  # here, not at the top: the sensor, actuator and recorder processes never need it
 
     n = A.shape[0]
-    M = np.zeros((n + 1, n + 1))
-    M[:n, :n] = A
-    M[:n, n] = B
-    E = linalg.expm(M * t)
+    E = linalg.expm(van_loan_matrix(A, B) * t)
     return E[:n, :n], E[:n, n]
+
+
+def van_loan_matrix(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """Van Loan's augmented matrix M = [[A, B], [0, 0]] ((n + 1) x (n + 1)): e^(M t) = [[e^(A t), Gamma(t)],
+    [0, 1]] with Gamma(t) = int_0^t e^(As) ds B, exactly, for any A (singular, defective)."""
+    n = A.shape[0]
+    M = np.zeros((n + 1, n + 1))
+    M[:n, :n], M[:n, n] = A, np.asarray(B, float).reshape(-1)
+    return M
 
 
 def process_noise_covariance(A: np.ndarray, B: np.ndarray, h: float) -> np.ndarray:
