@@ -211,6 +211,67 @@ def solve_truncated_normal(mean_s: float, std_s: float, upper_s: float) -> tuple
     return (float(best[0][0] * upper_s), float(math.exp(best[0][1]) * upper_s)), True
 
 
+def truncated_normal_quantile(u, a: float, b: float, loc: float, scale: float) -> np.ndarray:
+    """``scipy.stats.truncnorm.ppf(u, a, b, loc=loc, scale=scale)`` with scipy.special alone: scipy's own
+    algorithm (``truncnorm_gen._ppf`` and ``rv_continuous.ppf`` of scipy 1.17), the same special functions on the
+    same arrays in the same order, so the same numbers. Importing scipy.stats costs 0.5-1 s, more than the whole
+    compute of a 10 000-experiment sweep's normal rows; tests/test_distributions.py holds the two equal.
+
+    The standardised quantile x of q in (0, 1) solves Phi(x) = Phi(a) + q (Phi(b) - Phi(a)), taken in log space
+    from the tail nearer the interval (``ndtri_exp``): for a < 0 from the left, else mirrored from the right with
+    1 - q. q = 0 and 1 give the bounds a and b; anything else NaN. Returns x * scale + loc, u's shape."""
+    from scipy import special
+
+    u = np.asarray(u, float)
+    out = np.full(u.shape, np.nan)
+    out[u == 0] = a * scale + loc
+    out[u == 1] = b * scale + loc
+    inside = (0 < u) & (u < 1)
+    if not inside.any():
+        return out
+    q = u[inside]
+    q, a_, b_ = np.broadcast_arrays(q, np.asarray(a, float), np.asarray(b, float))
+    left = a_ < 0
+    x = np.empty_like(q)
+    if left.any():
+        ql, al, bl = q[left], a_[left], b_[left]
+        x[left] = special.ndtri_exp(_log_sum(special.log_ndtr(al), np.log(ql) + _log_gauss_mass(al, bl)))
+    right = ~left
+    if right.any():
+        qr, ar, br = q[right], a_[right], b_[right]
+        x[right] = -special.ndtri_exp(_log_sum(special.log_ndtr(-br), np.log1p(-qr) + _log_gauss_mass(ar, br)))
+    out[inside] = x * scale + loc
+    return out
+
+
+def _log_sum(log_p, log_q):
+    """log(p + q) from log p and log q (scipy.stats' ``_log_sum``)."""
+    from scipy import special
+
+    return special.logsumexp([log_p, log_q], axis=0)
+
+
+def _log_gauss_mass(a, b):
+    """log(Phi(b) - Phi(a)), elementwise, from the left tail (mirrored when a > 0), central intervals by log1p
+    (scipy.stats' ``_log_gauss_mass``)."""
+    from scipy import special
+
+    left, right = b <= 0, a > 0
+    central = ~(left | right)
+    out = np.full_like(a, fill_value=np.nan, dtype=np.complex128)
+
+    def mass_left(lo, hi):  # log(Phi(hi) - Phi(lo)): logsumexp with -exp(x) = exp(x + pi i)
+        return special.logsumexp([special.log_ndtr(hi), special.log_ndtr(lo) + np.pi * 1j], axis=0)
+
+    if a[left].size:
+        out[left] = mass_left(a[left], b[left])
+    if a[right].size:
+        out[right] = mass_left(-b[right], -a[right])
+    if a[central].size:
+        out[central] = special.log1p(-special.ndtr(a[central]) - special.ndtr(-b[central]))
+    return np.real(out)
+
+
 # -- the families --------------------------------------------------------------------------------------------
 
 @dataclass(frozen=True)
@@ -261,10 +322,8 @@ class _Normal(DelayFamily):
         return solve_truncated_normal(float(mean_s), float(std_s), float(h))
 
     def _quantile(self, u, params, h):
-        from scipy import stats
-
         mu, sigma = params
-        return stats.truncnorm.ppf(u, -mu / sigma, (h - mu) / sigma, loc=mu, scale=sigma)
+        return truncated_normal_quantile(u, -mu / sigma, (h - mu) / sigma, mu, sigma)
 
 
 class _Gamma(DelayFamily):

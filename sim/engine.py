@@ -233,7 +233,7 @@ def _quiet_dask() -> None:
 
 
 # imported once by the fork server, so each worker process starts with the simulation loaded
-FORKSERVER_PRELOAD = ("distributed", "numpy", "scipy", "scipy.stats", "threadpoolctl", "canloop.sim.sweep",
+FORKSERVER_PRELOAD = ("distributed", "numpy", "scipy", "scipy.optimize", "threadpoolctl", "canloop.sim.sweep",
                       "canloop.sim.loop", "canloop.sim.batch", "canloop.config.delays")
 
 

@@ -53,6 +53,20 @@ def test_truncated_normal_parameters_against_numerical_integrals():
     assert mu < 0.04  # the mass piled against 0 needs a centre below the mean
 
 
+def test_truncated_normal_quantiles_are_scipy_stats_truncnorm_s():
+    """The normal family's quantiles are scipy.stats.truncnorm.ppf's without importing scipy.stats: intervals in
+    the left tail, the right tail and the centre, widths from 0.007 to 20 standard deviations, and q = 0 and 1."""
+    from canloop.config.distributions import truncated_normal_quantile
+
+    rng = np.random.default_rng(3)
+    for _ in range(300):
+        mu, sigma = rng.uniform(-2 * H, 3 * H), H * math.exp(rng.uniform(-5.0, 3.0))
+        u = rng.random((3, 40))
+        u[0, 0], u[1, 1] = 0.0, 1.0
+        a, b = -mu / sigma, (H - mu) / sigma
+        np.testing.assert_allclose(truncated_normal_quantile(u, a, b, mu, sigma),
+                                   stats.truncnorm.ppf(u, a, b, loc=mu, scale=sigma), rtol=1e-12, atol=0)
+
 @pytest.mark.parametrize("spec,why", [
     # uniform: the interval m +- sqrt(3) s must fit in [0, h): 0.05 - sqrt(3) 0.04 < 0
     ("uniform:0.05,0.04", "cannot have std"),
