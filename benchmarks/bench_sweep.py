@@ -198,24 +198,26 @@ def phases_child(argv: list[str]) -> int:
         doc["journal"] = [doc["journal"][0] + 1, doc["journal"][1] + time.perf_counter() - start,
                           doc["journal"][2] + time.thread_time() - cpu]
     sf.SweepFile.append = journal
-    run = en.DaskEngine.run
-
-    def running(self, configs):
-        start, first, n = time.perf_counter(), None, 0
-        epoch = time.time() - (time.perf_counter() - t0)  # the task stream's clock, as seconds since t0
-        for item in run(self, configs):
-            first = first or time.perf_counter() - t0
-            n += 1
-            yield item
-        doc.update(run_start=start - t0, first_row=first, all_rows=time.perf_counter() - t0, rows=n)
-        if "stream" in doc:
-            stream = doc.pop("stream")
-            stream.__exit__(None, None, None)
-            for rec in stream.data:
-                for ss in rec["startstops"]:
-                    if ss["action"] == "compute":
-                        doc["tasks"].append((rec["worker"], ss["start"] - epoch, ss["stop"] - epoch))
-    en.DaskEngine.run = running
+    def running_of(run):
+        def running(self, configs):
+            start, first, n = time.perf_counter(), None, 0
+            epoch = time.time() - (time.perf_counter() - t0)  # the task stream's clock, as seconds since t0
+            for item in run(self, configs):
+                first = first or time.perf_counter() - t0
+                n += 1
+                yield item
+            doc.update(run_start=start - t0, first_row=first, all_rows=time.perf_counter() - t0, rows=n,
+                       engine=self.name)
+            if "stream" in doc:
+                stream = doc.pop("stream")
+                stream.__exit__(None, None, None)
+                for rec in stream.data:
+                    for ss in rec["startstops"]:
+                        if ss["action"] == "compute":
+                            doc["tasks"].append((rec["worker"], ss["start"] - epoch, ss["stop"] - epoch))
+        return running
+    en.DaskEngine.run = running_of(en.DaskEngine.run)
+    en.Engine.run = running_of(en.Engine.run)  # the sweep computed in this process (the default below the rule)
     close = en.DaskEngine.close
 
     def closing(self, abort=False):
@@ -270,6 +272,9 @@ def print_phases(spec: str) -> None:
     for worker, start, stop in sorted(doc["tasks"], key=lambda t: t[1]):
         print(f"  task on worker {worker.rsplit(':', 1)[-1]}: {start:6.2f}-{stop:6.2f} s ({stop - start:.2f} s)")
     print(f"  {doc['end']:6.2f} s  the command returns")
+    if "workers_cpu_s" not in doc:  # computed in this process: no cluster, no other process
+        print(f"  CPU: this process {doc['process_cpu_s']:.2f} s, the rows computed in it ({doc.get('engine')})")
+        return
     threads = doc["threads_cpu_s"]
     main_cpu = threads.pop("MainThread", 0.0)
     print(f"  CPU: this process {doc['process_cpu_s']:.2f} s (its main thread {main_cpu:.2f} s, the other threads "
