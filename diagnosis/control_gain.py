@@ -197,8 +197,8 @@ class LoopExperiment:
         """Simulate at once, on the batch engine (:func:`canloop.sim.batch.simulate_batch`: every row in lockstep,
         each step one numpy call over all rows), the runs of the experiments ``requests`` ((causes, n_seeds)
         pairs) not simulated yet that it covers, when they are at least :data:`BATCH_MIN_ROWS` runs; the rest is
-        left to :meth:`ise` (the event engine, :func:`canloop.sim.loop.simulate`). The batch engine does not cover
-        lost updates or a load step (:func:`canloop.sim.batch.uncovered`). Its ISE is the event engine's to 1e-9
+        left to :meth:`ise` (the event engine, :func:`canloop.sim.loop.simulate`). The batch engine covers lost
+        updates and a load step too (:func:`canloop.sim.batch.uncovered` says what it does not). Its ISE is the event engine's to 1e-9
         relative (tests/test_batch.py); a row it sends back is run on the event engine."""
         from canloop.errors import InputError
         from canloop.sim.batch import covers, simulate_batch

@@ -56,6 +56,15 @@ class PlantEffects:
     def rng(self) -> np.random.Generator:
         return np.random.default_rng(np.random.SeedSequence([self.seed, 0xE77EC7]))
 
+    def draws(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """The run's random effects for samples 0..n-1, from one stream (:meth:`rng`), in this order: each
+        sample's standard-normal measurement noise (zeros without noise), then whether its control update is lost
+        (False without packet loss). Both engines draw them here, so a row's draws are the same to the bit."""
+        rng = self.rng()
+        noise = rng.standard_normal(n) if self.noise_std else np.zeros(n)
+        lost = rng.random(n) < self.packet_loss_rate if self.packet_loss_rate else np.zeros(n, bool)
+        return noise, lost
+
     @property
     def nominal(self) -> bool:
         return self == PlantEffects(seed=self.seed)

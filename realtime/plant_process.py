@@ -31,8 +31,6 @@ from __future__ import annotations
 import copy
 from collections import Counter
 
-import numpy as np
-
 from canloop.plant.effects import PlantEffects
 from canloop.plant.integrator import PlantIntegrator
 from canloop.plant.model import ContinuousPlant
@@ -45,9 +43,8 @@ class PlantState:
     def __init__(self, plant: ContinuousPlant, effects: PlantEffects | None = None, n_samples: int = 0):
         self.effects = effects or PlantEffects()
         fx = self.effects
-        rng = fx.rng()
-        # the same draws, in the same order, as canloop.sim.loop.simulate: noise first, then packet loss
-        self._noise = rng.standard_normal(n_samples) if fx.noise_std else np.zeros(n_samples)
+        # the same draws as canloop.sim.loop.simulate (PlantEffects.draws; its lost updates are the bus's here)
+        self._noise = fx.draws(n_samples)[0]
         self.main = PlantIntegrator(plant)
         self._before = copy.deepcopy(self.main)  # the state before the last input change
         self._probe = copy.deepcopy(self.main)

@@ -3,10 +3,12 @@
 What it covers (:func:`uncovered` says why not, for a configuration it leaves to the event engine,
 :func:`canloop.sim.loop.simulate`): the compensators ``none`` (models 1 and 2), ``buffered``, ``measured`` and
 ``lqg``; any loop (plant of any order, design choices, RLS settings, h, duration), every delay sequence, family and
-trace, the references, ``u_limit``, the node computation times and the bit rate, and the plant effects gain,
-saturation, deadzone, sensor bias, noise and measurement quantisation; the sampled ISE. Not covered, run by the
-event engine: bus faults and intruders, interfering traffic, the watchdog, controller restarts, acknowledgements,
-measurement timeouts, packet loss and the load step, the continuous ISE.
+trace, the references, ``u_limit``, the node computation times and the bit rate, and every plant effect: gain,
+saturation, deadzone, sensor bias, noise, measurement quantisation, the load step and packet loss (a lost Control
+frame is on the bus but never written: the actuator holds its last value); the sampled ISE. Not covered, run by
+the event engine: bus faults and intruders, interfering traffic, the watchdog, controller restarts,
+acknowledgements, measurement timeouts, packet loss where the actuator reports its writes (the measured and lqg
+compensators: the controller then misses a report), the continuous ISE.
 
 What a sample is, row by row, exactly as the event engine does it (:mod:`canloop.sim.loop`'s module docstring):
 the plant is integrated through every input change before t_k (an actuation written at t_k itself comes after the
@@ -93,10 +95,10 @@ def uncovered(cfg: ExperimentConfig) -> str | None:
         return "acknowledged inputs"
     if supervision.measurement_timeout_s is not None:
         return "measurement timeout"
-    if fx.packet_loss_rate:
-        return "packet loss"
-    if fx.load_step_time_s is not None and fx.load_step_time_s <= loop.duration_s:
-        return "load step"
+    if fx.packet_loss_rate and cfg.compensation.entry.info.reports_actuation:
+        return "packet loss with actuation reports"
+    if fx.load_step_time_s is not None and fx.load_step_time_s < 0.0:
+        return "a load step before t = 0"
     if loop.ise_definition != "sampled":
         return "continuous ISE"
     if cfg.n_samples > 65536:
@@ -219,6 +221,12 @@ class _Lockstep:
                 hold[i] = setup.buffer_s
             setups.append(setup)
         controller = _CONTROLLERS[entry.batch_controller](cfgs, setups)
+        # each distinct PlantEffects once (its noise and lost updates drawn from its own seed), spread to its rows
+        fxs, fx_of = _distinct([cfg.faults.effects for cfg in cfgs])
+        draws = [fx.draws(n) for fx in fxs]
+        noise = np.array([d[0] for d in draws])[fx_of]
+        lost = np.array([d[1] for d in draws], bool)[fx_of]  # Control(k) never reaches the actuator
+        losing = np.array([fx.packet_loss_rate > 0 for fx in fxs], bool)[fx_of]
 
         # -- every instant, before the loop (no frame's timing depends on a value) ----------------------------
         codec = default_codec()
@@ -257,17 +265,22 @@ class _Lockstep:
             # the next measurement); a row where one does not is sent back
             send_back |= (t_apply[:, :-1] >= t_s[None, 1:]).any(axis=1)
         buffer_late = t_apply > t_s[None, :] + hold[:, None]  # BufferedActuator: written after t_k + d (NaN: none)
-        later_min = np.minimum.accumulate(t_apply[:, ::-1], axis=1)[:, ::-1]  # min over samples >= j
+        # a lost Control frame is on the bus but never received: nothing is written, counted or superseded for it
+        t_written = np.where(lost, np.inf, t_apply) if lost.any() else t_apply
+        later_min = np.minimum.accumulate(t_written[:, ::-1], axis=1)[:, ::-1]  # min over samples >= j
         superseded = np.zeros((N, n), bool)
-        superseded[:, :-1] = later_min[:, 1:] < t_apply[:, :-1]
-        effective = ~superseded
+        superseded[:, :-1] = later_min[:, 1:] < t_written[:, :-1]
+        received = ~lost
+        overrun, late, buffer_late, superseded = (overrun & received, late & received, buffer_late & received,
+                                                  superseded & received)
+        effective = ~superseded & received
         t_act = np.where(effective, t_apply, np.nan)
         if reports:  # the delays the Actuated frames carry (Actuator.report), to the controller
             reported, bad = _reported_delays(codec, t_apply - t_s[None, :], h)
             send_back |= bad
             send_back |= controller.take_reports(reported)
         # the input changes before each sample: slot s of step k holds the s-th sample j written in [t_(k-1), t_k)
-        if (t_apply[:, :-1] < t_s[None, 1:]).all() and (t_apply >= t_s[None, :]).all():
+        if not lost.any() and (t_apply[:, :-1] < t_s[None, 1:]).all() and (t_apply >= t_s[None, :]).all():
             # every row's u(j) written within [t_j, t_(j+1)) (so none superseded): step k's one write is u(k - 1),
             # what the general case below finds, without its sorting and scattering (5 us a row)
             slots = int(n > 1)
@@ -285,9 +298,6 @@ class _Lockstep:
             change[steps, rank, rows_j] = js
 
         # -- the plant side: effects and frame quantisation -----------------------------------------------------
-        # each distinct PlantEffects once (its noise is seeded by its own seed), spread to its rows
-        fxs, fx_of = _distinct([cfg.faults.effects for cfg in cfgs])
-        noise = np.array([fx.rng().standard_normal(n) if fx.noise_std else np.zeros(n) for fx in fxs])[fx_of]
         bias = np.array([fx.sensor_bias for fx in fxs])[fx_of]
         noise_std = np.array([fx.noise_std for fx in fxs])[fx_of]
         qstep = np.array([fx.quantization_step or 0.0 for fx in fxs])[fx_of]
@@ -301,18 +311,40 @@ class _Lockstep:
         references, reference_of = _distinct([cfg.loop.reference for cfg in cfgs])  # each evaluated once
         ref = np.stack([reference.values(t_s) for reference in references])[reference_of]
 
+        # a load step (PlantEffects.load): from its instant on, every write adds it (fx.actuate(u) + fx.load(t)),
+        # and at the instant itself the plant is integrated to it and given the last written input plus the step
+        t_load = np.array([np.inf if fx.load_step_time_s is None else fx.load_step_time_s for fx in fxs])[fx_of]
+        magnitude = np.array([fx.load_step_magnitude for fx in fxs])[fx_of]
+        load_add = np.where(t_apply >= t_load[:, None], magnitude[:, None], 0.0)
+        # the step before whose sample the load comes (at a sample's instant: after it, EventKind's order)
+        k_load = np.searchsorted(t_s, t_load, side="right")
+        loading = bool((k_load < n).any())
+        written = _actuated(np.zeros(N), sat, dead, gain) if loading else None  # fx.actuate(u) of the last write
+
         plant = BatchIntegrator(first.plant, N)
         y_true, u_k, pe = np.empty((N, n)), np.empty((N, n)), np.empty((N, n))
-        plant_input = np.zeros((N, n))
+        plant_input, actuated = np.zeros((N, n)), np.zeros((N, n))
         all_rows = np.arange(N)
         for k in range(n):
+            pending = (k_load == k) if loading else None
             for s in range(slots):  # the writes of u(j) before t_k, in time order (apply_at: integrate, then hold)
                 j = change[k, s]
                 rows = j >= 0
+                jj = np.where(rows, j, 0)
+                if pending is not None and pending.any():  # the load before this slot's writes at or after it
+                    now = pending & (~rows | (t_apply[all_rows, jj] >= t_load))
+                    if now.any():
+                        plant.advance_to(t_load, now)
+                        plant.set_input(written + magnitude, now)
+                        pending = pending & ~now
                 if rows.any():
-                    jj = np.where(rows, j, 0)
                     plant.advance_to(t_apply[all_rows, jj], rows)
                     plant.set_input(plant_input[all_rows, jj], rows)
+                    if written is not None:
+                        written = np.where(rows, actuated[all_rows, jj], written)
+            if pending is not None and pending.any():  # after the last write before sample k
+                plant.advance_to(t_load, pending)
+                plant.set_input(written + magnitude, pending)
             plant.advance_to(np.full(N, t_s[k]))
             y = plant.output()
             y_true[:, k] = y
@@ -330,10 +362,9 @@ class _Lockstep:
             u, bad = _carried(u, u_range)
             send_back |= bad
             if actuating:
-                u = np.minimum(np.maximum(u, -sat), sat)
-                u = np.where(np.isnan(dead), u, np.where(np.abs(u) <= dead, 0.0, u - np.copysign(dead, u)))
-                u = u * gain
-            plant_input[:, k] = u + 0.0
+                u = _actuated(u, sat, dead, gain)
+            actuated[:, k] = u
+            plant_input[:, k] = u + load_add[:, k]
 
         theta_last, design_last = controller.theta(), controller.design_theta()
         # every row's counts at once (integer sums)
@@ -341,6 +372,14 @@ class _Lockstep:
             (name, flags.sum(axis=1).tolist()) for name, flags in (
                 ("actuator.overrun", overrun), ("actuator.late", late), ("actuator.superseded", superseded),
                 ("actuator.buffer_late", buffer_late))]
+        if lost.any():  # the actuator counts the updates missing between two it received (Actuator.on_control)
+            got = ~lost
+            first, last = got.argmax(axis=1), n - 1 - got[:, ::-1].argmax(axis=1)
+            counts.append(("actuator.missing", np.where(got.any(axis=1), last - first + 1 - got.sum(axis=1),
+                                                        0).tolist()))
+        if losing.any():  # the event engine counts the draw's lost updates whenever the rate is not 0, 0 too
+            counts.append(("bus.lost_control", [int(c) if on else None
+                                                 for c, on in zip(lost.sum(axis=1).tolist(), losing.tolist())]))
         # the sampled ISE (ise_sampled): e(k)^2 of every row at once (elementwise), then each window's samples
         # summed along the rows of a C-contiguous stack, which numpy sums with the pairwise summation of the row
         # alone, as ise_sampled sums its one row (the same bits; e2[:, window] as numpy's indexing lays it out is
@@ -355,6 +394,11 @@ class _Lockstep:
             ise[rows] = h * np.add.reduce(squared, axis=1)
         return _Outcome(cfgs, t_s, ref, y_true, u_k, taus, t_act, pe, theta_last, design_last, counts, ise,
                         send_back)
+
+
+#: event counts the event engine reports even at 0 (an experiment with packet loss counts its lost updates); a
+#: row's count None is no count
+KEPT_AT_ZERO = frozenset({"bus.lost_control"})
 
 
 @dataclass
@@ -373,7 +417,7 @@ class _Outcome:
     prediction_error: np.ndarray
     theta: np.ndarray
     design_theta: np.ndarray
-    counts: list[tuple[str, list[int]]]  # each event's count of every row
+    counts: list[tuple[str, list[int | None]]]  # each event's count of every row (None: not counted)
     ise_sampled: np.ndarray
     send_back: np.ndarray
 
@@ -384,7 +428,7 @@ class _Outcome:
             if self.send_back[i]:
                 out.append(None)
                 continue
-            events = {name: int(c[i]) for name, c in self.counts if c[i]}
+            events = {name: int(c[i]) for name, c in self.counts if c[i] or c[i] == 0 and name in KEPT_AT_ZERO}
             out.append(BatchTrace(cfg, self.t, self.r[i], self.y_true[i], self.u[i], self.tau_injected[i],
                                   self.t_act[i], self.prediction_error[i], self.theta[i], events,
                                   float(self.ise_sampled[i]), self.design_theta[i]))
@@ -406,7 +450,7 @@ class _Outcome:
         for i in keep.tolist():
             key = per_row[i]
             if key not in shared:
-                shared[key] = {name: c for name, c in zip(names, key) if c}
+                shared[key] = {name: c for name, c in zip(names, key) if c or c == 0 and name in KEPT_AT_ZERO}
             events.append(shared[key])
         ise = self.ise_sampled[keep]
         rows = results_of([self.cfgs[i] for i in keep.tolist()], self.t, self.y_true[keep], self.u[keep],
@@ -823,6 +867,14 @@ def _family_delays(cfgs: list[ExperimentConfig], n: int, h: float, taus: np.ndar
         taus[rows] = parse_delay(spec, h=None).values_of_seeds(n, [cfgs[i].seed for i in rows], h)
         done.update(rows)
     return done
+
+
+def _actuated(u: np.ndarray, sat: np.ndarray, dead: np.ndarray, gain: np.ndarray) -> np.ndarray:
+    """The plant input of the commands u (:meth:`canloop.plant.effects.PlantEffects.actuate` of every row):
+    saturation (inf: none), deadzone (NaN: none), gain."""
+    u = np.minimum(np.maximum(u, -sat), sat)
+    u = np.where(np.isnan(dead), u, np.where(np.abs(u) <= dead, 0.0, u - np.copysign(dead, u)))
+    return u * gain
 
 
 def _float_range(codec, message: str, signal: str) -> tuple[float, float]:

@@ -180,9 +180,7 @@ class _Run:
         h, n = cfg.h, cfg.n_samples
         self.n = n
         self.fx = fx = cfg.effects
-        rng = fx.rng()
-        self.noise = rng.standard_normal(n) if fx.noise_std else np.zeros(n)
-        self.lost = rng.random(n) < fx.packet_loss_rate if fx.packet_loss_rate else np.zeros(n, bool)
+        self.noise, self.lost = fx.draws(n)
 
         codec = default_codec()  # frame layouts and quantisation from busconf/canloop.dbc
         self.meas_spec, self.ctrl_spec = codec.spec("Measurement"), codec.spec("Control")

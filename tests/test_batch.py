@@ -4,7 +4,7 @@ The verification sweep: 2000 rows drawn (seeded) over every axis the batch engin
 1 to 3, modal and non-modal plants), models 1 and 2, the compensators none, buffered, measured and lqg, the
 paper's delay sequences, families, constants (below and above h), a trace file with delays beyond a period
 (superseded writes), the references, RLS and design settings, u_limit, node timings and bit rates (overruns),
-plant effects and two durations. Every row's ISE, final theta, design model, u and y sequence must equal the event
+plant effects (the load step and lost updates among them) and two durations. Every row's ISE, final theta, design model, u and y sequence must equal the event
 engine's to the bit (both engines call the same lane functions: canloop.lanes, docs/batch.md), but where a matrix
 exponential enters (a non-modal plant's step, the lqg's Gamma(tau): scipy's expm for one matrix, expm_stack for a
 stack), within the issue's 1e-9 relative; and its flags (diverged, overruns, every event count) must be identical.
@@ -47,7 +47,14 @@ def _verification_configs(n_rows: int, trace_path: Path) -> list[ExperimentConfi
     rls = [RLSSettings(), RLSSettings(p0=10.0), RLSSettings(forgetting=0.98, trace_max=1e3), RLSSettings(p0=1000.0)]
     effects = [PlantEffects(), PlantEffects(noise_std=0.01, seed=3), PlantEffects(quantization_step=0.002),
                PlantEffects(gain_ratio=1.3, sensor_bias=0.05), PlantEffects(saturation_limit=3.0),
-               PlantEffects(deadzone_width=0.05)]
+               PlantEffects(deadzone_width=0.05),
+               # a load step between samples, and one at a sample's instant (9.9 s = 30 h: after the sample)
+               PlantEffects(load_step_time_s=13.0, load_step_magnitude=0.5),
+               PlantEffects(load_step_time_s=30 * 0.33, load_step_magnitude=-0.4, saturation_limit=3.0)]
+    # lost updates (noise and losses from one stream), with a load step; not where the actuator reports its writes
+    lossy = [PlantEffects(packet_loss_rate=0.1, seed=4), PlantEffects(packet_loss_rate=0.3, noise_std=0.005, seed=5),
+             PlantEffects(packet_loss_rate=0.05, load_step_time_s=7.0, load_step_magnitude=0.3, deadzone_width=0.05,
+                          seed=6)]
     timings = [NodeTiming(), NodeTiming(controller_s=0.01)]
     out = []
     # the plants without distinct modes (dc_motor's integrator, third_order_lag's triple pole) take the exact
@@ -66,7 +73,8 @@ def _verification_configs(n_rows: int, trace_path: Path) -> list[ExperimentConfi
             rls=rls[rng.integers(len(rls))],
             extra_pole=float(rng.choice([0.0, 0.3])),
             u_limit=[None, 2.0, 5.0][rng.integers(3)],
-            effects=effects[rng.integers(len(effects))],
+            effects=(effects + ([] if compensator in ("measured", "lqg") else lossy))[
+                rng.integers(len(effects) + (0 if compensator in ("measured", "lqg") else len(lossy)))],
             timing=timings[rng.integers(len(timings))],
             bitrate_bps=int(rng.choice([500_000, 125_000])),
             duration_s=float(rng.choice([40.0, 20.0])),
@@ -107,7 +115,7 @@ def test_the_verification_sweep_matches_the_event_engine(trace_file):
     traces = simulate_batch(configs)
     sent_back = [cfg for cfg, tr in zip(configs, traces) if tr is None]
     compared = exact = 0
-    superseded = overruns = saturated = non_modal = 0
+    superseded = overruns = saturated = non_modal = lossy = loaded = 0
     by_compensator: dict[str, int] = {}
     for cfg, tr in zip(configs, traces):
         if tr is None:
@@ -138,8 +146,10 @@ def test_the_verification_sweep_matches_the_event_engine(trace_file):
         overruns += tr.events.get("actuator.overrun", 0) > 0
         saturated += tr.events.get("controller.saturated", 0) > 0
         non_modal += not _modal(cfg)
+        lossy += tr.events.get("bus.lost_control", 0) > 0
+        loaded += cfg.effects.load_step_time_s is not None
     # the sweep reaches what it is meant to: superseded writes, overruns, saturation; few rows sent back
-    assert superseded and overruns and saturated and non_modal
+    assert superseded and overruns and saturated and non_modal and lossy > 50 and loaded > 50
     assert exact > 0.85 * compared  # most rows are held to the bit
     assert min(by_compensator.get(name, 0) for name in ("none", "buffered", "measured", "lqg")) >= 100
     assert len(sent_back) < 0.05 * len(configs)
@@ -210,8 +220,7 @@ def test_every_configuration_field_is_modelled_or_left_to_the_event_engine():
     ({"watchdog": WatchdogSettings()}, "the watchdog"),
     ({"controller_restarts": ((10.0, 11.0),)}, "controller restarts"),
     ({"acknowledge": True}, "acknowledged inputs"),
-    ({"effects": PlantEffects(packet_loss_rate=0.05)}, "packet loss"),
-    ({"effects": PlantEffects(load_step_time_s=20.0, load_step_magnitude=0.5)}, "load step"),
+    ({"compensator": "measured", "effects": PlantEffects(packet_loss_rate=0.05)}, "packet loss with actuation reports"),
     ({"ise_definition": "continuous"}, "continuous ISE"),
 ])
 def test_what_the_batch_engine_does_not_cover_runs_on_the_event_engine(change, reason):
