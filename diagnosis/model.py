@@ -126,9 +126,11 @@ def mask_key(mask) -> bytes | None:
 
 def hold(w: np.ndarray, lost: np.ndarray) -> np.ndarray:
     """The actuator's input when the updates in ``lost`` never arrive: the last applied value is held (0 before
-    the first). ``w`` is one input (n) or one per column (n x G)."""
+    the first). ``w`` is one input (n) or one per column (n x G). Always a new array, never ``w`` itself: the loss
+    decoders write into what it returns (``w`` can be the record's own u, which a write would change for every
+    later fit)."""
     if not np.any(lost):
-        return w
+        return w.copy()
     src = np.maximum.accumulate(np.where(lost, -1, np.arange(lost.size)))
     out = w[np.maximum(src, 0)]
     out[src < 0] = 0.0

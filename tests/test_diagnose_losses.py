@@ -72,3 +72,27 @@ def test_closed_loop_pairs_with_lost_updates_are_both_named(tmp_path, capsys, ca
     assert abs(named["packet_loss"]["estimate"]["rate"] - truth["rate"]) <= tolerance("packet_loss", "rate", truth, H)
     # (the other cause's estimate is not checked here: beside a third of the updates lost, a saturation limit
     # came back 1.21 for 1.66 in one of these three, seed 31311; the benchmark counts such misses)
+
+
+def test_the_diagnosis_leaves_the_records_arrays_as_they_were():
+    """The loss decoders write into the input they hold (:func:`canloop.diagnosis.model.hold`); that must never be
+    the record's own u. The record's arrays are made read-only: a write into them raises (it did, before hold
+    returned a copy when nothing is lost, and every later fit then read a changed u), and the report is the same
+    as that of a second, untouched copy of the record."""
+    from canloop.diagnosis.cases import draw_pair_case
+    from canloop.diagnosis.data import MeasuredRecord
+    from canloop.diagnosis.diagnose import diagnose
+
+    case = draw_pair_case(507, duration_s=40.0)  # a saturation and a bias: the decoder runs and finds no loss first
+
+    def record():
+        t, y, u, r = (np.array(a, float) for a in (case.t, case.y, case.u, case.r))
+        return MeasuredRecord("p507", t, y, u, r, None, float(np.median(np.diff(t))), "csv")
+
+    frozen = record()
+    for a in (frozen.t, frozen.y, frozen.u, frozen.r):
+        a.flags.writeable = False
+    first, _ = diagnose(frozen, paper_plant())
+    second, _ = diagnose(record(), paper_plant())
+    first.pop("elapsed_s"), second.pop("elapsed_s")
+    assert first == second
