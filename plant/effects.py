@@ -17,6 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from canloop.errors import InputError
+
 
 @dataclass(frozen=True)
 class PlantEffects:
@@ -30,6 +32,31 @@ class PlantEffects:
     load_step_magnitude: float = 0.0
     packet_loss_rate: float = 0.0  # probability that a control update never reaches the actuator
     seed: int = 0  # for noise and packet loss
+
+    def __post_init__(self) -> None:
+        """Values the plant side can apply (InputError otherwise, naming the field): finite numbers; a loss rate
+        in [0, 1]; a noise std, a limit and a deadzone width >= 0; a quantisation step > 0; a load step at
+        t >= 0 (the run starts at 0: a step before it would be one at 0)."""
+        def bad(field: str, why: str):
+            return InputError(f"effects.{field} = {getattr(self, field)!r}: {why}")
+
+        for field in ("gain_ratio", "sensor_bias", "noise_std", "load_step_magnitude", "packet_loss_rate"):
+            if not math.isfinite(getattr(self, field)):
+                raise bad(field, "must be a finite number")
+        for field in ("saturation_limit", "deadzone_width", "quantization_step", "load_step_time_s"):
+            value = getattr(self, field)
+            if value is not None and not math.isfinite(value):
+                raise bad(field, "must be a finite number")
+        if not 0.0 <= self.packet_loss_rate <= 1.0:
+            raise bad("packet_loss_rate", "must be a probability in [0, 1]")
+        for field in ("noise_std", "saturation_limit", "deadzone_width"):
+            value = getattr(self, field)
+            if value is not None and value < 0.0:
+                raise bad(field, "must be >= 0")
+        if self.quantization_step is not None and self.quantization_step <= 0.0:
+            raise bad("quantization_step", "must be > 0 (None: no quantisation)")
+        if self.load_step_time_s is not None and self.load_step_time_s < 0.0:
+            raise bad("load_step_time_s", "must be >= 0 s (the run starts at 0)")
 
     def actuate(self, u: float) -> float:
         """The plant input produced by the actuator command u (saturation, deadzone, gain)."""

@@ -97,8 +97,6 @@ def uncovered(cfg: ExperimentConfig) -> str | None:
         return "measurement timeout"
     if fx.packet_loss_rate and cfg.compensation.entry.info.reports_actuation:
         return "packet loss with actuation reports"
-    if fx.load_step_time_s is not None and fx.load_step_time_s < 0.0:
-        return "a load step before t = 0"
     if loop.ise_definition != "sampled":
         return "continuous ISE"
     if cfg.n_samples > 65536:

@@ -119,6 +119,10 @@ BAD = [
     ('[delays]\nspecs = ["rd101"]\n', "delays.specs[0]: delay 'rd101': unknown"),
     ('[base]\nrls = {p0 = "big"}\n', "base.rls.p0: 'big' is not a number"),
     ('[axes]\nmodel = [1, 2\n', "not valid TOML"),
+    ('[axes]\n"effects.packet_loss_rate" = [0.1, 1.5]\n',
+     "axes.effects.packet_loss_rate[1] = 1.5: config.faults.effects: effects.packet_loss_rate = 1.5: must be a "
+     "probability in [0, 1]"),
+    ('[axes]\n"effects.load_step_time_s" = [-1.0]\n', "effects.load_step_time_s = -1.0: must be >= 0 s"),
 ]
 
 
