@@ -26,6 +26,21 @@ if [ ! -f "$_canloop_stamp" ] || [ "$_canloop_root/pyproject.toml" -nt "$_canloo
     PYTHONWARNINGS="ignore:Editable installation:UserWarning" \
     "$_canloop_venv/bin/python" -m pip install --quiet -e "$_canloop_root${_canloop_extra:+[$_canloop_extra]}" >&2 \
         || { echo "canloop: pip install failed" >&2; exit 1; }
+    # canloop's bytecode, written once here as a wheel install has it: an editable install writes it on first
+    # import, unless PYTHONDONTWRITEBYTECODE is set (as on CI machines), and then every command compiles canloop's
+    # modules again (about 0.1 s of each start-up, benchmarks/bench_diagnose.py --cli); a source changed later is
+    # compiled again by Python as usual
+    "$_canloop_venv/bin/python" - "$_canloop_root" >&2 <<'PY' || true
+import compileall, pathlib, sys
+try:
+    import tomllib
+except ImportError:  # Python 3.10: no bytecode written here, Python compiles on import as before
+    sys.exit(0)
+root = pathlib.Path(sys.argv[1])
+folders = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["package-dir"].values()
+for folder in sorted(set(folders)):
+    compileall.compile_dir(root / folder, quiet=1)
+PY
     touch "$_canloop_stamp"
     # canloop[extra] includes canloop: scripts that need no extra (up.sh) need not install again
     [ -n "$_canloop_extra" ] && touch "$_canloop_venv/.canloop-installed"
