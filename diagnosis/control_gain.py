@@ -198,8 +198,8 @@ class LoopExperiment:
         each step one numpy call over all rows), the runs of the experiments ``requests`` ((causes, n_seeds)
         pairs) not simulated yet that it covers, when they are at least :data:`BATCH_MIN_ROWS` runs; the rest is
         left to :meth:`ise` (the event engine, :func:`canloop.sim.loop.simulate`). The batch engine covers lost
-        updates and a load step too (:func:`canloop.sim.batch.uncovered` says what it does not). Its ISE is the event engine's to 1e-9
-        relative (tests/test_batch.py); a row it sends back is run on the event engine."""
+        updates and a load step too (:func:`canloop.sim.batch.uncovered` says what it does not). Its ISE is the
+        event engine's to 1e-9 relative (tests/test_batch.py); a row it sends back is run on the event engine."""
         from canloop.errors import InputError
         from canloop.sim.batch import covers, simulate_batch
         from canloop.sim.loop import simulate
