@@ -337,7 +337,8 @@ class Selection:
         """After the forward selection: drop a named cause the others make redundant (its removal costs no more
         than the BIC margin, or less than the significance thresholds), and swap a named cause for a plausible one
         (detectable alone; ``plausible`` is in the order of their support alone) when the model with it has the
-        lower BIC and it matters. Twice at most."""
+        lower BIC and it matters. Blind, a varying delay and a constant delay with lost updates are swapped for
+        each other both ways by the lower BIC alone. Twice at most."""
         named = list(named)
         for _ in range(2):
             changed = False
@@ -357,15 +358,29 @@ class Selection:
                   and {"constant_delay", "packet_loss"} <= set(plausible) and len(named) + 1 <= MAX_CAUSES):
                 # blind, a varying delay holds no lost updates beside it; the one other explanation of inputs that
                 # switch late by varying amounts, a constant delay with lost updates (delays of d or d + h), is one
-                # swap away only as a pair: judged by the rule of a swap, each of the two mattering
+                # swap away only as a pair: judged by the lower BIC alone, each of the two mattering (the held-out
+                # fit is no evidence between the two, :func:`undecided`; the way back is the branch below)
                 rest = [d for d in named if d != "fractional_delay"]
                 trial = rest + ["constant_delay", "packet_loss"]
                 start = current.model.without("fractional_delay").with_("constant_delay",
                                                                          delay_s=current.model.delay_s)
                 ev = self.fit_set(trial, start=start)
-                if (self._better(ev, current, trial, named)
+                if (self._bic(ev) < self._bic(current)
                         and all(self._matters(c, trial, [d for d in trial if d != c])
                                 for c in ("constant_delay", "packet_loss"))):
+                    named, current, changed = trial, ev, True
+            elif (frozenset(PAIR) in self.exclusive and {"constant_delay", "packet_loss"} <= set(named)
+                  and "fractional_delay" in self.candidates
+                  and self.allowed([d for d in named if d not in ("constant_delay", "packet_loss")]
+                                   + ["fractional_delay"])):
+                # the same two explanations the other way round, by the same rule: the lower BIC. The held-out
+                # fit is no evidence between them (:func:`undecided`): a varying delay predicts held-out data with
+                # its mean alone, lost updates are decoded from the whole record
+                rest = [d for d in named if d not in ("constant_delay", "packet_loss")]
+                trial = rest + ["fractional_delay"]
+                ev = self.fit_set(trial)
+                if (self._bic(ev) < self._bic(current) and not at_sigma_bound(ev)
+                        and self._matters("fractional_delay", trial, rest)):
                     named, current, changed = trial, ev, True
             if not changed:
                 break
