@@ -288,18 +288,12 @@ def _alternative(sel, named, final):
 def _alternative_fit(sel, named, final):
     """The other explanation of late switching fitted beside the named set (:func:`_alternative`): (its causes,
     its fit, its BIC - the named set's, its held-out fit, the named set's), or None when there is none to fit."""
-    from .selection import MAX_CAUSES
+    from .selection import MAX_CAUSES, other_late_switching
 
-    if sel.t_act is not None:
+    other = other_late_switching(named, final.model) if sel.t_act is None else None
+    if other is None:
         return None
-    if "fractional_delay" in named:
-        alt = [c for c in named if c != "fractional_delay"] + ["constant_delay", "packet_loss"]
-        start = final.model.without("fractional_delay").with_("constant_delay", delay_s=final.model.delay_s)
-    elif {"constant_delay", "packet_loss"} <= set(named):
-        alt = [c for c in named if c not in ("constant_delay", "packet_loss")] + ["fractional_delay"]
-        start = None
-    else:
-        return None
+    alt, _, start = other
     if len(alt) > MAX_CAUSES or not sel.allowed(alt) or not all(c in sel.candidates for c in alt):
         return None
     ev = sel.fit_set(alt, start=start if start is not None and set(start.causes) == set(alt) else None)

@@ -354,34 +354,25 @@ class Selection:
                 trial, ev, alt, rest = best
                 if self._matters(alt, trial, rest):
                     named, current, changed = trial, ev, True
-            elif (frozenset(PAIR) in self.exclusive and "fractional_delay" in named
-                  and {"constant_delay", "packet_loss"} <= set(plausible) and len(named) + 1 <= MAX_CAUSES):
+            elif frozenset(PAIR) in self.exclusive and (other := other_late_switching(named, current.model)):
                 # blind, a varying delay holds no lost updates beside it; the one other explanation of inputs that
                 # switch late by varying amounts, a constant delay with lost updates (delays of d or d + h), is one
-                # swap away only as a pair: judged by the lower BIC alone, each of the two mattering (the held-out
-                # fit is no evidence between the two, :func:`undecided`; the way back is the branch below)
-                rest = [d for d in named if d != "fractional_delay"]
-                trial = rest + ["constant_delay", "packet_loss"]
-                start = current.model.without("fractional_delay").with_("constant_delay",
-                                                                         delay_s=current.model.delay_s)
-                ev = self.fit_set(trial, start=start)
-                if (self._bic(ev) < self._bic(current)
-                        and all(self._matters(c, trial, [d for d in trial if d != c])
-                                for c in ("constant_delay", "packet_loss"))):
-                    named, current, changed = trial, ev, True
-            elif (frozenset(PAIR) in self.exclusive and {"constant_delay", "packet_loss"} <= set(named)
-                  and "fractional_delay" in self.candidates
-                  and self.allowed([d for d in named if d not in ("constant_delay", "packet_loss")]
-                                   + ["fractional_delay"])):
-                # the same two explanations the other way round, by the same rule: the lower BIC. The held-out
-                # fit is no evidence between them (:func:`undecided`): a varying delay predicts held-out data with
-                # its mean alone, lost updates are decoded from the whole record
-                rest = [d for d in named if d not in ("constant_delay", "packet_loss")]
-                trial = rest + ["fractional_delay"]
-                ev = self.fit_set(trial)
-                if (self._bic(ev) < self._bic(current) and not at_sigma_bound(ev)
-                        and self._matters("fractional_delay", trial, rest)):
-                    named, current, changed = trial, ev, True
+                # swap away only as a pair. Both ways judged by the lower BIC alone, each cause swapped in
+                # mattering: the held-out fit is no evidence between the two (:func:`undecided`), a varying delay
+                # predicting held-out data with its mean alone, lost updates decoded from the whole record
+                trial, rest, start = other
+                if "fractional_delay" in named:
+                    if {"constant_delay", "packet_loss"} <= set(plausible) and len(trial) <= MAX_CAUSES:
+                        ev = self.fit_set(trial, start=start)
+                        if (self._bic(ev) < self._bic(current)
+                                and all(self._matters(c, trial, [d for d in trial if d != c])
+                                        for c in ("constant_delay", "packet_loss"))):
+                            named, current, changed = trial, ev, True
+                elif "fractional_delay" in self.candidates and self.allowed(trial):
+                    ev = self.fit_set(trial)
+                    if (self._bic(ev) < self._bic(current) and not at_sigma_bound(ev)
+                            and self._matters("fractional_delay", trial, rest)):
+                        named, current, changed = trial, ev, True
             if not changed:
                 break
         return named, current
@@ -415,6 +406,21 @@ class Selection:
             if best is not None and {best[2], c} == set(PAIR):
                 break
         return best
+
+
+def other_late_switching(named, model: Model):
+    """Blind, the other explanation of inputs that switch late by varying amounts in the set ``named``, fitted as
+    ``model``: a varying delay for a constant delay with lost updates (delays of d or d + h), or the other way
+    round. (The set with it in their place, the causes kept, a start for its fit or None), or None when ``named``
+    holds neither."""
+    if "fractional_delay" in named:
+        rest = [c for c in named if c != "fractional_delay"]
+        start = model.without("fractional_delay").with_("constant_delay", delay_s=model.delay_s)
+        return rest + ["constant_delay", "packet_loss"], rest, start
+    if {"constant_delay", "packet_loss"} <= set(named):
+        rest = [c for c in named if c not in ("constant_delay", "packet_loss")]
+        return rest + ["fractional_delay"], rest, None
+    return None
 
 
 def undecided(delta_bic: float, heldout_alt_pct: float, heldout_named_pct: float,
