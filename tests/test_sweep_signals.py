@@ -99,3 +99,41 @@ def test_a_signal_before_the_rows_stops_the_sweep_with_nothing_written(tmp_path,
     assert "Traceback" not in stderr
     assert f"canloop sweep: {word} before any row was computed; nothing was written" in stderr
     assert not out.exists() and not SweepFile(out).journal.exists()
+
+
+def test_a_stop_dropped_where_python_cannot_raise_is_raised_at_the_next_row(capfd):
+    """Python runs a signal's handler at the main thread's next bytecode; in a finaliser or a garbage collector's
+    callback (distributed registers one) its exception is printed as "ignored" and dropped, and the sweep ran on
+    to exit 0 (CI, stop 34). The stop is kept: the next row's check raises it, and nothing is printed for it."""
+    from canloop.cli.commands.sweep import Terminated, _stopped_by_signals
+
+    class Finalised:
+        def __del__(self):
+            signal.raise_signal(signal.SIGTERM)  # the handler runs here, inside the finaliser
+
+    before = signal.getsignal(signal.SIGTERM)
+    with _stopped_by_signals() as stops:
+        Finalised()  # dropped at once: its finaliser runs, and the handler's Terminated is dropped with it
+        assert stops.requested is Terminated
+        with pytest.raises(Terminated):
+            stops.check()
+    assert "ignored" not in capfd.readouterr().err
+    assert signal.getsignal(signal.SIGTERM) is before
+
+
+def test_other_exceptions_dropped_in_a_finaliser_still_reach_the_hook_before(monkeypatch):
+    import sys
+
+    from canloop.cli.commands.sweep import _stopped_by_signals
+
+    seen = []
+    monkeypatch.setattr(sys, "unraisablehook", lambda info: seen.append(info.exc_value))
+
+    class Finalised:
+        def __del__(self):
+            raise ValueError("a finaliser's own error")
+
+    with _stopped_by_signals() as stops:
+        Finalised()
+        stops.check()  # no signal: nothing to raise
+    assert [str(e) for e in seen] == ["a finaliser's own error"]

@@ -85,42 +85,66 @@ class Terminated(KeyboardInterrupt):
     """SIGTERM during a sweep: stopped as by Ctrl-C (the finished rows kept), exit 143 (128 + 15)."""
 
 
+class _Stops:
+    """The stop a signal asked for. The handler raises it at once (a wait in the main thread ends there), and
+    keeps it here too: Python runs a handler at the main thread's next bytecode, which may be a garbage
+    collector's callback (distributed registers one), a finaliser or a weakref callback, where an exception is
+    printed as "ignored" and dropped. :meth:`check`, called as each row arrives, raises it again."""
+
+    def __init__(self) -> None:
+        self.requested: type[KeyboardInterrupt] | None = None
+
+    def check(self) -> None:
+        if self.requested is not None:
+            raise self.requested
+
+
 @contextlib.contextmanager
 def _stopped_by_signals():
     """While the sweep runs, SIGINT raises KeyboardInterrupt and SIGTERM :class:`Terminated` in this (the main)
     thread, whatever this process inherited: a shell starting the sweep in the background (``canloop sweep ... &``
     in a script) leaves SIGINT ignored, and SIGTERM's default ends the process without the journal's last rows
-    or the cluster's shutdown. The handlers before are restored afterwards."""
+    or the cluster's shutdown. Yields the :class:`_Stops` to check; a stop dropped where Python cannot raise is
+    not printed as "ignored". The handlers and ``sys.unraisablehook`` before are restored afterwards."""
     import signal
     import threading
 
+    stops = _Stops()
     if threading.current_thread() is not threading.main_thread():  # signal handlers belong to the main thread
-        yield
+        yield stops
         return
 
-    def interrupt(signum, frame):
-        raise KeyboardInterrupt
+    def handler(kind: type[KeyboardInterrupt]):
+        def on_signal(signum, frame):
+            stops.requested = stops.requested or kind
+            raise kind
+        return on_signal
 
-    def terminate(signum, frame):
-        raise Terminated
+    hook = sys.unraisablehook
 
-    before = {signal.SIGINT: signal.signal(signal.SIGINT, interrupt),
-              signal.SIGTERM: signal.signal(signal.SIGTERM, terminate)}
+    def unraisable(info) -> None:
+        if not (isinstance(info.exc_value, KeyboardInterrupt) and stops.requested is not None):
+            hook(info)  # anything else is printed as before
+
+    before = {signal.SIGINT: signal.signal(signal.SIGINT, handler(KeyboardInterrupt)),
+              signal.SIGTERM: signal.signal(signal.SIGTERM, handler(Terminated))}
+    sys.unraisablehook = unraisable
     try:
-        yield
+        yield stops
     finally:
-        for signum, handler in before.items():
-            signal.signal(signum, handler)
+        for signum, previous in before.items():
+            signal.signal(signum, previous)
+        sys.unraisablehook = hook
 
 
 def run(args) -> int:
     # from the first step: a signal while the spec is read, the rows are listed or the cluster starts stops the
     # command too (a shell's background job inherits SIGINT ignored, and the handlers were the run's alone)
-    with _stopped_by_signals():
+    with _stopped_by_signals() as stops:
         try:
             network = args.spec is not None and _is_network_sweep(args.spec)
             if not network:
-                return _run(args)
+                return _run(args, stops)
         except KeyboardInterrupt as stop:  # before the rows were computed: the run's own stop is handled in _run
             return _stopped(stop, " before any row was computed; nothing was written")
     return _network_sweep(args)
@@ -133,7 +157,7 @@ def _stopped(stop: KeyboardInterrupt, detail: str) -> int:
     return 143 if isinstance(stop, Terminated) else 130
 
 
-def _run(args) -> int:
+def _run(args, stops: _Stops) -> int:
     from canloop.errors import InputError
     from canloop.sim.engine import open_engine
     from canloop.sim.sweep import execute, load_spec, spec_from_document
@@ -168,11 +192,18 @@ def _run(args) -> int:
         engine = open_engine(args.scheduler, args.workers, missing, missing_configs)
         progress = _progress(missing)
         try:
-            with _stopped_by_signals(), engine:
-                table, done = execute(spec, sweep_file, engine, progress.update if progress else None, experiments)
+            with engine:
+                def on_rows(n: int) -> None:
+                    stops.check()
+                    if progress:
+                        progress.update(n)
+
+                table, done = execute(spec, sweep_file, engine, on_rows, experiments)
         except KeyboardInterrupt as stop:
             if progress:
                 progress.close()
+            if sweep_file.path.exists() and not sweep_file.journal.exists():  # stopped as the file was finished
+                return _stopped(stop, f" after the sweep: every row is in {sweep_file.path}")
             return _stopped(stop, f"; the finished rows are kept in {sweep_file.journal}; run the same command "
                                   "again to compute only the rest")
         if progress:
