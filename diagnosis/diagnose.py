@@ -16,7 +16,9 @@ eqs. 12-19) and measured the gain (ISE, Table 1). Here, for any record:
    lattice). A varying delay and lost updates both make the input switch late; when both lead, the per-sample
    delay likelihoods decide (:func:`.timing_evidence.mixing_comparison`): lost updates give delays of 0 or a full
    period (a two-point distribution), a fractional delay a continuous one (a Beta distribution on [0, h], which
-   needs a log-likelihood ``MIXING_MARGIN`` above the two-point one).
+   needs a log-likelihood ``MIXING_MARGIN`` above the two-point one; the two-point one needs the Beta's second
+   parameter not to pay BIC's price by that margin, and when neither holds the fits' BIC order the two:
+   :func:`.selection.mixing_supports`).
 3. The gain, on held-out data: 5-fold cross-validation over blocks of ``FOLD_BLOCK`` samples taken in turn (the
    causes' parameters fitted on four folds, the fifth predicted; the initial state, a nuisance of every model,
    fitted on the whole record), the simulation fit and the one-step prediction error (the ARX predictor of

@@ -185,8 +185,8 @@ class Selection:
         verdict = {"alongside": list(rest), **mixing_comparison(self.ctx, self.fit_set(rest) if rest else None)}
         if "loglik_beta" not in verdict:
             return verdict
-        lossy = verdict["loglik_beta"] - verdict["loglik_two_point"] < MIXING_MARGIN
-        return {**verdict, "supports": PAIR[1] if lossy else PAIR[0]}
+        supports = mixing_supports(verdict)
+        return verdict if supports is None else {**verdict, "supports": supports}
 
     def decide_mixing(self, pool, score, base):
         """Without t_act, a fractional delay and packet loss the two best supported candidates: the loser of
@@ -406,6 +406,24 @@ class Selection:
             if best is not None and {best[2], c} == set(PAIR):
                 break
         return best
+
+
+def mixing_supports(verdict: dict) -> str | None:
+    """Which of a varying delay and lost updates the per-sample delay distribution supports
+    (:func:`canloop.diagnosis.timing_evidence.mixing_comparison`'s log likelihoods over ``samples`` visible
+    changes), or None when it cannot tell and the fits' BIC order the two.
+
+    The Beta family holds the two-point one ("0 or a full period") as its limit, so its likelihood is never lower.
+    A varying delay needs the Beta's advantage to reach MIXING_MARGIN. Lost updates need that advantage not to pay
+    for the Beta's second parameter at BIC's price (log(samples) / 2) by the same margin: with few visible changes
+    (a slow plant's, whose response to a change shows over more samples than the evidence reads) a two-point
+    distribution is no evidence of its own. No threshold of its own: BIC's penalty and MIXING_MARGIN."""
+    advantage = verdict["loglik_beta"] - verdict["loglik_two_point"]
+    if advantage >= MIXING_MARGIN:
+        return PAIR[0]
+    if advantage - 0.5 * math.log(verdict["samples"]) <= -MIXING_MARGIN:
+        return PAIR[1]
+    return None
 
 
 def other_late_switching(named, model: Model):

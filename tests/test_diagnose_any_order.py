@@ -130,3 +130,45 @@ def test_readings_taken_late_on_a_plant_with_repeated_poles_are_modelled_at_thei
     assert any("jitter up to 110 ms" in note and "C B != 0" not in note for note in rep["notes"]), rep["notes"]
     assert rep["cause"] == "none", rep["causes"]
     assert rep["nominal"]["residual"]["rms"] < 1.3 * NOISE_STD
+
+
+def test_the_delay_distribution_decides_only_where_it_can():
+    """The per-sample delay distribution's verdict (issue 27): a varying delay with the Beta 1 above the two-point
+    distribution; lost updates when the Beta's second parameter does not pay BIC's log(samples) / 2 by that
+    margin; in between, no verdict (the fits' BIC order the two)."""
+    from canloop.diagnosis.selection import MIXING_MARGIN, mixing_supports
+
+    def verdict(samples, advantage):
+        return {"samples": samples, "loglik_two_point": -40.0, "loglik_beta": -40.0 + advantage}
+
+    assert mixing_supports(verdict(8, MIXING_MARGIN)) == "fractional_delay"
+    assert mixing_supports(verdict(400, 0.99 * MIXING_MARGIN)) == "packet_loss"  # log(400) / 2 = 3.0
+    assert mixing_supports(verdict(8, 0.0)) == "packet_loss"  # log(8) / 2 = 1.04: just past the margin
+    assert mixing_supports(verdict(5, 0.0)) is None  # log(5) / 2 = 0.80: five changes cannot tell
+    assert mixing_supports(verdict(20, 0.6)) is None  # 0.6 - 1.50 = -0.90
+
+
+def test_a_varying_delay_on_a_slow_plant_is_not_named_lost_updates_for_want_of_evidence(tmp_path, capsys):
+    """A varying delay on the third-order lag, closed loop, 60 s, blind (the benchmark's development record
+    81002): the third-order plant shows only 5 changes within the samples the delay evidence reads, equally likely
+    under "0 or a full period" and a continuous distribution. The fits decide: the varying delay's BIC is 86
+    lower than the lost updates'. It was named lost updates at a rate of 0.28 before."""
+    from pathlib import Path
+
+    from canloop.config.loop import read_loop
+    from canloop.diagnosis.cases import draw_case
+
+    loop_file = Path(__file__).resolve().parent.parent / "loops" / "third_order_lag.toml"
+    case = draw_case(81002, plant_loop=read_loop(loop_file))
+    assert case.causes == ("fractional_delay",) and case.loop == "closed"
+    path = tmp_path / "slow.csv"
+    case.write_csv(path)
+    code = main(["diagnose", str(path), "--loop", str(loop_file), "--json"])
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    rep = json.loads(out)
+    assert [c["cause"] for c in rep["causes"]] == ["fractional_delay"], rep["causes"]
+    assert "supports" not in rep["delay_distribution"] and rep["delay_distribution"]["samples"] < 55
+    est = rep["causes"][0]["estimate"]
+    lo, hi = rep["causes"][0]["interval"]["mean_s"]
+    assert lo <= case.truths["fractional_delay"]["mean_s"] <= hi, (est, lo, hi)
