@@ -83,10 +83,12 @@ class Selection:
 
     # -- held-out gain: 5-fold cross-validation over blocks of FOLD_BLOCK samples taken in turn ------------------
     def heldout(self, causes) -> dict:
+        """The held-out prediction of the set ``causes``, each fold's fit started from the set's own fit (made
+        here when no step before asked for it: the pair swap's ``_matters`` reads sets it did not fit)."""
         key = frozenset(causes)
         if key not in self.heldout_cache:
             ctx, y = self.ctx, self.y
-            start = self.fits_by_set[key].model
+            start = self.fit_set(key).model
             pred = np.empty(self.n)
             for f_i in range(FOLDS):
                 test = self.fold == f_i

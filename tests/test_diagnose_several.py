@@ -308,3 +308,26 @@ def test_a_varying_delay_the_record_cannot_rule_out_is_reported_beside_the_losse
     text = capsys.readouterr().out
     assert "as well explained by: fractional_delay" in text and "does not decide between them" in text
     assert "As well explained by: fractional_delay" in (tmp_path / "r.html").read_text()
+
+
+def test_the_held_out_fit_of_a_set_no_step_fitted_is_made_when_asked():
+    """The pair swap of the refinement asks whether each cause of a constant delay with lost updates matters
+    beside the rest, which reads the held-out fit of sets the selection never fitted; it raised KeyError
+    (frozenset({'packet_loss', 'load_disturbance'}) on a development record). The set is fitted when asked, and
+    its held-out fit starts from that fit as for any other set."""
+    from canloop.diagnosis.data import MeasuredRecord
+    from canloop.diagnosis.diagnose import _candidates, _on_the_grid
+    from canloop.diagnosis.model import Model, evaluate
+    from canloop.diagnosis.selection import Selection
+    from canloop.plant import paper_plant
+
+    case = draw_case(31401, loop="closed", causes=("gain_mismatch", "load_disturbance"), duration_s=40.0)
+    record = MeasuredRecord("r", case.t, case.y, case.u, case.r, None, H, "csv")
+    ctx, _ = _on_the_grid(record, paper_plant(), None, [])
+    candidates, _ = _candidates(None, ctx.t, ctx.plant.h)
+    sel = Selection(ctx, paper_plant(), evaluate(ctx, Model()), candidates, False)
+    pair = {"packet_loss", "load_disturbance"}
+    assert frozenset(pair) not in sel.fits_by_set
+    held = sel.heldout(pair)
+    assert frozenset(pair) in sel.fits_by_set
+    assert 0.0 < held["fit_pct"] <= 100.0 and held["yhat"].shape == case.y.shape
