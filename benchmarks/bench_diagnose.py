@@ -108,7 +108,7 @@ def one(job: tuple[str, int]) -> dict:
             "cause": rep["cause"], "checks": checks, "elapsed": elapsed, "cpu": cpu, "truths": case.truths,
             "minor_effect": case.minor, "minor": minor, "minor_reports": rep["minor"],
             "gains": {r["cause"]: r["gain"] for r in rep["causes"]}, "ise": ise,
-            "alternative": (rep.get("alternative") or {}).get("causes")}
+            "alternative": (rep.get("alternative") or {}).get("causes"), "excluded": sorted(rep["excluded"])}
 
 
 def _estimates_table(results: list[dict], title: str) -> None:
@@ -172,6 +172,9 @@ def report_singles(results: list[dict], title: str = "single causes") -> None:
         print(f"{c:20s}" + "".join(f"{v:9d}" for v in row) + f"   {acc} of {tot}")
     correct = int(np.trace(conf))
     print(f"overall correct cause: {correct}/{len(results)} = {100 * correct / len(results):.1f} %")
+    unseen = [r for r in results if r["causes"] and r["causes"][0] in r["excluded"]]
+    if unseen:
+        print(f"  of the misses, reported not identifiable on the record's plant (under excluded): {len(unseen)}")
     nn = conf[idx["none"]].sum()
     fa = nn - conf[idx["none"], idx["none"]]
     print(f"false alarms (a cause named on no-effect data): {fa}/{nn}")
@@ -187,7 +190,8 @@ def report_singles(results: list[dict], title: str = "single causes") -> None:
     wrong = [r for r in results if (r["causes"][0] if r["causes"] else "none") != r["cause"]]
     for r in wrong[:20]:
         truth = {c: {k: round(v, 4) for k, v in t.items()} for c, t in r["truths"].items()}
-        print(f"  missed {r['seed']}: {r['loop']}, {r['causes'] or 'none'} -> {r['named'] or 'none'} {truth}")
+        said = " (reported not identifiable)" if r["causes"] and r["causes"][0] in r["excluded"] else ""
+        print(f"  missed {r['seed']}: {r['loop']}, {r['causes'] or 'none'} -> {r['named'] or 'none'} {truth}{said}")
 
 
 def report_pairs(results: list[dict]) -> None:

@@ -187,7 +187,7 @@ def _diagnose(record, plant, h_override, control_gain, loop=None):
     e_nom = y - nominal.yhat
     evidence = residual_evidence(t_grid, e_nom, record.u)
     fit_nom = nrmse_fit_pct(y, nominal.yhat)
-    candidates, excluded = _candidates(t_act, t_grid, h)
+    candidates, excluded = _candidates(ctx)
     experiment = _experiment(record, ctx, plant, loop, notes) if control_gain else None
     sel = Selection(ctx, plant, nominal, candidates, control_gain, loop, experiment)
     ranking = sel.rank_alone()
@@ -340,14 +340,16 @@ def _on_the_grid(record, plant, h_override, notes):
     return ctx, jitter
 
 
-def _candidates(t_act, t_grid, h):
-    """The causes to search (quantization is found by the data's structure) and those a measured t_act excludes,
-    each with why."""
+def _candidates(ctx):
+    """The causes to search (quantization is found by the data's structure) and those the record cannot show,
+    each with why: the ones a measured t_act excludes, and a sensor bias where a constant offset of y is one of the
+    plant's own initial-state responses (:func:`offset_is_initial_state`)."""
     import numpy as np
 
     from .causes import CAUSES
     from .selection import STEADY_DELAY_STD
 
+    t_act, t_grid, h = ctx.t_act, ctx.t, ctx.plant.h
     candidates = [c for c in CAUSES if c != "quantization"]
     excluded = {}
     if t_act is not None:
@@ -359,7 +361,28 @@ def _candidates(t_act, t_grid, h):
                            f"{'>' if kind == 'fractional_delay' else '<='} 1 % of h)")
         if not lost:
             excluded["packet_loss"] = "excluded by the measured t_act (no update lost)"
+    if offset_is_initial_state(ctx.plant.free):
+        excluded["sensor_bias"] = ("not identifiable on this plant: a constant offset of y is where its "
+                                   "integrator started (a pole at s = 0), which every model fits as the record's "
+                                   "initial state; a bias would show only against a known start")
     return [c for c in candidates if c not in excluded], excluded
+
+
+#: the constant's least-squares residual on the initial-state responses, relative, below which it is one of them:
+#: rounding leaves about 1e-15 on an exact pole at s = 0, and a mode a record could tell from a constant (time
+#: constant 1e4 s on a 60 s record: 0.6 % of droop) leaves about 1e-3
+OFFSET_IN_STATE_RTOL = 1e-6
+
+
+def offset_is_initial_state(free) -> bool:
+    """Whether a constant output offset lies in the span of the free responses ``free`` (n x order, the nominal
+    plant's output from each unit initial state): a plant with a pole at s = 0, whose integrator's initial value
+    is such an offset over the whole record."""
+    import numpy as np
+
+    ones = np.ones(free.shape[0])
+    coef, *_ = np.linalg.lstsq(free, ones, rcond=None)
+    return bool(np.linalg.norm(ones - free @ coef) <= OFFSET_IN_STATE_RTOL * np.linalg.norm(ones))
 
 
 def _steady_delay(sel, named, current, minor, notes):

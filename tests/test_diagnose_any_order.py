@@ -172,3 +172,23 @@ def test_a_varying_delay_on_a_slow_plant_is_not_named_lost_updates_for_want_of_e
     est = rep["causes"][0]["estimate"]
     lo, hi = rep["causes"][0]["interval"]["mean_s"]
     assert lo <= case.truths["fractional_delay"]["mean_s"] <= hi, (est, lo, hi)
+
+
+@pytest.mark.parametrize("name, excluded", [("dc_motor", True), ("third_order_lag", False), ("first_order_lag", False)])
+def test_a_sensor_bias_on_a_plant_with_an_integrator_is_said_not_identifiable(tmp_path, capsys, name, excluded):
+    """1/(s (s + 1)) read with a bias of 0.3 (made by scipy): a constant offset of y is where the integrator
+    started, which every model fits as the initial state, so no fit can see the bias. The report says so under
+    ``excluded`` and names no cause (before, sensor_bias was searched, ranked at delta BIC -5 and the report was
+    silent). Plants without a pole at s = 0 keep sensor_bias as a candidate, and name the same bias."""
+    spec, num, den = PLANTS[name]
+    path = _scipy_record(tmp_path / f"{name}.csv", num, den)
+    lines = path.read_text().splitlines()
+    rows = [[float(v) for v in line.split(",")] for line in lines[1:]]
+    path.write_text(lines[0] + "\n" + "".join(f"{t!r},{y + 0.3!r},{u!r}\n" for t, y, u in rows))
+    rep = _diagnose(capsys, path, spec, "--no-control-gain")
+    if excluded:
+        assert "not identifiable" in rep["excluded"]["sensor_bias"]
+        assert rep["cause"] == "none" and all(r["cause"] != "sensor_bias" for r in rep["ranking"])
+    else:
+        assert "sensor_bias" not in rep["excluded"]
+        assert rep["cause"] == "sensor_bias" and abs(rep["estimate"]["bias"] - 0.3) < 0.01, rep["estimate"]

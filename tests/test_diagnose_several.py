@@ -324,7 +324,7 @@ def test_the_held_out_fit_of_a_set_no_step_fitted_is_made_when_asked():
     case = draw_case(31401, loop="closed", causes=("gain_mismatch", "load_disturbance"), duration_s=40.0)
     record = MeasuredRecord("r", case.t, case.y, case.u, case.r, None, H, "csv")
     ctx, _ = _on_the_grid(record, paper_plant(), None, [])
-    candidates, _ = _candidates(None, ctx.t, ctx.plant.h)
+    candidates, _ = _candidates(ctx)
     sel = Selection(ctx, paper_plant(), evaluate(ctx, Model()), candidates, False)
     pair = {"packet_loss", "load_disturbance"}
     assert frozenset(pair) not in sel.fits_by_set
