@@ -218,6 +218,7 @@ def phases_child(argv: list[str]) -> int:
         return running
     en.DaskEngine.run = running_of(en.DaskEngine.run)
     en.Engine.run = running_of(en.Engine.run)  # the sweep computed in this process (the default below the rule)
+    en.ForkEngine.run = running_of(en.ForkEngine.run)  # on processes forked from this one (the default above it)
     close = en.DaskEngine.close
 
     def closing(self, abort=False):
@@ -241,6 +242,8 @@ def phases_child(argv: list[str]) -> int:
     code = app.main(["sweep", *argv])
     doc["end"] = time.perf_counter() - t0
     doc["process_cpu_s"] = time.process_time()
+    times = os.times()
+    doc["children_cpu_s"] = times.children_user + times.children_system  # forked workers, reaped at the pool's close
     print(json.dumps(doc), file=sys.stderr)
     return code
 
@@ -272,8 +275,9 @@ def print_phases(spec: str) -> None:
     for worker, start, stop in sorted(doc["tasks"], key=lambda t: t[1]):
         print(f"  task on worker {worker.rsplit(':', 1)[-1]}: {start:6.2f}-{stop:6.2f} s ({stop - start:.2f} s)")
     print(f"  {doc['end']:6.2f} s  the command returns")
-    if "workers_cpu_s" not in doc:  # computed in this process: no cluster, no other process
-        print(f"  CPU: this process {doc['process_cpu_s']:.2f} s, the rows computed in it ({doc.get('engine')})")
+    if "workers_cpu_s" not in doc:  # computed in this process or in processes forked from it: no cluster
+        print(f"  CPU: this process {doc['process_cpu_s']:.2f} s, the processes it forked (and waited for) "
+              f"{doc['children_cpu_s']:.2f} s ({doc.get('engine')})")
         return
     threads = doc["threads_cpu_s"]
     main_cpu = threads.pop("MainThread", 0.0)
@@ -332,9 +336,10 @@ def main() -> int:
 
     if not args.skip_sweep:
         cores = os.cpu_count() or 1
-        # the default (this process or a local cluster, by sim/engine.py: local_cluster_pays), then a cluster of
-        # every core asked for (--workers): the engine's throughput on the cores
-        for label, extra in (("default", []), (f"--workers {cores}", ["--workers", str(cores)])):
+        # the default (this process, or processes forked from it on every core: sim/engine.py, forked_pool_pays),
+        # then this process alone (--workers 1), then a local Dask cluster of every core (--scheduler local)
+        for label, extra in (("default", []), ("--workers 1", ["--workers", "1"]),
+                             ("--scheduler local", ["--scheduler", "local"])):
             with tempfile.TemporaryDirectory() as tmp:
                 out = Path(tmp) / "bench.parquet"
                 t_sweep, cpu_sweep, text = timed_command_cpu(["sweep", args.spec, "--out", str(out), "--json",
@@ -344,7 +349,8 @@ def main() -> int:
                 print(f"canloop sweep {Path(args.spec).name} ({label}): {n} experiments in {t_sweep:.2f} s = "
                       f"{n / t_sweep:.0f} experiments/s with start-up ({doc['wall_s']:.2f} s and "
                       f"{doc['experiments_per_s']:.0f}/s inside the engine; {cpu_sweep:.2f} s CPU of the command and "
-                      f"the processes it waited for, a cluster's workers not among them; {doc['engine']}; {load()})")
+                      f"the processes it waited for, a Dask cluster's workers not among them; {doc['engine']}; "
+                      f"{load()})")
                 import pyarrow.parquet as pq
 
                 cols = pq.read_table(out, columns=["wall_s", "cpu_s"])

@@ -1,14 +1,17 @@
-"""Where experiments run: in this process, on a local Dask cluster, or on an existing one (``tcp://HOST:PORT``).
+"""Where experiments run: in this process, in processes forked from it on this machine's cores, on a local Dask
+cluster (``local``), or on an existing one (``tcp://HOST:PORT``).
 
 :func:`open_engine` returns an engine whose :meth:`Engine.run` takes experiments and yields (index, row)
 pairs as batches finish, in no particular order; the caller puts them in order (a sweep writes them by row id,
 :func:`run_configs` returns them in the order asked). Every backend computes a row with the same function,
 :func:`canloop.sim.sweep.run_batch`, so where a row was computed does not change a bit of it.
 
-Dask (``dask.distributed``) brings the scheduling: blocks of rows are tasks (each computed by the batch engine
-where it covers the rows, :mod:`canloop.sim.batch`); a worker that dies takes
+On this machine (the default) the rows run on a pool of processes forked from this one (:class:`ForkEngine`, the
+standard library's ``ProcessPoolExecutor``): each starts with this process's imports and the experiments, in
+milliseconds. Dask (``dask.distributed``) brings the scheduling beyond it: blocks of rows are tasks (each computed
+by the batch engine where it covers the rows, :mod:`canloop.sim.batch`); a worker that dies takes
 its running tasks with it, and the scheduler gives them to another worker (the rows are deterministic, so a
-recomputed batch is the same batch). The local cluster has one single-threaded worker process per core (the
+recomputed batch is the same batch). A local cluster has one single-threaded worker process per core (the
 simulation is pure Python: threads would share one interpreter lock).
 """
 
@@ -149,6 +152,131 @@ class DaskEngine(Engine):
                 self.cluster.close()
 
 
+class ForkEngine(Engine):
+    """The rows on this machine's cores in ``workers`` processes forked from this one
+    (:class:`concurrent.futures.ProcessPoolExecutor` with the ``fork`` start method): each starts with everything
+    this process has imported and the experiments to compute, so the pool costs about :data:`FORK_COST_S` where a
+    local Dask cluster costs :data:`LOCAL_CLUSTER_COST_S`. Blocks of rows of one lockstep each
+    (:func:`forked_blocks`), computed by the same :func:`rows_pickled` as Dask's tasks. A worker that dies breaks
+    the pool: a new one computes every block not yet received (the rows are deterministic, so a recomputed block
+    is the same block); after :data:`FORK_RETRIES` breaks without a block received, the sweep stops there."""
+
+    def __init__(self, workers: int) -> None:
+        self.workers = workers
+        self.name = f"{workers} processes forked from this one"
+        self._pool = None
+        #: the pids of the pool's worker processes (a new pool, after a worker died, has new ones)
+        self.pids: set[int] = set()
+
+    def run(self, configs: Sequence[ExperimentConfig]) -> Iterator[tuple[int, dict]]:
+        import pickle
+        from concurrent.futures import FIRST_COMPLETED, wait
+        from concurrent.futures.process import BrokenProcessPool
+
+        todo = dict(enumerate(forked_blocks(list(configs), self.workers)))  # block -> rows, until they are here
+        breaks = 0  # since the last block received
+        while todo:
+            running = self._submit(configs, todo)
+            try:
+                while running:
+                    # a timeout, so that a signal's handler runs in this thread within FORK_POLL_S
+                    finished, _ = wait(running, timeout=FORK_POLL_S, return_when=FIRST_COMPLETED)
+                    for future in finished:
+                        packed = future.result()  # raises if the pool broke: the block stays to do
+                        b = running.pop(future)
+                        breaks = 0
+                        yield from zip(todo.pop(b), pickle.loads(packed))
+            except BrokenProcessPool as err:  # a worker died: what it was computing is still in todo
+                self._close_pool(kill=True)
+                breaks += 1
+                if breaks >= FORK_RETRIES:
+                    raise BrokenProcessPool(f"{breaks} pools of forked workers died without finishing a block "
+                                            "(out of memory? killed?)") from err
+
+    def _submit(self, configs: Sequence[ExperimentConfig], blocks: dict[int, list[int]]) -> dict:
+        """A new pool of :attr:`workers` processes forked now, computing ``blocks`` (of indices into ``configs``,
+        which the workers inherit: only the indices are sent): {future: block}."""
+        global _FORKED_CONFIGS
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        self._close_pool(kill=False)
+        before = set(multiprocessing.active_children())
+        _FORKED_CONFIGS = configs
+        try:
+            self._pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("fork"),
+                                             initializer=_forked_worker)
+            # the fork start method starts every worker at the first task, before the pool's own threads
+            running = {self._pool.submit(_forked_rows, rows): b for b, rows in blocks.items()}
+        finally:
+            _FORKED_CONFIGS = ()
+        self.pids = {p.pid for p in set(multiprocessing.active_children()) - before}
+        return running
+
+    def _close_pool(self, kill: bool) -> None:
+        import signal
+
+        if kill:
+            for pid in self.pids:
+                with contextlib.suppress(ProcessLookupError, PermissionError):
+                    os.kill(pid, signal.SIGKILL)
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+        self._pool, self.pids = None, set()
+
+    def close(self, abort: bool = False) -> None:
+        """Stop the workers: at once (SIGKILL) on ``abort``, each busy in a block it cannot leave."""
+        self._close_pool(kill=abort)
+
+
+#: the fewest rows in a forked pool's block of the batch engine: a lockstep costs about 50 ms whatever its rows and
+#: a row about 0.25 ms (BATCH_CPU_S), so a block of 200 rows spends as much on its rows as on its lockstep
+FORK_MIN_BLOCK_ROWS = 200
+
+
+def forked_blocks(configs: list[ExperimentConfig], workers: int) -> list[list[int]]:
+    """The blocks of a forked pool of ``workers``: the batch engine's rows about two blocks a worker (when one
+    worker is slow, the other takes its second), of :data:`FORK_MIN_BLOCK_ROWS` to :data:`MAX_BLOCK_ROWS` rows
+    (:func:`canloop.sim.batch.lockstep_blocks`: one lockstep group each); the event engine's rows, which cost the
+    same one at a time, about four blocks a worker (:func:`batch_size`)."""
+    from canloop.sim.batch import covers_each, lockstep_blocks
+
+    batch = covers_each(configs)
+    blocks = []
+    for covered in (True, False):
+        rows = [i for i, b in enumerate(batch) if b == covered]
+        if not rows:
+            continue
+        size = (min(MAX_BLOCK_ROWS, max(FORK_MIN_BLOCK_ROWS, math.ceil(len(rows) / (2 * workers)))) if covered
+                else batch_size(len(rows), workers))
+        blocks += [[rows[j] for j in block] for block in lockstep_blocks([configs[i] for i in rows], size)]
+    return blocks
+
+
+#: pools a forked engine starts, one after the other, each broken by a worker's death before a block came back
+FORK_RETRIES = 3
+#: how often a forked pool's waiting sweep looks up (a signal's handler runs between two looks)
+FORK_POLL_S = 0.2
+
+
+#: the experiments a forked pool's workers compute (set while the pool forks them: each inherits its copy)
+_FORKED_CONFIGS: Sequence[ExperimentConfig] = ()
+
+
+def _forked_rows(rows: list[int]) -> bytes:
+    """A forked worker's task: :func:`rows_pickled` of the experiments ``rows`` of the inherited list."""
+    return rows_pickled([_FORKED_CONFIGS[i] for i in rows])
+
+
+def _forked_worker() -> None:
+    """A forked worker leaves an interrupt to this process (which stops the pool) and a SIGTERM ends it: the
+    sweep command's handlers, inherited, would raise in the worker's task."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
 def _silence_teardown() -> None:
     """No log lines while an interrupted sweep is torn down: the client's trackers of the cancelled tasks and the
     scheduler log, at ERROR, the connections the killed workers close (a traceback each, where the user asked to
@@ -203,21 +331,52 @@ def local_cluster_pays(cpu_s: float, workers: int) -> bool:
     return workers > 1 and cpu_s > LOCAL_CLUSTER_COST_S * workers / (workers - 1)
 
 
+#: what a pool of forked processes costs in wall time besides its rows' CPU shared over the workers: forking them,
+#: each one's first block (its pages copied as it writes them, its caches cold), the lockstep's fixed cost paid
+#: once per block and the blocks' trips back. Measured on two quiet cores (docs/batch.md, "Where a sweep runs"):
+#: random samples of 800-6400 of bench.toml's rows took 0.31-0.37 s (medians of five) more than half this
+#: process's time for them
+FORK_COST_S = 0.33
+
+
+def forked_pool_pays(cpu_s: float, workers: int) -> bool:
+    """Whether rows of ``cpu_s`` seconds of CPU finish sooner on a pool of ``workers`` forked processes than in
+    this one: cpu_s / workers + :data:`FORK_COST_S` < cpu_s, i.e. cpu_s > C w / (w - 1) (0.66 s on two cores:
+    about 2600 of bench.toml's rows)."""
+    return workers > 1 and cpu_s > FORK_COST_S * workers / (workers - 1)
+
+
+def can_fork() -> bool:
+    """Whether this platform forks a process safely (Linux: elsewhere the system's own libraries can leave a
+    forked child unable to run, so the local sweeps go to a local Dask cluster there)."""
+    import multiprocessing
+    import sys
+
+    return sys.platform.startswith("linux") and "fork" in multiprocessing.get_all_start_methods()
+
+
 def open_engine(scheduler: str | None = None, workers: int | None = None, n_experiments: int | None = None,
                 configs: Sequence[ExperimentConfig] | None = None) -> Engine:
-    """The engine for ``scheduler`` (None: a local cluster of ``workers`` processes, default all cores; "inline":
-    this process). A local sweep of fewer than 8 experiments, or one worker, runs in this process; so does one
-    whose ``configs`` (when given, and ``workers`` not) would not finish sooner on a cluster of every core
-    (:func:`local_cluster_pays`, :func:`estimated_cpu_s`)."""
+    """The engine for ``scheduler``: None, this machine's cores (``workers`` processes, default all cores);
+    "inline", this process; "local", a local Dask cluster; else the address of a Dask scheduler.
+
+    On this machine a sweep of fewer than 8 experiments, or one worker, runs in this process; so does one whose
+    ``configs`` (when given, and ``workers`` not) would not finish sooner on every core
+    (:func:`forked_pool_pays`, :func:`estimated_cpu_s`). The rest runs on a pool forked from this process
+    (:class:`ForkEngine`), or where the platform cannot fork (:func:`can_fork`), on a local Dask cluster where
+    that finishes sooner (:func:`local_cluster_pays`)."""
     if scheduler == "inline":
         return Engine()
+    if scheduler == "local":
+        return _local_cluster(workers or os.cpu_count() or 1)
     if scheduler is None:
-        small = (workers is None and configs is not None
-                 and not local_cluster_pays(estimated_cpu_s(configs), os.cpu_count() or 1))
+        fork = can_fork()
+        pays = forked_pool_pays if fork else local_cluster_pays
+        small = workers is None and configs is not None and not pays(estimated_cpu_s(configs), os.cpu_count() or 1)
         workers = workers or os.cpu_count() or 1
         if workers == 1 or (n_experiments is not None and n_experiments < 8) or small:
             return Engine()
-        return _local_cluster(workers)
+        return ForkEngine(workers) if fork else _local_cluster(workers)
     return _connect(scheduler)
 
 
@@ -255,6 +414,8 @@ def start_fork_server_for(n_experiments: int, n_samples: int, workers: int | Non
     work until then (listing the rows, importing distributed). Its rule, with every row costed as the batch
     engine's (a lower bound: a sweep this says no to may still get a cluster, its server started then)."""
     processes = workers or os.cpu_count() or 1
+    if can_fork():  # the sweep runs on a forked pool: no cluster
+        return
     cpu_s = n_experiments * BATCH_CPU_S * n_samples / 122
     if processes > 1 and n_experiments >= 8 and (workers is not None or local_cluster_pays(cpu_s, processes)):
         start_fork_server()
@@ -290,7 +451,7 @@ def _local_cluster(workers: int) -> DaskEngine:
 
 def _connect(address: str) -> DaskEngine:
     if not address.startswith(("tcp://", "tls://", "inproc://", "ucx://")):
-        raise InputError(f"--scheduler {address!r}: give the scheduler's address as tcp://HOST:PORT")
+        raise InputError(f"--scheduler {address!r}: give the scheduler's address as tcp://HOST:PORT, or 'local'")
     _quiet_dask()
     import warnings
 

@@ -1,8 +1,8 @@
 """The paper's two tables (both labelled "Table 1"), over many seeds, with 95 % intervals; and the sensitivity
 of the result to the paper's unstated choices.
 
-Runs are independent, so they go through the sweeps' engine (:mod:`canloop.sim.engine`: a local Dask cluster on
-the machine's cores, ``workers`` of them, or an existing cluster, ``scheduler``); every run is seeded, so the
+Runs are independent, so they go through the sweeps' engine (:mod:`canloop.sim.engine`: processes forked on
+the machine's cores, ``workers`` of them, or a Dask cluster, ``scheduler``); every run is seeded, so the
 result does not depend on how the work was split or where it ran.
 """
 
@@ -47,7 +47,8 @@ def run_one(cfg: ExperimentConfig) -> RunResult:
 
 def run_many(configs: list[ExperimentConfig], workers: int | None = None, scheduler: str | None = None,
              progress: ProgressFn = no_progress, label: str = "experiments") -> list[RunResult]:
-    """The experiments on the sweeps' engine (a local Dask cluster of ``workers`` processes, or ``scheduler``), in
+    """The experiments on the sweeps' engine (``workers`` processes on this machine, or
+    ``scheduler``: :func:`canloop.sim.engine.open_engine`), in
     order; ``progress(label, done, total)`` after each (:mod:`canloop.progress`)."""
     from canloop.sim.engine import run_configs
 

@@ -183,24 +183,88 @@ def test_size_counts_the_rows_without_listing_them():
     assert no_ref.size() == 2 == len(no_ref.experiments())
 
 
-def test_a_local_cluster_runs_only_where_it_finishes_sooner(monkeypatch):
-    """The rule of sim/engine.py: rows of W s of CPU go to a local cluster of w processes when W / w plus the
-    cluster's own cost C is less than W; else they run in this process (the same rows, the same bits)."""
+@pytest.mark.parametrize("pays, C", [("forked_pool_pays", "FORK_COST_S"),
+                                     ("local_cluster_pays", "LOCAL_CLUSTER_COST_S")])
+def test_other_processes_run_only_where_they_finish_sooner(pays, C):
+    """The rules of sim/engine.py: rows of W s of CPU go to w processes (forked, or a local Dask cluster's) when
+    W / w plus their own cost C is less than W; else they run in this process (the same rows, the same bits)."""
     from canloop.sim import engine
 
-    C = engine.LOCAL_CLUSTER_COST_S
+    pays, C = getattr(engine, pays), getattr(engine, C)
     for w in (2, 4, 8):
         bound = C * w / (w - 1)
-        assert not engine.local_cluster_pays(0.99 * bound, w) and engine.local_cluster_pays(1.01 * bound, w)
-        # just past the bound the cluster's wall (W / w + C) is below this process's (W)
+        assert not pays(0.99 * bound, w) and pays(1.01 * bound, w)
+        # just past the bound the processes' wall (W / w + C) is below this process's (W)
         assert 1.01 * bound / w + C < 1.01 * bound
-    assert not engine.local_cluster_pays(1e6, 1)
-    # a sweep of bench.toml's size on two cores runs in this process; the same on eight cores on a cluster
+    assert not pays(1e6, 1)
+
+
+def test_a_sweep_on_this_machine_runs_where_it_finishes_sooner(monkeypatch):
+    """bench.toml's size on two cores: processes forked from this one, or where the platform cannot fork, this
+    process (a local Dask cluster costs more than it saves there); a sweep of 1000 rows: this process."""
+    from canloop.sim import engine
+
+    monkeypatch.setattr(engine.os, "cpu_count", lambda: 2)
     configs = [ExperimentConfig(seed=s) for s in range(10_000)]
     cpu_s = engine.estimated_cpu_s(configs)
     assert engine.local_cluster_pays(cpu_s, 8) and not engine.local_cluster_pays(cpu_s, 2)
-    monkeypatch.setattr(engine.os, "cpu_count", lambda: 2)
+    monkeypatch.setattr(engine, "can_fork", lambda: True)
+    chosen = engine.open_engine(configs=configs, n_experiments=len(configs))
+    assert type(chosen) is engine.ForkEngine and chosen.workers == 2
+    assert type(engine.open_engine(configs=configs[:1000], n_experiments=1000)) is Engine
+    assert type(engine.open_engine(workers=2, configs=configs[:1000], n_experiments=1000)) is engine.ForkEngine
+    monkeypatch.setattr(engine, "can_fork", lambda: False)
     assert type(engine.open_engine(configs=configs, n_experiments=len(configs))) is Engine
+
+
+def test_forked_blocks_cover_every_row_once_in_lockstep_groups():
+    """A forked pool's blocks: every row once; the batch engine's rows about two blocks a worker, of 200 rows at
+    least; the event engine's (acknowledged inputs) in blocks of their own."""
+    from canloop.sim import engine
+
+    configs = ([ExperimentConfig(seed=s) for s in range(1000)] + [ExperimentConfig(seed=s, model=1) for s in range(300)]
+               + [ExperimentConfig(seed=s, acknowledge=True) for s in range(40)])
+    blocks = engine.forked_blocks(configs, 2)
+    assert sorted(i for block in blocks for i in block) == list(range(len(configs)))
+    sizes = [len(b) for b in blocks if b[0] < 1300]
+    # 1300 rows, blocks of ceil(1300 / 4) = 325 at most: model 2's 1000 in four of 250, model 1's 300 in one
+    assert sorted(sizes) == [250, 250, 250, 250, 300]
+    event = [b for b in blocks if b[0] >= 1300]
+    assert all(i >= 1300 for b in event for i in b) and len(event) == 8  # 40 rows, four blocks a worker
+
+
+def _without_times(row: dict) -> dict:
+    return {k: v for k, v in row.items() if k not in ("wall_s", "cpu_s")}
+
+
+def test_a_forked_pool_gives_this_process_rows_and_survives_a_killed_worker():
+    """The forked pool's rows are this process's to the bit (its wall and CPU columns apart). A worker killed
+    after the first block breaks the pool: a new one, of new processes, computes every block not yet received,
+    and every row arrives once; closed, no worker is left."""
+    import os
+    import signal
+    from pathlib import Path
+
+    from canloop.sim import engine
+
+    configs = [ExperimentConfig(seed=s, model=1 + s % 2) for s in range(1600)]  # 2 groups, 4 blocks of 200
+    expected = [_without_times(row) for row in engine.run_configs(configs, workers=1)]
+    pool = engine.ForkEngine(2)
+    got: dict[int, dict] = {}
+    with pool:
+        rows = pool.run(configs)
+        i, row = next(rows)
+        got[i] = row
+        first = set(pool.pids)
+        assert len(first) == 2
+        os.kill(next(iter(first)), signal.SIGKILL)
+        for i, row in rows:
+            assert i not in got
+            got[i] = row
+        assert pool.pids and not pool.pids & first  # a new pool finished the sweep
+        last = set(pool.pids)
+    assert [_without_times(got[i]) for i in range(len(configs))] == expected
+    assert not any(Path(f"/proc/{pid}").exists() for pid in first | last)
 
 
 def test_row_id_is_the_configuration_digest_salted_with_the_version():

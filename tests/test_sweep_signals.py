@@ -1,18 +1,21 @@
-"""SIGINT and SIGTERM stop `canloop sweep` on the default local Dask cluster (issue 24): the finished rows are
-kept in the journal, the exit code is 130 / 143, the lock and the cluster's processes are gone, and the same
-command computes only the rest. The signal is sent to the process as `kill`, `timeout -s INT` or a supervisor
-send it, and also with SIGINT ignored on entry (what a shell gives a command it starts in the background).
+"""SIGINT and SIGTERM stop `canloop sweep` on this machine's cores (issue 24; processes forked from the sweep's by
+default, or a local Dask cluster): the finished rows are kept in the journal, the exit code is 130 / 143, the lock
+and the workers' processes are gone, and the same command computes only the rest. The signal is sent to the
+process as `kill`, `timeout -s INT` or a supervisor send it, and also with SIGINT ignored on entry (what a shell
+gives a command it starts in the background).
 
 No wall-clock bound is asserted (the suite measures speed in benchmarks); the `communicate` timeout only keeps a
 hung sweep from hanging the suite. How soon it stops is measured by benchmarks/bench_sweep.py."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import signal
 import subprocess
 import time
 
+import psutil
 import pyarrow.parquet as pq
 import pytest
 from harness import canloop, start_canloop
@@ -30,20 +33,33 @@ def _ignore_sigint():
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
-@pytest.mark.parametrize("signum, code, ignored_on_entry", [
-    (signal.SIGINT, 130, False), (signal.SIGTERM, 143, False), (signal.SIGINT, 130, True)])
-def test_a_signal_stops_the_sweep_on_the_default_cluster_and_keeps_the_rows(tmp_path, signum, code,
-                                                                           ignored_on_entry):
+def _alive(processes) -> list:
+    alive = []
+    for p in processes:
+        with contextlib.suppress(psutil.NoSuchProcess):
+            if p.is_running() and p.status() != psutil.STATUS_ZOMBIE:
+                alive.append(p)
+    return alive
+
+
+@pytest.mark.parametrize("signum, code, ignored_on_entry, where", [
+    (signal.SIGINT, 130, False, ()), (signal.SIGTERM, 143, False, ()), (signal.SIGINT, 130, True, ()),
+    (signal.SIGINT, 130, False, ("--scheduler", "local")), (signal.SIGTERM, 143, False, ("--scheduler", "local"))])
+def test_a_signal_stops_the_sweep_on_this_machines_cores_and_keeps_the_rows(tmp_path, signum, code,
+                                                                           ignored_on_entry, where):
+    """Without --workers, every core: processes forked from the sweep's (or a local Dask cluster's)."""
     spec = tmp_path / "s.toml"
     spec.write_text(SPEC)
     out = tmp_path / "s.parquet"
-    args = ("sweep", spec, "--out", out, "--json")  # no --workers: the default local cluster, every core
+    args = ("sweep", spec, "--out", out, "--json", *where)
     proc = start_canloop(*args, preexec_fn=_ignore_sigint if ignored_on_entry else None)
     parts = tmp_path / "s.parquet.parts"
     deadline = time.monotonic() + 120
     while not list(parts.glob("part-*.parquet")):
         assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
         time.sleep(0.05)
+    workers = psutil.Process(proc.pid).children(recursive=True)
+    assert workers  # the rows run in other processes
     proc.send_signal(signum)
     try:
         _, err = proc.communicate(timeout=120)
@@ -53,6 +69,7 @@ def test_a_signal_stops_the_sweep_on_the_default_cluster_and_keeps_the_rows(tmp_
     word = "terminated" if signum == signal.SIGTERM else "interrupted"
     assert proc.returncode == code and err.count("\n") == 1 and word in err, err
     assert not out.exists() and not (tmp_path / "s.parquet.lock").exists()
+    assert not _alive(workers)
     kept = SweepFile(out).done_ids()
     total = 2 * (1 + 2 * 200)
     assert 0 < len(kept) < total

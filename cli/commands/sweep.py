@@ -16,9 +16,10 @@ def add_arguments(p) -> None:
     p.add_argument("--out", required=True, metavar="FILE.parquet",
                    help="results, one row per experiment; an existing file is resumed (only missing rows run)")
     p.add_argument("--scheduler", metavar="tcp://HOST:PORT",
-                   help="run on this Dask cluster (default: a local cluster on this machine's cores)")
-    p.add_argument("--workers", type=positive_int, help="local cluster's worker processes (default: all cores, "
-                   "or this process when the work is under 2 s of CPU; 1: in this process)")
+                   help="run on this Dask cluster; 'local': a local Dask cluster (default: processes forked from "
+                        "this one on this machine's cores)")
+    p.add_argument("--workers", type=positive_int, help="processes on this machine (default: all cores, or this "
+                   "process when the work is under 0.7 s of CPU; 1: in this process)")
     p.add_argument("--axis", action="append", default=[], metavar="FIELD=V1,V2",
                    help="an axis over an ExperimentConfig field (over the file's), e.g. model=1,2 or rls.p0=[1.0,100.0]")
     p.add_argument("--delays", metavar="SPEC,SPEC", help="the delay specs (over the file's), e.g. rd100,normal:0.1,0.02")
@@ -172,8 +173,8 @@ def _run(args, stops: _Stops) -> int:
         raise InputError("give a sweep file (SPEC.toml) or --axis/--delays on the command line")
     sweep_file = SweepFile(args.out)
     sweep_file.check()
-    if args.scheduler is None and not sweep_file.path.exists():  # a new sweep's local cluster: its fork
-        # server's imports (about 1.5 s of CPU) run beside this process's listing of the rows and its own imports
+    if args.scheduler is None and not sweep_file.path.exists():  # a new sweep's local cluster (where this
+        # platform cannot fork): its fork server's imports (about 1.5 s of CPU) run beside the listing of the rows
         from canloop.sim.engine import start_fork_server_for
 
         start_fork_server_for(spec.size(), spec.base.n_samples, args.workers)

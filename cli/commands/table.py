@@ -14,9 +14,10 @@ def add_arguments(p) -> None:
     add_reading_arguments(p)
     p.add_argument("--sensitivity", action="store_true", help="also vary the paper's unstated choices one at a time")
     p.add_argument("--sensitivity-seeds", type=positive_int, default=10, help="seeds per run in --sensitivity")
-    p.add_argument("--workers", type=positive_int, help="local Dask cluster's processes (default: all cores, or "
-                   "this process when the work is under 2 s of CPU; 1: this process)")
-    p.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="run on this Dask cluster (as canloop sweep does)")
+    p.add_argument("--workers", type=positive_int, help="processes on this machine (default: all cores, or this "
+                   "process when the work is under 0.7 s of CPU; 1: this process)")
+    p.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="run on this Dask cluster; 'local': a local "
+                   "Dask cluster (as canloop sweep does)")
     p.add_argument("--compensators", action="store_true",
                    help="instead of the paper's tables, the comparison of models 1 and 2 with the buffered, "
                         "measured and lqg compensators, each run's ISE beside the analytic E[ISE] of the controller "
