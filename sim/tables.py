@@ -63,18 +63,6 @@ def run_many(configs: list[ExperimentConfig], workers: int | None = None, schedu
     return [_run_result(row, cfg.plant.order) for row, cfg in zip(rows, configs)]
 
 
-def run_many_with(function, configs: list, workers: int | None = None) -> list:
-    """``[function(c) for c in configs]``, spread over ``workers`` processes (default: all cores)."""
-    import os
-    from concurrent.futures import ProcessPoolExecutor
-
-    workers = workers or os.cpu_count() or 1
-    if workers == 1 or len(configs) < 8:
-        return [function(c) for c in configs]
-    with ProcessPoolExecutor(max_workers=workers) as pool:
-        return list(pool.map(function, configs, chunksize=max(1, len(configs) // (4 * workers))))
-
-
 def mean_ci(values: list[float]) -> tuple[float, float, float]:
     """Mean and its 95 % Student-t interval (the quantile by ``scipy.special.stdtrit``, which
     ``scipy.stats.t.ppf`` calls: the same number, without importing scipy.stats, most of a second)."""

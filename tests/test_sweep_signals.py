@@ -33,13 +33,16 @@ def _ignore_sigint():
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
-def _alive(processes) -> list:
-    alive = []
-    for p in processes:
+def _alive(processes, within_s: float = 60.0) -> list:
+    """Those of ``processes`` still running after ``within_s`` (a local Dask cluster's fork server leaves when it
+    sees the command's end of its pipe closed, just after the command; the timeout only bounds a hung one)."""
+    _, alive = psutil.wait_procs(processes, timeout=within_s)
+    running = []
+    for p in alive:
         with contextlib.suppress(psutil.NoSuchProcess):
-            if p.is_running() and p.status() != psutil.STATUS_ZOMBIE:
-                alive.append(p)
-    return alive
+            if p.status() != psutil.STATUS_ZOMBIE:
+                running.append(p)
+    return running
 
 
 @pytest.mark.parametrize("signum, code, ignored_on_entry, where", [
