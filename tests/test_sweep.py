@@ -267,6 +267,27 @@ def test_a_forked_pool_gives_this_process_rows_and_survives_a_killed_worker():
     assert not any(Path(f"/proc/{pid}").exists() for pid in first | last)
 
 
+def _die(rows):
+    import os
+
+    os._exit(3)
+
+
+def test_a_forked_pool_whose_workers_always_die_stops_after_three_pools(monkeypatch):
+    """A block that kills every worker it reaches (out of memory, say) does not restart pools for ever: after
+    FORK_RETRIES pools broken without a block received, the run raises, naming it."""
+    from concurrent.futures.process import BrokenProcessPool
+
+    from canloop.sim import engine
+
+    monkeypatch.setattr(engine, "_forked_rows", _die)  # the forked workers inherit the patched module
+    pool = engine.ForkEngine(2)
+    with pytest.raises(BrokenProcessPool, match=f"{engine.FORK_RETRIES} pools of forked workers died"):
+        with pool:
+            list(pool.run([ExperimentConfig(seed=s) for s in range(8)]))
+    assert not pool.pids
+
+
 def test_row_id_is_the_configuration_digest_salted_with_the_version():
     rows = spec_from_document(SMALL).experiments()
     # ref (one seed) + rd100 and two normal cells x 3 seeds, for each model
