@@ -355,6 +355,14 @@ def can_fork() -> bool:
     return sys.platform.startswith("linux") and "fork" in multiprocessing.get_all_start_methods()
 
 
+def _daemonic() -> bool:
+    """Whether this process is a daemonic worker (multiprocessing's or a process pool's), which may not start
+    processes of its own: every sweep there runs in the process itself."""
+    import multiprocessing
+
+    return multiprocessing.current_process().daemon
+
+
 def open_engine(scheduler: str | None = None, workers: int | None = None, n_experiments: int | None = None,
                 configs: Sequence[ExperimentConfig] | None = None) -> Engine:
     """The engine for ``scheduler``: None, this machine's cores (``workers`` processes, default all cores);
@@ -364,12 +372,14 @@ def open_engine(scheduler: str | None = None, workers: int | None = None, n_expe
     ``configs`` (when given, and ``workers`` not) would not finish sooner on every core
     (:func:`forked_pool_pays`, :func:`estimated_cpu_s`). The rest runs on a pool forked from this process
     (:class:`ForkEngine`), or where the platform cannot fork (:func:`can_fork`), on a local Dask cluster where
-    that finishes sooner (:func:`local_cluster_pays`)."""
+    that finishes sooner (:func:`local_cluster_pays`). A daemonic worker computes in its own process."""
     if scheduler == "inline":
         return Engine()
     if scheduler == "local":
         return _local_cluster(workers or os.cpu_count() or 1)
     if scheduler is None:
+        if _daemonic():
+            return Engine()
         fork = can_fork()
         pays = forked_pool_pays if fork else local_cluster_pays
         small = workers is None and configs is not None and not pays(estimated_cpu_s(configs), os.cpu_count() or 1)
@@ -414,7 +424,7 @@ def start_fork_server_for(n_experiments: int, n_samples: int, workers: int | Non
     work until then (listing the rows, importing distributed). Its rule, with every row costed as the batch
     engine's (a lower bound: a sweep this says no to may still get a cluster, its server started then)."""
     processes = workers or os.cpu_count() or 1
-    if can_fork():  # the sweep runs on a forked pool: no cluster
+    if can_fork() or _daemonic():  # the sweep runs on a forked pool, or in this process: no cluster
         return
     cpu_s = n_experiments * BATCH_CPU_S * n_samples / 122
     if processes > 1 and n_experiments >= 8 and (workers is not None or local_cluster_pays(cpu_s, processes)):

@@ -267,6 +267,28 @@ def test_a_forked_pool_gives_this_process_rows_and_survives_a_killed_worker():
     assert not any(Path(f"/proc/{pid}").exists() for pid in first | last)
 
 
+def _engine_in_a_daemon(queue) -> None:
+    from canloop.sim import engine
+
+    configs = [ExperimentConfig(seed=s) for s in range(10_000)]
+    queue.put([type(engine.open_engine(workers=w, configs=configs, n_experiments=10_000)).__name__
+               for w in (None, 2)])
+
+
+def test_a_daemonic_worker_computes_in_its_own_process():
+    """A daemonic process (a multiprocessing pool's worker) may not start processes: there every sweep runs in
+    the process itself, never a forked pool or a local cluster."""
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("fork")
+    queue = ctx.Queue()
+    child = ctx.Process(target=_engine_in_a_daemon, args=(queue,), daemon=True)
+    child.start()
+    assert queue.get(timeout=120) == ["Engine", "Engine"]
+    child.join(timeout=60)
+    assert child.exitcode == 0
+
+
 def _die(rows):
     import os
 
