@@ -151,14 +151,18 @@ def compensator_table(seeds: int = 30, base: ExperimentConfig | None = None, del
 def _runs(configs: list[ExperimentConfig], cost: bool, workers: int | None) -> list[LoopRun]:
     """:func:`run_block_with_cost` over ``workers`` processes (default: all cores): the batch engine's rows split
     in one block per process, the event engine's in one block per (delay, loop), so that a block shares its caches
-    (the LQG's design, the frozen costs)."""
+    (the LQG's design, the frozen costs). The processes are forked from this one where the platform can
+    (:func:`canloop.sim.engine.can_fork`: they start with its imports, as a sweep's); a daemonic worker, which may
+    not start processes, computes them itself."""
+    import multiprocessing
     import os
     from concurrent.futures import ProcessPoolExecutor
 
     from canloop.sim.batch import covers
+    from canloop.sim.engine import can_fork
 
     workers = workers or os.cpu_count() or 1
-    if workers == 1 or len(configs) < 8:
+    if workers == 1 or len(configs) < 8 or multiprocessing.current_process().daemon:
         return run_block_with_cost(configs, cost)
     covered = [i for i, c in enumerate(configs) if covers(c)]
     event: dict[tuple, list[int]] = {}
@@ -167,7 +171,8 @@ def _runs(configs: list[ExperimentConfig], cost: bool, workers: int | None) -> l
             event.setdefault((c.delay, c.compensator, c.model), []).append(i)
     blocks = [b for b in [covered[j::workers] for j in range(workers)] + list(event.values()) if b]
     out: list[LoopRun | None] = [None] * len(configs)
-    with ProcessPoolExecutor(max_workers=workers) as pool:
+    context = multiprocessing.get_context("fork") if can_fork() else None
+    with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
         for block, runs in zip(blocks, pool.map(functools.partial(run_block_with_cost, cost=cost),
                                                 [[configs[i] for i in b] for b in blocks])):
             for i, run in zip(block, runs):
