@@ -247,7 +247,7 @@ def test_a_forked_pool_gives_this_process_rows_and_survives_a_killed_worker():
 
     from canloop.sim import engine
 
-    configs = [ExperimentConfig(seed=s, model=1 + s % 2) for s in range(1600)]  # 2 groups, 4 blocks of 200
+    configs = [ExperimentConfig(seed=s, model=1 + s % 2) for s in range(1600)]  # 2 groups, 4 blocks of 400
     expected = [_without_times(row) for row in engine.run_configs(configs, workers=1)]
     pool = engine.ForkEngine(2)
     got: dict[int, dict] = {}
