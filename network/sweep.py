@@ -22,9 +22,9 @@ Columns: ``row_id`` (SHA-256 of the cell's network document, its seed and canloo
 axis (named as in the file), ``seed``, ``loop``, ``model``, ``ise``, ``diverged``, ``delay_mean_s``,
 ``delay_std_s``, ``delay_max_s``, ``delay_p99_s``, ``delay_bound_s``, ``late_samples``, ``bus_utilisation``,
 ``bus_load_observed``, ``violations`` (observed values above their bounds, network-wide: 0 unless the analysis
-is wrong), ``network``. Unlike the experiment sweeps (:mod:`canloop.sim.sweep`), a network sweep runs in this
-process, one cell after another, and writes the whole table at the end (through a temporary name); it is not
-resumed and not spread over Dask.
+is wrong), ``network``. The cells run on this machine's cores, in processes forked from this one
+(:func:`_run_networks`). Unlike the experiment sweeps (:mod:`canloop.sim.sweep`), a network sweep writes the whole
+table at the end (through a temporary name); it is not resumed and not spread over Dask.
 """
 
 from __future__ import annotations
@@ -159,18 +159,20 @@ def row_id(doc: dict, seed: int) -> str:
     return hashlib.sha256(text.encode()).hexdigest()
 
 
-def run_sweep(sweep: NetworkSweep, progress=None) -> list[dict]:
-    """Every row of the sweep (module docstring), in order."""
+def run_sweep(sweep: NetworkSweep, progress=None, workers: int | None = None) -> list[dict]:
+    """Every row of the sweep (module docstring), in order. Every cell's network is read first (a value the
+    network file would refuse is refused before any cell runs); the cells then run on ``workers`` processes
+    forked from this one (default: every core; 1: in this process), each network's run as it runs alone."""
     from dataclasses import replace
 
-    from .run import run_network
-
     labels = {name: _labeller(values) for name, values in sweep.axes}
-    rows = []
+    cells = []
     for values, seed in sweep.cells():
         doc, net = cell_document(sweep.document, values, sweep.source, sweep.base)
-        report = run_network(replace(net, seed=seed))
-        rid = row_id(doc, seed)
+        cells.append((values, seed, row_id(doc, seed), replace(net, seed=seed)))
+    reports = _run_networks([net for *_, net in cells], progress, workers)
+    rows = []
+    for (values, seed, rid, _), report in zip(cells, reports):
         for lp in report["loops"]:
             rows.append({
                 "row_id": rid, **{k: labels[k](v) for k, v in values.items()}, "seed": seed, "loop": lp["name"],
@@ -181,9 +183,72 @@ def run_sweep(sweep: NetworkSweep, progress=None) -> list[dict]:
                 "bus_utilisation": report["bus_utilisation"], "bus_load_observed": report["bus_load_observed"],
                 "violations": len(report["violations"]), "network": report["name"],
             })
+    return rows
+
+
+def _run_one(net) -> dict:
+    """:func:`canloop.network.run.run_network` with one BLAS thread (:func:`canloop.blas.one_blas_thread`): with
+    OpenBLAS's default two, a network's small matrices kept the second core busy spinning (0.59 s wall for 1.17 s
+    of CPU, against 0.69 s of CPU with one thread; four runs of networks/threeservos_rm.toml), and two forked
+    workers then spun against each other. The same bits either way."""
+    from canloop.blas import one_blas_thread
+
+    from .run import run_network
+
+    with one_blas_thread():
+        return run_network(net)
+
+
+#: what a pool of forked processes costs a network sweep in wall time besides its cells' CPU shared over the
+#: workers (forking them, each one's first cell with cold caches, the reports' trips back). Measured on two quiet
+#: cores: 4 and 16 cells of networks/paper_invgam_like.toml and 6 and 12 of threeservos_rm.toml took 107-131 ms
+#: (medians of five) more on a pool of two than half their time in this process
+NETWORK_FORK_COST_S = 0.13
+
+
+def _run_networks(nets: list, progress, workers: int | None) -> list[dict]:
+    """:func:`_run_one` of each network, in order. On ``workers`` processes forked from this one
+    (:class:`canloop.sim.engine.ForkedPool`; default: every core) where the platform forks
+    (:func:`canloop.sim.engine.can_fork`; not in a daemonic worker, which may not start processes). Without
+    ``workers``, the first two cells run here and the rest go to the pool when that finishes sooner, by the second
+    cell's CPU time (the first pays the lazy imports): :func:`canloop.sim.engine.forked_pool_pays` with
+    :data:`NETWORK_FORK_COST_S`."""
+    import multiprocessing
+    import os
+    import time
+
+    from canloop.sim.engine import ForkedPool, can_fork, forked_pool_pays
+
+    asked = workers
+    workers = workers or os.cpu_count() or 1
+    reports: list = []
+
+    def here(net) -> float:
+        """Run ``net`` in this process; its CPU seconds."""
+        start = time.process_time()
+        reports.append(_run_one(net))
         if progress is not None:
             progress(1)
-    return rows
+        return time.process_time() - start
+
+    forking = workers > 1 and len(nets) > 1 and can_fork() and not multiprocessing.current_process().daemon
+    if forking and asked is None:
+        for net in nets[:2]:
+            cpu_s = here(net)
+        rest = len(nets) - len(reports)
+        forking = forked_pool_pays(rest * cpu_s, min(workers, rest), NETWORK_FORK_COST_S)
+    if not forking:
+        for net in nets[len(reports):]:
+            here(net)
+        return reports
+    first = len(reports)
+    out: list = reports + [None] * (len(nets) - first)
+    with ForkedPool(min(workers, len(nets) - first)) as pool:
+        for i, report in pool.map_unordered(_run_one, dict(enumerate(nets[first:], first))):
+            out[i] = report
+            if progress is not None:
+                progress(1)
+    return out
 
 
 def _labeller(values):

@@ -20,7 +20,7 @@ from __future__ import annotations
 import contextlib
 import math
 import os
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 
 from canloop import __version__
 from canloop.errors import InputError
@@ -152,64 +152,64 @@ class DaskEngine(Engine):
                 self.cluster.close()
 
 
-class ForkEngine(Engine):
-    """The rows on this machine's cores in ``workers`` processes forked from this one
-    (:class:`concurrent.futures.ProcessPoolExecutor` with the ``fork`` start method): each starts with everything
-    this process has imported and the experiments to compute, so the pool costs about :data:`FORK_COST_S` where a
-    local Dask cluster costs :data:`LOCAL_CLUSTER_COST_S`. Blocks of rows of one lockstep each
-    (:func:`forked_blocks`), computed by the same :func:`rows_pickled` as Dask's tasks. A worker that dies breaks
-    the pool: a new one computes every block not yet received (the rows are deterministic, so a recomputed block
-    is the same block); after :data:`FORK_RETRIES` breaks without a block received, the sweep stops there."""
+class ForkedPool:
+    """Tasks computed in ``workers`` processes forked from this one (:class:`concurrent.futures.ProcessPoolExecutor`
+    with the ``fork`` start method). Each worker starts with everything this process has imported and with the
+    tasks themselves (the function and its arguments are inherited, never pickled: only a task's key goes to a
+    worker, and its result comes back pickled). A worker that dies breaks the pool: a new one computes every task
+    whose result has not come back (a task must be deterministic, so a recomputed one is the same); after
+    :data:`FORK_RETRIES` breaks without a result received, the run raises there. Its workers ignore SIGINT (a
+    terminal's Ctrl-C goes to the whole process group: this process decides) and die of SIGTERM;
+    :meth:`close` with ``abort`` kills them."""
 
     def __init__(self, workers: int) -> None:
         self.workers = workers
-        self.name = f"{workers} processes forked from this one"
         self._pool = None
         #: the pids of the pool's worker processes (a new pool, after a worker died, has new ones)
         self.pids: set[int] = set()
 
-    def run(self, configs: Sequence[ExperimentConfig]) -> Iterator[tuple[int, dict]]:
-        import pickle
+    def map_unordered(self, fn: Callable, args: dict) -> Iterator[tuple]:
+        """(key, fn(args[key])) for every key of ``args``, as they finish."""
         from concurrent.futures import FIRST_COMPLETED, wait
         from concurrent.futures.process import BrokenProcessPool
 
-        todo = dict(enumerate(forked_blocks(list(configs), self.workers)))  # block -> rows, until they are here
-        breaks = 0  # since the last block received
+        todo = dict(args)  # key -> argument, until its result is here
+        breaks = 0  # since the last result received
         while todo:
-            running = self._submit(configs, todo)
+            running = self._submit(fn, todo)
             try:
                 while running:
                     # a timeout, so that a signal's handler runs in this thread within FORK_POLL_S
                     finished, _ = wait(running, timeout=FORK_POLL_S, return_when=FIRST_COMPLETED)
                     for future in finished:
-                        packed = future.result()  # raises if the pool broke: the block stays to do
-                        b = running.pop(future)
+                        result = future.result()  # raises if the pool broke: the task stays to do
+                        key = running.pop(future)
+                        del todo[key]
                         breaks = 0
-                        yield from zip(todo.pop(b), pickle.loads(packed))
+                        yield key, result
             except BrokenProcessPool as err:  # a worker died: what it was computing is still in todo
                 self._close_pool(kill=True)
                 breaks += 1
                 if breaks >= FORK_RETRIES:
-                    raise BrokenProcessPool(f"{breaks} pools of forked workers died without finishing a block "
+                    raise BrokenProcessPool(f"{breaks} pools of forked workers died without finishing a task "
                                             "(out of memory? killed?)") from err
 
-    def _submit(self, configs: Sequence[ExperimentConfig], blocks: dict[int, list[int]]) -> dict:
-        """A new pool of :attr:`workers` processes forked now, computing ``blocks`` (of indices into ``configs``,
-        which the workers inherit: only the indices are sent): {future: block}."""
-        global _FORKED_CONFIGS
+    def _submit(self, fn: Callable, todo: dict) -> dict:
+        """A new pool of :attr:`workers` processes forked now, computing ``todo``: {future: key}."""
+        global _FORKED_TASKS
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
 
         self._close_pool(kill=False)
         before = set(multiprocessing.active_children())
-        _FORKED_CONFIGS = configs
+        _FORKED_TASKS = (fn, todo)
         try:
             self._pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("fork"),
                                              initializer=_forked_worker)
             # the fork start method starts every worker at the first task, before the pool's own threads
-            running = {self._pool.submit(_forked_rows, rows): b for b, rows in blocks.items()}
+            running = {self._pool.submit(_forked_task, key): key for key in todo}
         finally:
-            _FORKED_CONFIGS = ()
+            _FORKED_TASKS = None
         self.pids = {p.pid for p in set(multiprocessing.active_children()) - before}
         return running
 
@@ -225,8 +225,65 @@ class ForkEngine(Engine):
         self._pool, self.pids = None, set()
 
     def close(self, abort: bool = False) -> None:
-        """Stop the workers: at once (SIGKILL) on ``abort``, each busy in a block it cannot leave."""
+        """Stop the workers: at once (SIGKILL) on ``abort``, each busy in a task it cannot leave."""
         self._close_pool(kill=abort)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, kind, *exc) -> None:
+        self.close(abort=kind is not None)
+
+
+#: the task a forked pool's workers compute, (function, {key: argument}): set while the pool forks them, so that
+#: each inherits its copy
+_FORKED_TASKS: tuple | None = None
+
+
+def _forked_task(key):
+    """A forked worker's task: the inherited function of the inherited argument of ``key``."""
+    fn, args = _FORKED_TASKS
+    return fn(args[key])
+
+
+def _forked_worker() -> None:
+    """A forked worker leaves an interrupt to this process (which stops the pool) and a SIGTERM ends it: the
+    command's handlers, inherited, would raise in the worker's task."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+class ForkEngine(Engine):
+    """The rows on this machine's cores in ``workers`` processes forked from this one (:class:`ForkedPool`): the
+    pool costs about :data:`FORK_COST_S` where a local Dask cluster costs :data:`LOCAL_CLUSTER_COST_S`. Blocks of
+    rows of one lockstep each (:func:`forked_blocks`), computed by the same :func:`rows_pickled` as Dask's tasks;
+    a worker that dies has its blocks computed by a new pool."""
+
+    def __init__(self, workers: int) -> None:
+        self.workers = workers
+        self.name = f"{workers} processes forked from this one"
+        self.pool = ForkedPool(workers)
+
+    @property
+    def pids(self) -> set[int]:
+        return self.pool.pids
+
+    def run(self, configs: Sequence[ExperimentConfig]) -> Iterator[tuple[int, dict]]:
+        import pickle
+
+        blocks = dict(enumerate(forked_blocks(list(configs), self.workers)))
+
+        def rows_of(block: list[int]) -> bytes:
+            return rows_pickled([configs[i] for i in block])
+
+        for b, packed in self.pool.map_unordered(rows_of, blocks):
+            yield from zip(blocks[b], pickle.loads(packed))
+
+    def close(self, abort: bool = False) -> None:
+        """Stop the workers: at once (SIGKILL) on ``abort``, each busy in a block it cannot leave."""
+        self.pool.close(abort)
 
 
 #: the fewest rows in a forked pool's block of the batch engine: a lockstep costs about 50 ms whatever its rows and
@@ -257,24 +314,6 @@ def forked_blocks(configs: list[ExperimentConfig], workers: int) -> list[list[in
 FORK_RETRIES = 3
 #: how often a forked pool's waiting sweep looks up (a signal's handler runs between two looks)
 FORK_POLL_S = 0.2
-
-
-#: the experiments a forked pool's workers compute (set while the pool forks them: each inherits its copy)
-_FORKED_CONFIGS: Sequence[ExperimentConfig] = ()
-
-
-def _forked_rows(rows: list[int]) -> bytes:
-    """A forked worker's task: :func:`rows_pickled` of the experiments ``rows`` of the inherited list."""
-    return rows_pickled([_FORKED_CONFIGS[i] for i in rows])
-
-
-def _forked_worker() -> None:
-    """A forked worker leaves an interrupt to this process (which stops the pool) and a SIGTERM ends it: the
-    sweep command's handlers, inherited, would raise in the worker's task."""
-    import signal
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 def _silence_teardown() -> None:
@@ -339,11 +378,11 @@ def local_cluster_pays(cpu_s: float, workers: int) -> bool:
 FORK_COST_S = 0.33
 
 
-def forked_pool_pays(cpu_s: float, workers: int) -> bool:
-    """Whether rows of ``cpu_s`` seconds of CPU finish sooner on a pool of ``workers`` forked processes than in
-    this one: cpu_s / workers + :data:`FORK_COST_S` < cpu_s, i.e. cpu_s > C w / (w - 1) (0.66 s on two cores:
-    about 2600 of bench.toml's rows)."""
-    return workers > 1 and cpu_s > FORK_COST_S * workers / (workers - 1)
+def forked_pool_pays(cpu_s: float, workers: int, cost_s: float = FORK_COST_S) -> bool:
+    """Whether work of ``cpu_s`` seconds of CPU finishes sooner on a pool of ``workers`` forked processes than in
+    this one: cpu_s / workers + C < cpu_s, i.e. cpu_s > C w / (w - 1), with C = ``cost_s``, the pool's own cost
+    (for a sweep's rows :data:`FORK_COST_S`: 0.66 s on two cores, about 2600 of bench.toml's rows)."""
+    return workers > 1 and cpu_s > cost_s * workers / (workers - 1)
 
 
 def can_fork() -> bool:

@@ -53,6 +53,66 @@ seeds = [0, 3]
     assert all(r["violations"] == 0 for r in rows)
 
 
+def test_a_network_sweep_on_forked_workers_is_this_process_sweep(tmp_path):
+    """The cells on two processes forked from the command's (the default on two cores or more) give the rows of
+    the same sweep run in the command's process (--workers 1), to the bit, in the same order."""
+    from canloop.network.sweep import load_network_sweep, run_sweep
+
+    spec = tmp_path / "sweep.toml"
+    spec.write_text(f'''
+[network]
+file = "{ROOT / 'networks' / 'paper_invgam_like.toml'}"
+seeds = [0, 1, 2]
+
+[axes]
+"tasks.vision.exec_s" = ["uniform:0.05,0.1", "uniform:0.18,0.32"]
+''')
+    import tomllib
+
+    sweep = load_network_sweep(spec, tomllib.loads(spec.read_text()))
+    cells = []
+    forked = run_sweep(sweep, progress=cells.append, workers=2)
+    assert forked == run_sweep(sweep, workers=1) and cells == [1] * 6
+    out = tmp_path / "rows.parquet"
+    assert main(["sweep", str(spec), "--out", str(out), "--workers", "2"]) == 0
+    assert pq.read_table(out).to_pylist() == forked
+
+
+def _burn(cpu_s: float) -> dict:
+    import time
+
+    start = time.process_time()
+    while time.process_time() - start < cpu_s:
+        pass
+    return {"cpu_s": cpu_s}
+
+
+def test_a_network_sweep_forks_only_where_it_finishes_sooner(monkeypatch):
+    """Without --workers, the first two cells run here and the rest go to a forked pool when their CPU, by the
+    second cell's, pays the pool's cost (NETWORK_FORK_COST_S): cells of 0.15 s do, cells of a millisecond do not.
+    Every report comes back in the cells' order, each once."""
+    from canloop.network import sweep as ns
+    from canloop.sim import engine
+
+    pools = []
+
+    class Recorded(engine.ForkedPool):
+        def __init__(self, workers):
+            super().__init__(workers)
+            pools.append(workers)
+
+    monkeypatch.setattr(engine, "ForkedPool", Recorded)
+    monkeypatch.setattr(engine, "can_fork", lambda: True)
+    monkeypatch.setattr("os.cpu_count", lambda: 2)
+    monkeypatch.setattr(ns, "_run_one", _burn)
+    done = []
+    assert ns._run_networks([0.001] * 6, done.append, None) == [{"cpu_s": 0.001}] * 6 and pools == []
+    slow = [0.15, 0.15, 0.1, 0.11, 0.12, 0.13]
+    assert ns._run_networks(slow, done.append, None) == [{"cpu_s": c} for c in slow] and pools == [2]
+    assert done == [1] * 12
+    assert ns._run_networks(slow[:2], None, 1) == [{"cpu_s": c} for c in slow[:2]] and pools == [2]
+
+
 @pytest.mark.parametrize("axes, message", [
     ('"frames.nope.period_s" = [0.01]', "matches nothing"),
     ('"tasks.vision.exec_s" = [-1.0]', "exec_s"),

@@ -302,7 +302,7 @@ def test_a_forked_pool_whose_workers_always_die_stops_after_three_pools(monkeypa
 
     from canloop.sim import engine
 
-    monkeypatch.setattr(engine, "_forked_rows", _die)  # the forked workers inherit the patched module
+    monkeypatch.setattr(engine, "_forked_task", _die)  # the forked workers inherit the patched module
     pool = engine.ForkEngine(2)
     with pytest.raises(BrokenProcessPool, match=f"{engine.FORK_RETRIES} pools of forked workers died"):
         with pool:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import signal
 import subprocess
 import time
@@ -45,6 +46,7 @@ def _alive(processes, within_s: float = 60.0) -> list:
     return running
 
 
+@pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="one core: the rows run in the command's process")
 @pytest.mark.parametrize("signum, code, ignored_on_entry, where", [
     (signal.SIGINT, 130, False, ()), (signal.SIGTERM, 143, False, ()), (signal.SIGINT, 130, True, ()),
     (signal.SIGINT, 130, False, ("--scheduler", "local")), (signal.SIGTERM, 143, False, ("--scheduler", "local"))])
@@ -81,6 +83,30 @@ def test_a_signal_stops_the_sweep_on_this_machines_cores_and_keeps_the_rows(tmp_
         doc = json.loads(done.stdout)
         assert (doc["reused"], doc["computed"], doc["rows"]) == (len(kept), total - len(kept), total)
         assert len(set(pq.read_table(out).column("row_id").to_pylist())) == total
+
+
+@pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="one core: the cells run in the command's process")
+def test_a_signal_stops_a_network_sweep_with_nothing_written_and_no_worker_left(tmp_path):
+    """A network sweep (one network per cell, its file written once every cell has run) on its forked workers:
+    SIGTERM stops it with 143, one line, no file and no worker left."""
+    out = tmp_path / "bus.parquet"
+    proc = start_canloop("sweep", "sweeps/network_bus_load.toml", "--out", out)
+    deadline = time.monotonic() + 120
+    workers = []
+    while len(workers) < 2:  # the pool is up: its two workers run the first cells
+        assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+        time.sleep(0.05)
+        workers = psutil.Process(proc.pid).children(recursive=True)
+    proc.send_signal(signal.SIGTERM)
+    try:
+        _, err = proc.communicate(timeout=120)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        raise
+    assert proc.returncode == 143 and err.count("\n") == 1, err
+    assert "terminated" in err and "nothing was written" in err, err
+    assert not out.exists() and not list(tmp_path.iterdir())
+    assert not _alive(workers)
 
 
 @pytest.mark.parametrize("signum, code, word", [(signal.SIGINT, 130, "interrupted"),

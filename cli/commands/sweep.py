@@ -148,7 +148,10 @@ def run(args) -> int:
                 return _run(args, stops)
         except KeyboardInterrupt as stop:  # before the rows were computed: the run's own stop is handled in _run
             return _stopped(stop, " before any row was computed; nothing was written")
-    return _network_sweep(args)
+        try:
+            return _network_sweep(args, stops)
+        except KeyboardInterrupt as stop:
+            return _stopped(stop, "; nothing was written (a network sweep writes its file once every cell has run)")
 
 
 def _stopped(stop: KeyboardInterrupt, detail: str) -> int:
@@ -267,7 +270,7 @@ def _is_network_sweep(spec: str) -> bool:
         return False
 
 
-def _network_sweep(args) -> int:
+def _network_sweep(args, stops: _Stops) -> int:
     """canloop sweep on a network sweep file: one network per cell, one row per cell, seed and loop."""
     from pathlib import Path
 
@@ -275,8 +278,7 @@ def _network_sweep(args) -> int:
     from canloop.network.sweep import load_network_sweep, run_sweep, summarise, write_rows
 
     for flag, given in (("--axis", args.axis), ("--delays", args.delays), ("--seeds", args.seeds),
-                        ("--loop", args.loop), ("--scheduler", args.scheduler), ("--workers", args.workers),
-                        ("--plots", args.plots)):
+                        ("--loop", args.loop), ("--scheduler", args.scheduler), ("--plots", args.plots)):
         if given:
             raise InputError(f"{flag}: not for a network sweep ({args.spec} has a [network] table); "
                              "set its axes and seeds in the file")
@@ -293,7 +295,12 @@ def _network_sweep(args) -> int:
         raise InputError(f"--out {args.out}: the folder {out.parent} does not exist")
     cells = len(list(sweep.cells()))
     progress = _progress(cells)
-    rows = run_sweep(sweep, progress.update if progress else None)
+    def on_cell(n: int) -> None:
+        stops.check()
+        if progress:
+            progress.update(n)
+
+    rows = run_sweep(sweep, on_cell, args.workers)
     if progress:
         progress.close()
     write_rows(rows, out)
