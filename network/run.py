@@ -100,7 +100,19 @@ def run_loop(net: Network, placement, tau_s: np.ndarray, seed: int):
 
 def run_network(net: Network, seed: int | None = None, *, control: bool = True) -> dict:
     """The whole report ``canloop network --json`` prints (keys in docs/networks.md). ``control`` False: the
-    timing and the bounds only (no loop is run)."""
+    timing and the bounds only (no loop is run).
+
+    With one BLAS thread (:func:`canloop.blas.one_blas_thread`): with OpenBLAS's default two, a network's small
+    matrices kept the second core spinning for nothing (four runs of networks/threeservos_rm.toml: 0.59 s wall for
+    1.17 s of CPU, against 0.69 s of CPU with one thread), and two workers of a network sweep spun against each
+    other. The same bits either way."""
+    from canloop.blas import one_blas_thread
+
+    with one_blas_thread():
+        return _run_network(net, seed, control)
+
+
+def _run_network(net: Network, seed: int | None, control: bool) -> dict:
     seed = net.seed if seed is None else seed
     timing = simulate_timing(net, seed)
     analysed, loop_bounds = bounds(net)

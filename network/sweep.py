@@ -187,16 +187,11 @@ def run_sweep(sweep: NetworkSweep, progress=None, workers: int | None = None) ->
 
 
 def _run_one(net) -> dict:
-    """:func:`canloop.network.run.run_network` with one BLAS thread (:func:`canloop.blas.one_blas_thread`): with
-    OpenBLAS's default two, a network's small matrices kept the second core busy spinning (0.59 s wall for 1.17 s
-    of CPU, against 0.69 s of CPU with one thread; four runs of networks/threeservos_rm.toml), and two forked
-    workers then spun against each other. The same bits either way."""
-    from canloop.blas import one_blas_thread
-
+    """One cell: :func:`canloop.network.run.run_network` (with one BLAS thread, so that two forked workers do not
+    spin against each other)."""
     from .run import run_network
 
-    with one_blas_thread():
-        return run_network(net)
+    return run_network(net)
 
 
 #: what a pool of forked processes costs a network sweep in wall time besides its cells' CPU shared over the
