@@ -187,8 +187,7 @@ def run_sweep(sweep: NetworkSweep, progress=None, workers: int | None = None) ->
 
 
 def _run_one(net) -> dict:
-    """One cell: :func:`canloop.network.run.run_network` (with one BLAS thread, so that two forked workers do not
-    spin against each other)."""
+    """One cell: :func:`canloop.network.run.run_network`."""
     from .run import run_network
 
     return run_network(net)
@@ -208,11 +207,10 @@ def _run_networks(nets: list, progress, workers: int | None) -> list[dict]:
     ``workers``, the first two cells run here and the rest go to the pool when that finishes sooner, by the second
     cell's CPU time (the first pays the lazy imports): :func:`canloop.sim.engine.forked_pool_pays` with
     :data:`NETWORK_FORK_COST_S`."""
-    import multiprocessing
     import os
     import time
 
-    from canloop.sim.engine import ForkedPool, can_fork, forked_pool_pays
+    from canloop.sim.engine import ForkedPool, can_fork, daemonic, forked_pool_pays
 
     asked = workers
     workers = workers or os.cpu_count() or 1
@@ -226,7 +224,7 @@ def _run_networks(nets: list, progress, workers: int | None) -> list[dict]:
             progress(1)
         return time.process_time() - start
 
-    forking = workers > 1 and len(nets) > 1 and can_fork() and not multiprocessing.current_process().daemon
+    forking = workers > 1 and len(nets) > 1 and can_fork() and not daemonic()
     if forking and asked is None:
         for net in nets[:2]:
             cpu_s = here(net)

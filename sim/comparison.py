@@ -159,10 +159,10 @@ def _runs(configs: list[ExperimentConfig], cost: bool, workers: int | None) -> l
     from concurrent.futures import ProcessPoolExecutor
 
     from canloop.sim.batch import covers
-    from canloop.sim.engine import can_fork
+    from canloop.sim.engine import can_fork, daemonic
 
     workers = workers or os.cpu_count() or 1
-    if workers == 1 or len(configs) < 8 or multiprocessing.current_process().daemon:
+    if workers == 1 or len(configs) < 8 or daemonic():
         return run_block_with_cost(configs, cost)
     covered = [i for i, c in enumerate(configs) if covers(c)]
     event: dict[tuple, list[int]] = {}

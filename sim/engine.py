@@ -394,7 +394,7 @@ def can_fork() -> bool:
     return sys.platform.startswith("linux") and "fork" in multiprocessing.get_all_start_methods()
 
 
-def _daemonic() -> bool:
+def daemonic() -> bool:
     """Whether this process is a daemonic worker (multiprocessing's or a process pool's), which may not start
     processes of its own: every sweep there runs in the process itself."""
     import multiprocessing
@@ -417,7 +417,7 @@ def open_engine(scheduler: str | None = None, workers: int | None = None, n_expe
     if scheduler == "local":
         return _local_cluster(workers or os.cpu_count() or 1)
     if scheduler is None:
-        if _daemonic():
+        if daemonic():
             return Engine()
         fork = can_fork()
         pays = forked_pool_pays if fork else local_cluster_pays
@@ -463,7 +463,7 @@ def start_fork_server_for(n_experiments: int, n_samples: int, workers: int | Non
     work until then (listing the rows, importing distributed). Its rule, with every row costed as the batch
     engine's (a lower bound: a sweep this says no to may still get a cluster, its server started then)."""
     processes = workers or os.cpu_count() or 1
-    if can_fork() or _daemonic():  # the sweep runs on a forked pool, or in this process: no cluster
+    if can_fork() or daemonic():  # the sweep runs on a forked pool, or in this process: no cluster
         return
     cpu_s = n_experiments * BATCH_CPU_S * n_samples / 122
     if processes > 1 and n_experiments >= 8 and (workers is not None or local_cluster_pays(cpu_s, processes)):
