@@ -331,9 +331,16 @@ class Selection:
 
     def _better(self, ev, current, trial, named) -> bool:
         """Better supported, and not worse on held-out data by a significant amount (a likelihood that absorbs
-        misfit as variance, the fractional delay's, must not trade away a cause that predicts)."""
-        return (self._bic(ev) < self._bic(current)
-                and self.heldout(trial)["fit_pct"] > self.heldout(named)["fit_pct"] - FIT_GAIN_MIN)
+        misfit as variance, the fractional delay's, must not trade away a cause that predicts). Blind, a varying
+        delay in place of lost updates is judged by the BIC alone, as in the refinement's swap of the two
+        explanations of late switching: the varying delay predicts held-out data with its mean alone and the lost
+        updates are decoded from the whole record, so the held-out fit leans to the losses by construction."""
+        if self._bic(ev) >= self._bic(current):
+            return False
+        if (self.t_act is None and "fractional_delay" in trial and "fractional_delay" not in named
+                and "packet_loss" in named and "packet_loss" not in trial):
+            return True
+        return self.heldout(trial)["fit_pct"] > self.heldout(named)["fit_pct"] - FIT_GAIN_MIN
 
     def refine(self, named, current, plausible):
         """After the forward selection: drop a named cause the others make redundant (its removal costs no more

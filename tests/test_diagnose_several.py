@@ -160,6 +160,20 @@ def test_a_limit_fitted_first_does_not_stand_in_for_a_deadzone_and_a_load_step(t
     assert_estimates(rep, case)
 
 
+def test_a_varying_delay_in_place_of_lost_updates_is_judged_by_the_bic(tmp_path, capsys):
+    """Closed loop, a varying delay (mean 0.15 s, std 0.09 s) with a gain of 0.81 (the benchmark's pair record 20053,
+    development seed 0). The greedy took a saturation with lost updates; the selection made again found the pair,
+    333 lower in BIC, but 3.9 points worse on held-out data, and the swap rule's held-out test kept the
+    saturation. Between a varying delay and lost updates the held-out fit leans to the losses by construction (the
+    delay's mean alone against losses decoded from the whole record), so blind the swap rule judges that exchange
+    by the BIC alone (:meth:`canloop.diagnosis.selection.Selection._better`)."""
+    case = draw_pair_case(20053)
+    assert case.loop == "closed" and set(case.causes) == {"fractional_delay", "gain_mismatch"}
+    rep = diagnose_json(capsys, blind(tmp_path, case), "--no-control-gain")
+    named = [r["cause"] for r in rep["causes"]]
+    assert set(named) == {"fractional_delay", "gain_mismatch"}, named
+    assert_estimates(rep, case)
+
 def test_two_causes_with_t_act(tmp_path, capsys):
     """With the actuation instants both timing effects are measured: lost updates and a constant delay."""
     case = draw_case(31106, loop="open", causes=("constant_delay", "packet_loss"))
