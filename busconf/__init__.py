@@ -6,7 +6,9 @@ python-can buses (:mod:`.busio`).
   :class:`SequenceGuard`, :class:`Receiver`, :func:`quantiser`.
 * :mod:`canloop.busconf.config` -- :func:`load_bus_config`, the one loader of the bus configuration.
 
-Files: ``canloop.dbc`` (single source of truth for frames), ``bus.toml`` (interface, channel, options, bit rate).
+Files: ``canloop.dbc`` (single source of truth for frames), ``bus.toml`` (interface, channel, options, bit rate),
+``canloop.dbc.facts.json`` (what the virtual-time engines read of the DBC, as cantools reads it, with its SHA-256:
+:func:`canloop.busconf.codec.default_facts`).
 May import: the root only (no node code: the codec knows the messages, not who sends them). Imported by: nodes
 (messages), sim, realtime, analysis, faults, cli.
 """

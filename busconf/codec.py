@@ -63,6 +63,12 @@ Quantisation without bytes
     :meth:`FrameCodec.quantiser` returns the function that rounds a physical value exactly as the frame does
     (IEEE single precision for ``y`` and ``u``, integer raw values with the DBC's scale/offset otherwise), so the
     virtual-time simulation applies the same rounding as real frames without encoding them.
+
+Facts without cantools
+    What the virtual-time engines read of the DBC (the messages' specs, the signals' types, conversions, scales and
+    ranges: :class:`DbcFacts`, which the quantisers are made from) is kept beside it in ``canloop.dbc.facts.json``
+    with the DBC's SHA-256 (:func:`write_facts`). :func:`default_facts` reads it back when the hash is the DBC's,
+    else reads the DBC with cantools, so a simulation without bus faults imports neither cantools nor python-can.
 """
 
 from __future__ import annotations
@@ -365,6 +371,8 @@ class FrameCodec:
             self._by_name[message.name] = compiled
             self._by_id[(message.frame_id, message.is_extended_frame)] = compiled
         self._counters: dict[str, int] = {name: 0 for name in self._by_name}
+        self.facts = DbcFacts({name: (comp.spec, {sig.name: SignalFacts.of(sig) for sig in comp.message.signals})
+                               for name, comp in self._by_name.items()}, str(self.dbc_path), self)
 
     @staticmethod
     def _parse_data_ids(text: Any, where: str) -> tuple[int, ...]:
@@ -565,14 +573,88 @@ class FrameCodec:
 
     # -- quantisation -------------------------------------------------------------------------------------------
     def quantiser(self, message: str, signal: str) -> Callable[[float], float]:
+        """:meth:`DbcFacts.quantiser` of this DBC (see the module docstring)."""
+        return self.facts.quantiser(message, signal)
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class SignalFacts:
+    """What a signal's quantisation reads of the DBC: its type, its conversion (cantools' ``conversion`` class:
+    identity, linear, or a value table), scale, offset and range."""
+
+    is_float: bool
+    length: int
+    conversion: str  # "identity" | "linear" | "other" (rounded through cantools: see DbcFacts.quantiser)
+    scale: float
+    offset: float
+    minimum: float | None
+    maximum: float | None
+
+    @classmethod
+    def of(cls, sig: Any) -> "SignalFacts":
+        kind = {"IdentityConversion": "identity", "LinearConversion": "linear"}.get(type(sig.conversion).__name__,
+                                                                                    "other")
+        return cls(bool(sig.is_float), int(sig.length), kind, sig.scale, sig.offset, sig.minimum, sig.maximum)
+
+
+#: the facts of the shipped DBC, read once with cantools and kept beside it with the DBC's SHA-256
+#: (:func:`default_facts`; ``tests/test_codec.py`` holds it equal to what cantools reads)
+FACTS_PATH = DBC_PATH.with_name("canloop.dbc.facts.json")
+
+
+class DbcFacts:
+    """The messages' specs and the signals' quantisation facts of a DBC: what the virtual-time engines read of it
+    (frame lengths and identifiers, the frames' rounding of y, u and the reported delay) without encoding a
+    frame. Made by :class:`FrameCodec` from cantools' reading, or read back from JSON (:func:`default_facts`)."""
+
+    def __init__(self, messages: dict[str, tuple[MessageSpec, dict[str, SignalFacts]]], source: str,
+                 codec: "FrameCodec | None" = None) -> None:
+        self._messages, self.source = messages, source
+        self._codec = codec  # the DBC's codec, for a signal with a value table (None: the shipped DBC's)
+
+    @property
+    def messages(self) -> tuple[str, ...]:
+        return tuple(self._messages)
+
+    def _entry(self, name: str) -> tuple[MessageSpec, dict[str, SignalFacts]]:
+        try:
+            return self._messages[name]
+        except KeyError:
+            raise ValueError(f"no message {name!r} in {self.source} (known: {', '.join(self._messages)})") from None
+
+    def spec(self, name: str) -> MessageSpec:
+        return self._entry(name)[0]
+
+    def signal(self, message: str, signal: str) -> SignalFacts:
+        sigs = self._entry(message)[1]
+        if signal not in sigs:
+            raise ValueError(f"no signal {signal!r} in message {message!r} of {self.source}")
+        return sigs[signal]
+
+    def to_json(self) -> dict:
+        return {name: {"spec": dataclasses.asdict(spec), "signals": {k: dataclasses.asdict(v) for k, v in sigs.items()}}
+                for name, (spec, sigs) in self._messages.items()}
+
+    @classmethod
+    def from_json(cls, doc: dict, source: str) -> "DbcFacts":
+        def spec_of(d: dict) -> MessageSpec:
+            ids = d["e2e_data_ids"]
+            return MessageSpec(**{**d, "e2e_data_ids": tuple(ids) if ids is not None else None,
+                                  "signals": tuple(d["signals"])})
+
+        return cls({name: (spec_of(m["spec"]), {k: SignalFacts(**v) for k, v in m["signals"].items()})
+                    for name, m in doc.items()}, source)
+
+    def quantiser(self, message: str, signal: str) -> Callable[[float], float]:
         """The function rounding a physical value exactly as the frame carries it (see the module docstring).
 
         Float signals: IEEE single (or double) precision, ``ValueError`` if not finite or outside the DBC range.
-        Integer signals: raw = round((v - offset) / scale) like cantools, back to physical; the sequence
-        signal wraps modulo its range, others raise ``ValueError`` outside the DBC range.
-        """
-        comp = self._compiled(message)
-        sig = comp.message.get_signal_by_name(signal)
+        Integer signals: raw = round((v - offset) / scale) as cantools' identity and linear conversions round
+        (Python's round, half to even), back to physical; the sequence signal wraps modulo its range, others raise
+        ``ValueError`` outside the DBC range. A signal with another conversion (a value table) is rounded by
+        cantools itself, through the shipped DBC's codec."""
+        spec = self.spec(message)
+        sig = self.signal(message, signal)
         lo, hi = sig.minimum, sig.maximum
         where = f"{message}.{signal}"
 
@@ -590,21 +672,29 @@ class FrameCodec:
 
             return quantise_float
 
-        conv = sig.conversion
-        scale, offset = sig.scale, sig.offset
-        if signal == comp.spec.seq_signal:
-            modulus = comp.spec.seq_modulus
+        if signal == spec.seq_signal:
+            modulus = spec.seq_modulus
 
             def quantise_seq(value: float) -> float:
                 return int(round(value)) % modulus
 
             return quantise_seq
 
+        scale, offset = sig.scale, sig.offset
+        if sig.conversion == "identity":
+            def to_raw(value: float) -> int:
+                return round(value)
+        elif sig.conversion == "linear":
+            def to_raw(value: float) -> int:
+                return round((value - offset) / scale)
+        else:
+            codec = self._codec or default_codec()
+            to_raw = codec._compiled(message).message.get_signal_by_name(signal).conversion.numeric_scaled_to_raw
+
         def quantise_int(value: float) -> float:
             if not math.isfinite(value):
                 raise ValueError(f"{where} = {value!r} is not finite")
-            raw = conv.numeric_scaled_to_raw(value)
-            physical = raw * scale + offset
+            physical = to_raw(value) * scale + offset
             if (lo is not None and physical < lo) or (hi is not None and physical > hi):
                 raise ValueError(f"{where} = {value!r} outside [{lo}, {hi}]")
             return physical
@@ -618,9 +708,41 @@ def default_codec() -> FrameCodec:
     return FrameCodec()
 
 
+def dbc_sha256(path: str | Path = DBC_PATH) -> str:
+    import hashlib
+
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+@lru_cache(maxsize=None)
+def default_facts() -> DbcFacts:
+    """The shipped DBC's :class:`DbcFacts`: from ``canloop.dbc.facts.json`` when it was made from this DBC (its
+    SHA-256), else read with cantools (:func:`default_codec`). Reading them back spares a command that only
+    simulates (``canloop sim``, ``table``, ``sweep``, ``diagnose``) cantools' and python-can's imports and the
+    DBC's parse: about 0.12 s of its start-up."""
+    import json
+
+    try:
+        doc = json.loads(FACTS_PATH.read_text())
+        if doc.get("dbc_sha256") == dbc_sha256():
+            return DbcFacts.from_json(doc["messages"], str(DBC_PATH))
+    except (OSError, ValueError, KeyError, TypeError):
+        pass  # absent or not this DBC's: read the DBC itself
+    return default_codec().facts
+
+
+def write_facts(path: str | Path = FACTS_PATH) -> None:
+    """Write the shipped DBC's facts, as cantools reads them, beside it (run after editing the DBC:
+    ``python -c "from canloop.busconf.codec import write_facts; write_facts()"``)."""
+    import json
+
+    doc = {"dbc_sha256": dbc_sha256(), "messages": FrameCodec().facts.to_json()}
+    Path(path).write_text(json.dumps(doc, indent=1, sort_keys=True) + "\n")
+
+
 def quantiser(message: str, signal: str) -> Callable[[float], float]:
-    """:meth:`FrameCodec.quantiser` of the default DBC."""
-    return default_codec().quantiser(message, signal)
+    """:meth:`DbcFacts.quantiser` of the shipped DBC."""
+    return default_facts().quantiser(message, signal)
 
 
 class SequenceGuard:

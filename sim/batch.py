@@ -193,7 +193,7 @@ class _Lockstep:
 
     def _run(self) -> _Outcome:
         from canloop.busconf.canbus import IFS_BITS, frame_bits
-        from canloop.busconf.codec import default_codec
+        from canloop.busconf.codec import default_facts
         from canloop.config.setup import LoopSetup
         from canloop.nodes.steps import inside_window
         from canloop.plant.integrator import BatchIntegrator
@@ -227,8 +227,8 @@ class _Lockstep:
         losing = np.array([fx.packet_loss_rate > 0 for fx in fxs], bool)[fx_of]
 
         # -- every instant, before the loop (no frame's timing depends on a value) ----------------------------
-        codec = default_codec()
-        meas, ctrl, report = codec.spec("Measurement"), codec.spec("Control"), codec.spec("Actuated")
+        facts = default_facts()
+        meas, ctrl, report = facts.spec("Measurement"), facts.spec("Control"), facts.spec("Actuated")
         buses, bus_of = _distinct([cfg.bus for cfg in cfgs])  # each bus's numbers once, spread to its rows
         bit_s = np.array([1.0 / bus.bitrate_bps for bus in buses])[bus_of]
         dur_m = frame_bits(meas.dlc, False, "worst") * bit_s
@@ -274,7 +274,7 @@ class _Lockstep:
         effective = ~superseded & received
         t_act = np.where(effective, t_apply, np.nan)
         if reports:  # the delays the Actuated frames carry (Actuator.report), to the controller
-            reported, bad = _reported_delays(codec, t_apply - t_s[None, :], h)
+            reported, bad = _reported_delays(facts, t_apply - t_s[None, :], h)
             send_back |= bad
             send_back |= controller.take_reports(reported)
         # the input changes before each sample: slot s of step k holds the s-th sample j written in [t_(k-1), t_k)
@@ -304,8 +304,8 @@ class _Lockstep:
         gain = np.array([fx.gain_ratio for fx in fxs])[fx_of]
         sensing = bool(bias.any() or noise_std.any() or qstep.any())
         actuating = bool(np.isfinite(sat).any() or np.isfinite(dead).any() or (gain != 1.0).any())
-        y_range = _float_range(codec, "Measurement", "y")
-        u_range = _float_range(codec, "Control", "u")
+        y_range = _float_range(facts, "Measurement", "y")
+        u_range = _float_range(facts, "Control", "u")
         references, reference_of = _distinct([cfg.loop.reference for cfg in cfgs])  # each evaluated once
         ref = np.stack([reference.values(t_s) for reference in references])[reference_of]
 
@@ -722,11 +722,11 @@ class _LqgControllers:
 _CONTROLLERS = {"rst": _RstControllers, "measured": _MeasuredControllers, "lqg": _LqgControllers}
 
 
-def _reported_delays(codec, delays_s: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
+def _reported_delays(facts, delays_s: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
     """The delays the Actuated frames carry (:meth:`canloop.nodes.actuator.Actuator.report`: max(0, t - t_k)
-    rounded as cantools rounds the ``delay_s`` signal, :meth:`canloop.busconf.codec.FrameCodec.quantiser`), and the
+    rounded as cantools rounds the ``delay_s`` signal, :meth:`canloop.busconf.codec.DbcFacts.quantiser`), and the
     rows with a report the controllers would not take (a delay not within [0, h) after the rounding)."""
-    sig = codec._compiled("Actuated").message.get_signal_by_name("delay_s")
+    sig = facts.signal("Actuated", "delay_s")
     if sig.is_float:
         raise NotImplementedError("Actuated.delay_s: the batch engine carries an integer signal")
     values = np.maximum(0.0, delays_s)
@@ -875,8 +875,8 @@ def _actuated(u: np.ndarray, sat: np.ndarray, dead: np.ndarray, gain: np.ndarray
     return u * gain
 
 
-def _float_range(codec, message: str, signal: str) -> tuple[float, float]:
-    sig = codec._compiled(message).message.get_signal_by_name(signal)
+def _float_range(facts, message: str, signal: str) -> tuple[float, float]:
+    sig = facts.signal(message, signal)
     if not sig.is_float or sig.length != 32:
         raise NotImplementedError(f"{message}.{signal}: the batch engine carries 32-bit float signals only")
     return sig.minimum, sig.maximum

@@ -39,7 +39,7 @@ from canloop.nodes.actuator import Actuation
 from canloop.busconf.messages import Control, Measurement, Substitute
 from canloop.plant.integrator import PlantIntegrator
 
-from canloop.busconf.codec import default_codec
+from canloop.busconf.codec import default_codec, default_facts
 from canloop.busconf.canbus import CanBusModel
 
 @dataclass
@@ -182,10 +182,10 @@ class _Run:
         self.fx = fx = cfg.effects
         self.noise, self.lost = fx.draws(n)
 
-        codec = default_codec()  # frame layouts and quantisation from busconf/canloop.dbc
-        self.meas_spec, self.ctrl_spec = codec.spec("Measurement"), codec.spec("Control")
-        self.report_spec = codec.spec("Actuated")
-        self.substitute_spec = codec.spec("Substitute")
+        facts = default_facts()  # frame layouts and quantisation from busconf/canloop.dbc
+        self.meas_spec, self.ctrl_spec = facts.spec("Measurement"), facts.spec("Control")
+        self.report_spec = facts.spec("Actuated")
+        self.substitute_spec = facts.spec("Substitute")
 
         self.plant = integrator(cfg.plant, record=True)
         self.setup = setup = LoopSetup(cfg)  # the nodes and their steps, built as the processes build them
@@ -199,7 +199,7 @@ class _Run:
         ]
         self.bus = CanBusModel(cfg.bitrate_bps, sources=sources, seed=cfg.seed)
         self.timing = cfg.timing
-        self.link = (_FramedLink(codec, cfg.bus_faults, h, setup.reports_actuation)
+        self.link = (_FramedLink(default_codec(), cfg.bus_faults, h, setup.reports_actuation)
                      if cfg.bus_faults.active else _PlainLink())
 
         nan = np.full(n, np.nan)

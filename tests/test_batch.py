@@ -404,7 +404,7 @@ def test_the_lqg_step_on_lanes_is_each_scalar_controllers_to_the_bit():
 
 
 def test_the_reported_delays_are_rounded_as_the_actuated_frame_carries_them():
-    from canloop.busconf.codec import default_codec, quantiser
+    from canloop.busconf.codec import default_facts, quantiser
     from canloop.sim.batch import _reported_delays
 
     rng = np.random.default_rng(8)
@@ -412,8 +412,8 @@ def test_the_reported_delays_are_rounded_as_the_actuated_frame_carries_them():
     delays = np.concatenate([rng.uniform(0, h, 20000), rng.integers(0, 200000, 2000) * 1e-6 + 0.5e-6,
                              [0.0, -1e-9, h - 1e-7, h - 4e-7, 2.5e-6, 3.5e-6]])
     quantise = quantiser("Actuated", "delay_s")
-    carried, bad = _reported_delays(default_codec(), delays[None, :], h)
+    carried, bad = _reported_delays(default_facts(), delays[None, :], h)
     scalar = [quantise(max(0.0, float(v))) for v in delays]
     assert carried[0].tolist() == scalar and not bad[0] and all(0.0 <= v < h for v in scalar)
     late = np.array([[0.05, h + 1e-3], [0.05, 0.1]])  # a delay of a period or more: the nodes do not take it
-    assert _reported_delays(default_codec(), late, h)[1].tolist() == [True, False]
+    assert _reported_delays(default_facts(), late, h)[1].tolist() == [True, False]

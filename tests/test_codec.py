@@ -10,7 +10,7 @@ import sys
 
 import can
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from canloop.busconf.codec import (
@@ -422,3 +422,97 @@ def test_plain_crc_table_matches_the_independent_crc():
     table, init, xor = _crc8_autosar_table()
     for data in (b"123456789", b"", b"\x00" * 8, bytes(range(256))):
         assert _crc8(data, table, init, xor) == crc8_autosar(data)
+
+
+# ------------------------------------------------------------------------------------------------- the DBC's facts
+def test_the_shipped_facts_are_what_cantools_reads_of_the_shipped_dbc():
+    """``canloop.dbc.facts.json`` (what the virtual-time engines read of the DBC without cantools) holds the
+    shipped DBC's SHA-256 and every message's spec and signals as cantools reads them now. After an edit of the
+    DBC: ``python -c "from canloop.busconf.codec import write_facts; write_facts()"``."""
+    import json
+
+    from canloop.busconf.codec import FACTS_PATH, DbcFacts, dbc_sha256
+
+    doc = json.loads(FACTS_PATH.read_text())
+    assert doc["dbc_sha256"] == dbc_sha256(DBC_PATH)
+    read = FrameCodec().facts
+    assert doc["messages"] == json.loads(json.dumps(read.to_json()))
+    back = DbcFacts.from_json(doc["messages"], "shipped")
+    assert all(back.spec(m) == read.spec(m) for m in read.messages)
+
+
+def _cantools_quantised(ref: FrameCodec, message: str, signal: str, value: float):
+    """The frame's rounding by cantools' own conversion (raw = conversion.numeric_scaled_to_raw, back by scale and
+    offset), or the ValueError's class when the frame cannot carry it."""
+    sig = ref._by_name[message].message.get_signal_by_name(signal)
+    if sig.is_float:
+        fmt = "<f" if sig.length == 32 else "<d"
+        if not math.isfinite(value) or not sig.minimum <= value <= sig.maximum:
+            return ValueError
+        try:
+            return struct.unpack(fmt, struct.pack(fmt, value))[0]
+        except OverflowError:
+            return ValueError
+    if signal == ref.spec(message).seq_signal:
+        return int(round(value)) % ref.spec(message).seq_modulus
+    if not math.isfinite(value):
+        return ValueError
+    physical = sig.conversion.numeric_scaled_to_raw(value) * sig.scale + sig.offset
+    return physical if sig.minimum <= physical <= sig.maximum else ValueError
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.sampled_from([(m, s) for m in ("Measurement", "Control", "Actuated", "Substitute", "SensorHeartbeat")
+                        for s in FrameCodec().spec(m).signals]),
+       st.one_of(st.floats(allow_nan=False), st.floats(-40.0, 40.0), st.integers(-70000, 70000).map(float),
+                 st.integers(0, 4_300_000_000).map(lambda i: i * 1e-6)))
+def test_the_facts_quantiser_rounds_as_cantools_conversions(message_signal, value):
+    """Every payload signal of the loop's frames (floats, the sequence index, the reported delay's micro-seconds,
+    the substitute's milli-units, a heartbeat's counts): the same value, bit for bit, or the same refusal."""
+    from canloop.busconf.codec import default_facts
+
+    message, signal = message_signal
+    assume(math.isfinite(value) or signal != _SHARED.spec(message).seq_signal)  # an index is a number
+    expected = _cantools_quantised(_SHARED, message, signal, value)
+    try:
+        got = default_facts().quantiser(message, signal)(value)
+    except ValueError:
+        got = ValueError
+    assert got == expected and type(got) is type(expected), (message, signal, value)
+    if isinstance(got, float) and got == 0.0:
+        assert math.copysign(1.0, got) == math.copysign(1.0, expected)
+
+
+def test_facts_not_made_from_this_dbc_are_read_from_the_dbc(tmp_path, monkeypatch):
+    """A facts file whose hash is not the DBC's (the DBC edited, the file not written again) is not used."""
+    import json
+
+    from canloop.busconf import codec as codec_mod
+
+    stale = json.loads(codec_mod.FACTS_PATH.read_text())
+    stale["dbc_sha256"] = "0" * 64
+    stale["messages"]["Control"]["spec"]["dlc"] = 3
+    path = tmp_path / "facts.json"
+    path.write_text(json.dumps(stale))
+    monkeypatch.setattr(codec_mod, "FACTS_PATH", path)
+    codec_mod.default_facts.cache_clear()
+    try:
+        assert codec_mod.default_facts().spec("Control").dlc == 8
+    finally:
+        codec_mod.default_facts.cache_clear()
+
+
+def test_a_diagnosis_and_a_simulation_run_without_cantools(tmp_path):
+    """What they read of the DBC comes from the facts: cantools and python-can are not imported (a frame is
+    encoded only where the run has bus faults)."""
+    from canloop.diagnosis.cases import draw_case
+
+    path = tmp_path / "rec.csv"
+    draw_case(31990, "gain_mismatch", "closed", duration_s=20.0).write_csv(path)
+    code = ("import sys; from canloop.cli.app import main; "
+            f"assert main(['diagnose', {str(path)!r}, '--json']) == 0; "
+            "assert main(['sim', '--delay', 'ref', '--duration', '8']) == 0; "
+            "bad = sorted({m.split('.')[0] for m in sys.modules} & {'cantools', 'can'}); "
+            "assert not bad, bad")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]

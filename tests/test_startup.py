@@ -45,13 +45,13 @@ def test_the_runtimes_tables_and_diagnosis_import_no_codec_solver_cluster_or_plo
 
 def test_a_small_table_runs_in_this_process_without_dask_or_plotting():
     """`canloop table` with little work runs in its own process (cli/commands/table.py's --workers default): the
-    run reads the DBC (cantools) and solves the gamma sequences (scipy.optimize), and starts no Dask cluster,
-    draws nothing and writes no Parquet."""
+    run solves the gamma sequences (scipy.optimize) and reads the DBC's facts from the file beside it (so neither
+    cantools nor python-can), and starts no Dask cluster, draws nothing and writes no Parquet."""
     loaded = _loaded("import contextlib, io\nfrom canloop.cli.app import main\n"
                      "with contextlib.redirect_stdout(io.StringIO()):\n"
                      "    assert main(['table', '--seeds', '2', '--json']) == 0")
-    assert {"cantools", "scipy.optimize", "canloop.sim.batch"} <= loaded  # what the run does use, loaded by it
-    assert not {"dask", "distributed", "matplotlib", "pyarrow", "control"} & loaded
+    assert {"scipy.optimize", "canloop.sim.batch"} <= loaded  # what the run does use, loaded by it
+    assert not {"dask", "distributed", "matplotlib", "pyarrow", "control", "cantools", "can"} & loaded
 
 
 def test_each_nodes_warm_up_pays_the_codecs_imports_before_t0():
