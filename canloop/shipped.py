@@ -32,7 +32,7 @@ EXAMPLES = {"loops": "canloop.loops", "sweeps": "canloop.sweeps", "networks": "c
 #: every shipped data folder: the examples and the bus's files
 SHIPPED = {**EXAMPLES, "busconf": "canloop.busconf"}
 #: the file suffixes shipped in those folders (pyproject.toml's package-data says the same)
-SHIPPED_SUFFIXES = (".toml", ".dbc")
+SHIPPED_SUFFIXES = (".toml", ".dbc", ".json")  # .json: busconf's canloop.dbc.facts.json
 
 
 def shipped_dir(name: str) -> Path:
