@@ -405,7 +405,8 @@ def cli_times(first_seed: int, n: int) -> None:
         phases = [("numpy", "import numpy"), ("scipy (linalg, special)", "import scipy.linalg, scipy.special"),
                   ("canloop's modules", "import canloop.cli.app, canloop.diagnosis.diagnose, "
                                         "canloop.diagnosis.selection, canloop.sim.loop, canloop.sim.batch"),
-                  ("cantools, can and the DBC", "from canloop.busconf.codec import default_codec; default_codec()")]
+                  ("the DBC's facts (cantools only when the facts file is not this DBC's)",
+                   "from canloop.busconf.codec import default_facts; default_facts()")]
         first = ["diagnose", paths["single"][0], "--json"]
         by_phase = startup_phases(phases, first)
         by_phase_cached = startup_phases(phases, first, cached_bytecode=True)

@@ -86,7 +86,8 @@ TABLE_PHASES = [
      "import scipy.linalg, scipy.special"),
     ("canloop's modules", "import canloop.cli.app, canloop.cli.commands.table, canloop.sim.tables, "
                           "canloop.sim.batch"),
-    ("cantools, can and the DBC", "from canloop.busconf.codec import default_codec; default_codec()"),
+    ("the DBC's facts (cantools only when the facts file is not this DBC's)",
+     "from canloop.busconf.codec import default_facts; default_facts()"),
     ("scipy.optimize (the gamma sequences' solver)", "import scipy.optimize"),
 ]
 
