@@ -652,7 +652,7 @@ class DbcFacts:
         Integer signals: raw = round((v - offset) / scale) as cantools' identity and linear conversions round
         (Python's round, half to even), back to physical; the sequence signal wraps modulo its range, others raise
         ``ValueError`` outside the DBC range. A signal with another conversion (a value table) is rounded by
-        cantools itself, through the shipped DBC's codec."""
+        cantools itself, through the DBC's own codec."""
         spec = self.spec(message)
         sig = self.signal(message, signal)
         lo, hi = sig.minimum, sig.maximum
