@@ -694,7 +694,10 @@ class DbcFacts:
         def quantise_int(value: float) -> float:
             if not math.isfinite(value):
                 raise ValueError(f"{where} = {value!r} is not finite")
-            physical = to_raw(value) * scale + offset
+            try:
+                physical = to_raw(value) * scale + offset
+            except OverflowError:  # finite, but its raw value is not (a huge value over a small scale)
+                raise ValueError(f"{where} = {value!r} outside [{lo}, {hi}]") from None
             if (lo is not None and physical < lo) or (hi is not None and physical > hi):
                 raise ValueError(f"{where} = {value!r} outside [{lo}, {hi}]")
             return physical

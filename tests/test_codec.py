@@ -10,7 +10,7 @@ import sys
 
 import can
 import pytest
-from hypothesis import assume, given, settings
+from hypothesis import assume, example, given, settings
 from hypothesis import strategies as st
 
 from canloop.busconf.codec import (
@@ -457,7 +457,10 @@ def _cantools_quantised(ref: FrameCodec, message: str, signal: str, value: float
         return int(round(value)) % ref.spec(message).seq_modulus
     if not math.isfinite(value):
         return ValueError
-    physical = sig.conversion.numeric_scaled_to_raw(value) * sig.scale + sig.offset
+    try:
+        physical = sig.conversion.numeric_scaled_to_raw(value) * sig.scale + sig.offset
+    except OverflowError:  # a raw value beyond any integer: the frame cannot carry it
+        return ValueError
     return physical if sig.minimum <= physical <= sig.maximum else ValueError
 
 
@@ -466,9 +469,12 @@ def _cantools_quantised(ref: FrameCodec, message: str, signal: str, value: float
                         for s in FrameCodec().spec(m).signals]),
        st.one_of(st.floats(allow_nan=False), st.floats(-40.0, 40.0), st.integers(-70000, 70000).map(float),
                  st.integers(0, 4_300_000_000).map(lambda i: i * 1e-6)))
+@example(("Actuated", "delay_s"), 1.797693134862316e302)  # finite, but its raw value over 1e-6 is not
 def test_the_facts_quantiser_rounds_as_cantools_conversions(message_signal, value):
     """Every payload signal of the loop's frames (floats, the sequence index, the reported delay's micro-seconds,
-    the substitute's milli-units, a heartbeat's counts): the same value, bit for bit, or the same refusal."""
+    the substitute's milli-units, a heartbeat's counts): the same value, bit for bit, or a refusal where cantools
+    refuses (a raw value cantools cannot round, beyond any integer, is a ValueError here: the frame cannot carry
+    it, as a value outside the DBC range)."""
     from canloop.busconf.codec import default_facts
 
     message, signal = message_signal
