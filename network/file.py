@@ -283,9 +283,9 @@ def parse_network(doc: dict, where: str = "network", base: Path = Path("."), def
             except InputError as err:
                 raise InputError(f"{at} extra_delay: {err}") from None
         offset = _number(table.get("offset_s", 0.0), f"{at} offset_s", minimum=0.0)
-        from canloop.busconf.codec import default_codec
+        from canloop.busconf.codec import default_facts
 
-        codec = default_codec()
+        codec = default_facts()  # the frame lengths: the DBC's facts, without cantools
         meas, ctrl = f"{lname}.Measurement", f"{lname}.Control"
         names = {role: f"{lname}.{role}" for role in ("sensor", "controller", "actuator")}
         add_frame(Frame(meas, _integer(table["measurement_id"], f"{at} measurement_id", 0, 0x7FF),
