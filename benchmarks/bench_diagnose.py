@@ -25,7 +25,8 @@ Every diagnosis runs as the command line's does, with every cause's ISE change (
 the time). Then the wall and CPU time per diagnosis (on a machine others share, the CPU time is the figure that
 does not depend on them), with the worker pool closed the quiet single-process time of ``--quiet`` single-cause
 cases, and ``--cli`` (10) 40 s single and pair records timed through ``canloop diagnose FILE.csv --json`` as a
-user runs it, a new process each (start-up included), beside the same records' CPU in this process (imports done),
+user runs it, a new process each (start-up included), with its fits shared among the machine's cores (the
+default) and again with ``--workers 1``, beside the same records' CPU in this process (imports done),
 and the start-up by phase (numpy, scipy, canloop's modules, cantools and the DBC, the run) as run here and with
 canloop's bytecode cached.
 
@@ -382,6 +383,7 @@ def cli_times(first_seed: int, n: int) -> None:
     exe = Path(sys.executable).with_name("canloop")
     with tempfile.TemporaryDirectory() as tmp:
         rows = {"single": [], "pair": []}
+        alone = {"single": [], "pair": []}  # the same with --workers 1: the command's fits in its one process
         inside = {"single": [], "pair": []}  # the same records' diagnosis in this process, its imports done
         paths = {"single": [], "pair": []}
         for i in range(n):
@@ -390,13 +392,15 @@ def cli_times(first_seed: int, n: int) -> None:
                 path = os.path.join(tmp, f"{kind}{i}.csv")
                 case.write_csv(path)
                 paths[kind].append(path)
-                before = resource.getrusage(resource.RUSAGE_CHILDREN)
-                t0 = time.perf_counter()
-                subprocess.run([str(exe), "diagnose", path, "--json"], check=True, stdout=subprocess.DEVNULL)
-                wall = time.perf_counter() - t0
-                after = resource.getrusage(resource.RUSAGE_CHILDREN)
-                cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
-                rows[kind].append((wall, cpu))
+                for table, extra in ((rows, []), (alone, ["--workers", "1"])):
+                    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+                    t0 = time.perf_counter()
+                    subprocess.run([str(exe), "diagnose", path, "--json", *extra], check=True,
+                                   stdout=subprocess.DEVNULL)
+                    wall = time.perf_counter() - t0
+                    after = resource.getrusage(resource.RUSAGE_CHILDREN)  # the forked processes' CPU too
+                    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+                    table[kind].append((wall, cpu))
                 if not inside["single"]:
                     diagnose(read_measured(path), paper_plant())  # this process's lazy imports, paid once
                 c0 = time.process_time()
@@ -410,13 +414,22 @@ def cli_times(first_seed: int, n: int) -> None:
         first = ["diagnose", paths["single"][0], "--json"]
         by_phase = startup_phases(phases, first)
         by_phase_cached = startup_phases(phases, first, cached_bytecode=True)
-    print(f"\n`canloop diagnose` on 40 s records, a new process each (start-up included), one at a time:")
+    from canloop.forks import available_cores
+
+    print(f"\n`canloop diagnose` on 40 s records, a new process each (start-up included), one at a time, its fits "
+          f"shared among this machine's {available_cores()} cores (the default):")
     for kind, v in rows.items():
         w, c = np.array([x[0] for x in v]), np.array([x[1] for x in v])
         print(f"  {kind:7s} {len(v)} records: wall median {np.median(w):.2f} s, max {np.max(w):.2f} s; CPU median "
               f"{np.median(c):.2f} s, max {np.max(c):.2f} s; under 1 s wall: {int(np.sum(w < 1.0))}/{len(v)}, CPU: "
-              f"{int(np.sum(c < 1.0))}/{len(v)}; the same records in this process (imports done): CPU median "
-              f"{np.median(inside[kind]):.2f} s; the command's CPU minus this process's, median "
+              f"{int(np.sum(c < 1.0))}/{len(v)} (the forked processes' CPU counted)")
+    for kind, v in alone.items():
+        w, c = np.array([x[0] for x in v]), np.array([x[1] for x in v])
+        w_all = np.array([x[0] for x in rows[kind]])
+        print(f"  {kind:7s} with --workers 1: wall median {np.median(w):.2f} s, max {np.max(w):.2f} s; CPU median "
+              f"{np.median(c):.2f} s; under 1 s wall: {int(np.sum(w < 1.0))}/{len(v)}; the default's wall over this, "
+              f"median of the records' ratios: {np.median(w_all / w):.2f}; the same records in this process (imports "
+              f"done): CPU median {np.median(inside[kind]):.2f} s; the command's CPU minus this process's, median "
               f"{np.median(c - np.array(inside[kind])):.2f} s (its start-up and first call, within the load's noise)")
     print(f"  start-up by phase, the first single record in a new process (s): {by_phase}")
     print(f"  the same with canloop's bytecode cached (as a wheel install has it): {by_phase_cached}")

@@ -10,7 +10,9 @@ rank  package (folder)       what it holds
                              (:mod:`canloop.paper`), the error types (:mod:`canloop.errors`), progress
                              lines on a terminal (:mod:`canloop.progress`), atomic writes with the
                              ordinary file mode (:mod:`canloop.files`), the lanes the node and plant maths
-                             are written on, one experiment's floats or N's arrays (:mod:`canloop.lanes`)
+                             are written on, one experiment's floats or N's arrays (:mod:`canloop.lanes`),
+                             independent tasks shared with forked processes (:mod:`canloop.forks`), the
+                             command line's count types (:mod:`canloop.argtypes`)
 1     ``canloop.plant``      the plant's maths: eq. 1, discretisation (eqs. 7-19), exact integration, effects
 1     ``canloop.busconf``    the bus: DBC, bus configuration, messages, codec, CAN timing, opening buses
 1     ``canloop.recording``  the recording format (MCAP): writer, reader, schemas

@@ -54,6 +54,8 @@ HELP = "find where the nominal model is wrong in measured data (CSV or MCAP), na
 
 
 def add_arguments(parser) -> None:
+    from canloop.argtypes import positive_int
+
     parser.add_argument("data", help="CSV with header t,y,u[,r,t_act] (any order) or an MCAP recording")
     parser.add_argument("--plant", metavar="NUM/DEN",
                         help="nominal plant in s, any order, e.g. '1.5/1,0.5,1.5' (default eq. 1); a leading minus: "
@@ -71,6 +73,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--no-control-gain", action="store_true",
                         help="skip the ISE changes (the record's experiment simulated with and without each cause): "
                         "every cause is then judged on the fit alone")
+    parser.add_argument("--workers", type=positive_int, metavar="N",
+                        help="processes that share a record's independent fits (default: this machine's cores; 1: "
+                        "this process alone); the report is the same for any N")
 
 
 def run(args) -> int:
@@ -109,7 +114,11 @@ def run(args) -> int:
         if not args.plant:
             recorded = Loop.of(ExperimentConfig.from_json(record.config, f"{args.data}: metadata config"))
             plant, loop = recorded.plant, _loop_fields(recorded)
-    report, arrays = diagnose(record, plant, args.h, control_gain=not args.no_control_gain, loop=loop)
+    from canloop.forks import available_cores
+
+    workers = args.workers if args.workers is not None else available_cores()
+    report, arrays = diagnose(record, plant, args.h, control_gain=not args.no_control_gain, loop=loop,
+                              workers=workers)
     if args.plots:
         from .plots import write_plots
 
@@ -156,10 +165,13 @@ def _loop_fields(loop) -> dict:
     return {k: v for k, v in loop.fields().items() if k not in ("plant", "h")}
 
 
-def diagnose(record, plant, h_override=None, control_gain: bool = True, loop: dict | None = None):
+def diagnose(record, plant, h_override=None, control_gain: bool = True, loop: dict | None = None,
+             workers: int = 1):
     """The whole diagnosis of a :class:`~.data.MeasuredRecord`; returns (report dict, arrays). ``loop``: the
     ExperimentConfig fields of the loop the record was made with (:meth:`canloop.config.loop.Loop.fields`; its
-    plant is ``plant``), which the control gain simulates; None: the paper's design and experiment.
+    plant is ``plant``), which the control gain simulates; None: the paper's design and experiment. ``workers``:
+    the processes that share the selection's independent fits (:func:`canloop.forks.fork_map`, processes forked
+    from this one: call it with 1, the default, from a program that runs threads); the report is the same for any.
 
     Runs with one BLAS thread (:func:`canloop.blas.one_blas_thread`): its matrices are at most a few hundred rows
     square, and BLAS threads competing for busy cores made it several times slower (a 182 x 182 ``eigh`` 12 ms
@@ -167,10 +179,10 @@ def diagnose(record, plant, h_override=None, control_gain: bool = True, loop: di
     from canloop.blas import one_blas_thread
 
     with one_blas_thread():
-        return _diagnose(record, plant, h_override, control_gain, loop)
+        return _diagnose(record, plant, h_override, control_gain, loop, workers)
 
 
-def _diagnose(record, plant, h_override, control_gain, loop=None):
+def _diagnose(record, plant, h_override, control_gain, loop=None, workers=1):
     import math
     import time
 
@@ -189,7 +201,7 @@ def _diagnose(record, plant, h_override, control_gain, loop=None):
     fit_nom = nrmse_fit_pct(y, nominal.yhat)
     candidates, excluded = _candidates(ctx)
     experiment = _experiment(record, ctx, plant, loop, notes) if control_gain else None
-    sel = Selection(ctx, plant, nominal, candidates, control_gain, loop, experiment)
+    sel = Selection(ctx, plant, nominal, candidates, control_gain, loop, experiment, workers)
     ranking = sel.rank_alone()
     named, current, minor = sel.select()
     named, current, steady_iv = _steady_delay(sel, named, current, minor, notes)

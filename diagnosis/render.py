@@ -3,10 +3,12 @@
 Contract: :func:`render` reads the report dict of :func:`.diagnose.diagnose` only (never the data), one line per
 finding, estimates with their 95 % intervals.
 
-May import: nothing of canloop. Imported by: :mod:`.diagnose`.
+May import: :mod:`.residuals` (the level a residual is called not white at). Imported by: :mod:`.diagnose`.
 """
 
 from __future__ import annotations
+
+from .residuals import WHITE_P
 
 
 def nominal_model_text() -> str:
@@ -46,7 +48,7 @@ def render(rep: dict) -> str:
     ac, cc, vi = ev["autocorrelation"], ev["cross_correlation_u"], ev["vs_input_changes"]
     lines.append(f"  residual autocorrelation: {ac['outside']}/{len(ac['lags'])} lags beyond the 99 % bound "
                  f"+-{ac['bound_99']:.3f}; Ljung-Box p = {ac['p_white']:.2g}"
-                 + (" (not white)" if ac["p_white"] < 0.01 else " (white)"))
+                 + (" (not white)" if ac["p_white"] < WHITE_P else " (white)"))
     lines.append(f"  cross-correlation with u: {cc['outside']}/{len(cc['lags'])} lags beyond the 99 % bound "
                  f"+-{cc['bound_99']:.3f}")
     if vi["ratio"] is not None:

@@ -37,14 +37,26 @@ def _ccf(e: np.ndarray, u: np.ndarray, max_lag: int) -> np.ndarray:
     return np.array([float(np.dot(e[k:], u[: n - k])) / den for k in range(max_lag + 1)])
 
 
-def residual_evidence(t: np.ndarray, e: np.ndarray, u: np.ndarray, max_lag: int = 20) -> dict:
+#: the level below which a residual is called not white (Ljung-Box p), the report's as its bounds' (99 %)
+WHITE_P = 0.01
+
+
+def ljung_box(e: np.ndarray, max_lag: int = 20) -> tuple[np.ndarray, float, float]:
+    """(rho_e at lags 0..M, the Ljung-Box Q, its p-value: chi^2 with M degrees of freedom), M = min(max_lag, N/4)."""
     n = e.size
     max_lag = min(max_lag, n // 4)
     rho_e = _acf(e, max_lag)
-    bound_acf = Z99 / math.sqrt(n)
     lags = np.arange(1, max_lag + 1)
     q = float(n * (n + 2) * np.sum(rho_e[1:] ** 2 / (n - lags)))
-    p_white = float(special.chdtrc(max_lag, q))  # chi-square survival function
+    return rho_e, q, float(special.chdtrc(max_lag, q))  # chi-square survival function
+
+
+def residual_evidence(t: np.ndarray, e: np.ndarray, u: np.ndarray, max_lag: int = 20) -> dict:
+    n = e.size
+    rho_e, q, p_white = ljung_box(e, max_lag)
+    max_lag = rho_e.size - 1
+    bound_acf = Z99 / math.sqrt(n)
+    lags = np.arange(1, max_lag + 1)
     rho_eu = _ccf(e, u, max_lag)
     rho_u = _acf(u, max_lag)
     P = float(rho_e[0] * rho_u[0] + 2 * np.sum(rho_e[1:] * rho_u[1:]))

@@ -19,12 +19,15 @@ import math
 
 import numpy as np
 
+from canloop.forks import fork_map
+
 from .causes import DELAY_CAUSES, EXCLUSIVE, EXCLUSIVE_BLIND
 from .control_gain import ISE_CHANGE_MIN_PCT
 from .fitting import nrmse_fit_pct, one_step_prediction
 from .intervals import estimates, half_widths, intervals
 from .model import Model
 from .quantization import QUANTIZATION_SHARE, quantization_finding, quantize
+from .residuals import WHITE_P, ljung_box
 from .searches import fit_model, heldout_prediction
 from .timing_evidence import mixing_comparison
 from .variance_components import at_sigma_bound
@@ -58,8 +61,10 @@ class Selection:
     """The fits of one record's diagnosis and the choice made on them (see the module docstring)."""
 
     def __init__(self, ctx, plant, nominal, candidates, control_gain: bool, loop: dict | None = None,
-                 experiment=None):
+                 experiment=None, workers: int = 1):
         self.ctx, self.plant, self.control_gain = ctx, plant, control_gain
+        # processes that share the independent fits (:func:`canloop.forks.fork_map`): the same fits, sooner
+        self.workers = workers
         # the record's closed-loop experiment (:class:`.control_gain.LoopExperiment`): every cause's ISE change
         self.experiment = experiment if control_gain else None
         self.loop = loop  # the loop's other fields (design, identification, reference, ...) for the control gain
@@ -89,10 +94,14 @@ class Selection:
         if key not in self.heldout_cache:
             ctx, y = self.ctx, self.y
             start = self.fit_set(key).model
-            pred = np.empty(self.n)
-            for f_i in range(FOLDS):
+
+            def fold(f_i):
                 test = self.fold == f_i
-                pred[test] = heldout_prediction(ctx, tuple(key), ~test, start)[test]
+                return heldout_prediction(ctx, tuple(key), ~test, start)[test]
+
+            pred = np.empty(self.n)
+            for f_i, p in enumerate(fork_map(fold, range(FOLDS), self.workers)):
+                pred[self.fold == f_i] = p
             pred1 = one_step_prediction(ctx.plant.a, y, pred)
             skip = ctx.plant.order
             self.heldout_cache[key] = {
@@ -110,15 +119,29 @@ class Selection:
         saturation's, and started there the pair does not find the loop's own small delay beside the limit)."""
         key = frozenset(causes)
         if key not in self.fits_by_set:
-            ctx = self.ctx
-            own = Model({c: self.singles[c].model.params[c] for c in causes})
-            evs = [fit_model(ctx, list(causes), start=own)]
-            if start is not None and set(start.causes) == set(causes):
-                evs.append(fit_model(ctx, list(causes), start=start))
-            if given is not None and given.causes and set(given.causes) < set(causes):
-                evs.append(fit_model(ctx, list(causes), start=given))
-            self.fits_by_set[key] = max(evs, key=lambda ev: ev.loglik)
+            self.fits_by_set[key] = self._fit_new(causes, start, given)
         return self.fits_by_set[key]
+
+    def fit_sets(self, requests) -> None:
+        """:meth:`fit_set` of each request (causes, start, given) whose set has no fit yet, the sets shared among
+        :attr:`workers` processes: the same fits as one after the other (each is a function of the singles and its
+        own starts alone)."""
+        todo = {}
+        for causes, start, given in requests:
+            todo.setdefault(frozenset(causes), (causes, start, given))
+        todo = {k: v for k, v in todo.items() if k not in self.fits_by_set}
+        for key, ev in zip(todo, fork_map(lambda req: self._fit_new(*req), list(todo.values()), self.workers)):
+            self.fits_by_set[key] = ev
+
+    def _fit_new(self, causes, start, given):
+        """The best of a set's fits from each of its starts (:meth:`fit_set`), the first of the best on a tie."""
+        starts = [Model({c: self.singles[c].model.params[c] for c in causes})]
+        if start is not None and set(start.causes) == set(causes):
+            starts.append(start)
+        if given is not None and given.causes and set(given.causes) < set(causes):
+            starts.append(given)
+        evs = fork_map(lambda s: fit_model(self.ctx, list(causes), start=s), starts, self.workers)
+        return max(evs, key=lambda ev: ev.loglik)
 
     def refit_without(self, rest, current, cause):
         """The model of ``rest`` (``current``'s causes but ``cause``) at its best: the one fitted before, or the
@@ -212,6 +235,8 @@ class Selection:
             if not pool or len(named) >= MAX_CAUSES:
                 return named, current, minor
             if named:
+                self.fit_sets([(named + [c], current.model.with_(c, **self.singles[c].model.params[c]),
+                                current.model) for c in pool])
                 fits = {c: self.fit_set(named + [c], start=current.model.with_(c, **self.singles[c].model.params[c]),
                                         given=current.model) for c in pool}
                 score = {c: self.delta_bic(fits[c], current) for c in pool}
@@ -242,12 +267,28 @@ class Selection:
 
     def _first_that_matters(self, named, pool, fits, score, minor):
         """The best supported cause of ``pool`` that is detectable beside ``named`` and matters; the detectable
-        ones before it that do not go to ``minor``."""
+        ones before it that do not go to ``minor``. At the first step (nothing named), once the causes detectable
+        alone are judged, those that were not are scored again beside the minor ones found (:meth:`_rescored`),
+        and one detectable only with them is judged with them: its held-out gain is the one it adds to them."""
         base = list(named)  # the named causes and the minor ones found so far at this stage
-        for c in sorted(pool, key=lambda c: -score[c]):
-            if score[c] <= BIC_MARGIN:
-                break
-            gain_fit = self.heldout(named + [c])["fit_pct"] - self.heldout(named)["fit_pct"]
+        score = dict(score)
+        queue = sorted(pool, key=lambda c: -score[c])
+        rescored = False
+        while queue:
+            if score[queue[0]] <= BIC_MARGIN:
+                if rescored or named or not base:
+                    break
+                # the first step: the causes not detectable alone, scored again beside the minor effects found (a
+                # cause can show only with one of them: a sensor bias that a load step later takes back, each
+                # alone barely visible). Only there: beside named causes the sets would be of three and four, each
+                # fit dearer, for a case (two effects that cancel beside a third) no record has shown
+                queue = self._rescored(base, queue, score)
+                rescored = True
+                continue
+            c = queue.pop(0)
+            # a cause that shows only beside the minor effects (rescored) predicts only with them
+            ref = base if rescored else named
+            gain_fit = self.heldout(ref + [c])["fit_pct"] - self.heldout(ref)["fit_pct"]
             if gain_fit >= FIT_GAIN_MIN:
                 return c
             with_c, d = fits[c], score[c]
@@ -271,17 +312,39 @@ class Selection:
             base.append(c)
         return None
 
+    def _rescored(self, base, queue, score) -> list[str]:
+        """The causes of ``queue`` that ``base`` can hold, their ``score`` made their delta BIC beside ``base``
+        (the fits shared among the workers), in the order of it."""
+        ref = self.fit_set(base)
+        queue = [c for c in queue if self.allowed(base + [c])]
+        requests = [(base + [c], ref.model.with_(c, **self.singles[c].model.params[c]), ref.model) for c in queue]
+        self.fit_sets(requests)
+        for c, (causes, start, given) in zip(queue, requests):
+            score[c] = self.delta_bic(self.fit_set(causes, start=start, given=given), ref)
+        return sorted(queue, key=lambda c: -score[c])
+
     def select(self):
         """Forward selection and refinement in turn until the set repeats (4 rounds at most), then once more
-        without the first cause chosen (:meth:`_restart`); returns (named causes, their fitted model, the minor
-        causes)."""
+        without the first cause chosen (:meth:`_restart`) when two or more are named, or one that leaves a misfit
+        (:meth:`_misfit`); returns (named causes, their fitted model, the minor causes)."""
         named, current, minor = self._select_from([], self.nominal)
-        if len(named) > 1:
+        if len(named) > 1 or (named and self._misfit(named, current)):
             named, current, minor = self._restart(named, current, minor)
         for a, b in (DELAY_CAUSES, DELAY_CAUSES[::-1]):  # nested: one delay is reported, the better supported
             if a in minor and b in minor and (minor[a]["delta_bic"] or 0) < (minor[b]["delta_bic"] or 0):
                 del minor[a]
         return named, current, minor
+
+    def _misfit(self, named, current) -> bool:
+        """Whether one named cause leaves a residual the report would call not white (Ljung-Box p below
+        :data:`.residuals.WHITE_P`): an explanation that misses something, whose selection is made again without it
+        (:meth:`_restart`). Two effects that cancel, a sensor bias that a load step later takes back, are each barely
+        visible alone, and a cause that mimics their sum is chosen first (lost updates, decoded where the bias
+        shows). A varying delay is not asked: its residual is correlated after the input's changes by its own
+        model (the variance components), white or not. No threshold of its own."""
+        if named[0] == "fractional_delay":
+            return False
+        return ljung_box(self.y - current.yhat)[2] < WHITE_P
 
     def _select_from(self, named, current):
         plausible = sorted((c for c in self.candidates if (self.dbic0.get(c) or -math.inf) > BIC_MARGIN),

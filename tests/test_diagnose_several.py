@@ -174,6 +174,55 @@ def test_a_varying_delay_in_place_of_lost_updates_is_judged_by_the_bic(tmp_path,
     assert set(named) == {"fractional_delay", "gain_mismatch"}, named
     assert_estimates(rep, case)
 
+def test_two_effects_that_cancel_are_found_beside_the_cause_that_mimics_their_sum(tmp_path, capsys):
+    """Closed loop, a sensor bias of 0.29 and a load step of -0.30 at 9.5 s that takes it back (the benchmark's pair
+    record 20057, development seed 0). Each alone is barely detectable (delta BIC 17.9 and -9.3); lost updates
+    decoded in the first 10 s mimic their sum and were named alone. The residual the losses leave is not white
+    (:meth:`canloop.diagnosis.selection.Selection._misfit`), so the selection is made again without them; there
+    the load step, scored again beside the minor bias, is detectable (delta BIC about 1000) and judged with it."""
+    case = draw_pair_case(20057)
+    assert case.loop == "closed" and set(case.causes) == {"load_disturbance", "sensor_bias"}
+    rep = diagnose_json(capsys, blind(tmp_path, case), "--no-control-gain")
+    named = [r["cause"] for r in rep["causes"]]
+    assert set(named) == {"load_disturbance", "sensor_bias"}, named
+    assert_estimates(rep, case)
+
+
+def test_the_report_is_the_same_for_any_number_of_workers(tmp_path):
+    """The selection's independent fits shared among forked processes (``--workers``) give the report of one
+    process, to the bit: a closed-loop pair record whose selection is made again (development record 20001). Each
+    run is a new interpreter, as a user's command is (a process that runs threads, as a test session may, forks
+    nothing), which counts the processes it forks."""
+    import subprocess
+    import sys
+
+    path = blind(tmp_path, draw_pair_case(20001))
+    script = (
+        "import json, os, sys\n"
+        "from canloop.cli.app import main\n"
+        "forks = []\n"
+        "fork = os.fork\n"
+        "def counted():\n"
+        "    pid = fork()\n"
+        "    if pid:\n"
+        "        forks.append(pid)\n"
+        "    return pid\n"
+        "os.fork = counted\n"
+        "code = main(sys.argv[1:])\n"
+        "print(json.dumps({'code': code, 'forks': len(forks)}))\n")
+    reports = {}
+    for w in (1, 3):
+        run = subprocess.run([sys.executable, "-c", script, "diagnose", str(path), "--json", "--no-control-gain",
+                              "--workers", str(w)], capture_output=True, text=True, check=True)
+        report, counts = run.stdout.strip().rsplit("\n", 1)
+        counts = json.loads(counts)
+        assert counts["code"] == 0 and (counts["forks"] > 0) == (w > 1), counts
+        reports[w] = json.loads(report)
+        reports[w].pop("elapsed_s")
+    assert len(reports[1]["causes"]) >= 2
+    assert reports[1] == reports[3]
+
+
 def test_two_causes_with_t_act(tmp_path, capsys):
     """With the actuation instants both timing effects are measured: lost updates and a constant delay."""
     case = draw_case(31106, loop="open", causes=("constant_delay", "packet_loss"))

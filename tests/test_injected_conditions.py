@@ -144,14 +144,22 @@ def _late_instants(doc, cfg) -> set[int]:
 
 
 def _natural_delay_off(doc, cfg) -> bool:
-    """Whether the loop's own delay (the natural delay of the overruns whose tau_k was within the tolerance of the
-    bus model's natural delay) has its median further from the bus model's than the tolerance, or one past h."""
+    """Whether the loop's own delay (the delay of the overruns whose tau_k was within the tolerance of the model's
+    delay: the simulation's where it overran too, else the bus model's natural delay) is further from the model's
+    than the tolerance by its median, or one of them past h: the model's delay as compare reads it (this helper
+    read the natural delay alone, also for a sample the simulation overran, and once disagreed with compare's
+    summary in a suite run beside other work; not reproduced alone)."""
     from canloop.config.setup import natural_delay_s
 
     tol = doc["summary"]["delay"]["tolerance"]
-    natural = [r["delay_emulation_s"] for r in doc["per_sample"] if r["overrun_emulation"]
-               and r["delay_emulation_s"] is not None and r["tau_injected_s"] <= natural_delay_s(cfg) + tol]
-    return bool(natural) and (abs(np.median(natural) - natural_delay_s(cfg)) > tol or max(natural) >= cfg.h)
+    model = {r["k"]: r["delay_simulation_s"] if r["overrun_simulation"] else natural_delay_s(cfg)
+             for r in doc["per_sample"]}
+    own = [r for r in doc["per_sample"] if r["overrun_emulation"] and r["ddelay_s"] is not None
+           and r["tau_injected_s"] <= model[r["k"]] + tol]
+    if not own:
+        return False
+    excess = [r["delay_emulation_s"] - model[r["k"]] for r in own]
+    return abs(np.median(excess)) > tol or max(r["delay_emulation_s"] for r in own) >= cfg.h
 
 
 def _flagged(doc) -> set[int]:

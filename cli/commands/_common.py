@@ -7,6 +7,8 @@ import json
 import math
 import sys
 
+from canloop.argtypes import nonnegative_int, positive_int  # noqa: F401 - the commands' counts, from here as before
+
 
 def positive_float(text: str) -> float:
     try:
@@ -15,23 +17,6 @@ def positive_float(text: str) -> float:
         raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
     if not math.isfinite(v) or v <= 0:
         raise argparse.ArgumentTypeError(f"{text!r} must be a finite number > 0")
-    return v
-
-
-def nonnegative_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"{text!r} must be >= 0")
-    return v
-
-
-def positive_int(text: str) -> int:
-    v = nonnegative_int(text)
-    if v == 0:
-        raise argparse.ArgumentTypeError(f"{text!r} must be >= 1")
     return v
 
 

@@ -1,0 +1,105 @@
+"""canloop.forks.fork_map: the values of the serial loop, with this process and forked ones sharing the tasks;
+a forked process that dies or raises costs time, never a value; no process is left behind."""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+
+import numpy as np
+import pytest
+
+from canloop import forks
+
+
+def no_children_left() -> bool:
+    try:
+        os.waitpid(-1, os.WNOHANG)
+    except ChildProcessError:
+        return True
+    return False
+
+
+def work(x):
+    """Some arithmetic whose bits depend on every step (a forked process computes the same bits)."""
+    rng = np.random.default_rng(x)
+    a = rng.normal(size=(40, 40))
+    return float(np.linalg.eigvalsh(a @ a.T).sum()), forks._FORKED
+
+
+def wait_for_a_forked_one(started) -> None:
+    """In a forked process, say it took a task; in this one, leave the tasks to the others until one of them has
+    (a wait for liveness, at most a minute: no time is asserted)."""
+    if forks._FORKED:
+        started.touch()
+        return
+    waited = started.with_name("waited")
+    if waited.exists():  # once: a serial map fails the test in a minute, not a minute a task
+        return
+    waited.touch()
+    for _ in range(6000):
+        if started.exists():
+            return
+        threading.Event().wait(0.01)
+
+
+def test_the_values_are_the_serial_loop_s_and_forked_processes_compute_some(tmp_path):
+    def shared(x):
+        wait_for_a_forked_one(tmp_path / "started")
+        return work(x)
+
+    items = list(range(24))
+    serial = [work(x)[0] for x in items]
+    got = forks.fork_map(shared, items, 3)
+    assert [v for v, _ in got] == serial  # the same bits, in the items' order
+    assert any(forked for _, forked in got) and not all(forked for _, forked in got)
+    assert no_children_left()
+
+
+def test_one_worker_a_single_item_and_a_thread_running_are_serial():
+    assert all(not forked for _, forked in forks.fork_map(work, range(5), 1))
+    assert all(not forked for _, forked in forks.fork_map(work, [7], 4))
+    stop = threading.Event()
+    t = threading.Thread(target=stop.wait)
+    t.start()
+    try:
+        assert all(not forked for _, forked in forks.fork_map(work, range(6), 2))
+    finally:
+        stop.set()
+        t.join()
+
+
+def test_a_forked_process_that_dies_leaves_its_tasks_to_this_one():
+    def dies_when_forked(x):
+        if forks._FORKED:
+            os.kill(os.getpid(), signal.SIGKILL)
+        return work(x)[0]
+
+    items = list(range(10))
+    assert forks.fork_map(dies_when_forked, items, 2) == [work(x)[0] for x in items]
+    assert no_children_left()
+
+
+def test_an_exception_in_a_task_is_raised_here_as_the_serial_loop_raises_it():
+    def fails_on_three(x):
+        if x == 3:
+            raise ValueError(f"item {x}")
+        return x * x
+
+    with pytest.raises(ValueError, match="item 3"):
+        forks.fork_map(fails_on_three, list(range(8)), 2)
+    assert no_children_left()
+
+
+def test_a_task_s_map_inside_a_forked_process_is_serial(tmp_path):
+    def inner(x):
+        wait_for_a_forked_one(tmp_path / "started")
+        return forks._FORKED, os.getpid(), forks.fork_map(lambda _: os.getpid(), [x, x + 1, x + 2], 2)
+
+    got = forks.fork_map(inner, list(range(8)), 2)
+    assert any(forked for forked, _, _ in got)
+    for forked, pid, pids in got:
+        if forked:  # its inner map ran in that forked process alone
+            assert set(pids) == {pid}
+    assert no_children_left()
