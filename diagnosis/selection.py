@@ -455,10 +455,9 @@ class Selection:
         best = None
         for c in named:
             rest = [d for d in named if d != c]
-            for alt in plausible:
+            alts = [alt for alt in plausible if alt not in named and self.allowed(rest + [alt])]
+            for i, alt in enumerate(alts):
                 trial = rest + [alt]
-                if alt in named or not self.allowed(trial):
-                    continue
                 if {alt, c} == set(PAIR):
                     # timing_verdict decides between these two, read alongside the rest, when they are the two
                     # best supported alone (as in the forward selection)
@@ -470,6 +469,10 @@ class Selection:
                             best = (trial, ev, alt, rest)
                             break
                     continue
+                if frozenset(trial) not in self.fits_by_set:
+                    # the fits this loop makes in turn up to the pair's (which may end it), shared among the workers
+                    j = next((k for k in range(i, len(alts)) if {alts[k], c} == set(PAIR)), len(alts))
+                    self.fit_sets([(rest + [a], current.model.without(c), None) for a in alts[i:j]])
                 ev = self.fit_set(trial, start=current.model.without(c))
                 if alt == "fractional_delay" and at_sigma_bound(ev):
                     continue  # as in the forward selection
