@@ -1,16 +1,37 @@
 """canloop.forks.fork_map: the values of the serial loop, with this process and forked ones sharing the tasks;
-a forked process that dies or raises costs time, never a value; no process is left behind."""
+a forked process that dies or raises costs time, never a value; no process is left behind.
+
+The tests that fork run in a new interpreter (:func:`fresh`): a process that runs threads forks nothing, and a
+test session's may run one left by another test (and have other children, which ``waitpid`` would see)."""
 
 from __future__ import annotations
 
+import functools
 import os
 import signal
+import subprocess
+import sys
 import threading
 
 import numpy as np
 import pytest
 
 from canloop import forks
+
+FRESH = os.environ.get("CANLOOP_TEST_FRESH_INTERPRETER") == "1"
+
+
+def fresh(test):
+    """The test run by pytest in a new interpreter of its own, its result this test's."""
+    @functools.wraps(test)
+    def run(*args, **kwargs):
+        if FRESH:
+            return test(*args, **kwargs)
+        done = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
+                               f"{__file__}::{test.__name__}"], capture_output=True, text=True,
+                              env={**os.environ, "CANLOOP_TEST_FRESH_INTERPRETER": "1"})
+        assert done.returncode == 0, done.stdout[-4000:] + done.stderr[-2000:]
+    return run
 
 
 def no_children_left() -> bool:
@@ -44,6 +65,7 @@ def wait_for_a_forked_one(started) -> None:
         threading.Event().wait(0.01)
 
 
+@fresh
 def test_the_values_are_the_serial_loop_s_and_forked_processes_compute_some(tmp_path):
     def shared(x):
         wait_for_a_forked_one(tmp_path / "started")
@@ -70,6 +92,7 @@ def test_one_worker_a_single_item_and_a_thread_running_are_serial():
         t.join()
 
 
+@fresh
 def test_a_forked_process_that_dies_leaves_its_tasks_to_this_one():
     def dies_when_forked(x):
         if forks._FORKED:
@@ -81,6 +104,7 @@ def test_a_forked_process_that_dies_leaves_its_tasks_to_this_one():
     assert no_children_left()
 
 
+@fresh
 def test_an_exception_in_a_task_is_raised_here_as_the_serial_loop_raises_it():
     def fails_on_three(x):
         if x == 3:
@@ -92,6 +116,7 @@ def test_an_exception_in_a_task_is_raised_here_as_the_serial_loop_raises_it():
     assert no_children_left()
 
 
+@fresh
 def test_a_task_s_map_inside_a_forked_process_is_serial(tmp_path):
     def inner(x):
         wait_for_a_forked_one(tmp_path / "started")
