@@ -123,24 +123,43 @@ class Selection:
         return self.fits_by_set[key]
 
     def fit_sets(self, requests) -> None:
-        """:meth:`fit_set` of each request (causes, start, given) whose set has no fit yet, the sets shared among
-        :attr:`workers` processes: the same fits as one after the other (each is a function of the singles and its
-        own starts alone)."""
+        """:meth:`fit_set` of each request (causes, start, given) whose set has no fit yet, every start of every
+        set one task shared among :attr:`workers` processes: the same fits as one after the other (each is a
+        function of the singles and its own start alone). The dearest tasks are taken first (:func:`_cost`), so
+        that no process is left with one of them when the others are done."""
         todo = {}
         for causes, start, given in requests:
-            todo.setdefault(frozenset(causes), (causes, start, given))
-        todo = {k: v for k, v in todo.items() if k not in self.fits_by_set}
-        for key, ev in zip(todo, fork_map(lambda req: self._fit_new(*req), list(todo.values()), self.workers)):
-            self.fits_by_set[key] = ev
+            key = frozenset(causes)
+            if key not in self.fits_by_set and key not in todo:
+                todo[key] = (list(causes), self._starts(causes, start, given))
+        tasks = [(key, i) for key, (_, starts) in todo.items() for i in range(len(starts))]
+        tasks.sort(key=lambda task: -_cost(task[0], self.t_act is None))  # stable: the order of the requests else
+        evs = fork_map(lambda task: fit_model(self.ctx, todo[task[0]][0], start=todo[task[0]][1][task[1]]), tasks,
+                       self.workers)
+        by_set: dict = {key: [None] * len(starts) for key, (_, starts) in todo.items()}
+        for (key, i), ev in zip(tasks, evs):
+            by_set[key][i] = ev
+        for key, fits in by_set.items():
+            self.fits_by_set[key] = max(fits, key=lambda ev: ev.loglik)  # the first of the best, as one by one
 
-    def _fit_new(self, causes, start, given):
-        """The best of a set's fits from each of its starts (:meth:`fit_set`), the first of the best on a tie."""
+    def _starts(self, causes, start, given) -> list[Model]:
+        """A set's starts (:meth:`fit_set`): each cause's own fit, ``start`` when it holds the set's causes, and
+        ``given`` when it holds some of them; a start equal to one before it left out (the same fit: fitted from
+        the first, the first of the best kept)."""
         starts = [Model({c: self.singles[c].model.params[c] for c in causes})]
         if start is not None and set(start.causes) == set(causes):
             starts.append(start)
         if given is not None and given.causes and set(given.causes) < set(causes):
             starts.append(given)
-        evs = fork_map(lambda s: fit_model(self.ctx, list(causes), start=s), starts, self.workers)
+        unique: dict = {}
+        for s in starts:
+            unique.setdefault(s.key(), s)
+        return list(unique.values())
+
+    def _fit_new(self, causes, start, given):
+        """The best of a set's fits from each of its starts (:meth:`fit_set`), the first of the best on a tie."""
+        evs = fork_map(lambda s: fit_model(self.ctx, list(causes), start=s), self._starts(causes, start, given),
+                       self.workers)
         return max(evs, key=lambda ev: ev.loglik)
 
     def refit_without(self, rest, current, cause):
@@ -481,6 +500,12 @@ class Selection:
             if best is not None and {best[2], c} == set(PAIR):
                 break
         return best
+
+
+def _cost(causes, blind: bool) -> int:
+    """A rough rank of a fit's cost, to take the dearest first: lost updates decoded (blind) far above a varying
+    delay's variance components, far above the rest (a grid search each)."""
+    return (4 if blind and "packet_loss" in causes else 0) + (2 if "fractional_delay" in causes else 0) + len(causes)
 
 
 def mixing_supports(verdict: dict) -> str | None:
