@@ -100,7 +100,8 @@ class Selection:
                 return heldout_prediction(ctx, tuple(key), ~test, start)[test]
 
             pred = np.empty(self.n)
-            for f_i, p in enumerate(fork_map(fold, range(FOLDS), self.workers)):
+            workers = self.workers if dear(key, not ctx.measured_timing, heldout=True) else 1
+            for f_i, p in enumerate(fork_map(fold, range(FOLDS), workers)):
                 pred[self.fold == f_i] = p
             pred1 = one_step_prediction(ctx.plant.a, y, pred)
             skip = ctx.plant.order
@@ -124,18 +125,20 @@ class Selection:
 
     def fit_sets(self, requests) -> None:
         """:meth:`fit_set` of each request (causes, start, given) whose set has no fit yet, every start of every
-        set one task shared among :attr:`workers` processes: the same fits as one after the other (each is a
-        function of the singles and its own start alone). The dearest tasks are taken first (:func:`_cost`), so
-        that no process is left with one of them when the others are done."""
+        set one task shared among :attr:`workers` processes when one of them is dear (:func:`dear`): the same fits as
+        one after the other (each is a function of the singles and its own start alone). The dear tasks are taken
+        first, so that no process is left with one of them when the others are done."""
         todo = {}
         for causes, start, given in requests:
             key = frozenset(causes)
             if key not in self.fits_by_set and key not in todo:
                 todo[key] = (list(causes), self._starts(causes, start, given))
         tasks = [(key, i) for key, (_, starts) in todo.items() for i in range(len(starts))]
-        tasks.sort(key=lambda task: -_cost(task[0], self.t_act is None))  # stable: the order of the requests else
+        blind = not self.ctx.measured_timing
+        tasks.sort(key=lambda task: not dear(task[0], blind))  # the dear first; stable: else the requests' order
+        workers = self.workers if any(dear(key, blind) for key in todo) else 1
         evs = fork_map(lambda task: fit_model(self.ctx, todo[task[0]][0], start=todo[task[0]][1][task[1]]), tasks,
-                       self.workers)
+                       workers)
         by_set: dict = {key: [None] * len(starts) for key, (_, starts) in todo.items()}
         for (key, i), ev in zip(tasks, evs):
             by_set[key][i] = ev
@@ -158,8 +161,9 @@ class Selection:
 
     def _fit_new(self, causes, start, given):
         """The best of a set's fits from each of its starts (:meth:`fit_set`), the first of the best on a tie."""
+        workers = self.workers if dear(causes, not self.ctx.measured_timing) else 1
         evs = fork_map(lambda s: fit_model(self.ctx, list(causes), start=s), self._starts(causes, start, given),
-                       self.workers)
+                       workers)
         return max(evs, key=lambda ev: ev.loglik)
 
     def refit_without(self, rest, current, cause):
@@ -502,10 +506,13 @@ class Selection:
         return best
 
 
-def _cost(causes, blind: bool) -> int:
-    """A rough rank of a fit's cost, to take the dearest first: lost updates decoded (blind) far above a varying
-    delay's variance components, far above the rest (a grid search each)."""
-    return (4 if blind and "packet_loss" in causes else 0) + (2 if "fractional_delay" in causes else 0) + len(causes)
+def dear(causes, blind: bool, heldout: bool = False) -> bool:
+    """Whether a fit of ``causes`` (``heldout``: a held-out fold's) costs more than a fork (about 5 ms): one that
+    decodes lost updates (blind), or a varying delay's variance-components fit (blind, not a fold's: a fold fits
+    its mean by output error). Measured on the ``--cli`` benchmark's 20 records: those fits 16-38 ms median, the
+    lost updates' folds 26 ms; every other fit 3 ms, every other fold 2 ms. A map of cheaper tasks runs in this
+    process: forking it cost a single-cause record 13 % of its time."""
+    return blind and ("packet_loss" in causes or (not heldout and "fractional_delay" in causes))
 
 
 def mixing_supports(verdict: dict) -> str | None:
