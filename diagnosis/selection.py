@@ -7,10 +7,11 @@ fitted once and the report reads the same fits the choice was made on. :meth:`Se
 cause alone against the nominal model (``ranking``); :meth:`Selection.select` returns the named causes, their
 fitted model and the causes detectable but negligible beside them (minor). The rule (the thresholds below and
 the module docstring of :mod:`.diagnose`): detectable when delta BIC > ``BIC_MARGIN``, named when it also matters
-(:func:`controls`, ``FIT_GAIN_MIN``).
+(:func:`controls`, ``FIT_GAIN_MIN``). The independent fits are shared among ``workers`` processes
+(:func:`canloop.forks.fork_map`), the same fits as in one: the choice does not depend on their number.
 
-May import: numpy, the diagnosis's model, searches, intervals, delay evidence, quantization and control gain.
-Imported by: :mod:`.diagnose`.
+May import: numpy, :mod:`canloop.forks`, the diagnosis's model, searches, intervals, delay evidence, quantization,
+residuals (the whiteness test) and control gain. Imported by: :mod:`.diagnose`.
 """
 
 from __future__ import annotations
