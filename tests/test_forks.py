@@ -128,3 +128,51 @@ def test_a_task_s_map_inside_a_forked_process_is_serial(tmp_path):
         if forked:  # its inner map ran in that forked process alone
             assert set(pids) == {pid}
     assert no_children_left()
+
+
+def group_members(pgid: int) -> list[int]:
+    """The processes of a process group, read from /proc."""
+    members = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                if os.getpgid(int(entry)) == pgid:
+                    members.append(int(entry))
+            except (ProcessLookupError, PermissionError):
+                pass
+    return members
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc"), reason="reads the process group from /proc")
+def test_ctrl_c_while_the_command_s_fits_are_forked_stops_them_all(tmp_path):
+    """A terminal's Ctrl-C reaches the whole group: `canloop diagnose` exits 130 with nothing on stdout, its forked
+    processes ended, none left behind."""
+    import time
+
+    from canloop.diagnosis.cases import draw_pair_case
+
+    path = tmp_path / "pair.csv"
+    draw_pair_case(20001).write_csv(path)
+    exe = os.path.join(os.path.dirname(sys.executable), "canloop")
+    p = subprocess.Popen([exe, "diagnose", str(path), "--json", "--workers", "2"], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, start_new_session=True, text=True)
+    try:
+        forked = False
+        for _ in range(6000):  # until a map has forked (liveness only: at most a minute)
+            forked = len(group_members(p.pid)) > 1
+            if forked or p.poll() is not None:
+                break
+            time.sleep(0.005)
+        assert forked, "no fork seen while the command ran"
+        os.killpg(p.pid, signal.SIGINT)  # its first map comes within a second of a diagnosis of several
+        out, _ = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+    assert p.returncode == 130 and out == ""
+    for _ in range(500):  # the forked processes are reaped by the command before it exits
+        if not group_members(p.pid):
+            break
+        time.sleep(0.01)
+    assert group_members(p.pid) == []
