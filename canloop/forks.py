@@ -13,7 +13,8 @@ recomputing gives). A computation inside a forked process's task runs serially (
 Why not :class:`canloop.sim.engine.ForkedPool`: its executor costs about 20 ms a map against about 5 ms here
 (one fork per other process; this process computes as well), and a record's diagnosis maps some twenty times.
 
-May import: the standard library. Imported by: :mod:`canloop.diagnosis.selection`, the command line.
+May import: the standard library. Imported by: :mod:`canloop.diagnosis.selection` (the maps),
+:mod:`canloop.diagnosis.diagnose` (the command's default count, :func:`available_cores`).
 """
 
 from __future__ import annotations

@@ -259,10 +259,10 @@ class Selection:
             if not pool or len(named) >= MAX_CAUSES:
                 return named, current, minor
             if named:
-                self.fit_sets([(named + [c], current.model.with_(c, **self.singles[c].model.params[c]),
-                                current.model) for c in pool])
-                fits = {c: self.fit_set(named + [c], start=current.model.with_(c, **self.singles[c].model.params[c]),
-                                        given=current.model) for c in pool}
+                requests = {c: (named + [c], current.model.with_(c, **self.singles[c].model.params[c]),
+                                current.model) for c in pool}
+                self.fit_sets(requests.values())
+                fits = {c: self.fit_set(*requests[c]) for c in pool}
                 score = {c: self.delta_bic(fits[c], current) for c in pool}
             else:
                 fits = self.singles
@@ -343,8 +343,8 @@ class Selection:
         queue = [c for c in queue if self.allowed(base + [c])]
         requests = [(base + [c], ref.model.with_(c, **self.singles[c].model.params[c]), ref.model) for c in queue]
         self.fit_sets(requests)
-        for c, (causes, start, given) in zip(queue, requests):
-            score[c] = self.delta_bic(self.fit_set(causes, start=start, given=given), ref)
+        for c, request in zip(queue, requests):
+            score[c] = self.delta_bic(self.fit_set(*request), ref)
         return sorted(queue, key=lambda c: -score[c])
 
     def select(self):

@@ -285,13 +285,13 @@ def parse_network(doc: dict, where: str = "network", base: Path = Path("."), def
         offset = _number(table.get("offset_s", 0.0), f"{at} offset_s", minimum=0.0)
         from canloop.busconf.codec import default_facts
 
-        codec = default_facts()  # the frame lengths: the DBC's facts, without cantools
+        facts = default_facts()  # the frame lengths: the DBC's facts, without cantools
         meas, ctrl = f"{lname}.Measurement", f"{lname}.Control"
         names = {role: f"{lname}.{role}" for role in ("sensor", "controller", "actuator")}
         add_frame(Frame(meas, _integer(table["measurement_id"], f"{at} measurement_id", 0, 0x7FF),
-                        codec.spec("Measurement").dlc, sent_by=names["sensor"]), f"{at} measurement_id")
+                        facts.spec("Measurement").dlc, sent_by=names["sensor"]), f"{at} measurement_id")
         add_frame(Frame(ctrl, _integer(table["control_id"], f"{at} control_id", 0, 0x7FF),
-                        codec.spec("Control").dlc, sent_by=names["controller"]), f"{at} control_id")
+                        facts.spec("Control").dlc, sent_by=names["controller"]), f"{at} control_id")
         n_samples = int(math.floor(duration_s / loop.h + 1e-9)) + 1
         for role in ("sensor", "controller", "actuator"):
             rt = _known(table[role], _LOOP_TASK, f"{at} {role}")

@@ -44,6 +44,17 @@ def assert_estimates(rep: dict, case) -> None:
             assert abs(est - true) <= tolerance(cause, key, truth, H), (cause, key, est, true)
 
 
+def assert_pair_named(tmp_path, capsys, seed: int, loop: str, causes: set[str]) -> None:
+    """The benchmark's development pair record ``seed`` (its loop and causes as stated), diagnosed blind through
+    the command without the ISE changes: both causes named, nothing else, each estimate within tolerance."""
+    case = draw_pair_case(seed)
+    assert case.loop == loop and set(case.causes) == causes
+    rep = diagnose_json(capsys, blind(tmp_path, case), "--no-control-gain")
+    named = [r["cause"] for r in rep["causes"]]
+    assert set(named) == causes, named
+    assert_estimates(rep, case)
+
+
 # --- practical significance: a detectable effect that changes nothing is minor ---------------------------------
 
 @pytest.mark.parametrize("seed,loop", [(31001, "closed"), (31002, "open")])
@@ -152,12 +163,7 @@ def test_a_limit_fitted_first_does_not_stand_in_for_a_deadzone_and_a_load_step(t
     first, lost updates and a bias were added beside it and no drop or swap of one cause reached the pair (BIC
     -282 against the pair's -1022). The selection made again without the first cause finds the pair, and the
     swap rule keeps it (:meth:`canloop.diagnosis.selection.Selection._restart`)."""
-    case = draw_pair_case(20055)
-    assert case.loop == "closed" and set(case.causes) == {"deadzone", "load_disturbance"}
-    rep = diagnose_json(capsys, blind(tmp_path, case), "--no-control-gain")
-    named = [r["cause"] for r in rep["causes"]]
-    assert set(named) == {"deadzone", "load_disturbance"}, named
-    assert_estimates(rep, case)
+    assert_pair_named(tmp_path, capsys, 20055, "closed", {"deadzone", "load_disturbance"})
 
 
 def test_a_varying_delay_in_place_of_lost_updates_is_judged_by_the_bic(tmp_path, capsys):
@@ -167,12 +173,8 @@ def test_a_varying_delay_in_place_of_lost_updates_is_judged_by_the_bic(tmp_path,
     saturation. Between a varying delay and lost updates the held-out fit leans to the losses by construction (the
     delay's mean alone against losses decoded from the whole record), so blind the swap rule judges that exchange
     by the BIC alone (:meth:`canloop.diagnosis.selection.Selection._better`)."""
-    case = draw_pair_case(20053)
-    assert case.loop == "closed" and set(case.causes) == {"fractional_delay", "gain_mismatch"}
-    rep = diagnose_json(capsys, blind(tmp_path, case), "--no-control-gain")
-    named = [r["cause"] for r in rep["causes"]]
-    assert set(named) == {"fractional_delay", "gain_mismatch"}, named
-    assert_estimates(rep, case)
+    assert_pair_named(tmp_path, capsys, 20053, "closed", {"fractional_delay", "gain_mismatch"})
+
 
 def test_two_effects_that_cancel_are_found_beside_the_cause_that_mimics_their_sum(tmp_path, capsys):
     """Closed loop, a sensor bias of 0.29 and a load step of -0.30 at 9.5 s that takes it back (the benchmark's pair
@@ -180,12 +182,7 @@ def test_two_effects_that_cancel_are_found_beside_the_cause_that_mimics_their_su
     decoded in the first 10 s mimic their sum and were named alone. The residual the losses leave is not white
     (:meth:`canloop.diagnosis.selection.Selection._misfit`), so the selection is made again without them; there
     the load step, scored again beside the minor bias, is detectable (delta BIC about 1000) and judged with it."""
-    case = draw_pair_case(20057)
-    assert case.loop == "closed" and set(case.causes) == {"load_disturbance", "sensor_bias"}
-    rep = diagnose_json(capsys, blind(tmp_path, case), "--no-control-gain")
-    named = [r["cause"] for r in rep["causes"]]
-    assert set(named) == {"load_disturbance", "sensor_bias"}, named
-    assert_estimates(rep, case)
+    assert_pair_named(tmp_path, capsys, 20057, "closed", {"load_disturbance", "sensor_bias"})
 
 
 def test_the_report_is_the_same_for_any_number_of_workers(tmp_path):
