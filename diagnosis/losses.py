@@ -88,7 +88,8 @@ def _decode_pass(ctx: Context, w, p_imp, energy, r0, sigma2, rate, use, reconsid
     return lost, opportunities
 
 
-def _decode_beam(ctx: Context, w, p_imp, energy, r0, sigma2, rate, use, beam: int = BEAM):
+def _decode_beam(ctx: Context, w, p_imp, energy, r0, sigma2, rate, use, beam: int = BEAM,
+                 quiet_runs: bool = True):
     """The lost/applied decisions by a beam search over the record (the M-algorithm of sequence detection on
     channels with memory): the ``beam`` best decision sequences so far are kept, each with its own residual; at
     update k every sequence in which the change k shows (as in :func:`_decode_pass`) branches into "applied" and
@@ -97,7 +98,8 @@ def _decode_beam(ctx: Context, w, p_imp, energy, r0, sigma2, rate, use, beam: in
     most three to five samples later, and a run of losses shows only together: the greedy pass must decide each
     update alone from a look-ahead that takes the later updates as applied. With ``beam`` = 2^5, every
     assignment of the last five decisions is kept until the samples that show them are in (the five of the
-    block decoder, :func:`_reconsider`). Returns (lost, the residual given them)."""
+    block decoder, :func:`_reconsider`). Returns (lost, the residual given them). ``quiet_runs`` False: every
+    update taken one at a time (the same result, to the bit; for the tests)."""
     n = ctx.n
     prior = math.log((1 - rate) / rate)
     scale = 1.0 / (2 * sigma2)
@@ -114,7 +116,28 @@ def _decode_beam(ctx: Context, w, p_imp, energy, r0, sigma2, rate, use, beam: in
     # sequence i < m0 after it declared k applied and came from sequence i, i >= m0 declared it lost and came
     # from b[i - m0]
     trail = []
-    for k in range(1, n - 1):
+    # where every sequence holds the same input (after an update none of them branched on, each holds it), update
+    # k shows for all or none of them: for none where the input's own change there does not show (``steady``, the
+    # same numbers as delta below). A run of such updates is taken at once, each sample's term added in turn (a
+    # cumulative sum adds in order: the same bits as one step at a time); in open loop, most of the record
+    dw = w[:n - 2] - w[1:n - 1]
+    steady = np.concatenate([[False], ~(dw * dw * energy > visible_min) & quiet_runs]).tolist()  # [k]: k shows not
+    quiet_to = [0] * n  # [k]: the first update from k on that shows (n - 1: none before the record's end)
+    nxt = n - 1
+    for k in range(n - 2, 0, -1):
+        nxt = nxt if steady[k] else k
+        quiet_to[k] = nxt
+    uniform = True  # every sequence holds held[0] (one sequence, or after an update none branched on)
+    k = 1
+    while k < n - 1:
+        if uniform and steady[k]:
+            k2 = quiet_to[k]  # updates k .. k2 - 1: none branches; samples k + 1 .. k2 read
+            terms = scale * R[:m, k + 1:k2 + 1] ** 2
+            terms[:, ~use[k + 1:k2 + 1]] = 0.0  # a sample the objective leaves out adds nothing (x + 0.0 is x)
+            cost[:m] = np.cumsum(np.concatenate([cost[:m, None], terms], axis=1), axis=1)[:, -1]
+            held[:m] = w[k2 - 1]
+            k = k2
+            continue
         delta = held[:m] - w[k]
         b = (delta * delta * energy > visible_min).nonzero()[0]
         nb = b.size
@@ -130,8 +153,10 @@ def _decode_beam(ctx: Context, w, p_imp, energy, r0, sigma2, rate, use, beam: in
                 np.add(cost[b], prior, out=cost[m:m1])
             m0, m = m, m1
             held[:m0] = w[k]
+            uniform = False
         else:
             held[:m] = w[k]
+            uniform = True
         if use[k + 1]:
             cost[:m] += scale * R[:m, k + 1] ** 2
         if nb:
@@ -142,6 +167,7 @@ def _decode_beam(ctx: Context, w, p_imp, energy, r0, sigma2, rate, use, beam: in
                 held[:beam], cost[:beam] = held[keep], cost[keep]
                 m = beam
             trail.append((k, m0, b, keep))
+        k += 1
     j = int(np.argmin(cost[:m]))
     lost = np.zeros(n, bool)
     for k, m0, b, keep in reversed(trail):

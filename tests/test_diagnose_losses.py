@@ -96,3 +96,23 @@ def test_the_diagnosis_leaves_the_records_arrays_as_they_were():
     second, _ = diagnose(record(), paper_plant())
     first.pop("elapsed_s"), second.pop("elapsed_s")
     assert first == second
+
+
+@pytest.mark.parametrize("loop,seed", [("open", 31320), ("closed", 31321)])
+def test_the_beam_search_takes_a_quiet_run_at_once_with_the_same_bits(loop, seed):
+    """Where no sequence can branch for a run of updates (the input's change does not show), the beam search adds
+    the run's samples in one cumulative sum: the same decisions and the same residual, to the bit, as one update
+    at a time, with every sample used and with some left out (a held-out fold's)."""
+    from canloop.diagnosis.losses import _decode_beam, _loss_setup
+
+    case = draw_case(seed, "packet_loss", loop)
+    ctx = _context(case)
+    ev0, w, p_imp, energy = _loss_setup(ctx, Model(), None, 6)
+    sigma2 = min(ev0.lf.rss / ctx.n, equation_error_variance(ctx, ev0))  # the first pass's (search_loss)
+    dw = np.diff(w)
+    assert np.sum(dw * dw * energy <= 9 * sigma2) > 10  # quiet updates that the runs take at once
+    for use in (np.ones(ctx.n, bool), (np.arange(ctx.n) // 5) % 5 != 2):
+        runs = _decode_beam(ctx, w, p_imp, energy, ctx.y - ev0.yhat, sigma2, 0.2, use)
+        steps = _decode_beam(ctx, w, p_imp, energy, ctx.y - ev0.yhat, sigma2, 0.2, use, quiet_runs=False)
+        assert np.array_equal(runs[0], steps[0]) and runs[0].any()
+        assert np.array_equal(runs[1], steps[1])
