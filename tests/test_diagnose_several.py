@@ -391,3 +391,25 @@ def test_the_held_out_fit_of_a_set_no_step_fitted_is_made_when_asked():
     held = sel.heldout(pair)
     assert frozenset(pair) in sel.fits_by_set
     assert 0.0 < held["fit_pct"] <= 100.0 and held["yhat"].shape == case.y.shape
+
+
+def test_the_varying_delays_mean_is_the_likelihoods_maximum_over_the_period():
+    """Development pair 220043 (closed loop, a varying delay of mean 0.12 s with a saturation at 1.33): beside the
+    limit the coordinate descent's output-error mean is 0.02 s, and the variance-components search around it alone
+    (0.2 h either side) stopped at the edge of its grid, 0.086 s, 7 below the likelihood's maximum. The search
+    also tries the period's quarters, and finds the maximum over [0, h) on a fine grid of means."""
+    from canloop.diagnosis.data import MeasuredRecord
+    from canloop.diagnosis.diagnose import _on_the_grid
+    from canloop.diagnosis.model import Model, evaluate
+    from canloop.diagnosis.searches import search
+    from canloop.plant import paper_plant
+
+    case = draw_pair_case(220043)
+    record = MeasuredRecord("r", case.t, case.y, case.u, case.r, None, H, "csv")
+    ctx, _ = _on_the_grid(record, paper_plant(), None, [])
+    far = Model({"actuator_saturation": {"limit": 1.2777}, "fractional_delay": {"delay_s": 0.0198}})
+    found = evaluate(ctx, search(ctx, far, "fractional_delay")).loglik
+    fine = [evaluate(ctx, far.with_("fractional_delay", delay_s=float(d))).loglik
+            for d in np.linspace(0.0, H, 34, endpoint=False)]
+    assert found >= max(fine) - 0.05
+    assert found > evaluate(ctx, far.with_("fractional_delay", delay_s=0.0198 + 0.2 * H)).loglik + 3
