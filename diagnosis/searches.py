@@ -161,8 +161,8 @@ def _search_fractional(ctx: Context, model: Model, mask, heldout: bool) -> tuple
         return -cache[D].loglik
 
     # around the start (or the output-error mean), and at the period's quarters: beside another cause the output
-    # error's mean can lie far from the likelihood's (a saturation with a mean of 0.12 h read by output error at
-    # 0.06 h), and a grid only around it would not reach the likelihood's maximum
+    # error's mean can lie far from the likelihood's (beside a saturation, a mean of 0.41 h by the likelihood read
+    # at 0.06 h by output error), and a grid only around it did not reach the likelihood's maximum
     grid = np.unique(np.clip(np.concatenate([D0 + np.linspace(-0.2, 0.2, 7) * h, [probe.delay_s],
                                              np.array([0.25, 0.5, 0.75]) * h]), 0.0, upper))
     D, nll, _ = scalar_search(negll, grid, refine=6)
