@@ -278,11 +278,13 @@ def evaluate(ctx: Context, model: Model, mask=None, re: bool = True) -> Evaluati
     if re and "fractional_delay" in model and not ctx.measured_timing:
         e = ctx.y - lf.yhat
         J = delay_jacobian(ctx, model.delay_s, effective_du(ctx, model, w, lf, names))
+        X = np.column_stack(cols) if cols else np.zeros((ctx.n, 0))
         if mask is not None:
-            e, J = e[mask], J[mask]
+            e, J, X = e[mask], J[mask], X[mask]
         # a delay in [0, h) with the mean tau_bar cannot vary more than sigma_bound: a larger sigma would be the
-        # variance components absorbing some other misfit after the input's changes
-        rel = random_effects_loglik(e, J, sigma_max=sigma_bound(model.delay_s, ctx.plant.h))
+        # variance components absorbing some other misfit after the input's changes. The linear coefficients are
+        # fitted again with the covariance (generalised least squares) at each sigma
+        rel = random_effects_loglik(e, J, X, sigma_max=sigma_bound(model.delay_s, ctx.plant.h))
         ll = rel[0]
     loss = None
     if "packet_loss" in model and not ctx.measured_timing:

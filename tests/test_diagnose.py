@@ -261,7 +261,8 @@ def test_linear_fit_matches_lstsq_and_pinv():
 
 @pytest.mark.parametrize("changes", [8, 80])
 def test_delay_likelihood_spectrum_matches_full_eigendecomposition(changes):
-    # few input changes: thin SVD of the non-zero columns; against eigh of J J^T and a dense log-density
+    # few input changes: thin SVD of the non-zero columns; against eigh of J J^T and a dense log-density, the
+    # regressors' weighted cross products too
     from canloop.diagnosis.variance_components import _spectrum
 
     rng = np.random.default_rng(4)
@@ -269,13 +270,42 @@ def test_delay_likelihood_spectrum_matches_full_eigendecomposition(changes):
     J = np.tril(rng.standard_normal((n, n)), -1)
     J[:, rng.permutation(n)[changes:]] = 0.0
     e = rng.standard_normal(n)
-    s, e2 = _spectrum(J, e)
+    X = rng.standard_normal((n, 3))
+    s, c, C, (ee, xe, xx) = _spectrum(J, e, X)
     lam = 0.7
-    d = 1.0 + lam * s
-    quad_logdet = (np.sum(e2 / d), np.sum(np.log(d)))
-    M = np.eye(n) + lam * J @ J.T
-    assert np.isclose(quad_logdet[0], e @ np.linalg.solve(M, e), rtol=1e-10)
-    assert np.isclose(quad_logdet[1], np.linalg.slogdet(M)[1], rtol=1e-10)
+    wts = 1.0 / (1.0 + lam * s)
+    Minv = np.linalg.inv(np.eye(n) + lam * J @ J.T)
+    assert np.isclose(wts @ c**2 + ee, e @ Minv @ e, rtol=1e-10)
+    assert np.isclose(np.sum(np.log(1.0 + lam * s)), np.linalg.slogdet(np.eye(n) + lam * J @ J.T)[1], rtol=1e-10)
+    assert np.allclose((C * wts[:, None]).T @ c + xe, X.T @ Minv @ e, rtol=1e-9)
+    assert np.allclose((C * wts[:, None]).T @ C + xx, X.T @ Minv @ X, rtol=1e-9)
+
+
+@pytest.mark.parametrize("changes", [8, 80])
+def test_delay_likelihood_fits_the_linear_coefficients_with_the_covariance(changes):
+    """The variance-components likelihood with regressors X: at its (sigma, sigma_v) it is the dense Gaussian
+    log-density of e - X b, b by generalised least squares with that covariance; and it is never below the
+    likelihood of e itself (b = 0, the least-squares residual taken as it is), which it exceeds when X holds
+    what the covariance explains."""
+    from canloop.diagnosis.variance_components import random_effects_loglik
+
+    rng = np.random.default_rng(5)
+    n = 90
+    J = np.tril(rng.standard_normal((n, n)), -1) * 0.3
+    J[:, rng.permutation(n)[changes:]] = 0.0
+    X = rng.standard_normal((n, 2))
+    y = X @ [0.5, -1.0] + J @ rng.standard_normal(n) + 0.3 * rng.standard_normal(n)
+    b_ols, *_ = np.linalg.lstsq(X, y, rcond=None)
+    e = y - X @ b_ols
+    ll, sigma, sigma_v, _, _ = random_effects_loglik(e, J, X)
+    V = sigma_v**2 * np.eye(n) + sigma**2 * J @ J.T
+    Vi = np.linalg.inv(V)
+    b = np.linalg.solve(X.T @ Vi @ X, X.T @ Vi @ e)
+    r = e - X @ b
+    dense = -0.5 * (n * np.log(2 * np.pi) + np.linalg.slogdet(V)[1] + r @ Vi @ r)
+    assert np.isclose(ll, dense, rtol=1e-9, atol=1e-9)
+    ll0 = random_effects_loglik(e, J)[0]
+    assert ll > ll0 + 1e-6
 
 
 def test_step_response_matches_scipy():

@@ -176,6 +176,16 @@ def test_a_varying_delay_in_place_of_lost_updates_is_judged_by_the_bic(tmp_path,
     assert_pair_named(tmp_path, capsys, 20053, "closed", {"fractional_delay", "gain_mismatch"})
 
 
+def test_a_map_beside_a_varying_delay_is_judged_with_its_coefficients_fitted_with_the_covariance(tmp_path, capsys):
+    """Closed loop, a varying delay uniform over the period with a deadzone of 0.35 (the benchmark's pair record
+    20043, development seed 0), named a gain with the delay: the variance-components likelihood was taken at the
+    least-squares residual, where a free gain takes up some of the delay's variation (at the truth: the gain's log
+    likelihood 355.5 against the deadzone's 324.4, their residuals alike). With the linear coefficients fitted
+    with the covariance (:func:`canloop.diagnosis.variance_components.random_effects_loglik`) the deadzone has
+    the higher likelihood (400.9 against 382.7)."""
+    assert_pair_named(tmp_path, capsys, 20043, "closed", {"fractional_delay", "deadzone"})
+
+
 def test_two_effects_that_cancel_are_found_beside_the_cause_that_mimics_their_sum(tmp_path, capsys):
     """Closed loop, a sensor bias of 0.29 and a load step of -0.30 at 9.5 s that takes it back (the benchmark's pair
     record 20057, development seed 0). Each alone is barely detectable (delta BIC 17.9 and -9.3); lost updates
@@ -397,7 +407,9 @@ def test_the_varying_delays_mean_is_the_likelihoods_maximum_over_the_period():
     """Development pair 220043 (closed loop, a varying delay of mean 0.12 s with a saturation at 1.33): beside the
     limit the coordinate descent's output-error mean is 0.02 s, and the variance-components search around it alone
     (0.2 h either side) stopped at the edge of its grid, 0.086 s, 7 below the likelihood's maximum. The search
-    also tries the period's quarters, and finds the maximum over [0, h) on a fine grid of means."""
+    also tries the period's quarters, and finds the maximum over [0, h) on a fine grid of means. (With the linear
+    coefficients fitted with the covariance the profile here has one maximum, at 0.112 s, 1.5 above that edge:
+    the search must still reach it, and it lies within the benchmark's tolerance of the true mean.)"""
     from canloop.diagnosis.data import MeasuredRecord
     from canloop.diagnosis.diagnose import _on_the_grid
     from canloop.diagnosis.model import Model, evaluate
@@ -408,8 +420,10 @@ def test_the_varying_delays_mean_is_the_likelihoods_maximum_over_the_period():
     record = MeasuredRecord("r", case.t, case.y, case.u, case.r, None, H, "csv")
     ctx, _ = _on_the_grid(record, paper_plant(), None, [])
     far = Model({"actuator_saturation": {"limit": 1.2777}, "fractional_delay": {"delay_s": 0.0198}})
-    found = evaluate(ctx, search(ctx, far, "fractional_delay")).loglik
+    model = search(ctx, far, "fractional_delay")
+    found = evaluate(ctx, model).loglik
     fine = [evaluate(ctx, far.with_("fractional_delay", delay_s=float(d))).loglik
             for d in np.linspace(0.0, H, 34, endpoint=False)]
     assert found >= max(fine) - 0.05
-    assert found > evaluate(ctx, far.with_("fractional_delay", delay_s=0.0198 + 0.2 * H)).loglik + 3
+    truth = case.truths["fractional_delay"]
+    assert abs(model.delay_s - truth["mean_s"]) <= tolerance("fractional_delay", "mean_s", truth, H)
