@@ -154,8 +154,14 @@ def test_ctrl_c_while_the_command_s_fits_are_forked_stops_them_all(tmp_path):
     path = tmp_path / "pair.csv"
     draw_pair_case(20001).write_csv(path)
     exe = os.path.join(os.path.dirname(sys.executable), "canloop")
-    p = subprocess.Popen([exe, "diagnose", str(path), "--json", "--workers", "2"], stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, start_new_session=True, text=True)
+    # as at a terminal: a suite started as a background job (a script's `cmd &`) inherits SIGINT ignored, and
+    # so would the command; a handler here (not ignored) leaves the command the default one
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        p = subprocess.Popen([exe, "diagnose", str(path), "--json", "--workers", "2"], stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, start_new_session=True, text=True)
+    finally:
+        signal.signal(signal.SIGINT, previous)
     try:
         forked = False
         for _ in range(6000):  # until a map has forked (liveness only: at most a minute)
