@@ -14,18 +14,19 @@ than the noise, after small ones it is not. With tau_j independent, the residual
 N(0, sigma_v^2 I + sigma^2 J J^T), a variance-components model whose likelihood :func:`random_effects_loglik`
 maximises over (sigma_v, sigma) after fitting tau_bar, the model's linear coefficients (a gain, a bias, the
 initial state) fitted with that covariance (generalised least squares) at each sigma; sigma = 0 is the
-constant-delay model, so the comparison is nested. Individual tau_k are not identifiable unless |u_k - u_{k-1}| is large against the noise (one equation
-per unknown), which is why model 2's extra coefficient (eq. 19, b_23) per window or a per-sample Gamma_2/Gamma_3
-mixture is ill-posed in the quiet parts of a record; the mean and the standard deviation of the delay are. In
-closed loop, row i of J uses u up to t_{i-1} only, so the batch Gaussian likelihood equals the product of the
-one-step conditionals (the regressors are predetermined), and the model stays valid with the controller in the
-loop. What the data cannot tell is the *shape* of the delay distribution beyond its first two moments; the
-standard deviation is the one of tau_k restricted to the samples where the input changed.
+constant-delay model, so the comparison is nested. Individual tau_k are not identifiable unless |u_k - u_{k-1}|
+is large against the noise (one equation per unknown), which is why model 2's extra coefficient (eq. 19, b_23)
+per window or a per-sample Gamma_2/Gamma_3 mixture is ill-posed in the quiet parts of a record; the mean and the
+standard deviation of the delay are. In closed loop, row i of J uses u up to t_{i-1} only, so the batch Gaussian
+likelihood equals the product of the one-step conditionals (the regressors are predetermined), and the model stays
+valid with the controller in the loop. What the data cannot tell is the *shape* of the delay distribution beyond
+its first two moments; the standard deviation is the one of tau_k restricted to the samples where the input
+changed.
 
 A delay in [0, h] with mean m varies at most by :func:`sigma_bound`; a fit at that bound (:func:`at_sigma_bound`)
 shows no delay varying inside the period.
 
-May import: numpy, :mod:`.causes`, :mod:`.fitting`. Imported by: :mod:`.model`, :mod:`.intervals`, the selection.
+May import: numpy, :mod:`.causes`. Imported by: :mod:`.model`, :mod:`.intervals`, the selection.
 """
 
 from __future__ import annotations
